@@ -1,0 +1,1 @@
+"""Bench automation: sessions on a PlantClient, steady state, limits, campaign runner, store."""

@@ -1,0 +1,7 @@
+"""``python -m calibrate`` runs the CLI."""
+
+import sys
+
+from calibrate.cli import main
+
+sys.exit(main())

@@ -1,0 +1,403 @@
+"""The campaign file (TOML): schema, validation and loading.
+
+A campaign file names the plant, the factors and constraints, the operating points, the design,
+the limits, the bench settings, the responses, the models, the optimisation, the maps, the
+export and the validation. It is validated once at load (pydantic) and every problem is
+reported with its key path and reason.
+
+Loaders in layers: :func:`load_file` -> :func:`load` -> :func:`loads`.
+
+Each section is its own model class; the package that consumes a section owns its class.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from pathlib import Path
+from typing import IO, Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from plant.errors import ConfigError
+from plant.signals import BY_NAME as _SIGNALS
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CampaignInfo(_Section):
+    """``[campaign]``: name and master seed."""
+
+    name: str = Field(min_length=1)
+    seed: int = 0
+    description: str = ""
+
+
+class PlantSection(_Section):
+    """``[plant]``: which plant and how to reach it."""
+
+    model: str = "pc-2.0"
+    address: str = "embedded"
+    clock: Literal["realtime", "fast", "lockstep"] = "fast"
+    cal: str | None = None
+
+    @field_validator("address")
+    @classmethod
+    def _address(cls, v: str) -> str:
+        if v == "embedded" or v.startswith(("udp://", "can://", "inproc")):
+            return v
+        raise ValueError("must be 'embedded', 'inproc', 'udp://host:port' or "
+                         "'can://interface/channel'")
+
+
+class Factor(_Section):
+    """``[factors.<signal>]``: one DoE factor, named after the signal it sets."""
+
+    low: Finite
+    high: Finite
+    unit: str | None = None
+    step: Finite | None = Field(default=None, gt=0)
+    levels: list[Finite] | None = None
+
+    @model_validator(mode="after")
+    def _range(self) -> Factor:
+        if not self.low < self.high:
+            raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if self.step is not None:
+            n = (self.high - self.low) / self.step
+            if abs(n - round(n)) > 1e-9 * max(1.0, abs(n)):
+                raise ValueError(f"step {self.step} does not divide the range "
+                                 f"{self.low}..{self.high}")
+        if self.levels is not None:
+            if len(self.levels) < 2:
+                raise ValueError("levels needs at least two values")
+            if any(not self.low <= lv <= self.high for lv in self.levels):
+                raise ValueError("every level must lie within low..high")
+        return self
+
+
+class LinearConstraint(_Section):
+    """``[[constraints]]`` with ``kind = "linear"``: sum(coef * factor) <= / >= bound."""
+
+    kind: Literal["linear"] = "linear"
+    name: str | None = None
+    coefficients: dict[str, Finite]
+    upper: Finite | None = None
+    lower: Finite | None = None
+
+    @model_validator(mode="after")
+    def _bound(self) -> LinearConstraint:
+        if self.upper is None and self.lower is None:
+            raise ValueError("a linear constraint needs 'upper' and/or 'lower'")
+        if not self.coefficients:
+            raise ValueError("a linear constraint needs at least one coefficient")
+        return self
+
+
+class TableConstraint(_Section):
+    """``[[constraints]]`` with ``kind = "table"``: factor between curves of another variable."""
+
+    kind: Literal["table"]
+    name: str | None = None
+    factor: str
+    over: str
+    breakpoints: list[Finite]
+    low: list[Finite] | None = None
+    high: list[Finite] | None = None
+
+    @model_validator(mode="after")
+    def _shape(self) -> TableConstraint:
+        n = len(self.breakpoints)
+        bp = self.breakpoints
+        if n < 2 or any(not a < b for a, b in zip(bp, bp[1:], strict=False)):
+            raise ValueError("breakpoints must be at least two strictly increasing values")
+        for side in ("low", "high"):
+            vals = getattr(self, side)
+            if vals is not None and len(vals) != n:
+                raise ValueError(f"'{side}' has {len(vals)} values, breakpoints has {n}")
+        if self.low is None and self.high is None:
+            raise ValueError("a table constraint needs 'low' and/or 'high'")
+        return self
+
+
+Constraint = Annotated[LinearConstraint | TableConstraint, Field(discriminator="kind")]
+
+
+class OperatingPoint(_Section):
+    """``[[operating_points]]``: an explicit speed/torque point with its weight."""
+
+    speed_rpm: Finite = Field(gt=0)
+    torque_nm: Finite
+    weight: Finite = Field(default=1.0, ge=0)
+    name: str | None = None
+
+
+class OperatingGrid(_Section):
+    """``[operating_grid]``: a speed x torque grid of operating points (equal weights)."""
+
+    speed_rpm: list[Finite]
+    torque_nm: list[Finite]
+
+
+class OperatingCycle(_Section):
+    """``[operating_cycle]``: k weighted operating points clustered from a drive cycle."""
+
+    cycle: str = "wltc3b"
+    points: int = Field(default=8, ge=1, le=200)
+    min_torque_nm: Finite = 0.0
+
+
+class Design(_Section):
+    """``[design]``: the DoE design per operating point (local) or over all (global)."""
+
+    type: str = "lhs_maximin"
+    points: int = Field(default=30, ge=1)
+    scope: Literal["local", "global"] = "local"
+    model_order: int = Field(default=2, ge=1, le=3)
+    center_points: int = Field(default=0, ge=0)
+    candidates: int = Field(default=10000, ge=10)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class Limit(_Section):
+    """``[[limits]]``: warn / soft / hard levels, high and low, for one measured signal."""
+
+    signal: str
+    warn_high: Finite | None = None
+    soft_high: Finite | None = None
+    hard_high: Finite | None = None
+    warn_low: Finite | None = None
+    soft_low: Finite | None = None
+    hard_low: Finite | None = None
+    persistence_s: Finite = Field(default=0.2, ge=0)
+    hysteresis: Finite = Field(default=0.0, ge=0)
+
+    @model_validator(mode="after")
+    def _order(self) -> Limit:
+        highs = [v for v in (self.warn_high, self.soft_high, self.hard_high) if v is not None]
+        lows = [v for v in (self.warn_low, self.soft_low, self.hard_low) if v is not None]
+        if not highs and not lows:
+            raise ValueError("a limit needs at least one level")
+        if highs != sorted(highs):
+            raise ValueError("high levels must satisfy warn_high <= soft_high <= hard_high")
+        if lows != sorted(lows, reverse=True):
+            raise ValueError("low levels must satisfy warn_low >= soft_low >= hard_low")
+        return self
+
+
+class SteadyTolerance(_Section):
+    """Steady-state tolerance of one watched channel."""
+
+    range: Finite = Field(gt=0)
+    slope_per_s: Finite = Field(gt=0)
+
+
+class BenchSection(_Section):
+    """``[bench]``: operating-point control, steady state and retries."""
+
+    hold: Literal["torque", "fuel"] = "torque"
+    torque_tol_nm: Finite = Field(default=2.0, gt=0)
+    settle_s: Finite = Field(default=3.0, ge=0)
+    window_s: Finite = Field(default=3.0, gt=0)
+    measure_s: Finite = Field(default=2.0, gt=0)
+    timeout_s: Finite = Field(default=60.0, gt=0)
+    ramp_per_s: dict[str, Finite] = Field(default_factory=dict)
+    steady: dict[str, SteadyTolerance] = Field(default_factory=dict)
+    max_attempts: int = Field(default=3, ge=1)
+    max_retries: int = Field(default=2, ge=0)
+    trace_hz: Finite = Field(default=10.0, gt=0)
+
+
+class ResponsesSection(_Section):
+    """``[responses]``: which measured signals are modelled, with optional transforms."""
+
+    signals: list[str] = Field(default_factory=lambda: [
+        "fuel_kg_h", "nox_g_h", "soot_g_h", "t_exh_c", "pcp_bar"])
+    transform: dict[str, Literal["none", "log", "boxcox"]] = Field(default_factory=dict)
+
+
+class ModelSection(_Section):
+    """``[model]``: surrogate type and selection."""
+
+    type: Literal["auto", "gp", "poly", "rbf"] = "auto"
+    scope: Literal["local", "global"] = "global"
+    cv_folds: int = Field(default=5, ge=2)
+    exclude_outliers: bool = False
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class ResponseBound(_Section):
+    """An upper and/or lower bound on a predicted response."""
+
+    max: Finite | None = None
+    min: Finite | None = None
+
+
+class OptimisationSection(_Section):
+    """``[optimisation]``: objective, limits, cycle budget and smoothness."""
+
+    objective: str = "fuel_kg_h"
+    constraints: dict[str, ResponseBound] = Field(default_factory=dict)
+    budget: dict[str, Finite] = Field(default_factory=dict)
+    margin_sigma: Finite = Field(default=0.0, ge=0)
+    smoothness: Finite = Field(default=0.0, ge=0)
+    starts: int = Field(default=8, ge=1)
+    pareto_points: int = Field(default=8, ge=2)
+
+
+class MapsSection(_Section):
+    """``[maps]``: ECU map breakpoints and the label of each factor's map."""
+
+    speed_rpm: list[Finite] = Field(default_factory=list)
+    torque_nm: list[Finite] = Field(default_factory=list)
+    labels: dict[str, str] = Field(default_factory=dict)
+    smoothing: Finite = Field(default=1e-3, ge=0)
+
+    @field_validator("speed_rpm", "torque_nm")
+    @classmethod
+    def _increasing(cls, v: list[float]) -> list[float]:
+        if any(not a < b for a, b in zip(v, v[1:], strict=False)):
+            raise ValueError("breakpoints must be strictly increasing")
+        return v
+
+
+class ExportSection(_Section):
+    """``[export]``: formats written by ``calibrate run``."""
+
+    formats: list[Literal["dcm", "cdfx", "csv", "json"]] = Field(
+        default_factory=lambda: ["dcm", "cdfx"])
+
+
+class ValidateSection(_Section):
+    """``[validate]``: drive cycle for verification."""
+
+    cycle: str = "wltc3b"
+    baseline: str | None = None
+
+
+class Campaign(_Section):
+    """A whole campaign file."""
+
+    campaign: CampaignInfo
+    plant: PlantSection = PlantSection()
+    factors: dict[str, Factor]
+    constraints: list[Constraint] = Field(default_factory=list)
+    operating_points: list[OperatingPoint] = Field(default_factory=list)
+    operating_grid: OperatingGrid | None = None
+    operating_cycle: OperatingCycle | None = None
+    design: Design = Design()
+    limits: list[Limit] = Field(default_factory=list)
+    bench: BenchSection = BenchSection()
+    responses: ResponsesSection = ResponsesSection()
+    model: ModelSection = ModelSection()
+    optimisation: OptimisationSection = OptimisationSection()
+    maps: MapsSection = MapsSection()
+    export: ExportSection = ExportSection()
+    validate_: ValidateSection = Field(default=ValidateSection(), alias="validate")
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    #: SHA-256 of the file's text (set by :func:`loads`).
+    source_hash: str = Field(default="", exclude=True)
+
+    @model_validator(mode="after")
+    def _cross(self) -> Campaign:
+        problems: list[str] = []
+        if not self.factors:
+            problems.append("factors: at least one factor is needed")
+        for name in self.factors:
+            if name not in _SIGNALS:
+                problems.append(f"factors.{name}: not a signal name")
+        known = set(self.factors) | {"speed_rpm", "torque_nm"}
+        for i, c in enumerate(self.constraints):
+            names = list(c.coefficients) if isinstance(c, LinearConstraint) else [c.factor,
+                                                                                    c.over]
+            for n in names:
+                if n not in known:
+                    problems.append(f"constraints[{i}]: unknown factor {n!r} "
+                                    f"(factors: {', '.join(sorted(self.factors))})")
+        sources = sum(bool(x) for x in (self.operating_points, self.operating_grid,
+                                        self.operating_cycle))
+        if sources > 1:
+            problems.append("give only one of [[operating_points]], [operating_grid], "
+                            "[operating_cycle]")
+        for i, lim in enumerate(self.limits):
+            if lim.signal not in _SIGNALS:
+                problems.append(f"limits[{i}].signal: unknown signal {lim.signal!r}")
+        for s in self.responses.signals:
+            if s not in _SIGNALS:
+                problems.append(f"responses.signals: unknown signal {s!r}")
+        for s in list(self.optimisation.constraints) + list(self.optimisation.budget) + [
+                self.optimisation.objective]:
+            if s not in self.responses.signals:
+                problems.append(f"optimisation: {s!r} is not among responses.signals")
+        for s in self.maps.labels:
+            if s not in self.factors:
+                problems.append(f"maps.labels.{s}: not a factor")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def operating_variables(self) -> tuple[str, ...]:
+        """The operating variables of this campaign (speed and torque)."""
+        return ("speed_rpm", "torque_nm")
+
+
+def loads(text: str, *, source: str = "<string>") -> Campaign:
+    """Parse and validate campaign TOML ``text``.
+
+    Raises
+    ------
+    ConfigError
+        With every problem found, each naming its key path and the reason.
+    """
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    try:
+        camp = Campaign.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith(
+                ("function-after", "tagged-union")))
+            msg = err["msg"].removeprefix("Value error, ")
+            problems.append(f"{loc}: {msg}" if loc else msg)
+        head = problems[0] if len(problems) == 1 else f"{len(problems)} problems"
+        raise ConfigError(f"{source}: {head}", problems=problems,
+                          key=str(exc.errors()[0]["loc"][0]) if exc.errors() else None) from None
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    return camp.model_copy(update={"source_hash": digest})
+
+
+def load(fp: IO[str], *, source: str = "<stream>") -> Campaign:
+    """Read a campaign from an open text stream."""
+    return loads(fp.read(), source=source)
+
+
+def load_file(path: str | Path) -> Campaign:
+    """Read and validate a campaign file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"campaign file {str(p)!r} does not exist")
+    with p.open(encoding="utf-8") as fp:
+        return load(fp, source=str(p))
+
+
+def is_finite(x: float) -> bool:
+    """True when ``x`` is a finite float (helper for section validators)."""
+    return math.isfinite(x)
+
+
+EXAMPLES_DIR = Path(__file__).with_name("examples")
+
+
+def example_path(name: str = "reference") -> Path:
+    """Path of a shipped example campaign (``calibrate/examples/<name>.toml``)."""
+    return EXAMPLES_DIR / f"{name}.toml"

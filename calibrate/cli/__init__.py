@@ -1,0 +1,129 @@
+"""The ``calibrate`` command line: one command, subcommands.
+
+Each subcommand lives in its own module ``calibrate/cli/<name>_cmd.py`` exposing
+``register(subparsers, common)``; this module discovers them, parses, and maps errors to exit
+codes: 0 success, 2 bad input (one line naming what is wrong), 1 failure of the run. ``--debug``
+shows tracebacks. Handlers only parse, resolve configuration once and call the library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import pkgutil
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from plant import __version__
+from plant.errors import ToolkitError
+
+log = logging.getLogger(__name__)
+
+#: Order in which subcommands are listed by ``calibrate --help`` (the Z-process order).
+ORDER = ("plant", "plan", "bench", "fit", "optimise", "export", "validate", "report", "run",
+         "demo")
+
+
+def _command_modules() -> list[str]:
+    import calibrate.cli as pkg
+
+    names = [m.name for m in pkgutil.iter_modules(pkg.__path__) if m.name.endswith("_cmd")]
+    rank = {f"{n}_cmd": i for i, n in enumerate(ORDER)}
+    return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the full argument parser (every discovered subcommand)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show tracebacks and debug logging")
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                        help="informational logging on stderr")
+    parser = argparse.ArgumentParser(
+        prog="calibrate",
+        description="Model-based engine calibration on a HIL plant (DoE Z-process).",
+        parents=[common],
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in _command_modules():
+        module = importlib.import_module(f"calibrate.cli.{name}")
+        module.register(sub, common)
+    return parser
+
+
+def add_json(parser: argparse.ArgumentParser) -> None:
+    """Add the standard ``--json`` flag (one JSON object on stdout)."""
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object on stdout instead of a table")
+
+
+def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+    """Print ``payload`` as JSON when ``--json`` was given, else ``text``."""
+    if getattr(args, "json", False):
+        sys.stdout.write(json.dumps(payload, default=_json_default, allow_nan=False) + "\n")
+    else:
+        sys.stdout.write(text.rstrip("\n") + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(obj: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if hasattr(obj, "__fspath__"):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``calibrate`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = getattr(args, "debug", False)
+    level = logging.DEBUG if debug else (
+        logging.INFO if getattr(args, "verbose", False) else logging.WARNING)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    try:
+        rc = args.func(args)
+        return int(rc or 0)
+    except KeyboardInterrupt:
+        sys.stderr.write("calibrate: interrupted\n")
+        return 130
+    except ToolkitError as exc:
+        if debug:
+            raise
+        code = 2 if isinstance(exc, ValueError) else 1
+        sys.stderr.write(f"calibrate {args.command}: error: {exc}\n")
+        problems = getattr(exc, "problems", None)
+        if problems and len(problems) > 1:
+            for p in problems:
+                sys.stderr.write(f"  - {p}\n")
+        return code
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"calibrate {args.command}: error: {exc}\n")
+        return 2
+    except Exception as exc:  # noqa: BLE001 - last resort: one line, traceback with --debug
+        if debug:
+            raise
+        sys.stderr.write(
+            f"calibrate {args.command}: internal error: {type(exc).__name__}: {exc} "
+            "(rerun with --debug for the traceback)\n")
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""DoE test plans: factors, constraints, operating points, designs, augmentation, ordering."""
