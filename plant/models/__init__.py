@@ -1,0 +1,1 @@
+"""Physics models of the plant: engine (mean-value diesel), driveline, vehicle, driver."""
