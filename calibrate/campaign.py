@@ -15,10 +15,20 @@ from __future__ import annotations
 import hashlib
 import math
 import tomllib
+from itertools import pairwise
 from pathlib import Path
 from typing import IO, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from plant.errors import ConfigError
 from plant.signals import BY_NAME as _SIGNALS
@@ -114,7 +124,7 @@ class TableConstraint(_Section):
     def _shape(self) -> TableConstraint:
         n = len(self.breakpoints)
         bp = self.breakpoints
-        if n < 2 or any(not a < b for a, b in zip(bp, bp[1:], strict=False)):
+        if n < 2 or any(not a < b for a, b in pairwise(bp)):
             raise ValueError("breakpoints must be at least two strictly increasing values")
         for side in ("low", "high"):
             vals = getattr(self, side)
@@ -125,7 +135,16 @@ class TableConstraint(_Section):
         return self
 
 
-Constraint = Annotated[LinearConstraint | TableConstraint, Field(discriminator="kind")]
+def _constraint_kind(value: Any) -> str:
+    if isinstance(value, dict):
+        return str(value.get("kind", "linear"))
+    return str(getattr(value, "kind", "linear"))
+
+
+Constraint = Annotated[
+    Annotated[LinearConstraint, Tag("linear")] | Annotated[TableConstraint, Tag("table")],
+    Discriminator(_constraint_kind),
+]
 
 
 class OperatingPoint(_Section):
@@ -261,7 +280,7 @@ class MapsSection(_Section):
     @field_validator("speed_rpm", "torque_nm")
     @classmethod
     def _increasing(cls, v: list[float]) -> list[float]:
-        if any(not a < b for a, b in zip(v, v[1:], strict=False)):
+        if any(not a < b for a, b in pairwise(v)):
             raise ValueError("breakpoints must be strictly increasing")
         return v
 
@@ -368,12 +387,22 @@ def loads(text: str, *, source: str = "<string>") -> Campaign:
             loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith(
                 ("function-after", "tagged-union")))
             msg = err["msg"].removeprefix("Value error, ")
-            problems.append(f"{loc}: {msg}" if loc else msg)
+            if loc:
+                problems.append(f"{loc}: {msg}")
+            else:  # whole-campaign checks join their problems with "; "
+                problems.extend(msg.split("; "))
         head = problems[0] if len(problems) == 1 else f"{len(problems)} problems"
         raise ConfigError(f"{source}: {head}", problems=problems,
-                          key=str(exc.errors()[0]["loc"][0]) if exc.errors() else None) from None
+                          key=_first_key(exc)) from None
     digest = hashlib.sha256(text.encode()).hexdigest()
     return camp.model_copy(update={"source_hash": digest})
+
+
+def _first_key(exc: ValidationError) -> str | None:
+    errors = exc.errors()
+    if errors and errors[0]["loc"]:
+        return str(errors[0]["loc"][0])
+    return None
 
 
 def load(fp: IO[str], *, source: str = "<stream>") -> Campaign:
