@@ -1,0 +1,662 @@
+"""The crash-safe measurement store (SQLite, WAL, one transaction per completed point).
+
+Layout (schema version :data:`SCHEMA_VERSION`):
+
+``meta``
+    key/value pairs: schema version, campaign name and sha256, package version, creation time,
+    the factor names (JSON).
+``campaign``
+    one row: campaign name, the campaign file's text, its sha256, package version, created.
+``factors``
+    name, order, low, high, unit.
+``operating_points``
+    op_id, speed_rpm, torque_nm, weight.
+``points``
+    one row per plan point: point_id, op_id, run order, stage, speed_rpm, torque_nm, the
+    target factor settings (JSON), status (pending | running | done | infeasible | unstable |
+    failed), attempts, applied settings (JSON), the boundary = last safe setting of an
+    infeasible point (JSON), reason, wall and sim times.
+``results``
+    measured means and spreads (point_id, signal, mean, sd).
+``evidence``
+    the steady-state evidence of each point (JSON).
+``limit_events``
+    point_id, attempt, sim time, signal, level, side, value, threshold, kind (trip/reset).
+``traces``
+    per point and channel the samples as zlib-compressed little-endian float32 (time as
+    float64).
+
+Durability: ``journal_mode=WAL`` and ``synchronous=FULL``; a point's status, results,
+evidence, limit events and trace are written in ONE transaction (:meth:`Store.commit_point`),
+so a crash (even SIGKILL) leaves either the whole point or nothing. The store file itself is
+created atomically (written to a temporary file, then renamed).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import math
+import os
+import sqlite3
+import zlib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from plant import __version__ as _VERSION
+from plant.errors import StoreError
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+STATUSES: tuple[str, ...] = ("pending", "running", "done", "infeasible", "unstable", "failed")
+#: Statuses that are final (not run again on resume).
+FINAL: tuple[str, ...] = ("done", "infeasible", "unstable", "failed")
+
+_SCHEMA = """
+CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE campaign(
+    id INTEGER PRIMARY KEY CHECK (id = 1), name TEXT NOT NULL, text TEXT NOT NULL,
+    sha256 TEXT NOT NULL, package_version TEXT NOT NULL, created TEXT NOT NULL);
+CREATE TABLE factors(
+    name TEXT PRIMARY KEY, ord INTEGER NOT NULL, low REAL, high REAL, unit TEXT);
+CREATE TABLE operating_points(
+    op_id INTEGER PRIMARY KEY, speed_rpm REAL NOT NULL, torque_nm REAL NOT NULL,
+    weight REAL NOT NULL);
+CREATE TABLE points(
+    point_id INTEGER PRIMARY KEY, op_id INTEGER NOT NULL, run_order INTEGER NOT NULL,
+    stage INTEGER NOT NULL DEFAULT 0, speed_rpm REAL NOT NULL, torque_nm REAL NOT NULL,
+    target TEXT NOT NULL,
+    status TEXT NOT NULL DEFAULT 'pending' CHECK (status IN
+        ('pending','running','done','infeasible','unstable','failed')),
+    attempts INTEGER NOT NULL DEFAULT 0, applied TEXT, boundary TEXT, reason TEXT,
+    started TEXT, finished TEXT, sim_start_s REAL, sim_end_s REAL);
+CREATE INDEX points_order ON points(run_order);
+CREATE TABLE results(
+    point_id INTEGER NOT NULL REFERENCES points(point_id), signal TEXT NOT NULL,
+    mean REAL, sd REAL, PRIMARY KEY(point_id, signal)) WITHOUT ROWID;
+CREATE TABLE evidence(point_id INTEGER PRIMARY KEY REFERENCES points(point_id),
+    data TEXT NOT NULL);
+CREATE TABLE limit_events(
+    id INTEGER PRIMARY KEY AUTOINCREMENT, point_id INTEGER, attempt INTEGER,
+    time_s REAL NOT NULL, signal TEXT NOT NULL, level TEXT NOT NULL, side TEXT NOT NULL,
+    value REAL NOT NULL, threshold REAL NOT NULL, kind TEXT NOT NULL, wall TEXT NOT NULL);
+CREATE TABLE traces(
+    point_id INTEGER NOT NULL REFERENCES points(point_id), channel TEXT NOT NULL,
+    dtype TEXT NOT NULL, n INTEGER NOT NULL, data BLOB NOT NULL,
+    PRIMARY KEY(point_id, channel));
+"""
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+def _finite_or_none(v: float | None) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+@dataclass
+class PointRecord:
+    """Everything committed for one completed point (one transaction).
+
+    Attributes
+    ----------
+    point_id : int
+    status : {"done", "infeasible", "unstable", "failed"}
+    applied : dict
+        Factor settings in force at the end (the target for a measured point).
+    boundary : dict or None
+        Last safe setting reached (infeasible points).
+    reason : str
+        Why the point ended that way (empty for measured points).
+    means, spreads : dict
+        Measured means and standard deviations per signal (measured points only).
+    evidence : dict
+        Steady-state evidence and approach history.
+    events : list of dict
+        Limit events (``time_s, signal, level, side, value, threshold, kind``) of the attempt.
+    trace : dict of str to ndarray
+        Per channel samples (``time_s`` included).
+    sim_start_s, sim_end_s : float
+        Sim time at start and end of the point.
+    """
+
+    point_id: int
+    status: str
+    applied: dict[str, float] = field(default_factory=dict)
+    boundary: dict[str, float] | None = None
+    reason: str = ""
+    means: dict[str, float] = field(default_factory=dict)
+    spreads: dict[str, float] = field(default_factory=dict)
+    evidence: dict[str, Any] = field(default_factory=dict)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    trace: dict[str, np.ndarray] = field(default_factory=dict)
+    sim_start_s: float = math.nan
+    sim_end_s: float = math.nan
+
+
+def encode_channel(values: np.ndarray, *, channel: str = "") -> tuple[str, int, bytes]:
+    """Pack one channel compactly: (dtype, n, zlib-compressed little-endian bytes)."""
+    dtype = "<f8" if channel == "time_s" else "<f4"
+    arr = np.ascontiguousarray(np.asarray(values, dtype=dtype))
+    return dtype, int(arr.size), zlib.compress(arr.tobytes(), 6)
+
+
+def decode_channel(dtype: str, n: int, data: bytes) -> np.ndarray:
+    """Inverse of :func:`encode_channel`."""
+    arr = np.frombuffer(zlib.decompress(data), dtype=dtype)
+    if arr.size != n:
+        raise StoreError(f"trace channel has {arr.size} samples, header says {n}")
+    return arr.astype(np.float64)
+
+
+def _plan_frames(plan: Any) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    if isinstance(plan, pd.DataFrame):
+        return plan, None
+    points = getattr(plan, "points", None)
+    if not isinstance(points, pd.DataFrame):
+        raise StoreError("plan must be a plans Plan (with .points) or a DataFrame of points")
+    ops = getattr(plan, "operating_points", None)
+    return points, ops if isinstance(ops, pd.DataFrame) else None
+
+
+def _campaign_info(campaign: Any) -> tuple[str, str, dict[str, Any]]:
+    try:
+        name = str(campaign.campaign.name)
+        sha = str(campaign.source_hash)
+        factors = dict(campaign.factors)
+    except AttributeError as exc:
+        raise StoreError(f"not a campaign object: {exc}") from None
+    return name, sha, factors
+
+
+class Store:
+    """A campaign's measurement store.
+
+    Use :meth:`create` for a new store and :meth:`open` for an existing one; the object is a
+    context manager that closes the connection.
+
+    Parameters
+    ----------
+    conn : sqlite3.Connection
+        Open connection (use the class methods).
+    path : pathlib.Path
+        File of the store.
+    readonly : bool
+        Whether writes are refused.
+    """
+
+    def __init__(self, conn: sqlite3.Connection, path: Path, *, readonly: bool) -> None:
+        self._conn = conn
+        self.path = path
+        self.readonly = readonly
+
+    # ------------------------------------------------------------------ opening
+    @staticmethod
+    def _connect(path: Path, *, readonly: bool) -> sqlite3.Connection:
+        if readonly:
+            conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, isolation_level=None,
+                                   check_same_thread=False)
+        else:
+            conn = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+        conn.execute("PRAGMA busy_timeout=5000")
+        return conn
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], readonly: bool = False) -> Store:
+        """Open an existing store.
+
+        Raises
+        ------
+        StoreError
+            If the file does not exist, is not a store, or has another schema version.
+        """
+        p = Path(path)
+        if not p.is_file():
+            raise StoreError(f"store {str(p)!r} does not exist")
+        try:
+            conn = cls._connect(p, readonly=readonly)
+            rows = dict(conn.execute("SELECT key, value FROM meta").fetchall())
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{p}: not a bench store ({exc})") from None
+        version = rows.get("schema_version")
+        if version != str(SCHEMA_VERSION):
+            conn.close()
+            raise StoreError(f"{p}: store schema version {version}, this toolkit reads "
+                             f"{SCHEMA_VERSION}")
+        return cls(conn, p, readonly=readonly)
+
+    @classmethod
+    def create(cls, path: str | os.PathLike[str], campaign: Any, plan: Any, *,
+               campaign_text: str | None = None, force_new: bool = False) -> Store:
+        """Create a new store for ``campaign`` and ``plan`` (atomically).
+
+        Parameters
+        ----------
+        path : path-like
+            Store file.
+        campaign : calibrate.campaign.Campaign
+            The loaded campaign (name, ``source_hash``, factors).
+        plan : plans.plan.Plan or DataFrame
+            Plan points (point_id, op_id, speed_rpm, torque_nm, one column per factor, stage,
+            order) and optionally ``operating_points``.
+        campaign_text : str, optional
+            The campaign file's text (kept in the store; without it the campaign is stored
+            as JSON).
+        force_new : bool
+            Replace an existing store (it is renamed to ``<path>.bak``).
+
+        Raises
+        ------
+        StoreError
+            If the store exists and ``force_new`` is not set, or the plan is unusable.
+        """
+        p = Path(path)
+        if p.exists():
+            if not force_new:
+                raise StoreError(f"store {str(p)!r} already exists (use --force-new to "
+                                 "replace it)")
+            backup = p.with_name(p.name + ".bak")
+            for suffix in ("", "-wal", "-shm"):
+                old = Path(str(p) + suffix)
+                if old.exists():
+                    os.replace(old, str(backup) + suffix)
+            log.warning("replaced existing store; the old one is %s", backup)
+        name, sha, factors = _campaign_info(campaign)
+        points, ops = _plan_frames(plan)
+        factor_names = list(factors)
+        missing = [c for c in ("point_id", "op_id", "speed_rpm", "torque_nm", *factor_names)
+                   if c not in points.columns]
+        if missing:
+            raise StoreError(f"plan lacks columns {missing}")
+        if points["point_id"].duplicated().any():
+            dup = points.loc[points["point_id"].duplicated(), "point_id"].tolist()
+            raise StoreError(f"plan has duplicate point ids {dup[:10]}")
+        if campaign_text is None:
+            campaign_text = json.dumps(campaign.model_dump(mode="json", by_alias=True))
+        if ops is None:
+            ops = (points.groupby("op_id", sort=True)[["speed_rpm", "torque_nm"]].first()
+                   .reset_index().assign(weight=1.0))
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+        if tmp.exists():
+            tmp.unlink()
+        conn = sqlite3.connect(str(tmp), isolation_level=None)
+        try:
+            conn.executescript(_SCHEMA)
+            created = _now()
+            conn.execute("BEGIN")
+            meta = {"schema_version": str(SCHEMA_VERSION), "name": name,
+                    "campaign_sha256": sha, "package_version": _VERSION, "created": created,
+                    "factors": json.dumps(factor_names)}
+            conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
+            conn.execute("INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
+                         (name, campaign_text, sha, _VERSION, created))
+            for i, (fname, f) in enumerate(factors.items()):
+                conn.execute("INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
+                             (fname, i, _finite_or_none(getattr(f, "low", None)),
+                              _finite_or_none(getattr(f, "high", None)),
+                              getattr(f, "unit", None)))
+            conn.executemany(
+                "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
+                [(int(r.op_id), float(r.speed_rpm), float(r.torque_nm),
+                  float(getattr(r, "weight", 1.0))) for r in ops.itertuples(index=False)])
+            order_col = "order" if "order" in points.columns else None
+            rows = []
+            for i, r in enumerate(points.to_dict("records")):
+                target = {f: float(r[f]) for f in factor_names}
+                rows.append((int(r["point_id"]), int(r["op_id"]),
+                             int(r[order_col]) if order_col else i,
+                             int(r.get("stage", 0) or 0), float(r["speed_rpm"]),
+                             float(r["torque_nm"]), json.dumps(target)))
+            conn.executemany(
+                "INSERT INTO points(point_id, op_id, run_order, stage, speed_rpm, torque_nm, "
+                "target) VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+            conn.execute("COMMIT")
+            conn.close()
+            os.replace(tmp, p)
+        except BaseException:
+            conn.close()
+            if tmp.exists():
+                tmp.unlink()
+            raise
+        log.info("created store %s (%d points)", p, len(points))
+        return cls.open(p)
+
+    def close(self) -> None:
+        """Close the connection (idempotent)."""
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None  # type: ignore[assignment]
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ reading
+    def _q(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
+        if self._conn is None:
+            raise StoreError(f"store {self.path} is closed")
+        return self._conn.execute(sql, args).fetchall()
+
+    def meta(self) -> dict[str, Any]:
+        """Campaign metadata: name, campaign_sha256 (also ``hash``), package_version,
+        created, schema_version, factors (list)."""
+        rows = dict(self._q("SELECT key, value FROM meta"))
+        out: dict[str, Any] = dict(rows)
+        out["factors"] = json.loads(rows.get("factors", "[]"))
+        out["hash"] = rows.get("campaign_sha256", "")
+        out["schema_version"] = int(rows.get("schema_version", 0))
+        return out
+
+    def campaign_text(self) -> str:
+        """The campaign file's text as stored."""
+        return str(self._q("SELECT text FROM campaign WHERE id = 1")[0][0])
+
+    def factor_names(self) -> list[str]:
+        """Factor names in campaign order."""
+        return [r[0] for r in self._q("SELECT name FROM factors ORDER BY ord")]
+
+    def operating_points(self) -> pd.DataFrame:
+        """Operating points: op_id, speed_rpm, torque_nm, weight."""
+        rows = self._q("SELECT op_id, speed_rpm, torque_nm, weight FROM operating_points "
+                       "ORDER BY op_id")
+        return pd.DataFrame(rows, columns=["op_id", "speed_rpm", "torque_nm", "weight"])
+
+    def points(self) -> pd.DataFrame:
+        """Plan points with status: point_id, op_id, order, stage, speed_rpm, torque_nm,
+        one column per factor (target), status, attempts, reason."""
+        factors = self.factor_names()
+        rows = self._q("SELECT point_id, op_id, run_order, stage, speed_rpm, torque_nm, target, "
+                       "status, attempts, reason FROM points ORDER BY run_order, point_id")
+        recs = []
+        for r in rows:
+            target = json.loads(r[6])
+            rec = {"point_id": r[0], "op_id": r[1], "order": r[2], "stage": r[3],
+                   "speed_rpm": r[4], "torque_nm": r[5]}
+            rec.update({f: target.get(f, math.nan) for f in factors})
+            rec.update({"status": r[7], "attempts": r[8], "reason": r[9] or ""})
+            recs.append(rec)
+        cols = ["point_id", "op_id", "order", "stage", "speed_rpm", "torque_nm", *factors,
+                "status", "attempts", "reason"]
+        return pd.DataFrame(recs, columns=cols)
+
+    def measurements(self) -> pd.DataFrame:
+        """One row per plan point with settings and measured means/spreads.
+
+        Columns: point_id, op_id, status, attempts, speed_rpm, torque_nm (the operating point),
+        each factor's applied setting (the target where nothing was applied), reason, stage,
+        order, ``boundary_<factor>`` (last safe setting of infeasible points, else NaN), then
+        for every measured signal ``S`` the mean ``S`` and spread ``S_sd``. A measured signal
+        whose name is already a column (``speed_rpm``, ``torque_nm``, a factor) is given as
+        ``S_meas`` (mean) and ``S_sd`` (spread).
+        """
+        factors = self.factor_names()
+        rows = self._q("SELECT point_id, op_id, status, attempts, speed_rpm, torque_nm, target, "
+                       "applied, boundary, reason, stage, run_order FROM points "
+                       "ORDER BY run_order, point_id")
+        base_cols = ["point_id", "op_id", "status", "attempts", "speed_rpm", "torque_nm",
+                     *factors, "reason", "stage", "order", *[f"boundary_{f}" for f in factors]]
+        recs = []
+        for r in rows:
+            target = json.loads(r[6])
+            applied = json.loads(r[7]) if r[7] else {}
+            boundary = json.loads(r[8]) if r[8] else {}
+            rec: dict[str, Any] = {"point_id": r[0], "op_id": r[1], "status": r[2],
+                                   "attempts": r[3], "speed_rpm": r[4], "torque_nm": r[5]}
+            for f in factors:
+                rec[f] = applied.get(f, target.get(f, math.nan))
+            rec.update({"reason": r[9] or "", "stage": r[10], "order": r[11]})
+            for f in factors:
+                rec[f"boundary_{f}"] = boundary.get(f, math.nan)
+            recs.append(rec)
+        frame = pd.DataFrame(recs, columns=base_cols)
+        res = self._q("SELECT point_id, signal, mean, sd FROM results")
+        if not res:
+            return frame
+        long = pd.DataFrame(res, columns=["point_id", "signal", "mean", "sd"])
+        means = long.pivot(index="point_id", columns="signal", values="mean")
+        sds = long.pivot(index="point_id", columns="signal", values="sd")
+        taken = set(base_cols)
+        signals = list(means.columns)
+        means.columns = [f"{s}_meas" if s in taken else s for s in signals]
+        sds.columns = [f"{s}_sd" for s in signals]
+        wide = pd.concat([means, sds], axis=1)
+        ordered = []
+        for s, m in zip(signals, means.columns, strict=True):
+            ordered += [m, f"{s}_sd"]
+        wide = wide[ordered].reset_index()
+        out = frame.merge(wide, on="point_id", how="left")
+        return out.astype({c: float for c in ordered})
+
+    def counts(self) -> dict[str, int]:
+        """Number of points per status (every status present, zeros included)."""
+        out = dict.fromkeys(STATUSES, 0)
+        for status, n in self._q("SELECT status, COUNT(*) FROM points GROUP BY status"):
+            out[status] = int(n)
+        out["total"] = sum(out[s] for s in STATUSES)
+        return out
+
+    def limit_events(self, point_id: int | None = None) -> pd.DataFrame:
+        """Logged limit events (point_id, attempt, time_s, signal, level, side, value,
+        threshold, kind, wall), in order."""
+        sql = ("SELECT point_id, attempt, time_s, signal, level, side, value, threshold, kind, "
+               "wall FROM limit_events")
+        args: tuple[Any, ...] = ()
+        if point_id is not None:
+            sql += " WHERE point_id = ?"
+            args = (int(point_id),)
+        rows = self._q(sql + " ORDER BY id", args)
+        return pd.DataFrame(rows, columns=["point_id", "attempt", "time_s", "signal", "level",
+                                           "side", "value", "threshold", "kind", "wall"])
+
+    def evidence(self, point_id: int) -> dict[str, Any]:
+        """Steady-state evidence and approach history of a point ({} if none)."""
+        rows = self._q("SELECT data FROM evidence WHERE point_id = ?", (int(point_id),))
+        return json.loads(rows[0][0]) if rows else {}
+
+    def trace(self, point_id: int) -> pd.DataFrame:
+        """The recorded trace of a point: ``time_s`` and one column per channel."""
+        rows = self._q("SELECT channel, dtype, n, data FROM traces WHERE point_id = ?",
+                       (int(point_id),))
+        cols = {ch: decode_channel(dt, n, data) for ch, dt, n, data in rows}
+        if not cols:
+            return pd.DataFrame({"time_s": np.array([], dtype=float)})
+        order = ["time_s", *sorted(c for c in cols if c != "time_s")]
+        return pd.DataFrame({c: cols[c] for c in order if c in cols})
+
+    def traced_points(self) -> list[int]:
+        """Point ids that have a trace, in run order."""
+        return [r[0] for r in self._q(
+            "SELECT DISTINCT t.point_id FROM traces t JOIN points p USING(point_id) "
+            "ORDER BY p.run_order, t.point_id")]
+
+    def last_events(self, n: int = 10) -> pd.DataFrame:
+        """The ``n`` most recent limit events."""
+        frame = self.limit_events()
+        return frame.tail(n).reset_index(drop=True)
+
+    def integrity_check(self) -> str:
+        """Result of ``PRAGMA integrity_check`` (``"ok"`` when sound)."""
+        return str(self._q("PRAGMA integrity_check")[0][0])
+
+    # ------------------------------------------------------------------ writing
+    def _write(self) -> sqlite3.Connection:
+        if self.readonly:
+            raise StoreError(f"store {self.path} is open read-only")
+        if self._conn is None:
+            raise StoreError(f"store {self.path} is closed")
+        return self._conn
+
+    def check_campaign(self, campaign: Any, plan: Any | None = None) -> None:
+        """Refuse a campaign (and plan) other than the one this store was made for.
+
+        Raises
+        ------
+        StoreError
+            If the campaign file's hash differs, or the plan's points or settings differ.
+        """
+        _name, sha, factors = _campaign_info(campaign)
+        meta = self.meta()
+        if meta.get("campaign_sha256") != sha:
+            raise StoreError(
+                f"store {self.path} belongs to another campaign file (campaign "
+                f"{meta.get('name')!r}, sha256 {str(meta.get('campaign_sha256'))[:12]}...; this "
+                f"file {sha[:12]}...); use --force-new to start a new store")
+        if plan is None:
+            return
+        points, _ = _plan_frames(plan)
+        stored = self.points().set_index("point_id")
+        ids = set(points["point_id"].astype(int))
+        if ids != set(stored.index):
+            raise StoreError(f"store {self.path} holds another plan ({len(stored)} points, "
+                             f"this plan {len(points)}); use --force-new to start anew")
+        fac = list(factors)
+        mine = points.set_index("point_id").loc[stored.index, fac].to_numpy(dtype=float)
+        theirs = stored[fac].to_numpy(dtype=float)
+        if not np.allclose(mine, theirs, rtol=1e-9, atol=1e-9, equal_nan=True):
+            raise StoreError(f"store {self.path} holds another plan (same point ids, other "
+                             "settings); use --force-new to start anew")
+
+    def todo(self, max_attempts: int) -> list[int]:
+        """Prepare a (re)run and return the point ids still to run, in plan order.
+
+        Done, infeasible, unstable and failed points are kept; a point left ``running`` by an
+        interrupted run is retried while it has fewer than ``max_attempts`` attempts, else it
+        is marked failed (in one transaction).
+        """
+        conn = self._write()
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute(
+                "UPDATE points SET status = 'failed', reason = 'interrupted ' || attempts || "
+                "' times (retries exhausted)', finished = ? WHERE status = 'running' AND "
+                "attempts >= ?", (_now(), int(max_attempts)))
+            rows = conn.execute("SELECT point_id FROM points WHERE status IN "
+                                "('pending', 'running') ORDER BY run_order, point_id").fetchall()
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        return [int(r[0]) for r in rows]
+
+    def point(self, point_id: int) -> dict[str, Any]:
+        """One plan point: op_id, speed_rpm, torque_nm, target (dict), status, attempts."""
+        rows = self._q("SELECT op_id, speed_rpm, torque_nm, target, status, attempts, run_order "
+                       "FROM points WHERE point_id = ?", (int(point_id),))
+        if not rows:
+            raise StoreError(f"store {self.path} has no point {point_id}")
+        r = rows[0]
+        return {"point_id": int(point_id), "op_id": r[0], "speed_rpm": r[1], "torque_nm": r[2],
+                "target": json.loads(r[3]), "status": r[4], "attempts": r[5], "order": r[6]}
+
+    def mark_running(self, point_id: int, sim_time_s: float | None = None) -> int:
+        """Mark a point running and count the attempt; returns the attempt number."""
+        conn = self._write()
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            cur = conn.execute(
+                "UPDATE points SET status = 'running', attempts = attempts + 1, started = ?, "
+                "sim_start_s = ? WHERE point_id = ? AND status IN ('pending', 'running')",
+                (_now(), _finite_or_none(sim_time_s), int(point_id)))
+            if cur.rowcount != 1:
+                raise StoreError(f"point {point_id} is not pending or running")
+            attempts = conn.execute("SELECT attempts FROM points WHERE point_id = ?",
+                                    (int(point_id),)).fetchone()[0]
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        return int(attempts)
+
+    def commit_point(self, rec: PointRecord, *, attempt: int | None = None) -> None:
+        """Write a completed point in ONE transaction (status, results, evidence, events,
+        trace).
+
+        Raises
+        ------
+        StoreError
+            For a status that is not final, or a point that is not running.
+        """
+        if rec.status not in FINAL:
+            raise StoreError(f"point {rec.point_id}: cannot commit status {rec.status!r}")
+        conn = self._write()
+        pid = int(rec.point_id)
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            cur = conn.execute(
+                "UPDATE points SET status = ?, applied = ?, boundary = ?, reason = ?, "
+                "finished = ?, sim_start_s = COALESCE(?, sim_start_s), sim_end_s = ? "
+                "WHERE point_id = ? AND status = 'running'",
+                (rec.status, json.dumps({k: float(v) for k, v in rec.applied.items()}),
+                 json.dumps({k: float(v) for k, v in rec.boundary.items()})
+                 if rec.boundary is not None else None,
+                 rec.reason, _now(), _finite_or_none(rec.sim_start_s),
+                 _finite_or_none(rec.sim_end_s), pid))
+            if cur.rowcount != 1:
+                raise StoreError(f"point {pid} is not running (not marked, or already "
+                                 "committed)")
+            conn.execute("DELETE FROM results WHERE point_id = ?", (pid,))
+            conn.executemany("INSERT INTO results VALUES (?, ?, ?, ?)",
+                             [(pid, s, _finite_or_none(m),
+                               _finite_or_none(rec.spreads.get(s)))
+                              for s, m in rec.means.items()])
+            conn.execute("INSERT OR REPLACE INTO evidence VALUES (?, ?)",
+                         (pid, json.dumps(rec.evidence, default=_json_default,
+                                          allow_nan=True)))
+            wall = _now()
+            conn.executemany(
+                "INSERT INTO limit_events(point_id, attempt, time_s, signal, level, side, "
+                "value, threshold, kind, wall) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [(pid, attempt, float(e["time_s"]), e["signal"], e["level"], e["side"],
+                  float(e["value"]), float(e["threshold"]), e.get("kind", "trip"), wall)
+                 for e in rec.events])
+            conn.execute("DELETE FROM traces WHERE point_id = ?", (pid,))
+            conn.executemany("INSERT INTO traces VALUES (?, ?, ?, ?, ?)",
+                             [(pid, ch, *encode_channel(v, channel=ch))
+                              for ch, v in rec.trace.items()])
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def release_running(self, point_ids: Iterable[int] | None = None) -> None:
+        """Put ``running`` points back to ``pending`` without counting the attempt (used when
+        a run stops cleanly mid-point, e.g. a lost link; the attempt count is kept)."""
+        conn = self._write()
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            if point_ids is None:
+                conn.execute("UPDATE points SET status = 'pending' WHERE status = 'running'")
+            else:
+                conn.executemany("UPDATE points SET status = 'pending' WHERE point_id = ? AND "
+                                 "status = 'running'", [(int(p),) for p in point_ids])
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -1,0 +1,169 @@
+"""The store: creation, one transaction per point, resume bookkeeping, refusal of others'
+campaigns, readonly access, compact traces."""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+
+import numpy as np
+import pytest
+from bench_fixtures import SMALL_TOML, small_plan
+
+from bench.store import PointRecord, Store, decode_channel, encode_channel
+from calibrate.campaign import loads
+from plant.errors import StoreError
+
+
+def _make(tmp_path, campaign):
+    return Store.create(tmp_path / "s.db", campaign, small_plan(), campaign_text=SMALL_TOML)
+
+
+def _done(pid, soi=1.0):
+    t = np.arange(0, 1, 0.1)
+    return PointRecord(
+        point_id=pid, status="done", applied={"soi_deg": soi, "egr_pct": 5.0},
+        means={"nox_g_h": 10.0 + pid, "speed_rpm": 1500.5, "soi_deg": soi},
+        spreads={"nox_g_h": 0.5, "speed_rpm": 2.0, "soi_deg": 0.0},
+        evidence={"window": {"t_exh_c": {"range": 1.0}}},
+        events=[{"time_s": 1.5, "signal": "t_exh_c", "level": "warn", "side": "high",
+                 "value": 655.0, "threshold": 650.0}],
+        trace={"time_s": 100.0 + t, "nox_g_h": 10 + t}, sim_start_s=100.0, sim_end_s=101.0)
+
+
+def test_create_wal_and_metadata(tmp_path, small_campaign):
+    with _make(tmp_path, small_campaign) as st:
+        assert st._conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert st._conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+        meta = st.meta()
+        assert meta["name"] == "bench-small"
+        assert meta["hash"] == small_campaign.source_hash and len(meta["hash"]) == 64
+        assert meta["factors"] == ["soi_deg", "egr_pct"]
+        assert st.campaign_text() == SMALL_TOML
+        assert st.counts()["pending"] == 6 and st.counts()["total"] == 6
+        ops = st.operating_points()
+        assert list(ops["speed_rpm"]) == [1500.0, 2000.0]
+        m = st.measurements()
+        assert list(m.columns[:8]) == ["point_id", "op_id", "status", "attempts", "speed_rpm",
+                                       "torque_nm", "soi_deg", "egr_pct"]
+        assert (m["status"] == "pending").all()
+
+
+def test_commit_point_and_measurements_frame(tmp_path, small_campaign):
+    with _make(tmp_path, small_campaign) as st:
+        assert st.todo(3) == [0, 1, 2, 3, 4, 5]
+        assert st.mark_running(1, 100.0) == 1
+        st.commit_point(_done(1, soi=2.0), attempt=1)
+        m = st.measurements().set_index("point_id")
+        assert m.loc[1, "status"] == "done" and m.loc[1, "attempts"] == 1
+        assert m.loc[1, "soi_deg"] == 2.0  # applied setting
+        assert m.loc[0, "soi_deg"] == -2.0  # pending: the target
+        assert m.loc[1, "nox_g_h"] == 11.0 and m.loc[1, "nox_g_h_sd"] == 0.5
+        # colliding names: measured speed as speed_rpm_meas, planned speed kept
+        assert m.loc[1, "speed_rpm"] == 1500.0 and m.loc[1, "speed_rpm_meas"] == 1500.5
+        assert m.loc[1, "speed_rpm_sd"] == 2.0
+        assert math.isnan(m.loc[0, "nox_g_h"])
+        ev = st.limit_events()
+        assert list(ev["signal"]) == ["t_exh_c"] and ev.loc[0, "point_id"] == 1
+        tr = st.trace(1)
+        assert list(tr.columns) == ["time_s", "nox_g_h"]
+        assert tr["time_s"].iloc[-1] == pytest.approx(100.9)
+        assert st.evidence(1)["window"]["t_exh_c"]["range"] == 1.0
+        # not running any more: a second commit is refused
+        with pytest.raises(StoreError, match="not running"):
+            st.commit_point(_done(1))
+        with pytest.raises(StoreError, match="status"):
+            st.commit_point(PointRecord(point_id=2, status="running"))
+
+
+def test_infeasible_boundary_columns(tmp_path, small_campaign):
+    with _make(tmp_path, small_campaign) as st:
+        st.mark_running(2)
+        st.commit_point(PointRecord(point_id=2, status="infeasible",
+                                    applied={"soi_deg": 3.0, "egr_pct": 12.0},
+                                    boundary={"soi_deg": 3.0, "egr_pct": 12.0},
+                                    reason="soft limit t_exh_c:soft_high"))
+        m = st.measurements().set_index("point_id")
+        assert m.loc[2, "status"] == "infeasible"
+        assert m.loc[2, "boundary_soi_deg"] == 3.0 and m.loc[2, "boundary_egr_pct"] == 12.0
+        assert math.isnan(m.loc[1, "boundary_soi_deg"])
+        assert "t_exh_c" in m.loc[2, "reason"]
+
+
+def test_resume_bookkeeping(tmp_path, small_campaign):
+    path = tmp_path / "s.db"
+    with _make(tmp_path, small_campaign) as st:
+        st.mark_running(0)
+        st.commit_point(_done(0))
+        st.mark_running(1)  # interrupted here
+    with Store.open(path) as st:
+        assert st.todo(max_attempts=2) == [1, 2, 3, 4, 5]
+        st.mark_running(1)  # attempt 2, interrupted again
+    with Store.open(path) as st:
+        assert st.todo(max_attempts=2) == [2, 3, 4, 5]
+        c = st.counts()
+        assert c["done"] == 1 and c["failed"] == 1 and c["pending"] == 4
+        assert "interrupted" in st.points().set_index("point_id").loc[1, "reason"]
+
+
+def test_other_campaign_refused_and_force_new(tmp_path, small_campaign):
+    path = tmp_path / "s.db"
+    _make(tmp_path, small_campaign).close()
+    other = loads(SMALL_TOML.replace("seed = 3", "seed = 4"))
+    with Store.open(path) as st:
+        st.check_campaign(small_campaign, small_plan())
+        with pytest.raises(StoreError, match="another campaign"):
+            st.check_campaign(other)
+        plan = small_plan()
+        plan.loc[0, "soi_deg"] = 0.5
+        with pytest.raises(StoreError, match="another plan"):
+            st.check_campaign(small_campaign, plan)
+    with pytest.raises(StoreError, match="already exists"):
+        Store.create(path, other, small_plan())
+    with Store.create(path, other, small_plan(), force_new=True) as st:
+        assert st.meta()["hash"] == other.source_hash
+    assert (tmp_path / "s.db.bak").exists()
+
+
+def test_readonly_and_bad_files(tmp_path, small_campaign):
+    path = tmp_path / "s.db"
+    _make(tmp_path, small_campaign).close()
+    with Store.open(path, readonly=True) as st:
+        assert st.counts()["total"] == 6
+        with pytest.raises(StoreError, match="read-only"):
+            st.mark_running(0)
+    with pytest.raises(StoreError, match="does not exist"):
+        Store.open(tmp_path / "nope.db")
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"not a database at all" * 100)
+    with pytest.raises(StoreError, match="not a bench store"):
+        Store.open(junk)
+    bad_plan = small_plan().drop(columns=["egr_pct"])
+    with pytest.raises(StoreError, match="egr_pct"):
+        Store.create(tmp_path / "x.db", small_campaign, bad_plan)
+    assert not (tmp_path / "x.db").exists()
+
+
+def test_channel_codec_is_compact_and_roundtrips():
+    x = np.linspace(0, 1, 1000)
+    dtype, n, blob = encode_channel(x)
+    assert dtype == "<f4" and n == 1000 and len(blob) < 4000
+    np.testing.assert_allclose(decode_channel(dtype, n, blob), x, rtol=1e-6)
+    dt, n, blob = encode_channel(1e4 + x, channel="time_s")
+    np.testing.assert_array_equal(decode_channel(dt, n, blob), 1e4 + x)
+
+
+def test_rollback_leaves_no_half_written_point(tmp_path, small_campaign):
+    with _make(tmp_path, small_campaign) as st:
+        st.mark_running(3)
+        rec = _done(3)
+        rec.events = [{"time_s": 1.0, "signal": "t_exh_c"}]  # malformed: missing keys
+        with pytest.raises(KeyError):
+            st.commit_point(rec)
+        assert st.point(3)["status"] == "running"
+        assert st.trace(3).empty and st.limit_events(3).empty
+        assert st._conn.execute("SELECT COUNT(*) FROM results").fetchone()[0] == 0
+        assert st.integrity_check() == "ok"
+    con = sqlite3.connect(tmp_path / "s.db")
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    con.close()
