@@ -116,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         sys.stderr.write(f"calibrate {args.command}: error: {exc}\n")
         return 2
-    except Exception as exc:  # noqa: BLE001 - last resort: one line, traceback with --debug
+    except Exception as exc:
         if debug:
             raise
         sys.stderr.write(

@@ -1,0 +1,281 @@
+"""Campaign reports: a self-contained HTML page with PNG figures.
+
+The report shows what a calibration engineer looks at after a campaign: the design's two-factor
+projections (measured, infeasible, unstable points), measured against predicted per response
+with the leave-one-out error, response slices through the optimum, Pareto fronts, the filled
+maps as heatmaps and surfaces, and the drive-cycle validation against the baseline.
+
+Figures are written as PNG files into the output directory and embedded (base64) into
+``report.html`` so the page can be mailed or archived on its own. Every figure function takes
+plain data (DataFrames, arrays, :class:`~plant.ecu.caldata.Label`) and returns a matplotlib
+``Figure``; :func:`build_report` gathers the data from a store and a result directory.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import logging
+import os
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # noqa: E402 - headless backend before pyplot import
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+_STATUS_STYLE = {
+    "done": ("tab:blue", "o", "measured"),
+    "infeasible": ("tab:red", "x", "infeasible"),
+    "unstable": ("tab:orange", "^", "unstable"),
+    "failed": ("black", "s", "failed"),
+    "pending": ("lightgray", ".", "pending"),
+}
+
+
+def fig_design(points: pd.DataFrame, factors: Sequence[str],
+               units: Mapping[str, str] | None = None) -> Figure:
+    """Pair plot of every two-factor projection of the design, coloured by point status.
+
+    Parameters
+    ----------
+    points : DataFrame
+        One row per plan point with the factor columns and optionally ``status``.
+    factors : sequence of str
+        Factor column names.
+    units : mapping, optional
+        Unit per factor for the axis labels.
+    """
+    units = units or {}
+    k = len(factors)
+    fig, axes = plt.subplots(max(k - 1, 1), max(k - 1, 1), figsize=(2.6 * max(k - 1, 1) + 1,
+                                                                      2.6 * max(k - 1, 1) + 1),
+                             squeeze=False)
+    status = points["status"] if "status" in points else pd.Series("done", index=points.index)
+    for i in range(1, k):
+        for j in range(k - 1):
+            ax = axes[i - 1][j]
+            if j >= i:
+                ax.set_visible(False)
+                continue
+            for st, (color, marker, label) in _STATUS_STYLE.items():
+                sel = status == st
+                if sel.any():
+                    ax.scatter(points.loc[sel, factors[j]], points.loc[sel, factors[i]], s=10,
+                               c=color, marker=marker, label=label, alpha=0.8)
+            if i == k - 1:
+                ax.set_xlabel(f"{factors[j]} [{units.get(factors[j], '')}]")
+            if j == 0:
+                ax.set_ylabel(f"{factors[i]} [{units.get(factors[i], '')}]")
+    if k == 1:
+        axes[0][0].hist(points[factors[0]], bins=20)
+        axes[0][0].set_xlabel(factors[0])
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper right")
+    fig.suptitle("Design: two-factor projections")
+    fig.tight_layout()
+    return fig
+
+
+def fig_measured_vs_predicted(measured: np.ndarray, predicted: np.ndarray, loo: np.ndarray | None,
+                              name: str, unit: str = "", stats: Mapping[str, float] | None = None
+                              ) -> Figure:
+    """Measured against predicted (fit and leave-one-out) for one response."""
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    ax.scatter(measured, predicted, s=12, label="fit", alpha=0.8)
+    if loo is not None:
+        ax.scatter(measured, loo, s=10, marker="x", label="leave-one-out", alpha=0.7)
+    lo = float(np.nanmin([np.nanmin(measured), np.nanmin(predicted)]))
+    hi = float(np.nanmax([np.nanmax(measured), np.nanmax(predicted)]))
+    ax.plot([lo, hi], [lo, hi], "k--", lw=1)
+    ax.set_xlabel(f"measured {name} [{unit}]")
+    ax.set_ylabel(f"predicted {name} [{unit}]")
+    if stats:
+        txt = "\n".join(f"{k} = {v:.4g}" for k, v in stats.items())
+        ax.text(0.03, 0.97, txt, transform=ax.transAxes, va="top", fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.8})
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig_slices(predict: Callable[[pd.DataFrame], Mapping[str, np.ndarray]],
+               optimum: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
+               responses: Sequence[str], title: str = "", n: int = 41) -> Figure:
+    """Response slices through the optimum: each response against each factor.
+
+    Parameters
+    ----------
+    predict : callable
+        ``predict(frame) -> {response: values}`` for a frame with the factor columns and the
+        operating variables of ``optimum``.
+    optimum : mapping
+        The optimum (factor values and operating variables).
+    bounds : mapping
+        Factor -> (low, high).
+    responses : sequence of str
+        Rows of the grid.
+    """
+    factors = list(bounds)
+    fig, axes = plt.subplots(len(responses), len(factors),
+                             figsize=(2.6 * len(factors) + 0.5, 2.0 * len(responses) + 0.8),
+                             squeeze=False, sharex="col")
+    for j, f in enumerate(factors):
+        lo, hi = bounds[f]
+        xs = np.linspace(lo, hi, n)
+        frame = pd.DataFrame({k: np.full(n, v) for k, v in optimum.items()})
+        frame[f] = xs
+        pred = predict(frame)
+        for i, r in enumerate(responses):
+            ax = axes[i][j]
+            ax.plot(xs, np.asarray(pred[r]), lw=1.5)
+            ax.axvline(optimum[f], color="tab:red", lw=1, ls="--")
+            if i == len(responses) - 1:
+                ax.set_xlabel(f)
+            if j == 0:
+                ax.set_ylabel(r, fontsize=8)
+            ax.tick_params(labelsize=7)
+    fig.suptitle(title or "Response slices through the optimum")
+    fig.tight_layout()
+    return fig
+
+
+def fig_pareto(pareto: pd.DataFrame, x: str = "nox_g_h", y: str = "fuel_kg_h",
+               group: str = "op_id", chosen: pd.DataFrame | None = None) -> Figure:
+    """Pareto fronts (e.g. fuel against NOx) per operating point."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for key, sub in pareto.groupby(group) if group in pareto else [("all", pareto)]:
+        sub = sub.sort_values(x)
+        ax.plot(sub[x], sub[y], marker="o", ms=3, lw=1, label=f"{group} {key}")
+    if chosen is not None and len(chosen):
+        ax.scatter(chosen[x], chosen[y], c="k", marker="*", s=60, zorder=5, label="chosen")
+    ax.set_xlabel(x)
+    ax.set_ylabel(y)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("Pareto fronts")
+    fig.tight_layout()
+    return fig
+
+
+def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | None = None
+            ) -> Figure:
+    """A filled map as a heatmap (with the operating points) and a surface."""
+    x = np.asarray(label.x.values)
+    y = np.asarray(label.y.values)
+    z = np.asarray(label.value)
+    fig = plt.figure(figsize=(10, 4.2))
+    ax1 = fig.add_subplot(1, 2, 1)
+    mesh = ax1.pcolormesh(x, y, z, shading="gouraud", cmap="viridis")
+    cs = ax1.contour(x, y, z, colors="white", linewidths=0.6)
+    ax1.clabel(cs, fontsize=7)
+    fig.colorbar(mesh, ax=ax1, label=label.unit)
+    if points is not None and len(points):
+        ax1.scatter(points["speed_rpm"], points["torque_nm"], c="red", s=18, marker="x",
+                    label="operating points")
+        ax1.legend(fontsize=7, loc="upper left")
+    ax1.set_xlabel(f"x [{label.x.unit}]")
+    ax1.set_ylabel(f"y [{label.y.unit}]")
+    ax1.set_title(f"{label.name}" + (f" ({factor})" if factor else ""))
+    ax2 = fig.add_subplot(1, 2, 2, projection="3d")
+    xx, yy = np.meshgrid(x, y)
+    ax2.plot_surface(xx, yy, z, cmap="viridis", linewidth=0.2, edgecolor="k")
+    ax2.set_xlabel(label.x.unit)
+    ax2.set_ylabel(label.y.unit)
+    ax2.set_zlabel(label.unit)
+    fig.tight_layout()
+    return fig
+
+
+def fig_validation(traces: Mapping[str, pd.DataFrame],
+                   channels: Sequence[str] = ("vehicle_kmh", "fuel_kg_h", "nox_g_h", "t_exh_c"),
+                   ) -> Figure:
+    """Drive-cycle traces of several calibrations, one panel per channel."""
+    chans = [c for c in channels if all(c in t for t in traces.values())]
+    fig, axes = plt.subplots(len(chans), 1, figsize=(11, 1.9 * len(chans) + 0.6),
+                             sharex=True, squeeze=False)
+    for name, tr in traces.items():
+        for ax, c in zip(axes[:, 0], chans, strict=True):
+            ax.plot(tr["time_s"], tr[c], lw=0.8, label=name)
+            ax.set_ylabel(c, fontsize=8)
+    axes[-1, 0].set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=8, loc="upper right")
+    fig.suptitle("Drive-cycle validation")
+    fig.tight_layout()
+    return fig
+
+
+@dataclass
+class Report:
+    """An HTML report under construction: sections of text, tables and figures."""
+
+    title: str
+    parts: list[str] = field(default_factory=list)
+    figures: list[tuple[str, bytes]] = field(default_factory=list)
+
+    def heading(self, text: str, level: int = 2) -> None:
+        """Add a section heading."""
+        self.parts.append(f"<h{level}>{html.escape(text)}</h{level}>")
+
+    def paragraph(self, text: str) -> None:
+        """Add a paragraph of plain text."""
+        self.parts.append(f"<p>{html.escape(text)}</p>")
+
+    def table(self, frame: pd.DataFrame, *, float_format: str = "{:.4g}") -> None:
+        """Add a table."""
+        self.parts.append(frame.to_html(index=False, border=0, classes="t",
+                                        float_format=lambda v: float_format.format(v)))
+
+    def figure(self, name: str, fig: Figure, caption: str = "") -> None:
+        """Add a figure (rendered to PNG, embedded and also written as ``name``.png)."""
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        plt.close(fig)
+        data = buf.getvalue()
+        self.figures.append((f"{name}.png", data))
+        b64 = base64.b64encode(data).decode("ascii")
+        cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
+        self.parts.append(f'<figure><img alt="{html.escape(name)}" '
+                          f'src="data:image/png;base64,{b64}"/>{cap}</figure>')
+
+    def render(self) -> str:
+        """The complete HTML document."""
+        style = ("body{font-family:sans-serif;max-width:1150px;margin:2em auto;color:#222}"
+                 "table.t{border-collapse:collapse;font-size:13px}"
+                 "table.t td,table.t th{padding:3px 8px;border-bottom:1px solid #ddd}"
+                 "img{max-width:100%}figure{margin:1em 0}")
+        body = "\n".join(self.parts)
+        return (f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'>"
+                f"<title>{html.escape(self.title)}</title><style>{style}</style></head>"
+                f"<body><h1>{html.escape(self.title)}</h1>\n{body}\n</body></html>\n")
+
+    def write(self, out_dir: str | os.PathLike[str]) -> Path:
+        """Write ``report.html`` and the PNG files into ``out_dir`` (atomically per file)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        for fname, data in self.figures:
+            _atomic_write(out / fname, data)
+        target = out / "report.html"
+        _atomic_write(target, self.render().encode("utf-8"))
+        return target
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
