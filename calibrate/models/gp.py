@@ -1,0 +1,245 @@
+"""Gaussian-process regression with an ARD Matern 5/2 kernel plus white noise.
+
+The hyperparameters (signal variance, one length scale per input, noise level) are found by
+scikit-learn's :class:`~sklearn.gaussian_process.GaussianProcessRegressor` (maximum marginal
+likelihood with ``n_restarts`` random restarts) on the inputs scaled to [0, 1] and the targets
+normalised to zero mean and unit variance.
+
+Large data sets: the marginal-likelihood optimisation costs O(n^3) per iteration, so for more
+than ``max_hyper_points`` points the hyperparameters are fitted on a seeded random subset of
+that size; the model is then conditioned once on *all* points with the kernel fixed (one
+Cholesky factorisation, O(n^3) once). For 4000 x 6 this takes well under two minutes on two
+cores instead of hours, and loses little: the hyperparameters of a smooth response are
+well determined by ~1000 points.
+
+Prediction of the mean uses a compiled (numba, parallel) kernel sum, about 10^5 points in a
+second against 4000 training points; the standard deviation (the latent function's, noise
+excluded: the model's own uncertainty) uses the Cholesky factor and is computed on request.
+
+Leave-one-out predictions are exact in closed form for the fixed hyperparameters
+(Rasmussen & Williams 2006, eq. 5.12): ``mu_-i = y_i - alpha_i / [K^-1]_ii``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numba
+import numpy as np
+from scipy import linalg
+from scipy.spatial.distance import cdist
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+from calibrate.models.base import Surrogate
+from plant.errors import ModelError
+
+log = logging.getLogger(__name__)
+
+_SQRT5 = math.sqrt(5.0)
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _matern52_mean(Xq: np.ndarray, Xt: np.ndarray, inv_ls: np.ndarray,
+                   alpha: np.ndarray, c: float) -> np.ndarray:  # pragma: no cover - jitted
+    m, d = Xq.shape
+    n = Xt.shape[0]
+    out = np.empty(m)
+    for i in numba.prange(m):
+        s = 0.0
+        for j in range(n):
+            r2 = 0.0
+            for k in range(d):
+                t = (Xq[i, k] - Xt[j, k]) * inv_ls[k]
+                r2 += t * t
+            q = math.sqrt(5.0 * r2)
+            s += alpha[j] * (1.0 + q + q * q / 3.0) * math.exp(-q)
+        out[i] = c * s
+    return out
+
+
+def matern52(A: np.ndarray, B: np.ndarray, length_scale: np.ndarray,
+             constant: float) -> np.ndarray:
+    """ARD Matern 5/2 covariance matrix between the rows of ``A`` and ``B``."""
+    q = _SQRT5 * cdist(A / length_scale, B / length_scale)
+    return constant * (1.0 + q + q * q / 3.0) * np.exp(-q)
+
+
+class GaussianProcessSurrogate(Surrogate):
+    """Gaussian process with ARD Matern(nu=2.5) + WhiteKernel, normalised targets, restarts.
+
+    Parameters
+    ----------
+    n_restarts : int, default 2
+        Extra random restarts of the marginal-likelihood optimiser.
+    max_hyper_points : int, default 900
+        Above this many points the hyperparameters are fitted on a seeded subset of this size
+        (see the module notes); the model is then conditioned on all points.
+    normalize_y : bool, default True
+        Normalise the (transformed) targets to zero mean, unit variance before fitting.
+    noise_bounds : (float, float), default (1e-9, 1.0)
+        Bounds of the white-noise level (normalised units).
+    length_scale_bounds : (float, float), default (1e-2, 1e3)
+        Bounds of each length scale (inputs scaled to [0, 1]).
+    random_state : int, default 0
+        Seed of the restarts and of the subset.
+    transform, bounds
+        See :class:`~calibrate.models.base.Surrogate`.
+
+    Attributes
+    ----------
+    length_scale_ : ndarray (d,)
+        Fitted length scales (scaled inputs).
+    constant_ : float
+        Fitted signal variance (normalised units).
+    noise_ : float
+        Fitted noise variance (normalised units).
+    alpha_ : ndarray (n,)
+        ``K^-1 (y - mean) / std``.
+    log_marginal_likelihood_ : float
+        At the optimum, on the points used for the hyperparameters.
+    n_hyper_points_ : int
+        Number of points the hyperparameters were fitted on.
+    """
+
+    kind = "gp"
+
+    def __init__(self, n_restarts: int = 2, max_hyper_points: int = 900,
+                 normalize_y: bool = True, noise_bounds: Sequence[float] = (1e-9, 1.0),
+                 length_scale_bounds: Sequence[float] = (1e-2, 1e3), random_state: int = 0,
+                 transform: str = "none",
+                 bounds: Sequence[Sequence[float]] | None = None) -> None:
+        super().__init__(transform=transform, bounds=bounds)
+        self.n_restarts = n_restarts
+        self.max_hyper_points = max_hyper_points
+        self.normalize_y = normalize_y
+        self.noise_bounds = noise_bounds
+        self.length_scale_bounds = length_scale_bounds
+        self.random_state = random_state
+
+    @property
+    def has_std(self) -> bool:
+        return True
+
+    def _min_points(self, d: int) -> int:
+        return max(5, d + 2)
+
+    def _fit(self, Xs: np.ndarray, z: np.ndarray) -> None:
+        import warnings
+
+        n, d = Xs.shape
+        if self.normalize_y:
+            mu = float(z.mean())
+            sd = float(z.std())
+            sd = sd if sd > 0 else 1.0
+        else:
+            mu, sd = 0.0, 1.0
+        zn = (z - mu) / sd
+        if self.max_hyper_points < 10:
+            raise ModelError(f"max_hyper_points must be at least 10, got {self.max_hyper_points}")
+        if n > self.max_hyper_points:
+            rng = np.random.default_rng(self.random_state)
+            idx = np.sort(rng.choice(n, int(self.max_hyper_points), replace=False))
+        else:
+            idx = np.arange(n)
+        kernel = (ConstantKernel(1.0, (1e-3, 1e3))
+                  * Matern(length_scale=np.full(d, 0.5),
+                           length_scale_bounds=tuple(self.length_scale_bounds), nu=2.5)
+                  + WhiteKernel(1e-4, tuple(self.noise_bounds)))
+        gpr = GaussianProcessRegressor(kernel=kernel, normalize_y=False,
+                                       n_restarts_optimizer=int(self.n_restarts),
+                                       random_state=int(self.random_state), alpha=1e-10)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gpr.fit(Xs[idx], zn[idx])
+        k = gpr.kernel_
+        self.constant_ = float(k.k1.k1.constant_value)
+        self.length_scale_ = np.atleast_1d(np.asarray(k.k1.k2.length_scale, dtype=float))
+        if self.length_scale_.size == 1:
+            self.length_scale_ = np.full(d, float(self.length_scale_[0]))
+        self.noise_ = float(k.k2.noise_level)
+        self.log_marginal_likelihood_ = float(gpr.log_marginal_likelihood_value_)
+        self.n_hyper_points_ = int(idx.size)
+        self.y_mean_ = mu
+        self.y_std_ = sd
+        self.Xs_ = np.ascontiguousarray(Xs)
+        self._condition(zn)
+        log.debug("GP fitted on %d points (%d for hyperparameters): ls=%s noise=%.3g",
+                  n, idx.size, np.round(self.length_scale_, 3), self.noise_)
+
+    def _kernel_train(self) -> np.ndarray:
+        K = matern52(self.Xs_, self.Xs_, self.length_scale_, self.constant_)
+        K[np.diag_indices_from(K)] += self.noise_ + 1e-10
+        return K
+
+    def _condition(self, zn: np.ndarray) -> None:
+        K = self._kernel_train()
+        try:
+            L = linalg.cholesky(K, lower=True, check_finite=False)
+        except linalg.LinAlgError:
+            raise ModelError("GP covariance matrix is not positive definite (duplicate "
+                             "points with zero noise?)") from None
+        self._L = L
+        self.alpha_ = linalg.cho_solve((L, True), zn, check_finite=False)
+        self._kinv_diag = None
+
+    def _chol(self) -> np.ndarray:
+        if getattr(self, "_L", None) is None:
+            self._L = linalg.cholesky(self._kernel_train(), lower=True, check_finite=False)
+        return self._L
+
+    def _predict(self, Xs: np.ndarray, return_std: bool
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        Xq = np.ascontiguousarray(Xs, dtype=float)
+        mean = _matern52_mean(Xq, self.Xs_, 1.0 / self.length_scale_, self.alpha_,
+                              self.constant_)
+        z = self.y_mean_ + self.y_std_ * mean
+        if not return_std:
+            return z, None
+        L = self._chol()
+        var = np.empty(Xq.shape[0])
+        step = max(1, int(2e7 // max(self.Xs_.shape[0], 1)))
+        for a in range(0, Xq.shape[0], step):
+            Ks = matern52(Xq[a:a + step], self.Xs_, self.length_scale_, self.constant_)
+            v = linalg.solve_triangular(L, Ks.T, lower=True, check_finite=False)
+            var[a:a + step] = self.constant_ - np.einsum("ij,ij->j", v, v)
+        return z, self.y_std_ * np.sqrt(np.maximum(var, 0.0))
+
+    def kinv_diag(self) -> np.ndarray:
+        """Diagonal of the inverse training covariance (normalised units)."""
+        if getattr(self, "_kinv_diag", None) is None:
+            L = self._chol()
+            Linv = linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True,
+                                           check_finite=False)
+            self._kinv_diag = np.einsum("ij,ij->j", Linv, Linv)
+        return self._kinv_diag
+
+    def _loo(self) -> np.ndarray:
+        zn = (self.transform_.transform(self.y_train_) - self.y_mean_) / self.y_std_
+        loo_n = zn - self.alpha_ / self.kinv_diag()
+        return self.y_mean_ + self.y_std_ * loo_n
+
+    def _get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        meta = {"constant": self.constant_, "noise": self.noise_,
+                "length_scale": [float(v) for v in self.length_scale_],
+                "y_mean": self.y_mean_, "y_std": self.y_std_,
+                "log_marginal_likelihood": self.log_marginal_likelihood_,
+                "n_hyper_points": self.n_hyper_points_}
+        return meta, {"Xs": self.Xs_, "alpha": self.alpha_}
+
+    def _set_state(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+        self.constant_ = float(meta["constant"])
+        self.noise_ = float(meta["noise"])
+        self.length_scale_ = np.asarray(meta["length_scale"], dtype=float)
+        self.y_mean_ = float(meta["y_mean"])
+        self.y_std_ = float(meta["y_std"])
+        self.log_marginal_likelihood_ = float(meta["log_marginal_likelihood"])
+        self.n_hyper_points_ = int(meta["n_hyper_points"])
+        self.Xs_ = np.ascontiguousarray(arrays["Xs"], dtype=float)
+        self.alpha_ = np.asarray(arrays["alpha"], dtype=float)
+        self._L = None
+        self._kinv_diag = None
