@@ -230,6 +230,30 @@ class BenchSection(_Section):
     max_attempts: int = Field(default=3, ge=1)
     max_retries: int = Field(default=2, ge=0)
     trace_hz: Finite = Field(default=10.0, gt=0)
+    approach_steps: int = Field(default=2, ge=1, le=50)
+    dwell_s: Finite = Field(default=0.5, ge=0)
+    recover_s: Finite = Field(default=10.0, gt=0)
+    speed_tol_rpm: Finite = Field(default=20.0, gt=0)
+    trim_gain_per_s: Finite = Field(default=1.5, gt=0)
+    safe_speed_rpm: Finite = Field(default=1000.0, gt=0)
+    safe_torque_nm: Finite = 0.0
+    control_period_s: Finite = Field(default=0.05, gt=0)
+
+    @field_validator("ramp_per_s", "steady")
+    @classmethod
+    def _known_signals(cls, v: dict[str, Any]) -> dict[str, Any]:
+        unknown = [k for k in v if k not in _SIGNALS]
+        if unknown:
+            raise ValueError(f"unknown signal(s) {', '.join(map(repr, unknown))}")
+        return v
+
+    @model_validator(mode="after")
+    def _timing(self) -> BenchSection:
+        need = self.settle_s + self.window_s + self.measure_s
+        if self.timeout_s < need:
+            raise ValueError(f"timeout_s ({self.timeout_s}) is shorter than settle_s + "
+                             f"window_s + measure_s ({need})")
+        return self
 
 
 class ResponsesSection(_Section):

@@ -1,0 +1,272 @@
+"""A bench session on a :class:`plant.client.PlantClient`.
+
+The session connects (through a factory, so it can reconnect after a lost link), arms the
+plant, feeds the plant's watchdog from a heartbeat thread it owns, delivers measurement
+samples to the bench in order (from the stream, or by stepping a lockstep plant), and on exit
+or error stops everything it started: heartbeat thread stopped and joined, overrides cleared,
+plant disarmed, client closed.
+
+The plant's watchdog stays the independent last line: when the bench process dies, the
+heartbeats stop and the plant goes to its safe state on its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from plant.errors import BenchError, StreamStale, TransportError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One measurement: sim time and the measured values (signal name -> value)."""
+
+    time_s: float
+    values: Mapping[str, float]
+
+
+def _to_sample(m: Any) -> Sample:
+    values = dict(getattr(m, "values", m))
+    t = getattr(m, "time_s", None)
+    if t is None:
+        t = values.get("time_s", math.nan)
+    values.setdefault("time_s", float(t))
+    return Sample(float(t), values)
+
+
+class BenchSession:
+    """Owns the link to the plant for one bench run.
+
+    Parameters
+    ----------
+    connect : callable
+        ``connect() -> client`` returning a connected PlantClient-like object (``arm``,
+        ``disarm``, ``reset``, ``heartbeat``, ``set``, ``subscribe`` or ``step``, ``status``,
+        ``close``).
+    lockstep : bool
+        Advance the plant with ``client.step(steps_per_sample)`` instead of reading the stream.
+    steps_per_sample : int
+        Base steps per sample in lockstep (10 = 10 ms at the default 1 kHz).
+    heartbeat_s : float
+        Wall-clock period of the heartbeat thread.
+    stale_s : float
+        Wall-clock time without a sample after which the stream is reported stale.
+    max_backlog : int
+        Samples kept when the bench falls behind the stream (older ones are dropped, counted).
+
+    Notes
+    -----
+    Use as a context manager or call :meth:`start` / :meth:`stop`; the heartbeat thread is
+    started in :meth:`start` (never in ``__init__``), stopped with an event and joined in
+    :meth:`stop`; its exceptions are raised in the owner by :meth:`check` and
+    :meth:`next_sample`.
+    """
+
+    def __init__(self, connect: Callable[[], Any], *, lockstep: bool = False,
+                 steps_per_sample: int = 10, heartbeat_s: float = 0.02, stale_s: float = 2.0,
+                 max_backlog: int = 5000) -> None:
+        self._connect = connect
+        self.lockstep = bool(lockstep)
+        self.steps_per_sample = int(steps_per_sample)
+        self.heartbeat_s = float(heartbeat_s)
+        self.stale_s = float(stale_s)
+        self.max_backlog = int(max_backlog)
+        self.client: Any = None
+        self._queue: queue.Queue[Sample] = queue.Queue()
+        self._hb_thread: threading.Thread | None = None
+        self._hb_stop = threading.Event()
+        self._hb_error: BaseException | None = None
+        self._sub: Any = None
+        self.dropped = 0
+        self.samples = 0
+        self.reconnects = 0
+        self.sends = 0
+        self.last: Sample | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> BenchSession:
+        """Connect, arm and start the heartbeat thread and the stream subscription."""
+        self.client = self._connect()
+        try:
+            self._arm()
+            if not self.lockstep:
+                self._queue = queue.Queue()
+                self._sub = self.client.subscribe(self._on_measurement)
+            self._hb_stop.clear()
+            self._hb_error = None
+            self._hb_thread = threading.Thread(target=self._heartbeat_loop,
+                                               name="bench-heartbeat", daemon=True)
+            self._hb_thread.start()
+        except BaseException:
+            self._teardown(disarm=False)
+            raise
+        return self
+
+    def _arm(self) -> None:
+        st = self._status()
+        if st.get("watchdog_tripped") or st.get("safe") or str(st.get("state", "")).lower() in (
+                "tripped", "safe"):
+            log.info("plant latched in safe state (%s); resetting before arming", st)
+            self.client.reset()
+        self.client.arm()
+
+    def _status(self) -> dict[str, Any]:
+        try:
+            st = self.client.status()
+        except TransportError:
+            raise
+        except (AttributeError, TypeError):  # client without status
+            return {}
+        return dict(st) if isinstance(st, Mapping) else {}
+
+    def stop(self) -> None:
+        """Stop the heartbeat thread, clear overrides, disarm and close (idempotent)."""
+        self._teardown(disarm=True)
+
+    def _teardown(self, *, disarm: bool) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(timeout=5.0)
+            if self._hb_thread.is_alive():  # pragma: no cover - heartbeat stuck in I/O
+                log.warning("heartbeat thread did not stop within 5 s")
+            self._hb_thread = None
+        client, self.client = self.client, None
+        if client is None:
+            return
+        if self._sub is not None:
+            unsub = getattr(self._sub, "close", None) or getattr(self._sub, "cancel", None)
+            try:
+                if callable(unsub):
+                    unsub()
+                elif hasattr(client, "unsubscribe"):
+                    client.unsubscribe(self._sub)
+            except TransportError as exc:
+                log.debug("unsubscribe failed: %s", exc)
+            self._sub = None
+        if disarm:
+            for action in (lambda: client.set(clear_overrides=True), client.disarm):
+                try:
+                    action()
+                except (TransportError, OSError) as exc:
+                    log.info("while stopping the session: %s", exc)
+                    break
+        try:
+            client.close()
+        except (TransportError, OSError) as exc:
+            log.debug("close failed: %s", exc)
+
+    def __enter__(self) -> BenchSession:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def reconnect(self, *, attempts: int = 5, backoff_s: float = 0.2) -> None:
+        """Drop the link and connect again (bounded attempts, growing back-off).
+
+        Raises
+        ------
+        BenchError
+            When no attempt succeeded; names the last error.
+        """
+        self._teardown(disarm=False)
+        last: BaseException | None = None
+        for i in range(attempts):
+            try:
+                self.start()
+                self.reconnects += 1
+                log.info("reconnected to the plant (attempt %d)", i + 1)
+                return
+            except (TransportError, OSError) as exc:
+                last = exc
+                log.info("reconnect attempt %d failed: %s", i + 1, exc)
+                time.sleep(backoff_s * (i + 1))
+        raise BenchError(f"lost the plant and could not reconnect after {attempts} attempts: "
+                         f"{last}")
+
+    # ------------------------------------------------------------------ heartbeat
+    def _heartbeat_loop(self) -> None:
+        client = self.client
+        while not self._hb_stop.wait(self.heartbeat_s):
+            try:
+                client.heartbeat()
+            except (TransportError, OSError) as exc:
+                if self._hb_stop.is_set():
+                    return
+                self._hb_error = exc
+                log.info("heartbeat failed: %s", exc)
+                return
+            except BaseException as exc:  # noqa: BLE001 - handed to the owner
+                self._hb_error = exc
+                return
+
+    def check(self) -> None:
+        """Raise a background error of the heartbeat thread in the owner."""
+        if self._hb_error is not None:
+            err, self._hb_error = self._hb_error, None
+            if isinstance(err, TransportError):
+                raise err
+            raise BenchError(f"heartbeat thread failed: {err!r}") from err
+
+    # ------------------------------------------------------------------ data
+    def _on_measurement(self, m: Any) -> None:
+        self._queue.put(_to_sample(m))
+
+    def next_sample(self) -> Sample:
+        """The next measurement in order (blocking).
+
+        Raises
+        ------
+        StreamStale
+            No sample within ``stale_s`` (wall clock).
+        TransportError
+            Heartbeats failed or the link broke.
+        """
+        self.check()
+        if self.client is None:
+            raise BenchError("bench session is not started")
+        if self.lockstep:
+            sample = _to_sample(self.client.step(self.steps_per_sample))
+        else:
+            try:
+                sample = self._queue.get(timeout=self.stale_s)
+            except queue.Empty:
+                self.check()
+                raise StreamStale(f"no measurement from the plant for {self.stale_s} s") \
+                    from None
+            backlog = self._queue.qsize()
+            if backlog > self.max_backlog:
+                for _ in range(backlog - self.max_backlog):
+                    try:
+                        sample = self._queue.get_nowait()
+                        self.dropped += 1
+                    except queue.Empty:
+                        break
+        self.samples += 1
+        self.last = sample
+        return sample
+
+    def send(self, **setpoints: Any) -> None:
+        """Send set-points (``PlantClient.set`` keywords)."""
+        if self.client is None:
+            raise BenchError("bench session is not started")
+        self.sends += 1
+        self.client.set(**setpoints)
+
+    def status(self) -> dict[str, Any]:
+        """The plant's status dict ({} if the client has none)."""
+        return self._status()
+
+    def recover(self) -> None:
+        """Reset a latched safe state of the plant and arm again."""
+        self.client.reset()
+        self.client.arm()
