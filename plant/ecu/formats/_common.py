@@ -1,0 +1,89 @@
+"""Helpers shared by the calibration-file codecs (number formatting, text escaping)."""
+
+from __future__ import annotations
+
+import math
+import re
+
+from plant.errors import FormatError
+
+_FLOAT_RE = re.compile(r"^[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?$")
+
+
+def fmt_float(v: float) -> str:
+    """Shortest text that reads back to exactly ``v`` (Python ``repr``)."""
+    return repr(float(v))
+
+
+def parse_float(token: str, *, path: str | None = None, line: int | None = None,
+                element: str | None = None, what: str = "number") -> float:
+    """Parse one finite decimal number strictly; FormatError (with the location) otherwise."""
+    if not _FLOAT_RE.match(token):
+        raise FormatError(f"bad {what} {token!r}", path=path, line=line, element=element)
+    v = float(token)
+    if not math.isfinite(v):
+        raise FormatError(f"{what} {token!r} is out of range", path=path, line=line,
+                          element=element)
+    return v
+
+
+_ESC = {"\\": "\\\\", '"': '\\"', "\n": "\\n", "\r": "\\r", "\t": "\\t"}
+_UNESC = {"\\": "\\", '"': '"', "n": "\n", "r": "\r", "t": "\t"}
+_NEEDS_ESC = re.compile(r'[\\"\n\r\t]')
+
+
+def quote(text: str) -> str:
+    """Double-quote ``text`` with backslash escapes for ``\\ " \\n \\r \\t``."""
+    if _NEEDS_ESC.search(text):
+        text = _NEEDS_ESC.sub(lambda m: _ESC[m.group(0)], text)
+    return f'"{text}"'
+
+
+def tokenize(line: str, *, path: str | None, lineno: int) -> list[str | Quoted]:
+    """Split a line into bare tokens (``str``) and quoted strings (:class:`Quoted`)."""
+    if '"' not in line:
+        return list(line.split())
+    out: list[str | Quoted] = []
+    i, n = 0, len(line)
+    while i < n:
+        c = line[i]
+        if c.isspace():
+            i += 1
+            continue
+        if c == '"':
+            buf: list[str] = []
+            i += 1
+            while True:
+                if i >= n:
+                    raise FormatError("unterminated quoted string", path=path, line=lineno)
+                c = line[i]
+                if c == "\\":
+                    if i + 1 >= n:
+                        raise FormatError("unterminated quoted string", path=path,
+                                          line=lineno)
+                    nxt = line[i + 1]
+                    if nxt not in _UNESC:
+                        raise FormatError(f"unknown escape \\{nxt} in a quoted string",
+                                          path=path, line=lineno)
+                    buf.append(_UNESC[nxt])
+                    i += 2
+                    continue
+                if c == '"':
+                    i += 1
+                    break
+                buf.append(c)
+                i += 1
+            out.append(Quoted("".join(buf)))
+            continue
+        j = i
+        while j < n and not line[j].isspace() and line[j] != '"':
+            j += 1
+        out.append(line[i:j])
+        i = j
+    return out
+
+
+class Quoted(str):
+    """A token that was written in double quotes (so it is text, never a keyword)."""
+
+    __slots__ = ()
