@@ -1,0 +1,438 @@
+"""Steady-state (MIL) evaluation of the engine: the noise-free equilibrium of the air path.
+
+The equilibrium is solved algebraically, not by simulating seconds: pseudo-transient
+continuation (implicit-Euler steps whose length grows as the residual falls, ending in plain
+Newton) on the three flow-coupled states ``p_im``, ``p_em``, ``w_t`` in numba; the oxygen
+fractions then follow from the steady mixing balance in closed form. With a torque demand the
+fuel is found by a secant iteration on the brake torque (held to 1e-4 Nm).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from plant import signals
+from plant.errors import OperatingPointError, SignalError
+from plant.models import engine as eng
+from plant.models.presets import (
+    DEFAULT_PRESET,
+    P_AFS,
+    P_N_MAX,
+    P_N_MIN,
+    P_P_AMB,
+    P_RAIL_MAX,
+    P_RAIL_MIN,
+    P_SOI_MAX,
+    P_SOI_MIN,
+    P_VGT_MAX,
+    P_VGT_MIN,
+    P_W_T_MIN,
+    P_X_OC,
+    fuel_max_mg,
+)
+from plant.models.presets import preset as _preset
+
+logger = logging.getLogger(__name__)
+
+#: reference turbo speed used to scale the w_t residual (rad/s)
+_W_REF = 1.0e4
+
+#: result keys of :func:`steady_state` (every engine output signal plus the settings)
+RESULT_SIGNALS: tuple[str, ...] = (
+    "speed_rpm", "torque_nm", "fuel_mg", "fuel_kg_h", "bsfc_g_kwh", "power_kw", "nox_g_h",
+    "nox_ppm", "soot_g_h", "soot_mg_m3", "t_exh_c", "pcp_bar", "turbo_krpm", "lambda",
+    "egr_rate_pct", "p_boost_bar", "p_exh_bar", "soi_deg", "rail_bar", "egr_pct", "vgt_pct",
+)
+
+
+@njit(cache=True)
+def _resid(p, y, n, fuel, soi, rail, egr, vgt, out):
+    pamb = p[P_P_AMB]
+    xoc = p[P_X_OC]
+    r = eng._rates(p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n,
+                   fuel, soi, rail, egr, vgt)
+    out[0] = r[0] / pamb
+    out[1] = r[1] / pamb
+    out[2] = r[4] / _W_REF
+    return math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+
+
+@njit(cache=True)
+def _solve3(a, b):
+    """Solve the 3x3 system a x = b in place (Gaussian elimination, partial pivoting)."""
+    for k in range(3):
+        piv = k
+        for i in range(k + 1, 3):
+            if abs(a[i, k]) > abs(a[piv, k]):
+                piv = i
+        if piv != k:
+            for j in range(3):
+                a[k, j], a[piv, j] = a[piv, j], a[k, j]
+            b[k], b[piv] = b[piv], b[k]
+        if a[k, k] == 0.0:
+            return False
+        for i in range(k + 1, 3):
+            f = a[i, k] / a[k, k]
+            for j in range(k, 3):
+                a[i, j] -= f * a[k, j]
+            b[i] -= f * b[k]
+    for k in range(2, -1, -1):
+        s = b[k]
+        for j in range(k + 1, 3):
+            s -= a[k, j] * b[j]
+        b[k] = s / a[k, k]
+    return True
+
+
+@njit(cache=True)
+def _ptc(p, y, n, fuel, soi, rail, egr, vgt, tol, max_iter):
+    """Pseudo-transient continuation from ``y`` (scaled p_im, p_em, w_t), in place.
+
+    Returns the final residual norm (normalised derivatives, 1/s).
+    """
+    f = np.empty(3)
+    f2 = np.empty(3)
+    yt = np.empty(3)
+    jac = np.empty((3, 3))
+    rhs = np.empty(3)
+    wmin = p[P_W_T_MIN] / _W_REF
+    fn = _resid(p, y, n, fuel, soi, rail, egr, vgt, f)
+    h = 0.05
+    for _ in range(max_iter):
+        if fn < tol:
+            break
+        # finite-difference Jacobian
+        for j in range(3):
+            for i in range(3):
+                yt[i] = y[i]
+            dy = 1e-7 * max(abs(y[j]), 1e-3)
+            yt[j] += dy
+            _resid(p, yt, n, fuel, soi, rail, egr, vgt, f2)
+            for i in range(3):
+                jac[i, j] = (f2[i] - f[i]) / dy
+        for i in range(3):
+            for j in range(3):
+                jac[i, j] = -jac[i, j]
+            jac[i, i] += 1.0 / h
+            rhs[i] = f[i]
+        if not _solve3(jac, rhs):
+            h *= 0.1
+            continue
+        # limit the step (relative) for robustness far from the solution
+        scale = 1.0
+        for i in range(3):
+            lim = 0.5 * max(abs(y[i]), 1e-2)
+            if abs(rhs[i]) * scale > lim:
+                scale = lim / abs(rhs[i])
+        for i in range(3):
+            yt[i] = y[i] + scale * rhs[i]
+        yt[0] = min(max(yt[0], 0.3), 20.0)
+        yt[1] = min(max(yt[1], 0.3), 30.0)
+        yt[2] = min(max(yt[2], wmin), 20.0)
+        fn2 = _resid(p, yt, n, fuel, soi, rail, egr, vgt, f2)
+        if not math.isfinite(fn2):
+            h *= 0.1
+            continue
+        if fn2 > 2.0 * fn:  # reject: shorter pseudo-time step
+            h = max(h * 0.25, 1e-7)
+            continue
+        if fn2 < fn:
+            h = min(h * min(4.0, fn / max(fn2, 1e-300)), 1e12)
+        else:
+            h = max(h * 0.5, 1e-7)
+        for i in range(3):
+            y[i] = yt[i]
+            f[i] = f2[i]
+        fn = fn2
+    return fn
+
+
+@njit(cache=True)
+def _oxygen(p, y, n, fuel, soi, rail, egr, vgt):
+    """Steady intake and exhaust oxygen fractions at the flow equilibrium ``y``."""
+    pamb = p[P_P_AMB]
+    xoc = p[P_X_OC]
+    r = eng._core(p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n, fuel,
+                  soi, rail)
+    w_c = r[0]
+    w_egr = r[1]
+    w_ei = r[2]
+    w_f = r[3]
+    w_eo = r[4]
+    afs = p[P_AFS]
+    if w_eo <= 1e-12:
+        return xoc, xoc
+    a = w_egr * w_ei / w_eo
+    b = -w_egr * w_f * afs * xoc / w_eo
+    den = w_egr + w_c - a
+    xoim = (b + xoc * w_c) / den if den > 1e-12 else xoc
+    xoe = (w_ei * xoim - w_f * afs * xoc) / w_eo
+    if xoe < 0.0:
+        xoe = 0.0
+        xoim = xoc * w_c / max(w_c + w_egr, 1e-12)
+    return min(max(xoim, 0.0), xoc), min(xoe, xoc)
+
+
+@njit(cache=True)
+def _solve(p, n, fuel, soi, rail, egr, vgt, y):
+    """Equilibrium from the guess ``y`` (in place); returns the residual norm."""
+    fn = _ptc(p, y, n, fuel, soi, rail, egr, vgt, 1e-11, 400)
+    return fn
+
+
+@njit(cache=True)
+def _torque_at(p, n, fuel, soi, rail, egr, vgt, y):
+    pamb = p[P_P_AMB]
+    xoc = p[P_X_OC]
+    r = eng._core(p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n, fuel,
+                  soi, rail)
+    return r[10]
+
+
+@njit(cache=True)
+def _solve_torque(p, n, target, fuel_hi, soi, rail, egr, vgt, y):
+    """Fuel holding brake torque ``target``; returns ``(fuel, torque, residual, status)``.
+
+    status: 0 ok, 1 above the maximum (torque at ``fuel_hi`` returned), 2 below motoring.
+    """
+    y_lo = y.copy()
+    r_lo = _solve(p, n, 0.0, soi, rail, egr, vgt, y_lo)
+    t_lo = _torque_at(p, n, 0.0, soi, rail, egr, vgt, y_lo)
+    if target < t_lo:
+        for i in range(3):
+            y[i] = y_lo[i]
+        return 0.0, t_lo, r_lo, 2
+    y_hi = y.copy()
+    r_hi = _solve(p, n, fuel_hi, soi, rail, egr, vgt, y_hi)
+    t_hi = _torque_at(p, n, fuel_hi, soi, rail, egr, vgt, y_hi)
+    if target > t_hi:
+        for i in range(3):
+            y[i] = y_hi[i]
+        return fuel_hi, t_hi, r_hi, 1
+    # secant / regula falsi (Illinois) on fuel, warm-started air path
+    f0, t0 = 0.0, t_lo - target
+    f1, t1 = fuel_hi, t_hi - target
+    side = 0
+    fuel = f1 - t1 * (f1 - f0) / (t1 - t0)
+    yy = y_hi.copy() if fuel > 0.5 * fuel_hi else y_lo.copy()
+    res = 0.0
+    tq = t_hi
+    for _ in range(60):
+        fuel = f1 - t1 * (f1 - f0) / (t1 - t0)
+        res = _solve(p, n, fuel, soi, rail, egr, vgt, yy)
+        tq = _torque_at(p, n, fuel, soi, rail, egr, vgt, yy)
+        tf = tq - target
+        if abs(tf) < 1e-5:
+            break
+        if tf * t1 > 0.0:
+            f1, t1 = fuel, tf
+            if side == 1:
+                t0 *= 0.5
+            side = 1
+        else:
+            f0, t0 = f1, t1
+            f1, t1 = fuel, tf
+            side = -1
+    for i in range(3):
+        y[i] = yy[i]
+    return fuel, tq, res, 0
+
+
+def _guess(p: np.ndarray, n: float) -> np.ndarray:
+    return np.array([1.05, 1.15, max(0.4, 3.0 * p[P_W_T_MIN] / _W_REF)])
+
+
+def solve_air_path(p: np.ndarray, speed_rpm: float, u: np.ndarray,
+                   y0: np.ndarray | None = None) -> tuple[float, float, float, float,
+                                                          float] | None:
+    """Air-path equilibrium ``(p_im, p_em, X_Oim, X_Oem, w_t)`` for inputs ``u`` at speed.
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        Parameter vector.
+    speed_rpm : float
+        Engine speed (rpm).
+    u : numpy.ndarray
+        Inputs (``engine.U_*`` layout), assumed already inside the actuator limits.
+    y0 : numpy.ndarray, optional
+        Start guess ``(p_im/p_amb, p_em/p_amb, w_t/1e4)``.
+
+    Returns
+    -------
+    tuple or None
+        The equilibrium, or ``None`` if no equilibrium was found (e.g. engine stopped).
+    """
+    if speed_rpm < 0.5 * p[P_N_MIN]:
+        return None
+    y = _guess(p, speed_rpm) if y0 is None else np.array(y0, dtype=np.float64)
+    fuel, soi, rail, egr, vgt = (float(v) for v in u)
+    res = _solve(p, speed_rpm, fuel, soi, rail, egr, vgt, y)
+    if not (math.isfinite(res) and res < 1e-6):
+        return None
+    xoim, xoem = _oxygen(p, y, speed_rpm, fuel, soi, rail, egr, vgt)
+    pamb = p[P_P_AMB]
+    return y[0] * pamb, y[1] * pamb, xoim, xoem, y[2] * _W_REF
+
+
+@functools.lru_cache(maxsize=8)
+def _params(model: str) -> np.ndarray:
+    p = _preset(model)
+    p.setflags(write=False)
+    return p
+
+
+def params(model: str = DEFAULT_PRESET) -> np.ndarray:
+    """Cached parameter vector of preset ``model`` (a fresh writable copy)."""
+    return _params(model).copy()
+
+
+def _finite(name: str, value: float | None) -> float | None:
+    if value is None:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SignalError(f"steady_state: {name} = {value!r} is not a number",
+                          signal=name) from None
+    if not math.isfinite(v):
+        raise SignalError(f"steady_state: {name} = {v} is not finite", signal=name)
+    return v
+
+
+def _clamp(name: str, value: float, lo: float, hi: float, clamped: list[str]) -> float:
+    if value < lo or value > hi:
+        new = min(max(value, lo), hi)
+        logger.warning("steady_state: %s = %g outside [%g, %g], clamped to %g",
+                       name, value, lo, hi, new)
+        clamped.append(name)
+        return new
+    return value
+
+
+def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
+                 torque_nm: float | None = None, fuel_mg: float | None = None,
+                 soi_deg: float | None = None, rail_bar: float | None = None,
+                 egr_pct: float | None = None, vgt_pct: float | None = None,
+                 noise: bool = False, seed: int | None = None) -> dict[str, Any]:
+    """Noise-free equilibrium of the engine at one operating point.
+
+    Parameters
+    ----------
+    model : str
+        Engine preset (``"pc-2.0"`` default, ``"hd-12.7"``).
+    speed_rpm : float
+        Engine speed; clamped to the preset's envelope ``[n_min, n_max]``.
+    torque_nm, fuel_mg : float
+        Exactly one: the brake torque to hold (fuel is solved for) or the injected fuel
+        (mg/cycle/cylinder; clamped to ``[0, full-load fuel at that speed]``).
+    soi_deg, rail_bar, egr_pct, vgt_pct : float, optional
+        Calibration factors; those not given come from the baseline calibration
+        (:func:`plant.ecu.baseline.settings`). Clamped to the actuator limits
+        (EGR 0..100 %, VGT 20..100 %, SOI and rail to the preset's limits).
+    noise : bool
+        Add seeded measurement noise (:data:`plant.models.engine.NOISE_STD`) to the measured
+        channels.
+    seed : int, optional
+        Seed of the noise generator.
+
+    Returns
+    -------
+    dict
+        Every engine output signal by its :mod:`plant.signals` name (see
+        :data:`RESULT_SIGNALS`) plus ``"clamped"``: the list of input names that were clamped.
+
+    Raises
+    ------
+    plant.errors.UnknownNameError
+        Unknown preset (the message lists the valid ones).
+    plant.errors.SignalError
+        A NaN / infinite / non-numeric input (naming the signal), or neither / both of
+        ``torque_nm`` and ``fuel_mg``.
+    plant.errors.OperatingPointError
+        The torque is not reachable at that speed (the message gives the reachable range).
+    """
+    p = params(model)
+    if speed_rpm is None:
+        raise SignalError("steady_state: speed_rpm is required", signal="speed_rpm")
+    values = {"speed_rpm": speed_rpm, "torque_nm": torque_nm, "fuel_mg": fuel_mg,
+              "soi_deg": soi_deg, "rail_bar": rail_bar, "egr_pct": egr_pct,
+              "vgt_pct": vgt_pct}
+    v = {k: _finite(k, val) for k, val in values.items()}
+    if (v["torque_nm"] is None) == (v["fuel_mg"] is None):
+        raise SignalError("steady_state: give exactly one of torque_nm and fuel_mg",
+                          signal="torque_nm")
+    clamped: list[str] = []
+    n = _clamp("speed_rpm", v["speed_rpm"], p[P_N_MIN], p[P_N_MAX], clamped)
+    fmax = fuel_max_mg(p, n)
+
+    def _settings(torque_demand: float) -> tuple[float, float, float, float]:
+        given = (v["soi_deg"], v["rail_bar"], v["egr_pct"], v["vgt_pct"])
+        if all(g is not None for g in given):
+            s = given
+        else:
+            from plant.ecu.baseline import settings as base_settings
+
+            b = base_settings(model, n, torque_demand)
+            s = tuple(b[k] if g is None else g for k, g in
+                      zip(("soi_deg", "rail_bar", "egr_pct", "vgt_pct"), given, strict=True))
+        soi = _clamp("soi_deg", s[0], p[P_SOI_MIN], p[P_SOI_MAX], clamped)
+        rail = _clamp("rail_bar", s[1], p[P_RAIL_MIN], p[P_RAIL_MAX], clamped)
+        egr = _clamp("egr_pct", s[2], 0.0, 100.0, clamped)
+        vgt = _clamp("vgt_pct", s[3], p[P_VGT_MIN], p[P_VGT_MAX], clamped)
+        return soi, rail, egr, vgt
+
+    y = _guess(p, n)
+    if v["torque_nm"] is not None:
+        target = v["torque_nm"]
+        soi, rail, egr, vgt = _settings(target)
+        fuel, tq, res, status = _solve_torque(p, n, target, fmax, soi, rail, egr, vgt, y)
+        if status == 1:
+            raise OperatingPointError(
+                f"steady_state: torque {target:.1f} Nm is not reachable at {n:.0f} rpm with "
+                f"{model}; the maximum there is {tq:.1f} Nm (full-load fuel {fmax:.1f} mg)")
+        if status == 2:
+            raise OperatingPointError(
+                f"steady_state: torque {target:.1f} Nm is below the motoring torque "
+                f"{tq:.1f} Nm at {n:.0f} rpm with {model}")
+    else:
+        fuel = _clamp("fuel_mg", v["fuel_mg"], 0.0, fmax, clamped)
+        # settings depend on the torque demand: a short fixed point on the resulting torque
+        tq_guess = 0.0
+        for _ in range(3):
+            soi, rail, egr, vgt = _settings(tq_guess)
+            res = _solve(p, n, fuel, soi, rail, egr, vgt, y)
+            tq_new = _torque_at(p, n, fuel, soi, rail, egr, vgt, y)
+            if abs(tq_new - tq_guess) < 0.05:
+                break
+            tq_guess = tq_new
+            clamped = list(dict.fromkeys(clamped))
+    clamped = list(dict.fromkeys(clamped))
+    if not (math.isfinite(res) and res < 1e-6):
+        raise OperatingPointError(
+            f"steady_state: no air-path equilibrium found at {n:.0f} rpm, fuel {fuel:.2f} mg "
+            f"(residual {res:.3g})")
+    xoim, xoem = _oxygen(p, y, n, fuel, soi, rail, egr, vgt)
+    pamb = p[P_P_AMB]
+    u = np.array([fuel, soi, rail, egr, vgt])
+    x = eng.make_state(p, y[0] * pamb, y[1] * pamb, xoim, xoem, y[2] * _W_REF, egr, vgt, u, n)
+    out = np.empty(eng.N_Y)
+    eng.engine_outputs(x, u, n, p, out)
+    result: dict[str, Any] = {name: float(out[eng.Y_INDEX[name]]) for name in eng.Y_NAMES
+                              if name in signals.BY_NAME}
+    result.update({"speed_rpm": n, "fuel_mg": fuel, "soi_deg": soi, "rail_bar": rail,
+                   "egr_pct": egr, "vgt_pct": vgt})
+    result = {k: result[k] for k in RESULT_SIGNALS}
+    if noise:
+        rng = np.random.default_rng(seed)
+        for name, (a, r) in eng.NOISE_STD.items():
+            val = result[name] + rng.normal(0.0, a + r * abs(result[name]))
+            result[name] = signals.get(name).clamp(float(val))
+    result["clamped"] = clamped
+    return result
