@@ -42,6 +42,19 @@ reach the owner). Hooks::
     _encode_request(message) -> tuple[payload, key]   # key matches the reply (its counter)
     _decode_internal(payload) -> Reply | Measurement | None   # raise FrameError to reject
 
+What :class:`plant.client.PlantClient` sends: ``Hello`` first (the reply ``body`` is the
+server's info dict: ``clock``, ``dt_s``, ``stream_hz``, ``watchdog_s``, ``max_speedup`` ...;
+a transport without request/response may synthesise it), then ``Subscribe(True)``, then
+commands; ``Heartbeat(no_reply=True)`` via ``send`` from its heartbeat thread. A ``Reply`` with
+a non-zero ``code`` becomes :class:`~plant.errors.RemoteError`.
+
+Other transports (imported lazily by the CLI and the client)
+------------------------------------------------------------
+``plant.transport_can`` provides ``CanServerTransport(interface, channel)`` (a
+:class:`ServerTransport`) for ``calibrate plant serve --can INTERFACE/CHANNEL`` and
+``CanClientTransport(interface, channel, key=None)`` (a :class:`ClientTransport`) for
+``can://interface/channel`` addresses.
+
 The datagram transports (:class:`DatagramServerTransport`, :class:`DatagramClientTransport`)
 implement the codec hooks with :mod:`plant.protocol` (counters, E2E sequence checks, HMAC
 sessions, subscriptions) and leave only the socket hooks; the in-process pair
