@@ -78,6 +78,8 @@ class Factor(_Section):
     def _range(self) -> Factor:
         if not self.low < self.high:
             raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if self.step is not None and self.levels is not None:
+            raise ValueError("give either step or levels, not both")
         if self.step is not None:
             n = (self.high - self.low) / self.step
             if abs(n - round(n)) > 1e-9 * max(1.0, abs(n)):
@@ -164,11 +166,16 @@ class OperatingGrid(_Section):
 
 
 class OperatingCycle(_Section):
-    """``[operating_cycle]``: k weighted operating points clustered from a drive cycle."""
+    """``[operating_cycle]``: k weighted operating points clustered from a drive cycle.
+
+    The cycle is simulated on the campaign's plant model; samples below ``min_torque_nm`` or
+    ``min_speed_rpm`` (motoring, idle) are left out; weights are shares of dwell time.
+    """
 
     cycle: str = "wltc3b"
     points: int = Field(default=8, ge=1, le=200)
     min_torque_nm: Finite = 0.0
+    min_speed_rpm: Finite = Field(default=0.0, ge=0)
 
 
 class Design(_Section):
@@ -181,6 +188,21 @@ class Design(_Section):
     center_points: int = Field(default=0, ge=0)
     candidates: int = Field(default=10000, ge=10)
     options: dict[str, Any] = Field(default_factory=dict)
+    #: global scope: speed / torque ranges [low, high] (default: the operating points' range)
+    ranges: dict[Literal["speed_rpm", "torque_nm"], list[Finite]] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _known(self) -> Design:
+        from plans.designs import check_options  # lazy: keeps importing the schema cheap
+
+        try:
+            check_options(self.type, self.options)
+        except ValueError as exc:
+            raise ValueError(str(exc).removeprefix("design.type: ")) from None
+        for k, v in self.ranges.items():
+            if len(v) != 2 or not v[0] < v[1]:
+                raise ValueError(f"ranges.{k} must be [low, high] with low < high")
+        return self
 
 
 class Limit(_Section):
