@@ -293,6 +293,12 @@ class ApproachSearch:
         """The current setting was held without a violation: it is the new safe one."""
         self.lam_safe = self.lam
 
+    def retreat(self) -> dict[str, float]:
+        """The last safe setting proved unsafe after all (slow channel): fall back to the
+        start setting, which becomes the safe one."""
+        self.lam = self.lam_safe = 0.0
+        return self.setting()
+
     def violation(self) -> dict[str, float]:
         """A soft limit tripped at the current setting.
 

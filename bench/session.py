@@ -35,7 +35,7 @@ class Sample:
 
 
 def _to_sample(m: Any) -> Sample:
-    values = dict(getattr(m, "values", m))
+    values = dict(m) if isinstance(m, Mapping) else dict(m.values)
     t = getattr(m, "time_s", None)
     if t is None:
         t = values.get("time_s", math.nan)
@@ -205,7 +205,7 @@ class BenchSession:
                 self._hb_error = exc
                 log.info("heartbeat failed: %s", exc)
                 return
-            except BaseException as exc:  # noqa: BLE001 - handed to the owner
+            except BaseException as exc:
                 self._hb_error = exc
                 return
 

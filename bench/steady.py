@@ -202,6 +202,7 @@ class SteadyStateDetector:
         self._window_evidence = {}
         self._steady_at = math.nan
         self._last_reason = ""
+        self._last_fail = ""
         self._result = None
 
     @property
@@ -283,6 +284,8 @@ class SteadyStateDetector:
             if extra:
                 reason = f"{reason}; {extra}" if reason else extra
         self._last_reason = reason
+        if reason:
+            self._last_fail = reason
         return not reason, ev
 
     def _finish_measure(self, elapsed: float, latest: Mapping[str, float]) -> None:
@@ -316,7 +319,7 @@ class SteadyStateDetector:
         self._result = SteadyResult(False, evidence={
             "settle_s": self.settle_s, "window_s": self.window_s, "measure_s": self.measure_s,
             "timeout_s": self.timeout_s, "elapsed_s": elapsed, "restarts": self._restarts,
-            "reason": self._last_reason or "no full steady window within the timeout",
+            "reason": self._last_fail or "no full steady window within the timeout",
             "window": self._window_evidence,
         })
         self.phase = Phase.UNSTABLE

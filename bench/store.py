@@ -51,6 +51,7 @@ import pandas as pd
 
 from plant import __version__ as _VERSION
 from plant.errors import StoreError
+from plant.signals import MEASURED as _MEASURED
 
 log = logging.getLogger(__name__)
 
@@ -427,13 +428,15 @@ class Store:
             recs.append(rec)
         frame = pd.DataFrame(recs, columns=base_cols)
         res = self._q("SELECT point_id, signal, mean, sd FROM results")
-        if not res:
-            return frame
         long = pd.DataFrame(res, columns=["point_id", "signal", "mean", "sd"])
-        means = long.pivot(index="point_id", columns="signal", values="mean")
-        sds = long.pivot(index="point_id", columns="signal", values="sd")
+        seen = list(dict.fromkeys(long["signal"]))
+        signals = [s for s in _MEASURED if s in seen or not seen] + [
+            s for s in seen if s not in _MEASURED]
+        means = long.pivot(index="point_id", columns="signal", values="mean").reindex(
+            columns=signals)
+        sds = long.pivot(index="point_id", columns="signal", values="sd").reindex(
+            columns=signals)
         taken = set(base_cols)
-        signals = list(means.columns)
         means.columns = [f"{s}_meas" if s in taken else s for s in signals]
         sds.columns = [f"{s}_sd" for s in signals]
         wide = pd.concat([means, sds], axis=1)

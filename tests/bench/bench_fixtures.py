@@ -47,3 +47,117 @@ def small_plan(n_per_op: int = 3) -> pd.DataFrame:
                          "order": pid})
             pid += 1
     return pd.DataFrame(rows)
+
+
+class FakeLinkDown(OSError):
+    """Raised by the synthetic plant to emulate a lost link."""
+
+
+class SyntheticPlant:
+    """A small first-order engine stand-in with known steady responses (lockstep client).
+
+    Steady responses (what the limit tests rely on)::
+
+        torque = demand * (1 - 0.004 * (soi - 4)^2)        (fuel_mg = 0.25 * demand)
+        t_exh  = 250 + 1.5 * torque + 4 * egr - 6 * soi    (sensor lag tau 0.8 s)
+        pcp    = 60 + 0.4 * torque + 6 * soi               (tau 0.02 s)
+
+    Implements the PlantClient methods the bench uses; ``fail_at`` lists sim times at which
+    ``step`` raises a TransportError once (a lost link).
+    """
+
+    dt = 0.01
+
+    def __init__(self, *, seed: int = 0, noise: float = 0.2, fail_at=(), oscillate=False):
+        import numpy as np
+
+        self.rng = np.random.default_rng(seed)
+        self.noise = noise
+        self.t = 0.0
+        self.speed = 800.0
+        self.torque = 0.0
+        self.texh = 250.0
+        self.pcp = 60.0
+        self.demand = 0.0
+        self.speed_set = 800.0
+        self.overrides: dict[str, float] = {}
+        self.armed = False
+        self.fail_at = sorted(fail_at)
+        self.oscillate = oscillate
+        self.connects = 0
+        self.calls: list[str] = []
+        self.history: list[tuple[float, float, float]] = []  # t, true pcp, true t_exh
+
+    # client API -----------------------------------------------------------------
+    def connect(self):
+        self.connects += 1
+        return self
+
+    def arm(self):
+        self.armed = True
+        self.calls.append("arm")
+
+    def disarm(self):
+        self.armed = False
+        self.calls.append("disarm")
+
+    def reset(self):
+        self.calls.append("reset")
+
+    def heartbeat(self):
+        pass
+
+    def status(self):
+        return {"state": "armed" if self.armed else "idle"}
+
+    def close(self):
+        self.calls.append("close")
+
+    def set(self, *, dyno_mode=None, dyno_value=None, torque_demand_nm=None, overrides=None,
+            clear_overrides=False, **_):
+        from plant.errors import BenchError
+
+        if not self.armed:
+            raise BenchError("set-point before arm")
+        if dyno_value is not None:
+            self.speed_set = float(dyno_value)
+        if torque_demand_nm is not None:
+            self.demand = float(torque_demand_nm)
+        if clear_overrides:
+            self.overrides = {}
+        if overrides:
+            self.overrides.update({k: float(v) for k, v in overrides.items()})
+
+    def step(self, n=10):
+        import math
+
+        from plant.errors import TransportError
+
+        if self.fail_at and self.t >= self.fail_at[0]:
+            self.fail_at.pop(0)
+            raise TransportError("synthetic link down")
+        for _ in range(max(1, n // 10)):
+            self.t += self.dt
+            soi = self.overrides.get("soi_deg", 4.0)
+            egr = self.overrides.get("egr_pct", 10.0)
+            eff = 1.0 - 0.004 * (soi - 4.0) ** 2
+            a = self.dt
+            self.speed += (self.speed_set - self.speed) * min(1.0, a / 0.1)
+            self.torque += (self.demand * eff - self.torque) * min(1.0, a / 0.05)
+            texh_ss = 250 + 1.5 * self.torque + 4 * egr - 6 * soi
+            if self.oscillate:
+                texh_ss += 30 * math.sin(2 * math.pi * 0.2 * self.t)
+            self.texh += (texh_ss - self.texh) * min(1.0, a / 0.8)
+            pcp_ss = 60 + 0.4 * self.torque + 6 * soi
+            self.pcp += (pcp_ss - self.pcp) * min(1.0, a / 0.02)
+            self.history.append((self.t, self.pcp, self.texh))
+        r = self.rng.normal(0.0, self.noise, 4)
+        values = {
+            "time_s": self.t, "speed_rpm": self.speed + 2 * r[0],
+            "torque_nm": self.torque + r[1], "t_exh_c": self.texh + r[2],
+            "pcp_bar": self.pcp + r[3], "fuel_mg": 0.25 * self.demand,
+            "nox_g_h": 5 + 0.1 * self.torque + 2 * self.overrides.get("soi_deg", 4.0),
+            "soi_deg": self.overrides.get("soi_deg", 4.0),
+            "egr_pct": self.overrides.get("egr_pct", 10.0),
+        }
+        return values

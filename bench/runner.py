@@ -1,0 +1,593 @@
+"""The campaign runner: every plan point, in plan order, into the store.
+
+For each point (:class:`PointExecutor`):
+
+1. **operating point** - when the operating point changes, speed and torque demand ramp to it
+   while the factor overrides ramp to the nominal setting (the centre of the factor ranges);
+   in fuel-hold mode the fuel that gives the target torque there is found and then held;
+2. **approach** - the factor setting approaches the point's target from the last safe setting
+   in steps (:class:`bench.limits.ApproachSearch`); each intermediate step is held for
+   ``dwell_s`` while the limits are watched;
+3. **steady state** at the target (:class:`bench.steady.SteadyStateDetector`), with the torque
+   hold as an extra condition; mean and spread over the measuring window;
+4. **limits** throughout: a soft-limit trip while approaching or measuring takes the setting
+   back to the last safe one, waits for the channel to recover and re-approaches with smaller
+   steps; after ``max_attempts`` trips the point is ``infeasible`` with its boundary (the last
+   safe setting); a hard-limit trip drops the overrides at once, ramps to the safe operating
+   point and records the point ``infeasible``; a point that never becomes steady is
+   ``unstable``.
+
+The campaign (:class:`CampaignRunner`) marks a point running (one small transaction), runs it
+and commits it (one transaction: status, means, spreads, evidence, events, trace). A lost link
+mid-point leaves nothing of the point in the store: the session reconnects and the point is
+retried (bounded by ``1 + max_retries`` attempts, also across restarts of the runner).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bench.control import HoldSettings, OperatingPointController
+from bench.limits import ApproachSearch, LimitMonitor, LimitSpec, specs_from_campaign
+from bench.session import BenchSession, Sample
+from bench.steady import (
+    DEFAULT_TOLERANCES,
+    SteadyResult,
+    SteadyStateDetector,
+    Tolerance,
+    window_stats,
+)
+from bench.store import PointRecord, Store
+from plant.errors import BenchError, ConfigError, TransportError
+
+log = logging.getLogger(__name__)
+
+
+class _SoftLimit(Exception):
+    def __init__(self, specs: list[LimitSpec]) -> None:
+        super().__init__(", ".join(s.key for s in specs))
+        self.specs = specs
+
+
+class _HardLimit(Exception):
+    def __init__(self, specs: list[LimitSpec]) -> None:
+        super().__init__(", ".join(s.key for s in specs))
+        self.specs = specs
+
+
+class _PlantTripped(TransportError):
+    """The plant went to its safe state during a point (watchdog); the point is retried."""
+
+
+@dataclass
+class BenchSettings:
+    """Everything the executor needs from the campaign's ``[bench]`` and ``[[limits]]``."""
+
+    factors: list[str]
+    bounds: dict[str, tuple[float, float]]
+    limits: list[LimitSpec]
+    tolerances: dict[str, Tolerance]
+    hold: HoldSettings
+    settle_s: float = 3.0
+    window_s: float = 3.0
+    measure_s: float = 2.0
+    timeout_s: float = 60.0
+    max_attempts: int = 3
+    max_retries: int = 2
+    approach_steps: int = 2
+    dwell_s: float = 0.5
+    recover_s: float = 10.0
+    speed_tol_rpm: float = 20.0
+    safe_speed_rpm: float = 1000.0
+    safe_torque_nm: float = 0.0
+    control_period_s: float = 0.05
+    trace_hz: float = 10.0
+
+    @classmethod
+    def from_campaign(cls, campaign: Any) -> BenchSettings:
+        """Build the settings from a loaded campaign."""
+        b = campaign.bench
+        factors = list(campaign.factors)
+        tolerances = ({k: Tolerance(v.range, v.slope_per_s) for k, v in b.steady.items()}
+                      if b.steady else dict(DEFAULT_TOLERANCES))
+        if b.hold == "torque" and "torque_nm" in tolerances and not b.steady:
+            # the default torque tolerance follows the torque hold's tolerance
+            tolerances["torque_nm"] = Tolerance(max(4.0 * b.torque_tol_nm,
+                                                    tolerances["torque_nm"].range),
+                                                tolerances["torque_nm"].slope_per_s)
+        return cls(
+            factors=factors,
+            bounds={f: (float(v.low), float(v.high)) for f, v in campaign.factors.items()},
+            limits=specs_from_campaign(campaign.limits),
+            tolerances=tolerances,
+            hold=HoldSettings(hold=b.hold, torque_tol_nm=b.torque_tol_nm,
+                              trim_gain_per_s=b.trim_gain_per_s, ramps=dict(b.ramp_per_s)),
+            settle_s=b.settle_s, window_s=b.window_s, measure_s=b.measure_s,
+            timeout_s=b.timeout_s, max_attempts=b.max_attempts, max_retries=b.max_retries,
+            approach_steps=b.approach_steps, dwell_s=b.dwell_s, recover_s=b.recover_s,
+            speed_tol_rpm=b.speed_tol_rpm, safe_speed_rpm=b.safe_speed_rpm,
+            safe_torque_nm=b.safe_torque_nm, control_period_s=b.control_period_s,
+            trace_hz=b.trace_hz,
+        )
+
+    @property
+    def nominal(self) -> dict[str, float]:
+        """Centre of the factor ranges (the setting an operating point is entered with)."""
+        return {f: 0.5 * (lo + hi) for f, (lo, hi) in self.bounds.items()}
+
+
+@dataclass
+class _Trace:
+    period: float
+    next_t: float = -math.inf
+    cols: dict[str, list[float]] = field(default_factory=dict)
+
+    def add(self, s: Sample) -> None:
+        if s.time_s < self.next_t:
+            return
+        self.next_t = s.time_s + self.period
+        n = len(self.cols.get("time_s", []))
+        for k, v in s.values.items():
+            try:
+                fv = float(v)
+            except (TypeError, ValueError):
+                continue
+            col = self.cols.get(k)
+            if col is None:
+                col = self.cols[k] = [math.nan] * n
+            col.append(fv)
+        for col in self.cols.values():
+            if len(col) < n + 1:
+                col.append(math.nan)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v, dtype=float) for k, v in self.cols.items()}
+
+
+class PointExecutor:
+    """Runs single plan points on a started :class:`bench.session.BenchSession`.
+
+    Parameters
+    ----------
+    session : BenchSession
+        Started session.
+    settings : BenchSettings
+        Bench settings of the campaign.
+    """
+
+    def __init__(self, session: BenchSession, settings: BenchSettings) -> None:
+        self.session = session
+        self.s = settings
+        self.ctrl = OperatingPointController(settings.factors, settings.hold)
+        self.monitor = LimitMonitor(settings.limits)
+        self.current_op: tuple[float, float] | None = None
+        self._soft_armed = False
+        self._last_send = -math.inf
+        self._trace = _Trace(1.0 / settings.trace_hz)
+        self._sample: Sample | None = None
+        self._initialised = False
+        self.sim_time_s = 0.0
+
+    # ------------------------------------------------------------------ plumbing
+    def reset_link(self) -> None:
+        """Forget the plant state after a reconnect (the next point re-enters its op)."""
+        self.current_op = None
+        self._initialised = False
+        self._last_send = -math.inf
+
+    def _tick(self) -> Sample:
+        s = self.session.next_sample()
+        self._sample = s
+        v = s.values
+        if not self._initialised:
+            self.ctrl.initialise(v)
+            self._initialised = True
+        self.sim_time_s = s.time_s
+        self.ctrl.resync_factors(v)
+        cmd = self.ctrl.update(s.time_s, v)
+        if s.time_s - self._last_send >= self.s.control_period_s - 1e-9:
+            self.session.send(**cmd)
+            self._last_send = s.time_s
+        self.monitor.update(s.time_s, v)
+        self._trace.add(s)
+        hard = self.monitor.latched("hard")
+        if hard:
+            raise _HardLimit(hard)
+        if self._soft_armed:
+            soft = self.monitor.latched("soft")
+            if soft:
+                raise _SoftLimit(soft)
+        return s
+
+    def _wait(self, done: Callable[[Sample], bool], timeout_s: float, what: str) -> Sample:
+        s = self._tick()
+        t_end = s.time_s + timeout_s
+        while not done(s):
+            if s.time_s > t_end:
+                raise BenchError(f"{what} not reached within {timeout_s:g} s of sim time")
+            s = self._tick()
+        return s
+
+    def _dwell(self, seconds: float) -> Sample:
+        s = self._tick()
+        t_end = s.time_s + seconds
+        while s.time_s < t_end:
+            s = self._tick()
+        return s
+
+    def _hold_step(self) -> None:
+        """Hold an intermediate approach step: at least ``dwell_s``, and until the limited
+        channels that have a steady-state tolerance stop moving (their slope within it), so
+        that a slow channel (exhaust temperature) shows a violation before the step counts
+        as safe; at most ``recover_s``."""
+        watched = [c for c in self.monitor.signals if c in self.s.tolerances]
+        slope_tol = np.array([self.s.tolerances[c].slope_per_s for c in watched])
+        span = max(self.s.dwell_s, 0.2)
+        buf: list[tuple[float, list[float]]] = []
+        s = self._tick()
+        t0 = s.time_s
+        while True:
+            if watched:
+                buf.append((s.time_s, [float(s.values.get(c, math.nan)) for c in watched]))
+                while buf and buf[0][0] < s.time_s - span:
+                    buf.pop(0)
+            if s.time_s - t0 >= self.s.dwell_s:
+                if not watched or s.time_s - t0 > self.s.recover_s:
+                    return
+                if len(buf) >= 3:
+                    _, slope = window_stats(np.array([b[0] for b in buf]),
+                                            np.array([b[1] for b in buf]))
+                    if np.all(np.abs(slope) <= slope_tol):
+                        return
+            s = self._tick()
+
+    def _recover(self) -> bool:
+        """Wait until latched soft levels can be reset (channel back inside by the
+        hysteresis); latched warnings are reset where possible but never waited for."""
+        s = self._tick()
+        t_end = s.time_s + self.s.recover_s
+        while not self.monitor.reset(s.time_s, ("soft",)):
+            if s.time_s > t_end:
+                return False
+            s = self._tick()
+        self.monitor.reset(s.time_s, ("warn",))
+        return True
+
+    # ------------------------------------------------------------------ phases
+    def _move_op(self, speed: float, torque: float) -> None:
+        self.ctrl.set_operating_point(speed, torque)
+        self.ctrl.set_factors(self.s.nominal)
+        tol = self.s.speed_tol_rpm
+        self._wait(lambda s: self.ctrl.op_done and self.ctrl.factors_done
+                   and abs(float(s.values.get("speed_rpm", math.nan)) - speed) <= tol,
+                   self.s.timeout_s, f"operating point {speed:g} rpm")
+        if self.s.hold.hold == "fuel" and "fuel_mg" not in self.s.factors:
+            self._find_fuel(torque)
+        self.current_op = (speed, torque)
+
+    def _find_fuel(self, torque: float) -> None:
+        fuel: list[float] = []
+        window = max(0.5, self.s.window_s / 2)
+        s = self._tick()
+        t_end = s.time_s + self.s.timeout_s
+        t_ok: float | None = None
+        while True:
+            if self.ctrl.torque_ok(s.values) is None:
+                t_ok = s.time_s if t_ok is None else t_ok
+                fuel.append(float(s.values.get("fuel_mg", math.nan)))
+                if s.time_s - t_ok >= window:
+                    break
+            else:
+                t_ok, fuel = None, []
+            if s.time_s > t_end:
+                raise BenchError(f"torque {torque:g} Nm not reached for the fuel hold")
+            s = self._tick()
+        value = float(np.nanmean(fuel))
+        if not math.isfinite(value):
+            raise BenchError("the plant does not report fuel_mg; fuel hold is impossible")
+        self.ctrl.hold_fuel(value)
+        log.debug("fuel hold at %.3f mg for %g Nm", value, torque)
+
+    def _approach(self, search: ApproachSearch) -> None:
+        while not search.at_target:
+            setting = search.next_setting()
+            if setting is None:
+                break
+            self.ctrl.set_factors(setting)
+            self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s, "factor ramp")
+            if search.at_target:
+                break
+            self._hold_step()
+            search.confirm_safe()
+
+    def _steady(self) -> SteadyResult:
+        det = SteadyStateDetector(self.s.tolerances, settle_s=self.s.settle_s,
+                                  window_s=self.s.window_s, measure_s=self.s.measure_s,
+                                  timeout_s=self.s.timeout_s, extra_check=self.ctrl.torque_ok)
+        s = self._tick()
+        det.start(s.time_s)
+        while not det.finished:
+            s = self._tick()
+            det.update(s.time_s, s.values)
+        return det.result()
+
+    def go_safe(self) -> None:
+        """Hard-limit reaction: overrides dropped at once, ramp to the safe operating point.
+
+        Raises
+        ------
+        BenchError
+            If the hard limits do not recover at the safe point within ``2 * recover_s``.
+        """
+        self._soft_armed = False
+        self.ctrl.safe(self.s.safe_speed_rpm, self.s.safe_torque_nm)
+        self.ctrl.torque.rate *= 4.0
+        try:
+            self.session.send(clear_overrides=True)
+            # the hard trip stays latched while moving; do not re-raise it here
+            s = self.session.next_sample()
+            t_end = s.time_s + 2.0 * self.s.recover_s
+            while True:
+                cmd = self.ctrl.update(s.time_s, s.values)
+                self.session.send(**cmd)
+                self.monitor.update(s.time_s, s.values)
+                self._trace.add(s)
+                if self.ctrl.op_done and self.ctrl.torque.done and self.monitor.reset(
+                        s.time_s, ("warn", "soft", "hard")):
+                    break
+                if s.time_s > t_end:
+                    raise BenchError(
+                        "hard limit did not recover at the safe operating point: "
+                        + ", ".join(x.key for x in self.monitor.latched()))
+                s = self.session.next_sample()
+        finally:
+            self.ctrl.torque.rate /= 4.0
+        self.current_op = None
+
+    # ------------------------------------------------------------------ one point
+    def run(self, point: Mapping[str, Any]) -> PointRecord:
+        """Run one plan point; returns the record to commit.
+
+        Parameters
+        ----------
+        point : mapping
+            ``point_id``, ``speed_rpm``, ``torque_nm``, ``target`` (factor -> value).
+
+        Raises
+        ------
+        TransportError
+            When the link breaks (nothing of the point is valid then).
+        BenchError
+            When the bench cannot continue (operating point not reachable, hard limit not
+            recovering).
+        """
+        pid = int(point["point_id"])
+        target = {f: float(point["target"][f]) for f in self.s.factors}
+        speed, torque = float(point["speed_rpm"]), float(point["torque_nm"])
+        self.monitor.clear_events()
+        self._trace = _Trace(1.0 / self.s.trace_hz)
+        self._soft_armed = False
+        t0 = self._tick().time_s
+        search: ApproachSearch | None = None
+        evidence: dict[str, Any] = {"attempt_start_s": t0}
+        try:
+            if not self._recover():
+                self.go_safe()
+            if self.current_op != (speed, torque):
+                self._move_op(speed, torque)
+            evidence["op_reached_s"] = self.sim_time_s - t0
+            start = dict(self.ctrl.applied)
+            start = {f: start.get(f, self.s.nominal[f]) for f in self.s.factors}
+            search = ApproachSearch(start, target, first_step=1.0 / self.s.approach_steps,
+                                    max_attempts=self.s.max_attempts)
+            if not self._recover():
+                return self._record(pid, "infeasible", t0, evidence, boundary=start,
+                                    reason="soft limit already violated at the start setting")
+            while True:
+                self._soft_armed = True
+                try:
+                    self._approach(search)
+                    result = self._steady()
+                    search.confirm_safe()
+                    break
+                except _SoftLimit as exc:
+                    self._soft_armed = False
+                    back = search.violation()
+                    evidence.setdefault("violations", []).append(
+                        {"time_s": self.sim_time_s, "limits": str(exc), "lam": search.lam})
+                    self.ctrl.set_factors(back)
+                    self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
+                               "step back")
+                    if not self._recover() and search.lam_safe > 0.0:
+                        # a slow channel: the last "safe" step was not; back to the start
+                        self.ctrl.set_factors(search.retreat())
+                        self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
+                                   "step back")
+                        recovered = self._recover()
+                    else:
+                        recovered = self.monitor.reset(self.sim_time_s, ("soft",))
+                    if not recovered:
+                        self.go_safe()
+                        return self._record(
+                            pid, "infeasible", t0, evidence, boundary=search.boundary,
+                            reason=f"soft limit {exc} did not recover after stepping back")
+                    if search.exhausted:
+                        return self._record(
+                            pid, "infeasible", t0, evidence, boundary=search.boundary,
+                            reason=f"soft limit {exc}: {search.violations} approach "
+                                   "attempt(s)")
+        except _HardLimit as exc:
+            boundary = search.boundary if search is not None else None
+            evidence["hard"] = {"time_s": self.sim_time_s, "limits": str(exc)}
+            self.go_safe()
+            return self._record(pid, "infeasible", t0, evidence, boundary=boundary,
+                                reason=f"hard limit {exc}")
+        finally:
+            self._soft_armed = False
+        evidence.update(result.evidence)
+        evidence["approach"] = {"violations": search.violations, "steps": search.step}
+        if not result.stable:
+            return self._record(pid, "unstable", t0, evidence,
+                                reason=str(result.evidence.get("reason", "not steady")))
+        return self._record(pid, "done", t0, evidence, means=result.means,
+                            spreads=result.spreads)
+
+    def _record(self, pid: int, status: str, t0: float, evidence: dict[str, Any], *,
+                boundary: Mapping[str, float] | None = None, reason: str = "",
+                means: Mapping[str, float] | None = None,
+                spreads: Mapping[str, float] | None = None) -> PointRecord:
+        evidence["limits_max_beyond_s"] = {k: v for k, v in self.monitor.max_beyond_s.items()
+                                           if v > 0}
+        return PointRecord(
+            point_id=pid, status=status, applied=dict(self.ctrl.applied),
+            boundary=dict(boundary) if boundary is not None else None, reason=reason,
+            means={k: v for k, v in (means or {}).items() if k != "time_s"},
+            spreads={k: v for k, v in (spreads or {}).items() if k != "time_s"},
+            evidence=evidence, events=[e.as_dict() for e in self.monitor.clear_events()],
+            trace=self._trace.arrays(), sim_start_s=t0, sim_end_s=self.sim_time_s)
+
+
+def _tripped(status: Mapping[str, Any]) -> bool:
+    wd = status.get("watchdog")
+    if isinstance(wd, Mapping) and wd.get("tripped"):
+        return True
+    state = str(status.get("state", "")).lower()
+    return bool(status.get("watchdog_tripped") or status.get("safe")) or state in (
+        "tripped", "safe")
+
+
+class CampaignRunner:
+    """Run a campaign's remaining plan points into its store.
+
+    Parameters
+    ----------
+    settings : BenchSettings
+        From :meth:`BenchSettings.from_campaign`.
+    store : Store
+        Open (writable) store of the campaign.
+    session : BenchSession
+        Started session.
+    limit_points : int, optional
+        Run at most this many points (of those still to run).
+    progress : bool, optional
+        Show a tqdm progress bar on stderr (default: only when stderr is a terminal).
+    check_status : bool
+        Ask the plant for its status before committing a measured point (a watchdog trip
+        during the point makes it invalid and it is retried).
+    """
+
+    def __init__(self, settings: BenchSettings, store: Store, session: BenchSession, *,
+                 limit_points: int | None = None, progress: bool | None = None,
+                 check_status: bool = True) -> None:
+        if limit_points is not None and limit_points < 1:
+            raise ConfigError(f"--limit-points must be >= 1, got {limit_points}")
+        self.s = settings
+        self.store = store
+        self.session = session
+        self.limit_points = limit_points
+        self.progress = progress
+        self.check_status = check_status
+        self.executor = PointExecutor(session, settings)
+
+    @property
+    def max_attempts(self) -> int:
+        """Attempts per point (1 + retries)."""
+        return 1 + self.s.max_retries
+
+    def run(self) -> dict[str, Any]:
+        """Run; returns the summary (counts, points run, wall and sim time, rates)."""
+        from tqdm import tqdm
+
+        class _Bar(tqdm):  # type: ignore[type-arg]
+            monitor_interval = 0  # no tqdm monitor thread (threads are owned and joined)
+
+        t_wall = time.monotonic()
+        todo = self.store.todo(self.max_attempts)
+        if self.limit_points is not None:
+            todo = todo[: self.limit_points]
+        counts0 = self.store.counts()
+        done_before = counts0["total"] - counts0["pending"] - counts0["running"]
+        show = sys.stderr.isatty() if self.progress is None else self.progress
+        bar = _Bar(total=counts0["total"], initial=done_before, disable=not show,
+                   unit="pt", dynamic_ncols=True, file=sys.stderr)
+        ran: dict[str, int] = {}
+        sim0: float | None = None
+        try:
+            for pid in todo:
+                pt = self.store.point(pid)
+                bar.set_postfix_str(f"op {pt['op_id']} {pt['speed_rpm']:g} rpm/"
+                                    f"{pt['torque_nm']:g} Nm pt {pid}")
+                status = self._run_one(pt)
+                if sim0 is None:
+                    sim0 = self._sim_start
+                ran[status] = ran.get(status, 0) + 1
+                bar.update(1)
+        finally:
+            bar.close()
+        wall = time.monotonic() - t_wall
+        sim = (self.executor.sim_time_s - sim0) if sim0 is not None else 0.0
+        n = sum(ran.values())
+        counts = self.store.counts()
+        return {
+            "store": str(self.store.path), "ran": n, "ran_by_status": ran, "counts": counts,
+            "complete": counts["pending"] == 0 and counts["running"] == 0,
+            "wall_s": round(wall, 3), "sim_s": round(sim, 3),
+            "points_per_min": round(60.0 * n / wall, 2) if wall > 0 and n else 0.0,
+            "reconnects": self.session.reconnects, "samples": self.session.samples,
+            "dropped_samples": self.session.dropped,
+        }
+
+    _sim_start: float = 0.0
+
+    def _run_one(self, pt: dict[str, Any]) -> str:
+        pid = int(pt["point_id"])
+        while True:
+            if self.check_status:
+                st = self.session.status()
+                if _tripped(st):
+                    log.warning("plant is in its safe state (%s); resetting and re-arming", st)
+                    self.session.recover()
+                    self.executor.reset_link()
+            attempt = self.store.mark_running(pid, self.executor.sim_time_s)
+            if self._sim_start == 0.0:
+                self._sim_start = self.executor.sim_time_s
+            try:
+                rec = self.executor.run(pt)
+                if self.check_status and rec.status == "done" and _tripped(
+                        self.session.status()):
+                    raise _PlantTripped("plant went to its safe state during the point")
+            except TransportError as exc:
+                log.warning("point %d attempt %d: link fault (%s)", pid, attempt, exc)
+                if attempt >= self.max_attempts:
+                    self.store.commit_point(PointRecord(
+                        point_id=pid, status="failed", reason=f"link fault: {exc}",
+                        applied=dict(self.executor.ctrl.applied)), attempt=attempt)
+                    self._relink()
+                    return "failed"
+                self._relink()
+                continue
+            except BenchError as exc:
+                log.warning("point %d: %s", pid, exc)
+                self.store.commit_point(PointRecord(
+                    point_id=pid, status="failed", reason=str(exc),
+                    applied=dict(self.executor.ctrl.applied),
+                    events=[e.as_dict() for e in self.executor.monitor.clear_events()],
+                    trace=self.executor._trace.arrays()), attempt=attempt)
+                self.executor.go_safe()
+                return "failed"
+            self.store.commit_point(rec, attempt=attempt)
+            log.info("point %d: %s%s", pid, rec.status, f" ({rec.reason})" if rec.reason else "")
+            return rec.status
+
+    def _relink(self) -> None:
+        """Reconnect after a link fault (re-arming resets a latched watchdog trip)."""
+        self.session.reconnect()
+        self.executor.reset_link()

@@ -1,0 +1,195 @@
+"""Runner logic on a synthetic lockstep plant: measuring, soft-limit step-back with boundary,
+hard limits, unstable points, link loss and retry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from bench_fixtures import SMALL_TOML, SyntheticPlant
+
+from bench.runner import BenchSettings, CampaignRunner
+from bench.session import BenchSession
+from bench.store import Store
+from calibrate.campaign import loads
+
+BENCH = """
+[bench]
+settle_s = 0.5
+window_s = 0.6
+measure_s = 0.4
+timeout_s = 6.0
+dwell_s = 0.3
+recover_s = 5.0
+torque_tol_nm = 1.5
+max_attempts = 3
+steady.torque_nm = { range = 5.0, slope_per_s = 4.0 }
+steady.t_exh_c = { range = 4.0, slope_per_s = 3.0 }
+steady.speed_rpm = { range = 20.0, slope_per_s = 20.0 }
+"""
+
+
+def _campaign(extra: str = ""):
+    text = SMALL_TOML.split("[bench]")[0] + BENCH + extra
+    return loads(text), text
+
+
+def _plan(rows):
+    recs = []
+    for i, (op, n, tq, soi, egr) in enumerate(rows):
+        recs.append({"point_id": i, "op_id": op, "speed_rpm": n, "torque_nm": tq,
+                     "soi_deg": soi, "egr_pct": egr, "stage": 0, "order": i})
+    return pd.DataFrame(recs)
+
+
+def _run(tmp_path, campaign, text, plan, plant, **kw):
+    store = Store.create(tmp_path / "run.db", campaign, plan, campaign_text=text)
+    settings = BenchSettings.from_campaign(campaign)
+    with BenchSession(plant.connect, lockstep=True, heartbeat_s=0.5) as session:
+        summary = CampaignRunner(settings, store, session, progress=False, **kw).run()
+    return store, summary
+
+
+def test_feasible_points_are_measured_with_torque_held(tmp_path, no_thread_leak):
+    camp, text = _campaign()
+    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0),
+                  (1, 2000, 120, 4.0, 20.0)])
+    plant = SyntheticPlant(seed=1)
+    store, summary = _run(tmp_path, camp, text, plan, plant)
+    with store:
+        m = store.measurements().set_index("point_id")
+        assert list(m["status"]) == ["done"] * 3 and summary["complete"]
+        assert (m["attempts"] == 1).all()
+        # torque held in closed loop although soi changes the efficiency
+        assert np.allclose(m["torque_nm_meas"], m["torque_nm"], atol=1.5)
+        # applied settings are the targets; the plant saw exactly these overrides
+        assert m.loc[1, "soi_deg"] == 8.0 and m.loc[1, "soi_deg_meas"] == pytest.approx(8.0)
+        # steady responses of the synthetic plant
+        exp_texh = 250 + 1.5 * 80 + 4 * 30 - 6 * 8
+        assert m.loc[1, "t_exh_c"] == pytest.approx(exp_texh, abs=3.0)
+        assert m.loc[1, "t_exh_c_sd"] < 2.0
+        ev = store.evidence(1)
+        assert ev["window"]["t_exh_c"]["range"] <= 4.0 and ev["samples"] >= 30
+        tr = store.trace(1)
+        assert {"time_s", "t_exh_c", "soi_deg"} <= set(tr.columns) and len(tr) > 10
+        assert np.all(np.diff(tr["time_s"]) > 0)
+    assert plant.calls[-2:] == ["disarm", "close"]
+    assert summary["ran"] == 3 and summary["points_per_min"] > 0
+
+
+def test_soft_limit_steps_back_and_records_boundary(tmp_path):
+    # t_exh soft limit 560: steady t_exh = 250 + 1.5*120 + 4*egr - 6*soi -> egr = 40, soi = 0
+    # gives 590 (infeasible), the nominal setting (soi 4, egr 20) gives 486.
+    camp, text = _campaign("""
+[[limits]]
+signal = "t_exh_c"
+warn_high = 540.0
+soft_high = 560.0
+hard_high = 640.0
+persistence_s = 0.1
+hysteresis = 5.0
+""")
+    plan = _plan([(1, 2000, 120, 0.0, 40.0), (1, 2000, 120, 6.0, 10.0)])
+    plant = SyntheticPlant(seed=2)
+    store, _ = _run(tmp_path, camp, text, plan, plant)
+    with store:
+        m = store.measurements().set_index("point_id")
+        assert m.loc[0, "status"] == "infeasible"
+        assert m.loc[1, "status"] == "done"
+        b_soi, b_egr = m.loc[0, "boundary_soi_deg"], m.loc[0, "boundary_egr_pct"]
+        # the boundary lies on the line nominal -> target and inside the soft limit
+        lam = (b_egr - 20.0) / (40.0 - 20.0)
+        assert 0.0 <= lam < 1.0
+        assert b_soi == pytest.approx(2.0 + lam * (0.0 - 2.0) + 2.0 * (1 - lam), abs=1e-6) \
+            or b_soi == pytest.approx(4.0 + lam * (0.0 - 4.0), abs=1e-6)
+        ss_texh = 250 + 1.5 * 120 + 4 * b_egr - 6 * b_soi
+        assert ss_texh < 560.0 + 5.0
+        # and not far below it: the re-approach with smaller steps got close
+        assert ss_texh > 500.0
+        ev = store.limit_events(0)
+        soft = ev[(ev["level"] == "soft") & (ev["kind"] == "trip")]
+        assert len(soft) == 3  # max_attempts violations, each logged with value and sim time
+        assert (soft["value"] > 560.0).all() and soft["time_s"].is_monotonic_increasing
+        assert "soft limit" in m.loc[0, "reason"]
+        assert len(store.evidence(0)["violations"]) == 3
+        # nothing measured for the infeasible point
+        assert np.isnan(m.loc[0, "t_exh_c"])
+        # the feasible point afterwards is measured normally (below the warn level)
+        assert m.loc[1, "t_exh_c"] < 540.0
+
+
+def test_hard_limit_aborts_point_and_is_not_exceeded_beyond_persistence(tmp_path):
+    # pcp = 60 + 0.4*torque + 6*soi: soi 10 at 120 Nm -> 168 bar > hard 150
+    camp, text = _campaign("""
+[[limits]]
+signal = "pcp_bar"
+soft_high = 165.0
+hard_high = 150.0
+persistence_s = 0.05
+""".replace("soft_high = 165.0\n", ""))
+    plan = _plan([(1, 2000, 120, 10.0, 10.0), (1, 2000, 120, 2.0, 10.0)])
+    plant = SyntheticPlant(seed=3, noise=0.05)
+    store, _ = _run(tmp_path, camp, text, plan, plant)
+    with store:
+        m = store.measurements().set_index("point_id")
+        assert m.loc[0, "status"] == "infeasible" and "hard limit" in m.loc[0, "reason"]
+        assert m.loc[1, "status"] == "done"
+        ev = store.limit_events(0)
+        assert ((ev["level"] == "hard") & (ev["kind"] == "trip")).sum() == 1
+        # boundary of a hard abort: the last safe setting (nominal here, pcp 132 bar)
+        assert 60 + 0.4 * 120 + 6 * m.loc[0, "boundary_soi_deg"] <= 150.5
+    # true peak pressure stayed beyond the hard level no longer than persistence + reaction
+    hist = np.array(plant.history)
+    beyond = hist[:, 1] > 150.0
+    runs, cur = [], 0
+    for b in beyond:
+        cur = cur + 1 if b else 0
+        runs.append(cur)
+    assert max(runs) * SyntheticPlant.dt <= 0.05 + 0.1
+
+
+def test_unstable_point_is_not_measured(tmp_path):
+    camp, text = _campaign()
+    plan = _plan([(0, 1500, 80, 4.0, 20.0)])
+    plant = SyntheticPlant(seed=4, oscillate=True)
+    store, summary = _run(tmp_path, camp, text, plan, plant)
+    with store:
+        m = store.measurements()
+        assert list(m["status"]) == ["unstable"]
+        assert np.isnan(m.loc[0, "t_exh_c"])
+        assert "t_exh_c" in m.loc[0, "reason"]
+    assert summary["ran_by_status"] == {"unstable": 1}
+
+
+def test_link_loss_mid_point_is_retried_after_reconnect(tmp_path, no_thread_leak):
+    camp, text = _campaign()
+    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0)])
+    plant = SyntheticPlant(seed=5, fail_at=[3.0])
+    store, summary = _run(tmp_path, camp, text, plan, plant)
+    with store:
+        m = store.measurements().set_index("point_id")
+        assert list(m["status"]) == ["done", "done"]
+        assert sorted(m["attempts"]) == [1, 2]
+        assert store.integrity_check() == "ok"
+        # the retried point's trace is from the successful attempt only (one time base)
+        retried = int(m.index[m["attempts"] == 2][0])
+        tr = store.trace(retried)
+        assert np.all(np.diff(tr["time_s"]) > 0)
+    assert plant.connects == 2 and summary["reconnects"] == 1
+
+
+def test_resume_runs_only_what_is_left(tmp_path):
+    camp, text = _campaign()
+    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0),
+                  (1, 2000, 120, 4.0, 20.0)])
+    plant = SyntheticPlant(seed=6)
+    store, s1 = _run(tmp_path, camp, text, plan, plant, limit_points=2)
+    store.close()
+    assert s1["ran"] == 2 and not s1["complete"]
+    with Store.open(tmp_path / "run.db") as st:
+        st.check_campaign(camp, plan)
+        settings = BenchSettings.from_campaign(camp)
+        with BenchSession(plant.connect, lockstep=True) as session:
+            s2 = CampaignRunner(settings, st, session, progress=False).run()
+        assert s2["ran"] == 1 and s2["complete"]
+        assert st.counts()["done"] == 3
