@@ -357,6 +357,7 @@ class CalibrationData:
                  functions: Mapping[str, tuple[str, str]] | None = None,
                  provenance: Mapping[str, str] | None = None) -> None:
         self._labels: dict[str, Label] = {}
+        self._axis_users: dict[str, list[str]] = {}
         self.functions: dict[str, tuple[str, str]] = {}
         self.provenance: dict[str, str] = {}
         for name, spec in (functions or {}).items():
@@ -374,22 +375,38 @@ class CalibrationData:
         ------
         ConfigError
             A label of that name exists already, or a shared axis disagrees with the ``axis``
-            label of the same name (breakpoints or unit).
+            label of the same name or with another label's use of it (breakpoints or unit).
         """
         if not isinstance(label, Label):
             raise ConfigError(f"not a Label: {type(label).__name__}")
         if label.name in self._labels:
             raise ConfigError(f"duplicate label {label.name!r}", key=label.name)
         if label.kind == "axis":
-            for other in self._labels.values():
+            for user in self._axis_users.get(label.name, ()):
+                other = self._labels[user]
                 for ax in (other.x, other.y):
                     if ax is not None and ax.name == label.name:
                         self._check_shared(other.name, ax, label)
         else:
             for ax in (label.x, label.y):
-                if ax is not None and ax.name and ax.name in self._labels:
+                if ax is None or not ax.name:
+                    continue
+                if ax.name in self._labels:
                     self._check_shared(label.name, ax, self._labels[ax.name])
+                users = self._axis_users.get(ax.name)
+                if users:
+                    first = self._labels[users[0]]
+                    other = first.x if first.x is not None and first.x.name == ax.name \
+                        else first.y
+                    if other is not None and not other.equals(ax):
+                        raise ConfigError(
+                            f"label {label.name!r}: shared axis {ax.name!r} differs from the "
+                            f"one label {first.name!r} uses (breakpoints or unit)",
+                            key=label.name)
         self._labels[label.name] = label
+        for ax in (label.x, label.y):
+            if ax is not None and ax.name:
+                self._axis_users.setdefault(ax.name, []).append(label.name)
 
     @staticmethod
     def _check_shared(user: str, ax: Axis, axis_label: Label) -> None:

@@ -27,6 +27,20 @@ def parse_float(token: str, *, path: str | None = None, line: int | None = None,
     return v
 
 
+def parse_floats(tokens: list, *, path: str | None = None, line: int | None = None,
+                 element: str | None = None) -> list[float]:
+    """Parse many finite numbers (fast path), FormatError naming the first bad one."""
+    try:
+        out = [float(t) for t in tokens]
+    except ValueError:
+        out = None
+    if out is not None and all(map(math.isfinite, out)) and not any("_" in t for t in tokens):
+        return out
+    for t in tokens:
+        parse_float(str(t), path=path, line=line, element=element)
+    raise FormatError("bad numbers", path=path, line=line, element=element)  # pragma: no cover
+
+
 _ESC = {"\\": "\\\\", '"': '\\"', "\n": "\\n", "\r": "\\r", "\t": "\\t"}
 _UNESC = {"\\": "\\", '"': '"', "n": "\n", "r": "\r", "t": "\t"}
 _NEEDS_ESC = re.compile(r'[\\"\n\r\t]')

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.ecu.caldata import Axis, CalibrationData, Label
-from plant.ecu.formats._common import parse_float
+from plant.ecu.formats._common import parse_float, parse_floats
 from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
@@ -59,16 +59,53 @@ _CRIT_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\[\]]*=\S+$")
 
 
 # ----------------------------------------------------------------------------------- writer
-def _sub(parent: ET.Element, tag: str, text: str | None = None) -> ET.Element:
-    el = ET.SubElement(parent, tag)
-    if text is not None:
-        el.text = text
-    return el
+# The writer emits the XML text directly (ElementTree's pure-Python serialiser is the slow part
+# of a 50 000-label export); escaping follows ElementTree's: & < > in text, plus " in
+# attributes, and CR as a character reference (XML parsers turn a literal CR into LF).
+def _esc(text: str) -> str:
+    if "&" in text:
+        text = text.replace("&", "&amp;")
+    if "<" in text:
+        text = text.replace("<", "&lt;")
+    if ">" in text:
+        text = text.replace(">", "&gt;")
+    if "\r" in text:
+        text = text.replace("\r", "&#13;")
+    return text
 
 
-def _vs(parent: ET.Element, values: list[float]) -> None:
-    for v in values:
-        ET.SubElement(parent, "V").text = repr(v)
+def _esc_attr(text: str) -> str:
+    text = _esc(text).replace('"', "&quot;")
+    return text.replace("\n", "&#10;").replace("\t", "&#09;")
+
+
+class _Out:
+    """Indented XML text, one element per line (1 blank per level)."""
+
+    __slots__ = ("depth", "lines")
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.depth = 0
+
+    def open(self, tag: str) -> None:
+        self.lines.append(f"{' ' * self.depth}<{tag}>")
+        self.depth += 1
+
+    def close(self, tag: str) -> None:
+        self.depth -= 1
+        self.lines.append(f"{' ' * self.depth}</{tag}>")
+
+    def leaf(self, tag: str, text: str, attrs: str = "") -> None:
+        pad = " " * self.depth
+        if text:
+            self.lines.append(f"{pad}<{tag}{attrs}>{_esc(text)}</{tag}>")
+        else:
+            self.lines.append(f"{pad}<{tag}{attrs} />")
+
+    def vs(self, values: list[float]) -> None:
+        pad = " " * self.depth
+        self.lines.extend([f"{pad}<V>{v!r}</V>" for v in values])
 
 
 def _check_chars(label: str, what: str, text: str) -> None:
@@ -86,17 +123,20 @@ def _criteria(label: Label) -> list[tuple[str, str]]:
     return [tuple(t.split("=", 1)) for t in toks]  # type: ignore[misc]
 
 
-def _axis_cont(parent: ET.Element, ax: Axis, fixed: bool) -> None:
-    cont = _sub(parent, "SW-AXIS-CONT")
-    _sub(cont, "CATEGORY", "COM_AXIS" if ax.name else ("FIX_AXIS" if fixed else "STD_AXIS"))
+def _axis_cont(o: _Out, ax: Axis, fixed: bool) -> None:
+    o.open("SW-AXIS-CONT")
+    o.leaf("CATEGORY", "COM_AXIS" if ax.name else ("FIX_AXIS" if fixed else "STD_AXIS"))
     if ax.unit:
-        _sub(cont, "UNIT-DISPLAY-NAME", ax.unit)
+        o.leaf("UNIT-DISPLAY-NAME", ax.unit)
     if ax.name:
-        _sub(cont, "SW-INSTANCE-REF", ax.name)
-    _vs(_sub(cont, "SW-VALUES-PHYS"), ax.values.tolist())
+        o.leaf("SW-INSTANCE-REF", ax.name)
+    o.open("SW-VALUES-PHYS")
+    o.vs(ax.values.tolist())
+    o.close("SW-VALUES-PHYS")
+    o.close("SW-AXIS-CONT")
 
 
-def _instance(tree: ET.Element, label: Label) -> None:
+def _instance(o: _Out, label: Label) -> None:
     n = label.name
     for what in ("long_name", "display_name", "unit"):
         _check_chars(n, what, getattr(label, what))
@@ -104,57 +144,68 @@ def _instance(tree: ET.Element, label: Label) -> None:
         _check_chars(n, "x unit", label.x.unit)
     if label.y is not None:
         _check_chars(n, "y unit", label.y.unit)
-    inst = _sub(tree, "SW-INSTANCE")
-    _sub(inst, "SHORT-NAME", n)
-    if label.long_name:
-        _sub(inst, "LONG-NAME", label.long_name)
-    if label.display_name:
-        _sub(inst, "DISPLAY-NAME", label.display_name)
-    _sub(inst, "CATEGORY", _CATEGORY[label.kind])
-    if label.function:
-        _sub(inst, "SW-FEATURE-REF", label.function)
-    var = _sub(_sub(inst, "SW-INSTANCE-PROPS-VARIANTS"), "SW-INSTANCE-PROPS-VARIANT")
-    if label.variant:
-        crits = _sub(var, "SW-VCD-CRITERION-VALUES")
-        for crit, val in _criteria(label):
-            cv = _sub(crits, "SW-VCD-CRITERION-VALUE")
-            _sub(cv, "SW-VCD-CRITERION-REF", crit)
-            _sub(cv, "VT", val)
-    cont = _sub(var, "SW-VALUE-CONT")
-    if label.unit:
-        _sub(cont, "UNIT-DISPLAY-NAME", label.unit)
     k, v = label.kind, label.value
-    if k in ("value_block", "axis"):
-        arr = np.asarray(v)
-        size = _sub(cont, "SW-ARRAYSIZE")
-        _vs(size, [float(s) for s in reversed(arr.shape)])
-        for el in size:  # sizes are integers
-            el.text = str(int(float(el.text or "0")))
-    phys = _sub(cont, "SW-VALUES-PHYS")
-    if k == "value":
-        _sub(phys, "V", repr(v))
-    elif k == "text":
+    if k == "text":
         _check_chars(n, "text value", str(v))
-        _sub(phys, "VT", str(v))
+    o.open("SW-INSTANCE")
+    o.leaf("SHORT-NAME", n)
+    if label.long_name:
+        o.leaf("LONG-NAME", label.long_name)
+    if label.display_name:
+        o.leaf("DISPLAY-NAME", label.display_name)
+    o.leaf("CATEGORY", _CATEGORY[k])
+    if label.function:
+        o.leaf("SW-FEATURE-REF", label.function)
+    o.open("SW-INSTANCE-PROPS-VARIANTS")
+    o.open("SW-INSTANCE-PROPS-VARIANT")
+    if label.variant:
+        o.open("SW-VCD-CRITERION-VALUES")
+        for crit, val in _criteria(label):
+            o.open("SW-VCD-CRITERION-VALUE")
+            o.leaf("SW-VCD-CRITERION-REF", crit)
+            o.leaf("VT", val)
+            o.close("SW-VCD-CRITERION-VALUE")
+        o.close("SW-VCD-CRITERION-VALUES")
+    o.open("SW-VALUE-CONT")
+    if label.unit:
+        o.leaf("UNIT-DISPLAY-NAME", label.unit)
+    if k in ("value_block", "axis"):
+        o.open("SW-ARRAYSIZE")
+        o.lines.extend(f"{' ' * o.depth}<V>{s}</V>" for s in reversed(np.shape(v)))
+        o.close("SW-ARRAYSIZE")
+    o.open("SW-VALUES-PHYS")
+    if k == "value":
+        o.vs([v])  # type: ignore[list-item]
+    elif k == "text":
+        o.leaf("VT", str(v))
     elif k == "boolean":
-        _sub(phys, "V", "1" if v else "0")
+        o.leaf("V", "1" if v else "0")
     else:
         arr = np.asarray(v)
         if arr.ndim == 1:
-            _vs(phys, arr.tolist())
+            o.vs(arr.tolist())
         elif k == "map" and label.y is not None:
             for yv, row in zip(label.y.values.tolist(), arr.tolist(), strict=True):
-                vg = _sub(phys, "VG")
-                _sub(vg, "LABEL", repr(yv))
-                _vs(vg, row)
+                o.open("VG")
+                o.leaf("LABEL", repr(yv))
+                o.vs(row)
+                o.close("VG")
         else:
             for row in arr.tolist():
-                _vs(_sub(phys, "VG"), row)
+                o.open("VG")
+                o.vs(row)
+                o.close("VG")
+    o.close("SW-VALUES-PHYS")
+    o.close("SW-VALUE-CONT")
     if label.x is not None:
-        axes = _sub(var, "SW-AXIS-CONTS")
-        _axis_cont(axes, label.x, label.fixed)
+        o.open("SW-AXIS-CONTS")
+        _axis_cont(o, label.x, label.fixed)
         if label.y is not None:
-            _axis_cont(axes, label.y, label.fixed)
+            _axis_cont(o, label.y, label.fixed)
+        o.close("SW-AXIS-CONTS")
+    o.close("SW-INSTANCE-PROPS-VARIANT")
+    o.close("SW-INSTANCE-PROPS-VARIANTS")
+    o.close("SW-INSTANCE")
 
 
 def dumps(cal: CalibrationData) -> str:
@@ -166,41 +217,47 @@ def dumps(cal: CalibrationData) -> str:
         Text that XML 1.0 cannot carry (control characters), or a variant that is not
         ``Crit=Value`` pairs; the label is named.
     """
-    root = ET.Element("MSRSW")
-    _sub(root, "SHORT-NAME", _short_name(cal.provenance.get("campaign", "calibration")))
-    _sub(root, "CATEGORY", "CDF20")
-    system = _sub(_sub(root, "SW-SYSTEMS"), "SW-SYSTEM")
-    _sub(system, "SHORT-NAME", "hil-calibrate")
-    tree = _sub(_sub(system, "SW-INSTANCE-SPEC"), "SW-INSTANCE-TREE")
-    _sub(tree, "SHORT-NAME", "calibration")
-    _sub(tree, "CATEGORY", "VCD" if any(lab.variant for lab in cal) else "NO_VCD")
+    o = _Out()
+    o.lines += ['<?xml version="1.0" encoding="UTF-8"?>', DOCTYPE]
+    o.open("MSRSW")
+    o.leaf("SHORT-NAME", _short_name(cal.provenance.get("campaign", "calibration")))
+    o.leaf("CATEGORY", "CDF20")
+    o.open("SW-SYSTEMS")
+    o.open("SW-SYSTEM")
+    o.leaf("SHORT-NAME", "hil-calibrate")
+    o.open("SW-INSTANCE-SPEC")
+    o.open("SW-INSTANCE-TREE")
+    o.leaf("SHORT-NAME", "calibration")
+    o.leaf("CATEGORY", "VCD" if any(lab.variant for lab in cal) else "NO_VCD")
     if cal.functions:
-        colls = _sub(tree, "SW-CS-COLLECTIONS")
+        o.open("SW-CS-COLLECTIONS")
         for name, (version, desc) in cal.functions.items():
             _check_chars(name, "function version", version)
             _check_chars(name, "function description", desc)
-            coll = _sub(colls, "SW-CS-COLLECTION")
-            _sub(coll, "CATEGORY", "FEATURE")
-            _sub(coll, "SW-FEATURE-REF", name)
+            o.open("SW-CS-COLLECTION")
+            o.leaf("CATEGORY", "FEATURE")
+            o.leaf("SW-FEATURE-REF", name)
             if version:
-                _sub(coll, "REVISION-LABEL", version)
+                o.leaf("REVISION-LABEL", version)
             if desc:
-                _sub(coll, "DESC", desc)
+                o.leaf("DESC", desc)
+            o.close("SW-CS-COLLECTION")
+        o.close("SW-CS-COLLECTIONS")
     if cal.provenance:
-        entry = _sub(_sub(tree, "SW-CS-HISTORY"), "CS-ENTRY")
-        _sub(entry, "STATE", "prelimcalibrated")
-        _sub(entry, "CSTO", "hil-calibrate")
+        o.open("SW-CS-HISTORY")
+        o.open("CS-ENTRY")
+        o.leaf("STATE", "prelimcalibrated")
+        o.leaf("CSTO", "hil-calibrate")
         for key, val in cal.provenance.items():
             _check_chars(key, "provenance", val)
-            sd = _sub(entry, "SD", val)
-            sd.set("GID", key)
+            o.leaf("SD", val, f' GID="{_esc_attr(key)}"')
+        o.close("CS-ENTRY")
+        o.close("SW-CS-HISTORY")
     for label in cal:
-        _instance(tree, label)
-    ET.indent(root, space=" ")
-    body = ET.tostring(root, encoding="unicode")
-    # XML parsers turn a literal CR into LF; keep it as a character reference.
-    body = body.replace("\r", "&#13;")
-    return f'<?xml version="1.0" encoding="UTF-8"?>\n{DOCTYPE}\n{body}\n'
+        _instance(o, label)
+    for tag in ("SW-INSTANCE-TREE", "SW-INSTANCE-SPEC", "SW-SYSTEM", "SW-SYSTEMS", "MSRSW"):
+        o.close(tag)
+    return "\n".join(o.lines) + "\n"
 
 
 def _short_name(text: str) -> str:
@@ -228,7 +285,7 @@ class _Ctx:
 
 
 def _children(el: ET.Element, tag: str, path: str) -> list[tuple[ET.Element, str]]:
-    kids = [c for c in el if c.tag == tag]
+    kids = el.findall(tag)
     if len(kids) == 1:
         return [(kids[0], f"{path}/{tag}")]
     return [(c, f"{path}/{tag}[{i}]") for i, c in enumerate(kids, start=1)]
@@ -236,7 +293,7 @@ def _children(el: ET.Element, tag: str, path: str) -> list[tuple[ET.Element, str
 
 def _one(ctx: _Ctx, el: ET.Element, tag: str, path: str, *,
          required: bool = True) -> tuple[ET.Element | None, str]:
-    kids = [c for c in el if c.tag == tag]
+    kids = el.findall(tag)
     if len(kids) > 1:
         raise ctx.err(f"more than one {tag}", f"{path}/{tag}[2]")
     if not kids:
@@ -263,15 +320,13 @@ def _text(ctx: _Ctx, el: ET.Element, tag: str, path: str, *, required: bool = Fa
 
 
 def _numbers(ctx: _Ctx, el: ET.Element, path: str) -> list[float]:
-    out = []
-    i = 0
-    for c in el:
-        if c.tag != "V":
-            continue
-        i += 1
-        out.append(parse_float((c.text or "").strip(), path=ctx.source,
-                               element=f"{path}/V[{i}]"))
-    return out
+    texts = [c.text or "" for c in el.iterfind("V")]
+    try:
+        return parse_floats(texts, path=ctx.source, element=path)
+    except FormatError:
+        for i, t in enumerate(texts, start=1):
+            parse_float(t.strip(), path=ctx.source, element=f"{path}/V[{i}]")
+        raise
 
 
 def _read_axis(ctx: _Ctx, cont: ET.Element, path: str, axes: dict[str, Label],
@@ -437,7 +492,8 @@ def loads(text: str | bytes, source: str | None = None) -> CalibrationData:
         where = _parse_error_path(text)
         raise FormatError(f"not well-formed XML ({exc}); open element {where}", path=source,
                           line=line, element=where) from None
-    _strip_ns(root)
+    if root.tag[:1] == "{":
+        _strip_ns(root)
     if root.tag != "MSRSW":
         raise ctx.err(f"root element is {root.tag!r}, not MSRSW", f"/{root.tag}")
     cat = _text(ctx, root, "CATEGORY", "/MSRSW", strip=True)

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from plant.ecu.caldata import Axis, CalibrationData, Label
-from plant.ecu.formats._common import Quoted, fmt_float, parse_float, quote, tokenize
+from plant.ecu.formats._common import Quoted, fmt_float, parse_floats, quote, tokenize
 from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
@@ -207,7 +207,10 @@ def _int(tok: str, what: str, path: str | None, ln: int) -> int:
 
 
 def _numbers(args: list[str | Quoted], path: str | None, ln: int) -> list[float]:
-    return [parse_float(str(a), path=path, line=ln) for a in args]
+    for a in args:
+        if isinstance(a, Quoted):
+            raise FormatError(f"bad number {a!r} (quoted text)", path=path, line=ln)
+    return parse_floats(args, path=path, line=ln)
 
 
 def _open(kw: str, args: list[str | Quoted], path: str | None, ln: int) -> _Block:
