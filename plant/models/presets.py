@@ -285,18 +285,23 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
     hd = _HD
     v = dict(hd)
     s_v = 0.0020 / hd["v_d"]
-    s_w = 0.28
+    s_w = 0.36
+    s_turb = 1.5
+    s_egr = 3.0
     s_r = math.sqrt(s_w)
     v.update({
         "v_d": 0.0020, "n_cyl": 4.0, "r_c": 16.0,
         "v_im": hd["v_im"] * s_v, "v_em": hd["v_em"] * s_v,
         "t_im": 313.0,
-        "a_egrmax": hd["a_egrmax"] * s_w, "a_vgtmax": hd["a_vgtmax"] * s_w,
+        "a_egrmax": hd["a_egrmax"] * s_w * s_egr, "a_vgtmax": hd["a_vgtmax"] * s_w * s_turb,
+        # car VNT: wider effective-area range (f_vgt(20)/f_vgt(100) 0.25 instead of 0.41, same
+        # open area) and a flatter efficiency over blade-speed ratio (c_m1 halved)
+        "c_f1": 2.488, "c_f2": -1.311, "eta_tmmax": 0.68,
         "r_t": hd["r_t"] * s_r, "r_comp": hd["r_comp"] * s_r,
         "j_t": hd["j_t"] * s_r ** 5,
         # the maps are functions of wheel speed: same tip speed => w_pc = w_hd / s_r
         "c_m2": hd["c_m2"] / s_r, "w_tlin": hd["w_tlin"] / s_r,
-        "c_m1": hd["c_m1"] * s_r ** hd["c_m3"],
+        "c_m1": 0.5 * hd["c_m1"] * s_r ** hd["c_m3"],
         "c_wpsi1": hd["c_wpsi1"] * s_r ** 2, "c_wpsi2": hd["c_wpsi2"] * s_r,
         "c_wphi1": hd["c_wphi1"] * s_r ** 2, "c_wphi2": hd["c_wphi2"] * s_r,
         "w_copt": hd["w_copt"] * s_w,
@@ -304,9 +309,9 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         "w_t_min": hd["w_t_min"] / s_r,
         # pipe: same heat-transfer law, car-sized pipe
         "d_pipe": 0.045, "l_pipe": 0.6, "n_pipe": 1.0,
-        # friction mean effective pressure (bar) over speed (krpm): 0.85 / 1.2 / 2.3
-        "c_fr1": 0.0667, "c_fr2": 0.15, "c_fr3": 0.633,
-        "eta_igch": 0.715, "eta_sc": 1.16,
+        # friction mean effective pressure (bar) over speed (krpm): 1.06 / 1.39 / 2.41
+        "c_fr1": 0.06, "c_fr2": 0.15, "c_fr3": 0.85,
+        "eta_igch": 0.6894, "eta_sc": 1.16,
         # calibration submodels
         "soi_nom": 4.0, "rail_nom": 1400.0, "fuel_ref": 65.0,
         "soi_mbt0": 0.5, "soi_mbt_n": 2.0, "soi_mbt_load": -1.5, "soi_mbt_egr": 8.0,
@@ -319,7 +324,7 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         "soi_min": -10.0, "soi_max": 20.0, "rail_min": 250.0, "rail_max": 2000.0,
     })
     fmax_n = (600.0, 1000.0, 1250.0, 1500.0, 1750.0, 2000.0, 2750.0, 3500.0, 4000.0, 4800.0)
-    fmax_q = (25.0, 40.0, 52.0, 62.0, 68.0, 70.0, 70.0, 66.0, 62.0, 45.0)
+    fmax_q = (22.0, 45.0, 52.0, 58.0, 62.0, 64.0, 64.0, 61.0, 58.0, 40.0)
     return v, fmax_n, fmax_q
 
 

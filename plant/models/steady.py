@@ -91,65 +91,70 @@ def _solve3(a, b):
 
 
 @njit(cache=True)
-def _ptc(p, y, n, fuel, soi, rail, egr, vgt, tol, max_iter):
+def _clip_y(p, y):
+    y[0] = min(max(y[0], 0.3), 20.0)
+    y[1] = min(max(y[1], 0.3), 30.0)
+    y[2] = min(max(y[2], p[P_W_T_MIN] / _W_REF), 20.0)
+
+
+@njit(cache=True)
+def _ptc(p, y, n, fuel, soi, rail, egr, vgt, tol, h0):
     """Pseudo-transient continuation from ``y`` (scaled p_im, p_em, w_t), in place.
 
-    Returns the final residual norm (normalised derivatives, 1/s).
+    Implicit-Euler steps of growing length follow the physical transient (so the solution is
+    the equilibrium the engine settles to) and end in plain Newton. Returns the final
+    residual norm (normalised derivatives, 1/s).
     """
     f = np.empty(3)
     f2 = np.empty(3)
     yt = np.empty(3)
+    yk = np.empty(3)
     jac = np.empty((3, 3))
     rhs = np.empty(3)
-    wmin = p[P_W_T_MIN] / _W_REF
     fn = _resid(p, y, n, fuel, soi, rail, egr, vgt, f)
-    h = 0.05
-    for _ in range(max_iter):
+    h = h0
+    for _ in range(200):
         if fn < tol:
             break
-        # finite-difference Jacobian
-        for j in range(3):
-            for i in range(3):
-                yt[i] = y[i]
-            dy = 1e-7 * max(abs(y[j]), 1e-3)
-            yt[j] += dy
-            _resid(p, yt, n, fuel, soi, rail, egr, vgt, f2)
-            for i in range(3):
-                jac[i, j] = (f2[i] - f[i]) / dy
         for i in range(3):
+            yk[i] = y[i]
+        ok = False
+        n_it = 0
+        for n_it in range(10):
+            # Newton on G(z) = z - y_k - h F(z); F and its FD Jacobian at the iterate y
             for j in range(3):
-                jac[i, j] = -jac[i, j]
-            jac[i, i] += 1.0 / h
-            rhs[i] = f[i]
-        if not _solve3(jac, rhs):
-            h *= 0.1
-            continue
-        # limit the step (relative) for robustness far from the solution
-        scale = 1.0
-        for i in range(3):
-            lim = 0.5 * max(abs(y[i]), 1e-2)
-            if abs(rhs[i]) * scale > lim:
-                scale = lim / abs(rhs[i])
-        for i in range(3):
-            yt[i] = y[i] + scale * rhs[i]
-        yt[0] = min(max(yt[0], 0.3), 20.0)
-        yt[1] = min(max(yt[1], 0.3), 30.0)
-        yt[2] = min(max(yt[2], wmin), 20.0)
-        fn2 = _resid(p, yt, n, fuel, soi, rail, egr, vgt, f2)
-        if not math.isfinite(fn2):
-            h *= 0.1
-            continue
-        if fn2 > 2.0 * fn:  # reject: shorter pseudo-time step
-            h = max(h * 0.25, 1e-7)
-            continue
-        if fn2 < fn:
-            h = min(h * min(4.0, fn / max(fn2, 1e-300)), 1e12)
+                for i in range(3):
+                    yt[i] = y[i]
+                dy = 1e-7 * max(abs(y[j]), 1e-3)
+                yt[j] += dy
+                _resid(p, yt, n, fuel, soi, rail, egr, vgt, f2)
+                for i in range(3):
+                    jac[i, j] = -h * (f2[i] - f[i]) / dy
+            for i in range(3):
+                jac[i, i] += 1.0
+                rhs[i] = -(y[i] - yk[i] - h * f[i])
+            if not _solve3(jac, rhs):
+                break
+            step = 0.0
+            for i in range(3):
+                y[i] += rhs[i]
+                step = max(step, abs(rhs[i]) / max(abs(y[i]), 1e-2))
+            _clip_y(p, y)
+            fn = _resid(p, y, n, fuel, soi, rail, egr, vgt, f)
+            if not math.isfinite(fn):
+                break
+            if step < 1e-12 or (h > 1e6 and fn < tol):
+                ok = True
+                break
+        if ok:
+            h = min(h * (4.0 if n_it <= 3 else 1.5), 1e12)
         else:
-            h = max(h * 0.5, 1e-7)
-        for i in range(3):
-            y[i] = yt[i]
-            f[i] = f2[i]
-        fn = fn2
+            for i in range(3):
+                y[i] = yk[i]
+            fn = _resid(p, y, n, fuel, soi, rail, egr, vgt, f)
+            h *= 0.2
+            if h < 1e-6:
+                break
     return fn
 
 
@@ -182,7 +187,7 @@ def _oxygen(p, y, n, fuel, soi, rail, egr, vgt):
 @njit(cache=True)
 def _solve(p, n, fuel, soi, rail, egr, vgt, y):
     """Equilibrium from the guess ``y`` (in place); returns the residual norm."""
-    fn = _ptc(p, y, n, fuel, soi, rail, egr, vgt, 1e-11, 400)
+    fn = _ptc(p, y, n, fuel, soi, rail, egr, vgt, 1e-11, 0.01)
     return fn
 
 
