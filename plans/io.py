@@ -128,6 +128,9 @@ def dumps_sidecar(plan: Plan, csv_name: str) -> str:
         "version": meta.get("version", "0+unknown"),
         "n_points": len(plan),
     }
+    for k in ("campaign", "campaign_hash"):
+        if meta.get(k):
+            head[k] = str(meta[k])
     if "variables" in meta:
         head["variables"] = {k: list(v) for k, v in meta["variables"].items()}
     doc: dict[str, Any] = {"plan": head}
@@ -176,8 +179,8 @@ def loads_sidecar(text: str, *, source: str = "<sidecar>") -> dict[str, Any]:
     ops = pd.DataFrame(doc.get("operating_points", []),
                        columns=["op_id", "speed_rpm", "torque_nm", "weight"])
     head = doc["plan"]
-    meta = {k: head[k] for k in ("generator", "design", "scope", "seed", "version")
-            if k in head}
+    meta = {k: head[k] for k in ("generator", "design", "scope", "seed", "version", "campaign",
+                                 "campaign_hash") if k in head}
     if "variables" in head:
         meta["variables"] = head["variables"]
     meta["parameters"] = doc.get("parameters", {})

@@ -1,0 +1,247 @@
+"""Glue between the campaign file and the ``plans`` package: campaign -> plans objects -> Plan.
+
+* :func:`factors`, :func:`constraints`, :func:`design_spec` translate campaign sections;
+* :func:`operating_points` resolves the operating points (explicit list, grid, or clustered
+  from a drive cycle simulated on the campaign's plant model);
+* :func:`plan_from_campaign` makes the plan; :func:`check_plan` validates a plan file against
+  a campaign; :func:`plot_plan` draws the pair plot with the infeasible region shaded.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from calibrate import campaign as cmp
+from plans import constraints as pc
+from plans import io as pio
+from plans import operating as pop
+from plans.factors import Factor
+from plans.generate import DesignSpec, make_plan
+from plans.plan import Plan
+from plant.errors import ConfigError, PlanError, PlantError
+from plant.signals import BY_NAME as SIGNALS
+
+log = logging.getLogger(__name__)
+
+
+def factors(campaign: cmp.Campaign) -> list[Factor]:
+    """The campaign's factors as :class:`plans.factors.Factor` (unit from the signal
+    dictionary when not given)."""
+    out = []
+    for name, f in campaign.factors.items():
+        unit = f.unit or (SIGNALS[name].unit if name in SIGNALS else None)
+        out.append(Factor(name=name, low=f.low, high=f.high, unit=unit, step=f.step,
+                          levels=tuple(f.levels) if f.levels is not None else None))
+    return out
+
+
+def constraints(campaign: cmp.Campaign) -> list[pc.LinearConstraint | pc.TableConstraint]:
+    """The campaign's ``[[constraints]]`` as plans constraint objects."""
+    out: list[pc.LinearConstraint | pc.TableConstraint] = []
+    for i, c in enumerate(campaign.constraints):
+        try:
+            if isinstance(c, cmp.LinearConstraint):
+                out.append(pc.LinearConstraint(dict(c.coefficients), upper=c.upper,
+                                               lower=c.lower, name=c.name))
+            else:
+                out.append(pc.TableConstraint(c.factor, c.over, list(c.breakpoints),
+                                              low=c.low, high=c.high, name=c.name))
+        except ConfigError as exc:
+            raise ConfigError(f"constraints[{i}]: {exc}", key=f"constraints[{i}]") from None
+    return out
+
+
+def design_spec(campaign: cmp.Campaign) -> DesignSpec:
+    """The ``[design]`` section as a :class:`plans.generate.DesignSpec`."""
+    d = campaign.design
+    return DesignSpec(type=d.type, points=d.points, scope=d.scope, model_order=d.model_order,
+                      center_points=d.center_points, candidates=d.candidates,
+                      options=dict(d.options))
+
+
+def cycle_trace(campaign: cmp.Campaign) -> pd.DataFrame:
+    """Speed / torque trace of the ``[operating_cycle]`` cycle on the campaign's plant model.
+
+    Uses ``plant.simulation.simulate_cycle(cycle, model=...)`` whose result has a ``.trace``
+    DataFrame with ``time_s, speed_rpm, torque_nm``.
+    """
+    oc = campaign.operating_cycle
+    if oc is None:
+        raise ConfigError("no [operating_cycle] section", key="operating_cycle")
+    try:
+        from plant.simulation import simulate_cycle
+    except ImportError as exc:
+        raise PlantError(f"cannot simulate the drive cycle for [operating_cycle]: "
+                         f"plant.simulation is unavailable ({exc})") from None
+    result = simulate_cycle(oc.cycle, model=campaign.plant.model)
+    trace = getattr(result, "trace", result)
+    if not isinstance(trace, pd.DataFrame):
+        raise PlantError("simulate_cycle did not return a trace DataFrame")
+    return trace
+
+
+def operating_points(campaign: cmp.Campaign) -> pd.DataFrame:
+    """Operating points of the campaign: ``op_id, speed_rpm, torque_nm, weight``.
+
+    From ``[[operating_points]]`` (weights normalised), ``[operating_grid]`` (equal weights)
+    or ``[operating_cycle]`` (k points clustered from the simulated cycle by dwell time).
+
+    Raises
+    ------
+    ConfigError
+        None of the three is given.
+    """
+    if campaign.operating_points:
+        return pop.explicit_points([{"speed_rpm": p.speed_rpm, "torque_nm": p.torque_nm,
+                                     "weight": p.weight} for p in campaign.operating_points])
+    if campaign.operating_grid is not None:
+        g = campaign.operating_grid
+        return pop.grid_points(g.speed_rpm, g.torque_nm)
+    if campaign.operating_cycle is not None:
+        oc = campaign.operating_cycle
+        trace = cycle_trace(campaign)
+        return pop.from_trace(trace, oc.points, min_torque_nm=oc.min_torque_nm,
+                              min_speed_rpm=oc.min_speed_rpm, seed=campaign.campaign.seed)
+    raise ConfigError("no operating points: give [[operating_points]], [operating_grid] or "
+                      "[operating_cycle]", key="operating_points")
+
+
+_operating_points = operating_points
+
+
+def plan_from_campaign(campaign: cmp.Campaign, *,
+                       operating_points: pd.DataFrame | None = None) -> Plan:
+    """Make the campaign's DoE plan.
+
+    Parameters
+    ----------
+    campaign : Campaign
+        A loaded campaign.
+    operating_points : DataFrame, optional
+        Use these instead of resolving the campaign's (e.g. already clustered from a cycle).
+
+    Returns
+    -------
+    Plan
+        Stage 0, with ``meta["campaign"]`` and ``meta["campaign_hash"]`` set.
+    """
+    ops = operating_points if operating_points is not None else _operating_points(campaign)
+    plan = make_plan(factors(campaign), design_spec(campaign), operating_points=ops,
+                     constraints=constraints(campaign), seed=campaign.campaign.seed,
+                     global_ranges=dict(campaign.design.ranges) or None)
+    plan.meta["campaign"] = campaign.campaign.name
+    if campaign.source_hash:
+        plan.meta["campaign_hash"] = campaign.source_hash
+    return plan
+
+
+def check_plan(plan: Plan, campaign: cmp.Campaign) -> None:
+    """Validate a plan against the campaign's factors and constraints.
+
+    Raises
+    ------
+    PlanError
+        Every offending point and column (see :func:`plans.io.check_plan`).
+    """
+    pio.check_plan(plan, factors(campaign), constraints(campaign))
+
+
+# -- plot ---------------------------------------------------------------------------------
+def _feasibility_samples(plan: Plan, n: int, seed: int) -> tuple[pd.DataFrame, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    cols: dict[str, np.ndarray] = {}
+    for f in plan.factors:
+        x = rng.uniform(f.low, f.high, n)
+        cols[f.name] = f.snap(x) if f.discrete else x
+    ops = plan.operating_points
+    if plan.scope == "global" and plan.meta.get("variables"):
+        for v, (lo, hi) in plan.meta["variables"].items():
+            cols[v] = rng.uniform(lo, hi, n)
+    elif len(ops):
+        pick = rng.integers(len(ops), size=n)
+        cols["speed_rpm"] = ops["speed_rpm"].to_numpy(float)[pick]
+        cols["torque_nm"] = ops["torque_nm"].to_numpy(float)[pick]
+    df = pd.DataFrame(cols)
+    ok = pc.feasible(df, plan.constraints) if plan.constraints else np.ones(n, dtype=bool)
+    return df, ok
+
+
+def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int = 40,
+              seed: int = 0) -> Path:
+    """Pair plot of the design's two-factor projections, infeasible region shaded.
+
+    For every factor pair the shading is the share of random points (other factors and the
+    operating point drawn at random) in each cell that violate a constraint: dark where the
+    pair's values are infeasible whatever the other factors are. Points are coloured by
+    operating point, marked by stage. Written atomically (PNG, Agg backend).
+    """
+    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: renders with the Agg canvas
+
+    names = plan.factor_names
+    k = len(names)
+    out = Path(path)
+    if k < 2:
+        raise PlanError("a pair plot needs at least two factors")
+    df, ok = _feasibility_samples(plan, samples, seed)
+    m = k - 1
+    fig = Figure(figsize=(2.6 * m + 1.2, 2.6 * m + 0.6), layout="constrained")
+    axes = fig.subplots(m, m, squeeze=False)
+    pts = plan.points
+    ops = sorted(pts["op_id"].unique())
+    cmap = matplotlib.colormaps["viridis"]
+    colours = {o: cmap(i / max(1, len(ops) - 1)) for i, o in enumerate(ops)}
+    markers = ["o", "^", "s", "D", "v", "P", "X"]
+    by = {f.name: f for f in plan.factors}
+    for r in range(m):
+        for c in range(m):
+            ax = axes[r][c]
+            if c > r:
+                ax.set_axis_off()
+                continue
+            fx, fy = by[names[c]], by[names[r + 1]]
+            if plan.constraints:
+                tot, xe, ye = np.histogram2d(df[fx.name], df[fy.name], bins=bins,
+                                             range=[[fx.low, fx.high], [fy.low, fy.high]])
+                bad, _, _ = np.histogram2d(df[fx.name][~ok], df[fy.name][~ok], bins=[xe, ye])
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    frac = np.where(tot > 0, bad / tot, np.nan)
+                ax.imshow(frac.T, origin="lower", extent=(fx.low, fx.high, fy.low, fy.high),
+                          aspect="auto", cmap="Greys", vmin=0, vmax=1.4, alpha=0.8,
+                          interpolation="nearest")
+            for s, grp in pts.groupby("stage"):
+                ax.scatter(grp[fx.name], grp[fy.name], s=9,
+                           c=[colours[o] for o in grp["op_id"]],
+                           marker=markers[int(s) % len(markers)], linewidths=0.3,
+                           edgecolors="k", label=f"stage {int(s)}")
+            ax.set_xlim(fx.low, fx.high)
+            ax.set_ylim(fy.low, fy.high)
+            if r == m - 1:
+                ax.set_xlabel(f"{fx.name} [{fx.unit}]" if fx.unit else fx.name)
+            else:
+                ax.tick_params(labelbottom=False)
+            if c == 0:
+                ax.set_ylabel(f"{fy.name} [{fy.unit}]" if fy.unit else fy.name)
+            else:
+                ax.tick_params(labelleft=False)
+    if pts["stage"].nunique() > 1:
+        axes[0][0].legend(fontsize=7, loc="best")
+    title = (f"{plan.meta.get('design', '')} {plan.scope}: {len(pts)} points, "
+             f"{len(ops)} operating points (shaded: share of infeasible settings)")
+    fig.suptitle(title, fontsize=9)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
