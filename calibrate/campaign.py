@@ -55,6 +55,10 @@ class PlantSection(_Section):
     address: str = "embedded"
     clock: Literal["realtime", "fast", "lockstep"] = "fast"
     cal: str | None = None
+    # the embedded plant server (address "embedded") only:
+    max_speedup: Finite = Field(default=50.0, ge=0)
+    stream_hz: Finite = Field(default=50.0, gt=0, le=1000)
+    watchdog_ms: Finite = Field(default=2000.0, ge=100, le=5000)
 
     @field_validator("address")
     @classmethod
