@@ -63,6 +63,7 @@ from cantools.database.conversion import BaseConversion
 
 from plant import signals as sigdict
 from plant.errors import ConfigError, FrameError, SignalError
+from plant.protocol import Code, State
 
 log = logging.getLogger(__name__)
 
@@ -81,11 +82,14 @@ SLOW_MS = 100
 SLOW_MEASUREMENTS = frozenset({"PLANT_THERMAL"})
 
 Sender = Literal["PLANT", "BENCH"]
-Kind = Literal["measurement", "time", "status", "reply", "heartbeat", "command", "setpoint"]
+Kind = Literal["measurement", "cycle", "time", "status", "info", "reply", "heartbeat",
+               "command", "setpoint"]
 
-#: Codes of ``BENCH_COMMAND.command``.
+#: Codes of ``BENCH_COMMAND.command``; ``arg`` is: ``reset`` 1 = also reset the simulation,
+#: ``step`` the number of steps, ``set`` the mask of staged frames, ``subscribe`` 1 = on.
 COMMANDS: Mapping[str, int] = {
-    "arm": 1, "disarm": 2, "reset": 3, "step": 4, "status": 5, "set": 6,
+    "hello": 1, "arm": 2, "disarm": 3, "reset": 4, "step": 5, "status": 6, "set": 7,
+    "subscribe": 8,
 }
 COMMAND_NAMES: Mapping[int, str] = {v: k for k, v in COMMANDS.items()}
 
@@ -93,20 +97,15 @@ COMMAND_NAMES: Mapping[int, str] = {v: k for k, v in COMMANDS.items()}
 DYNO_MODES: Mapping[str, int] = {"keep": 0, "off": 1, "speed": 2, "torque": 3, "vehicle": 4}
 DYNO_MODE_NAMES: Mapping[int, str] = {v: k for k, v in DYNO_MODES.items()}
 
-#: Codes of ``PLANT_STATUS.state``.
-STATES: Mapping[str, int] = {
-    "unarmed": 0, "idle": 0, "armed": 1, "running": 1, "safe": 2, "tripped": 2, "stopped": 3,
-    "other": 15,
-}
-STATE_NAMES: Mapping[int, str] = {0: "unarmed", 1: "armed", 2: "safe", 3: "stopped",
-                                  15: "other"}
+#: Codes of ``PLANT_INFO.clock`` and ``PLANT_INFO.part``.
+CLOCKS: tuple[str, ...] = ("realtime", "fast", "lockstep")
+PARTS: tuple[str, ...] = ("both", "engine", "vehicle")
 
-#: Codes of ``PLANT_REPLY.code``.
-REPLY_CODES: Mapping[str, int] = {
-    "ok": 0, "not_armed": 1, "bad_value": 2, "incomplete": 3, "wrong_state": 4,
-    "unsupported": 5, "failed": 6,
-}
-REPLY_NAMES: Mapping[int, str] = {v: k for k, v in REPLY_CODES.items()}
+#: Codes of ``state`` fields (those of :class:`plant.protocol.State`).
+STATE_NAMES: Mapping[int, str] = {int(s): s.name.lower() for s in State}
+
+#: Codes of ``PLANT_REPLY.code`` (those of :class:`plant.protocol.Code`).
+REPLY_NAMES: Mapping[int, str] = {int(c): c.name.lower() for c in Code}
 
 
 @dataclass(frozen=True, slots=True)
@@ -253,10 +252,12 @@ def _flag(name: str, start: int, comment: str) -> FieldDef:
 
 
 def _uint(name: str, start: int, length: int, comment: str, *, scale: float = 1.0,
-          unit: str = "", choices: Mapping[int, str] | None = None) -> FieldDef:
-    raw_max = (1 << length) - 1
+          unit: str = "", choices: Mapping[int, str] | None = None,
+          nullable: bool = False) -> FieldDef:
+    raw_max = (1 << length) - 1 - (1 if nullable else 0)
     return FieldDef(name=name, start=start, length=length, scale=scale,
-                    maximum=raw_max * scale, unit=unit, comment=comment, choices=choices)
+                    maximum=raw_max * scale, unit=unit, comment=comment, choices=choices,
+                    nullable=nullable)
 
 
 class _Packer:
@@ -314,7 +315,9 @@ SETPOINT_MESSAGES: tuple[str, ...] = (
 def _command_messages() -> list[MessageDef]:
     msgs: list[MessageDef] = []
     p = _Packer()
-    msgs.append(MessageDef("BENCH_HEARTBEAT", 0x100, "BENCH", "heartbeat", 50, (),
+    p = _Packer(16)
+    p.add(_uint, "request", 8, "Request number; 0 = no reply wanted")
+    msgs.append(MessageDef("BENCH_HEARTBEAT", 0x100, "BENCH", "heartbeat", 50, tuple(p.fields),
                            "Heartbeat of the automation system (feeds the plant's watchdog)"))
     p = _Packer(16)
     p.add(_uint, "command", 8, "Command code", choices=COMMAND_NAMES)
@@ -372,23 +375,43 @@ def _command_messages() -> list[MessageDef]:
 
 def _plant_messages() -> list[MessageDef]:
     msgs: list[MessageDef] = []
-    p = _Packer(16)
+    p = _Packer()
     p.add(_uint, "request", 8, "Request number of the command answered")
     p.add(_uint, "command", 8, "Command code answered", choices=COMMAND_NAMES)
     p.add(_uint, "code", 8, "Result code (0 = ok)", choices=REPLY_NAMES)
-    p.add(_uint, "detail", 16, "Detail: staged-frame mask missing, or steps done")
+    p.add(_uint, "state", 2, "State after the command (3 = not given)",
+          choices={**STATE_NAMES, 3: "not_given"})
+    p.add(_uint, "detail", 26, "Detail: revision after 'set'; missing staged frames mask when "
+          "'set' is incomplete (code bad_request)")
     msgs.append(MessageDef("PLANT_REPLY", 0x180, "PLANT", "reply", None, tuple(p.fields),
                            "Answer to a BENCH_COMMAND"))
     p = _Packer()
-    p.add(_uint, "state", 4, "State machine", choices=STATE_NAMES)
-    p.add(_flag, "armed", "plant armed (set-points accepted)")
-    p.add(_flag, "safe", "plant in its safe state (latched)")
+    p.add(_uint, "state", 2, "State machine", choices=STATE_NAMES)
+    p.add(_flag, "safe", "plant in its safe state")
+    p.add(_flag, "watchdog_armed", "watchdog armed")
     p.add(_flag, "watchdog_tripped", "watchdog tripped (latched until reset)")
-    p.add(_uint, "limit_flags", 8, "Limit flags (bit per limit, plant specific)")
-    p.add(_uint, "overruns", 16, "Real-time overruns (saturating)")
-    p.add(_uint, "lateness_p99_us", 16, "Pacing lateness p99 in us (saturating)", unit="us")
-    msgs.append(MessageDef("PLANT_STATUS", 0x181, "PLANT", "status", SLOW_MS, tuple(p.fields),
-                           "Plant status: state machine, watchdog, limits, pacing"))
+    p.add(_uint, "watchdog_trips", 8, "Watchdog trips since start (saturating)",
+          nullable=True)
+    p.add(_uint, "revision", 16, "Input revision (wraps)")
+    p.add(_uint, "overruns", 16, "Real-time overruns (saturating)", nullable=True)
+    msgs.append(MessageDef("PLANT_STATUS_1", 0x181, "PLANT", "status", SLOW_MS,
+                           tuple(p.fields), "Plant status: state machine, watchdog, pacing"))
+    p = _Packer()
+    for s in sigdict.SIGNALS:
+        p.add(_flag, f"limit_{s.name}", f"{s.name} outside its range in the last sample")
+    p.add(_uint, "lateness_p99_us", 16, "Pacing lateness p99 (saturating)", unit="us",
+          nullable=True)
+    msgs.append(MessageDef("PLANT_STATUS_2", 0x182, "PLANT", "status", SLOW_MS,
+                           tuple(p.fields), "Plant status: limit flags, pacing lateness"))
+    p = _Packer()
+    p.add(_uint, "clock", 2, "Clock mode", choices=dict(enumerate(CLOCKS)))
+    p.add(_uint, "part", 2, "Plant part served", choices=dict(enumerate(PARTS)))
+    p.add(_uint, "dt_us", 16, "Base step", unit="us")
+    p.add(_uint, "stream_hz", 14, "Stream rate", scale=0.1, unit="Hz")
+    p.add(_uint, "watchdog_ms", 9, "Watchdog timeout", scale=10.0, unit="ms")
+    p.add(_uint, "max_speedup", 9, "Fast clock: speed-up cap (0 = none)", scale=0.5)
+    msgs.append(MessageDef("PLANT_INFO", 0x183, "PLANT", "info", None, tuple(p.fields),
+                           "Server description, sent before the reply to 'hello'"))
     fid = 0x200
     for group, sigs in _measurement_groups():
         cycle = SLOW_MS if group in SLOW_MEASUREMENTS else FAST_MS
@@ -397,9 +420,15 @@ def _plant_messages() -> list[MessageDef]:
                                    f"Measurements ({group})", group=group))
             fid += 1
     p = _Packer()
-    p.add(_uint, "time_s", 32, "Simulation time", scale=1e-4, unit="s")
-    p.add(_uint, "cycle", 16, "Stream cycle number (wraps)")
-    msgs.append(MessageDef("PLANT_TIME", 0x2F0, "PLANT", "time", FAST_MS, tuple(p.fields),
+    p.add(_uint, "step", 32, "Base steps since the start or the last simulation reset (wraps)")
+    p.add(_uint, "revision", 16, "Input revision: +1 per applied set-point (wraps)")
+    msgs.append(MessageDef("PLANT_CYCLE", 0x2F0, "PLANT", "cycle", FAST_MS, tuple(p.fields),
+                           "Step and input revision of the stream cycle (sent before PLANT_TIME)"))
+    p = _Packer()
+    p.add(_uint, "time_s", 40, "Simulation time", scale=1e-6, unit="s")
+    p.add(_uint, "state", 2, "State machine", choices=STATE_NAMES)
+    p.add(_flag, "safe", "plant in its safe state")
+    msgs.append(MessageDef("PLANT_TIME", 0x2F1, "PLANT", "time", FAST_MS, tuple(p.fields),
                            "Closes a stream cycle: the frames before it belong to this time"))
     return msgs
 
@@ -713,8 +742,27 @@ class E2EReceiver:
         self._last.clear()
         self._candidate.clear()
 
+    def forget(self, frame_id: int) -> None:
+        """Forget the counter history of one message (its sender restarted)."""
+        self._last.pop(frame_id, None)
+        self._candidate.pop(frame_id, None)
+
     def accept(self, frame_id: int, data: bytes) -> Frame | None:
         """Check one frame; return it decoded, or ``None`` when rejected or ignored."""
+        try:
+            return self.check(frame_id, data)
+        except FrameError as exc:
+            log.debug("rejected CAN frame: %s", exc)
+            return None
+
+    def check(self, frame_id: int, data: bytes) -> Frame | None:
+        """Check one frame; return it decoded, ``None`` for the other direction.
+
+        Raises
+        ------
+        FrameError
+            When rejected; ``reason`` is the count key.
+        """
         m = _by_id().get(frame_id)
         if m is not None and m.sender != self.sender:
             self.counts["other_direction"] += 1
@@ -723,8 +771,7 @@ class E2EReceiver:
             m = check_frame(frame_id, data)
         except FrameError as exc:
             self.counts[exc.reason] += 1
-            log.debug("rejected CAN frame: %s", exc)
-            return None
+            raise
         counter = data[1] & 0x0F
         last = self._last.get(frame_id)
         lost = 0
@@ -734,7 +781,7 @@ class E2EReceiver:
             delta = (counter - last) % COUNTER_MODULO
             if delta == 0:
                 self.counts["repeated"] += 1
-                return None
+                raise FrameError("repeated", f"CAN {m.name}: counter {counter} repeated")
             if delta > self.max_delta:
                 cand = self._candidate.get(frame_id)
                 if cand is not None and (counter - cand) % COUNTER_MODULO == 1:
@@ -743,7 +790,8 @@ class E2EReceiver:
                 else:
                     self.counts["wrong_sequence"] += 1
                     self._candidate[frame_id] = counter
-                    return None
+                    raise FrameError("wrong_sequence", f"CAN {m.name}: counter {counter} after "
+                                     f"{last}")
             else:
                 lost = delta - 1
                 self.counts["ok"] += 1

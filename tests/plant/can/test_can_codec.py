@@ -81,11 +81,12 @@ def test_decode_rejects_before_reading(mutate, reason):
 
 
 def test_decode_rejects_counter_15_and_unknown_id():
+    fid = can.message("PLANT_TIME").frame_id
     body = bytearray(can.encode("PLANT_TIME", {"time_s": 1.0}, counter=0))
     body[1] |= 0x0F
-    body[0] = can.e2e_crc(0x2F0, bytes(body[1:]))
+    body[0] = can.e2e_crc(fid, bytes(body[1:]))
     with pytest.raises(FrameError) as err:
-        can.decode(0x2F0, bytes(body))
+        can.decode(fid, bytes(body))
     assert err.value.reason == "counter"
     with pytest.raises(FrameError) as err:
         can.decode(0x7FF, bytes(8))

@@ -58,7 +58,7 @@ def test_cycle_times_and_senders(shipped):
     by_name = {m.name: m for m in shipped.messages}
     assert by_name["PLANT_SPEED"].cycle_time == 10
     assert by_name["PLANT_THERMAL"].cycle_time == 100
-    assert by_name["PLANT_STATUS"].cycle_time == 100
+    assert by_name["PLANT_STATUS_1"].cycle_time == 100
     assert by_name["BENCH_HEARTBEAT"].cycle_time == 50
     assert by_name["BENCH_COMMAND"].cycle_time is None
     assert {m.senders[0] for m in shipped.messages} == {"PLANT", "BENCH"}

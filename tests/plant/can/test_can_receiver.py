@@ -93,8 +93,8 @@ def test_unknown_id_and_other_direction():
 def test_counters_independent_per_message():
     rx = can.E2EReceiver("PLANT")
     assert rx.accept(0x200, speed(4)) is not None
-    t = can.encode("PLANT_TIME", {"time_s": 0.5, "cycle": 1}, counter=11)
-    assert rx.accept(0x2F0, t) is not None
+    t = can.encode("PLANT_TIME", {"time_s": 0.5, "state": 1}, counter=11)
+    assert rx.accept(can.message("PLANT_TIME").frame_id, t) is not None
     assert rx.accept(0x200, speed(5)) is not None
     assert rx.rejected == 0
 
