@@ -37,7 +37,7 @@ import numpy as np
 
 from bench.control import HoldSettings, OperatingPointController
 from bench.limits import ApproachSearch, LimitMonitor, LimitSpec, specs_from_campaign
-from bench.session import BenchSession, Sample
+from bench.session import BenchSession, PlantTripped, Sample
 from bench.steady import (
     DEFAULT_TOLERANCES,
     SteadyResult,
@@ -63,8 +63,6 @@ class _HardLimit(Exception):
         self.specs = specs
 
 
-class _PlantTripped(TransportError):
-    """The plant went to its safe state during a point (watchdog); the point is retried."""
 
 
 @dataclass
@@ -456,12 +454,9 @@ class PointExecutor:
 
 
 def _tripped(status: Mapping[str, Any]) -> bool:
-    wd = status.get("watchdog")
-    if isinstance(wd, Mapping) and wd.get("tripped"):
-        return True
+    """True when a plant status shows a watchdog trip or the safe state while armed."""
     state = str(status.get("state", "")).lower()
-    return bool(status.get("watchdog_tripped") or status.get("safe")) or state in (
-        "tripped", "safe")
+    return state == "tripped" or (state == "armed" and bool(status.get("safe")))
 
 
 class CampaignRunner:
@@ -563,8 +558,8 @@ class CampaignRunner:
                 rec = self.executor.run(pt)
                 if self.check_status and rec.status == "done" and _tripped(
                         self.session.status()):
-                    raise _PlantTripped("plant went to its safe state during the point")
-            except TransportError as exc:
+                    raise PlantTripped("plant went to its safe state during the point")
+            except (TransportError, PlantTripped) as exc:
                 log.warning("point %d attempt %d: link fault (%s)", pid, attempt, exc)
                 if attempt >= self.max_attempts:
                     self.store.commit_point(PointRecord(

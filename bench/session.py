@@ -21,17 +21,24 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from plant.errors import BenchError, StreamStale, TransportError
+from plant.errors import BenchError, PlantError, StreamStale, TransportError
 
 log = logging.getLogger(__name__)
 
 
+class PlantTripped(PlantError):
+    """The plant went to its safe state (watchdog or its own protection) while the bench was
+    running a point; that point's data are invalid and it is retried after recovery."""
+
+
 @dataclass(frozen=True, slots=True)
 class Sample:
-    """One measurement: sim time and the measured values (signal name -> value)."""
+    """One measurement: sim time, the measured values (signal name -> value), and whether
+    the plant was in its safe state."""
 
     time_s: float
     values: Mapping[str, float]
+    safe: bool = False
 
 
 def _to_sample(m: Any) -> Sample:
@@ -40,7 +47,20 @@ def _to_sample(m: Any) -> Sample:
     if t is None:
         t = values.get("time_s", math.nan)
     values.setdefault("time_s", float(t))
-    return Sample(float(t), values)
+    return Sample(float(t), values, bool(getattr(m, "safe", False)))
+
+
+def heartbeat_period(info: Mapping[str, Any], default: float = 0.02) -> float:
+    """Wall-clock heartbeat period for a server described by its HELLO ``info``: a fifth of
+    the watchdog timeout in wall time (the fast clock divides it by the speed-up cap)."""
+    wd = info.get("watchdog_s")
+    if not wd:
+        return default
+    wall = float(wd)
+    if info.get("clock") == "fast":
+        speedup = float(info.get("max_speedup") or 0.0)
+        wall = wall / speedup if speedup > 0 else 0.01
+    return max(2e-3, min(0.1, wall / 5.0))
 
 
 class BenchSession:
@@ -91,11 +111,15 @@ class BenchSession:
         self.reconnects = 0
         self.sends = 0
         self.last: Sample | None = None
+        self._seen_unsafe_free = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> BenchSession:
         """Connect, arm and start the heartbeat thread and the stream subscription."""
         self.client = self._connect()
+        info = getattr(self.client, "info", None)
+        if isinstance(info, Mapping) and info:
+            self.heartbeat_s = min(self.heartbeat_s, heartbeat_period(info))
         try:
             self._arm()
             if not self.lockstep:
@@ -113,11 +137,12 @@ class BenchSession:
 
     def _arm(self) -> None:
         st = self._status()
-        if st.get("watchdog_tripped") or st.get("safe") or str(st.get("state", "")).lower() in (
-                "tripped", "safe"):
-            log.info("plant latched in safe state (%s); resetting before arming", st)
+        if str(st.get("state", "")).lower() == "tripped":
+            log.info("plant watchdog trip latched; resetting before arming")
             self.client.reset()
         self.client.arm()
+        self._seen_unsafe_free = False
+        self._seen_unsafe_free = False
 
     def _status(self) -> dict[str, Any]:
         try:
@@ -253,6 +278,12 @@ class BenchSession:
                         break
         self.samples += 1
         self.last = sample
+        if not sample.safe:
+            self._seen_unsafe_free = True
+        elif self._seen_unsafe_free:
+            self._seen_unsafe_free = False
+            raise PlantTripped(f"the plant went to its safe state at sim time "
+                               f"{sample.time_s:.3f} s")
         return sample
 
     def send(self, **setpoints: Any) -> None:
@@ -267,6 +298,10 @@ class BenchSession:
         return self._status()
 
     def recover(self) -> None:
-        """Reset a latched safe state of the plant and arm again."""
+        """Bring a plant that went to its safe state back: disarm, reset, arm."""
+        st = self._status()
+        if str(st.get("state", "")).lower() == "armed":
+            self.client.disarm()
         self.client.reset()
         self.client.arm()
+        self._seen_unsafe_free = False

@@ -108,7 +108,7 @@ class SyntheticPlant:
         pass
 
     def status(self):
-        return {"state": "armed" if self.armed else "idle"}
+        return {"state": "armed" if self.armed else "disarmed", "safe": False}
 
     def close(self):
         self.calls.append("close")

@@ -1,0 +1,192 @@
+"""The ``embedded`` plant: a ``calibrate plant serve`` subprocess on a free loopback port.
+
+The default plant address of a campaign is ``embedded``: the bench starts the plant server as
+a child process (``python -m calibrate plant serve --udp 127.0.0.1:0 --clock fast ...``),
+reads the ``listening udp://127.0.0.1:PORT`` line it prints when ready, talks to it over the
+real UDP link, and stops it at the end (SIGINT, then SIGTERM, then SIGKILL, each bounded).
+If the bench itself is killed, the server's watchdog puts the plant in its safe state and
+the server keeps its loopback port only until it is stopped; :class:`EmbeddedPlant` is a
+context manager so normal exits and errors always stop it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import re
+import selectors
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO
+
+from plant.errors import ConfigError, PlantError
+
+log = logging.getLogger(__name__)
+
+_LISTEN = re.compile(r"listening (udp://[0-9.]+:\d+)")
+
+
+class EmbeddedPlant:
+    """Start and stop a plant server subprocess.
+
+    Parameters
+    ----------
+    model : str
+        Plant model preset.
+    clock : {"fast", "realtime", "lockstep"}
+        Clock of the server.
+    seed : int
+        Noise seed of the plant.
+    max_speedup : float
+        Fast clock: cap on the speed-up over real time (0 = uncapped).
+    stream_hz : float
+        Stream rate in sim time.
+    watchdog_ms : float
+        Watchdog timeout (sim time in the fast clock).
+    cal : str, optional
+        ECU calibration file for the server.
+    extra_args : sequence of str
+        More ``calibrate plant serve`` arguments.
+    start_timeout_s : float
+        How long to wait for the ``listening`` line.
+
+    Attributes
+    ----------
+    address : str
+        ``udp://127.0.0.1:PORT`` once started.
+    """
+
+    def __init__(self, *, model: str = "pc-2.0", clock: str = "fast", seed: int = 0,
+                 max_speedup: float = 40.0, stream_hz: float = 50.0,
+                 watchdog_ms: float = 2000.0, cal: str | None = None,
+                 extra_args: Sequence[str] = (), start_timeout_s: float = 60.0) -> None:
+        if clock not in ("fast", "realtime", "lockstep"):
+            raise ConfigError(f"clock {clock!r} is not one of fast, realtime, lockstep",
+                              key="clock")
+        self.args = [sys.executable, "-m", "calibrate", "plant", "serve", "--udp",
+                     "127.0.0.1:0", "--clock", clock, "--model", model, "--seed", str(seed),
+                     "--stream-hz", f"{stream_hz:g}", "--watchdog-ms", f"{watchdog_ms:g}"]
+        if clock == "fast":
+            self.args += ["--max-speedup", f"{max_speedup:g}"]
+        if cal:
+            self.args += ["--cal", str(cal)]
+        self.args += list(extra_args)
+        self.clock = clock
+        self.start_timeout_s = float(start_timeout_s)
+        self.proc: subprocess.Popen[str] | None = None
+        self.address: str | None = None
+        self._stderr: IO[str] | None = None
+        self.output = ""
+
+    def start(self) -> str:
+        """Start the server; returns its address.
+
+        Raises
+        ------
+        PlantError
+            If it exits or does not report its port within ``start_timeout_s``; the message
+            includes the end of its error output.
+        """
+        # closed in stop(); a file (not a pipe) so a chatty server can never block on it
+        self._stderr = tempfile.TemporaryFile(  # noqa: SIM115
+            mode="w+", prefix="plant-serve-", suffix=".log")
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        log.info("starting embedded plant: %s", " ".join(self.args))
+        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._stderr,
+                                     stdin=subprocess.DEVNULL, text=True, env=env,
+                                     cwd=str(Path.cwd()))
+        if self.proc.stdout is None:  # pragma: no cover - stdout=PIPE was given
+            raise PlantError("embedded plant has no stdout pipe")
+        sel = selectors.DefaultSelector()
+        sel.register(self.proc.stdout, selectors.EVENT_READ)
+        deadline = time.monotonic() + self.start_timeout_s
+        lines: list[str] = []
+        try:
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.stop()
+                    raise PlantError(f"embedded plant did not report its port within "
+                                     f"{self.start_timeout_s:g} s{self._tail()}")
+                if not sel.select(timeout=min(left, 0.5)):
+                    if self.proc.poll() is not None:
+                        break
+                    continue
+                line = self.proc.stdout.readline()
+                if not line:
+                    break
+                lines.append(line)
+                m = _LISTEN.search(line)
+                if m:
+                    self.address = m.group(1)
+                    log.info("embedded plant listening on %s (pid %d)", self.address,
+                             self.proc.pid)
+                    return self.address
+        finally:
+            sel.close()
+        rc = self.proc.wait(timeout=5)
+        self.output = "".join(lines)
+        raise PlantError(f"embedded plant exited with code {rc} before listening"
+                         f"{self._tail()}")
+
+    def _tail(self, n: int = 800) -> str:
+        if self._stderr is None:
+            return ""
+        try:
+            self._stderr.flush()
+            self._stderr.seek(0)
+            text = self._stderr.read()
+        except (OSError, ValueError):
+            return ""
+        text = text.strip()
+        return f": {text[-n:]}" if text else ""
+
+    @property
+    def running(self) -> bool:
+        """True while the subprocess runs."""
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        """Stop the server (SIGINT, then SIGTERM, then SIGKILL); returns its exit code."""
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return None
+        rc: int | None = proc.poll()
+        if rc is None:
+            for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 5.0),
+                              (signal.SIGKILL, 5.0)):
+                try:
+                    proc.send_signal(sig)
+                except ProcessLookupError:
+                    break
+                try:
+                    rc = proc.wait(timeout=wait)
+                    break
+                except subprocess.TimeoutExpired:
+                    log.warning("embedded plant did not stop on %s", signal.Signals(sig).name)
+        if proc.stdout is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self.output += proc.stdout.read()
+            proc.stdout.close()
+        if self._stderr is not None:
+            tail = self._tail(2000)
+            if tail:
+                log.debug("embedded plant stderr%s", tail)
+            self._stderr.close()
+            self._stderr = None
+        log.info("embedded plant stopped (exit code %s)", rc)
+        return rc
+
+    def __enter__(self) -> EmbeddedPlant:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

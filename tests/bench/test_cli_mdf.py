@@ -1,0 +1,113 @@
+"""``calibrate bench status | export-mdf | run`` (bad input) and the MDF4 export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from bench_fixtures import SMALL_TOML, SyntheticPlant
+
+from bench.runner import BenchSettings, CampaignRunner
+from bench.session import BenchSession
+from bench.store import Store
+from calibrate.campaign import loads
+from calibrate.cli import main
+
+FAST = """
+[bench]
+settle_s = 0.3
+window_s = 0.5
+measure_s = 0.3
+timeout_s = 5.0
+dwell_s = 0.2
+steady.torque_nm = { range = 5.0, slope_per_s = 4.0 }
+steady.t_exh_c = { range = 4.0, slope_per_s = 3.0 }
+
+[[limits]]
+signal = "t_exh_c"
+soft_high = 560.0
+persistence_s = 0.1
+"""
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory):
+    text = SMALL_TOML.split("[bench]")[0] + FAST
+    camp = loads(text)
+    plan = pd.DataFrame([
+        {"point_id": 0, "op_id": 0, "speed_rpm": 1500.0, "torque_nm": 80.0, "soi_deg": 2.0,
+         "egr_pct": 10.0, "stage": 0, "order": 0},
+        {"point_id": 1, "op_id": 1, "speed_rpm": 2000.0, "torque_nm": 120.0, "soi_deg": 0.0,
+         "egr_pct": 40.0, "stage": 0, "order": 1},
+    ])
+    path = tmp_path_factory.mktemp("cli") / "c.db"
+    with Store.create(path, camp, plan, campaign_text=text) as st, \
+            BenchSession(SyntheticPlant(seed=9).connect, lockstep=True) as session:
+        CampaignRunner(BenchSettings.from_campaign(camp), st, session, progress=False).run()
+    return path
+
+
+def test_status_json_and_text(store_path, capsys):
+    assert main(["bench", "status", "--store", str(store_path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["counts"]["done"] == 1 and out["counts"]["infeasible"] == 1
+    assert out["campaign"] == "bench-small"
+    assert any(e["signal"] == "t_exh_c" and e["level"] == "soft" for e in out["last_events"])
+    assert main(["bench", "status", "--store", str(store_path)]) == 0
+    text = capsys.readouterr().out
+    assert "infeasible" in text and "t_exh_c" in text
+
+
+def test_export_mdf_channels_units_and_values(store_path, tmp_path, capsys):
+    from asammdf import MDF
+
+    out = tmp_path / "traces.mf4"
+    assert main(["bench", "export-mdf", "--store", str(store_path), "-o", str(out),
+                 "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["points"] == 2 and out.is_file()
+    with Store.open(store_path, readonly=True) as st:
+        tr = st.trace(0)
+    with MDF(out) as mdf:
+        assert len(mdf.groups) == 2
+        sig = mdf.get("t_exh_c", group=0)
+        assert sig.unit == "degC"
+        np.testing.assert_allclose(sig.samples, tr["t_exh_c"], rtol=1e-6)
+        np.testing.assert_allclose(sig.timestamps, tr["time_s"])
+        assert mdf.get("torque_nm", group=1).unit == "Nm"
+        assert "point 0" in mdf.groups[0].channel_group.comment
+
+
+def test_status_of_missing_store_exits_1(tmp_path, capsys):
+    assert main(["bench", "status", "--store", str(tmp_path / "none.db")]) == 1
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_run_refuses_a_plan_not_matching_the_campaign(tmp_path, capsys):
+    camp = tmp_path / "c.toml"
+    camp.write_text(SMALL_TOML.replace('address = "inproc"', 'address = "udp://127.0.0.1:9"'))
+    from calibrate.campaign import load_file
+    from calibrate.planning import plan_from_campaign
+    from plans.io import write_plan
+
+    plan = plan_from_campaign(load_file(camp))
+    plan.points.loc[plan.points.index[1], "soi_deg"] = 25.0  # outside -2..10
+    plan_path = tmp_path / "plan.csv"
+    write_plan(plan, plan_path)
+    plan = plan_path
+    rc = main(["bench", "run", str(camp), "--plan", str(plan), "--store",
+               str(tmp_path / "s.db")])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "soi_deg" in err and "25" in err
+    assert not (tmp_path / "s.db").exists()  # refused before anything was created
+
+
+def test_run_refuses_another_campaign_against_existing_store(store_path, tmp_path, capsys):
+    camp = tmp_path / "other.toml"
+    camp.write_text(SMALL_TOML.replace("seed = 3", "seed = 11"))
+    rc = main(["bench", "run", str(camp), "--store", str(store_path)])
+    assert rc == 1
+    assert "another campaign" in capsys.readouterr().err
