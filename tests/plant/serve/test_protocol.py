@@ -179,3 +179,18 @@ def test_sequence_classification(seq, expected, lost):
     assert [chk.classify(c).value for c in seq] == expected
     assert chk.lost == lost
     assert sum(chk.counts.values()) == len(seq)
+
+
+def test_protocol_md_signal_table_matches_dictionary():
+    import re
+    from pathlib import Path
+
+    import plant
+
+    text = (Path(plant.__file__).parent / "PROTOCOL.md").read_text()
+    rows = re.findall(r"^\| (\d+) \| `([a-z_0-9]+)` \| ([^|]+) \|$", text, re.M)
+    assert [(int(i), n) for i, n, _ in rows] == list(enumerate(P.STREAM_SIGNALS))
+    from plant.signals import BY_NAME
+
+    assert all(BY_NAME[n].unit == u.strip() for _, n, u in rows)
+    assert f"0x{P.LAYOUT_ID:08x}" in text
