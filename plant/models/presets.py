@@ -24,19 +24,26 @@ displacement V_d           given                      0.0127 -> 0.0020 m3 (s_V =
 cylinders n_cyl            given                      6 -> 4
 compression ratio r_c      car practice               17 -> 16
 manifold volumes           x s_V                      V_im 0.0220 -> 0.00346, V_em 0.0200 -> 0.00315
-mass-flow scale s_W        V_d x rated speed ratio    s_W = 0.28 (0.59 kg/s @1900 -> 0.165 @4000)
-flow areas A_egr, A_vgt    x s_W                      4.0e-4 -> 1.12e-4, 8.4558e-4 -> 2.368e-4 m2
-wheel radii R_c, R_t       x sqrt(s_W) = s_R          0.04 -> 0.0212 m (same tip speed per ratio)
+mass-flow scale s_W        V_d x rated speed ratio    s_W = 0.36 (HD 0.59 kg/s @1900 rpm -> car
+                           x specific output          ~0.17 kg/s @4000 rpm, plus margin)
+flow areas A_egr, A_vgt    x s_W (see retunes below)  4.0e-4 -> 4.32e-4, 8.4558e-4 -> 4.566e-4 m2
+wheel radii R_c, R_t       x sqrt(s_W) = s_R = 0.6    0.04 -> 0.024 m (same tip speed per ratio)
 turbo speeds in the maps   / s_R                      c_m2, w_tlin / s_R; c_wpsi, c_wphi rescaled
                                                       so the maps are the same in tip speed
-compressor optimum flow    x s_W                      W_copt 0.2753 -> 0.0771 kg/s, Q_c rescaled
-turbo inertia J_t          x s_R^5 (mass R^3, R^2)    2.0e-4 -> 8.3e-6 kg m2
+compressor optimum flow    x s_W                      W_copt 0.2753 -> 0.0991 kg/s, Q_c rescaled
+turbo inertia J_t          x s_R^5 (mass R^3, R^2)    2.0e-4 -> 1.56e-5 kg m2
 friction                   per displacement (mep),    HD quadratic gives 13 bar at 4000 rpm, so the
-                           retuned over speed         car FMEP is 0.85/1.2/2.3 bar at 1/2/4 krpm
-eta_igch                   retuned                    0.6894 -> 0.715 (car combustion system,
-                                                      min BSFC ~205 g/kWh)
-eta_sc                     retuned                    1.1015 -> 1.16 (turbine inlet 700-800 degC at
-                                                      rated power)
+                           retuned over speed         car FMEP is 1.06/1.39/2.41 bar at 1/2/4 krpm
+turbine area A_vgtmax      x 1.5 s_W                  car VNT sized for rated flow (rated boost 2.5
+                                                      bar with the vanes ~60 % open)
+VGT area law c_f1, c_f2    retuned                    1.948/-0.7763 -> 2.488/-1.311: effective-area
+                                                      range 4:1 (car VNT) instead of 2.4:1, same
+                                                      open area
+turbine efficiency         retuned                    eta_tmmax 0.818 -> 0.68 (small turbine incl.
+                                                      bearing losses), c_m1 halved (VNT keeps its
+                                                      efficiency over a wider blade-speed ratio)
+EGR valve area             x 3 s_W                    car EGR systems run 30-50 % EGR at part load
+                                                      (the Scania unit is a low-EGR Euro V system)
 intake temperature T_im    car intercooler            300.6 -> 313 K
 actuator dynamics          kept                       same dead times and lags
 engine inertia J_e         car flywheel + crank       0.18 kg m2 (HD: 3.5 kg m2)
@@ -272,12 +279,12 @@ _HD: dict[str, float] = {
     "tau_s_texh": 4.0, "tau_s_nox": 0.25, "tau_s_soot": 0.5, "tau_s_lambda": 0.1,
     "tau_s_p": 0.01,
     # envelope (published model valid 500-2000 rpm, 1-250 mg)
-    "j_e": 3.5, "idle_rpm": 600.0, "n_min": 500.0, "n_max": 2200.0, "lambda_min": 1.2,
+    "j_e": 3.5, "idle_rpm": 600.0, "n_min": 500.0, "n_max": 2000.0, "lambda_min": 1.2,
     "pcp_max": 240.0, "turbo_krpm_max": 140.0, "t_exh_max_c": 760.0,
     "soi_min": -10.0, "soi_max": 20.0, "rail_min": 300.0, "rail_max": 2200.0,
 }
-_HD_FMAX_N = (500.0, 700.0, 900.0, 1100.0, 1300.0, 1500.0, 1700.0, 1900.0, 2100.0, 2200.0)
-_HD_FMAX_Q = (90.0, 140.0, 190.0, 230.0, 250.0, 250.0, 245.0, 235.0, 220.0, 200.0)
+_HD_FMAX_N = (500.0, 650.0, 800.0, 950.0, 1100.0, 1250.0, 1400.0, 1600.0, 1800.0, 2000.0)
+_HD_FMAX_Q = (90.0, 130.0, 165.0, 200.0, 230.0, 245.0, 250.0, 247.0, 240.0, 225.0)
 
 
 def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]]:
@@ -311,7 +318,7 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         "d_pipe": 0.045, "l_pipe": 0.6, "n_pipe": 1.0,
         # friction mean effective pressure (bar) over speed (krpm): 1.06 / 1.39 / 2.41
         "c_fr1": 0.06, "c_fr2": 0.15, "c_fr3": 0.85,
-        "eta_igch": 0.6894, "eta_sc": 1.16,
+        "eta_igch": 0.6894,
         # calibration submodels
         "soi_nom": 4.0, "rail_nom": 1400.0, "fuel_ref": 65.0,
         "soi_mbt0": 0.5, "soi_mbt_n": 2.0, "soi_mbt_load": -1.5, "soi_mbt_egr": 8.0,
