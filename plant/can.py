@@ -49,6 +49,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -575,9 +576,15 @@ def default_dbc_path() -> Path:
 # E2E and codec
 # ---------------------------------------------------------------------------------------
 
-@functools.cache
+_CRC_LOCAL = threading.local()
+
+
 def _crc_calc() -> crc.Calculator:
-    return crc.Calculator(crc.Crc8.SAEJ1850, optimized=True)
+    # crc.Calculator keeps its register in the object: not thread-safe, so one per thread
+    calc = getattr(_CRC_LOCAL, "calc", None)
+    if calc is None:
+        calc = _CRC_LOCAL.calc = crc.Calculator(crc.Crc8.SAEJ1850, optimized=True)
+    return calc
 
 
 def e2e_crc(data_id: int, body: bytes) -> int:

@@ -203,3 +203,27 @@ def test_setpoint_round_trip(setpoint):
 def test_setpoint_refuses_with_the_name(setpoint, name):
     with pytest.raises(SignalError, match=name):
         can.setpoint_frames(setpoint)
+
+
+def test_crc_is_thread_safe():
+    """crc.Calculator keeps state in the object; the codec must not share one across threads."""
+    import threading
+
+    body = bytes(range(7))
+    ref = crc8_j1850_bitwise(b"\x03\x02" + body)
+    bad = []
+    stop = threading.Event()
+
+    def worker():
+        while not stop.is_set():
+            if can.e2e_crc(0x203, body) != ref:
+                bad.append(1)
+
+    threads = [threading.Thread(target=worker) for _ in range(3)]
+    for t in threads:
+        t.start()
+    stop.wait(0.5)
+    stop.set()
+    for t in threads:
+        t.join()
+    assert bad == []
