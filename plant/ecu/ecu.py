@@ -11,15 +11,18 @@ Signal flow of one task
 2. Speed governor: positive demand is cut linearly from ``SpdLim_Max`` to
    ``SpdLim_Max + SpdLim_Droop``.
 3. Idle speed PID on ``IdleSpd_Set - n`` (derivative on the measured speed, filtered),
-   active below ``IdleSpd_Set + IdleSpd_Band``; its output ``[0, IdleTrq_Max]`` is combined
-   with the demand by a maximum selector. Anti-windup: the integrator is clamped to
-   ``[0, IdleTrq_Max]`` and frozen while the output is saturated in the error's direction or
+   active below ``IdleSpd_Set + IdleSpd_Band``; its output ``[-IdleTrq_Max, IdleTrq_Max]``
+   is combined with the demand by a maximum selector. Anti-windup: the integrator is clamped
+   to ``[-IdleTrq_Max, IdleTrq_Max]`` and frozen while the output is saturated in the error's direction or
    the driver's demand is the larger one. Tracking (bumpless transfer): while inactive, the
    integrator follows ``demand - P - D`` so the PID takes over without a step.
-4. Torque to fuel: ``TrqToFuel_KF(n, T)``; no fuel for a demand <= 0 (overrun cut-off).
+4. Torque to fuel: ``TrqToFuel_KF(n, T)``, extended linearly below its first torque
+   breakpoint down to zero fuel; the released pedal demands that drag torque (overrun
+   fuel cut-off).
 5. Limiters: full load ``FuelMax_KL(n)`` and the smoke limiter
    ``W_air * 120 / (n * n_cyl) / (SmokeLim_Lambda * AFR_s)`` from the measured (compressor)
-   air mass flow; cranking fuel ``Start_Fuel`` while the starter turns the engine; no
+   air mass flow (while it limits, the EGR valve is closed - fully at 10 % excess demand -
+   so the turbocharger can build boost: air priority); cranking fuel ``Start_Fuel`` while the starter turns the engine; no
    injection below ``Start_SpdMin`` unless cranking (a stalled engine stays stopped).
 6. Air path and injection set-points: ``SOI_Main_KF``, ``RailP_Set_KF``, ``EGR_Pos_KF``,
    ``VGT_Pos_KF`` over ``(n, T)``.
@@ -84,27 +87,24 @@ DNDT_TAU = 0.05  # s, filter of the measured speed derivative (D term)
 # ==================================================================================================
 # Baseline calibration
 # ==================================================================================================
-def _full_load_torque(fuel_map: Map, fuel_max: Curve, speeds: np.ndarray) -> np.ndarray:
-    """Torque at the full-load fuel on each speed, by inverting TrqToFuel_KF."""
-    out = np.empty(speeds.size)
-    ty = fuel_map.y
-    for k, n in enumerate(speeds):
-        q = np.array([fuel_map(n, t) for t in ty])
-        qmax = fuel_max(n)
-        # q increases with torque; find the torque where q == qmax
-        if qmax >= q[-1]:
-            out[k] = ty[-1]
-        else:
-            q_mono = np.maximum.accumulate(q)
-            out[k] = float(np.interp(qmax, q_mono, ty))
-    return out
+def _pedal_map(fuel_map: Map, full_load_torque: np.ndarray) -> Map:
+    """Torque demand over speed and pedal.
 
-
-def _pedal_map(fuel_map: Map, fuel_max: Curve) -> Map:
+    Pedal 0 demands the drag torque (the torque at which the torque-to-fuel map, extended
+    linearly below its first breakpoint, reaches zero fuel), so a released pedal cuts the fuel
+    (overrun); 100 % demands the full-load torque; linear in between.
+    """
     speeds = np.asarray(fuel_map.x, dtype=float)
-    tfl = np.maximum(_full_load_torque(fuel_map, fuel_max, speeds), 1.0)
+    tfl = np.maximum(np.asarray(full_load_torque, dtype=float), 1.0)
+    t0, t1 = fuel_map.y[0], fuel_map.y[1]
+    drag = np.empty(speeds.size)
+    for k, n in enumerate(speeds):
+        f0, f1 = fuel_map(n, t0), fuel_map(n, t1)
+        drag[k] = min(t0 - f0 * (t1 - t0) / (f1 - f0), 0.0) if f1 > f0 else min(t0, 0.0)
+    drag -= 1.0  # a little margin: zero fuel at zero pedal
     pedal = np.array([0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0])
-    z = np.outer(pedal / 100.0, tfl)
+    frac = pedal[:, None] / 100.0
+    z = drag[None, :] + frac * (tfl - drag)[None, :]
     return Map(speeds, pedal, z, name="PedalToTrq_KF")
 
 
@@ -120,16 +120,17 @@ def _baseline_cached(model: str) -> EcuCalibration:
     y = np.asarray(tables.torque_nm, dtype=float)
 
     def m(name: str, values: object) -> Map:
-        return Map(x, y, np.asarray(values, dtype=float), name=name)
+        # baseline tables are rows per speed; ECU maps are rows per torque (caldata layout)
+        return Map(x, y, np.asarray(values, dtype=float).T, name=name)
 
     fuel_map = m("TrqToFuel_KF", tables.fuel_mg)
-    fmax = Curve(np.asarray(tables.fuel_max_speed_rpm, dtype=float),
-                 np.asarray(tables.fuel_max_mg, dtype=float), name="FuelMax_KL")
+    fmax = Curve(x, np.asarray(tables.full_load_fuel_mg, dtype=float), name="FuelMax_KL")
     idle = float(tables.idle_rpm)
     je = float(p[pi["j_e"]])
-    t_peak = float(np.max(_full_load_torque(fuel_map, fmax, x)))
+    t_peak = float(np.max(tables.full_load_torque_nm))
     n_max = float(p[pi["n_max"]])
-    # idle PID: gains scaled with the crank inertia (closed loop ~ 2-3 rad/s bandwidth)
+    # idle PID: gains scale with the crank inertia (same closed-loop bandwidth for every
+    # preset: P pole ~ 8.6 rad/s, integral zero at 2 rad/s)
     kp = je * 0.9              # Nm/rpm
     ki = je * 1.8              # Nm/(rpm s)
     kd = je * 0.012            # Nm s/rpm
@@ -141,7 +142,7 @@ def _baseline_cached(model: str) -> EcuCalibration:
         EGR_Pos_KF=m("EGR_Pos_KF", tables.egr_pct),
         VGT_Pos_KF=m("VGT_Pos_KF", tables.vgt_pct),
         TrqToFuel_KF=fuel_map,
-        PedalToTrq_KF=_pedal_map(fuel_map, fmax),
+        PedalToTrq_KF=_pedal_map(fuel_map, tables.full_load_torque_nm),
         FuelMax_KL=fmax,
         SmokeLim_Lambda=float(tables.lambda_min),
         IdleSpd_Set=idle,
@@ -296,6 +297,36 @@ def pedal_for_torque(flat: np.ndarray, index: np.ndarray, n: float, torque: floa
 
 
 @njit(cache=True)
+def fuel_for_torque(flat: np.ndarray, index: np.ndarray, n: float, torque: float) -> float:
+    """``TrqToFuel_KF`` lookup; below the first torque breakpoint the first segment is
+    extrapolated linearly down to zero fuel (so a drag-torque demand cuts the fuel)."""
+    off = index[L_FUEL, 0]
+    nx = index[L_FUEL, 1]
+    t0 = flat[off + nx]
+    if torque >= t0:
+        return max(lookup2(flat, index, L_FUEL, n, torque), 0.0)
+    t1 = flat[off + nx + 1]
+    f0 = lookup2(flat, index, L_FUEL, n, t0)
+    f1 = lookup2(flat, index, L_FUEL, n, t1)
+    slope = (f1 - f0) / (t1 - t0)
+    return max(f0 + slope * (torque - t0), 0.0)
+
+
+@njit(cache=True)
+def drag_torque(flat: np.ndarray, index: np.ndarray, n: float) -> float:
+    """Torque demand at which the extrapolated torque-to-fuel map reaches zero fuel (<= 0)."""
+    off = index[L_FUEL, 0]
+    nx = index[L_FUEL, 1]
+    t0 = flat[off + nx]
+    t1 = flat[off + nx + 1]
+    f0 = lookup2(flat, index, L_FUEL, n, t0)
+    f1 = lookup2(flat, index, L_FUEL, n, t1)
+    if f1 <= f0:
+        return min(t0, 0.0)
+    return min(t0 - f0 * (t1 - t0) / (f1 - f0), 0.0)
+
+
+@njit(cache=True)
 def _clip(v: float, lo: float, hi: float) -> float:
     return min(max(v, lo), hi)
 
@@ -352,16 +383,16 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
     t_idle = 0.0
     if active:
         u_raw = pterm + es[E_I] + dterm
-        t_idle = _clip(u_raw, 0.0, tmax)
+        t_idle = _clip(u_raw, -tmax, tmax)
         driver_dominant = t_drv > t_idle
         sat_up = u_raw >= tmax and e > 0.0
-        sat_dn = u_raw <= 0.0 and e < 0.0
+        sat_dn = u_raw <= -tmax and e < 0.0
         if not (driver_dominant or sat_up or sat_dn):
-            es[E_I] = _clip(es[E_I] + sc[C_KI] * e * dt, 0.0, tmax)
+            es[E_I] = _clip(es[E_I] + sc[C_KI] * e * dt, -tmax, tmax)
         t_dem = max(t_drv, t_idle)
         es[E_ACTIVE] = 1.0
     else:
-        es[E_I] = _clip(t_drv - pterm - dterm, 0.0, tmax)
+        es[E_I] = _clip(t_drv - pterm - dterm, -tmax, tmax)
         t_dem = t_drv
         es[E_ACTIVE] = 0.0
     es[E_TIDLE] = t_idle
@@ -379,9 +410,7 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
     es[E_CRANK] = starter
 
     # torque to fuel, limiters
-    fuel = 0.0
-    if t_dem > 0.0:
-        fuel = lookup2(flat, index, L_FUEL, n, t_dem)
+    fuel = fuel_for_torque(flat, index, n, t_dem)
     es[E_FUEL_MAP] = fuel
     f_fl = lookup1(flat, index, L_FMAX, n)
     w_c = y[int(sc[C_Y_WC])]
@@ -394,7 +423,11 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
     if fuel > f_fl:
         fuel = f_fl
         limit = LIM_FULL_LOAD
+    k_egr = 1.0
     if fuel > f_smoke:
+        # air priority: close the EGR valve while the demand exceeds the smoke limit
+        # (fully at 10 % excess) so that the turbo can build boost
+        k_egr = _clip(1.0 - (fuel - f_smoke) / (0.1 * f_smoke), 0.0, 1.0)
         fuel = f_smoke
         limit = LIM_SMOKE
     if starter > 0.5 and n >= sc[C_START_NMIN]:
@@ -417,6 +450,8 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
         v = inp[I_OVR_VAL + k]
         if inp[I_OVR_ON + k] < 0.5:
             v = lookup2(flat, index, k - 1, n, t_dem)
+            if k == 3:
+                v *= k_egr
         u[k] = _clip(v, sc[C_LO + k], sc[C_HI + k])
     return starter
 

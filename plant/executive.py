@@ -1,0 +1,902 @@
+"""The fixed-step executive: engine + crankshaft + driveline at 1 kHz, ECU and driver at 100 Hz.
+
+:class:`Plant` is the plant as the server, the bench and the offline simulation use it:
+``reset(state)`` / ``set_inputs(...)`` / ``step(n)`` with no I/O (FMPy-style lifecycle; a
+separate runner paces it and a separate server publishes it).
+
+Inside, one numba function (:func:`run`) advances everything: per base step (default 1 ms) the
+engine kernel (:func:`plant.models.engine.engine_step`, explicit Euler or RK4), the
+crankshaft, clutch, gearbox and vehicle (:func:`plant.models.driveline.driveline_step`);
+every ``ecu_period_s / dt_s`` steps the driver (:func:`plant.models.driver.driver_tick`) and
+the ECU (:func:`plant.ecu.ecu.ecu_tick`). Measurement noise is added outside the loop from a
+counter-based generator keyed by ``(seed, step count, channel)``, so the noise depends only on
+the seed and the simulated time, not on how often :meth:`Plant.measured` is called.
+
+Parts and bench modes (the seed paper's HiL bench)
+--------------------------------------------------
+``part="both"`` (default) simulates engine, ECU, driveline, vehicle and driver together.
+Dyno modes: ``"off"`` - the engine drives the vehicle through the clutch (as in the car);
+``"vehicle"`` (M-alpha) - the dyno applies the load torque the vehicle model computes, which in
+one process is the same coupling; ``"speed"`` (n-alpha test) - the dyno holds ``dyno_value``
+rpm, the torque demand / pedal goes to the engine, the vehicle is decoupled; ``"torque"`` -
+the dyno applies a fixed load torque ``dyno_value`` Nm.
+
+``part="engine"`` is the engine + ECU on a dyno: ``"off"`` (free engine), ``"speed"``,
+``"torque"`` and ``"vehicle"`` (the load torque ``dyno_value`` comes from a vehicle model
+elsewhere, i.e. the same as ``"torque"``).
+
+``part="vehicle"`` is clutch, gearbox, vehicle and driver only, for the split-process
+coupling to an engine (real or simulated) over a link:
+
+* M-alpha (``dyno_mode="vehicle"``): give the measured engine speed with
+  ``set_inputs(engine_speed_rpm=...)``; the vehicle part returns in ``measured()["torque_nm"]``
+  the clutch (load) torque that the engine's dyno must apply in torque mode.
+* n-alpha (any other mode): give the measured engine torque with
+  ``set_inputs(engine_torque_nm=...)``; the vehicle part integrates the crankshaft with the
+  engine inertia and returns in ``measured()["speed_rpm"]`` the speed set-point that the
+  engine's dyno must hold in speed mode.
+
+In both cases ``measured()["pedal_pct"]`` is the driver's pedal the engine's ECU must get.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numba import njit
+
+from plant import signals
+from plant.ecu import ecu as ecu_mod
+from plant.ecu.ecu import (
+    I_OVR_ON,
+    I_OVR_VAL,
+    I_PEDAL,
+    I_SAFE,
+    I_SAFE_RAMP,
+    I_SRC,
+    I_START_REQ,
+    I_TDEM,
+    N_I_ECU,
+    SRC_DRIVER,
+    SRC_PEDAL,
+    SRC_TORQUE,
+    ecu_tick,
+)
+from plant.ecu.labels import EcuCalibration
+from plant.errors import ConfigError, PlantError, SignalError, UnknownNameError
+from plant.models import driveline as dl
+from plant.models import driver as drv
+from plant.models import engine as eng
+from plant.models import vehicle as veh
+from plant.models.driveline import (
+    K_COUPLED,
+    K_DYNO_SPEED,
+    K_DYNO_TORQUE,
+    K_VEH_MALPHA,
+    K_VEH_NALPHA,
+    S_CLPOS,
+    S_CLST,
+    S_DYNO_RATE,
+    S_DYNO_SET,
+    S_DYNO_TARGET,
+    S_GEAR,
+    S_STARTER,
+    S_V,
+    S_WE,
+    driveline_step,
+)
+from plant.models.driver import Q_BRAKE, Q_CLUTCH, Q_GEAR, Q_PEDAL, driver_tick
+
+log = logging.getLogger(__name__)
+
+RPM = math.pi / 30.0
+
+# --- executive part of the input vector (after the ECU inputs) ------------------------------
+I_MODE = N_I_ECU          # kernel mode K_*
+I_DYNO_T = N_I_ECU + 1    # dyno load torque, Nm (torque modes)
+I_VDEM = N_I_ECU + 2      # vehicle speed demand, km/h
+I_EXT_N = N_I_ECU + 3     # part vehicle: engine speed from outside, rpm
+I_EXT_T = N_I_ECU + 4     # part vehicle: engine torque from outside, Nm
+I_SAFE_HOLD = N_I_ECU + 5  # s left holding the speed in the safe state
+I_IDLE = N_I_ECU + 6      # idle speed (safe-state ramp target), rpm
+I_SAFE_RATE = N_I_ECU + 7  # rpm/s
+I_PART = N_I_ECU + 8      # 0 both, 1 engine, 2 vehicle
+N_IN = N_I_ECU + 9
+
+PART_CODES = {"both": 0, "engine": 1, "vehicle": 2}
+DYNO_MODES = ("off", "speed", "torque", "vehicle")
+METHODS = {"euler": 0, "rk4": 1}
+
+#: Noise of the channels the executive itself produces: name -> (abs std, rel std).
+OWN_NOISE: dict[str, tuple[float, float]] = {"speed_rpm": (0.5, 0.0),
+                                             "vehicle_kmh": (0.03, 0.0)}
+
+
+# ==================================================================================================
+# The numba loop
+# ==================================================================================================
+@njit(cache=True)
+def run(n_steps: int, spt: int, method: int, dt: float, x: np.ndarray, u: np.ndarray,
+        y: np.ndarray, p: np.ndarray, ds: np.ndarray, vp: np.ndarray, es: np.ndarray,
+        flat: np.ndarray, index: np.ndarray, sc: np.ndarray, q: np.ndarray, drp: np.ndarray,
+        inp: np.ndarray, vdem: np.ndarray, ctr: np.ndarray) -> None:
+    """Advance the plant by ``n_steps`` base steps (all arrays updated in place).
+
+    ``ctr[0]`` counts base steps since the reset; the ECU / driver task runs before the base
+    step whenever ``ctr[0] % spt == 0``. ``vdem[k]`` is the vehicle speed demand of the k-th
+    task of this call (the last value is held), so a caller can feed a cycle at 100 Hz.
+    """
+    part = int(inp[I_PART] + 0.5)
+    dte = dt * spt
+    tick = 0
+    nv = vdem.shape[0]
+    for _ in range(n_steps):
+        if ctr[0] % spt == 0:
+            mode = int(inp[I_MODE] + 0.5)
+            vd = vdem[min(tick, nv - 1)] if nv > 0 else inp[I_VDEM]
+            inp[I_VDEM] = vd
+            tick += 1
+            safe = inp[I_SAFE]
+            # safe state: hold the speed, then ramp to idle
+            if safe > 0.5 and inp[I_SAFE_HOLD] > 0.0:
+                inp[I_SAFE_HOLD] -= dte
+                if inp[I_SAFE_HOLD] <= 0.0:
+                    ds[S_DYNO_TARGET] = inp[I_IDLE]
+                    ds[S_DYNO_RATE] = inp[I_SAFE_RATE]
+            n_e = ds[S_WE] / RPM
+            if part != 1 and int(inp[I_SRC] + 0.5) == SRC_DRIVER and \
+                    mode in (K_COUPLED, K_VEH_MALPHA, K_VEH_NALPHA, K_DYNO_SPEED):
+                driver_tick(q, drp, vp, flat, index, ds[S_V], vd, n_e,
+                            int(ds[S_CLST] + 0.5), dte, safe)
+                ds[S_GEAR] = q[Q_GEAR]
+                ds[S_CLPOS] = q[Q_CLUTCH]
+                ds[dl.S_BRAKE] = q[Q_BRAKE]
+            if part != 2:
+                pedal = q[Q_PEDAL] if int(inp[I_SRC] + 0.5) == SRC_DRIVER else inp[I_PEDAL]
+                ds[S_STARTER] = ecu_tick(es, inp, pedal, n_e, y, flat, index, sc, dte, u)
+        mode = int(inp[I_MODE] + 0.5)
+        if part == 2:
+            t_e = inp[I_EXT_T]
+        else:
+            eng.engine_step(x, u, ds[S_WE] / RPM, p, dt, method, y)
+            t_e = y[eng.Y_TORQUE_NM]
+        driveline_step(ds, vp, t_e, dt, method, mode, inp[I_DYNO_T], inp[I_EXT_N] * RPM)
+        ctr[0] += 1
+
+
+@njit(cache=True)
+def run_record(n_rec: int, steps_per_rec: int, spt: int, method: int, dt: float,
+               x: np.ndarray, u: np.ndarray, y: np.ndarray, p: np.ndarray, ds: np.ndarray,
+               vp: np.ndarray, es: np.ndarray, flat: np.ndarray, index: np.ndarray,
+               sc: np.ndarray, q: np.ndarray, drp: np.ndarray, inp: np.ndarray,
+               vdem: np.ndarray, ctr: np.ndarray, rec_y: np.ndarray, rec_u: np.ndarray,
+               rec_d: np.ndarray, rec_q: np.ndarray, rec_e: np.ndarray,
+               rec_ctr: np.ndarray) -> None:
+    """Run ``n_rec`` records of ``steps_per_rec`` steps, storing the state after each.
+
+    ``vdem`` holds one demand per ECU task for the whole call.
+    """
+    ticks_per_rec = steps_per_rec // spt
+    for k in range(n_rec):
+        a = k * ticks_per_rec
+        b = min(a + ticks_per_rec, vdem.shape[0])
+        run(steps_per_rec, spt, method, dt, x, u, y, p, ds, vp, es, flat, index, sc, q, drp,
+            inp, vdem[a:b], ctr)
+        rec_y[k, :] = y
+        rec_u[k, :] = u
+        rec_d[k, :] = ds
+        rec_q[k, :] = q
+        rec_e[k, :] = es
+        rec_ctr[k] = ctr[0]
+
+
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+@njit(cache=True)
+def _splitmix(z: np.uint64) -> np.uint64:
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def gauss(seed: int, counter: np.ndarray, n_ch: int, out: np.ndarray) -> None:
+    """Standard normal numbers ``out[k, c]`` keyed by ``(seed, counter[k], channel c)``."""
+    s = _splitmix(np.uint64(seed) + np.uint64(0x632BE59BD9B4E019))
+    for k in range(counter.shape[0]):
+        base = _splitmix(s ^ _splitmix(np.uint64(counter[k])))
+        for c in range(n_ch):
+            h1 = _splitmix(base + np.uint64(2 * c + 1))
+            h2 = _splitmix(h1 ^ np.uint64(0xD1B54A32D192ED03))
+            u1 = ((h1 >> np.uint64(11)) + np.uint64(1)) * (1.0 / 9007199254740993.0)
+            u2 = (h2 >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+            out[k, c] = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+# ==================================================================================================
+# numba cache coherence
+# ==================================================================================================
+_KERNEL_MODULES = ("plant.models.engine", "plant.models.combustion", "plant.models.presets",
+                   "plant.models.vehicle", "plant.models.driveline", "plant.models.driver",
+                   "plant.ecu.ecu", "plant.executive")
+_caches_checked = False
+
+
+def refresh_kernel_caches() -> int:
+    """Drop numba disk caches that are older than any kernel source file.
+
+    numba invalidates a cached function only when *its own* file changes, but the executive's
+    loop inlines functions from several modules (engine, driveline, driver, ECU). This drops
+    every cached kernel function whose cache index is older than the newest of those source
+    files, so an edited dependency is never run from a stale cache. Called once per process
+    by :class:`Plant`; returns the number of caches dropped.
+    """
+    global _caches_checked
+    if _caches_checked:
+        return 0
+    _caches_checked = True
+    import importlib
+    import os
+
+    mods = [importlib.import_module(m) for m in _KERNEL_MODULES
+            if importlib.util.find_spec(m) is not None]
+    newest = max(os.path.getmtime(m.__file__) for m in mods if getattr(m, "__file__", None))
+    dropped = 0
+    for m in mods:
+        for obj in list(vars(m).values()):
+            cache = getattr(obj, "_cache", None)
+            if cache is None or not hasattr(cache, "flush") or \
+                    getattr(obj, "__module__", None) != m.__name__:
+                continue
+            try:
+                index = cache._cache_file._index_path
+            except AttributeError:  # pragma: no cover - numba internals changed
+                continue
+            if os.path.exists(index) and os.path.getmtime(index) < newest:
+                cache.flush()
+                dropped += 1
+    if dropped:
+        log.info("dropped %d stale numba kernel caches", dropped)
+    return dropped
+
+
+# ==================================================================================================
+# State snapshot
+# ==================================================================================================
+@dataclass
+class PlantState:
+    """A full, copyable snapshot of a :class:`Plant` (for :meth:`Plant.reset`)."""
+
+    model: str
+    part: str
+    arrays: dict[str, np.ndarray]
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def copy(self) -> PlantState:
+        """Deep copy."""
+        return copy.deepcopy(self)
+
+
+_ARRAYS = ("x", "u", "y", "ds", "es", "q", "inp", "ctr")
+
+
+def _finite(name: str, value: object) -> float:
+    try:
+        f = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise SignalError(f"input {name!r}: value {value!r} is not a number",
+                          signal=name) from None
+    if not math.isfinite(f):
+        raise SignalError(f"input {name!r}: value {f} is not finite", signal=name)
+    return f
+
+
+# ==================================================================================================
+# The plant
+# ==================================================================================================
+class Plant:
+    """Engine + ECU + driveline + vehicle + driver plant, stepped at a fixed rate.
+
+    Parameters
+    ----------
+    model : str
+        Engine preset (:data:`plant.models.engine.PRESET_NAMES`); the vehicle is the preset's
+        default (:data:`plant.models.vehicle.MODEL_VEHICLE`).
+    part : {"both", "engine", "vehicle"}
+        What this process simulates (see the module docstring for the coupling).
+    calibration : EcuCalibration, CalibrationData, str or Path, optional
+        ECU calibration; default the shipped baseline. A
+        :class:`~plant.ecu.caldata.CalibrationData` (or a calibration file, read with
+        :func:`plant.ecu.formats.load_file`) may hold only some labels (e.g. the optimised
+        maps); the others are taken from the baseline.
+    seed : int
+        Seed of the measurement noise.
+    method : {"euler", "rk4"}
+        Integration method of engine and driveline.
+    dt_s : float
+        Base step (engine, crankshaft, driveline), default 1 ms.
+    ecu_period_s : float
+        ECU and driver task period, an integer multiple of ``dt_s`` (default 10 ms).
+    noise : bool
+        Add measurement noise in :meth:`measured` (:meth:`truth` is always noise-free).
+
+    Raises
+    ------
+    UnknownNameError
+        Unknown model, part or method (lists the valid ones).
+    ConfigError
+        Bad step sizes or calibration.
+    """
+
+    def __init__(self, model: str = "pc-2.0", *,
+                 part: Literal["both", "engine", "vehicle"] = "both",
+                 calibration: Any = None, seed: int = 0,
+                 method: Literal["euler", "rk4"] = "euler", dt_s: float = 1e-3,
+                 ecu_period_s: float = 1e-2, noise: bool = True) -> None:
+        if model not in eng.PRESET_NAMES:
+            raise UnknownNameError("engine model preset", str(model), eng.PRESET_NAMES)
+        if part not in PART_CODES:
+            raise UnknownNameError("plant part", str(part), PART_CODES)
+        if method not in METHODS:
+            raise UnknownNameError("integration method", str(method), METHODS)
+        dt_s = _finite("dt_s", dt_s)
+        ecu_period_s = _finite("ecu_period_s", ecu_period_s)
+        if not 1e-5 <= dt_s <= 5e-3:
+            raise ConfigError(f"dt_s={dt_s}: must be between 1e-5 and 5e-3 s (the explicit "
+                              "engine integration is not stable above ~5 ms)", key="dt_s")
+        spt = round(ecu_period_s / dt_s)
+        if spt < 1 or abs(spt * dt_s - ecu_period_s) > 1e-9 * max(1.0, ecu_period_s / dt_s):
+            raise ConfigError(f"ecu_period_s={ecu_period_s} must be an integer multiple of "
+                              f"dt_s={dt_s}", key="ecu_period_s")
+        if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {seed!r}", key="seed")
+        refresh_kernel_caches()
+        self.model = model
+        self.part = part
+        self.seed = int(seed)
+        self.method = method
+        self.dt_s = dt_s
+        self.ecu_period_s = ecu_period_s
+        self.noise = bool(noise)
+        self._spt = int(spt)
+        self._method = METHODS[method]
+        self._p = eng.preset(model)
+        pi = eng.PARAM_INDEX
+        self.vehicle = veh.vehicle_for_model(model)
+        self._vp = veh.pack(self.vehicle, float(self._p[pi["j_e"]]))
+        self.calibration = self._resolve_calibration(calibration)
+        self._flat, self._index, self._sc = ecu_mod.pack(self.calibration, self._p)
+        self._limits = ecu_mod.actuator_limits(self._p)
+        self._idle = float(self.calibration.IdleSpd_Set)
+        self._n_max = float(self._p[pi["n_max"]])
+        self._t_max = float(np.max(self.calibration.PedalToTrq_KF.z))
+        self._drp = drv.default_params(self._idle, self._n_max, self.vehicle.mass_kg)
+        self._channels = self._channel_table()
+        self._idle_state: PlantState | None = None
+        self._dyno_mode = "off"
+        self._dyno_value: float | None = None
+        # work arrays (replaced by reset)
+        self._x = np.zeros(eng.N_X)
+        self._u = np.zeros(eng.N_U)
+        self._y = np.zeros(eng.N_Y)
+        self._ds = dl.new_state()
+        self._es = ecu_mod.new_state(self._idle)
+        self._q = drv.new_state()
+        self._inp = np.zeros(N_IN)
+        self._ctr = np.zeros(1, dtype=np.int64)
+        self._empty = np.zeros(0)
+        self.reset()
+
+    # ------------------------------------------------------------------ configuration
+    def _resolve_calibration(self, calibration: Any) -> EcuCalibration:
+        base = ecu_mod.baseline_calibration(self.model)
+        if calibration is None:
+            return base
+        if isinstance(calibration, EcuCalibration):
+            if calibration.model != self.model:
+                log.warning("calibration was made for %s, running it on %s",
+                            calibration.model, self.model)
+            return calibration
+        if isinstance(calibration, str | Path):
+            from plant.ecu.formats import load_file
+
+            calibration = load_file(calibration)
+        from plant.ecu.caldata import CalibrationData
+        from plant.ecu.labels import SPEC, from_caldata
+
+        if not isinstance(calibration, CalibrationData):
+            raise ConfigError("calibration must be an EcuCalibration, a CalibrationData or a "
+                              f"file path, got {type(calibration).__name__}", key="calibration")
+        known = [n for n in calibration.names() if n in SPEC]
+        if not known:
+            raise ConfigError("calibration has none of the ECU's labels (e.g. SOI_Main_KF, "
+                              "TrqToFuel_KF)", key="calibration")
+        missing = [n for n in SPEC if n not in calibration]
+        if missing:
+            log.info("calibration lacks %d ECU labels, taken from the baseline: %s",
+                     len(missing), ", ".join(missing))
+        return from_caldata(calibration, base=base, model=self.model)
+
+    def _channel_table(self) -> list[tuple[str, str, int]]:
+        """(signal name, source array, index) for every channel of measured()."""
+        out: list[tuple[str, str, int]] = []
+        if self.part != "vehicle":
+            out.append(("speed_rpm", "ds", S_WE))
+            out.append(("torque_nm", "y", eng.Y_INDEX["torque_nm"]))
+            for k, f in enumerate(ecu_mod.FACTOR_ORDER):
+                out.append((f, "u", k))
+            for name in eng.Y_NAMES:
+                if name in signals.BY_NAME and name != "torque_nm":
+                    out.append((name, "y", eng.Y_INDEX[name]))
+        else:
+            out.append(("speed_rpm", "ds", S_WE))
+            out.append(("torque_nm", "ds", dl.S_TLOAD))
+        out.append(("pedal_pct", "pedal", 0))
+        out.append(("vehicle_kmh", "ds", S_V))
+        out.append(("gear", "ds", S_GEAR))
+        out.append(("clutch", "ds", S_CLPOS))
+        out.append(("brake_pct", "ds", dl.S_BRAKE))
+        return out
+
+    # ------------------------------------------------------------------ state
+    def reset(self, state: PlantState | str | None = None) -> None:
+        """Reset the plant.
+
+        Parameters
+        ----------
+        state : PlantState, "idle", "off" or None
+            None / ``"idle"``: engine running at idle (settled), vehicle at rest in neutral,
+            dyno off, no overrides, time 0. ``"off"``: engine stopped at 0 rpm (start it
+            with :meth:`start_engine`). A :class:`PlantState` from :meth:`snapshot` restores
+            that state exactly.
+        """
+        if state is None or (isinstance(state, str) and state == "idle"):
+            if self._idle_state is None:
+                self._idle_state = self._make_idle()
+            self._restore(self._idle_state)
+            return
+        if isinstance(state, str) and state == "off":
+            self._set_off()
+            return
+        if not isinstance(state, PlantState):
+            raise ConfigError(f"reset: state must be a snapshot() or 'idle'/'off', got "
+                              f"{type(state).__name__}", key="state")
+        if state.model != self.model or state.part != self.part:
+            raise ConfigError(f"reset: snapshot of a {state.model}/{state.part} plant cannot "
+                              f"restore a {self.model}/{self.part} plant", key="state")
+        self._restore(state)
+
+    def _set_off(self) -> None:
+        self._x = eng.init_state(self._p, 0.0)
+        self._u = np.array([0.0, *(ecu_mod.lookup2(self._flat, self._index, k, 0.0, 0.0)
+                                   for k in range(4))])
+        self._u[1:] = [min(max(v, self._limits[f][0]), self._limits[f][1])
+                       for v, f in zip(self._u[1:], ecu_mod.FACTOR_ORDER[1:], strict=True)]
+        self._y = np.zeros(eng.N_Y)
+        eng.engine_outputs(self._x, self._u, 0.0, self._p, self._y)
+        self._ds = dl.new_state()
+        self._es = ecu_mod.new_state(0.0)
+        self._q = drv.new_state()
+        self._inp = self._default_inputs()
+        self._ctr = np.zeros(1, dtype=np.int64)
+        self._dyno_mode = "off"
+        self._dyno_value = None
+        self._apply_mode()
+
+    def _default_inputs(self) -> np.ndarray:
+        inp = np.zeros(N_IN)
+        inp[I_SRC] = SRC_PEDAL  # pedal released: the idle controller has full authority
+        inp[I_SAFE_RAMP] = 0.5
+        inp[I_IDLE] = self._idle
+        inp[I_SAFE_RATE] = self.vehicle.safe_ramp_rpm_s
+        inp[I_PART] = PART_CODES[self.part]
+        inp[I_EXT_N] = self._idle
+        return inp
+
+    def _make_idle(self) -> PlantState:
+        """Settle the engine at idle (noise-free) and keep that as the default state."""
+        t0 = time.perf_counter()
+        self._set_off()
+        self._ds[S_WE] = self._idle * RPM
+        self._es = ecu_mod.new_state(self._idle)
+        if self.part != "vehicle":
+            t_fric = 0.0
+            fuel0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_FUEL, self._idle, t_fric)
+            egr0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_EGR, self._idle, 0.0)
+            vgt0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_VGT, self._idle, 0.0)
+            self._x = eng.init_state(self._p, self._idle, fuel_mg=fuel0, egr_pct=egr0,
+                                     vgt_pct=vgt0)
+            self._u[0] = fuel0
+            eng.engine_outputs(self._x, self._u, self._idle, self._p, self._y)
+            # integrator preset to the torque the engine needs to idle
+            self._es[ecu_mod.E_I] = min(max(-float(self._y[eng.Y_TORQUE_NM]), 0.0),
+                                        float(self.calibration.IdleTrq_Max))
+            self._step_raw(round(6.0 / self.dt_s))
+            if not math.isfinite(self._ds[S_WE]) or abs(self.speed_rpm - self._idle) > 50.0:
+                raise PlantError(f"{self.model}: engine does not settle at idle "
+                                 f"({self.speed_rpm:.0f} rpm after 6 s, set-point "
+                                 f"{self._idle:.0f} rpm)")
+        self._ctr[0] = 0
+        self._ds[dl.S_X] = 0.0
+        state = self.snapshot()
+        log.debug("%s/%s idle state settled in %.2f s wall", self.model, self.part,
+                  time.perf_counter() - t0)
+        return state
+
+    def snapshot(self) -> PlantState:
+        """Full state (arrays copied, plus the bench settings), for :meth:`reset`."""
+        arrays = {n: getattr(self, f"_{n}").copy() for n in _ARRAYS}
+        info = {"dyno_mode": self._dyno_mode, "dyno_value": self._dyno_value}
+        return PlantState(self.model, self.part, arrays, info)
+
+    def _restore(self, state: PlantState) -> None:
+        for n in _ARRAYS:
+            setattr(self, f"_{n}", state.arrays[n].copy())
+        self._dyno_mode = state.info.get("dyno_mode", "off")
+        self._dyno_value = state.info.get("dyno_value")
+
+    # ------------------------------------------------------------------ inputs
+    def set_inputs(self, *, dyno_mode: str | None = None, dyno_value: float | None = None,
+                   torque_demand_nm: float | None = None, pedal_pct: float | None = None,
+                   overrides: Mapping[str, float] | None = None,
+                   clear_overrides: Iterable[str] | bool = False,
+                   vehicle_speed_demand_kmh: float | None = None,
+                   engine_speed_rpm: float | None = None,
+                   engine_torque_nm: float | None = None) -> dict[str, list[str]]:
+        """Set bench inputs; arguments left at None keep their value.
+
+        Parameters
+        ----------
+        dyno_mode : {"off", "speed", "torque", "vehicle"}, optional
+            Bench control mode (see the module docstring).
+        dyno_value : float, optional
+            Speed set-point (rpm) in speed mode, load torque (Nm) in torque mode. Entering
+            speed mode without a value holds the current speed.
+        torque_demand_nm : float, optional
+            Engine torque demand to the ECU (makes the torque demand the active source).
+        pedal_pct : float, optional
+            Accelerator pedal (makes the pedal the active source).
+        overrides : mapping, optional
+            Calibration factor -> value (:data:`plant.signals.FACTORS`), merged into the
+            active overrides; the ECU uses them instead of its maps.
+        clear_overrides : bool or iterable of str
+            True clears every override, an iterable clears those factors (before
+            ``overrides`` is merged).
+        vehicle_speed_demand_kmh : float, optional
+            Driver's target speed (makes the driver model the active source).
+        engine_speed_rpm, engine_torque_nm : float, optional
+            ``part="vehicle"`` only: the engine's measured speed (M-alpha) / torque (n-alpha).
+
+        Returns
+        -------
+        dict
+            ``{"clamped": [...]}``: the signals whose value was clamped to its limits; in
+            the safe state also ``"ignored"``: the inputs that were not applied.
+
+        Raises
+        ------
+        SignalError
+            A NaN / infinite value (naming the input), or an unknown override factor
+            (listing the valid ones).
+        UnknownNameError
+            Unknown dyno mode.
+        """
+        clamped: list[str] = []
+        ignored: list[str] = []
+        # validate everything first: nothing is applied if anything is bad
+        vals: dict[str, float] = {}
+        for name, v in (("dyno_value", dyno_value), ("torque_demand_nm", torque_demand_nm),
+                        ("pedal_pct", pedal_pct),
+                        ("vehicle_speed_demand_kmh", vehicle_speed_demand_kmh),
+                        ("engine_speed_rpm", engine_speed_rpm),
+                        ("engine_torque_nm", engine_torque_nm)):
+            if v is not None:
+                vals[name] = _finite(name, v)
+        if dyno_mode is not None and dyno_mode not in DYNO_MODES:
+            raise UnknownNameError("dyno mode", str(dyno_mode), DYNO_MODES)
+        ovr: dict[str, float] = {}
+        if overrides:
+            if not isinstance(overrides, Mapping):
+                raise SignalError("overrides must be a mapping factor -> value",
+                                  signal="overrides")
+            signals.check_values(overrides, allowed=signals.FACTORS)
+            ovr = {k: float(v) for k, v in overrides.items()}
+        to_clear: list[str] = []
+        if clear_overrides is True:
+            to_clear = list(ecu_mod.FACTOR_ORDER)
+        elif clear_overrides not in (False, None):
+            if isinstance(clear_overrides, str):
+                clear_overrides = [clear_overrides]
+            to_clear = list(clear_overrides)  # type: ignore[arg-type]
+            for name in to_clear:
+                if name not in signals.FACTORS:
+                    raise SignalError(
+                        f"unknown override {name!r}; valid: {', '.join(signals.FACTORS)}",
+                        signal=name, valid=signals.FACTORS)
+
+        def clamp(sig: str, v: float, lo: float, hi: float) -> float:
+            if v < lo or v > hi:
+                clamped.append(sig)
+                log.warning("%s=%g clamped to [%g, %g]", sig, v, lo, hi)
+                return min(max(v, lo), hi)
+            return v
+
+        inp = self._inp
+        if self.safe:
+            for name in ("dyno_value", "torque_demand_nm", "pedal_pct",
+                         "vehicle_speed_demand_kmh"):
+                if name in vals:
+                    ignored.append(name)
+                    del vals[name]
+            if dyno_mode is not None:
+                ignored.append("dyno_mode")
+                dyno_mode = None
+            if ovr:
+                ignored.append("overrides")
+                ovr = {}
+        for name in to_clear:
+            inp[I_OVR_ON + ecu_mod.FACTOR_ORDER.index(name)] = 0.0
+        for name, v in ovr.items():
+            lo, hi = self._limits[name]
+            k = ecu_mod.FACTOR_ORDER.index(name)
+            inp[I_OVR_VAL + k] = clamp(name, v, lo, hi)
+            inp[I_OVR_ON + k] = 1.0
+        if "torque_demand_nm" in vals:
+            inp[I_TDEM] = clamp("torque_nm", vals["torque_demand_nm"], 0.0, self._t_max)
+            inp[I_SRC] = SRC_TORQUE
+        if "pedal_pct" in vals:
+            inp[I_PEDAL] = clamp("pedal_pct", vals["pedal_pct"], 0.0, 100.0)
+            inp[I_SRC] = SRC_PEDAL
+        if "vehicle_speed_demand_kmh" in vals:
+            inp[I_VDEM] = clamp("vehicle_kmh", vals["vehicle_speed_demand_kmh"], 0.0, 250.0)
+            inp[I_SRC] = SRC_DRIVER
+        if "engine_speed_rpm" in vals:
+            inp[I_EXT_N] = clamp("speed_rpm", vals["engine_speed_rpm"], 0.0,
+                                 signals.BY_NAME["speed_rpm"].high)
+        if "engine_torque_nm" in vals:
+            sig = signals.BY_NAME["torque_nm"]
+            inp[I_EXT_T] = clamp("torque_nm", vals["engine_torque_nm"], sig.low, sig.high)
+        if "dyno_value" in vals:
+            mode = dyno_mode or self._dyno_mode
+            v = vals["dyno_value"]
+            if mode == "speed":
+                v = clamp("speed_rpm", v, 0.0, self._n_max)
+            else:
+                v = clamp("torque_nm", v, -0.5 * self._t_max, 1.5 * self._t_max)
+            self._dyno_value = v
+        if dyno_mode is not None:
+            if dyno_mode != self._dyno_mode and "dyno_value" not in vals:
+                self._dyno_value = None
+            self._dyno_mode = dyno_mode
+        if dyno_mode is not None or "dyno_value" in vals:
+            self._apply_mode()
+        out: dict[str, list[str]] = {"clamped": sorted(set(clamped))}
+        if ignored:
+            out["ignored"] = ignored
+        return out
+
+    def _apply_mode(self) -> None:
+        mode, val = self._dyno_mode, self._dyno_value
+        inp, ds = self._inp, self._ds
+        if self.part == "vehicle":
+            inp[I_MODE] = K_VEH_MALPHA if mode == "vehicle" else K_VEH_NALPHA
+            return
+        if mode == "speed":
+            if inp[I_MODE] != K_DYNO_SPEED:
+                ds[S_DYNO_SET] = ds[S_WE] / RPM
+            ds[S_DYNO_TARGET] = ds[S_DYNO_SET] if val is None else val
+            ds[S_DYNO_RATE] = self.vehicle.dyno_ramp_rpm_s
+            inp[I_MODE] = K_DYNO_SPEED
+        elif mode == "torque" or (mode == "vehicle" and self.part == "engine"):
+            inp[I_MODE] = K_DYNO_TORQUE
+            inp[I_DYNO_T] = 0.0 if val is None else val
+        elif self.part == "engine":  # off: free engine
+            inp[I_MODE] = K_DYNO_TORQUE
+            inp[I_DYNO_T] = 0.0
+        else:
+            inp[I_MODE] = K_COUPLED
+
+    # ------------------------------------------------------------------ stepping
+    def _step_raw(self, n: int, vdem: np.ndarray | None = None) -> None:
+        run(int(n), self._spt, self._method, self.dt_s, self._x, self._u, self._y, self._p,
+            self._ds, self._vp, self._es, self._flat, self._index, self._sc, self._q,
+            self._drp, self._inp, self._empty if vdem is None else vdem, self._ctr)
+        if not (math.isfinite(self._ds[S_WE]) and math.isfinite(self._y[eng.Y_TORQUE_NM])
+                and math.isfinite(self._ds[S_V])):
+            raise PlantError(f"plant diverged at t={self.time_s:.3f} s (non-finite state)")
+
+    def step(self, n: int = 1) -> dict[str, float]:
+        """Advance ``n`` base steps and return :meth:`measured`.
+
+        Raises
+        ------
+        ConfigError
+            ``n`` is not a non-negative integer.
+        PlantError
+            The simulation diverged.
+        """
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+            raise ConfigError(f"step: n must be a non-negative integer, got {n!r}", key="n")
+        if n:
+            self._step_raw(int(n))
+        return self.measured()
+
+    def start_engine(self) -> None:
+        """Engage the starter (the ECU cranks until ``Start_SpdOff`` or gives up after 5 s)."""
+        if self.part == "vehicle":
+            raise PlantError("part='vehicle' has no engine to start")
+        self._inp[I_START_REQ] = 1.0
+        self._es[ecu_mod.E_START_T] = 0.0
+
+    # ------------------------------------------------------------------ outputs
+    def _truth_vector(self) -> np.ndarray:
+        src = {"ds": self._ds, "y": self._y, "u": self._u}
+        pedal = self._pedal()
+        out = np.empty(len(self._channels))
+        for k, (_, s, i) in enumerate(self._channels):
+            out[k] = pedal if s == "pedal" else src[s][i]
+        return self._convert(out[None, :])[0]
+
+    def _pedal(self) -> float:
+        if int(self._inp[I_SRC]) == SRC_DRIVER:
+            return float(self._q[Q_PEDAL])
+        if int(self._inp[I_SRC]) == SRC_PEDAL:
+            return float(self._inp[I_PEDAL])
+        return 0.0
+
+    def _convert(self, raw: np.ndarray) -> np.ndarray:
+        """Unit conversion of raw channel values (rad/s -> rpm, m/s -> km/h, 0..1 -> %)."""
+        out = raw.copy()
+        for k, (name, s, i) in enumerate(self._channels):
+            if s == "ds" and i == S_WE:
+                out[:, k] *= 1.0 / RPM
+            elif s == "ds" and i == S_V:
+                out[:, k] *= 3.6
+            elif s == "ds" and i == dl.S_BRAKE:
+                out[:, k] *= 100.0
+            elif name == "gear":
+                out[:, k] = np.round(out[:, k])
+        return out
+
+    def _noise_std(self) -> tuple[np.ndarray, np.ndarray]:
+        a = np.zeros(len(self._channels))
+        r = np.zeros(len(self._channels))
+        for k, (name, _, _) in enumerate(self._channels):
+            std = eng.NOISE_STD.get(name) or OWN_NOISE.get(name)
+            if std:
+                a[k], r[k] = std
+        return a, r
+
+    def _add_noise(self, values: np.ndarray, counters: np.ndarray) -> np.ndarray:
+        if not hasattr(self, "_nstd"):
+            self._nstd = self._noise_std()
+        a, r = self._nstd
+        z = np.empty(values.shape)
+        gauss(self.seed, counters.astype(np.int64), values.shape[1], z)
+        noisy = values + z * (a + r * np.abs(values))
+        # keep physical ranges (no negative concentrations, speeds)
+        for k, (name, _, _) in enumerate(self._channels):
+            if a[k] or r[k]:
+                sig = signals.BY_NAME[name]
+                np.clip(noisy[:, k], sig.low, sig.high, out=noisy[:, k])
+        return noisy
+
+    def truth(self) -> dict[str, float]:
+        """Noise-free values of every channel of :meth:`measured`, plus ``time_s``."""
+        vec = self._truth_vector()
+        out = {name: float(v) for (name, _, _), v in zip(self._channels, vec, strict=True)}
+        out["time_s"] = self.time_s
+        return out
+
+    def measured(self) -> dict[str, float]:
+        """Every measured signal (plant.signals names) with seeded noise, plus ``time_s``.
+
+        Engine channels, the actuator set-points the ECU applies (``fuel_mg``, ``soi_deg``,
+        ``rail_bar``, ``egr_pct``, ``vgt_pct``), ``pedal_pct`` and the vehicle side
+        (``vehicle_kmh``, ``gear``, ``clutch`` 0..1, ``brake_pct``). For ``part="vehicle"``
+        only the vehicle side, ``speed_rpm`` and ``torque_nm`` (the coupling set-points).
+        """
+        vec = self._truth_vector()
+        if self.noise:
+            vec = self._add_noise(vec[None, :], self._ctr)[0]
+        out = {name: float(v) for (name, _, _), v in zip(self._channels, vec, strict=True)}
+        out["time_s"] = self.time_s
+        return out
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """Names of the channels of :meth:`measured` (without ``time_s``)."""
+        return tuple(c[0] for c in self._channels)
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the reset, s."""
+        return float(self._ctr[0]) * self.dt_s
+
+    @property
+    def speed_rpm(self) -> float:
+        """True engine speed, rpm."""
+        return float(self._ds[S_WE]) / RPM
+
+    @property
+    def clutch_state(self) -> str:
+        """``"open"``, ``"slipping"`` or ``"locked"``."""
+        return ("open", "slipping", "locked")[int(self._ds[S_CLST] + 0.5)]
+
+    @property
+    def ecu_status(self) -> dict[str, float | str]:
+        """ECU internals: torque demand, idle PID, active limiter, fuel limits."""
+        es = self._es
+        lim = ("none", "full_load", "smoke", "governor")[int(es[ecu_mod.E_LIMIT] + 0.5)]
+        return {"torque_demand_nm": float(es[ecu_mod.E_TDEM]),
+                "driver_demand_nm": float(es[ecu_mod.E_TDRV]),
+                "idle_torque_nm": float(es[ecu_mod.E_TIDLE]),
+                "idle_active": bool(es[ecu_mod.E_ACTIVE] > 0.5),
+                "idle_integrator_nm": float(es[ecu_mod.E_I]),
+                "limiter": lim, "fuel_max_full_load_mg": float(es[ecu_mod.E_FMAX_FL]),
+                "fuel_max_smoke_mg": float(es[ecu_mod.E_FMAX_SMOKE]),
+                "starter": bool(self._ds[S_STARTER] > 0.5),
+                "overrides": {f: float(self._inp[I_OVR_VAL + k])
+                              for k, f in enumerate(ecu_mod.FACTOR_ORDER)
+                              if self._inp[I_OVR_ON + k] > 0.5}}
+
+    @property
+    def dyno_mode(self) -> str:
+        """Current bench control mode."""
+        return self._dyno_mode
+
+    @property
+    def limits(self) -> dict[str, tuple[float, float]]:
+        """Actuator limits: factor -> (low, high)."""
+        return dict(self._limits)
+
+    # ------------------------------------------------------------------ safe state
+    def enter_safe_state(self, fuel_ramp_s: float = 0.5) -> None:
+        """Latch the safe state: fuel ramped to zero, overrides dropped, the dyno holds the
+        speed during the ramp and then ramps to idle; the driver declutches and brakes.
+
+        Demand, dyno and override inputs are ignored until :meth:`clear_safe_state`.
+        """
+        ramp = _finite("fuel_ramp_s", fuel_ramp_s)
+        if ramp < 0:
+            raise ConfigError("fuel_ramp_s must not be negative", key="fuel_ramp_s")
+        inp = self._inp
+        if inp[I_SAFE] > 0.5:
+            return
+        log.warning("plant enters the safe state at t=%.3f s", self.time_s)
+        inp[I_SAFE] = 1.0
+        inp[I_SAFE_RAMP] = max(ramp, self.ecu_period_s)
+        inp[I_OVR_ON:I_OVR_ON + 5] = 0.0
+        inp[I_TDEM] = 0.0
+        inp[I_PEDAL] = 0.0
+        if self.part != "vehicle":
+            self._dyno_mode = "speed"
+            self._dyno_value = None
+            ds = self._ds
+            ds[S_DYNO_SET] = ds[S_WE] / RPM
+            ds[S_DYNO_TARGET] = ds[S_DYNO_SET]
+            ds[S_DYNO_RATE] = self.vehicle.dyno_ramp_rpm_s
+            inp[I_MODE] = K_DYNO_SPEED
+            inp[I_SAFE_HOLD] = max(ramp, self.ecu_period_s)
+
+    def clear_safe_state(self) -> None:
+        """Unlatch the safe state (the dyno keeps holding the speed it has reached)."""
+        if self._inp[I_SAFE] > 0.5:
+            log.info("plant safe state cleared at t=%.3f s", self.time_s)
+        self._inp[I_SAFE] = 0.0
+        self._inp[I_SAFE_HOLD] = 0.0
+
+    @property
+    def safe(self) -> bool:
+        """True while the safe state is latched."""
+        return bool(self._inp[I_SAFE] > 0.5)
