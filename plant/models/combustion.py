@@ -148,8 +148,9 @@ def soot(p, soi, rail, lam, x_oim, fuel_kg_h, w_eo):
     """Engine-out soot: returns ``(g/h, mg/m3)``."""
     if fuel_kg_h <= 0.0 or w_eo <= 1e-9:
         return 0.0, 0.0
-    o2 = max(x_oim, 1e-3) / p[P_X_OC]
-    lam_term = math.exp(-(min(lam, 20.0) - p[P_SOOT_LAM0]) / p[P_SOOT_LAMW]) + p[P_SOOT_BASE]
+    o2 = max(x_oim / p[P_X_OC], 0.5)  # bounded: no runaway in fuel-rich transients
+    lam_c = min(max(lam, 0.8), 20.0)
+    lam_term = math.exp(-(lam_c - p[P_SOOT_LAM0]) / p[P_SOOT_LAMW]) + p[P_SOOT_BASE]
     ei = (p[P_SOOT_C] * lam_term * (1.0 / o2) ** p[P_SOOT_B_EGR]
           * (p[P_RAIL_NOM] / max(rail, 50.0)) ** p[P_SOOT_C_RAIL]
           * math.exp(-p[P_SOOT_K_SOI] * (soi - p[P_SOI_NOM])))
