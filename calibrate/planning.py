@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import tempfile
@@ -115,6 +116,19 @@ def operating_points(campaign: cmp.Campaign) -> pd.DataFrame:
 _operating_points = operating_points
 
 
+def single_threaded_blas() -> contextlib.AbstractContextManager:
+    """Context limiting BLAS to one thread (threadpoolctl, when installed).
+
+    Plan generation multiplies many small matrices; on a loaded machine a multi-threaded BLAS
+    spends most of its time synchronising threads (measured 5-10x slower on 2 busy cores).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def plan_from_campaign(campaign: cmp.Campaign, *,
                        operating_points: pd.DataFrame | None = None) -> Plan:
     """Make the campaign's DoE plan.
@@ -132,9 +146,10 @@ def plan_from_campaign(campaign: cmp.Campaign, *,
         Stage 0, with ``meta["campaign"]`` and ``meta["campaign_hash"]`` set.
     """
     ops = operating_points if operating_points is not None else _operating_points(campaign)
-    plan = make_plan(factors(campaign), design_spec(campaign), operating_points=ops,
-                     constraints=constraints(campaign), seed=campaign.campaign.seed,
-                     global_ranges=dict(campaign.design.ranges) or None)
+    with single_threaded_blas():
+        plan = make_plan(factors(campaign), design_spec(campaign), operating_points=ops,
+                         constraints=constraints(campaign), seed=campaign.campaign.seed,
+                         global_ranges=dict(campaign.design.ranges) or None)
     plan.meta["campaign"] = campaign.campaign.name
     if campaign.source_hash:
         plan.meta["campaign_hash"] = campaign.source_hash

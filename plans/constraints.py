@@ -78,7 +78,9 @@ class LinearConstraint:
             return f"{_fmt(self.lower)} <= {expr} <= {_fmt(self.upper)}"
         if self.upper is not None:
             return f"{expr} <= {_fmt(self.upper)}"
-        return f"{expr} >= {_fmt(self.lower)}"
+        if self.lower is not None:
+            return f"{expr} >= {_fmt(self.lower)}"
+        return expr
 
     @property
     def label(self) -> str:

@@ -225,7 +225,7 @@ class Region:
         drawn: list[np.ndarray] = []
         m = max(4, math.ceil(math.log2(max(2, n_target - have))))
         for _ in range(max_rounds):
-            if have >= n_target:
+            if have >= n_target or (have == 0 and sum(len(d) for d in drawn) >= 2 ** 15):
                 break
             x = 2.0 * sob.random_base2(m) - 1.0 if not drawn else 2.0 * sob.random(2 ** m) - 1.0
             x = self.space.snap_coded(x)

@@ -73,15 +73,20 @@ def _inv(m: np.ndarray) -> np.ndarray:
     return np.linalg.inv(m)
 
 
+def _quad(f: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Row-wise quadratic forms ``f_i' a f_i``."""
+    return np.sum((f @ a) * f, axis=1)
+
+
 def _greedy_start(fc: np.ndarray, n: int, m0: np.ndarray, rng: np.random.Generator,
                   jitter: bool) -> np.ndarray:
     """Sequential D-optimal start: add the candidate of largest prediction variance."""
     p = fc.shape[1]
     ridge = 1e-6 * max(1.0, float(np.trace(m0)) / p) * np.eye(p)
     a = _inv(m0 + ridge + 1e-8 * np.eye(p))
+    d = _quad(fc, a)
     chosen = np.empty(n, dtype=int)
     for t in range(n):
-        d = np.einsum("ij,jk,ik->i", fc, a, fc)
         if jitter:
             top = np.argpartition(-d, min(4, len(d) - 1))[:5]
             j = int(rng.choice(top))
@@ -89,7 +94,9 @@ def _greedy_start(fc: np.ndarray, n: int, m0: np.ndarray, rng: np.random.Generat
             j = int(np.argmax(d))
         chosen[t] = j
         v = a @ fc[j]
-        a = a - np.outer(v, v) / (1.0 + fc[j] @ v)
+        denom = 1.0 + fc[j] @ v
+        a = a - np.outer(v, v) / denom
+        d = d - (fc @ v) ** 2 / denom
     return chosen
 
 
@@ -153,17 +160,18 @@ def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray 
         for it in range(1, max_iter + 1):  # noqa: B007 - reported
             a = _inv(m)
             fa = fc @ a
-            d_jj = np.einsum("ij,ij->i", fa, fc)
+            d_jj = np.sum(fa * fc, axis=1)
             fd = fc[idx]
-            d_ij = fd @ a @ fc.T
-            d_ii = np.einsum("ij,jk,ik->i", fd, a, fd)
+            d_ij = fd @ fa.T
+            d_ii = _quad(fd, a)
             if crit == "D":
                 gain = (1.0 + d_jj[None, :]) * (1.0 - d_ii[:, None]) + d_ij ** 2 - 1.0
             else:
                 b = a @ w @ a
-                b_jj = np.einsum("ij,jk,ik->i", fc, b, fc)
-                b_ij = fd @ b @ fc.T
-                b_ii = np.einsum("ij,jk,ik->i", fd, b, fd)
+                fb = fc @ b
+                b_jj = np.sum(fb * fc, axis=1)
+                b_ij = fd @ fb.T
+                b_ii = _quad(fd, b)
                 a_j = 1.0 + d_jj[None, :]
                 c = d_ij / a_j
                 denom = 1.0 - d_ii[:, None] + d_ij ** 2 / a_j
