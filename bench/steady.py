@@ -242,13 +242,14 @@ class SteadyStateDetector:
                               "measurement stream", key=str(exc.args[0])) from None
         if self.phase is Phase.WAITING:
             self._window.append((t, vec))
-            while self._window and self._window[0][0] < t - self.window_s:
+            # keep the sample at exactly t - window_s (sim times carry rounding errors)
+            while self._window and self._window[0][0] < t - self.window_s - 1e-6:
                 self._window.popleft()
             if t - self._last_check < self.check_every_s:
                 return self.phase
             self._last_check = t
             span = t - self._window[0][0]
-            if span < self.window_s * 0.98:
+            if span < self.window_s * 0.95:
                 return self.phase
             ok, ev = self._check(np.array([w[0] for w in self._window]),
                                  np.vstack([w[1] for w in self._window]), values)

@@ -129,30 +129,37 @@ class SyntheticPlant:
             self.overrides.update({k: float(v) for k, v in overrides.items()})
 
     def step(self, n=10):
-        import math
-
         from plant.errors import TransportError
 
         if self.fail_at and self.t >= self.fail_at[0]:
             self.fail_at.pop(0)
             raise TransportError("synthetic link down")
         for _ in range(max(1, n // 10)):
-            self.t += self.dt
-            soi = self.overrides.get("soi_deg", 4.0)
-            egr = self.overrides.get("egr_pct", 10.0)
-            eff = 1.0 - 0.004 * (soi - 4.0) ** 2
-            a = self.dt
-            self.speed += (self.speed_set - self.speed) * min(1.0, a / 0.1)
-            self.torque += (self.demand * eff - self.torque) * min(1.0, a / 0.05)
-            texh_ss = 250 + 1.5 * self.torque + 4 * egr - 6 * soi
-            if self.oscillate:
-                texh_ss += 30 * math.sin(2 * math.pi * 0.2 * self.t)
-            self.texh += (texh_ss - self.texh) * min(1.0, a / 0.8)
-            pcp_ss = 60 + 0.4 * self.torque + 6 * soi
-            self.pcp += (pcp_ss - self.pcp) * min(1.0, a / 0.02)
-            self.history.append((self.t, self.pcp, self.texh))
+            self._advance()
+        return self.measured()
+
+    def _advance(self):
+        import math
+
+        self.t += self.dt
+        soi = self.overrides.get("soi_deg", 4.0)
+        egr = self.overrides.get("egr_pct", 10.0)
+        eff = 1.0 - 0.004 * (soi - 4.0) ** 2
+        a = self.dt
+        demand = 0.0 if getattr(self, "_safe", False) else self.demand
+        self.speed += (self.speed_set - self.speed) * min(1.0, a / 0.1)
+        self.torque += (demand * eff - self.torque) * min(1.0, a / 0.05)
+        texh_ss = 250 + 1.5 * self.torque + 4 * egr - 6 * soi
+        if self.oscillate:
+            texh_ss += 30 * math.sin(2 * math.pi * 0.2 * self.t)
+        self.texh += (texh_ss - self.texh) * min(1.0, a / 0.8)
+        pcp_ss = 60 + 0.4 * self.torque + 6 * soi
+        self.pcp += (pcp_ss - self.pcp) * min(1.0, a / 0.02)
+        self.history.append((self.t, self.pcp, self.texh))
+
+    def measured(self):
         r = self.rng.normal(0.0, self.noise, 4)
-        values = {
+        return {
             "time_s": self.t, "speed_rpm": self.speed + 2 * r[0],
             "torque_nm": self.torque + r[1], "t_exh_c": self.texh + r[2],
             "pcp_bar": self.pcp + r[3], "fuel_mg": 0.25 * self.demand,
@@ -160,4 +167,57 @@ class SyntheticPlant:
             "soi_deg": self.overrides.get("soi_deg", 4.0),
             "egr_pct": self.overrides.get("egr_pct", 10.0),
         }
-        return values
+
+
+class SyntheticPlantModel(SyntheticPlant):
+    """The same synthetic engine behind the ``plant.executive.Plant`` API, so that a real
+    :class:`plant.server.PlantServer` (in-process, UDP) can serve it."""
+
+    dt_s = 0.01
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self._safe = False
+
+    @property
+    def time_s(self):
+        return self.t
+
+    @property
+    def safe(self):
+        return self._safe
+
+    def enter_safe_state(self, fuel_ramp_s=0.5):
+        self._safe = True
+
+    def clear_safe_state(self):
+        self._safe = False
+
+    def reset(self, state=None):
+        self.__init__(seed=0, noise=self.noise)
+
+    def snapshot(self):
+        return None
+
+    def truth(self):
+        return self.measured()
+
+    def set_inputs(self, *, dyno_mode=None, dyno_value=None, torque_demand_nm=None,
+                   pedal_pct=None, overrides=None, clear_overrides=False, **_):
+        if dyno_value is not None:
+            self.speed_set = float(dyno_value)
+        if torque_demand_nm is not None:
+            self.demand = float(torque_demand_nm)
+        if clear_overrides is True:
+            self.overrides = {}
+        elif clear_overrides:
+            for k in clear_overrides:
+                self.overrides.pop(k, None)
+        if overrides:
+            self.overrides.update({k: float(v) for k, v in overrides.items()})
+        return {"clamped": []}
+
+    def step(self, n=1):
+        for _ in range(n):
+            self._advance()
+        return self.measured()
