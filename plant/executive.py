@@ -226,9 +226,19 @@ def gauss(seed: int, counter: np.ndarray, n_ch: int, out: np.ndarray) -> None:
 # ==================================================================================================
 # numba cache coherence
 # ==================================================================================================
-_KERNEL_MODULES = ("plant.models.engine", "plant.models.combustion", "plant.models.presets",
-                   "plant.models.vehicle", "plant.models.driveline", "plant.models.driver",
-                   "plant.ecu.ecu", "plant.executive")
+#: module of numba kernel functions -> the kernel modules its functions inline
+_KERNEL_DEPS: dict[str, tuple[str, ...]] = {
+    "plant.models.presets": (),
+    "plant.models.combustion": ("plant.models.presets",),
+    "plant.models.engine": ("plant.models.combustion", "plant.models.presets"),
+    "plant.models.vehicle": (),
+    "plant.models.driveline": ("plant.models.vehicle",),
+    "plant.ecu.ecu": (),
+    "plant.models.driver": ("plant.ecu.ecu", "plant.models.driveline", "plant.models.vehicle"),
+    "plant.executive": ("plant.models.engine", "plant.models.combustion",
+                        "plant.models.presets", "plant.models.vehicle",
+                        "plant.models.driveline", "plant.ecu.ecu", "plant.models.driver"),
+}
 _caches_checked = False
 
 
@@ -246,13 +256,19 @@ def refresh_kernel_caches() -> int:
         return 0
     _caches_checked = True
     import importlib
+    import importlib.util
     import os
 
-    mods = [importlib.import_module(m) for m in _KERNEL_MODULES
-            if importlib.util.find_spec(m) is not None]
-    newest = max(os.path.getmtime(m.__file__) for m in mods if getattr(m, "__file__", None))
+    def mtime(name: str) -> float:
+        f = getattr(importlib.import_module(name), "__file__", None)
+        return os.path.getmtime(f) if f else 0.0
+
     dropped = 0
-    for m in mods:
+    for name, deps in _KERNEL_DEPS.items():
+        if importlib.util.find_spec(name) is None:
+            continue
+        m = importlib.import_module(name)
+        newest = max(mtime(d) for d in (name, *deps))
         for obj in list(vars(m).values()):
             cache = getattr(obj, "_cache", None)
             if cache is None or not hasattr(cache, "flush") or \
@@ -436,7 +452,7 @@ class Plant:
             for k, f in enumerate(ecu_mod.FACTOR_ORDER):
                 out.append((f, "u", k))
             for name in eng.Y_NAMES:
-                if name in signals.BY_NAME and name != "torque_nm":
+                if name in signals.BY_NAME and name not in ("torque_nm", "fuel_mg"):
                     out.append((name, "y", eng.Y_INDEX[name]))
         else:
             out.append(("speed_rpm", "ds", S_WE))

@@ -1,0 +1,232 @@
+"""Offline drive-cycle simulation (MIL): the plant's driver follows a cycle at 1 kHz.
+
+:func:`simulate_cycle` runs a :class:`plant.executive.Plant` (engine + ECU + driveline +
+vehicle + driver) over a shipped cycle and returns a :class:`CycleResult` with the recorded
+trace and a summary.
+
+Summary quantities
+------------------
+``distance_km``
+    Integrated vehicle speed.
+``fuel_l_100km``
+    Integrated fuel mass flow / fuel density (``FUEL_DENSITY_KG_L`` = 0.832 kg/L, EN 590
+    diesel at 15 degC) per distance.
+``co2_g_km``
+    Fuel mass x ``CO2_PER_FUEL`` = 3.16 kg CO2 per kg diesel (complete combustion of
+    CH1.86: 44.01 / (12.011 + 1.86 x 1.008) = 3.16) per distance.
+``nox_mg_km``, ``soot_mg_km``
+    Integrated engine-out NOx and soot mass flows per distance.
+``t_exh_max_c``
+    Maximum exhaust (turbine inlet) temperature, sensor signal.
+``tracking``
+    Share of the record samples (0..1) inside the regulation tolerance band
+    (+/- 2 km/h, +/- 1 s; :func:`plant.cycles.tracking_share`).
+``wall_s``
+    Wall-clock time of the simulation.
+
+The integrals use the noise-free truth, sampled at every record (``record_hz``, trapezoidal
+rule); the trace columns are the measured signals (with noise when ``noise=True``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+
+from plant.cycles import cycle_speed, load_cycle, tracking_share
+from plant.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: Diesel density, kg/L (EN 590 reference at 15 degC).
+FUEL_DENSITY_KG_L = 0.832
+#: CO2 per fuel mass, kg/kg (diesel, complete combustion).
+CO2_PER_FUEL = 3.16
+
+
+@dataclass
+class CycleResult:
+    """Result of :func:`simulate_cycle`.
+
+    Attributes
+    ----------
+    trace : pandas.DataFrame
+        One row per record: ``time_s``, ``speed_demand_kmh``, every measured channel of the
+        plant (``vehicle_kmh``, ``speed_rpm``, ``torque_nm``, ``gear``, ``clutch``, ...).
+    summary : dict
+        See the module docstring.
+    cycle : str
+        Cycle name.
+    model : str
+        Engine preset.
+    """
+
+    trace: pd.DataFrame
+    summary: dict[str, float]
+    cycle: str
+    model: str
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _integral(t: np.ndarray, v: np.ndarray) -> float:
+    if t.size < 2:
+        return 0.0
+    return float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)))
+
+
+def simulate_cycle(cycle: str = "wltc3b", model: str = "pc-2.0", *, calibration: Any = None,
+                   seed: int = 0, method: Literal["euler", "rk4"] = "euler",
+                   noise: bool = False, record_hz: float = 10.0,
+                   progress: Callable[[float, float], None] | None = None,
+                   dt_s: float = 1e-3, preview_s: float = 0.3) -> CycleResult:
+    """Drive a shipped cycle with the plant's driver and record the trace.
+
+    Parameters
+    ----------
+    cycle : str
+        ``"wltc3b"`` or ``"nedc"``.
+    model : str
+        Engine preset.
+    calibration : EcuCalibration, CalibrationData, str or Path, optional
+        ECU calibration (default the shipped baseline); see :class:`plant.executive.Plant`.
+    seed : int
+        Noise seed.
+    method : {"euler", "rk4"}
+        Integration method.
+    noise : bool
+        Measurement noise on the trace columns (the summary always uses the truth).
+    record_hz : float
+        Trace sample rate; must divide the ECU rate (100 Hz), e.g. 1, 2, 5, 10, 20, 50, 100.
+    progress : callable, optional
+        Called as ``progress(sim_time_s, total_s)`` about every 10 s of simulated time.
+    dt_s : float
+        Base step (1 ms).
+    preview_s : float
+        How far ahead on the trace the driver looks (a test driver watches the trace on the
+        driver's aid; 0 disables).
+
+    Returns
+    -------
+    CycleResult
+
+    Raises
+    ------
+    UnknownNameError
+        Unknown cycle or model (lists the valid names).
+    ConfigError
+        Bad ``record_hz`` / ``preview_s``.
+    """
+    from plant.executive import Plant, run_record
+
+    wall0 = time.perf_counter()
+    cyc = load_cycle(cycle)
+    if not (isinstance(record_hz, int | float) and math.isfinite(record_hz) and record_hz > 0):
+        raise ConfigError(f"record_hz must be a positive number, got {record_hz!r}",
+                          key="record_hz")
+    if not (math.isfinite(preview_s) and 0.0 <= preview_s <= 3.0):
+        raise ConfigError("preview_s must be between 0 and 3 s", key="preview_s")
+    plant = Plant(model, calibration=calibration, seed=seed, method=method, dt_s=dt_s,
+                  noise=noise)
+    ecu_hz = 1.0 / plant.ecu_period_s
+    ticks_per_rec = ecu_hz / record_hz
+    if abs(ticks_per_rec - round(ticks_per_rec)) > 1e-9 or round(ticks_per_rec) < 1:
+        raise ConfigError(f"record_hz={record_hz} must divide the ECU rate {ecu_hz:g} Hz",
+                          key="record_hz")
+    ticks_per_rec = round(ticks_per_rec)
+    spt = plant._spt
+    steps_per_rec = ticks_per_rec * spt
+    duration = float(cyc["time_s"].iloc[-1])
+    n_ticks = round(duration / plant.ecu_period_s)
+    n_rec = n_ticks // ticks_per_rec
+    t_tick = np.arange(n_ticks) * plant.ecu_period_s
+    vdem_all = cycle_speed(cyc, t_tick + preview_s)
+    plant.set_inputs(vehicle_speed_demand_kmh=float(vdem_all[0]))
+
+    chunk_rec = max(1, round(10.0 * record_hz))  # ~10 s of simulated time per call
+    ny, nu = plant._y.size, plant._u.size
+    rec = {"y": np.empty((n_rec, ny)), "u": np.empty((n_rec, nu)),
+           "ds": np.empty((n_rec, plant._ds.size)), "q": np.empty((n_rec, plant._q.size)),
+           "es": np.empty((n_rec, plant._es.size)), "ctr": np.empty(n_rec, dtype=np.int64)}
+    done = 0
+    while done < n_rec:
+        k = min(chunk_rec, n_rec - done)
+        a = done * ticks_per_rec
+        sl = slice(done, done + k)
+        run_record(k, steps_per_rec, spt, plant._method, plant.dt_s, plant._x, plant._u,
+                   plant._y, plant._p, plant._ds, plant._vp, plant._es, plant._flat,
+                   plant._index, plant._sc, plant._q, plant._drp, plant._inp,
+                   np.ascontiguousarray(vdem_all[a:a + k * ticks_per_rec]), plant._ctr,
+                   rec["y"][sl], rec["u"][sl], rec["ds"][sl], rec["q"][sl], rec["es"][sl],
+                   rec["ctr"][sl])
+        if not np.all(np.isfinite(rec["ds"][sl, 0])):
+            from plant.errors import PlantError
+
+            raise PlantError(f"simulation diverged near t={plant.time_s:.1f} s")
+        done += k
+        if progress is not None:
+            progress(plant.time_s, duration)
+
+    raw = plant_channels_raw(plant, rec)
+    truth = plant._convert(raw)
+    values = plant._add_noise(truth, rec["ctr"]) if noise else truth
+    t = rec["ctr"] * plant.dt_s
+    trace = pd.DataFrame(values, columns=list(plant.channels))
+    trace.insert(0, "time_s", t)
+    trace.insert(1, "speed_demand_kmh", cycle_speed(cyc, t))
+    tcol = {name: truth[:, k] for k, name in enumerate(plant.channels)}
+    wall = time.perf_counter() - wall0
+    summary = summarize(t, tcol, cyc)
+    summary["wall_s"] = wall
+    log.info("%s on %s: %.2f L/100 km, tracking %.1f %%, %.1f s wall", cycle, model,
+             summary["fuel_l_100km"], 100 * summary["tracking"], wall)
+    return CycleResult(trace=trace, summary=summary, cycle=cycle, model=model,
+                       info={"method": method, "seed": seed, "record_hz": record_hz,
+                             "dt_s": dt_s, "noise": noise, "preview_s": preview_s,
+                             "vehicle": plant.vehicle.name})
+
+
+def plant_channels_raw(plant: Any, rec: dict[str, np.ndarray]) -> np.ndarray:
+    """Raw channel matrix (records x channels) from recorded state arrays."""
+    from plant.ecu.ecu import I_PEDAL, I_SRC, SRC_DRIVER, SRC_PEDAL
+    from plant.models.driver import Q_PEDAL
+
+    src = int(plant._inp[I_SRC])
+    if src == SRC_DRIVER:
+        pedal = rec["q"][:, Q_PEDAL]
+    elif src == SRC_PEDAL:
+        pedal = np.full(rec["q"].shape[0], plant._inp[I_PEDAL])
+    else:
+        pedal = np.zeros(rec["q"].shape[0])
+    cols = []
+    for _, s, i in plant._channels:
+        cols.append(pedal if s == "pedal" else rec[s][:, i])
+    return np.column_stack(cols)
+
+
+def summarize(t: np.ndarray, ch: dict[str, np.ndarray], cyc: pd.DataFrame) -> dict[str, float]:
+    """Cycle summary from noise-free channels (see the module docstring)."""
+    dist_km = _integral(t, ch["vehicle_kmh"] / 3.6) / 1000.0
+    fuel_kg = _integral(t, ch["fuel_kg_h"] / 3600.0)
+    nox_g = _integral(t, ch["nox_g_h"] / 3600.0)
+    soot_g = _integral(t, ch["soot_g_h"] / 3600.0)
+    d = max(dist_km, 1e-9)
+    return {
+        "distance_km": dist_km,
+        "duration_s": float(t[-1]) if t.size else 0.0,
+        "fuel_kg": fuel_kg,
+        "fuel_l_100km": fuel_kg / FUEL_DENSITY_KG_L / d * 100.0,
+        "co2_g_km": fuel_kg * CO2_PER_FUEL * 1000.0 / d,
+        "nox_mg_km": nox_g * 1000.0 / d,
+        "soot_mg_km": soot_g * 1000.0 / d,
+        "t_exh_max_c": float(np.max(ch["t_exh_c"])) if t.size else float("nan"),
+        "tracking": tracking_share(cyc, t, ch["vehicle_kmh"]),
+        "max_speed_error_kmh": float(np.max(np.abs(ch["vehicle_kmh"] - cycle_speed(cyc, t))))
+        if t.size else 0.0,
+    }
