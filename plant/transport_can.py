@@ -46,6 +46,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 import math
+import socket
 import threading
 import time
 import urllib.parse
@@ -194,6 +195,20 @@ def make_bus(interface: str, channel: str | None = None, *, allow_remote: bool =
                           key="can") from exc
 
 
+#: Receive buffer asked for on socket-based buses: udp_multicast delivers every frame to
+#: every member, one's own included, so a small buffer overflows and drops the peer's frames.
+RECEIVE_BUFFER = 4 << 20
+
+
+def _enlarge_receive_buffer(bus: pycan.BusABC) -> None:
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if isinstance(sock, socket.socket):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER)
+        except OSError as exc:  # pragma: no cover - kernel limits
+            log.debug("cannot enlarge the CAN socket buffer: %s", exc)
+
+
 def _frame(name: str, data: bytes) -> pycan.Message:
     return pycan.Message(arbitration_id=codec.message(name).frame_id, data=data,
                          is_extended_id=False, is_fd=False)
@@ -209,6 +224,7 @@ class _BusMixin:
     def _open_bus(self) -> None:
         self._bus = make_bus(self.interface, self.channel, allow_remote=self.allow_remote,
                              **self.bus_kwargs)
+        _enlarge_receive_buffer(self._bus)
 
     def _shutdown_bus(self) -> None:
         bus, self._bus = self._bus, None
@@ -224,6 +240,8 @@ class _BusMixin:
         return self._bus
 
     def _recv_frame(self, timeout: float) -> pycan.Message | None:
+        """Next frame of the other direction; own frames (echoed by the medium), error and
+        remote frames are counted and skipped without waiting (the buffer is drained)."""
         bus = self._bus_or_raise()
         deadline = time.monotonic() + max(0.0, timeout)
         while True:
@@ -244,8 +262,6 @@ class _BusMixin:
                 if m is None or m.sender != self._own:
                     return msg
                 self.counters["own_echo"] += 1  # our own frame looped back by the medium
-            if time.monotonic() >= deadline:
-                return None
 
     def _send_frames(self, frames: Iterable[pycan.Message]) -> None:
         bus = self._bus_or_raise()
@@ -353,14 +369,24 @@ class CanServerTransport(_BusMixin, ServerTransport):
         Allow a udp_multicast group that is not interface-local.
     max_delta : int
         Counter tolerance of the command receiver (:class:`plant.can.E2EReceiver`).
+    max_stream_hz : float
+        Largest stream rate on the bus in wall time (default: the 10 ms cycle time). CAN cycle
+        times are real time: in the fast clock the plant publishes more often than this and
+        the surplus samples are skipped (counted as ``stream_skipped``); step replies are
+        always sent.
     """
 
     scheme = "can"
 
     def __init__(self, interface: str = DEFAULT_INTERFACE, channel: str | None = None, *,
                  bus_kwargs: Mapping[str, Any] | None = None, allow_remote: bool = False,
-                 max_delta: int = 2) -> None:
+                 max_delta: int = 2, max_stream_hz: float = 1000.0 / codec.FAST_MS) -> None:
+        if not (math.isfinite(max_stream_hz) and max_stream_hz > 0):
+            raise ConfigError(f"max_stream_hz must be positive, got {max_stream_hz}",
+                              key="max_stream_hz")
         super().__init__()
+        self.max_stream_hz = float(max_stream_hz)
+        self._last_stream = -math.inf
         self.interface = interface
         self.channel, self.bus_kwargs = _split_channel(interface, channel, bus_kwargs)
         self.allow_remote = allow_remote
@@ -534,6 +560,12 @@ class CanServerTransport(_BusMixin, ServerTransport):
 
     def _encode_measurement(self, measurement: P.Measurement
                             ) -> Iterable[tuple[list[pycan.Message], None]]:
+        now = time.monotonic()
+        # 0.8: tolerate the jitter of a realtime stream at exactly the maximum rate
+        if now - self._last_stream < 0.8 / self.max_stream_hz:
+            self.counters["stream_skipped"] += 1
+            return []
+        self._last_stream = now
         return [(self._measurement_frames(measurement, everything=False), None)]
 
     def _encode_reply(self, inbound: Inbound, reply: P.Reply
