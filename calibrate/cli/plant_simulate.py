@@ -1,0 +1,202 @@
+"""``calibrate plant simulate`` (drive cycle) and ``calibrate plant steady`` (one point).
+
+``simulate`` drives a shipped cycle with the plant's driver at 1 kHz and prints the cycle
+summary (fuel, CO2, NOx, soot, exhaust temperature, tracking, wall time); ``--out`` writes the
+trace (CSV or Parquet, atomically). ``steady`` prints every output signal of the noise-free
+steady state at one operating point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from calibrate.cli import add_json, emit
+from plant.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+OUT_SUFFIXES = (".csv", ".parquet")
+CYCLE_TITLES = {"wltc3b": "WLTC class 3b", "nedc": "NEDC"}
+
+
+def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add ``calibrate plant simulate`` and ``calibrate plant steady``."""
+    p = psub.add_parser(
+        "simulate", parents=[common], help="simulate a drive cycle (WLTC class 3b, NEDC)",
+        description="Drive a cycle with the plant's driver model (engine + ECU + driveline + "
+                    "vehicle at 1 kHz) and report fuel, CO2, NOx, soot, exhaust temperature "
+                    "and speed tracking.")
+    p.add_argument("--cycle", default="wltc3b", help="wltc3b (default) or nedc")
+    p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="write the trace to FILE (.csv or .parquet)")
+    p.add_argument("--cal", default=None, metavar="FILE",
+                   help="ECU calibration file (DCM, CDFX, CSV, JSON); labels it lacks come "
+                        "from the baseline")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--method", choices=("euler", "rk4"), default="euler",
+                   help="integration method (default euler)")
+    p.add_argument("--noise", action="store_true",
+                   help="measurement noise on the trace (the summary uses the truth)")
+    p.add_argument("--record-hz", type=float, default=10.0,
+                   help="trace sample rate, a divisor of 100 Hz (default 10)")
+    add_json(p)
+    p.set_defaults(func=run_simulate)
+
+    s = psub.add_parser(
+        "steady", parents=[common], help="steady-state engine outputs at one operating point",
+        description="Noise-free steady state of the engine at a speed and a torque (fuel "
+                    "solved for) or a fuel quantity; factors not given come from the "
+                    "baseline calibration.")
+    s.add_argument("--speed-rpm", type=float, required=True, help="engine speed, rpm")
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--torque-nm", type=float, help="brake torque to hold, Nm")
+    g.add_argument("--fuel-mg", type=float, help="injected fuel, mg/cycle/cylinder")
+    s.add_argument("--soi-deg", type=float, default=None, help="main injection timing, degCA")
+    s.add_argument("--rail-bar", type=float, default=None, help="rail pressure, bar")
+    s.add_argument("--egr-pct", type=float, default=None, help="EGR valve, %% (0 closed)")
+    s.add_argument("--vgt-pct", type=float, default=None, help="VGT position, %% (20 closed)")
+    s.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
+    add_json(s)
+    s.set_defaults(func=run_steady)
+
+
+# ------------------------------------------------------------------------------ simulate
+def _check_out(path: str | None) -> Path | None:
+    if path is None:
+        return None
+    out = Path(path)
+    if out.suffix.lower() not in OUT_SUFFIXES:
+        raise ConfigError(f"--out {path}: unknown trace format {out.suffix or '(none)'!r}; "
+                          f"valid: {', '.join(OUT_SUFFIXES)}", key="--out")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"--out {path}: directory {str(parent)!r} does not exist",
+                          key="--out")
+    if out.suffix.lower() == ".parquet":
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise ConfigError("--out .parquet needs pyarrow (pip install pyarrow)",
+                              key="--out") from None
+    return out
+
+
+def _write_trace(trace: Any, out: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent or ".")
+    os.close(fd)
+    try:
+        if out.suffix.lower() == ".csv":
+            trace.to_csv(tmp, index=False, float_format="%.6g")
+        else:
+            trace.to_parquet(tmp, index=False)
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    """Handler of ``calibrate plant simulate``."""
+    from plant.cycles import CYCLES, load_cycle
+    from plant.errors import UnknownNameError
+    from plant.models.engine import PRESET_NAMES
+    from plant.simulation import simulate_cycle
+
+    # resolve and check everything before the (long) run
+    if args.cycle not in CYCLES:
+        raise UnknownNameError("cycle", args.cycle, CYCLES)
+    if args.model not in PRESET_NAMES:
+        raise UnknownNameError("engine model preset", args.model, PRESET_NAMES)
+    if args.seed < 0:
+        raise ConfigError(f"--seed {args.seed}: must not be negative", key="--seed")
+    if not (math.isfinite(args.record_hz) and args.record_hz > 0):
+        raise ConfigError(f"--record-hz {args.record_hz}: must be a positive number",
+                          key="--record-hz")
+    out = _check_out(args.out)
+    calibration = None
+    if args.cal is not None:
+        from plant.ecu.formats import load_file
+
+        calibration = load_file(args.cal)
+    duration = float(load_cycle(args.cycle)["time_s"].iloc[-1])
+
+    bar = None
+    progress = None
+    if sys.stderr.isatty() and not getattr(args, "json", False):
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(duration), unit="s", desc=f"{args.cycle}", file=sys.stderr,
+                   leave=False)
+
+        def progress(t: float, total: float) -> None:
+            bar.update(round(t) - bar.n)
+    try:
+        result = simulate_cycle(args.cycle, args.model, calibration=calibration,
+                                seed=args.seed, method=args.method, noise=args.noise,
+                                record_hz=args.record_hz, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    if out is not None:
+        _write_trace(result.trace, out)
+    sm = result.summary
+    payload = {"cycle": args.cycle, "model": args.model, "method": args.method,
+               "seed": args.seed, "vehicle": result.info.get("vehicle"),
+               **{k: float(v) for k, v in sm.items()},
+               "out": str(out) if out else None, "cal": args.cal}
+    title = CYCLE_TITLES.get(args.cycle, args.cycle)
+    lines = [
+        f"{title} on {args.model} ({result.info.get('vehicle')}, {args.method}, 1 ms steps)",
+        f"  distance            {sm['distance_km']:9.2f} km",
+        f"  fuel                {sm['fuel_l_100km']:9.2f} L/100 km",
+        f"  CO2                 {sm['co2_g_km']:9.1f} g/km",
+        f"  NOx (engine-out)    {sm['nox_mg_km']:9.1f} mg/km",
+        f"  soot (engine-out)   {sm['soot_mg_km']:9.2f} mg/km",
+        f"  max exhaust temp    {sm['t_exh_max_c']:9.1f} degC",
+        f"  tracking            {100 * sm['tracking']:9.1f} % of time within +/-2 km/h, "
+        "+/-1 s",
+        f"  wall time           {sm['wall_s']:9.1f} s",
+    ]
+    if out is not None:
+        lines.append(f"  trace               {out} ({len(result.trace)} rows)")
+    emit(args, payload, "\n".join(lines))
+    return 0
+
+
+# ------------------------------------------------------------------------------ steady
+def run_steady(args: argparse.Namespace) -> int:
+    """Handler of ``calibrate plant steady``."""
+    from plant import signals, steady_state
+
+    kw: dict[str, Any] = {"speed_rpm": args.speed_rpm}
+    if args.torque_nm is not None:
+        kw["torque_nm"] = args.torque_nm
+    else:
+        kw["fuel_mg"] = args.fuel_mg
+    for f in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct"):
+        v = getattr(args, f)
+        if v is not None:
+            kw[f] = v
+    res = steady_state(args.model, **kw)
+    clamped = list(res.get("clamped", []))
+    values = {k: float(v) for k, v in res.items() if isinstance(v, int | float)
+              and not isinstance(v, bool)}
+    payload = {"model": args.model, **values, "clamped": clamped}
+    lines = [f"steady state of {args.model} at {args.speed_rpm:g} rpm"]
+    for k, v in values.items():
+        unit = signals.BY_NAME[k].unit if k in signals.BY_NAME else ""
+        desc = signals.BY_NAME[k].description if k in signals.BY_NAME else ""
+        lines.append(f"  {k:14s} {v:12.4g} {unit:6s} {desc}")
+    if clamped:
+        lines.append(f"  clamped to limits: {', '.join(clamped)}")
+    emit(args, payload, "\n".join(lines))
+    return 0
