@@ -44,6 +44,8 @@ Kind = Literal["value", "text", "boolean", "value_block", "curve", "map", "axis"
 KINDS: tuple[str, ...] = get_args(Kind)
 
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\[\]]*$")
+_CRIT = r"[A-Za-z_][A-Za-z0-9_.\[\]]*=[!#-~]+"
+_VARIANT_RE = re.compile(rf"^{_CRIT}(?: {_CRIT})*$")
 
 
 def check_name(name: object, what: str = "label name") -> str:
@@ -189,7 +191,9 @@ class Label:
     fixed : bool
         Fixed-axis curve or map (``FESTKENNLINIE`` / ``FESTKENNFELD``).
     variant : str
-        Variant-coding criteria, ``"Crit=Value Crit2=Value2"`` (DCM ``VAR``), or empty.
+        Variant-coding criteria, ``"Crit=Value Crit2=Value2"`` (DCM ``VAR``, CDFX
+        ``SW-VCD-CRITERION-VALUES``): single-blank separated pairs of an identifier and a value
+        of printable ASCII without blanks or quotes; or empty.
 
     Raises
     ------
@@ -217,6 +221,9 @@ class Label:
         for attr in ("unit", "long_name", "display_name"):
             _check_text(getattr(self, attr), attr, n, single_line=attr == "unit")
         _check_text(self.variant, "variant", n, single_line=True)
+        if self.variant and not _VARIANT_RE.match(self.variant):
+            raise ConfigError(f"label {n!r}: variant {self.variant!r} must be 'Crit=Value' "
+                              "pairs separated by single blanks", key=n)
         if self.function:
             check_name(self.function, f"function name of label {n!r}")
         if not isinstance(self.fixed, bool | np.bool_):
@@ -388,6 +395,11 @@ class CalibrationData:
                     if ax is not None and ax.name == label.name:
                         self._check_shared(other.name, ax, label)
         else:
+            if label.name in self._axis_users:
+                raise ConfigError(
+                    f"label {label.name!r} is a {label.kind}, but label "
+                    f"{self._axis_users[label.name][0]!r} uses it as its shared axis",
+                    key=label.name)
             for ax in (label.x, label.y):
                 if ax is None or not ax.name:
                     continue

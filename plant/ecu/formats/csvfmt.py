@@ -45,6 +45,7 @@ from __future__ import annotations
 import csv
 import io
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,10 +65,32 @@ HEADER = ["label", "kind", "role", "i", "j", "value", "unit", "axis"]
 _ATTR_ROLES = ("long_name", "function", "display_name", "variant", "fixed")
 
 
+class _Writer:
+    """csv.writer with LF line ends that also quotes a field holding a lone CR.
+
+    (The csv module quotes only the characters of its line terminator; a CR inside an unquoted
+    field would read back as a line break.)
+    """
+
+    def __init__(self, buf: io.StringIO) -> None:
+        self._plain = csv.writer(buf, lineterminator="\n")
+        self._quoted = csv.writer(buf, lineterminator="\n", quoting=csv.QUOTE_ALL)
+
+    def writerow(self, row: list) -> None:
+        if any("\r" in f for f in row if isinstance(f, str)):
+            self._quoted.writerow(row)
+        else:
+            self._plain.writerow(row)
+
+    def writerows(self, rows: Iterable[list]) -> None:
+        for row in rows:
+            self.writerow(row)
+
+
 def dumps(cal: CalibrationData) -> str:
     """Write ``cal`` as long-format CSV."""
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = _Writer(buf)
     w.writerow(HEADER)
     for name, (version, desc) in cal.functions.items():
         w.writerow([name, "function", "version", "", "", version, "", ""])

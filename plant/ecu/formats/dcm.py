@@ -408,8 +408,9 @@ def loads(text: str, source: str | None = None) -> CalibrationData:
     in_funcs: int | None = None
     seen_format = False
     group_blocks: list[tuple[Label, int, bool]] = []
-    for ln, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
+    # split on LF only: str.splitlines() would also split quoted text at U+2028, U+0085 ...
+    for ln, raw in enumerate(text.split("\n"), start=1):
+        line = raw.strip(" \t\r\f\v")
         if not line:
             continue
         c = line[0]

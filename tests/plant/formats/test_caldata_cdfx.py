@@ -163,9 +163,12 @@ def test_variant_criteria_round_trip_and_vcd_tree() -> None:
     text = cdfx.dumps(cal)
     assert "<CATEGORY>VCD</CATEGORY>" in text
     assert cdfx.loads(text)["V"].variant == "Eng=D20 Mkt=EU"
-    bad = CalibrationData([CalibrationData.value_label("V", 2.5, variant="free text")])
-    with pytest.raises(FormatError, match=r"variant 'free text' of label 'V'"):
-        cdfx.dumps(bad)
+    bad = _mutate("<SW-VALUE-CONT><UNIT-DISPLAY-NAME>rpm</UNIT-DISPLAY-NAME>",
+                  "<SW-VCD-CRITERION-VALUES><SW-VCD-CRITERION-VALUE><SW-VCD-CRITERION-REF>E"
+                  "</SW-VCD-CRITERION-REF><VT>two words</VT></SW-VCD-CRITERION-VALUE>"
+                  "</SW-VCD-CRITERION-VALUES><SW-VALUE-CONT>")
+    with pytest.raises(FormatError, match=r"variant 'E=two words' must be 'Crit=Value'"):
+        cdfx.loads(bad)
 
 
 def test_values_bit_exact() -> None:
