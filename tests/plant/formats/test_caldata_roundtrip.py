@@ -124,45 +124,9 @@ def test_control_characters_carried_where_possible(fmt: str) -> None:
     assert loads(dumps(cal, fmt), fmt).equals(cal)
 
 
-def every_kind() -> CalibrationData:
-    """One label of every kind, with every attribute set."""
-    cal = CalibrationData(functions={"AirPath": ("1.0", "Air path set-points"),
-                                     "InjTiming": ("2.0", "")},
-                          provenance={"tool": "hil-calibrate 0.1.0", "campaign": "golden",
-                                      "campaign_hash": "0123456789abcdef" * 4,
-                                      "model_hash": "fedcba9876543210" * 4})
-    common = {"function": "AirPath", "long_name": "long name with \"quotes\" & <xml>",
-              "display_name": "Disp.Name"}
-    cal.add(CalibrationData.value_label("EGR_Enable", 1.0, "-", variant="Eng=D20", **common))
-    cal.add(CalibrationData.text_label("SW_Version", "V1.2 \"beta\"\nline 2", **common))
-    cal.add(CalibrationData.boolean_label("DPF_Active", True, **common))
-    cal.add(CalibrationData.block_label("Cyl_Trim", [0.1, -0.2, 0.05, 1 / 3], "mg"))
-    cal.add(CalibrationData.block_label("Trim_Matrix", [[1, 2, 3], [4, 5, 6]], "%"))
-    speeds = np.arange(800.0, 4401.0, 400.0)
-    cal.add(CalibrationData.axis_label("Speed_Axis", speeds, "rpm",
-                                       long_name="shared speed axis"))
-    cal.add(CalibrationData.curve_label("Boost_CL", [1000, 2000, 3000], [1.1, 1.6, 2.2],
-                                        unit="bar", x_unit="rpm"))
-    cal.add(CalibrationData.curve_label("Coolant_Corr", [-20, 0, 40, 90], [1.3, 1.15, 1.02, 1],
-                                        x_unit="degC", fixed=True))
-    cal.add(CalibrationData.curve_label("Rail_CL", Axis(speeds, "rpm", "Speed_Axis"),
-                                        np.linspace(400, 1800, len(speeds)), unit="bar"))
-    cal.add(CalibrationData.map_label(
-        "SOI_Main_KF", [1000, 2000, 3000, 4000], [50, 150, 250],
-        [[2.0, 3.5, 5.0, 6.0], [1.0, 2.5, 4.0, 5.5], [0.0, 1.5, 3.0, 4.5]], unit="degCA",
-        x_unit="rpm", y_unit="Nm", long_name="Main injection timing", function="InjTiming"))
-    cal.add(CalibrationData.map_label("Smoke_Limit", [1000, 3000], [1.1, 1.4],
-                                      [[20, 40], [30, 60]], unit="mg", x_unit="rpm",
-                                      y_unit="-", fixed=True))
-    cal.add(CalibrationData.map_label("EGR_KF", Axis(speeds, "rpm", "Speed_Axis"), [0, 300],
-                                      np.arange(2 * len(speeds), dtype=float).reshape(2, -1)
-                                      * 0.7, unit="%", y_unit="Nm", **common))
-    return cal
-
-
 @pytest.mark.parametrize("fmt", FMTS)
-def test_every_kind_round_trip(fmt: str) -> None:
-    cal = every_kind()
+def test_every_kind_round_trip(fmt: str, every_kind: CalibrationData) -> None:
+    cal = every_kind
     if fmt == "dcm":
         with pytest.raises(FormatError, match="'DPF_Active' of kind 'boolean'"):
             dumps(cal, fmt)
@@ -205,23 +169,24 @@ def test_fifty_thousand_labels(big: CalibrationData, fmt: str, tmp_path: Path) -
 
 
 # -- registry and files ------------------------------------------------------------------------
-def test_registry_and_suffixes() -> None:
+def test_registry_and_suffixes(every_kind: CalibrationData) -> None:
     assert FMTS == ["cdfx", "csv", "dcm", "json"]
     assert [format_for_path(p) for p in ("a.DCM", "b.cdfx", "c.cdf", "d.csv", "e.json")] == [
         "dcm", "cdfx", "cdfx", "csv", "json"]
     with pytest.raises(UnknownNameError, match=r"unknown calibration format 'a2l'; valid: "
                                                r"cdfx, csv, dcm, json"):
-        dumps(every_kind(), "a2l")
+        dumps(every_kind, "a2l")
     with pytest.raises(UnknownNameError, match=r"suffix.*'.txt'"):
         format_for_path("x.txt")
 
 
-def test_dump_file_is_atomic_and_leaves_nothing_on_error(tmp_path: Path) -> None:
+def test_dump_file_is_atomic_and_leaves_nothing_on_error(tmp_path: Path,
+                                                         every_kind: CalibrationData) -> None:
     target = tmp_path / "cal.dcm"
     good = CalibrationData([CalibrationData.value_label("A", 1.0)])
     dump_file(good, target)
     before = target.read_bytes()
-    bad = every_kind()  # has a boolean: DCM cannot carry it
+    bad = every_kind  # has a boolean: DCM cannot carry it
     with pytest.raises(FormatError):
         dump_file(bad, target)
     assert target.read_bytes() == before
@@ -229,14 +194,15 @@ def test_dump_file_is_atomic_and_leaves_nothing_on_error(tmp_path: Path) -> None
     assert oct(target.stat().st_mode & 0o777) == oct(0o644)
 
 
-def test_dump_file_missing_directory(tmp_path: Path) -> None:
+def test_dump_file_missing_directory(tmp_path: Path, every_kind: CalibrationData) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        dump_file(every_kind(), tmp_path / "no" / "cal.json")
+        dump_file(every_kind, tmp_path / "no" / "cal.json")
 
 
-def test_load_file_explicit_format_and_missing(tmp_path: Path) -> None:
+def test_load_file_explicit_format_and_missing(tmp_path: Path,
+                                               every_kind: CalibrationData) -> None:
     p = tmp_path / "cal.txt"
-    p.write_text(dumps(every_kind(), "json"))
-    assert load_file(p, "json").equals(every_kind())
+    p.write_text(dumps(every_kind, "json"))
+    assert load_file(p, "json").equals(every_kind)
     with pytest.raises(FileNotFoundError):
         load_file(tmp_path / "none.dcm")
