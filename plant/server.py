@@ -388,6 +388,7 @@ class PlantServer:
         self.watchdog.trip(now)
         self.state = P.State.TRIPPED
         self.plant.enter_safe_state(fuel_ramp_s=self.config.fuel_ramp_s)
+        self._coupling_hook("safe")
         log.warning("watchdog tripped at %.3f s (%s time): no heartbeat for %.0f ms; plant in "
                     "safe state (latched until reset and arm)", now,
                     "sim" if self._sim_basis else "wall", self.watchdog.timeout_s * 1e3)
@@ -431,6 +432,7 @@ class PlantServer:
                 self.watchdog.disarm()
                 self.state = P.State.DISARMED
                 self.plant.enter_safe_state(fuel_ramp_s=self.config.fuel_ramp_s)
+                self._coupling_hook("safe")
             return P.Reply(c, body={"state": self.state.name.lower()})
         if isinstance(msg, P.Reset):
             if self.state == P.State.ARMED:
@@ -461,7 +463,13 @@ class PlantServer:
                 self.plant.clear_safe_state()
             self.watchdog.arm(self._now())
             self.state = P.State.ARMED
+            self._coupling_hook("arm")
         return P.Reply(c, body={"state": self.state.name.lower()})
+
+    def _coupling_hook(self, name: str) -> None:
+        hook = getattr(self.coupling, name, None) if self.coupling is not None else None
+        if hook is not None:
+            hook()
 
     def _refuse_unless_armed(self, c: int) -> P.Reply | None:
         if self.state == P.State.TRIPPED:
@@ -492,7 +500,9 @@ class PlantServer:
         result = self.plant.set_inputs(**kw) or {}
         self.watchdog.feed(self._now())
         self.revision += 1
-        body = {"revision": self.revision, "clamped": list(result.get("clamped", []))}
+        body = {k: list(v) for k, v in result.items()}
+        body["revision"] = self.revision
+        body.setdefault("clamped", [])
         return P.Reply(c, body=body)
 
     def _step(self, c: int, n: int) -> P.Reply:
