@@ -270,6 +270,7 @@ class _BusMixin:
                 bus.send(msg, timeout=0.1)
             except pycan.CanOperationError as exc:
                 raise TransportError(f"CAN send failed: {exc}") from exc
+            self.counters["tx_frames"] += 1
 
 
 def _split_channel(interface: str, channel: str | None,
@@ -313,8 +314,14 @@ def info_body(values: Mapping[str, float]) -> dict[str, Any]:
             "max_speedup": values.get("max_speedup", 0.0)}
 
 
-def _describe(interface: str, channel: str | None) -> str:
-    return f"can://{interface}/{channel or ''}"
+def _describe(interface: str, channel: str | None, params: Mapping[str, Any]) -> str:
+    """The address a client uses: ``can://interface/channel[?bus parameters]``."""
+    text = f"can://{interface}/{channel or ''}"
+    simple = {k: (str(v).lower() if isinstance(v, bool) else v) for k, v in params.items()
+              if isinstance(v, str | int | float | bool)}
+    if simple:
+        text += "?" + urllib.parse.urlencode(simple, safe=":")
+    return text
 
 
 # ---------------------------------------------------------------------------------------
@@ -409,7 +416,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
     @property
     def address(self) -> str:
         """``can://interface/channel``."""
-        return _describe(self.interface, self.channel)
+        return _describe(self.interface, self.channel, self.bus_kwargs)
 
     def _start_internal(self) -> None:
         self._open_bus()
@@ -558,6 +565,15 @@ class CanServerTransport(_BusMixin, ServerTransport):
             "PLANT_TIME", {"time_s": m.time_s, "state": int(m.state), "safe": float(m.safe)})))
         return out
 
+    def publish_all(self, measurement: P.Measurement) -> None:
+        """Send every measurement message of one sample now, closed by ``PLANT_TIME``.
+
+        Not rate-limited and without the periodic status frames (what a step reply sends).
+        """
+        self._check_open()
+        self._send(self._measurement_frames(measurement, everything=True), None)
+        self.counters["stream_tx"] += 1
+
     def _encode_measurement(self, measurement: P.Measurement
                             ) -> Iterable[tuple[list[pycan.Message], None]]:
         now = time.monotonic()
@@ -658,7 +674,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
     @property
     def address(self) -> str:
         """``can://interface/channel``."""
-        return _describe(self.interface, self.channel)
+        return _describe(self.interface, self.channel, self.bus_kwargs)
 
     def _start_internal(self) -> None:
         self._open_bus()

@@ -53,8 +53,8 @@ def can_server():
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = _read_line(proc, "listening can://", 60.0)
-        assert line == f"listening can://udp_multicast/{group}"
-        yield proc, f"can://udp_multicast/{group}?port={port}"
+        assert line == f"listening can://udp_multicast/{group}?port={port}"
+        yield proc, line.removeprefix("listening ")
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)

@@ -273,5 +273,7 @@ def test_addresses_and_local_groups():
         CanClientTransport("virtual", "x", key=b"secret")
     t = CanServerTransport("udp_multicast", "ff11::9?port=43999")
     assert t.channel == "ff11::9" and t.bus_kwargs == {"port": 43999}
+    assert t.address == "can://udp_multicast/ff11::9?port=43999"
+    assert parse_address(t.address) == ("udp_multicast", "ff11::9", {"port": 43999})
     with pytest.raises(ConfigError, match="unknown CAN interface"):
         CanServerTransport("nosuchbus", "x").start()
