@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from plans.constraints import Constraint, FeasibilityConstraint
+from plans.constraints import Constraint, FeasibilityConstraint, as_constraint
 from plans.designs import Region, _max_degree
 from plans.factors import FactorSpace
 from plans.generate import OPERATING_VARIABLES, _nearest_op, global_space
@@ -119,7 +119,8 @@ def augment(plan: Plan, n: int, *, method: str = "maximin",
                           f"{', '.join(METHODS)}", key="method")
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"number of new points must be a positive integer, got {n!r}")
-    cons = list(plan.constraints if constraints is None else constraints)
+    cons = [as_constraint(c) for c in (plan.constraints if constraints is None
+                                       else constraints)]
     if feasibility is not None:
         cons.append(FeasibilityConstraint(feasibility, name="feasibility model"))
     order = int(model_order or plan.meta.get("parameters", {}).get("model_order", 2))

@@ -276,6 +276,30 @@ def from_dict(d: Mapping) -> LinearConstraint | TableConstraint:
     raise ConfigError(f"unknown constraint kind {kind!r}; valid: linear, table")
 
 
+def as_constraint(obj: object) -> Constraint:
+    """Coerce ``obj`` to a plans constraint.
+
+    Accepts plans constraints, plain dicts (``kind`` = linear / table), objects with the same
+    attributes (e.g. the campaign's pydantic sections) and bare callables (feasibility
+    models).
+    """
+    if isinstance(obj, LinearConstraint | TableConstraint | FeasibilityConstraint):
+        return obj
+    if isinstance(obj, Mapping):
+        return from_dict(obj)
+    if hasattr(obj, "coefficients"):
+        return LinearConstraint(dict(obj.coefficients), upper=getattr(obj, "upper", None),
+                                lower=getattr(obj, "lower", None), name=getattr(obj, "name",
+                                                                                None))
+    if hasattr(obj, "breakpoints"):
+        return TableConstraint(obj.factor, obj.over, list(obj.breakpoints),
+                               low=getattr(obj, "low", None), high=getattr(obj, "high", None),
+                               name=getattr(obj, "name", None))
+    if callable(obj):
+        return FeasibilityConstraint(obj)
+    raise ConfigError(f"not a constraint: {obj!r}")
+
+
 def check_names(constraints: Iterable[Constraint], known: Iterable[str]) -> None:
     """Raise :class:`ConfigError` listing every constraint that uses an unknown name."""
     known = set(known)

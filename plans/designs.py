@@ -307,8 +307,12 @@ def classical(design_type: str, space: FactorSpace, *, order: int,
     k = len(space)
     if design_type == "full_factorial":
         levels = _levels_option(space, options, order)
-        idx = pyDOE3.fullfact(levels)
+        idx = pyDOE3.fullfact(levels).astype(int)
         x = -1.0 + 2.0 * idx / (np.array(levels) - 1.0)
+        for j, f in enumerate(space.factors):  # a discrete factor uses its own values
+            vals = f.values()
+            if vals is not None and len(vals) == levels[j]:
+                x[:, j] = (2.0 * (vals - f.low) / (f.high - f.low) - 1.0)[idx[:, j]]
     elif design_type == "fractional_factorial":
         if k < 3:
             raise ConfigError("fractional_factorial needs at least 3 factors (use "

@@ -147,6 +147,24 @@ class Factor:
                    step=d.get("step"), levels=tuple(levels) if levels is not None else None)
 
 
+def as_factor(obj: object, name: str | None = None) -> Factor:
+    """Coerce ``obj`` to a :class:`Factor`: a Factor, a dict, or an object with ``low``,
+    ``high`` (and optionally ``unit``, ``step``, ``levels``) such as the campaign's section,
+    named ``name``."""
+    if isinstance(obj, Factor):
+        return obj
+    if isinstance(obj, dict):
+        d = dict(obj)
+        d.setdefault("name", name)
+        return Factor.from_dict(d)
+    if hasattr(obj, "low") and hasattr(obj, "high"):
+        levels = getattr(obj, "levels", None)
+        return Factor(name=name or getattr(obj, "name", ""), low=obj.low, high=obj.high,
+                      unit=getattr(obj, "unit", None), step=getattr(obj, "step", None),
+                      levels=tuple(levels) if levels is not None else None)
+    raise ConfigError(f"not a factor: {obj!r}")
+
+
 class FactorSpace:
     """An ordered set of factors: coded <-> physical conversion and discrete snapping.
 

@@ -27,7 +27,7 @@ import pandas as pd
 
 from plans import constraints as _cons
 from plans.constraints import Constraint
-from plans.factors import Factor
+from plans.factors import Factor, as_factor
 from plans.plan import LEAD_COLUMNS, TAIL_COLUMNS, Plan
 from plant.errors import ConfigError, FormatError, PlanError
 
@@ -311,6 +311,15 @@ def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
                constraints: Iterable[Constraint] | None = None) -> None:
     """Validate ``plan`` against a campaign's factors and constraints.
 
+    Parameters
+    ----------
+    plan : Plan
+        The plan.
+    factors : sequence of Factor, or mapping of name to factor-like
+        The campaign's factors (plans Factors, or the campaign's ``factors`` table).
+    constraints : iterable, optional
+        Constraints (plans objects, the campaign's ``constraints`` list, dicts, callables).
+
     Raises
     ------
     PlanError
@@ -318,7 +327,10 @@ def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
         missing from the plan, a value outside its bounds or off its discrete grid, a violated
         constraint (each naming the point id and the column or constraint).
     """
-    fl = list(factors.values()) if isinstance(factors, Mapping) else list(factors)
+    if isinstance(factors, Mapping):
+        fl = [as_factor(f, str(n)) for n, f in factors.items()]
+    else:
+        fl = [as_factor(f) for f in factors]
     by = {f.name: f for f in fl}
     pts = plan.points
     problems: list[str] = []
@@ -343,7 +355,7 @@ def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
             off = np.flatnonzero(~f.on_grid(v) & np.isin(np.arange(len(v)), out, invert=True))
             problems.extend(f"point {int(ids[i])}: {n}={v[i]:g} is not one of the allowed "
                             f"values of the discrete factor" for i in off)
-    cons = list(constraints or [])
+    cons = [_cons.as_constraint(c) for c in (constraints or [])]
     if cons:
         known = set(pts.columns)
         usable = []

@@ -195,3 +195,49 @@ def test_infeasible_classical_points_are_replaced(factors, ops):
     assert len(plan.points) == 3 * 16
     assert feasible(plan.points, cons).all()
     assert plan.meta["notes"]["replaced_infeasible"] == 4  # egr=60 & vgt=90 corners
+
+
+def test_global_design_inside_a_full_load_curve(factors):
+    """Global scope: torque between 0 and a full-load curve over speed (table constraint)."""
+    from plans.constraints import TableConstraint
+    from plans.operating import explicit_points
+
+    ops = explicit_points([{"speed_rpm": s, "torque_nm": t} for s, t in
+                           ((1000, 20), (1000, 250), (3500, 20), (3500, 300))])
+    full_load = TableConstraint("torque_nm", "speed_rpm", [1000, 1750, 2500, 3500],
+                                high=[180, 320, 320, 240], name="full_load")
+    for t in ("lhs_maximin", "d_optimal", "sobol"):
+        plan = make_plan(factors, DesignSpec(type=t, points=40, scope="global",
+                                             candidates=2000),
+                         operating_points=ops, constraints=[full_load], seed=3)
+        pts = plan.points
+        assert full_load.satisfied(pts).all()
+        assert pts["speed_rpm"].between(1000, 3500).all()
+        assert pts["torque_nm"].nunique() > (2 if t == "d_optimal" else 20)
+        # the corner (1000 rpm, 250 Nm) is above full load: nothing goes there
+        assert not ((pts["speed_rpm"] < 1100) & (pts["torque_nm"] > 200)).any()
+
+
+def test_discrete_levels_factor_in_every_family(ops):
+    fs = [Factor("soi_deg", -2.0, 10.0), Factor("egr_pct", 0.0, 60.0, levels=(0, 20, 40, 60)),
+          Factor("vgt_pct", 25.0, 90.0)]
+    for t in ("full_factorial", "box_behnken", "ccf", "lhs_maximin", "d_optimal", "halton"):
+        plan = make_plan(fs, DesignSpec(type=t, points=20, candidates=1000),
+                         operating_points=ops, seed=1)
+        assert set(plan.points["egr_pct"]) <= {0.0, 20.0, 40.0, 60.0}, t
+    ff = make_plan(fs, DesignSpec(type="full_factorial", options={"levels": {"egr_pct": 4}}),
+                   operating_points=ops.head(1))
+    assert sorted(set(ff.points["egr_pct"])) == [0.0, 20.0, 40.0, 60.0]
+    assert len(ff.points) == 3 * 4 * 3
+
+
+def test_table_constraint_between_two_factors(factors, ops):
+    from plans.constraints import TableConstraint
+
+    tc = TableConstraint("vgt_pct", "egr_pct", [0, 60], low=[25, 25], high=[90, 50])
+    plan = make_plan(factors, DesignSpec(type="d_optimal", points=20, candidates=2000),
+                     operating_points=ops, constraints=[tc], seed=0)
+    assert tc.satisfied(plan.points).all()
+    # the optimal design uses the constraint boundary (the repaired grid points)
+    hi = np.interp(plan.points["egr_pct"], [0, 60], [90, 50])
+    assert np.isclose(plan.points["vgt_pct"], hi, atol=1e-6).sum() >= 3

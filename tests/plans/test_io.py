@@ -117,3 +117,17 @@ def test_toml_writer_round_trips():
     back = tomllib.loads(dumps_toml(data))
     data.pop("skip")
     assert back == data
+
+
+def test_check_plan_accepts_campaign_like_objects(plan):
+    from types import SimpleNamespace as Ns
+
+    facs = {"soi_deg": Ns(low=-2.0, high=10.0, unit=None, step=None, levels=None),
+            "rail_bar": Ns(low=500.0, high=1900.0, unit=None, step=50.0, levels=None),
+            "egr_pct": Ns(low=0.0, high=60.0, unit=None, step=None, levels=None),
+            "vgt_pct": Ns(low=25.0, high=80.0, unit=None, step=None, levels=None)}
+    cons = [Ns(kind="linear", coefficients={"egr_pct": 1.0, "vgt_pct": 0.6}, upper=95.0,
+               lower=None, name="egr_vgt")]
+    with pytest.raises(PlanError) as ei:
+        check_plan(plan, facs, cons)
+    assert all("vgt_pct" in p and "outside 25..80" in p for p in ei.value.problems)
