@@ -332,7 +332,7 @@ def _command_messages() -> list[MessageDef]:
     p.add(_uint, "dyno_mode", 3, "Dyno mode (0 keeps the current one)", choices=DYNO_MODE_NAMES)
     p.add(_flag, "dyno_value_valid", "dyno_value is given")
     p.add(FieldDef, "dyno_value", 17, scale=0.1, offset=-1000.0, minimum=-1000.0,
-          maximum=8000.0, unit="rpm|Nm",
+          maximum=8000.0, unit="rpm/Nm",
           comment="Dyno set-point: speed in rpm (speed mode) or load torque in Nm (torque mode)")
     msgs.append(MessageDef("BENCH_DYNO", 0x110, "BENCH", "setpoint", None, tuple(p.fields),
                            "Set-point frame: dyno mode and value"))
