@@ -20,7 +20,7 @@ from plans.designs import Region, _max_degree
 from plans.factors import FactorSpace
 from plans.generate import OPERATING_VARIABLES, _nearest_op, global_space
 from plans.metrics import quality, summarise
-from plans.optimal import exchange, maximin_select, model_matrix, model_terms
+from plans.optimal import exchange, maximin_select, min_dist_to, model_matrix, model_terms
 from plans.ordering import order_points
 from plans.plan import Plan
 from plant.errors import ConfigError, PlanError
@@ -61,11 +61,9 @@ def _nn_exclusion(cand: np.ndarray, good: np.ndarray, bad: np.ndarray) -> np.nda
     """Mask of candidates whose nearest known point is feasible (True = usable)."""
     if len(bad) == 0:
         return np.ones(len(cand), dtype=bool)
-    db = np.min(np.sum((cand[:, None, :] - bad[None, :, :]) ** 2, axis=2), axis=1)
     if len(good) == 0:
         return np.zeros(len(cand), dtype=bool)
-    dg = np.min(np.sum((cand[:, None, :] - good[None, :, :]) ** 2, axis=2), axis=1)
-    return dg < db
+    return min_dist_to(cand, good) < min_dist_to(cand, bad)
 
 
 def augment(plan: Plan, n: int, *, method: str = "maximin",

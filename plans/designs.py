@@ -235,16 +235,24 @@ class Region:
             have += int(ok.sum())
             frac = max(have / sum(len(d) for d in drawn) if drawn else 1.0, 1e-4)
             m = min(20, max(m, math.ceil(math.log2(max(2, (n_target - have) / frac)))))
-        cand = np.unique(np.round(np.vstack(pool), 12), axis=0)
-        if len(cand) == 0:
+        base_ok = np.unique(np.round(pool[0], 12), axis=0)
+        rest = (np.unique(np.round(np.vstack(pool[1:]), 12), axis=0) if len(pool) > 1
+                else np.zeros((0, k)))
+        if len(base_ok) + len(rest) == 0:
             sample = np.vstack([base, *drawn])
             labels = explain_empty(self.physical(sample), list(self.constraints))
             raise PlanError(f"no feasible point{self.where}: constraint(s) "
                             f"{'; '.join(repr(s) for s in labels) or 'combined'} leave the "
                             "design region empty")
-        if len(cand) > n_target:
-            # keep the grid / boundary points, thin the rest at random
-            cand = cand[np.sort(rng.choice(len(cand), n_target, replace=False))]
+        # keep the grid and boundary points (extremes matter for optimal designs) and fill
+        # up with sequence points, thinning at random where there are more than needed
+        if len(base_ok) >= n_target:
+            cand = base_ok[np.sort(rng.choice(len(base_ok), n_target, replace=False))]
+        else:
+            need = n_target - len(base_ok)
+            if len(rest) > need:
+                rest = rest[np.sort(rng.choice(len(rest), need, replace=False))]
+            cand = np.unique(np.vstack([base_ok, rest]), axis=0)
         return cand
 
     def center(self, rng: np.random.Generator, cand: np.ndarray | None = None) -> np.ndarray:

@@ -210,6 +210,26 @@ def _dedupe_start(idx: np.ndarray, big_n: int, rng: np.random.Generator) -> np.n
     return out
 
 
+def sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared Euclidean distances between the rows of ``a`` (m, k) and ``b`` (n, k)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    d = np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :] - 2.0 * (a @ b.T)
+    return np.maximum(d, 0.0)
+
+
+def min_dist_to(a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """For every row of ``a``: distance to the nearest row of ``b`` (inf when ``b`` is
+    empty)."""
+    a = np.asarray(a, dtype=float)
+    if len(b) == 0:
+        return np.full(len(a), np.inf)
+    out = np.empty(len(a))
+    for s in range(0, len(a), chunk):
+        out[s:s + chunk] = np.sqrt(sq_dist(a[s:s + chunk], b).min(axis=1))
+    return out
+
+
 def min_distance(x: np.ndarray) -> float:
     """Smallest pairwise Euclidean distance of the rows of ``x`` (inf with < 2 rows)."""
     x = np.asarray(x, dtype=float)
@@ -239,9 +259,7 @@ def maximin_select(cand: np.ndarray, n: int, *, fixed: np.ndarray | None = None,
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     fixed = np.zeros((0, cand.shape[1])) if fixed is None else np.asarray(fixed, dtype=float)
     if len(fixed):
-        dmin = np.sqrt(np.min(np.sum((cand[:, None, :] - fixed[None, :, :]) ** 2, axis=2),
-                              axis=1)) if big_n * len(fixed) <= 4e6 else _chunked_min(cand,
-                                                                                        fixed)
+        dmin = min_dist_to(cand, fixed)
         first = int(np.argmax(dmin))
     else:
         first = int(rng.integers(big_n))
@@ -254,9 +272,8 @@ def maximin_select(cand: np.ndarray, n: int, *, fixed: np.ndarray | None = None,
         dmin = np.minimum(dmin, np.sqrt(np.sum((cand - cand[j]) ** 2, axis=1)))
     idx = np.array(chosen, dtype=int)
     # exchange refinement
-    dc = np.sqrt(np.sum((cand[:, None, :] - cand[idx][None, :, :]) ** 2, axis=2))  # (N, n)
-    df = (np.sqrt(np.sum((cand[:, None, :] - fixed[None, :, :]) ** 2, axis=2)).min(axis=1)
-          if len(fixed) else np.full(big_n, np.inf))
+    dc = np.sqrt(sq_dist(cand, cand[idx]))  # (N, n)
+    df = min_dist_to(cand, fixed)
     for _ in range(max_iter):
         sub = dc[idx]  # (n, n) distances among chosen
         sub = sub.copy()
@@ -279,15 +296,6 @@ def maximin_select(cand: np.ndarray, n: int, *, fixed: np.ndarray | None = None,
         if not improved:
             break
     return idx
-
-
-def _chunked_min(a: np.ndarray, b: np.ndarray, chunk: int = 2048) -> np.ndarray:
-    out = np.empty(len(a))
-    for s in range(0, len(a), chunk):
-        blk = a[s:s + chunk]
-        out[s:s + chunk] = np.sqrt(np.min(np.sum((blk[:, None, :] - b[None, :, :]) ** 2,
-                                                 axis=2), axis=1))
-    return out
 
 
 def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 30.0,
