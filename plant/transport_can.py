@@ -68,6 +68,8 @@ DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"
 DEFAULT_INTERFACE = "udp_multicast"
 #: Idle time after which a receiver forgets a message's counter history (a restarted peer).
 IDLE_RESET_S = 2.0
+#: Staged set-point frames older than this (wall time) are not applied.
+STAGE_TIMEOUT_S = 1.0
 
 _CMD_OF: dict[type, str] = {
     P.Hello: "hello", P.Arm: "arm", P.Disarm: "disarm", P.Reset: "reset",
@@ -503,19 +505,23 @@ class CanServerTransport(_BusMixin, ServerTransport):
 
     def _setpoint(self, req: int, mask: int) -> P.SetPoint:
         txn = req & 0xF
+        now = time.monotonic()
         frames: list[codec.Frame] = []
         missing = 0
         for i, name in enumerate(codec.SETPOINT_MESSAGES):
             if not mask >> i & 1:
                 continue
             got = self._staged.get(name)
-            if got is None or got[0].txn != txn:
+            if got is None or got[0].txn != txn or now - got[1] > STAGE_TIMEOUT_S:
                 missing |= 1 << i
             else:
                 frames.append(got[0])
         if mask >> len(codec.SETPOINT_MESSAGES):
             raise FrameError("payload", f"set-point mask 0x{mask:X} names unknown frames")
         if missing:
+            # the frames of a failed transaction are dropped: never applied later
+            for name in [n for n, (fr, _) in self._staged.items() if fr.txn == txn]:
+                del self._staged[name]
             self._missing = missing
             raise FrameError("incomplete", f"set-point transaction {txn}: staged frames "
                              f"missing (mask 0x{missing:X})")

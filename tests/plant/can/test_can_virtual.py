@@ -158,6 +158,10 @@ def test_partial_setpoint_and_bad_frames_change_nothing(no_thread_leak):
             rep = bench.reply(3)
             assert rep["code"] == P.Code.BAD_REQUEST
             assert rep["detail"] == mask & ~(1 << codec.SETPOINT_MESSAGES.index(pairs[0][0]))
+            # the frames of the failed transaction are dropped, even when txn 3 comes again
+            bench.send(pairs[1][0], pairs[1][1], txn=3)
+            bench.command("set", 19, mask)
+            assert bench.reply(19)["code"] == P.Code.BAD_REQUEST
             # a staged frame of another transaction does not complete this one
             bench.send(pairs[1][0], pairs[1][1], txn=9)
             bench.command("set", 4, mask)
@@ -187,7 +191,7 @@ def test_partial_setpoint_and_bad_frames_change_nothing(no_thread_leak):
             stats = srv.transports[0].stats()
             assert stats["rejected.dlc"] == 1 and stats["rejected.crc"] == 1
             assert stats["rejected.repeated"] == 1 and stats["rejected.unknown_id"] == 1
-            assert stats["rejected.incomplete"] == 2
+            assert stats["rejected.incomplete"] == 3
         finally:
             bench.close()
 
