@@ -191,6 +191,8 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
               seed: int = 0) -> Path:
     """Pair plot of the design's two-factor projections, infeasible region shaded.
 
+    A global design also shows speed and torque (its operating variables).
+
     For every factor pair the shading is the share of random points (other factors and the
     operating point drawn at random) in each cell that violate a constraint: dark where the
     pair's values are infeasible whatever the other factors are. Points are coloured by
@@ -199,7 +201,12 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
     import matplotlib
     from matplotlib.figure import Figure  # no pyplot: renders with the Agg canvas
 
-    names = plan.factor_names
+    variables = list(plan.factors)
+    if plan.scope == "global" and plan.meta.get("variables"):
+        variables = [Factor(v, float(lo), float(hi), unit=SIGNALS[v].unit if v in SIGNALS
+                            else None) for v, (lo, hi) in plan.meta["variables"].items()
+                     ] + variables
+    names = [f.name for f in variables]
     k = len(names)
     out = Path(path)
     if k < 2:
@@ -213,7 +220,7 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
     cmap = matplotlib.colormaps["viridis"]
     colours = {o: cmap(i / max(1, len(ops) - 1)) for i, o in enumerate(ops)}
     markers = ["o", "^", "s", "D", "v", "P", "X"]
-    by = {f.name: f for f in plan.factors}
+    by = {f.name: f for f in variables}
     for r in range(m):
         for c in range(m):
             ax = axes[r][c]

@@ -113,7 +113,9 @@ def test_missing_campaign_file(capsys, tmp_path):
 def test_operating_grid_and_global_scope(tmp_path):
     text = _campaign_text(**{"candidates = 10000": "candidates = 1500",
                              'scope = "local"': 'scope = "global"',
-                             "points = 30  ": "points = 60  "})
+                             "points = 30  ": "points = 60  ",
+                             "candidates = 1500": "candidates = 1500\n"
+                                                  "ranges = { speed_rpm = [1000.0, 3500.0] }"})
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
     text = head + ("[operating_grid]\nspeed_rpm = [1250.0, 2000.0, 3000.0]\n"
                    "torque_nm = [40.0, 200.0]\n\n# ---- the design") + tail
@@ -122,9 +124,13 @@ def test_operating_grid_and_global_scope(tmp_path):
     assert len(ops) == 6 and ops["weight"].sum() == pytest.approx(1)
     plan = planning.plan_from_campaign(camp)
     assert len(plan) == 60 and plan.scope == "global"
-    assert plan.points["speed_rpm"].between(1250, 3000).all()
+    assert plan.points["speed_rpm"].between(1000, 3500).all()
+    assert plan.points["speed_rpm"].min() < 1250 and plan.points["speed_rpm"].max() > 3000
+    assert plan.points["torque_nm"].between(40, 200).all()
     assert plan.points["speed_rpm"].nunique() > 30  # speed is a design variable
     assert plan.meta["quality"]["summary"]["n_parameters"] == 28
+    png = planning.plot_plan(plan, tmp_path / "g.png")
+    assert png.stat().st_size > 10_000
 
 
 def test_operating_cycle_uses_the_plant_simulation(monkeypatch):
