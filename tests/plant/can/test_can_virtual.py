@@ -281,3 +281,20 @@ def test_addresses_and_local_groups():
     assert parse_address(t.address) == ("udp_multicast", "ff11::9", {"port": 43999})
     with pytest.raises(ConfigError, match="unknown CAN interface"):
         CanServerTransport("nosuchbus", "x").start()
+
+
+class _BusOff:
+    state = pycan.BusState.ERROR
+
+    def recv(self, timeout=None):  # pragma: no cover - never reached
+        return None
+
+
+def test_bus_off_state_is_a_transport_error():
+    t = CanClientTransport("virtual", "unused")
+    t._bus = _BusOff()
+    with pytest.raises(TransportError, match="bus-off"):
+        t._recv_internal(0.01)
+    t._bus = None
+    with pytest.raises(TransportError, match="not open"):
+        t._recv_internal(0.01)
