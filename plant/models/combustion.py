@@ -25,11 +25,12 @@ NOx (Zeldovich-like)
     (1000/n)^nox_n_exp`` g/kg fuel (NO2 equivalent). EGR lowers NOx strongly through the
     intake-O2 terms, advance raises it, rail raises it a little.
 Soot
-    ``EI = soot_c (exp(-(lambda - soot_lam0)/soot_lamw) + soot_base) (X_Oc/X_Oim)^soot_b_egr
+    ``EI = soot_c ((lambda - soot_lam0)^-soot_lamw + soot_base) (X_Oc/X_Oim)^soot_b_egr
     (rail_nom/rail)^soot_c_rail exp(-soot_k_soi (soi - soi_nom))`` g/kg fuel: steep as lambda
     falls towards 1.1-1.3, up with EGR, down with rail pressure and advance.
 Peak cylinder pressure
-    ``pcp = p_im r_c^gamma_c / 1e5 + pcp_c (u_d / V_cyl[L]) exp(pcp_k_soi (soi - soi_nom))`` bar.
+    ``pcp = p_im r_c^gamma_c / 1e5 + pcp_c (u_d / V_cyl[L]) clip(1 + pcp_k_soi (soi - soi_nom),
+    0.2, 2.5)`` bar.
 
 Concentrations: NOx ppm (volume, NO2 molar mass 46 g/mol, exhaust 28.8 g/mol); soot mg/m3 at
 standard conditions (273.15 K, 101325 Pa) of the exhaust.
@@ -149,8 +150,8 @@ def soot(p, soi, rail, lam, x_oim, fuel_kg_h, w_eo):
     if fuel_kg_h <= 0.0 or w_eo <= 1e-9:
         return 0.0, 0.0
     o2 = max(x_oim / p[P_X_OC], 0.5)  # bounded: no runaway in fuel-rich transients
-    lam_c = min(max(lam, 0.8), 20.0)
-    lam_term = math.exp(-(lam_c - p[P_SOOT_LAM0]) / p[P_SOOT_LAMW]) + p[P_SOOT_BASE]
+    lam_c = min(max(lam, p[P_SOOT_LAM0] + 0.05), 20.0)
+    lam_term = (lam_c - p[P_SOOT_LAM0]) ** (-p[P_SOOT_LAMW]) + p[P_SOOT_BASE]
     ei = (p[P_SOOT_C] * lam_term * (1.0 / o2) ** p[P_SOOT_B_EGR]
           * (p[P_RAIL_NOM] / max(rail, 50.0)) ** p[P_SOOT_C_RAIL]
           * math.exp(-p[P_SOOT_K_SOI] * (soi - p[P_SOI_NOM])))
@@ -165,5 +166,6 @@ def pcp(p, soi, p_im, u_d):
     """Peak cylinder pressure (bar): compression plus a combustion rise."""
     v_cyl_l = p[P_V_D] / p[P_N_CYL] * 1000.0
     comp = p_im * p[P_R_C] ** p[P_GAMMA_C] * 1e-5
-    rise = p[P_PCP_C] * max(u_d, 0.0) / v_cyl_l * math.exp(p[P_PCP_K_SOI] * (soi - p[P_SOI_NOM]))
+    phase = min(max(1.0 + p[P_PCP_K_SOI] * (soi - p[P_SOI_NOM]), 0.2), 2.5)
+    rise = p[P_PCP_C] * max(u_d, 0.0) / v_cyl_l * phase
     return comp + rise

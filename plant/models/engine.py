@@ -87,6 +87,7 @@ from plant.models.presets import (
     P_GAMMA_E,
     P_H_TOT,
     P_J_T,
+    P_K_AT,
     P_K_EGR,
     P_K_T,
     P_L_PIPE,
@@ -326,7 +327,11 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
     w_egr = p[P_A_EGRMAX] * f_egr * pem * psi_egr / sq_em if pim < pem else 0.0
     # --- turbine
     uv = _clip(uv_state, p[P_VGT_MIN], p[P_VGT_MAX])
-    pi_t = min(pamb / pem, p[P_PI_T_MAX])
+    # turbine outlet: ambient plus the aftertreatment back-pressure of the turbine flow (the
+    # flow is taken as W_eo - W_egr, exact at steady state; k_at = 0 in the published model)
+    w_at = max(w_eo - w_egr, 0.0)
+    p_to = pamb + p[P_K_AT] * w_at * w_at
+    pi_t = min(p_to / pem, p[P_PI_T_MAX])
     f_pi = math.sqrt(1.0 - pi_t ** p[P_K_T])
     b = (uv - p[P_C_VGT2]) / p[P_C_VGT1]
     f_vgt = p[P_C_F2] + p[P_C_F1] * math.sqrt(max(0.0, 1.0 - b * b))

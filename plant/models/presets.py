@@ -28,7 +28,7 @@ mass-flow scale s_W        V_d x rated speed ratio    s_W = 0.36 (HD 0.59 kg/s @
                            x specific output          ~0.17 kg/s @4000 rpm, plus margin)
 flow areas A_egr, A_vgt    x s_W (see retunes below)  4.0e-4 -> 4.32e-4, 8.4558e-4 -> 4.566e-4 m2
 wheel radii R_c, R_t       x sqrt(s_W) = s_R = 0.6    0.04 -> 0.024 m (same tip speed per ratio)
-turbo speeds in the maps   / s_R                      c_m2, w_tlin / s_R; c_wpsi, c_wphi rescaled
+turbo speeds in the maps   / s_R                      c_wpsi, c_wphi, w_t_min rescaled
                                                       so the maps are the same in tip speed
 compressor optimum flow    x s_W                      W_copt 0.2753 -> 0.0991 kg/s, Q_c rescaled
 turbo inertia J_t          x s_R^5 (mass R^3, R^2)    2.0e-4 -> 1.56e-5 kg m2
@@ -42,6 +42,17 @@ VGT area law c_f1, c_f2    retuned                    1.948/-0.7763 -> 2.488/-1.
 turbine efficiency         retuned                    eta_tmmax 0.818 -> 0.68 (small turbine incl.
                                                       bearing losses), c_m1 halved (VNT keeps its
                                                       efficiency over a wider blade-speed ratio)
+c_m threshold c_m2         retuned                    2769 rad/s (26 krpm) -> 1000 rad/s. Scaled with
+                                                      1/s_R it would sit at 44 krpm, inside the car's
+                                                      part-load range, where the step-like c_m(w_t)
+                                                      (exponent 0.01) makes a spurious second
+                                                      equilibrium; moved below idle turbo speed
+eta_c floor eta_c_min      retuned                    0.2 -> 0.5: the efficiency law falls steeply as
+                                                      the pressure ratio goes to 1 ((Pi-1)^0.27);
+                                                      with a low floor this makes a second, low-turbo
+                                                      equilibrium at light load with EGR
+aftertreatment k_at        added (0 for hd-12.7)      turbine outlet p_amb + k_at W_t^2: DOC + DPF,
+                                                      ~120 mbar at rated flow
 EGR valve area             x 3 s_W                    car EGR systems run 30-50 % EGR at part load
                                                       (the Scania unit is a low-EGR Euro V system)
 intake temperature T_im    car intercooler            300.6 -> 313 K
@@ -160,6 +171,8 @@ P_ETA_TM_MIN = _n()
 P_W_T_MIN = _n()
 P_VGT_MIN = _n()
 P_VGT_MAX = _n()
+#: aftertreatment (DOC/DPF) back-pressure below the turbine: p_to = p_amb + k_at W^2 (Pa s2/kg2)
+P_K_AT = _n()
 # --- calibration submodels: nominal point and efficiency -------------------------------------
 P_SOI_NOM = _n()
 P_RAIL_NOM = _n()
@@ -264,18 +277,19 @@ _HD: dict[str, float] = {
     # saturations (reference: "Saturations that must be kept")
     "pi_t_max": 0.9999, "t_e_max": 1500.0, "t_1_min": 273.0, "eta_c_min": 0.2,
     "eta_tm_min": 0.2, "w_t_min": 100.0, "vgt_min": 20.0, "vgt_max": 100.0,
+    "k_at": 0.0,  # the published model has the turbine outlet at ambient
     # calibration submodels
     "soi_nom": 4.0, "rail_nom": 1500.0, "fuel_ref": 250.0,
     "soi_mbt0": 1.5, "soi_mbt_n": 2.5, "soi_mbt_load": -2.0, "soi_mbt_egr": 8.0,
     "soi_mbt_rail": -1.0,
-    "k_soi": 1.2e-3, "eta_soi_min": 0.6, "k_texh_soi": 0.012,
+    "k_soi": 0.8e-3, "eta_soi_min": 0.6, "k_texh_soi": 0.010,
     "rho_fuel": 830.0, "eta_pump": 0.5, "v_leak": 40.0e-9,
     "nox_c": 4.6e7, "nox_e": 38370.0, "nox_dt_ad": 1850.0, "nox_a_o2": 1.0,
-    "nox_b_o2": 1.0, "nox_k_soi": 12.0, "nox_k_rail": 0.012, "nox_k_load": 120.0,
+    "nox_b_o2": 1.0, "nox_k_soi": 20.0, "nox_k_rail": 0.012, "nox_k_load": 120.0,
     "nox_n_exp": 0.3,
-    "soot_c": 6.0, "soot_lam0": 1.0, "soot_lamw": 0.25, "soot_base": 0.004,
-    "soot_b_egr": 3.0, "soot_c_rail": 1.5, "soot_k_soi": 0.08,
-    "pcp_c": 0.55, "pcp_k_soi": 0.04,
+    "soot_c": 0.15, "soot_lam0": 0.95, "soot_lamw": 2.0, "soot_base": 0.01,
+    "soot_b_egr": 3.0, "soot_c_rail": 1.5, "soot_k_soi": 0.15,
+    "pcp_c": 0.55, "pcp_k_soi": 0.06,
     "tau_s_texh": 4.0, "tau_s_nox": 0.25, "tau_s_soot": 0.5, "tau_s_lambda": 0.1,
     "tau_s_p": 0.01,
     # envelope (published model valid 500-2000 rpm, 1-250 mg)
@@ -306,14 +320,20 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         "c_f1": 2.488, "c_f2": -1.311, "eta_tmmax": 0.68,
         "r_t": hd["r_t"] * s_r, "r_comp": hd["r_comp"] * s_r,
         "j_t": hd["j_t"] * s_r ** 5,
-        # the maps are functions of wheel speed: same tip speed => w_pc = w_hd / s_r
-        "c_m2": hd["c_m2"] / s_r, "w_tlin": hd["w_tlin"] / s_r,
-        "c_m1": 0.5 * hd["c_m1"] * s_r ** hd["c_m3"],
+        # the maps are functions of wheel speed: same tip speed => w_pc = w_hd / s_r, except the
+        # c_m(w_t) threshold c_m2 (see the table): moved below the car turbo's idle speed
+        "c_m2": 1000.0, "w_tlin": 1000.0 + (hd["w_tlin"] - hd["c_m2"]),
+        "c_m1": 0.5 * hd["c_m1"],
+        "c_mlin": 0.5 * hd["c_m1"] * (hd["w_tlin"] - hd["c_m2"]) ** hd["c_m3"],
         "c_wpsi1": hd["c_wpsi1"] * s_r ** 2, "c_wpsi2": hd["c_wpsi2"] * s_r,
         "c_wphi1": hd["c_wphi1"] * s_r ** 2, "c_wphi2": hd["c_wphi2"] * s_r,
         "w_copt": hd["w_copt"] * s_w,
         "q_c11": hd["q_c11"] / s_w ** 2, "q_c12": hd["q_c12"] / s_w,
         "w_t_min": hd["w_t_min"] / s_r,
+        # compressor efficiency floor (see the table)
+        "eta_c_min": 0.5,
+        # DOC + DPF below the turbine: ~120 mbar at rated flow (0.17 kg/s)
+        "k_at": 4.0e5,
         # pipe: same heat-transfer law, car-sized pipe
         "d_pipe": 0.045, "l_pipe": 0.6, "n_pipe": 1.0,
         # friction mean effective pressure (bar) over speed (krpm): 1.06 / 1.39 / 2.41
