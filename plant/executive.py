@@ -198,7 +198,28 @@ def run_record(n_rec: int, steps_per_rec: int, spt: int, method: int, dt: float,
         rec_ctr[k] = ctr[0]
 
 
-_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+SRC_DS, SRC_Y, SRC_U, SRC_PEDAL_CH = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def collect(ds: np.ndarray, y: np.ndarray, u: np.ndarray, pedal: float, src: np.ndarray,
+            idx: np.ndarray, scale: np.ndarray, rnd: np.ndarray, out: np.ndarray) -> None:
+    """Gather the measured channels (unit-converted) from the state arrays into ``out``."""
+    for k in range(src.shape[0]):
+        s = src[k]
+        if s == SRC_DS:
+            v = ds[idx[k]]
+        elif s == SRC_Y:
+            v = y[idx[k]]
+        elif s == SRC_U:
+            v = u[idx[k]]
+        else:
+            v = pedal
+        v *= scale[k]
+        if rnd[k]:
+            v = np.floor(v + 0.5)
+        out[k] = v
+
 
 
 @njit(cache=True)
@@ -398,6 +419,7 @@ class Plant:
         self._t_max = float(np.max(self.calibration.PedalToTrq_KF.z))
         self._drp = drv.default_params(self._idle, self._n_max, self.vehicle.mass_kg)
         self._channels = self._channel_table()
+        self._channel_arrays()
         self._idle_state: PlantState | None = None
         self._dyno_mode = "off"
         self._dyno_value: float | None = None
@@ -643,7 +665,7 @@ class Plant:
         def clamp(sig: str, v: float, lo: float, hi: float) -> float:
             if v < lo or v > hi:
                 clamped.append(sig)
-                log.warning("%s=%g clamped to [%g, %g]", sig, v, lo, hi)
+                log.debug("%s=%g clamped to [%g, %g]", sig, v, lo, hi)
                 return min(max(v, lo), hi)
             return v
 
@@ -688,7 +710,7 @@ class Plant:
             if mode == "speed":
                 v = clamp("speed_rpm", v, 0.0, self._n_max)
             else:
-                v = clamp("torque_nm", v, -0.5 * self._t_max, 1.5 * self._t_max)
+                v = clamp("torque_nm", v, -1.5 * self._t_max, 1.5 * self._t_max)
             self._dyno_value = v
         if dyno_mode is not None:
             if dyno_mode != self._dyno_mode and "dyno_value" not in vals:
@@ -755,62 +777,67 @@ class Plant:
         self._es[ecu_mod.E_START_T] = 0.0
 
     # ------------------------------------------------------------------ outputs
-    def _truth_vector(self) -> np.ndarray:
-        src = {"ds": self._ds, "y": self._y, "u": self._u}
-        pedal = self._pedal()
-        out = np.empty(len(self._channels))
+    def _channel_arrays(self) -> None:
+        codes = {"ds": SRC_DS, "y": SRC_Y, "u": SRC_U, "pedal": SRC_PEDAL_CH}
+        n = len(self._channels)
+        self._ch_src = np.array([codes[s] for _, s, _ in self._channels], dtype=np.int64)
+        self._ch_idx = np.array([i for _, _, i in self._channels], dtype=np.int64)
+        scale = np.ones(n)
         for k, (_, s, i) in enumerate(self._channels):
-            out[k] = pedal if s == "pedal" else src[s][i]
-        return self._convert(out[None, :])[0]
-
-    def _pedal(self) -> float:
-        if int(self._inp[I_SRC]) == SRC_DRIVER:
-            return float(self._q[Q_PEDAL])
-        if int(self._inp[I_SRC]) == SRC_PEDAL:
-            return float(self._inp[I_PEDAL])
-        return 0.0
-
-    def _convert(self, raw: np.ndarray) -> np.ndarray:
-        """Unit conversion of raw channel values (rad/s -> rpm, m/s -> km/h, 0..1 -> %)."""
-        out = raw.copy()
-        for k, (name, s, i) in enumerate(self._channels):
             if s == "ds" and i == S_WE:
-                out[:, k] *= 1.0 / RPM
+                scale[k] = 1.0 / RPM
             elif s == "ds" and i == S_V:
-                out[:, k] *= 3.6
+                scale[k] = 3.6
             elif s == "ds" and i == dl.S_BRAKE:
-                out[:, k] *= 100.0
-            elif name == "gear":
-                out[:, k] = np.round(out[:, k])
-        return out
-
-    def _noise_std(self) -> tuple[np.ndarray, np.ndarray]:
-        a = np.zeros(len(self._channels))
-        r = np.zeros(len(self._channels))
+                scale[k] = 100.0
+        self._ch_scale = scale
+        self._ch_round = np.array([name == "gear" for name, _, _ in self._channels])
+        a = np.zeros(n)
+        r = np.zeros(n)
+        lo = np.full(n, -np.inf)
+        hi = np.full(n, np.inf)
         for k, (name, _, _) in enumerate(self._channels):
             std = eng.NOISE_STD.get(name) or OWN_NOISE.get(name)
             if std:
                 a[k], r[k] = std
-        return a, r
+                lo[k], hi[k] = signals.BY_NAME[name].low, signals.BY_NAME[name].high
+        self._nstd = (a, r, lo, hi)
+        self._ch_names = [c[0] for c in self._channels]
+        self._ch_buf = np.empty(n)
+        self._ctr_buf = np.empty(1, dtype=np.int64)
+        self._z_buf = np.empty((1, n))
+
+    def _truth_vector(self) -> np.ndarray:
+        out = self._ch_buf
+        collect(self._ds, self._y, self._u, self._pedal(), self._ch_src, self._ch_idx,
+                self._ch_scale, self._ch_round, out)
+        return out
+
+    def _pedal(self) -> float:
+        src = int(self._inp[I_SRC])
+        if src == SRC_DRIVER:
+            return float(self._q[Q_PEDAL])
+        if src == SRC_PEDAL:
+            return float(self._inp[I_PEDAL])
+        return 0.0
+
+    def _convert(self, raw: np.ndarray) -> np.ndarray:
+        """Unit conversion of raw channel matrices (rad/s -> rpm, m/s -> km/h, 0..1 -> %)."""
+        out = raw * self._ch_scale[None, :]
+        out[:, self._ch_round] = np.round(out[:, self._ch_round])
+        return out
 
     def _add_noise(self, values: np.ndarray, counters: np.ndarray) -> np.ndarray:
-        if not hasattr(self, "_nstd"):
-            self._nstd = self._noise_std()
-        a, r = self._nstd
+        a, r, lo, hi = self._nstd
         z = np.empty(values.shape)
-        gauss(self.seed, counters.astype(np.int64), values.shape[1], z)
+        gauss(self.seed, np.asarray(counters, dtype=np.int64), values.shape[1], z)
         noisy = values + z * (a + r * np.abs(values))
-        # keep physical ranges (no negative concentrations, speeds)
-        for k, (name, _, _) in enumerate(self._channels):
-            if a[k] or r[k]:
-                sig = signals.BY_NAME[name]
-                np.clip(noisy[:, k], sig.low, sig.high, out=noisy[:, k])
-        return noisy
+        # keep the signals' physical ranges (no negative concentrations)
+        return np.clip(noisy, lo, hi)
 
     def truth(self) -> dict[str, float]:
         """Noise-free values of every channel of :meth:`measured`, plus ``time_s``."""
-        vec = self._truth_vector()
-        out = {name: float(v) for (name, _, _), v in zip(self._channels, vec, strict=True)}
+        out = dict(zip(self._ch_names, self._truth_vector().tolist(), strict=True))
         out["time_s"] = self.time_s
         return out
 
@@ -824,8 +851,10 @@ class Plant:
         """
         vec = self._truth_vector()
         if self.noise:
-            vec = self._add_noise(vec[None, :], self._ctr)[0]
-        out = {name: float(v) for (name, _, _), v in zip(self._channels, vec, strict=True)}
+            a, r, lo, hi = self._nstd
+            gauss(self.seed, self._ctr, vec.size, self._z_buf)
+            vec = np.clip(vec + self._z_buf[0] * (a + r * np.abs(vec)), lo, hi)
+        out = dict(zip(self._ch_names, vec.tolist(), strict=True))
         out["time_s"] = self.time_s
         return out
 

@@ -427,7 +427,9 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
     if fuel > f_smoke:
         # air priority: close the EGR valve while the demand exceeds the smoke limit
         # (fully at 10 % excess) so that the turbo can build boost
-        k_egr = _clip(1.0 - (fuel - f_smoke) / (0.1 * f_smoke), 0.0, 1.0)
+        k_egr = 0.0
+        if f_smoke > 1e-6:
+            k_egr = _clip(1.0 - (fuel - f_smoke) / (0.1 * f_smoke), 0.0, 1.0)
         fuel = f_smoke
         limit = LIM_SMOKE
     if starter > 0.5 and n >= sc[C_START_NMIN]:
