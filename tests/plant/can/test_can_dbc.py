@@ -90,7 +90,6 @@ def test_write_dbc_script(tmp_path):
     assert res.returncode == 0, res.stderr
     assert out.read_text() == can.dbc_string()
     assert cantools.database.load_file(str(out)).get_message_by_name("PLANT_TIME")
+    assert can.main(["--check-dbc", str(out)]) == 0
     out.write_text(out.read_text().replace("PLANT_TIME", "PLANT_CLOCK"))
-    res = subprocess.run([sys.executable, "-m", "plant.can", "--check-dbc", str(out)],
-                         capture_output=True, text=True, timeout=60, check=False)
-    assert res.returncode == 1 and "out of date" in res.stderr
+    assert can.main(["--check-dbc", str(out)]) == 1
