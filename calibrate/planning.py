@@ -13,6 +13,7 @@ import contextlib
 import logging
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +131,8 @@ def single_threaded_blas() -> contextlib.AbstractContextManager:
 
 
 def plan_from_campaign(campaign: cmp.Campaign, *,
-                       operating_points: pd.DataFrame | None = None) -> Plan:
+                       operating_points: pd.DataFrame | None = None,
+                       feasibility: Callable[[pd.DataFrame], np.ndarray] | None = None) -> Plan:
     """Make the campaign's DoE plan.
 
     Parameters
@@ -139,6 +141,9 @@ def plan_from_campaign(campaign: cmp.Campaign, *,
         A loaded campaign.
     operating_points : DataFrame, optional
         Use these instead of resolving the campaign's (e.g. already clustered from a cycle).
+    feasibility : callable, optional
+        A boundary / feasibility model ``X_physical DataFrame -> boolean array`` honoured in
+        addition to the campaign's constraints (not stored in the plan file).
 
     Returns
     -------
@@ -146,9 +151,12 @@ def plan_from_campaign(campaign: cmp.Campaign, *,
         Stage 0, with ``meta["campaign"]`` and ``meta["campaign_hash"]`` set.
     """
     ops = operating_points if operating_points is not None else _operating_points(campaign)
+    cons: list = list(constraints(campaign))
+    if feasibility is not None:
+        cons.append(pc.FeasibilityConstraint(feasibility, name="feasibility model"))
     with single_threaded_blas():
         plan = make_plan(factors(campaign), design_spec(campaign), operating_points=ops,
-                         constraints=constraints(campaign), seed=campaign.campaign.seed,
+                         constraints=cons, seed=campaign.campaign.seed,
                          global_ranges=dict(campaign.design.ranges) or None)
     plan.meta["campaign"] = campaign.campaign.name
     if campaign.source_hash:

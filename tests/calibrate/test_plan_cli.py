@@ -169,3 +169,11 @@ def test_no_operating_points_is_bad_input(capsys, tmp_path):
     p.write_text(head + "# ---- the design" + tail)
     assert main(["plan", str(p)]) == 2
     assert "no operating points" in capsys.readouterr().err
+
+
+def test_plan_from_campaign_honours_a_feasibility_model(small):
+    camp = cmp.load_file(small)
+    plan = planning.plan_from_campaign(
+        camp, feasibility=lambda X: (X["rail_bar"] <= 1500.0).to_numpy())
+    assert (plan.points["rail_bar"] <= 1500.0).all()
+    planning.check_plan(plan, camp)
