@@ -350,6 +350,22 @@ class PlantClient:
         RemoteError
             Refused by the plant (not armed, tripped, bad value).
         """
+        sp = self._setpoint(dyno_mode=dyno_mode, dyno_value=dyno_value,
+                            torque_demand_nm=torque_demand_nm, pedal_pct=pedal_pct,
+                            overrides=overrides, clear_overrides=clear_overrides,
+                            vehicle_speed_demand_kmh=vehicle_speed_demand_kmh,
+                            engine_speed_rpm=engine_speed_rpm, engine_torque_nm=engine_torque_nm)
+        return dict(self._call(sp).body or {})
+
+    @staticmethod
+    def _setpoint(*, dyno_mode: str | None = None, dyno_value: float | None = None,
+                  torque_demand_nm: float | None = None, pedal_pct: float | None = None,
+                  overrides: Mapping[str, float] | None = None,
+                  clear_overrides: bool | Iterable[str] = False,
+                  vehicle_speed_demand_kmh: float | None = None,
+                  engine_speed_rpm: float | None = None,
+                  engine_torque_nm: float | None = None) -> P.SetPoint:
+        """Validate set-point keywords into a :class:`plant.protocol.SetPoint`."""
         ov = dict(overrides or {})
         check_values(ov, FACTORS)
         clear: bool | tuple[str, ...]
@@ -365,21 +381,29 @@ class PlantClient:
         if dyno_mode is not None and dyno_mode not in P.DYNO_MODES:
             raise ConfigError(f"dyno_mode {dyno_mode!r} is not one of {', '.join(P.DYNO_MODES)}",
                               key="dyno_mode")
-        sp = P.SetPoint(dyno_mode=dyno_mode, overrides=tuple(ov.items()),
-                        clear_overrides=clear,
-                        **{k: (None if v is None else float(v)) for k, v in nums.items()})
-        return dict(self._call(sp).body or {})
+        return P.SetPoint(dyno_mode=dyno_mode, overrides=tuple(ov.items()),
+                          clear_overrides=clear,
+                          **{k: (None if v is None else float(v)) for k, v in nums.items()})
 
     def status(self) -> dict[str, Any]:
         """State machine, watchdog, limit flags and statistics of the plant."""
         return dict(self._call(P.StatusRequest()).body or {})
 
-    def step(self, n: int = 1) -> Measurement:
+    def step(self, n: int = 1, **setpoints: Any) -> Measurement:
         """Lockstep: advance ``n`` base steps; returns the measurement after them.
 
         Long steps are split into chunks of at most half the watchdog timeout (each chunk is
         a step command and feeds the watchdog).
+
+        Parameters
+        ----------
+        n : int
+            Base steps.
+        **setpoints
+            Keywords of :meth:`set`, applied just before the first step in the same round
+            trip (a co-simulation exchange).
         """
+        sp = self._setpoint(**setpoints) if setpoints else None
         n = int(n)
         if n < 1:
             raise ConfigError(f"step n must be >= 1, got {n}", key="n")
@@ -389,7 +413,8 @@ class PlantClient:
         m: Measurement | None = None
         while n > 0:
             k = min(n, chunk)
-            reply = self._call(P.Step(k), self.timeout_s + k * 2e-4)
+            reply = self._call(P.Step(k, sp), self.timeout_s + k * 2e-4)
+            sp = None
             n -= k
             m = reply.measurement
         if m is None:  # pragma: no cover - the server always answers with a measurement

@@ -68,10 +68,14 @@ class EngineCoupling:
         The vehicle plant's base step.
     engine_inertia_kgm2 : float, optional
         Crankshaft inertia for the synchronisation gain (default: from the engine's preset).
+    reset_engine : bool
+        A ``lockstep`` (simulated) engine is reset to its initial state when the coupling
+        starts, so every co-simulation starts from the same point.
     """
 
     def __init__(self, client: PlantClient, *, mode: str = "m-alpha", link_hz: float = 100.0,
-                 dt_s: float = 1e-3, engine_inertia_kgm2: float | None = None) -> None:
+                 dt_s: float = 1e-3, engine_inertia_kgm2: float | None = None,
+                 reset_engine: bool = True) -> None:
         if mode not in MODES:
             raise ConfigError(f"coupling mode {mode!r} is not one of {', '.join(MODES)}",
                               key="coupling")
@@ -84,6 +88,7 @@ class EngineCoupling:
         if engine_inertia_kgm2 is None:
             engine_inertia_kgm2 = _engine_inertia(str(client.info.get("model", "pc-2.0")))
         self.client = client
+        self.reset_engine = bool(reset_engine)
         self.mode = mode
         self.link_hz = float(link_hz)
         self.period_steps = int(steps)
@@ -125,7 +130,12 @@ class EngineCoupling:
 
     def _arm(self) -> None:
         st = self.client.status()
-        if st.get("state") == "tripped":
+        if self.lockstep and self.reset_engine:
+            # co-simulation start: the engine from its initial state (idling, unloaded)
+            if st.get("state") == "armed":
+                self.client.disarm()
+            self.client.reset(simulation=True)
+        elif st.get("state") == "tripped":
             self.client.reset()
         self.client.arm()
         self._armed = True
@@ -157,9 +167,13 @@ class EngineCoupling:
         else:
             sp = {"dyno_mode": "speed", "dyno_value": n_v}
         try:
-            if self._armed:
-                self.client.set(pedal_pct=pedal, **sp)
-            m = self.client.step(self.engine_steps) if self.lockstep else self.client.latest()
+            if self.lockstep:
+                extra = dict(pedal_pct=pedal, **sp) if self._armed else {}
+                m = self.client.step(self.engine_steps, **extra)
+            else:
+                if self._armed:
+                    self.client.set(pedal_pct=pedal, **sp)
+                m = self.client.latest()
         except RemoteError as exc:
             raise TransportError(f"engine refused the coupling set-point: {exc}") from exc
         self.engine_speed_rpm = float(m.values["speed_rpm"])

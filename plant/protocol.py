@@ -158,9 +158,14 @@ class Subscribe:
 
 @dataclass(frozen=True, slots=True)
 class Step:
-    """Lockstep: advance ``n`` base steps and answer with the measurement after them."""
+    """Lockstep: advance ``n`` base steps and answer with the measurement after them.
+
+    ``setpoint`` (optional) is applied first, as if sent just before (one round trip for a
+    co-simulation exchange).
+    """
 
     n: int = 1
+    setpoint: SetPoint | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.n) <= MAX_STEPS:
@@ -582,7 +587,8 @@ def encode_payload(message: Message) -> bytes:
     if isinstance(message, Subscribe):
         return bytes([1 if message.on else 0])
     if isinstance(message, Step):
-        return struct.pack("!I", int(message.n))
+        head = struct.pack("!I", int(message.n))
+        return head if message.setpoint is None else head + _encode_setpoint(message.setpoint)
     if isinstance(message, (Arm, Disarm, StatusRequest)):
         return b""
     raise FrameError("payload", f"cannot encode {type(message).__name__}")
@@ -623,9 +629,10 @@ def decode_message(frame: Frame) -> Message:
         if mid == MsgId.SUBSCRIBE:
             return Subscribe(_flag_byte(p, "subscribe"))
         if mid == MsgId.STEP:
-            if len(p) != 4:
-                raise FrameError("payload", "step payload must be 4 bytes")
-            return Step(struct.unpack("!I", p)[0])
+            if len(p) < 4:
+                raise FrameError("payload", "step payload must be at least 4 bytes")
+            sp = _decode_setpoint(p[4:]) if len(p) > 4 else None
+            return Step(struct.unpack_from("!I", p)[0], sp)
         if mid in (MsgId.ARM, MsgId.DISARM, MsgId.STATUS):
             if p:
                 raise FrameError("payload", f"{mid.name} takes no payload")

@@ -422,6 +422,10 @@ class PlantServer:
         if isinstance(msg, P.SetPoint):
             return self._setpoint(c, msg)
         if isinstance(msg, P.Step):
+            if self.config.clock == "lockstep" and msg.setpoint is not None:
+                r = self._setpoint(c, msg.setpoint)
+                if not r.ok:
+                    return r
             return self._step(c, msg.n)
         if isinstance(msg, P.StatusRequest):
             return P.Reply(c, body=self.status())

@@ -95,7 +95,8 @@ def test_reply_round_trip(rc, code, text, body):
 
 @pytest.mark.parametrize("msg", [P.Hello(b"abcdefgh"), P.Heartbeat(True), P.Arm(), P.Disarm(),
                                  P.Reset(True), P.Reset(False), P.StatusRequest(),
-                                 P.Subscribe(False), P.Step(1), P.Step(P.MAX_STEPS)])
+                                 P.Subscribe(False), P.Step(1), P.Step(P.MAX_STEPS),
+                                 P.Step(5, P.SetPoint(pedal_pct=3.0, dyno_mode="torque"))])
 def test_command_round_trip(msg):
     assert P.decode(P.encode(msg, 42))[1] == msg
 

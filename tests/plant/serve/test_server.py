@@ -81,12 +81,18 @@ def test_lockstep_watchdog_trips_in_sim_time_and_latches(lockstep_server):
         assert ei.value.code == P.Code.TRIPPED
         with pytest.raises(RemoteError):
             c.set(pedal_pct=5.0)
+        with pytest.raises(RemoteError):
+            c.step(5, pedal_pct=5.0)  # the set-point refused -> no step either
+        assert c.status()["stats"]["steps"] == 400
         c.reset()
         c.arm()
         assert not plant.safe and c.status()["state"] == "armed"
+        # a set-point inside a step is applied first (one round trip)
+        m = c.step(10, torque_demand_nm=77.0)
+        assert plant.inputs["torque_demand_nm"] == 77.0 and m.revision == 1
         # the client splits long steps so that every chunk feeds the watchdog
         m = c.step(2000)
-        assert m.state == P.State.ARMED and m.time_s == pytest.approx(2.4)
+        assert m.state == P.State.ARMED and m.time_s == pytest.approx(2.41)
         assert c.status()["watchdog"]["trips"] == 1
 
 
