@@ -257,6 +257,9 @@ def _vgt_for_boost(model: str, n: float, target: float, lo: float, *, torque: fl
         return 100.0, r_open
     a, b = lo, 100.0
     r_a = boost(a)
+    while r_a is None and a < 95.0:  # torque not reachable that closed: open until it is
+        a += 5.0
+        r_a = boost(a)
     if r_a is None or r_a["p_boost_bar"] <= target:
         return a, r_a
     for _ in range(14):
@@ -267,7 +270,14 @@ def _vgt_for_boost(model: str, n: float, target: float, lo: float, *, torque: fl
         else:
             b = m
     v = 0.5 * (a + b)
-    return v, boost(v)
+    r_v = boost(v)
+    if r_v is None:  # torque not reachable there: the reachable position closest to the target
+        cands = [(abs(r["p_boost_bar"] - target), vv, r) for vv in np.linspace(lo, 100.0, 17)
+                 if (r := boost(float(vv))) is not None]
+        if not cands:
+            return v, None
+        _d, v, r_v = min(cands, key=lambda c: c[0])
+    return float(v), r_v
 
 
 def generate(model: str) -> dict[str, Any]:
@@ -358,9 +368,10 @@ def generate(model: str) -> dict[str, Any]:
                     egr = min(egr, float(maps["egr_pct"][i, j - 1]))
                 target = 1.03 + (target_fl - 1.03) * load ** 1.3
                 soi = fl_set[i][0] + 2.0
+                vgt_lo = 20.0 if load > 0.75 else rules["vgt_min_pl"]
                 r = None
-                for _ in range(6):
-                    vgt, r = _vgt_for_boost(model, n, target, rules["vgt_min_pl"], torque=tq,
+                for _ in range(10):
+                    vgt, r = _vgt_for_boost(model, n, target, vgt_lo, torque=tq,
                                             fuel=None, soi=soi, rail=rail, egr=egr)
                     if r is None:
                         break
@@ -371,6 +382,10 @@ def generate(model: str) -> dict[str, Any]:
                         changed = True
                     if r["lambda"] < 1.45 and egr > 0.0:
                         egr = max(egr - 10.0, 0.0)
+                        changed = True
+                    elif ((r["lambda"] < lam_min + 0.1 or r["t_exh_c"] > texh_lim)
+                          and vgt > vgt_lo + 0.5):
+                        target += 0.1  # more boost for smoke / exhaust temperature margin
                         changed = True
                     if r["pcp_bar"] > pcp_lim:
                         soi -= (r["pcp_bar"] - pcp_lim) / 2.0 + 0.2

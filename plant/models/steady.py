@@ -441,3 +441,26 @@ def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
             result[name] = signals.get(name).clamp(float(val))
     result["clamped"] = clamped
     return result
+
+
+def full_load(model: str = DEFAULT_PRESET, speed_rpm: float | None = None) -> dict[str, Any]:
+    """Steady state at the baseline calibration's full-load fuel at ``speed_rpm``.
+
+    The fuel is the baseline full-load curve (the injector limit reduced where the smoke,
+    exhaust-temperature margins require), the factors those of the baseline maps at full
+    load.
+
+    Returns
+    -------
+    dict
+        As :func:`steady_state`.
+    """
+    from plant.ecu.baseline import baseline_tables, settings
+
+    t = baseline_tables(model)
+    n = _finite("speed_rpm", speed_rpm)
+    if n is None:
+        raise SignalError("full_load: speed_rpm is required", signal="speed_rpm")
+    fuel = float(np.interp(n, t.speed_rpm, t.full_load_fuel_mg))
+    s = settings(model, n, float(t.torque_nm[-1]))
+    return steady_state(model, speed_rpm=n, fuel_mg=fuel, **s)
