@@ -24,9 +24,11 @@ python-can interface and with classic-only ECUs and loggers.
 Command messages (sender ``BENCH``) carry heartbeats, commands (arm, disarm, reset, lockstep
 step, status request, apply set-point) and set-point frames; set-point frames are staged by the
 plant and applied atomically by a ``BENCH_COMMAND`` ``set`` whose ``arg`` is the mask of staged
-frames and whose ``request`` equals their ``txn`` (see :func:`setpoint_frames`). The plant answers
-each command with ``PLANT_REPLY`` and closes every stream cycle with ``PLANT_TIME`` (sim time
-and cycle number). Cycle times are the ``GenMsgCycleTime`` attribute of the DBC.
+frames and whose ``request`` modulo 16 equals their ``txn`` (see :func:`setpoint_frames`). The
+plant answers each command with ``PLANT_REPLY`` (``PLANT_INFO`` before the reply to ``hello``)
+and closes every stream cycle with ``PLANT_CYCLE`` (step, input revision) and ``PLANT_TIME``
+(sim time, state). Cycle times are the ``GenMsgCycleTime`` attribute of the DBC. The full
+message table is in ``plant/PROTOCOL.md``, section CAN.
 
 The DBC file ``plant/plant.dbc`` is generated from this module
 (``python -m plant.can --write-dbc plant/plant.dbc``) and a test checks that it is current.
@@ -169,8 +171,8 @@ class MessageDef:
     sender : {"PLANT", "BENCH"}
         Node that transmits it.
     kind : str
-        ``measurement``, ``time``, ``status``, ``reply``, ``heartbeat``, ``command`` or
-        ``setpoint``.
+        ``measurement``, ``cycle``, ``time``, ``status``, ``info``, ``reply`` (plant to
+        bench), ``heartbeat``, ``command`` or ``setpoint`` (bench to plant).
     cycle_ms : int or None
         Cycle time (``GenMsgCycleTime``); ``None`` for event messages.
     fields : tuple of FieldDef
@@ -896,11 +898,11 @@ def setpoint_frames(setpoints: Mapping[str, Any]) -> tuple[list[tuple[str, dict[
                                   "vehicle", signal="dyno_mode")
             staged.setdefault("BENCH_DYNO", {})["dyno_mode"] = DYNO_MODES[value]
         elif key == "dyno_value":
-            sigdict_check({"dyno_value": value})
+            _check_numbers({"dyno_value": value})
             staged.setdefault("BENCH_DYNO", {}).update(dyno_value=float(value),
                                                        dyno_value_valid=1)
         elif key in _PLAIN_SETPOINTS:
-            sigdict_check({key: value})
+            _check_numbers({key: value})
             staged.setdefault(_PLAIN_SETPOINTS[key], {}).update(
                 {key: float(value), f"{key}_valid": 1})
         elif key == "overrides":
@@ -926,8 +928,8 @@ def setpoint_frames(setpoints: Mapping[str, Any]) -> tuple[list[tuple[str, dict[
     return frames, mask
 
 
-def sigdict_check(values: Mapping[str, Any]) -> None:
-    """Refuse non-numeric and non-finite values (any name)."""
+def _check_numbers(values: Mapping[str, Any]) -> None:
+    """Refuse non-numeric and non-finite values (names are the caller's business)."""
     sigdict.check_values(values, allowed=values.keys())
 
 
