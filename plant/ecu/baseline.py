@@ -124,7 +124,10 @@ def _json_name(model: str) -> str:
 
 
 def _ro(a: Any, shape: tuple[int, ...] | None = None, where: str = "") -> np.ndarray:
-    arr = np.array(a, dtype=np.float64)
+    try:
+        arr = np.array(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FormatError(f"{where}: not a rectangular array of numbers") from None
     if shape is not None and arr.shape != shape:
         raise FormatError(f"{where}: shape {arr.shape}, expected {shape}")
     if not np.all(np.isfinite(arr)):
