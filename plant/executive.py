@@ -922,8 +922,6 @@ class Plant:
         inp[I_SAFE] = 1.0
         inp[I_SAFE_RAMP] = max(ramp, self.ecu_period_s)
         inp[I_OVR_ON:I_OVR_ON + 5] = 0.0
-        inp[I_TDEM] = 0.0
-        inp[I_PEDAL] = 0.0
         if self.part != "vehicle":
             self._dyno_mode = "speed"
             self._dyno_value = None
@@ -935,9 +933,16 @@ class Plant:
             inp[I_SAFE_HOLD] = max(ramp, self.ecu_period_s)
 
     def clear_safe_state(self) -> None:
-        """Unlatch the safe state (the dyno keeps holding the speed it has reached)."""
+        """Unlatch the safe state: the demands are zeroed (torque, pedal, vehicle speed) and
+        the dyno keeps holding the speed it has reached."""
         if self._inp[I_SAFE] > 0.5:
             log.info("plant safe state cleared at t=%.3f s", self.time_s)
+        if self._inp[I_SAFE] > 0.5:
+            # resume from zero demand (the old set-points are not re-applied)
+            self._inp[I_TDEM] = 0.0
+            self._inp[I_PEDAL] = 0.0
+            if int(self._inp[I_SRC]) == SRC_DRIVER:
+                self._inp[I_VDEM] = 0.0
         self._inp[I_SAFE] = 0.0
         self._inp[I_SAFE_HOLD] = 0.0
 

@@ -8,22 +8,26 @@ Signal flow of one task
 -----------------------
 1. Torque demand: the bench's torque demand (Nm), or ``PedalToTrq_KF(n, pedal)`` from the
    accelerator pedal (bench or driver model).
-2. Speed governor: positive demand is cut linearly from ``SpdLim_Max`` to
-   ``SpdLim_Max + SpdLim_Droop``.
+2. Speed governor: the demand is cut linearly from ``SpdLim_Max`` to the drag torque
+   (zero fuel) at ``SpdLim_Max + SpdLim_Droop``.
 3. Idle speed PID on ``IdleSpd_Set - n`` (derivative on the measured speed, filtered),
    active below ``IdleSpd_Set + IdleSpd_Band``; its output ``[-IdleTrq_Max, IdleTrq_Max]``
-   is combined with the demand by a maximum selector. Anti-windup: the integrator is clamped
-   to ``[-IdleTrq_Max, IdleTrq_Max]`` and frozen while the output is saturated in the error's direction or
-   the driver's demand is the larger one. Tracking (bumpless transfer): while inactive, the
-   integrator follows ``demand - P - D`` so the PID takes over without a step.
+   is combined with the demand by a maximum selector. Anti-windup: the integrator is
+   clamped to ``[-IdleTrq_Max, IdleTrq_Max]`` and frozen while the output is saturated in
+   the error's direction or the driver's demand is the larger one. Tracking (bumpless
+   transfer): while inactive, the integrator follows ``min(demand, 0) - P - D`` so the
+   PID takes over without a step (under the maximum selector an output below the demand
+   has no effect; tracking only the non-positive part keeps the integrator from holding a
+   driver's high demand).
 4. Torque to fuel: ``TrqToFuel_KF(n, T)``, extended linearly below its first torque
    breakpoint down to zero fuel; the released pedal demands that drag torque (overrun
    fuel cut-off).
 5. Limiters: full load ``FuelMax_KL(n)`` and the smoke limiter
    ``W_air * 120 / (n * n_cyl) / (SmokeLim_Lambda * AFR_s)`` from the measured (compressor)
    air mass flow (while it limits, the EGR valve is closed - fully at 10 % excess demand -
-   so the turbocharger can build boost: air priority); cranking fuel ``Start_Fuel`` while the starter turns the engine; no
-   injection below ``Start_SpdMin`` unless cranking (a stalled engine stays stopped).
+   so the turbocharger can build boost: air priority); cranking fuel ``Start_Fuel`` while
+   the starter turns the engine; no injection below ``Start_SpdMin`` unless cranking (a
+   stalled engine stays stopped).
 6. Air path and injection set-points: ``SOI_Main_KF``, ``RailP_Set_KF``, ``EGR_Pos_KF``,
    ``VGT_Pos_KF`` over ``(n, T)``.
 7. Calibration overrides: any factor (``fuel_mg``, ``soi_deg``, ``rail_bar``, ``egr_pct``,
@@ -365,10 +369,12 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
     t_drv = inp[I_TDEM] if src == SRC_TORQUE else lookup2(flat, index, L_PEDAL, n, pedal)
     limit = LIM_NONE
     # speed governor
-    if t_drv > 0.0 and n > sc[C_SPDLIM]:
-        k = _clip(1.0 - (n - sc[C_SPDLIM]) / sc[C_DROOP], 0.0, 1.0)
-        t_drv *= k
-        limit = LIM_GOVERNOR
+    if n > sc[C_SPDLIM]:
+        drag = drag_torque(flat, index, n)
+        if t_drv > drag:
+            k = _clip(1.0 - (n - sc[C_SPDLIM]) / sc[C_DROOP], 0.0, 1.0)
+            t_drv = drag + (t_drv - drag) * k
+            limit = LIM_GOVERNOR
     es[E_TDRV] = t_drv
 
     # idle speed PID with anti-windup and tracking
@@ -392,7 +398,8 @@ def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndar
         t_dem = max(t_drv, t_idle)
         es[E_ACTIVE] = 1.0
     else:
-        es[E_I] = _clip(t_drv - pterm - dterm, -tmax, tmax)
+        # tracking: the PID would start from the (non-positive part of the) demand
+        es[E_I] = _clip(min(t_drv, 0.0) - pterm - dterm, -tmax, tmax)
         t_dem = t_drv
         es[E_ACTIVE] = 0.0
     es[E_TIDLE] = t_idle

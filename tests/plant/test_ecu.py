@@ -26,7 +26,7 @@ def test_baseline_has_every_label_with_sane_values(base):
     pm = base.PedalToTrq_KF
     assert np.all(pm.z[0] < 0)
     assert np.all(np.diff(pm.z, axis=0) > 0)
-    with pytest.raises(UnknownNameError, match="pc-2.0"):
+    with pytest.raises(UnknownNameError, match=r"pc-2\.0"):
         ecu.baseline_calibration("v8-5.0")
 
 
