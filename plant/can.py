@@ -51,7 +51,6 @@ import math
 import os
 import sys
 import tempfile
-import threading
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -578,20 +577,30 @@ def default_dbc_path() -> Path:
 # E2E and codec
 # ---------------------------------------------------------------------------------------
 
-_CRC_LOCAL = threading.local()
+@functools.cache
+def _crc_table() -> tuple[int, int, tuple[int, ...]]:
+    """(init, final XOR, 256-entry table) of CRC-8/SAE-J1850, from the ``crc`` package.
 
-
-def _crc_calc() -> crc.Calculator:
-    # crc.Calculator keeps its register in the object: not thread-safe, so one per thread
-    calc = getattr(_CRC_LOCAL, "calc", None)
-    if calc is None:
-        calc = _CRC_LOCAL.calc = crc.Calculator(crc.Crc8.SAEJ1850, optimized=True)
-    return calc
+    The table is the package's CRC of each single byte with the same polynomial and a zero
+    init / XOR; a pure table lookup is both faster than ``crc.Calculator`` and thread-safe
+    (the calculator keeps its register in the object).
+    """
+    cfg = crc.Crc8.SAEJ1850.value
+    bare = crc.Calculator(crc.Configuration(width=8, polynomial=cfg.polynomial, init_value=0,
+                                            final_xor_value=0, reverse_input=False,
+                                            reverse_output=False))
+    table = tuple(int(bare.checksum(bytes([i]))) for i in range(256))
+    return int(cfg.init_value), int(cfg.final_xor_value), table
 
 
 def e2e_crc(data_id: int, body: bytes) -> int:
     """CRC-8/SAE-J1850 over ``data_id`` (low, high byte) and ``body`` (frame bytes 1..7)."""
-    return _crc_calc().checksum(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)) + bytes(body))
+    reg, xor_out, table = _crc_table()
+    reg = table[reg ^ (data_id & 0xFF)]
+    reg = table[reg ^ ((data_id >> 8) & 0xFF)]
+    for byte in body:
+        reg = table[reg ^ byte]
+    return reg ^ xor_out
 
 
 def _to_raw(f: FieldDef, value: float, msg: str) -> int:

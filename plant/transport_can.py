@@ -157,7 +157,8 @@ def check_local_group(channel: str, *, allow_remote: bool = False) -> None:
     if not local and not allow_remote:
         raise ConfigError(
             f"udp_multicast group {channel} is not interface-local (ff11::/16): frames could "
-            "leave the host; use an ff11:: group or allow remote links explicitly", key="can")
+            "leave the host; use an ff11:: group (other groups need allow_remote=True)",
+            key="can")
 
 
 def make_bus(interface: str, channel: str | None = None, *, allow_remote: bool = False,
