@@ -57,8 +57,8 @@ class PlantSection(_Section):
     cal: str | None = None
     # the embedded plant server (address "embedded") only:
     max_speedup: Finite = Field(default=50.0, ge=0)
-    stream_hz: Finite = Field(default=50.0, gt=0, le=1000)
-    watchdog_ms: Finite = Field(default=2000.0, ge=100, le=5000)
+    stream_hz: Finite = Field(default=20.0, gt=0, le=1000)
+    watchdog_ms: Finite = Field(default=5000.0, ge=100, le=5000)
 
     @field_validator("address")
     @classmethod
@@ -326,6 +326,13 @@ class MapsSection(_Section):
     torque_nm: list[Finite] = Field(default_factory=list)
     labels: dict[str, str] = Field(default_factory=dict)
     smoothing: Finite = Field(default=1e-3, ge=0)
+    #: per factor: maximum |slope| per rpm (``speed_rpm``) and per Nm (``torque_nm``)
+    gradient_limits: dict[str, dict[Literal["speed_rpm", "torque_nm"],
+                                    Annotated[float, Field(gt=0, allow_inf_nan=False)]]] = Field(
+        default_factory=dict)
+    #: per factor: +1 non-decreasing / -1 non-increasing along ``speed_rpm`` / ``torque_nm``
+    monotonic: dict[str, dict[Literal["speed_rpm", "torque_nm"], Literal[-1, 1]]] = Field(
+        default_factory=dict)
 
     @field_validator("speed_rpm", "torque_nm")
     @classmethod

@@ -34,6 +34,7 @@ from scipy.spatial.distance import cdist
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+from threadpoolctl import threadpool_limits
 
 from calibrate.models.base import Surrogate
 from plant.errors import ModelError
@@ -60,6 +61,34 @@ def _matern52_mean(Xq: np.ndarray, Xt: np.ndarray, inv_ls: np.ndarray,
             s += alpha[j] * (1.0 + q + q * q / 3.0) * math.exp(-q)
         out[i] = c * s
     return out
+
+
+@numba.njit(fastmath=True, cache=True)
+def _matern52_mean_serial(Xq: np.ndarray, Xt: np.ndarray, inv_ls: np.ndarray,
+                          alpha: np.ndarray, c: float) -> np.ndarray:  # pragma: no cover
+    m, d = Xq.shape
+    n = Xt.shape[0]
+    out = np.empty(m)
+    for i in range(m):
+        s = 0.0
+        for j in range(n):
+            r2 = 0.0
+            for k in range(d):
+                t = (Xq[i, k] - Xt[j, k]) * inv_ls[k]
+                r2 += t * t
+            q = math.sqrt(5.0 * r2)
+            s += alpha[j] * (1.0 + q + q * q / 3.0) * math.exp(-q)
+        out[i] = c * s
+    return out
+
+
+#: below this many kernel evaluations the serial kernel sum is used (thread start-up and
+#: synchronisation cost more than they save, especially on a loaded machine)
+_PARALLEL_MIN = 200_000
+#: up to this many training points the inverse Cholesky factor is kept for fast std
+_LINV_MAX = 3000
+#: hyperparameter fits on at most this many points use a single BLAS thread
+_SMALL_FIT = 400
 
 
 def matern52(A: np.ndarray, B: np.ndarray, length_scale: np.ndarray,
@@ -153,7 +182,9 @@ class GaussianProcessSurrogate(Surrogate):
         gpr = GaussianProcessRegressor(kernel=kernel, normalize_y=False,
                                        n_restarts_optimizer=int(self.n_restarts),
                                        random_state=int(self.random_state), alpha=1e-10)
-        with warnings.catch_warnings():
+        # small problems run faster on one BLAS thread (no thread start-up / spinning)
+        limit = 1 if idx.size <= _SMALL_FIT else None
+        with warnings.catch_warnings(), threadpool_limits(limits=limit, user_api="blas"):
             warnings.simplefilter("ignore", ConvergenceWarning)
             gpr.fit(Xs[idx], zn[idx])
         k = gpr.kernel_
@@ -184,6 +215,7 @@ class GaussianProcessSurrogate(Surrogate):
             raise ModelError("GP covariance matrix is not positive definite (duplicate "
                              "points with zero noise?)") from None
         self._L = L
+        self._Linv = None
         self.alpha_ = linalg.cho_solve((L, True), zn, check_finite=False)
         self._kinv_diag = None
 
@@ -195,26 +227,37 @@ class GaussianProcessSurrogate(Surrogate):
     def _predict(self, Xs: np.ndarray, return_std: bool
                  ) -> tuple[np.ndarray, np.ndarray | None]:
         Xq = np.ascontiguousarray(Xs, dtype=float)
-        mean = _matern52_mean(Xq, self.Xs_, 1.0 / self.length_scale_, self.alpha_,
-                              self.constant_)
+        n = self.Xs_.shape[0]
+        kern = _matern52_mean if Xq.shape[0] * n >= _PARALLEL_MIN else _matern52_mean_serial
+        mean = kern(Xq, self.Xs_, 1.0 / self.length_scale_, self.alpha_, self.constant_)
         z = self.y_mean_ + self.y_std_ * mean
         if not return_std:
             return z, None
-        L = self._chol()
         var = np.empty(Xq.shape[0])
-        step = max(1, int(2e7 // max(self.Xs_.shape[0], 1)))
+        step = max(1, int(2e7 // max(n, 1)))
+        Linv = self._linv() if n <= _LINV_MAX else None
+        L = self._chol() if Linv is None else None
         for a in range(0, Xq.shape[0], step):
             Ks = matern52(Xq[a:a + step], self.Xs_, self.length_scale_, self.constant_)
-            v = linalg.solve_triangular(L, Ks.T, lower=True, check_finite=False)
-            var[a:a + step] = self.constant_ - np.einsum("ij,ij->j", v, v)
+            if Linv is not None:
+                v = Ks @ Linv.T
+                var[a:a + step] = self.constant_ - np.einsum("ij,ij->i", v, v)
+            else:
+                v = linalg.solve_triangular(L, Ks.T, lower=True, check_finite=False)
+                var[a:a + step] = self.constant_ - np.einsum("ij,ij->j", v, v)
         return z, self.y_std_ * np.sqrt(np.maximum(var, 0.0))
+
+    def _linv(self) -> np.ndarray:
+        if getattr(self, "_Linv", None) is None:
+            L = self._chol()
+            self._Linv = linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True,
+                                                 check_finite=False)
+        return self._Linv
 
     def kinv_diag(self) -> np.ndarray:
         """Diagonal of the inverse training covariance (normalised units)."""
         if getattr(self, "_kinv_diag", None) is None:
-            L = self._chol()
-            Linv = linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True,
-                                           check_finite=False)
+            Linv = self._linv()
             self._kinv_diag = np.einsum("ij,ij->j", Linv, Linv)
         return self._kinv_diag
 
@@ -242,4 +285,5 @@ class GaussianProcessSurrogate(Surrogate):
         self.Xs_ = np.ascontiguousarray(arrays["Xs"], dtype=float)
         self.alpha_ = np.asarray(arrays["alpha"], dtype=float)
         self._L = None
+        self._Linv = None
         self._kinv_diag = None

@@ -1,0 +1,211 @@
+"""A campaign's whole optimisation: problems from the campaign, cycle, Pareto fronts, maps.
+
+:func:`build_problems` turns a :class:`~calibrate.fitting.FittedSet` and a campaign into one
+:class:`~calibrate.optimise.point.PointProblem` per operating point: factor bounds (tightened
+by table constraints over speed or torque), the ``[optimisation]`` response limits with the
+``margin_sigma`` back-off, the convex hull of that point's measurements, the campaign's linear
+constraints evaluated at the point, table constraints between factors, and the feasibility
+classifier when there is one. :func:`optimise_campaign` solves the cycle problem, traces a
+fuel vs NOx Pareto front per point and fills the maps.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from calibrate.maps import MapFill, fill_maps
+from calibrate.optimise.cycle import CycleProblem, CycleResult, optimise_cycle
+from calibrate.optimise.pareto import pareto_front
+from calibrate.optimise.point import Linear, PointProblem
+from plant.errors import ConfigError, OptimisationError
+
+log = logging.getLogger(__name__)
+
+
+def _table_curve(c: Any, value: float | np.ndarray, side: str) -> float | np.ndarray:
+    vals = getattr(c, side)
+    return np.interp(value, c.breakpoints, vals)
+
+
+def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
+                   use_feasibility: bool = True) -> list[PointProblem]:
+    """One :class:`PointProblem` per operating point of ``fitted`` (see the module notes)."""
+    opt = campaign.optimisation
+    factors = list(fitted.factors)
+    missing = [f for f in factors if f not in campaign.factors]
+    if missing:
+        raise ConfigError(f"the models' factors {missing} are not in the campaign")
+    needed = {opt.objective, *opt.constraints, *opt.budget}
+    absent = sorted(n for n in needed if n not in fitted.responses)
+    if absent:
+        raise ConfigError(f"optimisation needs model(s) for {', '.join(absent)}; fitted: "
+                          f"{', '.join(fitted.responses)}")
+    limits = {k: (b.min, b.max) for k, b in opt.constraints.items()}
+    problems = []
+    for row in fitted.operating_points.itertuples(index=False):
+        op, speed, torque = row.op_id, float(row.speed_rpm), float(row.torque_nm)
+        label = f"op {op} ({speed:.0f} rpm, {torque:.0f} Nm)"
+        lo = np.array([campaign.factors[f].low for f in factors], dtype=float)
+        hi = np.array([campaign.factors[f].high for f in factors], dtype=float)
+        linear: list[Linear] = []
+        boundaries: dict[str, Any] = {}
+        for ci, c in enumerate(campaign.constraints):
+            cname = c.name or f"constraints[{ci}]"
+            if c.kind == "linear":
+                a = np.array([c.coefficients.get(f, 0.0) for f in factors])
+                off = (c.coefficients.get("speed_rpm", 0.0) * speed
+                       + c.coefficients.get("torque_nm", 0.0) * torque)
+                if not a.any():
+                    val = off
+                    if (c.upper is not None and val > c.upper) or (
+                            c.lower is not None and val < c.lower):
+                        raise OptimisationError(f"{label}: {cname} excludes this operating point",
+                                                binding=[cname])
+                    continue
+                if c.upper is not None:
+                    linear.append(Linear(a, [c.upper - off], cname))
+                if c.lower is not None:
+                    linear.append(Linear(-a, [off - c.lower], cname))
+            elif c.over in ("speed_rpm", "torque_nm"):
+                v = speed if c.over == "speed_rpm" else torque
+                k = factors.index(c.factor)
+                if c.low is not None:
+                    lo[k] = max(lo[k], float(_table_curve(c, v, "low")))
+                if c.high is not None:
+                    hi[k] = min(hi[k], float(_table_curve(c, v, "high")))
+            else:
+                kf, ko = factors.index(c.factor), factors.index(c.over)
+
+                def table(X: np.ndarray, c: Any = c, kf: int = kf, ko: int = ko) -> np.ndarray:
+                    X = np.atleast_2d(X)
+                    g = np.full(len(X), np.inf)
+                    if c.low is not None:
+                        g = np.minimum(g, X[:, kf] - _table_curve(c, X[:, ko], "low"))
+                    if c.high is not None:
+                        g = np.minimum(g, _table_curve(c, X[:, ko], "high") - X[:, kf])
+                    return g
+
+                boundaries[cname] = table
+        if np.any(lo >= hi):
+            bad = [f for f, a, b in zip(factors, lo, hi, strict=True) if a >= b]
+            raise OptimisationError(f"{label}: table constraints leave no range for "
+                                    f"{', '.join(bad)}", binding=bad)
+        if use_hull and fitted.hulls is not None and op in fitted.hulls.hulls_:
+            A, b = fitted.hulls.hulls_[op].linear_constraints()
+            linear.append(Linear(A, b, "hull"))
+        if use_feasibility and fitted.feasibility is not None:
+            clf = fitted.feasibility
+
+            def feas(X: np.ndarray, clf: Any = clf, speed: float = speed,
+                     torque: float = torque) -> np.ndarray:
+                X = np.atleast_2d(X)
+                full = np.column_stack([np.full(len(X), speed), np.full(len(X), torque), X])
+                return clf.constraint(full)
+
+            boundaries["feasibility"] = feas
+        problems.append(PointProblem(
+            factors=factors, lower=lo, upper=hi,
+            predict=fitted.point_predictor(op, sorted(needed | ({"nox_g_h"} & set(
+                fitted.responses)))),
+            objective=opt.objective, limits=limits, margin_sigma=opt.margin_sigma,
+            linear=linear, boundaries=boundaries, label=label))
+    return problems
+
+
+@dataclass
+class CampaignOptimum:
+    """Everything :func:`optimise_campaign` produces.
+
+    Attributes
+    ----------
+    cycle : CycleResult
+    settings : DataFrame
+        One row per operating point: op_id, speed_rpm, torque_nm, weight, factors, predicted
+        responses (``S`` and ``S_sd``).
+    pareto : DataFrame
+        Pareto fronts of all points (``op_id`` column).
+    maps : list of MapFill
+    """
+
+    cycle: CycleResult
+    settings: pd.DataFrame
+    pareto: pd.DataFrame
+    maps: list[MapFill] = field(default_factory=list)
+
+    @property
+    def clamped(self) -> list[dict[str, Any]]:
+        """Every clamped map cell."""
+        return [c for m in self.maps for c in m.clamped]
+
+
+def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
+                      pareto_trade: str = "nox_g_h", seed: int | None = None,
+                      maps: bool = True) -> CampaignOptimum:
+    """Optimise the campaign's cycle, trace Pareto fronts and fill the maps.
+
+    Raises
+    ------
+    OptimisationError
+        Infeasible point or budget (naming the binding constraint).
+    ConfigError
+        A response the optimisation needs has no model.
+    """
+    opt = campaign.optimisation
+    seed = campaign.campaign.seed if seed is None else seed
+    problems = build_problems(fitted, campaign)
+    ops = fitted.operating_points
+    cp = CycleProblem(points=problems, weights=ops["weight"].to_numpy(float),
+                      objective=opt.objective, budget=dict(opt.budget),
+                      smoothness=opt.smoothness,
+                      positions=ops[["speed_rpm", "torque_nm"]].to_numpy(float),
+                      margin_sigma=opt.margin_sigma)
+    cyc = optimise_cycle(cp, starts=opt.starts, seed=seed)
+    rows = []
+    for (_, op), x, r, s in zip(ops.iterrows(), cyc.settings, cyc.responses, cyc.sd,
+                                strict=True):
+        row: dict[str, Any] = {"op_id": op["op_id"], "speed_rpm": float(op["speed_rpm"]),
+                               "torque_nm": float(op["torque_nm"]),
+                               "weight": float(op["weight"]), **x}
+        for k in r:
+            row[k] = r[k]
+            row[f"{k}_sd"] = s[k]
+        rows.append(row)
+    settings = pd.DataFrame(rows)
+    fronts = []
+    if pareto and pareto_trade in fitted.responses and pareto_trade != opt.objective:
+        for (_, op), p in zip(ops.iterrows(), problems, strict=True):
+            try:
+                fr = pareto_front(p, pareto_trade, points=opt.pareto_points,
+                                  starts=max(2, opt.starts // 2), seed=seed)
+            except OptimisationError as exc:
+                log.warning("no Pareto front for %s: %s", p.label, exc)
+                continue
+            fr.insert(0, "op_id", op["op_id"])
+            fronts.append(fr)
+    front = pd.concat(fronts, ignore_index=True) if fronts else pd.DataFrame()
+    fills: list[MapFill] = []
+    if maps:
+        fills = fill_maps(settings, {f: (campaign.factors[f].low, campaign.factors[f].high)
+                                     for f in fitted.factors},
+                          speed_bp=campaign.maps.speed_rpm, torque_bp=campaign.maps.torque_nm,
+                          labels=campaign.maps.labels, smoothing=campaign.maps.smoothing,
+                          weights=None, **_map_shape(campaign))
+    return CampaignOptimum(cycle=cyc, settings=settings, pareto=front, maps=fills)
+
+
+def _map_shape(campaign: Any) -> dict[str, Mapping[str, Any]]:
+    m = campaign.maps
+    out: dict[str, Mapping[str, Any]] = {}
+    if m.gradient_limits:
+        out["gradient_limits"] = {k: (v.get("speed_rpm"), v.get("torque_nm"))
+                                  for k, v in m.gradient_limits.items()}
+    if m.monotonic:
+        out["monotonic"] = {k: {("x" if a == "speed_rpm" else "y"): s for a, s in v.items()}
+                            for k, v in m.monotonic.items()}
+    return out
