@@ -95,7 +95,10 @@ class HoldSettings:
     trim_gain_per_s : float
         Integral gain of the torque trim (demand change per second per Nm of error).
     trim_limit_nm : float
-        Largest trim (demand minus target) allowed.
+        Largest trim (demand minus target) allowed; at most ``trim_limit_frac`` of the target
+        torque plus 10 Nm (anti-windup, e.g. while the engine leaves its safe state).
+    trim_limit_frac : float
+        See ``trim_limit_nm``.
     ramps : mapping
         Ramp rate per commanded name (speed_rpm, torque_nm, factors).
     """
@@ -104,6 +107,7 @@ class HoldSettings:
     torque_tol_nm: float = 2.0
     trim_gain_per_s: float = 1.5
     trim_limit_nm: float = 150.0
+    trim_limit_frac: float = 0.35
     ramps: Mapping[str, float] | None = None
 
     def rate(self, name: str) -> float:
@@ -234,7 +238,8 @@ class OperatingPointController:
         if self.trimming and self.torque_target is not None and self.speed.done:
             err = self.torque_target - float(values.get("torque_nm", self.torque_target))
             if math.isfinite(err):
-                lim = self.settings.trim_limit_nm
+                lim = min(self.settings.trim_limit_nm,
+                          10.0 + self.settings.trim_limit_frac * abs(self.torque_target))
                 self.trim = min(lim, max(-lim, self.trim
                                          + self.settings.trim_gain_per_s * err * dt))
                 self.torque.set_target(self.torque_target + self.trim)

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from bench.control import HoldSettings, OperatingPointController
 from bench.limits import ApproachSearch, LimitMonitor, LimitSpec, specs_from_campaign
@@ -150,6 +151,25 @@ class _Trace:
         return {k: np.asarray(v, dtype=float) for k, v in self.cols.items()}
 
 
+def _changed(cmd: Mapping[str, Any], last: Mapping[str, Any] | None) -> bool:
+    """True when set-points differ from the last sent beyond a small deadband."""
+    if last is None or cmd.keys() != last.keys():
+        return True
+    for k, v in cmd.items():
+        w = last[k]
+        if isinstance(v, Mapping):
+            if v.keys() != w.keys() or any(abs(float(v[f]) - float(w[f])) > 1e-6 * (1 + abs(
+                    float(v[f]))) for f in v):
+                return True
+        elif isinstance(v, float):
+            band = 0.25 if k == "torque_demand_nm" else 1e-6 * (1.0 + abs(v))
+            if abs(v - float(w)) > band:
+                return True
+        elif v != w:
+            return True
+    return False
+
+
 class PointExecutor:
     """Runs single plan points on a started :class:`bench.session.BenchSession`.
 
@@ -161,6 +181,9 @@ class PointExecutor:
         Bench settings of the campaign.
     """
 
+    #: set-points are re-sent at least this often (sim seconds) even when unchanged
+    KEEPALIVE_S = 0.5
+
     def __init__(self, session: BenchSession, settings: BenchSettings) -> None:
         self.session = session
         self.s = settings
@@ -169,6 +192,7 @@ class PointExecutor:
         self.current_op: tuple[float, float] | None = None
         self._soft_armed = False
         self._last_send = -math.inf
+        self._last_cmd: dict[str, Any] | None = None
         self._trace = _Trace(1.0 / settings.trace_hz)
         self._sample: Sample | None = None
         self._initialised = False
@@ -180,6 +204,7 @@ class PointExecutor:
         self.current_op = None
         self._initialised = False
         self._last_send = -math.inf
+        self._last_cmd = None
 
     def _tick(self) -> Sample:
         s = self.session.next_sample()
@@ -191,9 +216,12 @@ class PointExecutor:
         self.sim_time_s = s.time_s
         self.ctrl.resync_factors(v)
         cmd = self.ctrl.update(s.time_s, v)
-        if s.time_s - self._last_send >= self.s.control_period_s - 1e-9:
+        since = s.time_s - self._last_send
+        if since >= self.s.control_period_s - 1e-9 and (
+                since >= self.KEEPALIVE_S or _changed(cmd, self._last_cmd)):
             self.session.send(**cmd)
             self._last_send = s.time_s
+            self._last_cmd = cmd
         self.monitor.update(s.time_s, v)
         self._trace.add(s)
         hard = self.monitor.latched("hard")
@@ -330,6 +358,8 @@ class PointExecutor:
         self.ctrl.torque.rate *= 4.0
         try:
             self.session.send(clear_overrides=True)
+            if hasattr(self.session, "flush"):
+                self.session.flush()
             # the hard trip stays latched while moving; do not re-raise it here
             s = self.session.next_sample()
             t_end = s.time_s + 2.0 * self.s.recover_s
@@ -499,8 +529,6 @@ class CampaignRunner:
 
     def run(self) -> dict[str, Any]:
         """Run; returns the summary (counts, points run, wall and sim time, rates)."""
-        from tqdm import tqdm
-
         class _Bar(tqdm):  # type: ignore[type-arg]
             monitor_interval = 0  # no tqdm monitor thread (threads are owned and joined)
 
@@ -538,6 +566,7 @@ class CampaignRunner:
             "points_per_min": round(60.0 * n / wall, 2) if wall > 0 and n else 0.0,
             "reconnects": self.session.reconnects, "samples": self.session.samples,
             "dropped_samples": self.session.dropped,
+            "max_heartbeat_gap_s": round(self.session.max_heartbeat_gap_s, 4),
         }
 
     _sim_start: float = 0.0

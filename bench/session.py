@@ -21,7 +21,15 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from plant.errors import BenchError, PlantError, StreamStale, TransportError
+from plant.errors import (
+    BenchError,
+    PlantError,
+    RemoteError,
+    StreamStale,
+    ToolkitError,
+    TransportError,
+)
+from plant.protocol import Code, Heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +89,8 @@ class BenchSession:
     stale_s : float
         Wall-clock time without a sample after which the stream is reported stale.
     max_backlog : int
-        Samples kept when the bench falls behind the stream (older ones are dropped, counted).
+        Samples allowed to queue up when the bench falls behind the stream; older ones are
+        dropped (counted in :attr:`dropped`) so that control never acts on stale data.
 
     Notes
     -----
@@ -93,7 +102,7 @@ class BenchSession:
 
     def __init__(self, connect: Callable[[], Any], *, lockstep: bool = False,
                  steps_per_sample: int = 10, heartbeat_s: float = 0.02, stale_s: float = 2.0,
-                 max_backlog: int = 5000) -> None:
+                 max_backlog: int = 2) -> None:
         self._connect = connect
         self.lockstep = bool(lockstep)
         self.steps_per_sample = int(steps_per_sample)
@@ -112,6 +121,14 @@ class BenchSession:
         self.sends = 0
         self.last: Sample | None = None
         self._seen_unsafe_free = False
+        self.max_heartbeat_gap_s = 0.0
+        self.coalesced = 0
+        self._tx_thread: threading.Thread | None = None
+        self._tx_cond = threading.Condition()
+        self._tx_pending: dict[str, Any] | None = None
+        self._tx_busy = False
+        self._tx_stop = False
+        self._tx_error: BaseException | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> BenchSession:
@@ -130,6 +147,13 @@ class BenchSession:
             self._hb_thread = threading.Thread(target=self._heartbeat_loop,
                                                name="bench-heartbeat", daemon=True)
             self._hb_thread.start()
+            if not self.lockstep:
+                self._tx_stop = False
+                self._tx_pending = None
+                self._tx_error = None
+                self._tx_thread = threading.Thread(target=self._sender_loop,
+                                                   name="bench-setpoints", daemon=True)
+                self._tx_thread.start()
         except BaseException:
             self._teardown(disarm=False)
             raise
@@ -158,6 +182,15 @@ class BenchSession:
         self._teardown(disarm=True)
 
     def _teardown(self, *, disarm: bool) -> None:
+        if self._tx_thread is not None:
+            with self._tx_cond:
+                self._tx_stop = True
+                if not disarm:
+                    self._tx_pending = None
+                self._tx_cond.notify_all()
+            self._tx_thread.join(timeout=5.0)
+            self._tx_thread = None
+            self._tx_error = None
         self._hb_stop.set()
         if self._hb_thread is not None:
             self._hb_thread.join(timeout=5.0)
@@ -181,7 +214,7 @@ class BenchSession:
             for action in (lambda: client.set(clear_overrides=True), client.disarm):
                 try:
                     action()
-                except (TransportError, OSError) as exc:
+                except (ToolkitError, OSError) as exc:
                     log.info("while stopping the session: %s", exc)
                     break
         try:
@@ -221,9 +254,23 @@ class BenchSession:
     # ------------------------------------------------------------------ heartbeat
     def _heartbeat_loop(self) -> None:
         client = self.client
+        beat = client.heartbeat
+        transport = getattr(client, "transport", None)
+        if transport is not None and callable(getattr(transport, "send", None)):
+            # a PlantClient: send fire-and-forget heartbeats (no reply to wait for, so a busy
+            # receiver thread cannot delay the next one)
+            msg = Heartbeat(no_reply=True)
+
+            def beat() -> None:
+                transport.send(msg)
+
+        last = time.monotonic()
         while not self._hb_stop.wait(self.heartbeat_s):
+            now = time.monotonic()
+            self.max_heartbeat_gap_s = max(self.max_heartbeat_gap_s, now - last)
+            last = now
             try:
-                client.heartbeat()
+                beat()
             except (TransportError, OSError) as exc:
                 if self._hb_stop.is_set():
                     return
@@ -235,7 +282,12 @@ class BenchSession:
                 return
 
     def check(self) -> None:
-        """Raise a background error of the heartbeat thread in the owner."""
+        """Raise a background error of the heartbeat or sender thread in the owner."""
+        if self._tx_error is not None:
+            err, self._tx_error = self._tx_error, None
+            if isinstance(err, (ToolkitError, OSError)):
+                raise err
+            raise BenchError(f"set-point sender failed: {err!r}") from err
         if self._hb_error is not None:
             err, self._hb_error = self._hb_error, None
             if isinstance(err, TransportError):
@@ -286,19 +338,94 @@ class BenchSession:
                                f"{sample.time_s:.3f} s")
         return sample
 
+    def _set(self, setpoints: Mapping[str, Any]) -> None:
+        try:
+            self.client.set(**setpoints)
+        except RemoteError as exc:
+            if exc.code in (int(Code.TRIPPED), int(Code.NOT_ARMED)):
+                raise PlantTripped(f"the plant refused set-points: {exc}") from exc
+            raise
+
     def send(self, **setpoints: Any) -> None:
-        """Send set-points (``PlantClient.set`` keywords)."""
+        """Send set-points (``PlantClient.set`` keywords).
+
+        In lockstep the call is synchronous. Otherwise the set-points go to the sender thread
+        (latest wins: set-points not yet sent are merged with the new ones, a pending
+        ``clear_overrides`` is kept), so the bench loop never waits for a reply; a failure
+        is raised by the next :meth:`send`, :meth:`next_sample` or :meth:`check`.
+        """
         if self.client is None:
             raise BenchError("bench session is not started")
+        self.check()
         self.sends += 1
-        self.client.set(**setpoints)
+        if self.lockstep or self._tx_thread is None:
+            self._set(setpoints)
+            return
+        with self._tx_cond:
+            pending = self._tx_pending
+            if pending is None:
+                merged = dict(setpoints)
+            else:
+                merged = {**pending, **setpoints}
+                if pending.get("clear_overrides") and not setpoints.get("clear_overrides"):
+                    merged["clear_overrides"] = pending["clear_overrides"]
+                if "overrides" in pending and "overrides" in setpoints \
+                        and not setpoints.get("clear_overrides"):
+                    merged["overrides"] = {**pending["overrides"], **setpoints["overrides"]}
+                self.coalesced += 1
+            self._tx_pending = merged
+            self._tx_cond.notify_all()
+
+    def flush(self, timeout_s: float = 5.0) -> None:
+        """Wait until every set-point handed to :meth:`send` went out (or raise its error)."""
+        deadline = time.monotonic() + timeout_s
+        with self._tx_cond:
+            while (self._tx_pending is not None or self._tx_busy) and self._tx_error is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise BenchError(f"set-points not sent within {timeout_s:g} s")
+                self._tx_cond.wait(left)
+        self.check()
+
+    def _sender_loop(self) -> None:
+        while True:
+            with self._tx_cond:
+                while self._tx_pending is None and not self._tx_stop:
+                    self._tx_cond.wait(0.5)
+                if self._tx_stop and self._tx_pending is None:
+                    return
+                sp, self._tx_pending = self._tx_pending, None
+                self._tx_busy = True
+            try:
+                self._set(sp)
+            except (ToolkitError, OSError) as exc:
+                # kept for the owner; the thread goes on (the owner recovers or reconnects)
+                with self._tx_cond:
+                    self._tx_error = exc
+                    self._tx_busy = False
+                    self._tx_pending = None
+                    self._tx_cond.notify_all()
+                continue
+            except BaseException as exc:  # handed to the owner
+                with self._tx_cond:
+                    self._tx_error = exc
+                    self._tx_busy = False
+                    self._tx_cond.notify_all()
+                return
+            with self._tx_cond:
+                self._tx_busy = False
+                self._tx_cond.notify_all()
 
     def status(self) -> dict[str, Any]:
         """The plant's status dict ({} if the client has none)."""
         return self._status()
 
     def recover(self) -> None:
-        """Bring a plant that went to its safe state back: disarm, reset, arm."""
+        """Bring a plant that went to its safe state back: disarm, reset, arm (set-points not
+        yet sent are dropped)."""
+        with self._tx_cond:
+            self._tx_pending = None
+            self._tx_error = None
         st = self._status()
         if str(st.get("state", "")).lower() == "armed":
             self.client.disarm()
