@@ -156,9 +156,9 @@ def check_local_group(channel: str, *, allow_remote: bool = False) -> None:
     local = addr.version == 6 and (addr.packed[1] & 0x0F) == 1
     if not local and not allow_remote:
         raise ConfigError(
-            f"udp_multicast group {channel} is not interface-local (ff11::/16): frames could "
-            "leave the host; use an ff11:: group (other groups need allow_remote=True)",
-            key="can")
+            f"udp_multicast group {channel} is not interface-local (scope 1, e.g. ff11::): "
+            "frames could leave the host; use an ff11:: group (other groups need "
+            "allow_remote=True)", key="can")
 
 
 def make_bus(interface: str, channel: str | None = None, *, allow_remote: bool = False,
@@ -288,6 +288,15 @@ def _split_channel(interface: str, channel: str | None,
     return channel or None, params
 
 
+def _check_early(interface: str, channel: str | None, allow_remote: bool) -> None:
+    """Refuse a bad interface or group at construction (before any plant is built)."""
+    if interface not in pycan.VALID_INTERFACES:
+        raise ConfigError(f"unknown CAN interface {interface!r}; valid: "
+                          f"{', '.join(sorted(pycan.VALID_INTERFACES))}", key="can")
+    if interface == "udp_multicast" and channel:
+        check_local_group(channel, allow_remote=allow_remote)
+
+
 def info_frame(body: Mapping[str, Any]) -> dict[str, float]:
     """``PLANT_INFO`` field values from the server's HELLO body."""
     def num(key: str, default: float) -> float:
@@ -400,6 +409,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
         self.interface = interface
         self.channel, self.bus_kwargs = _split_channel(interface, channel, bus_kwargs)
         self.allow_remote = allow_remote
+        _check_early(interface, self.channel, allow_remote)
         self._own = "PLANT"
         self._bus = None
         self._rx = codec.E2EReceiver("BENCH", max_delta=max_delta)
@@ -655,6 +665,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
         self.interface = interface
         self.channel, self.bus_kwargs = _split_channel(interface, channel, bus_kwargs)
         self.allow_remote = allow_remote
+        _check_early(interface, self.channel, allow_remote)
         self.slow_age_s = float(slow_age_s)
         self._own = "BENCH"
         self._bus = None

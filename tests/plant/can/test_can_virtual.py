@@ -280,7 +280,9 @@ def test_addresses_and_local_groups():
     assert t.address == "can://udp_multicast/ff11::9?port=43999"
     assert parse_address(t.address) == ("udp_multicast", "ff11::9", {"port": 43999})
     with pytest.raises(ConfigError, match="unknown CAN interface"):
-        CanServerTransport("nosuchbus", "x").start()
+        CanServerTransport("nosuchbus", "x")
+    with pytest.raises(ConfigError, match="not interface-local"):
+        CanClientTransport("udp_multicast", "ff0e::1")
 
 
 class _BusOff:
@@ -298,3 +300,11 @@ def test_bus_off_state_is_a_transport_error():
     t._bus = None
     with pytest.raises(TransportError, match="not open"):
         t._recv_internal(0.01)
+
+
+def test_serve_cli_refuses_a_group_that_could_leave_the_host(capsys):
+    from calibrate.cli import main
+
+    rc = main(["plant", "serve", "--udp", "none", "--can", "udp_multicast/ff0e::1:2"])
+    assert rc == 2
+    assert "not interface-local" in capsys.readouterr().err
