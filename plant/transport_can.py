@@ -836,7 +836,12 @@ class CanClientTransport(_BusMixin, ClientTransport):
                 body["revision"] = detail
                 body["clamped"] = []
             elif command == "hello":
-                body.update(info_body(self._status.get("PLANT_INFO", {})))
+                info = self._status.pop("PLANT_INFO", None)
+                if info is None:  # lost: report what is known rather than invent a clock
+                    self.counters["info_missing"] += 1
+                    body.update(auth=False, transport="can")
+                else:
+                    body.update(info_body(info))
             elif command == "step":
                 measurement = self._last_meas
         elif command == "set" and detail:

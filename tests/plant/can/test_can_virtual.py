@@ -77,6 +77,7 @@ def test_connect_arm_set_stream_status(no_thread_leak):
         assert st["state"] == "armed" and st["watchdog"]["armed"] is True
         assert st["revision"] == 2 and st["safe"] is False
         assert st["stats"]["pacing"]["overruns"] == 0
+        c.heartbeat()  # a heartbeat with a reply
         c.disarm()
         assert c.status()["state"] == "disarmed" and plant.safe
         stats = c.stats()
@@ -308,3 +309,22 @@ def test_serve_cli_refuses_a_group_that_could_leave_the_host(capsys):
     rc = main(["plant", "serve", "--udp", "none", "--can", "udp_multicast/ff0e::1:2"])
     assert rc == 2
     assert "not interface-local" in capsys.readouterr().err
+
+
+def test_server_stream_schedule_fast_and_slow_messages():
+    t = CanServerTransport("virtual", "unused", max_stream_hz=1e6)  # no wall-time cap here
+    names_per_cycle = []
+    for k in range(25):
+        m = P.Measurement(k * 0.01, k * 10, 0, P.State.ARMED, False, {"speed_rpm": 900.0})
+        (frames, _), = t._encode_measurement(m)
+        names_per_cycle.append([codec.message(f.arbitration_id).name for f in frames])
+    slow_cycles = [k for k, names in enumerate(names_per_cycle) if "PLANT_THERMAL" in names]
+    assert slow_cycles == [0, 10, 20]  # every 100 ms of simulation time
+    for k, names in enumerate(names_per_cycle):
+        assert names[-2:] == ["PLANT_CYCLE", "PLANT_TIME"]  # PLANT_TIME closes the cycle
+        assert "PLANT_SPEED" in names and "PLANT_AIR_2" in names
+        assert ("PLANT_STATUS_1" in names) == (k in slow_cycles)
+    capped = CanServerTransport("virtual", "unused")  # default: at most 100 cycles/s of wall
+    sent = sum(bool(capped._encode_measurement(
+        P.Measurement(k * 1e-3, k, 0, P.State.ARMED, False, {}))) for k in range(50))
+    assert sent <= 5 and capped.counters["stream_skipped"] >= 45 and sent >= 1
