@@ -63,13 +63,13 @@ def test_nedc_tracking_and_fuel():
     assert r.summary["tracking"] >= 0.98
     assert r.summary["distance_km"] == pytest.approx(11.01, rel=0.01)
     assert 3.5 <= r.summary["fuel_l_100km"] <= 6.5
-    assert len(r.trace) == round(1179 * 5)
+    assert len(r.trace) == 1179 * 5
 
 
 def test_bad_arguments():
     with pytest.raises(UnknownNameError, match="wltc3b"):
         simulate_cycle("artemis")
-    with pytest.raises(UnknownNameError, match="pc-2.0"):
+    with pytest.raises(UnknownNameError, match=r"pc-2\.0"):
         simulate_cycle("nedc", model="v6")
     with pytest.raises(ConfigError, match="record_hz"):
         simulate_cycle("nedc", record_hz=3.0)
