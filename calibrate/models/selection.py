@@ -91,7 +91,7 @@ def select_model(X: Any, y: Any, *, kinds: Sequence[str] = AUTO_ORDER, transform
         need = model.min_points(A.shape[1])
         if A.shape[0] < need:
             scores[kind] = f"skipped: needs at least {need} points"
-            needs.append(f"{kind} needs {need}")
+            needs.append(f"{kind} needs at least {need} points")
             continue
         try:
             model.fit(X, v)
