@@ -317,9 +317,23 @@ class PlantServer:
                 clock.wait(chunk, idle=self._idle)
                 self._advance(chunk)
         elif isinstance(clock, RealtimeClock):
+            self._warm_up()
+            clock.start()
             while not self._stop.is_set():
                 clock.wait(1, idle=self._idle)
                 self._advance(1)
+
+    def _warm_up(self, steps: int = 300) -> None:
+        """Run the plant's code paths once and restore its state (first calls are slow)."""
+        snap = getattr(self.plant, "snapshot", None)
+        if snap is None:
+            return
+        state = snap()
+        for _ in range(steps):
+            self.plant.step(1)
+        self._measurement(self.plant.measured())
+        self.plant.reset(state)
+        self._last = dict(self.plant.measured())
 
     def _idle(self, timeout: float) -> None:
         if self._stop.is_set():

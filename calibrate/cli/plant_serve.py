@@ -49,6 +49,9 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
                    help="watchdog timeout, 100..5000 ms (default 300)")
     p.add_argument("--spin-us", type=float, default=200.0,
                    help="realtime clock: busy-wait before each deadline (default 200 us)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
+                        "needs CAP_SYS_NICE); recommended for the realtime clock")
     p.add_argument("--allow-remote", action="store_true",
                    help="allow a non-loopback --udp host (requires --key)")
     p.add_argument("--key", default=None, metavar="FILE",
@@ -105,6 +108,21 @@ def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
     return out
 
 
+def _set_rt_priority(priority: int) -> None:
+    """SCHED_FIFO for the calling (runner) thread."""
+    import os
+
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        raise ConfigError(f"--rt-priority {priority} is outside {lo}..{hi}", key="rt_priority")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        raise ConfigError(f"--rt-priority {priority}: cannot set SCHED_FIFO ({exc}); run "
+                          "with CAP_SYS_NICE or leave the option out", key="rt_priority") from exc
+    log.info("runner thread on SCHED_FIFO priority %d", priority)
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant serve``."""
     from plant.auth import load_key
@@ -150,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.flush()
         gc.collect()
         gc.freeze()  # keep the collector's pauses off the real-time loop
+        if args.rt_priority is not None:
+            _set_rt_priority(args.rt_priority)
         if timer is not None:
             timer.start()
         server.serve_forever(stop)

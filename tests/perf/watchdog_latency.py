@@ -1,0 +1,65 @@
+"""Benchmark: watchdog detection latency over 100 trials (realtime clock, 1 kHz).
+
+Each trial: reset, arm, then silence (no heartbeat). The server records, per trip, how long
+after the timeout expired it detected it (wall time); the client also measures from the arm
+reply to the first streamed sample that shows the trip (1 kHz stream).
+Target: every detection within timeout + 2 steps (server side: <= 2 ms after the timeout).
+Prints a final JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from plant import protocol as P
+from plant.client import PlantClient
+from tests.plant.serve import procs
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--watchdog-ms", type=float, default=300.0)
+    args = ap.parse_args(argv)
+    timeout = args.watchdog_ms / 1e3
+    client_lat = []
+    with procs.serve("--clock", "realtime", "--stream-hz", "1000", "--watchdog-ms",
+                     str(args.watchdog_ms)) as (addr, _p), \
+            PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False) as c:
+        for _ in range(args.trials):
+            st = c.status()
+            if st["state"] == "tripped":
+                c.reset()
+            t0 = time.perf_counter()
+            c.arm()
+            t1 = time.perf_counter()
+            m = c.wait_for(lambda m: m.state == P.State.TRIPPED, timeout + 2.0)
+            t_seen = m.received_monotonic
+            # arm was processed between t0 and t1 (perf_counter and monotonic share a clock
+            # on Linux; use the midpoint)
+            client_lat.append(t_seen - 0.5 * (t0 + t1) - timeout)
+        wd = c.status()["watchdog"]
+    late = wd["late_us"]
+    steps_ms = 1.0
+    result = {"benchmark": "watchdog_latency", "trials": args.trials,
+              "timeout_ms": args.watchdog_ms, "trips": wd["trips"],
+              "server_detect_after_timeout_us": late,
+              "client_seen_after_timeout_ms": {
+                  "p50": round(float(np.percentile(client_lat, 50)) * 1e3, 3),
+                  "max": round(float(np.max(client_lat)) * 1e3, 3)},
+              "target_after_timeout_ms": 2 * steps_ms,
+              "met": wd["trips"] == args.trials and late["max_us"] <= 2000 * steps_ms}
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
