@@ -68,6 +68,8 @@ DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"
 DEFAULT_INTERFACE = "udp_multicast"
 #: Idle time after which a receiver forgets a message's counter history (a restarted peer).
 IDLE_RESET_S = 2.0
+#: Stream cycles a server may send back to back (after a stall) above its rate cap.
+STREAM_BURST = 4
 #: Staged set-point frames older than this (wall time) are not applied.
 STAGE_TIMEOUT_S = 1.0
 
@@ -405,7 +407,8 @@ class CanServerTransport(_BusMixin, ServerTransport):
                               key="max_stream_hz")
         super().__init__()
         self.max_stream_hz = float(max_stream_hz)
-        self._last_stream = -math.inf
+        self._last_stream = time.monotonic()
+        self._tokens = float(STREAM_BURST)
         self.interface = interface
         self.channel, self.bus_kwargs = _split_channel(interface, channel, bus_kwargs)
         self.allow_remote = allow_remote
@@ -593,12 +596,16 @@ class CanServerTransport(_BusMixin, ServerTransport):
 
     def _encode_measurement(self, measurement: P.Measurement
                             ) -> Iterable[tuple[list[pycan.Message], None]]:
+        # token bucket: on average at most max_stream_hz cycles per wall second, with a
+        # burst of STREAM_BURST (a realtime server catching up after a stall keeps its samples)
         now = time.monotonic()
-        # 0.8: tolerate the jitter of a realtime stream at exactly the maximum rate
-        if now - self._last_stream < 0.8 / self.max_stream_hz:
+        self._tokens = min(float(STREAM_BURST),
+                           self._tokens + (now - self._last_stream) * self.max_stream_hz)
+        self._last_stream = now
+        if self._tokens < 1.0:
             self.counters["stream_skipped"] += 1
             return []
-        self._last_stream = now
+        self._tokens -= 1.0
         return [(self._measurement_frames(measurement, everything=False), None)]
 
     def _encode_reply(self, inbound: Inbound, reply: P.Reply

@@ -327,4 +327,4 @@ def test_server_stream_schedule_fast_and_slow_messages():
     capped = CanServerTransport("virtual", "unused")  # default: at most 100 cycles/s of wall
     sent = sum(bool(capped._encode_measurement(
         P.Measurement(k * 1e-3, k, 0, P.State.ARMED, False, {}))) for k in range(50))
-    assert sent <= 5 and capped.counters["stream_skipped"] >= 45 and sent >= 1
+    assert 4 <= sent <= 8 and capped.counters["stream_skipped"] >= 42  # burst of 4, then cap
