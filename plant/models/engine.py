@@ -267,12 +267,18 @@ def _seliger(p, pim, pem, w_ei, w_f, eta_sc):
     for _ in range(40):
         q_in = q_fuel * (1.0 - x_r)
         base = t_1 * rc_g
-        x_p = 1.0 + q_in * x_cv / (c_va * base)
+        d_p = q_in * x_cv / (c_va * base)  # x_p - 1 (tiny for the published x_cv ~ 1e-14)
         x_v = 1.0 + q_in * (1.0 - x_cv) / (c_pa * (q_in * x_cv / c_va + base))
-        t_e = (eta_sc * pe_a / rc_g * x_p ** (1.0 / ga - 1.0)
+        if d_p < 1e-9:  # first-order expansion of the powers, exact in double precision
+            xp_a = 1.0 + (1.0 / ga - 1.0) * d_p
+            xp_b = 1.0 - d_p / ga
+        else:
+            xp_a = (1.0 + d_p) ** (1.0 / ga - 1.0)
+            xp_b = (1.0 + d_p) ** (-1.0 / ga)
+        t_e = (eta_sc * pe_a / rc_g * xp_a
                * (q_in * ((1.0 - x_cv) / c_pa + x_cv / c_va) + base))
         t_e = min(t_e, p[P_T_E_MAX])
-        x_r = _clip(pe_b * x_p ** (-1.0 / ga) / (rc * x_v), 0.0, 1.0)
+        x_r = _clip(pe_b * xp_b / (rc * x_v), 0.0, 1.0)
         t_1n = max(x_r * t_e + (1.0 - x_r) * t_im, p[P_T_1_MIN])
         if abs(t_1n - t_1) < 1e-10 * t_1:
             t_1 = t_1n
@@ -310,10 +316,7 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
     c1 = p[P_C_EGR1]
     c2 = p[P_C_EGR2]
     c3 = p[P_C_EGR3]
-    if ue <= -c2 / (2.0 * c1):
-        f_egr = c1 * ue * ue + c2 * ue + c3
-    else:
-        f_egr = c3 - c2 * c2 / (4.0 * c1)
+    f_egr = c1 * ue * ue + c2 * ue + c3 if ue <= -c2 / (2.0 * c1) else c3 - c2 * c2 / (4.0 * c1)
     f_egr = _clip(f_egr, 0.0, 1.0)
     # --- exhaust temperature (Seliger) and pipe heat loss
     eta_sc = p[P_ETA_SC] * cb.texh_factor(p, soi)
@@ -364,10 +367,7 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
     p_c = w_c * p[P_C_PA] * tamb * dh_c / eta_c
     # --- oxygen
     x_oc = p[P_X_OC]
-    if w_eo > 1e-9:
-        x_oe = max((w_ei * xoim - w_f * p[P_AFS] * x_oc) / w_eo, 0.0)
-    else:
-        x_oe = xoim
+    x_oe = max((w_ei * xoim - w_f * p[P_AFS] * x_oc) / w_eo, 0.0) if w_eo > 1e-09 else xoim
     x_egr = w_egr / (w_c + w_egr) if w_c + w_egr > 1e-9 else 0.0
     # --- torque
     mbt = cb.soi_mbt(p, n, u_d, x_egr, rail)
@@ -388,7 +388,7 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
 def _rates(p, pim, pem, xoim, xoem, wt, ue1, ue2, uv, n, u_d, soi, rail, egr_in, vgt_in):
     """Time derivatives of the 8 physical states."""
     r = _core(p, pim, pem, xoim, xoem, wt, ue1, ue2, uv, n, u_d, soi, rail)
-    w_c, w_egr, w_ei, w_f, w_eo, w_t, t_em, pt_eta, p_c, x_oe = r[:10]
+    w_c, w_egr, w_ei, _w_f, w_eo, w_t, t_em, pt_eta, p_c, x_oe = r[:10]
     pim_c = max(pim, 0.2 * p[P_P_AMB])
     pem_c = max(pem, 0.2 * p[P_P_AMB])
     k_im = p[P_R_A] * p[P_T_IM] / p[P_V_IM]
@@ -437,10 +437,7 @@ def _truth(x, fuel, soi, rail, n, p):
         bsfc = BSFC_MAX
     else:
         bsfc = min(fuel_kg_h * 1000.0 / power_kw, BSFC_MAX)
-    if w_f > 1e-12:
-        lam = min(w_ei * xoim / (w_f * p[P_AFS] * p[P_X_OC]), LAMBDA_MAX)
-    else:
-        lam = LAMBDA_MAX
+    lam = min(w_ei * xoim / (w_f * p[P_AFS] * p[P_X_OC]), LAMBDA_MAX) if w_f > 1e-12 else LAMBDA_MAX
     nox_g_h, nox_ppm = cb.nox(p, soi, rail, n, fuel, t_1, xoim, fuel_kg_h, w_eo)
     soot_g_h, soot_mg = cb.soot(p, soi, rail, lam, xoim, fuel_kg_h, w_eo)
     pcp_bar = cb.pcp(p, soi, max(x[X_PIM], 0.0), fuel)
@@ -534,7 +531,7 @@ def _push_buffers(x, egr, vgt, dt):
 
 @njit(cache=True)
 def _delayed(x, first, head, tau):
-    d = int(round(tau / DT_BUF))
+    d = int(round(tau / DT_BUF))  # noqa: RUF046 (numba: explicit int)
     d = min(max(d, 0), N_BUF - 1)
     return x[first + (head - d) % N_BUF]
 

@@ -17,48 +17,63 @@ that it can run inside numba code. This module defines its layout (``P_*`` index
 
 Scaling of ``pc-2.0`` from ``hd-12.7``
 ---------------------------------------
-=========================  =========================  ==============================================
-quantity                   rule                       value (hd-12.7 -> pc-2.0)
-=========================  =========================  ==============================================
-displacement V_d           given                      0.0127 -> 0.0020 m3 (s_V = 0.1575)
-cylinders n_cyl            given                      6 -> 4
-compression ratio r_c      car practice               17 -> 16
-manifold volumes           x s_V                      V_im 0.0220 -> 0.00346, V_em 0.0200 -> 0.00315
-mass-flow scale s_W        V_d x rated speed ratio    s_W = 0.36 (HD 0.59 kg/s @1900 rpm -> car
-                           x specific output          ~0.17 kg/s @4000 rpm, plus margin)
-flow areas A_egr, A_vgt    x s_W (see retunes below)  4.0e-4 -> 4.32e-4, 8.4558e-4 -> 4.566e-4 m2
-wheel radii R_c, R_t       x sqrt(s_W) = s_R = 0.6    0.04 -> 0.024 m (same tip speed per ratio)
-turbo speeds in the maps   / s_R                      c_wpsi, c_wphi, w_t_min rescaled
-                                                      so the maps are the same in tip speed
-compressor optimum flow    x s_W                      W_copt 0.2753 -> 0.0991 kg/s, Q_c rescaled
-turbo inertia J_t          x s_R^5 (mass R^3, R^2)    2.0e-4 -> 1.56e-5 kg m2
-friction                   per displacement (mep),    HD quadratic gives 13 bar at 4000 rpm, so the
-                           retuned over speed         car FMEP is 1.06/1.39/2.41 bar at 1/2/4 krpm
-turbine area A_vgtmax      x 1.5 s_W                  car VNT sized for rated flow (rated boost 2.5
-                                                      bar with the vanes ~60 % open)
-VGT area law c_f1, c_f2    retuned                    1.948/-0.7763 -> 2.488/-1.311: effective-area
-                                                      range 4:1 (car VNT) instead of 2.4:1, same
-                                                      open area
-turbine efficiency         retuned                    eta_tmmax 0.818 -> 0.68 (small turbine incl.
-                                                      bearing losses), c_m1 halved (VNT keeps its
-                                                      efficiency over a wider blade-speed ratio)
-c_m threshold c_m2         retuned                    2769 rad/s (26 krpm) -> 1000 rad/s. Scaled with
-                                                      1/s_R it would sit at 44 krpm, inside the car's
-                                                      part-load range, where the step-like c_m(w_t)
-                                                      (exponent 0.01) makes a spurious second
-                                                      equilibrium; moved below idle turbo speed
-eta_c floor eta_c_min      retuned                    0.2 -> 0.5: the efficiency law falls steeply as
-                                                      the pressure ratio goes to 1 ((Pi-1)^0.27);
-                                                      with a low floor this makes a second, low-turbo
-                                                      equilibrium at light load with EGR
-aftertreatment k_at        added (0 for hd-12.7)      turbine outlet p_amb + k_at W_t^2: DOC + DPF,
-                                                      ~120 mbar at rated flow
-EGR valve area             x 3 s_W                    car EGR systems run 30-50 % EGR at part load
-                                                      (the Scania unit is a low-EGR Euro V system)
-intake temperature T_im    car intercooler            300.6 -> 313 K
-actuator dynamics          kept                       same dead times and lags
-engine inertia J_e         car flywheel + crank       0.18 kg m2 (HD: 3.5 kg m2)
-=========================  =========================  ==============================================
+Scale factors: displacement ``s_V = 2.0/12.7 = 0.1575``; mass flow ``s_W = 0.36`` (HD 0.59 kg/s
+at 1900 rpm -> car ~0.17 kg/s at 4000 rpm plus margin: displacement x rated-speed ratio x
+specific output); wheel radius ``s_R = sqrt(s_W) = 0.6`` (same tip speed per pressure ratio).
+
+==================  ====================  ===============================================
+quantity            rule                  hd-12.7 -> pc-2.0
+==================  ====================  ===============================================
+V_d, n_cyl          given                 0.0127 m3, 6 -> 0.0020 m3, 4
+r_c                 car practice          17 -> 16
+V_im, V_em          x s_V                 0.0220, 0.0200 -> 0.00346, 0.00315 m3
+A_vgtmax            x 1.5 s_W             8.4558e-4 -> 4.566e-4 m2 (car VNT sized for
+                                          rated flow: 2.5 bar with the vanes ~60 % open)
+A_egrmax            x 3 s_W               4.0e-4 -> 4.32e-4 m2 (car EGR systems run 30-50 %
+                                          EGR at part load; the Scania unit is low-EGR)
+R_c, R_t            x s_R                 0.04 -> 0.024 m
+compressor map      w_t / s_R             c_wpsi, c_wphi rescaled so the map is the same
+                                          in tip speed; W_copt x s_W, Q_c rescaled with it
+J_t                 x s_R^5               2.0e-4 -> 1.56e-5 kg m2 (mass R^3, radius R^2)
+friction            per displacement      HD quadratic gives 13 bar at 4000 rpm; car FMEP
+                    (mep), retuned        1.06 / 1.39 / 2.41 bar at 1 / 2 / 4 krpm
+T_im                car intercooler       300.6 -> 313 K
+VGT area law        retuned               c_f1, c_f2 1.948, -0.7763 -> 2.488, -1.311:
+                                          effective-area range 4:1 (car VNT) instead of
+                                          2.4:1, same open area
+turbine efficiency  retuned               eta_tmmax 0.818 -> 0.68 (small turbine incl.
+                                          bearing losses); c_m1 halved (a VNT keeps its
+                                          efficiency over a wider blade-speed ratio)
+c_m threshold c_m2  retuned               2769 -> 1000 rad/s. Scaled by 1/s_R it would
+                                          sit at 44 krpm, inside the car's part-load
+                                          range, where the step-like c_m(w_t) (exponent
+                                          0.01) makes a spurious second equilibrium
+eta_c_min           retuned               0.2 -> 0.5: the efficiency law falls steeply as
+                                          the pressure ratio goes to 1; a low floor makes
+                                          a second, low-turbo equilibrium at light load
+k_at                added (hd: 0)         turbine outlet p_amb + k_at W_t^2 (DOC + DPF),
+                                          ~120 mbar at rated flow
+actuator dynamics   kept                  same dead times and lags
+J_e                 car flywheel + crank  3.5 -> 0.18 kg m2
+==================  ====================  ===============================================
+
+Nominal point and envelope
+--------------------------
+=====================  ==========  ==========
+quantity               hd-12.7     pc-2.0
+=====================  ==========  ==========
+soi_nom (degCA BTDC)   4           4
+rail_nom (bar)         1500        1400
+idle / n_min / n_max   600/500/    800/600/
+(rpm)                  2000        4800
+max fuel (mg)          250         64
+lambda_min (smoke)     1.2         1.2
+pcp_max (bar)          240         190
+turbo_krpm_max         140         230
+t_exh_max_c            760         820
+soi limits (degCA)     -10..20     -10..20
+rail limits (bar)      300..2200   250..2000
+=====================  ==========  ==========
 
 Calibration-submodel constants (both presets; see :mod:`plant.models.combustion`) were tuned
 so the reference's trend table and the pc-2.0 plausibility table hold.

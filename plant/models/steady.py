@@ -40,6 +40,9 @@ from plant.models.presets import preset as _preset
 
 logger = logging.getLogger(__name__)
 
+#: presets with shipped baseline tables (used for the first fuel guess)
+_BASELINE_MODELS = ("hd-12.7", "pc-2.0")
+
 #: reference turbo speed used to scale the w_t residual (rad/s)
 _W_REF = 1.0e4
 
@@ -120,7 +123,7 @@ def _ptc(p, y, n, fuel, soi, rail, egr, vgt, tol, h0):
             yk[i] = y[i]
         ok = False
         n_it = 0
-        for n_it in range(10):
+        for n_it in range(10):  # noqa: B007 (n_it is used after the loop)
             # Newton on G(z) = z - y_k - h F(z); F and its FD Jacobian at the iterate y
             for j in range(3):
                 for i in range(3):
@@ -185,10 +188,20 @@ def _oxygen(p, y, n, fuel, soi, rail, egr, vgt):
 
 
 @njit(cache=True)
-def _solve(p, n, fuel, soi, rail, egr, vgt, y):
-    """Equilibrium from the guess ``y`` (in place); returns the residual norm."""
-    fn = _ptc(p, y, n, fuel, soi, rail, egr, vgt, 1e-11, 0.01)
-    return fn
+def _solve(p, n, fuel, soi, rail, egr, vgt, y, warm=False):
+    """Equilibrium from the guess ``y`` (in place); returns the residual norm.
+
+    A warm start (``y`` near an equilibrium) first tries long pseudo-time steps (nearly plain
+    Newton) and falls back to the full continuation from the same start if that fails.
+    """
+    if warm:
+        y0 = y.copy()
+        fn = _ptc(p, y, n, fuel, soi, rail, egr, vgt, 1e-11, 100.0)
+        if fn < 1e-11:
+            return fn
+        for i in range(3):
+            y[i] = y0[i]
+    return _ptc(p, y, n, fuel, soi, rail, egr, vgt, 1e-11, 0.01)
 
 
 @njit(cache=True)
@@ -201,52 +214,60 @@ def _torque_at(p, n, fuel, soi, rail, egr, vgt, y):
 
 
 @njit(cache=True)
-def _solve_torque(p, n, target, fuel_hi, soi, rail, egr, vgt, y):
+def _solve_torque(p, n, target, fuel_hi, fuel_guess, soi, rail, egr, vgt, y):
     """Fuel holding brake torque ``target``; returns ``(fuel, torque, residual, status)``.
 
-    status: 0 ok, 1 above the maximum (torque at ``fuel_hi`` returned), 2 below motoring.
+    Secant iteration on the fuel from ``fuel_guess`` (torque is nearly linear in fuel), each
+    air-path solve warm-started from the previous one. status: 0 ok, 1 above the maximum
+    (the torque at ``fuel_hi`` is returned), 2 below the motoring torque (torque at 0 fuel).
     """
-    y_lo = y.copy()
-    r_lo = _solve(p, n, 0.0, soi, rail, egr, vgt, y_lo)
-    t_lo = _torque_at(p, n, 0.0, soi, rail, egr, vgt, y_lo)
-    if target < t_lo:
-        for i in range(3):
-            y[i] = y_lo[i]
-        return 0.0, t_lo, r_lo, 2
-    y_hi = y.copy()
-    r_hi = _solve(p, n, fuel_hi, soi, rail, egr, vgt, y_hi)
-    t_hi = _torque_at(p, n, fuel_hi, soi, rail, egr, vgt, y_hi)
-    if target > t_hi:
-        for i in range(3):
-            y[i] = y_hi[i]
-        return fuel_hi, t_hi, r_hi, 1
-    # secant / regula falsi (Illinois) on fuel, warm-started air path
-    f0, t0 = 0.0, t_lo - target
-    f1, t1 = fuel_hi, t_hi - target
-    side = 0
-    fuel = f1 - t1 * (f1 - f0) / (t1 - t0)
-    yy = y_hi.copy() if fuel > 0.5 * fuel_hi else y_lo.copy()
-    res = 0.0
-    tq = t_hi
-    for _ in range(60):
-        fuel = f1 - t1 * (f1 - f0) / (t1 - t0)
-        res = _solve(p, n, fuel, soi, rail, egr, vgt, yy)
-        tq = _torque_at(p, n, fuel, soi, rail, egr, vgt, yy)
-        tf = tq - target
-        if abs(tf) < 1e-5:
+    f0 = min(max(fuel_guess, 0.0), fuel_hi)
+    res = _solve(p, n, f0, soi, rail, egr, vgt, y, False)
+    t0 = _torque_at(p, n, f0, soi, rail, egr, vgt, y)
+    if abs(t0 - target) < 1e-5:
+        return f0, t0, res, 0
+    step = 0.03 * fuel_hi + 0.5
+    f1 = f0 + step if f0 + step <= fuel_hi else f0 - step
+    y1 = y.copy()
+    res = _solve(p, n, f1, soi, rail, egr, vgt, y1, True)
+    t1 = _torque_at(p, n, f1, soi, rail, egr, vgt, y1)
+    fuel = f1
+    tq = t1
+    status = 0
+    for _ in range(40):
+        if abs(t1 - target) < 1e-5:
             break
-        if tf * t1 > 0.0:
-            f1, t1 = fuel, tf
-            if side == 1:
-                t0 *= 0.5
-            side = 1
-        else:
-            f0, t0 = f1, t1
-            f1, t1 = fuel, tf
-            side = -1
+        slope = (t1 - t0) / (f1 - f0) if f1 != f0 else 0.0
+        if not slope > 1e-6:  # torque must rise with fuel; re-bracket crudely
+            slope = 1.0
+        fuel = f1 - (t1 - target) / slope
+        at_hi = fuel >= fuel_hi
+        at_lo = fuel <= 0.0
+        fuel = min(max(fuel, 0.0), fuel_hi)
+        yy = y1.copy()
+        res = _solve(p, n, fuel, soi, rail, egr, vgt, yy, True)
+        tq = _torque_at(p, n, fuel, soi, rail, egr, vgt, yy)
+        if at_hi and f1 == fuel_hi and tq < target:
+            status = 1
+            y1 = yy
+            break
+        if at_lo and f1 == 0.0 and tq > target:
+            status = 2
+            y1 = yy
+            break
+        f0, t0 = f1, t1
+        f1, t1 = fuel, tq
+        y1 = yy
+        if f0 == f1:  # clamped twice in a row at the same bound: decide there
+            if fuel == fuel_hi and tq < target:
+                status = 1
+                break
+            if fuel == 0.0 and tq > target:
+                status = 2
+                break
     for i in range(3):
-        y[i] = yy[i]
-    return fuel, tq, res, 0
+        y[i] = y1[i]
+    return fuel, tq, res, status
 
 
 def _guess(p: np.ndarray, n: float) -> np.ndarray:
@@ -278,7 +299,7 @@ def solve_air_path(p: np.ndarray, speed_rpm: float, u: np.ndarray,
         return None
     y = _guess(p, speed_rpm) if y0 is None else np.array(y0, dtype=np.float64)
     fuel, soi, rail, egr, vgt = (float(v) for v in u)
-    res = _solve(p, speed_rpm, fuel, soi, rail, egr, vgt, y)
+    res = _solve(p, speed_rpm, fuel, soi, rail, egr, vgt, y, False)
     if not (math.isfinite(res) and res < 1e-6):
         return None
     xoim, xoem = _oxygen(p, y, speed_rpm, fuel, soi, rail, egr, vgt)
@@ -312,13 +333,14 @@ def _finite(name: str, value: float | None) -> float | None:
 
 
 def _clamp(name: str, value: float, lo: float, hi: float, clamped: list[str]) -> float:
-    if value < lo or value > hi:
+    tol = 1e-9 * max(1.0, abs(lo), abs(hi))
+    if value < lo - tol or value > hi + tol:
         new = min(max(value, lo), hi)
         logger.warning("steady_state: %s = %g outside [%g, %g], clamped to %g",
                        name, value, lo, hi, new)
         clamped.append(name)
         return new
-    return value
+    return min(max(value, lo), hi)
 
 
 def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
@@ -397,7 +419,10 @@ def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
     if v["torque_nm"] is not None:
         target = v["torque_nm"]
         soi, rail, egr, vgt = _settings(target)
-        fuel, tq, res, status = _solve_torque(p, n, target, fmax, soi, rail, egr, vgt, y)
+        from plant.ecu.baseline import fuel_for_torque
+
+        guess = fuel_for_torque(model, n, target) if model in _BASELINE_MODELS else 0.3 * fmax
+        fuel, tq, res, status = _solve_torque(p, n, target, fmax, guess, soi, rail, egr, vgt, y)
         if status == 1:
             raise OperatingPointError(
                 f"steady_state: torque {target:.1f} Nm is not reachable at {n:.0f} rpm with "
@@ -412,7 +437,7 @@ def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
         tq_guess = 0.0
         for _ in range(3):
             soi, rail, egr, vgt = _settings(tq_guess)
-            res = _solve(p, n, fuel, soi, rail, egr, vgt, y)
+            res = _solve(p, n, fuel, soi, rail, egr, vgt, y, tq_guess != 0.0)
             tq_new = _torque_at(p, n, fuel, soi, rail, egr, vgt, y)
             if abs(tq_new - tq_guess) < 0.05:
                 break

@@ -7,6 +7,7 @@ values, and integrated with scipy's stiff solvers at tight tolerances.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -37,7 +38,7 @@ HD = dict(
 
 def ref_flows(z, n, ud, uegr_act, uvgt_act, P=HD):
     """Flows and powers of the published model (plain python), all its saturations."""
-    pim, pem, xoim, xoem, wt = z
+    pim, pem, xoim, _xoem, wt = z
     wt = max(wt, 100.0)
     eta_vol = P["cvol"][0] * math.sqrt(pim) + P["cvol"][1] * math.sqrt(n) + P["cvol"][2]
     Wei = eta_vol * pim * n * P["Vd"] / (120 * P["Ra"] * P["Tim"])
@@ -135,7 +136,7 @@ POINTS = [(1500.0, 100.0, 0.0, 60.0), (1200.0, 150.0, 30.0, 40.0), (1800.0, 200.
 
 @pytest.mark.parametrize(("n", "fuel", "egr", "vgt"), POINTS)
 def test_steady_state_matches_independent_integration(n, fuel, egr, vgt):
-    p, x, _u = _kernel_start(n, fuel, egr, vgt)
+    _p, x, _u = _kernel_start(n, fuel, egr, vgt)
     # independent: integrate the reference from the authors' initial state to equilibrium
     s0 = [HD["pamb"], HD["pamb"], HD["XOc"], HD["XOc"], 5236.0, egr, egr, vgt]
     sol = solve_ivp(ref_rhs, (0.0, 40.0), s0, method="LSODA", rtol=1e-9, atol=1e-9,
@@ -177,7 +178,7 @@ def _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_step=0.1, t_end=2.0):
     breaks = sorted({0.0, t_step + HD["tau_dvgt"], t_step + HD["tau_degr"], t_end})
     ys = []
     s = s0
-    for a, b in zip(breaks[:-1], breaks[1:], strict=True):
+    for a, b in itertools.pairwise(breaks):
         te = times[(times > a + 1e-9) & (times <= b + 1e-9)]
         sol = solve_ivp(ref_rhs, (a, te[-1]), s, method="Radau", rtol=1e-10, atol=1e-8,
                         t_eval=te, args=(n, fuel, egr_cmd, vgt_cmd))
@@ -193,7 +194,7 @@ def _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_step=0.1, t_end=2.0):
     (1200.0, 150.0, 10.0, 50.0, 40.0, 50.0),   # EGR opening step
 ])
 def test_euler_1ms_tracks_stiff_reference_after_steps(n, fuel, egr0, vgt0, egr1, vgt1):
-    times, kern, ref = _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_end=1.5)
+    _times, kern, ref = _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_end=1.5)
     assert ref.shape == kern.shape
     rel = np.abs(kern - ref) / np.abs(ref)
     assert rel[:, [0, 1, 4]].max() < 1e-3           # p_im, p_em, w_t

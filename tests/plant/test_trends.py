@@ -108,7 +108,7 @@ def test_egr_soot_penalty_larger_at_low_lambda():
     assert rel[1] > rel[0]
 
 
-@pytest.mark.parametrize("point", POINTS + [(3500.0, 200.0)])
+@pytest.mark.parametrize("point", [*POINTS, (3500.0, 200.0)])
 def test_vgt_closing_raises_boost_backpressure_and_turbo_speed(point):
     n, tq = point
     res = [ss(n, tq, vgt_pct=v, egr_pct=0.0) for v in (90.0, 70.0, 50.0, 35.0)]
