@@ -233,8 +233,10 @@ class Region:
             ok = self.feasible(x)
             pool.append(x[ok])
             have += int(ok.sum())
-            frac = max(have / sum(len(d) for d in drawn) if drawn else 1.0, 1e-4)
-            m = min(20, max(m, math.ceil(math.log2(max(2, (n_target - have) / frac)))))
+            total = sum(len(d) for d in drawn)
+            frac = max(have, 1) / total
+            # grow the next batch towards what the feasible share needs, at most 4x a round
+            m = min(20, m + 2, max(m, math.ceil(math.log2(max(2, (n_target - have) / frac)))))
         base_ok = np.unique(np.round(pool[0], 12), axis=0)
         rest = (np.unique(np.round(np.vstack(pool[1:]), 12), axis=0) if len(pool) > 1
                 else np.zeros((0, k)))

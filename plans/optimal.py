@@ -298,62 +298,88 @@ def maximin_select(cand: np.ndarray, n: int, *, fixed: np.ndarray | None = None,
     return idx
 
 
-def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 30.0,
-                 seed: int | np.random.Generator = 0) -> np.ndarray:
+def _inv_pow(d2: np.ndarray, scale: float, h: int) -> np.ndarray:
+    """``(scale / d2) ** h`` by repeated squaring (much faster than a float power)."""
+    r = scale / np.maximum(d2, 1e-300)
+    out = np.ones_like(r)
+    base = r
+    while h:
+        if h & 1:
+            out = out * base
+        h >>= 1
+        if h:
+            base = base * base
+    return out
+
+
+def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 32.0,
+                 partners: int | None = None, seed: int | np.random.Generator = 0
+                 ) -> np.ndarray:
     """Improve a Latin hypercube (values in 0..1) for maximin by within-column swaps.
 
-    Minimises the Morris-Mitchell criterion ``phi_p = sum(d_ij^-p)`` by swapping one
-    coordinate between a point of the closest pair and another point (which keeps the Latin
-    hypercube property); all swaps of that point are evaluated at once.
+    Minimises the Morris-Mitchell criterion ``phi_p = sum(d_ij^-p)``: each step takes a point
+    of the closest pair and evaluates at once every swap of one of its coordinates with the
+    same coordinate of another point (up to ``partners`` random other points, every column);
+    a swap keeps the Latin hypercube property. The best improving swap is made; when none
+    improves, random points are tried, and the search stops after ``n`` failures in a row.
+
+    Parameters
+    ----------
+    x0 : ndarray (n, k)
+        Latin hypercube in 0..1.
+    iterations : int, optional
+        Maximum number of steps (default ``min(30 n, 3000)``).
+    p : float
+        Exponent of the Morris-Mitchell criterion (large: close to pure maximin), rounded to
+        an even integer.
+    partners : int, optional
+        Swap partners evaluated per step (default: every other point up to 40 points, then
+        ``max(12, 1600 // n)`` random ones).
+    seed : int or Generator
+        Randomness (partners, restarts).
     """
     x = np.array(x0, dtype=float, copy=True)
-    n, k = x.shape
+    n = x.shape[0]
     if n < 3:
         return x
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    iterations = iterations if iterations is not None else 30 * n
-    d2 = np.sum((x[:, None, :] - x[None, :, :]) ** 2, axis=2)
+    iterations = iterations if iterations is not None else min(30 * n, 3000)
+    d2 = sq_dist(x, x)
     d2[np.diag_indices(n)] = np.inf
-    half = p / 2.0
+    h = max(1, round(p / 2.0))  # integer power of the squared distance
+    if partners is None:
+        partners = n - 1 if n <= 41 else max(12, 1600 // n)
+    s_n = max(1, min(n - 1, partners))
     stale = 0
+    ar = np.arange(s_n)
     for _ in range(iterations):
-        flat = int(np.argmin(d2))
-        ci, cj = divmod(flat, n)
+        ci, cj = divmod(int(np.argmin(d2)), n)
         scale = d2[ci, cj]
         rows = [ci, cj] if stale == 0 else [int(rng.integers(n))]
         done = False
         for a in rows:
-            base_a = (d2[a] / scale) ** -half  # (n,) with inf diag -> 0
-            best_gain, best = 0.0, None
-            for c in range(k):
-                col = x[:, c]
-                s = (col[:, None] - col[None, :]) ** 2  # (b, m)
-                da = (col[a] - col) ** 2  # (m,)
-                new_a = d2[a][None, :] - da[None, :] + s  # row a after swap with b
-                new_b = d2 - s + da[None, :]  # row b after swap
-                new_a[:, a] = np.inf
-                new_b[:, a] = np.inf
-                idx_b = np.arange(n)
-                new_a[idx_b, idx_b] = np.inf
-                new_b[idx_b, idx_b] = np.inf
-                with np.errstate(divide="ignore", over="ignore"):
-                    t_new = ((np.maximum(new_a, 1e-300) / scale) ** -half
-                             + (np.maximum(new_b, 1e-300) / scale) ** -half)
-                    old_b = (d2 / scale) ** -half
-                    old_b[:, a] = 0.0
-                    base = base_a[None, :].copy().repeat(n, axis=0)
-                    base[idx_b, idx_b] = 0.0
-                    t_old = base + old_b
-                # exclude m = a and m = b terms (the pair a-b keeps its distance)
-                t_new[:, a] = 0.0
-                t_new[idx_b, idx_b] = 0.0
-                gain = np.sum(t_old - t_new, axis=1)
-                gain[a] = -np.inf
-                b = int(np.argmax(gain))
-                if gain[b] > best_gain * (1 + 1e-12) and gain[b] > 1e-12:
-                    best_gain, best = float(gain[b]), (b, c)
-            if best is not None:
-                b, c = best
+            others = np.delete(np.arange(n), a)
+            bb = others if s_n == n - 1 else rng.choice(others, s_n, replace=False)
+            xt = x.T  # (k, n)
+            sq = (x[bb].T[:, :, None] - xt[:, None, :]) ** 2  # (k, s, n): (x_bc - x_mc)^2
+            da = (x[a][:, None] - xt) ** 2  # (k, n)
+            new_a = d2[a][None, None, :] - da[:, None, :] + sq
+            new_b = d2[bb][None, :, :] - sq + da[:, None, :]
+            new_a[:, :, a] = np.inf
+            new_b[:, :, a] = np.inf
+            new_a[:, ar, bb] = np.inf
+            new_b[:, ar, bb] = np.inf
+            with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+                t_new = (_inv_pow(new_a, scale, h) + _inv_pow(new_b, scale, h)).sum(axis=2)
+                old_a = _inv_pow(d2[a], scale, h)  # (n,), 0 at m = a
+                old_b = _inv_pow(d2[bb], scale, h)  # (s, n), 0 at m = b
+            old_b[:, a] = 0.0
+            t_old = old_a.sum() - old_a[bb] + old_b.sum(axis=1)  # (s,)
+            gain = t_old[None, :] - t_new
+            gain[~np.isfinite(gain)] = -np.inf
+            c, j = divmod(int(np.argmax(gain)), s_n)
+            if gain[c, j] > 1e-12 * max(1.0, float(t_old[j])):
+                b = int(bb[j])
                 x[a, c], x[b, c] = x[b, c], x[a, c]
                 for r in (a, b):
                     row = np.sum((x - x[r]) ** 2, axis=1)

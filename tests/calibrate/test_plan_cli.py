@@ -62,6 +62,7 @@ def test_reference_campaign_plan(capsys, tmp_path, small):
 
 
 def test_same_seed_same_plan_and_seed_override(tmp_path, small):
+    small.write_text(small.read_text().replace("points = 30  ", "points = 16  "))
     a, b, c = (tmp_path / f"{n}.csv" for n in "abc")
     assert main(["plan", str(small), "-o", str(a)]) == 0
     assert main(["plan", str(small), "-o", str(b)]) == 0
@@ -129,7 +130,7 @@ def test_operating_grid_and_global_scope(tmp_path):
     assert plan.points["torque_nm"].between(40, 200).all()
     assert plan.points["speed_rpm"].nunique() > 30  # speed is a design variable
     assert plan.meta["quality"]["summary"]["n_parameters"] == 28
-    png = planning.plot_plan(plan, tmp_path / "g.png")
+    png = planning.plot_plan(plan, tmp_path / "g.png", samples=4000)
     assert png.stat().st_size > 10_000
 
 
