@@ -15,12 +15,15 @@ value that is >= 0 inside, for optimisation.
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
 from scipy.spatial import ConvexHull, Delaunay, QhullError
+from sklearn.calibration import CalibratedClassifierCV
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessClassifier
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 from sklearn.svm import SVC
@@ -220,7 +223,8 @@ class FeasibilityClassifier:
     Parameters
     ----------
     method : {"gpc", "svc"}, default "gpc"
-        GaussianProcessClassifier (ARD RBF kernel) or SVC (RBF kernel, Platt probabilities).
+        GaussianProcessClassifier (ARD RBF kernel) or SVC (RBF kernel, Platt probabilities
+        by cross-validated sigmoid calibration).
     threshold : float, default 0.5
         Feasible where ``P(feasible) >= threshold``.
     C : float, default 10.0
@@ -264,9 +268,14 @@ class FeasibilityClassifier:
             if min(n_ok, n_bad) < 5:
                 raise ModelError("the SVC classifier needs at least 5 points of each class "
                                  f"(got {n_ok} feasible, {n_bad} infeasible); use method='gpc'")
-            clf = SVC(C=self.C, kernel="rbf", gamma="scale", probability=True,
-                      random_state=self.random_state)
-        clf.fit(S, yb.astype(int))
+            # Platt scaling by cross-validation (what SVC(probability=True) did internally)
+            clf = CalibratedClassifierCV(SVC(C=self.C, kernel="rbf", gamma="scale",
+                                             random_state=self.random_state),
+                                         method="sigmoid", cv=min(5, n_ok, n_bad),
+                                         ensemble=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            clf.fit(S, yb.astype(int))
         self.classifier_ = clf
         self.features_ = cols
         self.X_train_ = A.copy()
