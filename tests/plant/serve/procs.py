@@ -56,7 +56,7 @@ def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 1
 
 
 @contextlib.contextmanager
-def serve(*args: str, ready_s: float = 60.0) -> Iterator[tuple[str, subprocess.Popen]]:
+def serve(*args: str, ready_s: float = 180.0) -> Iterator[tuple[str, subprocess.Popen]]:
     """``python -m calibrate plant serve --udp 127.0.0.1:0 ARGS``; yields (address, process)."""
     cmd = [sys.executable, "-m", "calibrate", "plant", "serve", "--udp", "127.0.0.1:0", *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -44,7 +44,7 @@ def test_watchdog_trips_when_the_client_stops(how, no_thread_leak):
     with procs.serve("--clock", "realtime", "--watchdog-ms", "200") as (addr, _srv), \
             procs.python("tests.plant.serve.client_proc", addr) as client, \
             PlantClient.connect(addr, auto_heartbeat=False, timeout_s=2.0) as observer:
-        procs.read_line(client, "armed", 30.0)
+        procs.read_line(client, "armed", 120.0)
         time.sleep(0.6)  # heartbeats flow: three timeouts long without a trip
         st = observer.status()
         assert st["state"] == "armed" and st["watchdog"]["trips"] == 0

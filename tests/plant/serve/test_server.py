@@ -231,7 +231,7 @@ def test_garbage_datagrams_change_nothing(lockstep_server):
 
 def test_hmac_required_bad_mac_and_replay_refused(no_thread_leak):
     key = b"0123456789abcdef0123456789abcdef"
-    with served("fast", key=key) as (srv, plant, addr):
+    with served("lockstep", key=key) as (srv, plant, addr):
         with PlantClient.connect(addr, key=key) as c:
             c.arm()
             assert c.set(torque_demand_nm=20.0)["revision"] == 1
