@@ -122,3 +122,22 @@ def test_augmentation_bad_input(plan):
         augment(plan, 3, infeasible=[99999])
     with pytest.raises(PlanError, match="'feasibility model' leave the design region empty"):
         augment(plan, 3, feasibility=lambda X: np.zeros(len(X), dtype=bool))
+
+
+def test_global_plan_augmentation(factors, constraints, ops):
+    plan = make_plan(factors, DesignSpec(points=30, scope="global", candidates=1500),
+                     operating_points=ops, constraints=constraints, seed=1)
+    new = augment(plan, 8, candidates=1500, seed=2)
+    added = new.points[new.points["stage"] == 1]
+    assert len(added) == 8  # in total for a global plan
+    assert added["speed_rpm"].between(ops["speed_rpm"].min(), ops["speed_rpm"].max()).all()
+    assert feasible(added, constraints).all()
+    assert set(added["op_id"]) <= set(ops["op_id"])
+
+
+def test_augment_selected_operating_points_only(plan):
+    new = augment(plan, 4, ops=[2], candidates=1000, seed=3)
+    added = new.points[new.points["stage"] == 1]
+    assert len(added) == 4 and set(added["op_id"]) == {2}
+    with pytest.raises(ConfigError, match=r"not in the plan: \[9\]"):
+        augment(plan, 4, ops=[9])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from plans.factors import Factor, FactorSpace
 from plant.errors import ConfigError, PlanError
@@ -61,3 +63,19 @@ def test_discrete_factor_snapped_on_scaling(factors):
 def test_duplicate_factor_names():
     with pytest.raises(ConfigError, match="duplicate"):
         FactorSpace([Factor("a", 0, 1), Factor("a", 0, 2)])
+
+
+@settings(max_examples=60, deadline=None)
+@given(low=st.floats(-1e4, 1e4), span=st.floats(1e-3, 1e4),
+       u=st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=20), steps=st.integers(1, 50))
+def test_scaling_round_trip_and_snapping_stay_in_bounds(low, span, u, steps):
+    cont = Factor("c", low, low + span)
+    disc = Factor("d", low, low + span, step=span / steps)
+    space = FactorSpace([cont, disc])
+    coded = np.column_stack([u, u])
+    phys = space.to_physical(coded)
+    np.testing.assert_allclose(space.to_coded(phys)[:, 0], u, atol=1e-9)
+    assert phys["c"].between(cont.low, cont.high).all()
+    d = phys["d"].to_numpy()
+    assert ((d >= disc.low - 1e-9 * span) & (d <= disc.high + 1e-9 * span)).all()
+    assert disc.on_grid(d).all()

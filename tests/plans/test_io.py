@@ -131,3 +131,20 @@ def test_check_plan_accepts_campaign_like_objects(plan):
     with pytest.raises(PlanError) as ei:
         check_plan(plan, facs, cons)
     assert all("vgt_pct" in p and "outside 25..80" in p for p in ei.value.problems)
+
+
+def test_failed_write_leaves_the_old_files(plan, tmp_path, monkeypatch):
+    import os
+
+    csv, side = write_plan(plan, tmp_path / "plan.csv")
+    before = csv.read_text(), side.read_text()
+    bigger = augment(plan, 2, candidates=500, seed=5)
+
+    def broken(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", broken)
+    with pytest.raises(OSError, match="disk full"):
+        write_plan(bigger, csv)
+    assert (csv.read_text(), side.read_text()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.csv", "plan.toml"]
