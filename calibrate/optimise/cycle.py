@@ -168,6 +168,8 @@ class _Joint:
     def __init__(self, prob: CycleProblem) -> None:
         self.prob = prob
         resp = [prob.objective, *prob.budget]
+        for p in prob.points:  # every point evaluates every response any point uses
+            resp += [r for r in p.limits if r not in resp]
         self.points: list[PointProblem] = []
         for p in prob.points:
             lim = dict(p.limits)

@@ -182,7 +182,7 @@ def test_nan_refused_with_point_ids():
                       "b": [1, 2, 3, 4, 5, 6.0]}, index=[11, 12, 13, 14, 15, 16])
     with pytest.raises(ModelError, match="13"):
         GaussianProcessSurrogate().fit(X, np.arange(6.0))
-    with pytest.raises(ModelError, match="y has NaN.*15"):
+    with pytest.raises(ModelError, match=r"y has NaN.*15"):
         GaussianProcessSurrogate().fit(X.fillna(0.3), pd.Series(
             [1, 2, 3, 4, np.nan, 6.0], index=X.index))
 
