@@ -244,6 +244,19 @@ def gauss(seed: int, counter: np.ndarray, n_ch: int, out: np.ndarray) -> None:
             out[k, c] = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
 
 
+@njit(cache=True)
+def add_noise_row(seed: int, counter: int, vec: np.ndarray, a: np.ndarray, r: np.ndarray,
+                  lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> None:
+    """``out = clip(vec + N(0, 1) * (a + r |vec|), lo, hi)`` with the keyed generator."""
+    z = np.empty((1, vec.shape[0]))
+    c = np.empty(1, dtype=np.int64)
+    c[0] = counter
+    gauss(seed, c, vec.shape[0], z)
+    for k in range(vec.shape[0]):
+        v = vec[k] + z[0, k] * (a[k] + r[k] * abs(vec[k]))
+        out[k] = min(max(v, lo[k]), hi[k])
+
+
 # ==================================================================================================
 # numba cache coherence
 # ==================================================================================================
@@ -804,8 +817,7 @@ class Plant:
         self._nstd = (a, r, lo, hi)
         self._ch_names = [c[0] for c in self._channels]
         self._ch_buf = np.empty(n)
-        self._ctr_buf = np.empty(1, dtype=np.int64)
-        self._z_buf = np.empty((1, n))
+        self._noisy_buf = np.empty(n)
 
     def _truth_vector(self) -> np.ndarray:
         out = self._ch_buf
@@ -852,8 +864,8 @@ class Plant:
         vec = self._truth_vector()
         if self.noise:
             a, r, lo, hi = self._nstd
-            gauss(self.seed, self._ctr, vec.size, self._z_buf)
-            vec = np.clip(vec + self._z_buf[0] * (a + r * np.abs(vec)), lo, hi)
+            add_noise_row(self.seed, int(self._ctr[0]), vec, a, r, lo, hi, self._noisy_buf)
+            vec = self._noisy_buf
         out = dict(zip(self._ch_names, vec.tolist(), strict=True))
         out["time_s"] = self.time_s
         return out
