@@ -524,10 +524,17 @@ def make_design(region: Region, design_type: str, n: int, *, order: int = 2,
             cand = region.candidates(candidates, rng)
             terms = model_terms(k, order, _max_degree(space))
             fc = model_matrix(cand, terms)
+            starts, max_iter = options.get("starts", 2), options.get("max_iter", 500)
+            for key, v in (("starts", starts), ("max_iter", max_iter)):
+                if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                    raise ConfigError(f"design.options.{key} must be an integer >= 1, got "
+                                      f"{v!r}", key=f"design.options.{key}")
+            replicates = options.get("replicates", True)
+            if not isinstance(replicates, bool):
+                raise ConfigError(f"design.options.replicates must be true or false, got "
+                                  f"{replicates!r}", key="design.options.replicates")
             res = exchange(fc, n, criterion="D" if design_type == "d_optimal" else "I",
-                           starts=int(options.get("starts", 2)),
-                           max_iter=int(options.get("max_iter", 500)),
-                           replicates=bool(options.get("replicates", True)), seed=rng)
+                           starts=starts, max_iter=max_iter, replicates=replicates, seed=rng)
             x = cand[res.indices]
             info.update(candidates=len(cand), exchange_iterations=res.iterations,
                         criterion=round(res.criterion, 8))

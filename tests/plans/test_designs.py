@@ -241,3 +241,24 @@ def test_table_constraint_between_two_factors(factors, ops):
     # the optimal design uses the constraint boundary (the repaired grid points)
     hi = np.interp(plan.points["egr_pct"], [0, 60], [90, 50])
     assert np.isclose(plan.points["vgt_pct"], hi, atol=1e-6).sum() >= 3
+
+
+@pytest.mark.parametrize("design_type, options, match", [
+    ("d_optimal", {"starts": "two"}, "starts must be an integer"),
+    ("i_optimal", {"replicates": "no"}, "replicates must be true or false"),
+    ("lhs_maximin", {"iterations": -1}, "iterations must be an integer"),
+    ("fractional_factorial", {"resolution": 2}, "resolution must be an integer >= 3"),
+    ("fractional_factorial", {"generators": "a b"}, "2 words for 4 factors"),
+    ("full_factorial", {"levels": 1}, "needs an integer >= 2"),
+    ("ccd", {"face": "round"}, "is not one of circumscribed"),
+    ("ccd", {"alpha": 2}, "is not one of orthogonal"),
+])
+def test_bad_design_options(design_type, options, match):
+    with pytest.raises(ConfigError, match=match):
+        make_design(_region4(), design_type, 20, order=1, candidates=200, options=options)
+
+
+def test_d_optimal_without_replicates_has_distinct_points():
+    x = make_design(_region4(), "d_optimal", 30, order=2, candidates=1500,
+                    options={"replicates": False}, seed=0).coded
+    assert len(np.unique(np.round(x, 9), axis=0)) == 30
