@@ -250,3 +250,24 @@ def test_egr_step_lowers_compressor_flow_and_intake_oxygen():
         E.engine_step(x, u, 1500.0, p, 1e-3, 0, y)
     assert y[E.Y_W_C_KG_S] < wc0 - 5e-3
     assert y[E.Y_X_O_IM] < xo0 - 1e-3
+
+
+def _wc_after_vgt_step(n, fuel, egr, vgt, dv):
+    p, x, u = _kernel_start(n, fuel, egr, vgt)
+    y = np.empty(E.N_Y)
+    E.engine_outputs(x, u, n, p, y)
+    w0 = y[E.Y_W_C_KG_S]
+    u[E.U_VGT] = vgt + dv
+    for _ in range(15000):
+        E.engine_step(x, u, n, p, 1e-3, 0, y)
+    return y[E.Y_W_C_KG_S] - w0
+
+
+def test_vgt_to_compressor_flow_gain_changes_sign_with_egr():
+    """Published behaviour: the sign of u_vgt -> W_c depends on the operating point. Opening
+    the VGT lowers the compressor flow without EGR but raises it with a lot of EGR (less
+    back-pressure, less EGR, more fresh air)."""
+    assert _wc_after_vgt_step(1500.0, 120.0, 0.0, 30.0, 5.0) < -5e-3
+    assert _wc_after_vgt_step(1500.0, 120.0, 60.0, 30.0, 5.0) > 5e-3
+    assert _wc_after_vgt_step(1500.0, 200.0, 60.0, 30.0, 5.0) > 5e-3
+    assert _wc_after_vgt_step(1500.0, 200.0, 60.0, 70.0, 5.0) < -5e-3
