@@ -237,6 +237,7 @@ def test_hmac_required_bad_mac_and_replay_refused(no_thread_leak):
             assert c.set(torque_demand_nm=20.0)["revision"] == 1
         with pytest.raises(TransportError, match="authentication"):
             PlantClient.connect(addr)
+        time.sleep(0.1)  # its unsigned goodbye is still in flight
         before = srv.transports[0].stats()
         s = _raw(addr)
         s.send(P.encode(P.Hello(b"abcdefgh"), 1))
