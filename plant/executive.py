@@ -631,8 +631,9 @@ class Plant:
         Returns
         -------
         dict
-            ``{"clamped": [...]}``: the signals whose value was clamped to its limits; in
-            the safe state also ``"ignored"``: the inputs that were not applied.
+            ``{"clamped": [...]}``: the signals whose value was clamped to its limits; and
+            ``"ignored"``: the inputs that were not applied (in the safe state, or that the
+            simulated part has no use for, e.g. a speed demand to ``part="engine"``).
 
         Raises
         ------
@@ -683,6 +684,17 @@ class Plant:
             return v
 
         inp = self._inp
+        # inputs that the simulated part has no use for are reported, not applied
+        not_here = (("vehicle_speed_demand_kmh",) if self.part == "engine" else ()) + \
+            (("engine_speed_rpm", "engine_torque_nm") if self.part != "vehicle" else ()) + \
+            (("torque_demand_nm",) if self.part == "vehicle" else ())
+        for name in not_here:
+            if name in vals:
+                ignored.append(name)
+                del vals[name]
+        if self.part == "vehicle" and ovr:
+            ignored.append("overrides")
+            ovr = {}
         if self.safe:
             for name in ("dyno_value", "torque_demand_nm", "pedal_pct",
                          "vehicle_speed_demand_kmh"):

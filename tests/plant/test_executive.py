@@ -281,3 +281,19 @@ def test_hd_preset_runs_on_the_dyno():
     pl.set_inputs(dyno_mode="speed", dyno_value=1500.0, torque_demand_nm=1200.0)
     pl.step(5000)
     assert pl.truth()["torque_nm"] == pytest.approx(1200.0, rel=0.02)
+
+
+def test_inputs_a_part_cannot_use_are_reported_as_ignored():
+    eng = Plant(part="engine", noise=False)
+    out = eng.set_inputs(vehicle_speed_demand_kmh=50.0, engine_speed_rpm=900.0,
+                         torque_demand_nm=20.0)
+    assert out["ignored"] == ["vehicle_speed_demand_kmh", "engine_speed_rpm"]
+    veh = Plant(part="vehicle", noise=False)
+    out = veh.set_inputs(torque_demand_nm=20.0, overrides={"soi_deg": 3.0},
+                         engine_speed_rpm=900.0)
+    assert out["ignored"] == ["torque_demand_nm", "overrides"]
+    assert veh.step(10)["speed_rpm"] == pytest.approx(pl_idle(veh), abs=1e-9)
+
+
+def pl_idle(pl: Plant) -> float:
+    return pl.calibration.IdleSpd_Set
