@@ -231,3 +231,20 @@ def test_step_length_other_than_1ms_keeps_dead_time():
         if moved_at is None and y[E.Y_VGT_POS_PCT] < 59.99:
             moved_at = t
     assert moved_at is not None and 0.04 <= moved_at <= 0.043
+
+
+def test_published_divergence_case_stays_bounded():
+    """Reference: without the saturations the published model diverged at 800 rpm / 20 mg
+    (26 bar, 480 krpm). From the authors' initial state it must settle sensibly."""
+    p = E.preset("hd-12.7")
+    pamb = p[E.PARAM_INDEX["p_amb"]]
+    u = np.array([20.0, 4.0, 1500.0, 0.0, 100.0])
+    x = E.make_state(p, pamb, pamb, 0.2314, 0.2314, 5236.0, 0.0, 100.0, u, 800.0)
+    y = np.empty(E.N_Y)
+    peak_p = peak_t = 0.0
+    for _ in range(20000):
+        E.engine_step(x, u, 800.0, p, 1e-3, 0, y)
+        peak_p = max(peak_p, y[E.Y_P_EXH_TRUE_BAR], y[E.Y_P_BOOST_TRUE_BAR])
+        peak_t = max(peak_t, y[E.Y_TURBO_KRPM])
+    assert peak_p < 1.5 and peak_t < 60.0
+    assert 1.0 < y[E.Y_P_BOOST_TRUE_BAR] < 1.2 and y[E.Y_TORQUE_NM] > 50.0
