@@ -2,12 +2,33 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import re
+from collections.abc import Iterator
 
 from plant.errors import FormatError
 
 _FLOAT_RE = re.compile(r"^[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?$")
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while a large file is converted.
+
+    Reading builds millions of small objects (XML elements, tokens, labels) that are all
+    alive until the end; each automatic full collection would scan all of them again, which
+    more than doubles the read time of a 50 000-label CDFX file. Nothing read here forms
+    reference cycles that need collecting meanwhile. The previous state is restored on exit.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def fmt_float(v: float) -> str:

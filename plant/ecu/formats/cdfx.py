@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.ecu.caldata import Axis, CalibrationData, Label
-from plant.ecu.formats._common import parse_float, parse_floats
+from plant.ecu.formats._common import gc_paused, parse_float, parse_floats
 from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
@@ -60,8 +60,10 @@ _CRIT_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\[\]]*=\S+$")
 
 # ----------------------------------------------------------------------------------- writer
 # The writer emits the XML text directly (ElementTree's pure-Python serialiser is the slow part
-# of a 50 000-label export); escaping follows ElementTree's: & < > in text, plus " in
-# attributes, and CR as a character reference (XML parsers turn a literal CR into LF).
+# of a 50 000-label export): one element a line, indented one blank per level, except that a
+# run of numbers (V) and the VG of a map row stay on one line. Escaping follows ElementTree's:
+# & < > in text, plus " in attributes, and CR as a character reference (XML parsers turn a
+# literal CR into LF).
 def _esc(text: str) -> str:
     if "&" in text:
         text = text.replace("&", "&amp;")
@@ -103,9 +105,10 @@ class _Out:
         else:
             self.lines.append(f"{pad}<{tag}{attrs} />")
 
-    def vs(self, values: list[float]) -> None:
-        pad = " " * self.depth
-        self.lines.extend([f"{pad}<V>{v!r}</V>" for v in values])
+    def values(self, tag: str, values: list[float], head: str = "") -> None:
+        """``<tag>head<V>v</V>...</tag>`` on one line (numbers with ``repr``)."""
+        vs = "".join([f"<V>{v!r}</V>" for v in values])
+        self.lines.append(f"{' ' * self.depth}<{tag}>{head}{vs}</{tag}>")
 
 
 def _check_chars(label: str, what: str, text: str) -> None:
@@ -130,9 +133,7 @@ def _axis_cont(o: _Out, ax: Axis, fixed: bool) -> None:
         o.leaf("UNIT-DISPLAY-NAME", ax.unit)
     if ax.name:
         o.leaf("SW-INSTANCE-REF", ax.name)
-    o.open("SW-VALUES-PHYS")
-    o.vs(ax.values.tolist())
-    o.close("SW-VALUES-PHYS")
+    o.values("SW-VALUES-PHYS", ax.values.tolist())
     o.close("SW-AXIS-CONT")
 
 
@@ -170,32 +171,29 @@ def _instance(o: _Out, label: Label) -> None:
     if label.unit:
         o.leaf("UNIT-DISPLAY-NAME", label.unit)
     if k in ("value_block", "axis"):
-        o.open("SW-ARRAYSIZE")
-        o.lines.extend(f"{' ' * o.depth}<V>{s}</V>" for s in reversed(np.shape(v)))
-        o.close("SW-ARRAYSIZE")
-    o.open("SW-VALUES-PHYS")
+        sizes = "".join(f"<V>{s}</V>" for s in reversed(np.shape(v)))
+        o.lines.append(f"{' ' * o.depth}<SW-ARRAYSIZE>{sizes}</SW-ARRAYSIZE>")
     if k == "value":
-        o.vs([v])  # type: ignore[list-item]
+        o.values("SW-VALUES-PHYS", [v])  # type: ignore[list-item]
     elif k == "text":
-        o.leaf("VT", str(v))
+        o.lines.append(f"{' ' * o.depth}<SW-VALUES-PHYS><VT>{_esc(str(v))}</VT>"
+                       "</SW-VALUES-PHYS>")
     elif k == "boolean":
-        o.leaf("V", "1" if v else "0")
+        o.lines.append(f"{' ' * o.depth}<SW-VALUES-PHYS><V>{1 if v else 0}</V>"
+                       "</SW-VALUES-PHYS>")
     else:
         arr = np.asarray(v)
         if arr.ndim == 1:
-            o.vs(arr.tolist())
-        elif k == "map" and label.y is not None:
-            for yv, row in zip(label.y.values.tolist(), arr.tolist(), strict=True):
-                o.open("VG")
-                o.leaf("LABEL", repr(yv))
-                o.vs(row)
-                o.close("VG")
+            o.values("SW-VALUES-PHYS", arr.tolist())
         else:
-            for row in arr.tolist():
-                o.open("VG")
-                o.vs(row)
-                o.close("VG")
-    o.close("SW-VALUES-PHYS")
+            o.open("SW-VALUES-PHYS")
+            if k == "map" and label.y is not None:
+                for yv, row in zip(label.y.values.tolist(), arr.tolist(), strict=True):
+                    o.values("VG", row, f"<LABEL>{yv!r}</LABEL>")
+            else:
+                for row in arr.tolist():
+                    o.values("VG", row)
+            o.close("SW-VALUES-PHYS")
     o.close("SW-VALUE-CONT")
     if label.x is not None:
         o.open("SW-AXIS-CONTS")
@@ -484,6 +482,11 @@ def loads(text: str | bytes, source: str | None = None) -> CalibrationData:
         not an MSRSW document, a missing element, a bad number, an unsupported category,
         values not matching the axes; always with the element path.
     """
+    with gc_paused():
+        return _loads(text, source)
+
+
+def _loads(text: str | bytes, source: str | None) -> CalibrationData:
     ctx = _Ctx(source)
     try:
         root = ET.fromstring(text)

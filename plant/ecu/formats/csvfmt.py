@@ -52,7 +52,7 @@ import numpy as np
 
 from plant.ecu.caldata import KINDS as LABEL_KINDS
 from plant.ecu.caldata import Axis, CalibrationData, Label
-from plant.ecu.formats._common import parse_float
+from plant.ecu.formats._common import gc_paused, parse_float
 from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
@@ -227,6 +227,11 @@ def loads(text: str, source: str | None = None) -> CalibrationData:
         Wrong header, unknown kind or role, bad number or index, duplicate or missing
         indices, rows of a label not contiguous; with the line number.
     """
+    with gc_paused():
+        return _loads(text, source)
+
+
+def _loads(text: str, source: str | None) -> CalibrationData:
     reader = csv.reader(io.StringIO(text, newline=""))
     try:
         header = next(reader)

@@ -38,7 +38,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from plant.ecu.caldata import Axis, CalibrationData, Label
-from plant.ecu.formats._common import Quoted, fmt_float, parse_floats, quote, tokenize
+from plant.ecu.formats._common import (
+    Quoted,
+    fmt_float,
+    gc_paused,
+    parse_floats,
+    quote,
+    tokenize,
+)
 from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
@@ -402,7 +409,11 @@ def loads(text: str, source: str | None = None) -> CalibrationData:
         Malformed input, with the line number: unknown keyword, missing END, bad number,
         value count not matching the axes, non-increasing axis, duplicate label.
     """
-    path = source
+    with gc_paused():
+        return _loads(text, source)
+
+
+def _loads(text: str, path: str | None) -> CalibrationData:
     cal = CalibrationData()
     block: _Block | None = None
     in_funcs: int | None = None

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from plant.ecu.caldata import Axis, CalibrationData, Label
+from plant.ecu.formats._common import gc_paused
 from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
@@ -245,11 +246,12 @@ def loads(text: str, source: str | None = None) -> CalibrationData:
         Invalid JSON (with the line), a foreign or newer document, or a bad label (with the
         JSON path, e.g. ``$.labels[3](SOI_Main_KF).x``).
     """
-    try:
-        doc = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise FormatError(f"invalid JSON: {exc.msg} (column {exc.colno})", path=source,
-                          line=exc.lineno) from None
-    except ValueError as exc:
-        raise FormatError(f"invalid JSON: {exc}", path=source) from None
-    return from_obj(doc, source)
+    with gc_paused():
+        try:
+            doc = json.loads(text, parse_constant=_reject_constant)
+        except json.JSONDecodeError as exc:
+            raise FormatError(f"invalid JSON: {exc.msg} (column {exc.colno})", path=source,
+                              line=exc.lineno) from None
+        except ValueError as exc:
+            raise FormatError(f"invalid JSON: {exc}", path=source) from None
+        return from_obj(doc, source)
