@@ -100,3 +100,19 @@ def test_cli_bad_input_exit_2(args, message, capsys):
     err = capsys.readouterr().err
     assert rc == 2, err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_serve_loads_a_calibration_file(tmp_path, no_thread_leak):
+    import dataclasses
+
+    from plant.ecu.ecu import baseline_calibration
+    from plant.ecu.formats import dump_file
+    from plant.ecu.labels import to_caldata
+
+    cal = dataclasses.replace(baseline_calibration("pc-2.0"), IdleSpd_Set=1000.0)
+    path = tmp_path / "idle1000.dcm"
+    dump_file(to_caldata(cal), path)
+    with procs.serve("--clock", "lockstep", "--cal", str(path), "--no-noise") as (addr, _p), \
+            PlantClient.connect(addr, timeout_s=5.0) as c:
+        m = c.step(3000)
+    assert abs(m.values["speed_rpm"] - 1000.0) < 15.0  # the file's idle set-point, not 800
