@@ -162,3 +162,23 @@ def test_exit_code_through_console_entry(tmp_path: Path) -> None:
                           timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "does not exist" in proc.stderr
+
+
+def test_truncated_cdfx_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = tmp_path / "full.cdfx"
+    dump_file(_cal(), src)
+    text = src.read_text()
+    cut = tmp_path / "cut.cdfx"
+    cut.write_text(text[: text.index("<VG>") + 20])
+    err = _fails(["export", str(cut), "-o", str(tmp_path / "out.json")], capsys)
+    assert "cut.cdfx" in err and "not well-formed" in err
+    assert "/SW-INSTANCE[1]/" in err
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_dcm_map_value_count_mismatch(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = tmp_path / "bad.dcm"
+    src.write_text("KONSERVIERUNG_FORMAT 2.0\n\nKENNFELD M 3 2\n  ST/X 1 2 3\n  ST/Y 10\n"
+                   "  WERT 1 2 3\n  ST/Y 20\n  WERT 4 5\nEND\n")
+    err = _fails(["export", str(src), "-o", str(tmp_path / "out.cdfx")], capsys)
+    assert "bad.dcm, line 7" in err and "has 2 values, header says nx = 3" in err
