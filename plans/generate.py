@@ -116,6 +116,21 @@ def validate_inputs(factors: Sequence[Factor], spec: DesignSpec,
     return space
 
 
+def _merge_notes(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Notes of a local design: counts summed over operating points, per-point values as
+    lists, the rest from the first operating point."""
+    out: dict[str, Any] = dict(infos[0]) if infos else {}
+    for key in ("replaced_infeasible",):
+        if any(key in i for i in infos):
+            out[key] = int(sum(i.get(key, 0) for i in infos))
+    for key in ("exchange_iterations", "criterion", "candidates"):
+        if key in out:
+            out[key] = [i.get(key) for i in infos]
+    if any(i.get("constrained") for i in infos):
+        out["constrained"] = True
+    return out
+
+
 def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
               operating_points: pd.DataFrame | None = None,
               constraints: Sequence[Constraint] = (), seed: int = 0,
@@ -161,6 +176,7 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
     coded_all: list[np.ndarray] = []
     per_op: list[dict] = []
     info: dict[str, Any] = {}
+    infos: list[dict[str, Any]] = []
     if spec.scope == "local":
         for (_, op), ss in zip(ops.iterrows(), seeds, strict=True):
             ctx = {"speed_rpm": float(op["speed_rpm"]), "torque_nm": float(op["torque_nm"])}
@@ -177,9 +193,10 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
                         max_degree=[None if n is None else n - 1 for n in space.n_levels()])
             q["op_id"] = int(op["op_id"])
             per_op.append(q)
-            info = res.info
+            infos.append(res.info)
         table = pd.concat(rows, ignore_index=True)
         coded = np.vstack(coded_all)
+        info = _merge_notes(infos)
     else:
         gspace = global_space(space.factors, ops, global_ranges)
         region = Region(gspace, constraints, {})

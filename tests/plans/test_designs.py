@@ -194,7 +194,8 @@ def test_infeasible_classical_points_are_replaced(factors, ops):
                      operating_points=ops, constraints=cons)
     assert len(plan.points) == 3 * 16
     assert feasible(plan.points, cons).all()
-    assert plan.meta["notes"]["replaced_infeasible"] == 4  # egr=60 & vgt=90 corners
+    # the egr=60 & vgt=90 corners (4 of 16) at each of the 3 operating points
+    assert plan.meta["notes"]["replaced_infeasible"] == 12
 
 
 def test_global_design_inside_a_full_load_curve(factors):
