@@ -146,6 +146,8 @@ class OperatingPointController:
         self.ramps: dict[str, Ramp] = {f: Ramp(settings.rate(f)) for f in self.factors}
         self.fuel_ramp = Ramp(settings.rate("fuel_mg"))
         self.trim = 0.0
+        #: sim time since which the torque trim is at its limit with the torque off target
+        self.saturated_since: float | None = None
         self.trimming = settings.hold == "torque" and "fuel_mg" not in self.factors
         self.fuel_hold: float | None = None
         self._t: float | None = None
@@ -156,10 +158,20 @@ class OperatingPointController:
         """Start the ramps from the measured state (speed, torque, actuator positions)."""
         self.speed.jump(float(values.get("speed_rpm", 0.0)))
         self.torque.jump(float(values.get("torque_nm", 0.0)))
-        for f, r in self.ramps.items():
-            if f in values and math.isfinite(values[f]):
-                r.jump(float(values[f]))
+        self.release_overrides()
         self._t = None
+
+    def release_overrides(self) -> None:
+        """Stop overriding: the ECU's own maps are in force (send ``clear_overrides``)."""
+        for r in self.ramps.values():
+            r.value = r.target = None
+
+    def adopt_base(self, base: Mapping[str, float]) -> None:
+        """Start overriding at ``base`` (the ECU's own values measured at this operating
+        point), so that taking over the factors is no jump."""
+        for f, r in self.ramps.items():
+            if f in base and math.isfinite(base[f]):
+                r.jump(float(base[f]))
 
     def set_operating_point(self, speed_rpm: float, torque_nm: float) -> None:
         """New operating point: ramp speed and the torque demand to it."""
@@ -172,12 +184,6 @@ class OperatingPointController:
         if self.settings.hold == "fuel" and "fuel_mg" not in self.factors:
             # re-find the fuel for this operating point at its nominal setting
             self.release_fuel()
-
-    def resync_factors(self, values: Mapping[str, float]) -> None:
-        """Start factor ramps that have no value (after :meth:`safe`) from measured values."""
-        for f, r in self.ramps.items():
-            if r.value is None and f in values and math.isfinite(values[f]):
-                r.jump(float(values[f]))
 
     def set_factors(self, setting: Mapping[str, float]) -> None:
         """Ramp the factor overrides to ``setting`` (factor name -> value)."""
@@ -243,6 +249,13 @@ class OperatingPointController:
                 self.trim = min(lim, max(-lim, self.trim
                                          + self.settings.trim_gain_per_s * err * dt))
                 self.torque.set_target(self.torque_target + self.trim)
+                if abs(self.trim) >= lim - 1e-9 and abs(err) > self.settings.torque_tol_nm:
+                    if self.saturated_since is None:
+                        self.saturated_since = t
+                else:
+                    self.saturated_since = None
+        else:
+            self.saturated_since = None
         self.torque.advance(dt)
         for r in self.ramps.values():
             r.advance(dt)
@@ -260,8 +273,7 @@ class OperatingPointController:
 
     def safe(self, speed_rpm: float, torque_nm: float) -> None:
         """Go to a safe operating point: overrides dropped, trim reset, ramps to the point."""
-        for r in self.ramps.values():
-            r.value = r.target = None
+        self.release_overrides()
         self.fuel_hold = None
         self.trim = 0.0
         self.trimming = False

@@ -37,7 +37,13 @@ import numpy as np
 from tqdm import tqdm
 
 from bench.control import HoldSettings, OperatingPointController
-from bench.limits import ApproachSearch, LimitMonitor, LimitSpec, specs_from_campaign
+from bench.limits import (
+    ApproachSearch,
+    LimitEvent,
+    LimitMonitor,
+    LimitSpec,
+    specs_from_campaign,
+)
 from bench.session import BenchSession, PlantTripped, Sample
 from bench.steady import (
     DEFAULT_TOLERANCES,
@@ -53,8 +59,8 @@ log = logging.getLogger(__name__)
 
 
 class _SoftLimit(Exception):
-    def __init__(self, specs: list[LimitSpec]) -> None:
-        super().__init__(", ".join(s.key for s in specs))
+    def __init__(self, specs: list[LimitSpec] | list[str]) -> None:
+        super().__init__(", ".join(s if isinstance(s, str) else s.key for s in specs))
         self.specs = specs
 
 
@@ -183,6 +189,8 @@ class PointExecutor:
 
     #: set-points are re-sent at least this often (sim seconds) even when unchanged
     KEEPALIVE_S = 0.5
+    #: a torque trim at its limit this long (sim seconds) means the torque cannot be held
+    TORQUE_SATURATION_S = 1.0
 
     def __init__(self, session: BenchSession, settings: BenchSettings) -> None:
         self.session = session
@@ -196,6 +204,7 @@ class PointExecutor:
         self._trace = _Trace(1.0 / settings.trace_hz)
         self._sample: Sample | None = None
         self._initialised = False
+        self._base: dict[str, float] | None = None
         self.sim_time_s = 0.0
 
     # ------------------------------------------------------------------ plumbing
@@ -211,10 +220,12 @@ class PointExecutor:
         self._sample = s
         v = s.values
         if not self._initialised:
+            # start from the measured state on the ECU's own calibration (at idle after arming)
             self.ctrl.initialise(v)
+            self.session.send(clear_overrides=True)
+            self._base = None
             self._initialised = True
         self.sim_time_s = s.time_s
-        self.ctrl.resync_factors(v)
         cmd = self.ctrl.update(s.time_s, v)
         since = s.time_s - self._last_send
         if since >= self.s.control_period_s - 1e-9 and (
@@ -231,6 +242,18 @@ class PointExecutor:
             soft = self.monitor.latched("soft")
             if soft:
                 raise _SoftLimit(soft)
+            since = self.ctrl.saturated_since
+            if since is not None and s.time_s - since >= self.TORQUE_SATURATION_S:
+                # the torque cannot be held at this setting (smoke / full-load limiter):
+                # treated like a soft limit of the approach, logged as an event
+                self.ctrl.saturated_since = None
+                target = float(self.ctrl.torque_target or 0.0)
+                err = self.ctrl.torque_error(v)
+                self.monitor.events.append(LimitEvent(
+                    s.time_s, "torque_nm", "soft", "low" if err < 0 else "high",
+                    float(v.get("torque_nm", math.nan)),
+                    target - math.copysign(self.s.hold.torque_tol_nm, -err)))
+                raise _SoftLimit(["torque_nm:hold"])
         return s
 
     def _wait(self, done: Callable[[Sample], bool], timeout_s: float, what: str) -> Sample:
@@ -289,12 +312,37 @@ class PointExecutor:
 
     # ------------------------------------------------------------------ phases
     def _move_op(self, speed: float, torque: float) -> None:
+        """Move to a new operating point on the ECU's own calibration, then measure its own
+        factor values there (the base setting the approach of the first point starts from).
+        Overrides in force are first ramped back to the current operating point's base values
+        and then released, so neither leaving nor taking over the factors is a jump."""
+        if self.ctrl.applied:
+            if self._base:
+                self.ctrl.set_factors({f: v for f, v in self._base.items()
+                                       if f in self.ctrl.ramps})
+                self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
+                           "return to the base setting")
+            self.ctrl.release_overrides()
+            self.ctrl.release_fuel()
+            self.session.send(clear_overrides=True)
         self.ctrl.set_operating_point(speed, torque)
-        self.ctrl.set_factors(self.s.nominal)
         tol = self.s.speed_tol_rpm
-        self._wait(lambda s: self.ctrl.op_done and self.ctrl.factors_done
+        self._wait(lambda s: self.ctrl.op_done
                    and abs(float(s.values.get("speed_rpm", math.nan)) - speed) <= tol,
                    self.s.timeout_s, f"operating point {speed:g} rpm")
+        # the ECU's maps follow speed and torque demand: let them settle, then read them
+        s = self._dwell(max(0.5, self.s.dwell_s))
+        t_end = s.time_s + 0.5
+        acc: dict[str, list[float]] = {f: [] for f in self.s.factors}
+        while s.time_s < t_end:
+            for f in self.s.factors:
+                v = float(s.values.get(f, math.nan))
+                if math.isfinite(v):
+                    acc[f].append(v)
+            s = self._tick()
+        base = {f: (float(np.mean(x)) if x else self.s.nominal[f]) for f, x in acc.items()}
+        self._base = base
+        self.ctrl.adopt_base(base)
         if self.s.hold.hold == "fuel" and "fuel_mg" not in self.s.factors:
             self._find_fuel(torque)
         self.current_op = (speed, torque)
@@ -413,7 +461,8 @@ class PointExecutor:
                 self._move_op(speed, torque)
             evidence["op_reached_s"] = self.sim_time_s - t0
             start = dict(self.ctrl.applied)
-            start = {f: start.get(f, self.s.nominal[f]) for f in self.s.factors}
+            start = {f: start.get(f, (self._base or self.s.nominal)[f])
+                     for f in self.s.factors}
             search = ApproachSearch(start, target, first_step=1.0 / self.s.approach_steps,
                                     max_attempts=self.s.max_attempts)
             if not self._recover():

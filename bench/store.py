@@ -401,7 +401,8 @@ class Store:
         """One row per plan point with settings and measured means/spreads.
 
         Columns: point_id, op_id, status, attempts, speed_rpm, torque_nm (the operating point),
-        each factor's applied setting (the target where nothing was applied), reason, stage,
+        each factor's setting (applied for measured points, the planned target for the
+        others), reason, stage,
         order, ``boundary_<factor>`` (last safe setting of infeasible points, else NaN), then
         for every measured signal ``S`` the mean ``S`` and spread ``S_sd``. A measured signal
         whose name is already a column (``speed_rpm``, ``torque_nm``, a factor) is given as
@@ -420,8 +421,10 @@ class Store:
             boundary = json.loads(r[8]) if r[8] else {}
             rec: dict[str, Any] = {"point_id": r[0], "op_id": r[1], "status": r[2],
                                    "attempts": r[3], "speed_rpm": r[4], "torque_nm": r[5]}
+            # measured points: the setting applied (= target); others: the planned target
+            src = applied if r[2] == "done" and applied else target
             for f in factors:
-                rec[f] = applied.get(f, target.get(f, math.nan))
+                rec[f] = src.get(f, target.get(f, math.nan))
             rec.update({"reason": r[9] or "", "stage": r[10], "order": r[11]})
             for f in factors:
                 rec[f"boundary_{f}"] = boundary.get(f, math.nan)

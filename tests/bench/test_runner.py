@@ -79,7 +79,7 @@ def test_feasible_points_are_measured_with_torque_held(tmp_path, no_thread_leak)
 
 def test_soft_limit_steps_back_and_records_boundary(tmp_path):
     # t_exh soft limit 560: steady t_exh = 250 + 1.5*120 + 4*egr - 6*soi -> egr = 40, soi = 0
-    # gives 590 (infeasible), the nominal setting (soi 4, egr 20) gives 486.
+    # gives 590 (infeasible), the ECU's own setting (soi 4, egr 10) gives 446.
     camp, text = _campaign("""
 [[limits]]
 signal = "t_exh_c"
@@ -97,11 +97,11 @@ hysteresis = 5.0
         assert m.loc[0, "status"] == "infeasible"
         assert m.loc[1, "status"] == "done"
         b_soi, b_egr = m.loc[0, "boundary_soi_deg"], m.loc[0, "boundary_egr_pct"]
-        # the boundary lies on the line nominal -> target and inside the soft limit
-        lam = (b_egr - 20.0) / (40.0 - 20.0)
-        assert 0.0 <= lam < 1.0
-        assert b_soi == pytest.approx(2.0 + lam * (0.0 - 2.0) + 2.0 * (1 - lam), abs=1e-6) \
-            or b_soi == pytest.approx(4.0 + lam * (0.0 - 4.0), abs=1e-6)
+        # the boundary lies on the line from the ECU's own setting at this operating point
+        # (soi 4, egr 10 in the synthetic plant) to the target, inside the soft limit
+        lam = (b_egr - 10.0) / (40.0 - 10.0)
+        assert 0.0 < lam < 1.0
+        assert b_soi == pytest.approx(4.0 + lam * (0.0 - 4.0), abs=1e-6)
         ss_texh = 250 + 1.5 * 120 + 4 * b_egr - 6 * b_soi
         assert ss_texh < 560.0 + 5.0
         # and not far below it: the re-approach with smaller steps got close
