@@ -107,6 +107,11 @@ def run(args: argparse.Namespace) -> int:
             f"{len(plan)} points over {payload['n_operating_points']} operating points, "
             f"model order {payload['model_order']} ({q['summary'].get('n_parameters')} "
             f"parameters), seed {plan.meta['seed']}", _table(plan)]
+    notes = plan.meta.get("notes", {})
+    if notes.get("replaced_infeasible"):
+        text.append(f"{notes['replaced_infeasible']} design points outside the constraints "
+                    "were replaced by feasible ones")
+    payload["notes"] = notes
     if written:
         text.append(f"wrote {written[0]} and {written[1]}")
     if plot:
