@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from plant import protocol as P
-from plant.errors import ConfigError, PlantError, SignalError, ToolkitError
+from plant.errors import ConfigError, PlantError, SignalError, ToolkitError, TransportError
 from plant.pacing import FastClock, LatencyStats, LockstepClock, RealtimeClock, make_clock
 from plant.signals import BY_NAME, FACTORS, check_values
 from plant.transport import Inbound, ServerTransport
@@ -423,6 +423,8 @@ class PlantServer:
             reply = P.Reply(inbound.counter, P.Code.BAD_VALUE, str(exc))
         except PlantError as exc:
             reply = P.Reply(inbound.counter, P.Code.PLANT_ERROR, str(exc))
+        except TransportError as exc:  # the coupling's engine link (split operation)
+            reply = P.Reply(inbound.counter, P.Code.PLANT_ERROR, f"engine link: {exc}")
         if reply is not None:
             if not reply.ok:
                 self.counters[f"refused.{P.Code(reply.code).name.lower()}"] += 1

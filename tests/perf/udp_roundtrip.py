@@ -2,6 +2,7 @@
 
 1. lockstep: a set-point out and the measurement that reflects it back, in one round trip
    (STEP carrying the SETPOINT, answered with the measurement after the step); p50 / p99.
+   For reference the bare request/reply (HEARTBEAT) round trip: the link's own floor.
 2. realtime 1 kHz: a set-point out, then the first streamed measurement whose input revision
    includes it (waits for the next 1 ms step, so it is bounded below by the step phase).
 3. realtime 1 kHz streaming at 1 kHz for ``--seconds`` (default 60): frames lost.
@@ -32,11 +33,16 @@ def _pct(a: list[float]) -> dict:
             "max_us": round(float(x.max()), 1)}
 
 
-def lockstep_rtt(n: int) -> dict:
+def lockstep_rtt(n: int) -> tuple[dict, dict]:
     with procs.serve("--clock", "lockstep") as (addr, _p), \
             PlantClient.connect(addr, timeout_s=2.0) as c:
         c.arm()
         c.step(10)
+        bare = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            c.heartbeat()
+            bare.append(time.perf_counter() - t0)
         out = []
         for k in range(n):
             t0 = time.perf_counter()
@@ -44,7 +50,7 @@ def lockstep_rtt(n: int) -> dict:
             out.append(time.perf_counter() - t0)
             if m.revision != k + 1:
                 raise RuntimeError("measurement does not reflect the set-point")
-    return _pct(out)
+    return _pct(out), _pct(bare)
 
 
 def realtime_reflect(n: int) -> dict:
@@ -96,10 +102,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--trials", type=int, default=2000)
     args = ap.parse_args(argv)
-    lock = lockstep_rtt(args.trials)
+    lock, bare = lockstep_rtt(args.trials)
     rt = realtime_reflect(min(args.trials, 1000))
     loss = stream_loss(args.seconds)
     result = {"benchmark": "udp_roundtrip", "lockstep_setpoint_to_measurement": lock,
+              "heartbeat_request_reply": bare,
               "realtime_setpoint_to_stream": rt, "stream_1khz": loss,
               "target": {"p50_us": 100, "p99_us": 1000, "lost": 0},
               "met": {"lockstep_rtt": lock["p50_us"] <= 100 and lock["p99_us"] <= 1000,
