@@ -50,7 +50,7 @@ def _calibration_arg(value: str) -> object:
     """A calibration file, or the calibration.json of a result directory."""
     path = Path(value)
     if path.is_dir():
-        from calibrate.cli.export_cmd import load_result
+        from calibrate.exporting import load_result
 
         cal, _ = load_result(path)
         return cal

@@ -1,0 +1,166 @@
+"""Exporting an optimisation result: load its calibration and write it as DCM, CDFX, CSV, JSON.
+
+An optimisation result directory (written by ``calibrate optimise``) holds
+``calibration.json`` (a :class:`~plant.ecu.caldata.CalibrationData` in the JSON calibration
+format) and ``result.json`` (at least ``campaign`` and ``campaign_hash``). :func:`load_result`
+reads one (or any calibration file), checks that it belongs together and to the expected
+campaign, and completes the provenance; :func:`export` writes it atomically in a format.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from plant.errors import ConfigError, FormatError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CALIBRATION_FILE", "RESULT_FILE", "ExportResult", "export", "load_result"]
+
+#: Files of an optimisation result directory.
+CALIBRATION_FILE = "calibration.json"
+RESULT_FILE = "result.json"
+#: result.json keys copied into the provenance when present.
+_PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
+
+
+def _read_result_json(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"invalid JSON: {exc.msg}", path=str(path), line=exc.lineno) from None
+    if not isinstance(doc, dict):
+        raise FormatError("must be a JSON object", path=str(path))
+    missing = [k for k in ("campaign", "campaign_hash") if not isinstance(doc.get(k), str)
+               or not doc.get(k)]
+    if missing:
+        raise FormatError(f"not an optimisation result: missing {', '.join(missing)}",
+                          path=str(path))
+    return doc
+
+
+def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tuple[Any, dict]:
+    """Load the calibration of an optimisation result directory or a calibration file.
+
+    Parameters
+    ----------
+    result : path
+        Result directory (``calibration.json`` + ``result.json``) or calibration file.
+    campaign : path, optional
+        Campaign file the result must belong to (name and SHA-256 of the file are compared).
+
+    Returns
+    -------
+    (CalibrationData, dict)
+        The calibration (provenance completed from ``result.json``) and ``result.json``'s
+        content (empty for a plain calibration file).
+
+    Raises
+    ------
+    FileNotFoundError
+        ``result`` does not exist.
+    ConfigError
+        A directory that is not a result directory, or one of another campaign.
+    FormatError
+        Malformed files.
+    """
+    from plant import __version__
+    from plant.ecu.formats import load_file
+
+    path = Path(result)
+    if not path.exists():
+        raise FileNotFoundError(f"result {str(path)!r} does not exist")
+    meta: dict[str, Any] = {}
+    if path.is_dir():
+        cal_path, res_path = path / CALIBRATION_FILE, path / RESULT_FILE
+        absent = [p.name for p in (cal_path, res_path) if not p.is_file()]
+        if absent:
+            raise ConfigError(f"{str(path)!r} is not an optimisation result directory (no "
+                              f"{' or '.join(absent)}; 'calibrate optimise' writes them)",
+                              key="RESULT")
+        meta = _read_result_json(res_path)
+        cal = load_file(cal_path, "json")
+        prov = cal.provenance
+        for key in ("campaign", "campaign_hash"):
+            if key in prov and prov[key] != meta[key]:
+                raise ConfigError(
+                    f"{str(path)!r}: {CALIBRATION_FILE} is from {key} {prov[key]!r} but "
+                    f"{RESULT_FILE} says {meta[key]!r} (mixed result directory)", key=key)
+        if campaign is not None:
+            from calibrate.campaign import load_file as load_campaign
+
+            camp = load_campaign(campaign)
+            want = {"campaign": camp.campaign.name, "campaign_hash": camp.source_hash}
+            for key, val in want.items():
+                if meta[key] != val:
+                    raise ConfigError(
+                        f"{str(path)!r} belongs to another campaign: its {key} is "
+                        f"{meta[key]!r}, {str(campaign)!r} has {val!r}", key=key)
+        for key in _PROVENANCE_KEYS:
+            if key in meta and key not in prov and meta[key] is not None:
+                cal.set_provenance(key, str(meta[key]))
+    else:
+        if campaign is not None:
+            log.warning("--campaign is checked only for result directories")
+        cal = load_file(path)
+    cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
+    return cal, meta
+
+
+@dataclass
+class ExportResult:
+    """What :func:`export` wrote."""
+
+    path: Path
+    format: str
+    labels: int
+    kinds: dict[str, int]
+    provenance: dict[str, str] = field(default_factory=dict)
+
+
+def export(result: str | os.PathLike[str], output: str | os.PathLike[str], fmt: str | None = None,
+           *, campaign: str | os.PathLike[str] | None = None) -> ExportResult:
+    """Write the calibration of ``result`` to ``output`` (atomically).
+
+    Parameters
+    ----------
+    result : path
+        Result directory or calibration file (see :func:`load_result`).
+    output : path
+        File to write.
+    fmt : str, optional
+        Format name; default from the suffix of ``output``. When both are given they must
+        agree.
+    campaign : path, optional
+        Campaign file the result must belong to.
+
+    Raises
+    ------
+    ConfigError
+        Format and suffix disagree, ``output`` is a directory, the result is foreign.
+    FormatError
+        Malformed input, or a label the format cannot carry (named with its kind).
+    """
+    from plant.ecu.formats import dump_file, format_for_path
+
+    out = Path(output)
+    if fmt is None:
+        fmt = format_for_path(out)
+    else:
+        try:
+            implied = format_for_path(out)
+        except ConfigError:
+            implied = fmt
+        if implied != fmt:
+            raise ConfigError(f"--format {fmt} but the output file {str(out)!r} has the "
+                              f"suffix of {implied}", key="--format")
+    if out.is_dir():
+        raise ConfigError(f"-o {str(out)!r} is a directory; give a file name", key="-o")
+    cal, _meta = load_result(result, campaign=campaign)
+    dump_file(cal, out, fmt)
+    return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance))
