@@ -344,6 +344,8 @@ class FittedSet:
 def _plain(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
