@@ -81,6 +81,8 @@ def cycle_trace(campaign: cmp.Campaign) -> pd.DataFrame:
     except ImportError as exc:
         raise PlantError(f"cannot simulate the drive cycle for [operating_cycle]: "
                          f"plant.simulation is unavailable ({exc})") from None
+    log.info("simulating the %s cycle on %s to derive %d operating points", oc.cycle,
+             campaign.plant.model, oc.points)
     result = simulate_cycle(oc.cycle, model=campaign.plant.model)
     trace = getattr(result, "trace", result)
     if not isinstance(trace, pd.DataFrame):
