@@ -114,7 +114,7 @@ def setup(tmp_path_factory):
 
 
 def test_fit_json_quality_table_and_models(setup, capsys):
-    d, camp, _ = setup
+    d, _, _ = setup
     rc = main(["fit", "--store", str(d / "store.db"), "--json", "--models-dir",
                str(d / "models")])
     assert rc == 0
@@ -158,7 +158,7 @@ def test_optimise_writes_result_directory(setup, capsys):
     for p in doc["points"]:
         assert -2.0 <= p["settings"]["soi_deg"] <= 10.0
         assert 0.0 <= p["settings"]["egr_pct"] <= 50.0
-        true_fuel, true_nox = engine(p["speed_rpm"], p["torque_nm"], p["settings"]["soi_deg"],
+        true_fuel, _ = engine(p["speed_rpm"], p["torque_nm"], p["settings"]["soi_deg"],
                                      p["settings"]["egr_pct"])
         assert p["predicted"]["fuel_kg_h"]["mean"] == pytest.approx(true_fuel, rel=0.01)
     from plant.ecu.formats import load_file
@@ -208,7 +208,7 @@ def test_missing_response_exit_2(tmp_path, capsys):
 
 def test_nan_refused_with_point_id_exit_2(tmp_path, capsys):
     text = CAMPAIGN.replace("BUDGET", "40.0")
-    _, plan = make_store(tmp_path / "s.db", text, nan_point=5)
+    make_store(tmp_path / "s.db", text, nan_point=5)
     rc = main(["fit", "--store", str(tmp_path / "s.db")])
     err = capsys.readouterr().err
     assert rc == 2
