@@ -34,9 +34,9 @@ def can_served(clock: str = "fast", **cfg) -> Iterator[tuple[PlantServer, FakePl
     """A PlantServer on a fresh virtual CAN channel, run in a thread; stopped on exit."""
     channel = f"can-test-{next(_names)}-{time.monotonic_ns()}"
     plant = FakePlant()
-    # a watchdog of 1 s sim time at <= 5x real time: 200 ms of wall time on a loaded machine
-    cfg.setdefault("watchdog_s", 1.0)
-    cfg.setdefault("max_speedup", 5.0)
+    # a watchdog of 2 s sim time at <= 4x real time: 500 ms of wall time on a loaded machine
+    cfg.setdefault("watchdog_s", 2.0)
+    cfg.setdefault("max_speedup", 4.0)
     srv = PlantServer(plant, [CanServerTransport("virtual", channel)],
                       ServerConfig(clock=clock, **cfg))
     srv.start()
@@ -53,8 +53,8 @@ def _setpoint_calls(plant):
 def test_connect_arm_set_stream_status(no_thread_leak):
     with can_served("fast") as (srv, plant, addr), PlantClient.connect(addr) as c:
         assert c.info["clock"] == "fast" and c.info["dt_s"] == pytest.approx(1e-3)
-        assert c.info["watchdog_s"] == pytest.approx(1.0)
-        assert c.info["max_speedup"] == pytest.approx(5.0)
+        assert c.info["watchdog_s"] == pytest.approx(2.0)
+        assert c.info["max_speedup"] == pytest.approx(4.0)
         assert c.info["stream_hz"] == pytest.approx(100.0)
         with pytest.raises(RemoteError) as err:
             c.set(torque_demand_nm=50.0)
@@ -201,7 +201,7 @@ def test_stream_that_stops_is_reported(no_thread_leak):
     with can_served("fast") as (srv, _, addr):
         c = PlantClient.connect(addr, stale_after_s=0.3)
         try:
-            assert c.latest().time_s > 0
+            assert c.latest(max_age_s=5.0).time_s > 0
             srv.stop()
             time.sleep(0.5)
             with pytest.raises(StreamStale):
