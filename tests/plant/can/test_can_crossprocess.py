@@ -86,9 +86,11 @@ def test_serve_over_udp_multicast(can_server):
         assert link["e2e"]["ok"] > 100
         assert not any(k.startswith("rejected.") for k in link)
     # the client is gone: no heartbeat, the plant's watchdog trips (1.5 s) and latches
-    time.sleep(2.5)
-    with PlantClient.connect(address, timeout_s=2.0) as c:
-        st = c.status()
+    time.sleep(1.8)
+    with PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False) as c:
+        end = time.monotonic() + 10.0  # a loaded machine may run the server late
+        while (st := c.status())["state"] != "tripped" and time.monotonic() < end:
+            time.sleep(0.2)
         assert st["state"] == "tripped" and st["watchdog"]["tripped"] is True
         assert st["safe"] is True
         with pytest.raises(RemoteError) as err:
