@@ -31,7 +31,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                         "directory of 'calibrate optimise'; labels it lacks come from the "
                         "plant baseline")
     p.add_argument("--baseline", default=None, metavar="OLD",
-                   help="calibration to compare with (default: the plant's shipped baseline)")
+                   help="calibration to compare with (default: the campaign's [validate] "
+                        "baseline, else the plant's shipped baseline)")
     p.add_argument("--cycle", choices=CYCLES, default=None,
                    help="drive cycle (default: the campaign's [validate] cycle, else wltc3b)")
     p.add_argument("--model", default=None,
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.validation import plot_traces, validate
 
     limits: list = []
-    cycle, model = args.cycle, args.model
+    cycle, model, baseline = args.cycle, args.model, args.baseline
     if args.campaign is not None:
         from calibrate.campaign import load_file as load_campaign
 
@@ -74,15 +75,18 @@ def run(args: argparse.Namespace) -> int:
         limits = list(camp.limits)
         cycle = cycle or camp.validate_.cycle
         model = model or camp.plant.model
+        if baseline is None and camp.validate_.baseline:
+            # relative to the campaign file, like every path in it
+            baseline = str(Path(args.campaign).parent / camp.validate_.baseline)
     new = _calibration_arg(args.cal)
-    base = _calibration_arg(args.baseline) if args.baseline is not None else None
+    base = _calibration_arg(baseline) if baseline is not None else None
     if model is None:
         model = getattr(new, "provenance", {}).get("model", "pc-2.0")
     report = validate(new, baseline=base, cycle=cycle or "wltc3b", model=model,
                       limits=limits, seed=args.seed)
     report.runs[0].source = args.cal
-    if args.baseline is not None:
-        report.runs[1].source = args.baseline
+    if baseline is not None:
+        report.runs[1].source = baseline
     payload = report.as_dict()
     text = report.table()
     if args.plot is not None:
