@@ -53,6 +53,21 @@ def pattern(cycle: int) -> dict[str, float]:
     return out
 
 
+def codec_cost_us(n: int = 3000) -> tuple[float, float]:
+    """Mean encode and check+decode time of one measurement frame (microseconds)."""
+    values = pattern(1)
+    pairs = codec.measurement_frames(values)
+    t0 = time.perf_counter()
+    frames = [(codec.message(name).frame_id,
+               codec.encode(name, fields, counter=k % codec.COUNTER_MODULO))
+              for k in range(n // len(pairs)) for name, fields in pairs]
+    t1 = time.perf_counter()
+    for fid, data in frames:
+        codec.decode(fid, data)
+    t2 = time.perf_counter()
+    return (t1 - t0) / len(frames) * 1e6, (t2 - t1) / len(frames) * 1e6
+
+
 def sender(group: str, port: int, seconds: float, rate_hz: float) -> None:
     """Publish ``seconds * rate_hz`` cycles, then print the frame count as JSON."""
     t = CanServerTransport("udp_multicast", group, bus_kwargs={"port": port})
@@ -98,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         sender(args.group, args.port, args.seconds, args.rate_hz)
         return 0
 
+    enc_us, dec_us = codec_cost_us()
     rnd = random.Random(os.getpid() ^ time.monotonic_ns())
     group = f"ff11::be:{rnd.randrange(1, 0xFFFF):x}:{os.getpid() & 0xFFFF:x}"
     port = rnd.randrange(45000, 46000)
@@ -153,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         "latency_p99_us": round(float(np.percentile(lat_us, 99)), 1),
         "latency_max_us": round(float(lat_us.max()), 1),
         "sender_lateness_p99_us": round(sent["lateness_p99_us"], 1),
+        "encode_us_per_frame": round(enc_us, 1), "decode_us_per_frame": round(dec_us, 1),
         "target_lost_pct": 0.1, "target_decode_errors": 0,
     }
     result["meets_target"] = bool(result["frames_lost_pct"] <= 0.1
