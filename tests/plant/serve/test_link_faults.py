@@ -26,6 +26,7 @@ class FaultProxy:
         self.back.connect(server)
         self.client = None
         self.stop = threading.Event()
+        self.frozen = threading.Event()  # drop everything from now on, count nothing
         self.dropped = self.duplicated = self.swapped = self.stream = 0
         self._held = None
         self.thread = threading.Thread(target=self._run, name="fault-proxy")
@@ -62,6 +63,8 @@ class FaultProxy:
             r, _, _ = select.select([self.front, self.back], [], [], 0.05)
             for s in r:
                 data, addr = s.recvfrom(9000)
+                if self.frozen.is_set():
+                    continue
                 if s is self.front:
                     self.client = addr
                     self.back.send(data)
@@ -87,8 +90,8 @@ def test_loss_duplication_reordering_classified(no_thread_leak):
         with FaultProxy((host, int(port))) as proxy, PlantClient.connect(proxy.address) as c:
             c.arm()
             time.sleep(0.8)
-            c.close()
-            time.sleep(0.05)
+            proxy.frozen.set()
+            time.sleep(0.2)  # everything forwarded so far has reached the client
             stats = c.stats()
     seq = stats["stream_sequence"]
     assert proxy.stream > 300 and proxy.dropped > 20 and proxy.swapped > 10
