@@ -42,12 +42,16 @@ from __future__ import annotations
 import functools
 import logging
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
 
 from plant.ecu.labels import Curve, EcuCalibration, Map
 from plant.errors import UnknownNameError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from plant.ecu.caldata import CalibrationData
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +180,15 @@ def baseline_calibration(model: str = "pc-2.0") -> EcuCalibration:
     if model not in PRESET_NAMES:
         raise UnknownNameError("engine model preset", model, PRESET_NAMES)
     return _baseline_cached(model)
+
+
+def baseline_caldata(model: str = "pc-2.0") -> CalibrationData:
+    """The shipped baseline calibration of ``model`` as
+    :class:`~plant.ecu.caldata.CalibrationData` (every ECU label, with units and functions),
+    e.g. to export it with :func:`plant.ecu.formats.dump_file`."""
+    from plant.ecu.labels import to_caldata
+
+    return to_caldata(baseline_calibration(model))
 
 
 # ==================================================================================================

@@ -32,6 +32,7 @@ def test_baseline_has_every_label_with_sane_values(base):
 
 def test_caldata_round_trip(base):
     cd = to_caldata(base)
+    assert ecu.baseline_caldata("pc-2.0").equals(cd)
     assert set(cd.names()) == {s.name for s in LABELS}
     assert cd["SOI_Main_KF"].unit == "degCA"
     assert cd["SOI_Main_KF"].x.unit == "rpm" and cd["SOI_Main_KF"].y.unit == "Nm"
