@@ -135,3 +135,49 @@ def test_cli_validate_missing_calibration(tmp_path: Path, capsys: pytest.Capture
     assert main(["validate", "--cal", str(tmp_path / "x.dcm"), "--cycle", "nedc"]) == 2
     err = capsys.readouterr().err
     assert "does not exist" in err and err.count("\n") == 1
+
+
+CAMPAIGN = """
+[campaign]
+name = "valtest"
+seed = 1
+
+[factors.soi_deg]
+low = -2.0
+high = 10.0
+
+[[limits]]
+signal = "t_exh_c"
+warn_high = 800.0
+
+[validate]
+cycle = "nedc"
+baseline = "cals/base.dcm"
+"""
+
+
+def test_cli_campaign_supplies_cycle_baseline_and_limits(
+        tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    import plant.simulation
+
+    seen: list[tuple[str, str, list[str]]] = []
+
+    def fake(cycle: str, model: str, *, calibration: object, seed: int) -> object:
+        seen.append((cycle, model, calibration.names()))
+        return _fake_simulate(cycle, model, calibration=calibration, seed=seed)
+
+    monkeypatch.setattr(plant.simulation, "simulate_cycle", fake)
+    from plant.ecu.formats import dump_file
+
+    (tmp_path / "cals").mkdir()
+    dump_file(CalibrationData([CalibrationData.value_label("Cool", 1.0)]),
+              tmp_path / "cals" / "base.dcm")
+    dump_file(CalibrationData([CalibrationData.value_label("Hot", 1.0)]), tmp_path / "new.json")
+    (tmp_path / "camp.toml").write_text(CAMPAIGN)
+    assert main(["validate", "--cal", str(tmp_path / "new.json"), "--campaign",
+                 str(tmp_path / "camp.toml"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert seen == [("nedc", "pc-2.0", ["Hot"]), ("nedc", "pc-2.0", ["Cool"])]
+    assert doc["runs"][1]["source"] == str(tmp_path / "cals" / "base.dcm")
+    warn = [e for e in doc["runs"][0]["exceedances"] if e["key"] == "t_exh_c:warn_high"]
+    assert warn and warn[0]["source"] == "campaign" and warn[0]["time_s"] == pytest.approx(0.2)
