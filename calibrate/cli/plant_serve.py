@@ -180,6 +180,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if timer is not None:
             timer.cancel()
+            if timer.is_alive():
+                timer.join()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     stats = server.statistics()
