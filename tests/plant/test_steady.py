@@ -225,3 +225,20 @@ def test_shipped_tables_match_the_model():
                      fuel_mg=float(t.full_load_fuel_mg[i]),
                      **baseline.settings("pc-2.0", float(t.speed_rpm[i]), 1e4))
     assert r["torque_nm"] == pytest.approx(t.full_load_torque_nm[i], abs=0.05)
+
+
+@pytest.mark.parametrize("model", baseline.PRESETS)
+def test_shipped_baseline_is_what_the_generator_makes(model, tmp_path):
+    """The committed JSON is not stale: regenerating it from the model gives the same tables,
+    and the writer produces a loadable file."""
+    data = baseline.generate(model)
+    t = baseline.baseline_tables(model)
+    for k in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg"):
+        # (VGT from a bisection of resolution 80/2^14 %: a last-bit change may flip a step)
+        atol = 1e-2 if k == "vgt_pct" else 2e-3
+        np.testing.assert_allclose(np.array(data[k]), getattr(t, k), atol=atol, err_msg=k)
+    np.testing.assert_allclose(data["full_load_torque_nm"], t.full_load_torque_nm, atol=2e-2)
+    path = tmp_path / "b.json"
+    baseline.write_json(data, path)
+    assert baseline.tables_from_dict(__import__("json").loads(path.read_text())).model == model
+    assert list(tmp_path.iterdir()) == [path]  # no temp file left behind
