@@ -624,7 +624,11 @@ class CanServerTransport(_BusMixin, ServerTransport):
         else:
             command = codec.COMMANDS[_CMD_OF.get(type(msg), "status")]
         state = str(body.get("state", "")).upper()
-        detail = int(body.get("revision", 0) or 0) if isinstance(msg, P.SetPoint) else 0
+        detail = 0
+        if isinstance(msg, P.SetPoint):
+            detail = int(body.get("revision", 0) or 0)
+        elif reply.measurement is not None:
+            detail = int(reply.measurement.step)  # lets the client match the sample
         values = {"request": inbound.counter & 0xFF, "command": command,
                   "code": int(reply.code),
                   "state": int(P.State[state]) if state in P.State.__members__
@@ -851,6 +855,12 @@ class CanClientTransport(_BusMixin, ClientTransport):
                     body.update(info_body(info))
             elif command == "step":
                 measurement = self._last_meas
+                mask = (1 << 26) - 1
+                if measurement is None or (measurement.step & mask) != detail:
+                    # the sample sent with the reply was lost: never hand out an older one
+                    self.counters["step_sample_lost"] += 1
+                    return P.Reply(int(v.get("request", 0)), P.Code.PLANT_ERROR,
+                                   "the measurement of the step reply was lost on the bus")
         elif command == "set" and detail:
             missing = [n for i, n in enumerate(codec.SETPOINT_MESSAGES) if detail >> i & 1]
             text = f"{text}: set-point frames lost ({', '.join(missing)})"

@@ -328,3 +328,15 @@ def test_server_stream_schedule_fast_and_slow_messages():
     sent = sum(bool(capped._encode_measurement(
         P.Measurement(k * 1e-3, k, 0, P.State.ARMED, False, {}))) for k in range(50))
     assert 4 <= sent <= 8 and capped.counters["stream_skipped"] >= 42  # burst of 4, then cap
+
+
+def test_step_reply_never_hands_out_an_older_sample():
+    t = CanClientTransport("virtual", "unused")
+    _feed(t, "PLANT_CYCLE", {"step": 10, "revision": 0})
+    _feed(t, "PLANT_TIME", {"time_s": 0.01, "state": 1})
+    reply = {"request": 4, "command": codec.COMMANDS["step"], "code": 0, "state": 1}
+    ok = _feed(t, "PLANT_REPLY", {**reply, "detail": 10})
+    assert ok.ok and ok.measurement.step == 10 and ok.request_counter == 4
+    lost = _feed(t, "PLANT_REPLY", {**reply, "detail": 20})  # its sample never arrived
+    assert lost.code == P.Code.PLANT_ERROR and lost.measurement is None
+    assert t.counters["step_sample_lost"] == 1
