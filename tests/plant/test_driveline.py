@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from plant.models import driveline as dl
@@ -189,3 +191,24 @@ def test_malpha_locked_load_matches_vehicle(vp):
     tc, tm = np.array(loads[100:]).T
     np.testing.assert_allclose(tm, tc, rtol=0.02)
     assert malpha[dl.S_V] == pytest.approx(coupled[dl.S_V], rel=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(gear=st.integers(0, 6), clpos=st.floats(0.0, 1.0), brake=st.floats(0.0, 1.0),
+       t_eng=st.floats(-60.0, 400.0), rpm=st.floats(0.0, 5000.0), kmh=st.floats(0.0, 160.0),
+       method=st.sampled_from([0, 1]))
+def test_driveline_invariants(gear, clpos, brake, t_eng, rpm, kmh, method):
+    """Whatever the inputs: finite, no reverse rotation or motion, locked means equal speeds,
+    the clutch never carries more than its static capacity."""
+    vp = veh.pack(veh.vehicle("car-1600"), 0.18)
+    ds = state(S_WE=rpm * RPM, S_V=kmh / 3.6, S_GEAR=gear, S_CLPOS=clpos, S_BRAKE=brake,
+               S_CLST=dl.CL_SLIP)
+    cap = clpos * 550.0
+    for _ in range(200):
+        dl.driveline_step(ds, vp, t_eng, DT, method, dl.K_COUPLED, 0.0, 0.0)
+        assert np.all(np.isfinite(ds))
+        assert ds[dl.S_WE] >= 0.0 and ds[dl.S_V] >= 0.0
+        assert abs(ds[dl.S_TCL]) <= cap + 1e-9
+        if gear > 0 and ds[dl.S_CLST] == dl.CL_LOCKED:
+            w_in = ds[dl.S_V] * dl.gear_ratio(vp, gear) / 0.316
+            assert ds[dl.S_WE] == pytest.approx(w_in, rel=1e-9, abs=1e-9)
