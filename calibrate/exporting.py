@@ -2,13 +2,15 @@
 
 An optimisation result directory (written by ``calibrate optimise``) holds
 ``calibration.json`` (a :class:`~plant.ecu.caldata.CalibrationData` in the JSON calibration
-format) and ``result.json`` (at least ``campaign`` and ``campaign_hash``). :func:`load_result`
+format), ``result.json`` (at least ``campaign`` and ``campaign_hash``) and usually ``models/``
+(the fitted models, hashed into the provenance as ``model_hash``). :func:`load_result`
 reads one (or any calibration file), checks that it belongs together and to the expected
 campaign, and completes the provenance; :func:`export` writes it atomically in a format.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -20,11 +22,14 @@ from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CALIBRATION_FILE", "RESULT_FILE", "ExportResult", "export", "load_result"]
+__all__ = ["CALIBRATION_FILE", "MODELS_DIR", "RESULT_FILE", "ExportResult", "export",
+           "load_result", "models_hash"]
 
 #: Files of an optimisation result directory.
 CALIBRATION_FILE = "calibration.json"
 RESULT_FILE = "result.json"
+#: Saved models of a result directory (hashed into the provenance as ``model_hash``).
+MODELS_DIR = "models"
 #: result.json keys copied into the provenance when present.
 _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
 
@@ -104,12 +109,30 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
         for key in _PROVENANCE_KEYS:
             if key in meta and key not in prov and meta[key] is not None:
                 cal.set_provenance(key, str(meta[key]))
+        if "model_hash" not in prov and (path / MODELS_DIR).is_dir():
+            cal.set_provenance("model_hash", models_hash(path / MODELS_DIR))
     else:
         if campaign is not None:
             log.warning("--campaign is checked only for result directories")
         cal = load_file(path)
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
+    cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
     return cal, meta
+
+
+def models_hash(directory: str | os.PathLike[str]) -> str:
+    """SHA-256 over the files of a saved-models directory (relative paths and contents).
+
+    The same models give the same hash wherever the directory is.
+    """
+    root = Path(directory)
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        rel = f.relative_to(root).as_posix().encode("utf-8")
+        h.update(len(rel).to_bytes(4, "big") + rel)
+        data = f.read_bytes()
+        h.update(len(data).to_bytes(8, "big") + data)
+    return h.hexdigest()
 
 
 @dataclass

@@ -182,3 +182,28 @@ def test_dcm_map_value_count_mismatch(tmp_path: Path, capsys: pytest.CaptureFixt
                    "  WERT 1 2 3\n  ST/Y 20\n  WERT 4 5\nEND\n")
     err = _fails(["export", str(src), "-o", str(tmp_path / "out.cdfx")], capsys)
     assert "bad.dcm, line 7" in err and "has 2 values, header says nx = 3" in err
+
+
+def test_model_hash_from_models_directory(tmp_path: Path) -> None:
+    from calibrate.exporting import load_result, models_hash
+
+    res = tmp_path / "r"
+    res.mkdir()
+    dump_file(_cal(), res / "calibration.json")
+    (res / "result.json").write_text(json.dumps({"campaign": "demo", "campaign_hash": HASH}))
+    (res / "models").mkdir()
+    (res / "models" / "nox_g_h.json").write_text('{"kind": "gp"}')
+    (res / "models" / "fuel_kg_h.json").write_text('{"kind": "poly"}')
+    cal, meta = load_result(res)
+    assert meta["campaign"] == "demo"
+    h = cal.provenance["model_hash"]
+    assert len(h) == 64 and h == models_hash(res / "models")
+    assert cal.provenance["exported_by"].startswith("hil-calibrate ")
+    # a different model gives a different hash; the location does not matter
+    other = tmp_path / "copy"
+    other.mkdir()
+    (other / "nox_g_h.json").write_text('{"kind": "gp"}')
+    (other / "fuel_kg_h.json").write_text('{"kind": "poly"}')
+    assert models_hash(other) == h
+    (other / "fuel_kg_h.json").write_text('{"kind": "poly2"}')
+    assert models_hash(other) != h
