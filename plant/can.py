@@ -384,7 +384,7 @@ def _plant_messages() -> list[MessageDef]:
     p.add(_uint, "state", 2, "State after the command (3 = not given)",
           choices={**STATE_NAMES, 3: "not_given"})
     p.add(_uint, "detail", 26, "Detail: revision after 'set'; missing staged frames mask when "
-          "'set' is incomplete (code bad_request)")
+          "'set' is incomplete (code bad_request); step number after 'step'")
     msgs.append(MessageDef("PLANT_REPLY", 0x180, "PLANT", "reply", None, tuple(p.fields),
                            "Answer to a BENCH_COMMAND"))
     p = _Packer()
