@@ -197,7 +197,7 @@ class Design(_Section):
 
     @model_validator(mode="after")
     def _known(self) -> Design:
-        from plans.designs import check_options  # lazy: keeps importing the schema cheap
+        from plans.catalogue import check_options  # data only, cheap to import
 
         try:
             check_options(self.type, self.options)

@@ -28,6 +28,7 @@ import pandas as pd
 import pyDOE3
 from scipy.stats import qmc
 
+from plans.catalogue import CLASSICAL, DESIGN_TYPES, SPACE_FILLING, check_options
 from plans.constraints import (
     Constraint,
     FeasibilityConstraint,
@@ -41,28 +42,6 @@ from plans.optimal import exchange, maximin_select, model_matrix, model_terms, o
 from plant.errors import ConfigError, PlanError
 
 log = logging.getLogger(__name__)
-
-CLASSICAL = ("full_factorial", "fractional_factorial", "plackett_burman", "box_behnken",
-             "ccd", "ccc", "cci", "ccf")
-SPACE_FILLING = ("lhs", "lhs_maximin", "sobol", "halton", "random")
-OPTIMAL = ("d_optimal", "i_optimal")
-#: Every design type accepted by :func:`make_design`.
-DESIGN_TYPES = CLASSICAL + SPACE_FILLING + OPTIMAL
-
-#: Options each design type understands (anything else is an error).
-OPTIONS: dict[str, tuple[str, ...]] = {
-    "full_factorial": ("levels",),
-    "fractional_factorial": ("resolution", "generators"),
-    "plackett_burman": (),
-    "box_behnken": (),
-    "ccd": ("face", "alpha"),
-    "ccc": ("alpha",), "cci": ("alpha",), "ccf": ("alpha",),
-    "lhs": (),
-    "lhs_maximin": ("iterations",),
-    "sobol": (), "halton": (), "random": (),
-    "d_optimal": ("starts", "max_iter", "replicates"),
-    "i_optimal": ("starts", "max_iter", "replicates"),
-}
 
 # Standard two-level fractions (Montgomery, table of minimum-aberration generators) used when
 # pyDOE3's fracfact_by_res finds no design: (factors, resolution) -> generator string.
@@ -78,18 +57,6 @@ _FRACTIONS: dict[tuple[int, int], str] = {
     (7, 4): "a b c d abc bcd acd",
     (8, 4): "a b c d e bcd acd abc abd",
 }
-
-
-def check_options(design_type: str, options: Mapping[str, Any]) -> None:
-    """Raise :class:`ConfigError` for an unknown design type or option."""
-    if design_type not in DESIGN_TYPES:
-        raise ConfigError(f"design.type: unknown design {design_type!r}; valid: "
-                          f"{', '.join(DESIGN_TYPES)}", key="design.type")
-    bad = sorted(set(options) - set(OPTIONS[design_type]))
-    if bad:
-        valid = ", ".join(OPTIONS[design_type]) or "none"
-        raise ConfigError(f"design.options: {', '.join(bad)} not understood by "
-                          f"{design_type!r} (valid: {valid})", key="design.options")
 
 
 @dataclass

@@ -58,7 +58,8 @@ def test_reference_campaign_plan(capsys, tmp_path, small):
     rc = main(["plan", str(small)])
     text = capsys.readouterr().out
     assert rc == 0 and "D-eff" in text and "worst" in text
-    assert len([ln for ln in text.splitlines() if ln.strip()[:1].isdigit()]) == 8
+    rows = [ln.split() for ln in text.splitlines()]
+    assert len([r for r in rows if len(r) == 11 and r[0].isdigit()]) == 8
 
 
 def test_same_seed_same_plan_and_seed_override(tmp_path, small):
