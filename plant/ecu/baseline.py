@@ -330,7 +330,7 @@ def generate(model: str) -> dict[str, Any]:
             if r is None:
                 raise OperatingPointError(f"baseline: no full-load solution at {n} rpm")
             soi_new = _mbt(model, n, r) - 1.5
-            changed = abs(soi_new - soi) > 0.05
+            changed = abs(soi_new - soi) > 2e-3
             soi = soi_new
             r = _eval(model, n, fuel=fuel, soi=soi, rail=rail, egr=0.0, vgt=vgt)
             if r["pcp_bar"] > pcp_lim:
@@ -380,7 +380,7 @@ def generate(model: str) -> dict[str, Any]:
                         break
                     changed = False
                     soi_new = _mbt(model, n, r) - 1.5
-                    if abs(soi_new - soi) > 0.05:
+                    if abs(soi_new - soi) > 2e-3:
                         soi = soi_new
                         changed = True
                     if r["lambda"] < 1.45 and egr > 0.0:
