@@ -765,6 +765,12 @@ class CanClientTransport(_BusMixin, ClientTransport):
             return None
         kind = codec.message(frame.name).kind
         if kind == "measurement":
+            if frame.name in self._open:
+                # a new cycle began without the last one being closed (its PLANT_TIME was
+                # lost): its frames belong to no known time and are dropped, not carried on
+                self.counters["unclosed_cycles"] += 1
+                self._open = {}
+                self._cycle_info = None
             self._open[frame.name] = frame.values
             return None
         if kind == "cycle":

@@ -340,3 +340,15 @@ def test_step_reply_never_hands_out_an_older_sample():
     lost = _feed(t, "PLANT_REPLY", {**reply, "detail": 20})  # its sample never arrived
     assert lost.code == P.Code.PLANT_ERROR and lost.measurement is None
     assert t.counters["step_sample_lost"] == 1
+
+
+def test_frames_of_an_unclosed_cycle_are_not_carried_into_the_next():
+    t = CanClientTransport("virtual", "unused")
+    _feed(t, "PLANT_SPEED", {"speed_rpm": 1000.0, "torque_nm": 10.0})
+    _feed(t, "PLANT_FUEL", {"fuel_kg_h": 3.0})
+    # PLANT_TIME of that cycle lost; the next cycle carries PLANT_SPEED only
+    _feed(t, "PLANT_SPEED", {"speed_rpm": 1100.0, "torque_nm": 11.0})
+    m = _feed(t, "PLANT_TIME", {"time_s": 0.02, "state": 1})
+    assert m.values["speed_rpm"] == 1100.0
+    assert math.isnan(m.values["fuel_kg_h"])
+    assert t.counters["unclosed_cycles"] == 1
