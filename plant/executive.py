@@ -957,18 +957,22 @@ class Plant:
             inp[I_SAFE_HOLD] = max(ramp, self.ecu_period_s)
 
     def clear_safe_state(self) -> None:
-        """Unlatch the safe state: the demands are zeroed (torque, pedal, vehicle speed) and
-        the dyno keeps holding the speed it has reached."""
+        """Unlatch the safe state: fuel enabled again, the demands zeroed (torque, pedal,
+        vehicle speed) and the dyno back to ``"off"`` - the state after :meth:`reset`, so the
+        idle controller takes the engine over."""
         if self._inp[I_SAFE] > 0.5:
             log.info("plant safe state cleared at t=%.3f s", self.time_s)
         if self._inp[I_SAFE] > 0.5:
-            # resume from zero demand (the old set-points are not re-applied)
+            # resume from zero demand (the old set-points are not re-applied), dyno off
             self._inp[I_TDEM] = 0.0
             self._inp[I_PEDAL] = 0.0
-            if int(self._inp[I_SRC]) == SRC_DRIVER:
-                self._inp[I_VDEM] = 0.0
-        self._inp[I_SAFE] = 0.0
-        self._inp[I_SAFE_HOLD] = 0.0
+            self._inp[I_VDEM] = 0.0
+            self._inp[I_SRC] = SRC_PEDAL  # released pedal: the idle controller has authority
+            self._inp[I_SAFE] = 0.0
+            self._inp[I_SAFE_HOLD] = 0.0
+            self._dyno_mode = "off"
+            self._dyno_value = None
+            self._apply_mode()
 
     @property
     def safe(self) -> bool:

@@ -223,9 +223,12 @@ def test_safe_state_ramps_fuel_holds_speed_then_idles_latched():
     assert pl.ecu_status["overrides"] == {}
     assert pl.truth()["fuel_mg"] == 0.0  # latched
     pl.clear_safe_state()
-    assert not pl.safe
-    pl.set_inputs(torque_demand_nm=40.0)
-    pl.step(1000)
+    assert not pl.safe and pl.dyno_mode == "off"
+    pl.step(2000)  # the idle controller takes over the free engine
+    assert pl.speed_rpm == pytest.approx(pl.calibration.IdleSpd_Set, abs=5.0)
+    assert pl.truth()["fuel_mg"] > 0.0
+    pl.set_inputs(dyno_mode="speed", dyno_value=1500.0, torque_demand_nm=40.0)
+    pl.step(3000)
     assert pl.truth()["torque_nm"] == pytest.approx(40.0, abs=2.0)
 
 
