@@ -5,13 +5,16 @@ a child process (``python -m calibrate plant serve --udp 127.0.0.1:0 --clock fas
 reads the ``listening udp://127.0.0.1:PORT`` line it prints when ready, talks to it over the
 real UDP link, and stops it at the end (SIGINT, then SIGTERM, then SIGKILL, each bounded).
 If the bench itself is killed, the server's watchdog puts the plant in its safe state and
-the server keeps its loopback port only until it is stopped; :class:`EmbeddedPlant` is a
-context manager so normal exits and errors always stop it.
+on Linux the server is also sent SIGTERM by the kernel when the bench process dies
+(``PR_SET_PDEATHSIG``), so even a SIGKILLed bench leaves no plant behind;
+:class:`EmbeddedPlant` is a context manager so normal exits and errors always stop it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import logging
 import os
 import re
@@ -21,7 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -30,6 +33,25 @@ from plant.errors import ConfigError, PlantError
 log = logging.getLogger(__name__)
 
 _LISTEN = re.compile(r"listening (udp://[0-9.]+:\d+)")
+
+
+def _die_with_parent(parent_pid: int) -> Callable[[], None] | None:
+    """``preexec_fn`` that makes the server get SIGTERM when the bench process dies (even
+    by SIGKILL), so a killed bench never leaves a free-running plant behind (Linux
+    ``prctl(PR_SET_PDEATHSIG)``; elsewhere None)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+    def preexec() -> None:  # runs in the child between fork and exec
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os._exit(1)
+
+    return preexec
 
 
 class EmbeddedPlant:
@@ -101,7 +123,8 @@ class EmbeddedPlant:
         log.info("starting embedded plant: %s", " ".join(self.args))
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._stderr,
                                      stdin=subprocess.DEVNULL, text=True, env=env,
-                                     cwd=str(Path.cwd()))
+                                     cwd=str(Path.cwd()),
+                                     preexec_fn=_die_with_parent(os.getpid()))
         if self.proc.stdout is None:  # pragma: no cover - stdout=PIPE was given
             raise PlantError("embedded plant has no stdout pipe")
         sel = selectors.DefaultSelector()

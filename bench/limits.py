@@ -293,10 +293,12 @@ class ApproachSearch:
         """The current setting was held without a violation: it is the new safe one."""
         self.lam_safe = self.lam
 
-    def retreat(self) -> dict[str, float]:
-        """The last safe setting proved unsafe after all (slow channel): fall back to the
-        start setting, which becomes the safe one."""
-        self.lam = self.lam_safe = 0.0
+    def retreat(self, fraction: float = 0.5) -> dict[str, float]:
+        """The last safe setting proved unsafe after all (a slow channel): move the safe
+        setting back toward the start by ``fraction`` of the way (to the start when that is
+        less than the smallest step); returns the new safe setting."""
+        lam = self.lam_safe * (1.0 - fraction)
+        self.lam = self.lam_safe = lam if lam >= self.min_step else 0.0
         return self.setting()
 
     def violation(self) -> dict[str, float]:

@@ -483,14 +483,14 @@ class PointExecutor:
                     self.ctrl.set_factors(back)
                     self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
                                "step back")
-                    if not self._recover() and search.lam_safe > 0.0:
-                        # a slow channel: the last "safe" step was not; back to the start
+                    recovered = self._recover()
+                    while not recovered and search.lam_safe > 0.0:
+                        # a slow channel: the last "safe" step was not; retreat further
                         self.ctrl.set_factors(search.retreat())
+                        evidence["violations"][-1]["retreated_to"] = search.lam_safe
                         self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
                                    "step back")
                         recovered = self._recover()
-                    else:
-                        recovered = self.monitor.reset(self.sim_time_s, ("soft",))
                     if not recovered:
                         self.go_safe()
                         return self._record(
