@@ -15,6 +15,9 @@ a short excursion counts too.
 
 from __future__ import annotations
 
+import gzip
+import io
+import json
 import logging
 import math
 import os
@@ -32,7 +35,8 @@ from plant.errors import ConfigError
 log = logging.getLogger(__name__)
 
 __all__ = ["CYCLES", "Exceedance", "LimitLevel", "RunResult", "ValidationReport",
-           "exceedances", "plant_limits", "plot_traces", "validate"]
+           "campaign_limits", "exceedances", "load_report", "plant_limits", "plot_traces",
+           "validate"]
 
 #: Cycles a calibration can be validated on.
 CYCLES: tuple[str, ...] = ("wltc3b", "nedc")
@@ -162,6 +166,19 @@ class ValidationReport:
         return _no_nan({"cycle": self.cycle, "model": self.model,
                         "runs": [r.as_dict() for r in self.runs], "deltas": self.deltas(),
                         "limits": [asdict(li) | {"key": li.key} for li in self.limits]})
+
+    def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
+        """Write ``validation.json`` (:meth:`as_dict`) and ``traces.csv.gz`` (every run's trace,
+        a ``run`` column first) into ``out_dir``, atomically; :func:`load_report` reads them."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        doc = json.dumps(self.as_dict(), indent=1, allow_nan=False).encode("utf-8")
+        frames = [r.trace.assign(run=r.name)[["run", *r.trace.columns]] for r in self.runs]
+        buf = io.BytesIO()
+        with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0) as gz:
+            gz.write(pd.concat(frames, ignore_index=True).to_csv(index=False).encode("utf-8"))
+        return [_write_bytes(out / "validation.json", doc),
+                _write_bytes(out / "traces.csv.gz", buf.getvalue())]
 
     def table(self) -> str:
         """The comparison as a text table."""
@@ -414,6 +431,54 @@ def plot_traces(report: ValidationReport, out_dir: str | os.PathLike[str]) -> li
     fig2.tight_layout()
     written.append(_save(fig2, out / "summary.png"))
     return written
+
+
+def load_report(out_dir: str | os.PathLike[str]) -> ValidationReport:
+    """Read a report written by :meth:`ValidationReport.save`.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``validation.json`` or ``traces.csv.gz`` is missing.
+    FormatError
+        The files are not a saved validation.
+    """
+    from plant.errors import FormatError
+
+    d = Path(out_dir)
+    path = d / "validation.json"
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        traces = pd.read_csv(d / "traces.csv.gz")
+        limits = [LimitLevel(li["signal"], li["level"], li["side"], float(li["threshold"]),
+                             li.get("source", "plant")) for li in doc["limits"]]
+        runs = []
+        for r in doc["runs"]:
+            tr = traces[traces["run"] == r["name"]].drop(columns="run").reset_index(drop=True)
+            exc = [Exceedance(li, float(e["time_s"]), int(e["episodes"]),
+                              float("nan") if e["worst"] is None else float(e["worst"]),
+                              e["first_s"]) for li, e in zip(limits, r["exceedances"],
+                                                             strict=True)]
+            summary = {k: float("nan") if v is None else float(v)
+                       for k, v in r["summary"].items()}
+            runs.append(RunResult(r["name"], r["source"], summary, exc, tr))
+        return ValidationReport(doc["cycle"], doc["model"], runs, limits)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(f"not a saved validation ({type(exc).__name__}: {exc})",
+                          path=str(path)) from None
+
+
+def _write_bytes(path: Path, data: bytes) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
 
 
 def _save(fig: Any, path: Path) -> Path:

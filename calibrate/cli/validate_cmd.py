@@ -1,4 +1,5 @@
-"""``calibrate validate --cal NEW [--baseline OLD] --cycle wltc3b|nedc [--json] [--plot DIR]``.
+"""``calibrate validate --cal NEW [--baseline OLD] --cycle wltc3b|nedc [--json] [--plot DIR]
+[-o DIR]``.
 
 Drives the cycle with the new calibration and with the baseline (``--baseline`` file, or the
 plant's shipped baseline calibration) and prints fuel, CO2, NOx, soot, the maximum exhaust
@@ -43,6 +44,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     p.add_argument("--plot", default=None, metavar="DIR",
                    help="write traces.png and summary.png into DIR")
+    p.add_argument("-o", "--output", default=None, metavar="DIR",
+                   help="save validation.json and traces.csv.gz into DIR (for reports)")
     add_json(p)
     p.set_defaults(func=run)
 
@@ -93,5 +96,9 @@ def run(args: argparse.Namespace) -> int:
         files = plot_traces(report, args.plot)
         payload["plots"] = [str(f) for f in files]
         text += "\nplots: " + ", ".join(str(f) for f in files)
+    if args.output is not None:
+        files = report.save(args.output)
+        payload["saved"] = [str(f) for f in files]
+        text += "\nsaved: " + ", ".join(str(f) for f in files)
     emit(args, payload, text)
     return 0

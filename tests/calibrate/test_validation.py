@@ -181,3 +181,18 @@ def test_cli_campaign_supplies_cycle_baseline_and_limits(
     assert doc["runs"][1]["source"] == str(tmp_path / "cals" / "base.dcm")
     warn = [e for e in doc["runs"][0]["exceedances"] if e["key"] == "t_exh_c:warn_high"]
     assert warn and warn[0]["source"] == "campaign" and warn[0]["time_s"] == pytest.approx(0.2)
+
+
+def test_report_save_and_load(tmp_path: Path) -> None:
+    from calibrate.validation import load_report
+
+    new = CalibrationData([CalibrationData.value_label("Hot", 1.0)])
+    rep = validate(new, cycle="nedc", simulate=_fake_simulate)
+    rep.runs[0].trace["t_exh_c"] = rep.runs[0].trace["t_exh_c"] + 1 / 3
+    files = rep.save(tmp_path / "v")
+    assert [f.name for f in files] == ["validation.json", "traces.csv.gz"]
+    back = load_report(tmp_path / "v")
+    assert back.as_dict() == rep.as_dict()
+    for a, b in zip(back.runs, rep.runs, strict=True):
+        pd.testing.assert_frame_equal(a.trace, b.trace, check_exact=True, check_dtype=False)
+    assert back.table() == rep.table()
