@@ -59,7 +59,7 @@ def test_reference_campaign_plan(capsys, tmp_path, small):
     text = capsys.readouterr().out
     assert rc == 0 and "D-eff" in text and "worst" in text
     rows = [ln.split() for ln in text.splitlines()]
-    assert len([r for r in rows if len(r) == 11 and r[0].isdigit()]) == 8
+    assert len([r for r in rows if len(r) == 11 and r[0].isdigit() and r[1].isdigit()]) == 8
 
 
 def test_same_seed_same_plan_and_seed_override(tmp_path, small):
