@@ -324,7 +324,8 @@ def _command_messages() -> list[MessageDef]:
     p = _Packer(16)
     p.add(_uint, "command", 8, "Command code", choices=COMMAND_NAMES)
     p.add(_uint, "request", 8, "Request number, echoed in PLANT_REPLY; txn for 'set'")
-    p.add(_uint, "arg", 32, "Argument: steps for 'step', mask of staged frames for 'set'")
+    p.add(_uint, "arg", 32, "Argument: 'step': steps (bits 0..23) and mask of staged "
+          "set-point frames (bits 24..28); 'set': mask of staged frames")
     msgs.append(MessageDef("BENCH_COMMAND", 0x101, "BENCH", "command", None, tuple(p.fields),
                            "Command to the plant: arm, disarm, reset, step, status, set"))
 

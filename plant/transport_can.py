@@ -17,6 +17,8 @@ Mapping onto :mod:`plant.protocol` messages
 * ``Hello``, ``Arm``, ``Disarm``, ``Reset``, ``StatusRequest``, ``Subscribe``, ``Step`` ->
   ``BENCH_COMMAND`` with a request number 1..255 that ``PLANT_REPLY`` echoes. ``Hello``
   resynchronises the plant's counter checks (a new bench starts its counters at 0).
+* ``Step(n, setpoint)`` -> ``BENCH_COMMAND step`` with ``arg`` = n (bits 0..23) and, when a
+  set-point rides along, its staging frames before it and their mask in bits 24..28.
 * ``SetPoint`` -> the staging frames of :func:`plant.can.setpoint_frames` (transaction number
   = request number mod 16), then ``BENCH_COMMAND set`` with the mask of staged frames; the
   plant applies the set-point only when every frame of the mask arrived with that transaction
@@ -68,6 +70,10 @@ DEFAULT_GROUP = "ff11:7079:7468:6f6e:6465:6d6f:6d63:6173"
 DEFAULT_INTERFACE = "udp_multicast"
 #: Idle time after which a receiver forgets a message's counter history (a restarted peer).
 IDLE_RESET_S = 2.0
+#: ``BENCH_COMMAND step``: ``arg`` bits 0..23 are the steps, bits 24.. the mask of staged
+#: set-point frames applied before them (``Step.setpoint``).
+STEP_BITS = 24
+STEP_MASK = (1 << STEP_BITS) - 1
 #: Stream cycles a server may send back to back (after a stall) above its rate cap.
 STREAM_BURST = 4
 #: Staged set-point frames older than this (wall time) are not applied.
@@ -512,7 +518,9 @@ class CanServerTransport(_BusMixin, ServerTransport):
         if name == "subscribe":
             return P.Subscribe(on=bool(arg & 1))
         if name == "step":
-            return P.Step(n=arg)  # FrameError("payload") for 0 or too many
+            n, mask = arg & STEP_MASK, arg >> STEP_BITS
+            sp = self._setpoint(req, mask) if mask else None
+            return P.Step(n=n, setpoint=sp)  # FrameError("payload") for 0 steps
         if name == "set":
             return self._setpoint(req, arg)
         raise FrameError("command", f"unknown CAN command code (request {req})")
@@ -741,6 +749,12 @@ class CanClientTransport(_BusMixin, ClientTransport):
             frames = [self._encode(n, f, txn=req & 0xF) for n, f in pairs]
         elif isinstance(message, P.Step):
             arg = int(message.n)
+            if not 1 <= arg <= STEP_MASK:
+                raise ConfigError(f"CAN step: n must be 1..{STEP_MASK}, got {arg}", key="n")
+            if message.setpoint is not None:  # staged frames applied before the steps
+                pairs, mask = codec.setpoint_frames(message.setpoint.to_inputs())
+                frames = [self._encode(n, f, txn=req & 0xF) for n, f in pairs]
+                arg |= mask << STEP_BITS
         elif isinstance(message, P.Reset):
             arg = int(message.simulation)
         elif isinstance(message, P.Subscribe):

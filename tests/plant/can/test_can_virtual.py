@@ -87,13 +87,15 @@ def test_connect_arm_set_stream_status(no_thread_leak):
 
 
 def _lockstep_run() -> list[tuple[float, int, float, float]]:
-    with can_served("lockstep") as (_, _, addr), PlantClient.connect(addr) as c:
+    with can_served("lockstep") as (_, plant, addr), PlantClient.connect(addr) as c:
         c.arm()
         c.set(dyno_mode="speed", dyno_value=1500.0, torque_demand_nm=80.0)
         out = []
-        for _ in range(6):
-            m = c.step(25)
+        for i in range(6):
+            # the last steps carry a set-point in the same round trip (co-simulation style)
+            m = c.step(25, dyno_value=1600.0) if i >= 4 else c.step(25)
             out.append((m.time_s, m.step, m.values["speed_rpm"], m.values["torque_nm"]))
+        assert m.revision == 3 and plant.inputs["dyno_value"] == pytest.approx(1600.0)
         return out
 
 
