@@ -300,12 +300,11 @@ def maximin_select(cand: np.ndarray, n: int, *, fixed: np.ndarray | None = None,
 
 def _inv_pow(d2: np.ndarray, scale: float, h: int) -> np.ndarray:
     """``(scale / d2) ** h`` by repeated squaring (much faster than a float power)."""
-    r = scale / np.maximum(d2, 1e-300)
-    out = np.ones_like(r)
-    base = r
+    base = scale / np.maximum(d2, 1e-300)
+    out = None
     while h:
         if h & 1:
-            out = out * base
+            out = base if out is None else out * base
         h >>= 1
         if h:
             base = base * base
@@ -328,7 +327,8 @@ def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 32
     x0 : ndarray (n, k)
         Latin hypercube in 0..1.
     iterations : int, optional
-        Maximum number of steps (default ``min(30 n, 3000)``).
+        Maximum number of steps (default ``min(max(200, 8 n), 3000)``; the min distance
+        of a 40-point design levels off after about 200-300 steps).
     p : float
         Exponent of the Morris-Mitchell criterion (large: close to pure maximin), rounded to
         an even integer.
@@ -343,7 +343,7 @@ def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 32
     if n < 3:
         return x
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    iterations = iterations if iterations is not None else min(30 * n, 3000)
+    iterations = iterations if iterations is not None else min(max(200, 8 * n), 3000)
     d2 = sq_dist(x, x)
     d2[np.diag_indices(n)] = np.inf
     h = max(1, round(p / 2.0))  # integer power of the squared distance
@@ -358,8 +358,11 @@ def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 32
         rows = [ci, cj] if stale == 0 else [int(rng.integers(n))]
         done = False
         for a in rows:
-            others = np.delete(np.arange(n), a)
-            bb = others if s_n == n - 1 else rng.choice(others, s_n, replace=False)
+            if s_n == n - 1:
+                bb = np.r_[0:a, a + 1:n]
+            else:
+                bb = rng.choice(n - 1, s_n, replace=False)
+                bb = bb + (bb >= a)
             xt = x.T  # (k, n)
             sq = (x[bb].T[:, :, None] - xt[:, None, :]) ** 2  # (k, s, n): (x_bc - x_mc)^2
             da = (x[a][:, None] - xt) ** 2  # (k, n)
