@@ -84,6 +84,11 @@ def test_feasibility_model_is_pluggable_and_checked():
         wrong.satisfied(df)
     with pytest.raises(ConfigError):
         FeasibilityConstraint(42)  # type: ignore[arg-type]
+    probs = FeasibilityConstraint(lambda X: np.full(len(X), 0.7), name="probabilities")
+    with pytest.raises(PlanError, match="probabilities: must return booleans"):
+        probs.satisfied(df)
+    ints = FeasibilityConstraint(lambda X: np.array([1, 0, 1]))
+    assert ints.satisfied(df).tolist() == [True, False, True]
 
 
 def test_round_trip_dict():
