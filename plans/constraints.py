@@ -252,10 +252,10 @@ class FeasibilityConstraint:
         if ok.shape != (len(points),):
             raise PlanError(f"{self.name}: returned shape {ok.shape} for {len(points)} points "
                             "(expected one boolean per point)")
-        if ok.dtype != bool:
-            if not np.issubdtype(ok.dtype, np.number) or not np.isin(ok, (0, 1)).all():
-                raise PlanError(f"{self.name}: must return booleans (True = feasible), got "
-                                f"{ok.dtype} values such as {ok[:3].tolist()}")
+        if ok.dtype != bool and (not np.issubdtype(ok.dtype, np.number)
+                                 or not np.isin(ok, (0, 1)).all()):
+            raise PlanError(f"{self.name}: must return booleans (True = feasible), got "
+                            f"{ok.dtype} values such as {ok[:3].tolist()}")
         return ok.astype(bool)
 
     def to_dict(self) -> dict | None:
