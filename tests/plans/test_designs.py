@@ -22,13 +22,13 @@ def _spec(t: str, **kw) -> DesignSpec:
                       candidates=2000, **kw)
 
 
-@pytest.mark.parametrize("design_type", DESIGN_TYPES)
-@pytest.mark.parametrize("scope", ["local", "global"])
+GLOBAL_SUBSET = ("lhs_maximin", "d_optimal", "ccf", "sobol", "box_behnken")
+
+
+@pytest.mark.parametrize("design_type, scope", [(t, "local") for t in DESIGN_TYPES]
+                         + [(t, "global") for t in GLOBAL_SUBSET])
 def test_every_point_inside_bounds_and_constraints(design_type, scope, factors, constraints,
                                                    ops):
-    if scope == "global" and design_type not in ("lhs_maximin", "d_optimal", "ccf", "sobol",
-                                                 "box_behnken"):
-        pytest.skip("global scope exercised on a representative subset")
     points = 30 if scope == "global" else 20
     plan = make_plan(factors, _spec(design_type, points=points, scope=scope),
                      operating_points=ops, constraints=constraints, seed=5)
