@@ -109,7 +109,7 @@ def _clean(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         return {str(k): _clean(v) for k, v in obj.items() if v is not None}
     if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
+        return [_clean(v) for v in obj if v is not None]
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
