@@ -196,3 +196,21 @@ def test_report_save_and_load(tmp_path: Path) -> None:
     for a, b in zip(back.runs, rep.runs, strict=True):
         pd.testing.assert_frame_equal(a.trace, b.trace, check_exact=True, check_dtype=False)
     assert back.table() == rep.table()
+
+
+def test_cli_validate_accepts_result_directory(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    import plant.simulation
+    from plant.ecu.formats import dump_file
+
+    monkeypatch.setattr(plant.simulation, "simulate_cycle", _fake_simulate)
+    res = tmp_path / "result"
+    res.mkdir()
+    dump_file(CalibrationData([CalibrationData.value_label("Hot", 1.0)]),
+              res / "calibration.json")
+    (res / "result.json").write_text(json.dumps({"campaign": "c", "campaign_hash": "ab"}))
+    assert main(["validate", "--cal", str(res), "--cycle", "nedc", "-o",
+                 str(tmp_path / "v")]) == 0
+    out = capsys.readouterr().out
+    assert "nedc on pc-2.0" in out and "fuel [L/100 km]" in out and "+25.0%" in out
+    assert (tmp_path / "v" / "validation.json").is_file()
