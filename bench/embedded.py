@@ -33,6 +33,7 @@ from plant.errors import ConfigError, PlantError
 log = logging.getLogger(__name__)
 
 _LISTEN = re.compile(r"listening (udp://[0-9.]+:\d+)")
+_LISTEN_CAN = re.compile(r"listening (can://\S+)")
 
 
 def _die_with_parent(parent_pid: int) -> Callable[[], None] | None:
@@ -73,6 +74,8 @@ class EmbeddedPlant:
         Watchdog timeout (sim time in the fast clock).
     cal : str, optional
         ECU calibration file for the server.
+    can : str, optional
+        Also serve on this CAN ``INTERFACE/CHANNEL`` (e.g. ``udp_multicast/ff11::1:2``).
     extra_args : sequence of str
         More ``calibrate plant serve`` arguments.
     start_timeout_s : float
@@ -87,7 +90,8 @@ class EmbeddedPlant:
     def __init__(self, *, model: str = "pc-2.0", clock: str = "fast", seed: int = 0,
                  max_speedup: float = 40.0, stream_hz: float = 50.0,
                  watchdog_ms: float = 2000.0, cal: str | None = None,
-                 extra_args: Sequence[str] = (), start_timeout_s: float = 60.0) -> None:
+                 can: str | None = None, extra_args: Sequence[str] = (),
+                 start_timeout_s: float = 60.0) -> None:
         if clock not in ("fast", "realtime", "lockstep"):
             raise ConfigError(f"clock {clock!r} is not one of fast, realtime, lockstep",
                               key="clock")
@@ -98,10 +102,15 @@ class EmbeddedPlant:
             self.args += ["--max-speedup", f"{max_speedup:g}"]
         if cal:
             self.args += ["--cal", str(cal)]
+        if can:
+            self.args += ["--can", can]
+        self.can = can
+        #: ``can://INTERFACE/CHANNEL`` when also served on CAN
+        self.can_address: str | None = None
         self.args += list(extra_args)
         self.clock = clock
         self.start_timeout_s = float(start_timeout_s)
-        self.proc: subprocess.Popen[str] | None = None
+        self.proc: subprocess.Popen[bytes] | None = None
         self.address: str | None = None
         self._stderr: IO[str] | None = None
         self.output = ""
@@ -122,14 +131,16 @@ class EmbeddedPlant:
         env.setdefault("PYTHONUNBUFFERED", "1")
         log.info("starting embedded plant: %s", " ".join(self.args))
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._stderr,
-                                     stdin=subprocess.DEVNULL, text=True, env=env,
+                                     stdin=subprocess.DEVNULL, env=env,
                                      cwd=str(Path.cwd()),
                                      preexec_fn=_die_with_parent(os.getpid()))
         if self.proc.stdout is None:  # pragma: no cover - stdout=PIPE was given
             raise PlantError("embedded plant has no stdout pipe")
+        fd = self.proc.stdout.fileno()
         sel = selectors.DefaultSelector()
-        sel.register(self.proc.stdout, selectors.EVENT_READ)
+        sel.register(fd, selectors.EVENT_READ)
         deadline = time.monotonic() + self.start_timeout_s
+        buf = b""
         lines: list[str] = []
         try:
             while True:
@@ -142,13 +153,21 @@ class EmbeddedPlant:
                     if self.proc.poll() is not None:
                         break
                     continue
-                line = self.proc.stdout.readline()
-                if not line:
+                chunk = os.read(fd, 4096)  # raw reads: no buffered line hiding from select
+                if not chunk:
                     break
-                lines.append(line)
-                m = _LISTEN.search(line)
-                if m:
-                    self.address = m.group(1)
+                buf += chunk
+                *complete, buf = buf.split(b"\n")
+                for raw in complete:
+                    line = raw.decode(errors="replace")
+                    lines.append(line + "\n")
+                    mc = _LISTEN_CAN.search(line)
+                    if mc:
+                        self.can_address = mc.group(1)
+                    m = _LISTEN.search(line)
+                    if m:
+                        self.address = m.group(1)
+                if self.address and (not self.can or self.can_address):
                     log.info("embedded plant listening on %s (pid %d)", self.address,
                              self.proc.pid)
                     return self.address
@@ -196,7 +215,7 @@ class EmbeddedPlant:
                     log.warning("embedded plant did not stop on %s", signal.Signals(sig).name)
         if proc.stdout is not None:
             with contextlib.suppress(OSError, ValueError):
-                self.output += proc.stdout.read()
+                self.output += proc.stdout.read().decode(errors="replace")
             proc.stdout.close()
         if self._stderr is not None:
             tail = self._tail(2000)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -240,6 +241,8 @@ class SteadyStateDetector:
         except KeyError as exc:
             raise ConfigError(f"steady-state channel {exc.args[0]!r} is not in the "
                               "measurement stream", key=str(exc.args[0])) from None
+        if not np.all(np.isfinite(vec)):
+            return self.phase  # a channel missing from this sample (e.g. a lost CAN frame)
         if self.phase is Phase.WAITING:
             self._window.append((t, vec))
             # keep the sample at exactly t - window_s (sim times carry rounding errors)
@@ -304,9 +307,11 @@ class SteadyStateDetector:
             return
         names = [k for k in self._measure_v[0] if k != "time_s"]
         arr = np.array([[float(v.get(k, math.nan)) for k in names] for v in self._measure_v])
-        means = dict(zip(names, arr.mean(axis=0).tolist(), strict=True))
-        spreads = dict(zip(names, (arr.std(axis=0, ddof=1) if len(arr) > 1
-                                   else np.zeros(len(names))).tolist(), strict=True))
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN channels stay NaN
+            means = dict(zip(names, np.nanmean(arr, axis=0).tolist(), strict=True))
+            spreads = dict(zip(names, (np.nanstd(arr, axis=0, ddof=1) if len(arr) > 1
+                                       else np.zeros(len(names))).tolist(), strict=True))
         evidence = {
             "settle_s": self.settle_s, "window_s": self.window_s, "measure_s": self.measure_s,
             "steady_after_s": self._steady_at, "measured_after_s": elapsed,

@@ -258,3 +258,28 @@ def test_sigkill_of_the_cli_leaves_no_server_and_resumes(tmp_path):
     con = sqlite3.connect(store)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     con.close()
+
+
+@pytest.mark.network
+def test_campaign_over_can_udp_multicast(tmp_path, capsys):
+    pytest.importorskip("plant.transport_can")
+    import random
+
+    from bench.embedded import EmbeddedPlant
+
+    camp = tmp_path / "can.toml"
+    camp.write_text(SMALL)
+    rng = random.Random(os.getpid())
+    group = f"ff11::{rng.randrange(1, 0xFFFF):x}:{rng.randrange(1, 0xFFFF):x}"
+    with EmbeddedPlant(max_speedup=10, stream_hz=10, watchdog_ms=5000,
+                       can=f"udp_multicast/{group}") as emb:
+        assert emb.can_address == f"can://udp_multicast/{group}"
+        rc = main(["bench", "run", str(camp), "--store", str(tmp_path / "can.db"),
+                   "--plant", emb.can_address, "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["complete"] and out["plant"].startswith("can://")
+    assert out["counts"]["done"] == 6
+    with Store.open(tmp_path / "can.db", readonly=True) as st:
+        m = st.measurements()
+        assert (abs(m["torque_nm_meas"] - m["torque_nm"]) <= 2.0).all()
+        assert m["t_exh_c"].notna().all()
