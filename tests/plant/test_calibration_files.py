@@ -27,7 +27,7 @@ def base_point():
     return point(Plant(noise=False))
 
 
-@pytest.mark.parametrize("suffix", [".json", ".dcm"])
+@pytest.mark.parametrize("suffix", [".json", ".dcm", ".cdfx", ".csv"])
 def test_retarded_timing_file_changes_the_engine(tmp_path, suffix, base_point):
     base = baseline_calibration("pc-2.0")
     soi = base.SOI_Main_KF
