@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -25,6 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from plant.client import PlantClient
 from tests.plant.serve import procs
 
+RT: list[str] = []  # extra server arguments (--rt-priority N)
+
 
 def _pct(a: list[float]) -> dict:
     x = np.asarray(a) * 1e6
@@ -34,7 +37,7 @@ def _pct(a: list[float]) -> dict:
 
 
 def lockstep_rtt(n: int) -> tuple[dict, dict]:
-    with procs.serve("--clock", "lockstep") as (addr, _p), \
+    with procs.serve("--clock", "lockstep", *RT) as (addr, _p), \
             PlantClient.connect(addr, timeout_s=2.0) as c:
         c.arm()
         c.step(10)
@@ -54,7 +57,7 @@ def lockstep_rtt(n: int) -> tuple[dict, dict]:
 
 
 def realtime_reflect(n: int) -> dict:
-    with procs.serve("--clock", "realtime", "--stream-hz", "1000") as (addr, _p), \
+    with procs.serve("--clock", "realtime", "--stream-hz", "1000", *RT) as (addr, _p), \
             PlantClient.connect(addr, timeout_s=2.0) as c:
         c.arm()
         ev = threading.Event()
@@ -82,7 +85,7 @@ def realtime_reflect(n: int) -> dict:
 
 
 def stream_loss(seconds: float) -> dict:
-    with procs.serve("--clock", "realtime", "--stream-hz", "1000") as (addr, _p), \
+    with procs.serve("--clock", "realtime", "--stream-hz", "1000", *RT) as (addr, _p), \
             PlantClient.connect(addr, timeout_s=2.0) as c:
         c.arm()
         first = c.latest()
@@ -101,11 +104,17 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--trials", type=int, default=2000)
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority for the server's executive and this process")
     args = ap.parse_args(argv)
+    RT[:] = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    if args.rt_priority is not None:  # threads started later (the client's) inherit it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
     lock, bare = lockstep_rtt(args.trials)
     rt = realtime_reflect(min(args.trials, 1000))
     loss = stream_loss(args.seconds)
-    result = {"benchmark": "udp_roundtrip", "lockstep_setpoint_to_measurement": lock,
+    result = {"benchmark": "udp_roundtrip", "rt_priority": args.rt_priority,
+              "lockstep_setpoint_to_measurement": lock,
               "heartbeat_request_reply": bare,
               "realtime_setpoint_to_stream": rt, "stream_1khz": loss,
               "target": {"p50_us": 100, "p99_us": 1000, "lost": 0},

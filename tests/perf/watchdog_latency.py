@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -23,16 +24,23 @@ from plant import protocol as P
 from plant.client import PlantClient
 from tests.plant.serve import procs
 
+RT: list[str] = []  # extra server arguments (--rt-priority N)
+
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--watchdog-ms", type=float, default=300.0)
+    ap.add_argument("--rt-priority", type=int, default=None,
+                    help="SCHED_FIFO priority for the server's executive and this process")
     args = ap.parse_args(argv)
+    RT[:] = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    if args.rt_priority is not None:  # threads started later (the client's) inherit it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
     timeout = args.watchdog_ms / 1e3
     client_lat = []
     with procs.serve("--clock", "realtime", "--stream-hz", "1000", "--watchdog-ms",
-                     str(args.watchdog_ms)) as (addr, _p), \
+                     str(args.watchdog_ms), *RT) as (addr, _p), \
             PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False) as c:
         for _ in range(args.trials):
             st = c.status()
@@ -50,6 +58,7 @@ def main(argv: list[str] | None = None) -> dict:
     late = wd["late_us"]
     steps_ms = 1.0
     result = {"benchmark": "watchdog_latency", "trials": args.trials,
+              "rt_priority": args.rt_priority,
               "timeout_ms": args.watchdog_ms, "trips": wd["trips"],
               "server_detect_after_timeout_us": late,
               "client_seen_after_timeout_ms": {
