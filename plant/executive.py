@@ -265,6 +265,8 @@ _KERNEL_DEPS: dict[str, tuple[str, ...]] = {
     "plant.models.presets": (),
     "plant.models.combustion": ("plant.models.presets",),
     "plant.models.engine": ("plant.models.combustion", "plant.models.presets"),
+    "plant.models.steady": ("plant.models.engine", "plant.models.combustion",
+                            "plant.models.presets"),
     "plant.models.vehicle": (),
     "plant.models.driveline": ("plant.models.vehicle",),
     "plant.ecu.ecu": (),
