@@ -147,6 +147,8 @@ class SyntheticPlant:
         eff = 1.0 - 0.004 * (soi - 4.0) ** 2
         a = self.dt
         demand = 0.0 if getattr(self, "_safe", False) else self.demand
+        if "fuel_mg" in self.overrides:  # a fuel override replaces the torque-to-fuel map
+            demand = self.overrides["fuel_mg"] / 0.25
         self.speed += (self.speed_set - self.speed) * min(1.0, a / 0.1)
         self.torque += (demand * eff - self.torque) * min(1.0, a / 0.05)
         texh_ss = 250 + 1.5 * self.torque + 4 * egr - 6 * soi
@@ -162,7 +164,8 @@ class SyntheticPlant:
         return {
             "time_s": self.t, "speed_rpm": self.speed + 2 * r[0],
             "torque_nm": self.torque + r[1], "t_exh_c": self.texh + r[2],
-            "pcp_bar": self.pcp + r[3], "fuel_mg": 0.25 * self.demand,
+            "pcp_bar": self.pcp + r[3],
+            "fuel_mg": self.overrides.get("fuel_mg", 0.25 * self.demand),
             "nox_g_h": 5 + 0.1 * self.torque + 2 * self.overrides.get("soi_deg", 4.0),
             "soi_deg": self.overrides.get("soi_deg", 4.0),
             "egr_pct": self.overrides.get("egr_pct", 10.0),

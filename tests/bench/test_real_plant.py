@@ -202,7 +202,9 @@ def test_cli_run_embedded_resume_and_status(tmp_path, capsys):
     store = tmp_path / "small.db"
     assert main(["bench", "run", str(camp), "--store", str(store), "--limit-points", "2",
                  "--json"]) == 0
-    first = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    first = json.loads(cap.out)
+    assert "pt/s" not in cap.err and "%|" not in cap.err  # no progress bar when not a TTY
     assert first["ran"] == 2 and not first["complete"] and first["plant"].startswith("udp://")
     assert main(["bench", "run", str(camp), "--store", str(store), "--json"]) == 0
     second = json.loads(capsys.readouterr().out)

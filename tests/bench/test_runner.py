@@ -193,3 +193,23 @@ def test_resume_runs_only_what_is_left(tmp_path):
             s2 = CampaignRunner(settings, st, session, progress=False).run()
         assert s2["ran"] == 1 and s2["complete"]
         assert st.counts()["done"] == 3
+
+
+def test_fuel_hold_keeps_fuel_fixed_and_torque_becomes_a_response(tmp_path):
+    camp, text = _campaign()
+    camp = loads(text.replace("[bench]\n", '[bench]\nhold = "fuel"\n'))
+    text = text.replace("[bench]\n", '[bench]\nhold = "fuel"\n')
+    # efficiency 1 - 0.004 (soi - 4)^2: soi 4 -> 1.0, soi 10 -> 0.856
+    plan = _plan([(0, 1500, 80, 4.0, 10.0), (0, 1500, 80, 10.0, 10.0)])
+    plant = SyntheticPlant(seed=7, noise=0.1)
+    store, _ = _run(tmp_path, camp, text, plan, plant)
+    with store:
+        m = store.measurements().set_index("point_id")
+        assert list(m["status"]) == ["done", "done"]
+        # the fuel found for 80 Nm at the ECU's own setting is held for both points
+        assert m.loc[0, "fuel_mg"] == pytest.approx(m.loc[1, "fuel_mg"], abs=1e-6)
+        assert m.loc[0, "fuel_mg"] == pytest.approx(0.25 * 80.0, rel=0.03)
+        # ... so torque follows the efficiency of the setting
+        assert m.loc[0, "torque_nm_meas"] == pytest.approx(80.0, abs=2.0)
+        assert m.loc[1, "torque_nm_meas"] == pytest.approx(0.856 * m.loc[0, "torque_nm_meas"],
+                                                           rel=0.03)
