@@ -2,7 +2,8 @@
 
 Makes the campaign's DoE plan, prints its quality metrics (per operating point and overall),
 optionally writes ``plan.csv`` + ``plan.toml`` and a pair plot. With ``--check PLAN.csv`` it
-validates an existing plan file against the campaign instead.
+validates an existing plan file against the campaign instead; with ``--augment PLAN.csv`` it
+adds a stage of new points to an existing plan (staged DoE).
 """
 
 from __future__ import annotations
@@ -37,6 +38,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    help="override [campaign].seed for this plan")
     p.add_argument("--check", metavar="PLAN.csv",
                    help="validate an existing plan file against the campaign instead")
+    p.add_argument("--augment", metavar="PLAN.csv",
+                   help="staged DoE: add --new points to this existing plan (write with -o)")
+    p.add_argument("--new", type=int, default=10, metavar="N",
+                   help="with --augment: new points per operating point (local plan) or in "
+                        "total (global plan); default 10")
+    p.add_argument("--method", choices=("maximin", "d_optimal"), default="maximin",
+                   help="with --augment: maximise the minimum distance or D-optimality")
+    p.add_argument("--infeasible", metavar="IDS", default="",
+                   help="with --augment: comma-separated point ids found infeasible")
     add_json(p)
     p.set_defaults(func=run)
 
@@ -71,6 +81,25 @@ def _table(plan: Any) -> str:
     return "\n".join(lines)
 
 
+def _augment(args: argparse.Namespace, camp: Any) -> Any:
+    from calibrate import planning
+    from plans import io as pio
+    from plans.augment import augment
+    from plant.errors import ConfigError
+
+    old = pio.read_plan(args.augment)
+    planning.check_plan(old, camp)
+    try:
+        bad = [int(x) for x in args.infeasible.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise ConfigError(f"--infeasible: expected comma-separated point ids, got "
+                          f"{args.infeasible!r}", key="--infeasible") from None
+    with planning.single_threaded_blas():
+        return augment(old, args.new, method=args.method, infeasible=bad or None,
+                       constraints=planning.constraints(camp),
+                       model_order=camp.design.model_order, seed=camp.campaign.seed)
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plan``."""
     from calibrate import campaign as cmp
@@ -90,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         emit(args, payload, f"{args.check}: {len(plan)} points match campaign "
                             f"{camp.campaign.name!r} (factors, bounds, constraints)")
         return 0
-    plan = planning.plan_from_campaign(camp)
+    plan = _augment(args, camp) if args.augment else planning.plan_from_campaign(camp)
     written = None
     if args.output:
         written = [str(p) for p in pio.write_plan(plan, args.output)]
@@ -103,10 +132,13 @@ def run(args: argparse.Namespace) -> int:
                "model_order": plan.meta["parameters"]["model_order"],
                "quality": q["summary"], "per_op": q["per_op"],
                "files": written, "plot": plot}
+    stages = sorted(int(x) for x in plan.points["stage"].unique())
+    payload["stages"] = stages
     text = [f"plan {camp.campaign.name!r}: {plan.meta['design']} ({plan.scope}), "
             f"{len(plan)} points over {payload['n_operating_points']} operating points, "
             f"model order {payload['model_order']} ({q['summary'].get('n_parameters')} "
-            f"parameters), seed {plan.meta['seed']}", _table(plan)]
+            f"parameters), seed {plan.meta['seed']}"
+            + (f", stages {stages[0]}..{stages[-1]}" if len(stages) > 1 else ""), _table(plan)]
     notes = plan.meta.get("notes", {})
     if notes.get("replaced_infeasible"):
         text.append(f"{notes['replaced_infeasible']} design points outside the constraints "

@@ -179,3 +179,21 @@ def test_plan_from_campaign_honours_a_feasibility_model(small):
         camp, feasibility=lambda X: (X["rail_bar"] <= 1500.0).to_numpy())
     assert (plan.points["rail_bar"] <= 1500.0).all()
     planning.check_plan(plan, camp)
+
+
+def test_augment_mode_adds_a_stage(capsys, tmp_path, small):
+    small.write_text(small.read_text().replace("points = 30  ", "points = 16  "))
+    first, second = tmp_path / "p1.csv", tmp_path / "p2.csv"
+    assert main(["plan", str(small), "-o", str(first)]) == 0
+    capsys.readouterr()
+    rc = main(["plan", str(small), "--augment", str(first), "--new", "3", "--infeasible",
+               "0, 5", "--method", "d_optimal", "-o", str(second), "--json"])
+    assert rc == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["stages"] == [0, 1] and payload["n_points"] == 8 * 19
+    old, new = read_plan(first), read_plan(second)
+    pd.testing.assert_frame_equal(new.points[new.points["stage"] == 0], old.points)
+    assert (new.points["stage"] == 1).sum() == 24
+    planning.check_plan(new, cmp.load_file(small))
+    assert main(["plan", str(small), "--augment", str(first), "--infeasible", "a,b"]) == 2
+    assert "--infeasible" in capsys.readouterr().err
