@@ -228,10 +228,10 @@ def fuel_for_torque(model: str, speed_rpm: float, torque_nm: float) -> float:
 # ---------------------------------------------------------------------------------------------
 def _eval(model: str, n: float, *, torque: float | None = None, fuel: float | None = None,
           soi: float, rail: float, egr: float, vgt: float) -> dict[str, Any]:
-    from plant.models.steady import steady_state
+    from plant.models.steady import _steady
 
-    return steady_state(model, speed_rpm=n, torque_nm=torque, fuel_mg=fuel, soi_deg=soi,
-                        rail_bar=rail, egr_pct=egr, vgt_pct=vgt)
+    return _steady(model, n, torque, fuel, soi, rail, egr, vgt, False, None,
+                   baseline_guess=False)
 
 
 def _mbt(model: str, n: float, r: dict[str, Any]) -> float:
@@ -284,7 +284,7 @@ def _vgt_for_boost(model: str, n: float, target: float, lo: float, *, torque: fl
 
 
 def generate(model: str) -> dict[str, Any]:
-    """Generate the baseline tables of ``model`` from the engine model (takes ~a minute).
+    """Generate the baseline tables of ``model`` from the engine model (a few seconds).
 
     Returns the JSON-ready dictionary (see :func:`tables_from_dict`).
     """

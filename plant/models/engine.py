@@ -79,6 +79,8 @@ from plant.models.presets import (
     P_ETA_C_MIN,
     P_ETA_CMAX,
     P_ETA_IGCH,
+    P_ETA_LAM_K,
+    P_ETA_LAM_REF,
     P_ETA_SC,
     P_ETA_TM_MIN,
     P_ETA_TMMAX,
@@ -372,6 +374,10 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
     # --- torque
     mbt = cb.soi_mbt(p, n, u_d, x_egr, rail)
     m_soi = cb.eta_soi(p, soi, n, u_d, x_egr, rail)
+    if w_f > 1e-12 and p[P_ETA_LAM_K] > 0.0:
+        lam = w_ei * xoim / (w_f * p[P_AFS] * x_oc)
+        d_lam = max(p[P_ETA_LAM_REF] - lam, 0.0)
+        m_soi *= max(1.0 - p[P_ETA_LAM_K] * d_lam * d_lam, 0.5)
     w_ig = (p[P_ETA_IGCH] * (1.0 - p[P_R_C] ** (1.0 - p[P_GAMMA_C])) * u_d * 1e-6
             * p[P_Q_HV] * p[P_N_CYL] * m_soi)
     w_p = p[P_V_D] * (pem - pim)

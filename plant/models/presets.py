@@ -53,6 +53,10 @@ eta_c_min           retuned               0.2 -> 0.5: the efficiency law falls s
                                           a second, low-turbo equilibrium at light load
 k_at                added (hd: 0)         turbine outlet p_amb + k_at W_t^2 (DOC + DPF),
                                           ~120 mbar at rated flow
+eta_lam_k           added (hd: 0)         indicated efficiency x (1 - 0.5 (1.6 - lambda)^2)
+                                          below lambda 1.6: slower, less complete
+                                          combustion near the smoke limit (puts the BSFC
+                                          optimum at 60-80 % load, not at full load)
 actuator dynamics   kept                  same dead times and lags
 J_e                 car flywheel + crank  3.5 -> 0.18 kg m2
 ==================  ====================  ===============================================
@@ -252,6 +256,11 @@ P_FMAX_Q = _n()  # first of N_FMAX max-fuel values (mg/cycle/cylinder)
 for _ in range(N_FMAX - 1):
     _n()
 
+# --- appended later (after the curves, so earlier indices stay put) --------------------------
+#: combustion quality near the smoke limit: multiplier 1 - eta_lam_k max(0, eta_lam_ref - lambda)^2
+P_ETA_LAM_K = _n()
+P_ETA_LAM_REF = _n()
+
 N_P = _n()
 
 #: parameter name (lower case, without the ``P_`` prefix) -> index into the parameter vector
@@ -293,17 +302,18 @@ _HD: dict[str, float] = {
     "pi_t_max": 0.9999, "t_e_max": 1500.0, "t_1_min": 273.0, "eta_c_min": 0.2,
     "eta_tm_min": 0.2, "w_t_min": 100.0, "vgt_min": 20.0, "vgt_max": 100.0,
     "k_at": 0.0,  # the published model has the turbine outlet at ambient
+    "eta_lam_k": 0.0, "eta_lam_ref": 1.55,  # published: no lambda effect on efficiency
     # calibration submodels
     "soi_nom": 4.0, "rail_nom": 1500.0, "fuel_ref": 250.0,
     "soi_mbt0": 1.5, "soi_mbt_n": 2.5, "soi_mbt_load": -2.0, "soi_mbt_egr": 8.0,
     "soi_mbt_rail": -1.0,
-    "k_soi": 0.8e-3, "eta_soi_min": 0.6, "k_texh_soi": 0.010,
+    "k_soi": 0.6e-3, "eta_soi_min": 0.6, "k_texh_soi": 0.012,
     "rho_fuel": 830.0, "eta_pump": 0.5, "v_leak": 40.0e-9,
     "nox_c": 4.6e7, "nox_e": 38370.0, "nox_dt_ad": 1850.0, "nox_a_o2": 1.0,
     "nox_b_o2": 1.0, "nox_k_soi": 20.0, "nox_k_rail": 0.012, "nox_k_load": 120.0,
     "nox_n_exp": 0.3,
     "soot_c": 0.15, "soot_lam0": 0.95, "soot_lamw": 2.0, "soot_base": 0.01,
-    "soot_b_egr": 3.0, "soot_c_rail": 1.5, "soot_k_soi": 0.15,
+    "soot_b_egr": 3.0, "soot_c_rail": 1.5, "soot_k_soi": 0.18,
     "pcp_c": 0.55, "pcp_k_soi": 0.06,
     "tau_s_texh": 4.0, "tau_s_nox": 0.25, "tau_s_soot": 0.5, "tau_s_lambda": 0.1,
     "tau_s_p": 0.01,
@@ -349,6 +359,8 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         "eta_c_min": 0.5,
         # DOC + DPF below the turbine: ~120 mbar at rated flow (0.17 kg/s)
         "k_at": 4.0e5,
+        # slower, less complete combustion near the smoke limit (see the table)
+        "eta_lam_k": 0.35,
         # pipe: same heat-transfer law, car-sized pipe
         "d_pipe": 0.045, "l_pipe": 0.6, "n_pipe": 1.0,
         # friction mean effective pressure (bar) over speed (krpm): 1.06 / 1.39 / 2.41
@@ -377,7 +389,8 @@ def _build(values: dict[str, float], fmax_n: tuple[float, ...],
         p[PARAM_INDEX[name]] = value
     p[P_FMAX_N:P_FMAX_N + N_FMAX] = fmax_n
     p[P_FMAX_Q:P_FMAX_Q + N_FMAX] = fmax_q
-    missing = [n for n, i in PARAM_INDEX.items() if i < P_FMAX_N and math.isnan(p[i])]
+    missing = [n for n, i in PARAM_INDEX.items()
+               if not P_FMAX_N <= i < P_FMAX_Q + N_FMAX and math.isnan(p[i])]
     if missing:  # a programming error in this module, not bad user input
         raise RuntimeError(f"preset is missing parameters: {', '.join(missing)}")
     return p

@@ -206,10 +206,11 @@ def _solve(p, n, fuel, soi, rail, egr, vgt, y, warm=False):
 
 @njit(cache=True)
 def _torque_at(p, n, fuel, soi, rail, egr, vgt, y):
+    """Brake torque at the flow equilibrium ``y`` (with its steady oxygen fractions)."""
     pamb = p[P_P_AMB]
-    xoc = p[P_X_OC]
-    r = eng._core(p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n, fuel,
-                  soi, rail)
+    xoim, xoem = _oxygen(p, y, n, fuel, soi, rail, egr, vgt)
+    r = eng._core(p, y[0] * pamb, y[1] * pamb, xoim, xoem, y[2] * _W_REF, egr, egr, vgt, n,
+                  fuel, soi, rail)
     return r[10]
 
 
@@ -385,6 +386,17 @@ def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
     plant.errors.OperatingPointError
         The torque is not reachable at that speed (the message gives the reachable range).
     """
+    return _steady(model, speed_rpm, torque_nm, fuel_mg, soi_deg, rail_bar, egr_pct, vgt_pct,
+                   noise, seed, baseline_guess=True)
+
+
+def _steady(model: str, speed_rpm: float | None, torque_nm: float | None,
+            fuel_mg: float | None, soi_deg: float | None, rail_bar: float | None,
+            egr_pct: float | None, vgt_pct: float | None, noise: bool, seed: int | None,
+            *, baseline_guess: bool) -> dict[str, Any]:
+    """:func:`steady_state`; ``baseline_guess=False`` starts the fuel search without the
+    baseline torque-to-fuel table (the generator of that table uses it, so its output cannot
+    depend on the previous tables)."""
     p = params(model)
     if speed_rpm is None:
         raise SignalError("steady_state: speed_rpm is required", signal="speed_rpm")
@@ -421,7 +433,10 @@ def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
         soi, rail, egr, vgt = _settings(target)
         from plant.ecu.baseline import fuel_for_torque
 
-        guess = fuel_for_torque(model, n, target) if model in _BASELINE_MODELS else 0.3 * fmax
+        if baseline_guess and model in _BASELINE_MODELS:
+            guess = fuel_for_torque(model, n, target)
+        else:
+            guess = 0.3 * fmax
         fuel, tq, res, status = _solve_torque(p, n, target, fmax, guess, soi, rail, egr, vgt, y)
         if status == 1:
             raise OperatingPointError(

@@ -30,13 +30,12 @@ def test_api_constants():
 
 def test_param_index_is_contiguous_and_named():
     idx = E.PARAM_INDEX
-    scalars = sorted(v for k, v in idx.items() if k not in ("fmax_n", "fmax_q"))
-    assert scalars == list(range(len(scalars)))
-    assert idx["fmax_n"] == len(scalars)                 # then the two full-load curves
-    assert idx["fmax_q"] == idx["fmax_n"] + presets.N_FMAX
+    covered = [v for k, v in idx.items() if k not in ("fmax_n", "fmax_q")]
+    covered += list(range(idx["fmax_n"], idx["fmax_n"] + presets.N_FMAX))
+    covered += list(range(idx["fmax_q"], idx["fmax_q"] + presets.N_FMAX))
+    assert sorted(covered) == list(range(presets.N_P))   # every slot named exactly once
     for name, i in idx.items():
         assert getattr(presets, "P_" + name.upper()) == i
-    assert presets.N_P == presets.P_FMAX_Q + presets.N_FMAX
     for required in ("j_e", "idle_rpm", "n_min", "n_max", "lambda_min", "pcp_max",
                      "turbo_krpm_max", "soi_nom", "rail_nom"):
         assert required in idx
