@@ -206,11 +206,15 @@ class PointExecutor:
         self._initialised = False
         self._base: dict[str, float] | None = None
         self.sim_time_s = 0.0
+        #: sim time the bench spent on the plant (sum over links)
+        self.sim_elapsed_s = 0.0
+        self._accounting = False
 
     # ------------------------------------------------------------------ plumbing
     def reset_link(self) -> None:
         """Forget the plant state after a reconnect (the next point re-enters its op)."""
         self.current_op = None
+        self._accounting = False
         self._initialised = False
         self._last_send = -math.inf
         self._last_cmd = None
@@ -225,7 +229,7 @@ class PointExecutor:
             self.session.send(clear_overrides=True)
             self._base = None
             self._initialised = True
-        self.sim_time_s = s.time_s
+        self._account(s)
         cmd = self.ctrl.update(s.time_s, v)
         since = s.time_s - self._last_send
         if since >= self.s.control_period_s - 1e-9 and (
@@ -255,6 +259,14 @@ class PointExecutor:
                     target - math.copysign(self.s.hold.torque_tol_nm, -err)))
                 raise _SoftLimit(["torque_nm:hold"])
         return s
+
+    def _account(self, s: Sample) -> None:
+        """Track sim time (and the sim time the bench has been running, across reconnects)."""
+        dt = s.time_s - self.sim_time_s
+        if self._accounting and 0.0 < dt < 10.0:
+            self.sim_elapsed_s += dt
+        self._accounting = True
+        self.sim_time_s = s.time_s
 
     def _wait(self, done: Callable[[Sample], bool], timeout_s: float, what: str) -> Sample:
         s = self._tick()
@@ -412,6 +424,7 @@ class PointExecutor:
             s = self.session.next_sample()
             t_end = s.time_s + 2.0 * self.s.recover_s
             while True:
+                self._account(s)
                 cmd = self.ctrl.update(s.time_s, s.values)
                 self.session.send(**cmd)
                 self.monitor.update(s.time_s, s.values)
@@ -591,21 +604,18 @@ class CampaignRunner:
         bar = _Bar(total=counts0["total"], initial=done_before, disable=not show,
                    unit="pt", dynamic_ncols=True, file=sys.stderr)
         ran: dict[str, int] = {}
-        sim0: float | None = None
         try:
             for pid in todo:
                 pt = self.store.point(pid)
                 bar.set_postfix_str(f"op {pt['op_id']} {pt['speed_rpm']:g} rpm/"
                                     f"{pt['torque_nm']:g} Nm pt {pid}")
                 status = self._run_one(pt)
-                if sim0 is None:
-                    sim0 = self._sim_start
                 ran[status] = ran.get(status, 0) + 1
                 bar.update(1)
         finally:
             bar.close()
         wall = time.monotonic() - t_wall
-        sim = (self.executor.sim_time_s - sim0) if sim0 is not None else 0.0
+        sim = self.executor.sim_elapsed_s
         n = sum(ran.values())
         counts = self.store.counts()
         return {
@@ -618,8 +628,6 @@ class CampaignRunner:
             "max_heartbeat_gap_s": round(self.session.max_heartbeat_gap_s, 4),
         }
 
-    _sim_start: float = 0.0
-
     def _run_one(self, pt: dict[str, Any]) -> str:
         pid = int(pt["point_id"])
         while True:
@@ -630,8 +638,6 @@ class CampaignRunner:
                     self.session.recover()
                     self.executor.reset_link()
             attempt = self.store.mark_running(pid, self.executor.sim_time_s)
-            if self._sim_start == 0.0:
-                self._sim_start = self.executor.sim_time_s
             try:
                 rec = self.executor.run(pt)
                 if self.check_status and rec.status == "done" and _tripped(
