@@ -26,11 +26,11 @@ from typing import Any
 
 import matplotlib
 
-matplotlib.use("Agg")  # noqa: E402 - headless backend before pyplot import
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
 log = logging.getLogger(__name__)
 
@@ -279,3 +279,204 @@ def _atomic_write(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+# ---------------------------------------------------------------------------------------------
+def build_report(store: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
+                 result: str | os.PathLike[str] | None = None,
+                 validation: str | os.PathLike[str] | None = None,
+                 campaign: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Build the campaign report from a store, an optional result and validation directory.
+
+    Parameters
+    ----------
+    store : path
+        The bench store (SQLite).
+    out_dir : path
+        Where ``report.html`` and the PNG figures are written.
+    result : path, optional
+        Result directory of ``calibrate optimise`` (models, settings, Pareto fronts, maps).
+    validation : path, optional
+        Directory written by ``calibrate validate -o`` (cycle traces of both calibrations).
+    campaign : path, optional
+        Campaign file the result must belong to.
+
+    Returns
+    -------
+    dict
+        ``path`` of the HTML file, the ``figures`` written and the ``sections`` present.
+
+    Raises
+    ------
+    ConfigError
+        A result directory of another campaign than the store's.
+    """
+    import json as _json
+
+    from calibrate.fitting import load_store
+    from plant.errors import ConfigError
+    from plant.signals import BY_NAME
+
+    data = load_store(store)
+    meta = data.meta
+    name = str(meta.get("name") or "campaign")
+    rep = Report(title=f"Calibration report: {name}")
+    sections: list[str] = []
+    meas = data.measurements
+    factors = [f for f in (meta.get("factors") or []) if f in meas.columns]
+    units = {f: BY_NAME[f].unit for f in factors if f in BY_NAME}
+
+    counts = meas["status"].value_counts().to_dict() if "status" in meas else {}
+    rep.heading("Campaign")
+    rep.paragraph(f"Store {store}: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+                  + f" of {len(meas)} plan points; factors {', '.join(factors)}; campaign "
+                  f"file sha256 {str(meta.get('hash', ''))[:16]}.")
+    if len(data.operating_points):
+        rep.table(data.operating_points)
+    if factors:
+        rep.heading("Design")
+        rep.figure("design", fig_design(meas, factors, units),
+                   "Two-factor projections of the plan: measured, infeasible and unstable "
+                   "points.")
+        sections.append("design")
+
+    doc: dict[str, Any] = {}
+    if result is not None:
+        rdir = Path(result)
+        rfile = rdir / "result.json"
+        if not rfile.is_file():
+            raise ConfigError(f"{str(rdir)!r} is not a result directory (no result.json)")
+        doc = _json.loads(rfile.read_text(encoding="utf-8"))
+        if meta.get("hash") and doc.get("campaign_hash") and doc["campaign_hash"] != meta["hash"]:
+            raise ConfigError(f"result {str(rdir)!r} belongs to another campaign "
+                              f"({doc.get('campaign')!r}) than the store ({name!r})")
+        _model_sections(rep, rdir, meas, factors, doc, sections)
+        _map_sections(rep, rdir, doc, data.operating_points, sections)
+
+    if validation is not None:
+        from calibrate.validation import load_report, summary_frame
+
+        vrep = load_report(validation)
+        rep.heading("Drive-cycle validation")
+        rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the "
+                      "baseline.")
+        rep.table(summary_frame(vrep))
+        rep.figure("validation", fig_validation({r.name: r.trace for r in vrep.runs}),
+                   "Cycle traces of both calibrations.")
+        sections.append("validation")
+
+    path = rep.write(out_dir)
+    return {"path": str(path), "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
+            "sections": sections}
+
+
+def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[str],
+                    doc: Mapping[str, Any], sections: list[str]) -> None:
+    from calibrate.fitting import FittedSet
+    from plant.signals import BY_NAME
+
+    mdir = rdir / "models"
+    if not mdir.is_dir():
+        return
+    fitted = FittedSet.load(mdir)
+    done = meas[meas["status"] == "done"].reset_index(drop=True) if "status" in meas else meas
+    rep.heading("Models")
+    rows = fitted.quality_table()
+    rep.table(pd.DataFrame([{k: r.get(k) for k in ("response", "model", "scope", "transform",
+                                                    "n", "rmse", "r2", "loo_rmse", "cv_rmse")}
+                            for r in rows]))
+    qual = {r["response"]: r for r in rows}
+    for resp, fit in fitted.responses.items():
+        if resp not in done:
+            continue
+        usable = done.dropna(subset=[resp, *factors])
+        if usable.empty:
+            continue
+        pred = fitted.predict(usable, [resp])[resp].to_numpy()
+        loo = _loo_aligned(fit, usable)
+        q = qual.get(resp, {})
+        stats = {k: q[k] for k in ("rmse", "loo_rmse", "r2") if q.get(k) is not None}
+        unit = BY_NAME[resp].unit if resp in BY_NAME else ""
+        rep.figure(f"fit_{resp}", fig_measured_vs_predicted(
+            usable[resp].to_numpy(), pred, loo, resp, unit, stats),
+            f"{resp}: measured against predicted ({fit.kind}, {fit.scope}); LOO RMSE "
+            f"{q.get('loo_rmse', float('nan')):.4g}.")
+    sections.append("models")
+
+    pts = doc.get("points") or []
+    if pts:
+        rep.heading("Optimum")
+        rep.table(pd.DataFrame([{"op_id": p["op_id"], "speed_rpm": p["speed_rpm"],
+                                 "torque_nm": p["torque_nm"], "weight": p["weight"],
+                                 **p["settings"],
+                                 **{k: v["mean"] for k, v in p["predicted"].items()}}
+                                for p in pts]))
+        totals = doc.get("totals") or {}
+        if totals:
+            rep.paragraph("Weighted cycle totals: " + ", ".join(
+                f"{k} {v:.4g}" for k, v in totals.items() if v is not None))
+        responses = list(fitted.responses)
+        for p in pts[: min(len(pts), 8)]:
+            opt = {**p["settings"], "speed_rpm": p["speed_rpm"], "torque_nm": p["torque_nm"],
+                   "op_id": p["op_id"]}
+
+            def predict(frame: pd.DataFrame) -> dict[str, np.ndarray]:
+                res = fitted.predict(frame, responses)
+                return {r: res[r].to_numpy() for r in responses}
+
+            rep.figure(f"slices_op{p['op_id']}", fig_slices(
+                predict, opt, {f: fitted.factor_bounds[f] for f in fitted.factors},
+                responses, title=f"Operating point {p['op_id']}: {p['speed_rpm']:.0f} rpm, "
+                f"{p['torque_nm']:.0f} Nm"), "Response slices through the optimum (dashed).")
+        sections.append("optimum")
+    pfile = rdir / "pareto.csv"
+    if pfile.is_file():
+        pareto = pd.read_csv(pfile)
+        if len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns):
+            chosen = pd.DataFrame([{"nox_g_h": p["predicted"]["nox_g_h"]["mean"],
+                                    "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"]}
+                                   for p in pts if {"nox_g_h", "fuel_kg_h"}
+                                   <= set(p["predicted"])])
+            rep.heading("Pareto fronts")
+            rep.figure("pareto", fig_pareto(pareto, chosen=chosen),
+                       "Fuel against NOx per operating point (epsilon-constraint sweep); "
+                       "stars: the cycle optimum's choice.")
+            sections.append("pareto")
+
+
+def _loo_aligned(fit: Any, usable: pd.DataFrame) -> np.ndarray | None:
+    """LOO predictions in the row order of ``usable``, when the models' data lines up."""
+    try:
+        if fit.scope == "global":
+            loo = np.asarray(fit.models["global"].loo_predict(), dtype=float)
+            return loo if len(loo) == len(usable) else None
+        out = np.full(len(usable), np.nan)
+        ops = usable["op_id"].to_numpy()
+        for op, model in fit.models.items():
+            rows = np.flatnonzero(ops == op)
+            loo = np.asarray(model.loo_predict(), dtype=float)
+            if len(loo) != len(rows):
+                return None
+            out[rows] = loo
+        return out
+    except (AttributeError, NotImplementedError, KeyError, ValueError):
+        return None
+
+
+def _map_sections(rep: Report, rdir: Path, doc: Mapping[str, Any], ops: pd.DataFrame,
+                  sections: list[str]) -> None:
+    cfile = rdir / "calibration.json"
+    if not cfile.is_file():
+        return
+    from plant.ecu.formats import load_file
+
+    cal = load_file(cfile)
+    factor_of = {m["label"]: m.get("factor") for m in doc.get("maps", [])}
+    maps = [lab for lab in cal if lab.kind == "map"]
+    if not maps:
+        return
+    rep.heading("Maps")
+    for lab in maps:
+        rep.figure(f"map_{lab.name}", fig_map(lab, points=ops, factor=factor_of.get(lab.name)),
+                   f"{lab.name}: heatmap with the operating points, and surface.")
+    sections.append("maps")
