@@ -27,6 +27,13 @@ from plant.client import PlantClient
 from tests.plant.serve import procs
 
 RT: list[str] = []  # extra server arguments (--rt-priority N)
+PIN: list[bool] = [False]  # client on CPU 0, server on CPU 1
+
+
+def _pin(proc) -> None:
+    if PIN[0] and os.cpu_count() and os.cpu_count() >= 2:
+        os.sched_setaffinity(0, {0})
+        os.sched_setaffinity(proc.pid, {1})
 
 
 def _pct(a: list[float]) -> dict:
@@ -39,6 +46,7 @@ def _pct(a: list[float]) -> dict:
 def lockstep_rtt(n: int) -> tuple[dict, dict]:
     with procs.serve("--clock", "lockstep", *RT) as (addr, _p), \
             PlantClient.connect(addr, timeout_s=2.0) as c:
+        _pin(_p)
         c.arm()
         c.step(10)
         bare = []
@@ -104,16 +112,19 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--trials", type=int, default=2000)
+    ap.add_argument("--pin", action="store_true",
+                    help="lockstep part: client threads on CPU 0, the server on CPU 1")
     ap.add_argument("--rt-priority", type=int, default=None,
                     help="SCHED_FIFO priority for the server's executive and this process")
     args = ap.parse_args(argv)
     RT[:] = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
+    PIN[0] = args.pin
     if args.rt_priority is not None:  # threads started later (the client's) inherit it
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
     lock, bare = lockstep_rtt(args.trials)
     rt = realtime_reflect(min(args.trials, 1000))
     loss = stream_loss(args.seconds)
-    result = {"benchmark": "udp_roundtrip", "rt_priority": args.rt_priority,
+    result = {"benchmark": "udp_roundtrip", "rt_priority": args.rt_priority, "pin": args.pin,
               "lockstep_setpoint_to_measurement": lock,
               "heartbeat_request_reply": bare,
               "realtime_setpoint_to_stream": rt, "stream_1khz": loss,
