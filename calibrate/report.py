@@ -184,8 +184,8 @@ def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | Non
         ax1.scatter(points["speed_rpm"], points["torque_nm"], c="red", s=18, marker="x",
                     label="operating points")
         ax1.legend(fontsize=7, loc="upper left")
-    ax1.set_xlabel(f"x [{label.x.unit}]")
-    ax1.set_ylabel(f"y [{label.y.unit}]")
+    ax1.set_xlabel(f"{label.x.name or 'x'} [{label.x.unit}]")
+    ax1.set_ylabel(f"{label.y.name or 'y'} [{label.y.unit}]")
     ax1.set_title(f"{label.name}" + (f" ({factor})" if factor else ""))
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
     xx, yy = np.meshgrid(x, y)
@@ -275,6 +275,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; reports are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -417,6 +418,7 @@ def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[s
                 f"{k} {v:.4g}" for k, v in totals.items() if v is not None))
         responses = list(fitted.responses)
         for p in pts[: min(len(pts), 8)]:
+            op_label = _op_label(p["op_id"])
             opt = {**p["settings"], "speed_rpm": p["speed_rpm"], "torque_nm": p["torque_nm"],
                    "op_id": p["op_id"]}
 
@@ -424,9 +426,9 @@ def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[s
                 res = fitted.predict(frame, responses)
                 return {r: res[r].to_numpy() for r in responses}
 
-            rep.figure(f"slices_op{p['op_id']}", fig_slices(
+            rep.figure(f"slices_op{op_label}", fig_slices(
                 predict, opt, {f: fitted.factor_bounds[f] for f in fitted.factors},
-                responses, title=f"Operating point {p['op_id']}: {p['speed_rpm']:.0f} rpm, "
+                responses, title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
                 f"{p['torque_nm']:.0f} Nm"), "Response slices through the optimum (dashed).")
         sections.append("optimum")
     pfile = rdir / "pareto.csv"
@@ -442,6 +444,15 @@ def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[s
                        "Fuel against NOx per operating point (epsilon-constraint sweep); "
                        "stars: the cycle optimum's choice.")
             sections.append("pareto")
+
+
+def _op_label(op_id: Any) -> str:
+    """``3`` for an operating point id of 3 or 3.0."""
+    try:
+        f = float(op_id)
+    except (TypeError, ValueError):
+        return str(op_id)
+    return str(int(f)) if f.is_integer() else str(op_id)
 
 
 def _loo_aligned(fit: Any, usable: pd.DataFrame) -> np.ndarray | None:

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import threading
-import time
+import os
 
-import pytest
+# Many small matrix products (DoE exchange, GP fits) run 5-15x slower with threaded BLAS on a
+# busy 2-core machine; the suite runs single-threaded BLAS unless told otherwise.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import threading  # noqa: E402
+import time  # noqa: E402
+
+import pytest  # noqa: E402
 
 
 @pytest.fixture
