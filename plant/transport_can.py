@@ -256,8 +256,13 @@ class _BusMixin:
         bus = self._bus_or_raise()
         deadline = time.monotonic() + max(0.0, timeout)
         while True:
-            if bus.state == pycan.BusState.ERROR:
+            state = bus.state
+            if state == pycan.BusState.ERROR:
                 raise TransportError("CAN bus is in the error (bus-off) state")
+            if state == pycan.BusState.PASSIVE:  # still working, but a link fault to report
+                if not self.counters["error_passive"]:
+                    log.warning("CAN bus %s is error-passive", self.interface)
+                self.counters["error_passive"] += 1
             try:
                 msg = bus.recv(max(0.0, deadline - time.monotonic()))
             except pycan.CanOperationError as exc:

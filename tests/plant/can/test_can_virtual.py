@@ -295,6 +295,20 @@ class _BusOff:
         return None
 
 
+class _Passive:
+    state = pycan.BusState.PASSIVE
+
+    def recv(self, timeout=None):
+        return None
+
+
+def test_error_passive_is_counted():
+    t = CanClientTransport("virtual", "unused")
+    t._bus = _Passive()
+    assert t._recv_internal(0.0) is None
+    assert t.counters["error_passive"] == 1
+
+
 def test_bus_off_state_is_a_transport_error():
     t = CanClientTransport("virtual", "unused")
     t._bus = _BusOff()
