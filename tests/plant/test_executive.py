@@ -232,44 +232,50 @@ def test_safe_state_ramps_fuel_holds_speed_then_idles_latched():
     assert pl.truth()["torque_nm"] == pytest.approx(40.0, abs=2.0)
 
 
+def _ramp(i_ms: int, v: float, t_ramp_s: float = 3.0) -> float:
+    return min(v, v * i_ms / (1000.0 * t_ramp_s))
+
+
 def test_malpha_split_matches_single_process_vehicle_load():
     """M-alpha coupling: the vehicle part fed with the engine part's speed returns the load
     torque; engine and vehicle parts exchanged every 1 ms drive off like the combined plant."""
     both = Plant(noise=False)
     veh = Plant(part="vehicle", noise=False)
     eng = Plant(part="engine", noise=False)
-    both.set_inputs(vehicle_speed_demand_kmh=20.0)
     me = eng.truth()
-    for _ in range(8000):
+    for i in range(10000):
+        vd = _ramp(i, 20.0)
+        both.set_inputs(vehicle_speed_demand_kmh=vd)
+        tb = both.step(1)
         veh.set_inputs(dyno_mode="vehicle", engine_speed_rpm=me["speed_rpm"],
-                       vehicle_speed_demand_kmh=20.0)
+                       vehicle_speed_demand_kmh=vd)
         mv = veh.step(1)
         eng.set_inputs(dyno_mode="vehicle", dyno_value=mv["torque_nm"],
                        pedal_pct=mv["pedal_pct"])
         me = eng.step(1)
-    tb = both.step(8000)
     assert set(mv) == {"speed_rpm", "torque_nm", "pedal_pct", "vehicle_kmh", "gear", "clutch",
                        "brake_pct", "time_s"}
-    assert mv["vehicle_kmh"] == pytest.approx(20.0, abs=1.5)
-    assert tb["vehicle_kmh"] == pytest.approx(mv["vehicle_kmh"], abs=1.0)
+    assert mv["vehicle_kmh"] == pytest.approx(20.0, abs=0.7)
+    assert tb["vehicle_kmh"] == pytest.approx(mv["vehicle_kmh"], abs=0.7)
     assert mv["gear"] == tb["gear"]
-    # cruising: the load torque is the road load through the gear
-    assert mv["torque_nm"] == pytest.approx(me["torque_nm"], abs=6.0)
+    # cruising: the load torque the dyno applies equals what the engine delivers
+    assert mv["torque_nm"] == pytest.approx(me["torque_nm"], abs=3.0)
+    assert mv["torque_nm"] == pytest.approx(tb["torque_nm"], abs=3.0)
 
 
 def test_n_alpha_split_vehicle_part_gives_speed_setpoint():
     veh = Plant(part="vehicle", noise=False)
     eng = Plant(part="engine", noise=False)
     me = eng.truth()
-    for _ in range(600):
+    for i in range(1000):
         veh.set_inputs(dyno_mode="speed", engine_torque_nm=me["torque_nm"],
-                       vehicle_speed_demand_kmh=15.0)
+                       vehicle_speed_demand_kmh=_ramp(10 * i, 15.0))
         mv = veh.step(10)
         eng.set_inputs(dyno_mode="speed", dyno_value=mv["speed_rpm"],
                        pedal_pct=mv["pedal_pct"])
         me = eng.step(10)
-    assert mv["vehicle_kmh"] == pytest.approx(15.0, abs=1.5)
-    assert me["speed_rpm"] == pytest.approx(mv["speed_rpm"], abs=30.0)
+    assert mv["vehicle_kmh"] == pytest.approx(15.0, abs=0.5)
+    assert me["speed_rpm"] == pytest.approx(mv["speed_rpm"], abs=20.0)
     assert mv["gear"] >= 1
 
 
