@@ -215,6 +215,8 @@ class PlantServer:
         self.stream_every = max(1, round(self.rate_hz / self.config.stream_hz))
         self.state = P.State.DISARMED
         self.watchdog = Watchdog(self.config.watchdog_s)
+        #: Wall time per base step of ``plant.step`` (amortised over each call).
+        self.step_cost = LatencyStats()
         self.revision = 0
         self.steps = 0
         self.counters: Counter[str] = Counter()
@@ -373,7 +375,9 @@ class PlantServer:
                 d = self.watchdog.deadline or float(plant.time_s)
                 left = math.floor((d - float(plant.time_s)) / self.dt_s + 1e-9) + 1
                 k = max(1, min(k, left))
+            t0 = time.perf_counter()
             meas = plant.step(k)
+            self.step_cost.add((time.perf_counter() - t0) / k)
             self.steps += k
             remaining -= k
             if self.watchdog.armed and self.watchdog.expired(self._now()):
@@ -564,6 +568,7 @@ class PlantServer:
             "steps": self.steps, "time_s": round(sim, 6), "wall_s": round(wall, 3),
             "speedup": round(self.steps * self.dt_s / wall, 3) if wall > 0 else None,
             "pacing": self.clock.stats(),
+            "step_cost_us": self.step_cost.summary(),
             "commands": {k: v for k, v in self.counters.items()},
             "transports": {t.address: t.stats() for t in self.transports},
             "watchdog_trips": self.watchdog.trips,
