@@ -8,6 +8,8 @@ from plant import protocol as P
 from plant.auth import Signer, Verifier, load_key
 from plant.errors import ConfigError, FrameError
 
+pytestmark = pytest.mark.timeout(120)
+
 KEY = b"k" * 32
 
 

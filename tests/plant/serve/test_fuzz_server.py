@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -10,6 +11,8 @@ from plant.errors import FrameError
 from plant.server import PlantServer, ServerConfig
 from plant.transport import InprocServerTransport
 from tests.plant.serve.fakeplant import FakePlant
+
+pytestmark = pytest.mark.timeout(120)
 
 
 def _server():

@@ -9,6 +9,8 @@ import pytest
 from plant.errors import UnknownNameError
 from plant.pacing import FastClock, LatencyStats, RealtimeClock, make_clock
 
+pytestmark = pytest.mark.timeout(120)
+
 
 def test_latency_stats_percentiles():
     s = LatencyStats()

@@ -14,6 +14,8 @@ from plant import protocol as P
 from plant.errors import FrameError
 from plant.signals import FACTORS
 
+pytestmark = pytest.mark.timeout(120)
+
 
 def test_heartbeat_frame_byte_literal():
     frame = P.encode(P.Heartbeat(), counter=7)
