@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import functools
 import logging
-import math
 import os
 import sys
 import tempfile
@@ -604,20 +603,14 @@ def e2e_crc(data_id: int, body: bytes) -> int:
     return reg ^ xor_out
 
 
-def _to_raw(f: FieldDef, value: float, msg: str) -> int:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise SignalError(f"CAN {msg}.{f.name}: value {value!r} is not a number",
-                          signal=f.name) from None
-    if math.isnan(v):
-        if f.nullable:
-            return f.raw_max
-        raise SignalError(f"CAN {msg}.{f.name}: value is NaN", signal=f.name)
-    v = min(max(v, f.minimum), f.maximum)
-    raw = round((v - f.offset) / f.scale)
-    limit = f.raw_max - 1 if f.nullable else f.raw_max
-    return min(max(raw, 0), limit)
+def _bad_value(msg: str, f: FieldDef, value: Any) -> SignalError:
+    return SignalError(f"CAN {msg}.{f.name}: value {value!r} is not a number", signal=f.name)
+
+
+@functools.cache
+def _plan(name: str) -> tuple[MessageDef, Message]:
+    m = message(name)
+    return m, database().get_message_by_frame_id(m.frame_id)
 
 
 def encode(name: str, values: Mapping[str, float], *, counter: int, txn: int = 0) -> bytes:
@@ -646,20 +639,33 @@ def encode(name: str, values: Mapping[str, float], *, counter: int, txn: int = 0
     SignalError
         For a field the message does not have (naming it) or a value that is not a number.
     """
-    m = message(name)
+    m, cmsg = _plan(name)
+    index = m.field_index
+    for key in values:
+        if key not in index:
+            raise SignalError(f"CAN message {name} has no field {key!r}; valid: "
+                              f"{', '.join(index)}", signal=key, valid=index)
     raw: dict[str, int] = {"e2e_crc": 0, "e2e_counter": int(counter) % COUNTER_MODULO}
     if m.has_txn:
         raw["txn"] = int(txn) & 0xF
-    for key in values:
-        if key not in m.field_index:
-            raise SignalError(f"CAN message {name} has no field {key!r}; valid: "
-                              f"{', '.join(m.field_index)}", signal=key, valid=m.field_index)
     for f in m.fields:
-        if f.name in values:
-            raw[f.name] = _to_raw(f, values[f.name], name)
-        else:
+        value = values.get(f.name)
+        if value is None:
             raw[f.name] = f.raw_max if f.nullable else 0
-    cmsg = database().get_message_by_frame_id(m.frame_id)
+            continue
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise _bad_value(name, f, value) from None
+        if v != v:  # NaN
+            if not f.nullable:
+                raise SignalError(f"CAN {name}.{f.name}: value is NaN", signal=f.name)
+            raw[f.name] = f.raw_max
+            continue
+        v = f.minimum if v < f.minimum else (f.maximum if v > f.maximum else v)
+        r = round((v - f.offset) / f.scale)
+        top = f.raw_max - 1 if f.nullable else f.raw_max
+        raw[f.name] = 0 if r < 0 else (top if r > top else r)
     data = bytearray(cmsg.encode(raw, scaling=False, padding=False, strict=False))
     data[0] = e2e_crc(m.frame_id, bytes(data[1:]))
     return bytes(data)
