@@ -165,6 +165,11 @@ def run(n_steps: int, spt: int, method: int, dt: float, x: np.ndarray, u: np.nda
         mode = int(inp[I_MODE] + 0.5)
         if part == 2:
             t_e = inp[I_EXT_T]
+        elif ds[S_WE] <= 0.0 and ds[S_STARTER] < 0.5:
+            # engine at standstill: no gas exchange, the air path keeps its state (the
+            # mean-value model is not meant for 0 rpm); outputs refreshed
+            eng.engine_outputs(x, u, 0.0, p, y)
+            t_e = y[eng.Y_TORQUE_NM]
         else:
             eng.engine_step(x, u, ds[S_WE] / RPM, p, dt, method, y)
             t_e = y[eng.Y_TORQUE_NM]
