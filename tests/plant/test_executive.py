@@ -306,3 +306,19 @@ def test_inputs_a_part_cannot_use_are_reported_as_ignored():
 
 def pl_idle(pl: Plant) -> float:
     return pl.calibration.IdleSpd_Set
+
+
+def test_stall_under_excess_load_stays_stopped_with_ambient_manifolds():
+    pl = Plant(noise=False)
+    pl.set_inputs(dyno_mode="torque", dyno_value=300.0)  # far above what idle can hold
+    pl.step(3000)
+    assert pl.speed_rpm == 0.0
+    pl.set_inputs(dyno_value=0.0)
+    pl.step(20000)
+    t = pl.truth()
+    assert t["speed_rpm"] == 0.0 and t["fuel_mg"] == 0.0  # a stalled engine stays stopped
+    assert t["p_exh_bar"] == pytest.approx(1.0, abs=0.1)
+    assert t["p_boost_bar"] == pytest.approx(1.0, abs=0.1)
+    pl.start_engine()
+    pl.step(3000)
+    assert pl.speed_rpm == pytest.approx(pl.calibration.IdleSpd_Set, abs=10.0)
