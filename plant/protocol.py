@@ -484,12 +484,28 @@ def _decode_setpoint(p: bytes) -> SetPoint:
     return SetPoint(overrides=tuple(ov), **kw)
 
 
+_VALS = struct.Struct(f"!{len(STREAM_SIGNALS)}d")
+_NAN = math.nan
+
+
 def encode_measurement_payload(m: Measurement) -> bytes:
     """Payload bytes of a measurement (also embedded in step/set-point replies)."""
-    vals = [float(m.values.get(name, math.nan)) for name in STREAM_SIGNALS]
+    get = m.values.get
+    vals = [get(name, _NAN) for name in STREAM_SIGNALS]
+    try:
+        body = _VALS.pack(*vals)
+    except (struct.error, TypeError):
+        body = _VALS.pack(*(_as_float(v) for v in vals))
     head = _MEAS_HEAD.pack(float(m.time_s), int(m.step), int(m.revision) & 0xFFFFFFFF,
                            int(m.state), 1 if m.safe else 0, LAYOUT_ID, len(vals))
-    return head + struct.pack(f"!{len(vals)}d", *vals)
+    return head + body
+
+
+def _as_float(v: Any) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return _NAN
 
 
 def decode_measurement_payload(p: bytes, *, counter: int = 0,
@@ -510,7 +526,7 @@ def decode_measurement_payload(p: bytes, *, counter: int = 0,
         raise FrameError("payload", f"unknown state code {state}") from None
     if flags & ~1:
         raise FrameError("payload", f"unknown measurement flags 0x{flags:02x}")
-    vals = struct.unpack_from(f"!{n}d", p, _MEAS_HEAD.size)
+    vals = _VALS.unpack_from(p, _MEAS_HEAD.size)
     return Measurement(t, step, rev, st, bool(flags & 1), dict(zip(STREAM_SIGNALS, vals,
                                                                    strict=True)),
                        counter, received_monotonic)
@@ -741,11 +757,9 @@ class SequenceChecker:
 def values_from(mapping: Mapping[str, float], names: Sequence[str] = STREAM_SIGNALS
                 ) -> dict[str, float]:
     """Pick ``names`` from a plant dict as floats (NaN when missing or not numeric)."""
-    out = {}
-    for n in names:
-        v = mapping.get(n)
-        try:
-            out[n] = float(v) if v is not None else math.nan
-        except (TypeError, ValueError):
-            out[n] = math.nan
+    get = mapping.get
+    out = {n: get(n, _NAN) for n in names}
+    for n, v in out.items():
+        if type(v) is not float:
+            out[n] = _as_float(v)
     return out
