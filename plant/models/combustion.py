@@ -94,7 +94,15 @@ P_STD = 101325.0
 
 @njit(cache=True)
 def soi_mbt(p, speed_rpm, u_d, x_egr, rail):
-    """Timing of best efficiency (degCA BTDC) at speed, fuel, EGR fraction and rail."""
+    """Timing of best efficiency (degCA BTDC).
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        Engine parameter vector.
+    speed_rpm, u_d, x_egr, rail : float
+        Speed (rpm), fuel (mg/cycle/cylinder), EGR mass fraction (-), rail pressure (bar).
+    """
     load = u_d / p[P_FUEL_REF]
     return (p[P_SOI_MBT0] + p[P_SOI_MBT_N] * speed_rpm * 1e-3 + p[P_SOI_MBT_LOAD] * load
             + p[P_SOI_MBT_EGR] * x_egr + p[P_SOI_MBT_RAIL] * (rail - p[P_RAIL_NOM]) * 1e-3)
@@ -102,7 +110,11 @@ def soi_mbt(p, speed_rpm, u_d, x_egr, rail):
 
 @njit(cache=True)
 def eta_soi(p, soi, speed_rpm, u_d, x_egr, rail):
-    """Multiplier on the gross indicated work for timing ``soi`` (1 at ``soi_nom``)."""
+    """Multiplier on the gross indicated work for timing ``soi``.
+
+    Exactly 1 at ``soi_nom``, largest at :func:`soi_mbt`, never below
+    ``eta_soi_min / m(soi_nom)``.
+    """
     mbt = soi_mbt(p, speed_rpm, u_d, x_egr, rail)
     k = p[P_K_SOI]
     lo = p[P_ETA_SOI_MIN]
@@ -127,7 +139,26 @@ def texh_factor(p, soi):
 
 @njit(cache=True)
 def nox(p, soi, rail, speed_rpm, u_d, t_1, x_oim, fuel_kg_h, w_eo):
-    """Engine-out NOx: returns ``(g/h, ppm)``."""
+    """Engine-out NOx (NO2 equivalent).
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        Engine parameter vector.
+    soi, rail, speed_rpm, u_d : float
+        Timing (degCA BTDC), rail (bar), speed (rpm), fuel (mg/cycle/cylinder).
+    t_1 : float
+        Cylinder temperature at intake valve closing (K, Seliger cycle).
+    x_oim : float
+        Intake oxygen mass fraction.
+    fuel_kg_h, w_eo : float
+        Fuel mass flow (kg/h) and cylinder-out mass flow (kg/s).
+
+    Returns
+    -------
+    tuple of float
+        ``(g/h, ppm)``; zeros when not fuelled.
+    """
     if fuel_kg_h <= 0.0 or w_eo <= 1e-9:
         return 0.0, 0.0
     o2 = max(x_oim, 1e-4) / p[P_X_OC]
@@ -146,7 +177,22 @@ def nox(p, soi, rail, speed_rpm, u_d, t_1, x_oim, fuel_kg_h, w_eo):
 
 @njit(cache=True)
 def soot(p, soi, rail, lam, x_oim, fuel_kg_h, w_eo):
-    """Engine-out soot: returns ``(g/h, mg/m3)``."""
+    """Engine-out soot.
+
+    Parameters
+    ----------
+    p : numpy.ndarray
+        Engine parameter vector.
+    soi, rail, lam, x_oim : float
+        Timing (degCA BTDC), rail (bar), lambda (-), intake oxygen mass fraction.
+    fuel_kg_h, w_eo : float
+        Fuel mass flow (kg/h) and cylinder-out mass flow (kg/s).
+
+    Returns
+    -------
+    tuple of float
+        ``(g/h, mg/m3)`` (concentration at 273.15 K, 101325 Pa); zeros when not fuelled.
+    """
     if fuel_kg_h <= 0.0 or w_eo <= 1e-9:
         return 0.0, 0.0
     o2 = max(x_oim / p[P_X_OC], 0.5)  # bounded: no runaway in fuel-rich transients
