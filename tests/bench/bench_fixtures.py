@@ -224,3 +224,57 @@ class SyntheticPlantModel(SyntheticPlant):
         for _ in range(n):
             self._advance()
         return self.measured()
+
+
+class UdpProxy:
+    """A loopback UDP forwarder between one client and a server that can cut the link.
+
+    ``blocked = True`` drops every datagram in both directions (a lost link) until it is set
+    back to False. Thread started in :meth:`start`, stopped and joined in :meth:`stop`.
+    """
+
+    def __init__(self, server_port: int) -> None:
+        import socket
+        import threading
+
+        self.server = ("127.0.0.1", server_port)
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind(("127.0.0.1", 0))
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind(("127.0.0.1", 0))
+        self.port = self.front.getsockname()[1]
+        self.blocked = False
+        self.dropped = 0
+        self._client = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="udp-proxy", daemon=True)
+
+    @property
+    def address(self) -> str:
+        return f"udp://127.0.0.1:{self.port}"
+
+    def start(self) -> UdpProxy:
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.front, self.back], [], [], 0.05)
+            for sock in ready:
+                data, addr = sock.recvfrom(65536)
+                if self.blocked:
+                    self.dropped += 1
+                    continue
+                if sock is self.front:
+                    self._client = addr
+                    self.back.sendto(data, self.server)
+                elif self._client is not None:
+                    self.front.sendto(data, self._client)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.front.close()
+        self.back.close()

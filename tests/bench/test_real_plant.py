@@ -285,3 +285,50 @@ def test_campaign_over_can_udp_multicast(tmp_path, capsys):
         m = st.measurements()
         assert (abs(m["torque_nm_meas"] - m["torque_nm"]) <= 2.0).all()
         assert m["t_exh_c"].notna().all()
+
+
+@pytest.mark.network
+def test_lost_link_mid_point_on_the_real_plant(tmp_path, no_thread_leak):
+    """Cut the UDP link to a real plant server for 1 s in the middle of a point: the plant's
+    watchdog trips, the bench reconnects, resets, re-arms and retries the point."""
+    import threading
+
+    from bench_fixtures import UdpProxy
+
+    from bench.embedded import EmbeddedPlant
+
+    camp = loads(SMALL.replace('address = "embedded"', 'address = "udp://127.0.0.1:1"'))
+    plan = pd.DataFrame([{"point_id": i, "op_id": 0, "speed_rpm": 1500.0, "torque_nm": 60.0,
+                          "soi_deg": 1.0 + 2.0 * i, "egr_pct": 5.0 * i, "stage": 0,
+                          "order": i} for i in range(3)])
+    with EmbeddedPlant(max_speedup=20, stream_hz=20, watchdog_ms=2000) as emb:
+        proxy = UdpProxy(int(emb.address.rsplit(":", 1)[1])).start()
+        try:
+            store = Store.create(tmp_path / "loss.db", camp, plan, campaign_text=SMALL)
+            orig = store.mark_running
+            cut = threading.Event()
+
+            def mark(pid, sim=None):
+                n = orig(pid, sim)
+                if pid == 1 and not cut.is_set():
+                    cut.set()
+                    threading.Timer(0.05, lambda: setattr(proxy, "blocked", True)).start()
+                    threading.Timer(1.05, lambda: setattr(proxy, "blocked", False)).start()
+                return n
+
+            store.mark_running = mark
+            with store, BenchSession(lambda: PlantClient.connect(proxy.address, timeout_s=1.0,
+                                                                 auto_heartbeat=False),
+                                     stale_s=0.5) as session:
+                summary = CampaignRunner(BenchSettings.from_campaign(camp), store, session,
+                                         progress=False).run()
+                status = session.status()
+                m = store.measurements().set_index("point_id")
+                assert list(m["status"]) == ["done"] * 3
+                assert m.loc[1, "attempts"] == 2 and m.loc[2, "attempts"] == 1
+                assert summary["reconnects"] >= 1 and proxy.dropped > 0
+                # the watchdog tripped during the outage, and was reset by the bench
+                assert status["watchdog"]["trips"] >= 1 and status["state"] == "armed"
+                assert (abs(m["torque_nm_meas"] - 60.0) <= 2.0).all()
+        finally:
+            proxy.stop()
