@@ -337,9 +337,10 @@ def _clamp(name: str, value: float, lo: float, hi: float, clamped: list[str]) ->
     tol = 1e-9 * max(1.0, abs(lo), abs(hi))
     if value < lo - tol or value > hi + tol:
         new = min(max(value, lo), hi)
-        logger.warning("steady_state: %s = %g outside [%g, %g], clamped to %g",
-                       name, value, lo, hi, new)
-        clamped.append(name)
+        if name not in clamped:  # once per call (the settings may be looked up repeatedly)
+            logger.warning("steady_state: %s = %g outside [%g, %g], clamped to %g",
+                           name, value, lo, hi, new)
+            clamped.append(name)
         return new
     return min(max(value, lo), hi)
 
