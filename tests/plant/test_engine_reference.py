@@ -271,3 +271,25 @@ def test_vgt_to_compressor_flow_gain_changes_sign_with_egr():
     assert _wc_after_vgt_step(1500.0, 120.0, 60.0, 30.0, 5.0) > 5e-3
     assert _wc_after_vgt_step(1500.0, 200.0, 60.0, 30.0, 5.0) > 5e-3
     assert _wc_after_vgt_step(1500.0, 200.0, 60.0, 70.0, 5.0) < -5e-3
+
+
+@pytest.mark.parametrize(("n", "fuel", "egr", "vgt"), POINTS)
+def test_nominal_torque_and_air_path_equal_the_published_model(n, fuel, egr, vgt):
+    """At nominal timing and rail the equilibrium (solved independently with scipy's fsolve
+    on the reference equations) and its torque agree to solver precision."""
+    from scipy.optimize import fsolve
+
+    def resid(z):
+        s = [z[0] * 1e5, z[1] * 1e5, HD["XOc"], HD["XOc"], z[2] * 1e4, egr, egr, vgt]
+        d = ref_rhs(0.0, s, n, fuel, lambda t: egr, lambda t: vgt)
+        return [d[0] / 1e5, d[1] / 1e5, d[4] / 1e4]
+
+    r = steady_state("hd-12.7", speed_rpm=n, fuel_mg=fuel, soi_deg=4.0, rail_bar=1500.0,
+                     egr_pct=egr, vgt_pct=vgt)
+    z0 = [r["p_boost_bar"], r["p_exh_bar"], r["turbo_krpm"] * 1e3 * math.pi / 30 / 1e4]
+    z = fsolve(resid, [v * 1.01 for v in z0], xtol=1e-13)
+    assert np.max(np.abs(resid(z))) < 1e-9
+    np.testing.assert_allclose(z0, z, rtol=1e-8)
+    f = ref_flows((z[0] * 1e5, z[1] * 1e5, HD["XOc"], HD["XOc"], z[2] * 1e4), n, fuel, egr,
+                  vgt)
+    assert r["torque_nm"] == pytest.approx(f["Me"], rel=1e-8)
