@@ -176,13 +176,26 @@ class FastClock(RealtimeClock):
         super().__init__(wall, spin_s=0.0, resync_periods=1000, count_overruns=False)
 
     def wait(self, periods: int = 1, idle: Callable[[float], Any] | None = None) -> float:
-        """Wait so that the simulation stays below ``max_speedup`` (no wait when uncapped)."""
+        """Wait so that the simulation stays below ``max_speedup`` (no wait when uncapped).
+
+        Never catches up: after a stall the schedule is re-anchored, so the simulation does
+        not run faster than the cap to make up for lost wall time (a burst would outrun the
+        heartbeats that feed a simulation-time watchdog). ``idle(0)`` is called even when
+        there is no time left, so commands are always received between chunks.
+        """
         if self.max_speedup == 0:
             if idle is not None:
                 idle(0.0)
             self.ticks += 1
             return 0.0
-        return super().wait(periods, idle)
+        deadline = self.next_deadline
+        if idle is not None and time.perf_counter() >= deadline - self.spin_s:
+            idle(0.0)
+        late = super().wait(periods, idle)
+        if late > 0.0:
+            self._t0 = time.perf_counter()
+            self._k = periods
+        return late
 
     def stats(self) -> dict[str, Any]:
         """Statistics including the speed-up cap."""

@@ -381,7 +381,10 @@ class PlantServer:
             self.steps += k
             remaining -= k
             if self.watchdog.armed and self.watchdog.expired(self._now()):
-                self._trip()
+                if self.config.clock != "lockstep":  # (lockstep: called from a command)
+                    self._idle(0.0)  # a heartbeat may be waiting in the inbox after a stall
+                if self.watchdog.armed and self.watchdog.expired(self._now()):
+                    self._trip()
             if self.coupling is not None and self.steps % self.coupling.period_steps == 0:
                 self.coupling.exchange(plant, meas)
             if self.steps % self.stream_every == 0:
