@@ -82,3 +82,17 @@ def test_fast_clock_caps_speedup():
 def test_make_clock_unknown():
     with pytest.raises(UnknownNameError, match="realtime"):
         make_clock("warp", 1e-3)
+
+
+def test_fast_clock_does_not_catch_up_after_a_stall():
+    clk = FastClock(1e-3, max_speedup=10.0)  # a 10-step chunk = 1 ms wall
+    calls = []
+    clk.start()
+    clk.wait(10)
+    time.sleep(0.05)  # 50 chunks' worth of wall time lost
+    t0 = time.perf_counter()
+    for _ in range(5):
+        clk.wait(10, idle=lambda t: (calls.append(t), time.sleep(t)))
+    # no burst: the 5 chunks after the stall still take >= 4 chunk periods of wall time
+    assert time.perf_counter() - t0 >= 0.004 * 0.9
+    assert calls  # commands are received between chunks
