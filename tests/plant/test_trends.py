@@ -1,7 +1,8 @@
 """The reference's calibration-factor trend table, each trend at several operating points.
 
 All comparisons hold the brake torque (steady_state solves for the fuel), the other factors at
-the baseline calibration of the point.
+the baseline calibration of the point. The timing, rail and VGT trends are checked on both
+presets; the EGR trends on pc-2.0 (the default plant the campaigns run on).
 """
 
 from __future__ import annotations
@@ -15,26 +16,29 @@ from plant.models.steady import steady_state
 MODEL = "pc-2.0"
 #: part-load and mid-load points (speed rpm, torque Nm)
 POINTS = [(1500.0, 60.0), (2000.0, 150.0), (2500.0, 230.0)]
+HD_POINTS = [(1000.0, 400.0), (1400.0, 900.0), (1800.0, 1300.0)]
+#: (model, point) for the trends checked on both presets
+CASES = [(MODEL, pt) for pt in POINTS] + [("hd-12.7", pt) for pt in HD_POINTS]
 
 
-def ss(n, tq, **factors):
-    base = settings(MODEL, n, tq)
+def ss(n, tq, model=MODEL, **factors):
+    base = settings(model, n, tq)
     base.update(factors)
-    return steady_state(MODEL, speed_rpm=n, torque_nm=tq, **base)
+    return steady_state(model, speed_rpm=n, torque_nm=tq, **base)
 
 
 @pytest.fixture(scope="module")
 def soi_sweeps():
     out = {}
-    for n, tq in POINTS:
+    for model, (n, tq) in CASES:
         sois = np.arange(-4.0, 14.01, 1.0)
-        out[(n, tq)] = (sois, [ss(n, tq, soi_deg=s) for s in sois])
+        out[(model, (n, tq))] = (sois, [ss(n, tq, model, soi_deg=s) for s in sois])
     return out
 
 
-@pytest.mark.parametrize("point", POINTS)
-def test_soi_interior_bsfc_optimum_near_mbt(soi_sweeps, point):
-    sois, res = soi_sweeps[point]
+@pytest.mark.parametrize(("model", "point"), CASES)
+def test_soi_interior_bsfc_optimum_near_mbt(soi_sweeps, model, point):
+    sois, res = soi_sweeps[(model, point)]
     bsfc = np.array([r["bsfc_g_kwh"] for r in res])
     k = int(bsfc.argmin())
     assert 0 < k < len(sois) - 1                       # interior optimum
@@ -43,9 +47,9 @@ def test_soi_interior_bsfc_optimum_near_mbt(soi_sweeps, point):
     assert all(abs(r["torque_nm"] - point[1]) < 0.1 for r in res)
 
 
-@pytest.mark.parametrize("point", POINTS)
-def test_soi_advance_raises_nox_and_pcp_lowers_texh(soi_sweeps, point):
-    _sois, res = soi_sweeps[point]
+@pytest.mark.parametrize(("model", "point"), CASES)
+def test_soi_advance_raises_nox_and_pcp_lowers_texh(soi_sweeps, model, point):
+    _sois, res = soi_sweeps[(model, point)]
     nox = np.array([r["nox_g_h"] for r in res])
     pcp = np.array([r["pcp_bar"] for r in res])
     texh = np.array([r["t_exh_c"] for r in res])
@@ -54,17 +58,17 @@ def test_soi_advance_raises_nox_and_pcp_lowers_texh(soi_sweeps, point):
     assert np.all(np.diff(texh) < 0) and texh[0] - texh[-1] > 20.0
 
 
-@pytest.mark.parametrize("point", POINTS)
-def test_soi_retard_raises_soot(soi_sweeps, point):
-    _sois, res = soi_sweeps[point]
+@pytest.mark.parametrize(("model", "point"), CASES)
+def test_soi_retard_raises_soot(soi_sweeps, model, point):
+    _sois, res = soi_sweeps[(model, point)]
     soot = np.array([r["soot_g_h"] for r in res])
     assert np.all(np.diff(soot) < 0) and soot[0] > 1.5 * soot[-1]
 
 
-@pytest.mark.parametrize("point", POINTS)
-def test_rail_lowers_soot_raises_nox_a_little(point):
+@pytest.mark.parametrize(("model", "point"), CASES)
+def test_rail_lowers_soot_raises_nox_a_little(model, point):
     n, tq = point
-    lo, hi = ss(n, tq, rail_bar=600.0), ss(n, tq, rail_bar=1800.0)
+    lo, hi = ss(n, tq, model, rail_bar=600.0), ss(n, tq, model, rail_bar=1800.0)
     assert hi["soot_g_h"] < 0.7 * lo["soot_g_h"]
     assert 1.0 < hi["nox_g_h"] / lo["nox_g_h"] < 1.4
 
@@ -108,10 +112,10 @@ def test_egr_soot_penalty_larger_at_low_lambda():
     assert rel[1] > rel[0]
 
 
-@pytest.mark.parametrize("point", [*POINTS, (3500.0, 200.0)])
-def test_vgt_closing_raises_boost_backpressure_and_turbo_speed(point):
+@pytest.mark.parametrize(("model", "point"), [*CASES, (MODEL, (3500.0, 200.0))])
+def test_vgt_closing_raises_boost_backpressure_and_turbo_speed(model, point):
     n, tq = point
-    res = [ss(n, tq, vgt_pct=v, egr_pct=0.0) for v in (90.0, 70.0, 50.0, 35.0)]
+    res = [ss(n, tq, model, vgt_pct=v, egr_pct=0.0) for v in (90.0, 70.0, 50.0, 35.0)]
     boost = [r["p_boost_bar"] for r in res]
     pexh = [r["p_exh_bar"] for r in res]
     turbo = [r["turbo_krpm"] for r in res]
