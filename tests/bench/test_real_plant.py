@@ -325,7 +325,9 @@ def test_lost_link_mid_point_on_the_real_plant(tmp_path, no_thread_leak):
                 status = session.status()
                 m = store.measurements().set_index("point_id")
                 assert list(m["status"]) == ["done"] * 3
-                assert m.loc[1, "attempts"] == 2 and m.loc[2, "attempts"] == 1
+                # the point running during the cut (1, or 2 when 1 finished first) was
+                # retried once; the others ran once
+                assert sorted(m["attempts"]) == [1, 1, 2] and m.loc[0, "attempts"] == 1
                 assert summary["reconnects"] >= 1 and proxy.dropped > 0
                 # the watchdog tripped during the outage, and was reset by the bench
                 assert status["watchdog"]["trips"] >= 1 and status["state"] == "armed"
