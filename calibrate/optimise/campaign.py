@@ -209,3 +209,101 @@ def _map_shape(campaign: Any) -> dict[str, Mapping[str, Any]]:
         out["monotonic"] = {k: {("x" if a == "speed_rpm" else "y"): s for a, s in v.items()}
                             for k, v in m.monotonic.items()}
     return out
+
+
+@dataclass
+class ValidationRound:
+    """One round of :func:`optimise_with_validation`.
+
+    Attributes
+    ----------
+    round : int
+    points_used : int
+        Measured points the models of this round were fitted on.
+    predicted : dict
+        Weighted totals predicted by the models at the round's optimum.
+    measured : dict
+        Weighted totals measured at the round's optimum.
+    """
+
+    round: int
+    points_used: int
+    predicted: dict[str, float]
+    measured: dict[str, float]
+
+
+def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *,
+                             rounds: int = 2, fit: Any = None, pareto: bool = False,
+                             maps: bool = True, operating_points: pd.DataFrame | None = None
+                             ) -> tuple[CampaignOptimum, pd.DataFrame, list[ValidationRound]]:
+    """Optimise, measure the optimum, add it to the data, refit and optimise again.
+
+    The classic model-based calibration loop with validation points: each round's optimum
+    settings are measured (``measure(settings) -> frame`` with the measurements frame's
+    columns, one row per operating point), appended to the data, and the models refitted, so
+    the models become exact where it matters. ``rounds`` is the number of validation rounds
+    (0 = plain fit and optimise).
+
+    Parameters
+    ----------
+    frame : DataFrame
+        Measurements (as for :func:`calibrate.fitting.fit_responses`).
+    campaign : Campaign
+    measure : callable
+        ``measure(settings DataFrame) -> DataFrame`` (settings: ``op_id``, ``speed_rpm``,
+        ``torque_nm`` and the factors).
+    fit : callable, optional
+        ``fit(frame) -> FittedSet`` (default: :func:`~calibrate.fitting.fit_responses` with the
+        campaign's responses, transforms, model settings and factor bounds).
+    operating_points : DataFrame, optional
+        ``op_id, speed_rpm, torque_nm, weight`` (the store's); default: the campaign's
+        explicit ``[[operating_points]]`` in order (op_id 0, 1, ...).
+
+    Returns
+    -------
+    optimum : CampaignOptimum
+        Of the last round.
+    data : DataFrame
+        All measurements, validation points included.
+    history : list of ValidationRound
+    """
+    from calibrate.fitting import fit_responses
+
+    if rounds < 0:
+        raise ConfigError(f"rounds must be >= 0, got {rounds}")
+    factors = list(campaign.factors)
+    ops = operating_points
+    if ops is None and campaign.operating_points:
+        ops = pd.DataFrame([{"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm,
+                             "weight": o.weight} for i, o in enumerate(campaign.operating_points)])
+    if fit is None:
+        def fit(fr: pd.DataFrame) -> Any:
+            return fit_responses(
+                fr, factors, campaign.responses.signals, campaign.model,
+                transforms=campaign.responses.transform, operating_points=ops,
+                factor_bounds={f: (campaign.factors[f].low, campaign.factors[f].high)
+                               for f in factors}, seed=campaign.campaign.seed, kfold=False)
+    data = frame.copy()
+    history: list[ValidationRound] = []
+    for k in range(rounds + 1):
+        fitted = fit(data)
+        if ops is None:
+            ops = fitted.operating_points
+        last = k == rounds
+        opt = optimise_campaign(fitted, campaign, pareto=pareto and last, maps=maps and last)
+        n_used = int((data["status"] == "done").sum()) if "status" in data.columns else len(data)
+        if last:
+            history.append(ValidationRound(k, n_used, dict(opt.cycle.totals), {}))
+            return opt, data, history
+        meas = measure(opt.settings[["op_id", "speed_rpm", "torque_nm", *factors]])
+        w = opt.settings["weight"].to_numpy(float)
+        measured = {}
+        for name in opt.cycle.totals:
+            if name in meas.columns:
+                measured[name] = float(np.nansum(w * meas[name].to_numpy(float)))
+        history.append(ValidationRound(k, n_used, dict(opt.cycle.totals), measured))
+        next_id = int(data["point_id"].max()) + 1 if "point_id" in data.columns else len(data)
+        meas = meas.copy()
+        meas["point_id"] = np.arange(next_id, next_id + len(meas))
+        data = pd.concat([data, meas], ignore_index=True)
+    raise OptimisationError("no optimisation round ran")  # pragma: no cover - rounds >= 0

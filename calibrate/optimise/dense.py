@@ -1,0 +1,183 @@
+"""Dense reference search of a cycle problem on an expensive "truth" (MIL verification).
+
+To judge the toolkit's model-based optimum, the same cycle problem (weighted objective, one
+weighted budget, per-point limits, factor bounds, linear constraints) is solved by brute
+force on the truth itself, e.g. the plant's noise-free ``steady_state``:
+
+1. every operating point is evaluated on a full grid of ``levels`` values per factor (points
+   outside the linear constraints skipped; evaluations that fail count as infeasible);
+2. the budget is handled by Lagrangian decomposition over the evaluated candidates: each
+   point takes the candidate minimising ``objective + mu * budget_response`` among those
+   meeting its limits, ``mu`` found by bisection so that the weighted budget is met;
+3. ``refine`` rounds then evaluate a 3^d grid of half the previous spacing around each
+   point's chosen candidate and repeat step 2.
+
+The result is feasible by construction (every chosen candidate was evaluated on the truth).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrate.optimise.point import Linear
+from plant.errors import ConfigError, OptimisationError
+
+log = logging.getLogger(__name__)
+
+#: ``evaluate(point_index, X) -> {response: values}`` (NaN where the truth failed)
+Truth = Callable[[int, np.ndarray], Mapping[str, np.ndarray]]
+
+
+@dataclass
+class DenseResult:
+    """Result of :func:`dense_cycle_search`.
+
+    Attributes
+    ----------
+    settings : ndarray (n_points, d)
+        Chosen settings per operating point.
+    responses : list of dict
+        Truth values at the chosen settings.
+    objective : float
+        Weighted objective.
+    budget_used : float
+        Weighted budget response (NaN without a budget).
+    multiplier : float
+        Final Lagrange multiplier.
+    evaluations : int
+        Truth evaluations used.
+    """
+
+    settings: np.ndarray
+    responses: list[dict[str, float]]
+    objective: float
+    budget_used: float
+    multiplier: float
+    evaluations: int
+
+
+def _inside(X: np.ndarray, linear: Sequence[Linear]) -> np.ndarray:
+    ok = np.ones(len(X), dtype=bool)
+    for lin in linear:
+        ok &= (lin.b + 1e-9 >= X @ lin.A.T).all(axis=1)
+    return ok
+
+
+def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[float],
+                       upper: Sequence[float], *, objective: str,
+                       limits: Mapping[str, tuple[float | None, float | None]] | None = None,
+                       budget: tuple[str, float] | None = None, levels: int = 6,
+                       refine: int = 2, linear: Sequence[Linear] = (),
+                       report: Sequence[str] = ()) -> DenseResult:
+    """Brute-force the cycle problem on ``truth`` (see the module notes).
+
+    ``report`` names further responses to return at the chosen settings.
+
+    Raises
+    ------
+    OptimisationError
+        A point with no candidate meeting its limits, or a budget no candidate set meets.
+    """
+    w = np.asarray(weights, dtype=float)
+    lo, hi = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    d = lo.size
+    if levels < 2:
+        raise ConfigError(f"levels must be >= 2, got {levels}")
+    limits = dict(limits or {})
+    names = sorted({objective, *limits, *report, *([budget[0]] if budget else [])})
+    grid = np.array(list(itertools.product(*[np.linspace(a, b, levels)
+                                             for a, b in zip(lo, hi, strict=True)])))
+    grid = grid[_inside(grid, linear)]
+    cand_X: list[np.ndarray] = []
+    cand_V: list[dict[str, np.ndarray]] = []
+    evals = 0
+
+    def add(i: int, X: np.ndarray) -> None:
+        nonlocal evals
+        if len(X) == 0:
+            return
+        V = truth(i, X)
+        evals += len(X)
+        vals = {n: np.asarray(V[n], dtype=float) for n in names}
+        if i < len(cand_X):
+            cand_X[i] = np.vstack([cand_X[i], X])
+            for n in names:
+                cand_V[i][n] = np.r_[cand_V[i][n], vals[n]]
+        else:
+            cand_X.append(X.copy())
+            cand_V.append(vals)
+
+    for i in range(w.size):
+        add(i, grid)
+
+    def feasible_mask(i: int) -> np.ndarray:
+        ok = np.isfinite(np.column_stack([cand_V[i][n] for n in names])).all(axis=1)
+        for n, (a, b) in limits.items():
+            v = cand_V[i][n]
+            if a is not None:
+                ok &= v >= a
+            if b is not None:
+                ok &= v <= b
+        return ok
+
+    def choose(mu: float) -> list[int]:
+        picks = []
+        for i in range(w.size):
+            ok = feasible_mask(i)
+            if not ok.any():
+                raise OptimisationError(f"dense search: no candidate of point {i} meets the "
+                                        "limits", binding=list(limits))
+            score = cand_V[i][objective].copy()
+            if budget is not None and mu > 0:
+                score = score + mu * cand_V[i][budget[0]]
+            score[~ok] = np.inf
+            picks.append(int(np.argmin(score)))
+        return picks
+
+    def used(picks: list[int]) -> float:
+        if budget is None:
+            return float("nan")
+        return float(sum(w[i] * cand_V[i][budget[0]][k] for i, k in enumerate(picks)))
+
+    def solve() -> tuple[list[int], float]:
+        picks = choose(0.0)
+        if budget is None or used(picks) <= budget[1]:
+            return picks, 0.0
+        mu_lo, mu_hi = 0.0, 1e-3
+        for _ in range(60):
+            if used(choose(mu_hi)) <= budget[1]:
+                break
+            mu_lo, mu_hi = mu_hi, mu_hi * 4
+        else:
+            raise OptimisationError(f"dense search: budget {budget[0]} <= {budget[1]:g} not "
+                                    "met by any candidate", binding=[f"budget {budget[0]}"])
+        for _ in range(60):
+            mid = 0.5 * (mu_lo + mu_hi)
+            if used(choose(mid)) <= budget[1]:
+                mu_hi = mid
+            else:
+                mu_lo = mid
+        return choose(mu_hi), mu_hi
+
+    picks, mu = solve()
+    step = (hi - lo) / (levels - 1)
+    offsets = np.array(list(itertools.product((-1.0, 0.0, 1.0), repeat=d)))
+    for _ in range(refine):
+        step = step / 2
+        for i, k in enumerate(picks):
+            X = np.clip(cand_X[i][k] + offsets * step, lo, hi)
+            X = np.unique(X, axis=0)
+            X = X[_inside(X, linear)]
+            add(i, X)
+        picks, mu = solve()
+    settings = np.array([cand_X[i][k] for i, k in enumerate(picks)])
+    responses = [{n: float(cand_V[i][n][k]) for n in names} for i, k in enumerate(picks)]
+    obj = float(sum(w[i] * r[objective] for i, r in enumerate(responses)))
+    log.info("dense search: %d evaluations, weighted %s %.6g", evals, objective, obj)
+    return DenseResult(settings=settings, responses=responses, objective=obj,
+                       budget_used=used(picks), multiplier=mu, evaluations=evals)
