@@ -64,6 +64,7 @@ through queues.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -245,6 +246,25 @@ class ServerTransport(ABC):
     def _encode_measurement(self, measurement: P.Measurement) -> Iterable[tuple[Any, Any]]: ...
 
 
+class _Waiter:
+    """One pending request: a pre-acquired lock released by the receiver (cheaper than an
+    Event on the reply path)."""
+
+    __slots__ = ("_lock", "reply")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+        self.reply: P.Reply | None = None
+
+    def set(self) -> None:
+        with contextlib.suppress(RuntimeError):  # already released
+            self._lock.release()
+
+    def wait(self, timeout: float) -> bool:
+        return self._lock.acquire(timeout=max(0.0, timeout))
+
+
 class ClientTransport(ABC):
     """Base of every client-side transport (see the module docstring for the hooks)."""
 
@@ -253,7 +273,7 @@ class ClientTransport(ABC):
     def __init__(self) -> None:
         self.counters: Counter[str] = Counter()
         self.on_measurement: Callable[[P.Measurement], None] | None = None
-        self._waiters: dict[Any, tuple[threading.Event, list[P.Reply]]] = {}
+        self._waiters: dict[Any, _Waiter] = {}
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
@@ -286,8 +306,8 @@ class ClientTransport(ABC):
         if self._started:
             self._close_internal()
         with self._lock:
-            for ev, _ in self._waiters.values():
-                ev.set()
+            for w in self._waiters.values():
+                w.set()
 
     @property
     def closed(self) -> bool:
@@ -316,12 +336,11 @@ class ClientTransport(ABC):
             Closed transport, send failure or a failed receiver thread.
         """
         self.check()
-        ev = threading.Event()
-        box: list[P.Reply] = []
+        waiter = _Waiter()
         with self._send_lock:
             payload, key = self._encode_request(message)
             with self._lock:
-                self._waiters[key] = (ev, box)
+                self._waiters[key] = waiter
             try:
                 self._send_internal(payload)
             except OSError as exc:
@@ -329,11 +348,11 @@ class ClientTransport(ABC):
                     self._waiters.pop(key, None)
                 raise TransportError(f"{self.scheme}: send failed: {exc}") from exc
         self.counters["tx"] += 1
-        ok = ev.wait(timeout_s)
+        ok = waiter.wait(timeout_s)
         with self._lock:
             self._waiters.pop(key, None)
-        if box:
-            return box[0]
+        if waiter.reply is not None:
+            return waiter.reply
         self.check()
         if not ok:
             self.counters["timeout"] += 1
@@ -379,8 +398,8 @@ class ClientTransport(ABC):
                     if w is None:
                         self.counters["late_reply"] += 1
                         continue
-                    w[1].append(msg)
-                    w[0].set()
+                    w.reply = msg
+                    w.set()
                 elif isinstance(msg, P.Measurement):
                     self.counters["stream"] += 1
                     cb = self.on_measurement
@@ -391,8 +410,8 @@ class ClientTransport(ABC):
                 log.error("%s receiver thread failed: %s", self.scheme, exc)
                 self._error = exc
             with self._lock:
-                for ev, _ in self._waiters.values():
-                    ev.set()
+                for w in self._waiters.values():
+                    w.set()
 
     # -- hooks --------------------------------------------------------------------------------
     @abstractmethod
