@@ -25,12 +25,14 @@ retried (bounded by ``1 + max_retries`` attempts, also across restarts of the ru
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -670,3 +672,106 @@ class CampaignRunner:
         """Reconnect after a link fault (re-arming resets a latched watchdog trip)."""
         self.session.reconnect()
         self.executor.reset_link()
+
+
+@contextlib.contextmanager
+def open_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], bool, str]]:
+    """Resolve a plant address into ``(connect, lockstep, address)``.
+
+    ``embedded`` starts a ``calibrate plant serve`` subprocess (stopped on exit);
+    ``inproc[://clock]`` serves an in-process :class:`plant.executive.Plant`; ``udp://`` and
+    ``can://`` addresses reach a running server. ``connect()`` makes a new
+    :class:`plant.client.PlantClient` (called again on reconnects).
+    """
+    from plant.client import PlantClient
+
+    pl = campaign.plant
+    if address == "embedded":
+        from bench.embedded import EmbeddedPlant
+
+        with EmbeddedPlant(model=pl.model, clock=pl.clock, seed=campaign.campaign.seed,
+                           max_speedup=pl.max_speedup, stream_hz=pl.stream_hz,
+                           watchdog_ms=pl.watchdog_ms, cal=pl.cal) as emb:
+            addr = emb.address or ""
+            yield (lambda: PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False),
+                   pl.clock == "lockstep", addr)
+        return
+    if address.startswith("inproc"):
+        from plant.executive import Plant
+
+        plant = Plant(pl.model, seed=campaign.campaign.seed)
+        clock = address.split("://", 1)[1] if "://" in address else pl.clock
+        yield (lambda: PlantClient.connect(f"inproc://{clock}", plant=plant, timeout_s=2.0,
+                                           auto_heartbeat=False, max_speedup=pl.max_speedup,
+                                           watchdog_s=pl.watchdog_ms / 1000.0,
+                                           stream_hz=pl.stream_hz),
+               clock == "lockstep", address)
+        return
+    yield (lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
+           pl.clock == "lockstep", address)
+
+
+def run_campaign(campaign: Any, plan: Any, store_path: str | Path, *,
+                 campaign_text: str | None = None, address: str | None = None,
+                 limit_points: int | None = None, force_new: bool = False,
+                 progress: bool | None = None) -> dict[str, Any]:
+    """Run (or resume) ``plan`` of ``campaign`` into the store at ``store_path``.
+
+    Parameters
+    ----------
+    campaign : calibrate.campaign.Campaign
+        The loaded campaign.
+    plan : plans.plan.Plan or DataFrame
+        The plan, already checked against the campaign.
+    store_path : path-like
+        Store file; an existing one is resumed (it must belong to this campaign and plan).
+    campaign_text : str, optional
+        The campaign file's text (kept in a new store).
+    address : str, optional
+        Plant address (default: the campaign's ``[plant] address``).
+    limit_points : int, optional
+        Run at most this many of the points still to run.
+    force_new : bool
+        Replace an existing store (kept as ``.bak``).
+    progress : bool, optional
+        Progress bar on stderr (default: when stderr is a terminal).
+
+    Returns
+    -------
+    dict
+        The runner's summary plus ``plant`` (address used) and ``resumed``.
+
+    Raises
+    ------
+    StoreError
+        The store belongs to another campaign file or plan.
+    BenchError, TransportError
+        The run could not go on.
+    """
+    p = Path(store_path)
+    if p.exists() and not force_new:
+        store = Store.open(p)
+        try:
+            store.check_campaign(campaign, plan)
+        except BaseException:
+            store.close()
+            raise
+        resumed = True
+    else:
+        store = Store.create(p, campaign, plan, campaign_text=campaign_text,
+                             force_new=force_new)
+        resumed = False
+    settings = BenchSettings.from_campaign(campaign)
+    addr = address or campaign.plant.address
+    with store:
+        counts = store.counts()
+        if counts["pending"] + counts["running"] == 0:
+            return {"store": str(p), "ran": 0, "ran_by_status": {}, "counts": counts,
+                    "complete": True, "resumed": resumed, "plant": None}
+        with open_link(addr, campaign) as (connect, lockstep, used), \
+                BenchSession(connect, lockstep=lockstep) as session:
+            summary = CampaignRunner(settings, store, session, limit_points=limit_points,
+                                     progress=progress).run()
+    summary["plant"] = used
+    summary["resumed"] = resumed
+    return summary

@@ -8,14 +8,12 @@ the address is ``embedded``, and calls :class:`bench.runner.CampaignRunner`.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
-from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 from calibrate.cli import add_json, emit
-from plant.errors import ConfigError, StoreError
+from plant.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -83,78 +81,18 @@ def _load_plan(args: argparse.Namespace, campaign: Any) -> Any:
     return plan
 
 
-@contextlib.contextmanager
-def _plant_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], bool, str]]:
-    """Yield ``(connect, lockstep, address)``; starts/stops an embedded server."""
-    from plant.client import PlantClient
-
-    pl = campaign.plant
-    if address == "embedded":
-        from bench.embedded import EmbeddedPlant
-
-        clock = pl.clock if pl.clock != "realtime" else "realtime"
-        with EmbeddedPlant(model=pl.model, clock=clock, seed=campaign.campaign.seed,
-                           max_speedup=pl.max_speedup, stream_hz=pl.stream_hz,
-                           watchdog_ms=pl.watchdog_ms, cal=pl.cal) as emb:
-            addr = emb.address or ""
-            yield (lambda: PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False),
-                   clock == "lockstep", addr)
-        return
-    if address.startswith("inproc"):
-        from plant.executive import Plant
-
-        plant = Plant(pl.model, seed=campaign.campaign.seed)
-        clock = address.split("://", 1)[1] if "://" in address else pl.clock
-        yield (lambda: PlantClient.connect(f"inproc://{clock}", plant=plant, timeout_s=2.0,
-                                           auto_heartbeat=False,
-                                           max_speedup=pl.max_speedup,
-                                           watchdog_s=pl.watchdog_ms / 1000.0,
-                                           stream_hz=pl.stream_hz),
-               clock == "lockstep", address)
-        return
-    yield (lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
-           pl.clock == "lockstep", address)
-
-
 def _run(args: argparse.Namespace) -> int:
-    from bench.runner import BenchSettings, CampaignRunner
-    from bench.session import BenchSession
-    from bench.store import Store
+    from bench.runner import run_campaign
     from calibrate.campaign import load_file
 
     path = Path(args.campaign)
     campaign = load_file(path)
     text = path.read_text(encoding="utf-8")
-    settings = BenchSettings.from_campaign(campaign)
     plan = _load_plan(args, campaign)  # refused here, before the plant is touched
     store_path = Path(args.store) if args.store else Path.cwd() / f"{path.stem}.db"
-    if store_path.exists() and not args.force_new:
-        store = Store.open(store_path)
-        try:
-            store.check_campaign(campaign, plan)
-        except StoreError:
-            store.close()
-            raise
-        resumed = True
-    else:
-        store = Store.create(store_path, campaign, plan, campaign_text=text,
-                             force_new=args.force_new)
-        resumed = False
-    address = args.plant or campaign.plant.address
-    with store:
-        counts = store.counts()
-        if counts["pending"] + counts["running"] == 0:
-            summary: dict[str, Any] = {"store": str(store_path), "ran": 0, "counts": counts,
-                                       "complete": True, "resumed": resumed}
-        else:
-            with _plant_link(address, campaign) as (connect, lockstep, addr), \
-                    BenchSession(connect, lockstep=lockstep) as session:
-                runner = CampaignRunner(settings, store, session,
-                                        limit_points=args.limit_points,
-                                        progress=args.progress)
-                summary = runner.run()
-            summary["plant"] = addr
-            summary["resumed"] = resumed
+    summary = run_campaign(campaign, plan, store_path, campaign_text=text,
+                           address=args.plant, limit_points=args.limit_points,
+                           force_new=args.force_new, progress=args.progress)
     c = summary["counts"]
     lines = [f"store {summary['store']}: {c['done']} done, {c['infeasible']} infeasible, "
              f"{c['unstable']} unstable, {c['failed']} failed, {c['pending']} pending "
