@@ -55,7 +55,7 @@ from bench.steady import (
     window_stats,
 )
 from bench.store import PointRecord, Store
-from plant.errors import BenchError, ConfigError, TransportError
+from plant.errors import BenchError, ConfigError, StoreError, TransportError
 
 log = logging.getLogger(__name__)
 
@@ -749,6 +749,36 @@ def run_campaign(campaign: Any, plan: Any, store_path: str | Path, *,
         The run could not go on.
     """
     p = Path(store_path)
+    with _exclusive(p):
+        return _run_locked(campaign, plan, p, campaign_text=campaign_text, address=address,
+                           limit_points=limit_points, force_new=force_new, progress=progress)
+
+
+@contextlib.contextmanager
+def _exclusive(store_path: Path) -> Iterator[None]:
+    """One bench run per store: an advisory lock on ``<store>.lock`` (released by the kernel
+    even when the run is killed)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    store_path.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = store_path.with_name(store_path.name + ".lock")
+    with open(lock_path, "a+") as fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise StoreError(f"store {store_path} is in use by another bench run") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _run_locked(campaign: Any, plan: Any, p: Path, *, campaign_text: str | None,
+                address: str | None, limit_points: int | None, force_new: bool,
+                progress: bool | None) -> dict[str, Any]:
     if p.exists() and not force_new:
         store = Store.open(p)
         try:

@@ -14,6 +14,7 @@ from bench.session import BenchSession
 from bench.store import Store
 from calibrate.campaign import loads
 from calibrate.cli import main
+from plant.errors import StoreError
 
 FAST = """
 [bench]
@@ -111,3 +112,17 @@ def test_run_refuses_another_campaign_against_existing_store(store_path, tmp_pat
     rc = main(["bench", "run", str(camp), "--store", str(store_path)])
     assert rc == 1
     assert "another campaign" in capsys.readouterr().err
+
+
+def test_second_run_on_a_store_in_use_is_refused(tmp_path):
+    import fcntl
+
+    from bench.runner import run_campaign
+
+    camp = loads(SMALL_TOML)
+    store = tmp_path / "busy.db"
+    with open(tmp_path / "busy.db.lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(StoreError, match="in use"):
+            run_campaign(camp, pd.DataFrame(), store)
+    assert not store.exists()
