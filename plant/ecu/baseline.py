@@ -17,7 +17,9 @@ full load
     full-load torque), clipped to the preset's rail limits.
 ``egr_pct``
     valve open at low and part load up to mid speed (``egr_max (1 - L/0.7) (1 - (n - n_egr)/1000)``
-    clipped to 0..egr_max), closed above; reduced where lambda would fall below 1.45.
+    clipped to 0..egr_max), closed above; reduced where lambda would fall below 1.45; where the
+    valve is open but the EGR rate stays below 0.4 x the valve position (no pressure drop to
+    drive it) the VGT is closed further (boost target raised) while lambda stays above 1.6.
 ``vgt_pct``
     set for a boost target ``1.03 + (p_fl(n) - 1.03) L^1.3`` (``p_fl`` the full-load boost curve),
     limited to ``vgt_min_pl`` .. 100 % (20 = closed).
@@ -373,7 +375,7 @@ def generate(model: str) -> dict[str, Any]:
                 soi = fl_set[i][0] + 2.0
                 vgt_lo = 20.0 if load > 0.75 else rules["vgt_min_pl"]
                 r = None
-                for _ in range(10):
+                for _ in range(30):
                     vgt, r = _vgt_for_boost(model, n, target, vgt_lo, torque=tq,
                                             fuel=None, soi=soi, rail=rail, egr=egr)
                     if r is None:
@@ -389,6 +391,10 @@ def generate(model: str) -> dict[str, Any]:
                     elif ((r["lambda"] < lam_min + 0.1 or r["t_exh_c"] > texh_lim)
                           and vgt > vgt_lo + 0.5):
                         target += 0.1  # more boost for smoke / exhaust temperature margin
+                        changed = True
+                    elif (egr > 0.0 and r["egr_rate_pct"] < 0.4 * egr and r["lambda"] > 1.6
+                          and vgt > 20.5):
+                        target += 0.05  # close the VGT a little: back-pressure drives EGR
                         changed = True
                     if r["pcp_bar"] > pcp_lim:
                         soi -= (r["pcp_bar"] - pcp_lim) / 2.0 + 0.2

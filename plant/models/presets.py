@@ -314,7 +314,7 @@ _HD: dict[str, float] = {
     "nox_n_exp": 0.3,
     "soot_c": 0.15, "soot_lam0": 0.95, "soot_lamw": 2.0, "soot_base": 0.01,
     "soot_b_egr": 3.0, "soot_c_rail": 1.5, "soot_k_soi": 0.18,
-    "pcp_c": 0.55, "pcp_k_soi": 0.06,
+    "pcp_c": 0.55, "pcp_k_soi": 0.08,
     "tau_s_texh": 4.0, "tau_s_nox": 0.25, "tau_s_soot": 0.5, "tau_s_lambda": 0.1,
     "tau_s_p": 0.01,
     # envelope (published model valid 500-2000 rpm, 1-250 mg)
