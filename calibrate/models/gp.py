@@ -12,9 +12,10 @@ Cholesky factorisation, O(n^3) once). For 4000 x 6 this takes well under two min
 cores instead of hours, and loses little: the hyperparameters of a smooth response are
 well determined by ~1000 points.
 
-Prediction of the mean uses a compiled (numba, parallel) kernel sum, about 10^5 points in a
-second against 4000 training points; the standard deviation (the latent function's, noise
-excluded: the model's own uncertainty) uses the Cholesky factor and is computed on request.
+Prediction of the mean uses a compiled (numba, parallel) kernel sum written so that it
+vectorises (an arithmetic ``exp``), about 10^5 points a second against 4000 training
+points; the standard deviation (the latent function's, noise excluded: the model's own
+uncertainty) uses the Cholesky factor and is computed on request.
 
 Leave-one-out predictions are exact in closed form for the fixed hyperparameters
 (Rasmussen & Williams 2006, eq. 5.12): ``mu_-i = y_i - alpha_i / [K^-1]_ii``.
@@ -44,41 +45,61 @@ log = logging.getLogger(__name__)
 _SQRT5 = math.sqrt(5.0)
 
 
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _expneg(q: float) -> float:  # pragma: no cover - jitted
+    """``exp(-q)`` for ``q >= 0`` in plain arithmetic, so the kernel loop vectorises.
+
+    ``exp(-q) = (exp(-q / 1024))^1024`` with a degree-7 Taylor polynomial for the small
+    argument and ten squarings: relative error below 1e-12 for ``q <= 40`` (where the
+    kernel value is above 4e-18); larger ``q`` underflow gracefully towards 0.
+    """
+    t = q * (1.0 / 1024.0)
+    e = 1.0 - t * (1.0 - t * (0.5 - t * (1.0 / 6.0 - t * (1.0 / 24.0 - t * (
+        1.0 / 120.0 - t * (1.0 / 720.0 - t / 5040.0))))))
+    for _ in range(10):
+        e = e * e
+    return e
+
+
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _row_sum(xs: np.ndarray, At: np.ndarray, alpha: np.ndarray,
+             r2: np.ndarray) -> float:  # pragma: no cover - jitted
+    d, n = At.shape
+    r2[:] = 0.0
+    for k in range(d):
+        xk = xs[k]
+        for j in range(n):
+            t = xk - At[k, j]
+            r2[j] += t * t
+    s = 0.0
+    for j in range(n):
+        q = math.sqrt(5.0 * r2[j])
+        s += alpha[j] * (1.0 + q + q * q / 3.0) * _expneg(q)
+    return s
+
+
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _matern52_mean(Xq: np.ndarray, Xt: np.ndarray, inv_ls: np.ndarray,
+def _matern52_mean(Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray,
                    alpha: np.ndarray, c: float) -> np.ndarray:  # pragma: no cover - jitted
-    m, d = Xq.shape
-    n = Xt.shape[0]
+    """``c * sum_j alpha_j k(x_i, x_j)`` for each query row; ``At`` = scaled training, (d, n)."""
+    m = Xq.shape[0]
+    n = At.shape[1]
     out = np.empty(m)
     for i in numba.prange(m):
-        s = 0.0
-        for j in range(n):
-            r2 = 0.0
-            for k in range(d):
-                t = (Xq[i, k] - Xt[j, k]) * inv_ls[k]
-                r2 += t * t
-            q = math.sqrt(5.0 * r2)
-            s += alpha[j] * (1.0 + q + q * q / 3.0) * math.exp(-q)
-        out[i] = c * s
+        r2 = np.empty(n)
+        out[i] = c * _row_sum(Xq[i] * inv_ls, At, alpha, r2)
     return out
 
 
 @numba.njit(fastmath=True, cache=True)
-def _matern52_mean_serial(Xq: np.ndarray, Xt: np.ndarray, inv_ls: np.ndarray,
+def _matern52_mean_serial(Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray,
                           alpha: np.ndarray, c: float) -> np.ndarray:  # pragma: no cover
-    m, d = Xq.shape
-    n = Xt.shape[0]
+    m = Xq.shape[0]
+    n = At.shape[1]
     out = np.empty(m)
+    r2 = np.empty(n)
     for i in range(m):
-        s = 0.0
-        for j in range(n):
-            r2 = 0.0
-            for k in range(d):
-                t = (Xq[i, k] - Xt[j, k]) * inv_ls[k]
-                r2 += t * t
-            q = math.sqrt(5.0 * r2)
-            s += alpha[j] * (1.0 + q + q * q / 3.0) * math.exp(-q)
-        out[i] = c * s
+        out[i] = c * _row_sum(Xq[i] * inv_ls, At, alpha, r2)
     return out
 
 
@@ -216,6 +237,7 @@ class GaussianProcessSurrogate(Surrogate):
                              "points with zero noise?)") from None
         self._L = L
         self._Linv = None
+        self._At = None
         self.alpha_ = linalg.cho_solve((L, True), zn, check_finite=False)
         self._kinv_diag = None
 
@@ -229,7 +251,10 @@ class GaussianProcessSurrogate(Surrogate):
         Xq = np.ascontiguousarray(Xs, dtype=float)
         n = self.Xs_.shape[0]
         kern = _matern52_mean if Xq.shape[0] * n >= _PARALLEL_MIN else _matern52_mean_serial
-        mean = kern(Xq, self.Xs_, 1.0 / self.length_scale_, self.alpha_, self.constant_)
+        inv_ls = 1.0 / self.length_scale_
+        if getattr(self, "_At", None) is None:
+            self._At = np.ascontiguousarray((self.Xs_ * inv_ls).T)
+        mean = kern(Xq, self._At, inv_ls, self.alpha_, self.constant_)
         z = self.y_mean_ + self.y_std_ * mean
         if not return_std:
             return z, None
@@ -286,4 +311,5 @@ class GaussianProcessSurrogate(Surrogate):
         self.alpha_ = np.asarray(arrays["alpha"], dtype=float)
         self._L = None
         self._Linv = None
+        self._At = None
         self._kinv_diag = None
