@@ -180,8 +180,13 @@ class PlantClient:
         """
         transport, server = _open_transport(address, key=key, plant=plant, clock=clock,
                                             server_options=server_options)
-        client = cls(transport, timeout_s=timeout_s, auto_heartbeat=auto_heartbeat,
-                     stale_after_s=stale_after_s, server=server)
+        try:
+            client = cls(transport, timeout_s=timeout_s, auto_heartbeat=auto_heartbeat,
+                         stale_after_s=stale_after_s, server=server)
+        except BaseException:
+            if server is not None:
+                server.stop()
+            raise
         try:
             client._open()
         except BaseException:
