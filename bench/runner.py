@@ -191,6 +191,9 @@ class PointExecutor:
 
     #: set-points are re-sent at least this often (sim seconds) even when unchanged
     KEEPALIVE_S = 0.5
+    #: an intermediate approach step is held until the limited channels' slopes are within
+    #: this factor of their steady-state slope tolerance
+    HOLD_SLOPE_FACTOR = 3.0
     #: a torque trim at its limit this long (sim seconds) means the torque cannot be held
     TORQUE_SATURATION_S = 1.0
 
@@ -288,11 +291,13 @@ class PointExecutor:
 
     def _hold_step(self) -> None:
         """Hold an intermediate approach step: at least ``dwell_s``, and until the limited
-        channels that have a steady-state tolerance stop moving (their slope within it), so
+        channels that have a steady-state tolerance nearly stop moving (slope within
+        :attr:`HOLD_SLOPE_FACTOR` times their tolerance), so
         that a slow channel (exhaust temperature) shows a violation before the step counts
         as safe; at most ``recover_s``."""
         watched = [c for c in self.monitor.signals if c in self.s.tolerances]
-        slope_tol = np.array([self.s.tolerances[c].slope_per_s for c in watched])
+        slope_tol = self.HOLD_SLOPE_FACTOR * np.array(
+            [self.s.tolerances[c].slope_per_s for c in watched])
         span = max(self.s.dwell_s, 0.2)
         buf: list[tuple[float, list[float]]] = []
         s = self._tick()
