@@ -149,22 +149,32 @@ def test_slices_report_the_constraint_margins(executed, small_run):
         assert f"{resp} margin/sd" in html, resp
 
 
-def test_default_paths_find_demo_run_from_notebooks_dir(small_run, tmp_path,
-                                                         tmp_path_factory):
-    """Without the variables the notebook looks for ``demo/run/`` (as ``calibrate demo``
-    writes it) from the repository root or from ``notebooks/``; else it says what to do."""
+def test_paths_relative_default_and_missing(small_run, tmp_path, tmp_path_factory):
+    """Relative ``CALIBRATE_*`` paths are found from ``notebooks/`` (Jupyter's working
+    directory) as from the repository root; without the variables the notebook opens
+    ``demo/run/`` (as ``calibrate demo`` writes it); with neither it says what to do.
+    One kernel: the paths cell is re-run in the other situations."""
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    (tmp_path / "demo").mkdir()
-    (tmp_path / "demo" / "run").symlink_to(small_run.directory, target_is_directory=True)
+    for name, target in (("runs/x", small_run.directory), ("demo/run", small_run.directory)):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).symlink_to(target, target_is_directory=True)
     (tmp_path / "notebooks").mkdir()
-    done = _execute(_upto(nb, "load"), tmp_path / "notebooks", {})
-    assert _errors(done) == []
-    text = _text(_cells(done, "paths")[0])
-    assert str(tmp_path / "demo" / "run" / "store.db") in text
-    assert "campaign 'small'" in _text(_cells(done, "load")[0])
-
     empty = tmp_path_factory.mktemp("no_demo_here")
-    failed = _execute(_upto(nb, "paths"), empty, {})
-    errors = _errors(failed)
+    sub = _upto(nb, "paths")
+    paths_src = _cells(sub, "paths")[0].source
+    sub.cells.append(nbformat.v4.new_code_cell(
+        "for _v in ('CALIBRATE_STORE', 'CALIBRATE_RESULT'):\n"
+        "    os.environ.pop(_v)\n" + paths_src, metadata={"tags": ["default"]}))
+    sub.cells.append(nbformat.v4.new_code_cell(
+        f"os.chdir({str(empty)!r})\n" + paths_src, metadata={"tags": ["missing"]}))
+    done = _execute(sub, tmp_path / "notebooks",
+                    {"CALIBRATE_STORE": "runs/x/store.db", "CALIBRATE_RESULT": "runs/x/result"})
+    text = _text(_cells(done, "paths")[0])
+    assert str(tmp_path / "runs" / "x" / "store.db") in text
+    assert str(tmp_path / "runs" / "x" / "validation") in text
+    text = _text(_cells(done, "default")[0])
+    assert str(tmp_path / "demo" / "run" / "store.db") in text
+    errors = _errors(done)
     assert len(errors) == 1 and errors[0].startswith("ConfigError")
     assert "calibrate demo" in errors[0] and "CALIBRATE_STORE" in errors[0]
+    assert _cells(done, "missing")[0].outputs[0].output_type == "error"
