@@ -105,7 +105,7 @@ def test_quality_table_shows_every_response(executed, small_run):
     html = _html(_cells(executed, "quality-table")[0])
     for resp in camp.responses.signals:
         assert f"<td>{resp}</td>" in html, resp
-    for col in ("r2", "loo_rmse", "noise_sd", "loo_pct_range", "outliers"):
+    for col in ("r2", "loo_rmse", "noise_sd", "loo_over_noise", "loo_pct_range", "outliers"):
         assert f"<th>{col}</th>" in html, col
     # the candidate scores table lists the candidate model types
     assert re.search(r"<th>(gp|poly|rbf)</th>", html)
@@ -146,7 +146,7 @@ def test_slices_report_the_constraint_margins(executed, small_run):
     camp = load_campaign(small_run.campaign)
     html = _html(_cells(executed, "slices")[0])
     for resp in camp.optimisation.constraints:
-        assert f"{resp} margin/sd" in html, resp
+        assert f"{resp} margin/LOO" in html, resp
 
 
 def test_paths_relative_default_and_missing(small_run, tmp_path, tmp_path_factory):
