@@ -339,8 +339,12 @@ class PlantClient:
             clear_overrides: bool | Iterable[str] = False,
             vehicle_speed_demand_kmh: float | None = None,
             engine_speed_rpm: float | None = None,
-            engine_torque_nm: float | None = None) -> dict[str, Any]:
+            engine_torque_nm: float | None = None, wait: bool = True) -> dict[str, Any]:
         """Send set-points (the keywords of ``Plant.set_inputs``).
+
+        ``wait=False`` sends without waiting for the reply (returns ``{}``; a refusal is then
+        only visible in the stream's state and the server's counters) - for a real-time loop
+        that must not block on the link.
 
         Returns
         -------
@@ -360,6 +364,10 @@ class PlantClient:
                             overrides=overrides, clear_overrides=clear_overrides,
                             vehicle_speed_demand_kmh=vehicle_speed_demand_kmh,
                             engine_speed_rpm=engine_speed_rpm, engine_torque_nm=engine_torque_nm)
+        if not wait:
+            self._raise_background()
+            self.transport.send(sp)
+            return {}
         return dict(self._call(sp).body or {})
 
     @staticmethod

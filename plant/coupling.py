@@ -25,7 +25,8 @@ vehicle-part n-alpha mode); the driver's pedal goes to the engine's ECU.
 :class:`EngineCoupling` is the vehicle side. It is a :class:`plant.client.PlantClient` of the
 engine server: against a ``lockstep`` engine every exchange is SETPOINT + STEP(link period)
 (deterministic co-simulation; the two plants advance in turns); against a ``realtime`` or
-``fast`` engine it sends the SETPOINT and uses the newest streamed sample.
+``fast`` engine it sends the SETPOINT (without waiting for the reply, so the vehicle's
+real-time loop never blocks on the link) and uses the newest streamed sample.
 """
 
 from __future__ import annotations
@@ -171,8 +172,8 @@ class EngineCoupling:
                 extra = dict(pedal_pct=pedal, **sp) if self._armed else {}
                 m = self.client.step(self.engine_steps, **extra)
             else:
-                if self._armed:
-                    self.client.set(pedal_pct=pedal, **sp)
+                if self._armed:  # do not block the real-time loop on the reply
+                    self.client.set(pedal_pct=pedal, wait=False, **sp)
                 m = self.client.latest()
         except RemoteError as exc:
             raise TransportError(f"engine refused the coupling set-point: {exc}") from exc

@@ -43,6 +43,9 @@ def test_arm_set_and_stream_reflects_it(fast_server):
         assert m.state == P.State.ARMED and m.values["torque_nm"] > 100
         assert _setpoint_calls(plant)[-1][1]["dyno_mode"] == "speed"
         assert c.set(torque_demand_nm=900.0)["clamped"] == ["torque_nm"]
+        assert c.set(torque_demand_nm=33.0, wait=False) == {}  # fire and forget
+        c.wait_for(lambda m: m.revision >= 3, 3.0)
+        assert plant.inputs["torque_demand_nm"] == 33.0
         st = c.status()
         assert st["state"] == "armed" and st["watchdog"]["basis"] == "sim"
         assert st["stats"]["pacing"]["mode"] == "fast"
