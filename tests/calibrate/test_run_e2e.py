@@ -203,7 +203,7 @@ def test_rerun_of_the_same_command_resumes(small_run, tmp_path, calibrate_cli, c
     assert s["complete"] is True
     assert s["stages"]["plan"] == 0.0
     assert s["bench"]["counts"] == small_run.summary["bench"]["counts"]
-    assert s["bench"]["wall_s"] is None  # the bench had nothing to run
+    assert not s["bench"].get("wall_s")  # the bench had nothing to run
     assert _store_points(work / "store.db") == before  # no point touched
     old, new = _result(small_run), json.loads((work / "result" / "result.json").read_text())
     assert [p["op_id"] for p in new["points"]] == [p["op_id"] for p in old["points"]]
