@@ -192,6 +192,7 @@ class OperatingPointController:
                 raise ConfigError(f"{f!r} is not a factor of this campaign; factors: "
                                   f"{', '.join(self.factors)}", key=f)
             self.ramps[f].set_target(float(v))
+        self.saturated_since = None  # a new setting: the torque hold gets a fresh chance
 
     def hold_fuel(self, fuel_mg: float) -> None:
         """Fuel hold: stop the torque trim and hold ``fuel_mg`` as an override."""

@@ -194,6 +194,8 @@ class PointExecutor:
     #: an intermediate approach step is held until the limited channels' slopes are within
     #: this factor of their steady-state slope tolerance
     HOLD_SLOPE_FACTOR = 3.0
+    #: the torque must be back within its tolerance this long for a step back to count
+    RECOVER_TORQUE_S = 0.3
     #: a torque trim at its limit this long (sim seconds) means the torque cannot be held
     TORQUE_SATURATION_S = 1.0
 
@@ -210,6 +212,7 @@ class PointExecutor:
         self._sample: Sample | None = None
         self._initialised = False
         self._base: dict[str, float] | None = None
+        self._last_done = False
         self.sim_time_s = 0.0
         #: sim time the bench spent on the plant (sum over links)
         self.sim_elapsed_s = 0.0
@@ -319,13 +322,24 @@ class PointExecutor:
 
     def _recover(self) -> bool:
         """Wait until latched soft levels can be reset (channel back inside by the
-        hysteresis); latched warnings are reset where possible but never waited for."""
+        hysteresis) and the torque hold is satisfied again (for ``RECOVER_TORQUE_S``);
+        latched warnings are reset where possible but never waited for. False when that
+        does not happen within ``recover_s``."""
         s = self._tick()
         t_end = s.time_s + self.s.recover_s
-        while not self.monitor.reset(s.time_s, ("soft",)):
+        t_ok: float | None = None
+        while True:
+            limits_ok = self.monitor.reset(s.time_s, ("soft",))
+            if limits_ok and self.ctrl.torque_ok(s.values) is None:
+                t_ok = s.time_s if t_ok is None else t_ok
+                if s.time_s - t_ok >= self.RECOVER_TORQUE_S:
+                    break
+            else:
+                t_ok = None
             if s.time_s > t_end:
                 return False
             s = self._tick()
+        self.ctrl.saturated_since = None
         self.monitor.reset(s.time_s, ("warn",))
         return True
 
@@ -480,14 +494,21 @@ class PointExecutor:
             if self.current_op != (speed, torque):
                 self._move_op(speed, torque)
             evidence["op_reached_s"] = self.sim_time_s - t0
+            base = {f: (self._base or self.s.nominal)[f] for f in self.s.factors}
+            if not self._last_done:
+                # after an infeasible / unstable / failed point the setting in force is at a
+                # limit: approach the next point from the operating point's base instead
+                self.ctrl.set_factors(base)
+                self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
+                           "return to the base setting")
             start = dict(self.ctrl.applied)
-            start = {f: start.get(f, (self._base or self.s.nominal)[f])
-                     for f in self.s.factors}
+            start = {f: start.get(f, base[f]) for f in self.s.factors}
             search = ApproachSearch(start, target, first_step=1.0 / self.s.approach_steps,
                                     max_attempts=self.s.max_attempts)
             if not self._recover():
                 return self._record(pid, "infeasible", t0, evidence, boundary=start,
-                                    reason="soft limit already violated at the start setting")
+                                    reason="soft limit or torque hold already violated at "
+                                           "the start setting")
             while True:
                 self._soft_armed = True
                 try:
@@ -541,8 +562,11 @@ class PointExecutor:
                 boundary: Mapping[str, float] | None = None, reason: str = "",
                 means: Mapping[str, float] | None = None,
                 spreads: Mapping[str, float] | None = None) -> PointRecord:
+        self._last_done = status == "done"
         evidence["limits_max_beyond_s"] = {k: v for k, v in self.monitor.max_beyond_s.items()
                                            if v > 0}
+        for k in self.monitor.max_beyond_s:  # per point
+            self.monitor.max_beyond_s[k] = 0.0
         return PointRecord(
             point_id=pid, status=status, applied=dict(self.ctrl.applied),
             boundary=dict(boundary) if boundary is not None else None, reason=reason,

@@ -366,6 +366,9 @@ class BenchSession:
             if pending is None:
                 merged = dict(setpoints)
             else:
+                if setpoints.get("clear_overrides") is True:
+                    # a clear supersedes overrides not sent yet
+                    pending = {k: v for k, v in pending.items() if k != "overrides"}
                 merged = {**pending, **setpoints}
                 if pending.get("clear_overrides") and not setpoints.get("clear_overrides"):
                     merged["clear_overrides"] = pending["clear_overrides"]

@@ -119,3 +119,52 @@ def test_link_loss_mid_point_retried_after_reconnect(tmp_path, no_thread_leak):
     finally:
         for s in servers:
             s.stop()
+
+
+class _SlowClient:
+    """Records set-points; the first set blocks until released (a slow link)."""
+
+    def __init__(self):
+        import threading
+
+        self.sets = []
+        self.gate = threading.Event()
+        self.info = {}
+
+    def arm(self):
+        pass
+
+    def disarm(self):
+        pass
+
+    def status(self):
+        return {"state": "armed"}
+
+    def heartbeat(self):
+        pass
+
+    def subscribe(self, cb):
+        return None
+
+    def close(self):
+        pass
+
+    def set(self, **sp):
+        self.gate.wait(5)
+        self.sets.append(sp)
+
+
+def test_sender_merges_pending_setpoints_latest_wins(no_thread_leak):
+    client = _SlowClient()
+    with BenchSession(lambda: client, heartbeat_s=0.05) as s:
+        s.send(torque_demand_nm=10.0)  # taken by the sender thread, blocked in set()
+        time.sleep(0.05)
+        s.send(torque_demand_nm=20.0, overrides={"soi_deg": 1.0})
+        s.send(clear_overrides=True)  # supersedes the pending override
+        s.send(torque_demand_nm=30.0, overrides={"egr_pct": 5.0})
+        client.gate.set()
+        s.flush()
+    assert client.sets[0] == {"torque_demand_nm": 10.0}
+    assert client.sets[1] == {"torque_demand_nm": 30.0, "clear_overrides": True,
+                              "overrides": {"egr_pct": 5.0}}
+    assert s.coalesced == 2
