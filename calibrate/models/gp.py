@@ -126,7 +126,7 @@ class GaussianProcessSurrogate(Surrogate):
     ----------
     n_restarts : int, default 2
         Extra random restarts of the marginal-likelihood optimiser.
-    max_hyper_points : int, default 900
+    max_hyper_points : int, default 800
         Above this many points the hyperparameters are fitted on a seeded subset of this size
         (see the module notes); the model is then conditioned on all points.
     normalize_y : bool, default True
@@ -158,7 +158,7 @@ class GaussianProcessSurrogate(Surrogate):
 
     kind = "gp"
 
-    def __init__(self, n_restarts: int = 2, max_hyper_points: int = 900,
+    def __init__(self, n_restarts: int = 2, max_hyper_points: int = 800,
                  normalize_y: bool = True, noise_bounds: Sequence[float] = (1e-9, 1.0),
                  length_scale_bounds: Sequence[float] = (1e-2, 1e3), random_state: int = 0,
                  transform: str = "none",

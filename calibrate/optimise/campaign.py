@@ -34,8 +34,14 @@ def _table_curve(c: Any, value: float | np.ndarray, side: str) -> float | np.nda
 
 
 def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
-                   use_feasibility: bool = True) -> list[PointProblem]:
-    """One :class:`PointProblem` per operating point of ``fitted`` (see the module notes)."""
+                   use_feasibility: bool = True,
+                   backoff: Mapping[Any, Mapping[str, float]] | None = None
+                   ) -> list[PointProblem]:
+    """One :class:`PointProblem` per operating point of ``fitted`` (see the module notes).
+
+    ``backoff`` tightens limits per point: ``{op_id: {response: amount}}`` (subtracted from a
+    ``max``, added to a ``min``).
+    """
     opt = campaign.optimisation
     factors = list(fitted.factors)
     missing = [f for f in factors if f not in campaign.factors]
@@ -109,11 +115,15 @@ def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
                 return clf.constraint(full)
 
             boundaries["feasibility"] = feas
+        lim_op = dict(limits)
+        for name, amount in (backoff or {}).get(op, {}).items():
+            a, b = lim_op.get(name, (None, None))
+            lim_op[name] = (None if a is None else a + amount, None if b is None else b - amount)
         problems.append(PointProblem(
             factors=factors, lower=lo, upper=hi,
             predict=fitted.point_predictor(op, sorted(needed | ({"nox_g_h"} & set(
                 fitted.responses)))),
-            objective=opt.objective, limits=limits, margin_sigma=opt.margin_sigma,
+            objective=opt.objective, limits=lim_op, margin_sigma=opt.margin_sigma,
             linear=linear, boundaries=boundaries, label=label))
     return problems
 
@@ -146,8 +156,13 @@ class CampaignOptimum:
 
 def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
                       pareto_trade: str = "nox_g_h", seed: int | None = None,
-                      maps: bool = True) -> CampaignOptimum:
+                      maps: bool = True,
+                      backoff: Mapping[Any, Mapping[str, float]] | None = None,
+                      budget_backoff: Mapping[str, float] | None = None) -> CampaignOptimum:
     """Optimise the campaign's cycle, trace Pareto fronts and fill the maps.
+
+    ``backoff`` (per point and response) and ``budget_backoff`` (per budget) tighten the
+    campaign's limits and budgets, e.g. from validation measurements.
 
     Raises
     ------
@@ -158,10 +173,11 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
     """
     opt = campaign.optimisation
     seed = campaign.campaign.seed if seed is None else seed
-    problems = build_problems(fitted, campaign)
+    problems = build_problems(fitted, campaign, backoff=backoff)
     ops = fitted.operating_points
+    budget = {k: v - (budget_backoff or {}).get(k, 0.0) for k, v in opt.budget.items()}
     cp = CycleProblem(points=problems, weights=ops["weight"].to_numpy(float),
-                      objective=opt.objective, budget=dict(opt.budget),
+                      objective=opt.objective, budget=budget,
                       smoothness=opt.smoothness,
                       positions=ops[["speed_rpm", "torque_nm"]].to_numpy(float),
                       margin_sigma=opt.margin_sigma)
@@ -223,26 +239,72 @@ class ValidationRound:
     predicted : dict
         Weighted totals predicted by the models at the round's optimum.
     measured : dict
-        Weighted totals measured at the round's optimum.
+        Weighted totals measured at the round's optimum (empty when not measured).
+    violations : list of str
+        Limits / budgets the measurement of the optimum violated.
     """
 
     round: int
     points_used: int
     predicted: dict[str, float]
     measured: dict[str, float]
+    violations: list[str] = field(default_factory=list)
+
+    @property
+    def validated(self) -> bool:
+        """Measured, and nothing violated."""
+        return bool(self.measured) and not self.violations
+
+
+def _violations(campaign: Any, meas: pd.DataFrame, w: np.ndarray,
+                excess: dict[Any, dict[str, float]] | None = None,
+                budget_excess: dict[str, float] | None = None
+                ) -> tuple[dict[str, float], list[str]]:
+    opt = campaign.optimisation
+    totals: dict[str, float] = {}
+    bad: list[str] = []
+    excess = {} if excess is None else excess
+    budget_excess = {} if budget_excess is None else budget_excess
+    if "status" in meas.columns:
+        bad += [f"op {o}: not measurable" for o, st in zip(meas["op_id"], meas["status"],
+                                                          strict=True) if st != "done"]
+    for name in {opt.objective, *opt.constraints, *opt.budget}:
+        if name in meas.columns:
+            totals[name] = float(np.nansum(w * meas[name].to_numpy(float)))
+    for name, lim in opt.constraints.items():
+        if name not in meas.columns:
+            continue
+        for o, v in zip(meas["op_id"], meas[name].to_numpy(float), strict=True):
+            over = 0.0
+            if lim.max is not None and not v <= lim.max:
+                over = v - lim.max
+            elif lim.min is not None and not v >= lim.min:
+                over = lim.min - v
+            if over > 0:
+                bad.append(f"op {o}: {name} = {v:.4g}")
+                excess.setdefault(o, {})[name] = over
+    for name, b in opt.budget.items():
+        if name in totals and not totals[name] <= b:
+            bad.append(f"budget {name}: {totals[name]:.4g} > {b:g}")
+            budget_excess[name] = totals[name] - b
+    return totals, bad
 
 
 def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *,
-                             rounds: int = 2, fit: Any = None, pareto: bool = False,
+                             rounds: int = 3, fit: Any = None, pareto: bool = False,
                              maps: bool = True, operating_points: pd.DataFrame | None = None
                              ) -> tuple[CampaignOptimum, pd.DataFrame, list[ValidationRound]]:
     """Optimise, measure the optimum, add it to the data, refit and optimise again.
 
-    The classic model-based calibration loop with validation points: each round's optimum
-    settings are measured (``measure(settings) -> frame`` with the measurements frame's
-    columns, one row per operating point), appended to the data, and the models refitted, so
-    the models become exact where it matters. ``rounds`` is the number of validation rounds
-    (0 = plain fit and optimise).
+    The model-based calibration loop with validation points: each round fits the models,
+    optimises, and measures the optimum settings (``measure(settings) -> frame`` with the
+    measurements frame's columns, one row per operating point). When the measurement meets
+    every ``[optimisation]`` limit and budget the optimum is validated and returned; else the
+    measurements are added to the data (the models become exact where it matters) and the
+    next round starts with the violated limits / budgets backed off by the measured excess
+    (accumulated, plus 0.2 % of the limit), a constraint back-off as on a real bench. After
+    ``rounds`` measured rounds without success the last optimum is returned (its violations
+    are in the history). ``rounds = 0``: fit and optimise only.
 
     Parameters
     ----------
@@ -252,6 +314,8 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
     measure : callable
         ``measure(settings DataFrame) -> DataFrame`` (settings: ``op_id``, ``speed_rpm``,
         ``torque_nm`` and the factors).
+    rounds : int
+        Maximum number of validation measurements.
     fit : callable, optional
         ``fit(frame) -> FittedSet`` (default: :func:`~calibrate.fitting.fit_responses` with the
         campaign's responses, transforms, model settings and factor bounds).
@@ -262,9 +326,9 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
     Returns
     -------
     optimum : CampaignOptimum
-        Of the last round.
+        Of the last round (maps and Pareto fronts computed for it when asked).
     data : DataFrame
-        All measurements, validation points included.
+        The measurements the last round's models were fitted on.
     history : list of ValidationRound
     """
     from calibrate.fitting import fit_responses
@@ -285,25 +349,40 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
                                for f in factors}, seed=campaign.campaign.seed, kfold=False)
     data = frame.copy()
     history: list[ValidationRound] = []
-    for k in range(rounds + 1):
+    backoff: dict[Any, dict[str, float]] = {}
+    budget_backoff: dict[str, float] = {}
+    k = 0
+    while True:
         fitted = fit(data)
-        if ops is None:
-            ops = fitted.operating_points
-        last = k == rounds
-        opt = optimise_campaign(fitted, campaign, pareto=pareto and last, maps=maps and last)
+        opt = optimise_campaign(fitted, campaign, pareto=False, maps=False, backoff=backoff,
+                                budget_backoff=budget_backoff)
         n_used = int((data["status"] == "done").sum()) if "status" in data.columns else len(data)
-        if last:
-            history.append(ValidationRound(k, n_used, dict(opt.cycle.totals), {}))
-            return opt, data, history
-        meas = measure(opt.settings[["op_id", "speed_rpm", "torque_nm", *factors]])
-        w = opt.settings["weight"].to_numpy(float)
-        measured = {}
-        for name in opt.cycle.totals:
-            if name in meas.columns:
-                measured[name] = float(np.nansum(w * meas[name].to_numpy(float)))
-        history.append(ValidationRound(k, n_used, dict(opt.cycle.totals), measured))
+        rec = ValidationRound(k, n_used, dict(opt.cycle.totals), {})
+        history.append(rec)
+        if k < rounds:
+            meas = measure(opt.settings[["op_id", "speed_rpm", "torque_nm", *factors]])
+            w = opt.settings["weight"].to_numpy(float)
+            excess: dict[Any, dict[str, float]] = {}
+            bexcess: dict[str, float] = {}
+            rec.measured, rec.violations = _violations(campaign, meas, w, excess, bexcess)
+            cons = campaign.optimisation.constraints
+            for o, per in excess.items():
+                for name, over in per.items():
+                    ref = abs(cons[name].max if cons[name].max is not None else cons[name].min)
+                    backoff.setdefault(o, {})[name] = (backoff.get(o, {}).get(name, 0.0) + over
+                                                       + 0.002 * ref)
+            for name, over in bexcess.items():
+                budget_backoff[name] = (budget_backoff.get(name, 0.0) + over
+                                        + 0.002 * abs(campaign.optimisation.budget[name]))
+            log.info("validation round %d: %s", k, rec.violations or "validated")
+        if k >= rounds or rec.validated:
+            break
         next_id = int(data["point_id"].max()) + 1 if "point_id" in data.columns else len(data)
         meas = meas.copy()
         meas["point_id"] = np.arange(next_id, next_id + len(meas))
         data = pd.concat([data, meas], ignore_index=True)
-    raise OptimisationError("no optimisation round ran")  # pragma: no cover - rounds >= 0
+        k += 1
+    if pareto or maps:
+        opt = optimise_campaign(fitted, campaign, pareto=pareto, maps=maps, backoff=backoff,
+                                budget_backoff=budget_backoff)
+    return opt, data, history

@@ -3,8 +3,9 @@
 For the reference campaign (8 weighted operating points x 30-point local LHS over soi, rail,
 EGR and VGT) the plan points are measured noise-free with ``plant.steady_state``, models are
 fitted and the weighted cycle optimised (NOx budget, per-point soot / exhaust temperature /
-peak pressure limits), with validation rounds (each round's optimum is measured and added to
-the data, as on a real bench). The chosen settings, evaluated with ``steady_state``, must come
+peak pressure limits), with validation rounds as on a real bench (each round's optimum is
+measured; if it violates a limit or the budget the measurements are added to the data and the
+models refitted, up to three rounds). The chosen settings, evaluated with ``steady_state``, must come
 within 1 % of the weighted fuel of a dense grid search's optimum on ``steady_state`` itself at
 the same NOx budget, with no limit violated.
 
@@ -138,8 +139,10 @@ def test_toolkit_cycle_optimum_within_1pct_of_dense_search(reference, record_pro
     gap = 100.0 * (fuel / dense.objective - 1.0)
     record_property("ground_truth_gap_pct", gap)
     record_property("points_used", history[-1].points_used)
-    assert history[-1].points_used == len(plan.points) + VALIDATION_ROUNDS * len(w)
+    assert len(history) <= VALIDATION_ROUNDS + 1
+    assert history[-1].points_used == len(plan.points) + (len(history) - 1) * len(w)
     assert len(data) == history[-1].points_used
+    assert history[-1].validated, history[-1].violations
     # the settings respect the factor bounds and the campaign's linear constraint
     for f in factors:
         assert (opt.settings[f] >= camp.factors[f].low - 1e-9).all()
