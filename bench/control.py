@@ -146,6 +146,7 @@ class OperatingPointController:
         self.ramps: dict[str, Ramp] = {f: Ramp(settings.rate(f)) for f in self.factors}
         self.fuel_ramp = Ramp(settings.rate("fuel_mg"))
         self.trim = 0.0
+        self._trim_safe = 0.0
         #: sim time since which the torque trim is at its limit with the torque off target
         self.saturated_since: float | None = None
         self.trimming = settings.hold == "torque" and "fuel_mg" not in self.factors
@@ -178,7 +179,7 @@ class OperatingPointController:
         get("speed_rpm").clamp(speed_rpm)
         self.speed.set_target(float(speed_rpm))
         self.torque_target = float(torque_nm)
-        self.trim = 0.0
+        self.trim = self._trim_safe = 0.0
         self.torque.set_target(float(torque_nm))
         self.trimming = self.settings.hold == "torque" and "fuel_mg" not in self.factors
         if self.settings.hold == "fuel" and "fuel_mg" not in self.factors:
@@ -193,6 +194,18 @@ class OperatingPointController:
                                   f"{', '.join(self.factors)}", key=f)
             self.ramps[f].set_target(float(v))
         self.saturated_since = None  # a new setting: the torque hold gets a fresh chance
+
+    def mark_safe(self) -> None:
+        """Remember the torque trim of the setting just confirmed safe."""
+        self._trim_safe = self.trim
+
+    def restore_safe_trim(self) -> None:
+        """Put the torque trim back to its value at the last safe setting (anti-windup when
+        stepping back from a setting where the torque could not be held)."""
+        self.trim = self._trim_safe
+        if self.torque_target is not None:
+            self.torque.set_target(self.torque_target + self.trim)
+        self.saturated_since = None
 
     def hold_fuel(self, fuel_mg: float) -> None:
         """Fuel hold: stop the torque trim and hold ``fuel_mg`` as an override."""

@@ -295,7 +295,7 @@ class PointExecutor:
     def _hold_step(self) -> None:
         """Hold an intermediate approach step: at least ``dwell_s``, and until the limited
         channels that have a steady-state tolerance nearly stop moving (slope within
-        :attr:`HOLD_SLOPE_FACTOR` times their tolerance), so
+        :attr:`HOLD_SLOPE_FACTOR` times their tolerance) and the torque hold is satisfied, so
         that a slow channel (exhaust temperature) shows a violation before the step counts
         as safe; at most ``recover_s``."""
         watched = [c for c in self.monitor.signals if c in self.s.tolerances]
@@ -311,9 +311,12 @@ class PointExecutor:
                 while buf and buf[0][0] < s.time_s - span:
                     buf.pop(0)
             if s.time_s - t0 >= self.s.dwell_s:
-                if not watched or s.time_s - t0 > self.s.recover_s:
+                if s.time_s - t0 > self.s.recover_s:
                     return
-                if len(buf) >= 3:
+                torque_ok = self.ctrl.torque_ok(s.values) is None
+                if torque_ok and not watched:
+                    return
+                if torque_ok and len(buf) >= 3:
                     _, slope = window_stats(np.array([b[0] for b in buf]),
                                             np.array([b[1] for b in buf]))
                     if np.all(np.abs(slope) <= slope_tol):
@@ -414,6 +417,7 @@ class PointExecutor:
                 break
             self._hold_step()
             search.confirm_safe()
+            self.ctrl.mark_safe()
 
     def _steady(self) -> SteadyResult:
         det = SteadyStateDetector(self.s.tolerances, settle_s=self.s.settle_s,
@@ -509,6 +513,7 @@ class PointExecutor:
                 return self._record(pid, "infeasible", t0, evidence, boundary=start,
                                     reason="soft limit or torque hold already violated at "
                                            "the start setting")
+            self.ctrl.mark_safe()
             while True:
                 self._soft_armed = True
                 try:
@@ -519,6 +524,8 @@ class PointExecutor:
                 except _SoftLimit as exc:
                     self._soft_armed = False
                     back = search.violation()
+                    if str(exc) == "torque_nm:hold":
+                        self.ctrl.restore_safe_trim()  # no wound-up trim into the step back
                     evidence.setdefault("violations", []).append(
                         {"time_s": self.sim_time_s, "limits": str(exc), "lam": search.lam})
                     self.ctrl.set_factors(back)
