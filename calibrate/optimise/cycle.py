@@ -269,7 +269,7 @@ def _solve_points(joint: _Joint, mu: float, prev: list[PointResult | None], star
 
 
 def optimise_cycle(problem: CycleProblem, *, starts: int = 4, seed: int = 0,
-                   bisection_steps: int = 14, maxiter: int = 300) -> CycleResult:
+                   bisection_steps: int = 8, maxiter: int = 300) -> CycleResult:
     """Solve a :class:`CycleProblem` (see the module notes for the method).
 
     Raises
