@@ -218,6 +218,11 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
 def _map_shape(campaign: Any) -> dict[str, Mapping[str, Any]]:
     m = campaign.maps
     out: dict[str, Mapping[str, Any]] = {}
+    for key, table in (("gradient_limits", m.gradient_limits), ("monotonic", m.monotonic)):
+        unknown = sorted(set(table) - set(campaign.factors))
+        if unknown:
+            raise ConfigError(f"maps.{key}: {', '.join(unknown)} not a factor "
+                              f"(factors: {', '.join(campaign.factors)})", key=f"maps.{key}")
     if m.gradient_limits:
         out["gradient_limits"] = {k: (v.get("speed_rpm"), v.get("torque_nm"))
                                   for k, v in m.gradient_limits.items()}
