@@ -4,10 +4,11 @@ For the reference campaign (8 weighted operating points x 30-point local LHS ove
 EGR and VGT) the plan points are measured noise-free with ``plant.steady_state``, models are
 fitted and the weighted cycle optimised (NOx budget, per-point soot / exhaust temperature /
 peak pressure limits), with validation rounds as on a real bench (each round's optimum is
-measured; if it violates a limit or the budget the measurements are added to the data and the
-models refitted, up to three rounds). The chosen settings, evaluated with ``steady_state``, must come
-within 1 % of the weighted fuel of a dense grid search's optimum on ``steady_state`` itself at
-the same NOx budget, with no limit violated.
+measured; if it violates a limit or the budget the measurements are added to the data, the
+violated constraints backed off and the models refitted, up to three rounds). The chosen
+settings, evaluated with ``steady_state``, must come within 1 % of the weighted fuel of a
+dense grid search's optimum on ``steady_state`` itself at the same NOx budget, with no limit
+violated.
 
 The budget is placed halfway between the least weighted NOx the limits allow and the weighted
 NOx of the unconstrained fuel optimum (both from the dense search), so it binds whatever the
