@@ -56,7 +56,7 @@ class PlantSection(_Section):
     clock: Literal["realtime", "fast", "lockstep"] = "fast"
     cal: str | None = None
     # the embedded plant server (address "embedded") only:
-    max_speedup: Finite = Field(default=60.0, ge=0)
+    max_speedup: Finite = Field(default=100.0, ge=0)
     stream_hz: Finite = Field(default=20.0, gt=0, le=1000)
     watchdog_ms: Finite = Field(default=5000.0, ge=100, le=5000)
 
