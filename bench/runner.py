@@ -539,7 +539,9 @@ class PointExecutor:
                         self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
                                    "step back")
                         recovered = self._recover()
-                    if not recovered:
+                    if recovered:
+                        self.ctrl.mark_safe()
+                    else:
                         self.go_safe()
                         return self._record(
                             pid, "infeasible", t0, evidence, boundary=search.boundary,
