@@ -10,7 +10,8 @@ than ``max_hyper_points`` points the hyperparameters are fitted on a seeded rand
 that size; the model is then conditioned once on *all* points with the kernel fixed (one
 Cholesky factorisation, O(n^3) once). For 4000 x 6 this takes well under two minutes on two
 cores instead of hours, and loses little: the hyperparameters of a smooth response are
-well determined by ~1000 points.
+well determined by ~1000 points. The restarts run on a nested subset of 250 points first;
+the optimum found there starts a single run on the full subset (coarse to fine).
 
 Prediction of the mean uses a compiled (numba, parallel) kernel sum written so that it
 vectorises (an arithmetic ``exp``), about 10^5 points a second against 4000 training
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -110,6 +112,8 @@ _PARALLEL_MIN = 200_000
 _LINV_MAX = 3000
 #: hyperparameter fits on at most this many points use a single BLAS thread
 _SMALL_FIT = 400
+#: hyperparameter subsets larger than twice this start with restarts on this many points
+_COARSE_POINTS = 250
 
 
 def matern52(A: np.ndarray, B: np.ndarray, length_scale: np.ndarray,
@@ -179,8 +183,6 @@ class GaussianProcessSurrogate(Surrogate):
         return max(5, d + 2)
 
     def _fit(self, Xs: np.ndarray, z: np.ndarray) -> None:
-        import warnings
-
         n, d = Xs.shape
         if self.normalize_y:
             mu = float(z.mean())
@@ -191,8 +193,8 @@ class GaussianProcessSurrogate(Surrogate):
         zn = (z - mu) / sd
         if self.max_hyper_points < 10:
             raise ModelError(f"max_hyper_points must be at least 10, got {self.max_hyper_points}")
+        rng = np.random.default_rng(self.random_state)
         if n > self.max_hyper_points:
-            rng = np.random.default_rng(self.random_state)
             idx = np.sort(rng.choice(n, int(self.max_hyper_points), replace=False))
         else:
             idx = np.arange(n)
@@ -200,14 +202,14 @@ class GaussianProcessSurrogate(Surrogate):
                   * Matern(length_scale=np.full(d, 0.5),
                            length_scale_bounds=tuple(self.length_scale_bounds), nu=2.5)
                   + WhiteKernel(1e-4, tuple(self.noise_bounds)))
-        gpr = GaussianProcessRegressor(kernel=kernel, normalize_y=False,
-                                       n_restarts_optimizer=int(self.n_restarts),
-                                       random_state=int(self.random_state), alpha=1e-10)
-        # small problems run faster on one BLAS thread (no thread start-up / spinning)
-        limit = 1 if idx.size <= _SMALL_FIT else None
-        with warnings.catch_warnings(), threadpool_limits(limits=limit, user_api="blas"):
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            gpr.fit(Xs[idx], zn[idx])
+        restarts = int(self.n_restarts)
+        if idx.size > 2 * _COARSE_POINTS:
+            # coarse to fine: the restarts on a small nested subset, then one run on the
+            # full subset started from the coarse optimum
+            coarse = np.sort(rng.choice(idx, _COARSE_POINTS, replace=False))
+            kernel = self._ml_fit(kernel, Xs[coarse], zn[coarse], restarts).kernel_
+            restarts = 0
+        gpr = self._ml_fit(kernel, Xs[idx], zn[idx], restarts)
         k = gpr.kernel_
         self.constant_ = float(k.k1.k1.constant_value)
         self.length_scale_ = np.atleast_1d(np.asarray(k.k1.k2.length_scale, dtype=float))
@@ -222,6 +224,19 @@ class GaussianProcessSurrogate(Surrogate):
         self._condition(zn)
         log.debug("GP fitted on %d points (%d for hyperparameters): ls=%s noise=%.3g",
                   n, idx.size, np.round(self.length_scale_, 3), self.noise_)
+
+    def _ml_fit(self, kernel: Any, X: np.ndarray, z: np.ndarray,
+                restarts: int) -> GaussianProcessRegressor:
+        """Maximum-marginal-likelihood fit of the kernel hyperparameters."""
+        gpr = GaussianProcessRegressor(kernel=kernel, normalize_y=False,
+                                       n_restarts_optimizer=restarts,
+                                       random_state=int(self.random_state), alpha=1e-10)
+        # small problems run faster on one BLAS thread (no thread start-up / spinning)
+        limit = 1 if X.shape[0] <= _SMALL_FIT else None
+        with warnings.catch_warnings(), threadpool_limits(limits=limit, user_api="blas"):
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gpr.fit(X, z)
+        return gpr
 
     def _kernel_train(self) -> np.ndarray:
         K = matern52(self.Xs_, self.Xs_, self.length_scale_, self.constant_)
