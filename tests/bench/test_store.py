@@ -167,3 +167,19 @@ def test_rollback_leaves_no_half_written_point(tmp_path, small_campaign):
     con = sqlite3.connect(tmp_path / "s.db")
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     con.close()
+
+
+def test_schema_version_and_empty_export_refused(tmp_path, small_campaign):
+    from bench.mdf import export_mdf
+
+    path = tmp_path / "s.db"
+    _make(tmp_path, small_campaign).close()
+    with Store.open(path, readonly=True) as st, pytest.raises(StoreError, match="no traces"):
+        export_mdf(st, tmp_path / "x.mf4")
+    assert not (tmp_path / "x.mf4").exists()
+    con = sqlite3.connect(path)
+    con.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+    with pytest.raises(StoreError, match="schema version 99"):
+        Store.open(path)
