@@ -24,13 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from matplotlib.figure import Figure
+from matplotlib.figure import Figure  # figures without pyplot: no backend, no global state
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +54,9 @@ def fig_design(points: pd.DataFrame, factors: Sequence[str],
     """
     units = units or {}
     k = len(factors)
-    fig, axes = plt.subplots(max(k - 1, 1), max(k - 1, 1), figsize=(2.6 * max(k - 1, 1) + 1,
-                                                                      2.6 * max(k - 1, 1) + 1),
-                             squeeze=False)
+    m = max(k - 1, 1)
+    fig = Figure(figsize=(2.6 * m + 1, 2.6 * m + 1))
+    axes = fig.subplots(m, m, squeeze=False)
     status = points["status"] if "status" in points else pd.Series("done", index=points.index)
     for i in range(1, k):
         for j in range(k - 1):
@@ -92,7 +88,8 @@ def fig_measured_vs_predicted(measured: np.ndarray, predicted: np.ndarray, loo: 
                               name: str, unit: str = "", stats: Mapping[str, float] | None = None
                               ) -> Figure:
     """Measured against predicted (fit and leave-one-out) for one response."""
-    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    fig = Figure(figsize=(4.6, 4.2))
+    ax = fig.subplots()
     ax.scatter(measured, predicted, s=12, label="fit", alpha=0.8)
     if loo is not None:
         ax.scatter(measured, loo, s=10, marker="x", label="leave-one-out", alpha=0.7)
@@ -128,9 +125,8 @@ def fig_slices(predict: Callable[[pd.DataFrame], Mapping[str, np.ndarray]],
         Rows of the grid.
     """
     factors = list(bounds)
-    fig, axes = plt.subplots(len(responses), len(factors),
-                             figsize=(2.6 * len(factors) + 0.5, 2.0 * len(responses) + 0.8),
-                             squeeze=False, sharex="col")
+    fig = Figure(figsize=(2.6 * len(factors) + 0.5, 2.0 * len(responses) + 0.8))
+    axes = fig.subplots(len(responses), len(factors), squeeze=False, sharex="col")
     for j, f in enumerate(factors):
         lo, hi = bounds[f]
         xs = np.linspace(lo, hi, n)
@@ -154,7 +150,8 @@ def fig_slices(predict: Callable[[pd.DataFrame], Mapping[str, np.ndarray]],
 def fig_pareto(pareto: pd.DataFrame, x: str = "nox_g_h", y: str = "fuel_kg_h",
                group: str = "op_id", chosen: pd.DataFrame | None = None) -> Figure:
     """Pareto fronts (e.g. fuel against NOx) per operating point."""
-    fig, ax = plt.subplots(figsize=(6, 4.5))
+    fig = Figure(figsize=(6, 4.5))
+    ax = fig.subplots()
     for key, sub in pareto.groupby(group) if group in pareto else [("all", pareto)]:
         sub = sub.sort_values(x)
         ax.plot(sub[x], sub[y], marker="o", ms=3, lw=1, label=f"{group} {key}")
@@ -174,7 +171,7 @@ def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | Non
     x = np.asarray(label.x.values)
     y = np.asarray(label.y.values)
     z = np.asarray(label.value)
-    fig = plt.figure(figsize=(10, 4.2))
+    fig = Figure(figsize=(10, 4.2))
     ax1 = fig.add_subplot(1, 2, 1)
     mesh = ax1.pcolormesh(x, y, z, shading="gouraud", cmap="viridis")
     cs = ax1.contour(x, y, z, colors="white", linewidths=0.6)
@@ -202,8 +199,8 @@ def fig_validation(traces: Mapping[str, pd.DataFrame],
                    ) -> Figure:
     """Drive-cycle traces of several calibrations, one panel per channel."""
     chans = [c for c in channels if all(c in t for t in traces.values())]
-    fig, axes = plt.subplots(len(chans), 1, figsize=(11, 1.9 * len(chans) + 0.6),
-                             sharex=True, squeeze=False)
+    fig = Figure(figsize=(11, 1.9 * len(chans) + 0.6))
+    axes = fig.subplots(len(chans), 1, sharex=True, squeeze=False)
     for name, tr in traces.items():
         for ax, c in zip(axes[:, 0], chans, strict=True):
             ax.plot(tr["time_s"], tr[c], lw=0.8, label=name)
@@ -240,7 +237,10 @@ class Report:
         """Add a figure (rendered to PNG, embedded and also written as ``name``.png)."""
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=110)
-        plt.close(fig)
+        if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
+            import matplotlib.pyplot as plt
+
+            plt.close(fig)
         data = buf.getvalue()
         self.figures.append((f"{name}.png", data))
         b64 = base64.b64encode(data).decode("ascii")

@@ -116,7 +116,8 @@ def run_campaign(campaign_path: str | Path, out_dir: str | Path, *, plant: str |
         bench_argv += ["--progress" if progress else "--no-progress"]
     bench = timed("bench", bench_argv)
     counts = bench["counts"]
-    summary["bench"] = {"counts": counts, "points_per_min": bench.get("points_per_min"),
+    summary["bench"] = {"counts": counts, "ran": bench.get("ran", 0),
+                        "points_per_min": bench.get("points_per_min"),
                         "wall_s": bench.get("wall_s")}
     if counts.get("pending", 0) + counts.get("running", 0) > 0:
         summary["complete"] = False
