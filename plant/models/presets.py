@@ -38,12 +38,15 @@ J_t                 x s_R^5               2.0e-4 -> 1.56e-5 kg m2 (mass R^3, rad
 friction            per displacement      HD quadratic gives 13 bar at 4000 rpm; car FMEP
                     (mep), retuned        1.06 / 1.39 / 2.41 bar at 1 / 2 / 4 krpm
 T_im                car intercooler       300.6 -> 313 K
-VGT area law        retuned               c_f1, c_f2 1.948, -0.7763 -> 2.488, -1.311:
-                                          effective-area range 4:1 (car VNT) instead of
-                                          2.4:1, same open area
-turbine efficiency  retuned               eta_tmmax 0.818 -> 0.68 (small turbine incl.
-                                          bearing losses); c_m1 halved (a VNT keeps its
-                                          efficiency over a wider blade-speed ratio)
+VGT area law        retuned               c_f1, c_f2 1.948, -0.7763 -> 2.743, -1.564:
+                                          effective-area range 6:1 (small car VNT nearly
+                                          closed) instead of 2.4:1, same open area
+turbine efficiency  retuned               eta_tmmax 0.818 -> 0.64 (small VNT turbine incl.
+                                          bearing and vane leakage losses; with 0.68 the
+                                          exhaust manifold sat at or below boost at mid
+                                          load, so the EGR valve had no drive);
+                                          c_m1 halved (a VNT keeps its efficiency over a
+                                          wider blade-speed ratio)
 c_m threshold c_m2  retuned               2769 -> 1000 rad/s. Scaled by 1/s_R it would
                                           sit at 44 krpm, inside the car's part-load
                                           range, where the step-like c_m(w_t) (exponent
@@ -57,6 +60,13 @@ eta_lam_k           added (hd: 0)         indicated efficiency x (1 - 0.5 (1.6 -
                                           below lambda 1.6: slower, less complete
                                           combustion near the smoke limit (puts the BSFC
                                           optimum at 60-80 % load, not at full load)
+exhaust pipe        car manifold          d_pipe 0.1 -> 0.045 m, n_pipe 2 -> 1, l_pipe
+                                          1 -> 1.2 m (cast manifold + pipe to the
+                                          turbine: ~60 K heat loss at rated power,
+                                          90-150 K at part and mid load)
+eta_igch            retuned               0.6894 -> 0.70 (car combustion system; holds
+                                          the BSFC optimum with the VNT's higher pumping
+                                          work)
 actuator dynamics   kept                  same dead times and lags
 J_e                 car flywheel + crank  3.5 -> 0.18 kg m2
 ==================  ====================  ===============================================
@@ -340,9 +350,9 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         "v_im": hd["v_im"] * s_v, "v_em": hd["v_em"] * s_v,
         "t_im": 313.0,
         "a_egrmax": hd["a_egrmax"] * s_w * s_egr, "a_vgtmax": hd["a_vgtmax"] * s_w * s_turb,
-        # car VNT: wider effective-area range (f_vgt(20)/f_vgt(100) 0.25 instead of 0.41, same
+        # car VNT: wider effective-area range (f_vgt(20)/f_vgt(100) 0.17 instead of 0.41, same
         # open area) and a flatter efficiency over blade-speed ratio (c_m1 halved)
-        "c_f1": 2.488, "c_f2": -1.311, "eta_tmmax": 0.68,
+        "c_f1": 2.743, "c_f2": -1.564, "eta_tmmax": 0.64,
         "r_t": hd["r_t"] * s_r, "r_comp": hd["r_comp"] * s_r,
         "j_t": hd["j_t"] * s_r ** 5,
         # the maps are functions of wheel speed: same tip speed => w_pc = w_hd / s_r, except the
@@ -362,10 +372,10 @@ def _pc_values() -> tuple[dict[str, float], tuple[float, ...], tuple[float, ...]
         # slower, less complete combustion near the smoke limit (see the table)
         "eta_lam_k": 0.35,
         # pipe: same heat-transfer law, car-sized pipe
-        "d_pipe": 0.045, "l_pipe": 0.6, "n_pipe": 1.0,
+        "d_pipe": 0.045, "l_pipe": 1.2, "n_pipe": 1.0,
         # friction mean effective pressure (bar) over speed (krpm): 1.06 / 1.39 / 2.41
         "c_fr1": 0.06, "c_fr2": 0.15, "c_fr3": 0.85,
-        "eta_igch": 0.6894,
+        "eta_igch": 0.70,
         # calibration submodels
         "soi_nom": 4.0, "rail_nom": 1400.0, "fuel_ref": 65.0,
         "soi_mbt0": 0.5, "soi_mbt_n": 2.0, "soi_mbt_load": -1.5, "soi_mbt_egr": 8.0,
