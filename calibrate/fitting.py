@@ -6,7 +6,9 @@ column per factor, one per response) and returns a :class:`FittedSet`: one model
 (global scope: operating variables as inputs) or per response and operating point (local
 scope), the model type chosen per response by cross-validated error when ``type = "auto"``,
 the quality figures, a convex hull per operating point and, when the store holds both
-feasible and infeasible points, a feasibility classifier.
+feasible and infeasible points, a feasibility classifier (trained on the measured points as
+feasible, the infeasible / unstable targets as infeasible and their last safe settings,
+``boundary_<factor>``, as feasible).
 
 :func:`load_store` reads a store file into what :func:`fit_responses` needs.
 """
@@ -516,14 +518,22 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
     feas = None
     method = st.options.get("feasibility", "gpc")
     if method != "none" and "status" in frame.columns:
+        cols = [*OPVARS, *factors]
         sub = frame[frame["status"].isin(("done", *INFEASIBLE))]
-        vals = sub[[*OPVARS, *factors]].to_numpy(dtype=float)
-        ok = np.isfinite(vals).all(axis=1)
-        sub = sub[ok]
+        sub = sub[np.isfinite(sub[cols].to_numpy(dtype=float)).all(axis=1)]
+        X = sub[cols]
         lab = (sub["status"] == "done").to_numpy()
+        # the last safe setting reached on the way to an infeasible point is a feasible one
+        bcols = [f"boundary_{f}" for f in factors]
+        if all(c in frame.columns for c in bcols):
+            bad = frame[frame["status"].isin(INFEASIBLE)]
+            safe = bad[[*OPVARS, *bcols]].rename(columns=dict(zip(bcols, factors, strict=True)))
+            safe = safe[np.isfinite(safe.to_numpy(dtype=float)).all(axis=1)]
+            if not safe.empty:
+                X = pd.concat([X, safe[cols]], ignore_index=True)
+                lab = np.r_[lab, np.ones(len(safe), dtype=bool)]
         if lab.any() and (~lab).sum() >= 2:
-            feas = FeasibilityClassifier(method=method, random_state=seed).fit(
-                sub[[*OPVARS, *factors]], lab)
+            feas = FeasibilityClassifier(method=method, random_state=seed).fit(X, lab)
     return FittedSet(factors, fitted, ops[["op_id", "speed_rpm", "torque_nm", "weight"]],
                      fb, hulls, feas, meta)
 

@@ -158,8 +158,10 @@ def main() -> int:
         "single_pass_gap_pct": round(100 * (fuel1 / dense.objective - 1), 3),
         "single_pass_nox": round(nox1, 3), "single_pass_budget_met": bool(nox1 <= budget),
         "single_pass_limit_violations": viol1,
-        "validated_points": history[-1].points_used, "max_rounds": args.rounds,
-        "rounds_used": len(history) - 1 if history[-1].measured else len(history),
+        "validated_model_points": history[-1].points_used, "max_rounds": args.rounds,
+        "validation_measurements": sum(1 for h in history if h.measured),
+        "measured_points_total": int((measured["status"] == "done").sum())
+        + len(w) * sum(1 for h in history if h.measured),
         "validated_gap_pct": round(100 * (fuel2 / dense.objective - 1), 3),
         "validated_nox": round(nox2, 3), "validated_budget_met": bool(nox2 <= budget),
         "validated_limit_violations": viol2, "validation_loop_s": round(loop_s, 1),

@@ -157,3 +157,18 @@ def test_validation_loop_removes_model_error():
         transforms=camp.responses.transform, operating_points=OPS, kfold=False), camp,
         pareto=False, maps=False)
     assert single.cycle.totals["nox_g_h"] == pytest.approx(25.0, rel=1e-5)
+
+
+def test_classifier_uses_last_safe_settings_of_infeasible_points():
+    data = frame(15)
+    data["boundary_a"] = np.nan
+    data["boundary_b"] = np.nan
+    bad = data.index[:4]
+    data.loc[bad, "status"] = "infeasible"
+    data.loc[bad, "boundary_a"] = 0.5
+    data.loc[bad, "boundary_b"] = 0.5
+    fs = fit_responses(data, ["a", "b"], ["fuel_kg_h"], {"type": "poly", "scope": "local"},
+                       operating_points=OPS, kfold=False)
+    y = fs.feasibility.y_train_
+    assert y.size == len(data) + 4
+    assert int((~y).sum()) == 4 and int(y.sum()) == len(data)
