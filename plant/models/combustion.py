@@ -27,7 +27,9 @@ NOx (Zeldovich-like)
 Soot
     ``EI = soot_c ((lambda - soot_lam0)^-soot_lamw + soot_base) (X_Oc/X_Oim)^soot_b_egr
     (rail_nom/rail)^soot_c_rail exp(-soot_k_soi (soi - soi_nom))`` g/kg fuel: steep as lambda
-    falls towards 1.1-1.3, up with EGR, down with rail pressure and advance.
+    falls towards 1.1-1.3, up with EGR, down with rail pressure and advance. Saturated softly
+    at :data:`SOOT_EI_MAX` (``EI_max tanh(EI / EI_max)``; no change at ordinary levels) so that
+    fuel-rich combustion cannot emit more soot than the fuel's carbon allows.
 Peak cylinder pressure
     ``pcp = p_im r_c^gamma_c / 1e5 + pcp_c (u_d / V_cyl[L]) clip(1 + pcp_k_soi (soi - soi_nom),
     0.2, 2.5)`` bar.
@@ -175,6 +177,11 @@ def nox(p, soi, rail, speed_rpm, u_d, t_1, x_oim, fuel_kg_h, w_eo):
     return g_h, ppm
 
 
+#: Saturation of the soot emission index, g soot per kg fuel (heavy black smoke; diesel fuel is
+#: ~860 g carbon per kg, real engine-out soot rarely exceeds a few tens of g/kg).
+SOOT_EI_MAX = 40.0
+
+
 @njit(cache=True)
 def soot(p, soi, rail, lam, x_oim, fuel_kg_h, w_eo):
     """Engine-out soot.
@@ -201,6 +208,7 @@ def soot(p, soi, rail, lam, x_oim, fuel_kg_h, w_eo):
     ei = (p[P_SOOT_C] * lam_term * (1.0 / o2) ** p[P_SOOT_B_EGR]
           * (p[P_RAIL_NOM] / max(rail, 50.0)) ** p[P_SOOT_C_RAIL]
           * math.exp(-p[P_SOOT_K_SOI] * (soi - p[P_SOI_NOM])))
+    ei = SOOT_EI_MAX * math.tanh(ei / SOOT_EI_MAX)
     g_h = ei * fuel_kg_h
     rho_std = P_STD / (p[P_R_E] * T_STD)
     mg_m3 = (g_h / 3600.0 * 1000.0) / (w_eo / rho_std)

@@ -143,3 +143,12 @@ def test_vgt_closing_raises_egr_drive(point):
     res = [ss(n, tq, vgt_pct=v, egr_pct=30.0) for v in (80.0, 50.0, 30.0)]
     rate = [r["egr_rate_pct"] for r in res]
     assert np.all(np.diff(rate) > 0)
+
+
+def test_soot_is_bounded_by_the_emission_index_saturation() -> None:
+    """Fuel-rich corners (closed VGT, open EGR, high load) stay below EI_max x fuel."""
+    from plant.models.combustion import SOOT_EI_MAX
+
+    r = steady_state(speed_rpm=3000, torque_nm=200, vgt_pct=25, egr_pct=40)
+    assert r["soot_g_h"] <= SOOT_EI_MAX * r["fuel_kg_h"] + 1e-9
+    assert r["soot_g_h"] < 1000.0
