@@ -183,11 +183,11 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
                       margin_sigma=opt.margin_sigma)
     cyc = optimise_cycle(cp, starts=opt.starts, seed=seed)
     rows = []
-    for (_, op), x, r, s in zip(ops.iterrows(), cyc.settings, cyc.responses, cyc.sd,
-                                strict=True):
-        row: dict[str, Any] = {"op_id": op["op_id"], "speed_rpm": float(op["speed_rpm"]),
-                               "torque_nm": float(op["torque_nm"]),
-                               "weight": float(op["weight"]), **x}
+    for op, x, r, s in zip(ops.itertuples(index=False), cyc.settings, cyc.responses, cyc.sd,
+                           strict=True):
+        row: dict[str, Any] = {"op_id": op.op_id, "speed_rpm": float(op.speed_rpm),
+                               "torque_nm": float(op.torque_nm),
+                               "weight": float(op.weight), **x}
         for k in r:
             row[k] = r[k]
             row[f"{k}_sd"] = s[k]
@@ -195,14 +195,14 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
     settings = pd.DataFrame(rows)
     fronts = []
     if pareto and pareto_trade in fitted.responses and pareto_trade != opt.objective:
-        for (_, op), p in zip(ops.iterrows(), problems, strict=True):
+        for op, p in zip(ops.itertuples(index=False), problems, strict=True):
             try:
                 fr = pareto_front(p, pareto_trade, points=opt.pareto_points,
                                   starts=max(2, opt.starts // 2), seed=seed)
             except OptimisationError as exc:
                 log.warning("no Pareto front for %s: %s", p.label, exc)
                 continue
-            fr.insert(0, "op_id", op["op_id"])
+            fr.insert(0, "op_id", op.op_id)
             fronts.append(fr)
     front = pd.concat(fronts, ignore_index=True) if fronts else pd.DataFrame()
     fills: list[MapFill] = []

@@ -152,6 +152,7 @@ def test_optimise_writes_result_directory(setup, capsys):
         d / "campaign.toml").source_hash
     assert payload["totals"] == doc["totals"]
     assert len(doc["points"]) == 3
+    assert [p["op_id"] for p in doc["points"]] == [0, 1, 2]
     assert doc["budget"]["nox_g_h"]["used"] <= 40.0 + 1e-6
     assert doc["binding"][0].startswith("budget nox_g_h")
     # the synthetic engine's NOx grows with soi: the budget pushes soi below the fuel optimum
