@@ -18,7 +18,6 @@ import html
 import io
 import logging
 import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure  # figures without pyplot: no backend, no global state
+
+from plant.fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -264,22 +265,12 @@ class Report:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for fname, data in self.figures:
-            _atomic_write(out / fname, data)
+            atomic_write_bytes(out / fname, data, mode=0o644)
         target = out / "report.html"
-        _atomic_write(target, self.render().encode("utf-8"))
+        atomic_write_bytes(target, self.render().encode("utf-8"), mode=0o644)
         return target
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; reports are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,12 +11,9 @@ Layers: :func:`dumps_sidecar` / :func:`loads_sidecar` are pure text functions,
 
 from __future__ import annotations
 
-import contextlib
 import io
 import logging
 import math
-import os
-import tempfile
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -30,6 +27,7 @@ from plans.constraints import Constraint
 from plans.factors import Factor, as_factor
 from plans.plan import LEAD_COLUMNS, TAIL_COLUMNS, Plan
 from plant.errors import ConfigError, FormatError, PlanError
+from plant.fileio import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -203,18 +201,7 @@ def _paths(path: str | Path) -> tuple[Path, Path]:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fp:
-            fp.write(text)
-            fp.flush()
-            os.fsync(fp.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text)
 
 
 def dumps_csv(plan: Plan) -> str:

@@ -49,7 +49,6 @@ import functools
 import logging
 import os
 import sys
-import tempfile
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -64,6 +63,7 @@ from cantools.database.conversion import BaseConversion
 
 from plant import signals as sigdict
 from plant.errors import ConfigError, FrameError, SignalError
+from plant.fileio import atomic_write_text
 from plant.protocol import Code, State
 
 log = logging.getLogger(__name__)
@@ -552,15 +552,7 @@ def write_dbc(path: str | os.PathLike[str]) -> Path:
     """Write the DBC file atomically (temporary file then rename); return its path."""
     target = Path(path)
     text = dbc_string()
-    fd, tmp = tempfile.mkstemp(prefix=target.name, suffix=".tmp", dir=target.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fp:
-            fp.write(text)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return target
+    return atomic_write_text(target, text)
 
 
 def load_dbc(path: str | os.PathLike[str]) -> Database:

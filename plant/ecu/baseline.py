@@ -39,7 +39,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -49,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import FormatError, OperatingPointError, SignalError, UnknownNameError
+from plant.fileio import atomic_write_text
 
 logger = logging.getLogger(__name__)
 
@@ -427,17 +427,7 @@ def generate(model: str) -> dict[str, Any]:
 
 def write_json(data: dict[str, Any], path: str | os.PathLike[str]) -> None:
     """Write ``data`` to ``path`` atomically (temp file + ``os.replace``)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=1)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

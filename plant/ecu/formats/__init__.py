@@ -18,17 +18,16 @@ Codec modules are imported on first use.
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import logging
 import os
-import tempfile
 from pathlib import Path
 from types import ModuleType
 from typing import IO, Protocol, cast
 
 from plant.ecu.caldata import CalibrationData
 from plant.errors import ConfigError, FormatError, UnknownNameError
+from plant.fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -172,19 +171,7 @@ def dump_file(cal: CalibrationData, path: str | os.PathLike[str], fmt: str | Non
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise FileNotFoundError(f"directory {str(parent)!r} does not exist (writing {p})")
-    mode = (p.stat().st_mode & 0o777) if p.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=parent)
-    try:
-        os.chmod(tmp, mode)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(p, data)
     log.info("wrote %d labels to %s (%s)", len(cal), p, name)
     return p
 
