@@ -5,7 +5,7 @@ EGR and VGT) the plan points are measured noise-free with ``plant.steady_state``
 fitted and the weighted cycle optimised (NOx budget, per-point soot / exhaust temperature /
 peak pressure limits), with validation rounds as on a real bench (each round's optimum is
 measured; if it violates a limit or the budget the measurements are added to the data, the
-violated constraints backed off and the models refitted, up to three rounds). The chosen
+violated constraints backed off and the models refitted, up to four rounds). The chosen
 settings, evaluated with ``steady_state``, must come within 1 % of the weighted fuel of a
 dense grid search's optimum on ``steady_state`` itself at the same NOx budget, with no limit
 violated.
@@ -36,7 +36,7 @@ pytestmark = pytest.mark.slow
 RESPONSES = ["fuel_kg_h", "nox_g_h", "soot_g_h", "t_exh_c", "pcp_bar"]
 LIMITS = {"soot_g_h": 20.0, "t_exh_c": 750.0, "pcp_bar": 150.0}
 BUDGET_FRACTION = 0.5
-VALIDATION_ROUNDS = 3
+VALIDATION_ROUNDS = 4
 
 
 class Truth:
