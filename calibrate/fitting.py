@@ -17,10 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +44,7 @@ from calibrate.models.quality import (
     rmse,
 )
 from calibrate.models.selection import AUTO_ORDER, make_model
+from plant import fileio
 from plant.errors import ConfigError, FormatError, ModelError
 
 log = logging.getLogger(__name__)
@@ -243,20 +241,8 @@ class FittedSet:
     def save(self, directory: str | Path) -> Path:
         """Save everything under ``directory`` (replaced atomically: temp dir, then rename)."""
         target = Path(directory)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}."))
-        try:
+        with fileio.atomic_directory(target) as tmp:
             self._write(tmp)
-            if target.exists():
-                old = target.with_name(f".{target.name}.old.{os.getpid()}")
-                os.replace(target, old)
-                os.replace(tmp, target)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return target
 
     def _write(self, d: Path) -> None:

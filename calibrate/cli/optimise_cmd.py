@@ -17,9 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -90,11 +87,10 @@ def build_result(camp: Any, fitted: Any, opt: Any) -> dict[str, Any]:
 def write_result(out: Path, camp: Any, fitted: Any, opt: Any) -> dict[str, Any]:
     """Write the result directory atomically (temporary sibling, then rename)."""
     from calibrate.maps import to_calibration
+    from plant.fileio import atomic_directory
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
-    try:
+    with atomic_directory(out) as tmp:
         doc = build_result(camp, fitted, opt)
         (tmp / "result.json").write_text(json.dumps(doc, indent=1, allow_nan=False),
                                          encoding="utf-8")
@@ -104,16 +100,6 @@ def write_result(out: Path, camp: Any, fitted: Any, opt: Any) -> dict[str, Any]:
         _dump_calibration(cal, tmp / "calibration.json")
         opt.pareto.to_csv(tmp / "pareto.csv", index=False)
         fitted.save(tmp / "models")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old.{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return doc
 
 

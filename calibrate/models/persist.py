@@ -9,10 +9,9 @@ predicts identically (same arrays, same code path).
 
 from __future__ import annotations
 
+import io
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,7 @@ import numpy as np
 from calibrate.models.base import Surrogate
 from calibrate.models.selection import MODEL_CLASSES
 from calibrate.models.transforms import OutputTransform
+from plant import fileio
 from plant.errors import FormatError
 
 log = logging.getLogger(__name__)
@@ -45,28 +45,14 @@ def _jsonable(v: Any) -> Any:
 
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    fileio.atomic_write_text(path, text)
 
 
 def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write ``arrays`` to ``path`` (.npz) through a temporary file and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``arrays`` to ``path`` (.npz, no pickled objects) atomically."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    fileio.atomic_write_bytes(path, buf.getvalue())
 
 
 def model_to_state(model: Surrogate) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
