@@ -189,3 +189,29 @@ def test_neighbour_pairs_grid():
     assert (0, 1) in edges and (0, 2) in edges and len(edges) == 5
     line = neighbour_pairs(np.array([[1, 0], [3, 0], [2, 0.0]]))
     assert line == [(0, 2), (1, 2)]
+
+
+def test_dense_search_matches_analytic_cycle_optimum():
+    from calibrate.optimise.dense import dense_cycle_search
+
+    centres = [0.2, 0.5, 0.8]
+
+    def truth(i, X):
+        x, y = X[:, 0], X[:, 1]
+        return {"fuel_kg_h": (x - centres[i]) ** 2 + (y - 0.6) ** 2 + 1.0,
+                "nox_g_h": 2.0 + x + y}
+
+    r = dense_cycle_search(truth, [1, 1, 1], [0, 0], [1, 1], objective="fuel_kg_h",
+                           budget=("nox_g_h", 9.0), levels=11, refine=3)
+    assert r.budget_used <= 9.0
+    # analytic optimum 3.015 (see test_cycle_budget_binding_matches_analytic_optimum)
+    assert 3.015 - 1e-9 <= r.objective <= 3.015 + 0.01
+    assert r.multiplier > 0
+    with pytest.raises(OptimisationError, match="budget"):
+        dense_cycle_search(truth, [1, 1, 1], [0, 0], [1, 1], objective="fuel_kg_h",
+                           budget=("nox_g_h", 5.0), levels=3, refine=0)
+    lim = dense_cycle_search(truth, [1, 1, 1], [0, 0], [1, 1], objective="fuel_kg_h",
+                             limits={"nox_g_h": (None, 2.5)}, levels=11, refine=1,
+                             linear=[Linear([[1.0, 0.0]], [0.15])])
+    assert all(x[0] <= 0.15 + 1e-12 for x in lim.settings)
+    assert all(v["nox_g_h"] <= 2.5 for v in lim.responses)
