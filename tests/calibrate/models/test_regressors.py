@@ -249,3 +249,14 @@ def test_select_model_prefers_exact_family():
     assert best.kind == "poly"
     assert set(scores) == {"gp", "poly", "rbf"}
     assert scores["poly"] < 1e-8
+
+
+def test_gp_coarse_to_fine_hyperparameters():
+    rng = np.random.default_rng(11)
+    X = rng.uniform(size=(700, 2))
+    y = np.sin(4 * X[:, 0]) * np.cos(3 * X[:, 1]) + 0.01 * rng.normal(size=700)
+    m = GaussianProcessSurrogate(max_hyper_points=600, n_restarts=1).fit(X, y)
+    assert m.n_hyper_points_ == 600
+    assert 1e-5 < m.noise_ * m.y_std_**2 < 1e-3  # the noise variance (0.01^2) is recovered
+    Xt = rng.uniform(size=(300, 2))
+    assert rmse(m.predict(Xt), np.sin(4 * Xt[:, 0]) * np.cos(3 * Xt[:, 1])) < 0.01
