@@ -461,8 +461,16 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
             models: dict[Any, Surrogate] = {}
             try:
                 for key, g in groups.items():
-                    models[key] = _fit_one(kind, g[inputs], g[name].to_numpy(float), tr, st,
-                                           seed, bounds)
+                    try:
+                        models[key] = _fit_one(kind, g[inputs], g[name].to_numpy(float), tr,
+                                               st, seed, bounds)
+                    except ModelError as exc:
+                        if st.scope != "local":
+                            raise
+                        raise ModelError(
+                            f"operating point {key} ({g['speed_rpm'].mean():.0f} rpm, "
+                            f"{g['torque_nm'].mean():.0f} Nm, {len(g)} measured points): "
+                            f"{exc}") from None
                 if criterion == "loo":
                     score = _pooled_loo(models)
                 else:
@@ -482,7 +490,9 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
             if best is None or score < best[0]:
                 best = (score, kind, models)
         if best is None:
-            raise ModelError(f"{name}: no model could be fitted: {'; '.join(errors)}")
+            hint = (" (measure more points there, narrow its factor ranges, or use [model] "
+                    "scope = \"global\")") if st.scope == "local" else ""
+            raise ModelError(f"{name}: no model could be fitted: {'; '.join(errors)}{hint}")
         _, kind, models = best
         excluded: list[Any] = []
         if st.exclude_outliers:

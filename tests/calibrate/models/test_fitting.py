@@ -172,3 +172,25 @@ def test_classifier_uses_last_safe_settings_of_infeasible_points():
     y = fs.feasibility.y_train_
     assert y.size == len(data) + 4
     assert int((~y).sum()) == 4 and int(y.sum()) == len(data)
+
+
+def test_local_fit_names_the_operating_point_with_too_few_points() -> None:
+    """A local model that cannot be fitted says which operating point and how many points."""
+    import numpy as np
+    import pandas as pd
+    import pytest
+
+    from calibrate.campaign import ModelSection
+    from calibrate.fitting import fit_responses
+    from plant.errors import ModelError
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for op, (n, speed, torque) in enumerate([(20, 1500.0, 80.0), (3, 2250.0, 250.0)]):
+        for _ in range(n):
+            a, b = rng.uniform(0, 1, 2)
+            rows.append({"op_id": op, "speed_rpm": speed, "torque_nm": torque,
+                         "status": "done", "a_x": a, "b_x": b, "y": a + b * b})
+    frame = pd.DataFrame(rows)
+    with pytest.raises(ModelError, match=r"operating point 1 \(2250 rpm, 250 Nm, 3 measured"):
+        fit_responses(frame, ["a_x", "b_x"], ["y"], ModelSection(type="gp", scope="local"))
