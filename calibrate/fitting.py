@@ -543,9 +543,18 @@ def _pooled_quality(models: Mapping[Any, Surrogate], groups: Mapping[Any, pd.Dat
     parts = {}
     for key, m in models.items():
         g = groups[key].loc[labels[key]]
-        parts[key] = assess(m, g[inputs], g[name].to_numpy(float), labels=labels[key],
-                            folds=st.cv_folds if do_kfold and m.y_train_.size >= st.cv_folds
-                            else None, seed=seed)
+        folds = st.cv_folds if do_kfold and m.y_train_.size >= st.cv_folds else None
+        try:
+            parts[key] = assess(m, g[inputs], g[name].to_numpy(float), labels=labels[key],
+                                folds=folds, seed=seed)
+        except ModelError as exc:
+            if folds is None:
+                raise
+            # the k-fold training subsets are smaller than the model needs (the LOO figures,
+            # which use every point but one, are still exact): no k-fold figure here
+            log.info("%s, %s: no k-fold CV (%s)", name, key, exc)
+            parts[key] = assess(m, g[inputs], g[name].to_numpy(float), labels=labels[key],
+                                folds=None, seed=seed)
     if len(models) == 1:
         return next(iter(parts.values()))
     y = np.concatenate([m.y_train_ for m in models.values()])
