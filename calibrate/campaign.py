@@ -326,6 +326,11 @@ class MapsSection(_Section):
     torque_nm: list[Finite] = Field(default_factory=list)
     labels: dict[str, str] = Field(default_factory=dict)
     smoothing: Finite = Field(default=1e-3, ge=0)
+    #: "baseline": fill as baseline map + a smooth correction that fades away from the
+    #: operating points (cells no operating point informs keep the baseline); "none": fill
+    #: from the operating points alone (extrapolating).
+    prior: Literal["baseline", "none"] = "baseline"
+    prior_weight: Finite = Field(default=1e-2, gt=0)
     #: per factor: maximum |slope| per rpm (``speed_rpm``) and per Nm (``torque_nm``)
     gradient_limits: dict[str, dict[Literal["speed_rpm", "torque_nm"],
                                     Annotated[float, Field(gt=0, allow_inf_nan=False)]]] = Field(

@@ -147,7 +147,8 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
              smoothing: float = 1e-3, weights: Sequence[float] | None = None,
              gradient_limit: tuple[float | None, float | None] | None = None,
              monotonic: Mapping[str, int] | None = None, factor: str = "value",
-             label: str = "MAP") -> MapFill:
+             label: str = "MAP", prior: np.ndarray | None = None,
+             prior_weight: float = 1e-2) -> MapFill:
     """Fill one map from target values at operating points.
 
     Parameters
@@ -167,6 +168,15 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
     monotonic : mapping, optional
         ``{"x": +1 | -1, "y": +1 | -1}``: non-decreasing (+1) / non-increasing (-1) along
         that axis.
+    prior : ndarray (len(y_bp), len(x_bp)), optional
+        The map being replaced (e.g. the ECU's baseline at these breakpoints). The fill is
+        then ``prior + delta``: the bending penalty acts on ``delta`` and a ridge of
+        ``prior_weight`` pulls ``delta`` to zero, so the map follows the optimum at the
+        operating points and returns smoothly to the prior away from them (cells that no
+        operating point informs keep the prior's values). The bounds then cover the prior's
+        range as well, so a prior value outside the DoE range is kept, not clamped.
+    prior_weight : float
+        Ridge weight on ``delta`` (dimensionless, per cell, in units of the factor range).
     """
     x = np.asarray(x_bp, dtype=float)
     y = np.asarray(y_bp, dtype=float)
@@ -182,17 +192,30 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
     lo, hi = float(bounds[0]), float(bounds[1])
     if not lo < hi:
         raise ConfigError(f"fill_map: empty bounds {bounds}")
+    if prior is not None:
+        prior = np.asarray(prior, dtype=float)
+        if prior.shape != (y.size, x.size) or not np.isfinite(prior).all():
+            raise ConfigError(f"fill_map: {label}: prior must be a finite "
+                              f"{y.size} x {x.size} array, got shape {prior.shape}")
+        lo, hi = min(lo, float(prior.min())), max(hi, float(prior.max()))
     w = np.ones(sp.size) if weights is None else np.asarray(weights, dtype=float)
     scale = hi - lo
     nx, ny = x.size, y.size
     B = interpolation_matrix(x, y, sp, tq) * np.sqrt(w)[:, None]
     b = (tv - lo) / scale * np.sqrt(w)
     E = bending_matrix(x, y) * np.sqrt(max(smoothing, 0.0))
-    # a tiny ridge towards the mean target keeps cells far from all data determined
-    ridge = 1e-8
-    mean_t = float(np.average((tv - lo) / scale, weights=w if w.sum() > 0 else None))
+    if prior is None:
+        # a tiny ridge towards the mean target keeps cells far from all data determined
+        ridge = 1e-8
+        mean_t = float(np.average((tv - lo) / scale, weights=w if w.sum() > 0 else None))
+        anchor = mean_t * np.ones(nx * ny)
+        bend_rhs = np.zeros(E.shape[0])
+    else:  # prior + delta: bend and shrink delta, not the map
+        ridge = max(float(prior_weight), 1e-12)
+        anchor = (prior.ravel() - lo) / scale
+        bend_rhs = E @ anchor
     A = np.vstack([B, E, np.sqrt(ridge) * np.eye(nx * ny)])
-    rhs = np.r_[b, np.zeros(E.shape[0]), np.sqrt(ridge) * mean_t * np.ones(nx * ny)]
+    rhs = np.r_[b, bend_rhs, np.sqrt(ridge) * anchor]
     z_free = np.linalg.lstsq(A, rhs, rcond=None)[0]
     res = optimize.lsq_linear(A, rhs, bounds=(0.0, 1.0), method="bvls")
     z = res.x
@@ -293,7 +316,9 @@ def fill_maps(settings: pd.DataFrame, factors: Mapping[str, tuple[float, float]]
               labels: Mapping[str, str] | None = None, smoothing: float = 1e-3,
               weights: Sequence[float] | None = None,
               gradient_limits: Mapping[str, tuple[float | None, float | None]] | None = None,
-              monotonic: Mapping[str, Mapping[str, int]] | None = None) -> list[MapFill]:
+              monotonic: Mapping[str, Mapping[str, int]] | None = None,
+              priors: Mapping[str, np.ndarray] | None = None,
+              prior_weight: float = 1e-2) -> list[MapFill]:
     """Fill one map per factor from a frame of optimum settings per operating point.
 
     Parameters
@@ -308,6 +333,8 @@ def fill_maps(settings: pd.DataFrame, factors: Mapping[str, tuple[float, float]]
         Label name per factor (default :data:`DEFAULT_LABELS`, else ``<FACTOR>_KF``).
     gradient_limits, monotonic : mapping, optional
         Per factor, see :func:`fill_map`.
+    priors : mapping, optional
+        Per factor, the map being replaced at these breakpoints (see :func:`fill_map`).
     """
     missing = [c for c in ("speed_rpm", "torque_nm", *factors) if c not in settings.columns]
     if missing:
@@ -321,7 +348,28 @@ def fill_maps(settings: pd.DataFrame, factors: Mapping[str, tuple[float, float]]
         out.append(fill_map(settings["speed_rpm"], settings["torque_nm"], settings[f], xs, ys,
                             bounds=(lo, hi), smoothing=smoothing, weights=weights,
                             gradient_limit=(gradient_limits or {}).get(f),
-                            monotonic=(monotonic or {}).get(f), factor=f, label=label))
+                            monotonic=(monotonic or {}).get(f), factor=f, label=label,
+                            prior=(priors or {}).get(f), prior_weight=prior_weight))
+    return out
+
+
+def baseline_priors(model: str, factors: Sequence[str], speed_bp: Sequence[float],
+                    torque_bp: Sequence[float]) -> dict[str, np.ndarray]:
+    """The plant ECU's shipped baseline maps of ``factors`` sampled at the breakpoints.
+
+    Factors without a baseline map are left out.
+    """
+    from plant.ecu.ecu import baseline_calibration
+    from plant.ecu.labels import FACTOR_MAPS
+
+    base = baseline_calibration(model)
+    out: dict[str, np.ndarray] = {}
+    for f in factors:
+        label = FACTOR_MAPS.get(f)
+        if label is None or f == "fuel_mg":
+            continue
+        m = getattr(base, label)
+        out[f] = np.array([[m(xv, yv) for xv in speed_bp] for yv in torque_bp])
     return out
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from calibrate.maps import MapFill, fill_maps
+from calibrate.maps import MapFill, baseline_priors, fill_maps
 from calibrate.optimise.cycle import CycleProblem, CycleResult, optimise_cycle
 from calibrate.optimise.pareto import pareto_front
 from calibrate.optimise.point import Linear, PointProblem
@@ -207,11 +207,17 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
     front = pd.concat(fronts, ignore_index=True) if fronts else pd.DataFrame()
     fills: list[MapFill] = []
     if maps:
+        priors = None
+        if campaign.maps.prior == "baseline" and campaign.maps.speed_rpm \
+                and campaign.maps.torque_nm:
+            priors = baseline_priors(campaign.plant.model, fitted.factors,
+                                     campaign.maps.speed_rpm, campaign.maps.torque_nm)
         fills = fill_maps(settings, {f: (campaign.factors[f].low, campaign.factors[f].high)
                                      for f in fitted.factors},
                           speed_bp=campaign.maps.speed_rpm, torque_bp=campaign.maps.torque_nm,
                           labels=campaign.maps.labels, smoothing=campaign.maps.smoothing,
-                          weights=None, **_map_shape(campaign))
+                          weights=None, priors=priors,
+                          prior_weight=campaign.maps.prior_weight, **_map_shape(campaign))
     return CampaignOptimum(cycle=cyc, settings=settings, pareto=front, maps=fills)
 
 

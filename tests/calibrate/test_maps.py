@@ -112,3 +112,22 @@ def test_fill_maps_to_calibration_data(ops):
     assert soi.value.shape == (4, 4)
     assert cal["EGR_Pos_KF"].unit == "%"
     assert cal.provenance["campaign"] == "test"
+
+
+def test_fill_with_prior_keeps_the_prior_far_from_the_operating_points() -> None:
+    """With a baseline prior the map meets the optimum at the points and keeps the baseline
+    where no operating point informs it."""
+    import numpy as np
+
+    from calibrate.maps import fill_map
+
+    x = np.array([1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0])
+    y = np.array([0.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0])
+    prior = 20.0 + 0.005 * x[None, :] + 0.02 * y[:, None]
+    fill = fill_map([2000.0, 2500.0], [100.0, 150.0], [40.0, 45.0], x, y, bounds=(0.0, 60.0),
+                    prior=prior, smoothing=1e-3)
+    assert abs(fill.residuals).max() < 1.0
+    far = fill.values[-1, -1], prior[-1, -1]  # 4000 rpm, 300 Nm: far from both points
+    assert abs(far[0] - far[1]) < 0.25 * abs(40.0 - (20.0 + 10.0 + 2.0))
+    plain = fill_map([2000.0, 2500.0], [100.0, 150.0], [40.0, 45.0], x, y, bounds=(0.0, 60.0))
+    assert abs(plain.values[-1, -1] - prior[-1, -1]) > abs(far[0] - far[1])

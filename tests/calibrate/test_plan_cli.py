@@ -118,6 +118,10 @@ def test_operating_grid_and_global_scope(tmp_path):
                              "points = 30  ": "points = 60  ",
                              "candidates = 1500": "candidates = 1500\n"
                                                   "ranges = { speed_rpm = [1000.0, 3500.0] }"})
+    # the reference's load-dependent table constraints narrow VGT/EGR with torque; this test
+    # is about speed as a design variable, so it uses the linear constraint only
+    text = text.split("# Local ranges")[0] + "# ---- operating points" + \
+        text.split("# ---- operating points", 1)[1]
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
     text = head + ("[operating_grid]\nspeed_rpm = [1250.0, 2000.0, 3000.0]\n"
                    "torque_nm = [40.0, 200.0]\n\n# ---- the design") + tail
@@ -152,6 +156,10 @@ def test_operating_cycle_uses_the_plant_simulation(monkeypatch):
     fake.simulate_cycle = fake_simulate_cycle
     monkeypatch.setitem(sys.modules, "plant.simulation", fake)
     text = _campaign_text(**{"candidates = 10000": "candidates = 1000"})
+    # the reference's load-dependent table constraints narrow VGT/EGR with torque; this test
+    # is about speed as a design variable, so it uses the linear constraint only
+    text = text.split("# Local ranges")[0] + "# ---- operating points" + \
+        text.split("# ---- operating points", 1)[1]
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
     text = head + ('[operating_cycle]\ncycle = "nedc"\npoints = 2\nmin_torque_nm = 10.0\n\n'
                    "# ---- the design") + tail
@@ -166,6 +174,10 @@ def test_operating_cycle_uses_the_plant_simulation(monkeypatch):
 
 def test_no_operating_points_is_bad_input(capsys, tmp_path):
     text = _campaign_text()
+    # the reference's load-dependent table constraints narrow VGT/EGR with torque; this test
+    # is about speed as a design variable, so it uses the linear constraint only
+    text = text.split("# Local ranges")[0] + "# ---- operating points" + \
+        text.split("# ---- operating points", 1)[1]
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
     p = tmp_path / "noops.toml"
     p.write_text(head + "# ---- the design" + tail)
