@@ -232,6 +232,19 @@ class _BusMixin:
     counters: Any
     _own: str
 
+    @classmethod
+    def from_address(cls, address: str, **kw: Any) -> Any:
+        """Build from ``[can://]INTERFACE/CHANNEL[?params]`` (the server's ``--can`` or a
+        client address)."""
+        interface, channel, params = parse_address(address)
+        params.update(kw.pop("bus_kwargs", None) or {})
+        return cls(interface, channel, bus_kwargs=params, **kw)
+
+    @property
+    def address(self) -> str:
+        """``can://interface/channel``."""
+        return _describe(self.interface, self.channel, self.bus_kwargs)
+
     def _open_bus(self) -> None:
         self._bus = make_bus(self.interface, self.channel, allow_remote=self.allow_remote,
                              **self.bus_kwargs)
@@ -432,18 +445,6 @@ class CanServerTransport(_BusMixin, ServerTransport):
         self._last_rx: dict[int, float] = {}
         self._slow_time: float | None = None
         self._missing = 0
-
-    @classmethod
-    def from_address(cls, address: str, **kw: Any) -> CanServerTransport:
-        """Build from ``[can://]INTERFACE/CHANNEL[?params]`` (``--can`` of the server)."""
-        interface, channel, params = parse_address(address)
-        params.update(kw.pop("bus_kwargs", None) or {})
-        return cls(interface, channel, bus_kwargs=params, **kw)
-
-    @property
-    def address(self) -> str:
-        """``can://interface/channel``."""
-        return _describe(self.interface, self.channel, self.bus_kwargs)
 
     def _start_internal(self) -> None:
         self._open_bus()
@@ -705,18 +706,6 @@ class CanClientTransport(_BusMixin, ClientTransport):
         self._cycles = 0
         self._last_meas: P.Measurement | None = None
         self._last_rx: dict[int, float] = {}
-
-    @classmethod
-    def from_address(cls, address: str, **kw: Any) -> CanClientTransport:
-        """Build from ``can://INTERFACE/CHANNEL[?params]``."""
-        interface, channel, params = parse_address(address)
-        params.update(kw.pop("bus_kwargs", None) or {})
-        return cls(interface, channel, bus_kwargs=params, **kw)
-
-    @property
-    def address(self) -> str:
-        """``can://interface/channel``."""
-        return _describe(self.interface, self.channel, self.bus_kwargs)
 
     def _start_internal(self) -> None:
         self._open_bus()
