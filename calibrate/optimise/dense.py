@@ -21,6 +21,7 @@ import itertools
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -181,3 +182,63 @@ def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[f
     log.info("dense search: %d evaluations, weighted %s %.6g", evals, objective, obj)
     return DenseResult(settings=settings, responses=responses, objective=obj,
                        budget_used=used(picks), multiplier=mu, evaluations=evals)
+
+
+class SteadyStateTruth:
+    """Noise-free :func:`plant.steady_state` at a campaign's operating points (memoised).
+
+    The ground truth that the toolkit's optimum is checked against (tests, benchmarks):
+    ``truth(i, X)`` evaluates factor settings ``X`` (rows, campaign factor order) at operating
+    point ``i`` and returns ``{response: values}`` (NaN where the plant cannot run them);
+    ``truth.measure(settings)`` answers like a bench: the settings frame with ``status`` and
+    the responses added.
+
+    Parameters
+    ----------
+    campaign : Campaign
+        Supplies the factors, the explicit operating points and the plant model.
+    responses : sequence of str
+        Responses to return, plant signal names.
+    """
+
+    def __init__(self, campaign: Any, responses: Sequence[str]) -> None:
+        import pandas as pd
+
+        self.factors = list(campaign.factors)
+        self.responses = list(responses)
+        self.ops = pd.DataFrame([{"op_id": i, "speed_rpm": o.speed_rpm,
+                                  "torque_nm": o.torque_nm, "weight": o.weight}
+                                 for i, o in enumerate(campaign.operating_points)])
+        self.cache: dict[tuple[float, ...], list[float]] = {}
+        self.model = campaign.plant.model
+
+    def one(self, speed: float, torque: float, x: Sequence[float]) -> list[float]:
+        """Responses at one setting (memoised)."""
+        from plant.errors import PlantError
+        from plant.models.steady import steady_state
+
+        key = (float(speed), float(torque), *map(float, x))
+        if key not in self.cache:
+            try:
+                out = steady_state(self.model, speed_rpm=key[0], torque_nm=key[1],
+                                   **dict(zip(self.factors, key[2:], strict=True)))
+                self.cache[key] = [out[r] for r in self.responses]
+            except PlantError:
+                self.cache[key] = [float("nan")] * len(self.responses)
+        return self.cache[key]
+
+    def __call__(self, i: int, X: np.ndarray) -> dict[str, np.ndarray]:
+        row = self.ops.iloc[i]
+        V = np.array([self.one(row.speed_rpm, row.torque_nm, x) for x in X])
+        return {r: V[:, k] for k, r in enumerate(self.responses)}
+
+    def measure(self, settings: Any) -> Any:
+        """Bench-like measurement of a settings frame (``speed_rpm``, ``torque_nm``, factors)."""
+        import pandas as pd
+
+        rows = []
+        for r in settings.to_dict("records"):
+            v = self.one(r["speed_rpm"], r["torque_nm"], [r[f] for f in self.factors])
+            rows.append({**r, "status": "done" if np.isfinite(v).all() else "infeasible",
+                         **dict(zip(self.responses, v, strict=True))})
+        return pd.DataFrame(rows)

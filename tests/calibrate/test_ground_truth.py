@@ -19,17 +19,13 @@ from __future__ import annotations
 
 import tomllib
 
-import numpy as np
-import pandas as pd
 import pytest
 
 from calibrate import campaign as cmp
 from calibrate.optimise.campaign import optimise_with_validation
-from calibrate.optimise.dense import dense_cycle_search
+from calibrate.optimise.dense import SteadyStateTruth, dense_cycle_search
 from calibrate.optimise.point import Linear
 from calibrate.planning import plan_from_campaign
-from plant.errors import PlantError
-from plant.models.steady import steady_state
 
 pytestmark = pytest.mark.slow
 
@@ -39,40 +35,9 @@ BUDGET_FRACTION = 0.5
 VALIDATION_ROUNDS = 4
 
 
-class Truth:
+def Truth(campaign: cmp.Campaign) -> SteadyStateTruth:
     """Noise-free steady_state at the reference campaign's operating points (memoised)."""
-
-    def __init__(self, campaign: cmp.Campaign) -> None:
-        self.factors = list(campaign.factors)
-        self.ops = pd.DataFrame([{"op_id": i, "speed_rpm": o.speed_rpm,
-                                  "torque_nm": o.torque_nm, "weight": o.weight}
-                                 for i, o in enumerate(campaign.operating_points)])
-        self.cache: dict[tuple[float, ...], list[float]] = {}
-        self.model = campaign.plant.model
-
-    def one(self, speed: float, torque: float, x) -> list[float]:
-        key = (float(speed), float(torque), *map(float, x))
-        if key not in self.cache:
-            try:
-                out = steady_state(self.model, speed_rpm=key[0], torque_nm=key[1],
-                                   **dict(zip(self.factors, key[2:], strict=True)))
-                self.cache[key] = [out[r] for r in RESPONSES]
-            except PlantError:
-                self.cache[key] = [float("nan")] * len(RESPONSES)
-        return self.cache[key]
-
-    def __call__(self, i: int, X: np.ndarray) -> dict[str, np.ndarray]:
-        row = self.ops.iloc[i]
-        V = np.array([self.one(row.speed_rpm, row.torque_nm, x) for x in X])
-        return {r: V[:, k] for k, r in enumerate(RESPONSES)}
-
-    def measure(self, settings: pd.DataFrame) -> pd.DataFrame:
-        rows = []
-        for r in settings.to_dict("records"):
-            v = self.one(r["speed_rpm"], r["torque_nm"], [r[f] for f in self.factors])
-            rows.append({**r, "status": "done" if np.isfinite(v).all() else "infeasible",
-                         **dict(zip(RESPONSES, v, strict=True))})
-        return pd.DataFrame(rows)
+    return SteadyStateTruth(campaign, RESPONSES)
 
 
 @pytest.fixture(scope="session")

@@ -22,48 +22,16 @@ import sys
 import time
 import tomllib
 
-import numpy as np
 import pandas as pd
 
 RESPONSES = ["fuel_kg_h", "nox_g_h", "soot_g_h", "t_exh_c", "pcp_bar"]
 LIMITS = {"soot_g_h": 20.0, "t_exh_c": 750.0, "pcp_bar": 150.0}
 
 
-class Truth:
-    def __init__(self, campaign) -> None:
-        self.factors = list(campaign.factors)
-        self.ops = pd.DataFrame([{"op_id": i, "speed_rpm": o.speed_rpm,
-                                  "torque_nm": o.torque_nm, "weight": o.weight}
-                                 for i, o in enumerate(campaign.operating_points)])
-        self.cache: dict = {}
-        self.model = campaign.plant.model
+def Truth(campaign):
+    from calibrate.optimise.dense import SteadyStateTruth
 
-    def one(self, speed, torque, x):
-        from plant.errors import PlantError
-        from plant.models.steady import steady_state
-
-        key = (float(speed), float(torque), *map(float, x))
-        if key not in self.cache:
-            try:
-                out = steady_state(self.model, speed_rpm=key[0], torque_nm=key[1],
-                                   **dict(zip(self.factors, key[2:], strict=True)))
-                self.cache[key] = [out[r] for r in RESPONSES]
-            except PlantError:
-                self.cache[key] = [float("nan")] * len(RESPONSES)
-        return self.cache[key]
-
-    def __call__(self, i, X):
-        row = self.ops.iloc[i]
-        V = np.array([self.one(row.speed_rpm, row.torque_nm, x) for x in X])
-        return {r: V[:, k] for k, r in enumerate(RESPONSES)}
-
-    def measure(self, settings):
-        rows = []
-        for r in settings.to_dict("records"):
-            v = self.one(r["speed_rpm"], r["torque_nm"], [r[f] for f in self.factors])
-            rows.append({**r, "status": "done" if np.isfinite(v).all() else "infeasible",
-                         **dict(zip(RESPONSES, v, strict=True))})
-        return pd.DataFrame(rows)
+    return SteadyStateTruth(campaign, RESPONSES)
 
 
 def evaluate(truth, settings, w):
