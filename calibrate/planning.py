@@ -10,9 +10,8 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -27,6 +26,7 @@ from plans.factors import Factor
 from plans.generate import DesignSpec, make_plan
 from plans.plan import Plan
 from plant.errors import ConfigError, PlanError, PlantError
+from plant.fileio import atomic_write_bytes
 from plant.signals import BY_NAME as SIGNALS
 
 log = logging.getLogger(__name__)
@@ -267,13 +267,7 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
     title = (f"{plan.meta.get('design', '')} {plan.scope}: {len(pts)} points, "
              f"{len(ops)} operating points (shaded: share of infeasible settings)")
     fig.suptitle(title, fontsize=9)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    atomic_write_bytes(out, buf.getvalue())
     return out

@@ -11,9 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -90,18 +88,17 @@ def _check_out(path: str | None) -> Path | None:
 
 
 def _write_trace(trace: Any, out: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent or ".")
-    os.close(fd)
-    try:
-        if out.suffix.lower() == ".csv":
-            trace.to_csv(tmp, index=False, float_format="%.6g")
-        else:
-            trace.to_parquet(tmp, index=False)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    import io
+
+    from plant.fileio import atomic_write_bytes
+
+    if out.suffix.lower() == ".csv":
+        data = trace.to_csv(index=False, float_format="%.6g").encode("utf-8")
+    else:
+        buf = io.BytesIO()
+        trace.to_parquet(buf, index=False)
+        data = buf.getvalue()
+    atomic_write_bytes(out, data)
 
 
 def run_simulate(args: argparse.Namespace) -> int:
