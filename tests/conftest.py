@@ -20,7 +20,9 @@ def no_thread_leak():
     """Fail a test that leaves threads running after it ends."""
     before = set(threading.enumerate())
     yield
-    deadline = time.monotonic() + 2.0
+    # owners join their threads with 5 s timeouts; on a loaded 2-core machine a thread can
+    # need a few seconds to see its stop event, so allow more than that before failing
+    deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline:
         leaked = [t for t in threading.enumerate() if t not in before and t.is_alive()]
         if not leaked:
