@@ -33,8 +33,14 @@ log = logging.getLogger(__name__)
 
 #: Default ramp rates (units per second of sim time).
 DEFAULT_RAMPS: Mapping[str, float] = {
-    "speed_rpm": 1000.0, "torque_nm": 250.0, "fuel_mg": 25.0, "soi_deg": 10.0,
-    "rail_bar": 1000.0, "egr_pct": 50.0, "vgt_pct": 50.0, "pedal_pct": 100.0,
+    "speed_rpm": 1000.0,
+    "torque_nm": 250.0,
+    "fuel_mg": 25.0,
+    "soi_deg": 10.0,
+    "rail_bar": 1000.0,
+    "egr_pct": 50.0,
+    "vgt_pct": 50.0,
+    "pedal_pct": 100.0,
 }
 
 
@@ -137,8 +143,10 @@ class OperatingPointController:
     def __init__(self, factors: list[str] | tuple[str, ...], settings: HoldSettings) -> None:
         for f in factors:
             if f not in FACTORS:
-                raise ConfigError(f"factor {f!r} cannot be overridden in the ECU; valid: "
-                                  f"{', '.join(FACTORS)}", key=f)
+                raise ConfigError(
+                    f"factor {f!r} cannot be overridden in the ECU; valid: {', '.join(FACTORS)}",
+                    key=f,
+                )
         self.factors = list(factors)
         self.settings = settings
         self.speed = Ramp(settings.rate("speed_rpm"))
@@ -190,8 +198,10 @@ class OperatingPointController:
         """Ramp the factor overrides to ``setting`` (factor name -> value)."""
         for f, v in setting.items():
             if f not in self.ramps:
-                raise ConfigError(f"{f!r} is not a factor of this campaign; factors: "
-                                  f"{', '.join(self.factors)}", key=f)
+                raise ConfigError(
+                    f"{f!r} is not a factor of this campaign; factors: {', '.join(self.factors)}",
+                    key=f,
+                )
             self.ramps[f].set_target(float(v))
         self.saturated_since = None  # a new setting: the torque hold gets a fresh chance
 
@@ -258,10 +268,13 @@ class OperatingPointController:
         if self.trimming and self.torque_target is not None and self.speed.done:
             err = self.torque_target - float(values.get("torque_nm", self.torque_target))
             if math.isfinite(err):
-                lim = min(self.settings.trim_limit_nm,
-                          10.0 + self.settings.trim_limit_frac * abs(self.torque_target))
-                self.trim = min(lim, max(-lim, self.trim
-                                         + self.settings.trim_gain_per_s * err * dt))
+                lim = min(
+                    self.settings.trim_limit_nm,
+                    10.0 + self.settings.trim_limit_frac * abs(self.torque_target),
+                )
+                self.trim = min(
+                    lim, max(-lim, self.trim + self.settings.trim_gain_per_s * err * dt)
+                )
                 self.torque.set_target(self.torque_target + self.trim)
                 if abs(self.trim) >= lim - 1e-9 and abs(err) > self.settings.torque_tol_nm:
                     if self.saturated_since is None:

@@ -87,17 +87,43 @@ class EmbeddedPlant:
         ``udp://127.0.0.1:PORT`` once started.
     """
 
-    def __init__(self, *, model: str = "pc-2.0", clock: str = "fast", seed: int = 0,
-                 max_speedup: float = 40.0, stream_hz: float = 50.0,
-                 watchdog_ms: float = 2000.0, cal: str | None = None,
-                 can: str | None = None, extra_args: Sequence[str] = (),
-                 start_timeout_s: float = 60.0) -> None:
+    def __init__(
+        self,
+        *,
+        model: str = "pc-2.0",
+        clock: str = "fast",
+        seed: int = 0,
+        max_speedup: float = 40.0,
+        stream_hz: float = 50.0,
+        watchdog_ms: float = 2000.0,
+        cal: str | None = None,
+        can: str | None = None,
+        extra_args: Sequence[str] = (),
+        start_timeout_s: float = 60.0,
+    ) -> None:
         if clock not in ("fast", "realtime", "lockstep"):
-            raise ConfigError(f"clock {clock!r} is not one of fast, realtime, lockstep",
-                              key="clock")
-        self.args = [sys.executable, "-m", "calibrate", "plant", "serve", "--udp",
-                     "127.0.0.1:0", "--clock", clock, "--model", model, "--seed", str(seed),
-                     "--stream-hz", f"{stream_hz:g}", "--watchdog-ms", f"{watchdog_ms:g}"]
+            raise ConfigError(
+                f"clock {clock!r} is not one of fast, realtime, lockstep", key="clock"
+            )
+        self.args = [
+            sys.executable,
+            "-m",
+            "calibrate",
+            "plant",
+            "serve",
+            "--udp",
+            "127.0.0.1:0",
+            "--clock",
+            clock,
+            "--model",
+            model,
+            "--seed",
+            str(seed),
+            "--stream-hz",
+            f"{stream_hz:g}",
+            "--watchdog-ms",
+            f"{watchdog_ms:g}",
+        ]
         if clock == "fast":
             self.args += ["--max-speedup", f"{max_speedup:g}"]
         if cal:
@@ -126,14 +152,20 @@ class EmbeddedPlant:
         """
         # closed in stop(); a file (not a pipe) so a chatty server can never block on it
         self._stderr = tempfile.TemporaryFile(  # noqa: SIM115
-            mode="w+", prefix="plant-serve-", suffix=".log")
+            mode="w+", prefix="plant-serve-", suffix=".log"
+        )
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         log.info("starting embedded plant: %s", " ".join(self.args))
-        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._stderr,
-                                     stdin=subprocess.DEVNULL, env=env,
-                                     cwd=str(Path.cwd()),
-                                     preexec_fn=_die_with_parent(os.getpid()))
+        self.proc = subprocess.Popen(
+            self.args,
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            cwd=str(Path.cwd()),
+            preexec_fn=_die_with_parent(os.getpid()),
+        )
         if self.proc.stdout is None:  # pragma: no cover - stdout=PIPE was given
             raise PlantError("embedded plant has no stdout pipe")
         fd = self.proc.stdout.fileno()
@@ -147,8 +179,10 @@ class EmbeddedPlant:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.stop()
-                    raise PlantError(f"embedded plant did not report its port within "
-                                     f"{self.start_timeout_s:g} s{self._tail()}")
+                    raise PlantError(
+                        f"embedded plant did not report its port within "
+                        f"{self.start_timeout_s:g} s{self._tail()}"
+                    )
                 if not sel.select(timeout=min(left, 0.5)):
                     if self.proc.poll() is not None:
                         break
@@ -168,15 +202,13 @@ class EmbeddedPlant:
                     if m:
                         self.address = m.group(1)
                 if self.address and (not self.can or self.can_address):
-                    log.info("embedded plant listening on %s (pid %d)", self.address,
-                             self.proc.pid)
+                    log.info("embedded plant listening on %s (pid %d)", self.address, self.proc.pid)
                     return self.address
         finally:
             sel.close()
         rc = self.proc.wait(timeout=5)
         self.output = "".join(lines)
-        raise PlantError(f"embedded plant exited with code {rc} before listening"
-                         f"{self._tail()}")
+        raise PlantError(f"embedded plant exited with code {rc} before listening{self._tail()}")
 
     def _tail(self, n: int = 800) -> str:
         if self._stderr is None:
@@ -202,8 +234,11 @@ class EmbeddedPlant:
             return None
         rc: int | None = proc.poll()
         if rc is None:
-            for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 5.0),
-                              (signal.SIGKILL, 5.0)):
+            for sig, wait in (
+                (signal.SIGINT, timeout_s),
+                (signal.SIGTERM, 5.0),
+                (signal.SIGKILL, 5.0),
+            ):
                 try:
                     proc.send_signal(sig)
                 except ProcessLookupError:

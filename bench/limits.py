@@ -106,8 +106,16 @@ def specs_from_campaign(limits: Iterable[object]) -> list[LimitSpec]:
             for side in ("high", "low"):
                 value = getattr(lim, f"{level}_{side}", None)
                 if value is not None:
-                    out.append(LimitSpec(lim.signal, level, side, float(value),  # type: ignore[arg-type]
-                                         float(lim.persistence_s), float(lim.hysteresis)))
+                    out.append(
+                        LimitSpec(
+                            lim.signal,
+                            level,
+                            side,
+                            float(value),  # type: ignore[arg-type]
+                            float(lim.persistence_s),
+                            float(lim.hysteresis),
+                        )
+                    )
     return out
 
 
@@ -130,8 +138,9 @@ class LimitMonitor:
             if not math.isfinite(s.threshold):
                 raise ConfigError(f"limit {s.key}: threshold must be finite", key=s.signal)
             if s.persistence_s < 0 or s.hysteresis < 0:
-                raise ConfigError(f"limit {s.key}: persistence and hysteresis must be >= 0",
-                                  key=s.signal)
+                raise ConfigError(
+                    f"limit {s.key}: persistence and hysteresis must be >= 0", key=s.signal
+                )
         self.specs = list(specs)
         self._since: list[float | None] = [None] * len(self.specs)
         self._latched: list[bool] = [False] * len(self.specs)
@@ -166,16 +175,24 @@ class LimitMonitor:
                     ev = LimitEvent(t, spec.signal, spec.level, spec.side, v, spec.threshold)
                     self.events.append(ev)
                     new.append(ev)
-                    log.info("limit %s tripped at t=%.3f s: %.4g (level %.4g)", spec.key, t,
-                             v, spec.threshold)
+                    log.info(
+                        "limit %s tripped at t=%.3f s: %.4g (level %.4g)",
+                        spec.key,
+                        t,
+                        v,
+                        spec.threshold,
+                    )
             elif since is not None and spec.recovered(v):
                 self._since[i] = None
         return new
 
     def latched(self, level: Level | None = None) -> list[LimitSpec]:
         """The latched levels (optionally only of one severity)."""
-        return [s for s, on in zip(self.specs, self._latched, strict=True)
-                if on and (level is None or s.level == level)]
+        return [
+            s
+            for s, on in zip(self.specs, self._latched, strict=True)
+            if on and (level is None or s.level == level)
+        ]
 
     def worst(self) -> str | None:
         """Highest latched severity (``"hard"`` > ``"soft"`` > ``"warn"``) or None."""
@@ -206,8 +223,11 @@ class LimitMonitor:
             if v is not None and spec.recovered(v):
                 self._latched[i] = False
                 self._since[i] = None
-                self.events.append(LimitEvent(t, spec.signal, spec.level, spec.side, v,
-                                              spec.threshold, kind="reset"))
+                self.events.append(
+                    LimitEvent(
+                        t, spec.signal, spec.level, spec.side, v, spec.threshold, kind="reset"
+                    )
+                )
             else:
                 ok = False
         return ok
@@ -240,15 +260,25 @@ class ApproachSearch:
         Smallest step fraction (steps are never smaller).
     """
 
-    def __init__(self, start: Mapping[str, float], target: Mapping[str, float], *,
-                 first_step: float = 1.0, max_attempts: int = 3, shrink: float = 0.5,
-                 min_step: float = 0.02) -> None:
+    def __init__(
+        self,
+        start: Mapping[str, float],
+        target: Mapping[str, float],
+        *,
+        first_step: float = 1.0,
+        max_attempts: int = 3,
+        shrink: float = 0.5,
+        min_step: float = 0.02,
+    ) -> None:
         if set(start) != set(target):
-            raise ConfigError("approach start and target must set the same factors: "
-                              f"{sorted(start)} vs {sorted(target)}")
+            raise ConfigError(
+                "approach start and target must set the same factors: "
+                f"{sorted(start)} vs {sorted(target)}"
+            )
         if not 0 < first_step <= 1 or not 0 < shrink < 1 or max_attempts < 1:
-            raise ConfigError("approach: need 0 < first_step <= 1, 0 < shrink < 1, "
-                              "max_attempts >= 1")
+            raise ConfigError(
+                "approach: need 0 < first_step <= 1, 0 < shrink < 1, max_attempts >= 1"
+            )
         self.start = {k: float(v) for k, v in start.items()}
         self.target = {k: float(target[k]) for k in self.start}
         self.step = float(first_step)
@@ -311,8 +341,13 @@ class ApproachSearch:
             another attempt is allowed.
         """
         self.violations += 1
-        log.info("limit violation at lam=%.3f (safe %.3f), attempt %d/%d", self.lam,
-                 self.lam_safe, self.violations, self.max_attempts)
+        log.info(
+            "limit violation at lam=%.3f (safe %.3f), attempt %d/%d",
+            self.lam,
+            self.lam_safe,
+            self.violations,
+            self.max_attempts,
+        )
         if self.violations >= self.max_attempts:
             self.exhausted = True
         else:

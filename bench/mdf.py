@@ -48,8 +48,10 @@ def export_mdf(store: Store, path: str | os.PathLike[str]) -> dict[str, Any]:
     n_samples = 0
     n_channels = 0
     try:
-        mdf.header.comment = (f"campaign {meta.get('name')} sha256 {meta.get('hash')} "
-                              f"toolkit {meta.get('package_version')}")
+        mdf.header.comment = (
+            f"campaign {meta.get('name')} sha256 {meta.get('hash')} "
+            f"toolkit {meta.get('package_version')}"
+        )
         for pid in points:
             tr = store.trace(pid)
             if "time_s" not in tr.columns or tr.empty:
@@ -62,16 +64,25 @@ def export_mdf(store: Store, path: str | os.PathLike[str]) -> dict[str, Any]:
                 if col == "time_s":
                     continue
                 spec = BY_NAME.get(col)
-                sigs.append(Signal(samples=tr[col].to_numpy(dtype=np.float32)[order],
-                                   timestamps=t, name=col,
-                                   unit=spec.unit if spec else "",
-                                   comment=spec.description if spec else col))
+                sigs.append(
+                    Signal(
+                        samples=tr[col].to_numpy(dtype=np.float32)[order],
+                        timestamps=t,
+                        name=col,
+                        unit=spec.unit if spec else "",
+                        comment=spec.description if spec else col,
+                    )
+                )
             if not sigs:
                 continue
             row = info.loc[pid]
-            mdf.append(sigs, comment=(
-                f"point {pid} op {int(row['op_id'])} {row['speed_rpm']:g} rpm "
-                f"{row['torque_nm']:g} Nm status {row['status']}"))
+            mdf.append(
+                sigs,
+                comment=(
+                    f"point {pid} op {int(row['op_id'])} {row['speed_rpm']:g} rpm "
+                    f"{row['torque_nm']:g} Nm status {row['status']}"
+                ),
+            )
             n_samples += len(t)
             n_channels = max(n_channels, len(sigs))
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -81,5 +92,4 @@ def export_mdf(store: Store, path: str | os.PathLike[str]) -> dict[str, Any]:
         mdf.close()
     os.replace(written, out)
     log.info("wrote %s: %d points", out, len(points))
-    return {"path": str(out), "points": len(points), "channels": n_channels,
-            "samples": n_samples}
+    return {"path": str(out), "points": len(points), "channels": n_channels, "samples": n_samples}

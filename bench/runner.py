@@ -72,8 +72,6 @@ class _HardLimit(Exception):
         self.specs = specs
 
 
-
-
 @dataclass
 class BenchSettings:
     """Everything the executor needs from the campaign's ``[bench]`` and ``[[limits]]``."""
@@ -103,25 +101,41 @@ class BenchSettings:
         """Build the settings from a loaded campaign."""
         b = campaign.bench
         factors = list(campaign.factors)
-        tolerances = ({k: Tolerance(v.range, v.slope_per_s) for k, v in b.steady.items()}
-                      if b.steady else dict(DEFAULT_TOLERANCES))
+        tolerances = (
+            {k: Tolerance(v.range, v.slope_per_s) for k, v in b.steady.items()}
+            if b.steady
+            else dict(DEFAULT_TOLERANCES)
+        )
         if b.hold == "torque" and "torque_nm" in tolerances and not b.steady:
             # the default torque tolerance follows the torque hold's tolerance
-            tolerances["torque_nm"] = Tolerance(max(4.0 * b.torque_tol_nm,
-                                                    tolerances["torque_nm"].range),
-                                                tolerances["torque_nm"].slope_per_s)
+            tolerances["torque_nm"] = Tolerance(
+                max(4.0 * b.torque_tol_nm, tolerances["torque_nm"].range),
+                tolerances["torque_nm"].slope_per_s,
+            )
         return cls(
             factors=factors,
             bounds={f: (float(v.low), float(v.high)) for f, v in campaign.factors.items()},
             limits=specs_from_campaign(campaign.limits),
             tolerances=tolerances,
-            hold=HoldSettings(hold=b.hold, torque_tol_nm=b.torque_tol_nm,
-                              trim_gain_per_s=b.trim_gain_per_s, ramps=dict(b.ramp_per_s)),
-            settle_s=b.settle_s, window_s=b.window_s, measure_s=b.measure_s,
-            timeout_s=b.timeout_s, max_attempts=b.max_attempts, max_retries=b.max_retries,
-            approach_steps=b.approach_steps, dwell_s=b.dwell_s, recover_s=b.recover_s,
-            speed_tol_rpm=b.speed_tol_rpm, safe_speed_rpm=b.safe_speed_rpm,
-            safe_torque_nm=b.safe_torque_nm, control_period_s=b.control_period_s,
+            hold=HoldSettings(
+                hold=b.hold,
+                torque_tol_nm=b.torque_tol_nm,
+                trim_gain_per_s=b.trim_gain_per_s,
+                ramps=dict(b.ramp_per_s),
+            ),
+            settle_s=b.settle_s,
+            window_s=b.window_s,
+            measure_s=b.measure_s,
+            timeout_s=b.timeout_s,
+            max_attempts=b.max_attempts,
+            max_retries=b.max_retries,
+            approach_steps=b.approach_steps,
+            dwell_s=b.dwell_s,
+            recover_s=b.recover_s,
+            speed_tol_rpm=b.speed_tol_rpm,
+            safe_speed_rpm=b.safe_speed_rpm,
+            safe_torque_nm=b.safe_torque_nm,
+            control_period_s=b.control_period_s,
             trace_hz=b.trace_hz,
         )
 
@@ -166,8 +180,9 @@ def _changed(cmd: Mapping[str, Any], last: Mapping[str, Any] | None) -> bool:
     for k, v in cmd.items():
         w = last[k]
         if isinstance(v, Mapping):
-            if v.keys() != w.keys() or any(abs(float(v[f]) - float(w[f])) > 1e-6 * (1 + abs(
-                    float(v[f]))) for f in v):
+            if v.keys() != w.keys() or any(
+                abs(float(v[f]) - float(w[f])) > 1e-6 * (1 + abs(float(v[f]))) for f in v
+            ):
                 return True
         elif isinstance(v, float):
             band = 0.25 if k == "torque_demand_nm" else 1e-6 * (1.0 + abs(v))
@@ -241,7 +256,8 @@ class PointExecutor:
         cmd = self.ctrl.update(s.time_s, v)
         since = s.time_s - self._last_send
         if since >= self.s.control_period_s - 1e-9 and (
-                since >= self.KEEPALIVE_S or _changed(cmd, self._last_cmd)):
+            since >= self.KEEPALIVE_S or _changed(cmd, self._last_cmd)
+        ):
             self.session.send(**cmd)
             self._last_send = s.time_s
             self._last_cmd = cmd
@@ -261,10 +277,16 @@ class PointExecutor:
                 self.ctrl.saturated_since = None
                 target = float(self.ctrl.torque_target or 0.0)
                 err = self.ctrl.torque_error(v)
-                self.monitor.events.append(LimitEvent(
-                    s.time_s, "torque_nm", "soft", "low" if err < 0 else "high",
-                    float(v.get("torque_nm", math.nan)),
-                    target - math.copysign(self.s.hold.torque_tol_nm, -err)))
+                self.monitor.events.append(
+                    LimitEvent(
+                        s.time_s,
+                        "torque_nm",
+                        "soft",
+                        "low" if err < 0 else "high",
+                        float(v.get("torque_nm", math.nan)),
+                        target - math.copysign(self.s.hold.torque_tol_nm, -err),
+                    )
+                )
                 raise _SoftLimit(["torque_nm:hold"])
         return s
 
@@ -300,7 +322,8 @@ class PointExecutor:
         as safe; at most ``recover_s``."""
         watched = [c for c in self.monitor.signals if c in self.s.tolerances]
         slope_tol = self.HOLD_SLOPE_FACTOR * np.array(
-            [self.s.tolerances[c].slope_per_s for c in watched])
+            [self.s.tolerances[c].slope_per_s for c in watched]
+        )
         span = max(self.s.dwell_s, 0.2)
         buf: list[tuple[float, list[float]]] = []
         s = self._tick()
@@ -317,8 +340,9 @@ class PointExecutor:
                 if torque_ok and not watched:
                     return
                 if torque_ok and len(buf) >= 3:
-                    _, slope = window_stats(np.array([b[0] for b in buf]),
-                                            np.array([b[1] for b in buf]))
+                    _, slope = window_stats(
+                        np.array([b[0] for b in buf]), np.array([b[1] for b in buf])
+                    )
                     if np.all(np.abs(slope) <= slope_tol):
                         return
             s = self._tick()
@@ -354,18 +378,22 @@ class PointExecutor:
         and then released, so neither leaving nor taking over the factors is a jump."""
         if self.ctrl.applied:
             if self._base:
-                self.ctrl.set_factors({f: v for f, v in self._base.items()
-                                       if f in self.ctrl.ramps})
-                self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
-                           "return to the base setting")
+                self.ctrl.set_factors({f: v for f, v in self._base.items() if f in self.ctrl.ramps})
+                self._wait(
+                    lambda s: self.ctrl.factors_done, self.s.timeout_s, "return to the base setting"
+                )
             self.ctrl.release_overrides()
             self.ctrl.release_fuel()
             self.session.send(clear_overrides=True)
         self.ctrl.set_operating_point(speed, torque)
         tol = self.s.speed_tol_rpm
-        self._wait(lambda s: self.ctrl.op_done
-                   and abs(float(s.values.get("speed_rpm", math.nan)) - speed) <= tol,
-                   self.s.timeout_s, f"operating point {speed:g} rpm")
+        self._wait(
+            lambda s: (
+                self.ctrl.op_done and abs(float(s.values.get("speed_rpm", math.nan)) - speed) <= tol
+            ),
+            self.s.timeout_s,
+            f"operating point {speed:g} rpm",
+        )
         # the ECU's maps follow speed and torque demand: let them settle, then read them
         s = self._dwell(max(0.5, self.s.dwell_s))
         t_end = s.time_s + 0.5
@@ -420,9 +448,14 @@ class PointExecutor:
             self.ctrl.mark_safe()
 
     def _steady(self) -> SteadyResult:
-        det = SteadyStateDetector(self.s.tolerances, settle_s=self.s.settle_s,
-                                  window_s=self.s.window_s, measure_s=self.s.measure_s,
-                                  timeout_s=self.s.timeout_s, extra_check=self.ctrl.torque_ok)
+        det = SteadyStateDetector(
+            self.s.tolerances,
+            settle_s=self.s.settle_s,
+            window_s=self.s.window_s,
+            measure_s=self.s.measure_s,
+            timeout_s=self.s.timeout_s,
+            extra_check=self.ctrl.torque_ok,
+        )
         s = self._tick()
         det.start(s.time_s)
         while not det.finished:
@@ -454,13 +487,17 @@ class PointExecutor:
                 self.session.send(**cmd)
                 self.monitor.update(s.time_s, s.values)
                 self._trace.add(s)
-                if self.ctrl.op_done and self.ctrl.torque.done and self.monitor.reset(
-                        s.time_s, ("warn", "soft", "hard")):
+                if (
+                    self.ctrl.op_done
+                    and self.ctrl.torque.done
+                    and self.monitor.reset(s.time_s, ("warn", "soft", "hard"))
+                ):
                     break
                 if s.time_s > t_end:
                     raise BenchError(
                         "hard limit did not recover at the safe operating point: "
-                        + ", ".join(x.key for x in self.monitor.latched()))
+                        + ", ".join(x.key for x in self.monitor.latched())
+                    )
                 s = self.session.next_sample()
         finally:
             self.ctrl.torque.rate /= 4.0
@@ -503,16 +540,26 @@ class PointExecutor:
                 # after an infeasible / unstable / failed point the setting in force is at a
                 # limit: approach the next point from the operating point's base instead
                 self.ctrl.set_factors(base)
-                self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
-                           "return to the base setting")
+                self._wait(
+                    lambda s: self.ctrl.factors_done, self.s.timeout_s, "return to the base setting"
+                )
             start = dict(self.ctrl.applied)
             start = {f: start.get(f, base[f]) for f in self.s.factors}
-            search = ApproachSearch(start, target, first_step=1.0 / self.s.approach_steps,
-                                    max_attempts=self.s.max_attempts)
+            search = ApproachSearch(
+                start,
+                target,
+                first_step=1.0 / self.s.approach_steps,
+                max_attempts=self.s.max_attempts,
+            )
             if not self._recover():
-                return self._record(pid, "infeasible", t0, evidence, boundary=start,
-                                    reason="soft limit or torque hold already violated at "
-                                           "the start setting")
+                return self._record(
+                    pid,
+                    "infeasible",
+                    t0,
+                    evidence,
+                    boundary=start,
+                    reason="soft limit or torque hold already violated at the start setting",
+                )
             self.ctrl.mark_safe()
             while True:
                 self._soft_armed = True
@@ -527,62 +574,91 @@ class PointExecutor:
                     if str(exc) == "torque_nm:hold":
                         self.ctrl.restore_safe_trim()  # no wound-up trim into the step back
                     evidence.setdefault("violations", []).append(
-                        {"time_s": self.sim_time_s, "limits": str(exc), "lam": search.lam})
+                        {"time_s": self.sim_time_s, "limits": str(exc), "lam": search.lam}
+                    )
                     self.ctrl.set_factors(back)
-                    self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
-                               "step back")
+                    self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s, "step back")
                     recovered = self._recover()
                     while not recovered and search.lam_safe > 0.0:
                         # a slow channel: the last "safe" step was not; retreat further
                         self.ctrl.set_factors(search.retreat())
                         evidence["violations"][-1]["retreated_to"] = search.lam_safe
-                        self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s,
-                                   "step back")
+                        self._wait(lambda s: self.ctrl.factors_done, self.s.timeout_s, "step back")
                         recovered = self._recover()
                     if recovered:
                         self.ctrl.mark_safe()
                     else:
                         self.go_safe()
                         return self._record(
-                            pid, "infeasible", t0, evidence, boundary=search.boundary,
-                            reason=f"soft limit {exc} did not recover after stepping back")
+                            pid,
+                            "infeasible",
+                            t0,
+                            evidence,
+                            boundary=search.boundary,
+                            reason=f"soft limit {exc} did not recover after stepping back",
+                        )
                     if search.exhausted:
                         return self._record(
-                            pid, "infeasible", t0, evidence, boundary=search.boundary,
-                            reason=f"soft limit {exc}: {search.violations} approach "
-                                   "attempt(s)")
+                            pid,
+                            "infeasible",
+                            t0,
+                            evidence,
+                            boundary=search.boundary,
+                            reason=f"soft limit {exc}: {search.violations} approach attempt(s)",
+                        )
         except _HardLimit as exc:
             boundary = search.boundary if search is not None else None
             evidence["hard"] = {"time_s": self.sim_time_s, "limits": str(exc)}
             self.go_safe()
-            return self._record(pid, "infeasible", t0, evidence, boundary=boundary,
-                                reason=f"hard limit {exc}")
+            return self._record(
+                pid, "infeasible", t0, evidence, boundary=boundary, reason=f"hard limit {exc}"
+            )
         finally:
             self._soft_armed = False
         evidence.update(result.evidence)
         evidence["approach"] = {"violations": search.violations, "steps": search.step}
         if not result.stable:
-            return self._record(pid, "unstable", t0, evidence,
-                                reason=str(result.evidence.get("reason", "not steady")))
-        return self._record(pid, "done", t0, evidence, means=result.means,
-                            spreads=result.spreads)
+            return self._record(
+                pid,
+                "unstable",
+                t0,
+                evidence,
+                reason=str(result.evidence.get("reason", "not steady")),
+            )
+        return self._record(pid, "done", t0, evidence, means=result.means, spreads=result.spreads)
 
-    def _record(self, pid: int, status: str, t0: float, evidence: dict[str, Any], *,
-                boundary: Mapping[str, float] | None = None, reason: str = "",
-                means: Mapping[str, float] | None = None,
-                spreads: Mapping[str, float] | None = None) -> PointRecord:
+    def _record(
+        self,
+        pid: int,
+        status: str,
+        t0: float,
+        evidence: dict[str, Any],
+        *,
+        boundary: Mapping[str, float] | None = None,
+        reason: str = "",
+        means: Mapping[str, float] | None = None,
+        spreads: Mapping[str, float] | None = None,
+    ) -> PointRecord:
         self._last_done = status == "done"
-        evidence["limits_max_beyond_s"] = {k: v for k, v in self.monitor.max_beyond_s.items()
-                                           if v > 0}
+        evidence["limits_max_beyond_s"] = {
+            k: v for k, v in self.monitor.max_beyond_s.items() if v > 0
+        }
         for k in self.monitor.max_beyond_s:  # per point
             self.monitor.max_beyond_s[k] = 0.0
         return PointRecord(
-            point_id=pid, status=status, applied=dict(self.ctrl.applied),
-            boundary=dict(boundary) if boundary is not None else None, reason=reason,
+            point_id=pid,
+            status=status,
+            applied=dict(self.ctrl.applied),
+            boundary=dict(boundary) if boundary is not None else None,
+            reason=reason,
             means={k: v for k, v in (means or {}).items() if k != "time_s"},
             spreads={k: v for k, v in (spreads or {}).items() if k != "time_s"},
-            evidence=evidence, events=[e.as_dict() for e in self.monitor.clear_events()],
-            trace=self._trace.arrays(), sim_start_s=t0, sim_end_s=self.sim_time_s)
+            evidence=evidence,
+            events=[e.as_dict() for e in self.monitor.clear_events()],
+            trace=self._trace.arrays(),
+            sim_start_s=t0,
+            sim_end_s=self.sim_time_s,
+        )
 
 
 def _tripped(status: Mapping[str, Any]) -> bool:
@@ -611,9 +687,16 @@ class CampaignRunner:
         during the point makes it invalid and it is retried).
     """
 
-    def __init__(self, settings: BenchSettings, store: Store, session: BenchSession, *,
-                 limit_points: int | None = None, progress: bool | None = None,
-                 check_status: bool = True) -> None:
+    def __init__(
+        self,
+        settings: BenchSettings,
+        store: Store,
+        session: BenchSession,
+        *,
+        limit_points: int | None = None,
+        progress: bool | None = None,
+        check_status: bool = True,
+    ) -> None:
         if limit_points is not None and limit_points < 1:
             raise ConfigError(f"--limit-points must be >= 1, got {limit_points}")
         self.s = settings
@@ -631,6 +714,7 @@ class CampaignRunner:
 
     def run(self) -> dict[str, Any]:
         """Run; returns the summary (counts, points run, wall and sim time, rates)."""
+
         class _Bar(tqdm):  # type: ignore[type-arg]
             monitor_interval = 0  # no tqdm monitor thread (threads are owned and joined)
 
@@ -641,14 +725,21 @@ class CampaignRunner:
         counts0 = self.store.counts()
         done_before = counts0["total"] - counts0["pending"] - counts0["running"]
         show = sys.stderr.isatty() if self.progress is None else self.progress
-        bar = _Bar(total=counts0["total"], initial=done_before, disable=not show,
-                   unit="pt", dynamic_ncols=True, file=sys.stderr)
+        bar = _Bar(
+            total=counts0["total"],
+            initial=done_before,
+            disable=not show,
+            unit="pt",
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
         ran: dict[str, int] = {}
         try:
             for pid in todo:
                 pt = self.store.point(pid)
-                bar.set_postfix_str(f"op {pt['op_id']} {pt['speed_rpm']:g} rpm/"
-                                    f"{pt['torque_nm']:g} Nm pt {pid}")
+                bar.set_postfix_str(
+                    f"op {pt['op_id']} {pt['speed_rpm']:g} rpm/{pt['torque_nm']:g} Nm pt {pid}"
+                )
                 status = self._run_one(pt)
                 ran[status] = ran.get(status, 0) + 1
                 bar.update(1)
@@ -659,11 +750,16 @@ class CampaignRunner:
         n = sum(ran.values())
         counts = self.store.counts()
         return {
-            "store": str(self.store.path), "ran": n, "ran_by_status": ran, "counts": counts,
+            "store": str(self.store.path),
+            "ran": n,
+            "ran_by_status": ran,
+            "counts": counts,
             "complete": counts["pending"] == 0 and counts["running"] == 0,
-            "wall_s": round(wall, 3), "sim_s": round(sim, 3),
+            "wall_s": round(wall, 3),
+            "sim_s": round(sim, 3),
             "points_per_min": round(60.0 * n / wall, 2) if wall > 0 and n else 0.0,
-            "reconnects": self.session.reconnects, "samples": self.session.samples,
+            "reconnects": self.session.reconnects,
+            "samples": self.session.samples,
             "dropped_samples": self.session.dropped,
             "max_heartbeat_gap_s": round(self.session.max_heartbeat_gap_s, 4),
         }
@@ -680,26 +776,37 @@ class CampaignRunner:
             attempt = self.store.mark_running(pid, self.executor.sim_time_s)
             try:
                 rec = self.executor.run(pt)
-                if self.check_status and rec.status == "done" and _tripped(
-                        self.session.status()):
+                if self.check_status and rec.status == "done" and _tripped(self.session.status()):
                     raise PlantTripped("plant went to its safe state during the point")
             except (TransportError, PlantTripped) as exc:
                 log.warning("point %d attempt %d: link fault (%s)", pid, attempt, exc)
                 if attempt >= self.max_attempts:
-                    self.store.commit_point(PointRecord(
-                        point_id=pid, status="failed", reason=f"link fault: {exc}",
-                        applied=dict(self.executor.ctrl.applied)), attempt=attempt)
+                    self.store.commit_point(
+                        PointRecord(
+                            point_id=pid,
+                            status="failed",
+                            reason=f"link fault: {exc}",
+                            applied=dict(self.executor.ctrl.applied),
+                        ),
+                        attempt=attempt,
+                    )
                     self._relink()
                     return "failed"
                 self._relink()
                 continue
             except BenchError as exc:
                 log.warning("point %d: %s", pid, exc)
-                self.store.commit_point(PointRecord(
-                    point_id=pid, status="failed", reason=str(exc),
-                    applied=dict(self.executor.ctrl.applied),
-                    events=[e.as_dict() for e in self.executor.monitor.clear_events()],
-                    trace=self.executor._trace.arrays()), attempt=attempt)
+                self.store.commit_point(
+                    PointRecord(
+                        point_id=pid,
+                        status="failed",
+                        reason=str(exc),
+                        applied=dict(self.executor.ctrl.applied),
+                        events=[e.as_dict() for e in self.executor.monitor.clear_events()],
+                        trace=self.executor._trace.arrays(),
+                    ),
+                    attempt=attempt,
+                )
                 self.executor.go_safe()
                 return "failed"
             self.store.commit_point(rec, attempt=attempt)
@@ -727,32 +834,59 @@ def open_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], 
     if address == "embedded":
         from bench.embedded import EmbeddedPlant
 
-        with EmbeddedPlant(model=pl.model, clock=pl.clock, seed=campaign.campaign.seed,
-                           max_speedup=pl.max_speedup, stream_hz=pl.stream_hz,
-                           watchdog_ms=pl.watchdog_ms, cal=pl.cal) as emb:
+        with EmbeddedPlant(
+            model=pl.model,
+            clock=pl.clock,
+            seed=campaign.campaign.seed,
+            max_speedup=pl.max_speedup,
+            stream_hz=pl.stream_hz,
+            watchdog_ms=pl.watchdog_ms,
+            cal=pl.cal,
+        ) as emb:
             addr = emb.address or ""
-            yield (lambda: PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False),
-                   pl.clock == "lockstep", addr)
+            yield (
+                lambda: PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False),
+                pl.clock == "lockstep",
+                addr,
+            )
         return
     if address.startswith("inproc"):
         from plant.executive import Plant
 
         plant = Plant(pl.model, seed=campaign.campaign.seed)
         clock = address.split("://", 1)[1] if "://" in address else pl.clock
-        yield (lambda: PlantClient.connect(f"inproc://{clock}", plant=plant, timeout_s=2.0,
-                                           auto_heartbeat=False, max_speedup=pl.max_speedup,
-                                           watchdog_s=pl.watchdog_ms / 1000.0,
-                                           stream_hz=pl.stream_hz),
-               clock == "lockstep", address)
+        yield (
+            lambda: PlantClient.connect(
+                f"inproc://{clock}",
+                plant=plant,
+                timeout_s=2.0,
+                auto_heartbeat=False,
+                max_speedup=pl.max_speedup,
+                watchdog_s=pl.watchdog_ms / 1000.0,
+                stream_hz=pl.stream_hz,
+            ),
+            clock == "lockstep",
+            address,
+        )
         return
-    yield (lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
-           pl.clock == "lockstep", address)
+    yield (
+        lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
+        pl.clock == "lockstep",
+        address,
+    )
 
 
-def run_campaign(campaign: Any, plan: Any, store_path: str | Path, *,
-                 campaign_text: str | None = None, address: str | None = None,
-                 limit_points: int | None = None, force_new: bool = False,
-                 progress: bool | None = None) -> dict[str, Any]:
+def run_campaign(
+    campaign: Any,
+    plan: Any,
+    store_path: str | Path,
+    *,
+    campaign_text: str | None = None,
+    address: str | None = None,
+    limit_points: int | None = None,
+    force_new: bool = False,
+    progress: bool | None = None,
+) -> dict[str, Any]:
     """Run (or resume) ``plan`` of ``campaign`` into the store at ``store_path``.
 
     Parameters
@@ -788,8 +922,16 @@ def run_campaign(campaign: Any, plan: Any, store_path: str | Path, *,
     """
     p = Path(store_path)
     with _exclusive(p):
-        return _run_locked(campaign, plan, p, campaign_text=campaign_text, address=address,
-                           limit_points=limit_points, force_new=force_new, progress=progress)
+        return _run_locked(
+            campaign,
+            plan,
+            p,
+            campaign_text=campaign_text,
+            address=address,
+            limit_points=limit_points,
+            force_new=force_new,
+            progress=progress,
+        )
 
 
 @contextlib.contextmanager
@@ -814,9 +956,17 @@ def _exclusive(store_path: Path) -> Iterator[None]:
             fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
 
-def _run_locked(campaign: Any, plan: Any, p: Path, *, campaign_text: str | None,
-                address: str | None, limit_points: int | None, force_new: bool,
-                progress: bool | None) -> dict[str, Any]:
+def _run_locked(
+    campaign: Any,
+    plan: Any,
+    p: Path,
+    *,
+    campaign_text: str | None,
+    address: str | None,
+    limit_points: int | None,
+    force_new: bool,
+    progress: bool | None,
+) -> dict[str, Any]:
     if p.exists() and not force_new:
         store = Store.open(p)
         try:
@@ -826,20 +976,29 @@ def _run_locked(campaign: Any, plan: Any, p: Path, *, campaign_text: str | None,
             raise
         resumed = True
     else:
-        store = Store.create(p, campaign, plan, campaign_text=campaign_text,
-                             force_new=force_new)
+        store = Store.create(p, campaign, plan, campaign_text=campaign_text, force_new=force_new)
         resumed = False
     settings = BenchSettings.from_campaign(campaign)
     addr = address or campaign.plant.address
     with store:
         counts = store.counts()
         if counts["pending"] + counts["running"] == 0:
-            return {"store": str(p), "ran": 0, "ran_by_status": {}, "counts": counts,
-                    "complete": True, "resumed": resumed, "plant": None}
-        with open_link(addr, campaign) as (connect, lockstep, used), \
-                BenchSession(connect, lockstep=lockstep) as session:
-            summary = CampaignRunner(settings, store, session, limit_points=limit_points,
-                                     progress=progress).run()
+            return {
+                "store": str(p),
+                "ran": 0,
+                "ran_by_status": {},
+                "counts": counts,
+                "complete": True,
+                "resumed": resumed,
+                "plant": None,
+            }
+        with (
+            open_link(addr, campaign) as (connect, lockstep, used),
+            BenchSession(connect, lockstep=lockstep) as session,
+        ):
+            summary = CampaignRunner(
+                settings, store, session, limit_points=limit_points, progress=progress
+            ).run()
     summary["plant"] = used
     summary["resumed"] = resumed
     return summary

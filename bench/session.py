@@ -100,9 +100,16 @@ class BenchSession:
     :meth:`next_sample`.
     """
 
-    def __init__(self, connect: Callable[[], Any], *, lockstep: bool = False,
-                 steps_per_sample: int = 10, heartbeat_s: float = 0.02, stale_s: float = 2.0,
-                 max_backlog: int = 2) -> None:
+    def __init__(
+        self,
+        connect: Callable[[], Any],
+        *,
+        lockstep: bool = False,
+        steps_per_sample: int = 10,
+        heartbeat_s: float = 0.02,
+        stale_s: float = 2.0,
+        max_backlog: int = 2,
+    ) -> None:
         self._connect = connect
         self.lockstep = bool(lockstep)
         self.steps_per_sample = int(steps_per_sample)
@@ -144,15 +151,17 @@ class BenchSession:
                 self._sub = self.client.subscribe(self._on_measurement)
             self._hb_stop.clear()
             self._hb_error = None
-            self._hb_thread = threading.Thread(target=self._heartbeat_loop,
-                                               name="bench-heartbeat", daemon=True)
+            self._hb_thread = threading.Thread(
+                target=self._heartbeat_loop, name="bench-heartbeat", daemon=True
+            )
             self._hb_thread.start()
             if not self.lockstep:
                 self._tx_stop = False
                 self._tx_pending = None
                 self._tx_error = None
-                self._tx_thread = threading.Thread(target=self._sender_loop,
-                                                   name="bench-setpoints", daemon=True)
+                self._tx_thread = threading.Thread(
+                    target=self._sender_loop, name="bench-setpoints", daemon=True
+                )
                 self._tx_thread.start()
         except BaseException:
             self._teardown(disarm=False)
@@ -248,8 +257,9 @@ class BenchSession:
                 last = exc
                 log.info("reconnect attempt %d failed: %s", i + 1, exc)
                 time.sleep(backoff_s * (i + 1))
-        raise BenchError(f"lost the plant and could not reconnect after {attempts} attempts: "
-                         f"{last}")
+        raise BenchError(
+            f"lost the plant and could not reconnect after {attempts} attempts: {last}"
+        )
 
     # ------------------------------------------------------------------ heartbeat
     def _heartbeat_loop(self) -> None:
@@ -318,8 +328,7 @@ class BenchSession:
                 sample = self._queue.get(timeout=self.stale_s)
             except queue.Empty:
                 self.check()
-                raise StreamStale(f"no measurement from the plant for {self.stale_s} s") \
-                    from None
+                raise StreamStale(f"no measurement from the plant for {self.stale_s} s") from None
             backlog = self._queue.qsize()
             if backlog > self.max_backlog:
                 for _ in range(backlog - self.max_backlog):
@@ -334,8 +343,9 @@ class BenchSession:
             self._seen_unsafe_free = True
         elif self._seen_unsafe_free:
             self._seen_unsafe_free = False
-            raise PlantTripped(f"the plant went to its safe state at sim time "
-                               f"{sample.time_s:.3f} s")
+            raise PlantTripped(
+                f"the plant went to its safe state at sim time {sample.time_s:.3f} s"
+            )
         return sample
 
     def _set(self, setpoints: Mapping[str, Any]) -> None:
@@ -372,8 +382,11 @@ class BenchSession:
                 merged = {**pending, **setpoints}
                 if pending.get("clear_overrides") and not setpoints.get("clear_overrides"):
                     merged["clear_overrides"] = pending["clear_overrides"]
-                if "overrides" in pending and "overrides" in setpoints \
-                        and not setpoints.get("clear_overrides"):
+                if (
+                    "overrides" in pending
+                    and "overrides" in setpoints
+                    and not setpoints.get("clear_overrides")
+                ):
                     merged["overrides"] = {**pending["overrides"], **setpoints["overrides"]}
                 self.coalesced += 1
             self._tx_pending = merged

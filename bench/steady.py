@@ -54,8 +54,9 @@ class Tolerance:
         for name in ("range", "slope_per_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"steady-state tolerance {name} must be a positive number, "
-                                  f"got {v!r}", key=name)
+                raise ConfigError(
+                    f"steady-state tolerance {name} must be a positive number, got {v!r}", key=name
+                )
 
 
 #: Default watched channels and tolerances (sized for the plant's sensor noise).
@@ -152,20 +153,35 @@ class SteadyStateDetector:
     sample until :attr:`phase` is ``DONE`` or ``UNSTABLE``; :meth:`result` gives the outcome.
     """
 
-    def __init__(self, tolerances: Mapping[str, Tolerance], *, settle_s: float,
-                 window_s: float, measure_s: float, timeout_s: float,
-                 check_every_s: float = 0.1, extra_check: Any = None) -> None:
+    def __init__(
+        self,
+        tolerances: Mapping[str, Tolerance],
+        *,
+        settle_s: float,
+        window_s: float,
+        measure_s: float,
+        timeout_s: float,
+        check_every_s: float = 0.1,
+        extra_check: Any = None,
+    ) -> None:
         if not tolerances:
             raise ConfigError("steady-state detection needs at least one watched channel")
-        for name, v in (("settle_s", settle_s), ("window_s", window_s),
-                        ("measure_s", measure_s), ("timeout_s", timeout_s)):
+        for name, v in (
+            ("settle_s", settle_s),
+            ("window_s", window_s),
+            ("measure_s", measure_s),
+            ("timeout_s", timeout_s),
+        ):
             if not math.isfinite(v) or v < 0 or (name != "settle_s" and v == 0):
-                raise ConfigError(f"steady-state {name} must be a positive number, got {v!r}",
-                                  key=name)
+                raise ConfigError(
+                    f"steady-state {name} must be a positive number, got {v!r}", key=name
+                )
         if timeout_s < settle_s + window_s + measure_s:
             raise ConfigError(
                 f"steady-state timeout_s ({timeout_s}) is shorter than settle_s + window_s + "
-                f"measure_s ({settle_s + window_s + measure_s})", key="timeout_s")
+                f"measure_s ({settle_s + window_s + measure_s})",
+                key="timeout_s",
+            )
         self.tolerances = dict(tolerances)
         self.channels = list(self.tolerances)
         self._rng_tol = np.array([self.tolerances[c].range for c in self.channels])
@@ -239,8 +255,10 @@ class SteadyStateDetector:
         try:
             vec = np.array([float(values[c]) for c in self.channels])
         except KeyError as exc:
-            raise ConfigError(f"steady-state channel {exc.args[0]!r} is not in the "
-                              "measurement stream", key=str(exc.args[0])) from None
+            raise ConfigError(
+                f"steady-state channel {exc.args[0]!r} is not in the measurement stream",
+                key=str(exc.args[0]),
+            ) from None
         if not np.all(np.isfinite(vec)):
             return self.phase  # a channel missing from this sample (e.g. a lost CAN frame)
         if self.phase is Phase.WAITING:
@@ -254,8 +272,11 @@ class SteadyStateDetector:
             span = t - self._window[0][0]
             if span < self.window_s * 0.95:
                 return self.phase
-            ok, ev = self._check(np.array([w[0] for w in self._window]),
-                                 np.vstack([w[1] for w in self._window]), values)
+            ok, ev = self._check(
+                np.array([w[0] for w in self._window]),
+                np.vstack([w[1] for w in self._window]),
+                values,
+            )
             if ok:
                 self._window_evidence = ev
                 self._steady_at = elapsed
@@ -271,18 +292,29 @@ class SteadyStateDetector:
         return self.phase
 
     # ------------------------------------------------------------------ internals
-    def _check(self, t: np.ndarray, y: np.ndarray,
-               latest: Mapping[str, float]) -> tuple[bool, dict[str, Any]]:
+    def _check(
+        self, t: np.ndarray, y: np.ndarray, latest: Mapping[str, float]
+    ) -> tuple[bool, dict[str, Any]]:
         rng, slope = window_stats(t, y)
-        ev = {c: {"range": float(rng[i]), "slope_per_s": float(slope[i]),
-                  "range_tol": float(self._rng_tol[i]),
-                  "slope_tol": float(self._slope_tol[i])}
-              for i, c in enumerate(self.channels)}
-        bad = [c for i, c in enumerate(self.channels)
-               if not (rng[i] <= self._rng_tol[i] and abs(slope[i]) <= self._slope_tol[i])]
-        reason = ", ".join(f"{c} range {ev[c]['range']:.3g}/{ev[c]['range_tol']:.3g} "
-                           f"slope {ev[c]['slope_per_s']:.3g}/{ev[c]['slope_tol']:.3g}"
-                           for c in bad)
+        ev = {
+            c: {
+                "range": float(rng[i]),
+                "slope_per_s": float(slope[i]),
+                "range_tol": float(self._rng_tol[i]),
+                "slope_tol": float(self._slope_tol[i]),
+            }
+            for i, c in enumerate(self.channels)
+        }
+        bad = [
+            c
+            for i, c in enumerate(self.channels)
+            if not (rng[i] <= self._rng_tol[i] and abs(slope[i]) <= self._slope_tol[i])
+        ]
+        reason = ", ".join(
+            f"{c} range {ev[c]['range']:.3g}/{ev[c]['range_tol']:.3g} "
+            f"slope {ev[c]['slope_per_s']:.3g}/{ev[c]['slope_tol']:.3g}"
+            for c in bad
+        )
         if self.extra_check is not None:
             extra = self.extra_check(latest)
             if extra:
@@ -299,8 +331,9 @@ class SteadyStateDetector:
         if not ok:
             # drift started while measuring: discard, wait for a new steady window
             self._restarts += 1
-            log.debug("measuring window failed the tolerances (%s); waiting again",
-                      self._last_reason)
+            log.debug(
+                "measuring window failed the tolerances (%s); waiting again", self._last_reason
+            )
             self.phase = Phase.WAITING
             self._window = deque(zip(self._measure_t, list(y), strict=True))
             self._last_check = -math.inf
@@ -310,24 +343,46 @@ class SteadyStateDetector:
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN channels stay NaN
             means = dict(zip(names, np.nanmean(arr, axis=0).tolist(), strict=True))
-            spreads = dict(zip(names, (np.nanstd(arr, axis=0, ddof=1) if len(arr) > 1
-                                       else np.zeros(len(names))).tolist(), strict=True))
+            spreads = dict(
+                zip(
+                    names,
+                    (
+                        np.nanstd(arr, axis=0, ddof=1) if len(arr) > 1 else np.zeros(len(names))
+                    ).tolist(),
+                    strict=True,
+                )
+            )
         evidence = {
-            "settle_s": self.settle_s, "window_s": self.window_s, "measure_s": self.measure_s,
-            "steady_after_s": self._steady_at, "measured_after_s": elapsed,
-            "window": self._window_evidence, "measure": ev, "restarts": self._restarts,
+            "settle_s": self.settle_s,
+            "window_s": self.window_s,
+            "measure_s": self.measure_s,
+            "steady_after_s": self._steady_at,
+            "measured_after_s": elapsed,
+            "window": self._window_evidence,
+            "measure": ev,
+            "restarts": self._restarts,
             "samples": len(self._measure_v),
         }
         self._result = SteadyResult(True, means, spreads, evidence)
         self.phase = Phase.DONE
 
     def _finish_unstable(self, elapsed: float) -> None:
-        self._result = SteadyResult(False, evidence={
-            "settle_s": self.settle_s, "window_s": self.window_s, "measure_s": self.measure_s,
-            "timeout_s": self.timeout_s, "elapsed_s": elapsed, "restarts": self._restarts,
-            "reason": self._last_fail or "no full steady window within the timeout",
-            "window": self._window_evidence,
-        })
+        self._result = SteadyResult(
+            False,
+            evidence={
+                "settle_s": self.settle_s,
+                "window_s": self.window_s,
+                "measure_s": self.measure_s,
+                "timeout_s": self.timeout_s,
+                "elapsed_s": elapsed,
+                "restarts": self._restarts,
+                "reason": self._last_fail or "no full steady window within the timeout",
+                "window": self._window_evidence,
+            },
+        )
         self.phase = Phase.UNSTABLE
-        log.info("steady state not reached within %.1f s: %s", self.timeout_s,
-                 self._result.evidence["reason"])
+        log.info(
+            "steady state not reached within %.1f s: %s",
+            self.timeout_s,
+            self._result.evidence["reason"],
+        )

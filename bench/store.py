@@ -206,8 +206,9 @@ class Store:
     @staticmethod
     def _connect(path: Path, *, readonly: bool) -> sqlite3.Connection:
         if readonly:
-            conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, isolation_level=None,
-                                   check_same_thread=False)
+            conn = sqlite3.connect(
+                f"file:{path}?mode=ro", uri=True, isolation_level=None, check_same_thread=False
+            )
         else:
             conn = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
             conn.execute("PRAGMA journal_mode=WAL")
@@ -236,13 +237,21 @@ class Store:
         version = rows.get("schema_version")
         if version != str(SCHEMA_VERSION):
             conn.close()
-            raise StoreError(f"{p}: store schema version {version}, this toolkit reads "
-                             f"{SCHEMA_VERSION}")
+            raise StoreError(
+                f"{p}: store schema version {version}, this toolkit reads {SCHEMA_VERSION}"
+            )
         return cls(conn, p, readonly=readonly)
 
     @classmethod
-    def create(cls, path: str | os.PathLike[str], campaign: Any, plan: Any, *,
-               campaign_text: str | None = None, force_new: bool = False) -> Store:
+    def create(
+        cls,
+        path: str | os.PathLike[str],
+        campaign: Any,
+        plan: Any,
+        *,
+        campaign_text: str | None = None,
+        force_new: bool = False,
+    ) -> Store:
         """Create a new store for ``campaign`` and ``plan`` (atomically).
 
         Parameters
@@ -268,8 +277,7 @@ class Store:
         p = Path(path)
         if p.exists():
             if not force_new:
-                raise StoreError(f"store {str(p)!r} already exists (use --force-new to "
-                                 "replace it)")
+                raise StoreError(f"store {str(p)!r} already exists (use --force-new to replace it)")
             backup = p.with_name(p.name + ".bak")
             for suffix in ("", "-wal", "-shm"):
                 old = Path(str(p) + suffix)
@@ -279,8 +287,11 @@ class Store:
         name, sha, factors = _campaign_info(campaign)
         points, ops = _plan_frames(plan)
         factor_names = list(factors)
-        missing = [c for c in ("point_id", "op_id", "speed_rpm", "torque_nm", *factor_names)
-                   if c not in points.columns]
+        missing = [
+            c
+            for c in ("point_id", "op_id", "speed_rpm", "torque_nm", *factor_names)
+            if c not in points.columns
+        ]
         if missing:
             raise StoreError(f"plan lacks columns {missing}")
         if points["point_id"].duplicated().any():
@@ -289,8 +300,12 @@ class Store:
         if campaign_text is None:
             campaign_text = json.dumps(campaign.model_dump(mode="json", by_alias=True))
         if ops is None:
-            ops = (points.groupby("op_id", sort=True)[["speed_rpm", "torque_nm"]].first()
-                   .reset_index().assign(weight=1.0))
+            ops = (
+                points.groupby("op_id", sort=True)[["speed_rpm", "torque_nm"]]
+                .first()
+                .reset_index()
+                .assign(weight=1.0)
+            )
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
         if tmp.exists():
@@ -300,32 +315,62 @@ class Store:
             conn.executescript(_SCHEMA)
             created = _now()
             conn.execute("BEGIN")
-            meta = {"schema_version": str(SCHEMA_VERSION), "name": name,
-                    "campaign_sha256": sha, "package_version": _VERSION, "created": created,
-                    "factors": json.dumps(factor_names)}
+            meta = {
+                "schema_version": str(SCHEMA_VERSION),
+                "name": name,
+                "campaign_sha256": sha,
+                "package_version": _VERSION,
+                "created": created,
+                "factors": json.dumps(factor_names),
+            }
             conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
-            conn.execute("INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
-                         (name, campaign_text, sha, _VERSION, created))
+            conn.execute(
+                "INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
+                (name, campaign_text, sha, _VERSION, created),
+            )
             for i, (fname, f) in enumerate(factors.items()):
-                conn.execute("INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
-                             (fname, i, _finite_or_none(getattr(f, "low", None)),
-                              _finite_or_none(getattr(f, "high", None)),
-                              getattr(f, "unit", None)))
+                conn.execute(
+                    "INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
+                    (
+                        fname,
+                        i,
+                        _finite_or_none(getattr(f, "low", None)),
+                        _finite_or_none(getattr(f, "high", None)),
+                        getattr(f, "unit", None),
+                    ),
+                )
             conn.executemany(
                 "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
-                [(int(r.op_id), float(r.speed_rpm), float(r.torque_nm),
-                  float(getattr(r, "weight", 1.0))) for r in ops.itertuples(index=False)])
+                [
+                    (
+                        int(r.op_id),
+                        float(r.speed_rpm),
+                        float(r.torque_nm),
+                        float(getattr(r, "weight", 1.0)),
+                    )
+                    for r in ops.itertuples(index=False)
+                ],
+            )
             order_col = "order" if "order" in points.columns else None
             rows = []
             for i, r in enumerate(points.to_dict("records")):
                 target = {f: float(r[f]) for f in factor_names}
-                rows.append((int(r["point_id"]), int(r["op_id"]),
-                             int(r[order_col]) if order_col else i,
-                             int(r.get("stage", 0) or 0), float(r["speed_rpm"]),
-                             float(r["torque_nm"]), json.dumps(target)))
+                rows.append(
+                    (
+                        int(r["point_id"]),
+                        int(r["op_id"]),
+                        int(r[order_col]) if order_col else i,
+                        int(r.get("stage", 0) or 0),
+                        float(r["speed_rpm"]),
+                        float(r["torque_nm"]),
+                        json.dumps(target),
+                    )
+                )
             conn.executemany(
                 "INSERT INTO points(point_id, op_id, run_order, stage, speed_rpm, torque_nm, "
-                "target) VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+                "target) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                rows,
+            )
             conn.execute("COMMIT")
             conn.close()
             os.replace(tmp, p)
@@ -375,26 +420,45 @@ class Store:
 
     def operating_points(self) -> pd.DataFrame:
         """Operating points: op_id, speed_rpm, torque_nm, weight."""
-        rows = self._q("SELECT op_id, speed_rpm, torque_nm, weight FROM operating_points "
-                       "ORDER BY op_id")
+        rows = self._q(
+            "SELECT op_id, speed_rpm, torque_nm, weight FROM operating_points ORDER BY op_id"
+        )
         return pd.DataFrame(rows, columns=["op_id", "speed_rpm", "torque_nm", "weight"])
 
     def points(self) -> pd.DataFrame:
         """Plan points with status: point_id, op_id, order, stage, speed_rpm, torque_nm,
         one column per factor (target), status, attempts, reason."""
         factors = self.factor_names()
-        rows = self._q("SELECT point_id, op_id, run_order, stage, speed_rpm, torque_nm, target, "
-                       "status, attempts, reason FROM points ORDER BY run_order, point_id")
+        rows = self._q(
+            "SELECT point_id, op_id, run_order, stage, speed_rpm, torque_nm, target, "
+            "status, attempts, reason FROM points ORDER BY run_order, point_id"
+        )
         recs = []
         for r in rows:
             target = json.loads(r[6])
-            rec = {"point_id": r[0], "op_id": r[1], "order": r[2], "stage": r[3],
-                   "speed_rpm": r[4], "torque_nm": r[5]}
+            rec = {
+                "point_id": r[0],
+                "op_id": r[1],
+                "order": r[2],
+                "stage": r[3],
+                "speed_rpm": r[4],
+                "torque_nm": r[5],
+            }
             rec.update({f: target.get(f, math.nan) for f in factors})
             rec.update({"status": r[7], "attempts": r[8], "reason": r[9] or ""})
             recs.append(rec)
-        cols = ["point_id", "op_id", "order", "stage", "speed_rpm", "torque_nm", *factors,
-                "status", "attempts", "reason"]
+        cols = [
+            "point_id",
+            "op_id",
+            "order",
+            "stage",
+            "speed_rpm",
+            "torque_nm",
+            *factors,
+            "status",
+            "attempts",
+            "reason",
+        ]
         return pd.DataFrame(recs, columns=cols)
 
     def measurements(self) -> pd.DataFrame:
@@ -409,18 +473,37 @@ class Store:
         ``S_meas`` (mean) and ``S_sd`` (spread).
         """
         factors = self.factor_names()
-        rows = self._q("SELECT point_id, op_id, status, attempts, speed_rpm, torque_nm, target, "
-                       "applied, boundary, reason, stage, run_order FROM points "
-                       "ORDER BY run_order, point_id")
-        base_cols = ["point_id", "op_id", "status", "attempts", "speed_rpm", "torque_nm",
-                     *factors, "reason", "stage", "order", *[f"boundary_{f}" for f in factors]]
+        rows = self._q(
+            "SELECT point_id, op_id, status, attempts, speed_rpm, torque_nm, target, "
+            "applied, boundary, reason, stage, run_order FROM points "
+            "ORDER BY run_order, point_id"
+        )
+        base_cols = [
+            "point_id",
+            "op_id",
+            "status",
+            "attempts",
+            "speed_rpm",
+            "torque_nm",
+            *factors,
+            "reason",
+            "stage",
+            "order",
+            *[f"boundary_{f}" for f in factors],
+        ]
         recs = []
         for r in rows:
             target = json.loads(r[6])
             applied = json.loads(r[7]) if r[7] else {}
             boundary = json.loads(r[8]) if r[8] else {}
-            rec: dict[str, Any] = {"point_id": r[0], "op_id": r[1], "status": r[2],
-                                   "attempts": r[3], "speed_rpm": r[4], "torque_nm": r[5]}
+            rec: dict[str, Any] = {
+                "point_id": r[0],
+                "op_id": r[1],
+                "status": r[2],
+                "attempts": r[3],
+                "speed_rpm": r[4],
+                "torque_nm": r[5],
+            }
             # measured points: the setting applied (= target); others: the planned target
             src = applied if r[2] == "done" and applied else target
             for f in factors:
@@ -434,11 +517,12 @@ class Store:
         long = pd.DataFrame(res, columns=["point_id", "signal", "mean", "sd"])
         seen = list(dict.fromkeys(long["signal"]))
         signals = [s for s in _MEASURED if s in seen or not seen] + [
-            s for s in seen if s not in _MEASURED]
+            s for s in seen if s not in _MEASURED
+        ]
         means = long.pivot(index="point_id", columns="signal", values="mean").reindex(
-            columns=signals)
-        sds = long.pivot(index="point_id", columns="signal", values="sd").reindex(
-            columns=signals)
+            columns=signals
+        )
+        sds = long.pivot(index="point_id", columns="signal", values="sd").reindex(columns=signals)
         taken = set(base_cols)
         means.columns = [f"{s}_meas" if s in taken else s for s in signals]
         sds.columns = [f"{s}_sd" for s in signals]
@@ -461,15 +545,30 @@ class Store:
     def limit_events(self, point_id: int | None = None) -> pd.DataFrame:
         """Logged limit events (point_id, attempt, time_s, signal, level, side, value,
         threshold, kind, wall), in order."""
-        sql = ("SELECT point_id, attempt, time_s, signal, level, side, value, threshold, kind, "
-               "wall FROM limit_events")
+        sql = (
+            "SELECT point_id, attempt, time_s, signal, level, side, value, threshold, kind, "
+            "wall FROM limit_events"
+        )
         args: tuple[Any, ...] = ()
         if point_id is not None:
             sql += " WHERE point_id = ?"
             args = (int(point_id),)
         rows = self._q(sql + " ORDER BY id", args)
-        return pd.DataFrame(rows, columns=["point_id", "attempt", "time_s", "signal", "level",
-                                           "side", "value", "threshold", "kind", "wall"])
+        return pd.DataFrame(
+            rows,
+            columns=[
+                "point_id",
+                "attempt",
+                "time_s",
+                "signal",
+                "level",
+                "side",
+                "value",
+                "threshold",
+                "kind",
+                "wall",
+            ],
+        )
 
     def evidence(self, point_id: int) -> dict[str, Any]:
         """Steady-state evidence and approach history of a point ({} if none)."""
@@ -478,8 +577,9 @@ class Store:
 
     def trace(self, point_id: int) -> pd.DataFrame:
         """The recorded trace of a point: ``time_s`` and one column per channel."""
-        rows = self._q("SELECT channel, dtype, n, data FROM traces WHERE point_id = ?",
-                       (int(point_id),))
+        rows = self._q(
+            "SELECT channel, dtype, n, data FROM traces WHERE point_id = ?", (int(point_id),)
+        )
         cols = {ch: decode_channel(dt, n, data) for ch, dt, n, data in rows}
         if not cols:
             return pd.DataFrame({"time_s": np.array([], dtype=float)})
@@ -488,9 +588,13 @@ class Store:
 
     def traced_points(self) -> list[int]:
         """Point ids that have a trace, in run order."""
-        return [r[0] for r in self._q(
-            "SELECT DISTINCT t.point_id FROM traces t JOIN points p USING(point_id) "
-            "ORDER BY p.run_order, t.point_id")]
+        return [
+            r[0]
+            for r in self._q(
+                "SELECT DISTINCT t.point_id FROM traces t JOIN points p USING(point_id) "
+                "ORDER BY p.run_order, t.point_id"
+            )
+        ]
 
     def last_events(self, n: int = 10) -> pd.DataFrame:
         """The ``n`` most recent limit events."""
@@ -523,21 +627,26 @@ class Store:
             raise StoreError(
                 f"store {self.path} belongs to another campaign file (campaign "
                 f"{meta.get('name')!r}, sha256 {str(meta.get('campaign_sha256'))[:12]}...; this "
-                f"file {sha[:12]}...); use --force-new to start a new store")
+                f"file {sha[:12]}...); use --force-new to start a new store"
+            )
         if plan is None:
             return
         points, _ = _plan_frames(plan)
         stored = self.points().set_index("point_id")
         ids = set(points["point_id"].astype(int))
         if ids != set(stored.index):
-            raise StoreError(f"store {self.path} holds another plan ({len(stored)} points, "
-                             f"this plan {len(points)}); use --force-new to start anew")
+            raise StoreError(
+                f"store {self.path} holds another plan ({len(stored)} points, "
+                f"this plan {len(points)}); use --force-new to start anew"
+            )
         fac = list(factors)
         mine = points.set_index("point_id").loc[stored.index, fac].to_numpy(dtype=float)
         theirs = stored[fac].to_numpy(dtype=float)
         if not np.allclose(mine, theirs, rtol=1e-9, atol=1e-9, equal_nan=True):
-            raise StoreError(f"store {self.path} holds another plan (same point ids, other "
-                             "settings); use --force-new to start anew")
+            raise StoreError(
+                f"store {self.path} holds another plan (same point ids, other "
+                "settings); use --force-new to start anew"
+            )
 
     def todo(self, max_attempts: int) -> list[int]:
         """Prepare a (re)run and return the point ids still to run, in plan order.
@@ -552,9 +661,13 @@ class Store:
             conn.execute(
                 "UPDATE points SET status = 'failed', reason = 'interrupted ' || attempts || "
                 "' times (retries exhausted)', finished = ? WHERE status = 'running' AND "
-                "attempts >= ?", (_now(), int(max_attempts)))
-            rows = conn.execute("SELECT point_id FROM points WHERE status IN "
-                                "('pending', 'running') ORDER BY run_order, point_id").fetchall()
+                "attempts >= ?",
+                (_now(), int(max_attempts)),
+            )
+            rows = conn.execute(
+                "SELECT point_id FROM points WHERE status IN "
+                "('pending', 'running') ORDER BY run_order, point_id"
+            ).fetchall()
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
@@ -563,13 +676,24 @@ class Store:
 
     def point(self, point_id: int) -> dict[str, Any]:
         """One plan point: op_id, speed_rpm, torque_nm, target (dict), status, attempts."""
-        rows = self._q("SELECT op_id, speed_rpm, torque_nm, target, status, attempts, run_order "
-                       "FROM points WHERE point_id = ?", (int(point_id),))
+        rows = self._q(
+            "SELECT op_id, speed_rpm, torque_nm, target, status, attempts, run_order "
+            "FROM points WHERE point_id = ?",
+            (int(point_id),),
+        )
         if not rows:
             raise StoreError(f"store {self.path} has no point {point_id}")
         r = rows[0]
-        return {"point_id": int(point_id), "op_id": r[0], "speed_rpm": r[1], "torque_nm": r[2],
-                "target": json.loads(r[3]), "status": r[4], "attempts": r[5], "order": r[6]}
+        return {
+            "point_id": int(point_id),
+            "op_id": r[0],
+            "speed_rpm": r[1],
+            "torque_nm": r[2],
+            "target": json.loads(r[3]),
+            "status": r[4],
+            "attempts": r[5],
+            "order": r[6],
+        }
 
     def mark_running(self, point_id: int, sim_time_s: float | None = None) -> int:
         """Mark a point running and count the attempt; returns the attempt number."""
@@ -579,11 +703,13 @@ class Store:
             cur = conn.execute(
                 "UPDATE points SET status = 'running', attempts = attempts + 1, started = ?, "
                 "sim_start_s = ? WHERE point_id = ? AND status IN ('pending', 'running')",
-                (_now(), _finite_or_none(sim_time_s), int(point_id)))
+                (_now(), _finite_or_none(sim_time_s), int(point_id)),
+            )
             if cur.rowcount != 1:
                 raise StoreError(f"point {point_id} is not pending or running")
-            attempts = conn.execute("SELECT attempts FROM points WHERE point_id = ?",
-                                    (int(point_id),)).fetchone()[0]
+            attempts = conn.execute(
+                "SELECT attempts FROM points WHERE point_id = ?", (int(point_id),)
+            ).fetchone()[0]
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
@@ -609,33 +735,58 @@ class Store:
                 "UPDATE points SET status = ?, applied = ?, boundary = ?, reason = ?, "
                 "finished = ?, sim_start_s = COALESCE(?, sim_start_s), sim_end_s = ? "
                 "WHERE point_id = ? AND status = 'running'",
-                (rec.status, json.dumps({k: float(v) for k, v in rec.applied.items()}),
-                 json.dumps({k: float(v) for k, v in rec.boundary.items()})
-                 if rec.boundary is not None else None,
-                 rec.reason, _now(), _finite_or_none(rec.sim_start_s),
-                 _finite_or_none(rec.sim_end_s), pid))
+                (
+                    rec.status,
+                    json.dumps({k: float(v) for k, v in rec.applied.items()}),
+                    json.dumps({k: float(v) for k, v in rec.boundary.items()})
+                    if rec.boundary is not None
+                    else None,
+                    rec.reason,
+                    _now(),
+                    _finite_or_none(rec.sim_start_s),
+                    _finite_or_none(rec.sim_end_s),
+                    pid,
+                ),
+            )
             if cur.rowcount != 1:
-                raise StoreError(f"point {pid} is not running (not marked, or already "
-                                 "committed)")
+                raise StoreError(f"point {pid} is not running (not marked, or already committed)")
             conn.execute("DELETE FROM results WHERE point_id = ?", (pid,))
-            conn.executemany("INSERT INTO results VALUES (?, ?, ?, ?)",
-                             [(pid, s, _finite_or_none(m),
-                               _finite_or_none(rec.spreads.get(s)))
-                              for s, m in rec.means.items()])
-            conn.execute("INSERT OR REPLACE INTO evidence VALUES (?, ?)",
-                         (pid, json.dumps(rec.evidence, default=_json_default,
-                                          allow_nan=True)))
+            conn.executemany(
+                "INSERT INTO results VALUES (?, ?, ?, ?)",
+                [
+                    (pid, s, _finite_or_none(m), _finite_or_none(rec.spreads.get(s)))
+                    for s, m in rec.means.items()
+                ],
+            )
+            conn.execute(
+                "INSERT OR REPLACE INTO evidence VALUES (?, ?)",
+                (pid, json.dumps(rec.evidence, default=_json_default, allow_nan=True)),
+            )
             wall = _now()
             conn.executemany(
                 "INSERT INTO limit_events(point_id, attempt, time_s, signal, level, side, "
                 "value, threshold, kind, wall) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [(pid, attempt, float(e["time_s"]), e["signal"], e["level"], e["side"],
-                  float(e["value"]), float(e["threshold"]), e.get("kind", "trip"), wall)
-                 for e in rec.events])
+                [
+                    (
+                        pid,
+                        attempt,
+                        float(e["time_s"]),
+                        e["signal"],
+                        e["level"],
+                        e["side"],
+                        float(e["value"]),
+                        float(e["threshold"]),
+                        e.get("kind", "trip"),
+                        wall,
+                    )
+                    for e in rec.events
+                ],
+            )
             conn.execute("DELETE FROM traces WHERE point_id = ?", (pid,))
-            conn.executemany("INSERT INTO traces VALUES (?, ?, ?, ?, ?)",
-                             [(pid, ch, *encode_channel(v, channel=ch))
-                              for ch, v in rec.trace.items()])
+            conn.executemany(
+                "INSERT INTO traces VALUES (?, ?, ?, ?, ?)",
+                [(pid, ch, *encode_channel(v, channel=ch)) for ch, v in rec.trace.items()],
+            )
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")
@@ -650,8 +801,11 @@ class Store:
             if point_ids is None:
                 conn.execute("UPDATE points SET status = 'pending' WHERE status = 'running'")
             else:
-                conn.executemany("UPDATE points SET status = 'pending' WHERE point_id = ? AND "
-                                 "status = 'running'", [(int(p),) for p in point_ids])
+                conn.executemany(
+                    "UPDATE points SET status = 'pending' WHERE point_id = ? AND "
+                    "status = 'running'",
+                    [(int(p),) for p in point_ids],
+                )
             conn.execute("COMMIT")
         except BaseException:
             conn.execute("ROLLBACK")

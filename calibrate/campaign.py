@@ -65,8 +65,9 @@ class PlantSection(_Section):
     def _address(cls, v: str) -> str:
         if v == "embedded" or v.startswith(("udp://", "can://", "inproc")):
             return v
-        raise ValueError("must be 'embedded', 'inproc', 'udp://host:port' or "
-                         "'can://interface/channel'")
+        raise ValueError(
+            "must be 'embedded', 'inproc', 'udp://host:port' or 'can://interface/channel'"
+        )
 
 
 class Factor(_Section):
@@ -87,8 +88,9 @@ class Factor(_Section):
         if self.step is not None:
             n = (self.high - self.low) / self.step
             if abs(n - round(n)) > 1e-9 * max(1.0, abs(n)):
-                raise ValueError(f"step {self.step} does not divide the range "
-                                 f"{self.low}..{self.high}")
+                raise ValueError(
+                    f"step {self.step} does not divide the range {self.low}..{self.high}"
+                )
         if self.levels is not None:
             if len(self.levels) < 2:
                 raise ValueError("levels needs at least two values")
@@ -277,16 +279,19 @@ class BenchSection(_Section):
     def _timing(self) -> BenchSection:
         need = self.settle_s + self.window_s + self.measure_s
         if self.timeout_s < need:
-            raise ValueError(f"timeout_s ({self.timeout_s}) is shorter than settle_s + "
-                             f"window_s + measure_s ({need})")
+            raise ValueError(
+                f"timeout_s ({self.timeout_s}) is shorter than settle_s + "
+                f"window_s + measure_s ({need})"
+            )
         return self
 
 
 class ResponsesSection(_Section):
     """``[responses]``: which measured signals are modelled, with optional transforms."""
 
-    signals: list[str] = Field(default_factory=lambda: [
-        "fuel_kg_h", "nox_g_h", "soot_g_h", "t_exh_c", "pcp_bar"])
+    signals: list[str] = Field(
+        default_factory=lambda: ["fuel_kg_h", "nox_g_h", "soot_g_h", "t_exh_c", "pcp_bar"]
+    )
     transform: dict[str, Literal["none", "log", "boxcox"]] = Field(default_factory=dict)
 
 
@@ -332,12 +337,14 @@ class MapsSection(_Section):
     prior: Literal["baseline", "none"] = "baseline"
     prior_weight: Finite = Field(default=1e-2, gt=0)
     #: per factor: maximum |slope| per rpm (``speed_rpm``) and per Nm (``torque_nm``)
-    gradient_limits: dict[str, dict[Literal["speed_rpm", "torque_nm"],
-                                    Annotated[float, Field(gt=0, allow_inf_nan=False)]]] = Field(
-        default_factory=dict)
+    gradient_limits: dict[
+        str,
+        dict[Literal["speed_rpm", "torque_nm"], Annotated[float, Field(gt=0, allow_inf_nan=False)]],
+    ] = Field(default_factory=dict)
     #: per factor: +1 non-decreasing / -1 non-increasing along ``speed_rpm`` / ``torque_nm``
     monotonic: dict[str, dict[Literal["speed_rpm", "torque_nm"], Literal[-1, 1]]] = Field(
-        default_factory=dict)
+        default_factory=dict
+    )
 
     @field_validator("speed_rpm", "torque_nm")
     @classmethod
@@ -351,7 +358,8 @@ class ExportSection(_Section):
     """``[export]``: formats written by ``calibrate run``."""
 
     formats: list[Literal["dcm", "cdfx", "csv", "json"]] = Field(
-        default_factory=lambda: ["dcm", "cdfx"])
+        default_factory=lambda: ["dcm", "cdfx"]
+    )
 
 
 class ValidateSection(_Section):
@@ -396,25 +404,31 @@ class Campaign(_Section):
                 problems.append(f"factors.{name}: not a signal name")
         known = set(self.factors) | {"speed_rpm", "torque_nm"}
         for i, c in enumerate(self.constraints):
-            names = list(c.coefficients) if isinstance(c, LinearConstraint) else [c.factor,
-                                                                                    c.over]
+            names = list(c.coefficients) if isinstance(c, LinearConstraint) else [c.factor, c.over]
             for n in names:
                 if n not in known:
-                    problems.append(f"constraints[{i}]: unknown factor {n!r} "
-                                    f"(factors: {', '.join(sorted(self.factors))})")
-        sources = sum(bool(x) for x in (self.operating_points, self.operating_grid,
-                                        self.operating_cycle))
+                    problems.append(
+                        f"constraints[{i}]: unknown factor {n!r} "
+                        f"(factors: {', '.join(sorted(self.factors))})"
+                    )
+        sources = sum(
+            bool(x) for x in (self.operating_points, self.operating_grid, self.operating_cycle)
+        )
         if sources > 1:
-            problems.append("give only one of [[operating_points]], [operating_grid], "
-                            "[operating_cycle]")
+            problems.append(
+                "give only one of [[operating_points]], [operating_grid], [operating_cycle]"
+            )
         for i, lim in enumerate(self.limits):
             if lim.signal not in _SIGNALS:
                 problems.append(f"limits[{i}].signal: unknown signal {lim.signal!r}")
         for s in self.responses.signals:
             if s not in _SIGNALS:
                 problems.append(f"responses.signals: unknown signal {s!r}")
-        for s in list(self.optimisation.constraints) + list(self.optimisation.budget) + [
-                self.optimisation.objective]:
+        for s in (
+            list(self.optimisation.constraints)
+            + list(self.optimisation.budget)
+            + [self.optimisation.objective]
+        ):
             if s not in self.responses.signals:
                 problems.append(f"optimisation: {s!r} is not among responses.signals")
         for s in self.maps.labels:
@@ -446,16 +460,18 @@ def loads(text: str, *, source: str = "<string>") -> Campaign:
     except ValidationError as exc:
         problems = []
         for err in exc.errors():
-            loc = ".".join(str(p) for p in err["loc"] if not str(p).startswith(
-                ("function-after", "tagged-union")))
+            loc = ".".join(
+                str(p)
+                for p in err["loc"]
+                if not str(p).startswith(("function-after", "tagged-union"))
+            )
             msg = err["msg"].removeprefix("Value error, ")
             if loc:
                 problems.append(f"{loc}: {msg}")
             else:  # whole-campaign checks join their problems with "; "
                 problems.extend(msg.split("; "))
         head = problems[0] if len(problems) == 1 else f"{len(problems)} problems"
-        raise ConfigError(f"{source}: {head}", problems=problems,
-                          key=_first_key(exc)) from None
+        raise ConfigError(f"{source}: {head}", problems=problems, key=_first_key(exc)) from None
     digest = hashlib.sha256(text.encode()).hexdigest()
     return camp.model_copy(update={"source_hash": digest})
 

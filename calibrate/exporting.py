@@ -22,8 +22,15 @@ from plant.errors import ConfigError, FormatError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CALIBRATION_FILE", "MODELS_DIR", "RESULT_FILE", "ExportResult", "export",
-           "load_result", "models_hash"]
+__all__ = [
+    "CALIBRATION_FILE",
+    "MODELS_DIR",
+    "RESULT_FILE",
+    "ExportResult",
+    "export",
+    "load_result",
+    "models_hash",
+]
 
 #: Files of an optimisation result directory.
 CALIBRATION_FILE = "calibration.json"
@@ -41,11 +48,15 @@ def _read_result_json(path: Path) -> dict[str, Any]:
         raise FormatError(f"invalid JSON: {exc.msg}", path=str(path), line=exc.lineno) from None
     if not isinstance(doc, dict):
         raise FormatError("must be a JSON object", path=str(path))
-    missing = [k for k in ("campaign", "campaign_hash") if not isinstance(doc.get(k), str)
-               or not doc.get(k)]
+    missing = [
+        k
+        for k in ("campaign", "campaign_hash")
+        if not isinstance(doc.get(k), str) or not doc.get(k)
+    ]
     if missing:
-        raise FormatError(f"not an optimisation result: missing {', '.join(missing)}",
-                          path=str(path))
+        raise FormatError(
+            f"not an optimisation result: missing {', '.join(missing)}", path=str(path)
+        )
     return doc
 
 
@@ -85,9 +96,11 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
         cal_path, res_path = path / CALIBRATION_FILE, path / RESULT_FILE
         absent = [p.name for p in (cal_path, res_path) if not p.is_file()]
         if absent:
-            raise ConfigError(f"{str(path)!r} is not an optimisation result directory (no "
-                              f"{' or '.join(absent)}; 'calibrate optimise' writes them)",
-                              key="RESULT")
+            raise ConfigError(
+                f"{str(path)!r} is not an optimisation result directory (no "
+                f"{' or '.join(absent)}; 'calibrate optimise' writes them)",
+                key="RESULT",
+            )
         meta = _read_result_json(res_path)
         cal = load_file(cal_path, "json")
         prov = cal.provenance
@@ -95,7 +108,9 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
             if key in prov and prov[key] != meta[key]:
                 raise ConfigError(
                     f"{str(path)!r}: {CALIBRATION_FILE} is from {key} {prov[key]!r} but "
-                    f"{RESULT_FILE} says {meta[key]!r} (mixed result directory)", key=key)
+                    f"{RESULT_FILE} says {meta[key]!r} (mixed result directory)",
+                    key=key,
+                )
         if campaign is not None:
             from calibrate.campaign import load_file as load_campaign
 
@@ -105,7 +120,9 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
                 if meta[key] != val:
                     raise ConfigError(
                         f"{str(path)!r} belongs to another campaign: its {key} is "
-                        f"{meta[key]!r}, {str(campaign)!r} has {val!r}", key=key)
+                        f"{meta[key]!r}, {str(campaign)!r} has {val!r}",
+                        key=key,
+                    )
         for key in _PROVENANCE_KEYS:
             if key in meta and key not in prov and meta[key] is not None:
                 cal.set_provenance(key, str(meta[key]))
@@ -146,8 +163,13 @@ class ExportResult:
     provenance: dict[str, str] = field(default_factory=dict)
 
 
-def export(result: str | os.PathLike[str], output: str | os.PathLike[str], fmt: str | None = None,
-           *, campaign: str | os.PathLike[str] | None = None) -> ExportResult:
+def export(
+    result: str | os.PathLike[str],
+    output: str | os.PathLike[str],
+    fmt: str | None = None,
+    *,
+    campaign: str | os.PathLike[str] | None = None,
+) -> ExportResult:
     """Write the calibration of ``result`` to ``output`` (atomically).
 
     Parameters
@@ -180,8 +202,10 @@ def export(result: str | os.PathLike[str], output: str | os.PathLike[str], fmt: 
         except ConfigError:
             implied = fmt
         if implied != fmt:
-            raise ConfigError(f"--format {fmt} but the output file {str(out)!r} has the "
-                              f"suffix of {implied}", key="--format")
+            raise ConfigError(
+                f"--format {fmt} but the output file {str(out)!r} has the suffix of {implied}",
+                key="--format",
+            )
     if out.is_dir():
         raise ConfigError(f"-o {str(out)!r} is a directory; give a file name", key="-o")
     cal, _meta = load_result(result, campaign=campaign)

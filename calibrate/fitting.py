@@ -87,12 +87,18 @@ class FitSettings:
             return cls()
         if isinstance(section, FitSettings):
             return section
-        get = section.get if isinstance(section, Mapping) else (
-            lambda k, d=None: getattr(section, k, d))
-        return cls(type=get("type", "auto"), scope=get("scope", "global"),
-                   cv_folds=int(get("cv_folds", 5)),
-                   exclude_outliers=bool(get("exclude_outliers", False)),
-                   options=dict(get("options", {}) or {}))
+        get = (
+            section.get
+            if isinstance(section, Mapping)
+            else (lambda k, d=None: getattr(section, k, d))
+        )
+        return cls(
+            type=get("type", "auto"),
+            scope=get("scope", "global"),
+            cv_folds=int(get("cv_folds", 5)),
+            exclude_outliers=bool(get("exclude_outliers", False)),
+            options=dict(get("options", {}) or {}),
+        )
 
 
 @dataclass
@@ -147,11 +153,16 @@ class FittedSet:
         Free provenance (campaign name and hash).
     """
 
-    def __init__(self, factors: Sequence[str], responses: Mapping[str, ResponseFit],
-                 operating_points: pd.DataFrame, factor_bounds: Mapping[str, tuple[float, float]],
-                 hulls: OperatingPointHulls | None = None,
-                 feasibility: FeasibilityClassifier | None = None,
-                 meta: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        factors: Sequence[str],
+        responses: Mapping[str, ResponseFit],
+        operating_points: pd.DataFrame,
+        factor_bounds: Mapping[str, tuple[float, float]],
+        hulls: OperatingPointHulls | None = None,
+        feasibility: FeasibilityClassifier | None = None,
+        meta: Mapping[str, Any] | None = None,
+    ) -> None:
         self.factors = list(factors)
         self.responses = dict(responses)
         self.operating_points = operating_points.reset_index(drop=True)
@@ -164,12 +175,13 @@ class FittedSet:
     def _op_row(self, op_id: Any) -> pd.Series:
         rows = self.operating_points[self.operating_points["op_id"] == op_id]
         if rows.empty:
-            raise ModelError(f"unknown operating point {op_id!r}; known: "
-                             f"{', '.join(map(str, self.operating_points['op_id']))}")
+            raise ModelError(
+                f"unknown operating point {op_id!r}; known: "
+                f"{', '.join(map(str, self.operating_points['op_id']))}"
+            )
         return rows.iloc[0]
 
-    def predict(self, frame: pd.DataFrame, responses: Sequence[str] | None = None
-                ) -> pd.DataFrame:
+    def predict(self, frame: pd.DataFrame, responses: Sequence[str] | None = None) -> pd.DataFrame:
         """Predict responses (mean ``S`` and standard deviation ``S_sd``) for a frame.
 
         ``frame`` needs the factor columns and ``speed_rpm``/``torque_nm`` (global models) or
@@ -179,8 +191,9 @@ class FittedSet:
         for name in responses or list(self.responses):
             fit = self.responses.get(name)
             if fit is None:
-                raise ModelError(f"no model for response {name!r}; fitted: "
-                                 f"{', '.join(self.responses)}")
+                raise ModelError(
+                    f"no model for response {name!r}; fitted: {', '.join(self.responses)}"
+                )
             mean = np.empty(len(frame))
             sd = np.empty(len(frame))
             if fit.scope == "global":
@@ -194,8 +207,7 @@ class FittedSet:
                     if op not in fit.models:
                         raise ModelError(f"{name}: no local model for operating point {op!r}")
                     rows = np.flatnonzero(ops == op)
-                    m, s = fit.models[op].predict(frame.iloc[rows][fit.inputs],
-                                                  return_std=True)
+                    m, s = fit.models[op].predict(frame.iloc[rows][fit.inputs], return_std=True)
                     mean[rows], sd[rows] = m, s
             out[name] = mean
             out[f"{name}_sd"] = sd
@@ -207,8 +219,9 @@ class FittedSet:
         names = list(responses or self.responses)
         for n in names:
             if n not in self.responses:
-                raise ModelError(f"no model for response {n!r}; fitted: "
-                                 f"{', '.join(self.responses)}")
+                raise ModelError(
+                    f"no model for response {n!r}; fitted: {', '.join(self.responses)}"
+                )
         speed, torque = float(row["speed_rpm"]), float(row["torque_nm"])
         d = len(self.factors)
 
@@ -230,10 +243,16 @@ class FittedSet:
         """One row per response: model, transform, scope, quality figures, candidate scores."""
         rows = []
         for name, fit in self.responses.items():
-            row = {"response": name, "model": fit.kind, "scope": fit.scope,
-                   "transform": fit.transform, **fit.quality.as_dict(),
-                   "scores": {k: (v if isinstance(v, str) else float(v))
-                              for k, v in fit.scores.items()}}
+            row = {
+                "response": name,
+                "model": fit.kind,
+                "scope": fit.scope,
+                "transform": fit.transform,
+                **fit.quality.as_dict(),
+                "scores": {
+                    k: (v if isinstance(v, str) else float(v)) for k, v in fit.scores.items()
+                },
+            }
             rows.append(row)
         return rows
 
@@ -247,10 +266,13 @@ class FittedSet:
 
     def _write(self, d: Path) -> None:
         manifest: dict[str, Any] = {
-            "format": FORMAT, "version": VERSION, "factors": self.factors,
+            "format": FORMAT,
+            "version": VERSION,
+            "factors": self.factors,
             "factor_bounds": {k: list(v) for k, v in self.factor_bounds.items()},
             "operating_points": json.loads(self.operating_points.to_json(orient="records")),
-            "meta": self.meta, "responses": {},
+            "meta": self.meta,
+            "responses": {},
         }
         for name, fit in self.responses.items():
             files = {}
@@ -259,25 +281,34 @@ class FittedSet:
                 save_model(model, d / stem)
                 files[str(key)] = stem
             manifest["responses"][name] = {
-                "kind": fit.kind, "scope": fit.scope, "inputs": fit.inputs,
-                "transform": fit.transform, "models": files,
+                "kind": fit.kind,
+                "scope": fit.scope,
+                "inputs": fit.inputs,
+                "transform": fit.transform,
+                "models": files,
                 "model_keys": [k if isinstance(k, str) else int(k) for k in fit.models],
                 "quality": fit.quality.as_dict(),
-                "scores": {k: (v if isinstance(v, str) else float(v))
-                           for k, v in fit.scores.items()}}
+                "scores": {
+                    k: (v if isinstance(v, str) else float(v)) for k, v in fit.scores.items()
+                },
+            }
         if self.hulls is not None:
             arrays = {f"op_{i}": h.points_ for i, h in enumerate(self.hulls.hulls_.values())}
             atomic_write_npz(d / "hulls.npz", arrays)
-            manifest["hulls"] = {"factors": self.hulls.factors,
-                                 "bounds": self.hulls.bounds, "tolerance": self.hulls.tolerance,
-                                 "op_ids": [_plain(k) for k in self.hulls.hulls_],
-                                 "op_xy": self.hulls.op_xy_.tolist()}
+            manifest["hulls"] = {
+                "factors": self.hulls.factors,
+                "bounds": self.hulls.bounds,
+                "tolerance": self.hulls.tolerance,
+                "op_ids": [_plain(k) for k in self.hulls.hulls_],
+                "op_xy": self.hulls.op_xy_.tolist(),
+            }
         if self.feasibility is not None:
             meta, arrays = self.feasibility.get_state()
             atomic_write_npz(d / "feasibility.npz", arrays)
             manifest["feasibility"] = meta
-        atomic_write_text(d / "manifest.json", json.dumps(manifest, indent=1, allow_nan=False,
-                                                          default=_plain))
+        atomic_write_text(
+            d / "manifest.json", json.dumps(manifest, indent=1, allow_nan=False, default=_plain)
+        )
 
     @classmethod
     def load(cls, directory: str | Path) -> FittedSet:
@@ -291,8 +322,11 @@ class FittedSet:
         except json.JSONDecodeError as exc:
             raise FormatError(f"not valid JSON: {exc}", path=str(mpath)) from None
         if man.get("format") != FORMAT or int(man.get("version", 0)) > VERSION:
-            raise FormatError(f"not a fitted-model set of a supported version "
-                              f"({man.get('format')!r} v{man.get('version')})", path=str(mpath))
+            raise FormatError(
+                f"not a fitted-model set of a supported version "
+                f"({man.get('format')!r} v{man.get('version')})",
+                path=str(mpath),
+            )
         responses = {}
         for name, r in man["responses"].items():
             models = {}
@@ -301,11 +335,26 @@ class FittedSet:
                     raise FormatError(f"model keys of {name!r} are inconsistent", path=str(mpath))
                 models[key] = load_model(d / stem)
             q = r["quality"]
-            qual = Quality(**{k: (float("nan") if v is None and k in (
-                "rmse", "r2", "loo_rmse", "loo_r2") else v) for k, v in q.items()})
-            responses[name] = ResponseFit(name=name, kind=r["kind"], scope=r["scope"],
-                                          inputs=list(r["inputs"]), transform=r["transform"],
-                                          models=models, quality=qual, scores=r["scores"])
+            qual = Quality(
+                **{
+                    k: (
+                        float("nan")
+                        if v is None and k in ("rmse", "r2", "loo_rmse", "loo_r2")
+                        else v
+                    )
+                    for k, v in q.items()
+                }
+            )
+            responses[name] = ResponseFit(
+                name=name,
+                kind=r["kind"],
+                scope=r["scope"],
+                inputs=list(r["inputs"]),
+                transform=r["transform"],
+                models=models,
+                quality=qual,
+                scores=r["scores"],
+            )
         ops = pd.DataFrame(man["operating_points"])
         hulls = None
         if "hulls" in man:
@@ -318,15 +367,22 @@ class FittedSet:
                 f["op_id"], f["speed_rpm"], f["torque_nm"] = op, sx, ty
                 frames.append(f)
             hulls = OperatingPointHulls(h["factors"], h["bounds"], h["tolerance"]).fit(
-                pd.concat(frames, ignore_index=True))
+                pd.concat(frames, ignore_index=True)
+            )
         feas = None
         if "feasibility" in man:
             with np.load(d / "feasibility.npz", allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
             feas = FeasibilityClassifier.from_state(man["feasibility"], arrays)
-        return cls(man["factors"], responses, ops,
-                   {k: tuple(v) for k, v in man["factor_bounds"].items()}, hulls, feas,
-                   man.get("meta"))
+        return cls(
+            man["factors"],
+            responses,
+            ops,
+            {k: tuple(v) for k, v in man["factor_bounds"].items()},
+            hulls,
+            feas,
+            man.get("meta"),
+        )
 
 
 def _plain(v: Any) -> Any:
@@ -337,8 +393,9 @@ def _plain(v: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(v).__name__}")
 
 
-def check_frame(frame: pd.DataFrame, factors: Sequence[str], responses: Sequence[str]
-                ) -> pd.DataFrame:
+def check_frame(
+    frame: pd.DataFrame, factors: Sequence[str], responses: Sequence[str]
+) -> pd.DataFrame:
     """Validate a measurements frame and return its measured (``done``) rows.
 
     Raises
@@ -354,8 +411,10 @@ def check_frame(frame: pd.DataFrame, factors: Sequence[str], responses: Sequence
     absent = [r for r in responses if r not in frame.columns]
     if absent:
         have = sorted(c for c in frame.columns if f"{c}_sd" in frame.columns)
-        raise ModelError(f"response(s) {', '.join(absent)} not in the measured data; "
-                         f"measured signals: {', '.join(have) or 'none'}")
+        raise ModelError(
+            f"response(s) {', '.join(absent)} not in the measured data; "
+            f"measured signals: {', '.join(have) or 'none'}"
+        )
     done = frame[frame["status"] == "done"] if "status" in frame.columns else frame
     if done.empty:
         raise ModelError("no measured (status 'done') points in the data")
@@ -363,23 +422,35 @@ def check_frame(frame: pd.DataFrame, factors: Sequence[str], responses: Sequence
     vals = done[cols].to_numpy(dtype=float)
     bad = ~np.isfinite(vals).all(axis=1)
     if bad.any():
-        ids = done["point_id"].to_numpy()[bad] if "point_id" in done.columns else np.flatnonzero(
-            bad)
-        which = sorted({c for c, col in zip(cols, (~np.isfinite(vals[bad])).any(axis=0),
-                                            strict=True) if col})
-        raise ModelError(f"NaN or infinite values in {int(bad.sum())} measured point(s) "
-                         f"(point ids {', '.join(str(i) for i in ids[:20])}) in "
-                         f"{', '.join(which)}")
+        ids = (
+            done["point_id"].to_numpy()[bad] if "point_id" in done.columns else np.flatnonzero(bad)
+        )
+        which = sorted(
+            {c for c, col in zip(cols, (~np.isfinite(vals[bad])).any(axis=0), strict=True) if col}
+        )
+        raise ModelError(
+            f"NaN or infinite values in {int(bad.sum())} measured point(s) "
+            f"(point ids {', '.join(str(i) for i in ids[:20])}) in "
+            f"{', '.join(which)}"
+        )
     out = done.copy()
     if "point_id" in out.columns:
         out.index = pd.Index(out["point_id"].to_numpy(), name="point_id")
     return out
 
 
-def _fit_one(kind: str, X: pd.DataFrame, y: np.ndarray, transform: str,
-             settings: FitSettings, seed: int, bounds: list[list[float]]) -> Surrogate:
-    return make_model(kind, transform=transform, options=settings.options.get(kind),
-                      seed=seed, bounds=bounds).fit(X, y)
+def _fit_one(
+    kind: str,
+    X: pd.DataFrame,
+    y: np.ndarray,
+    transform: str,
+    settings: FitSettings,
+    seed: int,
+    bounds: list[list[float]],
+) -> Surrogate:
+    return make_model(
+        kind, transform=transform, options=settings.options.get(kind), seed=seed, bounds=bounds
+    ).fit(X, y)
 
 
 def _pooled_loo(models: Mapping[Any, Surrogate]) -> float:
@@ -387,12 +458,19 @@ def _pooled_loo(models: Mapping[Any, Surrogate]) -> float:
     return float(np.sqrt(np.mean(res**2)))
 
 
-def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequence[str],
-                  settings: Any = None, *, transforms: Mapping[str, str] | None = None,
-                  operating_points: pd.DataFrame | None = None,
-                  factor_bounds: Mapping[str, tuple[float, float]] | None = None,
-                  seed: int = 0, kfold: bool | None = None,
-                  meta: Mapping[str, Any] | None = None) -> FittedSet:
+def fit_responses(
+    frame: pd.DataFrame,
+    factors: Sequence[str],
+    responses: Sequence[str],
+    settings: Any = None,
+    *,
+    transforms: Mapping[str, str] | None = None,
+    operating_points: pd.DataFrame | None = None,
+    factor_bounds: Mapping[str, tuple[float, float]] | None = None,
+    seed: int = 0,
+    kfold: bool | None = None,
+    meta: Mapping[str, Any] | None = None,
+) -> FittedSet:
     """Fit one model per response (and per operating point for local scope).
 
     Parameters
@@ -431,8 +509,9 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
         factor_bounds = {f: (float(data[f].min()), float(data[f].max())) for f in factors}
     fb = {f: (float(factor_bounds[f][0]), float(factor_bounds[f][1])) for f in factors}
     if operating_points is None:
-        operating_points = (data.groupby("op_id", sort=True)[list(OPVARS)].mean()
-                            .reset_index().assign(weight=1.0))
+        operating_points = (
+            data.groupby("op_id", sort=True)[list(OPVARS)].mean().reset_index().assign(weight=1.0)
+        )
     ops = operating_points.copy()
     if "weight" not in ops.columns:
         ops["weight"] = 1.0
@@ -462,22 +541,33 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
             try:
                 for key, g in groups.items():
                     try:
-                        models[key] = _fit_one(kind, g[inputs], g[name].to_numpy(float), tr,
-                                               st, seed, bounds)
+                        models[key] = _fit_one(
+                            kind, g[inputs], g[name].to_numpy(float), tr, st, seed, bounds
+                        )
                     except ModelError as exc:
                         if st.scope != "local":
                             raise
                         raise ModelError(
                             f"operating point {key} ({g['speed_rpm'].mean():.0f} rpm, "
                             f"{g['torque_nm'].mean():.0f} Nm, {len(g)} measured points): "
-                            f"{exc}") from None
+                            f"{exc}"
+                        ) from None
                 if criterion == "loo":
                     score = _pooled_loo(models)
                 else:
-                    res = np.concatenate([
-                        groups[k][name].to_numpy(float) - kfold_predict(
-                            m, groups[k][inputs], groups[k][name].to_numpy(float),
-                            st.cv_folds, seed) for k, m in models.items()])
+                    res = np.concatenate(
+                        [
+                            groups[k][name].to_numpy(float)
+                            - kfold_predict(
+                                m,
+                                groups[k][inputs],
+                                groups[k][name].to_numpy(float),
+                                st.cv_folds,
+                                seed,
+                            )
+                            for k, m in models.items()
+                        ]
+                    )
                     score = float(np.sqrt(np.mean(res**2)))
             except ModelError as exc:
                 scores[kind] = f"not usable: {exc}"
@@ -490,21 +580,35 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
             if best is None or score < best[0]:
                 best = (score, kind, models)
         if best is None:
-            hint = (" (measure more points there, narrow its factor ranges, or use [model] "
-                    "scope = \"global\")") if st.scope == "local" else ""
+            hint = (
+                (
+                    " (measure more points there, narrow its factor ranges, or use [model] "
+                    'scope = "global")'
+                )
+                if st.scope == "local"
+                else ""
+            )
             raise ModelError(f"{name}: no model could be fitted: {'; '.join(errors)}{hint}")
         _, kind, models = best
         excluded: list[Any] = []
         if st.exclude_outliers:
             for key, g in groups.items():
-                models[key], ex = refit_without_outliers(models[key], g[inputs],
-                                                         g[name].to_numpy(float),
-                                                         labels=g.index.to_numpy())
+                models[key], ex = refit_without_outliers(
+                    models[key], g[inputs], g[name].to_numpy(float), labels=g.index.to_numpy()
+                )
                 excluded += ex
         quality = _pooled_quality(models, groups, inputs, name, st, seed, do_kfold, excluded)
         quality.excluded = excluded
-        fitted[name] = ResponseFit(name=name, kind=kind, scope=st.scope, inputs=inputs,
-                                   transform=tr, models=models, quality=quality, scores=scores)
+        fitted[name] = ResponseFit(
+            name=name,
+            kind=kind,
+            scope=st.scope,
+            inputs=inputs,
+            transform=tr,
+            models=models,
+            quality=quality,
+            scores=scores,
+        )
         log.info("%s: %s model, LOO RMSE %.4g", name, kind, quality.loo_rmse)
     hulls = None
     try:
@@ -530,13 +634,21 @@ def fit_responses(frame: pd.DataFrame, factors: Sequence[str], responses: Sequen
                 lab = np.r_[lab, np.ones(len(safe), dtype=bool)]
         if lab.any() and (~lab).sum() >= 2:
             feas = FeasibilityClassifier(method=method, random_state=seed).fit(X, lab)
-    return FittedSet(factors, fitted, ops[["op_id", "speed_rpm", "torque_nm", "weight"]],
-                     fb, hulls, feas, meta)
+    return FittedSet(
+        factors, fitted, ops[["op_id", "speed_rpm", "torque_nm", "weight"]], fb, hulls, feas, meta
+    )
 
 
-def _pooled_quality(models: Mapping[Any, Surrogate], groups: Mapping[Any, pd.DataFrame],
-                    inputs: list[str], name: str, st: FitSettings, seed: int,
-                    do_kfold: bool, excluded: Sequence[Any] = ()) -> Quality:
+def _pooled_quality(
+    models: Mapping[Any, Surrogate],
+    groups: Mapping[Any, pd.DataFrame],
+    inputs: list[str],
+    name: str,
+    st: FitSettings,
+    seed: int,
+    do_kfold: bool,
+    excluded: Sequence[Any] = (),
+) -> Quality:
     """Quality figures pooled over the models of one response (one per op for local)."""
     ex = set(excluded)
     labels = {k: np.asarray([i for i in groups[k].index if i not in ex]) for k in models}
@@ -545,23 +657,26 @@ def _pooled_quality(models: Mapping[Any, Surrogate], groups: Mapping[Any, pd.Dat
         g = groups[key].loc[labels[key]]
         folds = st.cv_folds if do_kfold and m.y_train_.size >= st.cv_folds else None
         try:
-            parts[key] = assess(m, g[inputs], g[name].to_numpy(float), labels=labels[key],
-                                folds=folds, seed=seed)
+            parts[key] = assess(
+                m, g[inputs], g[name].to_numpy(float), labels=labels[key], folds=folds, seed=seed
+            )
         except ModelError as exc:
             if folds is None:
                 raise
             # the k-fold training subsets are smaller than the model needs (the LOO figures,
             # which use every point but one, are still exact): no k-fold figure here
             log.info("%s, %s: no k-fold CV (%s)", name, key, exc)
-            parts[key] = assess(m, g[inputs], g[name].to_numpy(float), labels=labels[key],
-                                folds=None, seed=seed)
+            parts[key] = assess(
+                m, g[inputs], g[name].to_numpy(float), labels=labels[key], folds=None, seed=seed
+            )
     if len(models) == 1:
         return next(iter(parts.values()))
     y = np.concatenate([m.y_train_ for m in models.values()])
     fit = np.concatenate([m.predict(m.X_train_) for m in models.values()])
     loo = np.concatenate([m.loo_predict() for m in models.values()])
-    q = Quality(n=int(y.size), rmse=rmse(y, fit), r2=r2(y, fit), loo_rmse=rmse(y, loo),
-                loo_r2=r2(y, loo))
+    q = Quality(
+        n=int(y.size), rmse=rmse(y, fit), r2=r2(y, fit), loo_rmse=rmse(y, loo), loo_r2=r2(y, loo)
+    )
     lab = np.concatenate([labels[k] for k in models])
     idx = find_outliers(y - loo, q.loo_rmse)
     q.outliers = [v.item() if isinstance(v, np.generic) else v for v in lab[idx]]
@@ -597,7 +712,8 @@ def load_store(path: str | Path) -> StoreData:
 
     store = Store.open(p, readonly=True)
     try:
-        return StoreData(store.measurements(), store.operating_points(), store.campaign_text(),
-                         store.meta())
+        return StoreData(
+            store.measurements(), store.operating_points(), store.campaign_text(), store.meta()
+        )
     finally:
         store.close()

@@ -52,8 +52,9 @@ def _axis_weights(axis: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return i, t
 
 
-def interpolation_matrix(x_bp: np.ndarray, y_bp: np.ndarray, xq: np.ndarray,
-                         yq: np.ndarray) -> np.ndarray:
+def interpolation_matrix(
+    x_bp: np.ndarray, y_bp: np.ndarray, xq: np.ndarray, yq: np.ndarray
+) -> np.ndarray:
     """Bilinear interpolation weights (m, ny*nx) of query points on a map (row-major z)."""
     nx, ny = x_bp.size, y_bp.size
     m = xq.size
@@ -142,13 +143,23 @@ class MapFill:
     residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[float],
-             x_bp: Sequence[float], y_bp: Sequence[float], *, bounds: tuple[float, float],
-             smoothing: float = 1e-3, weights: Sequence[float] | None = None,
-             gradient_limit: tuple[float | None, float | None] | None = None,
-             monotonic: Mapping[str, int] | None = None, factor: str = "value",
-             label: str = "MAP", prior: np.ndarray | None = None,
-             prior_weight: float = 1e-2) -> MapFill:
+def fill_map(
+    speed: Sequence[float],
+    torque: Sequence[float],
+    target: Sequence[float],
+    x_bp: Sequence[float],
+    y_bp: Sequence[float],
+    *,
+    bounds: tuple[float, float],
+    smoothing: float = 1e-3,
+    weights: Sequence[float] | None = None,
+    gradient_limit: tuple[float | None, float | None] | None = None,
+    monotonic: Mapping[str, int] | None = None,
+    factor: str = "value",
+    label: str = "MAP",
+    prior: np.ndarray | None = None,
+    prior_weight: float = 1e-2,
+) -> MapFill:
     """Fill one map from target values at operating points.
 
     Parameters
@@ -182,8 +193,9 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
     y = np.asarray(y_bp, dtype=float)
     for name, ax in (("speed_rpm", x), ("torque_nm", y)):
         if ax.size < 2 or np.any(np.diff(ax) <= 0):
-            raise ConfigError(f"maps.{name}: breakpoints must be at least two strictly "
-                              "increasing values")
+            raise ConfigError(
+                f"maps.{name}: breakpoints must be at least two strictly increasing values"
+            )
     sp, tq, tv = (np.asarray(a, dtype=float).reshape(-1) for a in (speed, torque, target))
     if not sp.size == tq.size == tv.size or sp.size == 0:
         raise ConfigError("fill_map: speed, torque and target need the same non-zero length")
@@ -195,8 +207,10 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
     if prior is not None:
         prior = np.asarray(prior, dtype=float)
         if prior.shape != (y.size, x.size) or not np.isfinite(prior).all():
-            raise ConfigError(f"fill_map: {label}: prior must be a finite "
-                              f"{y.size} x {x.size} array, got shape {prior.shape}")
+            raise ConfigError(
+                f"fill_map: {label}: prior must be a finite "
+                f"{y.size} x {x.size} array, got shape {prior.shape}"
+            )
         lo, hi = min(lo, float(prior.min())), max(hi, float(prior.max()))
     w = np.ones(sp.size) if weights is None else np.asarray(weights, dtype=float)
     scale = hi - lo
@@ -230,16 +244,22 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
         def jac(zz: np.ndarray) -> np.ndarray:
             return H @ zz - g0
 
-        out = optimize.minimize(fun, np.clip(z, 0, 1), jac=jac, method="SLSQP",
-                                bounds=[(0.0, 1.0)] * z.size,
-                                constraints=[{"type": "ineq", "fun": lambda zz: h - G @ zz,
-                                              "jac": lambda zz: -G}],
-                                options={"maxiter": 500, "ftol": 1e-12})
+        out = optimize.minimize(
+            fun,
+            np.clip(z, 0, 1),
+            jac=jac,
+            method="SLSQP",
+            bounds=[(0.0, 1.0)] * z.size,
+            constraints=[{"type": "ineq", "fun": lambda zz: h - G @ zz, "jac": lambda zz: -G}],
+            options={"maxiter": 500, "ftol": 1e-12},
+        )
         viol = float(np.max(G @ out.x - h, initial=0.0))
         if viol > 1e-6:
             raise OptimisationError(
                 f"{label}: the gradient limits / monotonicity cannot be met within the "
-                f"bounds (violation {viol * scale:.3g})", binding=[f"{label} shape"])
+                f"bounds (violation {viol * scale:.3g})",
+                binding=[f"{label} shape"],
+            )
         z = out.x
     z = np.clip(z, 0.0, 1.0)
     values = (lo + scale * z).reshape(ny, nx)
@@ -250,21 +270,41 @@ def fill_map(speed: Sequence[float], torque: Sequence[float], target: Sequence[f
         for i in range(nx):
             u = unclamped[j, i]
             if u < lo - tol or u > hi + tol:
-                clamped.append({"label": label, "factor": factor, "row": j, "col": i,
-                                "speed_rpm": float(x[i]), "torque_nm": float(y[j]),
-                                "unclamped": float(u), "value": float(values[j, i]),
-                                "bound": "low" if u < lo else "high"})
+                clamped.append(
+                    {
+                        "label": label,
+                        "factor": factor,
+                        "row": j,
+                        "col": i,
+                        "speed_rpm": float(x[i]),
+                        "torque_nm": float(y[j]),
+                        "unclamped": float(u),
+                        "value": float(values[j, i]),
+                        "bound": "low" if u < lo else "high",
+                    }
+                )
     resid = interpolation_matrix(x, y, sp, tq) @ values.ravel() - tv
     if clamped:
         log.info("%s: %d cell(s) clamped to the factor bounds", label, len(clamped))
-    return MapFill(factor=factor, label=label, x=x, y=y, values=values, unclamped=unclamped,
-                   clamped=clamped, residuals=resid)
+    return MapFill(
+        factor=factor,
+        label=label,
+        x=x,
+        y=y,
+        values=values,
+        unclamped=unclamped,
+        clamped=clamped,
+        residuals=resid,
+    )
 
 
-def _shape_constraints(x: np.ndarray, y: np.ndarray,
-                       gradient_limit: tuple[float | None, float | None] | None,
-                       monotonic: Mapping[str, int] | None, scale: float
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def _shape_constraints(
+    x: np.ndarray,
+    y: np.ndarray,
+    gradient_limit: tuple[float | None, float | None] | None,
+    monotonic: Mapping[str, int] | None,
+    scale: float,
+) -> tuple[np.ndarray, np.ndarray]:
     nx, ny = x.size, y.size
     rows: list[np.ndarray] = []
     rhs: list[float] = []
@@ -274,10 +314,12 @@ def _shape_constraints(x: np.ndarray, y: np.ndarray,
         r[b], r[a] = 1.0, -1.0
         return r
 
-    pairs_x = [(j * nx + i, j * nx + i + 1, x[i + 1] - x[i]) for j in range(ny)
-               for i in range(nx - 1)]
-    pairs_y = [(j * nx + i, (j + 1) * nx + i, y[j + 1] - y[j]) for j in range(ny - 1)
-               for i in range(nx)]
+    pairs_x = [
+        (j * nx + i, j * nx + i + 1, x[i + 1] - x[i]) for j in range(ny) for i in range(nx - 1)
+    ]
+    pairs_y = [
+        (j * nx + i, (j + 1) * nx + i, y[j + 1] - y[j]) for j in range(ny - 1) for i in range(nx)
+    ]
     gl = gradient_limit or (None, None)
     for pairs, g, axis in ((pairs_x, gl[0], "x"), (pairs_y, gl[1], "y")):
         if g is not None:
@@ -311,14 +353,20 @@ def default_breakpoints(values: Sequence[float], n: int = 6) -> list[float]:
     return [float(round(b, 6)) for b in np.linspace(lo, hi, n)]
 
 
-def fill_maps(settings: pd.DataFrame, factors: Mapping[str, tuple[float, float]], *,
-              speed_bp: Sequence[float] = (), torque_bp: Sequence[float] = (),
-              labels: Mapping[str, str] | None = None, smoothing: float = 1e-3,
-              weights: Sequence[float] | None = None,
-              gradient_limits: Mapping[str, tuple[float | None, float | None]] | None = None,
-              monotonic: Mapping[str, Mapping[str, int]] | None = None,
-              priors: Mapping[str, np.ndarray] | None = None,
-              prior_weight: float = 1e-2) -> list[MapFill]:
+def fill_maps(
+    settings: pd.DataFrame,
+    factors: Mapping[str, tuple[float, float]],
+    *,
+    speed_bp: Sequence[float] = (),
+    torque_bp: Sequence[float] = (),
+    labels: Mapping[str, str] | None = None,
+    smoothing: float = 1e-3,
+    weights: Sequence[float] | None = None,
+    gradient_limits: Mapping[str, tuple[float | None, float | None]] | None = None,
+    monotonic: Mapping[str, Mapping[str, int]] | None = None,
+    priors: Mapping[str, np.ndarray] | None = None,
+    prior_weight: float = 1e-2,
+) -> list[MapFill]:
     """Fill one map per factor from a frame of optimum settings per operating point.
 
     Parameters
@@ -345,16 +393,30 @@ def fill_maps(settings: pd.DataFrame, factors: Mapping[str, tuple[float, float]]
     out = []
     for f, (lo, hi) in factors.items():
         label = labels.get(f) or DEFAULT_LABELS.get(f) or f"{f.upper()}_KF"
-        out.append(fill_map(settings["speed_rpm"], settings["torque_nm"], settings[f], xs, ys,
-                            bounds=(lo, hi), smoothing=smoothing, weights=weights,
-                            gradient_limit=(gradient_limits or {}).get(f),
-                            monotonic=(monotonic or {}).get(f), factor=f, label=label,
-                            prior=(priors or {}).get(f), prior_weight=prior_weight))
+        out.append(
+            fill_map(
+                settings["speed_rpm"],
+                settings["torque_nm"],
+                settings[f],
+                xs,
+                ys,
+                bounds=(lo, hi),
+                smoothing=smoothing,
+                weights=weights,
+                gradient_limit=(gradient_limits or {}).get(f),
+                monotonic=(monotonic or {}).get(f),
+                factor=f,
+                label=label,
+                prior=(priors or {}).get(f),
+                prior_weight=prior_weight,
+            )
+        )
     return out
 
 
-def baseline_priors(model: str, factors: Sequence[str], speed_bp: Sequence[float],
-                    torque_bp: Sequence[float]) -> dict[str, np.ndarray]:
+def baseline_priors(
+    model: str, factors: Sequence[str], speed_bp: Sequence[float], torque_bp: Sequence[float]
+) -> dict[str, np.ndarray]:
     """The plant ECU's shipped baseline maps of ``factors`` sampled at the breakpoints.
 
     Factors without a baseline map are left out.
@@ -373,8 +435,7 @@ def baseline_priors(model: str, factors: Sequence[str], speed_bp: Sequence[float
     return out
 
 
-def to_calibration(fills: Sequence[MapFill], *, provenance: Mapping[str, str] | None = None
-                   ) -> Any:
+def to_calibration(fills: Sequence[MapFill], *, provenance: Mapping[str, str] | None = None) -> Any:
     """Build a :class:`plant.ecu.caldata.CalibrationData` from filled maps.
 
     Labels known to the plant ECU (:data:`plant.ecu.labels.SPEC`) get its unit, long name
@@ -387,14 +448,21 @@ def to_calibration(fills: Sequence[MapFill], *, provenance: Mapping[str, str] | 
     cal = CalibrationData(provenance=dict(provenance or {}))
     for fm in fills:
         spec = SPEC.get(fm.label)
-        unit = spec.unit if spec else (BY_NAME[fm.factor].unit if fm.factor in BY_NAME
-                                        else "")
+        unit = spec.unit if spec else (BY_NAME[fm.factor].unit if fm.factor in BY_NAME else "")
         long_name = spec.long_name if spec else f"{fm.factor} over engine speed and torque"
         function = spec.function if spec else "Calibration"
         if function not in cal.functions:
             cal.add_function(function, "1.0", f"{function} (model-based calibration)")
-        cal.add(Label(fm.label, "map", np.asarray(fm.values, dtype=float),
-                      x=Axis(fm.x, "rpm", "speed_rpm"), y=Axis(fm.y, "Nm", "torque_nm"),
-                      unit=unit, long_name=long_name, function=function))
+        cal.add(
+            Label(
+                fm.label,
+                "map",
+                np.asarray(fm.values, dtype=float),
+                x=Axis(fm.x, "rpm", "speed_rpm"),
+                y=Axis(fm.y, "Nm", "torque_nm"),
+                unit=unit,
+                long_name=long_name,
+                function=function,
+            )
+        )
     return cal
-

@@ -38,8 +38,16 @@ def factors(campaign: cmp.Campaign) -> list[Factor]:
     out = []
     for name, f in campaign.factors.items():
         unit = f.unit or (SIGNALS[name].unit if name in SIGNALS else None)
-        out.append(Factor(name=name, low=f.low, high=f.high, unit=unit, step=f.step,
-                          levels=tuple(f.levels) if f.levels is not None else None))
+        out.append(
+            Factor(
+                name=name,
+                low=f.low,
+                high=f.high,
+                unit=unit,
+                step=f.step,
+                levels=tuple(f.levels) if f.levels is not None else None,
+            )
+        )
     return out
 
 
@@ -49,11 +57,17 @@ def constraints(campaign: cmp.Campaign) -> list[pc.LinearConstraint | pc.TableCo
     for i, c in enumerate(campaign.constraints):
         try:
             if isinstance(c, cmp.LinearConstraint):
-                out.append(pc.LinearConstraint(dict(c.coefficients), upper=c.upper,
-                                               lower=c.lower, name=c.name))
+                out.append(
+                    pc.LinearConstraint(
+                        dict(c.coefficients), upper=c.upper, lower=c.lower, name=c.name
+                    )
+                )
             else:
-                out.append(pc.TableConstraint(c.factor, c.over, list(c.breakpoints),
-                                              low=c.low, high=c.high, name=c.name))
+                out.append(
+                    pc.TableConstraint(
+                        c.factor, c.over, list(c.breakpoints), low=c.low, high=c.high, name=c.name
+                    )
+                )
         except ConfigError as exc:
             raise ConfigError(f"constraints[{i}]: {exc}", key=f"constraints[{i}]") from None
     return out
@@ -62,9 +76,15 @@ def constraints(campaign: cmp.Campaign) -> list[pc.LinearConstraint | pc.TableCo
 def design_spec(campaign: cmp.Campaign) -> DesignSpec:
     """The ``[design]`` section as a :class:`plans.generate.DesignSpec`."""
     d = campaign.design
-    return DesignSpec(type=d.type, points=d.points, scope=d.scope, model_order=d.model_order,
-                      center_points=d.center_points, candidates=d.candidates,
-                      options=dict(d.options))
+    return DesignSpec(
+        type=d.type,
+        points=d.points,
+        scope=d.scope,
+        model_order=d.model_order,
+        center_points=d.center_points,
+        candidates=d.candidates,
+        options=dict(d.options),
+    )
 
 
 def cycle_trace(campaign: cmp.Campaign) -> pd.DataFrame:
@@ -79,10 +99,16 @@ def cycle_trace(campaign: cmp.Campaign) -> pd.DataFrame:
     try:
         from plant.simulation import simulate_cycle
     except ImportError as exc:
-        raise PlantError(f"cannot simulate the drive cycle for [operating_cycle]: "
-                         f"plant.simulation is unavailable ({exc})") from None
-    log.info("simulating the %s cycle on %s to derive %d operating points", oc.cycle,
-             campaign.plant.model, oc.points)
+        raise PlantError(
+            f"cannot simulate the drive cycle for [operating_cycle]: "
+            f"plant.simulation is unavailable ({exc})"
+        ) from None
+    log.info(
+        "simulating the %s cycle on %s to derive %d operating points",
+        oc.cycle,
+        campaign.plant.model,
+        oc.points,
+    )
     result = simulate_cycle(oc.cycle, model=campaign.plant.model)
     trace = getattr(result, "trace", result)
     if not isinstance(trace, pd.DataFrame):
@@ -102,18 +128,29 @@ def operating_points(campaign: cmp.Campaign) -> pd.DataFrame:
         None of the three is given.
     """
     if campaign.operating_points:
-        return pop.explicit_points([{"speed_rpm": p.speed_rpm, "torque_nm": p.torque_nm,
-                                     "weight": p.weight} for p in campaign.operating_points])
+        return pop.explicit_points(
+            [
+                {"speed_rpm": p.speed_rpm, "torque_nm": p.torque_nm, "weight": p.weight}
+                for p in campaign.operating_points
+            ]
+        )
     if campaign.operating_grid is not None:
         g = campaign.operating_grid
         return pop.grid_points(g.speed_rpm, g.torque_nm)
     if campaign.operating_cycle is not None:
         oc = campaign.operating_cycle
         trace = cycle_trace(campaign)
-        return pop.from_trace(trace, oc.points, min_torque_nm=oc.min_torque_nm,
-                              min_speed_rpm=oc.min_speed_rpm, seed=campaign.campaign.seed)
-    raise ConfigError("no operating points: give [[operating_points]], [operating_grid] or "
-                      "[operating_cycle]", key="operating_points")
+        return pop.from_trace(
+            trace,
+            oc.points,
+            min_torque_nm=oc.min_torque_nm,
+            min_speed_rpm=oc.min_speed_rpm,
+            seed=campaign.campaign.seed,
+        )
+    raise ConfigError(
+        "no operating points: give [[operating_points]], [operating_grid] or [operating_cycle]",
+        key="operating_points",
+    )
 
 
 _operating_points = operating_points
@@ -132,9 +169,12 @@ def single_threaded_blas() -> contextlib.AbstractContextManager:
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def plan_from_campaign(campaign: cmp.Campaign, *,
-                       operating_points: pd.DataFrame | None = None,
-                       feasibility: Callable[[pd.DataFrame], np.ndarray] | None = None) -> Plan:
+def plan_from_campaign(
+    campaign: cmp.Campaign,
+    *,
+    operating_points: pd.DataFrame | None = None,
+    feasibility: Callable[[pd.DataFrame], np.ndarray] | None = None,
+) -> Plan:
     """Make the campaign's DoE plan.
 
     Parameters
@@ -157,9 +197,14 @@ def plan_from_campaign(campaign: cmp.Campaign, *,
     if feasibility is not None:
         cons.append(pc.FeasibilityConstraint(feasibility, name="feasibility model"))
     with single_threaded_blas():
-        plan = make_plan(factors(campaign), design_spec(campaign), operating_points=ops,
-                         constraints=cons, seed=campaign.campaign.seed,
-                         global_ranges=dict(campaign.design.ranges) or None)
+        plan = make_plan(
+            factors(campaign),
+            design_spec(campaign),
+            operating_points=ops,
+            constraints=cons,
+            seed=campaign.campaign.seed,
+            global_ranges=dict(campaign.design.ranges) or None,
+        )
     plan.meta["campaign"] = campaign.campaign.name
     if campaign.source_hash:
         plan.meta["campaign_hash"] = campaign.source_hash
@@ -197,8 +242,9 @@ def _feasibility_samples(plan: Plan, n: int, seed: int) -> tuple[pd.DataFrame, n
     return df, ok
 
 
-def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int = 40,
-              seed: int = 0) -> Path:
+def plot_plan(
+    plan: Plan, path: str | Path, *, samples: int = 40000, bins: int = 40, seed: int = 0
+) -> Path:
     """Pair plot of the design's two-factor projections, infeasible region shaded.
 
     A global design also shows speed and torque (its operating variables).
@@ -213,9 +259,10 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
 
     variables = list(plan.factors)
     if plan.scope == "global" and plan.meta.get("variables"):
-        variables = [Factor(v, float(lo), float(hi), unit=SIGNALS[v].unit if v in SIGNALS
-                            else None) for v, (lo, hi) in plan.meta["variables"].items()
-                     ] + variables
+        variables = [
+            Factor(v, float(lo), float(hi), unit=SIGNALS[v].unit if v in SIGNALS else None)
+            for v, (lo, hi) in plan.meta["variables"].items()
+        ] + variables
     names = [f.name for f in variables]
     k = len(names)
     out = Path(path)
@@ -239,19 +286,37 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
                 continue
             fx, fy = by[names[c]], by[names[r + 1]]
             if plan.constraints:
-                tot, xe, ye = np.histogram2d(df[fx.name], df[fy.name], bins=bins,
-                                             range=[[fx.low, fx.high], [fy.low, fy.high]])
+                tot, xe, ye = np.histogram2d(
+                    df[fx.name],
+                    df[fy.name],
+                    bins=bins,
+                    range=[[fx.low, fx.high], [fy.low, fy.high]],
+                )
                 bad, _, _ = np.histogram2d(df[fx.name][~ok], df[fy.name][~ok], bins=[xe, ye])
                 with np.errstate(invalid="ignore", divide="ignore"):
                     frac = np.where(tot > 0, bad / tot, np.nan)
-                ax.imshow(frac.T, origin="lower", extent=(fx.low, fx.high, fy.low, fy.high),
-                          aspect="auto", cmap="Greys", vmin=0, vmax=1.4, alpha=0.8,
-                          interpolation="nearest")
+                ax.imshow(
+                    frac.T,
+                    origin="lower",
+                    extent=(fx.low, fx.high, fy.low, fy.high),
+                    aspect="auto",
+                    cmap="Greys",
+                    vmin=0,
+                    vmax=1.4,
+                    alpha=0.8,
+                    interpolation="nearest",
+                )
             for s, grp in pts.groupby("stage"):
-                ax.scatter(grp[fx.name], grp[fy.name], s=9,
-                           c=[colours[o] for o in grp["op_id"]],
-                           marker=markers[int(s) % len(markers)], linewidths=0.3,
-                           edgecolors="k", label=f"stage {int(s)}")
+                ax.scatter(
+                    grp[fx.name],
+                    grp[fy.name],
+                    s=9,
+                    c=[colours[o] for o in grp["op_id"]],
+                    marker=markers[int(s) % len(markers)],
+                    linewidths=0.3,
+                    edgecolors="k",
+                    label=f"stage {int(s)}",
+                )
             ax.set_xlim(fx.low, fx.high)
             ax.set_ylim(fy.low, fy.high)
             if r == m - 1:
@@ -264,8 +329,10 @@ def plot_plan(plan: Plan, path: str | Path, *, samples: int = 40000, bins: int =
                 ax.tick_params(labelleft=False)
     if pts["stage"].nunique() > 1:
         axes[0][0].legend(fontsize=7, loc="best")
-    title = (f"{plan.meta.get('design', '')} {plan.scope}: {len(pts)} points, "
-             f"{len(ops)} operating points (shaded: share of infeasible settings)")
+    title = (
+        f"{plan.meta.get('design', '')} {plan.scope}: {len(pts)} points, "
+        f"{len(ops)} operating points (shaded: share of infeasible settings)"
+    )
     fig.suptitle(title, fontsize=9)
     buf = io.BytesIO()
     fig.savefig(buf, dpi=110, format="png")

@@ -40,8 +40,9 @@ _STATUS_STYLE = {
 }
 
 
-def fig_design(points: pd.DataFrame, factors: Sequence[str],
-               units: Mapping[str, str] | None = None) -> Figure:
+def fig_design(
+    points: pd.DataFrame, factors: Sequence[str], units: Mapping[str, str] | None = None
+) -> Figure:
     """Pair plot of every two-factor projection of the design, coloured by point status.
 
     Parameters
@@ -68,8 +69,15 @@ def fig_design(points: pd.DataFrame, factors: Sequence[str],
             for st, (color, marker, label) in _STATUS_STYLE.items():
                 sel = status == st
                 if sel.any():
-                    ax.scatter(points.loc[sel, factors[j]], points.loc[sel, factors[i]], s=10,
-                               c=color, marker=marker, label=label, alpha=0.8)
+                    ax.scatter(
+                        points.loc[sel, factors[j]],
+                        points.loc[sel, factors[i]],
+                        s=10,
+                        c=color,
+                        marker=marker,
+                        label=label,
+                        alpha=0.8,
+                    )
             if i == k - 1:
                 ax.set_xlabel(f"{factors[j]} [{units.get(factors[j], '')}]")
             if j == 0:
@@ -85,9 +93,14 @@ def fig_design(points: pd.DataFrame, factors: Sequence[str],
     return fig
 
 
-def fig_measured_vs_predicted(measured: np.ndarray, predicted: np.ndarray, loo: np.ndarray | None,
-                              name: str, unit: str = "", stats: Mapping[str, float] | None = None
-                              ) -> Figure:
+def fig_measured_vs_predicted(
+    measured: np.ndarray,
+    predicted: np.ndarray,
+    loo: np.ndarray | None,
+    name: str,
+    unit: str = "",
+    stats: Mapping[str, float] | None = None,
+) -> Figure:
     """Measured against predicted (fit and leave-one-out) for one response."""
     fig = Figure(figsize=(4.6, 4.2))
     ax = fig.subplots()
@@ -101,16 +114,28 @@ def fig_measured_vs_predicted(measured: np.ndarray, predicted: np.ndarray, loo: 
     ax.set_ylabel(f"predicted {name} [{unit}]")
     if stats:
         txt = "\n".join(f"{k} = {v:.4g}" for k, v in stats.items())
-        ax.text(0.03, 0.97, txt, transform=ax.transAxes, va="top", fontsize=8,
-                bbox={"facecolor": "white", "alpha": 0.8})
+        ax.text(
+            0.03,
+            0.97,
+            txt,
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+            bbox={"facecolor": "white", "alpha": 0.8},
+        )
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     return fig
 
 
-def fig_slices(predict: Callable[[pd.DataFrame], Mapping[str, np.ndarray]],
-               optimum: Mapping[str, float], bounds: Mapping[str, tuple[float, float]],
-               responses: Sequence[str], title: str = "", n: int = 41) -> Figure:
+def fig_slices(
+    predict: Callable[[pd.DataFrame], Mapping[str, np.ndarray]],
+    optimum: Mapping[str, float],
+    bounds: Mapping[str, tuple[float, float]],
+    responses: Sequence[str],
+    title: str = "",
+    n: int = 41,
+) -> Figure:
     """Response slices through the optimum: each response against each factor.
 
     Parameters
@@ -148,8 +173,13 @@ def fig_slices(predict: Callable[[pd.DataFrame], Mapping[str, np.ndarray]],
     return fig
 
 
-def fig_pareto(pareto: pd.DataFrame, x: str = "nox_g_h", y: str = "fuel_kg_h",
-               group: str = "op_id", chosen: pd.DataFrame | None = None) -> Figure:
+def fig_pareto(
+    pareto: pd.DataFrame,
+    x: str = "nox_g_h",
+    y: str = "fuel_kg_h",
+    group: str = "op_id",
+    chosen: pd.DataFrame | None = None,
+) -> Figure:
     """Pareto fronts (e.g. fuel against NOx) per operating point."""
     fig = Figure(figsize=(6, 4.5))
     ax = fig.subplots()
@@ -166,8 +196,7 @@ def fig_pareto(pareto: pd.DataFrame, x: str = "nox_g_h", y: str = "fuel_kg_h",
     return fig
 
 
-def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | None = None
-            ) -> Figure:
+def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | None = None) -> Figure:
     """A filled map as a heatmap (with the operating points) and a surface."""
     x = np.asarray(label.x.values)
     y = np.asarray(label.y.values)
@@ -179,8 +208,14 @@ def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | Non
     ax1.clabel(cs, fontsize=7)
     fig.colorbar(mesh, ax=ax1, label=label.unit)
     if points is not None and len(points):
-        ax1.scatter(points["speed_rpm"], points["torque_nm"], c="red", s=18, marker="x",
-                    label="operating points")
+        ax1.scatter(
+            points["speed_rpm"],
+            points["torque_nm"],
+            c="red",
+            s=18,
+            marker="x",
+            label="operating points",
+        )
         ax1.legend(fontsize=7, loc="upper left")
     ax1.set_xlabel(f"{label.x.name or 'x'} [{label.x.unit}]")
     ax1.set_ylabel(f"{label.y.name or 'y'} [{label.y.unit}]")
@@ -195,9 +230,10 @@ def fig_map(label: Any, *, points: pd.DataFrame | None = None, factor: str | Non
     return fig
 
 
-def fig_validation(traces: Mapping[str, pd.DataFrame],
-                   channels: Sequence[str] = ("vehicle_kmh", "fuel_kg_h", "nox_g_h", "t_exh_c"),
-                   ) -> Figure:
+def fig_validation(
+    traces: Mapping[str, pd.DataFrame],
+    channels: Sequence[str] = ("vehicle_kmh", "fuel_kg_h", "nox_g_h", "t_exh_c"),
+) -> Figure:
     """Drive-cycle traces of several calibrations, one panel per channel."""
     chans = [c for c in channels if all(c in t for t in traces.values())]
     fig = Figure(figsize=(11, 1.9 * len(chans) + 0.6))
@@ -231,8 +267,11 @@ class Report:
 
     def table(self, frame: pd.DataFrame, *, float_format: str = "{:.4g}") -> None:
         """Add a table."""
-        self.parts.append(frame.to_html(index=False, border=0, classes="t",
-                                        float_format=lambda v: float_format.format(v)))
+        self.parts.append(
+            frame.to_html(
+                index=False, border=0, classes="t", float_format=lambda v: float_format.format(v)
+            )
+        )
 
     def figure(self, name: str, fig: Figure, caption: str = "") -> None:
         """Add a figure (rendered to PNG, embedded and also written as ``name``.png)."""
@@ -246,19 +285,25 @@ class Report:
         self.figures.append((f"{name}.png", data))
         b64 = base64.b64encode(data).decode("ascii")
         cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
-        self.parts.append(f'<figure><img alt="{html.escape(name)}" '
-                          f'src="data:image/png;base64,{b64}"/>{cap}</figure>')
+        self.parts.append(
+            f'<figure><img alt="{html.escape(name)}" '
+            f'src="data:image/png;base64,{b64}"/>{cap}</figure>'
+        )
 
     def render(self) -> str:
         """The complete HTML document."""
-        style = ("body{font-family:sans-serif;max-width:1150px;margin:2em auto;color:#222}"
-                 "table.t{border-collapse:collapse;font-size:13px}"
-                 "table.t td,table.t th{padding:3px 8px;border-bottom:1px solid #ddd}"
-                 "img{max-width:100%}figure{margin:1em 0}")
+        style = (
+            "body{font-family:sans-serif;max-width:1150px;margin:2em auto;color:#222}"
+            "table.t{border-collapse:collapse;font-size:13px}"
+            "table.t td,table.t th{padding:3px 8px;border-bottom:1px solid #ddd}"
+            "img{max-width:100%}figure{margin:1em 0}"
+        )
         body = "\n".join(self.parts)
-        return (f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'>"
-                f"<title>{html.escape(self.title)}</title><style>{style}</style></head>"
-                f"<body><h1>{html.escape(self.title)}</h1>\n{body}\n</body></html>\n")
+        return (
+            f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'>"
+            f"<title>{html.escape(self.title)}</title><style>{style}</style></head>"
+            f"<body><h1>{html.escape(self.title)}</h1>\n{body}\n</body></html>\n"
+        )
 
     def write(self, out_dir: str | os.PathLike[str]) -> Path:
         """Write ``report.html`` and the PNG files into ``out_dir`` (atomically per file)."""
@@ -271,13 +316,15 @@ class Report:
         return target
 
 
-
-
 # ---------------------------------------------------------------------------------------------
-def build_report(store: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
-                 result: str | os.PathLike[str] | None = None,
-                 validation: str | os.PathLike[str] | None = None,
-                 campaign: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+def build_report(
+    store: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    result: str | os.PathLike[str] | None = None,
+    validation: str | os.PathLike[str] | None = None,
+    campaign: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
     """Build the campaign report from a store, an optional result and validation directory.
 
     Parameters
@@ -320,16 +367,21 @@ def build_report(store: str | os.PathLike[str], out_dir: str | os.PathLike[str],
 
     counts = meas["status"].value_counts().to_dict() if "status" in meas else {}
     rep.heading("Campaign")
-    rep.paragraph(f"Store {store}: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
-                  + f" of {len(meas)} plan points; factors {', '.join(factors)}; campaign "
-                  f"file sha256 {str(meta.get('hash', ''))[:16]}.")
+    rep.paragraph(
+        f"Store {store}: "
+        + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+        + f" of {len(meas)} plan points; factors {', '.join(factors)}; campaign "
+        f"file sha256 {str(meta.get('hash', ''))[:16]}."
+    )
     if len(data.operating_points):
         rep.table(data.operating_points)
     if factors:
         rep.heading("Design")
-        rep.figure("design", fig_design(meas, factors, units),
-                   "Two-factor projections of the plan: measured, infeasible and unstable "
-                   "points.")
+        rep.figure(
+            "design",
+            fig_design(meas, factors, units),
+            "Two-factor projections of the plan: measured, infeasible and unstable points.",
+        )
         sections.append("design")
 
     doc: dict[str, Any] = {}
@@ -340,8 +392,10 @@ def build_report(store: str | os.PathLike[str], out_dir: str | os.PathLike[str],
             raise ConfigError(f"{str(rdir)!r} is not a result directory (no result.json)")
         doc = _json.loads(rfile.read_text(encoding="utf-8"))
         if meta.get("hash") and doc.get("campaign_hash") and doc["campaign_hash"] != meta["hash"]:
-            raise ConfigError(f"result {str(rdir)!r} belongs to another campaign "
-                              f"({doc.get('campaign')!r}) than the store ({name!r})")
+            raise ConfigError(
+                f"result {str(rdir)!r} belongs to another campaign "
+                f"({doc.get('campaign')!r}) than the store ({name!r})"
+            )
         _model_sections(rep, rdir, meas, factors, doc, sections)
         _map_sections(rep, rdir, doc, data.operating_points, sections)
 
@@ -350,20 +404,31 @@ def build_report(store: str | os.PathLike[str], out_dir: str | os.PathLike[str],
 
         vrep = load_report(validation)
         rep.heading("Drive-cycle validation")
-        rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the "
-                      "baseline.")
+        rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the baseline.")
         rep.table(summary_frame(vrep))
-        rep.figure("validation", fig_validation({r.name: r.trace for r in vrep.runs}),
-                   "Cycle traces of both calibrations.")
+        rep.figure(
+            "validation",
+            fig_validation({r.name: r.trace for r in vrep.runs}),
+            "Cycle traces of both calibrations.",
+        )
         sections.append("validation")
 
     path = rep.write(out_dir)
-    return {"path": str(path), "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
-            "sections": sections}
+    return {
+        "path": str(path),
+        "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
+        "sections": sections,
+    }
 
 
-def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[str],
-                    doc: Mapping[str, Any], sections: list[str]) -> None:
+def _model_sections(
+    rep: Report,
+    rdir: Path,
+    meas: pd.DataFrame,
+    factors: list[str],
+    doc: Mapping[str, Any],
+    sections: list[str],
+) -> None:
     from calibrate.fitting import FittedSet
     from plant.signals import BY_NAME
 
@@ -374,9 +439,27 @@ def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[s
     done = meas[meas["status"] == "done"].reset_index(drop=True) if "status" in meas else meas
     rep.heading("Models")
     rows = fitted.quality_table()
-    rep.table(pd.DataFrame([{k: r.get(k) for k in ("response", "model", "scope", "transform",
-                                                    "n", "rmse", "r2", "loo_rmse", "cv_rmse")}
-                            for r in rows]))
+    rep.table(
+        pd.DataFrame(
+            [
+                {
+                    k: r.get(k)
+                    for k in (
+                        "response",
+                        "model",
+                        "scope",
+                        "transform",
+                        "n",
+                        "rmse",
+                        "r2",
+                        "loo_rmse",
+                        "cv_rmse",
+                    )
+                }
+                for r in rows
+            ]
+        )
+    )
     qual = {r["response"]: r for r in rows}
     for resp, fit in fitted.responses.items():
         if resp not in done:
@@ -389,51 +472,86 @@ def _model_sections(rep: Report, rdir: Path, meas: pd.DataFrame, factors: list[s
         q = qual.get(resp, {})
         stats = {k: q[k] for k in ("rmse", "loo_rmse", "r2") if q.get(k) is not None}
         unit = BY_NAME[resp].unit if resp in BY_NAME else ""
-        rep.figure(f"fit_{resp}", fig_measured_vs_predicted(
-            usable[resp].to_numpy(), pred, loo, resp, unit, stats),
+        rep.figure(
+            f"fit_{resp}",
+            fig_measured_vs_predicted(usable[resp].to_numpy(), pred, loo, resp, unit, stats),
             f"{resp}: measured against predicted ({fit.kind}, {fit.scope}); LOO RMSE "
-            f"{q.get('loo_rmse', float('nan')):.4g}.")
+            f"{q.get('loo_rmse', float('nan')):.4g}.",
+        )
     sections.append("models")
 
     pts = doc.get("points") or []
     if pts:
         rep.heading("Optimum")
-        rep.table(pd.DataFrame([{"op_id": p["op_id"], "speed_rpm": p["speed_rpm"],
-                                 "torque_nm": p["torque_nm"], "weight": p["weight"],
-                                 **p["settings"],
-                                 **{k: v["mean"] for k, v in p["predicted"].items()}}
-                                for p in pts]))
+        rep.table(
+            pd.DataFrame(
+                [
+                    {
+                        "op_id": p["op_id"],
+                        "speed_rpm": p["speed_rpm"],
+                        "torque_nm": p["torque_nm"],
+                        "weight": p["weight"],
+                        **p["settings"],
+                        **{k: v["mean"] for k, v in p["predicted"].items()},
+                    }
+                    for p in pts
+                ]
+            )
+        )
         totals = doc.get("totals") or {}
         if totals:
-            rep.paragraph("Weighted cycle totals: " + ", ".join(
-                f"{k} {v:.4g}" for k, v in totals.items() if v is not None))
+            rep.paragraph(
+                "Weighted cycle totals: "
+                + ", ".join(f"{k} {v:.4g}" for k, v in totals.items() if v is not None)
+            )
         responses = list(fitted.responses)
         for p in pts[: min(len(pts), 8)]:
             op_label = _op_label(p["op_id"])
-            opt = {**p["settings"], "speed_rpm": p["speed_rpm"], "torque_nm": p["torque_nm"],
-                   "op_id": p["op_id"]}
+            opt = {
+                **p["settings"],
+                "speed_rpm": p["speed_rpm"],
+                "torque_nm": p["torque_nm"],
+                "op_id": p["op_id"],
+            }
 
             def predict(frame: pd.DataFrame) -> dict[str, np.ndarray]:
                 res = fitted.predict(frame, responses)
                 return {r: res[r].to_numpy() for r in responses}
 
-            rep.figure(f"slices_op{op_label}", fig_slices(
-                predict, opt, {f: fitted.factor_bounds[f] for f in fitted.factors},
-                responses, title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
-                f"{p['torque_nm']:.0f} Nm"), "Response slices through the optimum (dashed).")
+            rep.figure(
+                f"slices_op{op_label}",
+                fig_slices(
+                    predict,
+                    opt,
+                    {f: fitted.factor_bounds[f] for f in fitted.factors},
+                    responses,
+                    title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
+                    f"{p['torque_nm']:.0f} Nm",
+                ),
+                "Response slices through the optimum (dashed).",
+            )
         sections.append("optimum")
     pfile = rdir / "pareto.csv"
     if pfile.is_file():
         pareto = pd.read_csv(pfile)
         if len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns):
-            chosen = pd.DataFrame([{"nox_g_h": p["predicted"]["nox_g_h"]["mean"],
-                                    "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"]}
-                                   for p in pts if {"nox_g_h", "fuel_kg_h"}
-                                   <= set(p["predicted"])])
+            chosen = pd.DataFrame(
+                [
+                    {
+                        "nox_g_h": p["predicted"]["nox_g_h"]["mean"],
+                        "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"],
+                    }
+                    for p in pts
+                    if {"nox_g_h", "fuel_kg_h"} <= set(p["predicted"])
+                ]
+            )
             rep.heading("Pareto fronts")
-            rep.figure("pareto", fig_pareto(pareto, chosen=chosen),
-                       "Fuel against NOx per operating point (epsilon-constraint sweep); "
-                       "stars: the cycle optimum's choice.")
+            rep.figure(
+                "pareto",
+                fig_pareto(pareto, chosen=chosen),
+                "Fuel against NOx per operating point (epsilon-constraint sweep); "
+                "stars: the cycle optimum's choice.",
+            )
             sections.append("pareto")
 
 
@@ -465,8 +583,9 @@ def _loo_aligned(fit: Any, usable: pd.DataFrame) -> np.ndarray | None:
         return None
 
 
-def _map_sections(rep: Report, rdir: Path, doc: Mapping[str, Any], ops: pd.DataFrame,
-                  sections: list[str]) -> None:
+def _map_sections(
+    rep: Report, rdir: Path, doc: Mapping[str, Any], ops: pd.DataFrame, sections: list[str]
+) -> None:
     cfile = rdir / "calibration.json"
     if not cfile.is_file():
         return
@@ -479,6 +598,9 @@ def _map_sections(rep: Report, rdir: Path, doc: Mapping[str, Any], ops: pd.DataF
         return
     rep.heading("Maps")
     for lab in maps:
-        rep.figure(f"map_{lab.name}", fig_map(lab, points=ops, factor=factor_of.get(lab.name)),
-                   f"{lab.name}: heatmap with the operating points, and surface.")
+        rep.figure(
+            f"map_{lab.name}",
+            fig_map(lab, points=ops, factor=factor_of.get(lab.name)),
+            f"{lab.name}: heatmap with the operating points, and surface.",
+        )
     sections.append("maps")

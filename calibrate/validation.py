@@ -34,9 +34,19 @@ from plant.fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CYCLES", "Exceedance", "LimitLevel", "RunResult", "ValidationReport",
-           "campaign_limits", "exceedances", "load_report", "plant_limits", "plot_traces",
-           "validate"]
+__all__ = [
+    "CYCLES",
+    "Exceedance",
+    "LimitLevel",
+    "RunResult",
+    "ValidationReport",
+    "campaign_limits",
+    "exceedances",
+    "load_report",
+    "plant_limits",
+    "plot_traces",
+    "validate",
+]
 
 #: Cycles a calibration can be validated on.
 CYCLES: tuple[str, ...] = ("wltc3b", "nedc")
@@ -110,8 +120,13 @@ class Exceedance:
     def as_dict(self) -> dict[str, Any]:
         """Plain dict (for JSON)."""
         d = asdict(self.limit)
-        d.update(key=self.limit.key, time_s=self.time_s, episodes=self.episodes,
-                 worst=self.worst, first_s=self.first_s)
+        d.update(
+            key=self.limit.key,
+            time_s=self.time_s,
+            episodes=self.episodes,
+            worst=self.worst,
+            first_s=self.first_s,
+        )
         return d
 
 
@@ -127,9 +142,12 @@ class RunResult:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict without the trace (for JSON)."""
-        return {"name": self.name, "source": self.source,
-                "summary": {k: float(v) for k, v in self.summary.items()},
-                "exceedances": [e.as_dict() for e in self.exceedances]}
+        return {
+            "name": self.name,
+            "source": self.source,
+            "summary": {k: float(v) for k, v in self.summary.items()},
+            "exceedances": [e.as_dict() for e in self.exceedances],
+        }
 
 
 @dataclass
@@ -157,15 +175,23 @@ class ValidationReport:
         for key, _, _ in METRICS:
             if key in new and key in base:
                 a, b = float(new[key]), float(base[key])
-                out[key] = {"abs": a - b,
-                            "rel_pct": (a - b) / abs(b) * 100.0 if b else float("nan")}
+                out[key] = {
+                    "abs": a - b,
+                    "rel_pct": (a - b) / abs(b) * 100.0 if b else float("nan"),
+                }
         return out
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict (for ``--json``); NaN becomes None."""
-        return _no_nan({"cycle": self.cycle, "model": self.model,
-                        "runs": [r.as_dict() for r in self.runs], "deltas": self.deltas(),
-                        "limits": [asdict(li) | {"key": li.key} for li in self.limits]})
+        return _no_nan(
+            {
+                "cycle": self.cycle,
+                "model": self.model,
+                "runs": [r.as_dict() for r in self.runs],
+                "deltas": self.deltas(),
+                "limits": [asdict(li) | {"key": li.key} for li in self.limits],
+            }
+        )
 
     def save(self, out_dir: str | os.PathLike[str]) -> list[Path]:
         """Write ``validation.json`` (:meth:`as_dict`) and ``traces.csv.gz`` (every run's trace,
@@ -177,16 +203,21 @@ class ValidationReport:
         buf = io.BytesIO()
         with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0) as gz:
             gz.write(pd.concat(frames, ignore_index=True).to_csv(index=False).encode("utf-8"))
-        return [_write_bytes(out / "validation.json", doc),
-                _write_bytes(out / "traces.csv.gz", buf.getvalue())]
+        return [
+            _write_bytes(out / "validation.json", doc),
+            _write_bytes(out / "traces.csv.gz", buf.getvalue()),
+        ]
 
     def table(self) -> str:
         """The comparison as a text table."""
         names = [r.name for r in self.runs]
         w = max(14, *(len(n) + 2 for n in names))
-        lines = [f"{self.cycle} on {self.model}",
-                 f"{'':32s}" + "".join(f"{n:>{w}s}" for n in names)
-                 + (f"{'change':>12s}" if len(names) > 1 else "")]
+        lines = [
+            f"{self.cycle} on {self.model}",
+            f"{'':32s}"
+            + "".join(f"{n:>{w}s}" for n in names)
+            + (f"{'change':>12s}" if len(names) > 1 else ""),
+        ]
         deltas = self.deltas()
         for key, label, unit in METRICS:
             vals = [r.summary.get(key, float("nan")) for r in self.runs]
@@ -201,8 +232,10 @@ class ValidationReport:
             for r in self.runs:
                 e = r.exceedances[i]
                 cells.append(f"{e.time_s:.1f} / {e.episodes}")
-            desc = f"  {lim.signal} {'>' if lim.side == 'high' else '<'} {lim.threshold:g} " \
-                   f"({lim.level})"
+            desc = (
+                f"  {lim.signal} {'>' if lim.side == 'high' else '<'} {lim.threshold:g} "
+                f"({lim.level})"
+            )
             lines.append(f"{desc:32s}" + "".join(f"{c:>{w}s}" for c in cells))
         return "\n".join(lines)
 
@@ -233,10 +266,12 @@ def plant_limits(model: str) -> list[LimitLevel]:
         raise UnknownNameError("engine model preset", str(model), eng.PRESET_NAMES)
     p = eng.preset(model)
     idx = eng.PARAM_INDEX
-    return [LimitLevel("t_exh_c", "plant", "high", float(p[idx["t_exh_max_c"]])),
-            LimitLevel("pcp_bar", "plant", "high", float(p[idx["pcp_max"]])),
-            LimitLevel("turbo_krpm", "plant", "high", float(p[idx["turbo_krpm_max"]])),
-            LimitLevel("lambda", "plant", "low", float(p[idx["lambda_min"]]))]
+    return [
+        LimitLevel("t_exh_c", "plant", "high", float(p[idx["t_exh_max_c"]])),
+        LimitLevel("pcp_bar", "plant", "high", float(p[idx["pcp_max"]])),
+        LimitLevel("turbo_krpm", "plant", "high", float(p[idx["turbo_krpm_max"]])),
+        LimitLevel("lambda", "plant", "low", float(p[idx["lambda_min"]])),
+    ]
 
 
 def campaign_limits(limits: Iterable[Any]) -> list[LimitLevel]:
@@ -272,15 +307,24 @@ def exceedances(trace: pd.DataFrame, limits: Sequence[LimitLevel]) -> list[Excee
     out = []
     for li in limits:
         if li.signal not in trace:
-            raise ConfigError(f"limit on {li.signal!r}: the cycle trace has no such channel; "
-                              f"channels: {', '.join(c for c in trace.columns if c != 'time_s')}",
-                              key=li.signal)
+            raise ConfigError(
+                f"limit on {li.signal!r}: the cycle trace has no such channel; "
+                f"channels: {', '.join(c for c in trace.columns if c != 'time_s')}",
+                key=li.signal,
+            )
         v = trace[li.signal].to_numpy(dtype=float)
         beyond = v > li.threshold if li.side == "high" else v < li.threshold
         starts = np.flatnonzero(beyond & ~np.concatenate(([False], beyond[:-1])))
         worst = float(np.nanmax(v) if li.side == "high" else np.nanmin(v))
-        out.append(Exceedance(li, float(np.sum(weights[beyond])), int(starts.size), worst,
-                              float(t[starts[0]]) if starts.size else None))
+        out.append(
+            Exceedance(
+                li,
+                float(np.sum(weights[beyond])),
+                int(starts.size),
+                worst,
+                float(t[starts[0]]) if starts.size else None,
+            )
+        )
     return out
 
 
@@ -300,9 +344,16 @@ def _load_calibration(cal: Any, what: str) -> tuple[Any, str]:
     return cal, type(cal).__name__
 
 
-def validate(calibration: Any, *, baseline: Any = None, cycle: str = "wltc3b",
-             model: str = "pc-2.0", limits: Iterable[Any] = (), seed: int = 0,
-             simulate: Callable[..., Any] | None = None) -> ValidationReport:
+def validate(
+    calibration: Any,
+    *,
+    baseline: Any = None,
+    cycle: str = "wltc3b",
+    model: str = "pc-2.0",
+    limits: Iterable[Any] = (),
+    seed: int = 0,
+    simulate: Callable[..., Any] | None = None,
+) -> ValidationReport:
     """Run ``cycle`` with the new calibration and with the baseline; compare them.
 
     Parameters
@@ -351,16 +402,23 @@ def validate(calibration: Any, *, baseline: Any = None, cycle: str = "wltc3b",
             raise ConfigError("no new calibration given", key="--cal")
         log.info("validating %s calibration (%s) on %s", name, source, cycle)
         res = simulate(cycle, model, calibration=loaded, seed=seed)
-        runs.append(RunResult(name, source, dict(res.summary),
-                              exceedances(res.trace, levels), res.trace))
+        runs.append(
+            RunResult(name, source, dict(res.summary), exceedances(res.trace, levels), res.trace)
+        )
     return ValidationReport(cycle, model, runs, levels)
 
 
 # ------------------------------------------------------------------------------------ plots
-_PANELS = (("vehicle_kmh", "vehicle speed [km/h]"), ("speed_rpm", "engine speed [rpm]"),
-           ("torque_nm", "torque [Nm]"), ("fuel_kg_h", "fuel [kg/h]"),
-           ("nox_g_h", "NOx [g/h]"), ("soot_g_h", "soot [g/h]"), ("t_exh_c", "T exh [degC]"),
-           ("lambda", "lambda [-]"))
+_PANELS = (
+    ("vehicle_kmh", "vehicle speed [km/h]"),
+    ("speed_rpm", "engine speed [rpm]"),
+    ("torque_nm", "torque [Nm]"),
+    ("fuel_kg_h", "fuel [kg/h]"),
+    ("nox_g_h", "NOx [g/h]"),
+    ("soot_g_h", "soot [g/h]"),
+    ("t_exh_c", "T exh [degC]"),
+    ("lambda", "lambda [-]"),
+)
 
 
 def plot_traces(report: ValidationReport, out_dir: str | os.PathLike[str]) -> list[Path]:
@@ -388,16 +446,22 @@ def plot_traces(report: ValidationReport, out_dir: str | os.PathLike[str]) -> li
     for ax, (chan, lab) in zip(axes, panels, strict=True):
         if chan == "vehicle_kmh" and "speed_demand_kmh" in report.runs[0].trace:
             tr = report.runs[0].trace
-            ax.plot(tr["time_s"], tr["speed_demand_kmh"], color="0.6", lw=0.8, ls=":",
-                    label="cycle")
+            ax.plot(
+                tr["time_s"], tr["speed_demand_kmh"], color="0.6", lw=0.8, ls=":", label="cycle"
+            )
         for r, col in zip(report.runs, colours, strict=False):
             ax.plot(r.trace["time_s"], r.trace[chan], lw=0.7, color=col, label=r.name)
         for li in report.limits:
             if li.signal == chan:
                 ax.axhline(li.threshold, color="tab:red", lw=0.8, ls="--")
-                ax.annotate(f"{li.level} {li.threshold:g}", (0.005, li.threshold),
-                            xycoords=("axes fraction", "data"), fontsize=7,
-                            color="tab:red", va="bottom")
+                ax.annotate(
+                    f"{li.level} {li.threshold:g}",
+                    (0.005, li.threshold),
+                    xycoords=("axes fraction", "data"),
+                    fontsize=7,
+                    color="tab:red",
+                    va="bottom",
+                )
         ax.set_ylabel(lab, fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7, loc="upper right", ncol=3)
@@ -409,21 +473,29 @@ def plot_traces(report: ValidationReport, out_dir: str | os.PathLike[str]) -> li
     fig2 = Figure(figsize=(9, 3.8))
     FigureCanvasAgg(fig2)
     ax = fig2.subplots()
-    keys = [(k, lab, u) for k, lab, u in METRICS if k != "tracking"
-            and all(k in r.summary for r in report.runs)]
+    keys = [
+        (k, lab, u)
+        for k, lab, u in METRICS
+        if k != "tracking" and all(k in r.summary for r in report.runs)
+    ]
     base = report.runs[-1].summary
     width = 0.8 / len(report.runs)
     for i, (r, col) in enumerate(zip(report.runs, colours, strict=False)):
-        rel = [100.0 * float(r.summary[k]) / float(base[k]) if base[k] else float("nan")
-               for k, _, _ in keys]
+        rel = [
+            100.0 * float(r.summary[k]) / float(base[k]) if base[k] else float("nan")
+            for k, _, _ in keys
+        ]
         xs = np.arange(len(keys)) + (i - (len(report.runs) - 1) / 2) * width
         bars = ax.bar(xs, rel, width, color=col, label=r.name)
         for b, (k, _, _) in zip(bars, keys, strict=True):
-            ax.annotate(f"{float(r.summary[k]):.3g}", (b.get_x() + b.get_width() / 2,
-                                                       b.get_height()),
-                        ha="center", va="bottom", fontsize=7)
-    ax.set_xticks(np.arange(len(keys)),
-                  [f"{lab}\n[{u}]" for _, lab, u in keys], fontsize=8)
+            ax.annotate(
+                f"{float(r.summary[k]):.3g}",
+                (b.get_x() + b.get_width() / 2, b.get_height()),
+                ha="center",
+                va="bottom",
+                fontsize=7,
+            )
+    ax.set_xticks(np.arange(len(keys)), [f"{lab}\n[{u}]" for _, lab, u in keys], fontsize=8)
     ax.set_ylabel(f"% of {report.runs[-1].name}")
     ax.axhline(100.0, color="0.5", lw=0.8)
     ax.legend(fontsize=8)
@@ -450,22 +522,36 @@ def load_report(out_dir: str | os.PathLike[str]) -> ValidationReport:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
         traces = pd.read_csv(d / "traces.csv.gz")
-        limits = [LimitLevel(li["signal"], li["level"], li["side"], float(li["threshold"]),
-                             li.get("source", "plant")) for li in doc["limits"]]
+        limits = [
+            LimitLevel(
+                li["signal"],
+                li["level"],
+                li["side"],
+                float(li["threshold"]),
+                li.get("source", "plant"),
+            )
+            for li in doc["limits"]
+        ]
         runs = []
         for r in doc["runs"]:
             tr = traces[traces["run"] == r["name"]].drop(columns="run").reset_index(drop=True)
-            exc = [Exceedance(li, float(e["time_s"]), int(e["episodes"]),
-                              float("nan") if e["worst"] is None else float(e["worst"]),
-                              e["first_s"]) for li, e in zip(limits, r["exceedances"],
-                                                             strict=True)]
-            summary = {k: float("nan") if v is None else float(v)
-                       for k, v in r["summary"].items()}
+            exc = [
+                Exceedance(
+                    li,
+                    float(e["time_s"]),
+                    int(e["episodes"]),
+                    float("nan") if e["worst"] is None else float(e["worst"]),
+                    e["first_s"],
+                )
+                for li, e in zip(limits, r["exceedances"], strict=True)
+            ]
+            summary = {k: float("nan") if v is None else float(v) for k, v in r["summary"].items()}
             runs.append(RunResult(r["name"], r["source"], summary, exc, tr))
         return ValidationReport(doc["cycle"], doc["model"], runs, limits)
     except (KeyError, TypeError, ValueError) as exc:
-        raise FormatError(f"not a saved validation ({type(exc).__name__}: {exc})",
-                          path=str(path)) from None
+        raise FormatError(
+            f"not a saved validation ({type(exc).__name__}: {exc})", path=str(path)
+        ) from None
 
 
 def _write_bytes(path: Path, data: bytes) -> Path:
@@ -481,6 +567,6 @@ def _save(fig: Any, path: Path) -> Path:
 def summary_frame(report: ValidationReport) -> pd.DataFrame:
     """The metrics of every run as a DataFrame (rows: metrics; columns: runs)."""
     data: Mapping[str, list[float]] = {
-        r.name: [float(r.summary.get(k, float("nan"))) for k, _, _ in METRICS]
-        for r in report.runs}
+        r.name: [float(r.summary.get(k, float("nan"))) for k, _, _ in METRICS] for r in report.runs
+    }
     return pd.DataFrame(data, index=[f"{lab} [{u}]" for _, lab, u in METRICS])

@@ -30,8 +30,7 @@ log = logging.getLogger(__name__)
 METHODS = ("maximin", "d_optimal")
 
 
-def _infeasible_table(plan: Plan, infeasible: pd.DataFrame | Sequence[int] | None
-                      ) -> pd.DataFrame:
+def _infeasible_table(plan: Plan, infeasible: pd.DataFrame | Sequence[int] | None) -> pd.DataFrame:
     """Infeasible points as a DataFrame with op_id (or NaN = all operating points),
     speed/torque when known, and the factor columns."""
     names = plan.factor_names
@@ -66,12 +65,19 @@ def _nn_exclusion(cand: np.ndarray, good: np.ndarray, bad: np.ndarray) -> np.nda
     return min_dist_to(cand, good) < min_dist_to(cand, bad)
 
 
-def augment(plan: Plan, n: int, *, method: str = "maximin",
-            infeasible: pd.DataFrame | Sequence[int] | None = None,
-            feasibility: Callable[[pd.DataFrame], np.ndarray] | None = None,
-            constraints: Sequence[Constraint] | None = None, candidates: int = 5000,
-            model_order: int | None = None, ops: Sequence[int] | None = None,
-            seed: int = 0) -> Plan:
+def augment(
+    plan: Plan,
+    n: int,
+    *,
+    method: str = "maximin",
+    infeasible: pd.DataFrame | Sequence[int] | None = None,
+    feasibility: Callable[[pd.DataFrame], np.ndarray] | None = None,
+    constraints: Sequence[Constraint] | None = None,
+    candidates: int = 5000,
+    model_order: int | None = None,
+    ops: Sequence[int] | None = None,
+    seed: int = 0,
+) -> Plan:
     """Add ``n`` new points to ``plan`` (per operating point for a local plan, in total for
     a global one).
 
@@ -113,12 +119,12 @@ def augment(plan: Plan, n: int, *, method: str = "maximin",
         Bad method or count, unknown point ids, no feasible candidate left.
     """
     if method not in METHODS:
-        raise ConfigError(f"augmentation method {method!r} unknown; valid: "
-                          f"{', '.join(METHODS)}", key="method")
+        raise ConfigError(
+            f"augmentation method {method!r} unknown; valid: {', '.join(METHODS)}", key="method"
+        )
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"number of new points must be a positive integer, got {n!r}")
-    cons = [as_constraint(c) for c in (plan.constraints if constraints is None
-                                       else constraints)]
+    cons = [as_constraint(c) for c in (plan.constraints if constraints is None else constraints)]
     if feasibility is not None:
         cons.append(FeasibilityConstraint(feasibility, name="feasibility model"))
     order = int(model_order or plan.meta.get("parameters", {}).get("model_order", 2))
@@ -154,31 +160,43 @@ def augment(plan: Plan, n: int, *, method: str = "maximin",
         is_bad = existing["point_id"].isin(bad_ids).to_numpy()
         extra_bad = bad_tab.iloc[0:0]
         if len(bad_tab) and not bad_ids:
-            sel = bad_tab["op_id"].isna() | (bad_tab["op_id"] == o) if o is not None \
+            sel = (
+                bad_tab["op_id"].isna() | (bad_tab["op_id"] == o)
+                if o is not None
                 else np.ones(len(bad_tab), dtype=bool)
+            )
             extra_bad = bad_tab[sel].copy()
             if o is not None:
                 extra_bad["speed_rpm"] = region.context["speed_rpm"]
                 extra_bad["torque_nm"] = region.context["torque_nm"]
             elif extra_bad[list(OPERATING_VARIABLES)].isna().any().any():
-                raise ConfigError("infeasible points of a global plan need speed_rpm and "
-                                  "torque_nm")
-        bad_coded = np.vstack([ex_coded[is_bad], vspace.to_coded(extra_bad)]) \
-            if len(extra_bad) else ex_coded[is_bad]
+                raise ConfigError("infeasible points of a global plan need speed_rpm and torque_nm")
+        bad_coded = (
+            np.vstack([ex_coded[is_bad], vspace.to_coded(extra_bad)])
+            if len(extra_bad)
+            else ex_coded[is_bad]
+        )
         good_coded = ex_coded[~is_bad]
         usable = _nn_exclusion(cand, good_coded, bad_coded)
         cand = cand[usable]
         where = region.where or " (global)"
         if len(cand) < n:
-            raise PlanError(f"only {len(cand)} feasible candidates left{where} after "
-                            f"excluding the infeasible region; {n} new points requested")
+            raise PlanError(
+                f"only {len(cand)} feasible candidates left{where} after "
+                f"excluding the infeasible region; {n} new points requested"
+            )
         if method == "maximin":
             fixed = np.vstack([ex_coded, bad_coded]) if len(bad_coded) else ex_coded
             idx = maximin_select(cand, n, fixed=fixed, seed=rng)
         else:
             terms = model_terms(len(vspace), order, _max_degree(vspace))
-            res = exchange(model_matrix(cand, terms), n, criterion="D",
-                           fixed=model_matrix(good_coded, terms), seed=rng)
+            res = exchange(
+                model_matrix(cand, terms),
+                n,
+                criterion="D",
+                fixed=model_matrix(good_coded, terms),
+                seed=rng,
+            )
             idx = res.indices
         phys = vspace.to_physical(cand[idx])
         if o is not None:
@@ -186,25 +204,45 @@ def augment(plan: Plan, n: int, *, method: str = "maximin",
             phys.insert(0, "speed_rpm", region.context["speed_rpm"])
             phys.insert(0, "op_id", int(o))
         else:
-            phys.insert(0, "op_id", _nearest_op(phys["speed_rpm"].to_numpy(),
-                                                phys["torque_nm"].to_numpy(), opsdf))
+            phys.insert(
+                0,
+                "op_id",
+                _nearest_op(phys["speed_rpm"].to_numpy(), phys["torque_nm"].to_numpy(), opsdf),
+            )
         new_rows.append(phys)
     new = pd.concat(new_rows, ignore_index=True)
     start_id = int(pts["point_id"].max()) + 1 if len(pts) else 0
     new.insert(0, "point_id", np.arange(start_id, start_id + len(new), dtype=int))
     new["stage"] = stage
     tour_space = gspace if plan.scope == "global" else space
-    new["order"] = order_points(new, tour_space.to_coded(new), opsdf,
-                                start_order=int(pts["order"].max()) + 1 if len(pts) else 0)
+    new["order"] = order_points(
+        new,
+        tour_space.to_coded(new),
+        opsdf,
+        start_order=int(pts["order"].max()) + 1 if len(pts) else 0,
+    )
     table = pd.concat([pts, new[pts.columns]], ignore_index=True)
     meta = _updated_meta(plan, table, tour_space, order, stage, method, n, seed)
     log.info("augmented plan with %d %s points (stage %d)", len(new), method, stage)
-    return Plan(points=table, factors=list(plan.factors), meta=meta, operating_points=opsdf,
-                constraints=list(plan.constraints))
+    return Plan(
+        points=table,
+        factors=list(plan.factors),
+        meta=meta,
+        operating_points=opsdf,
+        constraints=list(plan.constraints),
+    )
 
 
-def _updated_meta(plan: Plan, table: pd.DataFrame, vspace: FactorSpace, order: int, stage: int,
-                  method: str, n: int, seed: int) -> dict:
+def _updated_meta(
+    plan: Plan,
+    table: pd.DataFrame,
+    vspace: FactorSpace,
+    order: int,
+    stage: int,
+    method: str,
+    n: int,
+    seed: int,
+) -> dict:
     meta = dict(plan.meta)
     md = _max_degree(vspace)
     if plan.scope == "global":
@@ -218,8 +256,15 @@ def _updated_meta(plan: Plan, table: pd.DataFrame, vspace: FactorSpace, order: i
             per_op.append(q)
         summary = summarise(per_op)
     meta["quality"] = {"summary": summary, "per_op": per_op}
-    meta["stages"] = [*list(plan.meta.get("stages", [])),
-                      {"stage": stage, "method": method, "points": int(
-                          (table["stage"] == stage).sum()), "seed": int(seed),
-                       "per_op": plan.scope == "local", "requested": int(n)}]
+    meta["stages"] = [
+        *list(plan.meta.get("stages", [])),
+        {
+            "stage": stage,
+            "method": method,
+            "points": int((table["stage"] == stage).sum()),
+            "seed": int(seed),
+            "per_op": plan.scope == "local",
+            "requested": int(n),
+        },
+    ]
     return meta

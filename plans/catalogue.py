@@ -8,8 +8,16 @@ from typing import Any
 
 from plant.errors import ConfigError
 
-CLASSICAL = ("full_factorial", "fractional_factorial", "plackett_burman", "box_behnken",
-             "ccd", "ccc", "cci", "ccf")
+CLASSICAL = (
+    "full_factorial",
+    "fractional_factorial",
+    "plackett_burman",
+    "box_behnken",
+    "ccd",
+    "ccc",
+    "cci",
+    "ccf",
+)
 SPACE_FILLING = ("lhs", "lhs_maximin", "sobol", "halton", "random")
 OPTIMAL = ("d_optimal", "i_optimal")
 #: Every design type accepted by :func:`make_design`.
@@ -22,10 +30,14 @@ OPTIONS: dict[str, tuple[str, ...]] = {
     "plackett_burman": (),
     "box_behnken": (),
     "ccd": ("face", "alpha"),
-    "ccc": ("alpha",), "cci": ("alpha",), "ccf": ("alpha",),
+    "ccc": ("alpha",),
+    "cci": ("alpha",),
+    "ccf": ("alpha",),
     "lhs": (),
     "lhs_maximin": ("iterations",),
-    "sobol": (), "halton": (), "random": (),
+    "sobol": (),
+    "halton": (),
+    "random": (),
     "d_optimal": ("starts", "max_iter", "replicates"),
     "i_optimal": ("starts", "max_iter", "replicates"),
 }
@@ -34,10 +46,14 @@ OPTIONS: dict[str, tuple[str, ...]] = {
 def check_options(design_type: str, options: Mapping[str, Any]) -> None:
     """Raise :class:`ConfigError` for an unknown design type or option."""
     if design_type not in DESIGN_TYPES:
-        raise ConfigError(f"design.type: unknown design {design_type!r}; valid: "
-                          f"{', '.join(DESIGN_TYPES)}", key="design.type")
+        raise ConfigError(
+            f"design.type: unknown design {design_type!r}; valid: {', '.join(DESIGN_TYPES)}",
+            key="design.type",
+        )
     bad = sorted(set(options) - set(OPTIONS[design_type]))
     if bad:
         valid = ", ".join(OPTIONS[design_type]) or "none"
-        raise ConfigError(f"design.options: {', '.join(bad)} not understood by "
-                          f"{design_type!r} (valid: {valid})", key="design.options")
+        raise ConfigError(
+            f"design.options: {', '.join(bad)} not understood by {design_type!r} (valid: {valid})",
+            key="design.options",
+        )

@@ -59,14 +59,17 @@ class LinearConstraint:
         if not all(math.isfinite(v) for v in coefs.values()):
             raise ConfigError(f"linear constraint {self.name or ''}: coefficients must be finite")
         if self.upper is None and self.lower is None:
-            raise ConfigError(f"linear constraint {self.label_for(coefs)}: needs 'upper' "
-                              "and/or 'lower'")
+            raise ConfigError(
+                f"linear constraint {self.label_for(coefs)}: needs 'upper' and/or 'lower'"
+            )
         for b in (self.upper, self.lower):
             if b is not None and not math.isfinite(b):
                 raise ConfigError("linear constraint bounds must be finite")
         if self.upper is not None and self.lower is not None and self.lower > self.upper:
-            raise ConfigError(f"linear constraint {self.label_for(coefs)}: lower "
-                              f"{_fmt(self.lower)} above upper {_fmt(self.upper)}")
+            raise ConfigError(
+                f"linear constraint {self.label_for(coefs)}: lower "
+                f"{_fmt(self.lower)} above upper {_fmt(self.upper)}"
+            )
         object.__setattr__(self, "coefficients", coefs)
 
     def label_for(self, coefs: Mapping[str, float]) -> str:
@@ -150,8 +153,9 @@ class TableConstraint:
         if self.factor == self.over:
             raise ConfigError(f"{where}: factor and over must differ")
         if len(bp) < 2 or any(not a < b for a, b in itertools.pairwise(bp)):
-            raise ConfigError(f"{where}: breakpoints must be at least two strictly increasing "
-                              "values")
+            raise ConfigError(
+                f"{where}: breakpoints must be at least two strictly increasing values"
+            )
         if not all(math.isfinite(x) for x in bp):
             raise ConfigError(f"{where}: breakpoints must be finite")
         if self.low is None and self.high is None:
@@ -162,16 +166,19 @@ class TableConstraint:
                 continue
             vals = tuple(float(x) for x in vals)
             if len(vals) != len(bp):
-                raise ConfigError(f"{where}: '{side}' has {len(vals)} values, breakpoints "
-                                  f"has {len(bp)}")
+                raise ConfigError(
+                    f"{where}: '{side}' has {len(vals)} values, breakpoints has {len(bp)}"
+                )
             if not all(math.isfinite(x) for x in vals):
                 raise ConfigError(f"{where}: '{side}' values must be finite")
             object.__setattr__(self, side, vals)
         if self.low is not None and self.high is not None:
             bad = [b for b, lo, hi in zip(bp, self.low, self.high, strict=True) if lo > hi]
             if bad:
-                raise ConfigError(f"{where}: low curve above high curve at {self.over}="
-                                  f"{', '.join(_fmt(b) for b in bad)}")
+                raise ConfigError(
+                    f"{where}: low curve above high curve at {self.over}="
+                    f"{', '.join(_fmt(b) for b in bad)}"
+                )
         object.__setattr__(self, "breakpoints", bp)
 
     @property
@@ -190,10 +197,16 @@ class TableConstraint:
     def bounds_at(self, over_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Low and high limits of ``factor`` at the given ``over`` values (+-inf if absent)."""
         x = np.asarray(over_values, dtype=float)
-        lo = (np.interp(x, self.breakpoints, self.low) if self.low is not None
-              else np.full(x.shape, -np.inf))
-        hi = (np.interp(x, self.breakpoints, self.high) if self.high is not None
-              else np.full(x.shape, np.inf))
+        lo = (
+            np.interp(x, self.breakpoints, self.low)
+            if self.low is not None
+            else np.full(x.shape, -np.inf)
+        )
+        hi = (
+            np.interp(x, self.breakpoints, self.high)
+            if self.high is not None
+            else np.full(x.shape, np.inf)
+        )
         return lo, hi
 
     def satisfied(self, points: pd.DataFrame) -> np.ndarray:
@@ -205,8 +218,12 @@ class TableConstraint:
 
     def to_dict(self) -> dict:
         """Plain dict (plan files, campaign-like)."""
-        d: dict = {"kind": "table", "factor": self.factor, "over": self.over,
-                   "breakpoints": list(self.breakpoints)}
+        d: dict = {
+            "kind": "table",
+            "factor": self.factor,
+            "over": self.over,
+            "breakpoints": list(self.breakpoints),
+        }
         for k in ("low", "high"):
             if getattr(self, k) is not None:
                 d[k] = list(getattr(self, k))
@@ -250,12 +267,17 @@ class FeasibilityConstraint:
             return np.zeros(0, dtype=bool)
         ok = np.asarray(self.func(points))
         if ok.shape != (len(points),):
-            raise PlanError(f"{self.name}: returned shape {ok.shape} for {len(points)} points "
-                            "(expected one boolean per point)")
-        if ok.dtype != bool and (not np.issubdtype(ok.dtype, np.number)
-                                 or not np.isin(ok, (0, 1)).all()):
-            raise PlanError(f"{self.name}: must return booleans (True = feasible), got "
-                            f"{ok.dtype} values such as {ok[:3].tolist()}")
+            raise PlanError(
+                f"{self.name}: returned shape {ok.shape} for {len(points)} points "
+                "(expected one boolean per point)"
+            )
+        if ok.dtype != bool and (
+            not np.issubdtype(ok.dtype, np.number) or not np.isin(ok, (0, 1)).all()
+        ):
+            raise PlanError(
+                f"{self.name}: must return booleans (True = feasible), got "
+                f"{ok.dtype} values such as {ok[:3].tolist()}"
+            )
         return ok.astype(bool)
 
     def to_dict(self) -> dict | None:
@@ -292,13 +314,21 @@ def as_constraint(obj: object) -> Constraint:
     if isinstance(obj, Mapping):
         return from_dict(obj)
     if hasattr(obj, "coefficients"):
-        return LinearConstraint(dict(obj.coefficients), upper=getattr(obj, "upper", None),
-                                lower=getattr(obj, "lower", None), name=getattr(obj, "name",
-                                                                                None))
+        return LinearConstraint(
+            dict(obj.coefficients),
+            upper=getattr(obj, "upper", None),
+            lower=getattr(obj, "lower", None),
+            name=getattr(obj, "name", None),
+        )
     if hasattr(obj, "breakpoints"):
-        return TableConstraint(obj.factor, obj.over, list(obj.breakpoints),
-                               low=getattr(obj, "low", None), high=getattr(obj, "high", None),
-                               name=getattr(obj, "name", None))
+        return TableConstraint(
+            obj.factor,
+            obj.over,
+            list(obj.breakpoints),
+            low=getattr(obj, "low", None),
+            high=getattr(obj, "high", None),
+            name=getattr(obj, "name", None),
+        )
     if callable(obj):
         return FeasibilityConstraint(obj)
     raise ConfigError(f"not a constraint: {obj!r}")
@@ -311,12 +341,17 @@ def check_names(constraints: Iterable[Constraint], known: Iterable[str]) -> None
     for i, c in enumerate(constraints):
         for v in c.variables:
             if v not in known:
-                problems.append(f"constraint {i} ({c.label}): unknown factor {v!r} "
-                                f"(known: {', '.join(sorted(known))})")
+                problems.append(
+                    f"constraint {i} ({c.label}): unknown factor {v!r} "
+                    f"(known: {', '.join(sorted(known))})"
+                )
     if problems:
-        raise ConfigError(problems[0] if len(problems) == 1 else
-                          f"{len(problems)} constraints use unknown factors",
-                          problems=problems)
+        raise ConfigError(
+            problems[0]
+            if len(problems) == 1
+            else f"{len(problems)} constraints use unknown factors",
+            problems=problems,
+        )
 
 
 def feasible(points: pd.DataFrame, constraints: Iterable[Constraint]) -> np.ndarray:
@@ -329,8 +364,7 @@ def feasible(points: pd.DataFrame, constraints: Iterable[Constraint]) -> np.ndar
     return ok
 
 
-def violations(points: pd.DataFrame,
-               constraints: Iterable[Constraint]) -> list[tuple[int, str]]:
+def violations(points: pd.DataFrame, constraints: Iterable[Constraint]) -> list[tuple[int, str]]:
     """Every (row position, constraint label) pair that is violated."""
     out = []
     for c in constraints:

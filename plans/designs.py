@@ -166,8 +166,9 @@ class Region:
                     out.append(x)
         return np.vstack(out) if out else np.zeros((0, len(sp)))
 
-    def candidates(self, n_target: int, rng: np.random.Generator, *,
-                   max_rounds: int = 8) -> np.ndarray:
+    def candidates(
+        self, n_target: int, rng: np.random.Generator, *, max_rounds: int = 8
+    ) -> np.ndarray:
         """About ``n_target`` feasible, snapped, distinct candidates in coded units.
 
         A grid of levels (plus its points moved onto linear / table constraint boundaries)
@@ -192,9 +193,9 @@ class Region:
         drawn: list[np.ndarray] = []
         m = max(4, math.ceil(math.log2(max(2, n_target - have))))
         for _ in range(max_rounds):
-            if have >= n_target or (have == 0 and sum(len(d) for d in drawn) >= 2 ** 15):
+            if have >= n_target or (have == 0 and sum(len(d) for d in drawn) >= 2**15):
                 break
-            x = 2.0 * sob.random_base2(m) - 1.0 if not drawn else 2.0 * sob.random(2 ** m) - 1.0
+            x = 2.0 * sob.random_base2(m) - 1.0 if not drawn else 2.0 * sob.random(2**m) - 1.0
             x = self.space.snap_coded(x)
             drawn.append(x)
             ok = self.feasible(x)
@@ -205,14 +206,19 @@ class Region:
             # grow the next batch towards what the feasible share needs, at most 4x a round
             m = min(20, m + 2, max(m, math.ceil(math.log2(max(2, (n_target - have) / frac)))))
         base_ok = np.unique(np.round(pool[0], 12), axis=0)
-        rest = (np.unique(np.round(np.vstack(pool[1:]), 12), axis=0) if len(pool) > 1
-                else np.zeros((0, k)))
+        rest = (
+            np.unique(np.round(np.vstack(pool[1:]), 12), axis=0)
+            if len(pool) > 1
+            else np.zeros((0, k))
+        )
         if len(base_ok) + len(rest) == 0:
             sample = np.vstack([base, *drawn])
             labels = explain_empty(self.physical(sample), list(self.constraints))
-            raise PlanError(f"no feasible point{self.where}: constraint(s) "
-                            f"{'; '.join(repr(s) for s in labels) or 'combined'} leave the "
-                            "design region empty")
+            raise PlanError(
+                f"no feasible point{self.where}: constraint(s) "
+                f"{'; '.join(repr(s) for s in labels) or 'combined'} leave the "
+                "design region empty"
+            )
         # keep the grid and boundary points (extremes matter for optimal designs) and fill
         # up with sequence points, thinning at random where there are more than needed
         if len(base_ok) >= n_target:
@@ -242,8 +248,10 @@ def _levels_option(space: FactorSpace, options: Mapping[str, Any], order: int) -
     for f in space.factors:
         lv = spec.get(f.name, 2 if order == 1 else 3) if isinstance(spec, Mapping) else spec
         if not isinstance(lv, int) or isinstance(lv, bool) or lv < 2:
-            raise ConfigError(f"design.options.levels: {f.name} needs an integer >= 2, got "
-                              f"{lv!r}", key="design.options.levels")
+            raise ConfigError(
+                f"design.options.levels: {f.name} needs an integer >= 2, got {lv!r}",
+                key="design.options.levels",
+            )
         n = f.n_levels()
         out.append(min(lv, n) if n is not None else lv)
     return out
@@ -254,17 +262,22 @@ def _fractional(k: int, options: Mapping[str, Any]) -> np.ndarray:
     if gen is not None:
         words = str(gen).split()
         if len(words) != k:
-            raise ConfigError(f"design.options.generators: {len(words)} words for {k} "
-                              "factors", key="design.options.generators")
+            raise ConfigError(
+                f"design.options.generators: {len(words)} words for {k} factors",
+                key="design.options.generators",
+            )
         try:
             return pyDOE3.fracfact(str(gen)).astype(float)
         except (ValueError, IndexError) as exc:
-            raise ConfigError(f"design.options.generators {gen!r}: {exc}",
-                              key="design.options.generators") from None
+            raise ConfigError(
+                f"design.options.generators {gen!r}: {exc}", key="design.options.generators"
+            ) from None
     res = options.get("resolution", 4)
     if not isinstance(res, int) or res < 3:
-        raise ConfigError(f"design.options.resolution must be an integer >= 3, got {res!r}",
-                          key="design.options.resolution")
+        raise ConfigError(
+            f"design.options.resolution must be an integer >= 3, got {res!r}",
+            key="design.options.resolution",
+        )
     found = []
     with contextlib.suppress(ValueError):
         found.append(pyDOE3.fracfact_by_res(k, res).astype(float))
@@ -272,14 +285,16 @@ def _fractional(k: int, options: Mapping[str, Any]) -> np.ndarray:
         if kk == k and rr >= res:
             found.append(pyDOE3.fracfact(g).astype(float))
     if not found:
-        log.info("no two-level fraction of resolution %d for %d factors; using the full 2^%d",
-                 res, k, k)
+        log.info(
+            "no two-level fraction of resolution %d for %d factors; using the full 2^%d", res, k, k
+        )
         found.append(pyDOE3.ff2n(k).astype(float))
     return min(found, key=len)
 
 
-def classical(design_type: str, space: FactorSpace, *, order: int,
-              options: Mapping[str, Any]) -> np.ndarray:
+def classical(
+    design_type: str, space: FactorSpace, *, order: int, options: Mapping[str, Any]
+) -> np.ndarray:
     """A classical design in coded units (-1..+1), before constraints."""
     k = len(space)
     if design_type == "full_factorial":
@@ -292,8 +307,10 @@ def classical(design_type: str, space: FactorSpace, *, order: int,
                 x[:, j] = (2.0 * (vals - f.low) / (f.high - f.low) - 1.0)[idx[:, j]]
     elif design_type == "fractional_factorial":
         if k < 3:
-            raise ConfigError("fractional_factorial needs at least 3 factors (use "
-                              "full_factorial)", key="design.type")
+            raise ConfigError(
+                "fractional_factorial needs at least 3 factors (use full_factorial)",
+                key="design.type",
+            )
         x = _fractional(k, options)
     elif design_type == "plackett_burman":
         if k < 2:
@@ -305,19 +322,31 @@ def classical(design_type: str, space: FactorSpace, *, order: int,
         x = pyDOE3.bbdesign(k, center=1).astype(float)
     else:
         face = {"ccc": "circumscribed", "cci": "inscribed", "ccf": "faced"}.get(
-            design_type, options.get("face", "circumscribed"))
-        faces = {"circumscribed": "ccc", "inscribed": "cci", "faced": "ccf", "ccc": "ccc",
-                 "cci": "cci", "ccf": "ccf"}
+            design_type, options.get("face", "circumscribed")
+        )
+        faces = {
+            "circumscribed": "ccc",
+            "inscribed": "cci",
+            "faced": "ccf",
+            "ccc": "ccc",
+            "cci": "cci",
+            "ccf": "ccf",
+        }
         if face not in faces:
-            raise ConfigError(f"design.options.face: {face!r} is not one of circumscribed, "
-                              "inscribed, faced", key="design.options.face")
+            raise ConfigError(
+                f"design.options.face: {face!r} is not one of circumscribed, inscribed, faced",
+                key="design.options.face",
+            )
         alpha = options.get("alpha", "orthogonal")
         if alpha not in ("orthogonal", "rotatable", "o", "r"):
-            raise ConfigError(f"design.options.alpha: {alpha!r} is not one of orthogonal, "
-                              "rotatable", key="design.options.alpha")
+            raise ConfigError(
+                f"design.options.alpha: {alpha!r} is not one of orthogonal, rotatable",
+                key="design.options.alpha",
+            )
         if k < 2:
-            raise ConfigError("a central composite design needs at least 2 factors",
-                              key="design.type")
+            raise ConfigError(
+                "a central composite design needs at least 2 factors", key="design.type"
+            )
         x = pyDOE3.ccdesign(k, center=(1, 0), alpha=alpha, face=faces[face]).astype(float)
     # factor bounds are hard: a design reaching beyond +-1 (circumscribed star points) is
     # scaled so that its extreme points sit on the bounds
@@ -326,16 +355,19 @@ def classical(design_type: str, space: FactorSpace, *, order: int,
 
 
 # -- space-filling generators ------------------------------------------------------------
-def space_filling(design_type: str, k: int, n: int, rng: np.random.Generator, *,
-                  options: Mapping[str, Any]) -> np.ndarray:
+def space_filling(
+    design_type: str, k: int, n: int, rng: np.random.Generator, *, options: Mapping[str, Any]
+) -> np.ndarray:
     """A space-filling design of ``n`` points in the coded box (no constraints)."""
     if design_type in ("lhs", "lhs_maximin"):
         u = pyDOE3.lhs(k, samples=n, seed=rng)
         if design_type == "lhs_maximin":
             it = options.get("iterations")
             if it is not None and (not isinstance(it, int) or it < 0):
-                raise ConfigError(f"design.options.iterations must be an integer >= 0, got "
-                                  f"{it!r}", key="design.options.iterations")
+                raise ConfigError(
+                    f"design.options.iterations must be an integer >= 0, got {it!r}",
+                    key="design.options.iterations",
+                )
             u = optimise_lhs(u, iterations=it, seed=rng)
     elif design_type == "sobol":
         m = max(1, math.ceil(math.log2(max(n, 2))))
@@ -347,17 +379,23 @@ def space_filling(design_type: str, k: int, n: int, rng: np.random.Generator, *,
     return 2.0 * u - 1.0
 
 
-def _sequence_feasible(design_type: str, region: Region, n: int,
-                       rng: np.random.Generator) -> np.ndarray:
+def _sequence_feasible(
+    design_type: str, region: Region, n: int, rng: np.random.Generator
+) -> np.ndarray:
     """First ``n`` feasible points of a (continuing) Sobol / Halton / random sequence."""
     k = len(region.space)
-    gen = (qmc.Sobol(k, scramble=True, seed=rng) if design_type == "sobol"
-           else qmc.Halton(k, scramble=True, seed=rng) if design_type == "halton" else None)
+    gen = (
+        qmc.Sobol(k, scramble=True, seed=rng)
+        if design_type == "sobol"
+        else qmc.Halton(k, scramble=True, seed=rng)
+        if design_type == "halton"
+        else None
+    )
     got: list[np.ndarray] = []
     have, m, total = 0, max(4, math.ceil(math.log2(2 * n))), 0
     first = True
-    while have < n and total < 2 ** 21:
-        size = 2 ** m
+    while have < n and total < 2**21:
+        size = 2**m
         if gen is None:
             u = rng.uniform(size=(size, k))
         elif design_type == "sobol" and first:
@@ -373,8 +411,10 @@ def _sequence_feasible(design_type: str, region: Region, n: int,
         m = min(m + 1, 18)
     x = np.vstack(got) if got else np.zeros((0, k))
     if len(x) < n:
-        raise PlanError(f"only {len(x)} feasible points{region.where} among {total} drawn; "
-                        f"the constraints leave too small a region for {n} points")
+        raise PlanError(
+            f"only {len(x)} feasible points{region.where} among {total} drawn; "
+            f"the constraints leave too small a region for {n} points"
+        )
     return x[:n]
 
 
@@ -387,8 +427,7 @@ def _nearest_feasible(x: np.ndarray, ok: np.ndarray, cand: np.ndarray) -> np.nda
         d[used] = np.inf
         j = int(np.argmin(d))
         if not np.isfinite(d[j]):
-            raise PlanError("not enough feasible candidates to replace infeasible design "
-                            "points")
+            raise PlanError("not enough feasible candidates to replace infeasible design points")
         out[i] = cand[j]
         used[j] = True
     return out
@@ -411,10 +450,17 @@ def _max_degree(space: FactorSpace) -> list[int | None]:
     return [None if n is None else n - 1 for n in space.n_levels()]
 
 
-def make_design(region: Region, design_type: str, n: int, *, order: int = 2,
-                center_points: int = 0, candidates: int = 10000,
-                options: Mapping[str, Any] | None = None,
-                seed: int | np.random.Generator = 0) -> DesignResult:
+def make_design(
+    region: Region,
+    design_type: str,
+    n: int,
+    *,
+    order: int = 2,
+    center_points: int = 0,
+    candidates: int = 10000,
+    options: Mapping[str, Any] | None = None,
+    seed: int | np.random.Generator = 0,
+) -> DesignResult:
     """Make one design inside ``region`` (coded units, snapped, feasible).
 
     Parameters
@@ -457,9 +503,11 @@ def make_design(region: Region, design_type: str, n: int, *, order: int = 2,
         x = space.snap_coded(classical(design_type, space, order=order, options=options))
         n_total = len(x) + center_points
         if n_total < p:
-            raise PlanError(f"{design_type} gives {n_total} points but the order-{order} model "
-                            f"over {k} variables has {p} parameters: at least {p} points are "
-                            "needed (lower design.model_order or choose a larger design)")
+            raise PlanError(
+                f"{design_type} gives {n_total} points but the order-{order} model "
+                f"over {k} variables has {p} parameters: at least {p} points are "
+                "needed (lower design.model_order or choose a larger design)"
+            )
         ok = region.feasible(x)
         if not ok.all():
             cand = region.candidates(candidates, rng)
@@ -467,9 +515,11 @@ def make_design(region: Region, design_type: str, n: int, *, order: int = 2,
             info["replaced_infeasible"] = int((~ok).sum())
     else:
         if n + center_points < p:
-            raise PlanError(f"{n + center_points} points cannot support the order-{order} "
-                            f"model over {k} variables ({p} parameters): at least {p} points "
-                            "are needed")
+            raise PlanError(
+                f"{n + center_points} points cannot support the order-{order} "
+                f"model over {k} variables ({p} parameters): at least {p} points "
+                "are needed"
+            )
         if design_type in SPACE_FILLING:
             x = space.snap_coded(space_filling(design_type, k, n, rng, options=options))
             ok = region.feasible(x)
@@ -494,17 +544,31 @@ def make_design(region: Region, design_type: str, n: int, *, order: int = 2,
             starts, max_iter = options.get("starts", 2), options.get("max_iter", 500)
             for key, v in (("starts", starts), ("max_iter", max_iter)):
                 if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                    raise ConfigError(f"design.options.{key} must be an integer >= 1, got "
-                                      f"{v!r}", key=f"design.options.{key}")
+                    raise ConfigError(
+                        f"design.options.{key} must be an integer >= 1, got {v!r}",
+                        key=f"design.options.{key}",
+                    )
             replicates = options.get("replicates", True)
             if not isinstance(replicates, bool):
-                raise ConfigError(f"design.options.replicates must be true or false, got "
-                                  f"{replicates!r}", key="design.options.replicates")
-            res = exchange(fc, n, criterion="D" if design_type == "d_optimal" else "I",
-                           starts=starts, max_iter=max_iter, replicates=replicates, seed=rng)
+                raise ConfigError(
+                    f"design.options.replicates must be true or false, got {replicates!r}",
+                    key="design.options.replicates",
+                )
+            res = exchange(
+                fc,
+                n,
+                criterion="D" if design_type == "d_optimal" else "I",
+                starts=starts,
+                max_iter=max_iter,
+                replicates=replicates,
+                seed=rng,
+            )
             x = cand[res.indices]
-            info.update(candidates=len(cand), exchange_iterations=res.iterations,
-                        criterion=round(res.criterion, 8))
+            info.update(
+                candidates=len(cand),
+                exchange_iterations=res.iterations,
+                criterion=round(res.criterion, 8),
+            )
     if center_points:
         c = region.center(rng, cand)
         x = np.vstack([x, np.repeat(c[None, :], center_points, axis=0)])
@@ -523,7 +587,7 @@ def _lhs_feasible(region: Region, n: int, rng: np.random.Generator) -> np.ndarra
         if len(x) >= n:
             return x[np.sort(rng.choice(len(x), n, replace=False))]
         m *= 4 if len(x) == 0 else max(2, math.ceil(2 * n / max(len(x), 1)))
-        m = min(m, 2 ** 20)
+        m = min(m, 2**20)
     cand = region.candidates(max(10 * n, 1000), rng)
     if len(cand) < n:
         raise PlanError(f"only {len(cand)} feasible points{region.where}; {n} requested")
@@ -532,10 +596,25 @@ def _lhs_feasible(region: Region, n: int, rng: np.random.Generator) -> np.ndarra
 
 def feasible_fraction(region: Region, n: int = 4096, seed: int = 0) -> float:
     """Share of the coded box that satisfies the constraints (Sobol estimate)."""
-    x = 2.0 * qmc.Sobol(len(region.space), scramble=True, seed=seed).random_base2(
-        math.ceil(math.log2(n))) - 1.0
+    x = (
+        2.0
+        * qmc.Sobol(len(region.space), scramble=True, seed=seed).random_base2(
+            math.ceil(math.log2(n))
+        )
+        - 1.0
+    )
     return float(region.feasible(region.space.snap_coded(x)).mean())
 
 
-__all__ = ["DESIGN_TYPES", "DesignResult", "FeasibilityConstraint", "Region", "check_options",
-           "classical", "feasible_fraction", "make_design", "n_parameters", "space_filling"]
+__all__ = [
+    "DESIGN_TYPES",
+    "DesignResult",
+    "FeasibilityConstraint",
+    "Region",
+    "check_options",
+    "classical",
+    "feasible_fraction",
+    "make_design",
+    "n_parameters",
+    "space_filling",
+]

@@ -62,34 +62,41 @@ class Factor:
         for attr in ("low", "high"):
             v = getattr(self, attr)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ConfigError(f"{where}: {attr} must be a finite number, got {v!r}",
-                                  key=self.name)
+                raise ConfigError(
+                    f"{where}: {attr} must be a finite number, got {v!r}", key=self.name
+                )
         object.__setattr__(self, "low", float(self.low))
         object.__setattr__(self, "high", float(self.high))
         if not self.low < self.high:
-            raise ConfigError(f"{where}: low ({self.low:g}) must be below high ({self.high:g})",
-                              key=self.name)
+            raise ConfigError(
+                f"{where}: low ({self.low:g}) must be below high ({self.high:g})", key=self.name
+            )
         if self.step is not None and self.levels is not None:
             raise ConfigError(f"{where}: give either step or levels, not both", key=self.name)
         if self.step is not None:
             if not math.isfinite(self.step) or self.step <= 0:
-                raise ConfigError(f"{where}: step must be a positive number, got {self.step!r}",
-                                  key=self.name)
+                raise ConfigError(
+                    f"{where}: step must be a positive number, got {self.step!r}", key=self.name
+                )
             n = (self.high - self.low) / self.step
             if abs(n - round(n)) > 1e-9 * max(1.0, abs(n)):
                 raise ConfigError(
                     f"{where}: step {self.step:g} does not divide the range "
-                    f"{self.low:g}..{self.high:g} ({n:.4g} steps)", key=self.name)
+                    f"{self.low:g}..{self.high:g} ({n:.4g} steps)",
+                    key=self.name,
+                )
             object.__setattr__(self, "step", float(self.step))
         if self.levels is not None:
             lv = tuple(sorted({float(x) for x in self.levels}))
             if len(lv) < 2:
-                raise ConfigError(f"{where}: levels needs at least two distinct values",
-                                  key=self.name)
+                raise ConfigError(
+                    f"{where}: levels needs at least two distinct values", key=self.name
+                )
             bad = [x for x in lv if not (math.isfinite(x) and self.low <= x <= self.high)]
             if bad:
-                raise ConfigError(f"{where}: levels {bad} lie outside {self.low:g}..{self.high:g}",
-                                  key=self.name)
+                raise ConfigError(
+                    f"{where}: levels {bad} lie outside {self.low:g}..{self.high:g}", key=self.name
+                )
             object.__setattr__(self, "levels", lv)
 
     @property
@@ -143,8 +150,14 @@ class Factor:
     def from_dict(cls, d: dict) -> Factor:
         """Inverse of :meth:`to_dict`."""
         levels = d.get("levels")
-        return cls(name=d["name"], low=d["low"], high=d["high"], unit=d.get("unit"),
-                   step=d.get("step"), levels=tuple(levels) if levels is not None else None)
+        return cls(
+            name=d["name"],
+            low=d["low"],
+            high=d["high"],
+            unit=d.get("unit"),
+            step=d.get("step"),
+            levels=tuple(levels) if levels is not None else None,
+        )
 
 
 def as_factor(obj: object, name: str | None = None) -> Factor:
@@ -159,9 +172,14 @@ def as_factor(obj: object, name: str | None = None) -> Factor:
         return Factor.from_dict(d)
     if hasattr(obj, "low") and hasattr(obj, "high"):
         levels = getattr(obj, "levels", None)
-        return Factor(name=name or getattr(obj, "name", ""), low=obj.low, high=obj.high,
-                      unit=getattr(obj, "unit", None), step=getattr(obj, "step", None),
-                      levels=tuple(levels) if levels is not None else None)
+        return Factor(
+            name=name or getattr(obj, "name", ""),
+            low=obj.low,
+            high=obj.high,
+            unit=getattr(obj, "unit", None),
+            step=getattr(obj, "step", None),
+            levels=tuple(levels) if levels is not None else None,
+        )
     raise ConfigError(f"not a factor: {obj!r}")
 
 
@@ -224,16 +242,19 @@ class FactorSpace:
         """
         c = np.asarray(coded, dtype=float)
         if c.ndim != 2 or c.shape[1] != len(self.factors):
-            raise PlanError(f"coded design has shape {c.shape}, expected (n, {len(self)}) "
-                            f"for factors {', '.join(self.names)}")
+            raise PlanError(
+                f"coded design has shape {c.shape}, expected (n, {len(self)}) "
+                f"for factors {', '.join(self.names)}"
+            )
         if not np.all(np.isfinite(c)):
             rows = np.unique(np.nonzero(~np.isfinite(c))[0])[:5].tolist()
             raise PlanError(f"coded design has non-finite values in rows {rows}")
         out = np.abs(c) > 1.0 + CODED_TOL
         if out.any():
             r, j = np.nonzero(out)
-            bad = [f"row {a} {self.names[b]}={c[a, b]:.4g}" for a, b in zip(r[:5], j[:5],
-                                                                               strict=True)]
+            bad = [
+                f"row {a} {self.names[b]}={c[a, b]:.4g}" for a, b in zip(r[:5], j[:5], strict=True)
+            ]
             raise PlanError(f"coded design leaves -1..+1 at {'; '.join(bad)}")
         c = np.clip(c, -1.0, 1.0)
         phys = self.low + (c + 1.0) * 0.5 * (self.high - self.low)

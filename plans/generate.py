@@ -59,19 +59,28 @@ class DesignSpec:
     def __post_init__(self) -> None:
         check_options(self.type, self.options)
         if self.scope not in ("local", "global"):
-            raise ConfigError(f"design.scope must be 'local' or 'global', got {self.scope!r}",
-                              key="design.scope")
-        for name, lo in (("points", 1), ("model_order", 1), ("center_points", 0),
-                         ("candidates", 10)):
+            raise ConfigError(
+                f"design.scope must be 'local' or 'global', got {self.scope!r}", key="design.scope"
+            )
+        for name, lo in (
+            ("points", 1),
+            ("model_order", 1),
+            ("center_points", 0),
+            ("candidates", 10),
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ConfigError(f"design.{name} must be an integer >= {lo}, got {v!r}",
-                                  key=f"design.{name}")
+                raise ConfigError(
+                    f"design.{name} must be an integer >= {lo}, got {v!r}", key=f"design.{name}"
+                )
         object.__setattr__(self, "options", dict(self.options))
 
 
-def global_space(factors: Sequence[Factor], ops: pd.DataFrame,
-                 ranges: Mapping[str, Sequence[float]] | None = None) -> FactorSpace:
+def global_space(
+    factors: Sequence[Factor],
+    ops: pd.DataFrame,
+    ranges: Mapping[str, Sequence[float]] | None = None,
+) -> FactorSpace:
     """Design variables of a global design: speed and torque (range of the operating points
     unless given) followed by the factors."""
     ranges = dict(ranges or {})
@@ -82,8 +91,10 @@ def global_space(factors: Sequence[Factor], ops: pd.DataFrame,
         else:
             lo, hi = float(ops[v].min()), float(ops[v].max())
         if not lo < hi:
-            raise PlanError(f"a global design needs operating points that span a {v} range "
-                            f"(all at {lo:g}); use scope = 'local'")
+            raise PlanError(
+                f"a global design needs operating points that span a {v} range "
+                f"(all at {lo:g}); use scope = 'local'"
+            )
         out.append(Factor(v, lo, hi))
     return FactorSpace(out + list(factors))
 
@@ -96,23 +107,33 @@ def _nearest_op(speed: np.ndarray, torque: np.ndarray, ops: pd.DataFrame) -> np.
     return ops["op_id"].to_numpy(int)[np.argmin(d, axis=1)]
 
 
-def validate_inputs(factors: Sequence[Factor], spec: DesignSpec,
-                    constraints: Sequence[Constraint]) -> FactorSpace:
+def validate_inputs(
+    factors: Sequence[Factor], spec: DesignSpec, constraints: Sequence[Constraint]
+) -> FactorSpace:
     """Every check that can be made before generating: names, model size vs points."""
     space = FactorSpace(factors)
     clash = [n for n in space.names if n in OPERATING_VARIABLES]
     if clash:
-        raise ConfigError(f"{', '.join(clash)} is an operating variable, not a factor",
-                          key=clash[0])
+        raise ConfigError(
+            f"{', '.join(clash)} is an operating variable, not a factor", key=clash[0]
+        )
     check_names(constraints, list(space.names) + list(OPERATING_VARIABLES))
     if spec.type not in CLASSICAL:
-        pspace = space if spec.scope == "local" else FactorSpace(
-            [Factor(v, 0.0, 1.0) for v in OPERATING_VARIABLES] + list(space.factors))
+        pspace = (
+            space
+            if spec.scope == "local"
+            else FactorSpace(
+                [Factor(v, 0.0, 1.0) for v in OPERATING_VARIABLES] + list(space.factors)
+            )
+        )
         p = n_parameters(pspace, spec.model_order)
         if spec.points + spec.center_points < p:
-            raise PlanError(f"design.points = {spec.points} is too few: the order-"
-                            f"{spec.model_order} model over {len(pspace)} variables has {p} "
-                            f"parameters, so at least {p} points are needed", key="design.points")
+            raise PlanError(
+                f"design.points = {spec.points} is too few: the order-"
+                f"{spec.model_order} model over {len(pspace)} variables has {p} "
+                f"parameters, so at least {p} points are needed",
+                key="design.points",
+            )
     return space
 
 
@@ -131,10 +152,15 @@ def _merge_notes(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
-              operating_points: pd.DataFrame | None = None,
-              constraints: Sequence[Constraint] = (), seed: int = 0,
-              global_ranges: Mapping[str, Sequence[float]] | None = None) -> Plan:
+def make_plan(
+    factors: Sequence[Factor],
+    spec: DesignSpec | None = None,
+    *,
+    operating_points: pd.DataFrame | None = None,
+    constraints: Sequence[Constraint] = (),
+    seed: int = 0,
+    global_ranges: Mapping[str, Sequence[float]] | None = None,
+) -> Plan:
     """Generate a DoE plan.
 
     Parameters
@@ -166,12 +192,18 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
     constraints = list(constraints)
     space = validate_inputs(factors, spec, constraints)
     if operating_points is None or len(operating_points) == 0:
-        raise ConfigError("no operating points: give [[operating_points]], [operating_grid] "
-                          "or [operating_cycle]", key="operating_points")
+        raise ConfigError(
+            "no operating points: give [[operating_points]], [operating_grid] or [operating_cycle]",
+            key="operating_points",
+        )
     ops = operating.normalise(operating_points)
     seeds = np.random.SeedSequence(seed).spawn(len(ops) if spec.scope == "local" else 1)
-    kw = dict(order=spec.model_order, center_points=spec.center_points,
-              candidates=spec.candidates, options=spec.options)
+    kw = dict(
+        order=spec.model_order,
+        center_points=spec.center_points,
+        candidates=spec.candidates,
+        options=spec.options,
+    )
     rows: list[pd.DataFrame] = []
     coded_all: list[np.ndarray] = []
     per_op: list[dict] = []
@@ -181,16 +213,18 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
         for (_, op), ss in zip(ops.iterrows(), seeds, strict=True):
             ctx = {"speed_rpm": float(op["speed_rpm"]), "torque_nm": float(op["torque_nm"])}
             region = Region(space, constraints, ctx)
-            res = make_design(region, spec.type, spec.points, seed=np.random.default_rng(ss),
-                              **kw)
+            res = make_design(region, spec.type, spec.points, seed=np.random.default_rng(ss), **kw)
             phys = space.to_physical(res.coded)
             phys.insert(0, "torque_nm", ctx["torque_nm"])
             phys.insert(0, "speed_rpm", ctx["speed_rpm"])
             phys.insert(0, "op_id", int(op["op_id"]))
             rows.append(phys)
             coded_all.append(space.to_coded(phys))
-            q = quality(space.to_coded(phys), order=spec.model_order,
-                        max_degree=[None if n is None else n - 1 for n in space.n_levels()])
+            q = quality(
+                space.to_coded(phys),
+                order=spec.model_order,
+                max_degree=[None if n is None else n - 1 for n in space.n_levels()],
+            )
             q["op_id"] = int(op["op_id"])
             per_op.append(q)
             infos.append(res.info)
@@ -200,15 +234,20 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
     else:
         gspace = global_space(space.factors, ops, global_ranges)
         region = Region(gspace, constraints, {})
-        res = make_design(region, spec.type, spec.points, seed=np.random.default_rng(seeds[0]),
-                          **kw)
+        res = make_design(
+            region, spec.type, spec.points, seed=np.random.default_rng(seeds[0]), **kw
+        )
         phys = gspace.to_physical(res.coded)
-        phys.insert(0, "op_id", _nearest_op(phys["speed_rpm"].to_numpy(),
-                                            phys["torque_nm"].to_numpy(), ops))
+        phys.insert(
+            0, "op_id", _nearest_op(phys["speed_rpm"].to_numpy(), phys["torque_nm"].to_numpy(), ops)
+        )
         table = phys
         coded = gspace.to_coded(phys)
-        q = quality(coded, order=spec.model_order,
-                    max_degree=[None if n is None else n - 1 for n in gspace.n_levels()])
+        q = quality(
+            coded,
+            order=spec.model_order,
+            max_degree=[None if n is None else n - 1 for n in gspace.n_levels()],
+        )
         per_op = []
         info = res.info
         summary_global = q
@@ -217,8 +256,10 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
     table["order"] = order_points(table, coded, ops)
     summary = summarise(per_op) if spec.scope == "local" else summary_global
     if summary.get("d_efficiency") == 0.0:
-        log.warning("the design cannot estimate the order-%d model (singular); lower "
-                    "design.model_order", spec.model_order)
+        log.warning(
+            "the design cannot estimate the order-%d model (singular); lower design.model_order",
+            spec.model_order,
+        )
     meta: dict[str, Any] = {
         "generator": f"plans.designs.{spec.type}",
         "design": spec.type,
@@ -228,15 +269,21 @@ def make_plan(factors: Sequence[Factor], spec: DesignSpec | None = None, *,
         "parameters": {k: v for k, v in asdict(spec).items() if k != "type"},
         "notes": {k: v for k, v in info.items() if k not in ("type",)},
         "quality": {"summary": summary, "per_op": per_op},
-        "stages": [{"stage": 0, "method": spec.type, "points": len(table),
-                    "seed": int(seed)}],
+        "stages": [{"stage": 0, "method": spec.type, "points": len(table), "seed": int(seed)}],
     }
     if spec.scope == "global":
-        meta["variables"] = {v: [float(gspace.factors[i].low), float(gspace.factors[i].high)]
-                             for i, v in enumerate(OPERATING_VARIABLES)}
+        meta["variables"] = {
+            v: [float(gspace.factors[i].low), float(gspace.factors[i].high)]
+            for i, v in enumerate(OPERATING_VARIABLES)
+        }
     log.info("plan: %d points, %s %s", len(table), spec.scope, spec.type)
-    return Plan(points=table, factors=list(space.factors), meta=meta, operating_points=ops,
-                constraints=[c for c in constraints if c.to_dict() is not None])
+    return Plan(
+        points=table,
+        factors=list(space.factors),
+        meta=meta,
+        operating_points=ops,
+        constraints=[c for c in constraints if c.to_dict() is not None],
+    )
 
 
 __all__ = ["DESIGN_TYPES", "DesignSpec", "global_space", "make_plan", "validate_inputs"]

@@ -73,8 +73,11 @@ def dumps_toml(data: Mapping[str, Any]) -> str:
     lines: list[str] = []
 
     def table(d: Mapping[str, Any], prefix: str) -> None:
-        scalars = [(k, v) for k, v in d.items() if v is not None and not _is_table(v)
-                   and not _is_array_of_tables(v)]
+        scalars = [
+            (k, v)
+            for k, v in d.items()
+            if v is not None and not _is_table(v) and not _is_array_of_tables(v)
+        ]
         for k, v in scalars:
             lines.append(f"{_key(str(k))} = {_value(v)}")
         for k, v in d.items():
@@ -139,9 +142,14 @@ def dumps_sidecar(plan: Plan, csv_name: str) -> str:
     cons = [c.to_dict() for c in plan.constraints]
     doc["constraints"] = [_clean(c) for c in cons if c is not None]
     doc["operating_points"] = [
-        {"op_id": int(r.op_id), "speed_rpm": float(r.speed_rpm),
-         "torque_nm": float(r.torque_nm), "weight": float(r.weight)}
-        for r in plan.operating_points.itertuples()]
+        {
+            "op_id": int(r.op_id),
+            "speed_rpm": float(r.speed_rpm),
+            "torque_nm": float(r.torque_nm),
+            "weight": float(r.weight),
+        }
+        for r in plan.operating_points.itertuples()
+    ]
     q = meta.get("quality", {})
     doc["quality"] = _clean(q.get("summary", {}))
     if q.get("per_op"):
@@ -174,20 +182,29 @@ def loads_sidecar(text: str, *, source: str = "<sidecar>") -> dict[str, Any]:
         cons = [_cons.from_dict(d) for d in doc.get("constraints", [])]
     except (ConfigError, KeyError, TypeError) as exc:
         raise FormatError(f"bad factor or constraint entry: {exc}", path=source) from None
-    ops = pd.DataFrame(doc.get("operating_points", []),
-                       columns=["op_id", "speed_rpm", "torque_nm", "weight"])
+    ops = pd.DataFrame(
+        doc.get("operating_points", []), columns=["op_id", "speed_rpm", "torque_nm", "weight"]
+    )
     head = doc["plan"]
-    meta = {k: head[k] for k in ("generator", "design", "scope", "seed", "version", "campaign",
-                                 "campaign_hash") if k in head}
+    meta = {
+        k: head[k]
+        for k in ("generator", "design", "scope", "seed", "version", "campaign", "campaign_hash")
+        if k in head
+    }
     if "variables" in head:
         meta["variables"] = head["variables"]
     meta["parameters"] = doc.get("parameters", {})
     meta["notes"] = doc.get("notes", {})
-    meta["quality"] = {"summary": doc.get("quality", {}),
-                       "per_op": doc.get("quality_per_op", [])}
+    meta["quality"] = {"summary": doc.get("quality", {}), "per_op": doc.get("quality_per_op", [])}
     meta["stages"] = doc.get("stages", [])
-    return {"factors": factors, "constraints": cons, "operating_points": ops, "meta": meta,
-            "csv": head.get("csv"), "n_points": head.get("n_points")}
+    return {
+        "factors": factors,
+        "constraints": cons,
+        "operating_points": ops,
+        "meta": meta,
+        "csv": head.get("csv"),
+        "n_points": head.get("n_points"),
+    }
 
 
 # -- files --------------------------------------------------------------------------------
@@ -260,42 +277,64 @@ def read_plan(path: str | Path) -> Plan:
         raise FormatError(f"missing column(s) {', '.join(missing)}", path=str(csv_path), line=1)
     extra = [c for c in df.columns if c not in want]
     if extra:
-        raise FormatError(f"column(s) {', '.join(extra)} are not factors of the sidecar",
-                          path=str(csv_path), line=1)
+        raise FormatError(
+            f"column(s) {', '.join(extra)} are not factors of the sidecar",
+            path=str(csv_path),
+            line=1,
+        )
     for c in want:
         vals = pd.to_numeric(df[c], errors="coerce")
         bad = np.flatnonzero(~np.isfinite(vals.to_numpy(dtype=float)))
         if len(bad):
-            raise FormatError(f"column {c!r}: non-numeric or missing value {df[c].iloc[bad[0]]!r}",
-                              path=str(csv_path), line=int(bad[0]) + 2)
+            raise FormatError(
+                f"column {c!r}: non-numeric or missing value {df[c].iloc[bad[0]]!r}",
+                path=str(csv_path),
+                line=int(bad[0]) + 2,
+            )
         df[c] = vals
     for c in ("point_id", "op_id", "stage", "order"):
         v = df[c].to_numpy(dtype=float)
         frac = np.flatnonzero(v != np.round(v))
         if len(frac):
-            raise FormatError(f"column {c!r} must hold integers", path=str(csv_path),
-                              line=int(frac[0]) + 2)
+            raise FormatError(
+                f"column {c!r} must hold integers", path=str(csv_path), line=int(frac[0]) + 2
+            )
         df[c] = v.astype(int)
     dup = np.flatnonzero(df["point_id"].duplicated().to_numpy())
     if len(dup):
-        raise FormatError(f"point_id {int(df['point_id'].iloc[dup[0]])} repeats",
-                          path=str(csv_path), line=int(dup[0]) + 2)
+        raise FormatError(
+            f"point_id {int(df['point_id'].iloc[dup[0]])} repeats",
+            path=str(csv_path),
+            line=int(dup[0]) + 2,
+        )
     ops = side["operating_points"]
     if len(ops):
         unknown = np.flatnonzero(~df["op_id"].isin(ops["op_id"]).to_numpy())
         if len(unknown):
-            raise FormatError(f"op_id {int(df['op_id'].iloc[unknown[0]])} is not an operating "
-                              "point of the sidecar", path=str(csv_path),
-                              line=int(unknown[0]) + 2)
+            raise FormatError(
+                f"op_id {int(df['op_id'].iloc[unknown[0]])} is not an operating "
+                "point of the sidecar",
+                path=str(csv_path),
+                line=int(unknown[0]) + 2,
+            )
     if side["n_points"] is not None and int(side["n_points"]) != len(df):
-        raise FormatError(f"{len(df)} points but the sidecar says {side['n_points']}",
-                          path=str(csv_path))
-    return Plan(points=df, factors=side["factors"], meta=side["meta"], operating_points=ops,
-                constraints=side["constraints"])
+        raise FormatError(
+            f"{len(df)} points but the sidecar says {side['n_points']}", path=str(csv_path)
+        )
+    return Plan(
+        points=df,
+        factors=side["factors"],
+        meta=side["meta"],
+        operating_points=ops,
+        constraints=side["constraints"],
+    )
 
 
-def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
-               constraints: Iterable[Constraint] | None = None) -> None:
+def check_plan(
+    plan: Plan,
+    factors: Sequence[Factor] | Mapping[str, Factor],
+    constraints: Iterable[Constraint] | None = None,
+) -> None:
     """Validate ``plan`` against a campaign's factors and constraints.
 
     Parameters
@@ -324,8 +363,9 @@ def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
     plan_names = plan.factor_names
     for n in plan_names:
         if n not in by:
-            problems.append(f"column {n!r}: not a factor of the campaign "
-                            f"(factors: {', '.join(sorted(by))})")
+            problems.append(
+                f"column {n!r}: not a factor of the campaign (factors: {', '.join(sorted(by))})"
+            )
     for n in by:
         if n not in pts.columns:
             problems.append(f"factor {n!r}: missing from the plan")
@@ -336,12 +376,16 @@ def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
         v = pts[n].to_numpy(dtype=float)
         tol = 1e-9 * max(1.0, f.high - f.low)
         out = np.flatnonzero((v < f.low - tol) | (v > f.high + tol) | ~np.isfinite(v))
-        problems.extend(f"point {int(ids[i])}: {n}={v[i]:g} outside {f.low:g}..{f.high:g}"
-                        for i in out)
+        problems.extend(
+            f"point {int(ids[i])}: {n}={v[i]:g} outside {f.low:g}..{f.high:g}" for i in out
+        )
         if f.discrete:
             off = np.flatnonzero(~f.on_grid(v) & np.isin(np.arange(len(v)), out, invert=True))
-            problems.extend(f"point {int(ids[i])}: {n}={v[i]:g} is not one of the allowed "
-                            f"values of the discrete factor" for i in off)
+            problems.extend(
+                f"point {int(ids[i])}: {n}={v[i]:g} is not one of the allowed "
+                f"values of the discrete factor"
+                for i in off
+            )
     cons = [_cons.as_constraint(c) for c in (constraints or [])]
     if cons:
         known = set(pts.columns)
@@ -352,10 +396,15 @@ def check_plan(plan: Plan, factors: Sequence[Factor] | Mapping[str, Factor],
                 problems.append(f"constraint {c.label!r}: unknown factor(s) {', '.join(miss)}")
             else:
                 usable.append(c)
-        problems.extend(f"point {int(ids[i])}: violates {label!r}"
-                        for i, label in _cons.violations(pts, usable))
+        problems.extend(
+            f"point {int(ids[i])}: violates {label!r}" for i, label in _cons.violations(pts, usable)
+        )
     if problems:
-        head = problems[0] if len(problems) == 1 else (
-            f"plan does not match the campaign: {len(problems)} problems (first: "
-            f"{problems[0]})")
+        head = (
+            problems[0]
+            if len(problems) == 1
+            else (
+                f"plan does not match the campaign: {len(problems)} problems (first: {problems[0]})"
+            )
+        )
         raise PlanError(head, problems=problems)

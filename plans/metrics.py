@@ -21,8 +21,9 @@ from scipy.stats import qmc
 from plans.optimal import min_distance, model_matrix, model_terms
 
 
-def quality(coded: np.ndarray, *, order: int = 2,
-            max_degree: Sequence[int | None] | None = None) -> dict[str, float | int | None]:
+def quality(
+    coded: np.ndarray, *, order: int = 2, max_degree: Sequence[int | None] | None = None
+) -> dict[str, float | int | None]:
     """Quality metrics of a coded design (rows = points, columns = variables in -1..+1).
 
     Parameters
@@ -44,8 +45,11 @@ def quality(coded: np.ndarray, *, order: int = 2,
     n, k = x.shape
     terms = model_terms(k, order, max_degree)
     p = len(terms)
-    out: dict[str, float | int | None] = {"n_points": int(n), "n_parameters": int(p),
-                                          "points_per_parameter": round(n / p, 4)}
+    out: dict[str, float | int | None] = {
+        "n_points": int(n),
+        "n_parameters": int(p),
+        "points_per_parameter": round(n / p, 4),
+    }
     d_eff, cond = 0.0, None
     if n >= p:
         f = model_matrix(x, terms)
@@ -72,12 +76,16 @@ def summarise(per_group: Sequence[dict]) -> dict[str, float | int | None]:
     """Summary over groups (operating points): worst case of each metric, total points."""
     if not per_group:
         return {}
-    out: dict[str, float | int | None] = {"n_points": int(sum(g["n_points"]
-                                                              for g in per_group))}
+    out: dict[str, float | int | None] = {"n_points": int(sum(g["n_points"] for g in per_group))}
     out["n_parameters"] = per_group[0]["n_parameters"]
     out["replicates"] = int(sum(g.get("replicates", 0) for g in per_group))
-    worst = {"points_per_parameter": min, "d_efficiency": min, "condition_number": max,
-             "min_distance": min, "cl2_discrepancy": max}
+    worst = {
+        "points_per_parameter": min,
+        "d_efficiency": min,
+        "condition_number": max,
+        "min_distance": min,
+        "cl2_discrepancy": max,
+    }
     for key, fn in worst.items():
         vals = [g[key] for g in per_group if g.get(key) is not None]
         if key == "condition_number" and any(g.get(key) is None for g in per_group):

@@ -23,8 +23,13 @@ def _finish(speed: np.ndarray, torque: np.ndarray, weight: np.ndarray) -> pd.Dat
     total = float(np.sum(weight))
     if not total > 0:
         raise ConfigError("operating point weights must not all be zero")
-    df = pd.DataFrame({"speed_rpm": speed.astype(float), "torque_nm": torque.astype(float),
-                       "weight": weight.astype(float) / total})
+    df = pd.DataFrame(
+        {
+            "speed_rpm": speed.astype(float),
+            "torque_nm": torque.astype(float),
+            "weight": weight.astype(float) / total,
+        }
+    )
     df.insert(0, "op_id", np.arange(len(df), dtype=int))
     return df
 
@@ -43,24 +48,30 @@ def explicit_points(points: Iterable[Mapping[str, float]]) -> pd.DataFrame:
         try:
             s, t, w = float(p["speed_rpm"]), float(p["torque_nm"]), float(p.get("weight", 1.0))
         except (KeyError, TypeError, ValueError) as exc:
-            problems.append(f"operating_points[{i}]: needs numeric speed_rpm and torque_nm "
-                            f"({exc})")
+            problems.append(f"operating_points[{i}]: needs numeric speed_rpm and torque_nm ({exc})")
             continue
         if not (np.isfinite([s, t, w]).all() and s > 0 and w >= 0):
-            problems.append(f"operating_points[{i}]: speed_rpm must be > 0, weight >= 0, all "
-                            "finite")
+            problems.append(
+                f"operating_points[{i}]: speed_rpm must be > 0, weight >= 0, all finite"
+            )
         speed.append(s)
         torque.append(t)
         weight.append(w)
     seen: dict[tuple[float, float], int] = {}
     for i, key in enumerate(zip(speed, torque, strict=True)):
         if key in seen:
-            problems.append(f"operating_points[{i}]: duplicate of operating_points[{seen[key]}] "
-                            f"({key[0]:g} rpm, {key[1]:g} Nm)")
+            problems.append(
+                f"operating_points[{i}]: duplicate of operating_points[{seen[key]}] "
+                f"({key[0]:g} rpm, {key[1]:g} Nm)"
+            )
         seen.setdefault(key, i)
     if problems:
-        raise ConfigError(problems[0] if len(problems) == 1 else
-                          f"{len(problems)} problems in the operating points", problems=problems)
+        raise ConfigError(
+            problems[0]
+            if len(problems) == 1
+            else f"{len(problems)} problems in the operating points",
+            problems=problems,
+        )
     return _finish(np.array(speed), np.array(torque), np.array(weight))
 
 
@@ -91,10 +102,18 @@ def _kmeans_pp(x: np.ndarray, w: np.ndarray, k: int, rng: np.random.Generator) -
     return np.array(centres)
 
 
-def cycle_points(time_s: Sequence[float], speed_rpm: Sequence[float],
-                 torque_nm: Sequence[float], k: int, *, min_torque_nm: float = 0.0,
-                 min_speed_rpm: float = 0.0, seed: int = 0, n_init: int = 4,
-                 max_iter: int = 100) -> pd.DataFrame:
+def cycle_points(
+    time_s: Sequence[float],
+    speed_rpm: Sequence[float],
+    torque_nm: Sequence[float],
+    k: int,
+    *,
+    min_torque_nm: float = 0.0,
+    min_speed_rpm: float = 0.0,
+    seed: int = 0,
+    n_init: int = 4,
+    max_iter: int = 100,
+) -> pd.DataFrame:
     """Cluster a speed/torque time series into ``k`` operating points weighted by dwell time.
 
     Each sample is weighted with the time it represents (forward difference of ``time_s``);
@@ -131,8 +150,9 @@ def cycle_points(time_s: Sequence[float], speed_rpm: Sequence[float],
     s = np.asarray(speed_rpm, dtype=float)
     q = np.asarray(torque_nm, dtype=float)
     if not (t.shape == s.shape == q.shape) or t.ndim != 1:
-        raise PlanError(f"cycle series lengths differ: time {t.shape}, speed {s.shape}, "
-                        f"torque {q.shape}")
+        raise PlanError(
+            f"cycle series lengths differ: time {t.shape}, speed {s.shape}, torque {q.shape}"
+        )
     if k < 1:
         raise ConfigError(f"operating_cycle.points must be >= 1, got {k}")
     if t.size < 2:
@@ -141,15 +161,18 @@ def cycle_points(time_s: Sequence[float], speed_rpm: Sequence[float],
         raise PlanError("cycle series contains NaN or infinite values")
     dt = np.diff(t)
     if (dt <= 0).any():
-        raise PlanError(f"cycle time is not strictly increasing at sample "
-                        f"{int(np.argmax(dt <= 0)) + 1}")
+        raise PlanError(
+            f"cycle time is not strictly increasing at sample {int(np.argmax(dt <= 0)) + 1}"
+        )
     w = np.append(dt, dt[-1])
     keep = (q >= min_torque_nm) & (s >= min_speed_rpm)
     s, q, w = s[keep], q[keep], w[keep]
     distinct = len(np.unique(np.column_stack([s, q]), axis=0)) if s.size else 0
     if distinct < k:
-        raise PlanError(f"the cycle has only {distinct} distinct samples at torque >= "
-                        f"{min_torque_nm:g} Nm; cannot make {k} operating points")
+        raise PlanError(
+            f"the cycle has only {distinct} distinct samples at torque >= "
+            f"{min_torque_nm:g} Nm; cannot make {k} operating points"
+        )
     lo = np.array([s.min(), q.min()])
     span = np.maximum(np.array([s.max(), q.max()]) - lo, 1e-12)
     x = (np.column_stack([s, q]) - lo) / span
@@ -161,8 +184,9 @@ def cycle_points(time_s: Sequence[float], speed_rpm: Sequence[float],
             d2 = ((x[:, None, :] - c[None, :, :]) ** 2).sum(axis=2)
             lab = np.argmin(d2, axis=1)
             mass = np.bincount(lab, weights=w, minlength=k)
-            new = np.column_stack([np.bincount(lab, weights=w * x[:, j], minlength=k)
-                                   for j in range(2)])
+            new = np.column_stack(
+                [np.bincount(lab, weights=w * x[:, j], minlength=k) for j in range(2)]
+            )
             empty = mass <= 0
             new[~empty] /= mass[~empty, None]
             if empty.any():  # re-seed empty clusters at the worst-served samples
@@ -202,8 +226,7 @@ def normalise(ops: pd.DataFrame) -> pd.DataFrame:
     w = ops["weight"].to_numpy(dtype=float) if "weight" in ops.columns else np.ones(len(ops))
     if len(ops) == 0:
         raise ConfigError("no operating points given")
-    df = _finish(ops["speed_rpm"].to_numpy(dtype=float), ops["torque_nm"].to_numpy(dtype=float),
-                 w)
+    df = _finish(ops["speed_rpm"].to_numpy(dtype=float), ops["torque_nm"].to_numpy(dtype=float), w)
     if "op_id" in ops.columns:
         ids = ops["op_id"].to_numpy()
         if len(set(ids.tolist())) != len(ids):

@@ -19,8 +19,7 @@ from plant.errors import PlanError
 log = logging.getLogger(__name__)
 
 
-def model_terms(k: int, order: int, max_degree: Sequence[int | None] | None = None
-                ) -> np.ndarray:
+def model_terms(k: int, order: int, max_degree: Sequence[int | None] | None = None) -> np.ndarray:
     """Exponent table of a full polynomial of total degree ``order`` in ``k`` variables.
 
     Parameters
@@ -78,8 +77,9 @@ def _quad(f: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.sum((f @ a) * f, axis=1)
 
 
-def _greedy_start(fc: np.ndarray, n: int, m0: np.ndarray, rng: np.random.Generator,
-                  jitter: bool) -> np.ndarray:
+def _greedy_start(
+    fc: np.ndarray, n: int, m0: np.ndarray, rng: np.random.Generator, jitter: bool
+) -> np.ndarray:
     """Sequential D-optimal start: add the candidate of largest prediction variance."""
     p = fc.shape[1]
     ridge = 1e-6 * max(1.0, float(np.trace(m0)) / p) * np.eye(p)
@@ -100,9 +100,18 @@ def _greedy_start(fc: np.ndarray, n: int, m0: np.ndarray, rng: np.random.Generat
     return chosen
 
 
-def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray | None = None,
-             moments: np.ndarray | None = None, starts: int = 2, max_iter: int = 500,
-             replicates: bool = True, seed: int | np.random.Generator = 0) -> ExchangeResult:
+def exchange(
+    fc: np.ndarray,
+    n: int,
+    *,
+    criterion: str = "D",
+    fixed: np.ndarray | None = None,
+    moments: np.ndarray | None = None,
+    starts: int = 2,
+    max_iter: int = 500,
+    replicates: bool = True,
+    seed: int | np.random.Generator = 0,
+) -> ExchangeResult:
     """Select ``n`` rows of a candidate model matrix by Fedorov exchange.
 
     Parameters
@@ -140,8 +149,10 @@ def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray 
     m_fixed = np.zeros((p, p)) if fixed is None or len(fixed) == 0 else fixed.T @ fixed
     n_fixed = 0 if fixed is None else len(fixed)
     if n + n_fixed < p:
-        raise PlanError(f"{n + n_fixed} points cannot support a model with {p} parameters: "
-                        f"at least {p} points are needed")
+        raise PlanError(
+            f"{n + n_fixed} points cannot support a model with {p} parameters: "
+            f"at least {p} points are needed"
+        )
     if not replicates and n > big_n:
         raise PlanError(f"{n} distinct points requested from only {big_n} candidates")
     w = moments if moments is not None else (fc.T @ fc) / big_n
@@ -153,9 +164,11 @@ def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray 
             idx = _dedupe_start(idx, big_n, rng)
         m = m_fixed + fc[idx].T @ fc[idx]
         if np.linalg.matrix_rank(m) < p:
-            raise PlanError(f"the candidate set cannot support the {p}-parameter model "
-                            "(singular information matrix); lower the model order or relax "
-                            "the constraints")
+            raise PlanError(
+                f"the candidate set cannot support the {p}-parameter model "
+                "(singular information matrix); lower the model order or relax "
+                "the constraints"
+            )
         it = 0
         for it in range(1, max_iter + 1):  # noqa: B007 - reported
             a = _inv(m)
@@ -165,7 +178,7 @@ def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray 
             d_ij = fd @ fa.T
             d_ii = _quad(fd, a)
             if crit == "D":
-                gain = (1.0 + d_jj[None, :]) * (1.0 - d_ii[:, None]) + d_ij ** 2 - 1.0
+                gain = (1.0 + d_jj[None, :]) * (1.0 - d_ii[:, None]) + d_ij**2 - 1.0
             else:
                 b = a @ w @ a
                 fb = fc @ b
@@ -174,10 +187,12 @@ def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray 
                 b_ii = _quad(fd, b)
                 a_j = 1.0 + d_jj[None, :]
                 c = d_ij / a_j
-                denom = 1.0 - d_ii[:, None] + d_ij ** 2 / a_j
+                denom = 1.0 - d_ii[:, None] + d_ij**2 / a_j
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    delta = (-b_jj[None, :] / a_j
-                             + (b_ii[:, None] - 2 * c * b_ij + c ** 2 * b_jj[None, :]) / denom)
+                    delta = (
+                        -b_jj[None, :] / a_j
+                        + (b_ii[:, None] - 2 * c * b_ij + c**2 * b_jj[None, :]) / denom
+                    )
                 delta = np.where(denom > 1e-10, delta, np.inf)
                 gain = -delta / max(float(np.trace(a @ w)), 1e-300)
             if not replicates:
@@ -190,10 +205,12 @@ def exchange(fc: np.ndarray, n: int, *, criterion: str = "D", fixed: np.ndarray 
             m = m + np.outer(fc[j], fc[j]) - np.outer(fc[idx[i]], fc[idx[i]])
             idx = idx.copy()
             idx[i] = j
-        value = (float(np.linalg.slogdet(m)[1]) if crit == "D"
-                 else float(np.trace(np.linalg.solve(m, w))))
-        better = best is None or (value > best.criterion if crit == "D"
-                                  else value < best.criterion)
+        value = (
+            float(np.linalg.slogdet(m)[1])
+            if crit == "D"
+            else float(np.trace(np.linalg.solve(m, w)))
+        )
+        better = best is None or (value > best.criterion if crit == "D" else value < best.criterion)
         if better:
             best = ExchangeResult(indices=idx, criterion=value, iterations=it)
     return best  # type: ignore[return-value]
@@ -226,7 +243,7 @@ def min_dist_to(a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
         return np.full(len(a), np.inf)
     out = np.empty(len(a))
     for s in range(0, len(a), chunk):
-        out[s:s + chunk] = np.sqrt(sq_dist(a[s:s + chunk], b).min(axis=1))
+        out[s : s + chunk] = np.sqrt(sq_dist(a[s : s + chunk], b).min(axis=1))
     return out
 
 
@@ -240,8 +257,14 @@ def min_distance(x: np.ndarray) -> float:
     return float(np.sqrt(d2.min()))
 
 
-def maximin_select(cand: np.ndarray, n: int, *, fixed: np.ndarray | None = None,
-                   max_iter: int = 1000, seed: int | np.random.Generator = 0) -> np.ndarray:
+def maximin_select(
+    cand: np.ndarray,
+    n: int,
+    *,
+    fixed: np.ndarray | None = None,
+    max_iter: int = 1000,
+    seed: int | np.random.Generator = 0,
+) -> np.ndarray:
     """Choose ``n`` candidate rows that maximise the minimum distance (to each other and to
     ``fixed``): greedy farthest-point start, then exchange of the closest pair's points.
 
@@ -311,9 +334,14 @@ def _inv_pow(d2: np.ndarray, scale: float, h: int) -> np.ndarray:
     return out
 
 
-def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 32.0,
-                 partners: int | None = None, seed: int | np.random.Generator = 0
-                 ) -> np.ndarray:
+def optimise_lhs(
+    x0: np.ndarray,
+    *,
+    iterations: int | None = None,
+    p: float = 32.0,
+    partners: int | None = None,
+    seed: int | np.random.Generator = 0,
+) -> np.ndarray:
     """Improve a Latin hypercube (values in 0..1) for maximin by within-column swaps.
 
     Minimises the Morris-Mitchell criterion ``phi_p = sum(d_ij^-p)``: each step takes a point
@@ -359,7 +387,7 @@ def optimise_lhs(x0: np.ndarray, *, iterations: int | None = None, p: float = 32
         done = False
         for a in rows:
             if s_n == n - 1:
-                bb = np.r_[0:a, a + 1:n]
+                bb = np.r_[0:a, a + 1 : n]
             else:
                 bb = rng.choice(n - 1, s_n, replace=False)
                 bb = bb + (bb >= a)

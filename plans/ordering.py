@@ -70,12 +70,13 @@ def tour(x: np.ndarray, *, start: int | None = None, max_passes: int = 1000) -> 
         if not gain[k] > 1e-12:
             break
         i, j = ii[k], jj[k]
-        p[i:j + 1] = p[i:j + 1][::-1].copy()
+        p[i : j + 1] = p[i : j + 1][::-1].copy()
     return p
 
 
-def order_points(points: pd.DataFrame, coded: np.ndarray,
-                 operating_points: pd.DataFrame, *, start_order: int = 0) -> np.ndarray:
+def order_points(
+    points: pd.DataFrame, coded: np.ndarray, operating_points: pd.DataFrame, *, start_order: int = 0
+) -> np.ndarray:
     """Run order for ``points`` (one entry per row, starting at ``start_order``).
 
     Operating points are visited along a short tour over speed and torque (scaled to their
@@ -87,8 +88,15 @@ def order_points(points: pd.DataFrame, coded: np.ndarray,
     extra = sorted(set(points["op_id"]) - set(ops.index))
     if extra:
         used += extra
-    op_xy = np.array([[ops.loc[o, "speed_rpm"], ops.loc[o, "torque_nm"]] if o in ops.index
-                      else [np.inf, np.inf] for o in used], dtype=float)
+    op_xy = np.array(
+        [
+            [ops.loc[o, "speed_rpm"], ops.loc[o, "torque_nm"]]
+            if o in ops.index
+            else [np.inf, np.inf]
+            for o in used
+        ],
+        dtype=float,
+    )
     finite = np.isfinite(op_xy).all(axis=1)
     if finite.sum() > 1:
         xy = op_xy[finite]

@@ -54,8 +54,9 @@ class Plan:
     points: pd.DataFrame
     factors: list[Factor]
     meta: dict[str, Any] = field(default_factory=dict)
-    operating_points: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(
-        columns=["op_id", "speed_rpm", "torque_nm", "weight"]))
+    operating_points: pd.DataFrame = field(
+        default_factory=lambda: pd.DataFrame(columns=["op_id", "speed_rpm", "torque_nm", "weight"])
+    )
     constraints: list[Constraint] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -67,8 +68,7 @@ class Plan:
         if self.points["point_id"].duplicated().any():
             dup = self.points.loc[self.points["point_id"].duplicated(), "point_id"].tolist()
             raise PlanError(f"plan point_id values repeat: {dup[:10]}")
-        self.points = self.points[want].sort_values("order", kind="stable").reset_index(
-            drop=True)
+        self.points = self.points[want].sort_values("order", kind="stable").reset_index(drop=True)
 
     @property
     def factor_names(self) -> list[str]:

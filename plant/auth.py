@@ -52,8 +52,10 @@ def load_key(path: str | Path) -> bytes:
     except UnicodeDecodeError:
         key = raw
     if len(key) < MIN_KEY_BYTES:
-        raise ConfigError(f"key file {str(p)!r}: key has {len(key)} bytes, at least "
-                          f"{MIN_KEY_BYTES} needed", key="key")
+        raise ConfigError(
+            f"key file {str(p)!r}: key has {len(key)} bytes, at least {MIN_KEY_BYTES} needed",
+            key="key",
+        )
     return key
 
 
@@ -119,8 +121,9 @@ class Verifier:
             raise FrameError("auth", "command is not authenticated")
         if frame.session not in self._sessions:
             raise FrameError("auth", "unknown session")
-        expected = compute_mac(self._key, frame.session, frame.counter, int(frame.data_id),
-                               frame.payload)
+        expected = compute_mac(
+            self._key, frame.session, frame.counter, int(frame.data_id), frame.payload
+        )
         if not hmac.compare_digest(expected, frame.mac):
             raise FrameError("auth", "bad MAC")
         last = self._sessions[frame.session]

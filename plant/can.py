@@ -83,13 +83,20 @@ SLOW_MS = 100
 SLOW_MEASUREMENTS = frozenset({"PLANT_THERMAL"})
 
 Sender = Literal["PLANT", "BENCH"]
-Kind = Literal["measurement", "cycle", "time", "status", "info", "reply", "heartbeat",
-               "command", "setpoint"]
+Kind = Literal[
+    "measurement", "cycle", "time", "status", "info", "reply", "heartbeat", "command", "setpoint"
+]
 
 #: Codes of ``BENCH_COMMAND.command``; ``arg`` is: ``reset`` 1 = also reset the simulation,
 #: ``step`` the number of steps, ``set`` the mask of staged frames, ``subscribe`` 1 = on.
 COMMANDS: Mapping[str, int] = {
-    "hello": 1, "arm": 2, "disarm": 3, "reset": 4, "step": 5, "status": 6, "set": 7,
+    "hello": 1,
+    "arm": 2,
+    "disarm": 3,
+    "reset": 4,
+    "step": 5,
+    "status": 6,
+    "set": 7,
     "subscribe": 8,
 }
 COMMAND_NAMES: Mapping[int, str] = {v: k for k, v in COMMANDS.items()}
@@ -232,33 +239,66 @@ class Frame:
 # Layout derivation
 # ---------------------------------------------------------------------------------------
 
+
 def _dict_field(sig: sigdict.Signal, start: int) -> FieldDef:
     return FieldDef(
-        name=sig.name, start=start, length=sig.can_bits, scale=sig.resolution,
-        offset=sig.low, minimum=sig.low, maximum=sig.high, unit=sig.unit,
-        comment=sig.description, signal=sig.name, nullable=True,
+        name=sig.name,
+        start=start,
+        length=sig.can_bits,
+        scale=sig.resolution,
+        offset=sig.low,
+        minimum=sig.low,
+        maximum=sig.high,
+        unit=sig.unit,
+        comment=sig.description,
+        signal=sig.name,
+        nullable=True,
     )
 
 
 def _like(name: str, start: int, sig_name: str, comment: str) -> FieldDef:
     """A non-dictionary field with the scaling of a dictionary signal."""
     s = sigdict.get(sig_name)
-    return FieldDef(name=name, start=start, length=s.can_bits, scale=s.resolution,
-                    offset=s.low, minimum=s.low, maximum=s.high, unit=s.unit,
-                    comment=comment)
+    return FieldDef(
+        name=name,
+        start=start,
+        length=s.can_bits,
+        scale=s.resolution,
+        offset=s.low,
+        minimum=s.low,
+        maximum=s.high,
+        unit=s.unit,
+        comment=comment,
+    )
 
 
 def _flag(name: str, start: int, comment: str) -> FieldDef:
     return FieldDef(name=name, start=start, length=1, comment=comment)
 
 
-def _uint(name: str, start: int, length: int, comment: str, *, scale: float = 1.0,
-          unit: str = "", choices: Mapping[int, str] | None = None,
-          nullable: bool = False) -> FieldDef:
+def _uint(
+    name: str,
+    start: int,
+    length: int,
+    comment: str,
+    *,
+    scale: float = 1.0,
+    unit: str = "",
+    choices: Mapping[int, str] | None = None,
+    nullable: bool = False,
+) -> FieldDef:
     raw_max = (1 << length) - 1 - (1 if nullable else 0)
-    return FieldDef(name=name, start=start, length=length, scale=scale,
-                    maximum=raw_max * scale, unit=unit, comment=comment, choices=choices,
-                    nullable=nullable)
+    return FieldDef(
+        name=name,
+        start=start,
+        length=length,
+        scale=scale,
+        maximum=raw_max * scale,
+        unit=unit,
+        comment=comment,
+        choices=choices,
+        nullable=nullable,
+    )
 
 
 class _Packer:
@@ -274,8 +314,9 @@ class _Packer:
     def add(self, make: Any, *args: Any, **kw: Any) -> None:
         f = make(*args[:1], self.pos, *args[1:], **kw)
         if f.length > self.room():
-            raise ConfigError(f"CAN layout: field {f.name!r} does not fit into the message",
-                              key=f.name)
+            raise ConfigError(
+                f"CAN layout: field {f.name!r} does not fit into the message", key=f.name
+            )
         self.fields.append(f)
         self.pos += f.length
 
@@ -294,8 +335,9 @@ def _split(group: str, sigs: Sequence[sigdict.Signal]) -> list[tuple[str, list[F
     pos = HEADER_BITS
     for s in sigs:
         if s.can_bits > DLC * 8 - HEADER_BITS:
-            raise ConfigError(f"signal {s.name!r} needs {s.can_bits} bits, more than a frame",
-                              key=s.name)
+            raise ConfigError(
+                f"signal {s.name!r} needs {s.can_bits} bits, more than a frame", key=s.name
+            )
         if pos + s.can_bits > DLC * 8:
             parts.append(cur)
             cur, pos = [], HEADER_BITS
@@ -309,7 +351,11 @@ def _split(group: str, sigs: Sequence[sigdict.Signal]) -> list[tuple[str, list[F
 
 #: Set-point staging messages in mask-bit order.
 SETPOINT_MESSAGES: tuple[str, ...] = (
-    "BENCH_DYNO", "PLANT_DEMAND", "BENCH_OVERRIDE_1", "BENCH_OVERRIDE_2", "BENCH_COUPLING",
+    "BENCH_DYNO",
+    "PLANT_DEMAND",
+    "BENCH_OVERRIDE_1",
+    "BENCH_OVERRIDE_2",
+    "BENCH_COUPLING",
 )
 
 
@@ -318,25 +364,65 @@ def _command_messages() -> list[MessageDef]:
     p = _Packer()
     p = _Packer(16)
     p.add(_uint, "request", 8, "Request number; 0 = no reply wanted")
-    msgs.append(MessageDef("BENCH_HEARTBEAT", 0x100, "BENCH", "heartbeat", 50, tuple(p.fields),
-                           "Heartbeat of the automation system (feeds the plant's watchdog)"))
+    msgs.append(
+        MessageDef(
+            "BENCH_HEARTBEAT",
+            0x100,
+            "BENCH",
+            "heartbeat",
+            50,
+            tuple(p.fields),
+            "Heartbeat of the automation system (feeds the plant's watchdog)",
+        )
+    )
     p = _Packer(16)
     p.add(_uint, "command", 8, "Command code", choices=COMMAND_NAMES)
     p.add(_uint, "request", 8, "Request number, echoed in PLANT_REPLY; txn for 'set'")
-    p.add(_uint, "arg", 32, "Argument: 'step': steps (bits 0..23) and mask of staged "
-          "set-point frames (bits 24..28); 'set': mask of staged frames")
-    msgs.append(MessageDef("BENCH_COMMAND", 0x101, "BENCH", "command", None, tuple(p.fields),
-                           "Command to the plant: arm, disarm, reset, step, status, set"))
+    p.add(
+        _uint,
+        "arg",
+        32,
+        "Argument: 'step': steps (bits 0..23) and mask of staged "
+        "set-point frames (bits 24..28); 'set': mask of staged frames",
+    )
+    msgs.append(
+        MessageDef(
+            "BENCH_COMMAND",
+            0x101,
+            "BENCH",
+            "command",
+            None,
+            tuple(p.fields),
+            "Command to the plant: arm, disarm, reset, step, status, set",
+        )
+    )
 
     first = HEADER_BITS + TXN_BITS
     p = _Packer(first)
     p.add(_uint, "dyno_mode", 3, "Dyno mode (0 keeps the current one)", choices=DYNO_MODE_NAMES)
     p.add(_flag, "dyno_value_valid", "dyno_value is given")
-    p.add(FieldDef, "dyno_value", 17, scale=0.1, offset=-1000.0, minimum=-1000.0,
-          maximum=8000.0, unit="rpm/Nm",
-          comment="Dyno set-point: speed in rpm (speed mode) or load torque in Nm (torque mode)")
-    msgs.append(MessageDef("BENCH_DYNO", 0x110, "BENCH", "setpoint", None, tuple(p.fields),
-                           "Set-point frame: dyno mode and value"))
+    p.add(
+        FieldDef,
+        "dyno_value",
+        17,
+        scale=0.1,
+        offset=-1000.0,
+        minimum=-1000.0,
+        maximum=8000.0,
+        unit="rpm/Nm",
+        comment="Dyno set-point: speed in rpm (speed mode) or load torque in Nm (torque mode)",
+    )
+    msgs.append(
+        MessageDef(
+            "BENCH_DYNO",
+            0x110,
+            "BENCH",
+            "setpoint",
+            None,
+            tuple(p.fields),
+            "Set-point frame: dyno mode and value",
+        )
+    )
 
     p = _Packer(first)
     p.add(_flag, "pedal_pct_valid", "pedal_pct is given")
@@ -347,9 +433,18 @@ def _command_messages() -> list[MessageDef]:
     p.add(_like, "torque_demand_nm", "torque_nm", "Engine torque demand to the ECU")
     p.add(_flag, "vehicle_speed_demand_kmh_valid", "vehicle_speed_demand_kmh is given")
     p.add(_like, "vehicle_speed_demand_kmh", "vehicle_kmh", "Vehicle speed demand (driver)")
-    msgs.append(MessageDef("PLANT_DEMAND", 0x111, "BENCH", "setpoint", None, tuple(p.fields),
-                           "Set-point frame: pedal, torque and vehicle speed demands",
-                           group="PLANT_DEMAND"))
+    msgs.append(
+        MessageDef(
+            "PLANT_DEMAND",
+            0x111,
+            "BENCH",
+            "setpoint",
+            None,
+            tuple(p.fields),
+            "Set-point frame: pedal, torque and vehicle speed demands",
+            group="PLANT_DEMAND",
+        )
+    )
 
     for name, fid, factors, clear in (
         ("BENCH_OVERRIDE_1", 0x112, ("fuel_mg", "soi_deg", "rail_bar"), False),
@@ -362,16 +457,34 @@ def _command_messages() -> list[MessageDef]:
         if clear:
             for fac in sigdict.FACTORS:
                 p.add(_flag, f"clear_{fac}", f"release the override of {fac}")
-        msgs.append(MessageDef(name, fid, "BENCH", "setpoint", None, tuple(p.fields),
-                               "Set-point frame: ECU calibration factor overrides"))
+        msgs.append(
+            MessageDef(
+                name,
+                fid,
+                "BENCH",
+                "setpoint",
+                None,
+                tuple(p.fields),
+                "Set-point frame: ECU calibration factor overrides",
+            )
+        )
 
     p = _Packer(first)
     p.add(_flag, "engine_speed_rpm_valid", "engine_speed_rpm is given")
     p.add(_like, "engine_speed_rpm", "speed_rpm", "Coupled engine speed (split operation)")
     p.add(_flag, "engine_torque_nm_valid", "engine_torque_nm is given")
     p.add(_like, "engine_torque_nm", "torque_nm", "Coupled engine torque (split operation)")
-    msgs.append(MessageDef("BENCH_COUPLING", 0x114, "BENCH", "setpoint", None, tuple(p.fields),
-                           "Set-point frame: engine speed and torque of a coupled engine"))
+    msgs.append(
+        MessageDef(
+            "BENCH_COUPLING",
+            0x114,
+            "BENCH",
+            "setpoint",
+            None,
+            tuple(p.fields),
+            "Set-point frame: engine speed and torque of a coupled engine",
+        )
+    )
     return msgs
 
 
@@ -381,30 +494,67 @@ def _plant_messages() -> list[MessageDef]:
     p.add(_uint, "request", 8, "Request number of the command answered")
     p.add(_uint, "command", 8, "Command code answered", choices=COMMAND_NAMES)
     p.add(_uint, "code", 8, "Result code (0 = ok)", choices=REPLY_NAMES)
-    p.add(_uint, "state", 2, "State after the command (3 = not given)",
-          choices={**STATE_NAMES, 3: "not_given"})
-    p.add(_uint, "detail", 26, "Detail: revision after 'set'; missing staged frames mask when "
-          "'set' is incomplete (code bad_request); step number after 'step'")
-    msgs.append(MessageDef("PLANT_REPLY", 0x180, "PLANT", "reply", None, tuple(p.fields),
-                           "Answer to a BENCH_COMMAND"))
+    p.add(
+        _uint,
+        "state",
+        2,
+        "State after the command (3 = not given)",
+        choices={**STATE_NAMES, 3: "not_given"},
+    )
+    p.add(
+        _uint,
+        "detail",
+        26,
+        "Detail: revision after 'set'; missing staged frames mask when "
+        "'set' is incomplete (code bad_request); step number after 'step'",
+    )
+    msgs.append(
+        MessageDef(
+            "PLANT_REPLY",
+            0x180,
+            "PLANT",
+            "reply",
+            None,
+            tuple(p.fields),
+            "Answer to a BENCH_COMMAND",
+        )
+    )
     p = _Packer()
     p.add(_uint, "state", 2, "State machine", choices=STATE_NAMES)
     p.add(_flag, "safe", "plant in its safe state")
     p.add(_flag, "watchdog_armed", "watchdog armed")
     p.add(_flag, "watchdog_tripped", "watchdog tripped (latched until reset)")
-    p.add(_uint, "watchdog_trips", 8, "Watchdog trips since start (saturating)",
-          nullable=True)
+    p.add(_uint, "watchdog_trips", 8, "Watchdog trips since start (saturating)", nullable=True)
     p.add(_uint, "revision", 16, "Input revision (wraps)")
     p.add(_uint, "overruns", 16, "Real-time overruns (saturating)", nullable=True)
-    msgs.append(MessageDef("PLANT_STATUS_1", 0x181, "PLANT", "status", SLOW_MS,
-                           tuple(p.fields), "Plant status: state machine, watchdog, pacing"))
+    msgs.append(
+        MessageDef(
+            "PLANT_STATUS_1",
+            0x181,
+            "PLANT",
+            "status",
+            SLOW_MS,
+            tuple(p.fields),
+            "Plant status: state machine, watchdog, pacing",
+        )
+    )
     p = _Packer()
     for s in sigdict.SIGNALS:
         p.add(_flag, f"limit_{s.name}", f"{s.name} outside its range in the last sample")
-    p.add(_uint, "lateness_p99_us", 16, "Pacing lateness p99 (saturating)", unit="us",
-          nullable=True)
-    msgs.append(MessageDef("PLANT_STATUS_2", 0x182, "PLANT", "status", SLOW_MS,
-                           tuple(p.fields), "Plant status: limit flags, pacing lateness"))
+    p.add(
+        _uint, "lateness_p99_us", 16, "Pacing lateness p99 (saturating)", unit="us", nullable=True
+    )
+    msgs.append(
+        MessageDef(
+            "PLANT_STATUS_2",
+            0x182,
+            "PLANT",
+            "status",
+            SLOW_MS,
+            tuple(p.fields),
+            "Plant status: limit flags, pacing lateness",
+        )
+    )
     p = _Packer()
     p.add(_uint, "clock", 2, "Clock mode", choices=dict(enumerate(CLOCKS)))
     p.add(_uint, "part", 2, "Plant part served", choices=dict(enumerate(PARTS)))
@@ -412,26 +562,63 @@ def _plant_messages() -> list[MessageDef]:
     p.add(_uint, "stream_hz", 14, "Stream rate", scale=0.1, unit="Hz")
     p.add(_uint, "watchdog_ms", 9, "Watchdog timeout", scale=10.0, unit="ms")
     p.add(_uint, "max_speedup", 9, "Fast clock: speed-up cap (0 = none)", scale=0.5)
-    msgs.append(MessageDef("PLANT_INFO", 0x183, "PLANT", "info", None, tuple(p.fields),
-                           "Server description, sent before the reply to 'hello'"))
+    msgs.append(
+        MessageDef(
+            "PLANT_INFO",
+            0x183,
+            "PLANT",
+            "info",
+            None,
+            tuple(p.fields),
+            "Server description, sent before the reply to 'hello'",
+        )
+    )
     fid = 0x200
     for group, sigs in _measurement_groups():
         cycle = SLOW_MS if group in SLOW_MEASUREMENTS else FAST_MS
         for name, fields in _split(group, sigs):
-            msgs.append(MessageDef(name, fid, "PLANT", "measurement", cycle, tuple(fields),
-                                   f"Measurements ({group})", group=group))
+            msgs.append(
+                MessageDef(
+                    name,
+                    fid,
+                    "PLANT",
+                    "measurement",
+                    cycle,
+                    tuple(fields),
+                    f"Measurements ({group})",
+                    group=group,
+                )
+            )
             fid += 1
     p = _Packer()
     p.add(_uint, "step", 32, "Base steps since the start or the last simulation reset (wraps)")
     p.add(_uint, "revision", 16, "Input revision: +1 per applied set-point (wraps)")
-    msgs.append(MessageDef("PLANT_CYCLE", 0x2F0, "PLANT", "cycle", FAST_MS, tuple(p.fields),
-                           "Step and input revision of the stream cycle (sent before PLANT_TIME)"))
+    msgs.append(
+        MessageDef(
+            "PLANT_CYCLE",
+            0x2F0,
+            "PLANT",
+            "cycle",
+            FAST_MS,
+            tuple(p.fields),
+            "Step and input revision of the stream cycle (sent before PLANT_TIME)",
+        )
+    )
     p = _Packer()
     p.add(_uint, "time_s", 40, "Simulation time", scale=1e-6, unit="s")
     p.add(_uint, "state", 2, "State machine", choices=STATE_NAMES)
     p.add(_flag, "safe", "plant in its safe state")
-    msgs.append(MessageDef("PLANT_TIME", 0x2F1, "PLANT", "time", FAST_MS, tuple(p.fields),
-                           "Closes a stream cycle: the frames before it belong to this time"))
+    msgs.append(
+        MessageDef(
+            "PLANT_TIME",
+            0x2F1,
+            "PLANT",
+            "time",
+            FAST_MS,
+            tuple(p.fields),
+            "Closes a stream cycle: the frames before it belong to this time",
+        )
+    )
     return msgs
 
 
@@ -467,8 +654,10 @@ def message(name_or_id: str | int) -> MessageDef:
     try:
         return table[name_or_id]
     except KeyError:
-        raise ConfigError(f"unknown CAN message {name_or_id!r}; valid: "
-                          f"{', '.join(_by_name())}", key=str(name_or_id)) from None
+        raise ConfigError(
+            f"unknown CAN message {name_or_id!r}; valid: {', '.join(_by_name())}",
+            key=str(name_or_id),
+        ) from None
 
 
 def measurement_messages() -> tuple[MessageDef, ...]:
@@ -482,43 +671,67 @@ def signal_location(name: str) -> tuple[MessageDef, FieldDef]:
         f = m.field_index.get(name)
         if f is not None:
             return m, f
-    raise SignalError(f"signal {name!r} is not carried by a CAN measurement message",
-                      signal=name, valid=MEASURED_ON_CAN)
+    raise SignalError(
+        f"signal {name!r} is not carried by a CAN measurement message",
+        signal=name,
+        valid=MEASURED_ON_CAN,
+    )
 
 
-MEASURED_ON_CAN: tuple[str, ...] = tuple(s.name for s in sigdict.SIGNALS
-                                         if s.kind != "setpoint")
+MEASURED_ON_CAN: tuple[str, ...] = tuple(s.name for s in sigdict.SIGNALS if s.kind != "setpoint")
 
 
 # ---------------------------------------------------------------------------------------
 # DBC
 # ---------------------------------------------------------------------------------------
 
+
 def _can_signal(f: FieldDef) -> CanSignal:
     is_int = float(f.scale).is_integer() and float(f.offset).is_integer()
     scale: float = int(f.scale) if is_int else f.scale
     offset: float = int(f.offset) if is_int else f.offset
-    conv = BaseConversion.factory(scale=scale, offset=offset,
-                                  choices=dict(f.choices) if f.choices else None)
+    conv = BaseConversion.factory(
+        scale=scale, offset=offset, choices=dict(f.choices) if f.choices else None
+    )
     comment = f.comment
     if f.nullable:
         comment += f" (raw {f.raw_max} = not available)"
-    return CanSignal(name=f.name, start=f.start, length=f.length, byte_order="little_endian",
-                     is_signed=False, conversion=conv, minimum=f.minimum, maximum=f.maximum,
-                     unit=f.unit or None, comment=comment,
-                     receivers=["BENCH"] if f.signal else None)
+    return CanSignal(
+        name=f.name,
+        start=f.start,
+        length=f.length,
+        byte_order="little_endian",
+        is_signed=False,
+        conversion=conv,
+        minimum=f.minimum,
+        maximum=f.maximum,
+        unit=f.unit or None,
+        comment=comment,
+        receivers=["BENCH"] if f.signal else None,
+    )
 
 
 def _header(m: MessageDef) -> list[CanSignal]:
     out = [
-        CanSignal("e2e_crc", 0, 8, comment="CRC-8/SAE-J1850 over data id (= frame id, low "
-                  "byte then high byte) and bytes 1..7", minimum=0, maximum=255),
-        CanSignal("e2e_counter", 8, 4, comment="Alive counter 0..14 (15 invalid)",
-                  minimum=0, maximum=14),
+        CanSignal(
+            "e2e_crc",
+            0,
+            8,
+            comment="CRC-8/SAE-J1850 over data id (= frame id, low "
+            "byte then high byte) and bytes 1..7",
+            minimum=0,
+            maximum=255,
+        ),
+        CanSignal(
+            "e2e_counter", 8, 4, comment="Alive counter 0..14 (15 invalid)", minimum=0, maximum=14
+        ),
     ]
     if m.has_txn:
-        out.append(CanSignal("txn", 12, TXN_BITS, comment="Set-point transaction number",
-                             minimum=0, maximum=15))
+        out.append(
+            CanSignal(
+                "txn", 12, TXN_BITS, comment="Set-point transaction number", minimum=0, maximum=15
+            )
+        )
     return out
 
 
@@ -527,9 +740,16 @@ def _can_message(m: MessageDef) -> Message:
     sigs = _header(m) + [_can_signal(f) for f in m.fields]
     for s in sigs:
         s.receivers = [receiver]
-    return Message(frame_id=m.frame_id, name=m.name, length=DLC, signals=sigs,
-                   senders=[m.sender], cycle_time=m.cycle_ms, comment=m.comment,
-                   strict=True)
+    return Message(
+        frame_id=m.frame_id,
+        name=m.name,
+        length=DLC,
+        signals=sigs,
+        senders=[m.sender],
+        cycle_time=m.cycle_ms,
+        comment=m.comment,
+        strict=True,
+    )
 
 
 @functools.cache
@@ -537,8 +757,10 @@ def database() -> Database:
     """The cantools database of every plant message (built from :func:`layout`)."""
     return Database(
         messages=[_can_message(m) for m in layout()],
-        nodes=[Node("PLANT", comment="HIL plant server"),
-               Node("BENCH", comment="Automation system / PlantClient")],
+        nodes=[
+            Node("PLANT", comment="HIL plant server"),
+            Node("BENCH", comment="Automation system / PlantClient"),
+        ],
         version="hil-calibrate plant 1",
     )
 
@@ -569,6 +791,7 @@ def default_dbc_path() -> Path:
 # E2E and codec
 # ---------------------------------------------------------------------------------------
 
+
 @functools.cache
 def _crc_table() -> tuple[int, int, tuple[int, ...]]:
     """(init, final XOR, 256-entry table) of CRC-8/SAE-J1850, from the ``crc`` package.
@@ -578,9 +801,16 @@ def _crc_table() -> tuple[int, int, tuple[int, ...]]:
     (the calculator keeps its register in the object).
     """
     cfg = crc.Crc8.SAEJ1850.value
-    bare = crc.Calculator(crc.Configuration(width=8, polynomial=cfg.polynomial, init_value=0,
-                                            final_xor_value=0, reverse_input=False,
-                                            reverse_output=False))
+    bare = crc.Calculator(
+        crc.Configuration(
+            width=8,
+            polynomial=cfg.polynomial,
+            init_value=0,
+            final_xor_value=0,
+            reverse_input=False,
+            reverse_output=False,
+        )
+    )
     table = tuple(int(bare.checksum(bytes([i]))) for i in range(256))
     return int(cfg.init_value), int(cfg.final_xor_value), table
 
@@ -635,8 +865,11 @@ def encode(name: str, values: Mapping[str, float], *, counter: int, txn: int = 0
     index = m.field_index
     for key in values:
         if key not in index:
-            raise SignalError(f"CAN message {name} has no field {key!r}; valid: "
-                              f"{', '.join(index)}", signal=key, valid=index)
+            raise SignalError(
+                f"CAN message {name} has no field {key!r}; valid: {', '.join(index)}",
+                signal=key,
+                valid=index,
+            )
     raw: dict[str, int] = {"e2e_crc": 0, "e2e_counter": int(counter) % COUNTER_MODULO}
     if m.has_txn:
         raw["txn"] = int(txn) & 0xF
@@ -673,18 +906,20 @@ def check_frame(frame_id: int, data: bytes) -> MessageDef:
     """
     m = _by_id().get(frame_id)
     if m is None:
-        raise FrameError("unknown_id", f"CAN frame id 0x{frame_id:X} is not in the plant "
-                         "database", frame=bytes(data))
+        raise FrameError(
+            "unknown_id",
+            f"CAN frame id 0x{frame_id:X} is not in the plant database",
+            frame=bytes(data),
+        )
     if len(data) != DLC:
-        raise FrameError("dlc", f"CAN {m.name}: DLC {len(data)}, expected {DLC}",
-                         frame=bytes(data))
+        raise FrameError("dlc", f"CAN {m.name}: DLC {len(data)}, expected {DLC}", frame=bytes(data))
     want = e2e_crc(frame_id, bytes(data[1:]))
     if data[0] != want:
-        raise FrameError("crc", f"CAN {m.name}: CRC 0x{data[0]:02X}, expected 0x{want:02X}",
-                         frame=bytes(data))
+        raise FrameError(
+            "crc", f"CAN {m.name}: CRC 0x{data[0]:02X}, expected 0x{want:02X}", frame=bytes(data)
+        )
     if data[1] & 0x0F == 0x0F:
-        raise FrameError("counter", f"CAN {m.name}: alive counter 15 is invalid",
-                         frame=bytes(data))
+        raise FrameError("counter", f"CAN {m.name}: alive counter 15 is invalid", frame=bytes(data))
     return m
 
 
@@ -717,6 +952,7 @@ def decode(frame_id: int, data: bytes) -> Frame:
 # Receiver: sequence checks and counts
 # ---------------------------------------------------------------------------------------
 
+
 class E2EReceiver:
     """Check frames from one sender and count results by reason.
 
@@ -741,8 +977,9 @@ class E2EReceiver:
 
     def __init__(self, sender: Sender, *, max_delta: int = 2) -> None:
         if not 1 <= max_delta <= COUNTER_MODULO - 1:
-            raise ConfigError(f"max_delta must be 1..{COUNTER_MODULO - 1}, got {max_delta}",
-                              key="max_delta")
+            raise ConfigError(
+                f"max_delta must be 1..{COUNTER_MODULO - 1}, got {max_delta}", key="max_delta"
+            )
         self.sender = sender
         self.max_delta = max_delta
         self.counts: Counter[str] = Counter()
@@ -807,8 +1044,9 @@ class E2EReceiver:
                 else:
                     self.counts["wrong_sequence"] += 1
                     self._candidate[frame_id] = counter
-                    raise FrameError("wrong_sequence", f"CAN {m.name}: counter {counter} after "
-                                     f"{last}")
+                    raise FrameError(
+                        "wrong_sequence", f"CAN {m.name}: counter {counter} after {last}"
+                    )
             else:
                 lost = delta - 1
                 self.counts["ok"] += 1
@@ -817,8 +1055,7 @@ class E2EReceiver:
         self._last[frame_id] = counter
         self._candidate.pop(frame_id, None)
         if lost:
-            frame = Frame(frame.name, frame.frame_id, frame.counter, frame.txn, frame.values,
-                          lost)
+            frame = Frame(frame.name, frame.frame_id, frame.counter, frame.txn, frame.values, lost)
         return frame
 
 
@@ -839,8 +1076,10 @@ class AliveCounters:
 # Measurements and set-points <-> frames
 # ---------------------------------------------------------------------------------------
 
-def measurement_frames(values: Mapping[str, float], *, include_slow: bool = True
-                       ) -> list[tuple[str, dict[str, float]]]:
+
+def measurement_frames(
+    values: Mapping[str, float], *, include_slow: bool = True
+) -> list[tuple[str, dict[str, float]]]:
     """Split a measurement dict into (message, field values) pairs.
 
     Names not on CAN (``time_s`` and friends) are ignored; signals missing from ``values`` are
@@ -855,13 +1094,20 @@ def measurement_frames(values: Mapping[str, float], *, include_slow: bool = True
 
 
 _PLAIN_SETPOINTS = {
-    "pedal_pct": "PLANT_DEMAND", "torque_demand_nm": "PLANT_DEMAND",
-    "vehicle_speed_demand_kmh": "PLANT_DEMAND", "engine_speed_rpm": "BENCH_COUPLING",
+    "pedal_pct": "PLANT_DEMAND",
+    "torque_demand_nm": "PLANT_DEMAND",
+    "vehicle_speed_demand_kmh": "PLANT_DEMAND",
+    "engine_speed_rpm": "BENCH_COUPLING",
     "engine_torque_nm": "BENCH_COUPLING",
 }
 #: Keywords of :func:`setpoint_frames` (those of ``Plant.set_inputs``).
-SETPOINT_KEYWORDS: tuple[str, ...] = ("dyno_mode", "dyno_value", *_PLAIN_SETPOINTS,
-                                      "overrides", "clear_overrides")
+SETPOINT_KEYWORDS: tuple[str, ...] = (
+    "dyno_mode",
+    "dyno_value",
+    *_PLAIN_SETPOINTS,
+    "overrides",
+    "clear_overrides",
+)
 
 
 def _override_message(factor: str) -> str:
@@ -871,8 +1117,7 @@ def _override_message(factor: str) -> str:
     raise SignalError(f"{factor!r} is not a calibration factor", signal=factor)  # pragma: no cover
 
 
-def setpoint_frames(setpoints: Mapping[str, Any]) -> tuple[list[tuple[str, dict[str, float]]],
-                                                           int]:
+def setpoint_frames(setpoints: Mapping[str, Any]) -> tuple[list[tuple[str, dict[str, float]]], int]:
     """Turn ``Plant.set_inputs`` keywords into set-point frames.
 
     Parameters
@@ -902,35 +1147,46 @@ def setpoint_frames(setpoints: Mapping[str, Any]) -> tuple[list[tuple[str, dict[
             continue
         if key == "dyno_mode":
             if value not in DYNO_MODES or value == "keep":
-                raise SignalError(f"unknown dyno_mode {value!r}; valid: off, speed, torque, "
-                                  "vehicle", signal="dyno_mode")
+                raise SignalError(
+                    f"unknown dyno_mode {value!r}; valid: off, speed, torque, vehicle",
+                    signal="dyno_mode",
+                )
             staged.setdefault("BENCH_DYNO", {})["dyno_mode"] = DYNO_MODES[value]
         elif key == "dyno_value":
             _check_numbers({"dyno_value": value})
-            staged.setdefault("BENCH_DYNO", {}).update(dyno_value=float(value),
-                                                       dyno_value_valid=1)
+            staged.setdefault("BENCH_DYNO", {}).update(dyno_value=float(value), dyno_value_valid=1)
         elif key in _PLAIN_SETPOINTS:
             _check_numbers({key: value})
             staged.setdefault(_PLAIN_SETPOINTS[key], {}).update(
-                {key: float(value), f"{key}_valid": 1})
+                {key: float(value), f"{key}_valid": 1}
+            )
         elif key == "overrides":
             sigdict.check_values(value, allowed=sigdict.FACTORS)
             for fac, v in value.items():
                 staged.setdefault(_override_message(fac), {}).update(
-                    {fac: float(v), f"{fac}_valid": 1})
+                    {fac: float(v), f"{fac}_valid": 1}
+                )
         elif key == "clear_overrides":
-            names = sigdict.FACTORS if value is True else (
-                [value] if isinstance(value, str) else list(value))
+            names = (
+                sigdict.FACTORS
+                if value is True
+                else ([value] if isinstance(value, str) else list(value))
+            )
             for fac in names:
                 if fac not in sigdict.FACTORS:
-                    raise SignalError(f"unknown factor {fac!r} in clear_overrides; valid: "
-                                      f"{', '.join(sigdict.FACTORS)}", signal=fac,
-                                      valid=sigdict.FACTORS)
+                    raise SignalError(
+                        f"unknown factor {fac!r} in clear_overrides; valid: "
+                        f"{', '.join(sigdict.FACTORS)}",
+                        signal=fac,
+                        valid=sigdict.FACTORS,
+                    )
                 staged.setdefault("BENCH_OVERRIDE_2", {})[f"clear_{fac}"] = 1
         else:
-            raise SignalError(f"unknown set-point {key!r}; valid: "
-                              f"{', '.join(SETPOINT_KEYWORDS)}", signal=key,
-                              valid=SETPOINT_KEYWORDS)
+            raise SignalError(
+                f"unknown set-point {key!r}; valid: {', '.join(SETPOINT_KEYWORDS)}",
+                signal=key,
+                valid=SETPOINT_KEYWORDS,
+            )
     frames = [(n, staged[n]) for n in SETPOINT_MESSAGES if n in staged]
     mask = sum(1 << i for i, n in enumerate(SETPOINT_MESSAGES) if n in staged)
     return frames, mask
@@ -977,14 +1233,17 @@ def setpoint_from_frames(frames: Iterable[Frame]) -> dict[str, Any]:
 # Script entry: python -m plant.can --write-dbc plant/plant.dbc
 # ---------------------------------------------------------------------------------------
 
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Write or check the DBC file; returns the exit code."""
-    parser = argparse.ArgumentParser(prog="python -m plant.can",
-                                     description="Generate or check the plant's DBC file.")
+    parser = argparse.ArgumentParser(
+        prog="python -m plant.can", description="Generate or check the plant's DBC file."
+    )
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("--write-dbc", metavar="PATH", help="write the DBC file")
-    group.add_argument("--check-dbc", metavar="PATH",
-                       help="exit 1 when PATH differs from the generated DBC")
+    group.add_argument(
+        "--check-dbc", metavar="PATH", help="exit 1 when PATH differs from the generated DBC"
+    )
     args = parser.parse_args(argv)
     if args.write_dbc:
         path = write_dbc(args.write_dbc)
@@ -992,8 +1251,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     current = Path(args.check_dbc).read_bytes().decode("utf-8")
     if current != dbc_string():
-        sys.stderr.write(f"{args.check_dbc} is out of date; regenerate with "
-                         f"python -m plant.can --write-dbc {args.check_dbc}\n")
+        sys.stderr.write(
+            f"{args.check_dbc} is out of date; regenerate with "
+            f"python -m plant.can --write-dbc {args.check_dbc}\n"
+        )
         return 1
     sys.stdout.write(f"{args.check_dbc} is current\n")
     return 0

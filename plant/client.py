@@ -69,8 +69,14 @@ class Subscription:
         self.close()
 
 
-def _open_transport(address: str, *, key: bytes | None, plant: Any, clock: str | None,
-                    server_options: Mapping[str, Any]) -> tuple[ClientTransport, Any]:
+def _open_transport(
+    address: str,
+    *,
+    key: bytes | None,
+    plant: Any,
+    clock: str | None,
+    server_options: Mapping[str, Any],
+) -> tuple[ClientTransport, Any]:
     if address.startswith("udp://"):
         from plant.transport_udp import UdpClientTransport, parse_hostport
 
@@ -81,8 +87,9 @@ def _open_transport(address: str, *, key: bytes | None, plant: Any, clock: str |
     if address.startswith("can://"):
         iface, sep, channel = address.removeprefix("can://").partition("/")
         if not iface or not sep:
-            raise ConfigError(f"CAN address {address!r} must be can://interface/channel",
-                              key="address")
+            raise ConfigError(
+                f"CAN address {address!r} must be can://interface/channel", key="address"
+            )
         try:
             from plant.transport_can import CanClientTransport
         except ImportError as exc:
@@ -90,8 +97,7 @@ def _open_transport(address: str, *, key: bytes | None, plant: Any, clock: str |
         return CanClientTransport(iface, channel, key=key), None
     if address == "inproc" or address.startswith("inproc://"):
         if plant is None:
-            raise ConfigError("address 'inproc' needs plant=<plant.executive.Plant>",
-                              key="address")
+            raise ConfigError("address 'inproc' needs plant=<plant.executive.Plant>", key="address")
         from plant.server import PlantServer, ServerConfig
         from plant.transport import InprocServerTransport
 
@@ -100,8 +106,10 @@ def _open_transport(address: str, *, key: bytes | None, plant: Any, clock: str |
         server = PlantServer(plant, [st], ServerConfig(clock=mode, **dict(server_options)))
         server.start()
         return st.connect(key=key), server
-    raise ConfigError(f"plant address {address!r} must be udp://host:port, "
-                      "can://interface/channel or inproc", key="address")
+    raise ConfigError(
+        f"plant address {address!r} must be udp://host:port, can://interface/channel or inproc",
+        key="address",
+    )
 
 
 class PlantClient:
@@ -123,9 +131,15 @@ class PlantClient:
         An in-process server owned by this client (stopped on close).
     """
 
-    def __init__(self, transport: ClientTransport, *, timeout_s: float = 1.0,
-                 auto_heartbeat: bool = True, stale_after_s: float | None = None,
-                 server: Any = None) -> None:
+    def __init__(
+        self,
+        transport: ClientTransport,
+        *,
+        timeout_s: float = 1.0,
+        auto_heartbeat: bool = True,
+        stale_after_s: float | None = None,
+        server: Any = None,
+    ) -> None:
         if not timeout_s > 0:
             raise ConfigError(f"timeout_s must be positive, got {timeout_s}", key="timeout_s")
         self.transport = transport
@@ -148,9 +162,18 @@ class PlantClient:
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
-    def connect(cls, address: str, *, timeout_s: float = 1.0, key: bytes | None = None,
-                plant: Any = None, clock: str | None = None, auto_heartbeat: bool = True,
-                stale_after_s: float | None = None, **server_options: Any) -> PlantClient:
+    def connect(
+        cls,
+        address: str,
+        *,
+        timeout_s: float = 1.0,
+        key: bytes | None = None,
+        plant: Any = None,
+        clock: str | None = None,
+        auto_heartbeat: bool = True,
+        stale_after_s: float | None = None,
+        **server_options: Any,
+    ) -> PlantClient:
         """Connect to the plant at ``address`` and start the client's threads.
 
         Parameters
@@ -178,11 +201,17 @@ class PlantClient:
         TransportTimeout
             The server did not answer the HELLO.
         """
-        transport, server = _open_transport(address, key=key, plant=plant, clock=clock,
-                                            server_options=server_options)
+        transport, server = _open_transport(
+            address, key=key, plant=plant, clock=clock, server_options=server_options
+        )
         try:
-            client = cls(transport, timeout_s=timeout_s, auto_heartbeat=auto_heartbeat,
-                         stale_after_s=stale_after_s, server=server)
+            client = cls(
+                transport,
+                timeout_s=timeout_s,
+                auto_heartbeat=auto_heartbeat,
+                stale_after_s=stale_after_s,
+                server=server,
+            )
         except BaseException:
             if server is not None:
                 server.stop()
@@ -213,8 +242,9 @@ class PlantClient:
         self._call(P.Subscribe(True))
         if self.auto_heartbeat:
             self.heartbeat_interval_s = self._heartbeat_interval()
-            self._hb_thread = threading.Thread(target=self._hb_loop, name="plant-heartbeat",
-                                               daemon=True)
+            self._hb_thread = threading.Thread(
+                target=self._hb_loop, name="plant-heartbeat", daemon=True
+            )
             self._hb_thread.start()
 
     def _heartbeat_interval(self) -> float:
@@ -310,8 +340,7 @@ class PlantClient:
 
     def _call(self, message: Any, timeout_s: float | None = None) -> P.Reply:
         self._raise_background()
-        reply = self.transport.request(message, self.timeout_s if timeout_s is None
-                                       else timeout_s)
+        reply = self.transport.request(message, self.timeout_s if timeout_s is None else timeout_s)
         if not reply.ok:
             raise RemoteError(reply.code, reply.message)
         return reply
@@ -333,13 +362,20 @@ class PlantClient:
         """Feed the watchdog once (synchronously)."""
         self._call(P.Heartbeat())
 
-    def set(self, *, dyno_mode: str | None = None, dyno_value: float | None = None,
-            torque_demand_nm: float | None = None, pedal_pct: float | None = None,
-            overrides: Mapping[str, float] | None = None,
-            clear_overrides: bool | Iterable[str] = False,
-            vehicle_speed_demand_kmh: float | None = None,
-            engine_speed_rpm: float | None = None,
-            engine_torque_nm: float | None = None, wait: bool = True) -> dict[str, Any]:
+    def set(
+        self,
+        *,
+        dyno_mode: str | None = None,
+        dyno_value: float | None = None,
+        torque_demand_nm: float | None = None,
+        pedal_pct: float | None = None,
+        overrides: Mapping[str, float] | None = None,
+        clear_overrides: bool | Iterable[str] = False,
+        vehicle_speed_demand_kmh: float | None = None,
+        engine_speed_rpm: float | None = None,
+        engine_torque_nm: float | None = None,
+        wait: bool = True,
+    ) -> dict[str, Any]:
         """Send set-points (the keywords of ``Plant.set_inputs``).
 
         ``wait=False`` sends without waiting for the reply (returns ``{}``; a refusal is then
@@ -359,11 +395,17 @@ class PlantClient:
         RemoteError
             Refused by the plant (not armed, tripped, bad value).
         """
-        sp = self._setpoint(dyno_mode=dyno_mode, dyno_value=dyno_value,
-                            torque_demand_nm=torque_demand_nm, pedal_pct=pedal_pct,
-                            overrides=overrides, clear_overrides=clear_overrides,
-                            vehicle_speed_demand_kmh=vehicle_speed_demand_kmh,
-                            engine_speed_rpm=engine_speed_rpm, engine_torque_nm=engine_torque_nm)
+        sp = self._setpoint(
+            dyno_mode=dyno_mode,
+            dyno_value=dyno_value,
+            torque_demand_nm=torque_demand_nm,
+            pedal_pct=pedal_pct,
+            overrides=overrides,
+            clear_overrides=clear_overrides,
+            vehicle_speed_demand_kmh=vehicle_speed_demand_kmh,
+            engine_speed_rpm=engine_speed_rpm,
+            engine_torque_nm=engine_torque_nm,
+        )
         if not wait:
             self._raise_background()
             self.transport.send(sp)
@@ -371,13 +413,18 @@ class PlantClient:
         return dict(self._call(sp).body or {})
 
     @staticmethod
-    def _setpoint(*, dyno_mode: str | None = None, dyno_value: float | None = None,
-                  torque_demand_nm: float | None = None, pedal_pct: float | None = None,
-                  overrides: Mapping[str, float] | None = None,
-                  clear_overrides: bool | Iterable[str] = False,
-                  vehicle_speed_demand_kmh: float | None = None,
-                  engine_speed_rpm: float | None = None,
-                  engine_torque_nm: float | None = None) -> P.SetPoint:
+    def _setpoint(
+        *,
+        dyno_mode: str | None = None,
+        dyno_value: float | None = None,
+        torque_demand_nm: float | None = None,
+        pedal_pct: float | None = None,
+        overrides: Mapping[str, float] | None = None,
+        clear_overrides: bool | Iterable[str] = False,
+        vehicle_speed_demand_kmh: float | None = None,
+        engine_speed_rpm: float | None = None,
+        engine_torque_nm: float | None = None,
+    ) -> P.SetPoint:
         """Validate set-point keywords into a :class:`plant.protocol.SetPoint`."""
         ov = dict(overrides or {})
         check_values(ov, FACTORS)
@@ -387,16 +434,25 @@ class PlantClient:
         else:
             clear = tuple(clear_overrides)
             check_values(dict.fromkeys(clear, 0.0), FACTORS)
-        nums = {"dyno_value": dyno_value, "torque_demand_nm": torque_demand_nm,
-                "pedal_pct": pedal_pct, "vehicle_speed_demand_kmh": vehicle_speed_demand_kmh,
-                "engine_speed_rpm": engine_speed_rpm, "engine_torque_nm": engine_torque_nm}
+        nums = {
+            "dyno_value": dyno_value,
+            "torque_demand_nm": torque_demand_nm,
+            "pedal_pct": pedal_pct,
+            "vehicle_speed_demand_kmh": vehicle_speed_demand_kmh,
+            "engine_speed_rpm": engine_speed_rpm,
+            "engine_torque_nm": engine_torque_nm,
+        }
         check_values({k: v for k, v in nums.items() if v is not None}, nums)
         if dyno_mode is not None and dyno_mode not in P.DYNO_MODES:
-            raise ConfigError(f"dyno_mode {dyno_mode!r} is not one of {', '.join(P.DYNO_MODES)}",
-                              key="dyno_mode")
-        return P.SetPoint(dyno_mode=dyno_mode, overrides=tuple(ov.items()),
-                          clear_overrides=clear,
-                          **{k: (None if v is None else float(v)) for k, v in nums.items()})
+            raise ConfigError(
+                f"dyno_mode {dyno_mode!r} is not one of {', '.join(P.DYNO_MODES)}", key="dyno_mode"
+            )
+        return P.SetPoint(
+            dyno_mode=dyno_mode,
+            overrides=tuple(ov.items()),
+            clear_overrides=clear,
+            **{k: (None if v is None else float(v)) for k, v in nums.items()},
+        )
 
     def status(self) -> dict[str, Any]:
         """State machine, watchdog, limit flags and statistics of the plant."""
@@ -432,8 +488,9 @@ class PlantClient:
             m = reply.measurement
         if m is None:  # pragma: no cover - the server always answers with a measurement
             raise TransportError("step reply without a measurement")
-        rm = Measurement(m.time_s, m.step, m.revision, m.state, m.safe, m.values, m.counter,
-                         time.monotonic())
+        rm = Measurement(
+            m.time_s, m.step, m.revision, m.state, m.safe, m.values, m.counter, time.monotonic()
+        )
         with self._cond:
             if self._latest is None or rm.step >= self._latest.step:
                 self._latest = rm
@@ -458,19 +515,21 @@ class PlantClient:
         limit = self.stale_after_s if max_age_s is None else max_age_s
         with self._cond:
             if self._latest is None:
-                self._cond.wait_for(lambda: self._latest is not None or self._closed,
-                                    self.timeout_s)
+                self._cond.wait_for(
+                    lambda: self._latest is not None or self._closed, self.timeout_s
+                )
             m = self._latest
         if m is None:
             raise StreamStale(f"no measurement received within {self.timeout_s:g} s")
         age = time.monotonic() - m.received_monotonic
         if limit is not None and age > limit:
-            raise StreamStale(f"measurement stream stale: newest sample is {age:.3f} s old "
-                              f"(limit {limit:g} s), sim time {m.time_s:.3f} s")
+            raise StreamStale(
+                f"measurement stream stale: newest sample is {age:.3f} s old "
+                f"(limit {limit:g} s), sim time {m.time_s:.3f} s"
+            )
         return m
 
-    def wait_for(self, predicate: Callable[[Measurement], bool], timeout_s: float
-                 ) -> Measurement:
+    def wait_for(self, predicate: Callable[[Measurement], bool], timeout_s: float) -> Measurement:
         """Wait until a stream sample satisfies ``predicate``.
 
         Raises
@@ -497,8 +556,9 @@ class PlantClient:
         if s in self._subs:
             self._subs.remove(s)
 
-    def iter_stream(self, *, timeout_s: float | None = None,
-                    max_gap_s: float | None = None) -> Iterator[Measurement]:
+    def iter_stream(
+        self, *, timeout_s: float | None = None, max_gap_s: float | None = None
+    ) -> Iterator[Measurement]:
         """Iterate over stream samples as they arrive.
 
         Parameters
@@ -512,8 +572,11 @@ class PlantClient:
         self._raise_background()
         q: queue.SimpleQueue[Measurement] = queue.SimpleQueue()
         self._queues.append(q)
-        gap = max_gap_s if max_gap_s is not None else (self.stale_after_s or timeout_s
-                                                       or self.timeout_s)
+        gap = (
+            max_gap_s
+            if max_gap_s is not None
+            else (self.stale_after_s or timeout_s or self.timeout_s)
+        )
         end = None if timeout_s is None else time.monotonic() + timeout_s
         try:
             while True:

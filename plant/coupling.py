@@ -74,18 +74,28 @@ class EngineCoupling:
         starts, so every co-simulation starts from the same point.
     """
 
-    def __init__(self, client: PlantClient, *, mode: str = "m-alpha", link_hz: float = 100.0,
-                 dt_s: float = 1e-3, engine_inertia_kgm2: float | None = None,
-                 reset_engine: bool = True) -> None:
+    def __init__(
+        self,
+        client: PlantClient,
+        *,
+        mode: str = "m-alpha",
+        link_hz: float = 100.0,
+        dt_s: float = 1e-3,
+        engine_inertia_kgm2: float | None = None,
+        reset_engine: bool = True,
+    ) -> None:
         if mode not in MODES:
-            raise ConfigError(f"coupling mode {mode!r} is not one of {', '.join(MODES)}",
-                              key="coupling")
+            raise ConfigError(
+                f"coupling mode {mode!r} is not one of {', '.join(MODES)}", key="coupling"
+            )
         if not (math.isfinite(link_hz) and link_hz > 0):
             raise ConfigError(f"link rate {link_hz} Hz must be positive", key="link_hz")
         steps = round(1.0 / (link_hz * dt_s))
         if steps < 1 or abs(steps * dt_s * link_hz - 1.0) > 1e-6:
-            raise ConfigError(f"link rate {link_hz:g} Hz is not a whole number of "
-                              f"{dt_s * 1e3:g} ms steps", key="link_hz")
+            raise ConfigError(
+                f"link rate {link_hz:g} Hz is not a whole number of {dt_s * 1e3:g} ms steps",
+                key="link_hz",
+            )
         if engine_inertia_kgm2 is None:
             engine_inertia_kgm2 = _engine_inertia(str(client.info.get("model", "pc-2.0")))
         self.client = client
@@ -108,15 +118,21 @@ class EngineCoupling:
         self.k_sync = engine_inertia_kgm2 / tau * (2.0 * math.pi / 60.0)
 
     @classmethod
-    def connect(cls, address: str, *, mode: str = "m-alpha", link_hz: float = 100.0,
-                dt_s: float = 1e-3, timeout_s: float = 2.0, key: bytes | None = None
-                ) -> EngineCoupling:
+    def connect(
+        cls,
+        address: str,
+        *,
+        mode: str = "m-alpha",
+        link_hz: float = 100.0,
+        dt_s: float = 1e-3,
+        timeout_s: float = 2.0,
+        key: bytes | None = None,
+    ) -> EngineCoupling:
         """Connect to the engine server at ``address`` and arm it."""
         client = PlantClient.connect(address, timeout_s=timeout_s, key=key)
         try:
             if client.info.get("part") == "vehicle":
-                raise ConfigError(f"{address} serves a vehicle part, not an engine",
-                                  key="engine")
+                raise ConfigError(f"{address} serves a vehicle part, not an engine", key="engine")
             self = cls(client, mode=mode, link_hz=link_hz, dt_s=dt_s)
             self._arm()
         except BaseException:
@@ -179,8 +195,9 @@ class EngineCoupling:
             raise TransportError(f"engine refused the coupling set-point: {exc}") from exc
         self.engine_speed_rpm = float(m.values["speed_rpm"])
         self.engine_torque_nm = float(m.values["torque_nm"])
-        plant.set_inputs(engine_speed_rpm=self.engine_speed_rpm,
-                         engine_torque_nm=self.engine_torque_nm)
+        plant.set_inputs(
+            engine_speed_rpm=self.engine_speed_rpm, engine_torque_nm=self.engine_torque_nm
+        )
         self.exchanges += 1
         self.round_trip.add(time.perf_counter() - t0)
 
@@ -195,10 +212,15 @@ class EngineCoupling:
 
     def stats(self) -> dict[str, Any]:
         """Exchanges, mode, rate and exchange round-trip times."""
-        return {"mode": self.mode, "link_hz": self.link_hz, "exchanges": self.exchanges,
-                "engine_lockstep": self.lockstep, "round_trip": self.round_trip.summary(),
-                "engine_speed_rpm": self.engine_speed_rpm,
-                "engine_torque_nm": self.engine_torque_nm}
+        return {
+            "mode": self.mode,
+            "link_hz": self.link_hz,
+            "exchanges": self.exchanges,
+            "engine_lockstep": self.lockstep,
+            "round_trip": self.round_trip.summary(),
+            "engine_speed_rpm": self.engine_speed_rpm,
+            "engine_torque_nm": self.engine_torque_nm,
+        }
 
     def close(self) -> None:
         """Disarm the engine (best effort) and close the link."""

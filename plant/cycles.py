@@ -59,8 +59,9 @@ def load_cycle(name: str) -> pd.DataFrame:
     with resources.as_file(ref) as path:
         df = pd.read_csv(path)
     if list(df.columns) != ["time_s", "speed_kmh"]:
-        raise FormatError(f"expected columns time_s,speed_kmh, got {list(df.columns)}",
-                          path=str(fname))
+        raise FormatError(
+            f"expected columns time_s,speed_kmh, got {list(df.columns)}", path=str(fname)
+        )
     df = df.astype({"time_s": float, "speed_kmh": float})
     t = df["time_s"].to_numpy()
     v = df["speed_kmh"].to_numpy()
@@ -79,9 +80,12 @@ def cycle_speed(cycle: pd.DataFrame, time_s: np.ndarray | float) -> np.ndarray:
     return np.interp(time_s, cycle["time_s"].to_numpy(), cycle["speed_kmh"].to_numpy())
 
 
-def tolerance_band(cycle: pd.DataFrame, time_s: np.ndarray,
-                   tol_kmh: float = TOLERANCE_KMH,
-                   tol_s: float = TOLERANCE_S) -> tuple[np.ndarray, np.ndarray]:
+def tolerance_band(
+    cycle: pd.DataFrame,
+    time_s: np.ndarray,
+    tol_kmh: float = TOLERANCE_KMH,
+    tol_s: float = TOLERANCE_S,
+) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper limits of the regulation tolerance band at ``time_s``.
 
     The band at time t is ``[min v_ref(t') - tol_kmh, max v_ref(t') + tol_kmh]`` over

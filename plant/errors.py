@@ -43,8 +43,9 @@ class ConfigError(ToolkitError, ValueError):
 class SignalError(ConfigError):
     """Unknown signal name, or a NaN / infinite value for a signal."""
 
-    def __init__(self, message: str, *, signal: str | None = None,
-                 valid: Iterable[str] | None = None) -> None:
+    def __init__(
+        self, message: str, *, signal: str | None = None, valid: Iterable[str] | None = None
+    ) -> None:
         super().__init__(message, key=signal)
         self.signal = signal
         self.valid = sorted(valid) if valid is not None else None
@@ -57,9 +58,7 @@ class UnknownNameError(ConfigError, KeyError):
         self.kind = kind
         self.name = name
         self.valid = sorted(valid)
-        super().__init__(
-            f"unknown {kind} {name!r}; valid: {', '.join(self.valid)}", key=name
-        )
+        super().__init__(f"unknown {kind} {name!r}; valid: {', '.join(self.valid)}", key=name)
 
     def __str__(self) -> str:  # KeyError would quote the message otherwise
         return str(self.args[0])
@@ -84,8 +83,14 @@ class FormatError(ToolkitError, ValueError):
         Element path (XML formats), e.g. ``/MSRSW/SW-SYSTEMS/SW-SYSTEM[1]``.
     """
 
-    def __init__(self, message: str, *, path: str | None = None, line: int | None = None,
-                 element: str | None = None) -> None:
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | None = None,
+        line: int | None = None,
+        element: str | None = None,
+    ) -> None:
         where = []
         if path:
             where.append(str(path))
@@ -131,8 +136,9 @@ class FrameError(TransportError, ValueError):
         The offending bytes.
     """
 
-    def __init__(self, reason: str, message: str | None = None, *,
-                 frame: bytes | None = None) -> None:
+    def __init__(
+        self, reason: str, message: str | None = None, *, frame: bytes | None = None
+    ) -> None:
         super().__init__(message or reason)
         self.reason = reason
         self.frame = frame

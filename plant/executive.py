@@ -100,15 +100,15 @@ log = logging.getLogger(__name__)
 RPM = math.pi / 30.0
 
 # --- executive part of the input vector (after the ECU inputs) ------------------------------
-I_MODE = N_I_ECU          # kernel mode K_*
-I_DYNO_T = N_I_ECU + 1    # dyno load torque, Nm (torque modes)
-I_VDEM = N_I_ECU + 2      # vehicle speed demand, km/h
-I_EXT_N = N_I_ECU + 3     # part vehicle: engine speed from outside, rpm
-I_EXT_T = N_I_ECU + 4     # part vehicle: engine torque from outside, Nm
+I_MODE = N_I_ECU  # kernel mode K_*
+I_DYNO_T = N_I_ECU + 1  # dyno load torque, Nm (torque modes)
+I_VDEM = N_I_ECU + 2  # vehicle speed demand, km/h
+I_EXT_N = N_I_ECU + 3  # part vehicle: engine speed from outside, rpm
+I_EXT_T = N_I_ECU + 4  # part vehicle: engine torque from outside, Nm
 I_SAFE_HOLD = N_I_ECU + 5  # s left holding the speed in the safe state
-I_IDLE = N_I_ECU + 6      # idle speed (safe-state ramp target), rpm
+I_IDLE = N_I_ECU + 6  # idle speed (safe-state ramp target), rpm
 I_SAFE_RATE = N_I_ECU + 7  # rpm/s
-I_PART = N_I_ECU + 8      # 0 both, 1 engine, 2 vehicle
+I_PART = N_I_ECU + 8  # 0 both, 1 engine, 2 vehicle
 N_IN = N_I_ECU + 9
 
 PART_CODES = {"both": 0, "engine": 1, "vehicle": 2}
@@ -116,18 +116,34 @@ DYNO_MODES = ("off", "speed", "torque", "vehicle")
 METHODS = {"euler": 0, "rk4": 1}
 
 #: Noise of the channels the executive itself produces: name -> (abs std, rel std).
-OWN_NOISE: dict[str, tuple[float, float]] = {"speed_rpm": (0.5, 0.0),
-                                             "vehicle_kmh": (0.03, 0.0)}
+OWN_NOISE: dict[str, tuple[float, float]] = {"speed_rpm": (0.5, 0.0), "vehicle_kmh": (0.03, 0.0)}
 
 
 # ==================================================================================================
 # The numba loop
 # ==================================================================================================
 @njit(cache=True)
-def run(n_steps: int, spt: int, method: int, dt: float, x: np.ndarray, u: np.ndarray,
-        y: np.ndarray, p: np.ndarray, ds: np.ndarray, vp: np.ndarray, es: np.ndarray,
-        flat: np.ndarray, index: np.ndarray, sc: np.ndarray, q: np.ndarray, drp: np.ndarray,
-        inp: np.ndarray, vdem: np.ndarray, ctr: np.ndarray) -> None:
+def run(
+    n_steps: int,
+    spt: int,
+    method: int,
+    dt: float,
+    x: np.ndarray,
+    u: np.ndarray,
+    y: np.ndarray,
+    p: np.ndarray,
+    ds: np.ndarray,
+    vp: np.ndarray,
+    es: np.ndarray,
+    flat: np.ndarray,
+    index: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    drp: np.ndarray,
+    inp: np.ndarray,
+    vdem: np.ndarray,
+    ctr: np.ndarray,
+) -> None:
     """Advance the plant by ``n_steps`` base steps (all arrays updated in place).
 
     ``ctr[0]`` counts base steps since the reset; the ECU / driver task runs before the base
@@ -152,10 +168,14 @@ def run(n_steps: int, spt: int, method: int, dt: float, x: np.ndarray, u: np.nda
                     ds[S_DYNO_TARGET] = inp[I_IDLE]
                     ds[S_DYNO_RATE] = inp[I_SAFE_RATE]
             n_e = ds[S_WE] / RPM
-            if part != 1 and int(inp[I_SRC] + 0.5) == SRC_DRIVER and \
-                    mode in (K_COUPLED, K_VEH_MALPHA, K_VEH_NALPHA, K_DYNO_SPEED):
-                driver_tick(q, drp, vp, flat, index, ds[S_V], vd, n_e,
-                            int(ds[S_CLST] + 0.5), dte, safe)
+            if (
+                part != 1
+                and int(inp[I_SRC] + 0.5) == SRC_DRIVER
+                and mode in (K_COUPLED, K_VEH_MALPHA, K_VEH_NALPHA, K_DYNO_SPEED)
+            ):
+                driver_tick(
+                    q, drp, vp, flat, index, ds[S_V], vd, n_e, int(ds[S_CLST] + 0.5), dte, safe
+                )
                 ds[S_GEAR] = q[Q_GEAR]
                 ds[S_CLPOS] = q[Q_CLUTCH]
                 ds[dl.S_BRAKE] = q[Q_BRAKE]
@@ -178,13 +198,34 @@ def run(n_steps: int, spt: int, method: int, dt: float, x: np.ndarray, u: np.nda
 
 
 @njit(cache=True)
-def run_record(n_rec: int, steps_per_rec: int, spt: int, method: int, dt: float,
-               x: np.ndarray, u: np.ndarray, y: np.ndarray, p: np.ndarray, ds: np.ndarray,
-               vp: np.ndarray, es: np.ndarray, flat: np.ndarray, index: np.ndarray,
-               sc: np.ndarray, q: np.ndarray, drp: np.ndarray, inp: np.ndarray,
-               vdem: np.ndarray, ctr: np.ndarray, rec_y: np.ndarray, rec_u: np.ndarray,
-               rec_d: np.ndarray, rec_q: np.ndarray, rec_e: np.ndarray,
-               rec_ctr: np.ndarray) -> None:
+def run_record(
+    n_rec: int,
+    steps_per_rec: int,
+    spt: int,
+    method: int,
+    dt: float,
+    x: np.ndarray,
+    u: np.ndarray,
+    y: np.ndarray,
+    p: np.ndarray,
+    ds: np.ndarray,
+    vp: np.ndarray,
+    es: np.ndarray,
+    flat: np.ndarray,
+    index: np.ndarray,
+    sc: np.ndarray,
+    q: np.ndarray,
+    drp: np.ndarray,
+    inp: np.ndarray,
+    vdem: np.ndarray,
+    ctr: np.ndarray,
+    rec_y: np.ndarray,
+    rec_u: np.ndarray,
+    rec_d: np.ndarray,
+    rec_q: np.ndarray,
+    rec_e: np.ndarray,
+    rec_ctr: np.ndarray,
+) -> None:
     """Run ``n_rec`` records of ``steps_per_rec`` steps, storing the state after each.
 
     ``vdem`` holds one demand per ECU task for the whole call.
@@ -193,8 +234,27 @@ def run_record(n_rec: int, steps_per_rec: int, spt: int, method: int, dt: float,
     for k in range(n_rec):
         a = k * ticks_per_rec
         b = min(a + ticks_per_rec, vdem.shape[0])
-        run(steps_per_rec, spt, method, dt, x, u, y, p, ds, vp, es, flat, index, sc, q, drp,
-            inp, vdem[a:b], ctr)
+        run(
+            steps_per_rec,
+            spt,
+            method,
+            dt,
+            x,
+            u,
+            y,
+            p,
+            ds,
+            vp,
+            es,
+            flat,
+            index,
+            sc,
+            q,
+            drp,
+            inp,
+            vdem[a:b],
+            ctr,
+        )
         rec_y[k, :] = y
         rec_u[k, :] = u
         rec_d[k, :] = ds
@@ -207,8 +267,17 @@ SRC_DS, SRC_Y, SRC_U, SRC_PEDAL_CH = 0, 1, 2, 3
 
 
 @njit(cache=True)
-def collect(ds: np.ndarray, y: np.ndarray, u: np.ndarray, pedal: float, src: np.ndarray,
-            idx: np.ndarray, scale: np.ndarray, rnd: np.ndarray, out: np.ndarray) -> None:
+def collect(
+    ds: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    pedal: float,
+    src: np.ndarray,
+    idx: np.ndarray,
+    scale: np.ndarray,
+    rnd: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """Gather the measured channels (unit-converted) from the state arrays into ``out``."""
     for k in range(src.shape[0]):
         s = src[k]
@@ -224,7 +293,6 @@ def collect(ds: np.ndarray, y: np.ndarray, u: np.ndarray, pedal: float, src: np.
         if rnd[k]:
             v = np.floor(v + 0.5)
         out[k] = v
-
 
 
 @njit(cache=True)
@@ -250,8 +318,16 @@ def gauss(seed: int, counter: np.ndarray, n_ch: int, out: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def add_noise_row(seed: int, counter: int, vec: np.ndarray, a: np.ndarray, r: np.ndarray,
-                  lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> None:
+def add_noise_row(
+    seed: int,
+    counter: int,
+    vec: np.ndarray,
+    a: np.ndarray,
+    r: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """``out = clip(vec + N(0, 1) * (a + r |vec|), lo, hi)`` with the keyed generator."""
     z = np.empty((1, vec.shape[0]))
     c = np.empty(1, dtype=np.int64)
@@ -270,15 +346,24 @@ _KERNEL_DEPS: dict[str, tuple[str, ...]] = {
     "plant.models.presets": (),
     "plant.models.combustion": ("plant.models.presets",),
     "plant.models.engine": ("plant.models.combustion", "plant.models.presets"),
-    "plant.models.steady": ("plant.models.engine", "plant.models.combustion",
-                            "plant.models.presets"),
+    "plant.models.steady": (
+        "plant.models.engine",
+        "plant.models.combustion",
+        "plant.models.presets",
+    ),
     "plant.models.vehicle": (),
     "plant.models.driveline": ("plant.models.vehicle",),
     "plant.ecu.ecu": (),
     "plant.models.driver": ("plant.ecu.ecu", "plant.models.driveline", "plant.models.vehicle"),
-    "plant.executive": ("plant.models.engine", "plant.models.combustion",
-                        "plant.models.presets", "plant.models.vehicle",
-                        "plant.models.driveline", "plant.ecu.ecu", "plant.models.driver"),
+    "plant.executive": (
+        "plant.models.engine",
+        "plant.models.combustion",
+        "plant.models.presets",
+        "plant.models.vehicle",
+        "plant.models.driveline",
+        "plant.ecu.ecu",
+        "plant.models.driver",
+    ),
 }
 _caches_checked = False
 
@@ -312,8 +397,11 @@ def refresh_kernel_caches() -> int:
         newest = max(mtime(d) for d in (name, *deps))
         for obj in list(vars(m).values()):
             cache = getattr(obj, "_cache", None)
-            if cache is None or not hasattr(cache, "flush") or \
-                    getattr(obj, "__module__", None) != m.__name__:
+            if (
+                cache is None
+                or not hasattr(cache, "flush")
+                or getattr(obj, "__module__", None) != m.__name__
+            ):
                 continue
             try:
                 index = cache._cache_file._index_path
@@ -351,8 +439,7 @@ def _finite(name: str, value: object) -> float:
     try:
         f = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
-        raise SignalError(f"input {name!r}: value {value!r} is not a number",
-                          signal=name) from None
+        raise SignalError(f"input {name!r}: value {value!r} is not a number", signal=name) from None
     if not math.isfinite(f):
         raise SignalError(f"input {name!r}: value {f} is not finite", signal=name)
     return f
@@ -395,11 +482,18 @@ class Plant:
         Bad step sizes or calibration.
     """
 
-    def __init__(self, model: str = "pc-2.0", *,
-                 part: Literal["both", "engine", "vehicle"] = "both",
-                 calibration: Any = None, seed: int = 0,
-                 method: Literal["euler", "rk4"] = "euler", dt_s: float = 1e-3,
-                 ecu_period_s: float = 1e-2, noise: bool = True) -> None:
+    def __init__(
+        self,
+        model: str = "pc-2.0",
+        *,
+        part: Literal["both", "engine", "vehicle"] = "both",
+        calibration: Any = None,
+        seed: int = 0,
+        method: Literal["euler", "rk4"] = "euler",
+        dt_s: float = 1e-3,
+        ecu_period_s: float = 1e-2,
+        noise: bool = True,
+    ) -> None:
         if model not in eng.PRESET_NAMES:
             raise UnknownNameError("engine model preset", str(model), eng.PRESET_NAMES)
         if part not in PART_CODES:
@@ -409,12 +503,17 @@ class Plant:
         dt_s = _finite("dt_s", dt_s)
         ecu_period_s = _finite("ecu_period_s", ecu_period_s)
         if not 1e-5 <= dt_s <= 5e-3:
-            raise ConfigError(f"dt_s={dt_s}: must be between 1e-5 and 5e-3 s (the explicit "
-                              "engine integration is not stable above ~5 ms)", key="dt_s")
+            raise ConfigError(
+                f"dt_s={dt_s}: must be between 1e-5 and 5e-3 s (the explicit "
+                "engine integration is not stable above ~5 ms)",
+                key="dt_s",
+            )
         spt = round(ecu_period_s / dt_s)
         if spt < 1 or abs(spt * dt_s - ecu_period_s) > 1e-9 * max(1.0, ecu_period_s / dt_s):
-            raise ConfigError(f"ecu_period_s={ecu_period_s} must be an integer multiple of "
-                              f"dt_s={dt_s}", key="ecu_period_s")
+            raise ConfigError(
+                f"ecu_period_s={ecu_period_s} must be an integer multiple of dt_s={dt_s}",
+                key="ecu_period_s",
+            )
         if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed!r}", key="seed")
         refresh_kernel_caches()
@@ -462,8 +561,9 @@ class Plant:
             return base
         if isinstance(calibration, EcuCalibration):
             if calibration.model != self.model:
-                log.warning("calibration was made for %s, running it on %s",
-                            calibration.model, self.model)
+                log.warning(
+                    "calibration was made for %s, running it on %s", calibration.model, self.model
+                )
             return calibration
         if isinstance(calibration, str | Path):
             from plant.ecu.formats import load_file
@@ -473,16 +573,24 @@ class Plant:
         from plant.ecu.labels import SPEC, from_caldata
 
         if not isinstance(calibration, CalibrationData):
-            raise ConfigError("calibration must be an EcuCalibration, a CalibrationData or a "
-                              f"file path, got {type(calibration).__name__}", key="calibration")
+            raise ConfigError(
+                "calibration must be an EcuCalibration, a CalibrationData or a "
+                f"file path, got {type(calibration).__name__}",
+                key="calibration",
+            )
         known = [n for n in calibration.names() if n in SPEC]
         if not known:
-            raise ConfigError("calibration has none of the ECU's labels (e.g. SOI_Main_KF, "
-                              "TrqToFuel_KF)", key="calibration")
+            raise ConfigError(
+                "calibration has none of the ECU's labels (e.g. SOI_Main_KF, TrqToFuel_KF)",
+                key="calibration",
+            )
         missing = [n for n in SPEC if n not in calibration]
         if missing:
-            log.info("calibration lacks %d ECU labels, taken from the baseline: %s",
-                     len(missing), ", ".join(missing))
+            log.info(
+                "calibration lacks %d ECU labels, taken from the baseline: %s",
+                len(missing),
+                ", ".join(missing),
+            )
         return from_caldata(calibration, base=base, model=self.model)
 
     def _channel_table(self) -> list[tuple[str, str, int]]:
@@ -527,19 +635,27 @@ class Plant:
             self._set_off()
             return
         if not isinstance(state, PlantState):
-            raise ConfigError(f"reset: state must be a snapshot() or 'idle'/'off', got "
-                              f"{type(state).__name__}", key="state")
+            raise ConfigError(
+                f"reset: state must be a snapshot() or 'idle'/'off', got {type(state).__name__}",
+                key="state",
+            )
         if state.model != self.model or state.part != self.part:
-            raise ConfigError(f"reset: snapshot of a {state.model}/{state.part} plant cannot "
-                              f"restore a {self.model}/{self.part} plant", key="state")
+            raise ConfigError(
+                f"reset: snapshot of a {state.model}/{state.part} plant cannot "
+                f"restore a {self.model}/{self.part} plant",
+                key="state",
+            )
         self._restore(state)
 
     def _set_off(self) -> None:
         self._x = eng.init_state(self._p, 0.0)
-        self._u = np.array([0.0, *(ecu_mod.lookup2(self._flat, self._index, k, 0.0, 0.0)
-                                   for k in range(4))])
-        self._u[1:] = [min(max(v, self._limits[f][0]), self._limits[f][1])
-                       for v, f in zip(self._u[1:], ecu_mod.FACTOR_ORDER[1:], strict=True)]
+        self._u = np.array(
+            [0.0, *(ecu_mod.lookup2(self._flat, self._index, k, 0.0, 0.0) for k in range(4))]
+        )
+        self._u[1:] = [
+            min(max(v, self._limits[f][0]), self._limits[f][1])
+            for v, f in zip(self._u[1:], ecu_mod.FACTOR_ORDER[1:], strict=True)
+        ]
         self._y = np.zeros(eng.N_Y)
         eng.engine_outputs(self._x, self._u, 0.0, self._p, self._y)
         self._ds = dl.new_state()
@@ -572,23 +688,29 @@ class Plant:
             fuel0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_FUEL, self._idle, t_fric)
             egr0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_EGR, self._idle, 0.0)
             vgt0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_VGT, self._idle, 0.0)
-            self._x = eng.init_state(self._p, self._idle, fuel_mg=fuel0, egr_pct=egr0,
-                                     vgt_pct=vgt0)
+            self._x = eng.init_state(self._p, self._idle, fuel_mg=fuel0, egr_pct=egr0, vgt_pct=vgt0)
             self._u[0] = fuel0
             eng.engine_outputs(self._x, self._u, self._idle, self._p, self._y)
             # integrator preset to the torque the engine needs to idle
-            self._es[ecu_mod.E_I] = min(max(-float(self._y[eng.Y_TORQUE_NM]), 0.0),
-                                        float(self.calibration.IdleTrq_Max))
+            self._es[ecu_mod.E_I] = min(
+                max(-float(self._y[eng.Y_TORQUE_NM]), 0.0), float(self.calibration.IdleTrq_Max)
+            )
             self._step_raw(round(6.0 / self.dt_s))
             if not math.isfinite(self._ds[S_WE]) or abs(self.speed_rpm - self._idle) > 50.0:
-                raise PlantError(f"{self.model}: engine does not settle at idle "
-                                 f"({self.speed_rpm:.0f} rpm after 6 s, set-point "
-                                 f"{self._idle:.0f} rpm)")
+                raise PlantError(
+                    f"{self.model}: engine does not settle at idle "
+                    f"({self.speed_rpm:.0f} rpm after 6 s, set-point "
+                    f"{self._idle:.0f} rpm)"
+                )
         self._ctr[0] = 0
         self._ds[dl.S_X] = 0.0
         state = self.snapshot()
-        log.debug("%s/%s idle state settled in %.2f s wall", self.model, self.part,
-                  time.perf_counter() - t0)
+        log.debug(
+            "%s/%s idle state settled in %.2f s wall",
+            self.model,
+            self.part,
+            time.perf_counter() - t0,
+        )
         return state
 
     def snapshot(self) -> PlantState:
@@ -604,13 +726,19 @@ class Plant:
         self._dyno_value = state.info.get("dyno_value")
 
     # ------------------------------------------------------------------ inputs
-    def set_inputs(self, *, dyno_mode: str | None = None, dyno_value: float | None = None,
-                   torque_demand_nm: float | None = None, pedal_pct: float | None = None,
-                   overrides: Mapping[str, float] | None = None,
-                   clear_overrides: Iterable[str] | bool = False,
-                   vehicle_speed_demand_kmh: float | None = None,
-                   engine_speed_rpm: float | None = None,
-                   engine_torque_nm: float | None = None) -> dict[str, list[str]]:
+    def set_inputs(
+        self,
+        *,
+        dyno_mode: str | None = None,
+        dyno_value: float | None = None,
+        torque_demand_nm: float | None = None,
+        pedal_pct: float | None = None,
+        overrides: Mapping[str, float] | None = None,
+        clear_overrides: Iterable[str] | bool = False,
+        vehicle_speed_demand_kmh: float | None = None,
+        engine_speed_rpm: float | None = None,
+        engine_torque_nm: float | None = None,
+    ) -> dict[str, list[str]]:
         """Set bench inputs; arguments left at None keep their value.
 
         Parameters
@@ -654,11 +782,14 @@ class Plant:
         ignored: list[str] = []
         # validate everything first: nothing is applied if anything is bad
         vals: dict[str, float] = {}
-        for name, v in (("dyno_value", dyno_value), ("torque_demand_nm", torque_demand_nm),
-                        ("pedal_pct", pedal_pct),
-                        ("vehicle_speed_demand_kmh", vehicle_speed_demand_kmh),
-                        ("engine_speed_rpm", engine_speed_rpm),
-                        ("engine_torque_nm", engine_torque_nm)):
+        for name, v in (
+            ("dyno_value", dyno_value),
+            ("torque_demand_nm", torque_demand_nm),
+            ("pedal_pct", pedal_pct),
+            ("vehicle_speed_demand_kmh", vehicle_speed_demand_kmh),
+            ("engine_speed_rpm", engine_speed_rpm),
+            ("engine_torque_nm", engine_torque_nm),
+        ):
             if v is not None:
                 vals[name] = _finite(name, v)
         if dyno_mode is not None and dyno_mode not in DYNO_MODES:
@@ -666,8 +797,7 @@ class Plant:
         ovr: dict[str, float] = {}
         if overrides:
             if not isinstance(overrides, Mapping):
-                raise SignalError("overrides must be a mapping factor -> value",
-                                  signal="overrides")
+                raise SignalError("overrides must be a mapping factor -> value", signal="overrides")
             signals.check_values(overrides, allowed=signals.FACTORS)
             ovr = {k: float(v) for k, v in overrides.items()}
         to_clear: list[str] = []
@@ -681,7 +811,9 @@ class Plant:
                 if name not in signals.FACTORS:
                     raise SignalError(
                         f"unknown override {name!r}; valid: {', '.join(signals.FACTORS)}",
-                        signal=name, valid=signals.FACTORS)
+                        signal=name,
+                        valid=signals.FACTORS,
+                    )
 
         def clamp(sig: str, v: float, lo: float, hi: float) -> float:
             if v < lo or v > hi:
@@ -692,9 +824,11 @@ class Plant:
 
         inp = self._inp
         # inputs that the simulated part has no use for are reported, not applied
-        not_here = (("vehicle_speed_demand_kmh",) if self.part == "engine" else ()) + \
-            (("engine_speed_rpm", "engine_torque_nm") if self.part != "vehicle" else ()) + \
-            (("torque_demand_nm",) if self.part == "vehicle" else ())
+        not_here = (
+            (("vehicle_speed_demand_kmh",) if self.part == "engine" else ())
+            + (("engine_speed_rpm", "engine_torque_nm") if self.part != "vehicle" else ())
+            + (("torque_demand_nm",) if self.part == "vehicle" else ())
+        )
         for name in not_here:
             if name in vals:
                 ignored.append(name)
@@ -703,8 +837,7 @@ class Plant:
             ignored.append("overrides")
             ovr = {}
         if self.safe:
-            for name in ("dyno_value", "torque_demand_nm", "pedal_pct",
-                         "vehicle_speed_demand_kmh"):
+            for name in ("dyno_value", "torque_demand_nm", "pedal_pct", "vehicle_speed_demand_kmh"):
                 if name in vals:
                     ignored.append(name)
                     del vals[name]
@@ -731,8 +864,9 @@ class Plant:
             inp[I_VDEM] = clamp("vehicle_kmh", vals["vehicle_speed_demand_kmh"], 0.0, 250.0)
             inp[I_SRC] = SRC_DRIVER
         if "engine_speed_rpm" in vals:
-            inp[I_EXT_N] = clamp("speed_rpm", vals["engine_speed_rpm"], 0.0,
-                                 signals.BY_NAME["speed_rpm"].high)
+            inp[I_EXT_N] = clamp(
+                "speed_rpm", vals["engine_speed_rpm"], 0.0, signals.BY_NAME["speed_rpm"].high
+            )
         if "engine_torque_nm" in vals:
             sig = signals.BY_NAME["torque_nm"]
             inp[I_EXT_T] = clamp("torque_nm", vals["engine_torque_nm"], sig.low, sig.high)
@@ -778,11 +912,32 @@ class Plant:
 
     # ------------------------------------------------------------------ stepping
     def _step_raw(self, n: int, vdem: np.ndarray | None = None) -> None:
-        run(int(n), self._spt, self._method, self.dt_s, self._x, self._u, self._y, self._p,
-            self._ds, self._vp, self._es, self._flat, self._index, self._sc, self._q,
-            self._drp, self._inp, self._empty if vdem is None else vdem, self._ctr)
-        if not (math.isfinite(self._ds[S_WE]) and math.isfinite(self._y[eng.Y_TORQUE_NM])
-                and math.isfinite(self._ds[S_V])):
+        run(
+            int(n),
+            self._spt,
+            self._method,
+            self.dt_s,
+            self._x,
+            self._u,
+            self._y,
+            self._p,
+            self._ds,
+            self._vp,
+            self._es,
+            self._flat,
+            self._index,
+            self._sc,
+            self._q,
+            self._drp,
+            self._inp,
+            self._empty if vdem is None else vdem,
+            self._ctr,
+        )
+        if not (
+            math.isfinite(self._ds[S_WE])
+            and math.isfinite(self._y[eng.Y_TORQUE_NM])
+            and math.isfinite(self._ds[S_V])
+        ):
             raise PlantError(f"plant diverged at t={self.time_s:.3f} s (non-finite state)")
 
     def step(self, n: int = 1) -> dict[str, float]:
@@ -840,8 +995,17 @@ class Plant:
 
     def _truth_vector(self) -> np.ndarray:
         out = self._ch_buf
-        collect(self._ds, self._y, self._u, self._pedal(), self._ch_src, self._ch_idx,
-                self._ch_scale, self._ch_round, out)
+        collect(
+            self._ds,
+            self._y,
+            self._u,
+            self._pedal(),
+            self._ch_src,
+            self._ch_idx,
+            self._ch_scale,
+            self._ch_round,
+            out,
+        )
         return out
 
     def _pedal(self) -> float:
@@ -914,17 +1078,22 @@ class Plant:
         """ECU internals: torque demand, idle PID, active limiter, fuel limits."""
         es = self._es
         lim = ("none", "full_load", "smoke", "governor")[int(es[ecu_mod.E_LIMIT] + 0.5)]
-        return {"torque_demand_nm": float(es[ecu_mod.E_TDEM]),
-                "driver_demand_nm": float(es[ecu_mod.E_TDRV]),
-                "idle_torque_nm": float(es[ecu_mod.E_TIDLE]),
-                "idle_active": bool(es[ecu_mod.E_ACTIVE] > 0.5),
-                "idle_integrator_nm": float(es[ecu_mod.E_I]),
-                "limiter": lim, "fuel_max_full_load_mg": float(es[ecu_mod.E_FMAX_FL]),
-                "fuel_max_smoke_mg": float(es[ecu_mod.E_FMAX_SMOKE]),
-                "starter": bool(self._ds[S_STARTER] > 0.5),
-                "overrides": {f: float(self._inp[I_OVR_VAL + k])
-                              for k, f in enumerate(ecu_mod.FACTOR_ORDER)
-                              if self._inp[I_OVR_ON + k] > 0.5}}
+        return {
+            "torque_demand_nm": float(es[ecu_mod.E_TDEM]),
+            "driver_demand_nm": float(es[ecu_mod.E_TDRV]),
+            "idle_torque_nm": float(es[ecu_mod.E_TIDLE]),
+            "idle_active": bool(es[ecu_mod.E_ACTIVE] > 0.5),
+            "idle_integrator_nm": float(es[ecu_mod.E_I]),
+            "limiter": lim,
+            "fuel_max_full_load_mg": float(es[ecu_mod.E_FMAX_FL]),
+            "fuel_max_smoke_mg": float(es[ecu_mod.E_FMAX_SMOKE]),
+            "starter": bool(self._ds[S_STARTER] > 0.5),
+            "overrides": {
+                f: float(self._inp[I_OVR_VAL + k])
+                for k, f in enumerate(ecu_mod.FACTOR_ORDER)
+                if self._inp[I_OVR_ON + k] > 0.5
+            },
+        }
 
     @property
     def dyno_mode(self) -> str:
@@ -952,7 +1121,7 @@ class Plant:
         log.warning("plant enters the safe state at t=%.3f s", self.time_s)
         inp[I_SAFE] = 1.0
         inp[I_SAFE_RAMP] = max(ramp, self.ecu_period_s)
-        inp[I_OVR_ON:I_OVR_ON + 5] = 0.0
+        inp[I_OVR_ON : I_OVR_ON + 5] = 0.0
         if self.part != "vehicle":
             self._dyno_mode = "speed"
             self._dyno_value = None

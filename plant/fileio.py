@@ -19,8 +19,9 @@ from pathlib import Path
 __all__ = ["atomic_directory", "atomic_write_bytes", "atomic_write_text"]
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *,
-                       mode: int | None = None, fsync: bool = True) -> Path:
+def atomic_write_bytes(
+    path: str | os.PathLike[str], data: bytes, *, mode: int | None = None, fsync: bool = True
+) -> Path:
     """Write ``data`` to ``path`` atomically.
 
     Parameters
@@ -61,8 +62,14 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *,
     return p
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8",
-                      mode: int | None = None, fsync: bool = True) -> Path:
+def atomic_write_text(
+    path: str | os.PathLike[str],
+    text: str,
+    *,
+    encoding: str = "utf-8",
+    mode: int | None = None,
+    fsync: bool = True,
+) -> Path:
     """Write ``text`` to ``path`` atomically (newlines as given, no translation)."""
     return atomic_write_bytes(path, text.encode(encoding), mode=mode, fsync=fsync)
 

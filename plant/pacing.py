@@ -57,11 +57,13 @@ class LatencyStats:
 
     def summary(self) -> dict[str, float]:
         """``{"count", "p50_us", "p99_us", "max_us", "mean_us"}``."""
-        return {"count": self.count,
-                "p50_us": self.percentile_us(50.0),
-                "p99_us": self.percentile_us(99.0),
-                "max_us": round(self.max_s * 1e6, 1),
-                "mean_us": round(self.sum_s / self.count * 1e6, 1) if self.count else 0.0}
+        return {
+            "count": self.count,
+            "p50_us": self.percentile_us(50.0),
+            "p99_us": self.percentile_us(99.0),
+            "max_us": round(self.max_s * 1e6, 1),
+            "mean_us": round(self.sum_s / self.count * 1e6, 1) if self.count else 0.0,
+        }
 
 
 class RealtimeClock:
@@ -81,8 +83,14 @@ class RealtimeClock:
 
     mode = "realtime"
 
-    def __init__(self, period_s: float, *, spin_s: float = 2e-4, resync_periods: int = 50,
-                 count_overruns: bool = True) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        *,
+        spin_s: float = 2e-4,
+        resync_periods: int = 50,
+        count_overruns: bool = True,
+    ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be positive, got {period_s}")
         self.period_s = float(period_s)
@@ -150,9 +158,14 @@ class RealtimeClock:
 
     def stats(self) -> dict[str, Any]:
         """Pacing statistics (overruns, lateness percentiles in microseconds)."""
-        return {"mode": self.mode, "period_us": round(self.period_s * 1e6, 3),
-                "ticks": self.ticks, "overruns": self.overruns, "resyncs": self.resyncs,
-                "lateness": self.lateness.summary()}
+        return {
+            "mode": self.mode,
+            "period_us": round(self.period_s * 1e6, 3),
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "resyncs": self.resyncs,
+            "lateness": self.lateness.summary(),
+        }
 
 
 class FastClock(RealtimeClock):
@@ -218,12 +231,18 @@ class LockstepClock:
 
     def stats(self) -> dict[str, Any]:
         """Statistics (number of step commands served)."""
-        return {"mode": self.mode, "period_us": round(self.period_s * 1e6, 3),
-                "ticks": self.ticks, "overruns": 0, "lateness": LatencyStats().summary()}
+        return {
+            "mode": self.mode,
+            "period_us": round(self.period_s * 1e6, 3),
+            "ticks": self.ticks,
+            "overruns": 0,
+            "lateness": LatencyStats().summary(),
+        }
 
 
-def make_clock(mode: str, period_s: float, *, max_speedup: float = 10.0,
-               spin_s: float = 2e-4) -> RealtimeClock | LockstepClock:
+def make_clock(
+    mode: str, period_s: float, *, max_speedup: float = 10.0, spin_s: float = 2e-4
+) -> RealtimeClock | LockstepClock:
     """Build the clock for ``mode`` (``realtime``, ``fast`` or ``lockstep``)."""
     from plant.errors import UnknownNameError
 

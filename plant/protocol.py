@@ -192,20 +192,28 @@ class SetPoint:
 
     def to_inputs(self) -> dict[str, Any]:
         """Keyword arguments for ``Plant.set_inputs`` (only the fields that are set)."""
-        kw: dict[str, Any] = {k: getattr(self, k) for k in _SP_FIELDS
-                              if getattr(self, k) is not None}
+        kw: dict[str, Any] = {
+            k: getattr(self, k) for k in _SP_FIELDS if getattr(self, k) is not None
+        }
         if self.dyno_mode is not None:
             kw["dyno_mode"] = self.dyno_mode
         if self.overrides:
             kw["overrides"] = dict(self.overrides)
         if self.clear_overrides:
-            kw["clear_overrides"] = (True if self.clear_overrides is True
-                                     else list(self.clear_overrides))
+            kw["clear_overrides"] = (
+                True if self.clear_overrides is True else list(self.clear_overrides)
+            )
         return kw
 
 
-_SP_FIELDS = ("dyno_value", "torque_demand_nm", "pedal_pct", "vehicle_speed_demand_kmh",
-              "engine_speed_rpm", "engine_torque_nm")
+_SP_FIELDS = (
+    "dyno_value",
+    "torque_demand_nm",
+    "pedal_pct",
+    "vehicle_speed_demand_kmh",
+    "engine_speed_rpm",
+    "engine_torque_nm",
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -258,16 +266,43 @@ class Reply:
         return self.code == Code.OK
 
 
-Message = (Hello | Heartbeat | Arm | Disarm | Reset | StatusRequest | Subscribe | Step
-           | SetPoint | Reply | Measurement)
+Message = (
+    Hello
+    | Heartbeat
+    | Arm
+    | Disarm
+    | Reset
+    | StatusRequest
+    | Subscribe
+    | Step
+    | SetPoint
+    | Reply
+    | Measurement
+)
 
-COMMANDS: tuple[type, ...] = (Hello, Heartbeat, Arm, Disarm, Reset, StatusRequest, Subscribe,
-                              Step, SetPoint)
+COMMANDS: tuple[type, ...] = (
+    Hello,
+    Heartbeat,
+    Arm,
+    Disarm,
+    Reset,
+    StatusRequest,
+    Subscribe,
+    Step,
+    SetPoint,
+)
 
 _TYPE_ID: dict[type, MsgId] = {
-    Hello: MsgId.HELLO, Heartbeat: MsgId.HEARTBEAT, Arm: MsgId.ARM, Disarm: MsgId.DISARM,
-    Reset: MsgId.RESET, StatusRequest: MsgId.STATUS, Subscribe: MsgId.SUBSCRIBE,
-    Step: MsgId.STEP, SetPoint: MsgId.SETPOINT, Reply: MsgId.REPLY,
+    Hello: MsgId.HELLO,
+    Heartbeat: MsgId.HEARTBEAT,
+    Arm: MsgId.ARM,
+    Disarm: MsgId.DISARM,
+    Reset: MsgId.RESET,
+    StatusRequest: MsgId.STATUS,
+    Subscribe: MsgId.SUBSCRIBE,
+    Step: MsgId.STEP,
+    SetPoint: MsgId.SETPOINT,
+    Reply: MsgId.REPLY,
     Measurement: MsgId.MEASUREMENT,
 }
 
@@ -302,8 +337,14 @@ def mac_input(session: bytes, counter: int, data_id: int, payload: bytes) -> byt
     return struct.pack("!8sIH", session, counter & 0xFFFFFFFF, data_id) + payload
 
 
-def encode_frame(data_id: int, payload: bytes, counter: int, *, session: bytes | None = None,
-                 mac: bytes | None = None) -> bytes:
+def encode_frame(
+    data_id: int,
+    payload: bytes,
+    counter: int,
+    *,
+    session: bytes | None = None,
+    mac: bytes | None = None,
+) -> bytes:
     """Frame ``payload`` (optionally with a session and MAC) into a datagram.
 
     Raises
@@ -341,34 +382,43 @@ def decode_frame(data: bytes) -> Frame:
     """
     n = len(data)
     if n < HEADER_SIZE + CRC_SIZE:
-        raise FrameError("truncated", f"datagram of {n} bytes is shorter than "
-                         f"{HEADER_SIZE + CRC_SIZE}", frame=bytes(data))
+        raise FrameError(
+            "truncated",
+            f"datagram of {n} bytes is shorter than {HEADER_SIZE + CRC_SIZE}",
+            frame=bytes(data),
+        )
     if n > MAX_FRAME:
-        raise FrameError("oversize", f"datagram of {n} bytes exceeds {MAX_FRAME}",
-                         frame=bytes(data[:64]))
+        raise FrameError(
+            "oversize", f"datagram of {n} bytes exceeds {MAX_FRAME}", frame=bytes(data[:64])
+        )
     (length,) = struct.unpack_from("!H", data, 8)
     if HEADER_SIZE + length + CRC_SIZE != n:
-        raise FrameError("length", f"length field {length} does not match the datagram size "
-                         f"{n}", frame=bytes(data))
+        raise FrameError(
+            "length",
+            f"length field {length} does not match the datagram size {n}",
+            frame=bytes(data),
+        )
     (crc,) = struct.unpack_from("!I", data, n - CRC_SIZE)
     if zlib.crc32(memoryview(data)[: n - CRC_SIZE]) != crc:
         raise FrameError("crc", "CRC-32 mismatch", frame=bytes(data))
     data_id, version, flags, counter, _ = HEADER.unpack_from(data, 0)
     if version != VERSION:
-        raise FrameError("version", f"protocol version {version}, expected {VERSION}",
-                         frame=bytes(data))
+        raise FrameError(
+            "version", f"protocol version {version}, expected {VERSION}", frame=bytes(data)
+        )
     try:
         mid = MsgId(data_id)
     except ValueError:
-        raise FrameError("data_id", f"unknown data id 0x{data_id:04x}",
-                         frame=bytes(data)) from None
-    body = bytes(data[HEADER_SIZE: n - CRC_SIZE])
+        raise FrameError("data_id", f"unknown data id 0x{data_id:04x}", frame=bytes(data)) from None
+    body = bytes(data[HEADER_SIZE : n - CRC_SIZE])
     if flags & FLAG_AUTH:
         if len(body) < AUTH_SIZE:
-            raise FrameError("length", "authenticated frame too short for session and MAC",
-                             frame=bytes(data))
-        return Frame(mid, flags, counter, body[:-AUTH_SIZE],
-                     body[-AUTH_SIZE:-MAC_SIZE], body[-MAC_SIZE:])
+            raise FrameError(
+                "length", "authenticated frame too short for session and MAC", frame=bytes(data)
+            )
+        return Frame(
+            mid, flags, counter, body[:-AUTH_SIZE], body[-AUTH_SIZE:-MAC_SIZE], body[-MAC_SIZE:]
+        )
     return Frame(mid, flags, counter, body)
 
 
@@ -401,7 +451,7 @@ def _dec_name(buf: bytes, pos: int) -> tuple[str, int]:
     if sid == NAME_ID:
         ln = buf[pos]
         pos += 1
-        raw = buf[pos: pos + ln]
+        raw = buf[pos : pos + ln]
         if len(raw) != ln:
             raise FrameError("payload", "signal name runs past the end of the payload")
         try:
@@ -409,7 +459,7 @@ def _dec_name(buf: bytes, pos: int) -> tuple[str, int]:
         except UnicodeDecodeError:
             raise FrameError("payload", "signal name is not UTF-8") from None
     if sid >= len(STREAM_SIGNALS):
-        raise FrameError("signal", f"unknown signal id {sid} (valid 0..{len(STREAM_SIGNALS)-1})")
+        raise FrameError("signal", f"unknown signal id {sid} (valid 0..{len(STREAM_SIGNALS) - 1})")
     return STREAM_SIGNALS[sid], pos
 
 
@@ -418,8 +468,9 @@ def _encode_setpoint(m: SetPoint) -> bytes:
     mode = 0
     if m.dyno_mode is not None:
         if m.dyno_mode not in DYNO_MODES:
-            raise FrameError("payload", f"dyno_mode {m.dyno_mode!r} is not one of "
-                             f"{', '.join(DYNO_MODES)}")
+            raise FrameError(
+                "payload", f"dyno_mode {m.dyno_mode!r} is not one of {', '.join(DYNO_MODES)}"
+            )
         present |= _PRESENT_MODE
         mode = DYNO_MODES.index(m.dyno_mode)
     vals = []
@@ -496,8 +547,15 @@ def encode_measurement_payload(m: Measurement) -> bytes:
         body = _VALS.pack(*vals)
     except (struct.error, TypeError):
         body = _VALS.pack(*(_as_float(v) for v in vals))
-    head = _MEAS_HEAD.pack(float(m.time_s), int(m.step), int(m.revision) & 0xFFFFFFFF,
-                           int(m.state), 1 if m.safe else 0, LAYOUT_ID, len(vals))
+    head = _MEAS_HEAD.pack(
+        float(m.time_s),
+        int(m.step),
+        int(m.revision) & 0xFFFFFFFF,
+        int(m.state),
+        1 if m.safe else 0,
+        LAYOUT_ID,
+        len(vals),
+    )
     return head + body
 
 
@@ -508,18 +566,23 @@ def _as_float(v: Any) -> float:
         return _NAN
 
 
-def decode_measurement_payload(p: bytes, *, counter: int = 0,
-                               received_monotonic: float = 0.0) -> Measurement:
+def decode_measurement_payload(
+    p: bytes, *, counter: int = 0, received_monotonic: float = 0.0
+) -> Measurement:
     """Parse a measurement payload (inverse of :func:`encode_measurement_payload`)."""
     if len(p) < _MEAS_HEAD.size:
         raise FrameError("payload", "measurement payload shorter than its header")
     t, step, rev, state, flags, layout, n = _MEAS_HEAD.unpack_from(p, 0)
     if layout != LAYOUT_ID or n != len(STREAM_SIGNALS):
-        raise FrameError("layout", f"measurement layout 0x{layout:08x} with {n} signals does not "
-                         f"match this dictionary (0x{LAYOUT_ID:08x}, {len(STREAM_SIGNALS)})")
+        raise FrameError(
+            "layout",
+            f"measurement layout 0x{layout:08x} with {n} signals does not "
+            f"match this dictionary (0x{LAYOUT_ID:08x}, {len(STREAM_SIGNALS)})",
+        )
     if len(p) != _MEAS_HEAD.size + 8 * n:
-        raise FrameError("payload", f"measurement payload of {len(p)} bytes, expected "
-                         f"{_MEAS_HEAD.size + 8 * n}")
+        raise FrameError(
+            "payload", f"measurement payload of {len(p)} bytes, expected {_MEAS_HEAD.size + 8 * n}"
+        )
     try:
         st = State(state)
     except ValueError:
@@ -527,9 +590,16 @@ def decode_measurement_payload(p: bytes, *, counter: int = 0,
     if flags & ~1:
         raise FrameError("payload", f"unknown measurement flags 0x{flags:02x}")
     vals = _VALS.unpack_from(p, _MEAS_HEAD.size)
-    return Measurement(t, step, rev, st, bool(flags & 1), dict(zip(STREAM_SIGNALS, vals,
-                                                                   strict=True)),
-                       counter, received_monotonic)
+    return Measurement(
+        t,
+        step,
+        rev,
+        st,
+        bool(flags & 1),
+        dict(zip(STREAM_SIGNALS, vals, strict=True)),
+        counter,
+        received_monotonic,
+    )
 
 
 def _encode_reply(m: Reply) -> bytes:
@@ -540,8 +610,9 @@ def _encode_reply(m: Reply) -> bytes:
             raise FrameError("payload", "a reply carries either a body or a measurement")
     elif m.body is not None:
         kind = _KIND_JSON
-        data = json.dumps(m.body, separators=(",", ":"), allow_nan=False,
-                          default=_json_default).encode()
+        data = json.dumps(
+            m.body, separators=(",", ":"), allow_nan=False, default=_json_default
+        ).encode()
     else:
         kind, data = _KIND_NONE, b""
     head = _REPLY_HEAD.pack(m.request_counter & 0xFFFFFFFF, int(m.code), kind, len(msg))
@@ -559,14 +630,14 @@ def _json_default(obj: Any) -> Any:
 def _decode_reply(p: bytes) -> Reply:
     rc, code, kind, ln = _REPLY_HEAD.unpack_from(p, 0)
     pos = _REPLY_HEAD.size
-    raw = p[pos: pos + ln]
+    raw = p[pos : pos + ln]
     if len(raw) != ln:
         raise FrameError("payload", "reply message runs past the end of the payload")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise FrameError("payload", "reply message is not UTF-8") from None
-    data = p[pos + ln:]
+    data = p[pos + ln :]
     body = None
     meas = None
     if kind == _KIND_JSON:
@@ -654,8 +725,9 @@ def decode_message(frame: Frame) -> Message:
                 raise FrameError("payload", f"{mid.name} takes no payload")
             return {MsgId.ARM: Arm, MsgId.DISARM: Disarm, MsgId.STATUS: StatusRequest}[mid]()
     except (struct.error, IndexError):
-        raise FrameError("payload", f"{mid.name} payload of {len(p)} bytes is truncated",
-                         frame=p) from None
+        raise FrameError(
+            "payload", f"{mid.name} payload of {len(p)} bytes is truncated", frame=p
+        ) from None
     raise FrameError("data_id", f"unhandled data id {mid!r}")  # pragma: no cover
 
 
@@ -754,8 +826,9 @@ class SequenceChecker:
         self.last = None
 
 
-def values_from(mapping: Mapping[str, float], names: Sequence[str] = STREAM_SIGNALS
-                ) -> dict[str, float]:
+def values_from(
+    mapping: Mapping[str, float], names: Sequence[str] = STREAM_SIGNALS
+) -> dict[str, float]:
     """Pick ``names`` from a plant dict as floats (NaN when missing or not numeric)."""
     get = mapping.get
     out = {n: get(n, _NAN) for n in names}

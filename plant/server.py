@@ -88,18 +88,21 @@ class ServerConfig:
 
     def __post_init__(self) -> None:
         if self.clock not in ("realtime", "fast", "lockstep"):
-            raise ConfigError(f"clock {self.clock!r} is not one of realtime, fast, lockstep",
-                              key="clock")
+            raise ConfigError(
+                f"clock {self.clock!r} is not one of realtime, fast, lockstep", key="clock"
+            )
         if not (WATCHDOG_MIN_S <= self.watchdog_s <= WATCHDOG_MAX_S):
-            raise ConfigError(f"watchdog timeout {self.watchdog_s * 1e3:g} ms is outside "
-                              f"{WATCHDOG_MIN_S * 1e3:g}..{WATCHDOG_MAX_S * 1e3:g} ms",
-                              key="watchdog")
+            raise ConfigError(
+                f"watchdog timeout {self.watchdog_s * 1e3:g} ms is outside "
+                f"{WATCHDOG_MIN_S * 1e3:g}..{WATCHDOG_MAX_S * 1e3:g} ms",
+                key="watchdog",
+            )
         if not (math.isfinite(self.stream_hz) and self.stream_hz > 0):
-            raise ConfigError(f"stream rate {self.stream_hz} Hz must be positive",
-                              key="stream_hz")
+            raise ConfigError(f"stream rate {self.stream_hz} Hz must be positive", key="stream_hz")
         if not (math.isfinite(self.max_speedup) and self.max_speedup >= 0):
-            raise ConfigError(f"max speed-up {self.max_speedup} must be >= 0 (0 = uncapped)",
-                              key="max_speedup")
+            raise ConfigError(
+                f"max speed-up {self.max_speedup} must be >= 0 (0 = uncapped)", key="max_speedup"
+            )
 
 
 class Watchdog:
@@ -169,10 +172,15 @@ class Watchdog:
     def stats(self, now: float) -> dict[str, Any]:
         """State for the status message."""
         age = self.age(now)
-        return {"timeout_s": self.timeout_s, "armed": self.armed, "tripped": self.tripped,
-                "age_s": None if age is None else round(age, 6), "trips": self.trips,
-                "tripped_at": self.tripped_at,
-                "late_us": self.latency.summary()}
+        return {
+            "timeout_s": self.timeout_s,
+            "armed": self.armed,
+            "tripped": self.tripped,
+            "age_s": None if age is None else round(age, 6),
+            "trips": self.trips,
+            "tripped_at": self.tripped_at,
+            "late_us": self.latency.summary(),
+        }
 
 
 class Coupling(Protocol):
@@ -201,17 +209,26 @@ class PlantServer:
         Split operation: called every ``coupling.period_steps`` steps.
     """
 
-    def __init__(self, plant: PlantLike, transports: Sequence[ServerTransport],
-                 config: ServerConfig | None = None, *, coupling: Coupling | None = None
-                 ) -> None:
+    def __init__(
+        self,
+        plant: PlantLike,
+        transports: Sequence[ServerTransport],
+        config: ServerConfig | None = None,
+        *,
+        coupling: Coupling | None = None,
+    ) -> None:
         self.plant = plant
         self.transports = list(transports)
         self.config = config or ServerConfig()
         self.coupling = coupling
         self.dt_s = float(getattr(plant, "dt_s", 1e-3))
         self.rate_hz = 1.0 / self.dt_s
-        self.clock = make_clock(self.config.clock, self.dt_s, max_speedup=self.config.max_speedup,
-                                spin_s=self.config.spin_s)
+        self.clock = make_clock(
+            self.config.clock,
+            self.dt_s,
+            max_speedup=self.config.max_speedup,
+            spin_s=self.config.spin_s,
+        )
         self.stream_every = max(1, round(self.rate_hz / self.config.stream_hz))
         self.state = P.State.DISARMED
         self.watchdog = Watchdog(self.config.watchdog_s)
@@ -234,8 +251,7 @@ class PlantServer:
     def start(self) -> PlantServer:
         """Start the transports and the runner thread."""
         self._open()
-        self._thread = threading.Thread(target=self._run_guarded, name="plant-server",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._run_guarded, name="plant-server", daemon=True)
         self._thread.start()
         return self
 
@@ -394,9 +410,14 @@ class PlantServer:
         return meas
 
     def _measurement(self, meas: dict[str, float]) -> P.Measurement:
-        return P.Measurement(float(meas.get("time_s", self.plant.time_s)), self.steps,
-                             self.revision, self.state, bool(self.plant.safe),
-                             P.values_from(meas))
+        return P.Measurement(
+            float(meas.get("time_s", self.plant.time_s)),
+            self.steps,
+            self.revision,
+            self.state,
+            bool(self.plant.safe),
+            P.values_from(meas),
+        )
 
     def _publish(self, meas: dict[str, float]) -> None:
         m = self._measurement(meas)
@@ -410,9 +431,13 @@ class PlantServer:
         self.state = P.State.TRIPPED
         self.plant.enter_safe_state(fuel_ramp_s=self.config.fuel_ramp_s)
         self._coupling_hook("safe")
-        log.warning("watchdog tripped at %.3f s (%s time): no heartbeat for %.0f ms; plant in "
-                    "safe state (latched until reset and arm)", now,
-                    "sim" if self._sim_basis else "wall", self.watchdog.timeout_s * 1e3)
+        log.warning(
+            "watchdog tripped at %.3f s (%s time): no heartbeat for %.0f ms; plant in "
+            "safe state (latched until reset and arm)",
+            now,
+            "sim" if self._sim_basis else "wall",
+            self.watchdog.timeout_s * 1e3,
+        )
         if self.on_trip is not None:
             self.on_trip(now)
 
@@ -516,8 +541,9 @@ class PlantServer:
             if n not in FACTORS:
                 valid = ", ".join(FACTORS)
                 what = "unknown signal" if n not in BY_NAME else "signal"
-                return P.Reply(c, P.Code.UNKNOWN_SIGNAL,
-                               f"{what} {n!r} cannot be overridden; valid: {valid}")
+                return P.Reply(
+                    c, P.Code.UNKNOWN_SIGNAL, f"{what} {n!r} cannot be overridden; valid: {valid}"
+                )
         check_values(dict(sp.overrides), FACTORS)
         for f in P._SP_FIELDS:
             v = getattr(sp, f)
@@ -534,9 +560,11 @@ class PlantServer:
 
     def _step(self, c: int, n: int) -> P.Reply:
         if self.config.clock != "lockstep":
-            return P.Reply(c, P.Code.WRONG_CLOCK,
-                           f"step is a lockstep command; this plant runs the "
-                           f"{self.config.clock} clock")
+            return P.Reply(
+                c,
+                P.Code.WRONG_CLOCK,
+                f"step is a lockstep command; this plant runs the {self.config.clock} clock",
+            )
         if self.state == P.State.ARMED:
             self.watchdog.feed(self._now())
         self.clock.ticks += 1
@@ -546,20 +574,32 @@ class PlantServer:
     # -- reporting ----------------------------------------------------------------------------
     def info(self) -> dict[str, Any]:
         """Static description (HELLO reply body)."""
-        return {"server": "hil-calibrate plant", "protocol": P.VERSION,
-                "clock": self.config.clock, "rate_hz": self.rate_hz,
-                "dt_s": self.dt_s, "stream_hz": self.rate_hz / self.stream_every,
-                "watchdog_s": self.config.watchdog_s, "max_speedup": self.config.max_speedup,
-                "part": self.config.part, "model": self.config.model,
-                "layout": P.LAYOUT_ID, "state": self.state.name.lower()}
+        return {
+            "server": "hil-calibrate plant",
+            "protocol": P.VERSION,
+            "clock": self.config.clock,
+            "rate_hz": self.rate_hz,
+            "dt_s": self.dt_s,
+            "stream_hz": self.rate_hz / self.stream_every,
+            "watchdog_s": self.config.watchdog_s,
+            "max_speedup": self.config.max_speedup,
+            "part": self.config.part,
+            "model": self.config.model,
+            "layout": P.LAYOUT_ID,
+            "state": self.state.name.lower(),
+        }
 
     def limit_flags(self) -> list[str]:
         """Signals of the last sample outside their dictionary range."""
         out = []
         for name, v in self._last.items():
             sig = BY_NAME.get(name)
-            if sig is not None and isinstance(v, float) and math.isfinite(v) and not (
-                    sig.low <= v <= sig.high):
+            if (
+                sig is not None
+                and isinstance(v, float)
+                and math.isfinite(v)
+                and not (sig.low <= v <= sig.high)
+            ):
                 out.append(name)
         return sorted(out)
 
@@ -568,7 +608,9 @@ class PlantServer:
         wall = time.monotonic() - self._t_start_wall if self._t_start_wall else 0.0
         sim = float(self.plant.time_s)
         out: dict[str, Any] = {
-            "steps": self.steps, "time_s": round(sim, 6), "wall_s": round(wall, 3),
+            "steps": self.steps,
+            "time_s": round(sim, 6),
+            "wall_s": round(wall, 3),
             "speedup": round(self.steps * self.dt_s / wall, 3) if wall > 0 else None,
             "pacing": self.clock.stats(),
             "step_cost_us": self.step_cost.summary(),
@@ -586,9 +628,15 @@ class PlantServer:
 
     def status(self) -> dict[str, Any]:
         """State machine, watchdog, limit flags and statistics (STATUS reply body)."""
-        return {"state": self.state.name.lower(), "safe": bool(self.plant.safe),
-                "clock": self.config.clock, "part": self.config.part,
-                "revision": self.revision,
-                "watchdog": dict(self.watchdog.stats(self._now()),
-                                 basis="sim" if self._sim_basis else "wall"),
-                "limits": self.limit_flags(), "stats": self.statistics()}
+        return {
+            "state": self.state.name.lower(),
+            "safe": bool(self.plant.safe),
+            "clock": self.config.clock,
+            "part": self.config.part,
+            "revision": self.revision,
+            "watchdog": dict(
+                self.watchdog.stats(self._now()), basis="sim" if self._sim_basis else "wall"
+            ),
+            "limits": self.limit_flags(),
+            "stats": self.statistics(),
+        }

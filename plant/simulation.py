@@ -81,11 +81,19 @@ def _integral(t: np.ndarray, v: np.ndarray) -> float:
     return float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)))
 
 
-def simulate_cycle(cycle: str = "wltc3b", model: str = "pc-2.0", *, calibration: Any = None,
-                   seed: int = 0, method: Literal["euler", "rk4"] = "euler",
-                   noise: bool = False, record_hz: float = 10.0,
-                   progress: Callable[[float, float], None] | None = None,
-                   dt_s: float = 1e-3, preview_s: float = 0.3) -> CycleResult:
+def simulate_cycle(
+    cycle: str = "wltc3b",
+    model: str = "pc-2.0",
+    *,
+    calibration: Any = None,
+    seed: int = 0,
+    method: Literal["euler", "rk4"] = "euler",
+    noise: bool = False,
+    record_hz: float = 10.0,
+    progress: Callable[[float, float], None] | None = None,
+    dt_s: float = 1e-3,
+    preview_s: float = 0.3,
+) -> CycleResult:
     """Drive a shipped cycle with the plant's driver and record the trace.
 
     Parameters
@@ -128,17 +136,18 @@ def simulate_cycle(cycle: str = "wltc3b", model: str = "pc-2.0", *, calibration:
     wall0 = time.perf_counter()
     cyc = load_cycle(cycle)
     if not (isinstance(record_hz, int | float) and math.isfinite(record_hz) and record_hz > 0):
-        raise ConfigError(f"record_hz must be a positive number, got {record_hz!r}",
-                          key="record_hz")
+        raise ConfigError(
+            f"record_hz must be a positive number, got {record_hz!r}", key="record_hz"
+        )
     if not (math.isfinite(preview_s) and 0.0 <= preview_s <= 3.0):
         raise ConfigError("preview_s must be between 0 and 3 s", key="preview_s")
-    plant = Plant(model, calibration=calibration, seed=seed, method=method, dt_s=dt_s,
-                  noise=noise)
+    plant = Plant(model, calibration=calibration, seed=seed, method=method, dt_s=dt_s, noise=noise)
     ecu_hz = 1.0 / plant.ecu_period_s
     ticks_per_rec = ecu_hz / record_hz
     if abs(ticks_per_rec - round(ticks_per_rec)) > 1e-9 or round(ticks_per_rec) < 1:
-        raise ConfigError(f"record_hz={record_hz} must divide the ECU rate {ecu_hz:g} Hz",
-                          key="record_hz")
+        raise ConfigError(
+            f"record_hz={record_hz} must divide the ECU rate {ecu_hz:g} Hz", key="record_hz"
+        )
     ticks_per_rec = round(ticks_per_rec)
     spt = plant._spt
     steps_per_rec = ticks_per_rec * spt
@@ -151,20 +160,47 @@ def simulate_cycle(cycle: str = "wltc3b", model: str = "pc-2.0", *, calibration:
 
     chunk_rec = max(1, round(10.0 * record_hz))  # ~10 s of simulated time per call
     ny, nu = plant._y.size, plant._u.size
-    rec = {"y": np.empty((n_rec, ny)), "u": np.empty((n_rec, nu)),
-           "ds": np.empty((n_rec, plant._ds.size)), "q": np.empty((n_rec, plant._q.size)),
-           "es": np.empty((n_rec, plant._es.size)), "ctr": np.empty(n_rec, dtype=np.int64)}
+    rec = {
+        "y": np.empty((n_rec, ny)),
+        "u": np.empty((n_rec, nu)),
+        "ds": np.empty((n_rec, plant._ds.size)),
+        "q": np.empty((n_rec, plant._q.size)),
+        "es": np.empty((n_rec, plant._es.size)),
+        "ctr": np.empty(n_rec, dtype=np.int64),
+    }
     done = 0
     while done < n_rec:
         k = min(chunk_rec, n_rec - done)
         a = done * ticks_per_rec
         sl = slice(done, done + k)
-        run_record(k, steps_per_rec, spt, plant._method, plant.dt_s, plant._x, plant._u,
-                   plant._y, plant._p, plant._ds, plant._vp, plant._es, plant._flat,
-                   plant._index, plant._sc, plant._q, plant._drp, plant._inp,
-                   np.ascontiguousarray(vdem_all[a:a + k * ticks_per_rec]), plant._ctr,
-                   rec["y"][sl], rec["u"][sl], rec["ds"][sl], rec["q"][sl], rec["es"][sl],
-                   rec["ctr"][sl])
+        run_record(
+            k,
+            steps_per_rec,
+            spt,
+            plant._method,
+            plant.dt_s,
+            plant._x,
+            plant._u,
+            plant._y,
+            plant._p,
+            plant._ds,
+            plant._vp,
+            plant._es,
+            plant._flat,
+            plant._index,
+            plant._sc,
+            plant._q,
+            plant._drp,
+            plant._inp,
+            np.ascontiguousarray(vdem_all[a : a + k * ticks_per_rec]),
+            plant._ctr,
+            rec["y"][sl],
+            rec["u"][sl],
+            rec["ds"][sl],
+            rec["q"][sl],
+            rec["es"][sl],
+            rec["ctr"][sl],
+        )
         if not np.all(np.isfinite(rec["ds"][sl, 0])):
             from plant.errors import PlantError
 
@@ -184,12 +220,29 @@ def simulate_cycle(cycle: str = "wltc3b", model: str = "pc-2.0", *, calibration:
     wall = time.perf_counter() - wall0
     summary = summarize(t, tcol, cyc)
     summary["wall_s"] = wall
-    log.info("%s on %s: %.2f L/100 km, tracking %.1f %%, %.1f s wall", cycle, model,
-             summary["fuel_l_100km"], 100 * summary["tracking"], wall)
-    return CycleResult(trace=trace, summary=summary, cycle=cycle, model=model,
-                       info={"method": method, "seed": seed, "record_hz": record_hz,
-                             "dt_s": dt_s, "noise": noise, "preview_s": preview_s,
-                             "vehicle": plant.vehicle.name})
+    log.info(
+        "%s on %s: %.2f L/100 km, tracking %.1f %%, %.1f s wall",
+        cycle,
+        model,
+        summary["fuel_l_100km"],
+        100 * summary["tracking"],
+        wall,
+    )
+    return CycleResult(
+        trace=trace,
+        summary=summary,
+        cycle=cycle,
+        model=model,
+        info={
+            "method": method,
+            "seed": seed,
+            "record_hz": record_hz,
+            "dt_s": dt_s,
+            "noise": noise,
+            "preview_s": preview_s,
+            "vehicle": plant.vehicle.name,
+        },
+    )
 
 
 def plant_channels_raw(plant: Any, rec: dict[str, np.ndarray]) -> np.ndarray:
@@ -228,5 +281,6 @@ def summarize(t: np.ndarray, ch: dict[str, np.ndarray], cyc: pd.DataFrame) -> di
         "t_exh_max_c": float(np.max(ch["t_exh_c"])) if t.size else float("nan"),
         "tracking": tracking_share(cyc, t, ch["vehicle_kmh"]),
         "max_speed_error_kmh": float(np.max(np.abs(ch["vehicle_kmh"] - cycle_speed(cyc, t))))
-        if t.size else 0.0,
+        if t.size
+        else 0.0,
     }

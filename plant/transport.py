@@ -291,8 +291,9 @@ class ClientTransport(ABC):
             return
         self._start_internal()
         self._started = True
-        self._thread = threading.Thread(target=self._rx_loop, name=f"{self.scheme}-client-rx",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._rx_loop, name=f"{self.scheme}-client-rx", daemon=True
+        )
         self._thread.start()
 
     def close(self) -> None:
@@ -356,8 +357,9 @@ class ClientTransport(ABC):
         self.check()
         if not ok:
             self.counters["timeout"] += 1
-            raise TransportTimeout(f"{self.scheme}: no reply to {type(message).__name__} "
-                                   f"within {timeout_s:g} s")
+            raise TransportTimeout(
+                f"{self.scheme}: no reply to {type(message).__name__} within {timeout_s:g} s"
+            )
         raise TransportError(f"{self.scheme}: transport closed while waiting")  # pragma: no cover
 
     def send(self, message: Any) -> None:
@@ -462,8 +464,9 @@ class DatagramServerTransport(ServerTransport):
         Peers remembered (oldest forgotten first).
     """
 
-    def __init__(self, *, key: bytes | None = None, lease_s: float = 10.0,
-                 max_peers: int = 64) -> None:
+    def __init__(
+        self, *, key: bytes | None = None, lease_s: float = 10.0, max_peers: int = 64
+    ) -> None:
         super().__init__()
         self._verifier = Verifier(key) if key else None
         self.lease_s = float(lease_s)
@@ -497,8 +500,9 @@ class DatagramServerTransport(ServerTransport):
                 raise
         st = self._peers.get(peer)
         if st is None and not is_hello:
-            self._error_reply(peer, frame.counter, P.Code.BAD_REQUEST,
-                              "no session: send HELLO first")
+            self._error_reply(
+                peer, frame.counter, P.Code.BAD_REQUEST, "no session: send HELLO first"
+            )
             raise FrameError("no_session", "command from a peer without HELLO")
         try:
             message = P.decode_message(frame)
@@ -602,8 +606,16 @@ class DatagramClientTransport(ClientTransport):
             if res in (P.Seq.REPEATED, P.Seq.WRONG_SEQUENCE):
                 raise FrameError(res.value, f"stream counter {frame.counter}: {res.value}")
             m = P.decode_message(frame)
-            return P.Measurement(m.time_s, m.step, m.revision, m.state, m.safe, m.values,
-                                 frame.counter, time.monotonic())
+            return P.Measurement(
+                m.time_s,
+                m.step,
+                m.revision,
+                m.state,
+                m.safe,
+                m.values,
+                frame.counter,
+                time.monotonic(),
+            )
         if frame.data_id == P.MsgId.REPLY:
             res = self.reply_seq.classify(frame.counter)
             if res in (P.Seq.REPEATED, P.Seq.WRONG_SEQUENCE):
@@ -674,8 +686,9 @@ class InprocClientTransport(DatagramClientTransport):
 
     scheme = "inproc"
 
-    def __init__(self, server: InprocServerTransport, peer_id: int, *,
-                 key: bytes | None = None) -> None:
+    def __init__(
+        self, server: InprocServerTransport, peer_id: int, *, key: bytes | None = None
+    ) -> None:
         super().__init__(key=key)
         self._server = server
         self._peer_id = peer_id

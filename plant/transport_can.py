@@ -80,8 +80,14 @@ STREAM_BURST = 4
 STAGE_TIMEOUT_S = 1.0
 
 _CMD_OF: dict[type, str] = {
-    P.Hello: "hello", P.Arm: "arm", P.Disarm: "disarm", P.Reset: "reset",
-    P.StatusRequest: "status", P.Step: "step", P.SetPoint: "set", P.Subscribe: "subscribe",
+    P.Hello: "hello",
+    P.Arm: "arm",
+    P.Disarm: "disarm",
+    P.Reset: "reset",
+    P.StatusRequest: "status",
+    P.Step: "step",
+    P.SetPoint: "set",
+    P.Subscribe: "subscribe",
 }
 _STATE_NOT_GIVEN = 3
 
@@ -89,6 +95,7 @@ _STATE_NOT_GIVEN = 3
 # ---------------------------------------------------------------------------------------
 # addresses and buses
 # ---------------------------------------------------------------------------------------
+
 
 def _convert(text: str) -> Any:
     low = text.lower()
@@ -123,21 +130,25 @@ def parse_address(address: str) -> tuple[str, str | None, dict[str, Any]]:
     """
     text = address.strip()
     if text.startswith("can://"):
-        text = text[len("can://"):]
+        text = text[len("can://") :]
     elif "://" in text:
         raise ConfigError(f"CAN address {address!r} must start with can://", key="can")
     text, _, query = text.partition("?")
     interface, _, channel = text.partition("/")
     if not interface:
-        raise ConfigError(f"CAN address {address!r}: the interface is missing "
-                          "(e.g. can://udp_multicast/ff11::1 or can://virtual/name)", key="can")
+        raise ConfigError(
+            f"CAN address {address!r}: the interface is missing "
+            "(e.g. can://udp_multicast/ff11::1 or can://virtual/name)",
+            key="can",
+        )
     kwargs: dict[str, Any] = {}
     if query:
         for item in query.split("&"):
             key, sep, value = item.partition("=")
             if not sep or not key:
-                raise ConfigError(f"CAN address {address!r}: query item {item!r} is not "
-                                  "key=value", key="can")
+                raise ConfigError(
+                    f"CAN address {address!r}: query item {item!r} is not key=value", key="can"
+                )
             kwargs[key] = _convert(urllib.parse.unquote(value))
     return interface, (urllib.parse.unquote(channel) or None), kwargs
 
@@ -156,21 +167,24 @@ def check_local_group(channel: str, *, allow_remote: bool = False) -> None:
     try:
         addr = ipaddress.ip_address(channel)
     except ValueError:
-        raise ConfigError(f"udp_multicast channel {channel!r} is not an IP multicast group",
-                          key="can") from None
+        raise ConfigError(
+            f"udp_multicast channel {channel!r} is not an IP multicast group", key="can"
+        ) from None
     if not addr.is_multicast:
-        raise ConfigError(f"udp_multicast channel {channel!r} is not a multicast group",
-                          key="can")
+        raise ConfigError(f"udp_multicast channel {channel!r} is not a multicast group", key="can")
     local = addr.version == 6 and (addr.packed[1] & 0x0F) == 1
     if not local and not allow_remote:
         raise ConfigError(
             f"udp_multicast group {channel} is not interface-local (scope 1, e.g. ff11::): "
             "frames could leave the host; use an ff11:: group (other groups need "
-            "allow_remote=True)", key="can")
+            "allow_remote=True)",
+            key="can",
+        )
 
 
-def make_bus(interface: str, channel: str | None = None, *, allow_remote: bool = False,
-             **kwargs: Any) -> pycan.BusABC:
+def make_bus(
+    interface: str, channel: str | None = None, *, allow_remote: bool = False, **kwargs: Any
+) -> pycan.BusABC:
     """Open a python-can bus for ``(interface, channel)``.
 
     Other parameters come from ``kwargs`` and, for what is not given, from python-can's
@@ -190,20 +204,23 @@ def make_bus(interface: str, channel: str | None = None, *, allow_remote: bool =
         check_local_group(channel, allow_remote=allow_remote)
         kwargs.setdefault("hop_limit", 0)
     if interface not in pycan.VALID_INTERFACES:
-        raise ConfigError(f"unknown CAN interface {interface!r}; valid: "
-                          f"{', '.join(sorted(pycan.VALID_INTERFACES))}", key="can")
+        raise ConfigError(
+            f"unknown CAN interface {interface!r}; valid: "
+            f"{', '.join(sorted(pycan.VALID_INTERFACES))}",
+            key="can",
+        )
     try:
         if channel is None:
             return pycan.Bus(interface=interface, **kwargs)
         return pycan.Bus(interface=interface, channel=channel, **kwargs)
     except (pycan.CanInterfaceNotImplementedError, ImportError) as exc:
-        raise TransportError(f"CAN interface {interface!r} is not available here: {exc}"
-                             ) from exc
+        raise TransportError(f"CAN interface {interface!r} is not available here: {exc}") from exc
     except (pycan.CanError, OSError) as exc:
         raise TransportError(f"cannot open CAN bus {interface}/{channel}: {exc}") from exc
     except TypeError as exc:
-        raise ConfigError(f"CAN bus {interface}/{channel}: bad parameter: {exc}",
-                          key="can") from exc
+        raise ConfigError(
+            f"CAN bus {interface}/{channel}: bad parameter: {exc}", key="can"
+        ) from exc
 
 
 #: Receive buffer asked for on socket-based buses: udp_multicast delivers every frame to
@@ -221,8 +238,9 @@ def _enlarge_receive_buffer(bus: pycan.BusABC) -> None:
 
 
 def _frame(name: str, data: bytes) -> pycan.Message:
-    return pycan.Message(arbitration_id=codec.message(name).frame_id, data=data,
-                         is_extended_id=False, is_fd=False)
+    return pycan.Message(
+        arbitration_id=codec.message(name).frame_id, data=data, is_extended_id=False, is_fd=False
+    )
 
 
 class _BusMixin:
@@ -246,8 +264,9 @@ class _BusMixin:
         return _describe(self.interface, self.channel, self.bus_kwargs)
 
     def _open_bus(self) -> None:
-        self._bus = make_bus(self.interface, self.channel, allow_remote=self.allow_remote,
-                             **self.bus_kwargs)
+        self._bus = make_bus(
+            self.interface, self.channel, allow_remote=self.allow_remote, **self.bus_kwargs
+        )
         _enlarge_receive_buffer(self._bus)
 
     def _shutdown_bus(self) -> None:
@@ -302,8 +321,9 @@ class _BusMixin:
             self.counters["tx_frames"] += 1
 
 
-def _split_channel(interface: str, channel: str | None,
-                   bus_kwargs: Mapping[str, Any] | None) -> tuple[str | None, dict[str, Any]]:
+def _split_channel(
+    interface: str, channel: str | None, bus_kwargs: Mapping[str, Any] | None
+) -> tuple[str | None, dict[str, Any]]:
     """Channel without a ``?query`` (parsed into bus parameters), defaulted per interface."""
     params: dict[str, Any] = {}
     if channel and "?" in channel:
@@ -317,14 +337,18 @@ def _split_channel(interface: str, channel: str | None,
 def _check_early(interface: str, channel: str | None, allow_remote: bool) -> None:
     """Refuse a bad interface or group at construction (before any plant is built)."""
     if interface not in pycan.VALID_INTERFACES:
-        raise ConfigError(f"unknown CAN interface {interface!r}; valid: "
-                          f"{', '.join(sorted(pycan.VALID_INTERFACES))}", key="can")
+        raise ConfigError(
+            f"unknown CAN interface {interface!r}; valid: "
+            f"{', '.join(sorted(pycan.VALID_INTERFACES))}",
+            key="can",
+        )
     if interface == "udp_multicast" and channel:
         check_local_group(channel, allow_remote=allow_remote)
 
 
 def info_frame(body: Mapping[str, Any]) -> dict[str, float]:
     """``PLANT_INFO`` field values from the server's HELLO body."""
+
     def num(key: str, default: float) -> float:
         try:
             v = float(body.get(key, default))
@@ -334,29 +358,39 @@ def info_frame(body: Mapping[str, Any]) -> dict[str, float]:
 
     clock = str(body.get("clock", "realtime"))
     part = str(body.get("part", "both"))
-    return {"clock": codec.CLOCKS.index(clock) if clock in codec.CLOCKS else 0,
-            "part": codec.PARTS.index(part) if part in codec.PARTS else 0,
-            "dt_us": num("dt_s", 1e-3) * 1e6, "stream_hz": num("stream_hz", 100.0),
-            "watchdog_ms": num("watchdog_s", 0.3) * 1e3,
-            "max_speedup": num("max_speedup", 0.0)}
+    return {
+        "clock": codec.CLOCKS.index(clock) if clock in codec.CLOCKS else 0,
+        "part": codec.PARTS.index(part) if part in codec.PARTS else 0,
+        "dt_us": num("dt_s", 1e-3) * 1e6,
+        "stream_hz": num("stream_hz", 100.0),
+        "watchdog_ms": num("watchdog_s", 0.3) * 1e3,
+        "max_speedup": num("max_speedup", 0.0),
+    }
 
 
 def info_body(values: Mapping[str, float]) -> dict[str, Any]:
     """The HELLO body a CAN client can reconstruct from ``PLANT_INFO``."""
-    return {"server": "hil-calibrate plant (CAN)", "transport": "can", "auth": False,
-            "clock": codec.CLOCKS[int(values.get("clock", 0)) % len(codec.CLOCKS)],
-            "part": codec.PARTS[int(values.get("part", 0)) % len(codec.PARTS)],
-            "dt_s": values.get("dt_us", 1000.0) / 1e6,
-            "stream_hz": values.get("stream_hz", 100.0),
-            "watchdog_s": values.get("watchdog_ms", 300.0) / 1e3,
-            "max_speedup": values.get("max_speedup", 0.0)}
+    return {
+        "server": "hil-calibrate plant (CAN)",
+        "transport": "can",
+        "auth": False,
+        "clock": codec.CLOCKS[int(values.get("clock", 0)) % len(codec.CLOCKS)],
+        "part": codec.PARTS[int(values.get("part", 0)) % len(codec.PARTS)],
+        "dt_s": values.get("dt_us", 1000.0) / 1e6,
+        "stream_hz": values.get("stream_hz", 100.0),
+        "watchdog_s": values.get("watchdog_ms", 300.0) / 1e3,
+        "max_speedup": values.get("max_speedup", 0.0),
+    }
 
 
 def _describe(interface: str, channel: str | None, params: Mapping[str, Any]) -> str:
     """The address a client uses: ``can://interface/channel[?bus parameters]``."""
     text = f"can://{interface}/{channel or ''}"
-    simple = {k: (str(v).lower() if isinstance(v, bool) else v) for k, v in params.items()
-              if isinstance(v, str | int | float | bool)}
+    simple = {
+        k: (str(v).lower() if isinstance(v, bool) else v)
+        for k, v in params.items()
+        if isinstance(v, str | int | float | bool)
+    }
     if simple:
         text += "?" + urllib.parse.urlencode(simple, safe=":")
     return text
@@ -365,6 +399,7 @@ def _describe(interface: str, channel: str | None, params: Mapping[str, Any]) ->
 # ---------------------------------------------------------------------------------------
 # server
 # ---------------------------------------------------------------------------------------
+
 
 def _sat(value: Any, bits: int, *, nullable: bool = True) -> float:
     try:
@@ -423,12 +458,20 @@ class CanServerTransport(_BusMixin, ServerTransport):
 
     scheme = "can"
 
-    def __init__(self, interface: str = DEFAULT_INTERFACE, channel: str | None = None, *,
-                 bus_kwargs: Mapping[str, Any] | None = None, allow_remote: bool = False,
-                 max_delta: int = 2, max_stream_hz: float = 1000.0 / codec.FAST_MS) -> None:
+    def __init__(
+        self,
+        interface: str = DEFAULT_INTERFACE,
+        channel: str | None = None,
+        *,
+        bus_kwargs: Mapping[str, Any] | None = None,
+        allow_remote: bool = False,
+        max_delta: int = 2,
+        max_stream_hz: float = 1000.0 / codec.FAST_MS,
+    ) -> None:
         if not (math.isfinite(max_stream_hz) and max_stream_hz > 0):
-            raise ConfigError(f"max_stream_hz must be positive, got {max_stream_hz}",
-                              key="max_stream_hz")
+            raise ConfigError(
+                f"max_stream_hz must be positive, got {max_stream_hz}", key="max_stream_hz"
+            )
         super().__init__()
         self.max_stream_hz = float(max_stream_hz)
         self._last_stream = time.monotonic()
@@ -551,15 +594,19 @@ class CanServerTransport(_BusMixin, ServerTransport):
             for name in [n for n, (fr, _) in self._staged.items() if fr.txn == txn]:
                 del self._staged[name]
             self._missing = missing
-            raise FrameError("incomplete", f"set-point transaction {txn}: staged frames "
-                             f"missing (mask 0x{missing:X})")
+            raise FrameError(
+                "incomplete",
+                f"set-point transaction {txn}: staged frames missing (mask 0x{missing:X})",
+            )
         for fr in frames:
             self._staged.pop(fr.name, None)
         kw = codec.setpoint_from_frames(frames)
         clear = kw.get("clear_overrides", False)
         return P.SetPoint(
-            dyno_mode=kw.get("dyno_mode"), dyno_value=kw.get("dyno_value"),
-            torque_demand_nm=kw.get("torque_demand_nm"), pedal_pct=kw.get("pedal_pct"),
+            dyno_mode=kw.get("dyno_mode"),
+            dyno_value=kw.get("dyno_value"),
+            torque_demand_nm=kw.get("torque_demand_nm"),
+            pedal_pct=kw.get("pedal_pct"),
             vehicle_speed_demand_kmh=kw.get("vehicle_speed_demand_kmh"),
             engine_speed_rpm=kw.get("engine_speed_rpm"),
             engine_torque_nm=kw.get("engine_torque_nm"),
@@ -571,32 +618,59 @@ class CanServerTransport(_BusMixin, ServerTransport):
         detail = getattr(self, "_missing", 0) if exc.reason == "incomplete" else 0
         self._missing = 0
         code = P.Code.UNSUPPORTED if exc.reason == "command" else P.Code.BAD_REQUEST
-        values = {"request": req, "command": command, "code": int(code),
-                  "state": _STATE_NOT_GIVEN, "detail": detail}
+        values = {
+            "request": req,
+            "command": command,
+            "code": int(code),
+            "state": _STATE_NOT_GIVEN,
+            "detail": detail,
+        }
         self._send([_frame("PLANT_REPLY", self._encode("PLANT_REPLY", values))], None)
 
     # -- encoding ------------------------------------------------------------------------
     def _encode(self, name: str, values: Mapping[str, float]) -> bytes:
         return codec.encode(name, values, counter=self._tx.next(name))
 
-    def _measurement_frames(self, m: P.Measurement, *, everything: bool
-                            ) -> list[pycan.Message]:
-        slow_due = everything or self._slow_time is None or not (
-            0.0 <= m.time_s - self._slow_time < codec.SLOW_MS / 1000.0 - 1e-9)
+    def _measurement_frames(self, m: P.Measurement, *, everything: bool) -> list[pycan.Message]:
+        slow_due = (
+            everything
+            or self._slow_time is None
+            or not (0.0 <= m.time_s - self._slow_time < codec.SLOW_MS / 1000.0 - 1e-9)
+        )
         if slow_due:
             self._slow_time = m.time_s
-        out = [_frame(name, self._encode(name, fields))
-               for name, fields in codec.measurement_frames(m.values, include_slow=slow_due)]
+        out = [
+            _frame(name, self._encode(name, fields))
+            for name, fields in codec.measurement_frames(m.values, include_slow=slow_due)
+        ]
         if slow_due and not everything:
-            body = {"state": P.State(m.state).name, "safe": m.safe, "revision": m.revision,
-                    "watchdog": {"armed": m.state == P.State.ARMED,
-                                 "tripped": m.state == P.State.TRIPPED}}
+            body = {
+                "state": P.State(m.state).name,
+                "safe": m.safe,
+                "revision": m.revision,
+                "watchdog": {
+                    "armed": m.state == P.State.ARMED,
+                    "tripped": m.state == P.State.TRIPPED,
+                },
+            }
             for name, fields in status_frames(body):
                 out.append(_frame(name, self._encode(name, fields)))
-        out.append(_frame("PLANT_CYCLE", self._encode(
-            "PLANT_CYCLE", {"step": m.step & 0xFFFFFFFF, "revision": m.revision & 0xFFFF})))
-        out.append(_frame("PLANT_TIME", self._encode(
-            "PLANT_TIME", {"time_s": m.time_s, "state": int(m.state), "safe": float(m.safe)})))
+        out.append(
+            _frame(
+                "PLANT_CYCLE",
+                self._encode(
+                    "PLANT_CYCLE", {"step": m.step & 0xFFFFFFFF, "revision": m.revision & 0xFFFF}
+                ),
+            )
+        )
+        out.append(
+            _frame(
+                "PLANT_TIME",
+                self._encode(
+                    "PLANT_TIME", {"time_s": m.time_s, "state": int(m.state), "safe": float(m.safe)}
+                ),
+            )
+        )
         return out
 
     def publish_all(self, measurement: P.Measurement) -> None:
@@ -608,13 +682,15 @@ class CanServerTransport(_BusMixin, ServerTransport):
         self._send(self._measurement_frames(measurement, everything=True), None)
         self.counters["stream_tx"] += 1
 
-    def _encode_measurement(self, measurement: P.Measurement
-                            ) -> Iterable[tuple[list[pycan.Message], None]]:
+    def _encode_measurement(
+        self, measurement: P.Measurement
+    ) -> Iterable[tuple[list[pycan.Message], None]]:
         # token bucket: on average at most max_stream_hz cycles per wall second, with a
         # burst of STREAM_BURST (a realtime server catching up after a stall keeps its samples)
         now = time.monotonic()
-        self._tokens = min(float(STREAM_BURST),
-                           self._tokens + (now - self._last_stream) * self.max_stream_hz)
+        self._tokens = min(
+            float(STREAM_BURST), self._tokens + (now - self._last_stream) * self.max_stream_hz
+        )
         self._last_stream = now
         if self._tokens < 1.0:
             self.counters["stream_skipped"] += 1
@@ -622,8 +698,9 @@ class CanServerTransport(_BusMixin, ServerTransport):
         self._tokens -= 1.0
         return [(self._measurement_frames(measurement, everything=False), None)]
 
-    def _encode_reply(self, inbound: Inbound, reply: P.Reply
-                      ) -> Iterable[tuple[list[pycan.Message], None]]:
+    def _encode_reply(
+        self, inbound: Inbound, reply: P.Reply
+    ) -> Iterable[tuple[list[pycan.Message], None]]:
         out: list[pycan.Message] = []
         msg = inbound.message
         if reply.measurement is not None:
@@ -643,11 +720,13 @@ class CanServerTransport(_BusMixin, ServerTransport):
             detail = int(body.get("revision", 0) or 0)
         elif reply.measurement is not None:
             detail = int(reply.measurement.step)  # lets the client match the sample
-        values = {"request": inbound.counter & 0xFF, "command": command,
-                  "code": int(reply.code),
-                  "state": int(P.State[state]) if state in P.State.__members__
-                  else _STATE_NOT_GIVEN,
-                  "detail": detail & ((1 << 26) - 1)}
+        values = {
+            "request": inbound.counter & 0xFF,
+            "command": command,
+            "code": int(reply.code),
+            "state": int(P.State[state]) if state in P.State.__members__ else _STATE_NOT_GIVEN,
+            "detail": detail & ((1 << 26) - 1),
+        }
         out.append(_frame("PLANT_REPLY", self._encode("PLANT_REPLY", values)))
         return [(out, None)]
 
@@ -662,6 +741,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
 # ---------------------------------------------------------------------------------------
 # client
 # ---------------------------------------------------------------------------------------
+
 
 class CanClientTransport(_BusMixin, ClientTransport):
     """Client-side CAN transport for :class:`plant.client.PlantClient`.
@@ -679,13 +759,23 @@ class CanClientTransport(_BusMixin, ClientTransport):
 
     scheme = "can"
 
-    def __init__(self, interface: str = DEFAULT_INTERFACE, channel: str | None = None, *,
-                 bus_kwargs: Mapping[str, Any] | None = None, allow_remote: bool = False,
-                 max_delta: int = 2, slow_age_s: float = 0.25,
-                 key: bytes | None = None) -> None:
+    def __init__(
+        self,
+        interface: str = DEFAULT_INTERFACE,
+        channel: str | None = None,
+        *,
+        bus_kwargs: Mapping[str, Any] | None = None,
+        allow_remote: bool = False,
+        max_delta: int = 2,
+        slow_age_s: float = 0.25,
+        key: bytes | None = None,
+    ) -> None:
         if key is not None:
-            raise ConfigError("the CAN link has no authentication: a key cannot be used with "
-                              "a can:// address (use udp:// with --key)", key="key")
+            raise ConfigError(
+                "the CAN link has no authentication: a key cannot be used with "
+                "a can:// address (use udp:// with --key)",
+                key="key",
+            )
         super().__init__()
         self.interface = interface
         self.channel, self.bus_kwargs = _split_channel(interface, channel, bus_kwargs)
@@ -753,8 +843,11 @@ class CanClientTransport(_BusMixin, ClientTransport):
             arg = int(message.simulation)
         elif isinstance(message, P.Subscribe):
             arg = int(message.on)
-        frames.append(self._encode("BENCH_COMMAND", {"command": codec.COMMANDS[name],
-                                                     "request": req, "arg": arg}))
+        frames.append(
+            self._encode(
+                "BENCH_COMMAND", {"command": codec.COMMANDS[name], "request": req, "arg": arg}
+            )
+        )
         return frames, req
 
     # -- receiving -----------------------------------------------------------------------
@@ -806,7 +899,8 @@ class CanClientTransport(_BusMixin, ClientTransport):
                 continue
             vals, cycle, t_rx = got
             fresh = cycle == self._cycles or (
-                (m.cycle_ms or 0) > codec.FAST_MS and 0.0 <= t - t_rx <= self.slow_age_s)
+                (m.cycle_ms or 0) > codec.FAST_MS and 0.0 <= t - t_rx <= self.slow_age_s
+            )
             if fresh:
                 values.update(vals)
             else:
@@ -818,8 +912,9 @@ class CanClientTransport(_BusMixin, ClientTransport):
             state = P.State(int(tv.get("state", 0)))
         except ValueError:
             state = P.State.DISARMED
-        meas = P.Measurement(t, step, revision, state, bool(tv.get("safe", 0)), values,
-                             self._cycles, now)
+        meas = P.Measurement(
+            t, step, revision, state, bool(tv.get("safe", 0)), values, self._cycles, now
+        )
         self._last_meas = meas
         return meas
 
@@ -828,10 +923,13 @@ class CanClientTransport(_BusMixin, ClientTransport):
         s2 = self._status.get("PLANT_STATUS_2", {})
         state = codec.STATE_NAMES.get(int(s1.get("state", 0)), "disarmed")
         body: dict[str, Any] = {
-            "state": state, "safe": bool(s1.get("safe", 0)),
+            "state": state,
+            "safe": bool(s1.get("safe", 0)),
             "revision": int(s1.get("revision", 0)),
-            "watchdog": {"armed": bool(s1.get("watchdog_armed", 0)),
-                         "tripped": bool(s1.get("watchdog_tripped", 0))},
+            "watchdog": {
+                "armed": bool(s1.get("watchdog_armed", 0)),
+                "tripped": bool(s1.get("watchdog_tripped", 0)),
+            },
             "limits": sorted(s.name for s in sigdict.SIGNALS if s2.get(f"limit_{s.name}")),
             "stats": {"pacing": {}},
             "transport": "can",
@@ -873,13 +971,21 @@ class CanClientTransport(_BusMixin, ClientTransport):
                 if measurement is None or (measurement.step & mask) != detail:
                     # the sample sent with the reply was lost: never hand out an older one
                     self.counters["step_sample_lost"] += 1
-                    return P.Reply(int(v.get("request", 0)), P.Code.PLANT_ERROR,
-                                   "the measurement of the step reply was lost on the bus")
+                    return P.Reply(
+                        int(v.get("request", 0)),
+                        P.Code.PLANT_ERROR,
+                        "the measurement of the step reply was lost on the bus",
+                    )
         elif command == "set" and detail:
             missing = [n for i, n in enumerate(codec.SETPOINT_MESSAGES) if detail >> i & 1]
             text = f"{text}: set-point frames lost ({', '.join(missing)})"
-        return P.Reply(int(v.get("request", 0)), code, text,
-                       None if measurement is not None else body, measurement)
+        return P.Reply(
+            int(v.get("request", 0)),
+            code,
+            text,
+            None if measurement is not None else body,
+            measurement,
+        )
 
     def stats(self) -> dict[str, Any]:
         """Base counters plus the E2E classification of received frames."""

@@ -39,8 +39,9 @@ def parse_hostport(text: str, *, default_host: str = "127.0.0.1") -> tuple[str, 
     try:
         p = int(port)
     except ValueError:
-        raise ConfigError(f"UDP address {text!r}: port {port!r} is not a number",
-                          key="udp") from None
+        raise ConfigError(
+            f"UDP address {text!r}: port {port!r} is not a number", key="udp"
+        ) from None
     if not 0 <= p <= 65535:
         raise ConfigError(f"UDP address {text!r}: port {p} out of range 0..65535", key="udp")
     return (host or default_host), p
@@ -66,11 +67,16 @@ def check_bind_host(host: str, *, allow_remote: bool, key: bytes | None) -> None
         without ``--key``.
     """
     if allow_remote and not key:
-        raise ConfigError("--allow-remote requires --key FILE (commands are then "
-                          "authenticated with HMAC-SHA256)", key="allow_remote")
+        raise ConfigError(
+            "--allow-remote requires --key FILE (commands are then authenticated with HMAC-SHA256)",
+            key="allow_remote",
+        )
     if not is_loopback(host) and not allow_remote:
-        raise ConfigError(f"refusing to listen on non-loopback address {host!r} without "
-                          "--allow-remote --key FILE", key="udp")
+        raise ConfigError(
+            f"refusing to listen on non-loopback address {host!r} without "
+            "--allow-remote --key FILE",
+            key="udp",
+        )
 
 
 def _family(host: str) -> socket.AddressFamily:
@@ -95,8 +101,15 @@ class UdpServerTransport(DatagramServerTransport):
 
     scheme = "udp"
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, key: bytes | None = None,
-                 allow_remote: bool = False, lease_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        key: bytes | None = None,
+        allow_remote: bool = False,
+        lease_s: float = 10.0,
+    ) -> None:
         check_bind_host(host, allow_remote=allow_remote, key=key)
         super().__init__(key=key, lease_s=lease_s)
         self.host = host

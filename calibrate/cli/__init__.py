@@ -23,8 +23,7 @@ from plant.errors import ToolkitError
 log = logging.getLogger(__name__)
 
 #: Order in which subcommands are listed by ``calibrate --help`` (the Z-process order).
-ORDER = ("plant", "plan", "bench", "fit", "optimise", "export", "validate", "report", "run",
-         "demo")
+ORDER = ("plant", "plan", "bench", "fit", "optimise", "export", "validate", "report", "run", "demo")
 
 
 def _command_modules() -> list[str]:
@@ -38,10 +37,19 @@ def _command_modules() -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     """Build the full argument parser (every discovered subcommand)."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                        help="show tracebacks and debug logging")
-    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
-                        help="informational logging on stderr")
+    common.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show tracebacks and debug logging",
+    )
+    common.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="informational logging on stderr",
+    )
     parser = argparse.ArgumentParser(
         prog="calibrate",
         description="Model-based engine calibration on a HIL plant (DoE Z-process).",
@@ -58,8 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def add_json(parser: argparse.ArgumentParser) -> None:
     """Add the standard ``--json`` flag (one JSON object on stdout)."""
-    parser.add_argument("--json", action="store_true",
-                        help="print one JSON object on stdout instead of a table")
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object on stdout instead of a table"
+    )
 
 
 def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
@@ -91,10 +100,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False)
-    level = logging.DEBUG if debug else (
-        logging.INFO if getattr(args, "verbose", False) else logging.WARNING)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s",
-                        stream=sys.stderr)
+    level = (
+        logging.DEBUG
+        if debug
+        else (logging.INFO if getattr(args, "verbose", False) else logging.WARNING)
+    )
+    logging.basicConfig(
+        level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
     try:
         rc = args.func(args)
         return int(rc or 0)
@@ -121,7 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         sys.stderr.write(
             f"calibrate {args.command}: internal error: {type(exc).__name__}: {exc} "
-            "(rerun with --debug for the traceback)\n")
+            "(rerun with --debug for the traceback)\n"
+        )
         return 1
 
 

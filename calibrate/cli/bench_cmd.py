@@ -21,44 +21,80 @@ log = logging.getLogger(__name__)
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``calibrate bench`` and its subcommands."""
     parser = sub.add_parser(
-        "bench", parents=[common],
+        "bench",
+        parents=[common],
         help="run a DoE plan on the plant (steady state, limits, crash-safe store)",
         description="Bench automation: run plans with steady-state gating and online limit "
-                    "search into a crash-safe store; status; MDF4 export.")
+        "search into a crash-safe store; status; MDF4 export.",
+    )
     bsub = parser.add_subparsers(dest="bench_command", metavar="BENCH_COMMAND")
     bsub.required = True
 
-    p = bsub.add_parser("run", parents=[common], help="run (or resume) a campaign's plan",
-                        description="Run the plan of CAMPAIGN.toml on the plant; re-running "
-                                    "the same command resumes.")
+    p = bsub.add_parser(
+        "run",
+        parents=[common],
+        help="run (or resume) a campaign's plan",
+        description="Run the plan of CAMPAIGN.toml on the plant; re-running "
+        "the same command resumes.",
+    )
     p.add_argument("campaign", metavar="CAMPAIGN.toml", help="campaign file")
-    p.add_argument("--plan", default=None, metavar="plan.csv",
-                   help="plan file (default: generated from the campaign)")
-    p.add_argument("--store", default=None, metavar="FILE",
-                   help="store file (default: <campaign stem>.db in the current directory)")
-    p.add_argument("--plant", default=None, metavar="ADDRESS",
-                   help="plant address: embedded | udp://host:port | can://iface/channel | "
-                        "inproc (default: the campaign's [plant] address)")
-    p.add_argument("--limit-points", type=int, default=None, metavar="N",
-                   help="run at most N of the points still to run")
-    p.add_argument("--force-new", action="store_true",
-                   help="replace an existing store of another campaign (kept as .bak)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: only on a terminal)")
+    p.add_argument(
+        "--plan",
+        default=None,
+        metavar="plan.csv",
+        help="plan file (default: generated from the campaign)",
+    )
+    p.add_argument(
+        "--store",
+        default=None,
+        metavar="FILE",
+        help="store file (default: <campaign stem>.db in the current directory)",
+    )
+    p.add_argument(
+        "--plant",
+        default=None,
+        metavar="ADDRESS",
+        help="plant address: embedded | udp://host:port | can://iface/channel | "
+        "inproc (default: the campaign's [plant] address)",
+    )
+    p.add_argument(
+        "--limit-points",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run at most N of the points still to run",
+    )
+    p.add_argument(
+        "--force-new",
+        action="store_true",
+        help="replace an existing store of another campaign (kept as .bak)",
+    )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: only on a terminal)",
+    )
     add_json(p)
     p.set_defaults(func=_run)
 
-    p = bsub.add_parser("status", parents=[common], help="counts by status, last events",
-                        description="Show a store's progress: counts by status and the last "
-                                    "limit events.")
+    p = bsub.add_parser(
+        "status",
+        parents=[common],
+        help="counts by status, last events",
+        description="Show a store's progress: counts by status and the last limit events.",
+    )
     p.add_argument("--store", required=True, metavar="FILE")
     p.add_argument("--events", type=int, default=10, metavar="N", help="last N limit events")
     add_json(p)
     p.set_defaults(func=_status)
 
-    p = bsub.add_parser("export-mdf", parents=[common], help="write the traces as MDF4",
-                        description="Write every point's trace from the store to an MDF4 "
-                                    "file (asammdf).")
+    p = bsub.add_parser(
+        "export-mdf",
+        parents=[common],
+        help="write the traces as MDF4",
+        description="Write every point's trace from the store to an MDF4 file (asammdf).",
+    )
     p.add_argument("--store", required=True, metavar="FILE")
     p.add_argument("-o", "--output", required=True, metavar="traces.mf4")
     add_json(p)
@@ -90,17 +126,28 @@ def _run(args: argparse.Namespace) -> int:
     text = path.read_text(encoding="utf-8")
     plan = _load_plan(args, campaign)  # refused here, before the plant is touched
     store_path = Path(args.store) if args.store else Path.cwd() / f"{path.stem}.db"
-    summary = run_campaign(campaign, plan, store_path, campaign_text=text,
-                           address=args.plant, limit_points=args.limit_points,
-                           force_new=args.force_new, progress=args.progress)
+    summary = run_campaign(
+        campaign,
+        plan,
+        store_path,
+        campaign_text=text,
+        address=args.plant,
+        limit_points=args.limit_points,
+        force_new=args.force_new,
+        progress=args.progress,
+    )
     c = summary["counts"]
-    lines = [f"store {summary['store']}: {c['done']} done, {c['infeasible']} infeasible, "
-             f"{c['unstable']} unstable, {c['failed']} failed, {c['pending']} pending "
-             f"(of {c['total']})"]
+    lines = [
+        f"store {summary['store']}: {c['done']} done, {c['infeasible']} infeasible, "
+        f"{c['unstable']} unstable, {c['failed']} failed, {c['pending']} pending "
+        f"(of {c['total']})"
+    ]
     if summary.get("ran"):
-        lines.append(f"ran {summary['ran']} points in {summary['wall_s']:.1f} s wall "
-                     f"({summary['points_per_min']:.1f} points/min, "
-                     f"{summary['sim_s']:.0f} s sim time, {summary['reconnects']} reconnects)")
+        lines.append(
+            f"ran {summary['ran']} points in {summary['wall_s']:.1f} s wall "
+            f"({summary['points_per_min']:.1f} points/min, "
+            f"{summary['sim_s']:.0f} s sim time, {summary['reconnects']} reconnects)"
+        )
     emit(args, summary, "\n".join(lines))
     return 0
 
@@ -112,20 +159,33 @@ def _status(args: argparse.Namespace) -> int:
         counts = store.counts()
         meta = store.meta()
         ev = store.last_events(args.events)
-    events = [{k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()}
-              for r in ev.to_dict("records")]
-    payload = {"store": args.store, "campaign": meta.get("name"), "hash": meta.get("hash"),
-               "created": meta.get("created"), "package_version": meta.get("package_version"),
-               "counts": counts, "last_events": events}
-    lines = [f"campaign {meta.get('name')} (sha256 {str(meta.get('hash'))[:12]}), store "
-             f"{args.store}"]
-    lines += [f"  {k:<10} {counts[k]}" for k in ("done", "infeasible", "unstable", "failed",
-                                                  "running", "pending", "total")]
+    events = [
+        {k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()}
+        for r in ev.to_dict("records")
+    ]
+    payload = {
+        "store": args.store,
+        "campaign": meta.get("name"),
+        "hash": meta.get("hash"),
+        "created": meta.get("created"),
+        "package_version": meta.get("package_version"),
+        "counts": counts,
+        "last_events": events,
+    }
+    lines = [
+        f"campaign {meta.get('name')} (sha256 {str(meta.get('hash'))[:12]}), store {args.store}"
+    ]
+    lines += [
+        f"  {k:<10} {counts[k]}"
+        for k in ("done", "infeasible", "unstable", "failed", "running", "pending", "total")
+    ]
     if events:
         lines.append("last limit events:")
-        lines += [f"  point {e['point_id']} t={e['time_s']:.2f} s {e['signal']} {e['level']} "
-                  f"{e['side']} {e['kind']} value {e['value']:.4g} (level {e['threshold']:.4g})"
-                  for e in events]
+        lines += [
+            f"  point {e['point_id']} t={e['time_s']:.2f} s {e['signal']} {e['level']} "
+            f"{e['side']} {e['kind']} value {e['value']:.4g} (level {e['threshold']:.4g})"
+            for e in events
+        ]
     emit(args, payload, "\n".join(lines))
     return 0
 
@@ -136,6 +196,10 @@ def _export(args: argparse.Namespace) -> int:
 
     with Store.open(args.store, readonly=True) as store:
         info = export_mdf(store, args.output)
-    emit(args, info, f"wrote {info['path']}: {info['points']} points, {info['channels']} "
-                     f"channels, {info['samples']} samples")
+    emit(
+        args,
+        info,
+        f"wrote {info['path']}: {info['points']} points, {info['channels']} "
+        f"channels, {info['samples']} samples",
+    )
     return 0

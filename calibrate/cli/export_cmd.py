@@ -23,20 +23,34 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     from plant.ecu.formats import FORMATS
 
     p = sub.add_parser(
-        "export", parents=[common],
+        "export",
+        parents=[common],
         help="export an optimised calibration as DCM, CDFX, CSV or JSON",
         description="Convert an optimisation result directory (calibration.json + "
-                    "result.json, from 'calibrate optimise') or a calibration file into a "
-                    "calibration file for INCA / CANape / Vision or the plant ECU. Written "
-                    "atomically, with provenance (tool, campaign, campaign and model hash).")
-    p.add_argument("result", metavar="RESULT",
-                   help="optimisation result directory, or a calibration file "
-                        "(.dcm, .cdfx, .csv, .json)")
-    p.add_argument("--format", "-f", dest="fmt", choices=sorted(FORMATS), default=None,
-                   help="output format (default: from the suffix of -o)")
+        "result.json, from 'calibrate optimise') or a calibration file into a "
+        "calibration file for INCA / CANape / Vision or the plant ECU. Written "
+        "atomically, with provenance (tool, campaign, campaign and model hash).",
+    )
+    p.add_argument(
+        "result",
+        metavar="RESULT",
+        help="optimisation result directory, or a calibration file (.dcm, .cdfx, .csv, .json)",
+    )
+    p.add_argument(
+        "--format",
+        "-f",
+        dest="fmt",
+        choices=sorted(FORMATS),
+        default=None,
+        help="output format (default: from the suffix of -o)",
+    )
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
-    p.add_argument("--campaign", default=None, metavar="CAMPAIGN.toml",
-                   help="refuse a result directory that belongs to another campaign")
+    p.add_argument(
+        "--campaign",
+        default=None,
+        metavar="CAMPAIGN.toml",
+        help="refuse a result directory that belongs to another campaign",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -46,10 +60,14 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.exporting import export
 
     res = export(args.result, args.output, args.fmt, campaign=args.campaign)
-    payload = {"path": str(res.path), "format": res.format, "labels": res.labels,
-               "kinds": res.kinds, "campaign": res.provenance.get("campaign"),
-               "provenance": res.provenance}
+    payload = {
+        "path": str(res.path),
+        "format": res.format,
+        "labels": res.labels,
+        "kinds": res.kinds,
+        "campaign": res.provenance.get("campaign"),
+        "provenance": res.provenance,
+    }
     desc = ", ".join(f"{n} {k}{'s' if n != 1 else ''}" for k, n in res.kinds.items())
-    emit(args, payload, f"wrote {res.path} ({res.format}, {res.labels} labels: "
-                        f"{desc or 'none'})")
+    emit(args, payload, f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})")
     return 0

@@ -22,17 +22,26 @@ log = logging.getLogger(__name__)
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``calibrate fit``."""
     p = sub.add_parser(
-        "fit", parents=[common], help="fit surrogate models to a store's measurements",
+        "fit",
+        parents=[common],
+        help="fit surrogate models to a store's measurements",
         description="Fit a surrogate model per response to the measured points of a store "
-                    "and print the quality table. The campaign is read from the store unless "
-                    "CAMPAIGN.toml is given.")
+        "and print the quality table. The campaign is read from the store unless "
+        "CAMPAIGN.toml is given.",
+    )
     p.add_argument("--store", required=True, metavar="FILE", help="measurement store (SQLite)")
-    p.add_argument("campaign", nargs="?", metavar="CAMPAIGN.toml",
-                   help="campaign file (default: the campaign kept in the store)")
-    p.add_argument("--models-dir", metavar="DIR",
-                   help="where to save the models (default: <store>_models next to the store)")
-    p.add_argument("--no-kfold", action="store_true",
-                   help="skip the k-fold CV figure (faster)")
+    p.add_argument(
+        "campaign",
+        nargs="?",
+        metavar="CAMPAIGN.toml",
+        help="campaign file (default: the campaign kept in the store)",
+    )
+    p.add_argument(
+        "--models-dir",
+        metavar="DIR",
+        help="where to save the models (default: <store>_models next to the store)",
+    )
+    p.add_argument("--no-kfold", action="store_true", help="skip the k-fold CV figure (faster)")
     add_json(p)
     p.set_defaults(func=run)
 
@@ -54,8 +63,9 @@ def resolve_campaign(path: str | None, store_text: str) -> Any:
     return cmp.loads(store_text, source="<campaign in store>")
 
 
-def fit_from_store(store_path: str, campaign_path: str | None, *, kfold: bool = True
-                   ) -> tuple[Any, Any, Any]:
+def fit_from_store(
+    store_path: str, campaign_path: str | None, *, kfold: bool = True
+) -> tuple[Any, Any, Any]:
     """Read a store and its campaign and fit the models: ``(fitted, campaign, store_data)``."""
     from calibrate.fitting import fit_responses, load_store
     from plant.errors import ConfigError
@@ -69,12 +79,21 @@ def fit_from_store(store_path: str, campaign_path: str | None, *, kfold: bool = 
     if campaign_path and data.meta.get("hash") and camp.source_hash != data.meta["hash"]:
         log.warning("campaign file differs from the one the store was measured with")
     fitted = fit_responses(
-        data.measurements, factors, camp.responses.signals, camp.model,
-        transforms=camp.responses.transform, operating_points=data.operating_points,
+        data.measurements,
+        factors,
+        camp.responses.signals,
+        camp.model,
+        transforms=camp.responses.transform,
+        operating_points=data.operating_points,
         factor_bounds={f: (camp.factors[f].low, camp.factors[f].high) for f in factors},
-        seed=camp.campaign.seed, kfold=kfold,
-        meta={"campaign": camp.campaign.name, "campaign_hash": camp.source_hash,
-              "store": str(store_path)})
+        seed=camp.campaign.seed,
+        kfold=kfold,
+        meta={
+            "campaign": camp.campaign.name,
+            "campaign_hash": camp.source_hash,
+            "store": str(store_path),
+        },
+    )
     return fitted, camp, data
 
 
@@ -89,13 +108,34 @@ def _fmt(v: Any, spec: str = "{:.4g}") -> str:
 
 def quality_text(rows: list[dict[str, Any]]) -> str:
     """The quality table as text."""
-    head = ["response", "model", "scope", "transform", "n", "RMSE", "R2", "LOO RMSE",
-            "CV RMSE", "outliers"]
-    body = [[r["response"], r["model"], r["scope"], r["transform"], str(r["n"]),
-             _fmt(r["rmse"]), _fmt(r["r2"], "{:.4f}"), _fmt(r["loo_rmse"]),
-             _fmt(r["cv_rmse"]),
-             ",".join(str(o) for o in r["outliers"][:8]) + (
-                 "..." if len(r["outliers"]) > 8 else "") or "-"] for r in rows]
+    head = [
+        "response",
+        "model",
+        "scope",
+        "transform",
+        "n",
+        "RMSE",
+        "R2",
+        "LOO RMSE",
+        "CV RMSE",
+        "outliers",
+    ]
+    body = [
+        [
+            r["response"],
+            r["model"],
+            r["scope"],
+            r["transform"],
+            str(r["n"]),
+            _fmt(r["rmse"]),
+            _fmt(r["r2"], "{:.4f}"),
+            _fmt(r["loo_rmse"]),
+            _fmt(r["cv_rmse"]),
+            ",".join(str(o) for o in r["outliers"][:8]) + ("..." if len(r["outliers"]) > 8 else "")
+            or "-",
+        ]
+        for r in rows
+    ]
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True))]
     lines += ["  ".join(c.ljust(w) for c, w in zip(b, widths, strict=True)) for b in body]
@@ -107,8 +147,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.models_dir) if args.models_dir else default_models_dir(args.store)
     fitted.save(out)
     rows = fitted.quality_table()
-    payload = {"campaign": camp.campaign.name, "campaign_hash": camp.source_hash,
-               "models_dir": str(out), "responses": rows,
-               "feasibility_classifier": fitted.feasibility is not None}
+    payload = {
+        "campaign": camp.campaign.name,
+        "campaign_hash": camp.source_hash,
+        "models_dir": str(out),
+        "responses": rows,
+        "feasibility_classifier": fitted.feasibility is not None,
+    }
     emit(args, payload, quality_text(rows) + f"\nmodels saved to {out}")
     return 0

@@ -24,46 +24,97 @@ log = logging.getLogger(__name__)
 def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``calibrate plant serve``."""
     p = psub.add_parser(
-        "serve", parents=[common], help="serve the plant over UDP/CAN (watchdog, pacing)",
+        "serve",
+        parents=[common],
+        help="serve the plant over UDP/CAN (watchdog, pacing)",
         description="Run the plant executive and serve it over UDP (and CAN) until SIGINT or "
-                    "SIGTERM. Prints 'listening udp://HOST:PORT' when ready.")
+        "SIGTERM. Prints 'listening udp://HOST:PORT' when ready.",
+    )
     p.add_argument("--model", default="pc-2.0", help="plant model preset (default pc-2.0)")
-    p.add_argument("--udp", default="127.0.0.1:47800", metavar="HOST:PORT",
-                   help="UDP address to listen on (port 0 = a free port; default "
-                        "127.0.0.1:47800); 'none' disables UDP")
-    p.add_argument("--can", default=None, metavar="INTERFACE/CHANNEL",
-                   help="also serve on a python-can bus, e.g. udp_multicast/ff11::1:2")
+    p.add_argument(
+        "--udp",
+        default="127.0.0.1:47800",
+        metavar="HOST:PORT",
+        help="UDP address to listen on (port 0 = a free port; default "
+        "127.0.0.1:47800); 'none' disables UDP",
+    )
+    p.add_argument(
+        "--can",
+        default=None,
+        metavar="INTERFACE/CHANNEL",
+        help="also serve on a python-can bus, e.g. udp_multicast/ff11::1:2",
+    )
     p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="base step rate (default 1000)")
-    p.add_argument("--stream-hz", type=float, default=100.0,
-                   help="measurement stream rate in simulation time (default 100)")
-    p.add_argument("--max-speedup", type=float, default=10.0,
-                   help="fast clock: at most this many times real time (0 = uncapped; "
-                        "default 10)")
+    p.add_argument(
+        "--stream-hz",
+        type=float,
+        default=100.0,
+        help="measurement stream rate in simulation time (default 100)",
+    )
+    p.add_argument(
+        "--max-speedup",
+        type=float,
+        default=10.0,
+        help="fast clock: at most this many times real time (0 = uncapped; default 10)",
+    )
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--cal", default=None, metavar="FILE", help="ECU calibration file to load")
     p.add_argument("--part", choices=("both", "engine", "vehicle"), default="both")
     p.add_argument("--method", choices=("euler", "rk4"), default="euler")
     p.add_argument("--no-noise", action="store_true", help="measured = truth")
-    p.add_argument("--watchdog-ms", type=float, default=300.0,
-                   help="watchdog timeout, 100..5000 ms (default 300)")
-    p.add_argument("--spin-us", type=float, default=200.0,
-                   help="realtime clock: busy-wait before each deadline (default 200 us)")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
-                        "needs CAP_SYS_NICE); recommended for the realtime clock")
-    p.add_argument("--allow-remote", action="store_true",
-                   help="allow a non-loopback --udp host (requires --key)")
-    p.add_argument("--key", default=None, metavar="FILE",
-                   help="shared key file: commands must carry an HMAC-SHA256")
-    p.add_argument("--engine", default=None, metavar="ADDRESS",
-                   help="--part vehicle: the engine server (udp://host:port)")
-    p.add_argument("--coupling", choices=("m-alpha", "n-alpha"), default="m-alpha",
-                   help="--part vehicle: M-alpha (dyno load torque) or n-alpha (dyno speed)")
-    p.add_argument("--link-hz", type=float, default=100.0,
-                   help="--part vehicle: coupling link rate in simulation time (default 100)")
-    p.add_argument("--duration-s", type=float, default=None,
-                   help="stop by itself after this many wall seconds")
+    p.add_argument(
+        "--watchdog-ms",
+        type=float,
+        default=300.0,
+        help="watchdog timeout, 100..5000 ms (default 300)",
+    )
+    p.add_argument(
+        "--spin-us",
+        type=float,
+        default=200.0,
+        help="realtime clock: busy-wait before each deadline (default 200 us)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
+        "needs CAP_SYS_NICE); recommended for the realtime clock",
+    )
+    p.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a non-loopback --udp host (requires --key)",
+    )
+    p.add_argument(
+        "--key",
+        default=None,
+        metavar="FILE",
+        help="shared key file: commands must carry an HMAC-SHA256",
+    )
+    p.add_argument(
+        "--engine",
+        default=None,
+        metavar="ADDRESS",
+        help="--part vehicle: the engine server (udp://host:port)",
+    )
+    p.add_argument(
+        "--coupling",
+        choices=("m-alpha", "n-alpha"),
+        default="m-alpha",
+        help="--part vehicle: M-alpha (dyno load torque) or n-alpha (dyno speed)",
+    )
+    p.add_argument(
+        "--link-hz",
+        type=float,
+        default=100.0,
+        help="--part vehicle: coupling link rate in simulation time (default 100)",
+    )
+    p.add_argument(
+        "--duration-s", type=float, default=None, help="stop by itself after this many wall seconds"
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -76,13 +127,21 @@ def _make_plant(args: argparse.Namespace) -> Any:
         try:
             from plant.ecu.formats import load_file
         except ImportError as exc:
-            raise ConfigError(f"--cal: calibration formats not available: {exc}",
-                              key="cal") from exc
+            raise ConfigError(
+                f"--cal: calibration formats not available: {exc}", key="cal"
+            ) from exc
         calibration = load_file(args.cal)
     if not args.rate_hz > 0:
         raise ConfigError(f"--rate-hz must be positive, got {args.rate_hz}", key="rate_hz")
-    return Plant(args.model, part=args.part, calibration=calibration, seed=args.seed,
-                 method=args.method, dt_s=1.0 / args.rate_hz, noise=not args.no_noise)
+    return Plant(
+        args.model,
+        part=args.part,
+        calibration=calibration,
+        seed=args.seed,
+        method=args.method,
+        dt_s=1.0 / args.rate_hz,
+        noise=not args.no_noise,
+    )
 
 
 def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
@@ -118,8 +177,11 @@ def _set_rt_priority(priority: int) -> None:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
-        raise ConfigError(f"--rt-priority {priority}: cannot set SCHED_FIFO ({exc}); run "
-                          "with CAP_SYS_NICE or leave the option out", key="rt_priority") from exc
+        raise ConfigError(
+            f"--rt-priority {priority}: cannot set SCHED_FIFO ({exc}); run "
+            "with CAP_SYS_NICE or leave the option out",
+            key="rt_priority",
+        ) from exc
     log.info("runner thread on SCHED_FIFO priority %d", priority)
 
 
@@ -129,22 +191,28 @@ def run(args: argparse.Namespace) -> int:
     from plant.server import PlantServer, ServerConfig
 
     key = load_key(args.key) if args.key else None
-    config = ServerConfig(clock=args.clock, stream_hz=args.stream_hz,
-                          watchdog_s=args.watchdog_ms / 1e3, max_speedup=args.max_speedup,
-                          spin_s=args.spin_us / 1e6, part=args.part, model=args.model)
+    config = ServerConfig(
+        clock=args.clock,
+        stream_hz=args.stream_hz,
+        watchdog_s=args.watchdog_ms / 1e3,
+        max_speedup=args.max_speedup,
+        spin_s=args.spin_us / 1e6,
+        part=args.part,
+        model=args.model,
+    )
     if args.engine and args.part != "vehicle":
         raise ConfigError("--engine is only for --part vehicle", key="engine")
     if args.part == "vehicle" and not args.engine:
-        raise ConfigError("--part vehicle needs --engine ADDRESS (the engine server)",
-                          key="engine")
+        raise ConfigError("--part vehicle needs --engine ADDRESS (the engine server)", key="engine")
     transports = _transports(args, key)
     plant = _make_plant(args)
     coupling = None
     if args.part == "vehicle":
         from plant.coupling import EngineCoupling
 
-        coupling = EngineCoupling.connect(args.engine, mode=args.coupling, link_hz=args.link_hz,
-                                          dt_s=1.0 / args.rate_hz)
+        coupling = EngineCoupling.connect(
+            args.engine, mode=args.coupling, link_hz=args.link_hz, dt_s=1.0 / args.rate_hz
+        )
     server = PlantServer(plant, transports, config, coupling=coupling)
 
     stop = threading.Event()
@@ -188,9 +256,11 @@ def run(args: argparse.Namespace) -> int:
     payload = {"state": server.state.name.lower(), "statistics": stats}
     pace = stats["pacing"]
     lat = pace["lateness"]
-    text = (f"stopped after {stats['steps']} steps ({stats['time_s']:.3f} s simulated, "
-            f"{stats['wall_s']:.1f} s wall); clock {pace['mode']}: overruns "
-            f"{pace['overruns']}, lateness p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} "
-            f"us, max {lat['max_us']:.0f} us; watchdog trips {stats['watchdog_trips']}")
+    text = (
+        f"stopped after {stats['steps']} steps ({stats['time_s']:.3f} s simulated, "
+        f"{stats['wall_s']:.1f} s wall); clock {pace['mode']}: overruns "
+        f"{pace['overruns']}, lateness p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} "
+        f"us, max {lat['max_us']:.0f} us; watchdog trips {stats['watchdog_trips']}"
+    )
     emit(args, payload, text)
     return 0

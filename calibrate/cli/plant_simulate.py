@@ -27,32 +27,53 @@ CYCLE_TITLES = {"wltc3b": "WLTC class 3b", "nedc": "NEDC"}
 def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``calibrate plant simulate`` and ``calibrate plant steady``."""
     p = psub.add_parser(
-        "simulate", parents=[common], help="simulate a drive cycle (WLTC class 3b, NEDC)",
+        "simulate",
+        parents=[common],
+        help="simulate a drive cycle (WLTC class 3b, NEDC)",
         description="Drive a cycle with the plant's driver model (engine + ECU + driveline + "
-                    "vehicle at 1 kHz) and report fuel, CO2, NOx, soot, exhaust temperature "
-                    "and speed tracking.")
+        "vehicle at 1 kHz) and report fuel, CO2, NOx, soot, exhaust temperature "
+        "and speed tracking.",
+    )
     p.add_argument("--cycle", default="wltc3b", help="wltc3b (default) or nedc")
     p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
-    p.add_argument("--out", default=None, metavar="FILE",
-                   help="write the trace to FILE (.csv or .parquet)")
-    p.add_argument("--cal", default=None, metavar="FILE",
-                   help="ECU calibration file (DCM, CDFX, CSV, JSON); labels it lacks come "
-                        "from the baseline")
+    p.add_argument(
+        "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
+    )
+    p.add_argument(
+        "--cal",
+        default=None,
+        metavar="FILE",
+        help="ECU calibration file (DCM, CDFX, CSV, JSON); labels it lacks come from the baseline",
+    )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--method", choices=("euler", "rk4"), default="euler",
-                   help="integration method (default euler)")
-    p.add_argument("--noise", action="store_true",
-                   help="measurement noise on the trace (the summary uses the truth)")
-    p.add_argument("--record-hz", type=float, default=10.0,
-                   help="trace sample rate, a divisor of 100 Hz (default 10)")
+    p.add_argument(
+        "--method",
+        choices=("euler", "rk4"),
+        default="euler",
+        help="integration method (default euler)",
+    )
+    p.add_argument(
+        "--noise",
+        action="store_true",
+        help="measurement noise on the trace (the summary uses the truth)",
+    )
+    p.add_argument(
+        "--record-hz",
+        type=float,
+        default=10.0,
+        help="trace sample rate, a divisor of 100 Hz (default 10)",
+    )
     add_json(p)
     p.set_defaults(func=run_simulate)
 
     s = psub.add_parser(
-        "steady", parents=[common], help="steady-state engine outputs at one operating point",
+        "steady",
+        parents=[common],
+        help="steady-state engine outputs at one operating point",
         description="Noise-free steady state of the engine at a speed and a torque (fuel "
-                    "solved for) or a fuel quantity; factors not given come from the "
-                    "baseline calibration.")
+        "solved for) or a fuel quantity; factors not given come from the "
+        "baseline calibration.",
+    )
     s.add_argument("--speed-rpm", type=float, required=True, help="engine speed, rpm")
     g = s.add_mutually_exclusive_group(required=True)
     g.add_argument("--torque-nm", type=float, help="brake torque to hold, Nm")
@@ -72,18 +93,21 @@ def _check_out(path: str | None) -> Path | None:
         return None
     out = Path(path)
     if out.suffix.lower() not in OUT_SUFFIXES:
-        raise ConfigError(f"--out {path}: unknown trace format {out.suffix or '(none)'!r}; "
-                          f"valid: {', '.join(OUT_SUFFIXES)}", key="--out")
+        raise ConfigError(
+            f"--out {path}: unknown trace format {out.suffix or '(none)'!r}; "
+            f"valid: {', '.join(OUT_SUFFIXES)}",
+            key="--out",
+        )
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
-        raise ConfigError(f"--out {path}: directory {str(parent)!r} does not exist",
-                          key="--out")
+        raise ConfigError(f"--out {path}: directory {str(parent)!r} does not exist", key="--out")
     if out.suffix.lower() == ".parquet":
         try:
             import pyarrow  # noqa: F401
         except ImportError:
-            raise ConfigError("--out .parquet needs pyarrow (pip install pyarrow)",
-                              key="--out") from None
+            raise ConfigError(
+                "--out .parquet needs pyarrow (pip install pyarrow)", key="--out"
+            ) from None
     return out
 
 
@@ -116,8 +140,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise ConfigError(f"--seed {args.seed}: must not be negative", key="--seed")
     if not (math.isfinite(args.record_hz) and args.record_hz > 0):
-        raise ConfigError(f"--record-hz {args.record_hz}: must be a positive number",
-                          key="--record-hz")
+        raise ConfigError(
+            f"--record-hz {args.record_hz}: must be a positive number", key="--record-hz"
+        )
     out = _check_out(args.out)
     calibration = None
     if args.cal is not None:
@@ -131,25 +156,40 @@ def run_simulate(args: argparse.Namespace) -> int:
     if sys.stderr.isatty() and not getattr(args, "json", False):
         from tqdm import tqdm
 
-        bar = tqdm(total=round(duration), unit="s", desc=f"{args.cycle}", file=sys.stderr,
-                   leave=False)
+        bar = tqdm(
+            total=round(duration), unit="s", desc=f"{args.cycle}", file=sys.stderr, leave=False
+        )
 
         def progress(t: float, total: float) -> None:
             bar.update(round(t) - bar.n)
+
     try:
-        result = simulate_cycle(args.cycle, args.model, calibration=calibration,
-                                seed=args.seed, method=args.method, noise=args.noise,
-                                record_hz=args.record_hz, progress=progress)
+        result = simulate_cycle(
+            args.cycle,
+            args.model,
+            calibration=calibration,
+            seed=args.seed,
+            method=args.method,
+            noise=args.noise,
+            record_hz=args.record_hz,
+            progress=progress,
+        )
     finally:
         if bar is not None:
             bar.close()
     if out is not None:
         _write_trace(result.trace, out)
     sm = result.summary
-    payload = {"cycle": args.cycle, "model": args.model, "method": args.method,
-               "seed": args.seed, "vehicle": result.info.get("vehicle"),
-               **{k: float(v) for k, v in sm.items()},
-               "out": str(out) if out else None, "cal": args.cal}
+    payload = {
+        "cycle": args.cycle,
+        "model": args.model,
+        "method": args.method,
+        "seed": args.seed,
+        "vehicle": result.info.get("vehicle"),
+        **{k: float(v) for k, v in sm.items()},
+        "out": str(out) if out else None,
+        "cal": args.cal,
+    }
     title = CYCLE_TITLES.get(args.cycle, args.cycle)
     lines = [
         f"{title} on {args.model} ({result.info.get('vehicle')}, {args.method}, 1 ms steps)",
@@ -159,8 +199,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         f"  NOx (engine-out)    {sm['nox_mg_km']:9.1f} mg/km",
         f"  soot (engine-out)   {sm['soot_mg_km']:9.2f} mg/km",
         f"  max exhaust temp    {sm['t_exh_max_c']:9.1f} degC",
-        f"  tracking            {100 * sm['tracking']:9.1f} % of time within +/-2 km/h, "
-        "+/-1 s",
+        f"  tracking            {100 * sm['tracking']:9.1f} % of time within +/-2 km/h, +/-1 s",
         f"  wall time           {sm['wall_s']:9.1f} s",
     ]
     if out is not None:
@@ -185,8 +224,11 @@ def run_steady(args: argparse.Namespace) -> int:
             kw[f] = v
     res = steady_state(args.model, **kw)
     clamped = list(res.get("clamped", []))
-    values = {k: float(v) for k, v in res.items() if isinstance(v, int | float)
-              and not isinstance(v, bool)}
+    values = {
+        k: float(v)
+        for k, v in res.items()
+        if isinstance(v, int | float) and not isinstance(v, bool)
+    }
     payload = {"model": args.model, **values, "clamped": clamped}
     lines = [f"steady state of {args.model} at {args.speed_rpm:g} rpm"]
     for k, v in values.items():

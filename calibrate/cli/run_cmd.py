@@ -31,36 +31,67 @@ _EXT = {"dcm": "dcm", "cdfx": "cdfx", "csv": "csv", "json": "json"}
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add ``calibrate run`` and ``calibrate demo``."""
     p = sub.add_parser(
-        "run", parents=[common], help="the whole loop: plan, bench, fit, optimise, export, "
-                                      "validate, report",
+        "run",
+        parents=[common],
+        help="the whole loop: plan, bench, fit, optimise, export, validate, report",
         description="Run a campaign end to end into DIR: plan, bench (embedded plant over UDP "
-                    "by default), fit, optimise, export, validate, report. Resumable: re-run "
-                    "the same command after an interruption.")
+        "by default), fit, optimise, export, validate, report. Resumable: re-run "
+        "the same command after an interruption.",
+    )
     p.add_argument("campaign", metavar="CAMPAIGN.toml", help="campaign file")
-    p.add_argument("-o", "--output", metavar="DIR", default=None,
-                   help="output directory (default: ./<campaign name>-run)")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="DIR",
+        default=None,
+        help="output directory (default: ./<campaign name>-run)",
+    )
     _common_run_args(p)
     p.set_defaults(func=_run)
 
     d = sub.add_parser(
-        "demo", parents=[common], help="write the shipped example campaign and run it",
+        "demo",
+        parents=[common],
+        help="write the shipped example campaign and run it",
         description="Copy the shipped reference campaign (8 operating points x 30 points, "
-                    "4 factors, pc-2.0 plant) into DIR and run the whole loop on it.")
-    d.add_argument("directory", metavar="DIR", nargs="?", default="demo",
-                   help="where to write the campaign and the results (default: ./demo)")
-    d.add_argument("--example", default="reference",
-                   help="shipped example campaign to run (default: reference)")
+        "4 factors, pc-2.0 plant) into DIR and run the whole loop on it.",
+    )
+    d.add_argument(
+        "directory",
+        metavar="DIR",
+        nargs="?",
+        default="demo",
+        help="where to write the campaign and the results (default: ./demo)",
+    )
+    d.add_argument(
+        "--example",
+        default="reference",
+        help="shipped example campaign to run (default: reference)",
+    )
     _common_run_args(d)
     d.set_defaults(func=_demo)
 
 
 def _common_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--plant", default=None, metavar="ADDRESS",
-                   help="plant address (default: the campaign's [plant] address)")
-    p.add_argument("--limit-points", type=int, default=None, metavar="N",
-                   help="measure at most N points in this run (the rest stay pending)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="bench progress bar on stderr (default: only on a terminal)")
+    p.add_argument(
+        "--plant",
+        default=None,
+        metavar="ADDRESS",
+        help="plant address (default: the campaign's [plant] address)",
+    )
+    p.add_argument(
+        "--limit-points",
+        type=int,
+        default=None,
+        metavar="N",
+        help="measure at most N points in this run (the rest stay pending)",
+    )
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="bench progress bar on stderr (default: only on a terminal)",
+    )
     add_json(p)
 
 
@@ -78,9 +109,14 @@ def _stage(argv: list[str]) -> dict[str, Any]:
     return json.loads(text[-1]) if text else {}
 
 
-def run_campaign(campaign_path: str | Path, out_dir: str | Path, *, plant: str | None = None,
-                 limit_points: int | None = None, progress: bool | None = None
-                 ) -> dict[str, Any]:
+def run_campaign(
+    campaign_path: str | Path,
+    out_dir: str | Path,
+    *,
+    plant: str | None = None,
+    limit_points: int | None = None,
+    progress: bool | None = None,
+) -> dict[str, Any]:
     """Run the whole loop for ``campaign_path`` into ``out_dir``; return the summary."""
     from calibrate.campaign import load_file
 
@@ -92,8 +128,7 @@ def run_campaign(campaign_path: str | Path, out_dir: str | Path, *, plant: str |
     plan, store, models = out / "plan.csv", out / "store.db", out / "models"
     result, valdir, repdir = out / "result", out / "validation", out / "report"
     times: dict[str, float] = {}
-    summary: dict[str, Any] = {"campaign": camp.campaign.name, "output": str(out),
-                               "stages": times}
+    summary: dict[str, Any] = {"campaign": camp.campaign.name, "output": str(out), "stages": times}
 
     def timed(name: str, argv: list[str]) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -116,34 +151,54 @@ def run_campaign(campaign_path: str | Path, out_dir: str | Path, *, plant: str |
         bench_argv += ["--progress" if progress else "--no-progress"]
     bench = timed("bench", bench_argv)
     counts = bench["counts"]
-    summary["bench"] = {"counts": counts, "ran": bench.get("ran", 0),
-                        "points_per_min": bench.get("points_per_min"),
-                        "wall_s": bench.get("wall_s")}
+    summary["bench"] = {
+        "counts": counts,
+        "ran": bench.get("ran", 0),
+        "points_per_min": bench.get("points_per_min"),
+        "wall_s": bench.get("wall_s"),
+    }
     if counts.get("pending", 0) + counts.get("running", 0) > 0:
         summary["complete"] = False
         summary["files"] = [str(plan), str(store)]
         return summary
     fit = timed("fit", ["fit", "--store", str(store), c, "--models-dir", str(models)])
-    summary["models"] = [{k: r.get(k) for k in ("response", "model", "scope", "n", "rmse",
-                                                 "r2", "loo_rmse")} for r in fit["responses"]]
-    opt = timed("optimise", ["optimise", "--store", str(store), c, "-o", str(result),
-                             "--models-dir", str(models)])
-    summary["optimise"] = {"totals": opt.get("totals"), "budget": opt.get("budget"),
-                           "binding": opt.get("binding")}
+    summary["models"] = [
+        {k: r.get(k) for k in ("response", "model", "scope", "n", "rmse", "r2", "loo_rmse")}
+        for r in fit["responses"]
+    ]
+    opt = timed(
+        "optimise",
+        ["optimise", "--store", str(store), c, "-o", str(result), "--models-dir", str(models)],
+    )
+    summary["optimise"] = {
+        "totals": opt.get("totals"),
+        "budget": opt.get("budget"),
+        "binding": opt.get("binding"),
+    }
     files = [str(plan), str(store), str(models), str(result)]
     t0 = time.perf_counter()
     for fmt in camp.export.formats:
         target = out / f"calibration.{_EXT[fmt]}"
-        _stage(["export", str(result), "--format", fmt, "-o", str(target),
-                "--campaign", c])
+        _stage(["export", str(result), "--format", fmt, "-o", str(target), "--campaign", c])
         files.append(str(target))
     times["export"] = round(time.perf_counter() - t0, 2)
-    val = timed("validate", ["validate", "--cal", str(result), "--campaign", c,
-                             "-o", str(valdir)])
+    val = timed("validate", ["validate", "--cal", str(result), "--campaign", c, "-o", str(valdir)])
     summary["validate"] = _validation_summary(val)
     files.append(str(valdir))
-    rep = timed("report", ["report", "--store", str(store), "--result", str(result),
-                           "--validation", str(valdir), "-o", str(repdir)])
+    rep = timed(
+        "report",
+        [
+            "report",
+            "--store",
+            str(store),
+            "--result",
+            str(result),
+            "--validation",
+            str(valdir),
+            "-o",
+            str(repdir),
+        ],
+    )
     files.append(rep.get("path", str(repdir / "report.html")))
     summary["files"] = files
     summary["complete"] = True
@@ -169,9 +224,11 @@ def _progress(msg: str) -> None:
 def _text(s: dict[str, Any]) -> str:
     lines = [f"campaign {s['campaign']} -> {s['output']}"]
     c = s["bench"]["counts"]
-    lines.append(f"points: {c.get('done', 0)} measured, {c.get('infeasible', 0)} infeasible, "
-                 f"{c.get('unstable', 0)} unstable, {c.get('failed', 0)} failed, "
-                 f"{c.get('pending', 0)} pending (of {c.get('total', 0)})")
+    lines.append(
+        f"points: {c.get('done', 0)} measured, {c.get('infeasible', 0)} infeasible, "
+        f"{c.get('unstable', 0)} unstable, {c.get('failed', 0)} failed, "
+        f"{c.get('pending', 0)} pending (of {c.get('total', 0)})"
+    )
     if not s.get("complete"):
         lines.append("not complete: re-run the same command to measure the remaining points")
         return "\n".join(lines)
@@ -189,8 +246,7 @@ def _text(s: dict[str, Any]) -> str:
         for k in keys:
             vals = ["-" if val[n].get(k) is None else f"{val[n][k]:.4g}" for n in names]
             lines.append(f"             {k:>14}" + "".join(f"  {v:>14}" for v in vals))
-    lines.append("stage wall times: " + ", ".join(f"{k} {v:.1f} s"
-                                                  for k, v in s["stages"].items()))
+    lines.append("stage wall times: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["stages"].items()))
     lines.append("files:")
     lines += [f"  {f}" for f in s["files"]]
     return "\n".join(lines)
@@ -202,8 +258,9 @@ def _run(args: argparse.Namespace) -> int:
     out = args.output
     if out is None:
         out = f"{load_file(args.campaign).campaign.name}-run"
-    summary = run_campaign(args.campaign, out, plant=args.plant,
-                           limit_points=args.limit_points, progress=args.progress)
+    summary = run_campaign(
+        args.campaign, out, plant=args.plant, limit_points=args.limit_points, progress=args.progress
+    )
     emit(args, summary, _text(summary))
     return 0
 
@@ -213,18 +270,20 @@ def _demo(args: argparse.Namespace) -> int:
 
     src = example_path(args.example)
     if not src.is_file():
-        raise ConfigError(f"no shipped example campaign {args.example!r}; valid: "
-                          + ", ".join(sorted(p.stem for p in src.parent.glob("*.toml"))))
+        raise ConfigError(
+            f"no shipped example campaign {args.example!r}; valid: "
+            + ", ".join(sorted(p.stem for p in src.parent.glob("*.toml")))
+        )
     d = Path(args.directory)
     d.mkdir(parents=True, exist_ok=True)
     target = d / src.name
     if not target.exists():
         shutil.copyfile(src, target)
     elif target.read_bytes() != src.read_bytes():
-        log.warning("%s exists and differs from the shipped example; running it as it is",
-                    target)
-    summary = run_campaign(target, d / "run", plant=args.plant,
-                           limit_points=args.limit_points, progress=args.progress)
+        log.warning("%s exists and differs from the shipped example; running it as it is", target)
+    summary = run_campaign(
+        target, d / "run", plant=args.plant, limit_points=args.limit_points, progress=args.progress
+    )
     summary["campaign_file"] = str(target)
     emit(args, summary, _text(summary))
     return 0

@@ -22,30 +22,57 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     from calibrate.validation import CYCLES
 
     p = sub.add_parser(
-        "validate", parents=[common],
+        "validate",
+        parents=[common],
         help="run a drive cycle with a new calibration and the baseline, compare them",
         description="Drive a cycle with the new calibration and with the baseline and "
-                    "compare fuel (L/100 km, CO2 g/km), NOx and soot (mg/km), exhaust "
-                    "temperature and the time spent beyond each plant / campaign limit.")
-    p.add_argument("--cal", required=True, metavar="NEW",
-                   help="new calibration file (.dcm, .cdfx, .csv, .json), or a result "
-                        "directory of 'calibrate optimise'; labels it lacks come from the "
-                        "plant baseline")
-    p.add_argument("--baseline", default=None, metavar="OLD",
-                   help="calibration to compare with (default: the campaign's [validate] "
-                        "baseline, else the plant's shipped baseline)")
-    p.add_argument("--cycle", choices=CYCLES, default=None,
-                   help="drive cycle (default: the campaign's [validate] cycle, else wltc3b)")
-    p.add_argument("--model", default=None,
-                   help="engine preset (default: the campaign's plant model, else the "
-                        "calibration's 'model' provenance, else pc-2.0)")
-    p.add_argument("--campaign", default=None, metavar="CAMPAIGN.toml",
-                   help="also check the campaign's [[limits]]")
+        "compare fuel (L/100 km, CO2 g/km), NOx and soot (mg/km), exhaust "
+        "temperature and the time spent beyond each plant / campaign limit.",
+    )
+    p.add_argument(
+        "--cal",
+        required=True,
+        metavar="NEW",
+        help="new calibration file (.dcm, .cdfx, .csv, .json), or a result "
+        "directory of 'calibrate optimise'; labels it lacks come from the "
+        "plant baseline",
+    )
+    p.add_argument(
+        "--baseline",
+        default=None,
+        metavar="OLD",
+        help="calibration to compare with (default: the campaign's [validate] "
+        "baseline, else the plant's shipped baseline)",
+    )
+    p.add_argument(
+        "--cycle",
+        choices=CYCLES,
+        default=None,
+        help="drive cycle (default: the campaign's [validate] cycle, else wltc3b)",
+    )
+    p.add_argument(
+        "--model",
+        default=None,
+        help="engine preset (default: the campaign's plant model, else the "
+        "calibration's 'model' provenance, else pc-2.0)",
+    )
+    p.add_argument(
+        "--campaign",
+        default=None,
+        metavar="CAMPAIGN.toml",
+        help="also check the campaign's [[limits]]",
+    )
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
-    p.add_argument("--plot", default=None, metavar="DIR",
-                   help="write traces.png and summary.png into DIR")
-    p.add_argument("-o", "--output", default=None, metavar="DIR",
-                   help="save validation.json and traces.csv.gz into DIR (for reports)")
+    p.add_argument(
+        "--plot", default=None, metavar="DIR", help="write traces.png and summary.png into DIR"
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        default=None,
+        metavar="DIR",
+        help="save validation.json and traces.csv.gz into DIR (for reports)",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -85,8 +112,9 @@ def run(args: argparse.Namespace) -> int:
     base = _calibration_arg(baseline) if baseline is not None else None
     if model is None:
         model = getattr(new, "provenance", {}).get("model", "pc-2.0")
-    report = validate(new, baseline=base, cycle=cycle or "wltc3b", model=model,
-                      limits=limits, seed=args.seed)
+    report = validate(
+        new, baseline=base, cycle=cycle or "wltc3b", model=model, limits=limits, seed=args.seed
+    )
     report.runs[0].source = args.cal
     if baseline is not None:
         report.runs[1].source = baseline

@@ -89,8 +89,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
     #: short name used in reports and files
     kind: str = "base"
 
-    def __init__(self, transform: str = "none",
-                 bounds: Sequence[Sequence[float]] | None = None) -> None:
+    def __init__(
+        self, transform: str = "none", bounds: Sequence[Sequence[float]] | None = None
+    ) -> None:
         self.transform = transform
         self.bounds = bounds
 
@@ -101,8 +102,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
     def _fit(self, Xs: np.ndarray, z: np.ndarray) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def _predict(self, Xs: np.ndarray, return_std: bool
-                 ) -> tuple[np.ndarray, np.ndarray | None]:  # pragma: no cover - abstract
+    def _predict(
+        self, Xs: np.ndarray, return_std: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _loo(self) -> np.ndarray:  # pragma: no cover - abstract
@@ -111,8 +113,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
     def _get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:  # pragma: no cover
         raise NotImplementedError
 
-    def _set_state(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]
-                   ) -> None:  # pragma: no cover - abstract
+    def _set_state(
+        self, meta: dict[str, Any], arrays: dict[str, np.ndarray]
+    ) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
     @property
@@ -144,8 +147,8 @@ class Surrogate(RegressorMixin, BaseEstimator):
         need = self._min_points(d)
         if n < need:
             raise ModelError(
-                f"{type(self).__name__} with {d} input(s) needs at least {need} points, "
-                f"got {n}")
+                f"{type(self).__name__} with {d} input(s) needs at least {need} points, got {n}"
+            )
         lo, hi = self._input_range(A)
         self.x_low_ = lo
         self.x_high_ = hi
@@ -159,8 +162,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
         self._fit(self._scale(A), z)
         return self
 
-    def predict(self, X: Any, return_std: bool = False
-                ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    def predict(
+        self, X: Any, return_std: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Predict the response at ``X``; with ``return_std`` also its standard deviation.
 
         Models without an uncertainty return zeros as the standard deviation.
@@ -216,13 +220,15 @@ class Surrogate(RegressorMixin, BaseEstimator):
         A, _, _ = as_matrix(X)
         if A.shape[1] != self.n_features_in_:
             raise ModelError(
-                f"X has {A.shape[1]} feature(s), the model was fitted with {self.n_features_in_}")
+                f"X has {A.shape[1]} feature(s), the model was fitted with {self.n_features_in_}"
+            )
         return A
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "transform_"):
             raise NotFittedModelError(
-                f"this {type(self).__name__} is not fitted yet; call fit(X, y) first")
+                f"this {type(self).__name__} is not fitted yet; call fit(X, y) first"
+            )
 
     def __sklearn_is_fitted__(self) -> bool:
         return hasattr(self, "transform_")

@@ -43,8 +43,9 @@ def _frame_matrix(X: Any, features: Sequence[str] | None) -> np.ndarray:
     return as_matrix(X)[0]
 
 
-def _range(A: np.ndarray, bounds: Sequence[Sequence[float]] | None
-           ) -> tuple[np.ndarray, np.ndarray]:
+def _range(
+    A: np.ndarray, bounds: Sequence[Sequence[float]] | None
+) -> tuple[np.ndarray, np.ndarray]:
     if bounds is not None:
         b = np.asarray(bounds, dtype=float)
         if b.shape != (A.shape[1], 2):
@@ -73,8 +74,9 @@ class ConvexHullBoundary:
         Column names when fitted on a DataFrame.
     """
 
-    def __init__(self, bounds: Sequence[Sequence[float]] | None = None,
-                 tolerance: float = 1e-9) -> None:
+    def __init__(
+        self, bounds: Sequence[Sequence[float]] | None = None, tolerance: float = 1e-9
+    ) -> None:
         self.bounds = bounds
         self.tolerance = tolerance
 
@@ -83,16 +85,19 @@ class ConvexHullBoundary:
         A, cols, _ = as_matrix(X)
         n, d = A.shape
         if n < d + 1:
-            raise ModelError(f"a convex hull in {d} dimensions needs at least {d + 1} points, "
-                             f"got {n}")
+            raise ModelError(
+                f"a convex hull in {d} dimensions needs at least {d + 1} points, got {n}"
+            )
         self.low_, self.high_ = _range(A, self.bounds)
         S = (A - self.low_) / (self.high_ - self.low_)
         try:
             self.delaunay_ = Delaunay(S) if d > 1 else None
             hull = ConvexHull(S) if d > 1 else None
         except QhullError as exc:
-            raise ModelError("the points span a degenerate (flat) region; no convex hull: "
-                             f"{str(exc).splitlines()[0]}") from None
+            raise ModelError(
+                "the points span a degenerate (flat) region; no convex hull: "
+                f"{str(exc).splitlines()[0]}"
+            ) from None
         if d == 1:
             self.equations_ = np.array([[1.0, -S.max()], [-1.0, S.min()]])
         else:
@@ -140,13 +145,18 @@ class ConvexHullBoundary:
     def get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """JSON-able settings and arrays (the hull is rebuilt from the points)."""
         self._check()
-        return ({"class": "hull", "bounds": np.c_[self.low_, self.high_].tolist(),
-                 "tolerance": self.tolerance, "features": self.features_},
-                {"points": self.points_})
+        return (
+            {
+                "class": "hull",
+                "bounds": np.c_[self.low_, self.high_].tolist(),
+                "tolerance": self.tolerance,
+                "features": self.features_,
+            },
+            {"points": self.points_},
+        )
 
     @classmethod
-    def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]
-                   ) -> ConvexHullBoundary:
+    def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> ConvexHullBoundary:
         """Rebuild from :meth:`get_state`."""
         X = arrays["points"]
         if meta.get("features"):
@@ -167,15 +177,18 @@ class OperatingPointHulls:
         See :class:`ConvexHullBoundary`.
     """
 
-    def __init__(self, factors: Sequence[str], bounds: Sequence[Sequence[float]] | None = None,
-                 tolerance: float = 1e-9) -> None:
+    def __init__(
+        self,
+        factors: Sequence[str],
+        bounds: Sequence[Sequence[float]] | None = None,
+        tolerance: float = 1e-9,
+    ) -> None:
         self.factors = list(factors)
         self.bounds = bounds
         self.tolerance = tolerance
 
     def fit(self, frame: pd.DataFrame, y: Any = None) -> OperatingPointHulls:
-        """Build the hulls from a frame with ``op_id``, ``speed_rpm``, ``torque_nm`` and factors.
-        """
+        """Build the hulls from a frame with ``op_id``, ``speed_rpm``, ``torque_nm`` and factors."""
         need = ["op_id", "speed_rpm", "torque_nm", *self.factors]
         missing = [c for c in need if c not in frame.columns]
         if missing:
@@ -183,8 +196,7 @@ class OperatingPointHulls:
         self.hulls_: dict[Any, ConvexHullBoundary] = {}
         ops = []
         for op, grp in frame.groupby("op_id", sort=True):
-            self.hulls_[op] = ConvexHullBoundary(self.bounds, self.tolerance).fit(
-                grp[self.factors])
+            self.hulls_[op] = ConvexHullBoundary(self.bounds, self.tolerance).fit(grp[self.factors])
             ops.append((op, float(grp["speed_rpm"].mean()), float(grp["torque_nm"].mean())))
         self.op_ids_ = [o[0] for o in ops]
         self.op_xy_ = np.array([[o[1], o[2]] for o in ops], dtype=float)
@@ -235,8 +247,14 @@ class FeasibilityClassifier:
         Input scaling ranges (default: the data range).
     """
 
-    def __init__(self, method: str = "gpc", threshold: float = 0.5, C: float = 10.0,
-                 random_state: int = 0, bounds: Sequence[Sequence[float]] | None = None) -> None:
+    def __init__(
+        self,
+        method: str = "gpc",
+        threshold: float = 0.5,
+        C: float = 10.0,
+        random_state: int = 0,
+        bounds: Sequence[Sequence[float]] | None = None,
+    ) -> None:
         self.method = method
         self.threshold = threshold
         self.C = C
@@ -251,8 +269,10 @@ class FeasibilityClassifier:
             raise ModelError(f"feasible has {yb.size} labels but X has {A.shape[0]} rows")
         n_ok, n_bad = int(yb.sum()), int((~yb).sum())
         if n_ok == 0 or n_bad == 0:
-            raise ModelError(f"a feasibility classifier needs feasible and infeasible points; "
-                             f"got {n_ok} feasible and {n_bad} infeasible")
+            raise ModelError(
+                f"a feasibility classifier needs feasible and infeasible points; "
+                f"got {n_ok} feasible and {n_bad} infeasible"
+            )
         if self.method not in ("gpc", "svc"):
             raise ModelError(f"feasibility method must be 'gpc' or 'svc', got {self.method!r}")
         if not 0.0 < self.threshold < 1.0:
@@ -262,17 +282,22 @@ class FeasibilityClassifier:
         d = A.shape[1]
         if self.method == "gpc":
             kern = ConstantKernel(1.0, (1e-2, 1e3)) * RBF(np.full(d, 0.3), (1e-2, 1e2))
-            clf = GaussianProcessClassifier(kern, n_restarts_optimizer=1,
-                                            random_state=self.random_state)
+            clf = GaussianProcessClassifier(
+                kern, n_restarts_optimizer=1, random_state=self.random_state
+            )
         else:
             if min(n_ok, n_bad) < 5:
-                raise ModelError("the SVC classifier needs at least 5 points of each class "
-                                 f"(got {n_ok} feasible, {n_bad} infeasible); use method='gpc'")
+                raise ModelError(
+                    "the SVC classifier needs at least 5 points of each class "
+                    f"(got {n_ok} feasible, {n_bad} infeasible); use method='gpc'"
+                )
             # Platt scaling by cross-validation (what SVC(probability=True) did internally)
-            clf = CalibratedClassifierCV(SVC(C=self.C, kernel="rbf", gamma="scale",
-                                             random_state=self.random_state),
-                                         method="sigmoid", cv=min(5, n_ok, n_bad),
-                                         ensemble=False)
+            clf = CalibratedClassifierCV(
+                SVC(C=self.C, kernel="rbf", gamma="scale", random_state=self.random_state),
+                method="sigmoid",
+                cv=min(5, n_ok, n_bad),
+                ensemble=False,
+            )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             clf.fit(S, yb.astype(int))
@@ -303,17 +328,27 @@ class FeasibilityClassifier:
 
     def get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """Settings and training data (refitted deterministically on load)."""
-        return ({"class": "feasibility", "method": self.method, "threshold": self.threshold,
-                 "C": self.C, "random_state": self.random_state,
-                 "bounds": np.c_[self.low_, self.high_].tolist(), "features": self.features_},
-                {"X": self.X_train_, "y": self.y_train_.astype(np.int8)})
+        return (
+            {
+                "class": "feasibility",
+                "method": self.method,
+                "threshold": self.threshold,
+                "C": self.C,
+                "random_state": self.random_state,
+                "bounds": np.c_[self.low_, self.high_].tolist(),
+                "features": self.features_,
+            },
+            {"X": self.X_train_, "y": self.y_train_.astype(np.int8)},
+        )
 
     @classmethod
-    def from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]
-                   ) -> FeasibilityClassifier:
+    def from_state(
+        cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]
+    ) -> FeasibilityClassifier:
         """Rebuild from :meth:`get_state`."""
         X = arrays["X"]
         if meta.get("features"):
             X = pd.DataFrame(X, columns=meta["features"])
-        return cls(meta["method"], meta["threshold"], meta["C"], meta["random_state"],
-                   meta["bounds"]).fit(X, arrays["y"].astype(bool))
+        return cls(
+            meta["method"], meta["threshold"], meta["C"], meta["random_state"], meta["bounds"]
+        ).fit(X, arrays["y"].astype(bool))

@@ -56,16 +56,24 @@ def _expneg(q: float) -> float:  # pragma: no cover - jitted
     kernel value is above 4e-18); larger ``q`` underflow gracefully towards 0.
     """
     t = q * (1.0 / 1024.0)
-    e = 1.0 - t * (1.0 - t * (0.5 - t * (1.0 / 6.0 - t * (1.0 / 24.0 - t * (
-        1.0 / 120.0 - t * (1.0 / 720.0 - t / 5040.0))))))
+    e = 1.0 - t * (
+        1.0
+        - t
+        * (
+            0.5
+            - t
+            * (1.0 / 6.0 - t * (1.0 / 24.0 - t * (1.0 / 120.0 - t * (1.0 / 720.0 - t / 5040.0))))
+        )
+    )
     for _ in range(10):
         e = e * e
     return e
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
-def _row_sum(xs: np.ndarray, At: np.ndarray, alpha: np.ndarray,
-             r2: np.ndarray) -> float:  # pragma: no cover - jitted
+def _row_sum(
+    xs: np.ndarray, At: np.ndarray, alpha: np.ndarray, r2: np.ndarray
+) -> float:  # pragma: no cover - jitted
     d, n = At.shape
     r2[:] = 0.0
     for k in range(d):
@@ -81,8 +89,9 @@ def _row_sum(xs: np.ndarray, At: np.ndarray, alpha: np.ndarray,
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _matern52_mean(Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray,
-                   alpha: np.ndarray, c: float) -> np.ndarray:  # pragma: no cover - jitted
+def _matern52_mean(
+    Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray, alpha: np.ndarray, c: float
+) -> np.ndarray:  # pragma: no cover - jitted
     """``c * sum_j alpha_j k(x_i, x_j)`` for each query row; ``At`` = scaled training, (d, n)."""
     m = Xq.shape[0]
     n = At.shape[1]
@@ -94,8 +103,9 @@ def _matern52_mean(Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray,
 
 
 @numba.njit(fastmath=True, cache=True)
-def _matern52_mean_serial(Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray,
-                          alpha: np.ndarray, c: float) -> np.ndarray:  # pragma: no cover
+def _matern52_mean_serial(
+    Xq: np.ndarray, At: np.ndarray, inv_ls: np.ndarray, alpha: np.ndarray, c: float
+) -> np.ndarray:  # pragma: no cover
     m = Xq.shape[0]
     n = At.shape[1]
     out = np.empty(m)
@@ -116,8 +126,7 @@ _SMALL_FIT = 400
 _COARSE_POINTS = 250
 
 
-def matern52(A: np.ndarray, B: np.ndarray, length_scale: np.ndarray,
-             constant: float) -> np.ndarray:
+def matern52(A: np.ndarray, B: np.ndarray, length_scale: np.ndarray, constant: float) -> np.ndarray:
     """ARD Matern 5/2 covariance matrix between the rows of ``A`` and ``B``."""
     q = _SQRT5 * cdist(A / length_scale, B / length_scale)
     return constant * (1.0 + q + q * q / 3.0) * np.exp(-q)
@@ -162,11 +171,17 @@ class GaussianProcessSurrogate(Surrogate):
 
     kind = "gp"
 
-    def __init__(self, n_restarts: int = 2, max_hyper_points: int = 800,
-                 normalize_y: bool = True, noise_bounds: Sequence[float] = (1e-9, 1.0),
-                 length_scale_bounds: Sequence[float] = (1e-2, 1e3), random_state: int = 0,
-                 transform: str = "none",
-                 bounds: Sequence[Sequence[float]] | None = None) -> None:
+    def __init__(
+        self,
+        n_restarts: int = 2,
+        max_hyper_points: int = 800,
+        normalize_y: bool = True,
+        noise_bounds: Sequence[float] = (1e-9, 1.0),
+        length_scale_bounds: Sequence[float] = (1e-2, 1e3),
+        random_state: int = 0,
+        transform: str = "none",
+        bounds: Sequence[Sequence[float]] | None = None,
+    ) -> None:
         super().__init__(transform=transform, bounds=bounds)
         self.n_restarts = n_restarts
         self.max_hyper_points = max_hyper_points
@@ -198,10 +213,11 @@ class GaussianProcessSurrogate(Surrogate):
             idx = np.sort(rng.choice(n, int(self.max_hyper_points), replace=False))
         else:
             idx = np.arange(n)
-        kernel = (ConstantKernel(1.0, (1e-3, 1e3))
-                  * Matern(length_scale=np.full(d, 0.5),
-                           length_scale_bounds=tuple(self.length_scale_bounds), nu=2.5)
-                  + WhiteKernel(1e-4, tuple(self.noise_bounds)))
+        kernel = ConstantKernel(1.0, (1e-3, 1e3)) * Matern(
+            length_scale=np.full(d, 0.5),
+            length_scale_bounds=tuple(self.length_scale_bounds),
+            nu=2.5,
+        ) + WhiteKernel(1e-4, tuple(self.noise_bounds))
         restarts = int(self.n_restarts)
         if idx.size > 2 * _COARSE_POINTS:
             # coarse to fine: the restarts on a small nested subset, then one run on the
@@ -222,15 +238,25 @@ class GaussianProcessSurrogate(Surrogate):
         self.y_std_ = sd
         self.Xs_ = np.ascontiguousarray(Xs)
         self._condition(zn)
-        log.debug("GP fitted on %d points (%d for hyperparameters): ls=%s noise=%.3g",
-                  n, idx.size, np.round(self.length_scale_, 3), self.noise_)
+        log.debug(
+            "GP fitted on %d points (%d for hyperparameters): ls=%s noise=%.3g",
+            n,
+            idx.size,
+            np.round(self.length_scale_, 3),
+            self.noise_,
+        )
 
-    def _ml_fit(self, kernel: Any, X: np.ndarray, z: np.ndarray,
-                restarts: int) -> GaussianProcessRegressor:
+    def _ml_fit(
+        self, kernel: Any, X: np.ndarray, z: np.ndarray, restarts: int
+    ) -> GaussianProcessRegressor:
         """Maximum-marginal-likelihood fit of the kernel hyperparameters."""
-        gpr = GaussianProcessRegressor(kernel=kernel, normalize_y=False,
-                                       n_restarts_optimizer=restarts,
-                                       random_state=int(self.random_state), alpha=1e-10)
+        gpr = GaussianProcessRegressor(
+            kernel=kernel,
+            normalize_y=False,
+            n_restarts_optimizer=restarts,
+            random_state=int(self.random_state),
+            alpha=1e-10,
+        )
         # small problems run faster on one BLAS thread (no thread start-up / spinning)
         limit = 1 if X.shape[0] <= _SMALL_FIT else None
         with warnings.catch_warnings(), threadpool_limits(limits=limit, user_api="blas"):
@@ -248,8 +274,9 @@ class GaussianProcessSurrogate(Surrogate):
         try:
             L = linalg.cholesky(K, lower=True, check_finite=False)
         except linalg.LinAlgError:
-            raise ModelError("GP covariance matrix is not positive definite (duplicate "
-                             "points with zero noise?)") from None
+            raise ModelError(
+                "GP covariance matrix is not positive definite (duplicate points with zero noise?)"
+            ) from None
         self._L = L
         self._Linv = None
         self._At = None
@@ -261,8 +288,7 @@ class GaussianProcessSurrogate(Surrogate):
             self._L = linalg.cholesky(self._kernel_train(), lower=True, check_finite=False)
         return self._L
 
-    def _predict(self, Xs: np.ndarray, return_std: bool
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
+    def _predict(self, Xs: np.ndarray, return_std: bool) -> tuple[np.ndarray, np.ndarray | None]:
         Xq = np.ascontiguousarray(Xs, dtype=float)
         n = self.Xs_.shape[0]
         kern = _matern52_mean if Xq.shape[0] * n >= _PARALLEL_MIN else _matern52_mean_serial
@@ -278,20 +304,21 @@ class GaussianProcessSurrogate(Surrogate):
         Linv = self._linv() if n <= _LINV_MAX else None
         L = self._chol() if Linv is None else None
         for a in range(0, Xq.shape[0], step):
-            Ks = matern52(Xq[a:a + step], self.Xs_, self.length_scale_, self.constant_)
+            Ks = matern52(Xq[a : a + step], self.Xs_, self.length_scale_, self.constant_)
             if Linv is not None:
                 v = Ks @ Linv.T
-                var[a:a + step] = self.constant_ - np.einsum("ij,ij->i", v, v)
+                var[a : a + step] = self.constant_ - np.einsum("ij,ij->i", v, v)
             else:
                 v = linalg.solve_triangular(L, Ks.T, lower=True, check_finite=False)
-                var[a:a + step] = self.constant_ - np.einsum("ij,ij->j", v, v)
+                var[a : a + step] = self.constant_ - np.einsum("ij,ij->j", v, v)
         return z, self.y_std_ * np.sqrt(np.maximum(var, 0.0))
 
     def _linv(self) -> np.ndarray:
         if getattr(self, "_Linv", None) is None:
             L = self._chol()
-            self._Linv = linalg.solve_triangular(L, np.eye(L.shape[0]), lower=True,
-                                                 check_finite=False)
+            self._Linv = linalg.solve_triangular(
+                L, np.eye(L.shape[0]), lower=True, check_finite=False
+            )
         return self._Linv
 
     def kinv_diag(self) -> np.ndarray:
@@ -307,11 +334,15 @@ class GaussianProcessSurrogate(Surrogate):
         return self.y_mean_ + self.y_std_ * loo_n
 
     def _get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        meta = {"constant": self.constant_, "noise": self.noise_,
-                "length_scale": [float(v) for v in self.length_scale_],
-                "y_mean": self.y_mean_, "y_std": self.y_std_,
-                "log_marginal_likelihood": self.log_marginal_likelihood_,
-                "n_hyper_points": self.n_hyper_points_}
+        meta = {
+            "constant": self.constant_,
+            "noise": self.noise_,
+            "length_scale": [float(v) for v in self.length_scale_],
+            "y_mean": self.y_mean_,
+            "y_std": self.y_std_,
+            "log_marginal_likelihood": self.log_marginal_likelihood_,
+            "n_hyper_points": self.n_hyper_points_,
+        }
         return meta, {"Xs": self.Xs_, "alpha": self.alpha_}
 
     def _set_state(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:

@@ -60,29 +60,39 @@ def model_to_state(model: Surrogate) -> tuple[dict[str, Any], dict[str, np.ndarr
     model._check_fitted()
     meta, arrays = model._get_state()
     doc = {
-        "format": FORMAT, "version": VERSION, "class": model.kind,
+        "format": FORMAT,
+        "version": VERSION,
+        "class": model.kind,
         "params": _jsonable(model.get_params()),
         "transform": model.transform_.get_state(),
-        "features": (list(model.feature_names_in_) if hasattr(model, "feature_names_in_")
-                     else None),
+        "features": (
+            list(model.feature_names_in_) if hasattr(model, "feature_names_in_") else None
+        ),
         "n_features": int(model.n_features_in_),
         "state": _jsonable(meta),
     }
-    out = {"X_train": model.X_train_, "y_train": model.y_train_, "x_low": model.x_low_,
-           "x_high": model.x_high_}
+    out = {
+        "X_train": model.X_train_,
+        "y_train": model.y_train_,
+        "x_low": model.x_low_,
+        "x_high": model.x_high_,
+    }
     for k, v in arrays.items():
         out[f"m_{k}"] = np.asarray(v)
     return doc, out
 
 
-def model_from_state(doc: dict[str, Any], arrays: dict[str, np.ndarray],
-                     source: str = "<model>") -> Surrogate:
+def model_from_state(
+    doc: dict[str, Any], arrays: dict[str, np.ndarray], source: str = "<model>"
+) -> Surrogate:
     """Rebuild a fitted model from :func:`model_to_state` output."""
     if doc.get("format") != FORMAT:
         raise FormatError(f"not a model file (format {doc.get('format')!r})", path=source)
     if int(doc.get("version", 0)) > VERSION:
-        raise FormatError(f"model file version {doc.get('version')} is newer than supported "
-                          f"({VERSION})", path=source)
+        raise FormatError(
+            f"model file version {doc.get('version')} is newer than supported ({VERSION})",
+            path=source,
+        )
     kind = doc.get("class")
     if kind not in MODEL_CLASSES:
         raise FormatError(f"unknown model class {kind!r}", path=source)
@@ -96,8 +106,7 @@ def model_from_state(doc: dict[str, Any], arrays: dict[str, np.ndarray],
         model.n_features_in_ = int(doc["n_features"])
         if doc.get("features") is not None:
             model.feature_names_in_ = np.asarray(doc["features"], dtype=object)
-        model._set_state(doc["state"], {k[2:]: v for k, v in arrays.items()
-                                        if k.startswith("m_")})
+        model._set_state(doc["state"], {k[2:]: v for k, v in arrays.items() if k.startswith("m_")})
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(f"model file is incomplete or damaged: {exc}", path=source) from None
     return model

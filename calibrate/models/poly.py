@@ -103,9 +103,15 @@ class PolynomialSurrogate(Surrogate):
 
     kind = "poly"
 
-    def __init__(self, order: int = 2, interactions: bool = True, stepwise: str = "press",
-                 max_steps: int = 60, transform: str = "none",
-                 bounds: Sequence[Sequence[float]] | None = None) -> None:
+    def __init__(
+        self,
+        order: int = 2,
+        interactions: bool = True,
+        stepwise: str = "press",
+        max_steps: int = 60,
+        transform: str = "none",
+        bounds: Sequence[Sequence[float]] | None = None,
+    ) -> None:
         super().__init__(transform=transform, bounds=bounds)
         self.order = order
         self.interactions = interactions
@@ -145,8 +151,7 @@ class PolynomialSurrogate(Surrogate):
                     break
                 active[move] = not active[move]
                 best = move_press
-            log.debug("stepwise kept %d of %d terms, PRESS %.4g", active.sum(), active.size,
-                      best)
+            log.debug("stepwise kept %d of %d terms, PRESS %.4g", active.sum(), active.size, best)
         M = Mfull[:, active]
         Q, R = np.linalg.qr(M)
         b = linalg.solve_triangular(R, Q.T @ z)
@@ -161,8 +166,7 @@ class PolynomialSurrogate(Surrogate):
         self.leverage_ = h
         self._z_loo = z - e / np.maximum(1.0 - h, 1e-12)
 
-    def _predict(self, Xs: np.ndarray, return_std: bool
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
+    def _predict(self, Xs: np.ndarray, return_std: bool) -> tuple[np.ndarray, np.ndarray | None]:
         M = design_matrix(2.0 * Xs - 1.0, self.exponents_)
         z = M @ self.coef_
         if not return_std:
@@ -178,8 +182,11 @@ class PolynomialSurrogate(Surrogate):
         self._check_fitted()
         d = self.exponents_.shape[1]
         if names is None:
-            names = (list(self.feature_names_in_) if hasattr(self, "feature_names_in_")
-                     else [f"x{i}" for i in range(d)])
+            names = (
+                list(self.feature_names_in_)
+                if hasattr(self, "feature_names_in_")
+                else [f"x{i}" for i in range(d)]
+            )
         out = []
         for row in self.exponents_:
             parts = [names[k] + (f"^{e}" if e > 1 else "") for k, e in enumerate(row) if e]
@@ -187,9 +194,16 @@ class PolynomialSurrogate(Surrogate):
         return out
 
     def _get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        return ({"press": self.press_, "sigma": self.sigma_},
-                {"exponents": self.exponents_, "coef": self.coef_, "Rinv": self.Rinv_,
-                 "leverage": self.leverage_, "z_loo": self._z_loo})
+        return (
+            {"press": self.press_, "sigma": self.sigma_},
+            {
+                "exponents": self.exponents_,
+                "coef": self.coef_,
+                "Rinv": self.Rinv_,
+                "leverage": self.leverage_,
+                "z_loo": self._z_loo,
+            },
+        )
 
     def _set_state(self, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
         self.press_ = float(meta["press"])

@@ -39,8 +39,7 @@ def r2(y: np.ndarray, pred: np.ndarray) -> float:
     return 1.0 - sse / sst
 
 
-def kfold_predict(model: Surrogate, X: Any, y: Any, folds: int = 5, seed: int = 0
-                  ) -> np.ndarray:
+def kfold_predict(model: Surrogate, X: Any, y: Any, folds: int = 5, seed: int = 0) -> np.ndarray:
     """Out-of-fold predictions of a k-fold cross-validation (seeded shuffle).
 
     Each fold is predicted by a clone of ``model`` fitted on the other folds, with the same
@@ -66,8 +65,9 @@ def kfold_predict(model: Surrogate, X: Any, y: Any, folds: int = 5, seed: int = 
     return out
 
 
-def find_outliers(residuals: np.ndarray, scale: float, factor: float = OUTLIER_FACTOR
-                  ) -> np.ndarray:
+def find_outliers(
+    residuals: np.ndarray, scale: float, factor: float = OUTLIER_FACTOR
+) -> np.ndarray:
     """Indices where ``|residuals| > factor * scale``."""
     r = np.abs(np.asarray(residuals, dtype=float))
     if not scale > 0:
@@ -125,10 +125,18 @@ def _plain(v: Any) -> Any:
     return v.item() if isinstance(v, np.generic) else v
 
 
-def assess(model: Surrogate, X: Any | None = None, y: Any | None = None, *,
-           labels: Any | None = None, folds: int | None = None, seed: int = 0,
-           X_val: Any | None = None, y_val: Any | None = None,
-           outlier_factor: float = OUTLIER_FACTOR) -> Quality:
+def assess(
+    model: Surrogate,
+    X: Any | None = None,
+    y: Any | None = None,
+    *,
+    labels: Any | None = None,
+    folds: int | None = None,
+    seed: int = 0,
+    X_val: Any | None = None,
+    y_val: Any | None = None,
+    outlier_factor: float = OUTLIER_FACTOR,
+) -> Quality:
     """Compute the quality figures of a fitted ``model``.
 
     Parameters
@@ -149,8 +157,13 @@ def assess(model: Surrogate, X: Any | None = None, y: Any | None = None, *,
     fit = model.predict(model.X_train_)
     loo = model.loo_predict()
     res = yt - loo
-    q = Quality(n=int(yt.size), rmse=rmse(yt, fit), r2=r2(yt, fit), loo_rmse=rmse(yt, loo),
-                loo_r2=r2(yt, loo))
+    q = Quality(
+        n=int(yt.size),
+        rmse=rmse(yt, fit),
+        r2=r2(yt, fit),
+        loo_rmse=rmse(yt, loo),
+        loo_r2=r2(yt, loo),
+    )
     lab = np.asarray(labels) if labels is not None else np.arange(yt.size)
     idx = find_outliers(res, q.loo_rmse, outlier_factor)
     q.outliers = [_plain(v) for v in lab[idx]]
@@ -164,8 +177,9 @@ def assess(model: Surrogate, X: Any | None = None, y: Any | None = None, *,
     return q
 
 
-def refit_without_outliers(model: Surrogate, X: Any, y: Any, *, labels: Any | None = None,
-                           factor: float = OUTLIER_FACTOR) -> tuple[Surrogate, list]:
+def refit_without_outliers(
+    model: Surrogate, X: Any, y: Any, *, labels: Any | None = None, factor: float = OUTLIER_FACTOR
+) -> tuple[Surrogate, list]:
     """Refit a clone of fitted ``model`` without its flagged outliers.
 
     Returns the refitted model (or ``model`` itself when nothing is flagged) and the labels
@@ -180,8 +194,9 @@ def refit_without_outliers(model: Surrogate, X: Any, y: Any, *, labels: Any | No
         return model, []
     keep = np.ones(A.shape[0], dtype=bool)
     keep[idx] = False
-    bounds = model.bounds if model.bounds is not None else np.c_[
-        model.x_low_, model.x_high_].tolist()
+    bounds = (
+        model.bounds if model.bounds is not None else np.c_[model.x_low_, model.x_high_].tolist()
+    )
     new = clone(model).set_params(bounds=bounds).fit(A[keep], v[keep])
     log.info("excluded %d outlier(s) and refitted: %s", idx.size, list(lab[idx]))
     return new, [_plain(x) for x in lab[idx]]

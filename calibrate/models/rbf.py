@@ -59,11 +59,19 @@ class RBFSurrogate(Surrogate):
 
     kind = "rbf"
 
-    def __init__(self, kernel: str = "thin_plate_spline", epsilon: float = 1.0, degree: int = 1,
-                 smoothing: float | None = None, grid: Sequence[float] | None = None,
-                 cv_folds: int = 5, loo_max_points: int = 1500, random_state: int = 0,
-                 transform: str = "none",
-                 bounds: Sequence[Sequence[float]] | None = None) -> None:
+    def __init__(
+        self,
+        kernel: str = "thin_plate_spline",
+        epsilon: float = 1.0,
+        degree: int = 1,
+        smoothing: float | None = None,
+        grid: Sequence[float] | None = None,
+        cv_folds: int = 5,
+        loo_max_points: int = 1500,
+        random_state: int = 0,
+        transform: str = "none",
+        bounds: Sequence[Sequence[float]] | None = None,
+    ) -> None:
         super().__init__(transform=transform, bounds=bounds)
         self.kernel = kernel
         self.epsilon = epsilon
@@ -81,8 +89,14 @@ class RBFSurrogate(Surrogate):
 
     def _interp(self, Xs: np.ndarray, d: np.ndarray, smoothing: float) -> RBFInterpolator:
         try:
-            return RBFInterpolator(Xs, d, kernel=self.kernel, epsilon=self.epsilon,
-                                   degree=self.degree, smoothing=smoothing)
+            return RBFInterpolator(
+                Xs,
+                d,
+                kernel=self.kernel,
+                epsilon=self.epsilon,
+                degree=self.degree,
+                smoothing=smoothing,
+            )
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ModelError(f"RBF fit failed: {exc}") from None
 
@@ -99,8 +113,11 @@ class RBFSurrogate(Surrogate):
         mu, sd = float(z.mean()), float(z.std())
         sd = sd if sd > 0 else 1.0
         zn = (z - mu) / sd
-        grid = [float(self.smoothing)] if self.smoothing is not None else list(
-            self.grid or DEFAULT_GRID)
+        grid = (
+            [float(self.smoothing)]
+            if self.smoothing is not None
+            else list(self.grid or DEFAULT_GRID)
+        )
         if any(not s >= 0 for s in grid):
             raise ModelError(f"RBF smoothing values must be >= 0, got {grid}")
         scores: dict[float, float] = {}
@@ -132,8 +149,7 @@ class RBFSurrogate(Surrogate):
         self._z_loo = (mu + sd * self._loo_from_hat(hats[best], zn)) if best in hats else None
         log.debug("RBF smoothing %.3g chosen (scores %s)", best, scores)
 
-    def _predict(self, Xs: np.ndarray, return_std: bool
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
+    def _predict(self, Xs: np.ndarray, return_std: bool) -> tuple[np.ndarray, np.ndarray | None]:
         return self.y_mean_ + self.y_std_ * self._rbf(Xs), None
 
     def _loo(self) -> np.ndarray:
@@ -143,9 +159,12 @@ class RBFSurrogate(Surrogate):
         return self._z_loo
 
     def _get_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        meta = {"smoothing": self.smoothing_, "y_mean": self.y_mean_, "y_std": self.y_std_,
-                "cv_scores": [[k, (None if np.isnan(v) else v)]
-                              for k, v in self.cv_scores_.items()]}
+        meta = {
+            "smoothing": self.smoothing_,
+            "y_mean": self.y_mean_,
+            "y_std": self.y_std_,
+            "cv_scores": [[k, (None if np.isnan(v) else v)] for k, v in self.cv_scores_.items()],
+        }
         arrays = {"Xs": self.Xs_, "zn": self._zn}
         if self._z_loo is not None:
             arrays["z_loo"] = self._z_loo
@@ -155,8 +174,9 @@ class RBFSurrogate(Surrogate):
         self.smoothing_ = float(meta["smoothing"])
         self.y_mean_ = float(meta["y_mean"])
         self.y_std_ = float(meta["y_std"])
-        self.cv_scores_ = {float(k): (float("nan") if v is None else float(v))
-                           for k, v in meta["cv_scores"]}
+        self.cv_scores_ = {
+            float(k): (float("nan") if v is None else float(v)) for k, v in meta["cv_scores"]
+        }
         self.Xs_ = arrays["Xs"]
         self._zn = arrays["zn"]
         self._z_loo = arrays.get("z_loo")

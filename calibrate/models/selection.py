@@ -25,8 +25,14 @@ MODEL_CLASSES: dict[str, type[Surrogate]] = {
 AUTO_ORDER: tuple[str, ...] = ("gp", "poly", "rbf")
 
 
-def make_model(kind: str, *, transform: str = "none", options: Mapping[str, Any] | None = None,
-               seed: int = 0, bounds: Sequence[Sequence[float]] | None = None) -> Surrogate:
+def make_model(
+    kind: str,
+    *,
+    transform: str = "none",
+    options: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    bounds: Sequence[Sequence[float]] | None = None,
+) -> Surrogate:
     """Build an unfitted surrogate called ``kind`` (``gp``, ``poly``, ``rbf``).
 
     ``options`` are constructor settings of that class (e.g. ``{"order": 3}`` for ``poly``);
@@ -35,25 +41,38 @@ def make_model(kind: str, *, transform: str = "none", options: Mapping[str, Any]
     try:
         cls = MODEL_CLASSES[kind]
     except KeyError:
-        raise ModelError(f"unknown model type {kind!r}; valid: {', '.join(MODEL_CLASSES)}"
-                         ) from None
+        raise ModelError(
+            f"unknown model type {kind!r}; valid: {', '.join(MODEL_CLASSES)}"
+        ) from None
     opts = dict(options or {})
     valid = set(cls().get_params())
     bad = sorted(set(opts) - valid)
     if bad:
-        raise ModelError(f"model.options.{kind}: unknown setting(s) {', '.join(bad)}; "
-                         f"valid: {', '.join(sorted(valid))}")
+        raise ModelError(
+            f"model.options.{kind}: unknown setting(s) {', '.join(bad)}; "
+            f"valid: {', '.join(sorted(valid))}"
+        )
     if "random_state" in valid:
         opts.setdefault("random_state", seed)
-    return cls(transform=transform, bounds=bounds, **{k: v for k, v in opts.items()
-                                                     if k not in ("transform", "bounds")})
+    return cls(
+        transform=transform,
+        bounds=bounds,
+        **{k: v for k, v in opts.items() if k not in ("transform", "bounds")},
+    )
 
 
-def select_model(X: Any, y: Any, *, kinds: Sequence[str] = AUTO_ORDER, transform: str = "none",
-                 options: Mapping[str, Mapping[str, Any]] | None = None,
-                 criterion: str = "loo", folds: int = 5, seed: int = 0,
-                 bounds: Sequence[Sequence[float]] | None = None
-                 ) -> tuple[Surrogate, dict[str, float | str]]:
+def select_model(
+    X: Any,
+    y: Any,
+    *,
+    kinds: Sequence[str] = AUTO_ORDER,
+    transform: str = "none",
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    criterion: str = "loo",
+    folds: int = 5,
+    seed: int = 0,
+    bounds: Sequence[Sequence[float]] | None = None,
+) -> tuple[Surrogate, dict[str, float | str]]:
     """Fit each candidate model and keep the one with the lowest cross-validated RMSE.
 
     Parameters
@@ -86,8 +105,9 @@ def select_model(X: Any, y: Any, *, kinds: Sequence[str] = AUTO_ORDER, transform
     best: tuple[float, Surrogate] | None = None
     needs: list[str] = []
     for kind in kinds:
-        model = make_model(kind, transform=transform, options=options.get(kind), seed=seed,
-                           bounds=bounds)
+        model = make_model(
+            kind, transform=transform, options=options.get(kind), seed=seed, bounds=bounds
+        )
         need = model.min_points(A.shape[1])
         if A.shape[0] < need:
             scores[kind] = f"skipped: needs at least {need} points"
@@ -110,7 +130,8 @@ def select_model(X: Any, y: Any, *, kinds: Sequence[str] = AUTO_ORDER, transform
             best = (score, model)
     if best is None:
         detail = "; ".join(needs) if needs else "; ".join(f"{k}: {v}" for k, v in scores.items())
-        raise ModelError(f"no model could be fitted to {A.shape[0]} points with {A.shape[1]} "
-                         f"input(s): {detail}")
+        raise ModelError(
+            f"no model could be fitted to {A.shape[0]} points with {A.shape[1]} input(s): {detail}"
+        )
     log.debug("model choice %s", scores)
     return best[1], scores

@@ -40,8 +40,9 @@ class OutputTransform:
         The Box-Cox exponent used (``0.0`` for ``log``, ``nan`` for ``none``).
     """
 
-    def __init__(self, kind: TransformKind = "none", lmbda: float | None = None,
-                 offset: float = 0.0) -> None:
+    def __init__(
+        self, kind: TransformKind = "none", lmbda: float | None = None, offset: float = 0.0
+    ) -> None:
         self.kind = kind
         self.lmbda = lmbda
         self.offset = offset
@@ -59,7 +60,8 @@ class OutputTransform:
                 raise ModelError(
                     f"{self.kind} transform needs positive targets (after offset "
                     f"{self.offset}); {bad.size} are not, e.g. index {int(bad[0])} = "
-                    f"{y[bad[0]] - self.offset!r}")
+                    f"{y[bad[0]] - self.offset!r}"
+                )
             if self.kind == "log":
                 self.lmbda_ = 0.0
             elif self.lmbda is not None:
@@ -113,8 +115,12 @@ class OutputTransform:
     def get_state(self) -> dict[str, float | str | None]:
         """JSON-able state."""
         lm = getattr(self, "lmbda_", None)
-        return {"kind": self.kind, "lmbda": self.lmbda, "offset": self.offset,
-                "lmbda_": None if lm is None or np.isnan(lm) else float(lm)}
+        return {
+            "kind": self.kind,
+            "lmbda": self.lmbda,
+            "offset": self.offset,
+            "lmbda_": None if lm is None or np.isnan(lm) else float(lm),
+        }
 
     @classmethod
     def from_state(cls, state: dict) -> OutputTransform:

@@ -33,10 +33,14 @@ def _table_curve(c: Any, value: float | np.ndarray, side: str) -> float | np.nda
     return np.interp(value, c.breakpoints, vals)
 
 
-def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
-                   use_feasibility: bool = True,
-                   backoff: Mapping[Any, Mapping[str, float]] | None = None
-                   ) -> list[PointProblem]:
+def build_problems(
+    fitted: Any,
+    campaign: Any,
+    *,
+    use_hull: bool = True,
+    use_feasibility: bool = True,
+    backoff: Mapping[Any, Mapping[str, float]] | None = None,
+) -> list[PointProblem]:
     """One :class:`PointProblem` per operating point of ``fitted`` (see the module notes).
 
     ``backoff`` tightens limits per point: ``{op_id: {response: amount}}`` (subtracted from a
@@ -50,8 +54,10 @@ def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
     needed = {opt.objective, *opt.constraints, *opt.budget}
     absent = sorted(n for n in needed if n not in fitted.responses)
     if absent:
-        raise ConfigError(f"optimisation needs model(s) for {', '.join(absent)}; fitted: "
-                          f"{', '.join(fitted.responses)}")
+        raise ConfigError(
+            f"optimisation needs model(s) for {', '.join(absent)}; fitted: "
+            f"{', '.join(fitted.responses)}"
+        )
     limits = {k: (b.min, b.max) for k, b in opt.constraints.items()}
     problems = []
     for row in fitted.operating_points.itertuples(index=False):
@@ -65,14 +71,18 @@ def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
             cname = c.name or f"constraints[{ci}]"
             if c.kind == "linear":
                 a = np.array([c.coefficients.get(f, 0.0) for f in factors])
-                off = (c.coefficients.get("speed_rpm", 0.0) * speed
-                       + c.coefficients.get("torque_nm", 0.0) * torque)
+                off = (
+                    c.coefficients.get("speed_rpm", 0.0) * speed
+                    + c.coefficients.get("torque_nm", 0.0) * torque
+                )
                 if not a.any():
                     val = off
                     if (c.upper is not None and val > c.upper) or (
-                            c.lower is not None and val < c.lower):
-                        raise OptimisationError(f"{label}: {cname} excludes this operating point",
-                                                binding=[cname])
+                        c.lower is not None and val < c.lower
+                    ):
+                        raise OptimisationError(
+                            f"{label}: {cname} excludes this operating point", binding=[cname]
+                        )
                     continue
                 if c.upper is not None:
                     linear.append(Linear(a, [c.upper - off], cname))
@@ -100,16 +110,18 @@ def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
                 boundaries[cname] = table
         if np.any(lo >= hi):
             bad = [f for f, a, b in zip(factors, lo, hi, strict=True) if a >= b]
-            raise OptimisationError(f"{label}: table constraints leave no range for "
-                                    f"{', '.join(bad)}", binding=bad)
+            raise OptimisationError(
+                f"{label}: table constraints leave no range for {', '.join(bad)}", binding=bad
+            )
         if use_hull and fitted.hulls is not None and op in fitted.hulls.hulls_:
             A, b = fitted.hulls.hulls_[op].linear_constraints()
             linear.append(Linear(A, b, "hull"))
         if use_feasibility and fitted.feasibility is not None:
             clf = fitted.feasibility
 
-            def feas(X: np.ndarray, clf: Any = clf, speed: float = speed,
-                     torque: float = torque) -> np.ndarray:
+            def feas(
+                X: np.ndarray, clf: Any = clf, speed: float = speed, torque: float = torque
+            ) -> np.ndarray:
                 X = np.atleast_2d(X)
                 full = np.column_stack([np.full(len(X), speed), np.full(len(X), torque), X])
                 return clf.constraint(full)
@@ -119,12 +131,22 @@ def build_problems(fitted: Any, campaign: Any, *, use_hull: bool = True,
         for name, amount in (backoff or {}).get(op, {}).items():
             a, b = lim_op.get(name, (None, None))
             lim_op[name] = (None if a is None else a + amount, None if b is None else b - amount)
-        problems.append(PointProblem(
-            factors=factors, lower=lo, upper=hi,
-            predict=fitted.point_predictor(op, sorted(needed | ({"nox_g_h"} & set(
-                fitted.responses)))),
-            objective=opt.objective, limits=lim_op, margin_sigma=opt.margin_sigma,
-            linear=linear, boundaries=boundaries, label=label))
+        problems.append(
+            PointProblem(
+                factors=factors,
+                lower=lo,
+                upper=hi,
+                predict=fitted.point_predictor(
+                    op, sorted(needed | ({"nox_g_h"} & set(fitted.responses)))
+                ),
+                objective=opt.objective,
+                limits=lim_op,
+                margin_sigma=opt.margin_sigma,
+                linear=linear,
+                boundaries=boundaries,
+                label=label,
+            )
+        )
     return problems
 
 
@@ -154,11 +176,17 @@ class CampaignOptimum:
         return [c for m in self.maps for c in m.clamped]
 
 
-def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
-                      pareto_trade: str = "nox_g_h", seed: int | None = None,
-                      maps: bool = True,
-                      backoff: Mapping[Any, Mapping[str, float]] | None = None,
-                      budget_backoff: Mapping[str, float] | None = None) -> CampaignOptimum:
+def optimise_campaign(
+    fitted: Any,
+    campaign: Any,
+    *,
+    pareto: bool = True,
+    pareto_trade: str = "nox_g_h",
+    seed: int | None = None,
+    maps: bool = True,
+    backoff: Mapping[Any, Mapping[str, float]] | None = None,
+    budget_backoff: Mapping[str, float] | None = None,
+) -> CampaignOptimum:
     """Optimise the campaign's cycle, trace Pareto fronts and fill the maps.
 
     ``backoff`` (per point and response) and ``budget_backoff`` (per budget) tighten the
@@ -176,18 +204,27 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
     problems = build_problems(fitted, campaign, backoff=backoff)
     ops = fitted.operating_points
     budget = {k: v - (budget_backoff or {}).get(k, 0.0) for k, v in opt.budget.items()}
-    cp = CycleProblem(points=problems, weights=ops["weight"].to_numpy(float),
-                      objective=opt.objective, budget=budget,
-                      smoothness=opt.smoothness,
-                      positions=ops[["speed_rpm", "torque_nm"]].to_numpy(float),
-                      margin_sigma=opt.margin_sigma)
+    cp = CycleProblem(
+        points=problems,
+        weights=ops["weight"].to_numpy(float),
+        objective=opt.objective,
+        budget=budget,
+        smoothness=opt.smoothness,
+        positions=ops[["speed_rpm", "torque_nm"]].to_numpy(float),
+        margin_sigma=opt.margin_sigma,
+    )
     cyc = optimise_cycle(cp, starts=opt.starts, seed=seed)
     rows = []
-    for op, x, r, s in zip(ops.itertuples(index=False), cyc.settings, cyc.responses, cyc.sd,
-                           strict=True):
-        row: dict[str, Any] = {"op_id": op.op_id, "speed_rpm": float(op.speed_rpm),
-                               "torque_nm": float(op.torque_nm),
-                               "weight": float(op.weight), **x}
+    for op, x, r, s in zip(
+        ops.itertuples(index=False), cyc.settings, cyc.responses, cyc.sd, strict=True
+    ):
+        row: dict[str, Any] = {
+            "op_id": op.op_id,
+            "speed_rpm": float(op.speed_rpm),
+            "torque_nm": float(op.torque_nm),
+            "weight": float(op.weight),
+            **x,
+        }
         for k in r:
             row[k] = r[k]
             row[f"{k}_sd"] = s[k]
@@ -197,8 +234,13 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
     if pareto and pareto_trade in fitted.responses and pareto_trade != opt.objective:
         for op, p in zip(ops.itertuples(index=False), problems, strict=True):
             try:
-                fr = pareto_front(p, pareto_trade, points=opt.pareto_points,
-                                  starts=max(2, opt.starts // 2), seed=seed)
+                fr = pareto_front(
+                    p,
+                    pareto_trade,
+                    points=opt.pareto_points,
+                    starts=max(2, opt.starts // 2),
+                    seed=seed,
+                )
             except OptimisationError as exc:
                 log.warning("no Pareto front for %s: %s", p.label, exc)
                 continue
@@ -208,16 +250,29 @@ def optimise_campaign(fitted: Any, campaign: Any, *, pareto: bool = True,
     fills: list[MapFill] = []
     if maps:
         priors = None
-        if campaign.maps.prior == "baseline" and campaign.maps.speed_rpm \
-                and campaign.maps.torque_nm:
-            priors = baseline_priors(campaign.plant.model, fitted.factors,
-                                     campaign.maps.speed_rpm, campaign.maps.torque_nm)
-        fills = fill_maps(settings, {f: (campaign.factors[f].low, campaign.factors[f].high)
-                                     for f in fitted.factors},
-                          speed_bp=campaign.maps.speed_rpm, torque_bp=campaign.maps.torque_nm,
-                          labels=campaign.maps.labels, smoothing=campaign.maps.smoothing,
-                          weights=None, priors=priors,
-                          prior_weight=campaign.maps.prior_weight, **_map_shape(campaign))
+        if (
+            campaign.maps.prior == "baseline"
+            and campaign.maps.speed_rpm
+            and campaign.maps.torque_nm
+        ):
+            priors = baseline_priors(
+                campaign.plant.model,
+                fitted.factors,
+                campaign.maps.speed_rpm,
+                campaign.maps.torque_nm,
+            )
+        fills = fill_maps(
+            settings,
+            {f: (campaign.factors[f].low, campaign.factors[f].high) for f in fitted.factors},
+            speed_bp=campaign.maps.speed_rpm,
+            torque_bp=campaign.maps.torque_nm,
+            labels=campaign.maps.labels,
+            smoothing=campaign.maps.smoothing,
+            weights=None,
+            priors=priors,
+            prior_weight=campaign.maps.prior_weight,
+            **_map_shape(campaign),
+        )
     return CampaignOptimum(cycle=cyc, settings=settings, pareto=front, maps=fills)
 
 
@@ -227,14 +282,20 @@ def _map_shape(campaign: Any) -> dict[str, Mapping[str, Any]]:
     for key, table in (("gradient_limits", m.gradient_limits), ("monotonic", m.monotonic)):
         unknown = sorted(set(table) - set(campaign.factors))
         if unknown:
-            raise ConfigError(f"maps.{key}: {', '.join(unknown)} not a factor "
-                              f"(factors: {', '.join(campaign.factors)})", key=f"maps.{key}")
+            raise ConfigError(
+                f"maps.{key}: {', '.join(unknown)} not a factor "
+                f"(factors: {', '.join(campaign.factors)})",
+                key=f"maps.{key}",
+            )
     if m.gradient_limits:
-        out["gradient_limits"] = {k: (v.get("speed_rpm"), v.get("torque_nm"))
-                                  for k, v in m.gradient_limits.items()}
+        out["gradient_limits"] = {
+            k: (v.get("speed_rpm"), v.get("torque_nm")) for k, v in m.gradient_limits.items()
+        }
     if m.monotonic:
-        out["monotonic"] = {k: {("x" if a == "speed_rpm" else "y"): s for a, s in v.items()}
-                            for k, v in m.monotonic.items()}
+        out["monotonic"] = {
+            k: {("x" if a == "speed_rpm" else "y"): s for a, s in v.items()}
+            for k, v in m.monotonic.items()
+        }
     return out
 
 
@@ -267,18 +328,24 @@ class ValidationRound:
         return bool(self.measured) and not self.violations
 
 
-def _violations(campaign: Any, meas: pd.DataFrame, w: np.ndarray,
-                excess: dict[Any, dict[str, float]] | None = None,
-                budget_excess: dict[str, float] | None = None
-                ) -> tuple[dict[str, float], list[str]]:
+def _violations(
+    campaign: Any,
+    meas: pd.DataFrame,
+    w: np.ndarray,
+    excess: dict[Any, dict[str, float]] | None = None,
+    budget_excess: dict[str, float] | None = None,
+) -> tuple[dict[str, float], list[str]]:
     opt = campaign.optimisation
     totals: dict[str, float] = {}
     bad: list[str] = []
     excess = {} if excess is None else excess
     budget_excess = {} if budget_excess is None else budget_excess
     if "status" in meas.columns:
-        bad += [f"op {o}: not measurable" for o, st in zip(meas["op_id"], meas["status"],
-                                                          strict=True) if st != "done"]
+        bad += [
+            f"op {o}: not measurable"
+            for o, st in zip(meas["op_id"], meas["status"], strict=True)
+            if st != "done"
+        ]
     for name in {opt.objective, *opt.constraints, *opt.budget}:
         if name in meas.columns:
             totals[name] = float(np.nansum(w * meas[name].to_numpy(float)))
@@ -301,10 +368,17 @@ def _violations(campaign: Any, meas: pd.DataFrame, w: np.ndarray,
     return totals, bad
 
 
-def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *,
-                             rounds: int = 3, fit: Any = None, pareto: bool = False,
-                             maps: bool = True, operating_points: pd.DataFrame | None = None
-                             ) -> tuple[CampaignOptimum, pd.DataFrame, list[ValidationRound]]:
+def optimise_with_validation(
+    frame: pd.DataFrame,
+    campaign: Any,
+    measure: Any,
+    *,
+    rounds: int = 3,
+    fit: Any = None,
+    pareto: bool = False,
+    maps: bool = True,
+    operating_points: pd.DataFrame | None = None,
+) -> tuple[CampaignOptimum, pd.DataFrame, list[ValidationRound]]:
     """Optimise, measure the optimum, add it to the data, refit and optimise again.
 
     The model-based calibration loop with validation points: each round fits the models,
@@ -349,15 +423,29 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
     factors = list(campaign.factors)
     ops = operating_points
     if ops is None and campaign.operating_points:
-        ops = pd.DataFrame([{"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm,
-                             "weight": o.weight} for i, o in enumerate(campaign.operating_points)])
+        ops = pd.DataFrame(
+            [
+                {"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm, "weight": o.weight}
+                for i, o in enumerate(campaign.operating_points)
+            ]
+        )
     if fit is None:
+
         def fit(fr: pd.DataFrame) -> Any:
             return fit_responses(
-                fr, factors, campaign.responses.signals, campaign.model,
-                transforms=campaign.responses.transform, operating_points=ops,
-                factor_bounds={f: (campaign.factors[f].low, campaign.factors[f].high)
-                               for f in factors}, seed=campaign.campaign.seed, kfold=False)
+                fr,
+                factors,
+                campaign.responses.signals,
+                campaign.model,
+                transforms=campaign.responses.transform,
+                operating_points=ops,
+                factor_bounds={
+                    f: (campaign.factors[f].low, campaign.factors[f].high) for f in factors
+                },
+                seed=campaign.campaign.seed,
+                kfold=False,
+            )
+
     data = frame.copy()
     history: list[ValidationRound] = []
     backoff: dict[Any, dict[str, float]] = {}
@@ -365,8 +453,14 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
     k = 0
     while True:
         fitted = fit(data)
-        opt = optimise_campaign(fitted, campaign, pareto=False, maps=False, backoff=backoff,
-                                budget_backoff=budget_backoff)
+        opt = optimise_campaign(
+            fitted,
+            campaign,
+            pareto=False,
+            maps=False,
+            backoff=backoff,
+            budget_backoff=budget_backoff,
+        )
         n_used = int((data["status"] == "done").sum()) if "status" in data.columns else len(data)
         rec = ValidationRound(k, n_used, dict(opt.cycle.totals), {})
         history.append(rec)
@@ -380,11 +474,15 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
             for o, per in excess.items():
                 for name, over in per.items():
                     ref = abs(cons[name].max if cons[name].max is not None else cons[name].min)
-                    backoff.setdefault(o, {})[name] = (backoff.get(o, {}).get(name, 0.0) + over
-                                                       + 0.002 * ref)
+                    backoff.setdefault(o, {})[name] = (
+                        backoff.get(o, {}).get(name, 0.0) + over + 0.002 * ref
+                    )
             for name, over in bexcess.items():
-                budget_backoff[name] = (budget_backoff.get(name, 0.0) + over
-                                        + 0.002 * abs(campaign.optimisation.budget[name]))
+                budget_backoff[name] = (
+                    budget_backoff.get(name, 0.0)
+                    + over
+                    + 0.002 * abs(campaign.optimisation.budget[name])
+                )
             log.info("validation round %d: %s", k, rec.violations or "validated")
         if k >= rounds or rec.validated:
             break
@@ -394,6 +492,12 @@ def optimise_with_validation(frame: pd.DataFrame, campaign: Any, measure: Any, *
         data = pd.concat([data, meas], ignore_index=True)
         k += 1
     if pareto or maps:
-        opt = optimise_campaign(fitted, campaign, pareto=pareto, maps=maps, backoff=backoff,
-                                budget_backoff=budget_backoff)
+        opt = optimise_campaign(
+            fitted,
+            campaign,
+            pareto=pareto,
+            maps=maps,
+            backoff=backoff,
+            budget_backoff=budget_backoff,
+        )
     return opt, data, history

@@ -118,8 +118,11 @@ class CycleProblem:
             if p.factors != factors:
                 raise ConfigError(f"{p.label}: factors {p.factors} differ from {factors}")
         if self.neighbours is None:
-            self.neighbours = (neighbour_pairs(self.positions) if self.positions is not None
-                               else [(i, i + 1) for i in range(n - 1)])
+            self.neighbours = (
+                neighbour_pairs(self.positions)
+                if self.positions is not None
+                else [(i, i + 1) for i in range(n - 1)]
+            )
         self.neighbours = [tuple(e) for e in self.neighbours]
         if self.smoothness < 0:
             raise ConfigError(f"smoothness must be >= 0, got {self.smoothness}")
@@ -175,8 +178,7 @@ class _Joint:
             lim = dict(p.limits)
             for r in resp:
                 lim.setdefault(r, (None, None))
-            self.points.append(dataclasses.replace(p, objective={prob.objective: 1.0},
-                                                   limits=lim))
+            self.points.append(dataclasses.replace(p, objective={prob.objective: 1.0}, limits=lim))
         self.evs = [PointEvaluator(p) for p in self.points]
         self.n = len(self.points)
         self.d = len(self.points[0].factors)
@@ -229,7 +231,7 @@ class _Joint:
         for i, ev in enumerate(self.evs):
             for block in (ev.nonlinear_jac(U[i]), ev.linear_jac()):
                 J = np.zeros((block.shape[0], self.n * self.d))
-                J[:, i * self.d:(i + 1) * self.d] = block
+                J[:, i * self.d : (i + 1) * self.d] = block
                 rows.append(J)
         return np.vstack(rows)
 
@@ -255,8 +257,14 @@ class _Joint:
         return out
 
 
-def _solve_points(joint: _Joint, mu: float, prev: list[PointResult | None], starts: int,
-                  seed: int, resp: str | None) -> list[PointResult]:
+def _solve_points(
+    joint: _Joint,
+    mu: float,
+    prev: list[PointResult | None],
+    starts: int,
+    seed: int,
+    resp: str | None,
+) -> list[PointResult]:
     out = []
     for i, p in enumerate(joint.points):
         obj = {joint.prob.objective: 1.0}
@@ -268,8 +276,14 @@ def _solve_points(joint: _Joint, mu: float, prev: list[PointResult | None], star
     return out
 
 
-def optimise_cycle(problem: CycleProblem, *, starts: int = 4, seed: int = 0,
-                   bisection_steps: int = 8, maxiter: int = 300) -> CycleResult:
+def optimise_cycle(
+    problem: CycleProblem,
+    *,
+    starts: int = 4,
+    seed: int = 0,
+    bisection_steps: int = 8,
+    maxiter: int = 300,
+) -> CycleResult:
     """Solve a :class:`CycleProblem` (see the module notes for the method).
 
     Raises
@@ -283,8 +297,12 @@ def optimise_cycle(problem: CycleProblem, *, starts: int = 4, seed: int = 0,
     margin = problem.margin_sigma
 
     def budget_used(sol: list[PointResult], name: str) -> float:
-        return float(sum(w * (r.responses[name] + margin * r.sd[name])
-                         for w, r in zip(joint.w, sol, strict=True)))
+        return float(
+            sum(
+                w * (r.responses[name] + margin * r.sd[name])
+                for w, r in zip(joint.w, sol, strict=True)
+            )
+        )
 
     prev: list[PointResult | None] = [None] * joint.n
     sol = _solve_points(joint, 0.0, prev, starts, seed, resp)
@@ -304,7 +322,9 @@ def optimise_cycle(problem: CycleProblem, *, starts: int = 4, seed: int = 0,
             least = budget_used(cand, resp)
             raise OptimisationError(
                 f"budget {resp} <= {problem.budget[resp]:g} cannot be met: the least "
-                f"achievable weighted {resp} is {least:.4g}", binding=[f"budget {resp}"])
+                f"achievable weighted {resp} is {least:.4g}",
+                binding=[f"budget {resp}"],
+            )
         for _ in range(bisection_steps):
             mid = 0.5 * (mu_lo + mu_hi)
             cand = _solve_points(joint, mid, hi_sol, max(2, starts // 2), seed, resp)
@@ -314,8 +334,10 @@ def optimise_cycle(problem: CycleProblem, *, starts: int = 4, seed: int = 0,
                 mu_lo = mid
         sol, mu_used = hi_sol, mu_hi
     U0 = np.vstack([r.u for r in sol])
-    joint.f0 = max(abs(sum(w * r.responses[problem.objective]
-                           for w, r in zip(joint.w, sol, strict=True))), 1e-9)
+    joint.f0 = max(
+        abs(sum(w * r.responses[problem.objective] for w, r in zip(joint.w, sol, strict=True))),
+        1e-9,
+    )
 
     def feasible(U: np.ndarray) -> float:
         return float(np.maximum(-joint.cons(U.ravel()), 0.0).max(initial=0.0))
@@ -323,19 +345,25 @@ def optimise_cycle(problem: CycleProblem, *, starts: int = 4, seed: int = 0,
     candidates: list[tuple[float, np.ndarray, str]] = []
     if feasible(U0) <= FEAS_TOL:
         candidates.append((joint.fun(U0.ravel()), U0, "lagrangian"))
-    res = optimize.minimize(joint.fun, U0.ravel(), jac=joint.jac, method="SLSQP",
-                            bounds=[(0.0, 1.0)] * (joint.n * joint.d),
-                            constraints=[{"type": "ineq", "fun": joint.cons,
-                                          "jac": joint.cons_jac}],
-                            options={"maxiter": maxiter, "ftol": 1e-11})
+    res = optimize.minimize(
+        joint.fun,
+        U0.ravel(),
+        jac=joint.jac,
+        method="SLSQP",
+        bounds=[(0.0, 1.0)] * (joint.n * joint.d),
+        constraints=[{"type": "ineq", "fun": joint.cons, "jac": joint.cons_jac}],
+        options={"maxiter": maxiter, "ftol": 1e-11},
+    )
     U1 = np.clip(res.x, 0.0, 1.0).reshape(joint.n, joint.d)
     if feasible(U1) <= FEAS_TOL:
         candidates.append((joint.fun(U1.ravel()), U1, "joint-slsqp"))
     if not candidates:
         vals = joint.cons(U1.ravel())
         bad = [n for n, v in zip(joint.names(), vals, strict=True) if v < -FEAS_TOL]
-        raise OptimisationError("cycle optimisation found no feasible settings; cannot meet "
-                                + ", ".join(bad), binding=bad)
+        raise OptimisationError(
+            "cycle optimisation found no feasible settings; cannot meet " + ", ".join(bad),
+            binding=bad,
+        )
     _, U, method = min(candidates, key=lambda c: c[0])
     return _result(joint, U, method, mu_used)
 
@@ -352,15 +380,16 @@ def _result(joint: _Joint, U: np.ndarray, method: str, mu: float) -> CycleResult
         sds.append(dict(ev.sd))
         names_all.update(ev.mean)
         vals, names = ev.all_constraints(u)
-        binding += [f"{p.label}: {n}" for n, v in zip(names, vals, strict=True)
-                    if v <= ACTIVE_TOL]
+        binding += [f"{p.label}: {n}" for n, v in zip(names, vals, strict=True) if v <= ACTIVE_TOL]
         for f, ui in zip(p.factors, u, strict=True):
             if ui <= ACTIVE_TOL:
                 binding.append(f"{p.label}: {f} lower bound")
             elif ui >= 1 - ACTIVE_TOL:
                 binding.append(f"{p.label}: {f} upper bound")
-    totals = {n: float(sum(w * r[n] for w, r in zip(joint.w, responses, strict=True)))
-              for n in sorted(names_all)}
+    totals = {
+        n: float(sum(w * r[n] for w, r in zip(joint.w, responses, strict=True)))
+        for n in sorted(names_all)
+    }
     budget = {}
     for name, B in prob.budget.items():
         used, _ = joint.weighted(U, name, prob.margin_sigma)
@@ -368,6 +397,16 @@ def _result(joint: _Joint, U: np.ndarray, method: str, mu: float) -> CycleResult
         if (B - used) / max(abs(B), 1e-9) <= ACTIVE_TOL:
             binding.insert(0, f"budget {name} <= {B:g}")
     pen, _ = joint.penalty(U)
-    return CycleResult(settings=settings, responses=responses, sd=sds, totals=totals,
-                       objective=totals[prob.objective], budget=budget, binding=binding,
-                       smoothness_penalty=pen, multiplier=float(mu), method=method, U=U)
+    return CycleResult(
+        settings=settings,
+        responses=responses,
+        sd=sds,
+        totals=totals,
+        objective=totals[prob.objective],
+        budget=budget,
+        binding=binding,
+        smoothness_penalty=pen,
+        multiplier=float(mu),
+        method=method,
+        U=U,
+    )

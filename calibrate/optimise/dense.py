@@ -69,12 +69,20 @@ def _inside(X: np.ndarray, linear: Sequence[Linear]) -> np.ndarray:
     return ok
 
 
-def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[float],
-                       upper: Sequence[float], *, objective: str,
-                       limits: Mapping[str, tuple[float | None, float | None]] | None = None,
-                       budget: tuple[str, float] | None = None, levels: int = 6,
-                       refine: int = 2, linear: Sequence[Linear] = (),
-                       report: Sequence[str] = ()) -> DenseResult:
+def dense_cycle_search(
+    truth: Truth,
+    weights: Sequence[float],
+    lower: Sequence[float],
+    upper: Sequence[float],
+    *,
+    objective: str,
+    limits: Mapping[str, tuple[float | None, float | None]] | None = None,
+    budget: tuple[str, float] | None = None,
+    levels: int = 6,
+    refine: int = 2,
+    linear: Sequence[Linear] = (),
+    report: Sequence[str] = (),
+) -> DenseResult:
     """Brute-force the cycle problem on ``truth`` (see the module notes).
 
     ``report`` names further responses to return at the chosen settings.
@@ -91,8 +99,9 @@ def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[f
         raise ConfigError(f"levels must be >= 2, got {levels}")
     limits = dict(limits or {})
     names = sorted({objective, *limits, *report, *([budget[0]] if budget else [])})
-    grid = np.array(list(itertools.product(*[np.linspace(a, b, levels)
-                                             for a, b in zip(lo, hi, strict=True)])))
+    grid = np.array(
+        list(itertools.product(*[np.linspace(a, b, levels) for a, b in zip(lo, hi, strict=True)]))
+    )
     grid = grid[_inside(grid, linear)]
     cand_X: list[np.ndarray] = []
     cand_V: list[dict[str, np.ndarray]] = []
@@ -131,8 +140,10 @@ def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[f
         for i in range(w.size):
             ok = feasible_mask(i)
             if not ok.any():
-                raise OptimisationError(f"dense search: no candidate of point {i} meets the "
-                                        "limits", binding=list(limits))
+                raise OptimisationError(
+                    f"dense search: no candidate of point {i} meets the limits",
+                    binding=list(limits),
+                )
             score = cand_V[i][objective].copy()
             if budget is not None and mu > 0:
                 score = score + mu * cand_V[i][budget[0]]
@@ -155,8 +166,10 @@ def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[f
                 break
             mu_lo, mu_hi = mu_hi, mu_hi * 4
         else:
-            raise OptimisationError(f"dense search: budget {budget[0]} <= {budget[1]:g} not "
-                                    "met by any candidate", binding=[f"budget {budget[0]}"])
+            raise OptimisationError(
+                f"dense search: budget {budget[0]} <= {budget[1]:g} not met by any candidate",
+                binding=[f"budget {budget[0]}"],
+            )
         for _ in range(60):
             mid = 0.5 * (mu_lo + mu_hi)
             if used(choose(mid)) <= budget[1]:
@@ -180,8 +193,14 @@ def dense_cycle_search(truth: Truth, weights: Sequence[float], lower: Sequence[f
     responses = [{n: float(cand_V[i][n][k]) for n in names} for i, k in enumerate(picks)]
     obj = float(sum(w[i] * r[objective] for i, r in enumerate(responses)))
     log.info("dense search: %d evaluations, weighted %s %.6g", evals, objective, obj)
-    return DenseResult(settings=settings, responses=responses, objective=obj,
-                       budget_used=used(picks), multiplier=mu, evaluations=evals)
+    return DenseResult(
+        settings=settings,
+        responses=responses,
+        objective=obj,
+        budget_used=used(picks),
+        multiplier=mu,
+        evaluations=evals,
+    )
 
 
 class SteadyStateTruth:
@@ -206,9 +225,12 @@ class SteadyStateTruth:
 
         self.factors = list(campaign.factors)
         self.responses = list(responses)
-        self.ops = pd.DataFrame([{"op_id": i, "speed_rpm": o.speed_rpm,
-                                  "torque_nm": o.torque_nm, "weight": o.weight}
-                                 for i, o in enumerate(campaign.operating_points)])
+        self.ops = pd.DataFrame(
+            [
+                {"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm, "weight": o.weight}
+                for i, o in enumerate(campaign.operating_points)
+            ]
+        )
         self.cache: dict[tuple[float, ...], list[float]] = {}
         self.model = campaign.plant.model
 
@@ -220,8 +242,12 @@ class SteadyStateTruth:
         key = (float(speed), float(torque), *map(float, x))
         if key not in self.cache:
             try:
-                out = steady_state(self.model, speed_rpm=key[0], torque_nm=key[1],
-                                   **dict(zip(self.factors, key[2:], strict=True)))
+                out = steady_state(
+                    self.model,
+                    speed_rpm=key[0],
+                    torque_nm=key[1],
+                    **dict(zip(self.factors, key[2:], strict=True)),
+                )
                 self.cache[key] = [out[r] for r in self.responses]
             except PlantError:
                 self.cache[key] = [float("nan")] * len(self.responses)
@@ -239,6 +265,11 @@ class SteadyStateTruth:
         rows = []
         for r in settings.to_dict("records"):
             v = self.one(r["speed_rpm"], r["torque_nm"], [r[f] for f in self.factors])
-            rows.append({**r, "status": "done" if np.isfinite(v).all() else "infeasible",
-                         **dict(zip(self.responses, v, strict=True))})
+            rows.append(
+                {
+                    **r,
+                    "status": "done" if np.isfinite(v).all() else "infeasible",
+                    **dict(zip(self.responses, v, strict=True)),
+                }
+            )
         return pd.DataFrame(rows)

@@ -20,8 +20,14 @@ from plant.errors import OptimisationError
 log = logging.getLogger(__name__)
 
 
-def pareto_front(problem: PointProblem, trade: str = "nox_g_h", *, points: int = 8,
-                 starts: int = 6, seed: int = 0) -> pd.DataFrame:
+def pareto_front(
+    problem: PointProblem,
+    trade: str = "nox_g_h",
+    *,
+    points: int = 8,
+    starts: int = 6,
+    seed: int = 0,
+) -> pd.DataFrame:
     """Trace the trade-off between ``problem.objective`` and response ``trade``.
 
     Parameters
@@ -52,8 +58,9 @@ def pareto_front(problem: PointProblem, trade: str = "nox_g_h", *, points: int =
     low = optimise_point(low_problem, starts=starts, seed=seed + 1, x0=[best.x])
     hi_eps = best.responses.get(trade)
     if hi_eps is None:
-        hi_eps = float(problem.predict(np.asarray([[best.x[f] for f in problem.factors]]))
-                       [trade][0][0])
+        hi_eps = float(
+            problem.predict(np.asarray([[best.x[f] for f in problem.factors]]))[trade][0][0]
+        )
     lo_eps = low.responses[trade]
     rows = []
     prev = low.x
@@ -67,17 +74,24 @@ def pareto_front(problem: PointProblem, trade: str = "nox_g_h", *, points: int =
             lim[trade] = (lo, lim[trade][1] * (1 + 1e-6) + 1e-9)
             sub = dataclasses.replace(sub, limits=lim)
         try:
-            r = optimise_point(sub, starts=max(2, starts // 2), seed=seed, x0=[prev, best.x],
-                               global_fallback=False)
+            r = optimise_point(
+                sub, starts=max(2, starts // 2), seed=seed, x0=[prev, best.x], global_fallback=False
+            )
         except OptimisationError as exc:
             log.debug("pareto level %g infeasible: %s", eps, exc)
             continue
         prev = r.x
-        row = {"eps": float(eps), "objective": r.objective, **r.responses, **r.x,
-               "binding": ";".join(r.binding)}
+        row = {
+            "eps": float(eps),
+            "objective": r.objective,
+            **r.responses,
+            **r.x,
+            "binding": ";".join(r.binding),
+        }
         if trade not in r.responses:
-            row[trade] = float(problem.predict(np.asarray([[r.x[f] for f in problem.factors]]))
-                               [trade][0][0])
+            row[trade] = float(
+                problem.predict(np.asarray([[r.x[f] for f in problem.factors]]))[trade][0][0]
+            )
         rows.append(row)
     frame = pd.DataFrame(rows)
     if not frame.empty:

@@ -53,8 +53,10 @@ class Linear:
         self.A = np.atleast_2d(np.asarray(self.A, dtype=float))
         self.b = np.atleast_1d(np.asarray(self.b, dtype=float))
         if self.A.shape[0] != self.b.shape[0]:
-            raise ConfigError(f"linear constraint {self.name!r}: A has {self.A.shape[0]} rows, "
-                              f"b has {self.b.shape[0]}")
+            raise ConfigError(
+                f"linear constraint {self.name!r}: A has {self.A.shape[0]} rows, "
+                f"b has {self.b.shape[0]}"
+            )
 
 
 @dataclass
@@ -102,16 +104,21 @@ class PointProblem:
         if self.lower.shape != (d,) or self.upper.shape != (d,):
             raise ConfigError(f"{self.label}: bounds must have {d} values each")
         if np.any(~(self.lower < self.upper)):
-            bad = [f for f, lo, hi in zip(self.factors, self.lower, self.upper, strict=True)
-                   if not lo < hi]
+            bad = [
+                f
+                for f, lo, hi in zip(self.factors, self.lower, self.upper, strict=True)
+                if not lo < hi
+            ]
             raise ConfigError(f"{self.label}: empty factor range for {', '.join(bad)}")
         if isinstance(self.objective, str):
             self.objective = {self.objective: 1.0}
         self.objective = dict(self.objective)
         for lin in self.linear:
             if lin.A.shape[1] != d:
-                raise ConfigError(f"{self.label}: linear constraint {lin.name!r} has "
-                                  f"{lin.A.shape[1]} columns, expected {d}")
+                raise ConfigError(
+                    f"{self.label}: linear constraint {lin.name!r} has "
+                    f"{lin.A.shape[1]} columns, expected {d}"
+                )
 
     @property
     def span(self) -> np.ndarray:
@@ -137,12 +144,17 @@ class PointEvaluator:
         self.p = problem
         self._key: bytes | None = None
         self.nfev = 0
-        self._lin_A = (np.vstack([lin.A for lin in problem.linear]) * problem.span
-                       if problem.linear else np.zeros((0, len(problem.factors))))
-        self._lin_b = (np.concatenate([lin.b for lin in problem.linear])
-                       if problem.linear else np.zeros(0))
-        self._lin_names = [f"{lin.name}[{i}]" for lin in problem.linear
-                           for i in range(lin.A.shape[0])]
+        self._lin_A = (
+            np.vstack([lin.A for lin in problem.linear]) * problem.span
+            if problem.linear
+            else np.zeros((0, len(problem.factors)))
+        )
+        self._lin_b = (
+            np.concatenate([lin.b for lin in problem.linear]) if problem.linear else np.zeros(0)
+        )
+        self._lin_names = [
+            f"{lin.name}[{i}]" for lin in problem.linear for i in range(lin.A.shape[0])
+        ]
         self._lin_scale = np.maximum(np.abs(self._lin_A).sum(axis=1), 1e-12)
         # normalisation of response constraints: by the limit's magnitude (or 1)
         self._cscale: dict[tuple[str, str], float] = {}
@@ -293,7 +305,7 @@ def start_points(d: int, n: int, seed: int, extra: Sequence[np.ndarray] = ()) ->
     k = max(n - len(pts), 0)
     if k:
         pts.extend(qmc.LatinHypercube(d=d, seed=seed).random(k))
-    return np.asarray(pts[:max(n, len(extra))])
+    return np.asarray(pts[: max(n, len(extra))])
 
 
 def _slsqp(ev: PointEvaluator, u0: np.ndarray, maxiter: int) -> np.ndarray:
@@ -305,10 +317,15 @@ def _slsqp(ev: PointEvaluator, u0: np.ndarray, maxiter: int) -> np.ndarray:
         cons.append({"type": "ineq", "fun": ev.linear_values, "jac": lambda u, J=J: J})
     d = u0.size
     scale = max(abs(ev.objective(u0)), 1e-9)
-    res = optimize.minimize(lambda u: ev.objective(u) / scale, u0,
-                            jac=lambda u: ev.objective_grad(u) / scale, method="SLSQP",
-                            bounds=[(0.0, 1.0)] * d, constraints=cons,
-                            options={"maxiter": maxiter, "ftol": 1e-10})
+    res = optimize.minimize(
+        lambda u: ev.objective(u) / scale,
+        u0,
+        jac=lambda u: ev.objective_grad(u) / scale,
+        method="SLSQP",
+        bounds=[(0.0, 1.0)] * d,
+        constraints=cons,
+        options={"maxiter": maxiter, "ftol": 1e-10},
+    )
     return np.clip(res.x, 0.0, 1.0)
 
 
@@ -319,15 +336,28 @@ def _de(ev: PointEvaluator, seed: int, maxiter: int) -> np.ndarray:
         cons.append(optimize.NonlinearConstraint(ev.nonlinear, 0.0, np.inf))
     if ev._lin_A.shape[0]:
         cons.append(optimize.NonlinearConstraint(ev.linear_values, 0.0, np.inf))
-    res = optimize.differential_evolution(ev.objective, [(0.0, 1.0)] * d, constraints=cons,
-                                          seed=seed, maxiter=maxiter, polish=False, tol=1e-8,
-                                          popsize=15)
+    res = optimize.differential_evolution(
+        ev.objective,
+        [(0.0, 1.0)] * d,
+        constraints=cons,
+        seed=seed,
+        maxiter=maxiter,
+        polish=False,
+        tol=1e-8,
+        popsize=15,
+    )
     return np.clip(res.x, 0.0, 1.0)
 
 
-def optimise_point(problem: PointProblem, *, starts: int = 8, seed: int = 0,
-                   x0: Sequence[Mapping[str, float] | np.ndarray] = (),
-                   global_fallback: bool = True, maxiter: int = 200) -> PointResult:
+def optimise_point(
+    problem: PointProblem,
+    *,
+    starts: int = 8,
+    seed: int = 0,
+    x0: Sequence[Mapping[str, float] | np.ndarray] = (),
+    global_fallback: bool = True,
+    maxiter: int = 200,
+) -> PointResult:
     """Minimise ``problem.objective`` subject to its constraints.
 
     Parameters
@@ -349,8 +379,10 @@ def optimise_point(problem: PointProblem, *, starts: int = 8, seed: int = 0,
         When no feasible point is found; ``binding`` lists the violated constraints.
     """
     ev = PointEvaluator(problem)
-    extra = [problem.to_u([s[f] for f in problem.factors]) if isinstance(s, Mapping)
-             else problem.to_u(s) for s in x0]
+    extra = [
+        problem.to_u([s[f] for f in problem.factors]) if isinstance(s, Mapping) else problem.to_u(s)
+        for s in x0
+    ]
     best: tuple[float, np.ndarray, str] | None = None
     least: tuple[float, np.ndarray] | None = None
     for u0 in start_points(len(problem.factors), starts, seed, extra):
@@ -383,15 +415,24 @@ def optimise_point(problem: PointProblem, *, starts: int = 8, seed: int = 0,
         ev.evaluate(least[1])
         detail = ", ".join(
             f"{n} (predicted {ev.mean[n.split()[0]]:.4g})" if n.split()[0] in ev.mean else n
-            for n in bad)
-        raise OptimisationError(f"{problem.label}: no feasible settings; cannot meet {detail}",
-                                binding=bad)
+            for n in bad
+        )
+        raise OptimisationError(
+            f"{problem.label}: no feasible settings; cannot meet {detail}", binding=bad
+        )
     f, u, method = best
     ev.evaluate(u)
     vals, names = ev.all_constraints(u)
     binding = [n for n, v in zip(names, vals, strict=True) if v <= ACTIVE_TOL]
     binding += _bound_binding(problem, u)
     x = problem.to_x(u)
-    return PointResult(x={k: float(v) for k, v in zip(problem.factors, x, strict=True)},
-                       objective=float(f), responses=dict(ev.mean), sd=dict(ev.sd),
-                       binding=binding, method=method, nfev=ev.nfev, u=u)
+    return PointResult(
+        x={k: float(v) for k, v in zip(problem.factors, x, strict=True)},
+        objective=float(f),
+        responses=dict(ev.mean),
+        sd=dict(ev.sd),
+        binding=binding,
+        method=method,
+        nfev=ev.nfev,
+        u=u,
+    )

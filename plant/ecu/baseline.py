@@ -57,22 +57,45 @@ PRESETS: tuple[str, ...] = ("hd-12.7", "pc-2.0")
 #: generation rules per preset (see the module docstring)
 _RULES: dict[str, dict[str, Any]] = {
     "pc-2.0": {
-        "speeds": [600, 800, 1000, 1250, 1500, 1750, 2000, 2250, 2500, 3000, 3500, 4000,
-                   4500, 4800],
+        "speeds": [
+            600,
+            800,
+            1000,
+            1250,
+            1500,
+            1750,
+            2000,
+            2250,
+            2500,
+            3000,
+            3500,
+            4000,
+            4500,
+            4800,
+        ],
         "torques": [0, 20, 40, 60, 80, 100, 130, 160, 200, 240, 280, 320, 360, 400],
-        "boost_fl": ([600, 1000, 1250, 1500, 1750, 2000, 3500, 4000, 4800],
-                     [1.25, 1.5, 1.9, 2.25, 2.45, 2.5, 2.5, 2.45, 2.3]),
-        "rail_lo": 300.0, "rail_n": 200.0, "rail_load": 1100.0,
-        "egr_max": 60.0, "n_egr": 2500.0, "vgt_min_pl": 25.0,
+        "boost_fl": (
+            [600, 1000, 1250, 1500, 1750, 2000, 3500, 4000, 4800],
+            [1.25, 1.5, 1.9, 2.25, 2.45, 2.5, 2.5, 2.45, 2.3],
+        ),
+        "rail_lo": 300.0,
+        "rail_n": 200.0,
+        "rail_load": 1100.0,
+        "egr_max": 60.0,
+        "n_egr": 2500.0,
+        "vgt_min_pl": 25.0,
         "idle_rpm": 800.0,
     },
     "hd-12.7": {
         "speeds": [500, 600, 800, 1000, 1200, 1400, 1600, 1800, 2000],
         "torques": [0, 200, 400, 600, 800, 1000, 1200, 1400, 1600, 1800, 2000, 2200, 2400],
-        "boost_fl": ([500, 800, 1000, 1200, 1500, 2200],
-                     [1.3, 1.8, 2.3, 2.7, 2.9, 2.9]),
-        "rail_lo": 500.0, "rail_n": 300.0, "rail_load": 1000.0,
-        "egr_max": 50.0, "n_egr": 1600.0, "vgt_min_pl": 25.0,
+        "boost_fl": ([500, 800, 1000, 1200, 1500, 2200], [1.3, 1.8, 2.3, 2.7, 2.9, 2.9]),
+        "rail_lo": 500.0,
+        "rail_n": 300.0,
+        "rail_load": 1000.0,
+        "egr_max": 50.0,
+        "n_egr": 1600.0,
+        "vgt_min_pl": 25.0,
         "idle_rpm": 600.0,
     },
 }
@@ -144,15 +167,22 @@ def tables_from_dict(d: dict[str, Any], path: str = "<dict>") -> BaselineTables:
         sp = _ro(d["speed_rpm"], where=f"{path}: speed_rpm")
         tq = _ro(d["torque_nm"], where=f"{path}: torque_nm")
         shape = (sp.size, tq.size)
-        kw = {k: _ro(d[k], shape, f"{path}: {k}") for k in
-              ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg")}
+        kw = {
+            k: _ro(d[k], shape, f"{path}: {k}")
+            for k in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg")
+        }
         return BaselineTables(
-            model=str(d["model"]), speed_rpm=sp, torque_nm=tq,
-            full_load_fuel_mg=_ro(d["full_load_fuel_mg"], (sp.size,),
-                                  f"{path}: full_load_fuel_mg"),
-            full_load_torque_nm=_ro(d["full_load_torque_nm"], (sp.size,),
-                                    f"{path}: full_load_torque_nm"),
-            lambda_min=float(d["lambda_min"]), idle_rpm=float(d["idle_rpm"]), **kw)
+            model=str(d["model"]),
+            speed_rpm=sp,
+            torque_nm=tq,
+            full_load_fuel_mg=_ro(d["full_load_fuel_mg"], (sp.size,), f"{path}: full_load_fuel_mg"),
+            full_load_torque_nm=_ro(
+                d["full_load_torque_nm"], (sp.size,), f"{path}: full_load_torque_nm"
+            ),
+            lambda_min=float(d["lambda_min"]),
+            idle_rpm=float(d["idle_rpm"]),
+            **kw,
+        )
     except KeyError as e:
         raise FormatError(f"missing key {e.args[0]!r}", path=path) from None
 
@@ -181,8 +211,12 @@ def _interp2(t: BaselineTables, table: np.ndarray, n: float, tq: float) -> float
     j = int(np.clip(np.searchsorted(tb, tq) - 1, 0, tb.size - 2))
     fx = (n - sp[i]) / (sp[i + 1] - sp[i])
     fy = (tq - tb[j]) / (tb[j + 1] - tb[j])
-    return float((1 - fx) * (1 - fy) * table[i, j] + fx * (1 - fy) * table[i + 1, j]
-                 + (1 - fx) * fy * table[i, j + 1] + fx * fy * table[i + 1, j + 1])
+    return float(
+        (1 - fx) * (1 - fy) * table[i, j]
+        + fx * (1 - fy) * table[i + 1, j]
+        + (1 - fx) * fy * table[i, j + 1]
+        + fx * fy * table[i + 1, j + 1]
+    )
 
 
 def settings(model: str, speed_rpm: float, torque_nm: float) -> dict[str, float]:
@@ -215,8 +249,10 @@ def settings(model: str, speed_rpm: float, torque_nm: float) -> dict[str, float]
         if not math.isfinite(float(v)):
             raise SignalError(f"baseline settings: {name} = {v} is not finite", signal=name)
     t = baseline_tables(model)
-    return {k: _interp2(t, getattr(t, k), float(speed_rpm), float(torque_nm))
-            for k in BaselineTables.MAPS}
+    return {
+        k: _interp2(t, getattr(t, k), float(speed_rpm), float(torque_nm))
+        for k in BaselineTables.MAPS
+    }
 
 
 def fuel_for_torque(model: str, speed_rpm: float, torque_nm: float) -> float:
@@ -228,12 +264,20 @@ def fuel_for_torque(model: str, speed_rpm: float, torque_nm: float) -> float:
 # ---------------------------------------------------------------------------------------------
 # generation (offline)
 # ---------------------------------------------------------------------------------------------
-def _eval(model: str, n: float, *, torque: float | None = None, fuel: float | None = None,
-          soi: float, rail: float, egr: float, vgt: float) -> dict[str, Any]:
+def _eval(
+    model: str,
+    n: float,
+    *,
+    torque: float | None = None,
+    fuel: float | None = None,
+    soi: float,
+    rail: float,
+    egr: float,
+    vgt: float,
+) -> dict[str, Any]:
     from plant.models.steady import _steady
 
-    return _steady(model, n, torque, fuel, soi, rail, egr, vgt, False, None,
-                   baseline_guess=False)
+    return _steady(model, n, torque, fuel, soi, rail, egr, vgt, False, None, baseline_guess=False)
 
 
 def _mbt(model: str, n: float, r: dict[str, Any]) -> float:
@@ -242,18 +286,26 @@ def _mbt(model: str, n: float, r: dict[str, Any]) -> float:
     from plant.models.steady import params
 
     p = params(model)
-    return float(combustion.soi_mbt(p, n, r["fuel_mg"], r["egr_rate_pct"] / 100.0,
-                                    r["rail_bar"]))
+    return float(combustion.soi_mbt(p, n, r["fuel_mg"], r["egr_rate_pct"] / 100.0, r["rail_bar"]))
 
 
-def _vgt_for_boost(model: str, n: float, target: float, lo: float, *, torque: float | None,
-                   fuel: float | None, soi: float, rail: float, egr: float
-                   ) -> tuple[float, dict[str, Any] | None]:
+def _vgt_for_boost(
+    model: str,
+    n: float,
+    target: float,
+    lo: float,
+    *,
+    torque: float | None,
+    fuel: float | None,
+    soi: float,
+    rail: float,
+    egr: float,
+) -> tuple[float, dict[str, Any] | None]:
     """Bisection on the VGT position for a boost target (boost falls as the VGT opens)."""
+
     def boost(v: float) -> dict[str, Any] | None:
         try:
-            return _eval(model, n, torque=torque, fuel=fuel, soi=soi, rail=rail, egr=egr,
-                         vgt=v)
+            return _eval(model, n, torque=torque, fuel=fuel, soi=soi, rail=rail, egr=egr, vgt=v)
         except OperatingPointError:
             return None
 
@@ -277,8 +329,11 @@ def _vgt_for_boost(model: str, n: float, target: float, lo: float, *, torque: fl
     v = 0.5 * (a + b)
     r_v = boost(v)
     if r_v is None:  # torque not reachable there: the reachable position closest to the target
-        cands = [(abs(r["p_boost_bar"] - target), vv, r) for vv in np.linspace(lo, 100.0, 17)
-                 if (r := boost(float(vv))) is not None]
+        cands = [
+            (abs(r["p_boost_bar"] - target), vv, r)
+            for vv in np.linspace(lo, 100.0, 17)
+            if (r := boost(float(vv))) is not None
+        ]
         if not cands:
             return v, None
         _d, v, r_v = min(cands, key=lambda c: c[0])
@@ -327,8 +382,9 @@ def generate(model: str) -> dict[str, Any]:
         r: dict[str, Any] | None = None
         vgt = 100.0
         for _ in range(40):
-            vgt, r = _vgt_for_boost(model, n, target, 20.0, torque=None, fuel=fuel, soi=soi,
-                                    rail=rail, egr=0.0)
+            vgt, r = _vgt_for_boost(
+                model, n, target, 20.0, torque=None, fuel=fuel, soi=soi, rail=rail, egr=0.0
+            )
             if r is None:
                 raise OperatingPointError(f"baseline: no full-load solution at {n} rpm")
             soi_new = _mbt(model, n, r) - 1.5
@@ -350,12 +406,17 @@ def generate(model: str) -> dict[str, Any]:
         fl_fuel.append(fuel)
         fl_torque.append(r["torque_nm"])
         fl_set.append((soi, rail, 0.0, vgt))
-        logger.info("full load %s rpm: fuel %.1f mg torque %.1f Nm vgt %.1f soi %.1f", n, fuel,
-                    r["torque_nm"], vgt, soi)
+        logger.info(
+            "full load %s rpm: fuel %.1f mg torque %.1f Nm vgt %.1f soi %.1f",
+            n,
+            fuel,
+            r["torque_nm"],
+            vgt,
+            soi,
+        )
 
     ns, nt = speeds.size, torques.size
-    maps = {k: np.zeros((ns, nt)) for k in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct",
-                                            "fuel_mg")}
+    maps = {k: np.zeros((ns, nt)) for k in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg")}
     for i, n in enumerate(speeds):
         tfl = fl_torque[i]
         target_fl = float(np.interp(n, bfl_n, bfl_p))
@@ -366,18 +427,22 @@ def generate(model: str) -> dict[str, Any]:
             else:
                 load = max(tq, 0.0) / tfl
                 rail = rail_at(n, load)
-                egr = rules["egr_max"] * (1.0 - load / 0.7) * (
-                    1.0 - max(n - rules["n_egr"], 0.0) / 1000.0)
+                egr = (
+                    rules["egr_max"]
+                    * (1.0 - load / 0.7)
+                    * (1.0 - max(n - rules["n_egr"], 0.0) / 1000.0)
+                )
                 egr = float(min(max(egr, 0.0), rules["egr_max"]))
                 if j > 0:  # never more EGR than at the lower torque (smooth, monotone map)
                     egr = min(egr, float(maps["egr_pct"][i, j - 1]))
-                target = 1.03 + (target_fl - 1.03) * load ** 1.3
+                target = 1.03 + (target_fl - 1.03) * load**1.3
                 soi = fl_set[i][0] + 2.0
                 vgt_lo = 20.0 if load > 0.75 else rules["vgt_min_pl"]
                 r = None
                 for _ in range(30):
-                    vgt, r = _vgt_for_boost(model, n, target, vgt_lo, torque=tq,
-                                            fuel=None, soi=soi, rail=rail, egr=egr)
+                    vgt, r = _vgt_for_boost(
+                        model, n, target, vgt_lo, torque=tq, fuel=None, soi=soi, rail=rail, egr=egr
+                    )
                     if r is None:
                         break
                     changed = False
@@ -388,12 +453,17 @@ def generate(model: str) -> dict[str, Any]:
                     if r["lambda"] < 1.45 and egr > 0.0:
                         egr = max(egr - 10.0, 0.0)
                         changed = True
-                    elif ((r["lambda"] < lam_min + 0.1 or r["t_exh_c"] > texh_lim)
-                          and vgt > vgt_lo + 0.5):
+                    elif (
+                        r["lambda"] < lam_min + 0.1 or r["t_exh_c"] > texh_lim
+                    ) and vgt > vgt_lo + 0.5:
                         target += 0.1  # more boost for smoke / exhaust temperature margin
                         changed = True
-                    elif (egr > 0.0 and r["egr_rate_pct"] < 0.4 * egr and r["lambda"] > 1.6
-                          and vgt > 20.5):
+                    elif (
+                        egr > 0.0
+                        and r["egr_rate_pct"] < 0.4 * egr
+                        and r["lambda"] > 1.6
+                        and vgt > 20.5
+                    ):
                         target += 0.05  # close the VGT a little: back-pressure drives EGR
                         changed = True
                     if r["pcp_bar"] > pcp_lim:
@@ -415,10 +485,12 @@ def generate(model: str) -> dict[str, Any]:
     out: dict[str, Any] = {
         "model": model,
         "generator": "plant.ecu.baseline.generate",
-        "speed_rpm": speeds.tolist(), "torque_nm": torques.tolist(),
+        "speed_rpm": speeds.tolist(),
+        "torque_nm": torques.tolist(),
         "full_load_fuel_mg": [round(v, 4) for v in fl_fuel],
         "full_load_torque_nm": [round(v, 3) for v in fl_torque],
-        "lambda_min": lam_min, "idle_rpm": float(rules["idle_rpm"]),
+        "lambda_min": lam_min,
+        "idle_rpm": float(rules["idle_rpm"]),
     }
     for k, m in maps.items():
         out[k] = np.round(m, 4).tolist()

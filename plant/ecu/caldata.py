@@ -66,14 +66,17 @@ def check_name(name: object, what: str = "label name") -> str:
     if not isinstance(name, str) or not _NAME_RE.match(name):
         raise ConfigError(
             f"invalid {what} {name!r}: must start with a letter or '_' and contain only "
-            "letters, digits, '_', '.', '[' and ']'", key=str(name))
+            "letters, digits, '_', '.', '[' and ']'",
+            key=str(name),
+        )
     return name
 
 
 def _check_text(value: object, what: str, label: str, *, single_line: bool = False) -> str:
     if not isinstance(value, str):
-        raise ConfigError(f"label {label!r}: {what} must be a string, got "
-                          f"{type(value).__name__}", key=label)
+        raise ConfigError(
+            f"label {label!r}: {what} must be a string, got {type(value).__name__}", key=label
+        )
     if single_line and ("\n" in value or "\r" in value):
         raise ConfigError(f"label {label!r}: {what} must be one line", key=label)
     return value
@@ -113,7 +116,9 @@ def _check_increasing(arr: np.ndarray, what: str, label: str | None) -> None:
         raise ConfigError(
             f"{where}{what} is not strictly increasing: {float(arr[i])!r} then "
             f"{float(arr[i + 1])!r} at "
-            f"index {i + 1}", key=label)
+            f"index {i + 1}",
+            key=label,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,9 +159,13 @@ class Axis:
 
     def equals(self, other: object) -> bool:
         """Exact comparison: breakpoints (bit for bit), unit and name."""
-        return (isinstance(other, Axis) and self.unit == other.unit
-                and self.name == other.name and self.values.shape == other.values.shape
-                and bool(np.array_equal(self.values, other.values)))
+        return (
+            isinstance(other, Axis)
+            and self.unit == other.unit
+            and self.name == other.name
+            and self.values.shape == other.values.shape
+            and bool(np.array_equal(self.values, other.values))
+        )
 
     def __eq__(self, other: object) -> bool:
         return self.equals(other)
@@ -216,14 +225,18 @@ class Label:
     def __post_init__(self) -> None:
         n = check_name(self.name)
         if self.kind not in KINDS:
-            raise ConfigError(f"label {n!r}: unknown kind {self.kind!r}; valid: "
-                              f"{', '.join(KINDS)}", key=n)
+            raise ConfigError(
+                f"label {n!r}: unknown kind {self.kind!r}; valid: {', '.join(KINDS)}", key=n
+            )
         for attr in ("unit", "long_name", "display_name"):
             _check_text(getattr(self, attr), attr, n, single_line=attr == "unit")
         _check_text(self.variant, "variant", n, single_line=True)
         if self.variant and not _VARIANT_RE.match(self.variant):
-            raise ConfigError(f"label {n!r}: variant {self.variant!r} must be 'Crit=Value' "
-                              "pairs separated by single blanks", key=n)
+            raise ConfigError(
+                f"label {n!r}: variant {self.variant!r} must be 'Crit=Value' "
+                "pairs separated by single blanks",
+                key=n,
+            )
         if self.function:
             check_name(self.function, f"function name of label {n!r}")
         if not isinstance(self.fixed, bool | np.bool_):
@@ -232,8 +245,9 @@ class Label:
         for ax in ("x", "y"):
             a = getattr(self, ax)
             if a is not None and not isinstance(a, Axis):
-                raise ConfigError(f"label {n!r}: {ax} must be an Axis, got "
-                                  f"{type(a).__name__}", key=n)
+                raise ConfigError(
+                    f"label {n!r}: {ax} must be an Axis, got {type(a).__name__}", key=n
+                )
         needs_x = self.kind in ("curve", "map")
         needs_y = self.kind == "map"
         if needs_x and self.x is None:
@@ -245,8 +259,10 @@ class Label:
         if not needs_y and self.y is not None:
             raise ConfigError(f"label {n!r}: a {self.kind} has no y axis", key=n)
         if self.fixed and self.kind not in ("curve", "map"):
-            raise ConfigError(f"label {n!r}: only a curve or a map can have fixed axes "
-                              f"(kind {self.kind!r})", key=n)
+            raise ConfigError(
+                f"label {n!r}: only a curve or a map can have fixed axes (kind {self.kind!r})",
+                key=n,
+            )
         if self.fixed and any(a is not None and a.name for a in (self.x, self.y)):
             raise ConfigError(f"label {n!r}: axes are either fixed or shared, not both", key=n)
         self.value = self._checked_value()
@@ -255,8 +271,9 @@ class Label:
         n, k, v = self.name, self.kind, self.value
         if k == "value":
             if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.number):
-                raise ConfigError(f"label {n!r}: a value must be a number, got "
-                                  f"{type(v).__name__}", key=n)
+                raise ConfigError(
+                    f"label {n!r}: a value must be a number, got {type(v).__name__}", key=n
+                )
             f = float(v)
             if not math.isfinite(f):
                 raise ConfigError(f"label {n!r}: value is not finite ({f!r})", key=n)
@@ -265,21 +282,26 @@ class Label:
             return _check_text(v, "text value", n)
         if k == "boolean":
             if not isinstance(v, bool | np.bool_):
-                raise ConfigError(f"label {n!r}: a boolean must be True or False, got "
-                                  f"{v!r}", key=n)
+                raise ConfigError(f"label {n!r}: a boolean must be True or False, got {v!r}", key=n)
             return bool(v)
         arr = _float_array(v, "values", n)
         if k == "value_block":
             if arr.ndim not in (1, 2) or arr.size == 0:
-                raise ConfigError(f"label {n!r}: a value block must be a non-empty 1-D or 2-D "
-                                  f"array, got shape {arr.shape}", key=n)
+                raise ConfigError(
+                    f"label {n!r}: a value block must be a non-empty 1-D or 2-D "
+                    f"array, got shape {arr.shape}",
+                    key=n,
+                )
         elif k == "axis":
             _check_increasing(arr, "axis breakpoints", n)
         elif k == "curve":
             nx = len(self.x) if self.x is not None else 0
             if arr.shape != (nx,):
-                raise ConfigError(f"label {n!r}: a curve with {len(self.x)} x breakpoints "
-                                  f"needs {len(self.x)} values, got shape {arr.shape}", key=n)
+                raise ConfigError(
+                    f"label {n!r}: a curve with {len(self.x)} x breakpoints "
+                    f"needs {len(self.x)} values, got shape {arr.shape}",
+                    key=n,
+                )
         else:  # map
             nx = len(self.x) if self.x is not None else 0
             ny = len(self.y) if self.y is not None else 0
@@ -287,7 +309,9 @@ class Label:
             if arr.shape != want:
                 raise ConfigError(
                     f"label {n!r}: a map with {nx} x and {ny} y breakpoints "
-                    f"needs values of shape {want} (rows per y), got {arr.shape}", key=n)
+                    f"needs values of shape {want} (rows per y), got {arr.shape}",
+                    key=n,
+                )
         return _readonly(arr)
 
     @property
@@ -299,8 +323,16 @@ class Label:
         """Exact comparison of every field (values bit for bit, axes, units, texts)."""
         if not isinstance(other, Label):
             return False
-        for f in ("name", "kind", "unit", "long_name", "function", "display_name", "fixed",
-                  "variant"):
+        for f in (
+            "name",
+            "kind",
+            "unit",
+            "long_name",
+            "function",
+            "display_name",
+            "fixed",
+            "variant",
+        ):
             if getattr(self, f) != getattr(other, f):
                 return False
         for ax in ("x", "y"):
@@ -308,8 +340,11 @@ class Label:
             if (a is None) != (b is None) or (a is not None and not a.equals(b)):
                 return False
         if isinstance(self.value, np.ndarray):
-            return (isinstance(other.value, np.ndarray) and self.value.shape == other.value.shape
-                    and bool(np.array_equal(self.value, other.value)))
+            return (
+                isinstance(other.value, np.ndarray)
+                and self.value.shape == other.value.shape
+                and bool(np.array_equal(self.value, other.value))
+            )
         return type(self.value) is type(other.value) and self.value == other.value
 
     def __eq__(self, other: object) -> bool:
@@ -324,8 +359,12 @@ class Label:
 
 def _value_equal(a: Any, b: Any) -> bool:
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)
-                and a.shape == b.shape and bool(np.array_equal(a, b)))
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.shape == b.shape
+            and bool(np.array_equal(a, b))
+        )
     return type(a) is type(b) and a == b
 
 
@@ -360,9 +399,13 @@ class CalibrationData:
     (2, 2)
     """
 
-    def __init__(self, labels: Iterable[Label] = (), *,
-                 functions: Mapping[str, tuple[str, str]] | None = None,
-                 provenance: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        labels: Iterable[Label] = (),
+        *,
+        functions: Mapping[str, tuple[str, str]] | None = None,
+        provenance: Mapping[str, str] | None = None,
+    ) -> None:
         self._labels: dict[str, Label] = {}
         self._axis_users: dict[str, list[str]] = {}
         self.functions: dict[str, tuple[str, str]] = {}
@@ -399,7 +442,8 @@ class CalibrationData:
                 raise ConfigError(
                     f"label {label.name!r} is a {label.kind}, but label "
                     f"{self._axis_users[label.name][0]!r} uses it as its shared axis",
-                    key=label.name)
+                    key=label.name,
+                )
             for ax in (label.x, label.y):
                 if ax is None or not ax.name:
                     continue
@@ -408,13 +452,13 @@ class CalibrationData:
                 users = self._axis_users.get(ax.name)
                 if users:
                     first = self._labels[users[0]]
-                    other = first.x if first.x is not None and first.x.name == ax.name \
-                        else first.y
+                    other = first.x if first.x is not None and first.x.name == ax.name else first.y
                     if other is not None and not other.equals(ax):
                         raise ConfigError(
                             f"label {label.name!r}: shared axis {ax.name!r} differs from the "
                             f"one label {first.name!r} uses (breakpoints or unit)",
-                            key=label.name)
+                            key=label.name,
+                        )
         self._labels[label.name] = label
         for ax in (label.x, label.y):
             if ax is not None and ax.name:
@@ -423,31 +467,40 @@ class CalibrationData:
     @staticmethod
     def _check_shared(user: str, ax: Axis, axis_label: Label) -> None:
         if axis_label.kind != "axis":
-            raise ConfigError(f"label {user!r} uses shared axis {ax.name!r}, but that label is "
-                              f"a {axis_label.kind}, not an axis", key=user)
+            raise ConfigError(
+                f"label {user!r} uses shared axis {ax.name!r}, but that label is "
+                f"a {axis_label.kind}, not an axis",
+                key=user,
+            )
         vals = np.asarray(axis_label.value)
         if not (ax.values.shape == vals.shape and np.array_equal(ax.values, vals)):
-            raise ConfigError(f"label {user!r}: breakpoints of shared axis {ax.name!r} differ "
-                              "from the axis label of that name", key=user)
+            raise ConfigError(
+                f"label {user!r}: breakpoints of shared axis {ax.name!r} differ "
+                "from the axis label of that name",
+                key=user,
+            )
         if ax.unit != axis_label.unit:
-            raise ConfigError(f"label {user!r}: unit {ax.unit!r} of shared axis {ax.name!r} "
-                              f"differs from the axis label's {axis_label.unit!r}", key=user)
+            raise ConfigError(
+                f"label {user!r}: unit {ax.unit!r} of shared axis {ax.name!r} "
+                f"differs from the axis label's {axis_label.unit!r}",
+                key=user,
+            )
 
     def add_function(self, name: str, version: str = "", description: str = "") -> None:
         """Declare a function (DCM ``FKT``): name, version string and description."""
         check_name(name, "function name")
         for what, text in (("version", version), ("description", description)):
             if not isinstance(text, str) or "\n" in text or "\r" in text:
-                raise ConfigError(f"function {name!r}: {what} must be a one-line string",
-                                  key=name)
+                raise ConfigError(f"function {name!r}: {what} must be a one-line string", key=name)
         self.functions[name] = (version, description)
 
     def set_provenance(self, key: str, value: str) -> None:
         """Record one provenance entry (both strings; the key an identifier)."""
         check_name(key, "provenance key")
         if not isinstance(value, str):
-            raise ConfigError(f"provenance {key!r}: value must be a string, got "
-                              f"{type(value).__name__}", key=key)
+            raise ConfigError(
+                f"provenance {key!r}: value must be a string, got {type(value).__name__}", key=key
+            )
         self.provenance[key] = value
 
     # -- access -----------------------------------------------------------------------------
@@ -505,8 +558,11 @@ class CalibrationData:
         """Exact comparison: label order and every field, functions and provenance."""
         if not isinstance(other, CalibrationData):
             return False
-        if (self.functions != other.functions or self.provenance != other.provenance
-                or list(self._labels) != list(other._labels)):
+        if (
+            self.functions != other.functions
+            or self.provenance != other.provenance
+            or list(self._labels) != list(other._labels)
+        ):
             return False
         return all(a.equals(other._labels[n]) for n, a in self._labels.items())
 
@@ -524,8 +580,10 @@ class CalibrationData:
             out.append(f"provenance: {self.provenance!r} != {other.provenance!r}")
         mine, theirs = list(self._labels), list(other._labels)
         if set(mine) != set(theirs):
-            out.append(f"labels only here: {sorted(set(mine) - set(theirs))[:10]}; only there: "
-                       f"{sorted(set(theirs) - set(mine))[:10]}")
+            out.append(
+                f"labels only here: {sorted(set(mine) - set(theirs))[:10]}; only there: "
+                f"{sorted(set(theirs) - set(mine))[:10]}"
+            )
         elif mine != theirs:
             out.append("label order differs")
         for n in mine:
@@ -566,16 +624,34 @@ class CalibrationData:
         return Label(name, "axis", values, unit=unit, **attrs)
 
     @staticmethod
-    def curve_label(name: str, x: Any, values: Any, *, unit: str = "", x_unit: str = "",
-                    x_name: str | None = None, **attrs: Any) -> Label:
+    def curve_label(
+        name: str,
+        x: Any,
+        values: Any,
+        *,
+        unit: str = "",
+        x_unit: str = "",
+        x_name: str | None = None,
+        **attrs: Any,
+    ) -> Label:
         """A curve: ``values[i]`` at ``x[i]``; ``x`` may be an :class:`Axis`."""
         xa = x if isinstance(x, Axis) else Axis(x, x_unit, x_name)
         return Label(name, "curve", values, x=xa, unit=unit, **attrs)
 
     @staticmethod
-    def map_label(name: str, x: Any, y: Any, values: Any, *, unit: str = "",
-                  x_unit: str = "", y_unit: str = "", x_name: str | None = None,
-                  y_name: str | None = None, **attrs: Any) -> Label:
+    def map_label(
+        name: str,
+        x: Any,
+        y: Any,
+        values: Any,
+        *,
+        unit: str = "",
+        x_unit: str = "",
+        y_unit: str = "",
+        x_name: str | None = None,
+        y_name: str | None = None,
+        **attrs: Any,
+    ) -> Label:
         """A map: ``values[j, i]`` at ``(x[i], y[j])``; ``x``/``y`` may be :class:`Axis`."""
         xa = x if isinstance(x, Axis) else Axis(x, x_unit, x_name)
         ya = y if isinstance(y, Axis) else Axis(y, y_unit, y_name)
@@ -600,4 +676,3 @@ def _short(v: Any) -> str:
     if isinstance(v, np.ndarray):
         return f"array{v.shape} {np.array2string(v, threshold=6, precision=17)}"
     return repr(v)
-

@@ -59,32 +59,78 @@ RPM = math.pi / 30.0
 
 # --- packed label table: order of maps/curves in the flat array --------------------------------
 L_SOI, L_RAIL, L_EGR, L_VGT, L_FUEL, L_PEDAL, L_FMAX = range(7)
-TABLE_LABELS: tuple[str, ...] = ("SOI_Main_KF", "RailP_Set_KF", "EGR_Pos_KF", "VGT_Pos_KF",
-                                 "TrqToFuel_KF", "PedalToTrq_KF", "FuelMax_KL")
+TABLE_LABELS: tuple[str, ...] = (
+    "SOI_Main_KF",
+    "RailP_Set_KF",
+    "EGR_Pos_KF",
+    "VGT_Pos_KF",
+    "TrqToFuel_KF",
+    "PedalToTrq_KF",
+    "FuelMax_KL",
+)
 
 # --- packed scalars ---------------------------------------------------------------------------
-(C_LAMBDA_MIN, C_IDLE_SET, C_KP, C_KI, C_KD, C_IDLE_TMAX, C_IDLE_BAND, C_SPDLIM, C_DROOP,
- C_START_FUEL, C_START_NMIN, C_START_NOFF, C_NCYL, C_AFS, C_Y_WC) = range(15)
-C_LO = 15           # 5 actuator lower limits (fuel, soi, rail, egr, vgt)
-C_HI = C_LO + 5     # 5 upper limits
+(
+    C_LAMBDA_MIN,
+    C_IDLE_SET,
+    C_KP,
+    C_KI,
+    C_KD,
+    C_IDLE_TMAX,
+    C_IDLE_BAND,
+    C_SPDLIM,
+    C_DROOP,
+    C_START_FUEL,
+    C_START_NMIN,
+    C_START_NOFF,
+    C_NCYL,
+    C_AFS,
+    C_Y_WC,
+) = range(15)
+C_LO = 15  # 5 actuator lower limits (fuel, soi, rail, egr, vgt)
+C_HI = C_LO + 5  # 5 upper limits
 C_START_TMAX = C_HI + 5  # s: starter gives up after this long
 N_C = C_START_TMAX + 1
 SCALAR_LABELS: tuple[str, ...] = (
-    "SmokeLim_Lambda", "IdleSpd_Set", "IdleSpd_Kp", "IdleSpd_Ki", "IdleSpd_Kd",
-    "IdleTrq_Max", "IdleSpd_Band", "SpdLim_Max", "SpdLim_Droop", "Start_Fuel",
-    "Start_SpdMin", "Start_SpdOff")
+    "SmokeLim_Lambda",
+    "IdleSpd_Set",
+    "IdleSpd_Kp",
+    "IdleSpd_Ki",
+    "IdleSpd_Kd",
+    "IdleTrq_Max",
+    "IdleSpd_Band",
+    "SpdLim_Max",
+    "SpdLim_Droop",
+    "Start_Fuel",
+    "Start_SpdMin",
+    "Start_SpdOff",
+)
 
 # --- ECU state vector -----------------------------------------------------------------------
-(E_I, E_NPREV, E_DNDT, E_TDRV, E_TDEM, E_TIDLE, E_ACTIVE, E_LIMIT, E_SAFE_K, E_START_T,
- E_FMAX_FL, E_FMAX_SMOKE, E_CRANK, E_FUEL_MAP) = range(14)
+(
+    E_I,
+    E_NPREV,
+    E_DNDT,
+    E_TDRV,
+    E_TDEM,
+    E_TIDLE,
+    E_ACTIVE,
+    E_LIMIT,
+    E_SAFE_K,
+    E_START_T,
+    E_FMAX_FL,
+    E_FMAX_SMOKE,
+    E_CRANK,
+    E_FUEL_MAP,
+) = range(14)
 N_E = 14
 #: limiter flags in E_LIMIT
 LIM_NONE, LIM_FULL_LOAD, LIM_SMOKE, LIM_GOVERNOR = 0, 1, 2, 3
 
 # --- ECU inputs (part of the executive's input vector; indices shared with it) ----------------
 (I_SRC, I_TDEM, I_PEDAL, I_SAFE, I_SAFE_RAMP, I_START_REQ) = range(6)
-I_OVR_ON = 6        # 5 flags
-I_OVR_VAL = 11      # 5 values
+I_OVR_ON = 6  # 5 flags
+I_OVR_VAL = 11  # 5 values
 N_I_ECU = 16
 SRC_TORQUE, SRC_PEDAL, SRC_DRIVER = 0, 1, 2
 
@@ -139,9 +185,9 @@ def _baseline_cached(model: str) -> EcuCalibration:
     n_max = float(p[pi["n_max"]])
     # idle PID: gains scale with the crank inertia (same closed-loop bandwidth for every
     # preset: P pole ~ 8.6 rad/s, integral zero at 2 rad/s)
-    kp = je * 0.9              # Nm/rpm
-    ki = je * 1.8              # Nm/(rpm s)
-    kd = je * 0.012            # Nm s/rpm
+    kp = je * 0.9  # Nm/rpm
+    ki = je * 1.8  # Nm/(rpm s)
+    kd = je * 0.012  # Nm s/rpm
     tmax = 0.25 * t_peak
     band = min(0.9 * tmax / kp, 0.25 * idle)
     return EcuCalibration(
@@ -154,11 +200,16 @@ def _baseline_cached(model: str) -> EcuCalibration:
         FuelMax_KL=fmax,
         SmokeLim_Lambda=float(tables.lambda_min),
         IdleSpd_Set=idle,
-        IdleSpd_Kp=kp, IdleSpd_Ki=ki, IdleSpd_Kd=kd,
-        IdleTrq_Max=tmax, IdleSpd_Band=band,
-        SpdLim_Max=n_max - 300.0, SpdLim_Droop=250.0,
+        IdleSpd_Kp=kp,
+        IdleSpd_Ki=ki,
+        IdleSpd_Kd=kd,
+        IdleTrq_Max=tmax,
+        IdleSpd_Band=band,
+        SpdLim_Max=n_max - 300.0,
+        SpdLim_Droop=250.0,
         Start_Fuel=float(np.interp(idle, fmax.x, fmax.z)) * 0.5,
-        Start_SpdMin=0.2 * idle, Start_SpdOff=0.55 * idle,
+        Start_SpdMin=0.2 * idle,
+        Start_SpdOff=0.55 * idle,
         model=model,
     )
 
@@ -200,7 +251,7 @@ def actuator_limits(p: np.ndarray) -> dict[str, tuple[float, float]]:
 
     pi = PARAM_INDEX
 
-    fmax = p[pi["fmax_q"]:pi["fmax_q"] + 10]
+    fmax = p[pi["fmax_q"] : pi["fmax_q"] + 10]
     return {
         "fuel_mg": (0.0, float(np.nanmax(fmax)) * 1.1),
         "soi_deg": (float(p[pi["soi_min"]]), float(p[pi["soi_max"]])),
@@ -349,9 +400,18 @@ def _clip(v: float, lo: float, hi: float) -> float:
 
 
 @njit(cache=True)
-def ecu_tick(es: np.ndarray, inp: np.ndarray, pedal: float, n: float, y: np.ndarray,
-             flat: np.ndarray, index: np.ndarray, sc: np.ndarray, dt: float,
-             u: np.ndarray) -> float:
+def ecu_tick(
+    es: np.ndarray,
+    inp: np.ndarray,
+    pedal: float,
+    n: float,
+    y: np.ndarray,
+    flat: np.ndarray,
+    index: np.ndarray,
+    sc: np.ndarray,
+    dt: float,
+    u: np.ndarray,
+) -> float:
     """One ECU task: compute the actuator commands ``u`` (in place).
 
     Parameters

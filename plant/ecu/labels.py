@@ -86,39 +86,129 @@ class LabelSpec:
 _L = LabelSpec
 #: Every label the ECU needs, in a stable order.
 LABELS: tuple[LabelSpec, ...] = (
-    _L("SOI_Main_KF", "map", "degCA", "rpm", "Nm", "InjCtl",
-       "Main injection timing set-point over engine speed and torque demand"),
-    _L("RailP_Set_KF", "map", "bar", "rpm", "Nm", "RailCtl",
-       "Rail pressure set-point over engine speed and torque demand"),
-    _L("EGR_Pos_KF", "map", "%", "rpm", "Nm", "AirCtl",
-       "EGR valve position over engine speed and torque demand"),
-    _L("VGT_Pos_KF", "map", "%", "rpm", "Nm", "AirCtl",
-       "VGT position (20 closed .. 100 open) over engine speed and torque demand"),
-    _L("TrqToFuel_KF", "map", "mg", "rpm", "Nm", "TrqStruct",
-       "Injected fuel per cycle and cylinder for a brake torque demand"),
-    _L("PedalToTrq_KF", "map", "Nm", "rpm", "%", "TrqStruct",
-       "Driver's torque demand over engine speed and accelerator pedal"),
-    _L("FuelMax_KL", "curve", "mg", "rpm", "", "FuelLim",
-       "Full-load fuel limit over engine speed"),
-    _L("SmokeLim_Lambda", "value", "-", "", "", "FuelLim",
-       "Minimum lambda of the smoke limiter (max fuel from the measured charge air)"),
+    _L(
+        "SOI_Main_KF",
+        "map",
+        "degCA",
+        "rpm",
+        "Nm",
+        "InjCtl",
+        "Main injection timing set-point over engine speed and torque demand",
+    ),
+    _L(
+        "RailP_Set_KF",
+        "map",
+        "bar",
+        "rpm",
+        "Nm",
+        "RailCtl",
+        "Rail pressure set-point over engine speed and torque demand",
+    ),
+    _L(
+        "EGR_Pos_KF",
+        "map",
+        "%",
+        "rpm",
+        "Nm",
+        "AirCtl",
+        "EGR valve position over engine speed and torque demand",
+    ),
+    _L(
+        "VGT_Pos_KF",
+        "map",
+        "%",
+        "rpm",
+        "Nm",
+        "AirCtl",
+        "VGT position (20 closed .. 100 open) over engine speed and torque demand",
+    ),
+    _L(
+        "TrqToFuel_KF",
+        "map",
+        "mg",
+        "rpm",
+        "Nm",
+        "TrqStruct",
+        "Injected fuel per cycle and cylinder for a brake torque demand",
+    ),
+    _L(
+        "PedalToTrq_KF",
+        "map",
+        "Nm",
+        "rpm",
+        "%",
+        "TrqStruct",
+        "Driver's torque demand over engine speed and accelerator pedal",
+    ),
+    _L("FuelMax_KL", "curve", "mg", "rpm", "", "FuelLim", "Full-load fuel limit over engine speed"),
+    _L(
+        "SmokeLim_Lambda",
+        "value",
+        "-",
+        "",
+        "",
+        "FuelLim",
+        "Minimum lambda of the smoke limiter (max fuel from the measured charge air)",
+    ),
     _L("IdleSpd_Set", "value", "rpm", "", "", "IdleCtl", "Idle speed set-point"),
     _L("IdleSpd_Kp", "value", "Nm/rpm", "", "", "IdleCtl", "Idle speed PID proportional gain"),
     _L("IdleSpd_Ki", "value", "Nm/(rpm s)", "", "", "IdleCtl", "Idle speed PID integral gain"),
     _L("IdleSpd_Kd", "value", "Nm s/rpm", "", "", "IdleCtl", "Idle speed PID derivative gain"),
-    _L("IdleTrq_Max", "value", "Nm", "", "", "IdleCtl",
-       "Idle speed PID output and integrator limit (anti-windup)"),
-    _L("IdleSpd_Band", "value", "rpm", "", "", "IdleCtl",
-       "Idle speed PID is active below set-point plus this band"),
-    _L("SpdLim_Max", "value", "rpm", "", "", "SpdLim",
-       "Engine speed governor: torque reduction starts here"),
-    _L("SpdLim_Droop", "value", "rpm", "", "", "SpdLim",
-       "Engine speed governor: torque is zero this much above SpdLim_Max"),
+    _L(
+        "IdleTrq_Max",
+        "value",
+        "Nm",
+        "",
+        "",
+        "IdleCtl",
+        "Idle speed PID output and integrator limit (anti-windup)",
+    ),
+    _L(
+        "IdleSpd_Band",
+        "value",
+        "rpm",
+        "",
+        "",
+        "IdleCtl",
+        "Idle speed PID is active below set-point plus this band",
+    ),
+    _L(
+        "SpdLim_Max",
+        "value",
+        "rpm",
+        "",
+        "",
+        "SpdLim",
+        "Engine speed governor: torque reduction starts here",
+    ),
+    _L(
+        "SpdLim_Droop",
+        "value",
+        "rpm",
+        "",
+        "",
+        "SpdLim",
+        "Engine speed governor: torque is zero this much above SpdLim_Max",
+    ),
     _L("Start_Fuel", "value", "mg", "", "", "StartCtl", "Fuel per cycle while cranking"),
-    _L("Start_SpdMin", "value", "rpm", "", "", "StartCtl",
-       "Injection is released above this cranking speed"),
-    _L("Start_SpdOff", "value", "rpm", "", "", "StartCtl",
-       "Starter motor is disengaged above this engine speed"),
+    _L(
+        "Start_SpdMin",
+        "value",
+        "rpm",
+        "",
+        "",
+        "StartCtl",
+        "Injection is released above this cranking speed",
+    ),
+    _L(
+        "Start_SpdOff",
+        "value",
+        "rpm",
+        "",
+        "",
+        "StartCtl",
+        "Starter motor is disengaged above this engine speed",
+    ),
 )
 
 SPEC: dict[str, LabelSpec] = {s.name: s for s in LABELS}
@@ -126,25 +216,32 @@ MAP_LABELS: tuple[str, ...] = tuple(s.name for s in LABELS if s.kind == "map")
 CURVE_LABELS: tuple[str, ...] = tuple(s.name for s in LABELS if s.kind == "curve")
 VALUE_LABELS: tuple[str, ...] = tuple(s.name for s in LABELS if s.kind == "value")
 #: Label of the map that sets each calibration factor.
-FACTOR_MAPS: dict[str, str] = {"soi_deg": "SOI_Main_KF", "rail_bar": "RailP_Set_KF",
-                               "egr_pct": "EGR_Pos_KF", "vgt_pct": "VGT_Pos_KF",
-                               "fuel_mg": "TrqToFuel_KF"}
+FACTOR_MAPS: dict[str, str] = {
+    "soi_deg": "SOI_Main_KF",
+    "rail_bar": "RailP_Set_KF",
+    "egr_pct": "EGR_Pos_KF",
+    "vgt_pct": "VGT_Pos_KF",
+    "fuel_mg": "TrqToFuel_KF",
+}
 
 
 def _axis(name: str, what: str, values: object) -> np.ndarray:
     try:
         arr = np.array(values, dtype=float)
     except (TypeError, ValueError):
-        raise ConfigError(f"label {name!r}: {what} breakpoints are not numbers",
-                          key=name) from None
+        raise ConfigError(f"label {name!r}: {what} breakpoints are not numbers", key=name) from None
     if arr.ndim != 1 or arr.size < 2:
-        raise ConfigError(f"label {name!r}: {what} axis needs at least 2 breakpoints in a 1-D "
-                          f"array, got shape {arr.shape}", key=name)
+        raise ConfigError(
+            f"label {name!r}: {what} axis needs at least 2 breakpoints in a 1-D "
+            f"array, got shape {arr.shape}",
+            key=name,
+        )
     if not np.all(np.isfinite(arr)):
         raise ConfigError(f"label {name!r}: {what} axis has a non-finite breakpoint", key=name)
     if np.any(np.diff(arr) <= 0):
-        raise ConfigError(f"label {name!r}: {what} axis is not strictly increasing "
-                          f"({arr.tolist()})", key=name)
+        raise ConfigError(
+            f"label {name!r}: {what} axis is not strictly increasing ({arr.tolist()})", key=name
+        )
     arr.flags.writeable = False
     return arr
 
@@ -155,8 +252,9 @@ def _values(name: str, values: object, shape: tuple[int, ...]) -> np.ndarray:
     except (TypeError, ValueError):
         raise ConfigError(f"label {name!r}: values are not numbers", key=name) from None
     if arr.shape != shape:
-        raise ConfigError(f"label {name!r}: values must have shape {shape}, got {arr.shape}",
-                          key=name)
+        raise ConfigError(
+            f"label {name!r}: values must have shape {shape}, got {arr.shape}", key=name
+        )
     if not np.all(np.isfinite(arr)):
         raise ConfigError(f"label {name!r}: a value is not finite", key=name)
     arr.flags.writeable = False
@@ -213,8 +311,10 @@ def _bilinear(xa: np.ndarray, ya: np.ndarray, z: np.ndarray, x: float, y: float)
     j = int(np.clip(np.searchsorted(ya, y) - 1, 0, ya.size - 2))
     tx = min(max((x - xa[i]) / (xa[i + 1] - xa[i]), 0.0), 1.0)
     ty = min(max((y - ya[j]) / (ya[j + 1] - ya[j]), 0.0), 1.0)
-    return float((1 - ty) * ((1 - tx) * z[j, i] + tx * z[j, i + 1])
-                 + ty * ((1 - tx) * z[j + 1, i] + tx * z[j + 1, i + 1]))
+    return float(
+        (1 - ty) * ((1 - tx) * z[j, i] + tx * z[j, i + 1])
+        + ty * ((1 - tx) * z[j + 1, i] + tx * z[j + 1, i + 1])
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -257,8 +357,9 @@ class EcuCalibration:
                 try:
                     f = float(v)
                 except (TypeError, ValueError):
-                    raise ConfigError(f"label {spec.name!r} must be a number",
-                                      key=spec.name) from None
+                    raise ConfigError(
+                        f"label {spec.name!r} must be a number", key=spec.name
+                    ) from None
                 if not np.isfinite(f):
                     raise ConfigError(f"label {spec.name!r} is not finite", key=spec.name)
                 object.__setattr__(self, spec.name, f)
@@ -267,8 +368,15 @@ class EcuCalibration:
             problems.append(f"label 'SmokeLim_Lambda': {self.SmokeLim_Lambda} outside 0.5..5")
         if self.IdleSpd_Set <= 0:
             problems.append("label 'IdleSpd_Set': must be positive")
-        for n in ("IdleSpd_Kp", "IdleSpd_Ki", "IdleSpd_Kd", "IdleTrq_Max", "IdleSpd_Band",
-                  "SpdLim_Droop", "Start_Fuel"):
+        for n in (
+            "IdleSpd_Kp",
+            "IdleSpd_Ki",
+            "IdleSpd_Kd",
+            "IdleTrq_Max",
+            "IdleSpd_Band",
+            "SpdLim_Droop",
+            "Start_Fuel",
+        ):
             if getattr(self, n) < 0:
                 problems.append(f"label {n!r}: must not be negative")
         if self.SpdLim_Droop <= 0:
@@ -281,8 +389,10 @@ class EcuCalibration:
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
         unknown = sorted(set(changes) - set(kw))
         if unknown:
-            raise ConfigError(f"unknown ECU label {unknown[0]!r}; valid: "
-                              f"{', '.join(s.name for s in LABELS)}", key=unknown[0])
+            raise ConfigError(
+                f"unknown ECU label {unknown[0]!r}; valid: {', '.join(s.name for s in LABELS)}",
+                key=unknown[0],
+            )
         kw.update(changes)
         return EcuCalibration(**kw)  # type: ignore[arg-type]
 
@@ -300,16 +410,18 @@ def to_caldata(cal: EcuCalibration) -> CalibrationData:
     from plant import __version__
     from plant.ecu.caldata import CalibrationData
 
-    out = CalibrationData(provenance={"tool": f"hil-calibrate {__version__}",
-                                      "model": cal.model})
+    out = CalibrationData(provenance={"tool": f"hil-calibrate {__version__}", "model": cal.model})
     for fn in dict.fromkeys(s.function for s in LABELS):
         out.add_function(fn, "1.0", f"plant ECU function {fn}")
     for s in LABELS:
         v = getattr(cal, s.name)
         common = {"unit": s.unit, "long_name": s.long_name, "function": s.function}
         if s.kind == "map":
-            out.add(CalibrationData.map_label(s.name, v.x, v.y, v.z, x_unit=s.x_unit,
-                                              y_unit=s.y_unit, **common))
+            out.add(
+                CalibrationData.map_label(
+                    s.name, v.x, v.y, v.z, x_unit=s.x_unit, y_unit=s.y_unit, **common
+                )
+            )
         elif s.kind == "curve":
             out.add(CalibrationData.curve_label(s.name, v.x, v.z, x_unit=s.x_unit, **common))
         else:
@@ -317,8 +429,9 @@ def to_caldata(cal: EcuCalibration) -> CalibrationData:
     return out
 
 
-def from_caldata(data: CalibrationData, *, base: EcuCalibration | None = None,
-                 model: str | None = None) -> EcuCalibration:
+def from_caldata(
+    data: CalibrationData, *, base: EcuCalibration | None = None, model: str | None = None
+) -> EcuCalibration:
     """Build an :class:`EcuCalibration` from :class:`~plant.ecu.caldata.CalibrationData`.
 
     Parameters
@@ -343,9 +456,14 @@ def from_caldata(data: CalibrationData, *, base: EcuCalibration | None = None,
     if missing and base is None:
         raise ConfigError(
             f"calibration lacks label {missing[0]!r} needed by the ECU"
-            + (f" (and {len(missing) - 1} more: {', '.join(missing[1:])})"
-               if len(missing) > 1 else ""),
-            problems=[f"missing label {m!r}" for m in missing], key=missing[0])
+            + (
+                f" (and {len(missing) - 1} more: {', '.join(missing[1:])})"
+                if len(missing) > 1
+                else ""
+            ),
+            problems=[f"missing label {m!r}" for m in missing],
+            key=missing[0],
+        )
     kw: dict[str, object] = {}
     for s in LABELS:
         if s.name not in data:
@@ -353,11 +471,14 @@ def from_caldata(data: CalibrationData, *, base: EcuCalibration | None = None,
             continue
         lab = data[s.name]
         if lab.kind != s.kind:
-            raise ConfigError(f"label {s.name!r} must be a {s.kind}, got a {lab.kind}",
-                              key=s.name)
+            raise ConfigError(f"label {s.name!r} must be a {s.kind}, got a {lab.kind}", key=s.name)
         if s.kind == "map":
-            kw[s.name] = Map(np.asarray(lab.x.values), np.asarray(lab.y.values),
-                             np.asarray(lab.value), name=s.name)
+            kw[s.name] = Map(
+                np.asarray(lab.x.values),
+                np.asarray(lab.y.values),
+                np.asarray(lab.value),
+                name=s.name,
+            )
         elif s.kind == "curve":
             kw[s.name] = Curve(np.asarray(lab.x.values), np.asarray(lab.value), name=s.name)
         else:

@@ -106,8 +106,13 @@ def soi_mbt(p, speed_rpm, u_d, x_egr, rail):
         Speed (rpm), fuel (mg/cycle/cylinder), EGR mass fraction (-), rail pressure (bar).
     """
     load = u_d / p[P_FUEL_REF]
-    return (p[P_SOI_MBT0] + p[P_SOI_MBT_N] * speed_rpm * 1e-3 + p[P_SOI_MBT_LOAD] * load
-            + p[P_SOI_MBT_EGR] * x_egr + p[P_SOI_MBT_RAIL] * (rail - p[P_RAIL_NOM]) * 1e-3)
+    return (
+        p[P_SOI_MBT0]
+        + p[P_SOI_MBT_N] * speed_rpm * 1e-3
+        + p[P_SOI_MBT_LOAD] * load
+        + p[P_SOI_MBT_EGR] * x_egr
+        + p[P_SOI_MBT_RAIL] * (rail - p[P_RAIL_NOM]) * 1e-3
+    )
 
 
 @njit(cache=True)
@@ -165,13 +170,21 @@ def nox(p, soi, rail, speed_rpm, u_d, t_1, x_oim, fuel_kg_h, w_eo):
         return 0.0, 0.0
     o2 = max(x_oim, 1e-4) / p[P_X_OC]
     load = u_d / p[P_FUEL_REF]
-    t_f = (t_1 * p[P_R_C] ** (p[P_GAMMA_A] - 1.0) + p[P_NOX_DT_AD] * o2 ** p[P_NOX_A_O2]
-           + p[P_NOX_K_SOI] * (soi - p[P_SOI_NOM]) + p[P_NOX_K_RAIL] * (rail - p[P_RAIL_NOM])
-           + p[P_NOX_K_LOAD] * load)
+    t_f = (
+        t_1 * p[P_R_C] ** (p[P_GAMMA_A] - 1.0)
+        + p[P_NOX_DT_AD] * o2 ** p[P_NOX_A_O2]
+        + p[P_NOX_K_SOI] * (soi - p[P_SOI_NOM])
+        + p[P_NOX_K_RAIL] * (rail - p[P_RAIL_NOM])
+        + p[P_NOX_K_LOAD] * load
+    )
     t_f = max(t_f, 800.0)
     n = max(speed_rpm, 300.0)
-    ei = (p[P_NOX_C] * math.exp(-p[P_NOX_E] / t_f) * o2 ** p[P_NOX_B_O2]
-          * (1000.0 / n) ** p[P_NOX_N_EXP])
+    ei = (
+        p[P_NOX_C]
+        * math.exp(-p[P_NOX_E] / t_f)
+        * o2 ** p[P_NOX_B_O2]
+        * (1000.0 / n) ** p[P_NOX_N_EXP]
+    )
     g_h = ei * fuel_kg_h
     ppm = 1e6 * (g_h / 3600.0 / M_NO2) / (w_eo * 1000.0 / M_EXH)
     return g_h, ppm
@@ -205,9 +218,13 @@ def soot(p, soi, rail, lam, x_oim, fuel_kg_h, w_eo):
     o2 = max(x_oim / p[P_X_OC], 0.5)  # bounded: no runaway in fuel-rich transients
     lam_c = min(max(lam, p[P_SOOT_LAM0] + 0.05), 20.0)
     lam_term = (lam_c - p[P_SOOT_LAM0]) ** (-p[P_SOOT_LAMW]) + p[P_SOOT_BASE]
-    ei = (p[P_SOOT_C] * lam_term * (1.0 / o2) ** p[P_SOOT_B_EGR]
-          * (p[P_RAIL_NOM] / max(rail, 50.0)) ** p[P_SOOT_C_RAIL]
-          * math.exp(-p[P_SOOT_K_SOI] * (soi - p[P_SOI_NOM])))
+    ei = (
+        p[P_SOOT_C]
+        * lam_term
+        * (1.0 / o2) ** p[P_SOOT_B_EGR]
+        * (p[P_RAIL_NOM] / max(rail, 50.0)) ** p[P_SOOT_C_RAIL]
+        * math.exp(-p[P_SOOT_K_SOI] * (soi - p[P_SOI_NOM]))
+    )
     ei = SOOT_EI_MAX * math.tanh(ei / SOOT_EI_MAX)
     g_h = ei * fuel_kg_h
     rho_std = P_STD / (p[P_R_E] * T_STD)

@@ -65,26 +65,26 @@ from plant.models.vehicle import (
 RPM = math.pi / 30.0  # rad/s per rpm
 
 # --- driveline state vector --------------------------------------------------------------------
-S_WE = 0         # engine speed, rad/s
-S_WIN = 1        # gearbox input (clutch disc) speed, rad/s
-S_V = 2          # vehicle speed, m/s
-S_X = 3          # distance, m
-S_CLST = 4       # clutch state: 0 open, 1 slipping, 2 locked
-S_GEAR = 5       # engaged gear, 0 = neutral
-S_CLPOS = 6      # clutch engagement 0..1 (actuator / driver's foot)
-S_BRAKE = 7      # brake pedal 0..1
-S_TCL = 8        # torque through the clutch, Nm (engine -> gearbox positive)
-S_TLOAD = 9      # load torque on the crankshaft (clutch or dyno), Nm
-S_TST = 10       # starter torque, Nm
-S_STARTER = 11   # starter engaged 0/1
-S_TE = 12        # engine brake torque used in the last step, Nm
-S_ACC = 13       # vehicle acceleration, m/s2
-S_WEXT = 14      # part="vehicle", M-alpha: last external engine speed, rad/s
-S_AEXT = 15      # ... its filtered derivative, rad/s2
+S_WE = 0  # engine speed, rad/s
+S_WIN = 1  # gearbox input (clutch disc) speed, rad/s
+S_V = 2  # vehicle speed, m/s
+S_X = 3  # distance, m
+S_CLST = 4  # clutch state: 0 open, 1 slipping, 2 locked
+S_GEAR = 5  # engaged gear, 0 = neutral
+S_CLPOS = 6  # clutch engagement 0..1 (actuator / driver's foot)
+S_BRAKE = 7  # brake pedal 0..1
+S_TCL = 8  # torque through the clutch, Nm (engine -> gearbox positive)
+S_TLOAD = 9  # load torque on the crankshaft (clutch or dyno), Nm
+S_TST = 10  # starter torque, Nm
+S_STARTER = 11  # starter engaged 0/1
+S_TE = 12  # engine brake torque used in the last step, Nm
+S_ACC = 13  # vehicle acceleration, m/s2
+S_WEXT = 14  # part="vehicle", M-alpha: last external engine speed, rad/s
+S_AEXT = 15  # ... its filtered derivative, rad/s2
 S_DYNO_SET = 16  # dyno speed set-point after the ramp, rpm
-S_TDYNO = 17     # torque the dyno applies to the engine, Nm
+S_TDYNO = 17  # torque the dyno applies to the engine, Nm
 S_DYNO_TARGET = 18  # target of the ramp, rpm
-S_DYNO_RATE = 19    # ramp rate in use, rpm/s
+S_DYNO_RATE = 19  # ramp rate in use, rpm/s
 N_S = 20
 
 CL_OPEN = 0
@@ -92,13 +92,13 @@ CL_SLIP = 1
 CL_LOCKED = 2
 
 # --- kernel modes (part x dyno mode) -------------------------------------------------------
-K_COUPLED = 0      # engine + clutch + vehicle (part both; dyno off or "vehicle" = M-alpha)
-K_DYNO_SPEED = 1   # engine held at speed by the dyno, vehicle decoupled
+K_COUPLED = 0  # engine + clutch + vehicle (part both; dyno off or "vehicle" = M-alpha)
+K_DYNO_SPEED = 1  # engine held at speed by the dyno, vehicle decoupled
 K_DYNO_TORQUE = 2  # engine loaded by the dyno torque, vehicle decoupled
-K_VEH_MALPHA = 3   # part vehicle: engine speed from outside, clutch torque is the load set-point
-K_VEH_NALPHA = 4   # part vehicle: engine torque from outside, engine speed is the speed set-point
+K_VEH_MALPHA = 3  # part vehicle: engine speed from outside, clutch torque is the load set-point
+K_VEH_NALPHA = 4  # part vehicle: engine torque from outside, engine speed is the speed set-point
 
-LOCK_TOL = 0.3     # rad/s: slip speed below which the clutch may lock
+LOCK_TOL = 0.3  # rad/s: slip speed below which the clutch may lock
 EXT_ACC_TAU = 0.02  # s: filter of the external speed derivative (M-alpha)
 
 
@@ -159,8 +159,9 @@ def _vehicle_acc(vp: np.ndarray, v: float, f_drive: float, brake: float, i: floa
 
 
 @njit(cache=True)
-def _locked(vp: np.ndarray, v: float, t_eng: float, brake: float, i: float, eta: float,
-            je: float) -> tuple[float, float]:
+def _locked(
+    vp: np.ndarray, v: float, t_eng: float, brake: float, i: float, eta: float, je: float
+) -> tuple[float, float]:
     """Engine acceleration and clutch torque with the clutch locked in gear."""
     r = vp[V_RW]
     m = vp[V_MASS] + vp[V_JW] / (r * r)
@@ -188,9 +189,19 @@ def _locked(vp: np.ndarray, v: float, t_eng: float, brake: float, i: float, eta:
 
 
 @njit(cache=True)
-def _derivs(vp: np.ndarray, mode: int, clst: int, we: float, v: float, t_eng: float,
-            t_ext: float, brake: float, gear: int, cap_k: float, je: float
-            ) -> tuple[float, float, float]:
+def _derivs(
+    vp: np.ndarray,
+    mode: int,
+    clst: int,
+    we: float,
+    v: float,
+    t_eng: float,
+    t_ext: float,
+    brake: float,
+    gear: int,
+    cap_k: float,
+    je: float,
+) -> tuple[float, float, float]:
     """(dw_e/dt, dv/dt, clutch torque) for the continuous parts in a fixed clutch state."""
     i = gear_ratio(vp, gear)
     eta = gear_eff(vp, gear)
@@ -213,8 +224,16 @@ def _derivs(vp: np.ndarray, mode: int, clst: int, we: float, v: float, t_eng: fl
 
 
 @njit(cache=True)
-def driveline_step(ds: np.ndarray, vp: np.ndarray, t_eng: float, dt: float, method: int,
-                   mode: int, t_dyno: float, w_ext: float) -> None:
+def driveline_step(
+    ds: np.ndarray,
+    vp: np.ndarray,
+    t_eng: float,
+    dt: float,
+    method: int,
+    mode: int,
+    t_dyno: float,
+    w_ext: float,
+) -> None:
     """Advance the crankshaft, clutch, gearbox, vehicle and dyno by ``dt``.
 
     Parameters
@@ -349,12 +368,35 @@ def driveline_step(ds: np.ndarray, vp: np.ndarray, t_eng: float, dt: float, meth
     # coupled engine + vehicle (or N-alpha with the measured torque)
     if method == 1:
         k1w, k1v, t_c = _derivs(vp, K_COUPLED, clst, we, v, t_e, 0.0, brake, gear, cap_k, je)
-        k2w, k2v, _ = _derivs(vp, K_COUPLED, clst, we + 0.5 * dt * k1w, v + 0.5 * dt * k1v,
-                              t_e, 0.0, brake, gear, cap_k, je)
-        k3w, k3v, _ = _derivs(vp, K_COUPLED, clst, we + 0.5 * dt * k2w, v + 0.5 * dt * k2v,
-                              t_e, 0.0, brake, gear, cap_k, je)
-        k4w, k4v, _ = _derivs(vp, K_COUPLED, clst, we + dt * k3w, v + dt * k3v,
-                              t_e, 0.0, brake, gear, cap_k, je)
+        k2w, k2v, _ = _derivs(
+            vp,
+            K_COUPLED,
+            clst,
+            we + 0.5 * dt * k1w,
+            v + 0.5 * dt * k1v,
+            t_e,
+            0.0,
+            brake,
+            gear,
+            cap_k,
+            je,
+        )
+        k3w, k3v, _ = _derivs(
+            vp,
+            K_COUPLED,
+            clst,
+            we + 0.5 * dt * k2w,
+            v + 0.5 * dt * k2v,
+            t_e,
+            0.0,
+            brake,
+            gear,
+            cap_k,
+            je,
+        )
+        k4w, k4v, _ = _derivs(
+            vp, K_COUPLED, clst, we + dt * k3w, v + dt * k3v, t_e, 0.0, brake, gear, cap_k, je
+        )
         dwe = (k1w + 2.0 * k2w + 2.0 * k3w + k4w) / 6.0
         dv = (k1v + 2.0 * k2v + 2.0 * k3v + k4v) / 6.0
     else:
@@ -388,8 +430,9 @@ def driveline_step(ds: np.ndarray, vp: np.ndarray, t_eng: float, dt: float, meth
 
 
 @njit(cache=True)
-def _malpha_locked_torque(vp: np.ndarray, v: float, alpha: float, brake: float, i: float,
-                          eta: float) -> float:
+def _malpha_locked_torque(
+    vp: np.ndarray, v: float, alpha: float, brake: float, i: float, eta: float
+) -> float:
     """Clutch torque that keeps the vehicle locked to an imposed engine acceleration."""
     r = vp[V_RW]
     m = _mass(vp, i)

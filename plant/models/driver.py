@@ -38,24 +38,58 @@ from plant.models.vehicle import V_JIN, V_JW, V_MASS, V_NGEAR, V_RW, V_TBRAKE
 RPM = np.pi / 30.0
 
 # --- driver parameter vector ---------------------------------------------------------------------
-(R_KP, R_KI, R_IMAX, R_TAU_A, R_N_UP_LO, R_N_UP_HI, R_N_DOWN, R_N_NEXT_MIN, R_T_OPEN,
- R_T_NEUTRAL, R_T_CLOSE, R_BITE, R_FULL, R_V_DECLUTCH, R_T_MIN_GEAR, R_BRAKE_HOLD, R_IDLE,
- R_N_MAX_DOWN, R_T_DRAG, R_KICK_T, R_PREVIEW) = range(21)
+(
+    R_KP,
+    R_KI,
+    R_IMAX,
+    R_TAU_A,
+    R_N_UP_LO,
+    R_N_UP_HI,
+    R_N_DOWN,
+    R_N_NEXT_MIN,
+    R_T_OPEN,
+    R_T_NEUTRAL,
+    R_T_CLOSE,
+    R_BITE,
+    R_FULL,
+    R_V_DECLUTCH,
+    R_T_MIN_GEAR,
+    R_BRAKE_HOLD,
+    R_IDLE,
+    R_N_MAX_DOWN,
+    R_T_DRAG,
+    R_KICK_T,
+    R_PREVIEW,
+) = range(21)
 N_R = 21
 
 # --- driver state vector -------------------------------------------------------------------------
-(Q_PHASE, Q_T, Q_TARGET, Q_I, Q_VPREV, Q_AFF, Q_PEDAL, Q_BRAKE, Q_CLUTCH, Q_GEAR, Q_TGEAR,
- Q_KICK_T, Q_F, Q_INIT) = range(14)
+(
+    Q_PHASE,
+    Q_T,
+    Q_TARGET,
+    Q_I,
+    Q_VPREV,
+    Q_AFF,
+    Q_PEDAL,
+    Q_BRAKE,
+    Q_CLUTCH,
+    Q_GEAR,
+    Q_TGEAR,
+    Q_KICK_T,
+    Q_F,
+    Q_INIT,
+) = range(14)
 N_Q = 14
 
 # phases
-PH_DRIVE = 0      # in gear, clutch closed
-PH_OPEN = 1       # clutch opening, pedal off
-PH_NEUTRAL = 2    # neutral, selecting the target gear
-PH_CLOSE = 3      # clutch closing in the new gear
-PH_LAUNCH = 4     # 1st gear, clutch slipping by engine speed
-PH_STAND = 5      # at rest, neutral, brake held
-PH_COAST = 6      # rolling in neutral, clutch open
+PH_DRIVE = 0  # in gear, clutch closed
+PH_OPEN = 1  # clutch opening, pedal off
+PH_NEUTRAL = 2  # neutral, selecting the target gear
+PH_CLOSE = 3  # clutch closing in the new gear
+PH_LAUNCH = 4  # 1st gear, clutch slipping by engine speed
+PH_STAND = 5  # at rest, neutral, brake held
+PH_COAST = 6  # rolling in neutral, clutch open
 
 
 def default_params(idle_rpm: float, n_max_rpm: float, mass_kg: float) -> np.ndarray:
@@ -66,10 +100,10 @@ def default_params(idle_rpm: float, n_max_rpm: float, mass_kg: float) -> np.ndar
     """
     span = n_max_rpm - idle_rpm
     r = np.zeros(N_R)
-    r[R_KP] = 1.2 * mass_kg        # N per m/s
-    r[R_KI] = 0.35 * mass_kg       # N per m
-    r[R_IMAX] = 2.5 * mass_kg      # N
-    r[R_TAU_A] = 0.25              # s
+    r[R_KP] = 1.2 * mass_kg  # N per m/s
+    r[R_KI] = 0.35 * mass_kg  # N per m
+    r[R_IMAX] = 2.5 * mass_kg  # N
+    r[R_TAU_A] = 0.25  # s
     r[R_N_UP_LO] = idle_rpm + 0.27 * span
     r[R_N_UP_HI] = idle_rpm + 0.52 * span
     r[R_N_DOWN] = idle_rpm + 0.087 * span
@@ -79,13 +113,13 @@ def default_params(idle_rpm: float, n_max_rpm: float, mass_kg: float) -> np.ndar
     r[R_T_CLOSE] = 0.25
     r[R_BITE] = 0.04 * span
     r[R_FULL] = 0.25 * span
-    r[R_V_DECLUTCH] = 12.0         # km/h
-    r[R_T_MIN_GEAR] = 2.0          # s
+    r[R_V_DECLUTCH] = 12.0  # km/h
+    r[R_T_MIN_GEAR] = 2.0  # s
     r[R_BRAKE_HOLD] = 0.3
     r[R_IDLE] = idle_rpm
     r[R_N_MAX_DOWN] = idle_rpm + 0.6 * span
-    r[R_T_DRAG] = 0.0              # Nm: engine drag the driver expects in overrun
-    r[R_KICK_T] = 1.0              # s
+    r[R_T_DRAG] = 0.0  # Nm: engine drag the driver expects in overrun
+    r[R_KICK_T] = 1.0  # s
     r[R_PREVIEW] = 0.0
     return r
 
@@ -121,8 +155,9 @@ def _best_gear(vp: np.ndarray, drp: np.ndarray, v: float) -> int:
 
 
 @njit(cache=True)
-def _pedal_from_force(vp: np.ndarray, flat: np.ndarray, index: np.ndarray, f: float,
-                      gear: int, n_e: float) -> float:
+def _pedal_from_force(
+    vp: np.ndarray, flat: np.ndarray, index: np.ndarray, f: float, gear: int, n_e: float
+) -> float:
     if gear <= 0 or f <= 0.0:
         return 0.0
     i = gear_ratio(vp, gear)
@@ -132,9 +167,19 @@ def _pedal_from_force(vp: np.ndarray, flat: np.ndarray, index: np.ndarray, f: fl
 
 
 @njit(cache=True)
-def driver_tick(q: np.ndarray, drp: np.ndarray, vp: np.ndarray, flat: np.ndarray,
-                index: np.ndarray, v: float, v_dem_kmh: float, n_e: float, clst: int,
-                dt: float, safe: float) -> None:
+def driver_tick(
+    q: np.ndarray,
+    drp: np.ndarray,
+    vp: np.ndarray,
+    flat: np.ndarray,
+    index: np.ndarray,
+    v: float,
+    v_dem_kmh: float,
+    n_e: float,
+    clst: int,
+    dt: float,
+    safe: float,
+) -> None:
     """One driver task: update pedal (%), brake (0..1), clutch (0..1) and gear in ``q``.
 
     Parameters
@@ -262,8 +307,9 @@ def driver_tick(q: np.ndarray, drp: np.ndarray, vp: np.ndarray, flat: np.ndarray
         q[Q_CLUTCH] = k
         p = _pedal_from_force(vp, flat, index, f, gear, n_e)
         q[Q_PEDAL] = p * k
-        q[Q_BRAKE] = min(max(-(f + drp[R_T_DRAG]) * vp[V_RW] / vp[V_TBRAKE], 0.0), 1.0) \
-            if f < 0.0 else 0.0
+        q[Q_BRAKE] = (
+            min(max(-(f + drp[R_T_DRAG]) * vp[V_RW] / vp[V_TBRAKE], 0.0), 1.0) if f < 0.0 else 0.0
+        )
         if k >= 1.0 and (clst == CL_LOCKED or q[Q_T] > drp[R_T_CLOSE] + 0.5):
             q[Q_PHASE] = PH_DRIVE
             q[Q_T] = 0.0
@@ -298,8 +344,7 @@ def driver_tick(q: np.ndarray, drp: np.ndarray, vp: np.ndarray, flat: np.ndarray
     ng = int(vp[V_NGEAR] + 0.5)
     decel = f < 0.0 or v_ref < v - 0.5
     # stopping: declutch in low gears or at low speed
-    if decel and (v_kmh < drp[R_V_DECLUTCH] or (gear <= 2 and n_g < idle + 150.0)
-                  or v_ref < 0.01):
+    if decel and (v_kmh < drp[R_V_DECLUTCH] or (gear <= 2 and n_g < idle + 150.0) or v_ref < 0.01):
         q[Q_PHASE] = PH_COAST
         q[Q_T] = 0.0
         q[Q_PEDAL] = 0.0
@@ -314,15 +359,20 @@ def driver_tick(q: np.ndarray, drp: np.ndarray, vp: np.ndarray, flat: np.ndarray
     pedal_frac = q[Q_PEDAL] / 100.0
     n_up = drp[R_N_UP_LO] + (drp[R_N_UP_HI] - drp[R_N_UP_LO]) * min(max(pedal_frac, 0.0), 1.0)
     target = gear
-    if gear < ng and q[Q_TGEAR] > drp[R_T_MIN_GEAR] and n_g > n_up \
-            and _gear_rpm(vp, v, gear + 1) > drp[R_N_NEXT_MIN]:
+    if (
+        gear < ng
+        and q[Q_TGEAR] > drp[R_T_MIN_GEAR]
+        and n_g > n_up
+        and _gear_rpm(vp, v, gear + 1) > drp[R_N_NEXT_MIN]
+    ):
         target = gear + 1
     elif gear > 1 and n_g < drp[R_N_DOWN] and not (decel and gear <= 2):
         target = gear - 1
         while target > 1 and _gear_rpm(vp, v, target) < drp[R_N_DOWN]:
             target -= 1
-    elif gear > 1 and q[Q_KICK_T] > drp[R_KICK_T] and \
-            _gear_rpm(vp, v, gear - 1) < drp[R_N_MAX_DOWN]:
+    elif (
+        gear > 1 and q[Q_KICK_T] > drp[R_KICK_T] and _gear_rpm(vp, v, gear - 1) < drp[R_N_MAX_DOWN]
+    ):
         target = gear - 1
     if target != gear:
         q[Q_TARGET] = target

@@ -186,23 +186,84 @@ N_PHYS = 8
 
 # --- outputs --------------------------------------------------------------------------------
 Y_NAMES: tuple[str, ...] = (
-    "torque_nm", "fuel_kg_h", "bsfc_g_kwh", "power_kw", "nox_g_h", "nox_ppm", "soot_g_h",
-    "soot_mg_m3", "t_exh_c", "pcp_bar", "turbo_krpm", "lambda", "egr_rate_pct",
-    "p_boost_bar", "p_exh_bar",
+    "torque_nm",
+    "fuel_kg_h",
+    "bsfc_g_kwh",
+    "power_kw",
+    "nox_g_h",
+    "nox_ppm",
+    "soot_g_h",
+    "soot_mg_m3",
+    "t_exh_c",
+    "pcp_bar",
+    "turbo_krpm",
+    "lambda",
+    "egr_rate_pct",
+    "p_boost_bar",
+    "p_exh_bar",
     # truth path and internals (not measured channels)
-    "t_exh_true_c", "nox_true_g_h", "nox_true_ppm", "soot_true_g_h", "soot_true_mg_m3",
-    "lambda_true", "p_boost_true_bar", "p_exh_true_bar", "egr_pos_pct", "vgt_pos_pct",
-    "fuel_mg", "w_c_kg_s", "w_egr_kg_s", "w_ei_kg_s", "w_t_kg_s", "x_o_im", "x_o_em",
-    "eta_c", "eta_tm", "torque_ind_nm", "soi_mbt_deg",
+    "t_exh_true_c",
+    "nox_true_g_h",
+    "nox_true_ppm",
+    "soot_true_g_h",
+    "soot_true_mg_m3",
+    "lambda_true",
+    "p_boost_true_bar",
+    "p_exh_true_bar",
+    "egr_pos_pct",
+    "vgt_pos_pct",
+    "fuel_mg",
+    "w_c_kg_s",
+    "w_egr_kg_s",
+    "w_ei_kg_s",
+    "w_t_kg_s",
+    "x_o_im",
+    "x_o_em",
+    "eta_c",
+    "eta_tm",
+    "torque_ind_nm",
+    "soi_mbt_deg",
 )
 N_Y = len(Y_NAMES)
 Y_INDEX: dict[str, int] = {name: i for i, name in enumerate(Y_NAMES)}
-(Y_TORQUE_NM, Y_FUEL_KG_H, Y_BSFC_G_KWH, Y_POWER_KW, Y_NOX_G_H, Y_NOX_PPM, Y_SOOT_G_H,
- Y_SOOT_MG_M3, Y_T_EXH_C, Y_PCP_BAR, Y_TURBO_KRPM, Y_LAMBDA, Y_EGR_RATE_PCT, Y_P_BOOST_BAR,
- Y_P_EXH_BAR, Y_T_EXH_TRUE_C, Y_NOX_TRUE_G_H, Y_NOX_TRUE_PPM, Y_SOOT_TRUE_G_H,
- Y_SOOT_TRUE_MG_M3, Y_LAMBDA_TRUE, Y_P_BOOST_TRUE_BAR, Y_P_EXH_TRUE_BAR, Y_EGR_POS_PCT,
- Y_VGT_POS_PCT, Y_FUEL_MG, Y_W_C_KG_S, Y_W_EGR_KG_S, Y_W_EI_KG_S, Y_W_T_KG_S, Y_X_O_IM,
- Y_X_O_EM, Y_ETA_C, Y_ETA_TM, Y_TORQUE_IND_NM, Y_SOI_MBT_DEG) = range(N_Y)
+(
+    Y_TORQUE_NM,
+    Y_FUEL_KG_H,
+    Y_BSFC_G_KWH,
+    Y_POWER_KW,
+    Y_NOX_G_H,
+    Y_NOX_PPM,
+    Y_SOOT_G_H,
+    Y_SOOT_MG_M3,
+    Y_T_EXH_C,
+    Y_PCP_BAR,
+    Y_TURBO_KRPM,
+    Y_LAMBDA,
+    Y_EGR_RATE_PCT,
+    Y_P_BOOST_BAR,
+    Y_P_EXH_BAR,
+    Y_T_EXH_TRUE_C,
+    Y_NOX_TRUE_G_H,
+    Y_NOX_TRUE_PPM,
+    Y_SOOT_TRUE_G_H,
+    Y_SOOT_TRUE_MG_M3,
+    Y_LAMBDA_TRUE,
+    Y_P_BOOST_TRUE_BAR,
+    Y_P_EXH_TRUE_BAR,
+    Y_EGR_POS_PCT,
+    Y_VGT_POS_PCT,
+    Y_FUEL_MG,
+    Y_W_C_KG_S,
+    Y_W_EGR_KG_S,
+    Y_W_EI_KG_S,
+    Y_W_T_KG_S,
+    Y_X_O_IM,
+    Y_X_O_EM,
+    Y_ETA_C,
+    Y_ETA_TM,
+    Y_TORQUE_IND_NM,
+    Y_SOI_MBT_DEG,
+) = range(N_Y)
 
 #: lambda reported when not fuelled (plant.signals: "20 when not fuelled")
 LAMBDA_MAX = 20.0
@@ -277,8 +338,7 @@ def _seliger(p, pim, pem, w_ei, w_f, eta_sc):
         else:
             xp_a = (1.0 + d_p) ** (1.0 / ga - 1.0)
             xp_b = (1.0 + d_p) ** (-1.0 / ga)
-        t_e = (eta_sc * pe_a / rc_g * xp_a
-               * (q_in * ((1.0 - x_cv) / c_pa + x_cv / c_va) + base))
+        t_e = eta_sc * pe_a / rc_g * xp_a * (q_in * ((1.0 - x_cv) / c_pa + x_cv / c_va) + base)
         t_e = min(t_e, p[P_T_E_MAX])
         x_r = _clip(pe_b * xp_b / (rc * x_v), 0.0, 1.0)
         t_1n = max(x_r * t_e + (1.0 - x_r) * t_im, p[P_T_1_MIN])
@@ -360,11 +420,12 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
     d_psi = psi_c - p[P_C_PSI2]
     phi_c = math.sqrt(max(0.0, (1.0 - c_psi1 * d_psi * d_psi) / c_phi1)) + p[P_C_PHI2]
     phi_c = max(phi_c, 0.0)
-    w_c = pamb * math.pi * rcomp ** 3 * wt * phi_c / (ra * tamb)
+    w_c = pamb * math.pi * rcomp**3 * wt * phi_c / (ra * tamb)
     chi1 = w_c - p[P_W_COPT]
     chi2 = (pi_c - 1.0) ** p[P_C_PI] - p[P_PI_COPT]
-    eta_c = p[P_ETA_CMAX] - (p[P_Q_C11] * chi1 * chi1 + 2.0 * p[P_Q_C12] * chi1 * chi2
-                             + p[P_Q_C22] * chi2 * chi2)
+    eta_c = p[P_ETA_CMAX] - (
+        p[P_Q_C11] * chi1 * chi1 + 2.0 * p[P_Q_C12] * chi1 * chi2 + p[P_Q_C22] * chi2 * chi2
+    )
     eta_c = _clip(eta_c, p[P_ETA_C_MIN], p[P_ETA_CMAX])
     p_c = w_c * p[P_C_PA] * tamb * dh_c / eta_c
     # --- oxygen
@@ -378,16 +439,42 @@ def _core(p, pim, pem, xoim, xoem, wt_state, ue1, ue2, uv_state, n, u_d, soi, ra
         lam = w_ei * xoim / (w_f * p[P_AFS] * x_oc)
         d_lam = max(p[P_ETA_LAM_REF] - lam, 0.0)
         m_soi *= max(1.0 - p[P_ETA_LAM_K] * d_lam * d_lam, 0.5)
-    w_ig = (p[P_ETA_IGCH] * (1.0 - p[P_R_C] ** (1.0 - p[P_GAMMA_C])) * u_d * 1e-6
-            * p[P_Q_HV] * p[P_N_CYL] * m_soi)
+    w_ig = (
+        p[P_ETA_IGCH]
+        * (1.0 - p[P_R_C] ** (1.0 - p[P_GAMMA_C]))
+        * u_d
+        * 1e-6
+        * p[P_Q_HV]
+        * p[P_N_CYL]
+        * m_soi
+    )
     w_p = p[P_V_D] * (pem - pim)
     nk = n * 1e-3
     w_fric = p[P_V_D] * 1e5 * (p[P_C_FR1] * nk * nk + p[P_C_FR2] * nk + p[P_C_FR3])
     w_rail = cb.rail_work(p, rail, u_d)
     m_e = (w_ig - w_p - w_fric - w_rail) / (4.0 * math.pi)
     m_ind = w_ig / (4.0 * math.pi)
-    return (w_c, w_egr, w_ei, w_f, w_eo, w_t, t_em, pt_eta, p_c, x_oe, m_e, eta_c, eta_tm,
-            t_1, ue, uv, x_egr, m_ind, mbt)
+    return (
+        w_c,
+        w_egr,
+        w_ei,
+        w_f,
+        w_eo,
+        w_t,
+        t_em,
+        pt_eta,
+        p_c,
+        x_oe,
+        m_e,
+        eta_c,
+        eta_tm,
+        t_1,
+        ue,
+        uv,
+        x_egr,
+        m_ind,
+        mbt,
+    )
 
 
 @njit(cache=True)
@@ -421,18 +508,54 @@ def _inputs(p, u):
     rail = u[U_RAIL] if u[U_RAIL] == u[U_RAIL] else p[P_RAIL_NOM]
     egr = u[U_EGR] if u[U_EGR] == u[U_EGR] else 0.0
     vgt = u[U_VGT] if u[U_VGT] == u[U_VGT] else 100.0
-    return (fuel, _clip(soi, p[P_SOI_MIN], p[P_SOI_MAX]),
-            _clip(rail, p[P_RAIL_MIN], p[P_RAIL_MAX]), _clip(egr, 0.0, 100.0),
-            _clip(vgt, p[P_VGT_MIN], p[P_VGT_MAX]))
+    return (
+        fuel,
+        _clip(soi, p[P_SOI_MIN], p[P_SOI_MAX]),
+        _clip(rail, p[P_RAIL_MIN], p[P_RAIL_MAX]),
+        _clip(egr, 0.0, 100.0),
+        _clip(vgt, p[P_VGT_MIN], p[P_VGT_MAX]),
+    )
 
 
 @njit(cache=True)
 def _truth(x, fuel, soi, rail, n, p):
     """Noise-free outputs at state ``x``: a tuple in the order of the truth block."""
-    r = _core(p, x[X_PIM], x[X_PEM], x[X_XOIM], x[X_XOEM], x[X_WT], x[X_UEGR1], x[X_UEGR2],
-              x[X_UVGT], n, fuel, soi, rail)
-    (w_c, w_egr, w_ei, w_f, w_eo, w_t, t_em, _pt, _pc, _xoe, m_e, eta_c, eta_tm, t_1, ue, uv,
-     x_egr, m_ind, mbt) = r
+    r = _core(
+        p,
+        x[X_PIM],
+        x[X_PEM],
+        x[X_XOIM],
+        x[X_XOEM],
+        x[X_WT],
+        x[X_UEGR1],
+        x[X_UEGR2],
+        x[X_UVGT],
+        n,
+        fuel,
+        soi,
+        rail,
+    )
+    (
+        w_c,
+        w_egr,
+        w_ei,
+        w_f,
+        w_eo,
+        w_t,
+        t_em,
+        _pt,
+        _pc,
+        _xoe,
+        m_e,
+        eta_c,
+        eta_tm,
+        t_1,
+        ue,
+        uv,
+        x_egr,
+        m_ind,
+        mbt,
+    ) = r
     n = max(n, 0.0)
     xoim = x[X_XOIM]
     fuel_kg_h = w_f * 3600.0
@@ -448,17 +571,70 @@ def _truth(x, fuel, soi, rail, n, p):
     soot_g_h, soot_mg = cb.soot(p, soi, rail, lam, xoim, fuel_kg_h, w_eo)
     pcp_bar = cb.pcp(p, soi, max(x[X_PIM], 0.0), fuel)
     turbo_krpm = max(x[X_WT], 0.0) * 30.0 / math.pi * 1e-3
-    return (m_e, fuel_kg_h, bsfc, power_kw, nox_g_h, nox_ppm, soot_g_h, soot_mg,
-            t_em - 273.15, pcp_bar, turbo_krpm, lam, x_egr * 100.0, x[X_PIM] * 1e-5,
-            x[X_PEM] * 1e-5, ue, uv, fuel, w_c, w_egr, w_ei, w_t, xoim, x[X_XOEM], eta_c,
-            eta_tm, m_ind, mbt)
+    return (
+        m_e,
+        fuel_kg_h,
+        bsfc,
+        power_kw,
+        nox_g_h,
+        nox_ppm,
+        soot_g_h,
+        soot_mg,
+        t_em - 273.15,
+        pcp_bar,
+        turbo_krpm,
+        lam,
+        x_egr * 100.0,
+        x[X_PIM] * 1e-5,
+        x[X_PEM] * 1e-5,
+        ue,
+        uv,
+        fuel,
+        w_c,
+        w_egr,
+        w_ei,
+        w_t,
+        xoim,
+        x[X_XOEM],
+        eta_c,
+        eta_tm,
+        m_ind,
+        mbt,
+    )
 
 
 @njit(cache=True)
 def _write_outputs(x, tr, y):
-    (m_e, fuel_kg_h, bsfc, power_kw, nox_g_h, nox_ppm, soot_g_h, soot_mg, t_exh, pcp_bar,
-     turbo_krpm, lam, egr_rate, pb, pe, ue, uv, fuel, w_c, w_egr, w_ei, w_t, xoim, xoem, eta_c,
-     eta_tm, m_ind, mbt) = tr
+    (
+        m_e,
+        fuel_kg_h,
+        bsfc,
+        power_kw,
+        nox_g_h,
+        nox_ppm,
+        soot_g_h,
+        soot_mg,
+        t_exh,
+        pcp_bar,
+        turbo_krpm,
+        lam,
+        egr_rate,
+        pb,
+        pe,
+        ue,
+        uv,
+        fuel,
+        w_c,
+        w_egr,
+        w_ei,
+        w_t,
+        xoim,
+        xoem,
+        eta_c,
+        eta_tm,
+        m_ind,
+        mbt,
+    ) = tr
     y[Y_TORQUE_NM] = m_e
     y[Y_FUEL_KG_H] = fuel_kg_h
     y[Y_BSFC_G_KWH] = bsfc
@@ -580,15 +756,57 @@ def engine_step(x, u, speed_rpm, p, dt, method, y):
     k1 = _rates(p, s0, s1, s2, s3, s4, s5, s6, s7, n, fuel, soi, rail, egr_in, vgt_in)
     if method == 1:
         h = 0.5 * dt
-        k2 = _rates(p, s0 + h * k1[0], s1 + h * k1[1], s2 + h * k1[2], s3 + h * k1[3],
-                    s4 + h * k1[4], s5 + h * k1[5], s6 + h * k1[6], s7 + h * k1[7],
-                    n, fuel, soi, rail, egr_in, vgt_in)
-        k3 = _rates(p, s0 + h * k2[0], s1 + h * k2[1], s2 + h * k2[2], s3 + h * k2[3],
-                    s4 + h * k2[4], s5 + h * k2[5], s6 + h * k2[6], s7 + h * k2[7],
-                    n, fuel, soi, rail, egr_in, vgt_in)
-        k4 = _rates(p, s0 + dt * k3[0], s1 + dt * k3[1], s2 + dt * k3[2], s3 + dt * k3[3],
-                    s4 + dt * k3[4], s5 + dt * k3[5], s6 + dt * k3[6], s7 + dt * k3[7],
-                    n, fuel, soi, rail, egr_in, vgt_in)
+        k2 = _rates(
+            p,
+            s0 + h * k1[0],
+            s1 + h * k1[1],
+            s2 + h * k1[2],
+            s3 + h * k1[3],
+            s4 + h * k1[4],
+            s5 + h * k1[5],
+            s6 + h * k1[6],
+            s7 + h * k1[7],
+            n,
+            fuel,
+            soi,
+            rail,
+            egr_in,
+            vgt_in,
+        )
+        k3 = _rates(
+            p,
+            s0 + h * k2[0],
+            s1 + h * k2[1],
+            s2 + h * k2[2],
+            s3 + h * k2[3],
+            s4 + h * k2[4],
+            s5 + h * k2[5],
+            s6 + h * k2[6],
+            s7 + h * k2[7],
+            n,
+            fuel,
+            soi,
+            rail,
+            egr_in,
+            vgt_in,
+        )
+        k4 = _rates(
+            p,
+            s0 + dt * k3[0],
+            s1 + dt * k3[1],
+            s2 + dt * k3[2],
+            s3 + dt * k3[3],
+            s4 + dt * k3[4],
+            s5 + dt * k3[5],
+            s6 + dt * k3[6],
+            s7 + dt * k3[7],
+            n,
+            fuel,
+            soi,
+            rail,
+            egr_in,
+            vgt_in,
+        )
         c = dt / 6.0
         for i in range(N_PHYS):
             x[i] += c * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
@@ -634,8 +852,18 @@ def set_sensors_to_truth(x, u, speed_rpm, p):
     x[X_S_PEM] = tr[14]
 
 
-def make_state(p: np.ndarray, pim: float, pem: float, xoim: float, xoem: float, wt: float,
-               egr_pct: float, vgt_pct: float, u: np.ndarray, speed_rpm: float) -> np.ndarray:
+def make_state(
+    p: np.ndarray,
+    pim: float,
+    pem: float,
+    xoim: float,
+    xoem: float,
+    wt: float,
+    egr_pct: float,
+    vgt_pct: float,
+    u: np.ndarray,
+    speed_rpm: float,
+) -> np.ndarray:
     """Build a full state vector from the physical states (actuators settled at the commands).
 
     Parameters
@@ -664,14 +892,19 @@ def make_state(p: np.ndarray, pim: float, pem: float, xoim: float, xoem: float, 
     x[X_PIM], x[X_PEM], x[X_XOIM], x[X_XOEM], x[X_WT] = pim, pem, xoim, xoem, wt
     x[X_UEGR1] = x[X_UEGR2] = egr_pct
     x[X_UVGT] = vgt_pct
-    x[X_BUF_EGR:X_BUF_EGR + N_BUF] = egr_pct
-    x[X_BUF_VGT:X_BUF_VGT + N_BUF] = vgt_pct
+    x[X_BUF_EGR : X_BUF_EGR + N_BUF] = egr_pct
+    x[X_BUF_VGT : X_BUF_VGT + N_BUF] = vgt_pct
     set_sensors_to_truth(x, np.asarray(u, dtype=np.float64), float(speed_rpm), p)
     return x
 
 
-def init_state(p: np.ndarray, speed_rpm: float, fuel_mg: float = 0.0, egr_pct: float = 0.0,
-               vgt_pct: float = 100.0) -> np.ndarray:
+def init_state(
+    p: np.ndarray,
+    speed_rpm: float,
+    fuel_mg: float = 0.0,
+    egr_pct: float = 0.0,
+    vgt_pct: float = 100.0,
+) -> np.ndarray:
     """A start state at the air-path equilibrium of the given operating point.
 
     Timing and rail pressure are the preset's nominal values. If the equilibrium solve fails
@@ -695,13 +928,17 @@ def init_state(p: np.ndarray, speed_rpm: float, fuel_mg: float = 0.0, egr_pct: f
     """
     from plant.models.steady import solve_air_path  # lazy: steady imports this module
 
-    u = np.array([max(fuel_mg, 0.0), p[P_SOI_NOM], p[P_RAIL_NOM],
-                  min(max(egr_pct, 0.0), 100.0),
-                  min(max(vgt_pct, p[P_VGT_MIN]), p[P_VGT_MAX])])
+    u = np.array(
+        [
+            max(fuel_mg, 0.0),
+            p[P_SOI_NOM],
+            p[P_RAIL_NOM],
+            min(max(egr_pct, 0.0), 100.0),
+            min(max(vgt_pct, p[P_VGT_MIN]), p[P_VGT_MAX]),
+        ]
+    )
     sol = solve_air_path(p, float(speed_rpm), u)
     if sol is None:
         pamb = p[P_P_AMB]
         sol = (pamb, 1.01 * pamb, p[P_X_OC], p[P_X_OC], 10.0 * p[P_W_T_MIN])
-    return make_state(p, *sol, egr_pct=u[U_EGR], vgt_pct=u[U_VGT], u=u,
-                      speed_rpm=float(speed_rpm))
-
+    return make_state(p, *sol, egr_pct=u[U_EGR], vgt_pct=u[U_VGT], u=u, speed_rpm=float(speed_rpm))

@@ -48,9 +48,27 @@ _W_REF = 1.0e4
 
 #: result keys of :func:`steady_state` (every engine output signal plus the settings)
 RESULT_SIGNALS: tuple[str, ...] = (
-    "speed_rpm", "torque_nm", "fuel_mg", "fuel_kg_h", "bsfc_g_kwh", "power_kw", "nox_g_h",
-    "nox_ppm", "soot_g_h", "soot_mg_m3", "t_exh_c", "pcp_bar", "turbo_krpm", "lambda",
-    "egr_rate_pct", "p_boost_bar", "p_exh_bar", "soi_deg", "rail_bar", "egr_pct", "vgt_pct",
+    "speed_rpm",
+    "torque_nm",
+    "fuel_mg",
+    "fuel_kg_h",
+    "bsfc_g_kwh",
+    "power_kw",
+    "nox_g_h",
+    "nox_ppm",
+    "soot_g_h",
+    "soot_mg_m3",
+    "t_exh_c",
+    "pcp_bar",
+    "turbo_krpm",
+    "lambda",
+    "egr_rate_pct",
+    "p_boost_bar",
+    "p_exh_bar",
+    "soi_deg",
+    "rail_bar",
+    "egr_pct",
+    "vgt_pct",
 )
 
 
@@ -58,8 +76,23 @@ RESULT_SIGNALS: tuple[str, ...] = (
 def _resid(p, y, n, fuel, soi, rail, egr, vgt, out):
     pamb = p[P_P_AMB]
     xoc = p[P_X_OC]
-    r = eng._rates(p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n,
-                   fuel, soi, rail, egr, vgt)
+    r = eng._rates(
+        p,
+        y[0] * pamb,
+        y[1] * pamb,
+        xoc,
+        xoc,
+        y[2] * _W_REF,
+        egr,
+        egr,
+        vgt,
+        n,
+        fuel,
+        soi,
+        rail,
+        egr,
+        vgt,
+    )
     out[0] = r[0] / pamb
     out[1] = r[1] / pamb
     out[2] = r[4] / _W_REF
@@ -166,8 +199,9 @@ def _oxygen(p, y, n, fuel, soi, rail, egr, vgt):
     """Steady intake and exhaust oxygen fractions at the flow equilibrium ``y``."""
     pamb = p[P_P_AMB]
     xoc = p[P_X_OC]
-    r = eng._core(p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n, fuel,
-                  soi, rail)
+    r = eng._core(
+        p, y[0] * pamb, y[1] * pamb, xoc, xoc, y[2] * _W_REF, egr, egr, vgt, n, fuel, soi, rail
+    )
     w_c = r[0]
     w_egr = r[1]
     w_ei = r[2]
@@ -209,8 +243,9 @@ def _torque_at(p, n, fuel, soi, rail, egr, vgt, y):
     """Brake torque at the flow equilibrium ``y`` (with its steady oxygen fractions)."""
     pamb = p[P_P_AMB]
     xoim, xoem = _oxygen(p, y, n, fuel, soi, rail, egr, vgt)
-    r = eng._core(p, y[0] * pamb, y[1] * pamb, xoim, xoem, y[2] * _W_REF, egr, egr, vgt, n,
-                  fuel, soi, rail)
+    r = eng._core(
+        p, y[0] * pamb, y[1] * pamb, xoim, xoem, y[2] * _W_REF, egr, egr, vgt, n, fuel, soi, rail
+    )
     return r[10]
 
 
@@ -275,9 +310,9 @@ def _guess(p: np.ndarray, n: float) -> np.ndarray:
     return np.array([1.05, 1.15, max(0.4, 3.0 * p[P_W_T_MIN] / _W_REF)])
 
 
-def solve_air_path(p: np.ndarray, speed_rpm: float, u: np.ndarray,
-                   y0: np.ndarray | None = None) -> tuple[float, float, float, float,
-                                                          float] | None:
+def solve_air_path(
+    p: np.ndarray, speed_rpm: float, u: np.ndarray, y0: np.ndarray | None = None
+) -> tuple[float, float, float, float, float] | None:
     """Air-path equilibrium ``(p_im, p_em, X_Oim, X_Oem, w_t)`` for inputs ``u`` at speed.
 
     Parameters
@@ -326,8 +361,9 @@ def _finite(name: str, value: float | None) -> float | None:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise SignalError(f"steady_state: {name} = {value!r} is not a number",
-                          signal=name) from None
+        raise SignalError(
+            f"steady_state: {name} = {value!r} is not a number", signal=name
+        ) from None
     if not math.isfinite(v):
         raise SignalError(f"steady_state: {name} = {v} is not finite", signal=name)
     return v
@@ -338,18 +374,26 @@ def _clamp(name: str, value: float, lo: float, hi: float, clamped: list[str]) ->
     if value < lo - tol or value > hi + tol:
         new = min(max(value, lo), hi)
         if name not in clamped:  # once per call (the settings may be looked up repeatedly)
-            logger.warning("steady_state: %s = %g outside [%g, %g], clamped to %g",
-                           name, value, lo, hi, new)
+            logger.warning(
+                "steady_state: %s = %g outside [%g, %g], clamped to %g", name, value, lo, hi, new
+            )
             clamped.append(name)
         return new
     return min(max(value, lo), hi)
 
 
-def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
-                 torque_nm: float | None = None, fuel_mg: float | None = None,
-                 soi_deg: float | None = None, rail_bar: float | None = None,
-                 egr_pct: float | None = None, vgt_pct: float | None = None,
-                 noise: bool = False, seed: int | None = None) -> dict[str, Any]:
+def steady_state(
+    model: str = DEFAULT_PRESET,
+    speed_rpm: float | None = None,
+    torque_nm: float | None = None,
+    fuel_mg: float | None = None,
+    soi_deg: float | None = None,
+    rail_bar: float | None = None,
+    egr_pct: float | None = None,
+    vgt_pct: float | None = None,
+    noise: bool = False,
+    seed: int | None = None,
+) -> dict[str, Any]:
     """Noise-free equilibrium of the engine at one operating point.
 
     Parameters
@@ -387,27 +431,55 @@ def steady_state(model: str = DEFAULT_PRESET, speed_rpm: float | None = None,
     plant.errors.OperatingPointError
         The torque is not reachable at that speed (the message gives the reachable range).
     """
-    return _steady(model, speed_rpm, torque_nm, fuel_mg, soi_deg, rail_bar, egr_pct, vgt_pct,
-                   noise, seed, baseline_guess=True)
+    return _steady(
+        model,
+        speed_rpm,
+        torque_nm,
+        fuel_mg,
+        soi_deg,
+        rail_bar,
+        egr_pct,
+        vgt_pct,
+        noise,
+        seed,
+        baseline_guess=True,
+    )
 
 
-def _steady(model: str, speed_rpm: float | None, torque_nm: float | None,
-            fuel_mg: float | None, soi_deg: float | None, rail_bar: float | None,
-            egr_pct: float | None, vgt_pct: float | None, noise: bool, seed: int | None,
-            *, baseline_guess: bool) -> dict[str, Any]:
+def _steady(
+    model: str,
+    speed_rpm: float | None,
+    torque_nm: float | None,
+    fuel_mg: float | None,
+    soi_deg: float | None,
+    rail_bar: float | None,
+    egr_pct: float | None,
+    vgt_pct: float | None,
+    noise: bool,
+    seed: int | None,
+    *,
+    baseline_guess: bool,
+) -> dict[str, Any]:
     """:func:`steady_state`; ``baseline_guess=False`` starts the fuel search without the
     baseline torque-to-fuel table (the generator of that table uses it, so its output cannot
     depend on the previous tables)."""
     p = params(model)
     if speed_rpm is None:
         raise SignalError("steady_state: speed_rpm is required", signal="speed_rpm")
-    values = {"speed_rpm": speed_rpm, "torque_nm": torque_nm, "fuel_mg": fuel_mg,
-              "soi_deg": soi_deg, "rail_bar": rail_bar, "egr_pct": egr_pct,
-              "vgt_pct": vgt_pct}
+    values = {
+        "speed_rpm": speed_rpm,
+        "torque_nm": torque_nm,
+        "fuel_mg": fuel_mg,
+        "soi_deg": soi_deg,
+        "rail_bar": rail_bar,
+        "egr_pct": egr_pct,
+        "vgt_pct": vgt_pct,
+    }
     v = {k: _finite(k, val) for k, val in values.items()}
     if (v["torque_nm"] is None) == (v["fuel_mg"] is None):
-        raise SignalError("steady_state: give exactly one of torque_nm and fuel_mg",
-                          signal="torque_nm")
+        raise SignalError(
+            "steady_state: give exactly one of torque_nm and fuel_mg", signal="torque_nm"
+        )
     clamped: list[str] = []
     n = _clamp("speed_rpm", v["speed_rpm"], p[P_N_MIN], p[P_N_MAX], clamped)
     fmax = fuel_max_mg(p, n)
@@ -420,8 +492,10 @@ def _steady(model: str, speed_rpm: float | None, torque_nm: float | None,
             from plant.ecu.baseline import settings as base_settings
 
             b = base_settings(model, n, torque_demand)
-            s = tuple(b[k] if g is None else g for k, g in
-                      zip(("soi_deg", "rail_bar", "egr_pct", "vgt_pct"), given, strict=True))
+            s = tuple(
+                b[k] if g is None else g
+                for k, g in zip(("soi_deg", "rail_bar", "egr_pct", "vgt_pct"), given, strict=True)
+            )
         soi = _clamp("soi_deg", s[0], p[P_SOI_MIN], p[P_SOI_MAX], clamped)
         rail = _clamp("rail_bar", s[1], p[P_RAIL_MIN], p[P_RAIL_MAX], clamped)
         egr = _clamp("egr_pct", s[2], 0.0, 100.0, clamped)
@@ -442,11 +516,13 @@ def _steady(model: str, speed_rpm: float | None, torque_nm: float | None,
         if status == 1:
             raise OperatingPointError(
                 f"steady_state: torque {target:.1f} Nm is not reachable at {n:.0f} rpm with "
-                f"{model}; the maximum there is {tq:.1f} Nm (full-load fuel {fmax:.1f} mg)")
+                f"{model}; the maximum there is {tq:.1f} Nm (full-load fuel {fmax:.1f} mg)"
+            )
         if status == 2:
             raise OperatingPointError(
                 f"steady_state: torque {target:.1f} Nm is below the motoring torque "
-                f"{tq:.1f} Nm at {n:.0f} rpm with {model}")
+                f"{tq:.1f} Nm at {n:.0f} rpm with {model}"
+            )
     else:
         fuel = _clamp("fuel_mg", v["fuel_mg"], 0.0, fmax, clamped)
         # settings depend on the torque demand: a short fixed point on the resulting torque
@@ -463,17 +539,27 @@ def _steady(model: str, speed_rpm: float | None, torque_nm: float | None,
     if not (math.isfinite(res) and res < 1e-6):
         raise OperatingPointError(
             f"steady_state: no air-path equilibrium found at {n:.0f} rpm, fuel {fuel:.2f} mg "
-            f"(residual {res:.3g})")
+            f"(residual {res:.3g})"
+        )
     xoim, xoem = _oxygen(p, y, n, fuel, soi, rail, egr, vgt)
     pamb = p[P_P_AMB]
     u = np.array([fuel, soi, rail, egr, vgt])
     x = eng.make_state(p, y[0] * pamb, y[1] * pamb, xoim, xoem, y[2] * _W_REF, egr, vgt, u, n)
     out = np.empty(eng.N_Y)
     eng.engine_outputs(x, u, n, p, out)
-    result: dict[str, Any] = {name: float(out[eng.Y_INDEX[name]]) for name in eng.Y_NAMES
-                              if name in signals.BY_NAME}
-    result.update({"speed_rpm": n, "fuel_mg": fuel, "soi_deg": soi, "rail_bar": rail,
-                   "egr_pct": egr, "vgt_pct": vgt})
+    result: dict[str, Any] = {
+        name: float(out[eng.Y_INDEX[name]]) for name in eng.Y_NAMES if name in signals.BY_NAME
+    }
+    result.update(
+        {
+            "speed_rpm": n,
+            "fuel_mg": fuel,
+            "soi_deg": soi,
+            "rail_bar": rail,
+            "egr_pct": egr,
+            "vgt_pct": vgt,
+        }
+    )
     result = {k: result[k] for k in RESULT_SIGNALS}
     if noise:
         rng = np.random.default_rng(seed)

@@ -45,24 +45,24 @@ N_GEARS_MAX = 6
 
 # --- layout of the packed parameter vector ---------------------------------------------------
 V_MASS = 0
-V_F0 = 1          # N
-V_F1 = 2          # N/(m/s)
-V_F2 = 3          # N/(m/s)^2
-V_RW = 4          # m
-V_JW = 5          # kg m2
+V_F0 = 1  # N
+V_F1 = 2  # N/(m/s)
+V_F2 = 3  # N/(m/s)^2
+V_RW = 4  # m
+V_JW = 5  # kg m2
 V_IFD = 6
 V_ETAFD = 7
 V_NGEAR = 8
-V_RATIO = 9       # 9 .. 9+6 : ratios[0..6], ratios[0] = 0 (neutral)
-V_ETAG = V_RATIO + N_GEARS_MAX + 1   # 16 .. 22
+V_RATIO = 9  # 9 .. 9+6 : ratios[0..6], ratios[0] = 0 (neutral)
+V_ETAG = V_RATIO + N_GEARS_MAX + 1  # 16 .. 22
 V_TCLMAX = V_ETAG + N_GEARS_MAX + 1  # 23
 V_MUK = V_TCLMAX + 1
 V_JIN = V_MUK + 1
 V_TBRAKE = V_JIN + 1
 V_TST0 = V_TBRAKE + 1
 V_NST0 = V_TST0 + 1
-V_JE = V_NST0 + 1            # engine inertia, copied from the engine preset
-V_DYNO_RATE = V_JE + 1       # dyno speed-control ramp rate, rpm/s
+V_JE = V_NST0 + 1  # engine inertia, copied from the engine preset
+V_DYNO_RATE = V_JE + 1  # dyno speed-control ramp rate, rpm/s
 V_SAFE_RATE = V_DYNO_RATE + 1  # safe state: speed ramp to idle, rpm/s
 N_V = V_SAFE_RATE + 1
 
@@ -140,12 +140,25 @@ class VehicleParams:
 VEHICLES: dict[str, VehicleParams] = {
     "car-1600": VehicleParams(),
     "truck-18t": VehicleParams(
-        name="truck-18t", mass_kg=18000.0, f0_n=1500.0, f1_n_kmh=5.0, f2_n_kmh2=0.22,
-        wheel_radius_m=0.50, wheel_inertia_kgm2=60.0,
-        ratios=(9.0, 5.6, 3.6, 2.3, 1.45, 1.0), gear_eff=(0.96, 0.97, 0.97, 0.975, 0.98, 0.99),
-        final_drive=3.9, final_drive_eff=0.97, clutch_capacity_nm=4000.0,
-        input_inertia_kgm2=0.25, brake_torque_nm=90000.0, starter_torque_nm=900.0,
-        starter_noload_rpm=350.0, dyno_ramp_rpm_s=1500.0, safe_ramp_rpm_s=500.0),
+        name="truck-18t",
+        mass_kg=18000.0,
+        f0_n=1500.0,
+        f1_n_kmh=5.0,
+        f2_n_kmh2=0.22,
+        wheel_radius_m=0.50,
+        wheel_inertia_kgm2=60.0,
+        ratios=(9.0, 5.6, 3.6, 2.3, 1.45, 1.0),
+        gear_eff=(0.96, 0.97, 0.97, 0.975, 0.98, 0.99),
+        final_drive=3.9,
+        final_drive_eff=0.97,
+        clutch_capacity_nm=4000.0,
+        input_inertia_kgm2=0.25,
+        brake_torque_nm=90000.0,
+        starter_torque_nm=900.0,
+        starter_noload_rpm=350.0,
+        dyno_ramp_rpm_s=1500.0,
+        safe_ramp_rpm_s=500.0,
+    ),
 }
 
 #: Default vehicle of each engine preset.
@@ -172,8 +185,8 @@ def pack(v: VehicleParams, engine_inertia_kgm2: float) -> np.ndarray:
     a = np.zeros(N_V)
     a[V_MASS] = v.mass_kg
     a[V_F0] = v.f0_n
-    a[V_F1] = v.f1_n_kmh * 3.6          # N/(km/h) -> N/(m/s)
-    a[V_F2] = v.f2_n_kmh2 * 3.6 ** 2    # N/(km/h)^2 -> N/(m/s)^2
+    a[V_F1] = v.f1_n_kmh * 3.6  # N/(km/h) -> N/(m/s)
+    a[V_F2] = v.f2_n_kmh2 * 3.6**2  # N/(km/h)^2 -> N/(m/s)^2
     a[V_RW] = v.wheel_radius_m
     a[V_JW] = v.wheel_inertia_kgm2
     a[V_IFD] = v.final_drive

@@ -42,9 +42,18 @@ def small_plan(n_per_op: int = 3) -> pd.DataFrame:
     pid = 0
     for op, (n, tq) in enumerate([(1500.0, 80.0), (2000.0, 120.0)]):
         for k in range(n_per_op):
-            rows.append({"point_id": pid, "op_id": op, "speed_rpm": n, "torque_nm": tq,
-                         "soi_deg": -2.0 + 4.0 * k, "egr_pct": 10.0 * k, "stage": 0,
-                         "order": pid})
+            rows.append(
+                {
+                    "point_id": pid,
+                    "op_id": op,
+                    "speed_rpm": n,
+                    "torque_nm": tq,
+                    "soi_deg": -2.0 + 4.0 * k,
+                    "egr_pct": 10.0 * k,
+                    "stage": 0,
+                    "order": pid,
+                }
+            )
             pid += 1
     return pd.DataFrame(rows)
 
@@ -113,8 +122,16 @@ class SyntheticPlant:
     def close(self):
         self.calls.append("close")
 
-    def set(self, *, dyno_mode=None, dyno_value=None, torque_demand_nm=None, overrides=None,
-            clear_overrides=False, **_):
+    def set(
+        self,
+        *,
+        dyno_mode=None,
+        dyno_value=None,
+        torque_demand_nm=None,
+        overrides=None,
+        clear_overrides=False,
+        **_,
+    ):
         from plant.errors import BenchError
 
         if not self.armed:
@@ -162,8 +179,10 @@ class SyntheticPlant:
     def measured(self):
         r = self.rng.normal(0.0, self.noise, 4)
         return {
-            "time_s": self.t, "speed_rpm": self.speed + 2 * r[0],
-            "torque_nm": self.torque + r[1], "t_exh_c": self.texh + r[2],
+            "time_s": self.t,
+            "speed_rpm": self.speed + 2 * r[0],
+            "torque_nm": self.torque + r[1],
+            "t_exh_c": self.texh + r[2],
             "pcp_bar": self.pcp + r[3],
             "fuel_mg": self.overrides.get("fuel_mg", 0.25 * self.demand),
             "nox_g_h": 5 + 0.1 * self.torque + 2 * self.overrides.get("soi_deg", 4.0),
@@ -205,8 +224,17 @@ class SyntheticPlantModel(SyntheticPlant):
     def truth(self):
         return self.measured()
 
-    def set_inputs(self, *, dyno_mode=None, dyno_value=None, torque_demand_nm=None,
-                   pedal_pct=None, overrides=None, clear_overrides=False, **_):
+    def set_inputs(
+        self,
+        *,
+        dyno_mode=None,
+        dyno_value=None,
+        torque_demand_nm=None,
+        pedal_pct=None,
+        overrides=None,
+        clear_overrides=False,
+        **_,
+    ):
         if dyno_value is not None:
             self.speed_set = float(dyno_value)
         if torque_demand_nm is not None:

@@ -19,7 +19,9 @@ from bench.session import BenchSession
 from bench.store import Store
 from calibrate.campaign import loads
 
-TOML = SMALL_TOML.split("[bench]")[0] + """
+TOML = (
+    SMALL_TOML.split("[bench]")[0]
+    + """
 [bench]
 settle_s = 0.3
 window_s = 0.4
@@ -30,6 +32,7 @@ max_retries = 20
 steady.torque_nm = { range = 5.0, slope_per_s = 4.0 }
 steady.t_exh_c = { range = 4.0, slope_per_s = 3.0 }
 """
+)
 
 
 class SlowPlant(SyntheticPlant):
@@ -41,10 +44,21 @@ class SlowPlant(SyntheticPlant):
 def plan():
     import pandas as pd
 
-    return pd.DataFrame([{"point_id": i, "op_id": i // 4, "speed_rpm": 1500.0 + 500 * (i // 4),
-                          "torque_nm": 80.0, "soi_deg": -2.0 + 3.0 * (i % 4),
-                          "egr_pct": 8.0 * (i % 4), "stage": 0, "order": i}
-                         for i in range(8)])
+    return pd.DataFrame(
+        [
+            {
+                "point_id": i,
+                "op_id": i // 4,
+                "speed_rpm": 1500.0 + 500 * (i // 4),
+                "torque_nm": 80.0,
+                "soi_deg": -2.0 + 3.0 * (i % 4),
+                "egr_pct": 8.0 * (i % 4),
+                "stage": 0,
+                "order": i,
+            }
+            for i in range(8)
+        ]
+    )
 
 
 def main(path: str) -> None:
@@ -53,10 +67,12 @@ def main(path: str) -> None:
     store = Store.open(p) if p.exists() else Store.create(p, camp, plan(), campaign_text=TOML)
     with store:
         store.check_campaign(camp, plan())
-        with BenchSession(SlowPlant(seed=int(time.time() * 1e3) % 1000).connect,
-                          lockstep=True) as session:
-            summary = CampaignRunner(BenchSettings.from_campaign(camp), store, session,
-                                     progress=False).run()
+        with BenchSession(
+            SlowPlant(seed=int(time.time() * 1e3) % 1000).connect, lockstep=True
+        ) as session:
+            summary = CampaignRunner(
+                BenchSettings.from_campaign(camp), store, session, progress=False
+            ).run()
     print("complete" if summary["complete"] else "incomplete", flush=True)
 
 

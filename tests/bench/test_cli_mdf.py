@@ -37,15 +37,35 @@ persistence_s = 0.1
 def store_path(tmp_path_factory):
     text = SMALL_TOML.split("[bench]")[0] + FAST
     camp = loads(text)
-    plan = pd.DataFrame([
-        {"point_id": 0, "op_id": 0, "speed_rpm": 1500.0, "torque_nm": 80.0, "soi_deg": 2.0,
-         "egr_pct": 10.0, "stage": 0, "order": 0},
-        {"point_id": 1, "op_id": 1, "speed_rpm": 2000.0, "torque_nm": 120.0, "soi_deg": 0.0,
-         "egr_pct": 40.0, "stage": 0, "order": 1},
-    ])
+    plan = pd.DataFrame(
+        [
+            {
+                "point_id": 0,
+                "op_id": 0,
+                "speed_rpm": 1500.0,
+                "torque_nm": 80.0,
+                "soi_deg": 2.0,
+                "egr_pct": 10.0,
+                "stage": 0,
+                "order": 0,
+            },
+            {
+                "point_id": 1,
+                "op_id": 1,
+                "speed_rpm": 2000.0,
+                "torque_nm": 120.0,
+                "soi_deg": 0.0,
+                "egr_pct": 40.0,
+                "stage": 0,
+                "order": 1,
+            },
+        ]
+    )
     path = tmp_path_factory.mktemp("cli") / "c.db"
-    with Store.create(path, camp, plan, campaign_text=text) as st, \
-            BenchSession(SyntheticPlant(seed=9).connect, lockstep=True) as session:
+    with (
+        Store.create(path, camp, plan, campaign_text=text) as st,
+        BenchSession(SyntheticPlant(seed=9).connect, lockstep=True) as session,
+    ):
         CampaignRunner(BenchSettings.from_campaign(camp), st, session, progress=False).run()
     return path
 
@@ -65,8 +85,7 @@ def test_export_mdf_channels_units_and_values(store_path, tmp_path, capsys):
     from asammdf import MDF
 
     out = tmp_path / "traces.mf4"
-    assert main(["bench", "export-mdf", "--store", str(store_path), "-o", str(out),
-                 "--json"]) == 0
+    assert main(["bench", "export-mdf", "--store", str(store_path), "-o", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["points"] == 2 and out.is_file()
     with Store.open(store_path, readonly=True) as st:
@@ -98,8 +117,7 @@ def test_run_refuses_a_plan_not_matching_the_campaign(tmp_path, capsys):
     plan_path = tmp_path / "plan.csv"
     write_plan(plan, plan_path)
     plan = plan_path
-    rc = main(["bench", "run", str(camp), "--plan", str(plan), "--store",
-               str(tmp_path / "s.db")])
+    rc = main(["bench", "run", str(camp), "--plan", str(plan), "--store", str(tmp_path / "s.db")])
     err = capsys.readouterr().err
     assert rc == 2, err
     assert "soi_deg" in err and "25" in err

@@ -43,8 +43,7 @@ def _running(path: Path) -> bool:
         return False
     con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=1.0)
     try:
-        return con.execute("SELECT COUNT(*) FROM points WHERE status = 'running'"
-                           ).fetchone()[0] > 0
+        return con.execute("SELECT COUNT(*) FROM points WHERE status = 'running'").fetchone()[0] > 0
     except sqlite3.DatabaseError:
         return False
     finally:
@@ -59,8 +58,13 @@ def test_kill_and_resume(tmp_path):
     for _ in range(12):
         if kills >= 4:
             break
-        proc = subprocess.Popen([sys.executable, str(WORKER), str(store)], env=_env(),
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, str(WORKER), str(store)],
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         # wait until the runner is inside a point, then kill at a random moment after
         deadline = time.monotonic() + 30
         while proc.poll() is None and time.monotonic() < deadline and not _running(store):
@@ -72,8 +76,13 @@ def test_kill_and_resume(tmp_path):
         proc.communicate(timeout=30)
         progress.append(_done_count(store))
     assert kills >= 3, progress
-    final = subprocess.run([sys.executable, str(WORKER), str(store)], env=_env(),
-                           capture_output=True, text=True, timeout=120)
+    final = subprocess.run(
+        [sys.executable, str(WORKER), str(store)],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert final.returncode == 0, final.stderr[-2000:]
     assert "complete" in final.stdout
     # committed points survived every kill: the done count never went down
@@ -81,19 +90,23 @@ def test_kill_and_resume(tmp_path):
     con = sqlite3.connect(store)
     try:
         assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-        rows = con.execute("SELECT point_id, status, attempts, finished FROM points "
-                           "ORDER BY point_id").fetchall()
+        rows = con.execute(
+            "SELECT point_id, status, attempts, finished FROM points ORDER BY point_id"
+        ).fetchall()
         assert [r[1] for r in rows] == ["done"] * 8
         assert all(r[3] is not None for r in rows)
         # exactly one result set and one trace per point (no duplicate or partial rows)
-        per_point = dict(con.execute("SELECT point_id, COUNT(*) FROM results GROUP BY "
-                                     "point_id").fetchall())
+        per_point = dict(
+            con.execute("SELECT point_id, COUNT(*) FROM results GROUP BY point_id").fetchall()
+        )
         assert set(per_point) == set(range(8)) and len(set(per_point.values())) == 1
-        ev = dict(con.execute("SELECT point_id, COUNT(*) FROM evidence GROUP BY "
-                              "point_id").fetchall())
+        ev = dict(
+            con.execute("SELECT point_id, COUNT(*) FROM evidence GROUP BY point_id").fetchall()
+        )
         assert ev == dict.fromkeys(range(8), 1)
-        traces = con.execute("SELECT point_id, COUNT(DISTINCT channel), COUNT(*) FROM traces "
-                             "GROUP BY point_id").fetchall()
+        traces = con.execute(
+            "SELECT point_id, COUNT(DISTINCT channel), COUNT(*) FROM traces GROUP BY point_id"
+        ).fetchall()
         assert len(traces) == 8 and all(a == b for _, a, b in traces)
         # some point was interrupted and retried
         assert max(r[2] for r in rows) >= 2

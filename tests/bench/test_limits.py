@@ -26,8 +26,9 @@ def test_persistence_debounces_short_spikes():
 
 
 def test_trip_after_persistence_is_latched_and_logged():
-    mon = LimitMonitor([LimitSpec("t_exh_c", "soft", "high", 700.0, persistence_s=0.2,
-                                  hysteresis=10.0)])
+    mon = LimitMonitor(
+        [LimitSpec("t_exh_c", "soft", "high", 700.0, persistence_s=0.2, hysteresis=10.0)]
+    )
     times = [i * 0.01 for i in range(100)]
     vals = [720.0 if 10 <= i < 50 else 650.0 for i in range(100)]
     ev = _feed(mon, times, vals)
@@ -43,8 +44,9 @@ def test_trip_after_persistence_is_latched_and_logged():
 
 
 def test_hysteresis_blocks_reset_and_keeps_persistence_running():
-    mon = LimitMonitor([LimitSpec("pcp_bar", "hard", "high", 180.0, persistence_s=0.1,
-                                  hysteresis=5.0)])
+    mon = LimitMonitor(
+        [LimitSpec("pcp_bar", "hard", "high", 180.0, persistence_s=0.1, hysteresis=5.0)]
+    )
     # noisy around the level: 181, 177 alternate; 177 is not back inside by 5 bar
     times = [i * 0.01 for i in range(30)]
     vals = [181.0 if i % 2 else 177.0 for i in range(30)]
@@ -56,8 +58,12 @@ def test_hysteresis_blocks_reset_and_keeps_persistence_running():
 
 
 def test_low_side_and_ordering_of_worst():
-    mon = LimitMonitor([LimitSpec("lambda", "warn", "low", 1.3, 0.0),
-                        LimitSpec("lambda", "hard", "low", 1.05, 0.0)])
+    mon = LimitMonitor(
+        [
+            LimitSpec("lambda", "warn", "low", 1.3, 0.0),
+            LimitSpec("lambda", "hard", "low", 1.05, 0.0),
+        ]
+    )
     mon.update(0.0, {"lambda": 1.2})
     assert mon.worst() == "warn"
     mon.update(0.01, {"lambda": 1.0})
@@ -66,11 +72,16 @@ def test_low_side_and_ordering_of_worst():
 
 
 def test_specs_from_campaign_expands_levels():
-    lim = Limit(signal="t_exh_c", warn_high=650, soft_high=700, hard_high=750,
-                persistence_s=0.3, hysteresis=5)
+    lim = Limit(
+        signal="t_exh_c",
+        warn_high=650,
+        soft_high=700,
+        hard_high=750,
+        persistence_s=0.3,
+        hysteresis=5,
+    )
     specs = specs_from_campaign([lim])
-    assert [(s.level, s.threshold) for s in specs] == [("warn", 650), ("soft", 700),
-                                                       ("hard", 750)]
+    assert [(s.level, s.threshold) for s in specs] == [("warn", 650), ("soft", 700), ("hard", 750)]
     assert all(s.persistence_s == 0.3 and s.hysteresis == 5 for s in specs)
 
 
@@ -90,8 +101,9 @@ def test_approach_search_reaches_feasible_target():
 
 def test_approach_search_steps_back_with_smaller_steps_and_finds_boundary():
     # true limit at a = 7.3: everything above violates
-    s = ApproachSearch({"a": 0.0, "b": 0.0}, {"a": 10.0, "b": -10.0}, first_step=0.5,
-                       max_attempts=4)
+    s = ApproachSearch(
+        {"a": 0.0, "b": 0.0}, {"a": 10.0, "b": -10.0}, first_step=0.5, max_attempts=4
+    )
     visited = []
     while not s.exhausted and not s.at_target:
         setting = s.next_setting()

@@ -20,7 +20,9 @@ from plant.transport_udp import UdpServerTransport
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(120)]
 
-TOML = SMALL_TOML.split("[bench]")[0] + """
+TOML = (
+    SMALL_TOML.split("[bench]")[0]
+    + """
 [bench]
 settle_s = 0.5
 window_s = 0.6
@@ -30,15 +32,27 @@ dwell_s = 0.3
 steady.torque_nm = { range = 5.0, slope_per_s = 4.0 }
 steady.t_exh_c = { range = 4.0, slope_per_s = 3.0 }
 """
+)
 
 CONFIG = dict(clock="fast", stream_hz=50.0, watchdog_s=0.5, max_speedup=10.0)
 
 
 def _plan(n):
-    return pd.DataFrame([{"point_id": i, "op_id": i // 3, "speed_rpm": 1500.0 + 500 * (i // 3),
-                          "torque_nm": 80.0, "soi_deg": -2.0 + 2.0 * (i % 3),
-                          "egr_pct": 5.0 * (i % 3), "stage": 0, "order": i}
-                         for i in range(n)])
+    return pd.DataFrame(
+        [
+            {
+                "point_id": i,
+                "op_id": i // 3,
+                "speed_rpm": 1500.0 + 500 * (i // 3),
+                "torque_nm": 80.0,
+                "soi_deg": -2.0 + 2.0 * (i % 3),
+                "egr_pct": 5.0 * (i % 3),
+                "stage": 0,
+                "order": i,
+            }
+            for i in range(n)
+        ]
+    )
 
 
 def _server(plant, port=0):
@@ -55,10 +69,12 @@ def test_campaign_over_udp_stream(tmp_path, no_thread_leak):
         camp = loads(TOML)
         addr = st.address
         with Store.create(tmp_path / "u.db", camp, _plan(3), campaign_text=TOML) as store:
-            with BenchSession(lambda: PlantClient.connect(addr, auto_heartbeat=False),
-                              stale_s=1.0) as session:
-                summary = CampaignRunner(BenchSettings.from_campaign(camp), store,
-                                         session, progress=False).run()
+            with BenchSession(
+                lambda: PlantClient.connect(addr, auto_heartbeat=False), stale_s=1.0
+            ) as session:
+                summary = CampaignRunner(
+                    BenchSettings.from_campaign(camp), store, session, progress=False
+                ).run()
             m = store.measurements()
             assert list(m["status"]) == ["done"] * 3
             assert (abs(m["torque_nm_meas"] - 80.0) < 1.5).all()
@@ -104,11 +120,13 @@ def test_link_loss_mid_point_retried_after_reconnect(tmp_path, no_thread_leak):
             t = threading.Thread(target=blip, name="blip")
             t.start()
             try:
-                with BenchSession(lambda: PlantClient.connect(addr, auto_heartbeat=False,
-                                                              timeout_s=0.3),
-                                  stale_s=0.5) as session:
-                    summary = CampaignRunner(BenchSettings.from_campaign(camp), store,
-                                             session, progress=False).run()
+                with BenchSession(
+                    lambda: PlantClient.connect(addr, auto_heartbeat=False, timeout_s=0.3),
+                    stale_s=0.5,
+                ) as session:
+                    summary = CampaignRunner(
+                        BenchSettings.from_campaign(camp), store, session, progress=False
+                    ).run()
             finally:
                 t.join()
             m = store.measurements().set_index("point_id")
@@ -165,6 +183,9 @@ def test_sender_merges_pending_setpoints_latest_wins(no_thread_leak):
         client.gate.set()
         s.flush()
     assert client.sets[0] == {"torque_demand_nm": 10.0}
-    assert client.sets[1] == {"torque_demand_nm": 30.0, "clear_overrides": True,
-                              "overrides": {"egr_pct": 5.0}}
+    assert client.sets[1] == {
+        "torque_demand_nm": 30.0,
+        "clear_overrides": True,
+        "overrides": {"egr_pct": 5.0},
+    }
     assert s.coalesced == 2

@@ -79,9 +79,21 @@ POINTS = [(4.0, 30.0), (-2.0, 45.0), (10.0, 25.0), (6.0, 30.0)]
 
 
 def _plan():
-    return pd.DataFrame([{"point_id": i, "op_id": 0, "speed_rpm": 2000.0, "torque_nm": 180.0,
-                          "soi_deg": soi, "vgt_pct": vgt, "stage": 0, "order": i}
-                         for i, (soi, vgt) in enumerate(POINTS)])
+    return pd.DataFrame(
+        [
+            {
+                "point_id": i,
+                "op_id": 0,
+                "speed_rpm": 2000.0,
+                "torque_nm": 180.0,
+                "soi_deg": soi,
+                "vgt_pct": vgt,
+                "stage": 0,
+                "order": i,
+            }
+            for i, (soi, vgt) in enumerate(POINTS)
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -90,11 +102,12 @@ def limit_run(tmp_path_factory):
     path = tmp_path_factory.mktemp("limits") / "l.db"
     p = Plant("pc-2.0", seed=5)
     store = Store.create(path, camp, _plan(), campaign_text=LIMITS_TOML)
-    with BenchSession(lambda: PlantClient.connect("inproc://lockstep", plant=p,
-                                                  auto_heartbeat=False),
-                      lockstep=True, steps_per_sample=50) as session:
-        CampaignRunner(BenchSettings.from_campaign(camp), store, session,
-                       progress=False).run()
+    with BenchSession(
+        lambda: PlantClient.connect("inproc://lockstep", plant=p, auto_heartbeat=False),
+        lockstep=True,
+        steps_per_sample=50,
+    ) as session:
+        CampaignRunner(BenchSettings.from_campaign(camp), store, session, progress=False).run()
     yield store
     store.close()
 
@@ -108,8 +121,12 @@ def test_feasible_points_measured_near_truth(limit_run):
     for pid in (0, 3):
         assert m.loc[pid, "status"] == "done"
         assert abs(m.loc[pid, "torque_nm_meas"] - 180.0) <= 2.0
-        y = _truth(soi_deg=m.loc[pid, "soi_deg"], vgt_pct=m.loc[pid, "vgt_pct"],
-                   rail_bar=m.loc[pid, "rail_bar"], egr_pct=m.loc[pid, "egr_pct"])
+        y = _truth(
+            soi_deg=m.loc[pid, "soi_deg"],
+            vgt_pct=m.loc[pid, "vgt_pct"],
+            rail_bar=m.loc[pid, "rail_bar"],
+            egr_pct=m.loc[pid, "egr_pct"],
+        )
         assert m.loc[pid, "pcp_bar"] == pytest.approx(y["pcp_bar"], rel=0.03)
         assert m.loc[pid, "t_exh_c"] == pytest.approx(y["t_exh_c"], abs=15.0)
 
@@ -123,8 +140,12 @@ def test_soft_limit_steps_back_and_boundary_is_inside(limit_run):
     assert (trips["value"] > 700.0).all()
     b = {f: m.loc[1, f"boundary_{f}"] for f in ("soi_deg", "vgt_pct")}
     assert 30.0 <= b["vgt_pct"] < 45.0  # moved toward the target, stopped short of it
-    y = _truth(soi_deg=b["soi_deg"], vgt_pct=b["vgt_pct"], rail_bar=m.loc[0, "rail_bar"],
-               egr_pct=m.loc[0, "egr_pct"])
+    y = _truth(
+        soi_deg=b["soi_deg"],
+        vgt_pct=b["vgt_pct"],
+        rail_bar=m.loc[0, "rail_bar"],
+        egr_pct=m.loc[0, "egr_pct"],
+    )
     assert y["t_exh_c"] < 700.0 + 15.0
 
 
@@ -200,8 +221,10 @@ def test_cli_run_embedded_resume_and_status(tmp_path, capsys):
     camp = tmp_path / "small.toml"
     camp.write_text(SMALL)
     store = tmp_path / "small.db"
-    assert main(["bench", "run", str(camp), "--store", str(store), "--limit-points", "2",
-                 "--json"]) == 0
+    assert (
+        main(["bench", "run", str(camp), "--store", str(store), "--limit-points", "2", "--json"])
+        == 0
+    )
     cap = capsys.readouterr()
     first = json.loads(cap.out)
     assert "pt/s" not in cap.err and "%|" not in cap.err  # no progress bar when not a TTY
@@ -223,16 +246,16 @@ def test_sigkill_of_the_cli_leaves_no_server_and_resumes(tmp_path):
     camp.write_text(SMALL)
     store = tmp_path / "k.db"
     cmd = [sys.executable, "-m", "calibrate", "bench", "run", str(camp), "--store", str(store)]
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     deadline = time.monotonic() + 60
     done = 0
     while time.monotonic() < deadline and proc.poll() is None:
         if store.exists():
             con = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
             try:
-                done = con.execute("SELECT COUNT(*) FROM points WHERE status='done'"
-                                   ).fetchone()[0]
+                done = con.execute("SELECT COUNT(*) FROM points WHERE status='done'").fetchone()[0]
             except sqlite3.DatabaseError:
                 done = 0
             finally:
@@ -248,11 +271,16 @@ def test_sigkill_of_the_cli_leaves_no_server_and_resumes(tmp_path):
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and any(Path(f"/proc/{c}").exists() for c in children):
         time.sleep(0.1)
-    alive = [c for c in children if Path(f"/proc/{c}").exists()
-             and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()]
+    alive = [
+        c
+        for c in children
+        if Path(f"/proc/{c}").exists()
+        and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()
+    ]
     assert not alive
-    final = subprocess.run([*cmd, "--json"], env=_env(), capture_output=True, text=True,
-                           timeout=120)
+    final = subprocess.run(
+        [*cmd, "--json"], env=_env(), capture_output=True, text=True, timeout=120
+    )
     assert final.returncode == 0, final.stderr[-2000:]
     summary = json.loads(final.stdout)
     assert summary["complete"] and summary["counts"]["done"] == 6
@@ -273,11 +301,22 @@ def test_campaign_over_can_udp_multicast(tmp_path, capsys):
     camp.write_text(SMALL)
     rng = random.Random(os.getpid())
     group = f"ff11::{rng.randrange(1, 0xFFFF):x}:{rng.randrange(1, 0xFFFF):x}"
-    with EmbeddedPlant(max_speedup=10, stream_hz=10, watchdog_ms=5000,
-                       can=f"udp_multicast/{group}") as emb:
+    with EmbeddedPlant(
+        max_speedup=10, stream_hz=10, watchdog_ms=5000, can=f"udp_multicast/{group}"
+    ) as emb:
         assert emb.can_address == f"can://udp_multicast/{group}"
-        rc = main(["bench", "run", str(camp), "--store", str(tmp_path / "can.db"),
-                   "--plant", emb.can_address, "--json"])
+        rc = main(
+            [
+                "bench",
+                "run",
+                str(camp),
+                "--store",
+                str(tmp_path / "can.db"),
+                "--plant",
+                emb.can_address,
+                "--json",
+            ]
+        )
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["complete"] and out["plant"].startswith("can://")
     assert out["counts"]["done"] == 6
@@ -298,9 +337,21 @@ def test_lost_link_mid_point_on_the_real_plant(tmp_path, no_thread_leak):
     from bench.embedded import EmbeddedPlant
 
     camp = loads(SMALL.replace('address = "embedded"', 'address = "udp://127.0.0.1:1"'))
-    plan = pd.DataFrame([{"point_id": i, "op_id": 0, "speed_rpm": 1500.0, "torque_nm": 60.0,
-                          "soi_deg": 1.0 + 2.0 * i, "egr_pct": 5.0 * i, "stage": 0,
-                          "order": i} for i in range(3)])
+    plan = pd.DataFrame(
+        [
+            {
+                "point_id": i,
+                "op_id": 0,
+                "speed_rpm": 1500.0,
+                "torque_nm": 60.0,
+                "soi_deg": 1.0 + 2.0 * i,
+                "egr_pct": 5.0 * i,
+                "stage": 0,
+                "order": i,
+            }
+            for i in range(3)
+        ]
+    )
     with EmbeddedPlant(max_speedup=20, stream_hz=20, watchdog_ms=2000) as emb:
         proxy = UdpProxy(int(emb.address.rsplit(":", 1)[1])).start()
         try:
@@ -317,11 +368,16 @@ def test_lost_link_mid_point_on_the_real_plant(tmp_path, no_thread_leak):
                 return n
 
             store.mark_running = mark
-            with store, BenchSession(lambda: PlantClient.connect(proxy.address, timeout_s=1.0,
-                                                                 auto_heartbeat=False),
-                                     stale_s=0.5) as session:
-                summary = CampaignRunner(BenchSettings.from_campaign(camp), store, session,
-                                         progress=False).run()
+            with (
+                store,
+                BenchSession(
+                    lambda: PlantClient.connect(proxy.address, timeout_s=1.0, auto_heartbeat=False),
+                    stale_s=0.5,
+                ) as session,
+            ):
+                summary = CampaignRunner(
+                    BenchSettings.from_campaign(camp), store, session, progress=False
+                ).run()
                 status = session.status()
                 m = store.measurements().set_index("point_id")
                 assert list(m["status"]) == ["done"] * 3

@@ -37,8 +37,18 @@ def _campaign(extra: str = ""):
 def _plan(rows):
     recs = []
     for i, (op, n, tq, soi, egr) in enumerate(rows):
-        recs.append({"point_id": i, "op_id": op, "speed_rpm": n, "torque_nm": tq,
-                     "soi_deg": soi, "egr_pct": egr, "stage": 0, "order": i})
+        recs.append(
+            {
+                "point_id": i,
+                "op_id": op,
+                "speed_rpm": n,
+                "torque_nm": tq,
+                "soi_deg": soi,
+                "egr_pct": egr,
+                "stage": 0,
+                "order": i,
+            }
+        )
     return pd.DataFrame(recs)
 
 
@@ -52,8 +62,7 @@ def _run(tmp_path, campaign, text, plan, plant, **kw):
 
 def test_feasible_points_are_measured_with_torque_held(tmp_path, no_thread_leak):
     camp, text = _campaign()
-    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0),
-                  (1, 2000, 120, 4.0, 20.0)])
+    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0), (1, 2000, 120, 4.0, 20.0)])
     plant = SyntheticPlant(seed=1)
     store, summary = _run(tmp_path, camp, text, plan, plant)
     with store:
@@ -120,13 +129,15 @@ hysteresis = 5.0
 
 def test_hard_limit_aborts_point_and_is_not_exceeded_beyond_persistence(tmp_path):
     # pcp = 60 + 0.4*torque + 6*soi: soi 10 at 120 Nm -> 168 bar > hard 150
-    camp, text = _campaign("""
+    camp, text = _campaign(
+        """
 [[limits]]
 signal = "pcp_bar"
 soft_high = 165.0
 hard_high = 150.0
 persistence_s = 0.05
-""".replace("soft_high = 165.0\n", ""))
+""".replace("soft_high = 165.0\n", "")
+    )
     plan = _plan([(1, 2000, 120, 10.0, 10.0), (1, 2000, 120, 2.0, 10.0)])
     plant = SyntheticPlant(seed=3, noise=0.05)
     store, _ = _run(tmp_path, camp, text, plan, plant)
@@ -180,8 +191,7 @@ def test_link_loss_mid_point_is_retried_after_reconnect(tmp_path, no_thread_leak
 
 def test_resume_runs_only_what_is_left(tmp_path):
     camp, text = _campaign()
-    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0),
-                  (1, 2000, 120, 4.0, 20.0)])
+    plan = _plan([(0, 1500, 80, 0.0, 10.0), (0, 1500, 80, 8.0, 30.0), (1, 2000, 120, 4.0, 20.0)])
     plant = SyntheticPlant(seed=6)
     store, s1 = _run(tmp_path, camp, text, plan, plant, limit_points=2)
     store.close()
@@ -211,5 +221,6 @@ def test_fuel_hold_keeps_fuel_fixed_and_torque_becomes_a_response(tmp_path):
         assert m.loc[0, "fuel_mg"] == pytest.approx(0.25 * 80.0, rel=0.03)
         # ... so torque follows the efficiency of the setting
         assert m.loc[0, "torque_nm_meas"] == pytest.approx(80.0, abs=2.0)
-        assert m.loc[1, "torque_nm_meas"] == pytest.approx(0.856 * m.loc[0, "torque_nm_meas"],
-                                                           rel=0.03)
+        assert m.loc[1, "torque_nm_meas"] == pytest.approx(
+            0.856 * m.loc[0, "torque_nm_meas"], rel=0.03
+        )

@@ -22,13 +22,26 @@ def _make(tmp_path, campaign):
 def _done(pid, soi=1.0):
     t = np.arange(0, 1, 0.1)
     return PointRecord(
-        point_id=pid, status="done", applied={"soi_deg": soi, "egr_pct": 5.0},
+        point_id=pid,
+        status="done",
+        applied={"soi_deg": soi, "egr_pct": 5.0},
         means={"nox_g_h": 10.0 + pid, "speed_rpm": 1500.5, "soi_deg": soi},
         spreads={"nox_g_h": 0.5, "speed_rpm": 2.0, "soi_deg": 0.0},
         evidence={"window": {"t_exh_c": {"range": 1.0}}},
-        events=[{"time_s": 1.5, "signal": "t_exh_c", "level": "warn", "side": "high",
-                 "value": 655.0, "threshold": 650.0}],
-        trace={"time_s": 100.0 + t, "nox_g_h": 10 + t}, sim_start_s=100.0, sim_end_s=101.0)
+        events=[
+            {
+                "time_s": 1.5,
+                "signal": "t_exh_c",
+                "level": "warn",
+                "side": "high",
+                "value": 655.0,
+                "threshold": 650.0,
+            }
+        ],
+        trace={"time_s": 100.0 + t, "nox_g_h": 10 + t},
+        sim_start_s=100.0,
+        sim_end_s=101.0,
+    )
 
 
 def test_create_wal_and_metadata(tmp_path, small_campaign):
@@ -44,8 +57,16 @@ def test_create_wal_and_metadata(tmp_path, small_campaign):
         ops = st.operating_points()
         assert list(ops["speed_rpm"]) == [1500.0, 2000.0]
         m = st.measurements()
-        assert list(m.columns[:8]) == ["point_id", "op_id", "status", "attempts", "speed_rpm",
-                                       "torque_nm", "soi_deg", "egr_pct"]
+        assert list(m.columns[:8]) == [
+            "point_id",
+            "op_id",
+            "status",
+            "attempts",
+            "speed_rpm",
+            "torque_nm",
+            "soi_deg",
+            "egr_pct",
+        ]
         assert (m["status"] == "pending").all()
 
 
@@ -79,10 +100,15 @@ def test_commit_point_and_measurements_frame(tmp_path, small_campaign):
 def test_infeasible_boundary_columns(tmp_path, small_campaign):
     with _make(tmp_path, small_campaign) as st:
         st.mark_running(2)
-        st.commit_point(PointRecord(point_id=2, status="infeasible",
-                                    applied={"soi_deg": 3.0, "egr_pct": 12.0},
-                                    boundary={"soi_deg": 3.0, "egr_pct": 12.0},
-                                    reason="soft limit t_exh_c:soft_high"))
+        st.commit_point(
+            PointRecord(
+                point_id=2,
+                status="infeasible",
+                applied={"soi_deg": 3.0, "egr_pct": 12.0},
+                boundary={"soi_deg": 3.0, "egr_pct": 12.0},
+                reason="soft limit t_exh_c:soft_high",
+            )
+        )
         m = st.measurements().set_index("point_id")
         assert m.loc[2, "status"] == "infeasible"
         assert m.loc[2, "boundary_soi_deg"] == 3.0 and m.loc[2, "boundary_egr_pct"] == 12.0

@@ -46,21 +46,28 @@ def small_campaign() -> Path:
     return example_path("small")
 
 
-def run_cli(args: list[str], *, cwd: Path | None = None, timeout: float = RUN_TIMEOUT_S
-            ) -> subprocess.CompletedProcess[str]:
+def run_cli(
+    args: list[str], *, cwd: Path | None = None, timeout: float = RUN_TIMEOUT_S
+) -> subprocess.CompletedProcess[str]:
     """Run ``python -m calibrate ARGS`` in a subprocess (text output, bounded in time)."""
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
-    return subprocess.run([sys.executable, "-m", "calibrate", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "calibrate", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
 
 
 def run_json(args: list[str], *, cwd: Path | None = None) -> dict[str, Any]:
     """Run a ``calibrate`` command with ``--json``; fail the test unless it exits 0."""
     proc = run_cli([*args, "--json"], cwd=cwd)
     if proc.returncode != 0:
-        pytest.fail(f"calibrate {' '.join(args)} exited {proc.returncode}:\n"
-                    f"{proc.stderr[-4000:]}")
+        pytest.fail(f"calibrate {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}")
     lines = proc.stdout.strip().splitlines()
     if not lines:
         pytest.fail(f"calibrate {' '.join(args)} printed no JSON; stderr:\n{proc.stderr[-2000:]}")

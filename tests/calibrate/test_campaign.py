@@ -42,8 +42,10 @@ def test_hash_changes_with_text() -> None:
         ("[factors.rail_bar]\nlow = 900\nhigh = 500\n", "factors.rail_bar"),
         ("[factors.rail_bar]\nlow = 500\nhigh = 900\nstep = 300\n", "does not divide"),
         ("[factors.bogus_x]\nlow = 0\nhigh = 1\n", "bogus_x"),
-        ("[[constraints]]\ncoefficients = {vgt_pct = 1.0}\nupper = 90\n",
-         "unknown factor 'vgt_pct'"),
+        (
+            "[[constraints]]\ncoefficients = {vgt_pct = 1.0}\nupper = 90\n",
+            "unknown factor 'vgt_pct'",
+        ),
         ("[[constraints]]\ncoefficients = {egr_pct = 1.0}\n", "upper"),
         ("[plant]\naddress = 'tcp://x'\n", "plant.address"),
         ("[plant]\nclock = 'slow'\n", "plant.clock"),

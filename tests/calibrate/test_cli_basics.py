@@ -18,7 +18,11 @@ def test_help_lists_plant_group(capsys) -> None:
 
 
 def test_unknown_subcommand_exits_2() -> None:
-    proc = subprocess.run([sys.executable, "-m", "calibrate", "no-such-command"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "calibrate", "no-such-command"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert "invalid choice" in proc.stderr

@@ -20,31 +20,45 @@ HASH = "ab" * 32
 def _cal(with_boolean: bool = False) -> CalibrationData:
     cal = CalibrationData(functions={"InjTiming": ("1.0", "Injection timing")})
     speeds, loads = np.array([1000.0, 2000.0, 3000.0]), np.array([50.0, 150.0])
-    cal.add(CalibrationData.map_label("SOI_Main_KF", Axis(speeds, "rpm", "speed_rpm"),
-                                      Axis(loads, "Nm", "torque_nm"),
-                                      [[2.0, 3.5, 5.0], [1.0, 2.5, 4.0]], unit="degCA",
-                                      function="InjTiming"))
+    cal.add(
+        CalibrationData.map_label(
+            "SOI_Main_KF",
+            Axis(speeds, "rpm", "speed_rpm"),
+            Axis(loads, "Nm", "torque_nm"),
+            [[2.0, 3.5, 5.0], [1.0, 2.5, 4.0]],
+            unit="degCA",
+            function="InjTiming",
+        )
+    )
     cal.add(CalibrationData.value_label("EGR_Enable", 1.0, "-"))
     if with_boolean:
         cal.add(CalibrationData.boolean_label("DPF_Active", True))
     return cal
 
 
-def _result(tmp_path: Path, *, campaign: str = "demo", campaign_hash: str = HASH,
-            cal: CalibrationData | None = None, name: str = "result") -> Path:
+def _result(
+    tmp_path: Path,
+    *,
+    campaign: str = "demo",
+    campaign_hash: str = HASH,
+    cal: CalibrationData | None = None,
+    name: str = "result",
+) -> Path:
     d = tmp_path / name
     d.mkdir()
     dump_file(cal if cal is not None else _cal(), d / "calibration.json")
-    (d / "result.json").write_text(json.dumps({"campaign": campaign,
-                                               "campaign_hash": campaign_hash,
-                                               "model_hash": "cd" * 32}))
+    (d / "result.json").write_text(
+        json.dumps({"campaign": campaign, "campaign_hash": campaign_hash, "model_hash": "cd" * 32})
+    )
     return d
 
 
-@pytest.mark.parametrize(("fmt", "suffix"), [("dcm", ".dcm"), ("cdfx", ".cdfx"),
-                                             ("csv", ".csv"), ("json", ".json")])
-def test_export_each_format_round_trips(tmp_path: Path, capsys: pytest.CaptureFixture,
-                                        fmt: str, suffix: str) -> None:
+@pytest.mark.parametrize(
+    ("fmt", "suffix"), [("dcm", ".dcm"), ("cdfx", ".cdfx"), ("csv", ".csv"), ("json", ".json")]
+)
+def test_export_each_format_round_trips(
+    tmp_path: Path, capsys: pytest.CaptureFixture, fmt: str, suffix: str
+) -> None:
     res = _result(tmp_path)
     out = tmp_path / f"cal{suffix}"
     assert main(["export", str(res), "--format", fmt, "-o", str(out)]) == 0
@@ -59,8 +73,9 @@ def test_export_each_format_round_trips(tmp_path: Path, capsys: pytest.CaptureFi
     assert back.provenance["tool"].startswith("hil-calibrate ")
 
 
-def test_export_json_payload_and_format_from_suffix(tmp_path: Path,
-                                                    capsys: pytest.CaptureFixture) -> None:
+def test_export_json_payload_and_format_from_suffix(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     res = _result(tmp_path)
     out = tmp_path / "cal.cdfx"
     assert main(["export", str(res), "-o", str(out), "--json"]) == 0
@@ -109,15 +124,17 @@ def test_result_of_another_campaign(tmp_path: Path, capsys: pytest.CaptureFixtur
     from calibrate.campaign import load_file as load_campaign
 
     camp = load_campaign(example_path())
-    good = _result(tmp_path, campaign=camp.campaign.name, campaign_hash=camp.source_hash,
-                   name="good")
+    good = _result(
+        tmp_path, campaign=camp.campaign.name, campaign_hash=camp.source_hash, name="good"
+    )
     out = tmp_path / "a.dcm"
     assert main(["export", str(good), "--campaign", str(example_path()), "-o", str(out)]) == 0
     capsys.readouterr()
-    other = _result(tmp_path, campaign=camp.campaign.name, campaign_hash="00" * 32,
-                    name="other")
-    err = _fails(["export", str(other), "--campaign", str(example_path()), "-o",
-                  str(tmp_path / "b.dcm")], capsys)
+    other = _result(tmp_path, campaign=camp.campaign.name, campaign_hash="00" * 32, name="other")
+    err = _fails(
+        ["export", str(other), "--campaign", str(example_path()), "-o", str(tmp_path / "b.dcm")],
+        capsys,
+    )
     assert "belongs to another campaign" in err and "campaign_hash" in err
     assert not (tmp_path / "b.dcm").exists()
 
@@ -142,24 +159,36 @@ def test_format_that_cannot_carry_a_kind(tmp_path: Path, capsys: pytest.CaptureF
 
 def test_malformed_calibration_json(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     res = _result(tmp_path)
-    (res / "calibration.json").write_text('{"format": "hil-calibrate/caldata", "version": 1,'
-                                          ' "labels": [{"name": "A", "kind": "map", '
-                                          '"value": 1}]}')
+    (res / "calibration.json").write_text(
+        '{"format": "hil-calibrate/caldata", "version": 1,'
+        ' "labels": [{"name": "A", "kind": "map", '
+        '"value": 1}]}'
+    )
     err = _fails(["export", str(res), "-o", str(tmp_path / "a.dcm")], capsys)
     assert "calibration.json" in err and "$.labels[0](A)" in err
 
 
 def test_format_suffix_mismatch(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     res = _result(tmp_path)
-    err = _fails(["export", str(res), "--format", "dcm", "-o", str(tmp_path / "a.cdfx")],
-                 capsys)
+    err = _fails(["export", str(res), "--format", "dcm", "-o", str(tmp_path / "a.cdfx")], capsys)
     assert "--format dcm" in err
 
 
 def test_exit_code_through_console_entry(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "calibrate", "export", str(tmp_path / "x"),
-                           "-o", str(tmp_path / "a.dcm")], capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "calibrate",
+            "export",
+            str(tmp_path / "x"),
+            "-o",
+            str(tmp_path / "a.dcm"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "does not exist" in proc.stderr
 
@@ -178,8 +207,10 @@ def test_truncated_cdfx_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> 
 
 def test_dcm_map_value_count_mismatch(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     src = tmp_path / "bad.dcm"
-    src.write_text("KONSERVIERUNG_FORMAT 2.0\n\nKENNFELD M 3 2\n  ST/X 1 2 3\n  ST/Y 10\n"
-                   "  WERT 1 2 3\n  ST/Y 20\n  WERT 4 5\nEND\n")
+    src.write_text(
+        "KONSERVIERUNG_FORMAT 2.0\n\nKENNFELD M 3 2\n  ST/X 1 2 3\n  ST/Y 10\n"
+        "  WERT 1 2 3\n  ST/Y 20\n  WERT 4 5\nEND\n"
+    )
     err = _fails(["export", str(src), "-o", str(tmp_path / "out.cdfx")], capsys)
     assert "bad.dcm, line 7" in err and "has 2 values, header says nx = 3" in err
 

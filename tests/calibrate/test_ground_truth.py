@@ -60,23 +60,27 @@ def reference():
     w = truth.ops["weight"].to_numpy()
     limits = {k: (None, v) for k, v in LIMITS.items()}
     common = dict(limits=limits, levels=6, linear=linear)
-    fuel_only = dense_cycle_search(truth, w, lo, hi, objective="fuel_kg_h", refine=1,
-                                   report=["nox_g_h"], **common)
+    fuel_only = dense_cycle_search(
+        truth, w, lo, hi, objective="fuel_kg_h", refine=1, report=["nox_g_h"], **common
+    )
     nox_hi = sum(wi * r["nox_g_h"] for wi, r in zip(w, fuel_only.responses, strict=True))
     nox_min = dense_cycle_search(truth, w, lo, hi, objective="nox_g_h", refine=1, **common)
     budget = nox_min.objective + BUDGET_FRACTION * (nox_hi - nox_min.objective)
-    dense = dense_cycle_search(truth, w, lo, hi, objective="fuel_kg_h", refine=2,
-                               budget=("nox_g_h", budget), **common)
+    dense = dense_cycle_search(
+        truth, w, lo, hi, objective="fuel_kg_h", refine=2, budget=("nox_g_h", budget), **common
+    )
     data = dict(data)
-    data["responses"] = {"signals": RESPONSES,
-                         "transform": {"nox_g_h": "log", "soot_g_h": "log"}}
+    data["responses"] = {"signals": RESPONSES, "transform": {"nox_g_h": "log", "soot_g_h": "log"}}
     data["model"] = {"type": "gp", "scope": "local"}
-    data["optimisation"] = {"objective": "fuel_kg_h",
-                            "constraints": {k: {"max": v} for k, v in LIMITS.items()},
-                            "budget": {"nox_g_h": budget}, "starts": 4, "smoothness": 0.0}
+    data["optimisation"] = {
+        "objective": "fuel_kg_h",
+        "constraints": {k: {"max": v} for k, v in LIMITS.items()},
+        "budget": {"nox_g_h": budget},
+        "starts": 4,
+        "smoothness": 0.0,
+    }
     campaign = cmp.Campaign.model_validate(data)
-    return {"campaign": campaign, "truth": truth, "dense": dense, "budget": budget,
-            "weights": w}
+    return {"campaign": campaign, "truth": truth, "dense": dense, "budget": budget, "weights": w}
 
 
 def test_dense_reference_is_feasible_and_binding(reference):
@@ -94,12 +98,17 @@ def test_toolkit_cycle_optimum_within_1pct_of_dense_search(reference, record_pro
     plan = plan_from_campaign(camp)
     measured = truth.measure(plan.points)
     assert (measured["status"] == "done").sum() >= 0.9 * len(measured)
-    opt, data, history = optimise_with_validation(measured, camp, truth.measure,
-                                                  rounds=VALIDATION_ROUNDS, maps=False,
-                                                  operating_points=truth.ops)
+    opt, data, history = optimise_with_validation(
+        measured,
+        camp,
+        truth.measure,
+        rounds=VALIDATION_ROUNDS,
+        maps=False,
+        operating_points=truth.ops,
+    )
     factors = truth.factors
     settings = opt.settings[factors].to_numpy()
-    true = [truth(i, settings[i:i + 1]) for i in range(len(w))]
+    true = [truth(i, settings[i : i + 1]) for i in range(len(w))]
     fuel = float(sum(wi * t["fuel_kg_h"][0] for wi, t in zip(w, true, strict=True)))
     nox = float(sum(wi * t["nox_g_h"][0] for wi, t in zip(w, true, strict=True)))
     gap = 100.0 * (fuel / dense.objective - 1.0)
@@ -120,5 +129,7 @@ def test_toolkit_cycle_optimum_within_1pct_of_dense_search(reference, record_pro
             assert t[k][0] <= v, f"op {i}: {k} = {t[k][0]:.4g} > {v}"
     assert nox <= budget, f"weighted NOx {nox:.4g} exceeds the budget {budget:.4g}"
     # and within 1 % of the dense search's weighted fuel
-    assert gap <= 1.0, f"toolkit weighted fuel {fuel:.5g} is {gap:.2f} % above the dense " \
-                       f"optimum {dense.objective:.5g}"
+    assert gap <= 1.0, (
+        f"toolkit weighted fuel {fuel:.5g} is {gap:.2f} % above the dense "
+        f"optimum {dense.objective:.5g}"
+    )

@@ -34,8 +34,9 @@ def test_plane_is_reproduced(ops):
 
 
 def test_interpolation_matches_bilinear_lookup():
-    B = interpolation_matrix(np.array(X_BP), np.array(Y_BP), np.array([1250.0, 5000.0]),
-                             np.array([50.0, -10.0]))
+    B = interpolation_matrix(
+        np.array(X_BP), np.array(Y_BP), np.array([1250.0, 5000.0]), np.array([50.0, -10.0])
+    )
     z = np.arange(16.0)
     # (1250, 50): halfway between columns 0,1 and rows 0,1
     assert B[0] @ z == pytest.approx(np.mean([0, 1, 4, 5]))
@@ -46,8 +47,17 @@ def test_interpolation_matches_bilinear_lookup():
 
 def test_bounds_honoured_and_clamping_reported(ops):
     sp, tq = ops
-    m = fill_map(sp, tq, plane(sp, tq), X_BP, Y_BP, bounds=(0, 6), smoothing=1e-3,
-                 factor="soi_deg", label="SOI_Main_KF")
+    m = fill_map(
+        sp,
+        tq,
+        plane(sp, tq),
+        X_BP,
+        Y_BP,
+        bounds=(0, 6),
+        smoothing=1e-3,
+        factor="soi_deg",
+        label="SOI_Main_KF",
+    )
     assert m.values.max() <= 6.0 + 1e-12 and m.values.min() >= 0
     assert m.clamped, "cells beyond the bound must be reported"
     for c in m.clamped:
@@ -100,10 +110,12 @@ def test_bad_breakpoints_refused(ops):
 
 def test_fill_maps_to_calibration_data(ops):
     sp, tq = ops
-    frame = pd.DataFrame({"speed_rpm": sp, "torque_nm": tq, "soi_deg": plane(sp, tq),
-                          "egr_pct": 40 - 0.005 * sp})
-    fills = fill_maps(frame, {"soi_deg": (-2, 10), "egr_pct": (0, 60)}, speed_bp=X_BP,
-                      torque_bp=Y_BP)
+    frame = pd.DataFrame(
+        {"speed_rpm": sp, "torque_nm": tq, "soi_deg": plane(sp, tq), "egr_pct": 40 - 0.005 * sp}
+    )
+    fills = fill_maps(
+        frame, {"soi_deg": (-2, 10), "egr_pct": (0, 60)}, speed_bp=X_BP, torque_bp=Y_BP
+    )
     cal = to_calibration(fills, provenance={"campaign": "test"})
     soi = cal["SOI_Main_KF"]
     assert soi.unit == "degCA" and soi.function == "InjCtl"
@@ -124,8 +136,16 @@ def test_fill_with_prior_keeps_the_prior_far_from_the_operating_points() -> None
     x = np.array([1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0])
     y = np.array([0.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0])
     prior = 20.0 + 0.005 * x[None, :] + 0.02 * y[:, None]
-    fill = fill_map([2000.0, 2500.0], [100.0, 150.0], [40.0, 45.0], x, y, bounds=(0.0, 60.0),
-                    prior=prior, smoothing=1e-3)
+    fill = fill_map(
+        [2000.0, 2500.0],
+        [100.0, 150.0],
+        [40.0, 45.0],
+        x,
+        y,
+        bounds=(0.0, 60.0),
+        prior=prior,
+        smoothing=1e-3,
+    )
     assert abs(fill.residuals).max() < 1.0
     far = fill.values[-1, -1], prior[-1, -1]  # 4000 rpm, 300 Nm: far from both points
     assert abs(far[0] - far[1]) < 0.25 * abs(40.0 - (20.0 + 10.0 + 2.0))

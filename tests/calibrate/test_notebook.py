@@ -31,8 +31,13 @@ def _execute(nb: nbformat.NotebookNode, cwd: Path, env: dict[str, str]) -> nbfor
             mp.delenv(name, raising=False)
         for name, value in env.items():
             mp.setenv(name, value)
-        NotebookClient(nb, kernel_name="python3", timeout=300, allow_errors=True,
-                       resources={"metadata": {"path": str(cwd)}}).execute()
+        NotebookClient(
+            nb,
+            kernel_name="python3",
+            timeout=300,
+            allow_errors=True,
+            resources={"metadata": {"path": str(cwd)}},
+        ).execute()
     return nb
 
 
@@ -41,13 +46,19 @@ def _cells(nb: nbformat.NotebookNode, tag: str) -> list[nbformat.NotebookNode]:
 
 
 def _errors(nb: nbformat.NotebookNode) -> list[str]:
-    return [f"{o.ename}: {o.evalue}" for c in nb.cells if c.cell_type == "code"
-            for o in c.outputs if o.output_type == "error"]
+    return [
+        f"{o.ename}: {o.evalue}"
+        for c in nb.cells
+        if c.cell_type == "code"
+        for o in c.outputs
+        if o.output_type == "error"
+    ]
 
 
 def _html(cell: nbformat.NotebookNode) -> str:
-    return "\n".join(o["data"]["text/html"] for o in cell.outputs
-                     if "data" in o and "text/html" in o["data"])
+    return "\n".join(
+        o["data"]["text/html"] for o in cell.outputs if "data" in o and "text/html" in o["data"]
+    )
 
 
 def _text(cell: nbformat.NotebookNode) -> str:
@@ -78,8 +89,14 @@ def executed(small_run, tmp_path_factory):
     """The notebook executed on the small run (in a scratch working directory)."""
     nb = nbformat.read(NOTEBOOK, as_version=4)
     cwd = tmp_path_factory.mktemp("notebook")
-    return _execute(nb, cwd, {"CALIBRATE_STORE": str(small_run.directory / "store.db"),
-                              "CALIBRATE_RESULT": str(small_run.directory / "result")})
+    return _execute(
+        nb,
+        cwd,
+        {
+            "CALIBRATE_STORE": str(small_run.directory / "store.db"),
+            "CALIBRATE_RESULT": str(small_run.directory / "result"),
+        },
+    )
 
 
 def test_committed_notebook_is_valid_and_has_no_outputs():
@@ -89,8 +106,16 @@ def test_committed_notebook_is_valid_and_has_no_outputs():
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert code and all(c.outputs == [] and c.execution_count is None for c in code)
     assert sum(c.cell_type == "markdown" for c in nb.cells) >= 8  # explained, not just code
-    for tag in ("paths", "load", "quality-table", "fit-plots", "slices", "pareto", "maps",
-                "validation"):
+    for tag in (
+        "paths",
+        "load",
+        "quality-table",
+        "fit-plots",
+        "slices",
+        "pareto",
+        "maps",
+        "validation",
+    ):
         assert len(_cells(nb, tag)) == 1, tag
 
 
@@ -162,13 +187,23 @@ def test_paths_relative_default_and_missing(small_run, tmp_path, tmp_path_factor
     empty = tmp_path_factory.mktemp("no_demo_here")
     sub = _upto(nb, "paths")
     paths_src = _cells(sub, "paths")[0].source
-    sub.cells.append(nbformat.v4.new_code_cell(
-        "for _v in ('CALIBRATE_STORE', 'CALIBRATE_RESULT'):\n"
-        "    os.environ.pop(_v)\n" + paths_src, metadata={"tags": ["default"]}))
-    sub.cells.append(nbformat.v4.new_code_cell(
-        f"os.chdir({str(empty)!r})\n" + paths_src, metadata={"tags": ["missing"]}))
-    done = _execute(sub, tmp_path / "notebooks",
-                    {"CALIBRATE_STORE": "runs/x/store.db", "CALIBRATE_RESULT": "runs/x/result"})
+    sub.cells.append(
+        nbformat.v4.new_code_cell(
+            "for _v in ('CALIBRATE_STORE', 'CALIBRATE_RESULT'):\n"
+            "    os.environ.pop(_v)\n" + paths_src,
+            metadata={"tags": ["default"]},
+        )
+    )
+    sub.cells.append(
+        nbformat.v4.new_code_cell(
+            f"os.chdir({str(empty)!r})\n" + paths_src, metadata={"tags": ["missing"]}
+        )
+    )
+    done = _execute(
+        sub,
+        tmp_path / "notebooks",
+        {"CALIBRATE_STORE": "runs/x/store.db", "CALIBRATE_RESULT": "runs/x/result"},
+    )
     text = _text(_cells(done, "paths")[0])
     assert str(tmp_path / "runs" / "x" / "store.db") in text
     assert str(tmp_path / "runs" / "x" / "validation") in text

@@ -88,15 +88,21 @@ def test_check_mode(capsys, tmp_path, small):
     assert "violates 'egr_vgt'" in err
 
 
-@pytest.mark.parametrize("old, new, message", [
-    ("low = -2.0", "low = 12.0", "factors.soi_deg: low (12.0) must be below high"),
-    ("step = 10.0", "step = 300.0", "step 300.0 does not divide the range"),
-    ("coefficients = { egr_pct = 1.0, vgt_pct = 0.6 }",
-     "coefficients = { egr_pct = 1.0, fuel_mg = 0.6 }", "unknown factor 'fuel_mg'"),
-    ("upper = 95.0", "upper = -5.0", "'egr_vgt' leave the design region empty"),
-    ("points = 30  ", "points = 10  ", "at least 15 points are needed"),
-    ('type = "lhs_maximin"', 'type = "latin_square"', "unknown design 'latin_square'"),
-])
+@pytest.mark.parametrize(
+    "old, new, message",
+    [
+        ("low = -2.0", "low = 12.0", "factors.soi_deg: low (12.0) must be below high"),
+        ("step = 10.0", "step = 300.0", "step 300.0 does not divide the range"),
+        (
+            "coefficients = { egr_pct = 1.0, vgt_pct = 0.6 }",
+            "coefficients = { egr_pct = 1.0, fuel_mg = 0.6 }",
+            "unknown factor 'fuel_mg'",
+        ),
+        ("upper = 95.0", "upper = -5.0", "'egr_vgt' leave the design region empty"),
+        ("points = 30  ", "points = 10  ", "at least 15 points are needed"),
+        ('type = "lhs_maximin"', 'type = "latin_square"', "unknown design 'latin_square'"),
+    ],
+)
 def test_bad_input_exits_2_with_one_line(capsys, tmp_path, old, new, message):
     p = tmp_path / "bad.toml"
     p.write_text(_campaign_text(**{old: new, "candidates = 10000": "candidates = 500"}))
@@ -113,18 +119,30 @@ def test_missing_campaign_file(capsys, tmp_path):
 
 
 def test_operating_grid_and_global_scope(tmp_path):
-    text = _campaign_text(**{"candidates = 10000": "candidates = 1500",
-                             'scope = "local"': 'scope = "global"',
-                             "points = 30  ": "points = 60  ",
-                             "candidates = 1500": "candidates = 1500\n"
-                                                  "ranges = { speed_rpm = [1000.0, 3500.0] }"})
+    text = _campaign_text(
+        **{
+            "candidates = 10000": "candidates = 1500",
+            'scope = "local"': 'scope = "global"',
+            "points = 30  ": "points = 60  ",
+            "candidates = 1500": "candidates = 1500\nranges = { speed_rpm = [1000.0, 3500.0] }",
+        }
+    )
     # the reference's load-dependent table constraints narrow VGT/EGR with torque; this test
     # is about speed as a design variable, so it uses the linear constraint only
-    text = text.split("# Local ranges")[0] + "# ---- operating points" + \
-        text.split("# ---- operating points", 1)[1]
+    text = (
+        text.split("# Local ranges")[0]
+        + "# ---- operating points"
+        + text.split("# ---- operating points", 1)[1]
+    )
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
-    text = head + ("[operating_grid]\nspeed_rpm = [1250.0, 2000.0, 3000.0]\n"
-                   "torque_nm = [40.0, 200.0]\n\n# ---- the design") + tail
+    text = (
+        head
+        + (
+            "[operating_grid]\nspeed_rpm = [1250.0, 2000.0, 3000.0]\n"
+            "torque_nm = [40.0, 200.0]\n\n# ---- the design"
+        )
+        + tail
+    )
     camp = cmp.loads(text)
     ops = planning.operating_points(camp)
     assert len(ops) == 6 and ops["weight"].sum() == pytest.approx(1)
@@ -149,8 +167,9 @@ def test_operating_cycle_uses_the_plant_simulation(monkeypatch):
         torque = np.where(t < 400, 60.0, 180.0)
         speed[:20] = 800.0  # idle, removed by min_torque_nm
         torque[:20] = 0.0
-        return types.SimpleNamespace(trace=pd.DataFrame(
-            {"time_s": t, "speed_rpm": speed, "torque_nm": torque}))
+        return types.SimpleNamespace(
+            trace=pd.DataFrame({"time_s": t, "speed_rpm": speed, "torque_nm": torque})
+        )
 
     fake = types.ModuleType("plant.simulation")
     fake.simulate_cycle = fake_simulate_cycle
@@ -158,11 +177,20 @@ def test_operating_cycle_uses_the_plant_simulation(monkeypatch):
     text = _campaign_text(**{"candidates = 10000": "candidates = 1000"})
     # the reference's load-dependent table constraints narrow VGT/EGR with torque; this test
     # is about speed as a design variable, so it uses the linear constraint only
-    text = text.split("# Local ranges")[0] + "# ---- operating points" + \
-        text.split("# ---- operating points", 1)[1]
+    text = (
+        text.split("# Local ranges")[0]
+        + "# ---- operating points"
+        + text.split("# ---- operating points", 1)[1]
+    )
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
-    text = head + ('[operating_cycle]\ncycle = "nedc"\npoints = 2\nmin_torque_nm = 10.0\n\n'
-                   "# ---- the design") + tail
+    text = (
+        head
+        + (
+            '[operating_cycle]\ncycle = "nedc"\npoints = 2\nmin_torque_nm = 10.0\n\n'
+            "# ---- the design"
+        )
+        + tail
+    )
     camp = cmp.loads(text)
     ops = planning.operating_points(camp)
     assert calls["args"] == ("nedc", "pc-2.0")
@@ -176,8 +204,11 @@ def test_no_operating_points_is_bad_input(capsys, tmp_path):
     text = _campaign_text()
     # the reference's load-dependent table constraints narrow VGT/EGR with torque; this test
     # is about speed as a design variable, so it uses the linear constraint only
-    text = text.split("# Local ranges")[0] + "# ---- operating points" + \
-        text.split("# ---- operating points", 1)[1]
+    text = (
+        text.split("# Local ranges")[0]
+        + "# ---- operating points"
+        + text.split("# ---- operating points", 1)[1]
+    )
     head, tail = text.split("# ---- operating points")[0], text.split("# ---- the design")[1]
     p = tmp_path / "noops.toml"
     p.write_text(head + "# ---- the design" + tail)
@@ -188,7 +219,8 @@ def test_no_operating_points_is_bad_input(capsys, tmp_path):
 def test_plan_from_campaign_honours_a_feasibility_model(small):
     camp = cmp.load_file(small)
     plan = planning.plan_from_campaign(
-        camp, feasibility=lambda X: (X["rail_bar"] <= 1500.0).to_numpy())
+        camp, feasibility=lambda X: (X["rail_bar"] <= 1500.0).to_numpy()
+    )
     assert (plan.points["rail_bar"] <= 1500.0).all()
     planning.check_plan(plan, camp)
 
@@ -198,8 +230,23 @@ def test_augment_mode_adds_a_stage(capsys, tmp_path, small):
     first, second = tmp_path / "p1.csv", tmp_path / "p2.csv"
     assert main(["plan", str(small), "-o", str(first)]) == 0
     capsys.readouterr()
-    rc = main(["plan", str(small), "--augment", str(first), "--new", "3", "--infeasible",
-               "0, 5", "--method", "d_optimal", "-o", str(second), "--json"])
+    rc = main(
+        [
+            "plan",
+            str(small),
+            "--augment",
+            str(first),
+            "--new",
+            "3",
+            "--infeasible",
+            "0, 5",
+            "--method",
+            "d_optimal",
+            "-o",
+            str(second),
+            "--json",
+        ]
+    )
     assert rc == 0
     payload = json.loads(capsys.readouterr().out)
     assert payload["stages"] == [0, 1] and payload["n_points"] == 8 * 19

@@ -37,8 +37,13 @@ def _close_figures():
 
 def _design(n: int = 30, seed: int = 0) -> pd.DataFrame:
     rng = np.random.default_rng(seed)
-    frame = pd.DataFrame({"soi_deg": rng.uniform(-2, 8, n), "egr_pct": rng.uniform(0, 50, n),
-                          "rail_bar": rng.uniform(600, 1600, n)})
+    frame = pd.DataFrame(
+        {
+            "soi_deg": rng.uniform(-2, 8, n),
+            "egr_pct": rng.uniform(0, 50, n),
+            "rail_bar": rng.uniform(600, 1600, n),
+        }
+    )
     frame["status"] = "done"
     frame.loc[frame["egr_pct"] > 45, "status"] = "infeasible"
     frame.loc[0, "status"] = "unstable"
@@ -52,8 +57,11 @@ def _labels(ax) -> list[str]:
 # --- figures --------------------------------------------------------------------------------
 def test_fig_design_pairs_every_factor_and_marks_the_status():
     pts = _design()
-    fig = fig_design(pts, ["soi_deg", "egr_pct", "rail_bar"],
-                     {"soi_deg": "degCA", "egr_pct": "%", "rail_bar": "bar"})
+    fig = fig_design(
+        pts,
+        ["soi_deg", "egr_pct", "rail_bar"],
+        {"soi_deg": "degCA", "egr_pct": "%", "rail_bar": "bar"},
+    )
     assert isinstance(fig, Figure)
     visible = [ax for ax in fig.axes if ax.get_visible()]
     assert len(visible) == 3  # the lower triangle of a 2x2 grid: 3 pairs of 3 factors
@@ -62,10 +70,12 @@ def test_fig_design_pairs_every_factor_and_marks_the_status():
     # every point is drawn once per panel, split by status
     n = sum(len(c.get_offsets()) for c in first.collections)
     assert n == len(pts)
-    infeasible = next(c for c, lab in zip(first.collections, _labels(first), strict=True)
-                      if lab == "infeasible")
-    np.testing.assert_allclose(infeasible.get_offsets()[:, 1],
-                               pts.loc[pts["status"] == "infeasible", "egr_pct"])
+    infeasible = next(
+        c for c, lab in zip(first.collections, _labels(first), strict=True) if lab == "infeasible"
+    )
+    np.testing.assert_allclose(
+        infeasible.get_offsets()[:, 1], pts.loc[pts["status"] == "infeasible", "egr_pct"]
+    )
     assert visible[-1].get_xlabel() == "egr_pct [%]"
     assert first.get_ylabel() == "egr_pct [%]"
 
@@ -84,8 +94,9 @@ def test_fig_measured_vs_predicted_plots_fit_loo_and_the_diagonal():
     y = rng.uniform(1, 5, 20)
     pred = y + rng.normal(0, 0.05, 20)
     loo = y + rng.normal(0, 0.2, 20)
-    fig = fig_measured_vs_predicted(y, pred, loo, "fuel_kg_h", "kg/h",
-                                    {"rmse": 0.05, "loo_rmse": 0.2})
+    fig = fig_measured_vs_predicted(
+        y, pred, loo, "fuel_kg_h", "kg/h", {"rmse": 0.05, "loo_rmse": 0.2}
+    )
     ax = fig.axes[0]
     fit, cross = ax.collections
     np.testing.assert_allclose(fit.get_offsets(), np.column_stack([y, pred]))
@@ -104,8 +115,9 @@ def test_fig_slices_draws_every_response_against_every_factor():
         return {"a": frame["x1"] ** 2 + frame["x2"], "b": 3.0 * frame["x1"] - frame["x2"]}
 
     opt = {"x1": 0.5, "x2": 2.0, "speed_rpm": 1500.0}
-    fig = fig_slices(predict, opt, {"x1": (-1.0, 1.0), "x2": (0.0, 4.0)}, ["a", "b"], n=21,
-                     title="op 0")
+    fig = fig_slices(
+        predict, opt, {"x1": (-1.0, 1.0), "x2": (0.0, 4.0)}, ["a", "b"], n=21, title="op 0"
+    )
     axes = np.asarray(fig.axes).reshape(2, 2)
     x, y = axes[0, 0].lines[0].get_data()
     np.testing.assert_allclose(x, np.linspace(-1, 1, 21))
@@ -119,8 +131,13 @@ def test_fig_slices_draws_every_response_against_every_factor():
 
 
 def test_fig_pareto_one_front_per_operating_point_and_the_choice():
-    pareto = pd.DataFrame({"op_id": [0, 0, 0, 1, 1], "nox_g_h": [3.0, 1.0, 2.0, 5.0, 4.0],
-                           "fuel_kg_h": [1.0, 1.4, 1.2, 2.0, 2.2]})
+    pareto = pd.DataFrame(
+        {
+            "op_id": [0, 0, 0, 1, 1],
+            "nox_g_h": [3.0, 1.0, 2.0, 5.0, 4.0],
+            "fuel_kg_h": [1.0, 1.4, 1.2, 2.0, 2.2],
+        }
+    )
     chosen = pd.DataFrame({"nox_g_h": [2.0, 4.0], "fuel_kg_h": [1.2, 2.2]})
     fig = fig_pareto(pareto, chosen=chosen)
     ax = fig.axes[0]
@@ -136,8 +153,17 @@ def test_fig_pareto_one_front_per_operating_point_and_the_choice():
 def test_fig_map_heatmap_and_surface_of_a_label():
     x, y = np.array([1000.0, 2000.0, 3000.0]), np.array([50.0, 100.0])
     z = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
-    lab = CalibrationData.map_label("SOI_Main_KF", x, y, z, unit="degCA", x_unit="rpm",
-                                    y_unit="Nm", x_name="speed_rpm", y_name="torque_nm")
+    lab = CalibrationData.map_label(
+        "SOI_Main_KF",
+        x,
+        y,
+        z,
+        unit="degCA",
+        x_unit="rpm",
+        y_unit="Nm",
+        x_name="speed_rpm",
+        y_name="torque_nm",
+    )
     ops = pd.DataFrame({"speed_rpm": [1500.0], "torque_nm": [80.0]})
     fig = fig_map(lab, points=ops, factor="soi_deg")
     heat = fig.axes[0]
@@ -182,8 +208,7 @@ def test_report_html_escapes_text_and_embeds_base64_pngs():
     assert "<title>Calibration report: &lt;small &amp; co&gt;</title>" in doc
     assert "<h2>Models</h2>" in doc and "<p>fuel &lt; 5 kg/h &amp; NOx</p>" in doc
     assert "<td>0.9999</td>" in doc  # float_format {:.4g}
-    imgs = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([A-Za-z0-9+/=]+)"/>',
-                      doc)
+    imgs = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([A-Za-z0-9+/=]+)"/>', doc)
     assert [name for name, _ in imgs] == ["fit_fuel", "bars"]
     for (name, b64), (fname, data) in zip(imgs, rep.figures, strict=True):
         assert fname == f"{name}.png"

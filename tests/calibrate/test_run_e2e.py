@@ -30,11 +30,25 @@ from plant.executive import Plant
 pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.timeout(900)]
 
 #: Every file ``calibrate run`` writes into DIR (directories end in "/").
-EXPECTED = ("plan.csv", "store.db", "models/", "models/manifest.json", "result/",
-            "result/result.json", "result/calibration.json", "result/pareto.csv",
-            "result/models/", "result/models/manifest.json", "calibration.dcm",
-            "calibration.cdfx", "validation/", "validation/validation.json",
-            "validation/traces.csv.gz", "report/", "report/report.html")
+EXPECTED = (
+    "plan.csv",
+    "store.db",
+    "models/",
+    "models/manifest.json",
+    "result/",
+    "result/result.json",
+    "result/calibration.json",
+    "result/pareto.csv",
+    "result/models/",
+    "result/models/manifest.json",
+    "calibration.dcm",
+    "calibration.cdfx",
+    "validation/",
+    "validation/validation.json",
+    "validation/traces.csv.gz",
+    "report/",
+    "report/report.html",
+)
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -50,8 +64,9 @@ def _plan_rows(path: Path) -> int:
 def _store_points(path: Path) -> list[tuple]:
     con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     try:
-        return con.execute("SELECT point_id, status, attempts, started, finished FROM points "
-                           "ORDER BY point_id").fetchall()
+        return con.execute(
+            "SELECT point_id, status, attempts, started, finished FROM points ORDER BY point_id"
+        ).fetchall()
     finally:
         con.close()
 
@@ -61,7 +76,7 @@ def test_every_file_is_written(small_run):
     d = small_run.directory
     for rel in EXPECTED:
         p = d / rel.rstrip("/")
-        assert (p.is_dir() if rel.endswith("/") else p.is_file() and p.stat().st_size > 0), rel
+        assert p.is_dir() if rel.endswith("/") else p.is_file() and p.stat().st_size > 0, rel
     assert small_run.summary["complete"] is True
     for f in small_run.summary["files"]:
         assert Path(f).exists(), f
@@ -86,8 +101,7 @@ def test_summary_counts_add_up_to_the_plan(small_run):
     assert c["done"] + c["infeasible"] + c["unstable"] + c["failed"] == n_plan
     assert c["pending"] == c["running"] == 0
     assert c["done"] >= n_plan - 2  # the small campaign stays well inside the limits
-    assert set(s["stages"]) == {"plan", "bench", "fit", "optimise", "export", "validate",
-                                "report"}
+    assert set(s["stages"]) == {"plan", "bench", "fit", "optimise", "export", "validate", "report"}
     assert s["wall_s"] == pytest.approx(sum(s["stages"].values()), abs=0.05)
     assert {m["n"] for m in s["models"]} == {c["done"]}
 
@@ -155,17 +169,14 @@ def test_ecu_on_the_exported_map_reproduces_the_optimum(small_run, fmt):
     pl = Plant(calibration=small_run.directory / f"calibration.{fmt}", noise=False)
     assert doc["points"]
     for p in doc["points"]:
-        pl.set_inputs(dyno_mode="speed", dyno_value=p["speed_rpm"],
-                      torque_demand_nm=p["torque_nm"])
+        pl.set_inputs(dyno_mode="speed", dyno_value=p["speed_rpm"], torque_demand_nm=p["torque_nm"])
         pl.step(3000)
         t = pl.truth()
         assert t["speed_rpm"] == pytest.approx(p["speed_rpm"], abs=1.0)
         for factor, value in p["settings"].items():
-            assert t[factor] == pytest.approx(value, abs=tol[factor] + 1e-6), (p["op_id"],
-                                                                             factor)
+            assert t[factor] == pytest.approx(value, abs=tol[factor] + 1e-6), (p["op_id"], factor)
         # factors the campaign did not calibrate stay on the baseline maps
-        assert t["rail_bar"] == pytest.approx(base.RailP_Set_KF(p["speed_rpm"],
-                                                                p["torque_nm"]))
+        assert t["rail_bar"] == pytest.approx(base.RailP_Set_KF(p["speed_rpm"], p["torque_nm"]))
         assert t["vgt_pct"] == pytest.approx(base.VGT_Pos_KF(p["speed_rpm"], p["torque_nm"]))
 
 
@@ -173,8 +184,7 @@ def test_ecu_on_the_exported_map_reproduces_the_optimum(small_run, fmt):
 def test_report_html_embeds_the_figures(small_run):
     rdir = small_run.directory / "report"
     text = (rdir / "report.html").read_text(encoding="utf-8")
-    images = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([A-Za-z0-9+/=]+)"',
-                        text)
+    images = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)
     names = {n for n, _ in images}
     assert len(images) == len(list(rdir.glob("*.png")))
     for name, b64 in images:
@@ -182,8 +192,15 @@ def test_report_html_embeds_the_figures(small_run):
         assert data.startswith(PNG)
         assert data == (rdir / f"{name}.png").read_bytes(), name
     assert {"design", "pareto", "validation", "map_SOI_Main_KF", "map_EGR_Pos_KF"} <= names
-    for heading in ("Campaign", "Design", "Models", "Optimum", "Pareto fronts", "Maps",
-                    "Drive-cycle validation"):
+    for heading in (
+        "Campaign",
+        "Design",
+        "Models",
+        "Optimum",
+        "Pareto fronts",
+        "Maps",
+        "Drive-cycle validation",
+    ):
         assert f"<h2>{heading}</h2>" in text, heading
     assert "small" in text and "<script" not in text  # self-contained, static
 
@@ -239,14 +256,35 @@ def _one_line_error(proc) -> str:
 def test_export_refuses_a_result_of_another_campaign(small_run, tmp_path, calibrate_cli):
     out = tmp_path / "cal.dcm"
     other = example_path("reference")
-    proc = calibrate_cli(["export", str(small_run.directory / "result"), "--format", "dcm",
-                    "-o", str(out), "--campaign", str(other)])
+    proc = calibrate_cli(
+        [
+            "export",
+            str(small_run.directory / "result"),
+            "--format",
+            "dcm",
+            "-o",
+            str(out),
+            "--campaign",
+            str(other),
+        ]
+    )
     err = _one_line_error(proc)
     assert "another campaign" in err and "small" in err
     assert not out.exists() and not list(tmp_path.iterdir())
     # the right campaign is accepted
-    assert main(["export", str(small_run.directory / "result"), "-o", str(out),
-                 "--campaign", str(small_run.campaign)]) == 0
+    assert (
+        main(
+            [
+                "export",
+                str(small_run.directory / "result"),
+                "-o",
+                str(out),
+                "--campaign",
+                str(small_run.campaign),
+            ]
+        )
+        == 0
+    )
     got, ref = load_file(out), load_file(small_run.directory / "calibration.dcm")
     assert got.names() == ref.names()
     assert all(got[n].equals(ref[n]) for n in ref.names())
@@ -269,14 +307,22 @@ def _foreign_result(small_run, where: Path) -> Path:
 def test_report_and_export_refuse_a_foreign_result(small_run, tmp_path, calibrate_cli, capsys):
     res = _foreign_result(small_run, tmp_path)
     out = tmp_path / "report"
-    proc = calibrate_cli(["report", "--store", str(small_run.directory / "store.db"),
-                    "--result", str(res), "-o", str(out)])
+    proc = calibrate_cli(
+        [
+            "report",
+            "--store",
+            str(small_run.directory / "store.db"),
+            "--result",
+            str(res),
+            "-o",
+            str(out),
+        ]
+    )
     err = _one_line_error(proc)
     assert "another campaign" in err
     assert not out.exists()
     target = tmp_path / "x.cdfx"
-    assert main(["export", str(res), "-o", str(target), "--campaign",
-                 str(small_run.campaign)]) == 2
+    assert main(["export", str(res), "-o", str(target), "--campaign", str(small_run.campaign)]) == 2
     err = capsys.readouterr().err
     assert "another campaign" in err and "reference" in err
     assert not target.exists()
@@ -290,8 +336,9 @@ BAD_CAMPAIGNS = [
 ]
 
 
-@pytest.mark.parametrize("old,new,key", BAD_CAMPAIGNS,
-                         ids=["low>high", "type", "unknown-key", "objective"])
+@pytest.mark.parametrize(
+    "old,new,key", BAD_CAMPAIGNS, ids=["low>high", "type", "unknown-key", "objective"]
+)
 def test_run_refuses_a_bad_campaign_and_writes_nothing(tmp_path, capsys, old, new, key):
     text = example_path("small").read_text(encoding="utf-8")
     assert old in text
@@ -308,8 +355,9 @@ def test_run_refuses_a_bad_campaign_and_writes_nothing(tmp_path, capsys, old, ne
 def test_run_lists_every_problem_of_a_campaign(tmp_path, capsys):
     text = example_path("small").read_text(encoding="utf-8")
     bad = tmp_path / "bad.toml"
-    bad.write_text(text.replace('signals = ["fuel_kg_h"', 'signals = ["fuel_kgh"'),
-                   encoding="utf-8")
+    bad.write_text(
+        text.replace('signals = ["fuel_kg_h"', 'signals = ["fuel_kgh"'), encoding="utf-8"
+    )
     assert main(["run", str(bad), "-o", str(tmp_path / "out")]) == 2
     head, *problems = capsys.readouterr().err.strip().splitlines()
     assert "bad.toml" in head and f"{len(problems)} problems" in head
@@ -323,8 +371,9 @@ def test_run_bad_campaign_exit_code_in_a_subprocess(tmp_path, calibrate_cli):
     out = tmp_path / "out"
     err = _one_line_error(calibrate_cli(["run", str(bad), "-o", str(out)], cwd=tmp_path))
     assert "bad.toml" in err
-    missing = _one_line_error(calibrate_cli(["run", str(tmp_path / "nope.toml"),
-                                             "-o", str(out)], cwd=tmp_path))
+    missing = _one_line_error(
+        calibrate_cli(["run", str(tmp_path / "nope.toml"), "-o", str(out)], cwd=tmp_path)
+    )
     assert "nope.toml" in missing
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
 
@@ -332,8 +381,7 @@ def test_run_bad_campaign_exit_code_in_a_subprocess(tmp_path, calibrate_cli):
 def test_demo_help_and_unknown_example(tmp_path, calibrate_cli):
     proc = calibrate_cli(["demo", "--help"])
     assert proc.returncode == 0, proc.stderr
-    assert "DIR" in proc.stdout and "--example" in proc.stdout and "--limit-points" in \
-        proc.stdout
+    assert "DIR" in proc.stdout and "--example" in proc.stdout and "--limit-points" in proc.stdout
     target = tmp_path / "d"
     err = _one_line_error(calibrate_cli(["demo", str(target), "--example", "nope"], cwd=tmp_path))
     assert "nope" in err and "reference" in err and "small" in err

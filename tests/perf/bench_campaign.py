@@ -47,8 +47,18 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         store = Path(tmp) / "reference.db"
-        cmd = [sys.executable, "-m", "calibrate", "bench", "run", args.campaign,
-               "--store", str(store), "--json", "--no-progress"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "calibrate",
+            "bench",
+            "run",
+            args.campaign,
+            "--store",
+            str(store),
+            "--json",
+            "--no-progress",
+        ]
         if args.limit_points:
             cmd += ["--limit-points", str(args.limit_points)]
         t0 = time.perf_counter()
@@ -56,8 +66,11 @@ def main() -> int:
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
             sys.stderr.write(proc.stderr[-3000:])
-            print(json.dumps({"benchmark": "bench_campaign", "ok": False,
-                              "returncode": proc.returncode}))
+            print(
+                json.dumps(
+                    {"benchmark": "bench_campaign", "ok": False, "returncode": proc.returncode}
+                )
+            )
             return 1
         summary = json.loads(proc.stdout.strip().splitlines()[-1])
     sim_s = float(summary["sim_s"])

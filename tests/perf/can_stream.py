@@ -58,9 +58,11 @@ def codec_cost_us(n: int = 3000) -> tuple[float, float]:
     values = pattern(1)
     pairs = codec.measurement_frames(values)
     t0 = time.perf_counter()
-    frames = [(codec.message(name).frame_id,
-               codec.encode(name, fields, counter=k % codec.COUNTER_MODULO))
-              for k in range(n // len(pairs)) for name, fields in pairs]
+    frames = [
+        (codec.message(name).frame_id, codec.encode(name, fields, counter=k % codec.COUNTER_MODULO))
+        for k in range(n // len(pairs))
+        for name, fields in pairs
+    ]
     t1 = time.perf_counter()
     for fid, data in frames:
         codec.decode(fid, data)
@@ -94,18 +96,27 @@ def sender(group: str, port: int, seconds: float, rate_hz: float) -> None:
         stats = t.stats()
         t.close()
     lat = np.asarray(lateness) * 1e6
-    sys.stdout.write(json.dumps({
-        "cycles": n, "frames_sent": stats.get("tx_frames", 0), "tx_error": stats.get("tx_error", 0),
-        "lateness_p99_us": float(np.percentile(lat, 99)) if n else 0.0,
-        "lateness_max_us": float(lat.max()) if n else 0.0}) + "\n")
+    sys.stdout.write(
+        json.dumps(
+            {
+                "cycles": n,
+                "frames_sent": stats.get("tx_frames", 0),
+                "tx_error": stats.get("tx_error", 0),
+                "lateness_p99_us": float(np.percentile(lat, 99)) if n else 0.0,
+                "lateness_max_us": float(lat.max()) if n else 0.0,
+            }
+        )
+        + "\n"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--rate-hz", type=float, default=100.0)
-    parser.add_argument("--role", choices=("main", "sender"), default="main",
-                        help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--role", choices=("main", "sender"), default="main", help=argparse.SUPPRESS
+    )
     parser.add_argument("--group", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -129,9 +140,25 @@ def main(argv: list[str] | None = None) -> int:
     rx.start()
     try:
         proc = subprocess.run(
-            [sys.executable, __file__, "--role", "sender", "--group", group, "--port",
-             str(port), "--seconds", str(args.seconds), "--rate-hz", str(args.rate_hz)],
-            capture_output=True, text=True, timeout=args.seconds + 120, check=False)
+            [
+                sys.executable,
+                __file__,
+                "--role",
+                "sender",
+                "--group",
+                group,
+                "--port",
+                str(port),
+                "--seconds",
+                str(args.seconds),
+                "--rate-hz",
+                str(args.rate_hz),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=args.seconds + 120,
+            check=False,
+        )
         time.sleep(0.3)
     finally:
         rx.close()
@@ -156,28 +183,38 @@ def main(argv: list[str] | None = None) -> int:
     frames_sent = int(sent["frames_sent"])
     lost = max(0, frames_sent - received_ok)
     result = {
-        "benchmark": "can_stream", "interface": "udp_multicast", "group": group,
-        "seconds": args.seconds, "rate_hz": args.rate_hz,
+        "benchmark": "can_stream",
+        "interface": "udp_multicast",
+        "group": group,
+        "seconds": args.seconds,
+        "rate_hz": args.rate_hz,
         "messages_per_cycle": len(codec.measurement_messages()),
         "frames_per_cycle": FRAMES_PER_CYCLE,
-        "frames_sent": frames_sent, "frames_received": received_ok,
-        "frames_lost": lost, "frames_lost_pct": round(100.0 * lost / max(1, frames_sent), 4),
+        "frames_sent": frames_sent,
+        "frames_received": received_ok,
+        "frames_lost": lost,
+        "frames_lost_pct": round(100.0 * lost / max(1, frames_sent), 4),
         "frames_lost_by_counter": e2e.get("lost", 0),
-        "decode_errors": rejected + value_errors, "rejected": rejected,
-        "value_errors": value_errors, "samples": len(samples), "cycles_sent": sent["cycles"],
+        "decode_errors": rejected + value_errors,
+        "rejected": rejected,
+        "value_errors": value_errors,
+        "samples": len(samples),
+        "cycles_sent": sent["cycles"],
         "latency_p50_us": round(float(np.percentile(lat_us, 50)), 1),
         "latency_p99_us": round(float(np.percentile(lat_us, 99)), 1),
         "latency_max_us": round(float(lat_us.max()), 1),
         "sender_lateness_p99_us": round(sent["lateness_p99_us"], 1),
-        "encode_us_per_frame": round(enc_us, 1), "decode_us_per_frame": round(dec_us, 1),
-        "target_lost_pct": 0.1, "target_decode_errors": 0,
+        "encode_us_per_frame": round(enc_us, 1),
+        "decode_us_per_frame": round(dec_us, 1),
+        "target_lost_pct": 0.1,
+        "target_decode_errors": 0,
     }
-    result["meets_target"] = bool(result["frames_lost_pct"] <= 0.1
-                                  and result["decode_errors"] == 0)
+    result["meets_target"] = bool(result["frames_lost_pct"] <= 0.1 and result["decode_errors"] == 0)
     sys.stderr.write(
         f"CAN stream {args.seconds:g} s at {args.rate_hz:g} Hz: {frames_sent} frames sent, "
         f"{lost} lost ({result['frames_lost_pct']} %), {result['decode_errors']} decode errors, "
-        f"latency p50 {result['latency_p50_us']} us p99 {result['latency_p99_us']} us\n")
+        f"latency p50 {result['latency_p50_us']} us p99 {result['latency_p99_us']} us\n"
+    )
     sys.stdout.write(json.dumps(result) + "\n")
     return 0
 

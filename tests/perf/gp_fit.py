@@ -18,8 +18,13 @@ import numpy as np
 
 def truth(X: np.ndarray) -> np.ndarray:
     """A smooth 6-input test response (engine-map like: interactions, curvature)."""
-    return (np.exp(0.8 * X[:, 0]) + np.sin(3 * X[:, 1]) * X[:, 2] + (X[:, 3] - 0.4) ** 2
-            + 0.5 * X[:, 4] * X[:, 5] + 0.2 * np.cos(4 * X[:, 5]))
+    return (
+        np.exp(0.8 * X[:, 0])
+        + np.sin(3 * X[:, 1]) * X[:, 2]
+        + (X[:, 3] - 0.4) ** 2
+        + 0.5 * X[:, 4] * X[:, 5]
+        + 0.2 * np.cos(4 * X[:, 5])
+    )
 
 
 def main() -> int:
@@ -40,7 +45,7 @@ def main() -> int:
     # compile the prediction kernels outside the timings (one-off JIT, cached on disk)
     warm = GaussianProcessSurrogate(n_restarts=0).fit(X[:50], y[:50])
     warm.predict(Xp[:10])
-    warm.predict(Xp[:100_000 // 50 + 5000])
+    warm.predict(Xp[: 100_000 // 50 + 5000])
 
     t0 = time.perf_counter()
     gp = GaussianProcessSurrogate(random_state=args.seed).fit(X, y)
@@ -52,14 +57,24 @@ def main() -> int:
     _, sd = gp.predict(Xp[:10_000], return_std=True)
     predict_std_s = time.perf_counter() - t0
     rmse = float(np.sqrt(np.mean((pred - truth(Xp)) ** 2)))
-    out = {"benchmark": "gp_fit", "points": args.points, "inputs": args.inputs,
-           "hyper_points": gp.n_hyper_points_, "fit_s": round(fit_s, 2), "fit_target_s": 120.0,
-           "fit_met": fit_s <= 120.0, "predict_points": args.predict,
-           "predict_s": round(predict_s, 3), "predict_target_s": 2.0,
-           "predict_met": predict_s <= 2.0, "predict_std_10k_s": round(predict_std_s, 3),
-           "test_rmse": round(rmse, 5), "noise_sd": args.noise,
-           "response_sd": round(float(np.std(y)), 4),
-           "mean_predicted_sd": round(float(sd.mean()), 5)}
+    out = {
+        "benchmark": "gp_fit",
+        "points": args.points,
+        "inputs": args.inputs,
+        "hyper_points": gp.n_hyper_points_,
+        "fit_s": round(fit_s, 2),
+        "fit_target_s": 120.0,
+        "fit_met": fit_s <= 120.0,
+        "predict_points": args.predict,
+        "predict_s": round(predict_s, 3),
+        "predict_target_s": 2.0,
+        "predict_met": predict_s <= 2.0,
+        "predict_std_10k_s": round(predict_std_s, 3),
+        "test_rmse": round(rmse, 5),
+        "noise_sd": args.noise,
+        "response_sd": round(float(np.std(y)), 4),
+        "mean_predicted_sd": round(float(sd.mean()), 5),
+    }
     sys.stderr.write("".join(f"{k:>22}: {v}\n" for k, v in out.items()))
     sys.stdout.write(json.dumps(out) + "\n")
     return 0

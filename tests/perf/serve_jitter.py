@@ -50,12 +50,24 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--stream-hz", type=float, default=100.0)
-    ap.add_argument("--rt-priority", type=int, default=None,
-                    help="pass --rt-priority N to the server (SCHED_FIFO)")
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="pass --rt-priority N to the server (SCHED_FIFO)",
+    )
     args = ap.parse_args(argv)
     extra = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
-    with procs.serve("--clock", "realtime", "--rate-hz", str(args.rate_hz), "--stream-hz",
-                     str(args.stream_hz), "--json", *extra) as (addr, proc):
+    with procs.serve(
+        "--clock",
+        "realtime",
+        "--rate-hz",
+        str(args.rate_hz),
+        "--stream-hz",
+        str(args.stream_hz),
+        "--json",
+        *extra,
+    ) as (addr, proc):
         with PlantClient.connect(addr, timeout_s=2.0) as c:
             c.arm()
             c.set(dyno_mode="speed", dyno_value=1500.0, torque_demand_nm=80.0)
@@ -71,15 +83,23 @@ def main(argv: list[str] | None = None) -> dict:
     st = out["statistics"]
     pace = st["pacing"]
     lat = pace["lateness"]
-    result = {"benchmark": "serve_jitter", "seconds": args.seconds, "rate_hz": args.rate_hz,
-              "rt_priority": args.rt_priority,
-              "steps": st["steps"], "overruns": pace["overruns"], "resyncs": pace["resyncs"],
-              "lateness_p50_us": lat["p50_us"], "lateness_p99_us": lat["p99_us"],
-              "lateness_max_us": lat["max_us"], "stream_received": client_stats.get("stream"),
-              "stream_lost": client_stats.get("stream_lost"),
-              "bare_clock_baseline": baseline(min(10.0, args.seconds), args.rt_priority),
-              "target": {"overruns": 0, "lateness_p99_us": 100},
-              "met": pace["overruns"] == 0 and lat["p99_us"] <= 100}
+    result = {
+        "benchmark": "serve_jitter",
+        "seconds": args.seconds,
+        "rate_hz": args.rate_hz,
+        "rt_priority": args.rt_priority,
+        "steps": st["steps"],
+        "overruns": pace["overruns"],
+        "resyncs": pace["resyncs"],
+        "lateness_p50_us": lat["p50_us"],
+        "lateness_p99_us": lat["p99_us"],
+        "lateness_max_us": lat["max_us"],
+        "stream_received": client_stats.get("stream"),
+        "stream_lost": client_stats.get("stream_lost"),
+        "bare_clock_baseline": baseline(min(10.0, args.seconds), args.rt_priority),
+        "target": {"overruns": 0, "lateness_p99_us": 100},
+        "met": pace["overruns"] == 0 and lat["p99_us"] <= 100,
+    }
     print(json.dumps(result))
     return result
 

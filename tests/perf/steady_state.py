@@ -38,8 +38,12 @@ def bench_steady(model: str, n_calls: int, seed: int = 0) -> dict[str, float]:
         steady_state(model, speed_rpm=n, torque_nm=tq)
         times.append(time.perf_counter() - t0)
     ms = np.array(times) * 1e3
-    return {"median_ms": float(np.median(ms)), "mean_ms": float(ms.mean()),
-            "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max())}
+    return {
+        "median_ms": float(np.median(ms)),
+        "mean_ms": float(ms.mean()),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "max_ms": float(ms.max()),
+    }
 
 
 def bench_step(model: str, method: int, steps: int = 200_000) -> float:

@@ -38,14 +38,19 @@ def _pin(proc) -> None:
 
 def _pct(a: list[float]) -> dict:
     x = np.asarray(a) * 1e6
-    return {"n": len(x), "p50_us": round(float(np.percentile(x, 50)), 1),
-            "p99_us": round(float(np.percentile(x, 99)), 1),
-            "max_us": round(float(x.max()), 1)}
+    return {
+        "n": len(x),
+        "p50_us": round(float(np.percentile(x, 50)), 1),
+        "p99_us": round(float(np.percentile(x, 99)), 1),
+        "max_us": round(float(x.max()), 1),
+    }
 
 
 def lockstep_rtt(n: int) -> tuple[dict, dict]:
-    with procs.serve("--clock", "lockstep", *RT) as (addr, _p), \
-            PlantClient.connect(addr, timeout_s=2.0) as c:
+    with (
+        procs.serve("--clock", "lockstep", *RT) as (addr, _p),
+        PlantClient.connect(addr, timeout_s=2.0) as c,
+    ):
         _pin(_p)
         c.arm()
         c.step(10)
@@ -65,8 +70,10 @@ def lockstep_rtt(n: int) -> tuple[dict, dict]:
 
 
 def realtime_reflect(n: int) -> dict:
-    with procs.serve("--clock", "realtime", "--stream-hz", "1000", *RT) as (addr, _p), \
-            PlantClient.connect(addr, timeout_s=2.0) as c:
+    with (
+        procs.serve("--clock", "realtime", "--stream-hz", "1000", *RT) as (addr, _p),
+        PlantClient.connect(addr, timeout_s=2.0) as c,
+    ):
         c.arm()
         ev = threading.Event()
         want = [0]
@@ -93,8 +100,10 @@ def realtime_reflect(n: int) -> dict:
 
 
 def stream_loss(seconds: float) -> dict:
-    with procs.serve("--clock", "realtime", "--stream-hz", "1000", *RT) as (addr, _p), \
-            PlantClient.connect(addr, timeout_s=2.0) as c:
+    with (
+        procs.serve("--clock", "realtime", "--stream-hz", "1000", *RT) as (addr, _p),
+        PlantClient.connect(addr, timeout_s=2.0) as c,
+    ):
         c.arm()
         first = c.latest()
         time.sleep(seconds)
@@ -102,20 +111,32 @@ def stream_loss(seconds: float) -> dict:
         st = c.stats()
     sent = round((last.time_s - first.time_s) * 1000) + 1
     received = st["stream_sequence"].get("ok", 0) + st["stream_sequence"].get("lost_some", 0)
-    return {"seconds": seconds, "frames_expected": sent, "frames_received": st["stream"],
-            "lost": st["stream_lost"], "repeated": st["stream_sequence"].get("repeated", 0),
-            "wrong_sequence": st["stream_sequence"].get("wrong_sequence", 0),
-            "accepted": received}
+    return {
+        "seconds": seconds,
+        "frames_expected": sent,
+        "frames_received": st["stream"],
+        "lost": st["stream_lost"],
+        "repeated": st["stream_sequence"].get("repeated", 0),
+        "wrong_sequence": st["stream_sequence"].get("wrong_sequence", 0),
+        "accepted": received,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--trials", type=int, default=2000)
-    ap.add_argument("--pin", action="store_true",
-                    help="lockstep part: client threads on CPU 0, the server on CPU 1")
-    ap.add_argument("--rt-priority", type=int, default=None,
-                    help="SCHED_FIFO priority for the server's executive and this process")
+    ap.add_argument(
+        "--pin",
+        action="store_true",
+        help="lockstep part: client threads on CPU 0, the server on CPU 1",
+    )
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority for the server's executive and this process",
+    )
     args = ap.parse_args(argv)
     RT[:] = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
     PIN[0] = args.pin
@@ -124,14 +145,21 @@ def main(argv: list[str] | None = None) -> dict:
     lock, bare = lockstep_rtt(args.trials)
     rt = realtime_reflect(min(args.trials, 1000))
     loss = stream_loss(args.seconds)
-    result = {"benchmark": "udp_roundtrip", "rt_priority": args.rt_priority, "pin": args.pin,
-              "lockstep_setpoint_to_measurement": lock,
-              "heartbeat_request_reply": bare,
-              "realtime_setpoint_to_stream": rt, "stream_1khz": loss,
-              "target": {"p50_us": 100, "p99_us": 1000, "lost": 0},
-              "met": {"lockstep_rtt": lock["p50_us"] <= 100 and lock["p99_us"] <= 1000,
-                      "realtime_reflect": rt["p50_us"] <= 100 and rt["p99_us"] <= 1000,
-                      "stream_lost": loss["lost"] == 0}}
+    result = {
+        "benchmark": "udp_roundtrip",
+        "rt_priority": args.rt_priority,
+        "pin": args.pin,
+        "lockstep_setpoint_to_measurement": lock,
+        "heartbeat_request_reply": bare,
+        "realtime_setpoint_to_stream": rt,
+        "stream_1khz": loss,
+        "target": {"p50_us": 100, "p99_us": 1000, "lost": 0},
+        "met": {
+            "lockstep_rtt": lock["p50_us"] <= 100 and lock["p99_us"] <= 1000,
+            "realtime_reflect": rt["p50_us"] <= 100 and rt["p99_us"] <= 1000,
+            "stream_lost": loss["lost"] == 0,
+        },
+    }
     print(json.dumps(result))
     return result
 

@@ -31,17 +31,30 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--watchdog-ms", type=float, default=300.0)
-    ap.add_argument("--rt-priority", type=int, default=None,
-                    help="SCHED_FIFO priority for the server's executive and this process")
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority for the server's executive and this process",
+    )
     args = ap.parse_args(argv)
     RT[:] = [] if args.rt_priority is None else ["--rt-priority", str(args.rt_priority)]
     if args.rt_priority is not None:  # threads started later (the client's) inherit it
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
     timeout = args.watchdog_ms / 1e3
     client_lat = []
-    with procs.serve("--clock", "realtime", "--stream-hz", "1000", "--watchdog-ms",
-                     str(args.watchdog_ms), *RT) as (addr, _p), \
-            PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False) as c:
+    with (
+        procs.serve(
+            "--clock",
+            "realtime",
+            "--stream-hz",
+            "1000",
+            "--watchdog-ms",
+            str(args.watchdog_ms),
+            *RT,
+        ) as (addr, _p),
+        PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False) as c,
+    ):
         for _ in range(args.trials):
             st = c.status()
             if st["state"] == "tripped":
@@ -57,15 +70,20 @@ def main(argv: list[str] | None = None) -> dict:
         wd = c.status()["watchdog"]
     late = wd["late_us"]
     steps_ms = 1.0
-    result = {"benchmark": "watchdog_latency", "trials": args.trials,
-              "rt_priority": args.rt_priority,
-              "timeout_ms": args.watchdog_ms, "trips": wd["trips"],
-              "server_detect_after_timeout_us": late,
-              "client_seen_after_timeout_ms": {
-                  "p50": round(float(np.percentile(client_lat, 50)) * 1e3, 3),
-                  "max": round(float(np.max(client_lat)) * 1e3, 3)},
-              "target_after_timeout_ms": 2 * steps_ms,
-              "met": wd["trips"] == args.trials and late["max_us"] <= 2000 * steps_ms}
+    result = {
+        "benchmark": "watchdog_latency",
+        "trials": args.trials,
+        "rt_priority": args.rt_priority,
+        "timeout_ms": args.watchdog_ms,
+        "trips": wd["trips"],
+        "server_detect_after_timeout_us": late,
+        "client_seen_after_timeout_ms": {
+            "p50": round(float(np.percentile(client_lat, 50)) * 1e3, 3),
+            "max": round(float(np.max(client_lat)) * 1e3, 3),
+        },
+        "target_after_timeout_ms": 2 * steps_ms,
+        "met": wd["trips"] == args.trials and late["max_us"] <= 2000 * steps_ms,
+    }
     print(json.dumps(result))
     return result
 

@@ -17,8 +17,12 @@ import time
 
 def run_once() -> tuple[float, dict[str, object]]:
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "calibrate", "plant", "simulate", "--cycle",
-                        "wltc3b", "--json"], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "calibrate", "plant", "simulate", "--cycle", "wltc3b", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"calibrate plant simulate failed ({r.returncode}): {r.stderr}")

@@ -16,8 +16,13 @@ from plant.errors import ConfigError, PlanError
 
 @pytest.fixture
 def plan(factors, constraints, ops):
-    return make_plan(factors, DesignSpec(points=16, candidates=2000), operating_points=ops,
-                     constraints=constraints, seed=2)
+    return make_plan(
+        factors,
+        DesignSpec(points=16, candidates=2000),
+        operating_points=ops,
+        constraints=constraints,
+        seed=2,
+    )
 
 
 def _cols(p):
@@ -49,8 +54,7 @@ def test_maximin_augmentation_fills_space(plan):
     space = plan.space
     for o in plan.operating_points["op_id"]:
         old = space.to_coded(plan.points[plan.points["op_id"] == o])
-        added = space.to_coded(new.points[(new.points["op_id"] == o)
-                                          & (new.points["stage"] == 1)])
+        added = space.to_coded(new.points[(new.points["op_id"] == o) & (new.points["stage"] == 1)])
         d = np.sqrt(((added[:, None, :] - old[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
         # every new point is at least as far from the old design as its own spacing
         rng = np.random.default_rng(int(o))
@@ -68,8 +72,10 @@ def test_d_optimal_augmentation_beats_random_augmentation(plan):
     d_aug = quality(both, order=2)["d_efficiency"]
     old = space.to_coded(plan.points[plan.points["op_id"] == o])
     rng = np.random.default_rng(0)
-    rand = [quality(np.vstack([old, rng.uniform(-1, 1, (10, 4))]), order=2)["d_efficiency"]
-            for _ in range(10)]
+    rand = [
+        quality(np.vstack([old, rng.uniform(-1, 1, (10, 4))]), order=2)["d_efficiency"]
+        for _ in range(10)
+    ]
     assert d_aug > max(rand)
 
 
@@ -87,14 +93,16 @@ def test_infeasible_region_and_feasibility_model_respected(plan):
         nearest = np.argmin(((ex - x) ** 2).sum(axis=1))
         assert not is_bad[nearest]
     # a learned feasibility model: only late injection is feasible
-    model_new = augment(plan, 5, feasibility=lambda X: X["soi_deg"].to_numpy() < 3.0,
-                        candidates=2000, seed=6)
+    model_new = augment(
+        plan, 5, feasibility=lambda X: X["soi_deg"].to_numpy() < 3.0, candidates=2000, seed=6
+    )
     assert (model_new.points[model_new.points["stage"] == 1]["soi_deg"] < 3.0).all()
 
 
 def test_infeasible_points_as_dataframe(plan):
-    bad = pd.DataFrame({"soi_deg": [10.0], "rail_bar": [1900.0], "egr_pct": [60.0],
-                        "vgt_pct": [25.0]})
+    bad = pd.DataFrame(
+        {"soi_deg": [10.0], "rail_bar": [1900.0], "egr_pct": [60.0], "vgt_pct": [25.0]}
+    )
     new = augment(plan, 4, infeasible=bad, candidates=2000, seed=7)
     added = new.points[new.points["stage"] == 1]
     assert len(added) == 12
@@ -106,10 +114,11 @@ def test_infeasible_points_as_dataframe(plan):
             assert ((ex - x) ** 2).sum(axis=1).min() < ((b - x) ** 2).sum()
     # without the infeasible point, augmentation does go next to it
     free = augment(plan, 4, candidates=2000, seed=7).points
-    near = [((space.to_coded(g) - b) ** 2).sum(axis=1).min()
-            for _, g in free[free["stage"] == 1].groupby("op_id")]
-    far = [((space.to_coded(g) - b) ** 2).sum(axis=1).min()
-           for _, g in added.groupby("op_id")]
+    near = [
+        ((space.to_coded(g) - b) ** 2).sum(axis=1).min()
+        for _, g in free[free["stage"] == 1].groupby("op_id")
+    ]
+    far = [((space.to_coded(g) - b) ** 2).sum(axis=1).min() for _, g in added.groupby("op_id")]
     assert min(far) > min(near)
 
 
@@ -125,8 +134,13 @@ def test_augmentation_bad_input(plan):
 
 
 def test_global_plan_augmentation(factors, constraints, ops):
-    plan = make_plan(factors, DesignSpec(points=30, scope="global", candidates=1500),
-                     operating_points=ops, constraints=constraints, seed=1)
+    plan = make_plan(
+        factors,
+        DesignSpec(points=30, scope="global", candidates=1500),
+        operating_points=ops,
+        constraints=constraints,
+        seed=1,
+    )
     new = augment(plan, 8, candidates=1500, seed=2)
     added = new.points[new.points["stage"] == 1]
     assert len(added) == 8  # in total for a global plan

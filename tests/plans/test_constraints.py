@@ -28,19 +28,23 @@ def test_linear_constraint_both_sides():
 
 def test_table_constraint_interpolates_and_holds_ends():
     t = TableConstraint("rail_bar", "speed_rpm", [1000, 3000], low=[500, 900], high=[1500, 1900])
-    df = pd.DataFrame({"speed_rpm": [2000, 2000, 2000, 500, 4000],
-                       "rail_bar": [700, 1000, 1800, 1500, 1900]})
+    df = pd.DataFrame(
+        {"speed_rpm": [2000, 2000, 2000, 500, 4000], "rail_bar": [700, 1000, 1800, 1500, 1900]}
+    )
     # at 2000 rpm: 700..1700; below 1000 rpm: 500..1500; above 3000: 900..1900
     assert t.satisfied(df).tolist() == [True, True, False, True, True]
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"breakpoints": [1.0]}, "strictly increasing"),
-    ({"breakpoints": [2.0, 1.0]}, "strictly increasing"),
-    ({"breakpoints": [1.0, 2.0], "low": [1.0]}, "'low' has 1 values"),
-    ({"breakpoints": [1.0, 2.0]}, "needs 'low' and/or 'high'"),
-    ({"breakpoints": [1.0, 2.0], "low": [3.0, 0.0], "high": [2.0, 1.0]}, "low curve above"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"breakpoints": [1.0]}, "strictly increasing"),
+        ({"breakpoints": [2.0, 1.0]}, "strictly increasing"),
+        ({"breakpoints": [1.0, 2.0], "low": [1.0]}, "'low' has 1 values"),
+        ({"breakpoints": [1.0, 2.0]}, "needs 'low' and/or 'high'"),
+        ({"breakpoints": [1.0, 2.0], "low": [3.0, 0.0], "high": [2.0, 1.0]}, "low curve above"),
+    ],
+)
 def test_table_constraint_errors(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         TableConstraint("y", "x", **kwargs)
@@ -56,8 +60,10 @@ def test_linear_constraint_errors():
 
 
 def test_unknown_names_listed():
-    cons = [LinearConstraint({"a": 1, "zz": 1}, upper=1),
-            TableConstraint("q", "a", [0, 1], high=[1, 1])]
+    cons = [
+        LinearConstraint({"a": 1, "zz": 1}, upper=1),
+        TableConstraint("q", "a", [0, 1], high=[1, 1]),
+    ]
     with pytest.raises(ConfigError) as ei:
         check_names(cons, ["a", "b"])
     assert len(ei.value.problems) == 2
@@ -67,7 +73,7 @@ def test_unknown_names_listed():
 def test_explain_empty_finds_minimal_conflicting_set():
     df = pd.DataFrame({"a": np.linspace(0, 10, 101), "b": np.linspace(0, 10, 101)[::-1]})
     c1 = LinearConstraint({"a": 1}, upper=3, name="a_low")
-    c2 = LinearConstraint({"b": 1}, upper=5, name="b_low")   # needs a >= 5
+    c2 = LinearConstraint({"b": 1}, upper=5, name="b_low")  # needs a >= 5
     c3 = LinearConstraint({"a": 1, "b": 1}, upper=20, name="loose")
     c4 = LinearConstraint({"a": 1}, lower=20, name="impossible")
     assert explain_empty(df, [c3, c1, c2]) == ["a_low", "b_low"]

@@ -11,16 +11,19 @@ from plans.factors import Factor, FactorSpace
 from plant.errors import ConfigError, PlanError
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"low": 5.0, "high": 5.0}, "must be below high"),
-    ({"low": 6.0, "high": 5.0}, "must be below high"),
-    ({"low": 0.0, "high": 10.0, "step": 3.0}, "does not divide the range"),
-    ({"low": 0.0, "high": 10.0, "step": -1.0}, "positive"),
-    ({"low": 0.0, "high": 10.0, "levels": (1.0,)}, "at least two"),
-    ({"low": 0.0, "high": 10.0, "levels": (1.0, 12.0)}, "outside"),
-    ({"low": float("nan"), "high": 10.0}, "finite"),
-    ({"low": 0.0, "high": 10.0, "step": 1.0, "levels": (1.0, 2.0)}, "either step or levels"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"low": 5.0, "high": 5.0}, "must be below high"),
+        ({"low": 6.0, "high": 5.0}, "must be below high"),
+        ({"low": 0.0, "high": 10.0, "step": 3.0}, "does not divide the range"),
+        ({"low": 0.0, "high": 10.0, "step": -1.0}, "positive"),
+        ({"low": 0.0, "high": 10.0, "levels": (1.0,)}, "at least two"),
+        ({"low": 0.0, "high": 10.0, "levels": (1.0, 12.0)}, "outside"),
+        ({"low": float("nan"), "high": 10.0}, "finite"),
+        ({"low": 0.0, "high": 10.0, "step": 1.0, "levels": (1.0, 2.0)}, "either step or levels"),
+    ],
+)
 def test_bad_factor_is_a_clear_error(kwargs, match):
     with pytest.raises(ConfigError, match=match) as ei:
         Factor("x", **kwargs)
@@ -30,8 +33,9 @@ def test_bad_factor_is_a_clear_error(kwargs, match):
 def test_step_and_levels_snap():
     f = Factor("rail_bar", 500, 1900, step=50)
     assert f.n_levels() == 29
-    np.testing.assert_allclose(f.snap(np.array([500, 524, 526, 1899, 1900])),
-                               [500, 500, 550, 1900, 1900])
+    np.testing.assert_allclose(
+        f.snap(np.array([500, 524, 526, 1899, 1900])), [500, 500, 550, 1900, 1900]
+    )
     g = Factor("g", 0, 10, levels=(0, 2.5, 10))
     np.testing.assert_allclose(g.snap(np.array([1.0, 1.5, 7.0, 6.0])), [0, 2.5, 10, 2.5])
     assert g.on_grid(np.array([2.5, 3.0])).tolist() == [True, False]
@@ -66,8 +70,12 @@ def test_duplicate_factor_names():
 
 
 @settings(max_examples=60, deadline=None)
-@given(low=st.floats(-1e4, 1e4), span=st.floats(1e-3, 1e4),
-       u=st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=20), steps=st.integers(1, 50))
+@given(
+    low=st.floats(-1e4, 1e4),
+    span=st.floats(1e-3, 1e4),
+    u=st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=20),
+    steps=st.integers(1, 50),
+)
 def test_scaling_round_trip_and_snapping_stay_in_bounds(low, span, u, steps):
     cont = Factor("c", low, low + span)
     disc = Factor("d", low, low + span, step=span / steps)

@@ -19,8 +19,13 @@ from plant.errors import FormatError, PlanError
 
 @pytest.fixture
 def plan(factors, constraints, ops):
-    p = make_plan(factors, DesignSpec(points=16, candidates=2000), operating_points=ops,
-                  constraints=constraints, seed=9)
+    p = make_plan(
+        factors,
+        DesignSpec(points=16, candidates=2000),
+        operating_points=ops,
+        constraints=constraints,
+        seed=9,
+    )
     return augment(p, 3, candidates=2000, seed=1)
 
 
@@ -31,8 +36,7 @@ def test_round_trip_is_exact(plan, tmp_path):
     pd.testing.assert_frame_equal(back.points, plan.points, check_dtype=False)
     assert back.factors == plan.factors
     assert back.constraints == plan.constraints
-    pd.testing.assert_frame_equal(back.operating_points, plan.operating_points,
-                                  check_dtype=False)
+    pd.testing.assert_frame_equal(back.operating_points, plan.operating_points, check_dtype=False)
     assert back.meta["seed"] == 9 and back.meta["design"] == "lhs_maximin"
     assert back.meta["quality"]["summary"] == plan.meta["quality"]["summary"]
     assert [s["stage"] for s in back.meta["stages"]] == [0, 1]
@@ -45,8 +49,18 @@ def test_round_trip_is_exact(plan, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.csv", "plan.toml"]
     # header order of the CSV
     head = csv.read_text().splitlines()[0].split(",")
-    assert head == ["point_id", "op_id", "speed_rpm", "torque_nm", "soi_deg", "rail_bar",
-                    "egr_pct", "vgt_pct", "stage", "order"]
+    assert head == [
+        "point_id",
+        "op_id",
+        "speed_rpm",
+        "torque_nm",
+        "soi_deg",
+        "rail_bar",
+        "egr_pct",
+        "vgt_pct",
+        "stage",
+        "order",
+    ]
 
 
 def test_augmenting_a_read_plan_uses_its_constraints(plan, tmp_path, constraints):
@@ -56,17 +70,29 @@ def test_augmenting_a_read_plan_uses_its_constraints(plan, tmp_path, constraints
     check_plan(more, back.factors, constraints)
 
 
-@pytest.mark.parametrize("edit, match, line", [
-    (lambda df: df.drop(columns="egr_pct"), "missing column", 1),
-    (lambda df: df.assign(extra=1.0), "not factors of the sidecar", 1),
-    (lambda df: df.assign(soi_deg=df["soi_deg"].where(df.index != 4, np.nan)),
-     "non-numeric or missing", 6),
-    (lambda df: df.assign(point_id=df["point_id"].where(df.index != 7, df["point_id"][0])),
-     "repeats", 9),
-    (lambda df: df.assign(op_id=df["op_id"].where(df.index != 2, 42)), "op_id 42", 4),
-    (lambda df: df.assign(stage=df["stage"].astype(float).where(df.index != 3, 0.5)),
-     "integers", 5),
-])
+@pytest.mark.parametrize(
+    "edit, match, line",
+    [
+        (lambda df: df.drop(columns="egr_pct"), "missing column", 1),
+        (lambda df: df.assign(extra=1.0), "not factors of the sidecar", 1),
+        (
+            lambda df: df.assign(soi_deg=df["soi_deg"].where(df.index != 4, np.nan)),
+            "non-numeric or missing",
+            6,
+        ),
+        (
+            lambda df: df.assign(point_id=df["point_id"].where(df.index != 7, df["point_id"][0])),
+            "repeats",
+            9,
+        ),
+        (lambda df: df.assign(op_id=df["op_id"].where(df.index != 2, 42)), "op_id 42", 4),
+        (
+            lambda df: df.assign(stage=df["stage"].astype(float).where(df.index != 3, 0.5)),
+            "integers",
+            5,
+        ),
+    ],
+)
 def test_bad_csv_is_a_format_error_with_line(plan, tmp_path, edit, match, line):
     csv, _ = write_plan(plan, tmp_path / "plan.csv")
     df = pd.read_csv(csv)
@@ -89,8 +115,8 @@ def test_missing_sidecar(plan, tmp_path):
 
 def test_check_plan_lists_every_problem(plan, factors, constraints):
     pts = plan.points.copy()
-    pts.loc[0, "egr_pct"] = 75.0                       # out of bounds
-    pts.loc[1, "rail_bar"] = 1234.0                    # off the 50 bar step
+    pts.loc[0, "egr_pct"] = 75.0  # out of bounds
+    pts.loc[1, "rail_bar"] = 1234.0  # off the 50 bar step
     pts.loc[2, ["egr_pct", "vgt_pct"]] = [59.0, 89.0]  # violates egr + 0.6 vgt <= 95
     bad = Plan(pts, plan.factors, plan.meta, plan.operating_points)
     with pytest.raises(PlanError) as ei:
@@ -112,8 +138,15 @@ def test_check_plan_lists_every_problem(plan, factors, constraints):
 
 
 def test_toml_writer_round_trips():
-    data = {"a": 1, "b": 2.5, "c": "x\"y", "d": [1, 2], "e": {"f": True, "g": {"h": 1.0}},
-            "t": [{"n": 1, "coef": {"x": 1.0}}, {"n": 2}], "skip": None}
+    data = {
+        "a": 1,
+        "b": 2.5,
+        "c": 'x"y',
+        "d": [1, 2],
+        "e": {"f": True, "g": {"h": 1.0}},
+        "t": [{"n": 1, "coef": {"x": 1.0}}, {"n": 2}],
+        "skip": None,
+    }
     back = tomllib.loads(dumps_toml(data))
     data.pop("skip")
     assert back == data
@@ -122,12 +155,21 @@ def test_toml_writer_round_trips():
 def test_check_plan_accepts_campaign_like_objects(plan):
     from types import SimpleNamespace as Ns
 
-    facs = {"soi_deg": Ns(low=-2.0, high=10.0, unit=None, step=None, levels=None),
-            "rail_bar": Ns(low=500.0, high=1900.0, unit=None, step=50.0, levels=None),
-            "egr_pct": Ns(low=0.0, high=60.0, unit=None, step=None, levels=None),
-            "vgt_pct": Ns(low=25.0, high=80.0, unit=None, step=None, levels=None)}
-    cons = [Ns(kind="linear", coefficients={"egr_pct": 1.0, "vgt_pct": 0.6}, upper=95.0,
-               lower=None, name="egr_vgt")]
+    facs = {
+        "soi_deg": Ns(low=-2.0, high=10.0, unit=None, step=None, levels=None),
+        "rail_bar": Ns(low=500.0, high=1900.0, unit=None, step=50.0, levels=None),
+        "egr_pct": Ns(low=0.0, high=60.0, unit=None, step=None, levels=None),
+        "vgt_pct": Ns(low=25.0, high=80.0, unit=None, step=None, levels=None),
+    }
+    cons = [
+        Ns(
+            kind="linear",
+            coefficients={"egr_pct": 1.0, "vgt_pct": 0.6},
+            upper=95.0,
+            lower=None,
+            name="egr_vgt",
+        )
+    ]
     with pytest.raises(PlanError) as ei:
         check_plan(plan, facs, cons)
     assert all("vgt_pct" in p and "outside 25..80" in p for p in ei.value.problems)

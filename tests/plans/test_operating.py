@@ -13,8 +13,13 @@ from plant.errors import ConfigError, PlanError
 def _dwell_series(seed: int = 0):
     """Synthetic cycle: long dwells at three points, short ramps between, idle phases."""
     rng = np.random.default_rng(seed)
-    segs = [((800, 0), 60), ((1500, 80), 300), ((2500, 200), 100), ((800, 0), 40),
-            ((3200, 120), 50)]
+    segs = [
+        ((800, 0), 60),
+        ((1500, 80), 300),
+        ((2500, 200), 100),
+        ((800, 0), 40),
+        ((3200, 120), 50),
+    ]
     speed, torque = [], []
     last = (800.0, 0.0)
     for (s, t), dur in segs:
@@ -34,8 +39,7 @@ def test_cycle_points_sit_where_the_cycle_dwells():
     assert ops.columns.tolist() == ["op_id", "speed_rpm", "torque_nm", "weight"]
     assert ops["weight"].sum() == pytest.approx(1.0)
     expected = np.array([[1500, 80], [2500, 200], [3200, 120]])
-    np.testing.assert_allclose(ops[["speed_rpm", "torque_nm"]].to_numpy(), expected,
-                               rtol=0.05)
+    np.testing.assert_allclose(ops[["speed_rpm", "torque_nm"]].to_numpy(), expected, rtol=0.05)
     # weights follow dwell time 300 : 100 : 50 (ramps add a little)
     np.testing.assert_allclose(ops["weight"], np.array([300, 100, 50]) / 450, atol=0.03)
     assert ops["weight"].iloc[0] > ops["weight"].iloc[1] > ops["weight"].iloc[2]
@@ -59,20 +63,24 @@ def test_cycle_points_reproducible_and_from_trace():
     pd.testing.assert_frame_equal(a, b)
 
 
-@pytest.mark.parametrize("args, match", [
-    (([0, 1, 1], [1, 2, 3], [1, 2, 3], 1), "not strictly increasing"),
-    (([0, 1], [1, 2, 3], [1, 2, 3], 1), "lengths differ"),
-    (([0, 1, 2], [1, np.nan, 3], [1, 2, 3], 1), "NaN"),
-    (([0, 1, 2], [1000, 1000, 1000], [10, 10, 10], 2), "only 1 distinct"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (([0, 1, 1], [1, 2, 3], [1, 2, 3], 1), "not strictly increasing"),
+        (([0, 1], [1, 2, 3], [1, 2, 3], 1), "lengths differ"),
+        (([0, 1, 2], [1, np.nan, 3], [1, 2, 3], 1), "NaN"),
+        (([0, 1, 2], [1000, 1000, 1000], [10, 10, 10], 2), "only 1 distinct"),
+    ],
+)
 def test_cycle_points_bad_series(args, match):
     with pytest.raises(PlanError, match=match):
         cycle_points(*args)
 
 
 def test_explicit_and_grid():
-    ops = explicit_points([{"speed_rpm": 1000, "torque_nm": 10, "weight": 3},
-                           {"speed_rpm": 2000, "torque_nm": 10}])
+    ops = explicit_points(
+        [{"speed_rpm": 1000, "torque_nm": 10, "weight": 3}, {"speed_rpm": 2000, "torque_nm": 10}]
+    )
     np.testing.assert_allclose(ops["weight"], [0.75, 0.25])
     g = grid_points([1000, 2000, 3000], [50, 100])
     assert len(g) == 6 and g["weight"].sum() == pytest.approx(1)

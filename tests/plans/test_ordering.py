@@ -29,8 +29,7 @@ def test_two_opt_removes_crossings():
 
 
 def test_plan_order_groups_operating_points_and_shortens_the_tour(factors, ops):
-    plan = make_plan(factors, DesignSpec(points=30, candidates=2000), operating_points=ops,
-                     seed=1)
+    plan = make_plan(factors, DesignSpec(points=30, candidates=2000), operating_points=ops, seed=1)
     pts = plan.points  # sorted by run order
     runs = (pts["op_id"] != pts["op_id"].shift()).sum()
     assert runs == len(ops)  # each operating point visited once

@@ -22,9 +22,16 @@ def ss(n: float, tq: float, **factors: float) -> dict:
     return steady_state(MODEL, speed_rpm=n, torque_nm=tq, **factors)
 
 
-@pytest.mark.parametrize(("n", "tq"), [
-    (1500.0, 50.0), (1500.0, 100.0), (1750.0, 150.0), (2000.0, 150.0), (2500.0, 150.0),
-])
+@pytest.mark.parametrize(
+    ("n", "tq"),
+    [
+        (1500.0, 50.0),
+        (1500.0, 100.0),
+        (1750.0, 150.0),
+        (2000.0, 150.0),
+        (2500.0, 150.0),
+    ],
+)
 def test_exhaust_above_boost_with_mid_vgt(n, tq):
     """EGR valve closed (the drive available to it), VGT 30 %: p_exh above p_boost by at least
     3 % and 30 mbar at part and mid load."""
@@ -51,11 +58,14 @@ def test_headline_point_has_egr_drive():
     assert r["egr_rate_pct"] > 5.0
 
 
-@pytest.mark.parametrize(("n", "tq", "vgt", "rate_min"), [
-    (1500.0, 50.0, 40.0, 20.0),     # part load
-    (2000.0, 150.0, 40.0, 10.0),    # mid load
-    (1750.0, 180.0, 25.0, 10.0),    # mid load, VGT closed further
-])
+@pytest.mark.parametrize(
+    ("n", "tq", "vgt", "rate_min"),
+    [
+        (1500.0, 50.0, 40.0, 20.0),  # part load
+        (2000.0, 150.0, 40.0, 10.0),  # mid load
+        (1750.0, 180.0, 25.0, 10.0),  # mid load, VGT closed further
+    ],
+)
 def test_egr_rate_reachable(n, tq, vgt, rate_min):
     rates = [ss(n, tq, vgt_pct=vgt, egr_pct=e)["egr_rate_pct"] for e in (0.0, 30.0, 100.0)]
     assert rates[0] == 0.0
@@ -84,8 +94,12 @@ def test_egr_costs_lambda_and_soot_at_1750_150():
 
 def test_shipped_baseline_uses_egr_at_part_and_mid_load():
     """The baseline tables open the valve where EGR is customary and the rate follows."""
-    for n, tq, lo in ((1500.0, 50.0, 25.0), (2000.0, 100.0, 15.0), (1750.0, 150.0, 8.0),
-                      (2000.0, 150.0, 8.0)):
+    for n, tq, lo in (
+        (1500.0, 50.0, 25.0),
+        (2000.0, 100.0, 15.0),
+        (1750.0, 150.0, 8.0),
+        (2000.0, 150.0, 8.0),
+    ):
         r = ss(n, tq)
         assert r["egr_pct"] > 0.0, (n, tq)
         assert r["egr_rate_pct"] >= lo, (n, tq, r["egr_rate_pct"])

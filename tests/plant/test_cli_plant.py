@@ -15,29 +15,56 @@ from calibrate.cli import main
 def test_steady_prints_every_signal_with_units(capsys):
     assert main(["plant", "steady", "--speed-rpm", "2000", "--torque-nm", "150"]) == 0
     out = capsys.readouterr().out
-    for token in ("torque_nm", "150", "Nm", "bsfc_g_kwh", "g/kWh", "nox_g_h", "t_exh_c",
-                  "degC", "lambda", "p_boost_bar"):
+    for token in (
+        "torque_nm",
+        "150",
+        "Nm",
+        "bsfc_g_kwh",
+        "g/kWh",
+        "nox_g_h",
+        "t_exh_c",
+        "degC",
+        "lambda",
+        "p_boost_bar",
+    ):
         assert token in out
 
 
 def test_steady_json(capsys):
-    assert main(["plant", "steady", "--speed-rpm", "1500", "--fuel-mg", "20", "--egr-pct",
-                 "150", "--json"]) == 0
+    assert (
+        main(
+            [
+                "plant",
+                "steady",
+                "--speed-rpm",
+                "1500",
+                "--fuel-mg",
+                "20",
+                "--egr-pct",
+                "150",
+                "--json",
+            ]
+        )
+        == 0
+    )
     d = json.loads(capsys.readouterr().out)
     assert d["speed_rpm"] == 1500.0 and d["fuel_mg"] == pytest.approx(20.0)
     assert "egr_pct" in d["clamped"]
     assert d["torque_nm"] > 0
 
 
-@pytest.mark.parametrize("argv", [
-    ["plant", "steady", "--speed-rpm", "2000", "--torque-nm", "5000"],   # unreachable
-    ["plant", "steady", "--speed-rpm", "nan", "--torque-nm", "100"],     # NaN
-    ["plant", "steady", "--speed-rpm", "2000", "--torque-nm", "100", "--model", "x"],
-    ["plant", "simulate", "--cycle", "ftp75"],
-    ["plant", "simulate", "--model", "v8"],
-    ["plant", "simulate", "--out", "trace.xlsx"],
-    ["plant", "simulate", "--record-hz", "3"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["plant", "steady", "--speed-rpm", "2000", "--torque-nm", "5000"],  # unreachable
+        ["plant", "steady", "--speed-rpm", "nan", "--torque-nm", "100"],  # NaN
+        ["plant", "steady", "--speed-rpm", "2000", "--torque-nm", "100", "--model", "x"],
+        ["plant", "simulate", "--cycle", "ftp75"],
+        ["plant", "simulate", "--model", "v8"],
+        ["plant", "simulate", "--out", "trace.xlsx"],
+        ["plant", "simulate", "--record-hz", "3"],
+    ],
+)
 def test_bad_input_exits_2_with_one_line(argv, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -53,11 +80,32 @@ def test_unknown_cycle_lists_valid(capsys):
 @pytest.mark.slow
 def test_simulate_nedc_json_and_csv(tmp_path, capsys):
     out = tmp_path / "nedc.csv"
-    assert main(["plant", "simulate", "--cycle", "nedc", "--json", "--out", str(out),
-                 "--record-hz", "2"]) == 0
+    assert (
+        main(
+            [
+                "plant",
+                "simulate",
+                "--cycle",
+                "nedc",
+                "--json",
+                "--out",
+                str(out),
+                "--record-hz",
+                "2",
+            ]
+        )
+        == 0
+    )
     d = json.loads(capsys.readouterr().out)
-    for k in ("fuel_l_100km", "co2_g_km", "nox_mg_km", "soot_mg_km", "t_exh_max_c",
-              "tracking", "wall_s"):
+    for k in (
+        "fuel_l_100km",
+        "co2_g_km",
+        "nox_mg_km",
+        "soot_mg_km",
+        "t_exh_max_c",
+        "tracking",
+        "wall_s",
+    ):
         assert isinstance(d[k], float)
     assert d["tracking"] >= 0.98
     tr = pd.read_csv(out)
@@ -67,9 +115,24 @@ def test_simulate_nedc_json_and_csv(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_simulate_text_summary_subprocess(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "calibrate", "plant", "simulate", "--cycle",
-                        "nedc", "--record-hz", "1", "--out", str(tmp_path / "t.parquet")],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "calibrate",
+            "plant",
+            "simulate",
+            "--cycle",
+            "nedc",
+            "--record-hz",
+            "1",
+            "--out",
+            str(tmp_path / "t.parquet"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     for token in ("NEDC", "L/100 km", "g/km", "mg/km", "degC", "tracking", "wall time"):
         assert token in r.stdout

@@ -9,10 +9,13 @@ from plant.cycles import cycle_names, cycle_speed, load_cycle, tolerance_band, t
 from plant.errors import UnknownNameError
 
 
-@pytest.mark.parametrize(("name", "rows", "vmax", "km"), [
-    ("wltc3b", 1801, 131.3, 23.27),
-    ("nedc", 1180, 120.0, 11.01),
-])
+@pytest.mark.parametrize(
+    ("name", "rows", "vmax", "km"),
+    [
+        ("wltc3b", 1801, 131.3, 23.27),
+        ("nedc", 1180, 120.0, 11.01),
+    ],
+)
 def test_cycle_shape_and_checksum_distance(name, rows, vmax, km):
     df = load_cycle(name)
     assert list(df.columns) == ["time_s", "speed_kmh"]

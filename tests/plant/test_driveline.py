@@ -70,8 +70,7 @@ def test_locked_clutch_unlocks_above_capacity(vp):
     v = veh.vehicle("car-1600")
     i = dl.gear_ratio(vp, 2)
     w = 2000 * RPM
-    ds = state(S_WE=w, S_GEAR=2, S_CLPOS=0.2, S_CLST=dl.CL_LOCKED,
-               S_V=w * v.wheel_radius_m / i)
+    ds = state(S_WE=w, S_GEAR=2, S_CLPOS=0.2, S_CLST=dl.CL_LOCKED, S_V=w * v.wheel_radius_m / i)
     run(ds, vp, 50.0, 10)
     assert ds[dl.S_CLST] == dl.CL_LOCKED
     # 300 Nm cannot go through 0.2 * 550 = 110 Nm of capacity
@@ -86,8 +85,7 @@ def test_gear_ratio_kinematics(vp, gear):
     v = veh.vehicle("car-1600")
     w = 1500 * RPM
     i = v.ratios[gear - 1] * v.final_drive
-    ds = state(S_WE=w, S_GEAR=gear, S_CLPOS=1.0, S_CLST=dl.CL_LOCKED,
-               S_V=w * v.wheel_radius_m / i)
+    ds = state(S_WE=w, S_GEAR=gear, S_CLPOS=1.0, S_CLST=dl.CL_LOCKED, S_V=w * v.wheel_radius_m / i)
     run(ds, vp, 80.0, 200)
     assert ds[dl.S_CLST] == dl.CL_LOCKED
     kmh = ds[dl.S_V] * 3.6
@@ -142,8 +140,7 @@ def test_brake_stops_and_holds(vp):
 
 
 def test_dyno_speed_mode_ramps_and_reports_load(vp):
-    ds = state(S_WE=1000 * RPM, S_DYNO_SET=1000.0, S_DYNO_TARGET=2000.0,
-               S_DYNO_RATE=1000.0)
+    ds = state(S_WE=1000 * RPM, S_DYNO_SET=1000.0, S_DYNO_TARGET=2000.0, S_DYNO_RATE=1000.0)
     run(ds, vp, 50.0, 500, mode=dl.K_DYNO_SPEED)
     assert ds[dl.S_WE] / RPM == pytest.approx(1500.0, abs=1e-6)
     # dyno torque = engine torque - J alpha (alpha = 1000 rpm/s)
@@ -165,8 +162,9 @@ def test_dyno_torque_mode_and_no_reverse(vp):
 def test_starter_torque_line(vp):
     v = veh.vehicle("car-1600")
     assert dl.starter_torque(vp, 1.0, 0.0) == pytest.approx(v.starter_torque_nm)
-    assert dl.starter_torque(vp, 1.0, 0.5 * v.starter_noload_rpm * RPM) == \
-        pytest.approx(0.5 * v.starter_torque_nm)
+    assert dl.starter_torque(vp, 1.0, 0.5 * v.starter_noload_rpm * RPM) == pytest.approx(
+        0.5 * v.starter_torque_nm
+    )
     assert dl.starter_torque(vp, 1.0, 2 * v.starter_noload_rpm * RPM) == 0.0
     assert dl.starter_torque(vp, 0.0, 0.0) == 0.0
 
@@ -194,15 +192,22 @@ def test_malpha_locked_load_matches_vehicle(vp):
 
 
 @settings(max_examples=40, deadline=None)
-@given(gear=st.integers(0, 6), clpos=st.floats(0.0, 1.0), brake=st.floats(0.0, 1.0),
-       t_eng=st.floats(-60.0, 400.0), rpm=st.floats(0.0, 5000.0), kmh=st.floats(0.0, 160.0),
-       method=st.sampled_from([0, 1]))
+@given(
+    gear=st.integers(0, 6),
+    clpos=st.floats(0.0, 1.0),
+    brake=st.floats(0.0, 1.0),
+    t_eng=st.floats(-60.0, 400.0),
+    rpm=st.floats(0.0, 5000.0),
+    kmh=st.floats(0.0, 160.0),
+    method=st.sampled_from([0, 1]),
+)
 def test_driveline_invariants(gear, clpos, brake, t_eng, rpm, kmh, method):
     """Whatever the inputs: finite, no reverse rotation or motion, locked means equal speeds,
     the clutch never carries more than its static capacity."""
     vp = veh.pack(veh.vehicle("car-1600"), 0.18)
-    ds = state(S_WE=rpm * RPM, S_V=kmh / 3.6, S_GEAR=gear, S_CLPOS=clpos, S_BRAKE=brake,
-               S_CLST=dl.CL_SLIP)
+    ds = state(
+        S_WE=rpm * RPM, S_V=kmh / 3.6, S_GEAR=gear, S_CLPOS=clpos, S_BRAKE=brake, S_CLST=dl.CL_SLIP
+    )
     cap = clpos * 550.0
     for _ in range(200):
         dl.driveline_step(ds, vp, t_eng, DT, method, dl.K_COUPLED, 0.0, 0.0)

@@ -73,8 +73,12 @@ def test_from_caldata_refuses_non_increasing_axis(base):
 
 def test_from_caldata_refuses_wrong_kind(base):
     cd = to_caldata(base)
-    labels = [lab if lab.name != "IdleSpd_Set" else
-              CalibrationData.curve_label("IdleSpd_Set", [0, 1], [800, 800]) for lab in cd]
+    labels = [
+        lab
+        if lab.name != "IdleSpd_Set"
+        else CalibrationData.curve_label("IdleSpd_Set", [0, 1], [800, 800])
+        for lab in cd
+    ]
     with pytest.raises(ConfigError, match="IdleSpd_Set"):
         from_caldata(CalibrationData(labels))
 

@@ -19,10 +19,24 @@ def test_api_constants():
     assert len(E.Y_NAMES) == E.N_Y == len(set(E.Y_NAMES))
     for i, name in enumerate(E.Y_NAMES):
         assert getattr(E, "Y_" + name.upper()) == i
-    measured = ("torque_nm", "fuel_kg_h", "bsfc_g_kwh", "power_kw", "nox_g_h", "nox_ppm",
-                "soot_g_h", "soot_mg_m3", "t_exh_c", "pcp_bar", "turbo_krpm", "lambda",
-                "egr_rate_pct", "p_boost_bar", "p_exh_bar")
-    assert E.Y_NAMES[:len(measured)] == measured
+    measured = (
+        "torque_nm",
+        "fuel_kg_h",
+        "bsfc_g_kwh",
+        "power_kw",
+        "nox_g_h",
+        "nox_ppm",
+        "soot_g_h",
+        "soot_mg_m3",
+        "t_exh_c",
+        "pcp_bar",
+        "turbo_krpm",
+        "lambda",
+        "egr_rate_pct",
+        "p_boost_bar",
+        "p_exh_bar",
+    )
+    assert E.Y_NAMES[: len(measured)] == measured
     assert all(name in signals.BY_NAME for name in measured)
     assert set(E.NOISE_STD) <= set(measured)
     assert all(a >= 0 and r >= 0 for a, r in E.NOISE_STD.values())
@@ -33,11 +47,20 @@ def test_param_index_is_contiguous_and_named():
     covered = [v for k, v in idx.items() if k not in ("fmax_n", "fmax_q")]
     covered += list(range(idx["fmax_n"], idx["fmax_n"] + presets.N_FMAX))
     covered += list(range(idx["fmax_q"], idx["fmax_q"] + presets.N_FMAX))
-    assert sorted(covered) == list(range(presets.N_P))   # every slot named exactly once
+    assert sorted(covered) == list(range(presets.N_P))  # every slot named exactly once
     for name, i in idx.items():
         assert getattr(presets, "P_" + name.upper()) == i
-    for required in ("j_e", "idle_rpm", "n_min", "n_max", "lambda_min", "pcp_max",
-                     "turbo_krpm_max", "soi_nom", "rail_nom"):
+    for required in (
+        "j_e",
+        "idle_rpm",
+        "n_min",
+        "n_max",
+        "lambda_min",
+        "pcp_max",
+        "turbo_krpm_max",
+        "soi_nom",
+        "rail_nom",
+    ):
         assert required in idx
 
 
@@ -53,10 +76,23 @@ def test_presets_are_finite_and_fresh(name):
 def test_hd_preset_is_the_published_set():
     p = E.preset("hd-12.7")
     ix = E.PARAM_INDEX
-    published = {"v_d": 0.0127, "n_cyl": 6, "r_c": 17, "v_im": 0.022, "v_em": 0.02,
-                 "eta_igch": 0.6894, "eta_sc": 1.1015, "a_vgtmax": 8.4558e-4, "j_t": 2.0e-4,
-                 "c_fr1": 0.972722756898463, "q_c12": -2.48232013831700, "k_egr": 1.8,
-                 "tau_dvgt": 0.04, "eta_cmax": 0.7364, "c_m2": 2769.2}
+    published = {
+        "v_d": 0.0127,
+        "n_cyl": 6,
+        "r_c": 17,
+        "v_im": 0.022,
+        "v_em": 0.02,
+        "eta_igch": 0.6894,
+        "eta_sc": 1.1015,
+        "a_vgtmax": 8.4558e-4,
+        "j_t": 2.0e-4,
+        "c_fr1": 0.972722756898463,
+        "q_c12": -2.48232013831700,
+        "k_egr": 1.8,
+        "tau_dvgt": 0.04,
+        "eta_cmax": 0.7364,
+        "c_m2": 2769.2,
+    }
     for k, v in published.items():
         assert p[ix[k]] == v, k
 
@@ -76,14 +112,21 @@ def test_random_abuse_never_nan_or_runaway(name):
     p = E.preset(name)
     ix = E.PARAM_INDEX
     n_max = p[ix["n_max"]]
-    q_max = p[ix["fmax_q"]:ix["fmax_q"] + presets.N_FMAX].max()
+    q_max = p[ix["fmax_q"] : ix["fmax_q"] + presets.N_FMAX].max()
     x = E.init_state(p, 800.0)
     y = np.empty(E.N_Y)
     for seg in range(120):
         n = 0.0 if seg % 9 == 0 else float(rng.uniform(0.3, 1.1) * n_max)
         fuel = 0.0 if seg % 4 == 0 else float(rng.uniform(0.0, 1.3 * q_max))
-        u = np.array([fuel, rng.uniform(-30, 40), rng.uniform(-100, 4000),
-                      rng.uniform(-20, 130), rng.uniform(-20, 130)])
+        u = np.array(
+            [
+                fuel,
+                rng.uniform(-30, 40),
+                rng.uniform(-100, 4000),
+                rng.uniform(-20, 130),
+                rng.uniform(-20, 130),
+            ]
+        )
         for _ in range(int(rng.integers(20, 300))):
             E.engine_step(x, u, n, p, 1e-3, int(seg % 2), y)
         assert np.all(np.isfinite(x)) and np.all(np.isfinite(y)), (seg, n, u)
@@ -138,7 +181,7 @@ def test_vgt_dead_time_then_lag():
         E.engine_step(x, u, 2000.0, p, 1e-3, 0, y)
         pos.append(y[E.Y_VGT_POS_PCT])
     d = round(p[E.PARAM_INDEX["tau_dvgt"]] / 1e-3)
-    assert pos[d - 2] == pytest.approx(70.0)          # nothing moves within the dead time
+    assert pos[d - 2] == pytest.approx(70.0)  # nothing moves within the dead time
     assert pos[d + 2] < 70.0
     tau = p[E.PARAM_INDEX["tau_vgt"]]
     k63 = d + round(tau / 1e-3)
@@ -156,7 +199,7 @@ def test_egr_actuator_overshoots():
         E.engine_step(x, u, 1500.0, p, 1e-3, 0, y)
         pos.append(y[E.Y_EGR_POS_PCT])
     pos = np.array(pos)
-    assert pos[:60].max() == 0.0                       # 65 ms dead time
+    assert pos[:60].max() == 0.0  # 65 ms dead time
     assert pos.max() > 44.0 and pos[-1] == pytest.approx(40.0, abs=0.1)
 
 
@@ -166,7 +209,7 @@ def test_exhaust_temperature_sensor_lags_seconds():
     y = np.empty(E.N_Y)
     E.engine_outputs(x, u, 2000.0, p, y)
     t0 = y[E.Y_T_EXH_C]
-    assert t0 == pytest.approx(y[E.Y_T_EXH_TRUE_C])   # settled sensor at the start
+    assert t0 == pytest.approx(y[E.Y_T_EXH_TRUE_C])  # settled sensor at the start
     u[E.U_FUEL] = 45.0
     meas, true = [], []
     for _ in range(20000):
@@ -196,8 +239,12 @@ def test_outputs_are_consistent():
     assert y[E.Y_BSFC_G_KWH] == pytest.approx(y[E.Y_FUEL_KG_H] * 1000 / y[E.Y_POWER_KW])
     assert y[E.Y_TURBO_KRPM] == pytest.approx(x[E.X_WT] * 30 / math.pi / 1000)
     assert y[E.Y_P_BOOST_BAR] == pytest.approx(x[E.X_PIM] / 1e5)
-    for meas, true in ((E.Y_NOX_G_H, E.Y_NOX_TRUE_G_H), (E.Y_SOOT_MG_M3, E.Y_SOOT_TRUE_MG_M3),
-                       (E.Y_LAMBDA, E.Y_LAMBDA_TRUE), (E.Y_T_EXH_C, E.Y_T_EXH_TRUE_C)):
+    for meas, true in (
+        (E.Y_NOX_G_H, E.Y_NOX_TRUE_G_H),
+        (E.Y_SOOT_MG_M3, E.Y_SOOT_TRUE_MG_M3),
+        (E.Y_LAMBDA, E.Y_LAMBDA_TRUE),
+        (E.Y_T_EXH_C, E.Y_T_EXH_TRUE_C),
+    ):
         assert y[meas] == pytest.approx(y[true])
 
 

@@ -18,20 +18,66 @@ from plant.models import engine as E
 from plant.models.steady import steady_state
 
 HD = dict(
-    Vd=0.0127, ncyl=6, rc=17.0, Vim=0.0220, Vem=0.0200, Ra=287.0, Re=286.0, cpa=1011.0,
-    cpe=1332.0, cva=724.0, ga=1.3964, ge=1.2734, gc=1.35, Tamb=298.4636, pamb=1.0111e5,
-    Tim=300.6186, qHV=42.9e6, AFs=14.57, XOc=0.2314, Tw=298.4636, dpipe=0.1, lpipe=1.0,
-    npipe=2, htot=96.2755,
+    Vd=0.0127,
+    ncyl=6,
+    rc=17.0,
+    Vim=0.0220,
+    Vem=0.0200,
+    Ra=287.0,
+    Re=286.0,
+    cpa=1011.0,
+    cpe=1332.0,
+    cva=724.0,
+    ga=1.3964,
+    ge=1.2734,
+    gc=1.35,
+    Tamb=298.4636,
+    pamb=1.0111e5,
+    Tim=300.6186,
+    qHV=42.9e6,
+    AFs=14.57,
+    XOc=0.2314,
+    Tw=298.4636,
+    dpipe=0.1,
+    lpipe=1.0,
+    npipe=2,
+    htot=96.2755,
     cvol=(-2.08166198432250e-4, -3.44651580527006e-3, 1.14970210210591),
-    eta_sc=1.1015, xcv=2.3371e-14, eta_igch=0.6894,
+    eta_sc=1.1015,
+    xcv=2.3371e-14,
+    eta_igch=0.6894,
     cfr=(0.972722756898463, -0.676883030256722, 0.598189125972120),
-    Aegr=4.0e-4, Pi_egropt=0.65, cegr=(-1.11042379923460e-4, 1.77806122860778e-2, 0.0),
-    tau_degr=0.065, tau_egr1=0.05, tau_egr2=0.13, Kegr=1.8,
-    Avgt=8.4558e-4, Rt=0.04, Kt=2.8902, cf1=1.948, cf2=-0.7763, cvgt1=126.8719,
-    cvgt2=117.1447, BSRopt=0.9755, eta_tmmax=0.818, cm=(1.3563, 2769.2, 0.01),
-    wtlin=2796.9, cmlin=1.4021, tau_vgt=0.025, tau_dvgt=0.04, Jt=2.0e-4,
-    Rc=0.04, cwpsi=(1.0882e-8, -1.7320e-4, 1.0286), cwphi=(-1.4298e-8, -0.0015, 29.6462),
-    cPsi2=0.0, cPhi2=0.0, eta_cmax=0.7364, Wcopt=0.2753, picopt=1.0455, cpi=0.2708,
+    Aegr=4.0e-4,
+    Pi_egropt=0.65,
+    cegr=(-1.11042379923460e-4, 1.77806122860778e-2, 0.0),
+    tau_degr=0.065,
+    tau_egr1=0.05,
+    tau_egr2=0.13,
+    Kegr=1.8,
+    Avgt=8.4558e-4,
+    Rt=0.04,
+    Kt=2.8902,
+    cf1=1.948,
+    cf2=-0.7763,
+    cvgt1=126.8719,
+    cvgt2=117.1447,
+    BSRopt=0.9755,
+    eta_tmmax=0.818,
+    cm=(1.3563, 2769.2, 0.01),
+    wtlin=2796.9,
+    cmlin=1.4021,
+    tau_vgt=0.025,
+    tau_dvgt=0.04,
+    Jt=2.0e-4,
+    Rc=0.04,
+    cwpsi=(1.0882e-8, -1.7320e-4, 1.0286),
+    cwphi=(-1.4298e-8, -0.0015, 29.6462),
+    cPsi2=0.0,
+    cPhi2=0.0,
+    eta_cmax=0.7364,
+    Wcopt=0.2753,
+    picopt=1.0455,
+    cpi=0.2708,
     Qc=np.array([[3.09189776853185, -2.48232013831700], [-2.48232013831700, 2.14785596204381]]),
 )
 
@@ -52,21 +98,28 @@ def ref_flows(z, n, ud, uegr_act, uvgt_act, P=HD):
         T1_old = T1
         qin = Wf * P["qHV"] / (Wf + Wei) * (1 - xr)
         xp = 1 + qin * P["xcv"] / (P["cva"] * T1 * rc ** (ga - 1))
-        xv = 1 + qin * (1 - P["xcv"]) / (P["cpa"] * (qin * P["xcv"] / P["cva"]
-                                                    + T1 * rc ** (ga - 1)))
-        Te = (P["eta_sc"] * Pie ** (1 - 1 / ga) * rc ** (1 - ga) * xp ** (1 / ga - 1)
-              * (qin * ((1 - P["xcv"]) / P["cpa"] + P["xcv"] / P["cva"]) + T1 * rc ** (ga - 1)))
+        xv = 1 + qin * (1 - P["xcv"]) / (
+            P["cpa"] * (qin * P["xcv"] / P["cva"] + T1 * rc ** (ga - 1))
+        )
+        Te = (
+            P["eta_sc"]
+            * Pie ** (1 - 1 / ga)
+            * rc ** (1 - ga)
+            * xp ** (1 / ga - 1)
+            * (qin * ((1 - P["xcv"]) / P["cpa"] + P["xcv"] / P["cva"]) + T1 * rc ** (ga - 1))
+        )
         Te = min(Te, 1500.0)
         xr = min(max(Pie ** (1 / ga) * xp ** (-1 / ga) / (rc * xv), 0.0), 1.0)
         T1 = max(xr * Te + (1 - xr) * P["Tim"], 273.0)
         if abs(T1 - T1_old) < 1e-11 * T1:
             break
     Tem = P["Tw"] + (Te - P["Tw"]) * math.exp(
-        -P["htot"] * math.pi * P["dpipe"] * P["lpipe"] * P["npipe"] / (Weo * P["cpe"]))
+        -P["htot"] * math.pi * P["dpipe"] * P["lpipe"] * P["npipe"] / (Weo * P["cpe"])
+    )
     # EGR valve
     ue = min(max(uegr_act, 0.0), 100.0)
     c1, c2, c3 = P["cegr"]
-    fegr = c1 * ue ** 2 + c2 * ue + c3 if ue <= -c2 / (2 * c1) else c3 - c2 ** 2 / (4 * c1)
+    fegr = c1 * ue**2 + c2 * ue + c3 if ue <= -c2 / (2 * c1) else c3 - c2**2 / (4 * c1)
     fegr = min(max(fegr, 0.0), 1.0)
     Piegr = min(max(pim / pem, P["Pi_egropt"]), 1.0)
     Psiegr = 1 - ((1 - Piegr) / (1 - P["Pi_egropt"]) - 1) ** 2
@@ -86,7 +139,7 @@ def ref_flows(z, n, ud, uegr_act, uvgt_act, P=HD):
     Pt = eta_tm * Wt * dht
     # compressor
     Pic = max(pim / P["pamb"], 1.0)
-    Psic = 2 * P["cpa"] * P["Tamb"] * (Pic ** (1 - 1 / ga) - 1) / (P["Rc"] ** 2 * wt ** 2)
+    Psic = 2 * P["cpa"] * P["Tamb"] * (Pic ** (1 - 1 / ga) - 1) / (P["Rc"] ** 2 * wt**2)
     cPsi1 = np.polyval(P["cwpsi"], wt)
     cPhi1 = max(np.polyval(P["cwphi"], wt), 1e-3)
     Phic = math.sqrt(max(0.0, (1 - cPsi1 * (Psic - P["cPsi2"]) ** 2) / cPhi1)) + P["cPhi2"]
@@ -98,8 +151,7 @@ def ref_flows(z, n, ud, uegr_act, uvgt_act, P=HD):
     Wig = P["eta_igch"] * (1 - rc ** (1 - P["gc"])) * ud * 1e-6 * P["qHV"] * P["ncyl"]
     N = n / 1000
     Me = (Wig - P["Vd"] * (pem - pim) - P["Vd"] * 1e5 * np.polyval(P["cfr"], N)) / (4 * math.pi)
-    return dict(Wc=Wc, Wegr=Wegr, Wei=Wei, Weo=Weo, Wt=Wt, Tem=Tem, Pt=Pt, Pc=Pc, XOe=XOe,
-                Me=Me)
+    return dict(Wc=Wc, Wegr=Wegr, Wei=Wei, Weo=Weo, Wt=Wt, Tem=Tem, Pt=Pt, Pc=Pc, XOe=XOe, Me=Me)
 
 
 def ref_rhs(t, s, n, ud, egr_cmd, vgt_cmd, P=HD):
@@ -130,8 +182,12 @@ def _kernel_start(n, fuel, egr, vgt):
     return p, x, u
 
 
-POINTS = [(1500.0, 100.0, 0.0, 60.0), (1200.0, 150.0, 30.0, 40.0), (1800.0, 200.0, 10.0, 80.0),
-          (1000.0, 60.0, 50.0, 50.0)]
+POINTS = [
+    (1500.0, 100.0, 0.0, 60.0),
+    (1200.0, 150.0, 30.0, 40.0),
+    (1800.0, 200.0, 10.0, 80.0),
+    (1000.0, 60.0, 50.0, 50.0),
+]
 
 
 @pytest.mark.parametrize(("n", "fuel", "egr", "vgt"), POINTS)
@@ -139,14 +195,22 @@ def test_steady_state_matches_independent_integration(n, fuel, egr, vgt):
     _p, x, _u = _kernel_start(n, fuel, egr, vgt)
     # independent: integrate the reference from the authors' initial state to equilibrium
     s0 = [HD["pamb"], HD["pamb"], HD["XOc"], HD["XOc"], 5236.0, egr, egr, vgt]
-    sol = solve_ivp(ref_rhs, (0.0, 40.0), s0, method="LSODA", rtol=1e-9, atol=1e-9,
-                    args=(n, fuel, lambda t: egr, lambda t: vgt))
+    sol = solve_ivp(
+        ref_rhs,
+        (0.0, 40.0),
+        s0,
+        method="LSODA",
+        rtol=1e-9,
+        atol=1e-9,
+        args=(n, fuel, lambda t: egr, lambda t: vgt),
+    )
     ref = sol.y[:, -1]
     assert sol.success
     np.testing.assert_allclose(x[:5], ref[:5], rtol=2e-5)
     # the public steady_state at nominal timing/rail gives the published torque
-    r = steady_state("hd-12.7", speed_rpm=n, fuel_mg=fuel, soi_deg=4.0, rail_bar=1500.0,
-                     egr_pct=egr, vgt_pct=vgt)
+    r = steady_state(
+        "hd-12.7", speed_rpm=n, fuel_mg=fuel, soi_deg=4.0, rail_bar=1500.0, egr_pct=egr, vgt_pct=vgt
+    )
     f = ref_flows(ref[:5], n, fuel, egr, vgt)
     assert r["torque_nm"] == pytest.approx(f["Me"], rel=2e-5)
     assert r["p_boost_bar"] == pytest.approx(ref[0] * 1e-5, rel=2e-5)
@@ -167,6 +231,7 @@ def _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_step=0.1, t_end=2.0):
             u[E.U_EGR], u[E.U_VGT] = egr1, vgt1
         E.engine_step(x, u, n, p, dt, 0, y)
         kern[k] = x[:5]
+
     def egr_cmd(t):
         return egr1 if t >= t_step - 1e-12 else egr0
 
@@ -180,8 +245,16 @@ def _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_step=0.1, t_end=2.0):
     s = s0
     for a, b in itertools.pairwise(breaks):
         te = times[(times > a + 1e-9) & (times <= b + 1e-9)]
-        sol = solve_ivp(ref_rhs, (a, te[-1]), s, method="Radau", rtol=1e-10, atol=1e-8,
-                        t_eval=te, args=(n, fuel, egr_cmd, vgt_cmd))
+        sol = solve_ivp(
+            ref_rhs,
+            (a, te[-1]),
+            s,
+            method="Radau",
+            rtol=1e-10,
+            atol=1e-8,
+            t_eval=te,
+            args=(n, fuel, egr_cmd, vgt_cmd),
+        )
         assert sol.success
         ys.append(sol.y)
         s = sol.y[:, -1]
@@ -189,15 +262,18 @@ def _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_step=0.1, t_end=2.0):
     return times, kern, ref
 
 
-@pytest.mark.parametrize(("n", "fuel", "egr0", "vgt0", "egr1", "vgt1"), [
-    (1500.0, 120.0, 20.0, 60.0, 20.0, 40.0),   # VGT closing step
-    (1200.0, 150.0, 10.0, 50.0, 40.0, 50.0),   # EGR opening step
-])
+@pytest.mark.parametrize(
+    ("n", "fuel", "egr0", "vgt0", "egr1", "vgt1"),
+    [
+        (1500.0, 120.0, 20.0, 60.0, 20.0, 40.0),  # VGT closing step
+        (1200.0, 150.0, 10.0, 50.0, 40.0, 50.0),  # EGR opening step
+    ],
+)
 def test_euler_1ms_tracks_stiff_reference_after_steps(n, fuel, egr0, vgt0, egr1, vgt1):
     _times, kern, ref = _step_compare(n, fuel, egr0, vgt0, egr1, vgt1, t_end=1.5)
     assert ref.shape == kern.shape
     rel = np.abs(kern - ref) / np.abs(ref)
-    assert rel[:, [0, 1, 4]].max() < 1e-3           # p_im, p_em, w_t
+    assert rel[:, [0, 1, 4]].max() < 1e-3  # p_im, p_em, w_t
     assert np.abs(kern[:, 2:4] - ref[:, 2:4]).max() < 1e-3 * HD["XOc"]
     # and the response is not trivial: the step really moved the states
     moved = np.abs(ref[-1, :3] - ref[0, :3]) / np.abs(ref[0, :3])
@@ -235,9 +311,9 @@ def test_vgt_step_boost_is_non_minimum_phase():
         trace.append(y[E.Y_P_BOOST_TRUE_BAR] - pb0)
     trace = np.array(trace)
     k_min = int(trace.argmin())
-    assert trace[k_min] < -5e-3                       # initial dip
-    assert 40 < k_min < 1000                          # after the 40 ms dead time, early
-    assert trace[-1] > 0.3                            # then a large rise
+    assert trace[k_min] < -5e-3  # initial dip
+    assert 40 < k_min < 1000  # after the 40 ms dead time, early
+    assert trace[-1] > 0.3  # then a large rise
 
 
 def test_egr_step_lowers_compressor_flow_and_intake_oxygen():
@@ -284,12 +360,12 @@ def test_nominal_torque_and_air_path_equal_the_published_model(n, fuel, egr, vgt
         d = ref_rhs(0.0, s, n, fuel, lambda t: egr, lambda t: vgt)
         return [d[0] / 1e5, d[1] / 1e5, d[4] / 1e4]
 
-    r = steady_state("hd-12.7", speed_rpm=n, fuel_mg=fuel, soi_deg=4.0, rail_bar=1500.0,
-                     egr_pct=egr, vgt_pct=vgt)
+    r = steady_state(
+        "hd-12.7", speed_rpm=n, fuel_mg=fuel, soi_deg=4.0, rail_bar=1500.0, egr_pct=egr, vgt_pct=vgt
+    )
     z0 = [r["p_boost_bar"], r["p_exh_bar"], r["turbo_krpm"] * 1e3 * math.pi / 30 / 1e4]
     z = fsolve(resid, [v * 1.01 for v in z0], xtol=1e-13)
     assert np.max(np.abs(resid(z))) < 1e-9
     np.testing.assert_allclose(z0, z, rtol=1e-8)
-    f = ref_flows((z[0] * 1e5, z[1] * 1e5, HD["XOc"], HD["XOc"], z[2] * 1e4), n, fuel, egr,
-                  vgt)
+    f = ref_flows((z[0] * 1e5, z[1] * 1e5, HD["XOc"], HD["XOc"], z[2] * 1e4), n, fuel, egr, vgt)
     assert r["torque_nm"] == pytest.approx(f["Me"], rel=1e-8)

@@ -146,10 +146,12 @@ def test_snapshot_reset_restores_exactly(idle_plant):
 def test_nan_refused_naming_the_signal(idle_plant):
     pl = idle_plant
     pl.reset()
-    for kw, name in (({"torque_demand_nm": math.nan}, "torque_demand_nm"),
-                     ({"pedal_pct": math.inf}, "pedal_pct"),
-                     ({"dyno_value": float("nan")}, "dyno_value"),
-                     ({"overrides": {"soi_deg": math.nan}}, "soi_deg")):
+    for kw, name in (
+        ({"torque_demand_nm": math.nan}, "torque_demand_nm"),
+        ({"pedal_pct": math.inf}, "pedal_pct"),
+        ({"dyno_value": float("nan")}, "dyno_value"),
+        ({"overrides": {"soi_deg": math.nan}}, "soi_deg"),
+    ):
         with pytest.raises(SignalError) as exc:
             pl.set_inputs(**kw)
         assert exc.value.signal == name
@@ -181,14 +183,17 @@ def test_clamping_is_reported(idle_plant):
     assert pl.set_inputs(pedal_pct=10.0) == {"clamped": []}
 
 
-@pytest.mark.parametrize(("kw", "err"), [
-    ({"model": "v8-5.0"}, UnknownNameError),
-    ({"part": "gearbox"}, UnknownNameError),
-    ({"method": "rk45"}, UnknownNameError),
-    ({"dt_s": 0.02}, ConfigError),
-    ({"ecu_period_s": 0.0105}, ConfigError),
-    ({"seed": -1}, ConfigError),
-])
+@pytest.mark.parametrize(
+    ("kw", "err"),
+    [
+        ({"model": "v8-5.0"}, UnknownNameError),
+        ({"part": "gearbox"}, UnknownNameError),
+        ({"method": "rk45"}, UnknownNameError),
+        ({"dt_s": 0.02}, ConfigError),
+        ({"ecu_period_s": 0.0105}, ConfigError),
+        ({"seed": -1}, ConfigError),
+    ],
+)
 def test_bad_construction(kw, err):
     with pytest.raises(err) as exc:
         Plant(**kw)
@@ -205,8 +210,9 @@ def test_step_argument_checked(idle_plant):
 
 def test_safe_state_ramps_fuel_holds_speed_then_idles_latched():
     pl = Plant(noise=False)
-    pl.set_inputs(dyno_mode="speed", dyno_value=2500.0, torque_demand_nm=150.0,
-                  overrides={"soi_deg": 6.0})
+    pl.set_inputs(
+        dyno_mode="speed", dyno_value=2500.0, torque_demand_nm=150.0, overrides={"soi_deg": 6.0}
+    )
     pl.step(4000)
     f0 = pl.truth()["fuel_mg"]
     pl.enter_safe_state(fuel_ramp_s=0.5)
@@ -247,14 +253,22 @@ def test_malpha_split_matches_single_process_vehicle_load():
         vd = _ramp(i, 20.0)
         both.set_inputs(vehicle_speed_demand_kmh=vd)
         tb = both.step(1)
-        veh.set_inputs(dyno_mode="vehicle", engine_speed_rpm=me["speed_rpm"],
-                       vehicle_speed_demand_kmh=vd)
+        veh.set_inputs(
+            dyno_mode="vehicle", engine_speed_rpm=me["speed_rpm"], vehicle_speed_demand_kmh=vd
+        )
         mv = veh.step(1)
-        eng.set_inputs(dyno_mode="vehicle", dyno_value=mv["torque_nm"],
-                       pedal_pct=mv["pedal_pct"])
+        eng.set_inputs(dyno_mode="vehicle", dyno_value=mv["torque_nm"], pedal_pct=mv["pedal_pct"])
         me = eng.step(1)
-    assert set(mv) == {"speed_rpm", "torque_nm", "pedal_pct", "vehicle_kmh", "gear", "clutch",
-                       "brake_pct", "time_s"}
+    assert set(mv) == {
+        "speed_rpm",
+        "torque_nm",
+        "pedal_pct",
+        "vehicle_kmh",
+        "gear",
+        "clutch",
+        "brake_pct",
+        "time_s",
+    }
     assert mv["vehicle_kmh"] == pytest.approx(20.0, abs=0.7)
     assert tb["vehicle_kmh"] == pytest.approx(mv["vehicle_kmh"], abs=0.7)
     assert mv["gear"] == tb["gear"]
@@ -268,11 +282,13 @@ def test_n_alpha_split_vehicle_part_gives_speed_setpoint():
     eng = Plant(part="engine", noise=False)
     me = eng.truth()
     for i in range(1000):
-        veh.set_inputs(dyno_mode="speed", engine_torque_nm=me["torque_nm"],
-                       vehicle_speed_demand_kmh=_ramp(10 * i, 15.0))
+        veh.set_inputs(
+            dyno_mode="speed",
+            engine_torque_nm=me["torque_nm"],
+            vehicle_speed_demand_kmh=_ramp(10 * i, 15.0),
+        )
         mv = veh.step(10)
-        eng.set_inputs(dyno_mode="speed", dyno_value=mv["speed_rpm"],
-                       pedal_pct=mv["pedal_pct"])
+        eng.set_inputs(dyno_mode="speed", dyno_value=mv["speed_rpm"], pedal_pct=mv["pedal_pct"])
         me = eng.step(10)
     assert mv["vehicle_kmh"] == pytest.approx(15.0, abs=0.5)
     assert me["speed_rpm"] == pytest.approx(mv["speed_rpm"], abs=20.0)
@@ -294,12 +310,12 @@ def test_hd_preset_runs_on_the_dyno():
 
 def test_inputs_a_part_cannot_use_are_reported_as_ignored():
     eng = Plant(part="engine", noise=False)
-    out = eng.set_inputs(vehicle_speed_demand_kmh=50.0, engine_speed_rpm=900.0,
-                         torque_demand_nm=20.0)
+    out = eng.set_inputs(
+        vehicle_speed_demand_kmh=50.0, engine_speed_rpm=900.0, torque_demand_nm=20.0
+    )
     assert out["ignored"] == ["vehicle_speed_demand_kmh", "engine_speed_rpm"]
     veh = Plant(part="vehicle", noise=False)
-    out = veh.set_inputs(torque_demand_nm=20.0, overrides={"soi_deg": 3.0},
-                         engine_speed_rpm=900.0)
+    out = veh.set_inputs(torque_demand_nm=20.0, overrides={"soi_deg": 3.0}, engine_speed_rpm=900.0)
     assert out["ignored"] == ["torque_demand_nm", "overrides"]
     assert veh.step(10)["speed_rpm"] == pytest.approx(pl_idle(veh), abs=1e-9)
 

@@ -55,8 +55,7 @@ def test_min_bsfc_195_215_mid_speed_60_80_load(curve):
     # and nothing on the map is implausibly better
     for n in (1250.0, 2000.0, 3500.0):
         for frac in (0.3, 0.5, 0.9):
-            assert steady_state(MODEL, speed_rpm=n, torque_nm=frac * tmax[n])[
-                "bsfc_g_kwh"] >= 195.0
+            assert steady_state(MODEL, speed_rpm=n, torque_nm=frac * tmax[n])["bsfc_g_kwh"] >= 195.0
 
 
 def test_bsfc_at_1500rpm_2bar_bmep_300_400():
@@ -91,9 +90,15 @@ def test_baseline_map_within_engine_limits_everywhere(model):
     ix = E.PARAM_INDEX
     for i, n in enumerate(t.speed_rpm):
         for j in range(t.torque_nm.size):
-            r = steady_state(model, speed_rpm=n, fuel_mg=t.fuel_mg[i, j],
-                             soi_deg=t.soi_deg[i, j], rail_bar=t.rail_bar[i, j],
-                             egr_pct=t.egr_pct[i, j], vgt_pct=t.vgt_pct[i, j])
+            r = steady_state(
+                model,
+                speed_rpm=n,
+                fuel_mg=t.fuel_mg[i, j],
+                soi_deg=t.soi_deg[i, j],
+                rail_bar=t.rail_bar[i, j],
+                egr_pct=t.egr_pct[i, j],
+                vgt_pct=t.vgt_pct[i, j],
+            )
             where = f"{model} {n} rpm / {t.torque_nm[j]} Nm"
             assert r["pcp_bar"] <= p[ix["pcp_max"]], where
             assert r["turbo_krpm"] <= p[ix["turbo_krpm_max"]], where

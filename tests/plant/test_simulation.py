@@ -32,7 +32,8 @@ def test_wltc_fuel_and_emissions_plausible(wltc):
     assert 4.5 <= sm["fuel_l_100km"] <= 6.5
     # CO2 is tied to the fuel by the documented constants
     assert sm["co2_g_km"] == pytest.approx(
-        sm["fuel_l_100km"] / 100 * FUEL_DENSITY_KG_L * CO2_PER_FUEL * 1000, rel=1e-9)
+        sm["fuel_l_100km"] / 100 * FUEL_DENSITY_KG_L * CO2_PER_FUEL * 1000, rel=1e-9
+    )
     assert 0 < sm["nox_mg_km"] < 3000
     assert 0 < sm["soot_mg_km"] < 300
     assert 400 < sm["t_exh_max_c"] < 820
@@ -42,8 +43,20 @@ def test_wltc_fuel_and_emissions_plausible(wltc):
 @pytest.mark.slow
 def test_wltc_trace_columns_and_driving(wltc):
     tr = wltc.trace
-    for col in ("time_s", "vehicle_kmh", "speed_demand_kmh", "speed_rpm", "torque_nm", "gear",
-                "clutch", "fuel_kg_h", "nox_g_h", "t_exh_c", "pedal_pct", "brake_pct"):
+    for col in (
+        "time_s",
+        "vehicle_kmh",
+        "speed_demand_kmh",
+        "speed_rpm",
+        "torque_nm",
+        "gear",
+        "clutch",
+        "fuel_kg_h",
+        "nox_g_h",
+        "t_exh_c",
+        "pedal_pct",
+        "brake_pct",
+    ):
         assert col in tr.columns, col
     assert len(tr) == 18000  # 10 Hz
     assert np.allclose(np.diff(tr["time_s"]), 0.1)

@@ -25,11 +25,18 @@ def test_exposed_as_plant_steady_state():
     assert plant.steady_state is steady_state
 
 
-@pytest.mark.parametrize(("model", "n", "tq"), [
-    ("pc-2.0", 800.0, 0.0), ("pc-2.0", 1500.0, 31.8), ("pc-2.0", 2000.0, 250.0),
-    ("pc-2.0", 4000.0, 260.0), ("hd-12.7", 1200.0, 1200.0), ("hd-12.7", 1800.0, 600.0),
-    ("pc-2.0", 2500.0, -20.0),
-])
+@pytest.mark.parametrize(
+    ("model", "n", "tq"),
+    [
+        ("pc-2.0", 800.0, 0.0),
+        ("pc-2.0", 1500.0, 31.8),
+        ("pc-2.0", 2000.0, 250.0),
+        ("pc-2.0", 4000.0, 260.0),
+        ("hd-12.7", 1200.0, 1200.0),
+        ("hd-12.7", 1800.0, 600.0),
+        ("pc-2.0", 2500.0, -20.0),
+    ],
+)
 def test_torque_is_held(model, n, tq):
     r = steady_state(model, speed_rpm=n, torque_nm=tq)
     assert abs(r["torque_nm"] - tq) < 0.1
@@ -48,8 +55,15 @@ def test_torque_is_held(model, n, tq):
 
 def test_fuel_mode_and_torque_mode_agree():
     r = steady_state("pc-2.0", speed_rpm=2200.0, torque_nm=180.0)
-    r2 = steady_state("pc-2.0", speed_rpm=2200.0, fuel_mg=r["fuel_mg"], soi_deg=r["soi_deg"],
-                      rail_bar=r["rail_bar"], egr_pct=r["egr_pct"], vgt_pct=r["vgt_pct"])
+    r2 = steady_state(
+        "pc-2.0",
+        speed_rpm=2200.0,
+        fuel_mg=r["fuel_mg"],
+        soi_deg=r["soi_deg"],
+        rail_bar=r["rail_bar"],
+        egr_pct=r["egr_pct"],
+        vgt_pct=r["vgt_pct"],
+    )
     assert r2["torque_nm"] == pytest.approx(180.0, abs=1e-3)
     assert r2["nox_g_h"] == pytest.approx(r["nox_g_h"], rel=1e-6)
 
@@ -95,8 +109,9 @@ def test_torque_below_motoring_is_refused():
         steady_state("pc-2.0", speed_rpm=3000.0, torque_nm=-500.0)
 
 
-@pytest.mark.parametrize("name", ["speed_rpm", "torque_nm", "soi_deg", "rail_bar", "egr_pct",
-                                  "vgt_pct"])
+@pytest.mark.parametrize(
+    "name", ["speed_rpm", "torque_nm", "soi_deg", "rail_bar", "egr_pct", "vgt_pct"]
+)
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_non_finite_input_names_the_signal(name, bad):
     kw = {"speed_rpm": 2000.0, "torque_nm": 100.0, name: bad}
@@ -127,8 +142,15 @@ def test_unknown_preset_lists_valid_ones():
 
 def test_out_of_range_inputs_are_clamped_and_reported(caplog):
     with caplog.at_level(logging.WARNING, logger="plant.models.steady"):
-        r = steady_state("pc-2.0", speed_rpm=2000.0, torque_nm=100.0, egr_pct=140.0,
-                         vgt_pct=5.0, soi_deg=45.0, rail_bar=5000.0)
+        r = steady_state(
+            "pc-2.0",
+            speed_rpm=2000.0,
+            torque_nm=100.0,
+            egr_pct=140.0,
+            vgt_pct=5.0,
+            soi_deg=45.0,
+            rail_bar=5000.0,
+        )
     assert set(r["clamped"]) == {"egr_pct", "vgt_pct", "soi_deg", "rail_bar"}
     assert r["egr_pct"] == 100.0 and r["vgt_pct"] == 20.0
     p = E.preset("pc-2.0")
@@ -181,7 +203,7 @@ def test_baseline_tables_shape_and_units():
         assert np.all(np.diff(t.speed_rpm) > 0) and np.all(np.diff(t.torque_nm) > 0)
         assert np.all((t.egr_pct >= 0) & (t.egr_pct <= 100))
         assert np.all((t.vgt_pct >= 20) & (t.vgt_pct <= 100))
-        assert np.all(np.diff(t.fuel_mg, axis=1) >= -1e-9)     # more torque, more fuel
+        assert np.all(np.diff(t.fuel_mg, axis=1) >= -1e-9)  # more torque, more fuel
         assert t.full_load_fuel_mg.shape == t.speed_rpm.shape
         assert 1.0 < t.lambda_min < 1.5
 
@@ -204,11 +226,20 @@ def test_settings_bilinear_and_clamped():
 
 
 def test_tables_from_dict_validates():
-    d = {"model": "x", "speed_rpm": [1, 2], "torque_nm": [0, 1], "soi_deg": [[0, 0], [0, 0]],
-         "rail_bar": [[0, 0], [0, 0]], "egr_pct": [[0, 0], [0, 0]],
-         "vgt_pct": [[0, 0], [0, 0]], "fuel_mg": [[0, 0], [0]],
-         "full_load_fuel_mg": [1, 1], "full_load_torque_nm": [1, 1], "lambda_min": 1.2,
-         "idle_rpm": 800}
+    d = {
+        "model": "x",
+        "speed_rpm": [1, 2],
+        "torque_nm": [0, 1],
+        "soi_deg": [[0, 0], [0, 0]],
+        "rail_bar": [[0, 0], [0, 0]],
+        "egr_pct": [[0, 0], [0, 0]],
+        "vgt_pct": [[0, 0], [0, 0]],
+        "fuel_mg": [[0, 0], [0]],
+        "full_load_fuel_mg": [1, 1],
+        "full_load_torque_nm": [1, 1],
+        "lambda_min": 1.2,
+        "idle_rpm": 800,
+    }
     with pytest.raises(FormatError, match="fuel_mg"):
         baseline.tables_from_dict(d)
     d.pop("lambda_min")
@@ -221,9 +252,12 @@ def test_shipped_tables_match_the_model():
     """Spot check: regenerating one full-load point reproduces the shipped table."""
     t = baseline.baseline_tables("pc-2.0")
     i = int(np.searchsorted(t.speed_rpm, 2000.0))
-    r = steady_state("pc-2.0", speed_rpm=float(t.speed_rpm[i]),
-                     fuel_mg=float(t.full_load_fuel_mg[i]),
-                     **baseline.settings("pc-2.0", float(t.speed_rpm[i]), 1e4))
+    r = steady_state(
+        "pc-2.0",
+        speed_rpm=float(t.speed_rpm[i]),
+        fuel_mg=float(t.full_load_fuel_mg[i]),
+        **baseline.settings("pc-2.0", float(t.speed_rpm[i]), 1e4),
+    )
     assert r["torque_nm"] == pytest.approx(t.full_load_torque_nm[i], abs=0.05)
 
 

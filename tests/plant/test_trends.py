@@ -41,7 +41,7 @@ def test_soi_interior_bsfc_optimum_near_mbt(soi_sweeps, model, point):
     sois, res = soi_sweeps[(model, point)]
     bsfc = np.array([r["bsfc_g_kwh"] for r in res])
     k = int(bsfc.argmin())
-    assert 0 < k < len(sois) - 1                       # interior optimum
+    assert 0 < k < len(sois) - 1  # interior optimum
     assert bsfc[0] > bsfc[k] * 1.01 and bsfc[-1] > bsfc[k] * 1.01
     # torque held exactly while the fuel changes
     assert all(abs(r["torque_nm"] - point[1]) < 0.1 for r in res)
@@ -77,7 +77,7 @@ def test_rail_lowers_soot_raises_nox_a_little(model, point):
 def test_rail_costs_bsfc_at_light_load(n):
     tq = 30.0
     lo, hi = ss(n, tq, rail_bar=400.0), ss(n, tq, rail_bar=1600.0)
-    assert hi["bsfc_g_kwh"] > lo["bsfc_g_kwh"] * 1.003   # a little pump work
+    assert hi["bsfc_g_kwh"] > lo["bsfc_g_kwh"] * 1.003  # a little pump work
     assert hi["bsfc_g_kwh"] < lo["bsfc_g_kwh"] * 1.08
 
 
@@ -93,7 +93,7 @@ def test_egr_lowers_o2_nox_lambda_raises_soot(point):
     assert rate[0] == 0.0 and rate[-1] > 20.0
     assert np.all(np.diff(rate) > 0)
     assert np.all(np.diff(lam) < 0)
-    assert np.all(np.diff(nox) < 0) and nox[-1] < 0.4 * nox[0]   # strongly
+    assert np.all(np.diff(nox) < 0) and nox[-1] < 0.4 * nox[0]  # strongly
     assert np.all(np.diff(soot) > 0)
 
 
@@ -106,8 +106,7 @@ def test_egr_soot_penalty_larger_at_low_lambda():
         a = ss(n, tq, egr_pct=0.0, vgt_pct=vgt)
         b = ss(n, tq, egr_pct=25.0, vgt_pct=vgt)
         lams.append(a["lambda"])
-        rel.append((b["soot_g_h"] - a["soot_g_h"]) / a["soot_g_h"]
-                   / max(b["egr_rate_pct"], 1e-9))
+        rel.append((b["soot_g_h"] - a["soot_g_h"]) / a["soot_g_h"] / max(b["egr_rate_pct"], 1e-9))
     assert lams[1] < lams[0]
     assert rel[1] > rel[0]
 
@@ -134,7 +133,7 @@ def test_vgt_closing_costs_pumping_work_at_light_load(point):
     pump = [r["p_exh_bar"] - r["p_boost_bar"] for r in res]
     fuel = [r["fuel_mg"] for r in res]
     assert np.all(np.diff(pump) > 0)
-    assert fuel[-1] > fuel[0]                          # the pumping work costs fuel
+    assert fuel[-1] > fuel[0]  # the pumping work costs fuel
 
 
 @pytest.mark.parametrize("point", [(1500.0, 60.0), (2000.0, 100.0)])

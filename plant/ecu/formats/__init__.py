@@ -31,8 +31,19 @@ from plant.fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMATS", "Codec", "FormatError", "codec", "dump", "dump_file", "dumps",
-           "format_for_path", "load", "load_file", "loads"]
+__all__ = [
+    "FORMATS",
+    "Codec",
+    "FormatError",
+    "codec",
+    "dump",
+    "dump_file",
+    "dumps",
+    "format_for_path",
+    "load",
+    "load_file",
+    "loads",
+]
 
 #: Format name -> codec module (imported lazily).
 FORMATS: dict[str, str] = {
@@ -42,8 +53,13 @@ FORMATS: dict[str, str] = {
     "json": "plant.ecu.formats.jsonfmt",
 }
 
-_SUFFIXES: dict[str, str] = {".dcm": "dcm", ".cdfx": "cdfx", ".cdf": "cdfx", ".csv": "csv",
-                             ".json": "json"}
+_SUFFIXES: dict[str, str] = {
+    ".dcm": "dcm",
+    ".cdfx": "cdfx",
+    ".cdf": "cdfx",
+    ".csv": "csv",
+    ".json": "json",
+}
 
 
 class Codec(Protocol):
@@ -86,8 +102,9 @@ def format_for_path(path: str | os.PathLike[str]) -> str:
     """
     suffix = Path(path).suffix.lower()
     if suffix not in _SUFFIXES:
-        raise UnknownNameError(f"calibration file suffix (of {os.fspath(path)!r})",
-                               suffix or "(none)", _SUFFIXES)
+        raise UnknownNameError(
+            f"calibration file suffix (of {os.fspath(path)!r})", suffix or "(none)", _SUFFIXES
+        )
     return _SUFFIXES[suffix]
 
 
@@ -174,4 +191,3 @@ def dump_file(cal: CalibrationData, path: str | os.PathLike[str], fmt: str | Non
     atomic_write_bytes(p, data)
     log.info("wrote %d labels to %s (%s)", len(cal), p, name)
     return p
-

@@ -36,20 +36,28 @@ def fmt_float(v: float) -> str:
     return repr(float(v))
 
 
-def parse_float(token: str, *, path: str | None = None, line: int | None = None,
-                element: str | None = None, what: str = "number") -> float:
+def parse_float(
+    token: str,
+    *,
+    path: str | None = None,
+    line: int | None = None,
+    element: str | None = None,
+    what: str = "number",
+) -> float:
     """Parse one finite decimal number strictly; FormatError (with the location) otherwise."""
     if not _FLOAT_RE.match(token):
         raise FormatError(f"bad {what} {token!r}", path=path, line=line, element=element)
     v = float(token)
     if not math.isfinite(v):
-        raise FormatError(f"{what} {token!r} is out of range", path=path, line=line,
-                          element=element)
+        raise FormatError(
+            f"{what} {token!r} is out of range", path=path, line=line, element=element
+        )
     return v
 
 
-def parse_floats(tokens: list, *, path: str | None = None, line: int | None = None,
-                 element: str | None = None) -> list[float]:
+def parse_floats(
+    tokens: list, *, path: str | None = None, line: int | None = None, element: str | None = None
+) -> list[float]:
     """Parse many finite numbers (fast path), FormatError naming the first bad one."""
     try:
         out = [float(t) for t in tokens]
@@ -94,12 +102,12 @@ def tokenize(line: str, *, path: str | None, lineno: int) -> list[str | Quoted]:
                 c = line[i]
                 if c == "\\":
                     if i + 1 >= n:
-                        raise FormatError("unterminated quoted string", path=path,
-                                          line=lineno)
+                        raise FormatError("unterminated quoted string", path=path, line=lineno)
                     nxt = line[i + 1]
                     if nxt not in _UNESC:
-                        raise FormatError(f"unknown escape \\{nxt} in a quoted string",
-                                          path=path, line=lineno)
+                        raise FormatError(
+                            f"unknown escape \\{nxt} in a quoted string", path=path, line=lineno
+                        )
                     buf.append(_UNESC[nxt])
                     i += 2
                     continue

@@ -49,10 +49,19 @@ NAME = "cdfx"
 SUFFIXES = (".cdfx", ".cdf")
 KINDS = ("value", "text", "boolean", "value_block", "curve", "map", "axis")
 
-DOCTYPE = ('<!DOCTYPE MSRSW PUBLIC "-//ASAM//DTD CALIBRATION DATA FORMAT:V2.0.0:LAI:IAI:XML:'
-           'CDF200.XSD//EN" "cdf_v2.0.0.sl.dtd">')
-_CATEGORY = {"value": "VALUE", "text": "ASCII", "boolean": "BOOLEAN",
-             "value_block": "VAL_BLK", "curve": "CURVE", "map": "MAP", "axis": "COM_AXIS"}
+DOCTYPE = (
+    '<!DOCTYPE MSRSW PUBLIC "-//ASAM//DTD CALIBRATION DATA FORMAT:V2.0.0:LAI:IAI:XML:'
+    'CDF200.XSD//EN" "cdf_v2.0.0.sl.dtd">'
+)
+_CATEGORY = {
+    "value": "VALUE",
+    "text": "ASCII",
+    "boolean": "BOOLEAN",
+    "value_block": "VAL_BLK",
+    "curve": "CURVE",
+    "map": "MAP",
+    "axis": "COM_AXIS",
+}
 _KIND = {v: k for k, v in _CATEGORY.items()}
 _BAD_XML_CHARS = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
 _CRIT_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\[\]]*=\S+$")
@@ -114,15 +123,18 @@ class _Out:
 def _check_chars(label: str, what: str, text: str) -> None:
     m = _BAD_XML_CHARS.search(text)
     if m:
-        raise FormatError(f"CDFX (XML 1.0) cannot carry the character {m.group(0)!r} in the "
-                          f"{what} of {label!r}")
+        raise FormatError(
+            f"CDFX (XML 1.0) cannot carry the character {m.group(0)!r} in the {what} of {label!r}"
+        )
 
 
 def _criteria(label: Label) -> list[tuple[str, str]]:
     toks = label.variant.split(" ")
     if not all(_CRIT_RE.match(t) for t in toks):
-        raise FormatError(f"CDFX cannot carry the variant {label.variant!r} of label "
-                          f"{label.name!r}: it must be 'Crit=Value' pairs separated by one blank")
+        raise FormatError(
+            f"CDFX cannot carry the variant {label.variant!r} of label "
+            f"{label.name!r}: it must be 'Crit=Value' pairs separated by one blank"
+        )
     return [tuple(t.split("=", 1)) for t in toks]  # type: ignore[misc]
 
 
@@ -176,11 +188,9 @@ def _instance(o: _Out, label: Label) -> None:
     if k == "value":
         o.values("SW-VALUES-PHYS", [v])  # type: ignore[list-item]
     elif k == "text":
-        o.lines.append(f"{' ' * o.depth}<SW-VALUES-PHYS><VT>{_esc(str(v))}</VT>"
-                       "</SW-VALUES-PHYS>")
+        o.lines.append(f"{' ' * o.depth}<SW-VALUES-PHYS><VT>{_esc(str(v))}</VT></SW-VALUES-PHYS>")
     elif k == "boolean":
-        o.lines.append(f"{' ' * o.depth}<SW-VALUES-PHYS><V>{1 if v else 0}</V>"
-                       "</SW-VALUES-PHYS>")
+        o.lines.append(f"{' ' * o.depth}<SW-VALUES-PHYS><V>{1 if v else 0}</V></SW-VALUES-PHYS>")
     else:
         arr = np.asarray(v)
         if arr.ndim == 1:
@@ -289,8 +299,9 @@ def _children(el: ET.Element, tag: str, path: str) -> list[tuple[ET.Element, str
     return [(c, f"{path}/{tag}[{i}]") for i, c in enumerate(kids, start=1)]
 
 
-def _one(ctx: _Ctx, el: ET.Element, tag: str, path: str, *,
-         required: bool = True) -> tuple[ET.Element | None, str]:
+def _one(
+    ctx: _Ctx, el: ET.Element, tag: str, path: str, *, required: bool = True
+) -> tuple[ET.Element | None, str]:
     kids = el.findall(tag)
     if len(kids) > 1:
         raise ctx.err(f"more than one {tag}", f"{path}/{tag}[2]")
@@ -308,8 +319,9 @@ def _req(ctx: _Ctx, el: ET.Element, tag: str, path: str) -> tuple[ET.Element, st
     return child, p
 
 
-def _text(ctx: _Ctx, el: ET.Element, tag: str, path: str, *, required: bool = False,
-          strip: bool = False) -> str:
+def _text(
+    ctx: _Ctx, el: ET.Element, tag: str, path: str, *, required: bool = False, strip: bool = False
+) -> str:
     child, _ = _one(ctx, el, tag, path, required=required)
     if child is None:
         return ""
@@ -327,13 +339,15 @@ def _numbers(ctx: _Ctx, el: ET.Element, path: str) -> list[float]:
         raise
 
 
-def _read_axis(ctx: _Ctx, cont: ET.Element, path: str, axes: dict[str, Label],
-               fixed_seen: list[bool]) -> Axis:
+def _read_axis(
+    ctx: _Ctx, cont: ET.Element, path: str, axes: dict[str, Label], fixed_seen: list[bool]
+) -> Axis:
     cat = _text(ctx, cont, "CATEGORY", path, required=True, strip=True)
     unit = _text(ctx, cont, "UNIT-DISPLAY-NAME", path)
     if cat not in ("STD_AXIS", "FIX_AXIS", "COM_AXIS"):
-        raise ctx.err(f"unsupported axis category {cat!r} (STD_AXIS, FIX_AXIS, COM_AXIS)",
-                      f"{path}/CATEGORY")
+        raise ctx.err(
+            f"unsupported axis category {cat!r} (STD_AXIS, FIX_AXIS, COM_AXIS)", f"{path}/CATEGORY"
+        )
     fixed_seen.append(cat == "FIX_AXIS")
     ref = _text(ctx, cont, "SW-INSTANCE-REF", path, strip=True) if cat == "COM_AXIS" else ""
     if cat == "COM_AXIS" and not ref:
@@ -346,21 +360,25 @@ def _read_axis(ctx: _Ctx, cont: ET.Element, path: str, axes: dict[str, Label],
         if not unit:
             unit = axes[ref].unit
     else:
-        raise ctx.err(f"COM_AXIS reference {ref!r}: no breakpoints here and no COM_AXIS "
-                      "instance of that name in the file", path)
+        raise ctx.err(
+            f"COM_AXIS reference {ref!r}: no breakpoints here and no COM_AXIS "
+            "instance of that name in the file",
+            path,
+        )
     try:
         return Axis(np.array(values, dtype=float), unit, ref or None)
     except ConfigError as exc:
         raise ctx.err(str(exc), path) from None
 
 
-def _read_instance(ctx: _Ctx, inst: ET.Element, path: str,
-                   axes: dict[str, Label]) -> Label:
+def _read_instance(ctx: _Ctx, inst: ET.Element, path: str, axes: dict[str, Label]) -> Label:
     name = _text(ctx, inst, "SHORT-NAME", path, required=True, strip=True)
     cat = _text(ctx, inst, "CATEGORY", path, required=True, strip=True)
     if cat not in _KIND:
-        raise ctx.err(f"instance {name!r}: unsupported category {cat!r} (supported: "
-                      f"{', '.join(_KIND)})", f"{path}/CATEGORY")
+        raise ctx.err(
+            f"instance {name!r}: unsupported category {cat!r} (supported: {', '.join(_KIND)})",
+            f"{path}/CATEGORY",
+        )
     kind = _KIND[cat]
     long_name = _text(ctx, inst, "LONG-NAME", path)
     display = _text(ctx, inst, "DISPLAY-NAME", path)
@@ -390,8 +408,7 @@ def _read_instance(ctx: _Ctx, inst: ET.Element, path: str,
         if kind == "map":
             y = _read_axis(ctx, ac[1][0], ac[1][1], axes, fixed_seen)
         if any(fixed_seen) and not all(fixed_seen):
-            raise ctx.err("mixed FIX_AXIS and other axis categories cannot be represented",
-                          apath)
+            raise ctx.err("mixed FIX_AXIS and other axis categories cannot be represented", apath)
     value: object
     if kind == "text":
         vts = [c for c in phys if c.tag == "VT"]
@@ -412,18 +429,20 @@ def _read_instance(ctx: _Ctx, inst: ET.Element, path: str,
     elif kind == "map" and x is not None and y is not None:
         groups = _children(phys, "VG", ppath)
         if len(groups) != len(y):
-            raise ctx.err(f"map {name!r}: {len(y)} y breakpoints but {len(groups)} VG",
-                          ppath)
+            raise ctx.err(f"map {name!r}: {len(y)} y breakpoints but {len(groups)} VG", ppath)
         rows = []
         for (vg, gp), yv in zip(groups, y.values.tolist(), strict=True):
             lab = _text(ctx, vg, "LABEL", gp, strip=True)
             if lab and parse_float(lab, path=ctx.source, element=f"{gp}/LABEL") != yv:
-                raise ctx.err(f"map {name!r}: VG LABEL {lab} does not match the y "
-                              f"breakpoint {yv!r}", f"{gp}/LABEL")
+                raise ctx.err(
+                    f"map {name!r}: VG LABEL {lab} does not match the y breakpoint {yv!r}",
+                    f"{gp}/LABEL",
+                )
             row = _numbers(ctx, vg, gp)
             if len(row) != len(x):
-                raise ctx.err(f"map {name!r}: {len(x)} x breakpoints but {len(row)} V in this "
-                              "VG", gp)
+                raise ctx.err(
+                    f"map {name!r}: {len(x)} x breakpoints but {len(row)} V in this VG", gp
+                )
             rows.append(row)
         value = np.array(rows, dtype=float)
     else:  # value_block, curve, axis
@@ -442,12 +461,23 @@ def _read_instance(ctx: _Ctx, inst: ET.Element, path: str,
             size = [int(v) for v in _numbers(ctx, size_el, spath)]
             arr = np.asarray(value)
             if tuple(reversed(size)) != arr.shape:
-                raise ctx.err(f"SW-ARRAYSIZE {size} does not match the {arr.shape[::-1]} "
-                              "values found", spath)
+                raise ctx.err(
+                    f"SW-ARRAYSIZE {size} does not match the {arr.shape[::-1]} values found", spath
+                )
     try:
-        return Label(name, kind, value, x=x, y=y, unit=unit, long_name=long_name,  # type: ignore[arg-type]
-                     function=function, display_name=display, fixed=any(fixed_seen),
-                     variant=variant)
+        return Label(
+            name,
+            kind,
+            value,
+            x=x,
+            y=y,
+            unit=unit,
+            long_name=long_name,  # type: ignore[arg-type]
+            function=function,
+            display_name=display,
+            fixed=any(fixed_seen),
+            variant=variant,
+        )
     except ConfigError as exc:
         raise ctx.err(str(exc), path) from None
 
@@ -493,16 +523,19 @@ def _loads(text: str | bytes, source: str | None) -> CalibrationData:
     except ET.ParseError as exc:
         line = exc.position[0] if exc.position else None
         where = _parse_error_path(text)
-        raise FormatError(f"not well-formed XML ({exc}); open element {where}", path=source,
-                          line=line, element=where) from None
+        raise FormatError(
+            f"not well-formed XML ({exc}); open element {where}",
+            path=source,
+            line=line,
+            element=where,
+        ) from None
     if root.tag[:1] == "{":
         _strip_ns(root)
     if root.tag != "MSRSW":
         raise ctx.err(f"root element is {root.tag!r}, not MSRSW", f"/{root.tag}")
     cat = _text(ctx, root, "CATEGORY", "/MSRSW", strip=True)
     if cat != "CDF20":
-        log.warning("%s: MSRSW CATEGORY is %r, not CDF20; reading it anyway",
-                    source or "CDFX", cat)
+        log.warning("%s: MSRSW CATEGORY is %r, not CDF20; reading it anyway", source or "CDFX", cat)
     cal = CalibrationData()
     systems, spath = _req(ctx, root, "SW-SYSTEMS", "/MSRSW")
     instances: list[tuple[ET.Element, str]] = []
@@ -537,8 +570,9 @@ def _read_tree_meta(ctx: _Ctx, cal: CalibrationData, tree: ET.Element, tp: str) 
                 continue
             name = _text(ctx, coll, "SW-FEATURE-REF", p, required=True, strip=True)
             try:
-                cal.add_function(name, _text(ctx, coll, "REVISION-LABEL", p),
-                                 _text(ctx, coll, "DESC", p))
+                cal.add_function(
+                    name, _text(ctx, coll, "REVISION-LABEL", p), _text(ctx, coll, "DESC", p)
+                )
             except ConfigError as exc:
                 raise ctx.err(str(exc), p) from None
     hist, hp = _one(ctx, tree, "SW-CS-HISTORY", tp, required=False)

@@ -107,8 +107,10 @@ def dumps(cal: CalibrationData) -> str:
         for role, ax in (("x", lab.x), ("y", lab.y)):
             if ax is not None:
                 an = ax.name or ""
-                rows([n, k, role, i, "", repr(v), ax.unit, an]
-                     for i, v in enumerate(ax.values.tolist()))
+                rows(
+                    [n, k, role, i, "", repr(v), ax.unit, an]
+                    for i, v in enumerate(ax.values.tolist())
+                )
         v = lab.value
         u = lab.unit
         if k == "value":
@@ -122,8 +124,11 @@ def dumps(cal: CalibrationData) -> str:
             if arr.ndim == 1:
                 rows([n, k, "value", i, "", repr(x), u, ""] for i, x in enumerate(arr.tolist()))
             else:
-                rows([n, k, "value", i, j, repr(x), u, ""]
-                     for i, row in enumerate(arr.tolist()) for j, x in enumerate(row))
+                rows(
+                    [n, k, "value", i, j, repr(x), u, ""]
+                    for i, row in enumerate(arr.tolist())
+                    for j, x in enumerate(row)
+                )
     return buf.getvalue()
 
 
@@ -142,28 +147,32 @@ class _Acc:
 
 def _index(tok: str, what: str, source: str | None, ln: int) -> int:
     if not tok.isdigit():
-        raise FormatError(f"bad index {what} = {tok!r} (a non-negative integer is needed)",
-                          path=source, line=ln)
+        raise FormatError(
+            f"bad index {what} = {tok!r} (a non-negative integer is needed)", path=source, line=ln
+        )
     return int(tok)
 
 
-def _grid(values: dict[tuple[int, ...], str], ndim: int, what: str, source: str | None,
-          ln: int) -> tuple[int, ...]:
+def _grid(
+    values: dict[tuple[int, ...], str], ndim: int, what: str, source: str | None, ln: int
+) -> tuple[int, ...]:
     if ndim == 0:
         return ()
     if ndim == 1:
         n = max(k[0] for k in values) + 1
         if len(values) != n:
             missing = sorted(set(range(n)) - {k[0] for k in values})[:5]
-            raise FormatError(f"{what}: missing value index(es) {missing}", path=source,
-                              line=ln)
+            raise FormatError(f"{what}: missing value index(es) {missing}", path=source, line=ln)
         return (n,)
     nr = max(k[0] for k in values) + 1
     nc = max(k[1] for k in values) + 1
     if len(values) != nr * nc:
         missing = sorted({(a, b) for a in range(nr) for b in range(nc)} - set(values))[:5]
-        raise FormatError(f"{what}: the (i, j) grid {nr} x {nc} is incomplete; missing "
-                          f"{missing}", path=source, line=ln)
+        raise FormatError(
+            f"{what}: the (i, j) grid {nr} x {nc} is incomplete; missing {missing}",
+            path=source,
+            line=ln,
+        )
     return (nr, nc)
 
 
@@ -179,8 +188,9 @@ def _finish(acc: _Acc, cal: CalibrationData, source: str | None) -> None:
         kw[role] = acc.attrs.get(role, "")
     fixed = acc.attrs.get("fixed", "false")
     if fixed not in ("true", "false"):
-        raise FormatError(f"{what}: fixed must be true or false, got {fixed!r}", path=source,
-                          line=ln)
+        raise FormatError(
+            f"{what}: fixed must be true or false, got {fixed!r}", path=source, line=ln
+        )
     kw["fixed"] = fixed == "true"
     axes: dict[str, Axis | None] = {"x": None, "y": None}
     try:
@@ -192,27 +202,37 @@ def _finish(acc: _Acc, cal: CalibrationData, source: str | None) -> None:
                 axes[role] = Axis(np.array([pts[i] for i in range(nx)]), unit, name or None)
         if k == "value":
             if shape != ():
-                raise FormatError(f"{what}: a value takes one row without indices",
-                                  path=source, line=ln)
+                raise FormatError(
+                    f"{what}: a value takes one row without indices", path=source, line=ln
+                )
             value: object = parse_float(acc.values[()], path=source, line=ln)
         elif k == "text":
             if shape != ():
-                raise FormatError(f"{what}: a text takes one row without indices",
-                                  path=source, line=ln)
+                raise FormatError(
+                    f"{what}: a text takes one row without indices", path=source, line=ln
+                )
             value = acc.values[()]
         elif k == "boolean":
             b = acc.values.get(())
             if shape != () or b not in ("true", "false"):
-                raise FormatError(f"{what}: a boolean takes one row 'true' or 'false'",
-                                  path=source, line=ln)
+                raise FormatError(
+                    f"{what}: a boolean takes one row 'true' or 'false'", path=source, line=ln
+                )
             value = b == "true"
         else:
             flat = np.empty(shape, dtype=float)
             for idx, tok in acc.values.items():
                 flat[idx] = parse_float(tok, path=source, line=ln)
             value = flat
-        label = Label(n, k, value, x=axes["x"], y=axes["y"], unit=acc.unit or "",  # type: ignore[arg-type]
-                      **kw)  # type: ignore[arg-type]
+        label = Label(
+            n,
+            k,
+            value,
+            x=axes["x"],
+            y=axes["y"],
+            unit=acc.unit or "",  # type: ignore[arg-type]
+            **kw,
+        )  # type: ignore[arg-type]
         cal.add(label)
     except ConfigError as exc:
         raise FormatError(str(exc), path=source, line=ln) from None
@@ -236,13 +256,13 @@ def _loads(text: str, source: str | None) -> CalibrationData:
     try:
         header = next(reader)
     except StopIteration:
-        raise FormatError("empty file (the header row is missing)", path=source,
-                          line=1) from None
+        raise FormatError("empty file (the header row is missing)", path=source, line=1) from None
     except csv.Error as exc:
         raise FormatError(f"bad CSV: {exc}", path=source, line=1) from None
     if header != HEADER:
-        raise FormatError(f"header must be {','.join(HEADER)}; got {','.join(header)}",
-                          path=source, line=1)
+        raise FormatError(
+            f"header must be {','.join(HEADER)}; got {','.join(header)}", path=source, line=1
+        )
     cal = CalibrationData()
     acc: _Acc | None = None
     done: set[str] = set()
@@ -253,45 +273,58 @@ def _loads(text: str, source: str | None) -> CalibrationData:
             if not row:
                 continue
             if len(row) != len(HEADER):
-                raise FormatError(f"expected {len(HEADER)} columns, got {len(row)}",
-                                  path=source, line=ln)
+                raise FormatError(
+                    f"expected {len(HEADER)} columns, got {len(row)}", path=source, line=ln
+                )
             name, kind, role, i, j, value, unit, axis = row
             if kind in ("function", "provenance"):
                 if acc is not None:
-                    raise FormatError(f"{kind} rows must come before the labels",
-                                      path=source, line=ln)
+                    raise FormatError(
+                        f"{kind} rows must come before the labels", path=source, line=ln
+                    )
                 try:
                     if kind == "provenance":
                         if role != "value":
-                            raise FormatError(f"provenance rows have role 'value', got "
-                                              f"{role!r}", path=source, line=ln)
+                            raise FormatError(
+                                f"provenance rows have role 'value', got {role!r}",
+                                path=source,
+                                line=ln,
+                            )
                         cal.set_provenance(name, value)
                     else:
                         if role not in ("version", "description"):
-                            raise FormatError(f"function rows have role 'version' or "
-                                              f"'description', got {role!r}", path=source,
-                                              line=ln)
+                            raise FormatError(
+                                f"function rows have role 'version' or 'description', got {role!r}",
+                                path=source,
+                                line=ln,
+                            )
                         funcs.setdefault(name, {})[role] = value
                         spec = funcs[name]
-                        cal.add_function(name, spec.get("version", ""),
-                                         spec.get("description", ""))
+                        cal.add_function(name, spec.get("version", ""), spec.get("description", ""))
                 except ConfigError as exc:
                     raise FormatError(str(exc), path=source, line=ln) from None
                 continue
             if kind not in LABEL_KINDS:
-                raise FormatError(f"unknown kind {kind!r}; valid: function, provenance, "
-                                  f"{', '.join(LABEL_KINDS)}", path=source, line=ln)
+                raise FormatError(
+                    f"unknown kind {kind!r}; valid: function, provenance, {', '.join(LABEL_KINDS)}",
+                    path=source,
+                    line=ln,
+                )
             if acc is None or acc.name != name:
                 if acc is not None:
                     _finish(acc, cal, source)
                     done.add(acc.name)
                 if name in done:
-                    raise FormatError(f"rows of label {name!r} are not contiguous",
-                                      path=source, line=ln)
+                    raise FormatError(
+                        f"rows of label {name!r} are not contiguous", path=source, line=ln
+                    )
                 acc = _Acc(name, kind, ln)
             elif acc.kind != kind:
-                raise FormatError(f"label {name!r} changes kind from {acc.kind!r} to {kind!r}",
-                                  path=source, line=ln)
+                raise FormatError(
+                    f"label {name!r} changes kind from {acc.kind!r} to {kind!r}",
+                    path=source,
+                    line=ln,
+                )
             _row(acc, role, i, j, value, unit, axis, source, ln)
     except csv.Error as exc:
         raise FormatError(f"bad CSV: {exc}", path=source, line=reader.line_num) from None
@@ -300,8 +333,17 @@ def _loads(text: str, source: str | None) -> CalibrationData:
     return cal
 
 
-def _row(acc: _Acc, role: str, i: str, j: str, value: str, unit: str, axis: str,
-         source: str | None, ln: int) -> None:
+def _row(
+    acc: _Acc,
+    role: str,
+    i: str,
+    j: str,
+    value: str,
+    unit: str,
+    axis: str,
+    source: str | None,
+    ln: int,
+) -> None:
     where = f"label {acc.name!r}"
     if role in _ATTR_ROLES:
         if role in acc.attrs:
@@ -309,22 +351,23 @@ def _row(acc: _Acc, role: str, i: str, j: str, value: str, unit: str, axis: str,
         acc.attrs[role] = value
     elif role in ("x", "y"):
         if acc.kind not in ("curve", "map") or (role == "y" and acc.kind != "map"):
-            raise FormatError(f"{where}: a {acc.kind} has no {role} axis", path=source,
-                              line=ln)
+            raise FormatError(f"{where}: a {acc.kind} has no {role} axis", path=source, line=ln)
         idx = _index(i, "i", source, ln)
         if j:
             raise FormatError(f"{where}: axis rows take no j index", path=source, line=ln)
         meta = (unit, axis)
         if acc.axis_meta.setdefault(role, meta) != meta:
-            raise FormatError(f"{where}: {role} axis unit/name differ between rows",
-                              path=source, line=ln)
+            raise FormatError(
+                f"{where}: {role} axis unit/name differ between rows", path=source, line=ln
+            )
         if idx in acc.axes[role]:
             raise FormatError(f"{where}: {role}[{idx}] given twice", path=source, line=ln)
         acc.axes[role][idx] = parse_float(value, path=source, line=ln)
     elif role == "value":
         if axis:
-            raise FormatError(f"{where}: the axis column is only for x/y rows", path=source,
-                              line=ln)
+            raise FormatError(
+                f"{where}: the axis column is only for x/y rows", path=source, line=ln
+            )
         key: tuple[int, ...] = ()
         if i:
             key = (_index(i, "i", source, ln),)
@@ -335,16 +378,23 @@ def _row(acc: _Acc, role: str, i: str, j: str, value: str, unit: str, axis: str,
         if acc.ndim is None:
             acc.ndim = len(key)
         elif acc.ndim != len(key):
-            raise FormatError(f"{where}: value rows mix {acc.ndim} and {len(key)} indices",
-                              path=source, line=ln)
+            raise FormatError(
+                f"{where}: value rows mix {acc.ndim} and {len(key)} indices", path=source, line=ln
+            )
         if acc.unit is None:
             acc.unit = unit
         elif acc.unit != unit:
-            raise FormatError(f"{where}: unit {unit!r} differs from {acc.unit!r} of its "
-                              "earlier rows", path=source, line=ln)
+            raise FormatError(
+                f"{where}: unit {unit!r} differs from {acc.unit!r} of its earlier rows",
+                path=source,
+                line=ln,
+            )
         if key in acc.values:
             raise FormatError(f"{where}: value{list(key)} given twice", path=source, line=ln)
         acc.values[key] = value
     else:
-        raise FormatError(f"{where}: unknown role {role!r}; valid: value, x, y, "
-                          f"{', '.join(_ATTR_ROLES)}", path=source, line=ln)
+        raise FormatError(
+            f"{where}: unknown role {role!r}; valid: value, x, y, {', '.join(_ATTR_ROLES)}",
+            path=source,
+            line=ln,
+        )

@@ -76,7 +76,7 @@ _COMMON = {"LANGNAME", "DISPLAYNAME", "FUNKTION", "VAR"}
 def _rows(keyword: str, values: list[float]) -> list[str]:
     out = []
     for i in range(0, len(values), PER_LINE):
-        out.append(f"{_IND}{keyword} " + " ".join(map(repr, values[i:i + PER_LINE])))
+        out.append(f"{_IND}{keyword} " + " ".join(map(repr, values[i : i + PER_LINE])))
     return out
 
 
@@ -97,11 +97,15 @@ def _block(label: Label) -> list[str]:
     k = label.kind
     n = label.name
     if k == "boolean":
-        raise FormatError(f"DCM cannot carry label {n!r} of kind 'boolean' (DCM has no "
-                          "boolean type); write it as cdfx, csv or json, or make it a value")
+        raise FormatError(
+            f"DCM cannot carry label {n!r} of kind 'boolean' (DCM has no "
+            "boolean type); write it as cdfx, csv or json, or make it a value"
+        )
     if label.variant and (label.variant != label.variant.strip() or '"' in label.variant):
-        raise FormatError(f"DCM cannot carry the variant {label.variant!r} of label {n!r} "
-                          "(leading/trailing blanks or quotes)")
+        raise FormatError(
+            f"DCM cannot carry the variant {label.variant!r} of label {n!r} "
+            "(leading/trailing blanks or quotes)"
+        )
     if k in ("value", "text"):
         lines = [f"FESTWERT {n}", *_attrs(label), f"{_IND}EINHEIT_W {quote(label.unit)}"]
         if k == "value":
@@ -110,15 +114,22 @@ def _block(label: Label) -> list[str]:
             lines.append(f"{_IND}TEXT {quote(label.value)}")  # type: ignore[arg-type]
     elif k == "value_block":
         arr = np.asarray(label.value)
-        head = (f"FESTWERTEBLOCK {n} {arr.shape[0]}" if arr.ndim == 1
-                else f"FESTWERTEBLOCK {n} {arr.shape[1]} @ {arr.shape[0]}")
+        head = (
+            f"FESTWERTEBLOCK {n} {arr.shape[0]}"
+            if arr.ndim == 1
+            else f"FESTWERTEBLOCK {n} {arr.shape[1]} @ {arr.shape[0]}"
+        )
         lines = [head, *_attrs(label), f"{_IND}EINHEIT_W {quote(label.unit)}"]
         for row in np.atleast_2d(arr).tolist():
             lines.extend(_rows("WERT", row))
     elif k == "axis":
         arr = np.asarray(label.value)
-        lines = [f"STUETZSTELLENVERTEILUNG {n} {arr.size}", *_attrs(label),
-                 f"{_IND}EINHEIT_X {quote(label.unit)}", *_rows("ST/X", arr.tolist())]
+        lines = [
+            f"STUETZSTELLENVERTEILUNG {n} {arr.size}",
+            *_attrs(label),
+            f"{_IND}EINHEIT_X {quote(label.unit)}",
+            *_rows("ST/X", arr.tolist()),
+        ]
     else:
         x, y = label.x, label.y
         if x is None:  # cannot happen for a valid Label
@@ -126,8 +137,12 @@ def _block(label: Label) -> list[str]:
         shared = [a for a in (x, y) if a is not None and a.name]
         prefix = "GRUPPEN" if shared else ("FEST" if label.fixed else "")
         if k == "curve":
-            lines = [f"{prefix}KENNLINIE {n} {len(x)}", *_attrs(label),
-                     f"{_IND}EINHEIT_X {quote(x.unit)}", f"{_IND}EINHEIT_W {quote(label.unit)}"]
+            lines = [
+                f"{prefix}KENNLINIE {n} {len(x)}",
+                *_attrs(label),
+                f"{_IND}EINHEIT_X {quote(x.unit)}",
+                f"{_IND}EINHEIT_W {quote(label.unit)}",
+            ]
             if x.name:
                 lines.append(f"*SSTX {x.name}")
             lines.extend(_rows("ST/X", x.values.tolist()))
@@ -135,16 +150,19 @@ def _block(label: Label) -> list[str]:
         else:
             if y is None:
                 raise FormatError(f"label {n!r}: map without a y axis")
-            lines = [f"{prefix}KENNFELD {n} {len(x)} {len(y)}", *_attrs(label),
-                     f"{_IND}EINHEIT_X {quote(x.unit)}", f"{_IND}EINHEIT_Y {quote(y.unit)}",
-                     f"{_IND}EINHEIT_W {quote(label.unit)}"]
+            lines = [
+                f"{prefix}KENNFELD {n} {len(x)} {len(y)}",
+                *_attrs(label),
+                f"{_IND}EINHEIT_X {quote(x.unit)}",
+                f"{_IND}EINHEIT_Y {quote(y.unit)}",
+                f"{_IND}EINHEIT_W {quote(label.unit)}",
+            ]
             if x.name:
                 lines.append(f"*SSTX {x.name}")
             if y.name:
                 lines.append(f"*SSTY {y.name}")
             lines.extend(_rows("ST/X", x.values.tolist()))
-            for yv, row in zip(y.values.tolist(), np.asarray(label.value).tolist(),
-                               strict=True):
+            for yv, row in zip(y.values.tolist(), np.asarray(label.value).tolist(), strict=True):
                 lines.append(f"{_IND}ST/Y {yv!r}")
                 lines.extend(_rows("WERT", row))
     lines.append("END")
@@ -201,15 +219,15 @@ def _text_arg(args: list[str | Quoted], kw: str, path: str | None, ln: int) -> s
     if len(args) == 1:
         return str(args[0])
     if any(isinstance(a, Quoted) for a in args):
-        raise FormatError(f"{kw}: expected one quoted string, got {len(args)} tokens",
-                          path=path, line=ln)
+        raise FormatError(
+            f"{kw}: expected one quoted string, got {len(args)} tokens", path=path, line=ln
+        )
     return " ".join(args)
 
 
 def _int(tok: str, what: str, path: str | None, ln: int) -> int:
     if not tok.isdigit() or int(tok) < 1:
-        raise FormatError(f"bad {what} {tok!r} (a positive integer is needed)", path=path,
-                          line=ln)
+        raise FormatError(f"bad {what} {tok!r} (a positive integer is needed)", path=path, line=ln)
     return int(tok)
 
 
@@ -232,8 +250,15 @@ def _open(kw: str, args: list[str | Quoted], path: str | None, ln: int) -> _Bloc
     elif kw == "FESTWERTEBLOCK":
         want = "FESTWERTEBLOCK name nx [@ ny]"
         ok = len(rest) == 1 or (len(rest) == 3 and rest[1] == "@")
-        dims = ((_int(rest[0], "nx", path, ln),) if len(rest) == 1 else
-                (_int(rest[0], "nx", path, ln), _int(rest[2], "ny", path, ln))) if ok else ()
+        dims = (
+            (
+                (_int(rest[0], "nx", path, ln),)
+                if len(rest) == 1
+                else (_int(rest[0], "nx", path, ln), _int(rest[2], "ny", path, ln))
+            )
+            if ok
+            else ()
+        )
     elif kw in _MAPS:
         want = f"{kw} name nx ny"
         ok = len(rest) == 2
@@ -253,8 +278,7 @@ def _feed(b: _Block, kw: str, args: list[str | Quoted], path: str | None, ln: in
     elif kw in _ATTRS or kw in ("WERT", "TEXT", "ST/X", "ST/Y"):
         raise FormatError(f"{kw} is not allowed in a {b.keyword} block", path=path, line=ln)
     else:
-        raise FormatError(f"unknown keyword {kw!r} in {b.keyword} {b.name!r}", path=path,
-                          line=ln)
+        raise FormatError(f"unknown keyword {kw!r} in {b.keyword} {b.name!r}", path=path, line=ln)
     if kw in _ATTRS:
         if kw in b.attrs:
             raise FormatError(f"{kw} given twice in {b.keyword} {b.name!r}", path=path, line=ln)
@@ -291,8 +315,9 @@ def _feed(b: _Block, kw: str, args: list[str | Quoted], path: str | None, ln: in
             raise FormatError(f"a second value in FESTWERT {b.name!r}", path=path, line=ln)
         if b.keyword in _MAPS:
             if not b.rows:
-                raise FormatError(f"WERT before the first ST/Y in {b.keyword} {b.name!r}",
-                                  path=path, line=ln)
+                raise FormatError(
+                    f"WERT before the first ST/Y in {b.keyword} {b.name!r}", path=path, line=ln
+                )
             b.rows[-1].extend(nums)
         else:
             if not b.werte:
@@ -319,72 +344,119 @@ def _close(b: _Block, path: str | None, ln: int) -> Label:
     func = a.get("FUNKTION", "")
     if len(func.split()) > 1:
         raise err(f"more than one FUNKTION ({func}) is not supported")
-    common = {"long_name": a.get("LANGNAME", ""), "display_name": a.get("DISPLAYNAME", ""),
-              "function": func, "variant": a.get("VAR", "")}
+    common = {
+        "long_name": a.get("LANGNAME", ""),
+        "display_name": a.get("DISPLAYNAME", ""),
+        "function": func,
+        "variant": a.get("VAR", ""),
+    }
     kw = b.keyword
     try:
         if kw == "FESTWERT":
             if b.text is not None:
                 return Label(b.name, "text", b.text, unit=a.get("EINHEIT_W", ""), **common)
             if len(b.werte) != 1:
-                raise err("needs exactly one WERT (or a TEXT)" if not b.werte else
-                          f"needs one WERT value, got {len(b.werte)}", b.value_line or ln)
+                raise err(
+                    "needs exactly one WERT (or a TEXT)"
+                    if not b.werte
+                    else f"needs one WERT value, got {len(b.werte)}",
+                    b.value_line or ln,
+                )
             return Label(b.name, "value", b.werte[0], unit=a.get("EINHEIT_W", ""), **common)
         if kw == "FESTWERTEBLOCK":
             count = int(np.prod(b.dims))
             if len(b.werte) != count:
-                raise err(f"header says {' @ '.join(map(str, b.dims))} = {count} values, "
-                          f"found {len(b.werte)}", ln)
+                raise err(
+                    f"header says {' @ '.join(map(str, b.dims))} = {count} values, "
+                    f"found {len(b.werte)}",
+                    ln,
+                )
             arr = np.array(b.werte, dtype=float)
             if len(b.dims) == 2:
                 arr = arr.reshape(b.dims[1], b.dims[0])
             return Label(b.name, "value_block", arr, unit=a.get("EINHEIT_W", ""), **common)
         nx = b.dims[0]
         if len(b.stx) != nx:
-            raise err(f"header says nx = {nx}, found {len(b.stx)} ST/X values",
-                      b.stx_line or ln)
+            raise err(f"header says nx = {nx}, found {len(b.stx)} ST/X values", b.stx_line or ln)
         if kw == "STUETZSTELLENVERTEILUNG":
-            return _label(b, "axis", b.stx, None, None, a.get("EINHEIT_X", ""), common,
-                          b.stx_line, path)
+            return _label(
+                b, "axis", b.stx, None, None, a.get("EINHEIT_X", ""), common, b.stx_line, path
+            )
         kind_of = _CURVES.get(kw, _MAPS.get(kw))
         fixed = kind_of == "fixed"
         if kind_of != "group" and (b.sstx or b.ssty):
-            log.warning("%s %r names a shared axis (*SSTX/*SSTY) but is not a GRUPPEN* block; "
-                        "treating the axis as shared", kw, b.name)
+            log.warning(
+                "%s %r names a shared axis (*SSTX/*SSTY) but is not a GRUPPEN* block; "
+                "treating the axis as shared",
+                kw,
+                b.name,
+            )
         x = _axis(b, b.stx, a.get("EINHEIT_X", ""), b.sstx, b.stx_line, path)
         if kw in _CURVES:
             if len(b.werte) != nx:
-                raise err(f"header says nx = {nx}, found {len(b.werte)} WERT values",
-                          b.value_line or ln)
-            return _label(b, "curve", b.werte, x, None, a.get("EINHEIT_W", ""), common,
-                          b.line, path, fixed=fixed)
+                raise err(
+                    f"header says nx = {nx}, found {len(b.werte)} WERT values", b.value_line or ln
+                )
+            return _label(
+                b,
+                "curve",
+                b.werte,
+                x,
+                None,
+                a.get("EINHEIT_W", ""),
+                common,
+                b.line,
+                path,
+                fixed=fixed,
+            )
         ny = b.dims[1]
         if len(b.sty) != ny:
             raise err(f"header says ny = {ny}, found {len(b.sty)} ST/Y lines", ln)
         for row, rln, yv in zip(b.rows, b.sty_lines, b.sty, strict=True):
             if len(row) != nx:
-                raise err(f"the WERT row at ST/Y {yv!r} has {len(row)} values, header says "
-                          f"nx = {nx}", rln)
+                raise err(
+                    f"the WERT row at ST/Y {yv!r} has {len(row)} values, header says nx = {nx}", rln
+                )
         y = _axis(b, b.sty, a.get("EINHEIT_Y", ""), b.ssty, b.sty_lines[0], path)
-        return _label(b, "map", b.rows, x, y, a.get("EINHEIT_W", ""), common, b.line, path,
-                      fixed=fixed)
+        return _label(
+            b, "map", b.rows, x, y, a.get("EINHEIT_W", ""), common, b.line, path, fixed=fixed
+        )
     except ConfigError as exc:
         raise err(str(exc)) from None
 
 
-def _axis(b: _Block, values: list[float], unit: str, name: str | None, ln: int,
-          path: str | None) -> Axis:
+def _axis(
+    b: _Block, values: list[float], unit: str, name: str | None, ln: int, path: str | None
+) -> Axis:
     try:
         return Axis(np.array(values, dtype=float), unit, name)
     except ConfigError as exc:
         raise FormatError(f"{b.keyword} {b.name!r}: {exc}", path=path, line=ln) from None
 
 
-def _label(b: _Block, kind: str, values: object, x: Axis | None, y: Axis | None, unit: str,
-           common: dict[str, str], ln: int, path: str | None, fixed: bool = False) -> Label:
+def _label(
+    b: _Block,
+    kind: str,
+    values: object,
+    x: Axis | None,
+    y: Axis | None,
+    unit: str,
+    common: dict[str, str],
+    ln: int,
+    path: str | None,
+    fixed: bool = False,
+) -> Label:
     try:
-        return Label(b.name, kind, np.array(values, dtype=float), x=x, y=y,  # type: ignore[arg-type]
-                     unit=unit, fixed=fixed, **common)
+        return Label(
+            b.name,
+            kind,
+            np.array(values, dtype=float),
+            x=x,
+            y=y,  # type: ignore[arg-type]
+            unit=unit,
+            fixed=fixed,
+            **common,
+        )
     except ConfigError as exc:
         raise FormatError(f"{b.keyword} {b.name!r}: {exc}", path=path, line=ln) from None
 
@@ -435,10 +507,13 @@ def _loads(text: str, path: str | None) -> CalibrationData:
                 else:
                     block.ssty = parts[0]
             elif block is None and line.startswith("* @provenance"):
-                toks = tokenize(line[len("* @provenance"):], path=path, lineno=ln)
+                toks = tokenize(line[len("* @provenance") :], path=path, lineno=ln)
                 if len(toks) != 2 or not isinstance(toks[1], Quoted):
-                    raise FormatError("provenance comment must be '* @provenance key "
-                                      "\"value\"'", path=path, line=ln)
+                    raise FormatError(
+                        "provenance comment must be '* @provenance key \"value\"'",
+                        path=path,
+                        line=ln,
+                    )
                 try:
                     cal.set_provenance(str(toks[0]), str(toks[1]))
                 except ConfigError as exc:
@@ -450,24 +525,27 @@ def _loads(text: str, path: str | None) -> CalibrationData:
         toks = tokenize(line, path=path, lineno=ln)
         kw = str(toks[0])
         if isinstance(toks[0], Quoted):
-            raise FormatError(f"unexpected text {kw!r} where a keyword is expected", path=path,
-                              line=ln)
+            raise FormatError(
+                f"unexpected text {kw!r} where a keyword is expected", path=path, line=ln
+            )
         args = toks[1:]
         if in_funcs is not None:
             if kw == "END":
                 in_funcs = None
             elif kw == "FKT":
                 if len(args) not in (1, 2, 3) or isinstance(args[0], Quoted):
-                    raise FormatError('FKT needs: name ["version" ["description"]]',
-                                      path=path, line=ln)
+                    raise FormatError(
+                        'FKT needs: name ["version" ["description"]]', path=path, line=ln
+                    )
                 strs = [str(a) for a in args[1:]] + ["", ""]
                 try:
                     cal.add_function(str(args[0]), strs[0], strs[1])
                 except ConfigError as exc:
                     raise FormatError(str(exc), path=path, line=ln) from None
             else:
-                raise FormatError(f"unknown keyword {kw!r} in the FUNKTIONEN block",
-                                  path=path, line=ln)
+                raise FormatError(
+                    f"unknown keyword {kw!r} in the FUNKTIONEN block", path=path, line=ln
+                )
             continue
         if block is not None:
             if kw == "END":
@@ -477,8 +555,12 @@ def _loads(text: str, path: str | None) -> CalibrationData:
                     group_blocks.append((label, block.line, bool(block.sstx or block.ssty)))
                 block = None
             elif kw in _BLOCKS or kw in ("FUNKTIONEN", "KONSERVIERUNG_FORMAT"):
-                raise FormatError(f"{kw} inside {block.keyword} {block.name!r} (opened at "
-                                  f"line {block.line}): missing END", path=path, line=ln)
+                raise FormatError(
+                    f"{kw} inside {block.keyword} {block.name!r} (opened at "
+                    f"line {block.line}): missing END",
+                    path=path,
+                    line=ln,
+                )
             else:
                 _feed(block, kw, args, path, ln)
             continue
@@ -486,8 +568,7 @@ def _loads(text: str, path: str | None) -> CalibrationData:
             if seen_format or len(args) != 1:
                 raise FormatError("bad KONSERVIERUNG_FORMAT line", path=path, line=ln)
             if str(args[0]).split(".")[0] not in ("1", "2"):
-                raise FormatError(f"unsupported KONSERVIERUNG_FORMAT {args[0]}", path=path,
-                                  line=ln)
+                raise FormatError(f"unsupported KONSERVIERUNG_FORMAT {args[0]}", path=path, line=ln)
             seen_format = True
         elif kw == "FUNKTIONEN":
             in_funcs = ln
@@ -498,11 +579,16 @@ def _loads(text: str, path: str | None) -> CalibrationData:
         else:
             raise FormatError(f"unknown keyword {kw!r}", path=path, line=ln)
     if block is not None:
-        raise FormatError(f"{block.keyword} {block.name!r} opened at line {block.line} has no "
-                          "END (truncated file?)", path=path, line=block.line)
+        raise FormatError(
+            f"{block.keyword} {block.name!r} opened at line {block.line} has no "
+            "END (truncated file?)",
+            path=path,
+            line=block.line,
+        )
     if in_funcs is not None:
-        raise FormatError(f"FUNKTIONEN block opened at line {in_funcs} has no END", path=path,
-                          line=in_funcs)
+        raise FormatError(
+            f"FUNKTIONEN block opened at line {in_funcs} has no END", path=path, line=in_funcs
+        )
     _name_unnamed_groups(cal, group_blocks)
     return cal
 
@@ -524,11 +610,22 @@ def _name_unnamed_groups(cal: CalibrationData, groups: list[tuple[Label, int, bo
             ax = getattr(label, attr)
             if ax is None:
                 continue
-            hits = [a for a in axes if np.shape(a.value) == ax.values.shape
-                    and np.array_equal(a.value, ax.values) and a.unit == ax.unit]
+            hits = [
+                a
+                for a in axes
+                if np.shape(a.value) == ax.values.shape
+                and np.array_equal(a.value, ax.values)
+                and a.unit == ax.unit
+            ]
             if len(hits) == 1:
                 setattr(label, attr, Axis(ax.values, ax.unit, hits[0].name))
             else:
-                log.warning("line %d: %s %r: cannot tell which shared axis its %s axis is "
-                            "(%d candidates); keeping it private", ln, label.kind, label.name,
-                            attr, len(hits))
+                log.warning(
+                    "line %d: %s %r: cannot tell which shared axis its %s axis is "
+                    "(%d candidates); keeping it private",
+                    ln,
+                    label.kind,
+                    label.name,
+                    attr,
+                    len(hits),
+                )

@@ -45,8 +45,19 @@ KINDS = ("value", "text", "boolean", "value_block", "curve", "map", "axis")
 FORMAT_ID = "hil-calibrate/caldata"
 VERSION = 1
 
-_LABEL_KEYS = {"name", "kind", "value", "unit", "long_name", "function", "display_name",
-               "fixed", "variant", "x", "y"}
+_LABEL_KEYS = {
+    "name",
+    "kind",
+    "value",
+    "unit",
+    "long_name",
+    "function",
+    "display_name",
+    "fixed",
+    "variant",
+    "x",
+    "y",
+}
 _AXIS_KEYS = {"values", "unit", "name"}
 
 
@@ -58,10 +69,15 @@ def label_to_obj(label: Label) -> dict[str, Any]:
     """A label as a JSON-ready dict (the schema's label object)."""
     v = label.value
     obj: dict[str, Any] = {
-        "name": label.name, "kind": label.kind,
+        "name": label.name,
+        "kind": label.kind,
         "value": v.tolist() if isinstance(v, np.ndarray) else v,
-        "unit": label.unit, "long_name": label.long_name, "function": label.function,
-        "display_name": label.display_name, "fixed": label.fixed, "variant": label.variant,
+        "unit": label.unit,
+        "long_name": label.long_name,
+        "function": label.function,
+        "display_name": label.display_name,
+        "fixed": label.fixed,
+        "variant": label.variant,
     }
     if label.x is not None:
         obj["x"] = _axis_obj(label.x)
@@ -73,10 +89,10 @@ def label_to_obj(label: Label) -> dict[str, Any]:
 def to_obj(cal: CalibrationData) -> dict[str, Any]:
     """``cal`` as a JSON-ready dict."""
     return {
-        "format": FORMAT_ID, "version": VERSION,
+        "format": FORMAT_ID,
+        "version": VERSION,
         "provenance": dict(cal.provenance),
-        "functions": {n: {"version": v, "description": d} for n, (v, d) in
-                      cal.functions.items()},
+        "functions": {n: {"version": v, "description": d} for n, (v, d) in cal.functions.items()},
         "labels": [label_to_obj(lab) for lab in cal],
     }
 
@@ -103,12 +119,12 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not allowed")
 
 
-def _str(obj: dict[str, Any], key: str, where: str, source: str | None,
-         default: str = "") -> str:
+def _str(obj: dict[str, Any], key: str, where: str, source: str | None, default: str = "") -> str:
     v = obj.get(key, default)
     if not isinstance(v, str):
-        raise FormatError(f"must be a string, got {type(v).__name__}", path=source,
-                          element=f"{where}.{key}")
+        raise FormatError(
+            f"must be a string, got {type(v).__name__}", path=source, element=f"{where}.{key}"
+        )
     return v
 
 
@@ -122,11 +138,15 @@ def _axis_from(obj: Any, where: str, source: str | None) -> Axis:
         raise FormatError("missing 'values'", path=source, element=where)
     name = obj.get("name")
     if name is not None and not isinstance(name, str):
-        raise FormatError("axis name must be a string or null", path=source,
-                          element=f"{where}.name")
+        raise FormatError(
+            "axis name must be a string or null", path=source, element=f"{where}.name"
+        )
     try:
-        return Axis(_numbers(obj["values"], f"{where}.values", source),
-                    _str(obj, "unit", where, source), name)
+        return Axis(
+            _numbers(obj["values"], f"{where}.values", source),
+            _str(obj, "unit", where, source),
+            name,
+        )
     except ConfigError as exc:
         raise FormatError(str(exc), path=source, element=where) from None
 
@@ -138,11 +158,13 @@ def _numbers(v: Any, where: str, source: str | None) -> Any:
             if isinstance(item, list):
                 _numbers(item, f"{where}[{i}]", source)
             elif isinstance(item, bool) or not isinstance(item, int | float):
-                raise FormatError(f"expected a number, got {item!r}", path=source,
-                                  element=f"{where}[{i}]")
+                raise FormatError(
+                    f"expected a number, got {item!r}", path=source, element=f"{where}[{i}]"
+                )
         return v
-    raise FormatError(f"expected a list of numbers, got {type(v).__name__}", path=source,
-                      element=where)
+    raise FormatError(
+        f"expected a list of numbers, got {type(v).__name__}", path=source, element=where
+    )
 
 
 def label_from_obj(obj: Any, where: str = "label", source: str | None = None) -> Label:
@@ -161,20 +183,28 @@ def label_from_obj(obj: Any, where: str = "label", source: str | None = None) ->
         where = f"{where}({name})"
     value = obj["value"]
     if kind in ("value_block", "curve", "map", "axis"):
-        value = np.array(_numbers(value, f"{where}.value", source), dtype=float) \
-            if _ragged_ok(value) else value
+        value = (
+            np.array(_numbers(value, f"{where}.value", source), dtype=float)
+            if _ragged_ok(value)
+            else value
+        )
     fixed = obj.get("fixed", False)
     if not isinstance(fixed, bool):
         raise FormatError("fixed must be true or false", path=source, element=f"{where}.fixed")
     try:
         return Label(
-            name, kind, value,
+            name,
+            kind,
+            value,
             x=_axis_from(obj["x"], f"{where}.x", source) if obj.get("x") is not None else None,
             y=_axis_from(obj["y"], f"{where}.y", source) if obj.get("y") is not None else None,
-            unit=_str(obj, "unit", where, source), long_name=_str(obj, "long_name", where, source),
+            unit=_str(obj, "unit", where, source),
+            long_name=_str(obj, "long_name", where, source),
             function=_str(obj, "function", where, source),
             display_name=_str(obj, "display_name", where, source),
-            fixed=fixed, variant=_str(obj, "variant", where, source))
+            fixed=fixed,
+            variant=_str(obj, "variant", where, source),
+        )
     except ConfigError as exc:
         raise FormatError(str(exc), path=source, element=where) from None
 
@@ -193,12 +223,18 @@ def from_obj(doc: Any, source: str | None = None) -> CalibrationData:
     if not isinstance(doc, dict):
         raise FormatError("top level must be an object", path=source, element="$")
     if doc.get("format") != FORMAT_ID:
-        raise FormatError(f"not calibration data: 'format' must be {FORMAT_ID!r}, got "
-                          f"{doc.get('format')!r}", path=source, element="$.format")
+        raise FormatError(
+            f"not calibration data: 'format' must be {FORMAT_ID!r}, got {doc.get('format')!r}",
+            path=source,
+            element="$.format",
+        )
     version = doc.get("version")
     if version != VERSION:
-        raise FormatError(f"unsupported schema version {version!r} (this reader knows "
-                          f"{VERSION})", path=source, element="$.version")
+        raise FormatError(
+            f"unsupported schema version {version!r} (this reader knows {VERSION})",
+            path=source,
+            element="$.version",
+        )
     extra = set(doc) - {"format", "version", "provenance", "functions", "labels"}
     if extra:
         raise FormatError(f"unknown key(s) {sorted(extra)}", path=source, element="$")
@@ -217,11 +253,13 @@ def from_obj(doc: Any, source: str | None = None) -> CalibrationData:
     for k, spec in funcs.items():
         where = f"$.functions.{k}"
         if not isinstance(spec, dict) or set(spec) - {"version", "description"}:
-            raise FormatError("must be an object with 'version' and 'description'",
-                              path=source, element=where)
+            raise FormatError(
+                "must be an object with 'version' and 'description'", path=source, element=where
+            )
         try:
-            cal.add_function(k, _str(spec, "version", where, source),
-                             _str(spec, "description", where, source))
+            cal.add_function(
+                k, _str(spec, "version", where, source), _str(spec, "description", where, source)
+            )
         except ConfigError as exc:
             raise FormatError(str(exc), path=source, element=where) from None
     labels = doc.get("labels", [])
@@ -250,8 +288,9 @@ def loads(text: str, source: str | None = None) -> CalibrationData:
         try:
             doc = json.loads(text, parse_constant=_reject_constant)
         except json.JSONDecodeError as exc:
-            raise FormatError(f"invalid JSON: {exc.msg} (column {exc.colno})", path=source,
-                              line=exc.lineno) from None
+            raise FormatError(
+                f"invalid JSON: {exc.msg} (column {exc.colno})", path=source, line=exc.lineno
+            ) from None
         except ValueError as exc:
             raise FormatError(f"invalid JSON: {exc}", path=source) from None
         return from_obj(doc, source)

@@ -50,8 +50,14 @@ def test_operating_point_hulls_by_id_and_nearest():
     centre0 = frame[frame.op_id == 0][["f1", "f2"]].mean()
     q = pd.DataFrame({"op_id": [0, 1], "f1": [centre0.f1] * 2, "f2": [centre0.f2] * 2})
     np.testing.assert_array_equal(hulls(q), [True, False])
-    q2 = pd.DataFrame({"speed_rpm": [1100.0, 2900.0], "torque_nm": [60.0, 190.0],
-                       "f1": [centre0.f1] * 2, "f2": [centre0.f2] * 2})
+    q2 = pd.DataFrame(
+        {
+            "speed_rpm": [1100.0, 2900.0],
+            "torque_nm": [60.0, 190.0],
+            "f1": [centre0.f1] * 2,
+            "f2": [centre0.f2] * 2,
+        }
+    )
     np.testing.assert_array_equal(hulls(q2), [True, False])
 
 
@@ -61,7 +67,8 @@ def test_classifier_separates_known_region(method):
     X = rng.uniform(-1, 1, size=(200, 2))
     feasible = (X**2).sum(axis=1) < 0.5
     clf = FeasibilityClassifier(method=method, random_state=0).fit(
-        pd.DataFrame(X, columns=["a", "b"]), feasible)
+        pd.DataFrame(X, columns=["a", "b"]), feasible
+    )
     Xt = rng.uniform(-1, 1, size=(500, 2))
     truth = (Xt**2).sum(axis=1) < 0.5
     pred = clf(pd.DataFrame(Xt, columns=["a", "b"]))

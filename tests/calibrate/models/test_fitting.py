@@ -11,8 +11,14 @@ from calibrate.fitting import FittedSet, fit_responses
 from calibrate.optimise.campaign import optimise_campaign, optimise_with_validation
 from plant.errors import ModelError
 
-OPS = pd.DataFrame({"op_id": [0, 1, 2], "speed_rpm": [1000.0, 2000.0, 3000.0],
-                    "torque_nm": [50.0, 150.0, 100.0], "weight": [0.5, 0.3, 0.2]})
+OPS = pd.DataFrame(
+    {
+        "op_id": [0, 1, 2],
+        "speed_rpm": [1000.0, 2000.0, 3000.0],
+        "torque_nm": [50.0, 150.0, 100.0],
+        "weight": [0.5, 0.3, 0.2],
+    }
+)
 
 
 def engine(sp, tq, a, b):
@@ -27,23 +33,47 @@ def frame(n_per_op=15, seed=0):
     for op in OPS.itertuples():
         for a, b in rng.uniform(size=(n_per_op, 2)):
             fuel, nox = engine(op.speed_rpm, op.torque_nm, a, b)
-            rows.append({"point_id": pid, "op_id": op.op_id, "status": "done",
-                         "speed_rpm": op.speed_rpm, "torque_nm": op.torque_nm, "a": a, "b": b,
-                         "fuel_kg_h": fuel, "nox_g_h": nox})
+            rows.append(
+                {
+                    "point_id": pid,
+                    "op_id": op.op_id,
+                    "status": "done",
+                    "speed_rpm": op.speed_rpm,
+                    "torque_nm": op.torque_nm,
+                    "a": a,
+                    "b": b,
+                    "fuel_kg_h": fuel,
+                    "nox_g_h": nox,
+                }
+            )
             pid += 1
     return pd.DataFrame(rows)
 
 
 @pytest.mark.parametrize("scope", ["local", "global"])
 def test_scopes_predict_known_engine(scope):
-    fs = fit_responses(frame(), ["a", "b"], ["fuel_kg_h", "nox_g_h"],
-                       {"type": "auto", "scope": scope}, transforms={"nox_g_h": "log"},
-                       operating_points=OPS, kfold=False)
-    q = pd.DataFrame({"op_id": [0, 1, 2], "speed_rpm": OPS.speed_rpm, "torque_nm": OPS.torque_nm,
-                      "a": [0.3, 0.5, 0.7], "b": [0.2, 0.6, 0.4]})
+    fs = fit_responses(
+        frame(),
+        ["a", "b"],
+        ["fuel_kg_h", "nox_g_h"],
+        {"type": "auto", "scope": scope},
+        transforms={"nox_g_h": "log"},
+        operating_points=OPS,
+        kfold=False,
+    )
+    q = pd.DataFrame(
+        {
+            "op_id": [0, 1, 2],
+            "speed_rpm": OPS.speed_rpm,
+            "torque_nm": OPS.torque_nm,
+            "a": [0.3, 0.5, 0.7],
+            "b": [0.2, 0.6, 0.4],
+        }
+    )
     pred = fs.predict(q)
-    fuel, nox = engine(q.speed_rpm.to_numpy(), q.torque_nm.to_numpy(), q.a.to_numpy(),
-                       q.b.to_numpy())
+    fuel, nox = engine(
+        q.speed_rpm.to_numpy(), q.torque_nm.to_numpy(), q.a.to_numpy(), q.b.to_numpy()
+    )
     np.testing.assert_allclose(pred["fuel_kg_h"], fuel, rtol=5e-3)
     np.testing.assert_allclose(pred["nox_g_h"], nox, rtol=2e-2)
     assert (pred["nox_g_h_sd"] >= 0).all()
@@ -60,8 +90,15 @@ def test_fitted_set_round_trip(tmp_path):
     data = frame()
     data.loc[3, "status"] = "infeasible"
     data.loc[4, "status"] = "unstable"
-    fs = fit_responses(data, ["a", "b"], ["fuel_kg_h", "nox_g_h"], {"scope": "local"},
-                       operating_points=OPS, kfold=False, meta={"campaign": "x"})
+    fs = fit_responses(
+        data,
+        ["a", "b"],
+        ["fuel_kg_h", "nox_g_h"],
+        {"scope": "local"},
+        operating_points=OPS,
+        kfold=False,
+        meta={"campaign": "x"},
+    )
     assert fs.hulls is not None and fs.feasibility is not None
     fs.save(tmp_path / "m")
     fs.save(tmp_path / "m")  # replacing an existing directory works
@@ -69,10 +106,10 @@ def test_fitted_set_round_trip(tmp_path):
     q = data.iloc[:20]
     pd.testing.assert_frame_equal(fs.predict(q), again.predict(q))
     np.testing.assert_array_equal(fs.hulls(q), again.hulls(q))
-    np.testing.assert_allclose(fs.feasibility.predict_proba(q[["speed_rpm", "torque_nm", "a",
-                                                               "b"]]),
-                               again.feasibility.predict_proba(q[["speed_rpm", "torque_nm",
-                                                                  "a", "b"]]))
+    np.testing.assert_allclose(
+        fs.feasibility.predict_proba(q[["speed_rpm", "torque_nm", "a", "b"]]),
+        again.feasibility.predict_proba(q[["speed_rpm", "torque_nm", "a", "b"]]),
+    )
     assert again.meta == {"campaign": "x"}
     assert again.quality_table()[0]["loo_rmse"] == fs.quality_table()[0]["loo_rmse"]
 
@@ -80,9 +117,14 @@ def test_fitted_set_round_trip(tmp_path):
 def test_outlier_excluded_and_reported():
     data = frame(20)
     data.loc[7, "fuel_kg_h"] += 1.0
-    fs = fit_responses(data, ["a", "b"], ["fuel_kg_h"],
-                       {"type": "poly", "scope": "local", "exclude_outliers": True},
-                       operating_points=OPS, kfold=False)
+    fs = fit_responses(
+        data,
+        ["a", "b"],
+        ["fuel_kg_h"],
+        {"type": "poly", "scope": "local", "exclude_outliers": True},
+        operating_points=OPS,
+        kfold=False,
+    )
     q = fs.responses["fuel_kg_h"].quality
     assert q.excluded == [7]
     assert q.n == 59
@@ -142,20 +184,35 @@ def test_validation_loop_removes_model_error():
 
     def measure(settings):
         out = settings.copy()
-        fuel, nox = engine(out.speed_rpm.to_numpy(), out.torque_nm.to_numpy(),
-                           out.soi_deg.to_numpy(), out.egr_pct.to_numpy())
+        fuel, nox = engine(
+            out.speed_rpm.to_numpy(),
+            out.torque_nm.to_numpy(),
+            out.soi_deg.to_numpy(),
+            out.egr_pct.to_numpy(),
+        )
         return out.assign(status="done", fuel_kg_h=fuel, nox_g_h=nox)
 
-    opt, data2, hist = optimise_with_validation(data, camp, measure, rounds=4, maps=True,
-                                                operating_points=OPS)
+    opt, data2, hist = optimise_with_validation(
+        data, camp, measure, rounds=4, maps=True, operating_points=OPS
+    )
     assert hist[-1].validated
     assert hist[-1].measured["nox_g_h"] <= 25.0
     assert len(data2) == len(data) + 3 * (len(hist) - 1)
     assert opt.maps and opt.maps[0].values.shape == (6, 6)
-    single = optimise_campaign(fit_responses(
-        data, ["soi_deg", "egr_pct"], ["fuel_kg_h", "nox_g_h"], camp.model,
-        transforms=camp.responses.transform, operating_points=OPS, kfold=False), camp,
-        pareto=False, maps=False)
+    single = optimise_campaign(
+        fit_responses(
+            data,
+            ["soi_deg", "egr_pct"],
+            ["fuel_kg_h", "nox_g_h"],
+            camp.model,
+            transforms=camp.responses.transform,
+            operating_points=OPS,
+            kfold=False,
+        ),
+        camp,
+        pareto=False,
+        maps=False,
+    )
     assert single.cycle.totals["nox_g_h"] == pytest.approx(25.0, rel=1e-5)
 
 
@@ -167,8 +224,14 @@ def test_classifier_uses_last_safe_settings_of_infeasible_points():
     data.loc[bad, "status"] = "infeasible"
     data.loc[bad, "boundary_a"] = 0.5
     data.loc[bad, "boundary_b"] = 0.5
-    fs = fit_responses(data, ["a", "b"], ["fuel_kg_h"], {"type": "poly", "scope": "local"},
-                       operating_points=OPS, kfold=False)
+    fs = fit_responses(
+        data,
+        ["a", "b"],
+        ["fuel_kg_h"],
+        {"type": "poly", "scope": "local"},
+        operating_points=OPS,
+        kfold=False,
+    )
     y = fs.feasibility.y_train_
     assert y.size == len(data) + 4
     assert int((~y).sum()) == 4 and int(y.sum()) == len(data)
@@ -189,8 +252,17 @@ def test_local_fit_names_the_operating_point_with_too_few_points() -> None:
     for op, (n, speed, torque) in enumerate([(20, 1500.0, 80.0), (3, 2250.0, 250.0)]):
         for _ in range(n):
             a, b = rng.uniform(0, 1, 2)
-            rows.append({"op_id": op, "speed_rpm": speed, "torque_nm": torque,
-                         "status": "done", "a_x": a, "b_x": b, "y": a + b * b})
+            rows.append(
+                {
+                    "op_id": op,
+                    "speed_rpm": speed,
+                    "torque_nm": torque,
+                    "status": "done",
+                    "a_x": a,
+                    "b_x": b,
+                    "y": a + b * b,
+                }
+            )
     frame = pd.DataFrame(rows)
     with pytest.raises(ModelError, match=r"operating point 1 \(2250 rpm, 250 Nm, 3 measured"):
         fit_responses(frame, ["a_x", "b_x"], ["y"], ModelSection(type="gp", scope="local"))

@@ -37,9 +37,14 @@ def rmse(a, b):
     return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
 
 
-@pytest.mark.parametrize("cls,tol", [(GaussianProcessSurrogate, 0.01),
-                                     (RBFSurrogate, 0.06),
-                                     (lambda: PolynomialSurrogate(order=3), 0.04)])
+@pytest.mark.parametrize(
+    "cls,tol",
+    [
+        (GaussianProcessSurrogate, 0.01),
+        (RBFSurrogate, 0.06),
+        (lambda: PolynomialSurrogate(order=3), 0.04),
+    ],
+)
 def test_recovers_smooth_function(data, cls, tol):
     X, y, Xt, yt = data
     m = cls().fit(X, y)
@@ -67,7 +72,7 @@ def test_gp_loo_equals_brute_force_refit(data):
         keep = np.arange(len(y)) != i
         K = matern52(Xs[keep], Xs[keep], m.length_scale_, m.constant_)
         K += (m.noise_ + 1e-10) * np.eye(keep.sum())
-        ks = matern52(Xs[i:i + 1], Xs[keep], m.length_scale_, m.constant_)
+        ks = matern52(Xs[i : i + 1], Xs[keep], m.length_scale_, m.constant_)
         brute = m.y_mean_ + m.y_std_ * (ks @ np.linalg.solve(K, zn[keep]))[0]
         assert loo[i] == pytest.approx(brute, abs=1e-8)
 
@@ -81,8 +86,9 @@ def test_poly_loo_equals_brute_force_refit(data):
         keep = np.arange(30) != i
         M = design_matrix(U[keep], m.exponents_)
         b = np.linalg.lstsq(M, y[:30][keep], rcond=None)[0]
-        assert loo[i] == pytest.approx((design_matrix(U[i:i + 1], m.exponents_) @ b)[0],
-                                       abs=1e-10)
+        assert loo[i] == pytest.approx(
+            (design_matrix(U[i : i + 1], m.exponents_) @ b)[0], abs=1e-10
+        )
 
 
 def test_rbf_loo_equals_brute_force_refit(data):
@@ -94,7 +100,7 @@ def test_rbf_loo_equals_brute_force_refit(data):
     for i in range(0, 40, 4):
         keep = np.arange(40) != i
         r = RBFSurrogate(smoothing=m.smoothing_, bounds=bounds).fit(X[:40][keep], noisy[keep])
-        assert loo[i] == pytest.approx(r.predict(X[i:i + 1])[0], abs=1e-7)
+        assert loo[i] == pytest.approx(r.predict(X[i : i + 1])[0], abs=1e-7)
 
 
 def test_rbf_smoothing_increases_with_noise(data):
@@ -135,8 +141,9 @@ def test_transform_round_trip(kind):
     np.testing.assert_allclose(t.inverse(t.transform(y)), y, rtol=1e-10)
     z = t.transform(y)
     h = 1e-6
-    np.testing.assert_allclose(t.inverse_derivative(z), (t.inverse(z + h) - t.inverse(z)) / h,
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        t.inverse_derivative(z), (t.inverse(z + h) - t.inverse(z)) / h, rtol=1e-4
+    )
 
 
 def test_log_transform_helps_exponential_response():
@@ -178,13 +185,16 @@ def test_too_few_points_says_how_many():
 
 
 def test_nan_refused_with_point_ids():
-    X = pd.DataFrame({"a": [0.1, 0.2, np.nan, 0.4, 0.5, 0.6],
-                      "b": [1, 2, 3, 4, 5, 6.0]}, index=[11, 12, 13, 14, 15, 16])
+    X = pd.DataFrame(
+        {"a": [0.1, 0.2, np.nan, 0.4, 0.5, 0.6], "b": [1, 2, 3, 4, 5, 6.0]},
+        index=[11, 12, 13, 14, 15, 16],
+    )
     with pytest.raises(ModelError, match="13"):
         GaussianProcessSurrogate().fit(X, np.arange(6.0))
     with pytest.raises(ModelError, match=r"y has NaN.*15"):
-        GaussianProcessSurrogate().fit(X.fillna(0.3), pd.Series(
-            [1, 2, 3, 4, np.nan, 6.0], index=X.index))
+        GaussianProcessSurrogate().fit(
+            X.fillna(0.3), pd.Series([1, 2, 3, 4, np.nan, 6.0], index=X.index)
+        )
 
 
 def test_dataframe_columns_remembered(data):
@@ -207,11 +217,14 @@ def test_gp_hyperparameters_on_subset_for_large_data():
     assert rmse(m.predict(Xt), np.sin(4 * Xt[:, 0]) * np.cos(3 * Xt[:, 1])) < 1e-3
 
 
-@pytest.mark.parametrize("make", [
-    lambda: GaussianProcessSurrogate(transform="log"),
-    lambda: PolynomialSurrogate(order=3, transform="boxcox"),
-    lambda: RBFSurrogate(),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: GaussianProcessSurrogate(transform="log"),
+        lambda: PolynomialSurrogate(order=3, transform="boxcox"),
+        lambda: RBFSurrogate(),
+    ],
+)
 def test_save_load_identical_predictions(tmp_path, data, make):
     X, y, Xt, _ = data
     df = pd.DataFrame(X, columns=["a", "b", "c"])

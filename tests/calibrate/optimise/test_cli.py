@@ -73,7 +73,7 @@ torque_nm = [0.0, 150.0, 300.0]
 
 def engine(speed, torque, soi, egr):
     load = 1.0 + torque / 100.0 + speed / 2000.0
-    fuel = load * (1.0 + 0.002 * (soi - 6.0) ** 2 + 0.0001 * egr ** 1.5 / 10 + 0.0004 * egr)
+    fuel = load * (1.0 + 0.002 * (soi - 6.0) ** 2 + 0.0001 * egr**1.5 / 10 + 0.0004 * egr)
     nox = load * 40.0 * math.exp(0.08 * soi - 0.03 * egr)
     return fuel, nox
 
@@ -88,8 +88,7 @@ def make_store(path, text, *, drop_signal=None, nan_point=None, infeasible=()):
             store.mark_running(pid)
             applied = {"soi_deg": r["soi_deg"], "egr_pct": r["egr_pct"]}
             if pid in infeasible:
-                store.commit_point(PointRecord(pid, "infeasible", applied=applied,
-                                               reason="limit"))
+                store.commit_point(PointRecord(pid, "infeasible", applied=applied, reason="limit"))
                 continue
             fuel, nox = engine(r["speed_rpm"], r["torque_nm"], r["soi_deg"], r["egr_pct"])
             means = {"fuel_kg_h": fuel, "nox_g_h": nox, "t_exh_c": 500.0}
@@ -97,8 +96,11 @@ def make_store(path, text, *, drop_signal=None, nan_point=None, infeasible=()):
                 means["nox_g_h"] = float("nan")
             if drop_signal:
                 means.pop(drop_signal)
-            store.commit_point(PointRecord(pid, "done", applied=applied, means=means,
-                                           spreads={k: 0.0 for k in means}))
+            store.commit_point(
+                PointRecord(
+                    pid, "done", applied=applied, means=means, spreads={k: 0.0 for k in means}
+                )
+            )
     finally:
         store.close()
     return camp, plan
@@ -115,8 +117,7 @@ def setup(tmp_path_factory):
 
 def test_fit_json_quality_table_and_models(setup, capsys):
     d, _, _ = setup
-    rc = main(["fit", "--store", str(d / "store.db"), "--json", "--models-dir",
-               str(d / "models")])
+    rc = main(["fit", "--store", str(d / "store.db"), "--json", "--models-dir", str(d / "models")])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["campaign"] == "cli-test"
@@ -142,14 +143,24 @@ def test_fit_text_output_default_dir(setup, capsys):
 def test_optimise_writes_result_directory(setup, capsys):
     d, camp, _ = setup
     out = d / "result"
-    rc = main(["optimise", "--store", str(d / "store.db"), str(d / "campaign.toml"),
-               "-o", str(out), "--json"])
+    rc = main(
+        [
+            "optimise",
+            "--store",
+            str(d / "store.db"),
+            str(d / "campaign.toml"),
+            "-o",
+            str(out),
+            "--json",
+        ]
+    )
     assert rc == 0
     payload = json.loads(capsys.readouterr().out)
     doc = json.loads((out / "result.json").read_text())
     assert doc["campaign"] == "cli-test"
-    assert doc["campaign_hash"] == camp.source_hash == cmp.load_file(
-        d / "campaign.toml").source_hash
+    assert (
+        doc["campaign_hash"] == camp.source_hash == cmp.load_file(d / "campaign.toml").source_hash
+    )
     assert payload["totals"] == doc["totals"]
     assert len(doc["points"]) == 3
     assert [p["op_id"] for p in doc["points"]] == [0, 1, 2]
@@ -159,8 +170,9 @@ def test_optimise_writes_result_directory(setup, capsys):
     for p in doc["points"]:
         assert -2.0 <= p["settings"]["soi_deg"] <= 10.0
         assert 0.0 <= p["settings"]["egr_pct"] <= 50.0
-        true_fuel, _ = engine(p["speed_rpm"], p["torque_nm"], p["settings"]["soi_deg"],
-                                     p["settings"]["egr_pct"])
+        true_fuel, _ = engine(
+            p["speed_rpm"], p["torque_nm"], p["settings"]["soi_deg"], p["settings"]["egr_pct"]
+        )
         assert p["predicted"]["fuel_kg_h"]["mean"] == pytest.approx(true_fuel, rel=0.01)
     from plant.ecu.formats import load_file
 
@@ -178,8 +190,20 @@ def test_optimise_with_saved_models_same_answer(setup, capsys):
     d, _, _ = setup
     main(["fit", "--store", str(d / "store.db"), "--models-dir", str(d / "m2"), "--no-kfold"])
     capsys.readouterr()
-    rc = main(["optimise", "--store", str(d / "store.db"), str(d / "campaign.toml"),
-               "--models-dir", str(d / "m2"), "-o", str(d / "r2"), "--no-pareto", "--json"])
+    rc = main(
+        [
+            "optimise",
+            "--store",
+            str(d / "store.db"),
+            str(d / "campaign.toml"),
+            "--models-dir",
+            str(d / "m2"),
+            "-o",
+            str(d / "r2"),
+            "--no-pareto",
+            "--json",
+        ]
+    )
     assert rc == 0
     a = json.loads((d / "r2" / "result.json").read_text())
     b = json.loads((d / "result" / "result.json").read_text())
@@ -189,8 +213,17 @@ def test_optimise_with_saved_models_same_answer(setup, capsys):
 def test_infeasible_budget_exit_1_names_it(setup, tmp_path, capsys):
     d, _, _ = setup
     (tmp_path / "c.toml").write_text(CAMPAIGN.replace("BUDGET", "1.0"))
-    rc = main(["optimise", "--store", str(d / "store.db"), str(tmp_path / "c.toml"),
-               "-o", str(tmp_path / "r"), "--no-pareto"])
+    rc = main(
+        [
+            "optimise",
+            "--store",
+            str(d / "store.db"),
+            str(tmp_path / "c.toml"),
+            "-o",
+            str(tmp_path / "r"),
+            "--no-pareto",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1
     assert "budget nox_g_h" in err and "least achievable" in err
@@ -217,8 +250,7 @@ def test_nan_refused_with_point_id_exit_2(tmp_path, capsys):
 
 
 def test_too_few_points_exit_2_says_how_many(tmp_path, capsys):
-    text = CAMPAIGN.replace("BUDGET", "40.0").replace(
-        "points = 14", "points = 3\nmodel_order = 1")
+    text = CAMPAIGN.replace("BUDGET", "40.0").replace("points = 14", "points = 3\nmodel_order = 1")
     make_store(tmp_path / "s.db", text)
     rc = main(["fit", "--store", str(tmp_path / "s.db")])
     err = capsys.readouterr().err
@@ -245,7 +277,13 @@ def test_feasibility_classifier_from_infeasible_points(tmp_path, capsys):
     from calibrate.fitting import FittedSet
 
     fs = FittedSet.load(out["models_dir"])
-    X = pd.DataFrame({"speed_rpm": [1500.0, 1500.0], "torque_nm": [50.0, 50.0],
-                      "soi_deg": [4.0, 4.0], "egr_pct": [10.0, 48.0]})
+    X = pd.DataFrame(
+        {
+            "speed_rpm": [1500.0, 1500.0],
+            "torque_nm": [50.0, 50.0],
+            "soi_deg": [4.0, 4.0],
+            "egr_pct": [10.0, 48.0],
+        }
+    )
     assert fs.feasibility(X).tolist() == [True, False]
     assert np.isfinite(fs.predict(X.assign(op_id=0))["fuel_kg_h"]).all()

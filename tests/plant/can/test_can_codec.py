@@ -67,12 +67,15 @@ def test_encode_refuses_unknown_field_and_text():
         can.encode("PLANT_SPEED", {"speed_rpm": "fast"}, counter=0)
 
 
-@pytest.mark.parametrize("mutate, reason", [
-    (lambda d: d[:7], "dlc"),
-    (lambda d: d + b"\x00", "dlc"),
-    (lambda d: bytes([d[0] ^ 0x01]) + d[1:], "crc"),
-    (lambda d: d[:5] + bytes([d[5] ^ 0x80]) + d[6:], "crc"),
-])
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda d: d[:7], "dlc"),
+        (lambda d: d + b"\x00", "dlc"),
+        (lambda d: bytes([d[0] ^ 0x01]) + d[1:], "crc"),
+        (lambda d: d[:5] + bytes([d[5] ^ 0x80]) + d[6:], "crc"),
+    ],
+)
 def test_decode_rejects_before_reading(mutate, reason):
     good = can.encode("PLANT_FUEL", {"fuel_kg_h": 12.5, "power_kw": 80.0}, counter=5)
     with pytest.raises(FrameError) as err:
@@ -95,15 +98,15 @@ def test_decode_rejects_counter_15_and_unknown_id():
 
 def _value_for(f: can.FieldDef) -> st.SearchStrategy[float]:
     top = min(f.raw_max - (1 if f.nullable else 0), round((f.maximum - f.offset) / f.scale))
-    return st.integers(0, top).map(
-        lambda r: r * f.scale + f.offset)
+    return st.integers(0, top).map(lambda r: r * f.scale + f.offset)
 
 
 @st.composite
 def frames(draw):
     m = draw(st.sampled_from(can.layout()))
-    values = {f.name: draw(_value_for(f)) for f in m.fields
-              if draw(st.booleans()) or not f.nullable}
+    values = {
+        f.name: draw(_value_for(f)) for f in m.fields if draw(st.booleans()) or not f.nullable
+    }
     return m, values, draw(st.integers(0, 14)), draw(st.integers(0, 15))
 
 
@@ -193,13 +196,16 @@ def test_setpoint_round_trip(setpoint):
             assert back[k] == pytest.approx(v, abs=0.05)
 
 
-@pytest.mark.parametrize("setpoint, name", [
-    ({"throttle": 3.0}, "throttle"),
-    ({"overrides": {"boost": 1.0}}, "boost"),
-    ({"clear_overrides": ["nox"]}, "nox"),
-    ({"dyno_mode": "warp"}, "dyno_mode"),
-    ({"pedal_pct": math.inf}, "pedal_pct"),
-])
+@pytest.mark.parametrize(
+    "setpoint, name",
+    [
+        ({"throttle": 3.0}, "throttle"),
+        ({"overrides": {"boost": 1.0}}, "boost"),
+        ({"clear_overrides": ["nox"]}, "nox"),
+        ({"dyno_mode": "warp"}, "dyno_mode"),
+        ({"pedal_pct": math.inf}, "pedal_pct"),
+    ],
+)
 def test_setpoint_refuses_with_the_name(setpoint, name):
     with pytest.raises(SignalError, match=name):
         can.setpoint_frames(setpoint)

@@ -47,9 +47,24 @@ def can_server():
     rnd = random.Random(os.getpid() ^ time.monotonic_ns())
     group = f"ff11::c4:{rnd.randrange(1, 0xFFFF):x}:{os.getpid() & 0xFFFF:x}"
     port = rnd.randrange(44000, 45000)
-    cmd = [sys.executable, "-m", "calibrate", "plant", "serve", "--udp", "none",
-           "--can", f"udp_multicast/{group}?port={port}", "--clock", "realtime",
-           "--watchdog-ms", "1500", "--duration-s", "90", "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "calibrate",
+        "plant",
+        "serve",
+        "--udp",
+        "none",
+        "--can",
+        f"udp_multicast/{group}?port={port}",
+        "--clock",
+        "realtime",
+        "--watchdog-ms",
+        "1500",
+        "--duration-s",
+        "90",
+        "--json",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = _read_line(proc, "listening can://", 60.0)
@@ -77,8 +92,7 @@ def test_serve_over_udp_multicast(can_server):
         assert err.value.code == P.Code.NOT_ARMED
         c.arm()
         rev = c.set(dyno_mode="speed", dyno_value=1500.0, torque_demand_nm=80.0)["revision"]
-        m = c.wait_for(lambda m: m.revision >= rev and abs(m.values["speed_rpm"] - 1500) < 40,
-                       15.0)
+        m = c.wait_for(lambda m: m.revision >= rev and abs(m.values["speed_rpm"] - 1500) < 40, 15.0)
         assert m.state == P.State.ARMED
         st = c.status()
         assert st["state"] == "armed" and st["watchdog"]["tripped"] is False

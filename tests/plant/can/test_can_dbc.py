@@ -24,8 +24,12 @@ def test_shipped_dbc_is_current():
 
 def test_every_signal_scaling_range_unit_matches_dictionary(shipped):
     for sig in sigdict.SIGNALS:
-        carriers = [(m, s) for m in shipped.messages for s in m.signals if s.name == sig.name
-                    and (m.senders == ["PLANT"] or sig.kind == "setpoint")]
+        carriers = [
+            (m, s)
+            for m in shipped.messages
+            for s in m.signals
+            if s.name == sig.name and (m.senders == ["PLANT"] or sig.kind == "setpoint")
+        ]
         assert len(carriers) == 1, sig.name
         msg, s = carriers[0]
         assert msg.name == sig.can_message or msg.name.startswith(sig.can_message + "_")
@@ -48,8 +52,11 @@ def test_signals_in_table_order_without_overlap(shipped):
             assert start >= end
         assert spans[-1][1] <= 64
         dict_starts = [s.start for s in msg.signals if s.name in order and msg.senders == ["PLANT"]]
-        dict_order = [order[s.name] for s in sorted(msg.signals, key=lambda s: s.start)
-                      if s.name in order and msg.senders == ["PLANT"]]
+        dict_order = [
+            order[s.name]
+            for s in sorted(msg.signals, key=lambda s: s.start)
+            if s.name in order and msg.senders == ["PLANT"]
+        ]
         assert dict_order == sorted(dict_order)
         assert len(dict_starts) == len(dict_order)
 
@@ -75,8 +82,16 @@ def test_foreign_tool_decodes_our_frames(shipped):
     assert decoded["p_exh_bar"] == pytest.approx(3.1)
     assert decoded["e2e_counter"] == 7
     raw = shipped.get_message_by_name("BENCH_DYNO").encode(
-        {"e2e_crc": 0, "e2e_counter": 2, "txn": 5, "dyno_mode": 2, "dyno_value_valid": 1,
-         "dyno_value": 1800.0}, strict=False)
+        {
+            "e2e_crc": 0,
+            "e2e_counter": 2,
+            "txn": 5,
+            "dyno_mode": 2,
+            "dyno_value_valid": 1,
+            "dyno_value": 1800.0,
+        },
+        strict=False,
+    )
     data = bytes([can.e2e_crc(0x110, raw[1:])]) + raw[1:]
     frame = can.decode(0x110, data)
     assert frame.txn == 5
@@ -85,8 +100,13 @@ def test_foreign_tool_decodes_our_frames(shipped):
 
 def test_write_dbc_script(tmp_path):
     out = tmp_path / "plant.dbc"
-    res = subprocess.run([sys.executable, "-m", "plant.can", "--write-dbc", str(out)],
-                         capture_output=True, text=True, timeout=60, check=False)
+    res = subprocess.run(
+        [sys.executable, "-m", "plant.can", "--write-dbc", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert res.returncode == 0, res.stderr
     assert out.read_text() == can.dbc_string()
     assert cantools.database.load_file(str(out)).get_message_by_name("PLANT_TIME")

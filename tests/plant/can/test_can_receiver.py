@@ -65,11 +65,14 @@ def test_reordered_frames_classified():
     assert out[4] is not None and out[4].lost == 0
 
 
-@pytest.mark.parametrize("data, reason", [
-    (speed(1)[:6], "dlc"),
-    (bytes([speed(1)[0] ^ 0xFF]) + speed(1)[1:], "crc"),
-    (bytes(8), "crc"),
-])
+@pytest.mark.parametrize(
+    "data, reason",
+    [
+        (speed(1)[:6], "dlc"),
+        (bytes([speed(1)[0] ^ 0xFF]) + speed(1)[1:], "crc"),
+        (bytes(8), "crc"),
+    ],
+)
 def test_bad_frames_counted_by_reason_and_state_unchanged(data, reason):
     rx = can.E2EReceiver("PLANT")
     rx.accept(0x200, speed(0))

@@ -37,8 +37,9 @@ def can_served(clock: str = "fast", **cfg) -> Iterator[tuple[PlantServer, FakePl
     # a watchdog of 2 s sim time at <= 4x real time: 500 ms of wall time on a loaded machine
     cfg.setdefault("watchdog_s", 2.0)
     cfg.setdefault("max_speedup", 4.0)
-    srv = PlantServer(plant, [CanServerTransport("virtual", channel)],
-                      ServerConfig(clock=clock, **cfg))
+    srv = PlantServer(
+        plant, [CanServerTransport("virtual", channel)], ServerConfig(clock=clock, **cfg)
+    )
     srv.start()
     try:
         yield srv, plant, f"can://virtual/{channel}"
@@ -61,8 +62,12 @@ def test_connect_arm_set_stream_status(no_thread_leak):
         assert err.value.code == P.Code.NOT_ARMED
         assert _setpoint_calls(plant) == [] and srv.revision == 0
         c.arm()
-        r = c.set(dyno_mode="speed", dyno_value=1800.0, torque_demand_nm=120.0,
-                  overrides={"soi_deg": 2.5, "vgt_pct": 40.0})
+        r = c.set(
+            dyno_mode="speed",
+            dyno_value=1800.0,
+            torque_demand_nm=120.0,
+            overrides={"soi_deg": 2.5, "vgt_pct": 40.0},
+        )
         assert r["revision"] == 1
         assert plant.inputs["dyno_mode"] == "speed"
         assert plant.inputs["dyno_value"] == pytest.approx(1800.0)
@@ -114,17 +119,28 @@ class RawBench:
         self.bus = pycan.Bus(interface="virtual", channel=channel)
         self.tx = codec.AliveCounters()
 
-    def send(self, name: str, values: dict, *, txn: int = 0, counter: int | None = None,
-             data: bytes | None = None) -> None:
+    def send(
+        self,
+        name: str,
+        values: dict,
+        *,
+        txn: int = 0,
+        counter: int | None = None,
+        data: bytes | None = None,
+    ) -> None:
         if data is None:
             c = self.tx.next(name) if counter is None else counter
             data = codec.encode(name, values, counter=c, txn=txn)
-        self.bus.send(pycan.Message(arbitration_id=codec.message(name).frame_id, data=data,
-                                    is_extended_id=False))
+        self.bus.send(
+            pycan.Message(
+                arbitration_id=codec.message(name).frame_id, data=data, is_extended_id=False
+            )
+        )
 
     def command(self, command: str, request: int, arg: int = 0) -> None:
-        self.send("BENCH_COMMAND", {"command": codec.COMMANDS[command], "request": request,
-                                    "arg": arg})
+        self.send(
+            "BENCH_COMMAND", {"command": codec.COMMANDS[command], "request": request, "arg": arg}
+        )
 
     def reply(self, request: int, timeout: float = 2.0) -> dict | None:
         rx = codec.E2EReceiver("PLANT")
@@ -153,8 +169,9 @@ def test_partial_setpoint_and_bad_frames_change_nothing(no_thread_leak):
             assert bench.reply(2)["code"] == P.Code.OK
             before = len(_setpoint_calls(plant))
             # two staging frames announced, only one sent (the other "lost")
-            pairs, mask = codec.setpoint_frames({"dyno_mode": "speed", "dyno_value": 2000.0,
-                                                 "pedal_pct": 30.0})
+            pairs, mask = codec.setpoint_frames(
+                {"dyno_mode": "speed", "dyno_value": 2000.0, "pedal_pct": 30.0}
+            )
             assert len(pairs) == 2
             bench.send(pairs[0][0], pairs[0][1], txn=3)
             bench.command("set", 3, mask)
@@ -170,16 +187,22 @@ def test_partial_setpoint_and_bad_frames_change_nothing(no_thread_leak):
             bench.command("set", 4, mask)
             assert bench.reply(4)["code"] == P.Code.BAD_REQUEST
             # bad frames: wrong DLC, wrong CRC, repeated counter, unknown id
-            good = codec.encode("BENCH_COMMAND", {"command": codec.COMMANDS["disarm"],
-                                                  "request": 5}, counter=9)
+            good = codec.encode(
+                "BENCH_COMMAND", {"command": codec.COMMANDS["disarm"], "request": 5}, counter=9
+            )
             bench.send("BENCH_COMMAND", {}, data=good[:6])
             bench.send("BENCH_COMMAND", {}, data=bytes([good[0] ^ 0x5A]) + good[1:])
             last = (bench.tx.next("BENCH_COMMAND") - 1) % codec.COUNTER_MODULO
-            bench.send("BENCH_COMMAND", {}, data=codec.encode(
-                "BENCH_COMMAND", {"command": codec.COMMANDS["disarm"], "request": 6},
-                counter=last))
-            bench.bus.send(pycan.Message(arbitration_id=0x555, data=bytes(8),
-                                         is_extended_id=False))
+            bench.send(
+                "BENCH_COMMAND",
+                {},
+                data=codec.encode(
+                    "BENCH_COMMAND",
+                    {"command": codec.COMMANDS["disarm"], "request": 6},
+                    counter=last,
+                ),
+            )
+            bench.bus.send(pycan.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
             assert bench.reply(5, timeout=0.3) is None and bench.reply(6, timeout=0.3) is None
             assert srv.state == P.State.ARMED  # the rejected disarms did nothing
             assert len(_setpoint_calls(plant)) == before and srv.revision == 0
@@ -240,8 +263,9 @@ def test_bus_errors_are_transport_errors(no_thread_leak, monkeypatch):
 def _feed(t: CanClientTransport, name: str, values: dict):
     m = codec.message(name)
     data = codec.encode(name, values, counter=t._tx.next(name))
-    return t._decode_internal(pycan.Message(arbitration_id=m.frame_id, data=data,
-                                            is_extended_id=False))
+    return t._decode_internal(
+        pycan.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False)
+    )
 
 
 def test_client_never_holds_values_of_missing_frames():
@@ -262,7 +286,10 @@ def test_client_never_holds_values_of_missing_frames():
 
 def test_addresses_and_local_groups():
     assert parse_address("can://udp_multicast/ff11::1:2?port=43210&fd=false") == (
-        "udp_multicast", "ff11::1:2", {"port": 43210, "fd": False})
+        "udp_multicast",
+        "ff11::1:2",
+        {"port": 43210, "fd": False},
+    )
     assert parse_address("virtual/bench") == ("virtual", "bench", {})
     assert parse_address("can://udp_multicast") == ("udp_multicast", None, {})
     with pytest.raises(ConfigError, match="interface is missing"):
@@ -332,7 +359,7 @@ def test_server_stream_schedule_fast_and_slow_messages():
     names_per_cycle = []
     for k in range(25):
         m = P.Measurement(k * 0.01, k * 10, 0, P.State.ARMED, False, {"speed_rpm": 900.0})
-        (frames, _), = t._encode_measurement(m)
+        ((frames, _),) = t._encode_measurement(m)
         names_per_cycle.append([codec.message(f.arbitration_id).name for f in frames])
     slow_cycles = [k for k, names in enumerate(names_per_cycle) if "PLANT_THERMAL" in names]
     assert slow_cycles == [0, 10, 20]  # every 100 ms of simulation time
@@ -341,8 +368,10 @@ def test_server_stream_schedule_fast_and_slow_messages():
         assert "PLANT_SPEED" in names and "PLANT_AIR_2" in names
         assert ("PLANT_STATUS_1" in names) == (k in slow_cycles)
     capped = CanServerTransport("virtual", "unused")  # default: at most 100 cycles/s of wall
-    sent = sum(bool(capped._encode_measurement(
-        P.Measurement(k * 1e-3, k, 0, P.State.ARMED, False, {}))) for k in range(50))
+    sent = sum(
+        bool(capped._encode_measurement(P.Measurement(k * 1e-3, k, 0, P.State.ARMED, False, {})))
+        for k in range(50)
+    )
     assert 4 <= sent <= 8 and capped.counters["stream_skipped"] >= 42  # burst of 4, then cap
 
 

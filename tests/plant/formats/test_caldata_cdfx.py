@@ -22,15 +22,26 @@ def hand() -> CalibrationData:
 
 
 def test_reads_reference_skeleton(hand: CalibrationData) -> None:
-    assert hand.names() == ["SOI_Main_KF", "Rail_CL", "Speed_Axis", "EGR_Enable", "Cal_Label",
-                            "Idle_Speed", "Trim"]
+    assert hand.names() == [
+        "SOI_Main_KF",
+        "Rail_CL",
+        "Speed_Axis",
+        "EGR_Enable",
+        "Cal_Label",
+        "Idle_Speed",
+        "Trim",
+    ]
     soi = hand.map("SOI_Main_KF")
-    assert soi.value.tolist() == [[2.0, 3.5, 5.0, 6.0], [1.0, 2.5, 4.0, 5.5],
-                                  [0.0, 1.5, 3.0, 4.5]]
+    assert soi.value.tolist() == [[2.0, 3.5, 5.0, 6.0], [1.0, 2.5, 4.0, 5.5], [0.0, 1.5, 3.0, 4.5]]
     assert soi.x.values.tolist() == [1000, 2000, 3000, 4000]
     assert soi.y.values.tolist() == [50, 150, 250]
     assert (soi.unit, soi.x.unit, soi.y.unit, soi.long_name, soi.function) == (
-        "degCA", "rpm", "Nm", "Main injection timing", "InjTiming")
+        "degCA",
+        "rpm",
+        "Nm",
+        "Main injection timing",
+        "InjTiming",
+    )
 
 
 def test_com_axis_reference_resolved_from_later_instance(hand: CalibrationData) -> None:
@@ -55,23 +66,37 @@ def test_round_trip_of_handwritten(hand: CalibrationData) -> None:
 
 
 def test_writer_structure_com_axis_and_history() -> None:
-    cal = CalibrationData(provenance={"campaign": "demo", "model_hash": "ab" * 32},
-                          functions={"AirPath": ("1.0", "Air path")})
+    cal = CalibrationData(
+        provenance={"campaign": "demo", "model_hash": "ab" * 32},
+        functions={"AirPath": ("1.0", "Air path")},
+    )
     cal.add(CalibrationData.axis_label("N_Ax", [1000.0, 2000.0], "rpm"))
-    cal.add(CalibrationData.map_label("M", Axis([1000.0, 2000.0], "rpm", "N_Ax"), [1.0, 2.0],
-                                      [[1, 2], [3, 4]], function="AirPath", y_unit="Nm"))
+    cal.add(
+        CalibrationData.map_label(
+            "M",
+            Axis([1000.0, 2000.0], "rpm", "N_Ax"),
+            [1.0, 2.0],
+            [[1, 2], [3, 4]],
+            function="AirPath",
+            y_unit="Nm",
+        )
+    )
     root = ET.fromstring(cdfx.dumps(cal))
     assert root.findtext("CATEGORY") == "CDF20"
     tree = root.find("SW-SYSTEMS/SW-SYSTEM/SW-INSTANCE-SPEC/SW-INSTANCE-TREE")
     sds = {sd.get("GID"): sd.text for sd in tree.iterfind("SW-CS-HISTORY/CS-ENTRY/SD")}
     assert sds == {"campaign": "demo", "model_hash": "ab" * 32}
     coll = tree.find("SW-CS-COLLECTIONS/SW-CS-COLLECTION")
-    assert (coll.findtext("CATEGORY"), coll.findtext("SW-FEATURE-REF"),
-            coll.findtext("REVISION-LABEL")) == ("FEATURE", "AirPath", "1.0")
+    assert (
+        coll.findtext("CATEGORY"),
+        coll.findtext("SW-FEATURE-REF"),
+        coll.findtext("REVISION-LABEL"),
+    ) == ("FEATURE", "AirPath", "1.0")
     insts = tree.findall("SW-INSTANCE")
     assert [i.findtext("CATEGORY") for i in insts] == ["COM_AXIS", "MAP"]
-    conts = insts[1].findall("SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-                             "SW-AXIS-CONTS/SW-AXIS-CONT")
+    conts = insts[1].findall(
+        "SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/SW-AXIS-CONTS/SW-AXIS-CONT"
+    )
     assert [c.findtext("CATEGORY") for c in conts] == ["COM_AXIS", "STD_AXIS"]
     assert conts[0].findtext("SW-INSTANCE-REF") == "N_Ax"
     vgs = insts[1].findall(".//SW-VALUE-CONT/SW-VALUES-PHYS/VG")
@@ -81,8 +106,11 @@ def test_writer_structure_com_axis_and_history() -> None:
 
 
 def test_namespaced_file_is_read() -> None:
-    text = (DATA / "handwritten.cdfx").read_text().replace(
-        "<MSRSW>", '<MSRSW xmlns="http://www.asam.net/schema/cdf">')
+    text = (
+        (DATA / "handwritten.cdfx")
+        .read_text()
+        .replace("<MSRSW>", '<MSRSW xmlns="http://www.asam.net/schema/cdf">')
+    )
     assert len(cdfx.loads(text)) == 7
 
 
@@ -115,35 +143,66 @@ def _mutate(old: str, new: str) -> str:
     return text.replace(old, new, 1)
 
 
-@pytest.mark.parametrize(("text", "element", "match"), [
-    (_mutate("<V>3.5</V>", "<V>3,5</V>"),
-     f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-VALUE-CONT/SW-VALUES-PHYS/VG[1]/V[2]", r"bad number '3,5'"),
-    (_mutate("<CATEGORY>MAP</CATEGORY>", "<CATEGORY>MAP_ARRAY</CATEGORY>"),
-     f"{TREE}/SW-INSTANCE[1]/CATEGORY", r"unsupported category 'MAP_ARRAY'"),
-    (_mutate("<V>6.0</V></VG>", "</VG>"),
-     f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-VALUE-CONT/SW-VALUES-PHYS/VG[1]", r"4 x breakpoints but 3 V"),
-    (_mutate("<LABEL>150.0</LABEL>", "<LABEL>151.0</LABEL>"),
-     f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-VALUE-CONT/SW-VALUES-PHYS/VG[2]/LABEL", r"does not match the y breakpoint"),
-    (_mutate("<V>2000.0</V><V>3000.0</V>", "<V>3000.0</V><V>2000.0</V>"),
-     f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-AXIS-CONTS/SW-AXIS-CONT[1]", r"not strictly increasing"),
-    (_mutate("<SHORT-NAME>Speed_Axis</SHORT-NAME>", "<SHORT-NAME>Other_Axis</SHORT-NAME>"),
-     f"{TREE}/SW-INSTANCE[2]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-AXIS-CONTS/SW-AXIS-CONT", r"no COM_AXIS instance of that name"),
-    (_mutate("<SW-ARRAYSIZE><V>3</V><V>2</V>", "<SW-ARRAYSIZE><V>2</V><V>3</V>"),
-     f"{TREE}/SW-INSTANCE[7]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-VALUE-CONT/SW-ARRAYSIZE", r"SW-ARRAYSIZE \[2, 3\] does not match"),
-    (_mutate("<SW-SYSTEMS>", "<SW-SYSTEMZ>").replace("</SW-SYSTEM></SW-SYSTEMS>",
-                                                     "</SW-SYSTEM></SW-SYSTEMZ>"),
-     "/MSRSW", r"missing element SW-SYSTEMS"),
-    (_mutate("<VT>true</VT>", "<VT>maybe</VT>"),
-     f"{TREE}/SW-INSTANCE[4]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
-     "SW-VALUE-CONT/SW-VALUES-PHYS", r"BOOLEAN needs one V of 0/1 or true/false"),
-    ("<?xml version='1.0'?><CDF/>", "/CDF", r"not MSRSW"),
-])
+@pytest.mark.parametrize(
+    ("text", "element", "match"),
+    [
+        (
+            _mutate("<V>3.5</V>", "<V>3,5</V>"),
+            f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-VALUE-CONT/SW-VALUES-PHYS/VG[1]/V[2]",
+            r"bad number '3,5'",
+        ),
+        (
+            _mutate("<CATEGORY>MAP</CATEGORY>", "<CATEGORY>MAP_ARRAY</CATEGORY>"),
+            f"{TREE}/SW-INSTANCE[1]/CATEGORY",
+            r"unsupported category 'MAP_ARRAY'",
+        ),
+        (
+            _mutate("<V>6.0</V></VG>", "</VG>"),
+            f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-VALUE-CONT/SW-VALUES-PHYS/VG[1]",
+            r"4 x breakpoints but 3 V",
+        ),
+        (
+            _mutate("<LABEL>150.0</LABEL>", "<LABEL>151.0</LABEL>"),
+            f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-VALUE-CONT/SW-VALUES-PHYS/VG[2]/LABEL",
+            r"does not match the y breakpoint",
+        ),
+        (
+            _mutate("<V>2000.0</V><V>3000.0</V>", "<V>3000.0</V><V>2000.0</V>"),
+            f"{TREE}/SW-INSTANCE[1]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-AXIS-CONTS/SW-AXIS-CONT[1]",
+            r"not strictly increasing",
+        ),
+        (
+            _mutate("<SHORT-NAME>Speed_Axis</SHORT-NAME>", "<SHORT-NAME>Other_Axis</SHORT-NAME>"),
+            f"{TREE}/SW-INSTANCE[2]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-AXIS-CONTS/SW-AXIS-CONT",
+            r"no COM_AXIS instance of that name",
+        ),
+        (
+            _mutate("<SW-ARRAYSIZE><V>3</V><V>2</V>", "<SW-ARRAYSIZE><V>2</V><V>3</V>"),
+            f"{TREE}/SW-INSTANCE[7]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-VALUE-CONT/SW-ARRAYSIZE",
+            r"SW-ARRAYSIZE \[2, 3\] does not match",
+        ),
+        (
+            _mutate("<SW-SYSTEMS>", "<SW-SYSTEMZ>").replace(
+                "</SW-SYSTEM></SW-SYSTEMS>", "</SW-SYSTEM></SW-SYSTEMZ>"
+            ),
+            "/MSRSW",
+            r"missing element SW-SYSTEMS",
+        ),
+        (
+            _mutate("<VT>true</VT>", "<VT>maybe</VT>"),
+            f"{TREE}/SW-INSTANCE[4]/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/"
+            "SW-VALUE-CONT/SW-VALUES-PHYS",
+            r"BOOLEAN needs one V of 0/1 or true/false",
+        ),
+        ("<?xml version='1.0'?><CDF/>", "/CDF", r"not MSRSW"),
+    ],
+)
 def test_malformed_cdfx_reports_element_path(text: str, element: str, match: str) -> None:
     with pytest.raises(FormatError, match=match) as info:
         cdfx.loads(text, source="bad.cdfx")
@@ -163,10 +222,12 @@ def test_variant_criteria_round_trip_and_vcd_tree() -> None:
     text = cdfx.dumps(cal)
     assert "<CATEGORY>VCD</CATEGORY>" in text
     assert cdfx.loads(text)["V"].variant == "Eng=D20 Mkt=EU"
-    bad = _mutate("<SW-VALUE-CONT><UNIT-DISPLAY-NAME>rpm</UNIT-DISPLAY-NAME>",
-                  "<SW-VCD-CRITERION-VALUES><SW-VCD-CRITERION-VALUE><SW-VCD-CRITERION-REF>E"
-                  "</SW-VCD-CRITERION-REF><VT>two words</VT></SW-VCD-CRITERION-VALUE>"
-                  "</SW-VCD-CRITERION-VALUES><SW-VALUE-CONT>")
+    bad = _mutate(
+        "<SW-VALUE-CONT><UNIT-DISPLAY-NAME>rpm</UNIT-DISPLAY-NAME>",
+        "<SW-VCD-CRITERION-VALUES><SW-VCD-CRITERION-VALUE><SW-VCD-CRITERION-REF>E"
+        "</SW-VCD-CRITERION-REF><VT>two words</VT></SW-VCD-CRITERION-VALUE>"
+        "</SW-VCD-CRITERION-VALUES><SW-VALUE-CONT>",
+    )
     with pytest.raises(FormatError, match=r"variant 'E=two words' must be 'Crit=Value'"):
         cdfx.loads(bad)
 

@@ -20,23 +20,51 @@ def hand() -> CalibrationData:
 
 
 def test_handwritten_reads_every_block(hand: CalibrationData) -> None:
-    assert hand.names() == ["EGR_Enable", "SW_Version", "Idle_Speed", "Cyl_Trim",
-                            "Trim_Matrix", "Speed_Axis", "Boost_CL", "Coolant_Corr", "Rail_CL",
-                            "SOI_Main_KF", "Smoke_Limit", "EGR_KF"]
-    assert hand.functions == {"AirPath": ("1.0", "Air path set-points"),
-                              "InjTiming": ("2.1.3", "Injection timing")}
-    assert hand.kinds() == {"value": 2, "text": 1, "value_block": 2, "axis": 1, "curve": 3,
-                            "map": 3}
+    assert hand.names() == [
+        "EGR_Enable",
+        "SW_Version",
+        "Idle_Speed",
+        "Cyl_Trim",
+        "Trim_Matrix",
+        "Speed_Axis",
+        "Boost_CL",
+        "Coolant_Corr",
+        "Rail_CL",
+        "SOI_Main_KF",
+        "Smoke_Limit",
+        "EGR_KF",
+    ]
+    assert hand.functions == {
+        "AirPath": ("1.0", "Air path set-points"),
+        "InjTiming": ("2.1.3", "Injection timing"),
+    }
+    assert hand.kinds() == {
+        "value": 2,
+        "text": 1,
+        "value_block": 2,
+        "axis": 1,
+        "curve": 3,
+        "map": 3,
+    }
 
 
 def test_handwritten_scalars_and_texts(hand: CalibrationData) -> None:
     egr = hand["EGR_Enable"]
     assert (egr.kind, egr.value, egr.unit, egr.long_name, egr.function) == (
-        "value", 1.0, "-", "EGR enable", "AirPath")
+        "value",
+        1.0,
+        "-",
+        "EGR enable",
+        "AirPath",
+    )
     assert hand["SW_Version"].value == 'V1.2 "beta"'
     idle = hand["Idle_Speed"]  # tab separated, bare DISPLAYNAME, VAR
     assert (idle.value, idle.unit, idle.display_name, idle.variant) == (
-        780.0, "rpm", "Idle.Speed", "Engine=D20")
+        780.0,
+        "rpm",
+        "Idle.Speed",
+        "Engine=D20",
+    )
 
 
 def test_handwritten_blocks(hand: CalibrationData) -> None:
@@ -64,7 +92,12 @@ def test_handwritten_maps_all_keywords(hand: CalibrationData) -> None:
     # rows per y breakpoint: value[j, i] at (x[i], y[j])
     assert soi.value[0, 1] == 3.5 and soi.value[2, 0] == 0.0
     assert (soi.unit, soi.x.unit, soi.y.unit, soi.long_name, soi.function) == (
-        "degCA", "rpm", "Nm", "Main injection timing", "InjTiming")
+        "degCA",
+        "rpm",
+        "Nm",
+        "Main injection timing",
+        "InjTiming",
+    )
     smoke = hand.map("Smoke_Limit")
     assert smoke.fixed and smoke.value.tolist() == [[20, 40], [30, 60]]
     egr = hand.map("EGR_KF")  # GRUPPENKENNFELD with wrapped WERT rows
@@ -127,8 +160,10 @@ def test_text_escaping_round_trip() -> None:
 
 
 def test_provenance_in_header_comments() -> None:
-    cal = CalibrationData([CalibrationData.value_label("V", 1.0)],
-                          provenance={"campaign": "demo", "model_hash": "ab" * 32})
+    cal = CalibrationData(
+        [CalibrationData.value_label("V", 1.0)],
+        provenance={"campaign": "demo", "model_hash": "ab" * 32},
+    )
     text = dcm.dumps(cal)
     assert '* @provenance campaign "demo"' in text.splitlines()[:4]
     assert dcm.loads(text).provenance == cal.provenance
@@ -166,29 +201,32 @@ END
 """
 
 
-@pytest.mark.parametrize(("text", "line", "match"), [
-    (MAP_OK.replace("WERT 4 5 6", "WERT 4 5"), 6, r"WERT row at ST/Y 20.0 has 2 values"),
-    (MAP_OK.replace("KENNFELD M 3 2", "KENNFELD M 3 3"), 8, r"ny = 3, found 2 ST/Y"),
-    (MAP_OK.replace("ST/X 1 2 3", "ST/X 1 2"), 3, r"nx = 3, found 2 ST/X"),
-    (MAP_OK.replace("ST/X 1 2 3", "ST/X 1 3 2"), 3, r"not strictly increasing"),
-    (MAP_OK.replace("ST/Y 20", "ST/Y 5"), 4, r"not strictly increasing"),
-    (MAP_OK.replace("WERT 1 2 3", "WERT 1 2,5 3"), 5, r"bad number '2,5'"),
-    (MAP_OK.replace("WERT 1 2 3", "WERT 1 nan 3"), 5, r"bad number 'nan'"),
-    (MAP_OK.replace("END\n", ""), 1, r"no END"),
-    (MAP_OK.replace("EINHEIT_X", "EINHEIT_Q"), 2, r"unknown keyword 'EINHEIT_Q'"),
-    ("FESTWERT A\n  WERT 1\nEND\nKENLINIE B 2\n", 4, r"unknown keyword 'KENLINIE'"),
-    ("FESTWERT A\n  WERT 1\nFESTWERT B\n", 3, r"missing END"),
-    ("FESTWERT A\n  WERT 1 2\nEND\n", 2, r"needs one WERT value, got 2"),
-    ("FESTWERT A\n  ST/X 1\nEND\n", 2, r"ST/X is not allowed in a FESTWERT"),
-    ("FESTWERTEBLOCK A 3 @ 2\n  WERT 1 2 3\nEND\n", 3, r"3 @ 2 = 6 values, found 3"),
-    ("KENNLINIE A x\nEND\n", 1, r"bad nx 'x'"),
-    ("KENNLINIE A 2\n  ST/X 1 2\n  WERT 1\nEND\n", 3, r"nx = 2, found 1 WERT"),
-    ("FESTWERT A\n  WERT 1\nEND\nFESTWERT A\n  WERT 2\nEND\n", 4, r"duplicate label 'A'"),
-    ("FESTWERT A\n  TEXT \"open\nEND\n", 2, r"unterminated"),
-    ("END\n", 1, r"END without an open block"),
-    ("FUNKTIONEN\n  FKT A \"1\"\n", 1, r"FUNKTIONEN block opened at line 1 has no END"),
-    ("FESTWERT 1abc\n  WERT 1\nEND\n", 1, r"invalid label name '1abc'"),
-])
+@pytest.mark.parametrize(
+    ("text", "line", "match"),
+    [
+        (MAP_OK.replace("WERT 4 5 6", "WERT 4 5"), 6, r"WERT row at ST/Y 20.0 has 2 values"),
+        (MAP_OK.replace("KENNFELD M 3 2", "KENNFELD M 3 3"), 8, r"ny = 3, found 2 ST/Y"),
+        (MAP_OK.replace("ST/X 1 2 3", "ST/X 1 2"), 3, r"nx = 3, found 2 ST/X"),
+        (MAP_OK.replace("ST/X 1 2 3", "ST/X 1 3 2"), 3, r"not strictly increasing"),
+        (MAP_OK.replace("ST/Y 20", "ST/Y 5"), 4, r"not strictly increasing"),
+        (MAP_OK.replace("WERT 1 2 3", "WERT 1 2,5 3"), 5, r"bad number '2,5'"),
+        (MAP_OK.replace("WERT 1 2 3", "WERT 1 nan 3"), 5, r"bad number 'nan'"),
+        (MAP_OK.replace("END\n", ""), 1, r"no END"),
+        (MAP_OK.replace("EINHEIT_X", "EINHEIT_Q"), 2, r"unknown keyword 'EINHEIT_Q'"),
+        ("FESTWERT A\n  WERT 1\nEND\nKENLINIE B 2\n", 4, r"unknown keyword 'KENLINIE'"),
+        ("FESTWERT A\n  WERT 1\nFESTWERT B\n", 3, r"missing END"),
+        ("FESTWERT A\n  WERT 1 2\nEND\n", 2, r"needs one WERT value, got 2"),
+        ("FESTWERT A\n  ST/X 1\nEND\n", 2, r"ST/X is not allowed in a FESTWERT"),
+        ("FESTWERTEBLOCK A 3 @ 2\n  WERT 1 2 3\nEND\n", 3, r"3 @ 2 = 6 values, found 3"),
+        ("KENNLINIE A x\nEND\n", 1, r"bad nx 'x'"),
+        ("KENNLINIE A 2\n  ST/X 1 2\n  WERT 1\nEND\n", 3, r"nx = 2, found 1 WERT"),
+        ("FESTWERT A\n  WERT 1\nEND\nFESTWERT A\n  WERT 2\nEND\n", 4, r"duplicate label 'A'"),
+        ('FESTWERT A\n  TEXT "open\nEND\n', 2, r"unterminated"),
+        ("END\n", 1, r"END without an open block"),
+        ('FUNKTIONEN\n  FKT A "1"\n', 1, r"FUNKTIONEN block opened at line 1 has no END"),
+        ("FESTWERT 1abc\n  WERT 1\nEND\n", 1, r"invalid label name '1abc'"),
+    ],
+)
 def test_malformed_dcm_reports_line(text: str, line: int, match: str) -> None:
     with pytest.raises(FormatError, match=match) as info:
         dcm.loads(text, source="bad.dcm")
@@ -201,6 +239,7 @@ def test_grouped_map_writes_sstx_and_keyword() -> None:
     cal = CalibrationData([CalibrationData.map_label("M", ax, [1.0, 2.0], [[1, 2], [3, 4]])])
     text = dcm.dumps(cal)
     assert "GRUPPENKENNFELD M 2 2" in text and "*SSTX N_Ax" in text and "*SSTY" not in text
-    fixed = CalibrationData([CalibrationData.map_label("M", [1, 2], [1, 2], [[1, 2], [3, 4]],
-                                                       fixed=True)])
+    fixed = CalibrationData(
+        [CalibrationData.map_label("M", [1, 2], [1, 2], [[1, 2], [3, 4]], fixed=True)]
+    )
     assert "FESTKENNFELD M 2 2" in dcm.dumps(fixed)

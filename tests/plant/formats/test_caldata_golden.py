@@ -22,8 +22,9 @@ def _golden_path(fmt: str) -> Path:
 
 
 @pytest.mark.parametrize("fmt", sorted(FORMATS))
-def test_writer_matches_golden_file(fmt: str, every_kind: CalibrationData,
-                                    every_kind_dcm: CalibrationData) -> None:
+def test_writer_matches_golden_file(
+    fmt: str, every_kind: CalibrationData, every_kind_dcm: CalibrationData
+) -> None:
     cal = every_kind_dcm if fmt == "dcm" else every_kind
     text = dumps(cal, fmt).encode("utf-8")
     path = _golden_path(fmt)
@@ -33,8 +34,9 @@ def test_writer_matches_golden_file(fmt: str, every_kind: CalibrationData,
 
 
 @pytest.mark.parametrize("fmt", sorted(FORMATS))
-def test_golden_file_reads_back_exactly(fmt: str, every_kind: CalibrationData,
-                                        every_kind_dcm: CalibrationData) -> None:
+def test_golden_file_reads_back_exactly(
+    fmt: str, every_kind: CalibrationData, every_kind_dcm: CalibrationData
+) -> None:
     cal = every_kind_dcm if fmt == "dcm" else every_kind
     back = load_file(_golden_path(fmt))
     assert back.equals(cal), back.differences(cal)

@@ -12,13 +12,21 @@ from plant.errors import ConfigError
 
 
 def _cal() -> CalibrationData:
-    cal = CalibrationData(functions={"AirPath": ("1.0", "Air path")},
-                          provenance={"campaign": "demo"})
+    cal = CalibrationData(
+        functions={"AirPath": ("1.0", "Air path")}, provenance={"campaign": "demo"}
+    )
     cal.add(CalibrationData.value_label("EGR_Enable", 1, "-", function="AirPath"))
     cal.add(CalibrationData.axis_label("N_Ax", [1000, 2000, 3000], "rpm"))
-    cal.add(CalibrationData.map_label("SOI_Main_KF", Axis([1000, 2000, 3000], "rpm", "N_Ax"),
-                                      [50, 150], [[1, 2, 3], [4, 5, 6]], unit="degCA",
-                                      y_unit="Nm"))
+    cal.add(
+        CalibrationData.map_label(
+            "SOI_Main_KF",
+            Axis([1000, 2000, 3000], "rpm", "N_Ax"),
+            [50, 150],
+            [[1, 2, 3], [4, 5, 6]],
+            unit="degCA",
+            y_unit="Nm",
+        )
+    )
     cal.add(CalibrationData.curve_label("Rail_CL", [1, 2], [500, 900], unit="bar"))
     return cal
 
@@ -38,26 +46,33 @@ def test_axis_is_read_only_float_copy() -> None:
         ax.values[0] = 5.0
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"kind": "map", "value": np.zeros((3, 2)), "x": Axis([1, 2]), "y": Axis([1, 2])},
-     r"shape \(2, 2\) \(rows per y\), got \(3, 2\)"),
-    ({"kind": "curve", "value": [1, 2, 3], "x": Axis([1, 2])}, r"needs 2 values"),
-    ({"kind": "curve", "value": [1, 2]}, r"needs an x axis"),
-    ({"kind": "value", "value": [1, 2]}, r"must be a number"),
-    ({"kind": "value", "value": True}, r"must be a number"),
-    ({"kind": "value", "value": float("nan")}, r"not finite"),
-    ({"kind": "value_block", "value": np.zeros((2, 2, 2))}, r"1-D or 2-D"),
-    ({"kind": "axis", "value": [3, 1]}, r"not strictly increasing"),
-    ({"kind": "boolean", "value": 1}, r"True or False"),
-    ({"kind": "text", "value": 5}, r"must be a string"),
-    ({"kind": "value", "value": 1.0, "x": Axis([1])}, r"has no x axis"),
-    ({"kind": "value", "value": 1.0, "fixed": True}, r"only a curve or a map"),
-    ({"kind": "curve", "value": [1], "x": Axis([1], name="A"), "fixed": True},
-     r"either fixed or shared"),
-    ({"kind": "tensor", "value": 1.0}, r"unknown kind 'tensor'"),
-    ({"kind": "value", "value": 1.0, "function": "two words"}, r"invalid function name"),
-    ({"kind": "value", "value": 1.0, "unit": "a\nb"}, r"unit must be one line"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (
+            {"kind": "map", "value": np.zeros((3, 2)), "x": Axis([1, 2]), "y": Axis([1, 2])},
+            r"shape \(2, 2\) \(rows per y\), got \(3, 2\)",
+        ),
+        ({"kind": "curve", "value": [1, 2, 3], "x": Axis([1, 2])}, r"needs 2 values"),
+        ({"kind": "curve", "value": [1, 2]}, r"needs an x axis"),
+        ({"kind": "value", "value": [1, 2]}, r"must be a number"),
+        ({"kind": "value", "value": True}, r"must be a number"),
+        ({"kind": "value", "value": float("nan")}, r"not finite"),
+        ({"kind": "value_block", "value": np.zeros((2, 2, 2))}, r"1-D or 2-D"),
+        ({"kind": "axis", "value": [3, 1]}, r"not strictly increasing"),
+        ({"kind": "boolean", "value": 1}, r"True or False"),
+        ({"kind": "text", "value": 5}, r"must be a string"),
+        ({"kind": "value", "value": 1.0, "x": Axis([1])}, r"has no x axis"),
+        ({"kind": "value", "value": 1.0, "fixed": True}, r"only a curve or a map"),
+        (
+            {"kind": "curve", "value": [1], "x": Axis([1], name="A"), "fixed": True},
+            r"either fixed or shared",
+        ),
+        ({"kind": "tensor", "value": 1.0}, r"unknown kind 'tensor'"),
+        ({"kind": "value", "value": 1.0, "function": "two words"}, r"invalid function name"),
+        ({"kind": "value", "value": 1.0, "unit": "a\nb"}, r"unit must be one line"),
+    ],
+)
 def test_label_validates_on_construction(kwargs: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         Label("L", **kwargs)
@@ -93,11 +108,13 @@ def test_duplicate_label_rejected() -> None:
 def test_shared_axis_consistency_both_orders() -> None:
     cal = _cal()
     with pytest.raises(ConfigError, match="breakpoints of shared axis 'N_Ax' differ"):
-        cal.add(CalibrationData.curve_label("C", Axis([1000, 2000, 3500], "rpm", "N_Ax"),
-                                            [1, 2, 3]))
+        cal.add(
+            CalibrationData.curve_label("C", Axis([1000, 2000, 3500], "rpm", "N_Ax"), [1, 2, 3])
+        )
     with pytest.raises(ConfigError, match="unit 'krpm' of shared axis"):
-        cal.add(CalibrationData.curve_label("C", Axis([1000, 2000, 3000], "krpm", "N_Ax"),
-                                            [1, 2, 3]))
+        cal.add(
+            CalibrationData.curve_label("C", Axis([1000, 2000, 3000], "krpm", "N_Ax"), [1, 2, 3])
+        )
     # users first, axis label later
     cal2 = CalibrationData()
     cal2.add(CalibrationData.curve_label("C", Axis([1, 2], "", "Ax"), [1, 2]))

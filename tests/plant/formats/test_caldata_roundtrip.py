@@ -28,13 +28,19 @@ FMTS = sorted(FORMATS)
 names = st.from_regex(r"[A-Za-z_][A-Za-z0-9_.]{0,10}", fullmatch=True)
 floats = st.floats(allow_nan=False, allow_infinity=False)
 # text XML 1.0 can carry (CDFX refuses the rest, see test_caldata_cdfx)
-texts = st.text(st.characters(blacklist_categories=("Cs",),
-                              blacklist_characters="".join(
-                                  [chr(c) for c in range(32) if c not in (9, 10, 13)]
-                                  + ["\ufffe", "\uffff"])), max_size=20)
+texts = st.text(
+    st.characters(
+        blacklist_categories=("Cs",),
+        blacklist_characters="".join(
+            [chr(c) for c in range(32) if c not in (9, 10, 13)] + ["\ufffe", "\uffff"]
+        ),
+    ),
+    max_size=20,
+)
 line_texts = texts.filter(lambda s: "\n" not in s and "\r" not in s)
-variants = st.lists(st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,5}=[!#-~]{1,6}", fullmatch=True),
-                    max_size=2).map(" ".join)
+variants = st.lists(
+    st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,5}=[!#-~]{1,6}", fullmatch=True), max_size=2
+).map(" ".join)
 
 
 @st.composite
@@ -50,11 +56,16 @@ def axes(draw, n: int | None = None, shared: str | None = None) -> Axis:
 
 @st.composite
 def labels(draw, name: str) -> Label:
-    kind = draw(st.sampled_from(["value", "text", "boolean", "value_block", "curve", "map",
-                                 "axis"]))
-    common = {"long_name": draw(texts), "display_name": draw(texts),
-              "function": draw(st.one_of(st.just(""), names)), "variant": draw(variants),
-              "unit": draw(line_texts)}
+    kind = draw(
+        st.sampled_from(["value", "text", "boolean", "value_block", "curve", "map", "axis"])
+    )
+    common = {
+        "long_name": draw(texts),
+        "display_name": draw(texts),
+        "function": draw(st.one_of(st.just(""), names)),
+        "variant": draw(variants),
+        "unit": draw(line_texts),
+    }
     if kind == "value":
         return Label(name, kind, draw(floats), **common)
     if kind == "text":
@@ -62,10 +73,12 @@ def labels(draw, name: str) -> Label:
     if kind == "boolean":
         return Label(name, kind, draw(st.booleans()), **common)
     if kind == "value_block":
-        shape = draw(st.sampled_from([(draw(st.integers(1, 8)),),
-                                      (draw(st.integers(1, 4)), draw(st.integers(1, 4)))]))
-        vals = draw(st.lists(floats, min_size=int(np.prod(shape)),
-                             max_size=int(np.prod(shape))))
+        shape = draw(
+            st.sampled_from(
+                [(draw(st.integers(1, 8)),), (draw(st.integers(1, 4)), draw(st.integers(1, 4)))]
+            )
+        )
+        vals = draw(st.lists(floats, min_size=int(np.prod(shape)), max_size=int(np.prod(shape))))
         return Label(name, kind, np.reshape(vals, shape), **common)
     if kind == "axis":
         ax = draw(axes())
@@ -77,8 +90,7 @@ def labels(draw, name: str) -> Label:
         return Label(name, kind, vals, x=x, fixed=fixed, **common)
     y = draw(axes())
     vals = draw(st.lists(floats, min_size=len(x) * len(y), max_size=len(x) * len(y)))
-    return Label(name, kind, np.reshape(vals, (len(y), len(x))), x=x, y=y, fixed=fixed,
-                 **common)
+    return Label(name, kind, np.reshape(vals, (len(y), len(x))), x=x, y=y, fixed=fixed, **common)
 
 
 @st.composite
@@ -130,8 +142,11 @@ def test_every_kind_round_trip(fmt: str, every_kind: CalibrationData) -> None:
     if fmt == "dcm":
         with pytest.raises(FormatError, match="'DPF_Active' of kind 'boolean'"):
             dumps(cal, fmt)
-        cal = CalibrationData([lab for lab in cal if lab.kind != "boolean"],
-                              functions=cal.functions, provenance=cal.provenance)
+        cal = CalibrationData(
+            [lab for lab in cal if lab.kind != "boolean"],
+            functions=cal.functions,
+            provenance=cal.provenance,
+        )
     back = loads(dumps(cal, fmt), fmt)
     assert back.equals(cal), back.differences(cal)
 
@@ -143,13 +158,19 @@ def many_labels(n: int) -> CalibrationData:
     y = np.arange(6.0) * 50
     for i in range(n):
         if i % 50 == 49:
-            cal.add(CalibrationData.map_label(f"M{i}", x, y, rng.normal(size=(6, 8)),
-                                              unit="degCA", x_unit="rpm", y_unit="Nm"))
+            cal.add(
+                CalibrationData.map_label(
+                    f"M{i}", x, y, rng.normal(size=(6, 8)), unit="degCA", x_unit="rpm", y_unit="Nm"
+                )
+            )
         elif i % 50 == 48:
             cal.add(CalibrationData.curve_label(f"C{i}", x, rng.normal(size=8), unit="bar"))
         else:
-            cal.add(CalibrationData.value_label(f"V{i}", float(rng.normal()), "-",
-                                                long_name=f"value {i}"))
+            cal.add(
+                CalibrationData.value_label(
+                    f"V{i}", float(rng.normal()), "-", long_name=f"value {i}"
+                )
+            )
     return cal
 
 
@@ -172,16 +193,25 @@ def test_fifty_thousand_labels(big: CalibrationData, fmt: str, tmp_path: Path) -
 def test_registry_and_suffixes(every_kind: CalibrationData) -> None:
     assert FMTS == ["cdfx", "csv", "dcm", "json"]
     assert [format_for_path(p) for p in ("a.DCM", "b.cdfx", "c.cdf", "d.csv", "e.json")] == [
-        "dcm", "cdfx", "cdfx", "csv", "json"]
-    with pytest.raises(UnknownNameError, match=r"unknown calibration format 'a2l'; valid: "
-                                               r"cdfx, csv, dcm, json"):
+        "dcm",
+        "cdfx",
+        "cdfx",
+        "csv",
+        "json",
+    ]
+    with pytest.raises(
+        UnknownNameError,
+        match=r"unknown calibration format 'a2l'; valid: "
+        r"cdfx, csv, dcm, json",
+    ):
         dumps(every_kind, "a2l")
     with pytest.raises(UnknownNameError, match=r"suffix.*'.txt'"):
         format_for_path("x.txt")
 
 
-def test_dump_file_is_atomic_and_leaves_nothing_on_error(tmp_path: Path,
-                                                         every_kind: CalibrationData) -> None:
+def test_dump_file_is_atomic_and_leaves_nothing_on_error(
+    tmp_path: Path, every_kind: CalibrationData
+) -> None:
     target = tmp_path / "cal.dcm"
     good = CalibrationData([CalibrationData.value_label("A", 1.0)])
     dump_file(good, target)
@@ -199,8 +229,7 @@ def test_dump_file_missing_directory(tmp_path: Path, every_kind: CalibrationData
         dump_file(every_kind, tmp_path / "no" / "cal.json")
 
 
-def test_load_file_explicit_format_and_missing(tmp_path: Path,
-                                               every_kind: CalibrationData) -> None:
+def test_load_file_explicit_format_and_missing(tmp_path: Path, every_kind: CalibrationData) -> None:
     p = tmp_path / "cal.txt"
     p.write_text(dumps(every_kind, "json"))
     assert load_file(p, "json").equals(every_kind)

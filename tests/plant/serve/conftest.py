@@ -13,8 +13,9 @@ from tests.plant.serve.fakeplant import FakePlant
 
 
 @contextlib.contextmanager
-def served(clock: str = "fast", *, key: bytes | None = None, plant=None,
-           **cfg) -> Iterator[tuple[PlantServer, FakePlant, str]]:
+def served(
+    clock: str = "fast", *, key: bytes | None = None, plant=None, **cfg
+) -> Iterator[tuple[PlantServer, FakePlant, str]]:
     """A PlantServer on a free loopback UDP port, run in a thread; stopped on exit."""
     plant = plant or FakePlant()
     t = UdpServerTransport("127.0.0.1", 0, key=key)

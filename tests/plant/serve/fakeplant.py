@@ -18,8 +18,16 @@ from plant.signals import FACTORS, check_values
 class FakePlant:
     """Deterministic test double of ``plant.executive.Plant``."""
 
-    def __init__(self, model: str = "pc-2.0", *, part: str = "both", seed: int = 0,
-                 dt_s: float = 1e-3, noise: bool = True, **_: Any) -> None:
+    def __init__(
+        self,
+        model: str = "pc-2.0",
+        *,
+        part: str = "both",
+        seed: int = 0,
+        dt_s: float = 1e-3,
+        noise: bool = True,
+        **_: Any,
+    ) -> None:
         self.dt_s = dt_s
         self.part = part
         self.seed = seed
@@ -33,8 +41,12 @@ class FakePlant:
         self.fuel_scale = 1.0
         self.safe = False
         self.ramp_s = 0.5
-        self.inputs: dict[str, Any] = {"dyno_mode": "off", "dyno_value": 0.0,
-                                       "torque_demand_nm": 0.0, "pedal_pct": 0.0}
+        self.inputs: dict[str, Any] = {
+            "dyno_mode": "off",
+            "dyno_value": 0.0,
+            "torque_demand_nm": 0.0,
+            "pedal_pct": 0.0,
+        }
         self.overrides: dict[str, float] = {}
         self.calls: list[tuple[str, Any]] = []
         self._rng = np.random.default_rng(self.seed)
@@ -84,10 +96,14 @@ class FakePlant:
         return self.measured()
 
     def truth(self) -> dict[str, float]:
-        return {"time_s": self.time_s, "speed_rpm": self.speed, "torque_nm": self.torque,
-                "fuel_mg": 10.0 * self.fuel_scale, "pedal_pct":
-                float(self.inputs.get("pedal_pct") or 0.0),
-                "power_kw": self.speed * self.torque / 9549.3}
+        return {
+            "time_s": self.time_s,
+            "speed_rpm": self.speed,
+            "torque_nm": self.torque,
+            "fuel_mg": 10.0 * self.fuel_scale,
+            "pedal_pct": float(self.inputs.get("pedal_pct") or 0.0),
+            "power_kw": self.speed * self.torque / 9549.3,
+        }
 
     def measured(self) -> dict[str, float]:
         t = self.truth()

@@ -32,8 +32,10 @@ def read_line(proc: subprocess.Popen, prefix: str, timeout_s: float) -> str:
                 continue
             line = proc.stdout.readline()
             if not line:
-                raise RuntimeError(f"process exited (rc={proc.poll()}): "
-                                   f"{proc.stderr.read() if proc.stderr else ''}")
+                raise RuntimeError(
+                    f"process exited (rc={proc.poll()}): "
+                    f"{proc.stderr.read() if proc.stderr else ''}"
+                )
             if line.startswith(prefix):
                 return line.strip()
     finally:
@@ -59,8 +61,9 @@ def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout_s: float = 1
 def serve(*args: str, ready_s: float = 180.0) -> Iterator[tuple[str, subprocess.Popen]]:
     """``python -m calibrate plant serve --udp 127.0.0.1:0 ARGS``; yields (address, process)."""
     cmd = [sys.executable, "-m", "calibrate", "plant", "serve", "--udp", "127.0.0.1:0", *args]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=_env(), cwd=ROOT)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT
+    )
     try:
         line = read_line(proc, "listening udp://", ready_s)
         yield line.split()[1], proc
@@ -74,8 +77,14 @@ def serve(*args: str, ready_s: float = 180.0) -> Iterator[tuple[str, subprocess.
 @contextlib.contextmanager
 def python(module: str, *args: str) -> Iterator[subprocess.Popen]:
     """``python -m MODULE ARGS`` with stdout piped; killed on exit."""
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", module, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+        cwd=ROOT,
+    )
     try:
         yield proc
     finally:

@@ -54,8 +54,7 @@ def test_bad_mac_refused(tamper):
     else:
         f = _signed(1, session=s, v=v, msg=P.SetPoint(pedal_pct=1.0))
         if tamper == "payload":
-            f = P.Frame(f.data_id, f.flags, f.counter, f.payload[:-1] + b"\x01", f.session,
-                        f.mac)
+            f = P.Frame(f.data_id, f.flags, f.counter, f.payload[:-1] + b"\x01", f.session, f.mac)
         elif tamper == "counter":
             f = P.Frame(f.data_id, f.flags, f.counter + 1, f.payload, f.session, f.mac)
         else:

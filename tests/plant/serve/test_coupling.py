@@ -21,8 +21,11 @@ def _drive(addr: str):
     ts, vs = cyc["time_s"].to_numpy(float), cyc["speed_kmh"].to_numpy(float)
     got = []
     with PlantClient.connect(addr, timeout_s=10.0) as c:
-        c.subscribe(lambda m: got.append((m.time_s, m.values["vehicle_kmh"], m.values["gear"],
-                                          m.values["clutch"])))
+        c.subscribe(
+            lambda m: got.append(
+                (m.time_s, m.values["vehicle_kmh"], m.values["gear"], m.values["clutch"])
+            )
+        )
         c.arm()
         t = 0.0
         while t < T_END - T_START - 1e-9:
@@ -43,11 +46,22 @@ def engine():
         yield eng
 
 
-@pytest.mark.parametrize("mode, link_hz", [("m-alpha", 10), ("m-alpha", 100),
-                                           ("m-alpha", 1000), ("n-alpha", 10)])
+@pytest.mark.parametrize(
+    "mode, link_hz", [("m-alpha", 10), ("m-alpha", 100), ("m-alpha", 1000), ("n-alpha", 10)]
+)
 def test_nedc_split_stays_in_band(mode, link_hz, engine, no_thread_leak):
-    with procs.serve("--part", "vehicle", "--clock", "lockstep", "--engine", engine,
-                     "--coupling", mode, "--link-hz", str(link_hz)) as (veh, _v):
+    with procs.serve(
+        "--part",
+        "vehicle",
+        "--clock",
+        "lockstep",
+        "--engine",
+        engine,
+        "--coupling",
+        mode,
+        "--link-hz",
+        str(link_hz),
+    ) as (veh, _v):
         t0 = time.monotonic()
         r, status, ts, vs = _drive(veh)
         wall = time.monotonic() - t0

@@ -21,9 +21,14 @@ def engine(no_thread_leak):
         yield c, plant
 
 
-@pytest.mark.parametrize("kw, match", [({"mode": "x-alpha"}, "coupling mode"),
-                                       ({"link_hz": 300.0}, "whole number"),
-                                       ({"link_hz": -1.0}, "positive")])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"mode": "x-alpha"}, "coupling mode"),
+        ({"link_hz": 300.0}, "whole number"),
+        ({"link_hz": -1.0}, "positive"),
+    ],
+)
 def test_bad_configuration(engine, kw, match):
     with pytest.raises(ConfigError, match=match):
         EngineCoupling(engine[0], engine_inertia_kgm2=0.2, **kw)

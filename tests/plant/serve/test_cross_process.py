@@ -23,8 +23,12 @@ def test_serve_set_stream_status_and_clean_shutdown(no_thread_leak):
                 c.set(torque_demand_nm=50.0)  # not armed
             c.arm()
             r = c.set(dyno_mode="speed", dyno_value=1500.0, torque_demand_nm=80.0)
-            m = c.wait_for(lambda m: m.revision >= r["revision"]
-                           and abs(m.values["speed_rpm"] - 1500.0) < 20.0, 10.0)
+            m = c.wait_for(
+                lambda m: (
+                    m.revision >= r["revision"] and abs(m.values["speed_rpm"] - 1500.0) < 20.0
+                ),
+                10.0,
+            )
             assert m.values["torque_nm"] > 20.0 and m.state == P.State.ARMED
             st = c.status()
             assert st["clock"] == "realtime" and st["state"] == "armed"
@@ -41,9 +45,11 @@ def test_serve_set_stream_status_and_clean_shutdown(no_thread_leak):
 
 @pytest.mark.parametrize("how", ["sigstop", "sigkill"])
 def test_watchdog_trips_when_the_client_stops(how, no_thread_leak):
-    with procs.serve("--clock", "realtime", "--watchdog-ms", "200") as (addr, _srv), \
-            procs.python("tests.plant.serve.client_proc", addr) as client, \
-            PlantClient.connect(addr, auto_heartbeat=False, timeout_s=2.0) as observer:
+    with (
+        procs.serve("--clock", "realtime", "--watchdog-ms", "200") as (addr, _srv),
+        procs.python("tests.plant.serve.client_proc", addr) as client,
+        PlantClient.connect(addr, auto_heartbeat=False, timeout_s=2.0) as observer,
+    ):
         procs.read_line(client, "armed", 120.0)
         time.sleep(0.6)  # heartbeats flow: three timeouts long without a trip
         st = observer.status()
@@ -85,14 +91,17 @@ def test_lockstep_two_runs_identical_streams(no_thread_leak):
     assert runs[0].count("(") > 100  # 100 stream samples compared
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--udp", "0.0.0.0:0"], "allow-remote"),
-    (["--udp", "127.0.0.1:0", "--allow-remote"], "requires --key"),
-    (["--udp", "127.0.0.1:0", "--watchdog-ms", "50"], "watchdog"),
-    (["--udp", "127.0.0.1:x"], "not a number"),
-    (["--udp", "127.0.0.1:0", "--part", "vehicle"], "--engine"),
-    (["--udp", "127.0.0.1:0", "--key", "/nonexistent/key"], "does not exist"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--udp", "0.0.0.0:0"], "allow-remote"),
+        (["--udp", "127.0.0.1:0", "--allow-remote"], "requires --key"),
+        (["--udp", "127.0.0.1:0", "--watchdog-ms", "50"], "watchdog"),
+        (["--udp", "127.0.0.1:x"], "not a number"),
+        (["--udp", "127.0.0.1:0", "--part", "vehicle"], "--engine"),
+        (["--udp", "127.0.0.1:0", "--key", "/nonexistent/key"], "does not exist"),
+    ],
+)
 def test_cli_bad_input_exit_2(args, message, capsys):
     from calibrate.cli import main
 
@@ -112,7 +121,9 @@ def test_serve_loads_a_calibration_file(tmp_path, no_thread_leak):
     cal = dataclasses.replace(baseline_calibration("pc-2.0"), IdleSpd_Set=1000.0)
     path = tmp_path / "idle1000.dcm"
     dump_file(to_caldata(cal), path)
-    with procs.serve("--clock", "lockstep", "--cal", str(path), "--no-noise") as (addr, _p), \
-            PlantClient.connect(addr, timeout_s=5.0) as c:
+    with (
+        procs.serve("--clock", "lockstep", "--cal", str(path), "--no-noise") as (addr, _p),
+        PlantClient.connect(addr, timeout_s=5.0) as c,
+    ):
         m = c.step(3000)
     assert abs(m.values["speed_rpm"] - 1000.0) < 15.0  # the file's idle set-point, not 800

@@ -40,13 +40,24 @@ class _Sink:
 
 
 def _snapshot(srv, plant):
-    return (srv.state, srv.revision, srv.steps, len(plant.calls), dict(plant.inputs),
-            dict(plant.overrides), plant.safe, srv.watchdog.last_feed)
+    return (
+        srv.state,
+        srv.revision,
+        srv.steps,
+        len(plant.calls),
+        dict(plant.inputs),
+        dict(plant.overrides),
+        plant.safe,
+        srv.watchdog.last_feed,
+    )
 
 
 frames = st.binary(max_size=400) | st.builds(
     lambda mid, payload, counter: P.encode_frame(mid, payload, counter),
-    st.sampled_from(list(P.MsgId)), st.binary(max_size=300), st.integers(0, 2**32 - 1))
+    st.sampled_from(list(P.MsgId)),
+    st.binary(max_size=300),
+    st.integers(0, 2**32 - 1),
+)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -41,7 +41,7 @@ class FaultProxy:
     def _stream(self, data: bytes) -> None:
         i = struct.unpack_from("!I", data, 4)[0]  # the frame counter
         self.stream += 1
-        if self._held is not None:       # second of a swapped pair: send it, then the held one
+        if self._held is not None:  # second of a swapped pair: send it, then the held one
             self._to_client(data)
             self._to_client(self._held)
             self._held = None

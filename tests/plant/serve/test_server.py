@@ -102,8 +102,10 @@ def test_lockstep_watchdog_trips_in_sim_time_and_latches(lockstep_server):
 def test_lockstep_is_deterministic():
     runs = []
     for _ in range(2):
-        with served("lockstep", stream_hz=100.0) as (_srv, _plant, addr), \
-                PlantClient.connect(addr) as c:
+        with (
+            served("lockstep", stream_hz=100.0) as (_srv, _plant, addr),
+            PlantClient.connect(addr) as c,
+        ):
             got = []
             sub = c.subscribe(got.append)
             c.arm()
@@ -115,8 +117,12 @@ def test_lockstep_is_deterministic():
             while len(got) < 50 and time.monotonic() < deadline:
                 time.sleep(0.01)
             sub.close()
-            runs.append(([(m.time_s, m.values["speed_rpm"], m.values["torque_nm"])
-                          for m in got], last.values))
+            runs.append(
+                (
+                    [(m.time_s, m.values["speed_rpm"], m.values["torque_nm"]) for m in got],
+                    last.values,
+                )
+            )
     assert len(runs[0][0]) == 50
     assert repr(runs[0]) == repr(runs[1])  # NaN-safe exact comparison
 
@@ -150,8 +156,10 @@ def test_fast_clock_trips_without_heartbeats(fast_server):
 
 
 def test_realtime_watchdog_latency(no_thread_leak):
-    with served("realtime", watchdog_s=0.1) as (_srv, _plant, addr), \
-            PlantClient.connect(addr, auto_heartbeat=False) as c:
+    with (
+        served("realtime", watchdog_s=0.1) as (_srv, _plant, addr),
+        PlantClient.connect(addr, auto_heartbeat=False) as c,
+    ):
         c.arm()
         t0 = time.monotonic()
         c.wait_for(lambda m: m.state == P.State.TRIPPED, 2.0)
@@ -180,8 +188,10 @@ def test_stream_stop_is_reported_not_held():
 
 def test_callback_failure_reaches_the_owner(fast_server):
     with PlantClient.connect(fast_server[2]) as c:
+
         def bad(m):
             raise RuntimeError("boom in callback")
+
         c.subscribe(bad)
         time.sleep(0.2)
         with pytest.raises(TransportError, match="boom in callback"):
@@ -216,19 +226,31 @@ def test_garbage_datagrams_change_nothing(lockstep_server):
     rng = random.Random(1)
     good = P.encode(P.SetPoint(torque_demand_nm=99.0), 110)
     bad = [bytes(rng.randrange(256) for _ in range(rng.randrange(0, 200))) for _ in range(300)]
-    bad += [good[:-1], good[:8], good + b"\x00", b"\x00" * 9000,
-            good[:12] + bytes([good[12] ^ 0xFF]) + good[13:],
-            P.encode(P.SetPoint(torque_demand_nm=99.0), 101),        # old counter
-            P.encode(P.SetPoint(torque_demand_nm=99.0), 102)]        # repeated counter
+    bad += [
+        good[:-1],
+        good[:8],
+        good + b"\x00",
+        b"\x00" * 9000,
+        good[:12] + bytes([good[12] ^ 0xFF]) + good[13:],
+        P.encode(P.SetPoint(torque_demand_nm=99.0), 101),  # old counter
+        P.encode(P.SetPoint(torque_demand_nm=99.0), 102),
+    ]  # repeated counter
     body = b"\x0f\x0f" + good[2:-4]
-    bad.append(body + struct.pack("!I", zlib.crc32(body)))            # foreign data id
+    bad.append(body + struct.pack("!I", zlib.crc32(body)))  # foreign data id
     for b in bad:
         s.send(b)
     time.sleep(0.3)
     assert plant.calls == calls and srv.revision == rev and srv.state == state
     stats = srv.transports[0].stats()
-    for reason in ("crc", "length", "truncated", "oversize", "data_id", "repeated",
-                   "wrong_sequence"):
+    for reason in (
+        "crc",
+        "length",
+        "truncated",
+        "oversize",
+        "data_id",
+        "repeated",
+        "wrong_sequence",
+    ):
         assert stats.get(f"rejected.{reason}", 0) >= 1, reason
     with PlantClient.connect(addr) as c:  # still serving
         assert c.status()["state"] == "armed"
@@ -249,8 +271,7 @@ def test_hmac_required_bad_mac_and_replay_refused(no_thread_leak):
         s.send(P.encode(P.Hello(b"abcdefgh"), 1))
         session = bytes.fromhex(_recv_reply(s).body["session"])
         unsigned = P.encode(P.SetPoint(torque_demand_nm=77.0), 2)
-        wrong = P.encode(P.SetPoint(torque_demand_nm=77.0), 3,
-                         signer=Signer(b"w" * 32, session))
+        wrong = P.encode(P.SetPoint(torque_demand_nm=77.0), 3, signer=Signer(b"w" * 32, session))
         for frame in (unsigned, wrong):
             s.send(frame)
             r = _recv_reply(s)

@@ -21,8 +21,9 @@ class ServerModel(RuleBasedStateMachine):
     def __init__(self) -> None:
         super().__init__()
         self.plant = FakePlant()
-        self.c = PlantClient.connect("inproc", plant=self.plant, clock="lockstep",
-                                     auto_heartbeat=False)
+        self.c = PlantClient.connect(
+            "inproc", plant=self.plant, clock="lockstep", auto_heartbeat=False
+        )
         self.state = "disarmed"
         self.revision = 0
 
@@ -51,8 +52,10 @@ class ServerModel(RuleBasedStateMachine):
 
     @rule(simulation=st.booleans())
     def reset(self, simulation):
-        self._expect(lambda: self.c.reset(simulation=simulation),
-                     P.Code.BAD_REQUEST if self.state == "armed" else None)
+        self._expect(
+            lambda: self.c.reset(simulation=simulation),
+            P.Code.BAD_REQUEST if self.state == "armed" else None,
+        )
         if self.state != "armed":
             self.state = "disarmed"
 
@@ -87,6 +90,5 @@ class ServerModel(RuleBasedStateMachine):
         assert st_["revision"] == self.revision
 
 
-ServerModel.TestCase.settings = settings(max_examples=25, stateful_step_count=25,
-                                         deadline=None)
+ServerModel.TestCase.settings = settings(max_examples=25, stateful_step_count=25, deadline=None)
 test_state_machine = ServerModel.TestCase
