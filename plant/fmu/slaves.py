@@ -119,9 +119,10 @@ class DieselSlave(_UnitsXml):
     """The diesel engine plant (:class:`plant.executive.Plant`, ``part="engine"``) on a dyno
     in speed mode, as an FMU.
 
-    Inputs: ``speed_rpm`` (dyno speed set-point), ``torque_demand_nm`` (ECU torque demand), and
-    per calibration factor ``<factor>`` with a Boolean ``<factor>_override`` (false: the ECU's
-    map). Outputs: every measured channel of the engine. Parameters: ``seed``, ``noise``.
+    Inputs: ``speed_demand_rpm`` (dyno speed set-point), ``torque_demand_nm`` (ECU torque
+    demand), and per calibration factor ``<factor>_cmd`` with a Boolean ``<factor>_override``
+    (false: the ECU's map). Outputs: every measured channel of the engine. Parameters:
+    ``seed``, ``noise``.
     ``CONFIG``: ``model`` (preset), ``dt_s`` (base step), ``step_s`` (default communication
     step, a multiple of ``dt_s``).
     """
@@ -145,7 +146,7 @@ class DieselSlave(_UnitsXml):
         )
         self.units = {}
         self.depends = {}
-        self.u: dict[str, float] = {"speed_rpm": 1500.0, "torque_demand_nm": 0.0}
+        self.u: dict[str, float] = {"speed_demand_rpm": 1500.0, "torque_demand_nm": 0.0}
         self.flags: dict[str, bool] = {}
         self.y: dict[str, float] = {}
         self.seed = 0
@@ -156,15 +157,15 @@ class DieselSlave(_UnitsXml):
             return s.unit if s is not None and s.unit not in ("-", "") else ""
 
         for n, d in (
-            ("speed_rpm", "dyno speed set-point"),
+            ("speed_demand_rpm", "dyno speed set-point"),
             ("torque_demand_nm", "ECU torque demand"),
         ):
-            self.units[n] = unit("speed_rpm" if n == "speed_rpm" else "torque_nm")
+            self.units[n] = unit("speed_rpm" if n == "speed_demand_rpm" else "torque_nm")
             self._real_in(n, d)
         for f in signals.FACTORS:
-            self.u[f] = float(signals.BY_NAME[f].low)
-            self.units[f] = unit(f)
-            self._real_in(f, f"override value of {f}")
+            self.u[f"{f}_cmd"] = float(signals.BY_NAME[f].low)
+            self.units[f"{f}_cmd"] = unit(f)
+            self._real_in(f"{f}_cmd", f"{f} when {f}_override is true")
             self.flags[f] = False
             self.register_variable(
                 Boolean(
@@ -231,11 +232,11 @@ class DieselSlave(_UnitsXml):
     def _apply(self) -> None:
         from plant import signals
 
-        on = {f: self.u[f] for f in signals.FACTORS if self.flags[f]}
+        on = {f: self.u[f"{f}_cmd"] for f in signals.FACTORS if self.flags[f]}
         off = [f for f in signals.FACTORS if not self.flags[f]]
         self.plant.set_inputs(
             dyno_mode="speed",
-            dyno_value=self.u["speed_rpm"],
+            dyno_value=self.u["speed_demand_rpm"],
             torque_demand_nm=self.u["torque_demand_nm"],
             clear_overrides=off,
             overrides=on or None,
