@@ -193,6 +193,15 @@ class Design(_Section):
     model_order: int = Field(default=2, ge=1, le=3)
     center_points: int = Field(default=0, ge=0)
     candidates: int = Field(default=10000, ge=10)
+    #: local scope: measure the start calibration's own settings at every operating point
+    #: (the centre point of the trust region; needed by relative ``[targets]``)
+    start_point: bool = False
+    #: local scope, per factor: half-width of the trust region around the start calibration's
+    #: setting at each operating point (physical units). The point's factor range is the
+    #: intersection of ``[factors]`` low..high with start +/- this.
+    trust_region: dict[str, Annotated[float, Field(gt=0, allow_inf_nan=False)]] = Field(
+        default_factory=dict
+    )
     options: dict[str, Any] = Field(default_factory=dict)
     #: global scope: speed / torque ranges [low, high] (default: the operating points' range)
     ranges: dict[Literal["speed_rpm", "torque_nm"], list[Finite]] = Field(default_factory=dict)
@@ -320,6 +329,11 @@ class OptimisationSection(_Section):
     budget: dict[str, Finite] = Field(default_factory=dict)
     margin_sigma: Finite = Field(default=0.0, ge=0)
     smoothness: Finite = Field(default=0.0, ge=0)
+    #: bench validation rounds: measure the optimum, refit, back off by the measured miss
+    validate_rounds: int = Field(default=0, ge=0, le=20)
+    #: cycle acceptance rounds (with ``[targets]``): drive the validate cycles with the maps,
+    #: re-scale the budgets by the measured miss and re-optimise, at most this many times
+    gate_rounds: int = Field(default=4, ge=1, le=20)
     starts: int = Field(default=8, ge=1)
     pareto_points: int = Field(default=8, ge=2)
 
@@ -363,10 +377,142 @@ class ExportSection(_Section):
 
 
 class ValidateSection(_Section):
-    """``[validate]``: drive cycle for verification."""
+    """``[validate]``: drive cycles for verification (shipped names or CSV files)."""
 
     cycle: str = "wltc3b"
+    #: every cycle the calibration is driven on (and, with ``[targets]``, must pass);
+    #: default ``[cycle]``
+    cycles: list[str] = Field(default_factory=list)
     baseline: str | None = None
+
+    def cycle_list(self) -> list[str]:
+        """The validate cycles (``cycles``, or ``[cycle]`` when not given)."""
+        return list(self.cycles) or [self.cycle]
+
+
+#: cycle figures a target may name -> the steady-state response that carries it
+TARGET_RESPONSES: dict[str, str] = {
+    "nox_mg_km": "nox_g_h",
+    "soot_mg_km": "soot_g_h",
+    "fuel_l_100km": "fuel_kg_h",
+    "co2_g_km": "fuel_kg_h",
+}
+
+
+class TargetBound(_Section):
+    """A cycle target: ``max`` / ``min`` as a number or ``"<factor> * start"``."""
+
+    max: Finite | str | None = None
+    min: Finite | str | None = None
+
+    @field_validator("max", "min")
+    @classmethod
+    def _expr(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            parse_relative(v)
+        return v
+
+    @model_validator(mode="after")
+    def _one(self) -> TargetBound:
+        if self.max is None and self.min is None:
+            raise ValueError("a target needs 'max' and/or 'min'")
+        return self
+
+    def resolve(self, start: float) -> tuple[float | None, float | None]:
+        """``(min, max)`` in the figure's unit, relative ones against ``start``."""
+
+        def one(v: Any) -> float | None:
+            if v is None:
+                return None
+            return parse_relative(v) * start if isinstance(v, str) else float(v)
+
+        return one(self.min), one(self.max)
+
+
+def parse_relative(text: str) -> float:
+    """The factor of ``"0.75 * start"`` (also ``"start"``, ``"75 % * start"`` is refused)."""
+    t = text.replace(" ", "")
+    if t == "start":
+        return 1.0
+    head, sep, tail = t.partition("*")
+    if sep and tail == "start":
+        try:
+            k = float(head)
+        except ValueError:
+            k = float("nan")
+        if math.isfinite(k) and k > 0:
+            return k
+    raise ValueError(
+        f"{text!r} is not a number or '<positive factor> * start' (e.g. '0.75 * start')"
+    )
+
+
+class TargetsSection(BaseModel):
+    """``[targets]``: cycle-level targets of the calibration.
+
+    Keys are cycle figures (``nox_mg_km``, ``soot_mg_km``, ``fuel_l_100km``, ``co2_g_km``)
+    applying to every validate cycle; a sub-table named after a cycle overrides them there::
+
+        [targets]
+        nox_mg_km = { max = "0.75 * start" }
+        [targets.nedc]
+        nox_mg_km = { max = "0.9 * start" }
+    """
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    def figures(self) -> dict[str, TargetBound]:
+        """The common targets."""
+        return {
+            k: TargetBound.model_validate(v)
+            for k, v in (self.model_extra or {}).items()
+            if k in TARGET_RESPONSES
+        }
+
+    def for_cycle(self, cycle: str) -> dict[str, TargetBound]:
+        """The targets on ``cycle``: common ones with that cycle's overrides."""
+        out = self.figures()
+        extra = self.model_extra or {}
+        for key, over in extra.items():
+            if key not in TARGET_RESPONSES and _cycle_key(key) == _cycle_key(cycle):
+                out.update({k: TargetBound.model_validate(v) for k, v in over.items()})
+        return out
+
+    @model_validator(mode="after")
+    def _check(self) -> TargetsSection:
+        problems = []
+        for key, v in (self.model_extra or {}).items():
+            tables = {key: v} if key in TARGET_RESPONSES else v
+            if isinstance(v, dict) and v and set(v) <= {"max", "min"}:
+                tables = {key: v}
+            if not isinstance(tables, dict):
+                problems.append(
+                    f"{key}: not a cycle figure ({', '.join(TARGET_RESPONSES)}) "
+                    "nor a table of a cycle's targets"
+                )
+                continue
+            for name, bound in tables.items():
+                where = name if key == name else f"{key}.{name}"
+                if name not in TARGET_RESPONSES:
+                    problems.append(
+                        f"{where}: unknown cycle figure (known: {', '.join(TARGET_RESPONSES)})"
+                    )
+                    continue
+                try:
+                    TargetBound.model_validate(bound)
+                except ValidationError as exc:
+                    msg = exc.errors()[0]["msg"].removeprefix("Value error, ")
+                    problems.append(f"{where}: {msg}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def __bool__(self) -> bool:
+        return bool(self.model_extra)
+
+
+def _cycle_key(name: str) -> str:
+    return Path(name).stem if name.lower().endswith(".csv") else name
 
 
 class Campaign(_Section):
@@ -388,6 +534,7 @@ class Campaign(_Section):
     maps: MapsSection = MapsSection()
     export: ExportSection = ExportSection()
     validate_: ValidateSection = Field(default=ValidateSection(), alias="validate")
+    targets: TargetsSection = TargetsSection()
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
@@ -434,9 +581,24 @@ class Campaign(_Section):
         for s in self.maps.labels:
             if s not in self.factors:
                 problems.append(f"maps.labels.{s}: not a factor")
+        for s in self.design.trust_region:
+            if s not in self.factors:
+                problems.append(f"design.trust_region.{s}: not a factor")
+        for name in {TARGET_RESPONSES[k] for k in self._target_names()}:
+            if name not in self.responses.signals:
+                problems.append(
+                    f"targets: needs {name!r} among responses.signals (it carries the target)"
+                )
+
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+    def _target_names(self) -> set[str]:
+        names = set(self.targets.figures())
+        for c in self.validate_.cycle_list():
+            names |= set(self.targets.for_cycle(c))
+        return names
 
     def operating_variables(self) -> tuple[str, ...]:
         """The operating variables of this campaign (speed and torque)."""

@@ -12,8 +12,9 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -196,6 +197,7 @@ def plan_from_campaign(
     cons: list = list(constraints(campaign))
     if feasibility is not None:
         cons.append(pc.FeasibilityConstraint(feasibility, name="feasibility model"))
+    local = _start_design(campaign)
     with single_threaded_blas():
         plan = make_plan(
             factors(campaign),
@@ -204,11 +206,35 @@ def plan_from_campaign(
             constraints=cons,
             seed=campaign.campaign.seed,
             global_ranges=dict(campaign.design.ranges) or None,
+            **local,
         )
     plan.meta["campaign"] = campaign.campaign.name
     if campaign.source_hash:
         plan.meta["campaign_hash"] = campaign.source_hash
     return plan
+
+
+def _start_design(campaign: cmp.Campaign) -> dict[str, Any]:
+    """``local_bounds`` / ``start_point`` of :func:`plans.generate.make_plan` (trust region)."""
+    from calibrate import startcal
+
+    d = campaign.design
+    out: dict[str, Any] = {}
+    if d.scope != "local":
+        return out
+    if d.trust_region:
+        out["local_bounds"] = lambda ctx: startcal.trust_bounds(
+            campaign, ctx["speed_rpm"], ctx["torque_nm"]
+        )
+    if d.start_point:
+
+        def start(ctx: Mapping[str, float]) -> dict[str, float]:
+            ops = pd.DataFrame([{"op_id": 0, **ctx}])
+            row = startcal.start_settings(campaign, ops).iloc[0]
+            return {f: float(row[f]) for f in campaign.factors}
+
+        out["start_point"] = start
+    return out
 
 
 def check_plan(plan: Plan, campaign: cmp.Campaign) -> None:

@@ -388,10 +388,10 @@ def validate(
     ConfigError, FormatError
         A calibration the ECU refuses (missing label, bad axes) or a malformed file.
     """
-    from plant.errors import UnknownNameError
 
-    if cycle not in CYCLES:
-        raise UnknownNameError("drive cycle", str(cycle), CYCLES)
+    from plant.cycles import check_cycle_name
+
+    check_cycle_name(cycle)
     levels = plant_limits(model) + campaign_limits(limits)
     if simulate is None:
         from plant.simulation import simulate_cycle as simulate

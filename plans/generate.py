@@ -3,8 +3,9 @@ variables and factors together (global), inside the constraints, ordered, with m
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -152,6 +153,39 @@ def _merge_notes(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _local_space(space: FactorSpace, bounds: Mapping[str, tuple[float, float]]) -> FactorSpace:
+    """``space`` with the factors named in ``bounds`` narrowed to those ranges."""
+    out = []
+    for f in space.factors:
+        if f.name not in bounds:
+            out.append(f)
+            continue
+        lo, hi = (float(v) for v in bounds[f.name])
+        lo, hi = max(lo, f.low), min(hi, f.high)
+        levels = None
+        if f.levels:
+            levels = tuple(v for v in f.levels if lo <= v <= hi)
+            if len(levels) < 2:
+                raise PlanError(f"factor {f.name!r}: fewer than two levels in {lo:g}..{hi:g}")
+        out.append(dataclasses.replace(f, low=lo, high=hi, levels=levels))
+    return FactorSpace(out)
+
+
+def _with_start(
+    phys: pd.DataFrame, start: Mapping[str, float], region: Region, space: FactorSpace
+) -> pd.DataFrame:
+    row = {n: float(start[n]) for n in space.names}
+    coded = space.to_coded(pd.DataFrame([row]))
+    if not bool(region.feasible(coded)[0]):
+        log.warning(
+            "start settings %s at %s are outside the constraints; not measured",
+            row,
+            region.context,
+        )
+        return phys
+    return pd.concat([pd.DataFrame([row]), phys], ignore_index=True)
+
+
 def make_plan(
     factors: Sequence[Factor],
     spec: DesignSpec | None = None,
@@ -160,6 +194,8 @@ def make_plan(
     constraints: Sequence[Constraint] = (),
     seed: int = 0,
     global_ranges: Mapping[str, Sequence[float]] | None = None,
+    local_bounds: Callable[[Mapping[str, float]], Mapping[str, tuple[float, float]]] | None = None,
+    start_point: Callable[[Mapping[str, float]], Mapping[str, float]] | None = None,
 ) -> Plan:
     """Generate a DoE plan.
 
@@ -177,6 +213,12 @@ def make_plan(
         Master seed; each operating point gets its own child seed.
     global_ranges : mapping, optional
         Speed / torque ranges of a global design (default: the operating points' range).
+    local_bounds : callable, optional
+        Local scope: ``local_bounds({"speed_rpm": s, "torque_nm": t}) -> {factor: (lo, hi)}``
+        narrows factors at that operating point (a trust region); others keep their range.
+    start_point : callable, optional
+        Local scope: ``start_point(context) -> {factor: value}``, a point added to every
+        operating point's design (the start calibration's settings) when it meets the constraints.
 
     Returns
     -------
@@ -212,16 +254,19 @@ def make_plan(
     if spec.scope == "local":
         for (_, op), ss in zip(ops.iterrows(), seeds, strict=True):
             ctx = {"speed_rpm": float(op["speed_rpm"]), "torque_nm": float(op["torque_nm"])}
-            region = Region(space, constraints, ctx)
+            lspace = _local_space(space, local_bounds(ctx)) if local_bounds else space
+            region = Region(lspace, constraints, ctx)
             res = make_design(region, spec.type, spec.points, seed=np.random.default_rng(ss), **kw)
-            phys = space.to_physical(res.coded)
+            phys = lspace.to_physical(res.coded)
+            if start_point is not None:
+                phys = _with_start(phys, start_point(ctx), region, lspace)
             phys.insert(0, "torque_nm", ctx["torque_nm"])
             phys.insert(0, "speed_rpm", ctx["speed_rpm"])
             phys.insert(0, "op_id", int(op["op_id"]))
             rows.append(phys)
             coded_all.append(space.to_coded(phys))
             q = quality(
-                space.to_coded(phys),
+                lspace.to_coded(phys[list(lspace.names)]),
                 order=spec.model_order,
                 max_degree=[None if n is None else n - 1 for n in space.n_levels()],
             )

@@ -8,7 +8,9 @@ their provenance). :func:`load_cycle` returns them as a :class:`pandas.DataFrame
 from __future__ import annotations
 
 import logging
+import os
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -31,48 +33,100 @@ def cycle_names() -> tuple[str, ...]:
     return tuple(CYCLES)
 
 
-def load_cycle(name: str) -> pd.DataFrame:
-    """Load a shipped drive cycle.
+def is_cycle_file(name: object) -> bool:
+    """True when ``name`` names a cycle CSV file rather than a shipped cycle."""
+    return isinstance(name, str | os.PathLike) and str(name).lower().endswith(".csv")
 
-    Parameters
-    ----------
-    name : str
-        ``"wltc3b"`` or ``"nedc"``.
 
-    Returns
-    -------
-    pandas.DataFrame
-        Columns ``time_s`` (float, s, from 0 at 1 Hz) and ``speed_kmh`` (float, km/h).
+def check_cycle_name(name: object) -> str:
+    """``name`` if it is a shipped cycle or an existing CSV file; else a clear error.
 
     Raises
     ------
     UnknownNameError
-        For an unknown cycle; the message lists the valid names.
+        Neither a shipped name nor a ``.csv`` path.
     FormatError
-        If the shipped file is damaged (wrong columns, time not increasing, negative speed).
+        A ``.csv`` path that does not exist.
     """
+    if is_cycle_file(name):
+        if not Path(str(name)).is_file():
+            raise FormatError("cycle file does not exist", path=str(name))
+        return str(name)
+    if name not in CYCLES:
+        raise UnknownNameError("cycle", str(name), [*CYCLES, "<file>.csv"])
+    return str(name)
+
+
+def load_cycle(name: str) -> pd.DataFrame:
+    """Load a drive cycle: a shipped one by name, or a user's CSV file.
+
+    Parameters
+    ----------
+    name : str
+        ``"wltc3b"``, ``"nedc"``, or the path of a CSV file (``*.csv``) with the header
+        ``time_s,speed_kmh`` (time in s, strictly increasing, from any start; speed in km/h,
+        not negative). A user's file is shifted to start at 0 s.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``time_s`` (float, s, from 0) and ``speed_kmh`` (float, km/h).
+
+    Raises
+    ------
+    UnknownNameError
+        For an unknown cycle name; the message lists the valid names.
+    FormatError
+        A damaged shipped file or a bad user file (missing file, wrong columns, non-numeric,
+        time not increasing, negative speed, fewer than two rows), naming the file and row.
+    """
+    if is_cycle_file(name):
+        return _read_cycle_file(Path(str(name)), user=True)
     try:
         fname = CYCLES[name]
     except (KeyError, TypeError):
-        raise UnknownNameError("cycle", str(name), CYCLES) from None
+        raise UnknownNameError("cycle", str(name), [*CYCLES, "<file>.csv"]) from None
     ref = resources.files("plant") / "data" / "cycles" / fname
     with resources.as_file(ref) as path:
-        df = pd.read_csv(path)
-    if list(df.columns) != ["time_s", "speed_kmh"]:
-        raise FormatError(
-            f"expected columns time_s,speed_kmh, got {list(df.columns)}", path=str(fname)
-        )
-    df = df.astype({"time_s": float, "speed_kmh": float})
-    t = df["time_s"].to_numpy()
-    v = df["speed_kmh"].to_numpy()
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(v))):
-        raise FormatError("non-finite value in the trace", path=str(fname))
-    if np.any(np.diff(t) <= 0):
-        raise FormatError("time_s is not strictly increasing", path=str(fname))
-    if np.any(v < 0):
-        raise FormatError("negative speed in the trace", path=str(fname))
+        df = _read_cycle_file(Path(path), user=False, label=fname)
     log.debug("loaded cycle %s: %d rows", name, len(df))
     return df
+
+
+def _read_cycle_file(path: Path, *, user: bool, label: str | None = None) -> pd.DataFrame:
+    where = label or str(path)
+    if not path.is_file():
+        raise FormatError("cycle file does not exist", path=where)
+    try:
+        df = pd.read_csv(path, skipinitialspace=True)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise FormatError(f"not a readable CSV file ({exc})", path=where) from None
+    if list(df.columns) != ["time_s", "speed_kmh"]:
+        raise FormatError(
+            f"expected the header time_s,speed_kmh, got {','.join(map(str, df.columns))}",
+            path=where,
+        )
+    if len(df) < 2:
+        raise FormatError(f"a cycle needs at least two rows, got {len(df)}", path=where)
+    for col in df.columns:
+        num = pd.to_numeric(df[col], errors="coerce")
+        bad = np.flatnonzero(num.isna().to_numpy() | ~np.isfinite(num.to_numpy(dtype=float)))
+        if bad.size:
+            raise FormatError(
+                f"{col}: not a finite number in row {int(bad[0]) + 2}: {df[col].iloc[bad[0]]!r}",
+                path=where,
+            )
+        df[col] = num.astype(float)
+    t = df["time_s"].to_numpy()
+    v = df["speed_kmh"].to_numpy()
+    if np.any(np.diff(t) <= 0):
+        row = int(np.argmax(np.diff(t) <= 0)) + 3
+        raise FormatError(f"time_s is not strictly increasing at row {row}", path=where)
+    if np.any(v < 0):
+        raise FormatError(f"negative speed in row {int(np.argmax(v < 0)) + 2}", path=where)
+    if user and t[0] != 0.0:
+        df["time_s"] = t - t[0]
+    return df.reset_index(drop=True)
 
 
 def cycle_speed(cycle: pd.DataFrame, time_s: np.ndarray | float) -> np.ndarray:

@@ -34,7 +34,11 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         "vehicle at 1 kHz) and report fuel, CO2, NOx, soot, exhaust temperature "
         "and speed tracking.",
     )
-    p.add_argument("--cycle", default="wltc3b", help="wltc3b (default) or nedc")
+    p.add_argument(
+        "--cycle",
+        default="wltc3b",
+        help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
+    )
     p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
     p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
@@ -127,14 +131,13 @@ def _write_trace(trace: Any, out: Path) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
-    from plant.cycles import CYCLES, load_cycle
+    from plant.cycles import check_cycle_name, load_cycle
     from plant.errors import UnknownNameError
     from plant.models.engine import PRESET_NAMES
     from plant.simulation import simulate_cycle
 
     # resolve and check everything before the (long) run
-    if args.cycle not in CYCLES:
-        raise UnknownNameError("cycle", args.cycle, CYCLES)
+    check_cycle_name(args.cycle)
     if args.model not in PRESET_NAMES:
         raise UnknownNameError("engine model preset", args.model, PRESET_NAMES)
     if args.seed < 0:

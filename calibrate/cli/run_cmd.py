@@ -161,6 +161,8 @@ def run_campaign(
         summary["complete"] = False
         summary["files"] = [str(plan), str(store)]
         return summary
+    if camp.targets:
+        return _cycle_run(camp, cpath, out, summary, times, plant=plant, progress=progress)
     fit = timed("fit", ["fit", "--store", str(store), c, "--models-dir", str(models)])
     summary["models"] = [
         {k: r.get(k) for k in ("response", "model", "scope", "n", "rmse", "r2", "loo_rmse")}
@@ -206,6 +208,72 @@ def run_campaign(
     return summary
 
 
+def _cycle_run(
+    camp: Any,
+    cpath: Path,
+    out: Path,
+    summary: dict[str, Any],
+    times: dict[str, float],
+    *,
+    plant: str | None,
+    progress: bool | None,
+) -> dict[str, Any]:
+    """Optimise for ``[targets]`` with validation rounds and the cycle acceptance gate."""
+    from calibrate.cycle_run import run_cycle_stages
+
+    t0 = time.perf_counter()
+    _progress("[cycle] optimise for the targets, validate on the bench, gate on the cycles")
+    cyc = run_cycle_stages(
+        camp,
+        cpath.read_text(encoding="utf-8"),
+        out / "store.db",
+        out,
+        address=plant,
+        progress=progress,
+        say=lambda m: _progress(f"[cycle] {m}"),
+    )
+    times["cycle"] = round(time.perf_counter() - t0, 2)
+    files = [str(out / "plan.csv"), str(out / "store.db"), *cyc.pop("files")]
+    summary["cycle"] = cyc
+    summary["accepted"] = bool(cyc["accepted"])
+    summary["validate"] = {
+        f"{name} {which}": {k: v[which] for k, v in figs.items()}
+        for name, figs in cyc["cycles"].items()
+        for which in ("start", "new")
+    }
+    if summary["accepted"]:
+        main = Path(next(iter(cyc["cycles"]))).stem
+        rep = timed_stage(
+            times,
+            "report",
+            [
+                "report",
+                "--store",
+                str(out / "store.db"),
+                "--result",
+                str(out / "result"),
+                "--validation",
+                str(out / "validation" / main),
+                "-o",
+                str(out / "report"),
+            ],
+        )
+        files.append(rep.get("path", str(out / "report" / "report.html")))
+    summary["files"] = files
+    summary["complete"] = True
+    summary["wall_s"] = round(sum(times.values()), 2)
+    return summary
+
+
+def timed_stage(times: dict[str, float], name: str, argv: list[str]) -> dict[str, Any]:
+    """:func:`_stage` with its wall time recorded under ``name``."""
+    t0 = time.perf_counter()
+    _progress(f"[{name}] calibrate {' '.join(argv)}")
+    res = _stage(argv)
+    times[name] = round(time.perf_counter() - t0, 2)
+    return res
+
+
 def _validation_summary(val: dict[str, Any]) -> dict[str, Any]:
     runs = val.get("runs", [])
     keys = ("fuel_l_100km", "co2_g_km", "nox_mg_km", "soot_mg_km", "t_exh_max_c")
@@ -232,9 +300,12 @@ def _text(s: dict[str, Any]) -> str:
     if not s.get("complete"):
         lines.append("not complete: re-run the same command to measure the remaining points")
         return "\n".join(lines)
-    lines.append("models:")
-    lines.append(f"  {'response':<12} {'model':<6} {'n':>4} {'R2':>8} {'LOO RMSE':>10}")
-    for m in s["models"]:
+    if "cycle" in s:
+        lines += _cycle_text(s["cycle"])
+    lines.append("models:" if s.get("models") else "")
+    if s.get("models"):
+        lines.append(f"  {'response':<12} {'model':<6} {'n':>4} {'R2':>8} {'LOO RMSE':>10}")
+    for m in s.get("models", []):
         r2 = "-" if m["r2"] is None else f"{m['r2']:.4f}"
         loo = "-" if m["loo_rmse"] is None else f"{m['loo_rmse']:.4g}"
         lines.append(f"  {m['response']:<12} {m['model']:<6} {m['n']:>4} {r2:>8} {loo:>10}")
@@ -252,6 +323,26 @@ def _text(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _cycle_text(c: dict[str, Any]) -> list[str]:
+    verdict = "ACCEPTED" if c["accepted"] else "REJECTED (exit 3): no calibration exported"
+    lines = [f"cycle calibration {verdict} after {c['gate_rounds']} gate round(s)"]
+    lines.append(f"  {'cycle':<10} {'figure':<14} {'start':>10} {'new':>10} {'ratio':>7} target")
+    for ch in c["checks"]:
+        lim = ch["max"] if ch["max"] is not None else ch["min"]
+        op = "<=" if ch["max"] is not None else ">="
+        ratio = ch["vs_start"]
+        lines.append(
+            f"  {Path(ch['cycle']).stem:<10} {ch['figure']:<14} {ch['start']:>10.4g} "
+            f"{ch['measured']:>10.4g} {ratio:>7.3f} {op} {lim:.4g} "
+            f"{'ok' if ch['met'] else 'MISSED'}"
+        )
+    return lines
+
+
+def _exit(summary: dict[str, Any]) -> int:
+    return 3 if summary.get("accepted") is False else 0
+
+
 def _run(args: argparse.Namespace) -> int:
     from calibrate.campaign import load_file
 
@@ -262,7 +353,7 @@ def _run(args: argparse.Namespace) -> int:
         args.campaign, out, plant=args.plant, limit_points=args.limit_points, progress=args.progress
     )
     emit(args, summary, _text(summary))
-    return 0
+    return _exit(summary)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -286,4 +377,4 @@ def _demo(args: argparse.Namespace) -> int:
     )
     summary["campaign_file"] = str(target)
     emit(args, summary, _text(summary))
-    return 0
+    return _exit(summary)

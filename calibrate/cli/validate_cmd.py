@@ -46,9 +46,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument(
         "--cycle",
-        choices=CYCLES,
         default=None,
-        help="drive cycle (default: the campaign's [validate] cycle, else wltc3b)",
+        help=f"drive cycle: {', '.join(CYCLES)} or a CSV file (time_s,speed_kmh) "
+        "(default: the campaign's [validate] cycle, else wltc3b)",
     )
     p.add_argument(
         "--model",
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
 
         camp = load_campaign(args.campaign)
         limits = list(camp.limits)
-        cycle = cycle or camp.validate_.cycle
+        cycle = cycle or camp.validate_.cycle_list()[0]
         model = model or camp.plant.model
         if baseline is None and camp.validate_.baseline:
             # relative to the campaign file, like every path in it

@@ -108,6 +108,13 @@ def build_problems(
                     return g
 
                 boundaries[cname] = table
+        if getattr(campaign.design, "trust_region", None):
+            from calibrate.startcal import trust_bounds
+
+            for f, (tlo, thi) in trust_bounds(campaign, speed, torque).items():
+                if f in factors:
+                    k = factors.index(f)
+                    lo[k], hi[k] = max(lo[k], tlo), min(hi[k], thi)
         if np.any(lo >= hi):
             bad = [f for f, a, b in zip(factors, lo, hi, strict=True) if a >= b]
             raise OptimisationError(
@@ -169,6 +176,8 @@ class CampaignOptimum:
     settings: pd.DataFrame
     pareto: pd.DataFrame
     maps: list[MapFill] = field(default_factory=list)
+    #: the FittedSet the optimum was found on (set by :func:`optimise_with_validation`)
+    fitted: Any = None
 
     @property
     def clamped(self) -> list[dict[str, Any]]:
@@ -368,6 +377,28 @@ def _violations(
     return totals, bad
 
 
+def default_fit(campaign: Any, ops: pd.DataFrame | None) -> Any:
+    """``fit(frame) -> FittedSet`` with the campaign's responses, models and factor bounds."""
+    from calibrate.fitting import fit_responses
+
+    factors = list(campaign.factors)
+
+    def fit(fr: pd.DataFrame) -> Any:
+        return fit_responses(
+            fr,
+            factors,
+            campaign.responses.signals,
+            campaign.model,
+            transforms=campaign.responses.transform,
+            operating_points=ops,
+            factor_bounds={f: (campaign.factors[f].low, campaign.factors[f].high) for f in factors},
+            seed=campaign.campaign.seed,
+            kfold=False,
+        )
+
+    return fit
+
+
 def optimise_with_validation(
     frame: pd.DataFrame,
     campaign: Any,
@@ -378,6 +409,7 @@ def optimise_with_validation(
     pareto: bool = False,
     maps: bool = True,
     operating_points: pd.DataFrame | None = None,
+    fitted: Any = None,
 ) -> tuple[CampaignOptimum, pd.DataFrame, list[ValidationRound]]:
     """Optimise, measure the optimum, add it to the data, refit and optimise again.
 
@@ -407,6 +439,8 @@ def optimise_with_validation(
     operating_points : DataFrame, optional
         ``op_id, speed_rpm, torque_nm, weight`` (the store's); default: the campaign's
         explicit ``[[operating_points]]`` in order (op_id 0, 1, ...).
+    fitted : FittedSet, optional
+        Models already fitted on ``frame`` (round 0 then does not refit).
 
     Returns
     -------
@@ -416,8 +450,6 @@ def optimise_with_validation(
         The measurements the last round's models were fitted on.
     history : list of ValidationRound
     """
-    from calibrate.fitting import fit_responses
-
     if rounds < 0:
         raise ConfigError(f"rounds must be >= 0, got {rounds}")
     factors = list(campaign.factors)
@@ -430,21 +462,7 @@ def optimise_with_validation(
             ]
         )
     if fit is None:
-
-        def fit(fr: pd.DataFrame) -> Any:
-            return fit_responses(
-                fr,
-                factors,
-                campaign.responses.signals,
-                campaign.model,
-                transforms=campaign.responses.transform,
-                operating_points=ops,
-                factor_bounds={
-                    f: (campaign.factors[f].low, campaign.factors[f].high) for f in factors
-                },
-                seed=campaign.campaign.seed,
-                kfold=False,
-            )
+        fit = default_fit(campaign, ops)
 
     data = frame.copy()
     history: list[ValidationRound] = []
@@ -452,7 +470,7 @@ def optimise_with_validation(
     budget_backoff: dict[str, float] = {}
     k = 0
     while True:
-        fitted = fit(data)
+        fitted = fit(data) if (fitted is None or k > 0) else fitted
         opt = optimise_campaign(
             fitted,
             campaign,
@@ -500,4 +518,5 @@ def optimise_with_validation(
             backoff=backoff,
             budget_backoff=budget_backoff,
         )
+    opt.fitted = fitted
     return opt, data, history

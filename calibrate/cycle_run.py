@@ -1,0 +1,170 @@
+"""The cycle-calibration stages of ``calibrate run`` for a campaign with ``[targets]``.
+
+After the bench has measured the plan, :func:`run_cycle_stages` runs
+:func:`calibrate.cyclecal.calibrate_cycle` (validation rounds measured on the same plant,
+acceptance gate on every validate cycle) and writes the run directory:
+
+- accepted: ``result/`` (as ``calibrate optimise`` writes it), ``calibration.<fmt>`` for every
+  ``[export]`` format, ``validation/<cycle>/`` reports, ``cycle.json``;
+- rejected: nothing under those names; the best candidate goes to ``rejected/`` (its maps as
+  ``calibration.rejected.dcm`` and its figures) and ``cycle.json`` says why.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from calibrate import cyclecal
+
+log = logging.getLogger(__name__)
+
+_EXT = {"dcm": "dcm", "cdfx": "cdfx", "csv": "csv", "json": "json"}
+
+
+def bench_measure(
+    campaign: Any,
+    campaign_text: str,
+    ops: pd.DataFrame,
+    out_dir: Path,
+    *,
+    address: str | None = None,
+    progress: bool | None = None,
+) -> Callable[[pd.DataFrame], pd.DataFrame]:
+    """``measure(settings) -> measurements``: run the settings on the bench as a small plan.
+
+    Each call is its own store ``validation-<n>-<hash>.db`` in ``out_dir`` (named by the
+    settings, so a resumed run reuses a finished measurement instead of repeating it).
+    """
+    from bench.runner import run_campaign
+    from calibrate import planning
+    from calibrate.fitting import load_store
+    from plans.plan import Plan
+
+    counter = itertools.count()
+    factors = planning.factors(campaign)
+    names = [f.name for f in factors]
+
+    def measure(settings: pd.DataFrame) -> pd.DataFrame:
+        n = next(counter)
+        pts = settings[["op_id", "speed_rpm", "torque_nm", *names]].copy().reset_index(drop=True)
+        for f in factors:  # the bench sets what a plan may hold: inside the range, on the step
+            v = pts[f.name].clip(f.low, f.high)
+            if f.step:
+                v = f.low + ((v - f.low) / f.step).round() * f.step
+            pts[f.name] = v.clip(f.low, f.high)
+        pts.insert(0, "point_id", range(len(pts)))
+        pts["stage"] = 1
+        pts["order"] = range(len(pts))
+        plan = Plan(
+            points=pts,
+            factors=factors,
+            meta={"campaign": campaign.campaign.name, "scope": "local", "purpose": "validation"},
+            operating_points=ops,
+        )
+        store = out_dir / f"validation-{n}-{cyclecal.plan_hash(pts)}.db"
+        run_campaign(
+            campaign, plan, store, campaign_text=campaign_text, address=address, progress=progress
+        )
+        return load_store(store).measurements
+
+    return measure
+
+
+def _save_json(path: Path, doc: Any) -> None:
+    from plant.fileio import atomic_write_text
+
+    atomic_write_text(path, json.dumps(doc, indent=1, allow_nan=False, default=_plain))
+
+
+def _plain(v: Any) -> Any:
+    if hasattr(v, "item"):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
+
+
+def _finite(obj: Any) -> Any:
+    import math
+
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if hasattr(obj, "item"):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def run_cycle_stages(
+    campaign: Any,
+    campaign_text: str,
+    store: Path,
+    out: Path,
+    *,
+    address: str | None = None,
+    progress: bool | None = None,
+    say: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Optimise for ``[targets]``, gate on the cycles, write the run directory (see module)."""
+    from calibrate.cli.optimise_cmd import write_result
+    from calibrate.fitting import load_store
+    from calibrate.validation import validate
+    from plant.ecu.formats import dump_file
+
+    say = say or (lambda m: log.info("%s", m))
+    sd = load_store(store)
+    ops = sd.operating_points
+    measure = None
+    if campaign.optimisation.validate_rounds:
+        measure = bench_measure(
+            campaign, campaign_text, ops, out, address=address, progress=progress
+        )
+    res = cyclecal.calibrate_cycle(
+        campaign, sd.measurements, ops, measure=measure, cache_dir=out, progress=say
+    )
+    summary = _finite(res.summary())
+    files: list[str] = []
+    if not res.accepted:
+        rej = out / "rejected"
+        rej.mkdir(exist_ok=True)
+        dump_file(res.calibration, rej / "calibration.rejected.dcm", "dcm")
+        _save_json(rej / "figures.json", summary)
+        files.append(str(rej))
+    else:
+        budgets = res.best.budgets
+        opt_s = campaign.optimisation.model_copy(update={"budget": budgets})
+        camp_final = campaign.model_copy(update={"optimisation": opt_s})
+        res.optimum.maps = res.maps
+        write_result(out / "result", camp_final, res.optimum.fitted, res.optimum)
+        files.append(str(out / "result"))
+        for fmt in campaign.export.formats:
+            target = out / f"calibration.{_EXT[fmt]}"
+            dump_file(res.calibration, target, fmt)
+            files.append(str(target))
+        start_cal = cyclecal.startcal.start_calibration(campaign)
+        for cyc in cyclecal.cycles_of(campaign):
+            rep = validate(
+                res.calibration,
+                baseline=start_cal,
+                cycle=cyc,
+                model=campaign.plant.model,
+                limits=list(campaign.limits),
+                simulate=cyclecal.driven_or_drive,
+            )
+            rep.runs[0].source = str(out / "calibration.dcm")
+            rep.runs[1].source = "start calibration"
+            d = out / "validation" / Path(cyc).stem
+            rep.save(d)
+            files.append(str(d))
+    _save_json(out / "cycle.json", summary)
+    files.append(str(out / "cycle.json"))
+    summary["files"] = files
+    return summary

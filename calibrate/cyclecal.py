@@ -1,0 +1,602 @@
+"""Cycle calibration: targets in the cycle's units, proved on the plant's drive cycles.
+
+The loop a calibration engineer runs, from measured DoE data to an accepted calibration:
+
+1. **Start figures.** Every ``[validate]`` cycle is driven with the start calibration (the ECU
+   baseline or ``[plant] cal``); this gives the reference of relative targets
+   (``"0.75 * start"``) and the cycle the operating points stand for.
+2. **Targets -> budgets.** A cycle figure (NOx mg/km) is, to first order, proportional to the
+   time-weighted sum of its steady-state rate over the operating points,
+   ``F ~= c * sum_i w_i r_i * T_fired / D`` (``w_i`` the share of the fired cycle time, ``T`` the
+   fired time, ``D`` the distance, ``c`` the ratio of the driven cycle to its quasi-static
+   estimate, measured with the start calibration). So a target ``F <= F_max`` becomes the
+   weighted budget ``sum_i w_i r_i <= (F_max / F_start) * sum_i w_i r_i(start)``, with the
+   start's rates measured at the centre points. :func:`budget_from_target` and
+   :func:`figure_from_weighted` are that conversion both ways.
+3. **Optimise with validation rounds** (:func:`~calibrate.optimise.campaign.
+   optimise_with_validation`): the optimum is measured on the bench, added to the data, the
+   models refitted and the misses backed off.
+4. **Maps** (:func:`fill_cycle_maps`): the start calibration's maps plus a smooth correction
+   fitted to the optimum at the operating points (weighted by their cycle share), kept inside
+   the trust region; cells the cycle does not visit keep the start calibration exactly.
+5. **Acceptance gate** (:func:`calibrate_cycle`): the maps are driven on every validate cycle;
+   if a target is missed every budget is re-scaled by its measured ratio (target / measured)
+   and the optimisation repeated, at most ``gate_rounds`` times. Only a calibration that meets
+   every target on every cycle is accepted; otherwise the best candidate is returned marked
+   rejected.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from calibrate import startcal
+from calibrate.campaign import TARGET_RESPONSES
+from plant.errors import ConfigError, OptimisationError
+
+log = logging.getLogger(__name__)
+
+#: cycle figures reported per cycle
+FIGURES = ("fuel_l_100km", "co2_g_km", "nox_mg_km", "soot_mg_km", "t_exh_max_c")
+
+
+# ------------------------------------------------------------------------- cycle figures
+#: results of :func:`drive` in this process: ``(cycle, id(calibration)) -> CycleResult``
+DRIVEN: dict[tuple[str, int], Any] = {}
+
+
+def drive(cycle: str, campaign: Any, calibration: Any = None) -> Any:
+    """Drive ``cycle`` (name or CSV) on the campaign's plant; ``None`` = start calibration."""
+    from plant.simulation import simulate_cycle
+
+    cal = calibration if calibration is not None else startcal.start_calibration(campaign)
+    res = simulate_cycle(cycle, campaign.plant.model, calibration=cal, seed=0)
+    DRIVEN[(cycle, id(cal))] = res
+    return res
+
+
+def driven_or_drive(cycle: str, model: str, *, calibration: Any = None, seed: int = 0) -> Any:
+    """A ``simulate`` for :func:`calibrate.validation.validate` reusing :data:`DRIVEN`."""
+    from plant.simulation import simulate_cycle
+
+    hit = DRIVEN.get((cycle, id(calibration)))
+    if hit is not None and seed == 0:
+        return hit
+    return simulate_cycle(cycle, model, calibration=calibration, seed=seed)
+
+
+def _summary(res: Any) -> dict[str, float]:
+    return {k: float(v) for k, v in res.summary.items() if isinstance(v, int | float)}
+
+
+def fired_share(
+    trace: pd.DataFrame, *, min_torque_nm: float = 0.0, min_speed_rpm: float = 0.0
+) -> dict[str, float]:
+    """``fired_s`` (time at or above the thresholds) and ``duration_s`` of a cycle trace."""
+    t = trace["time_s"].to_numpy(float)
+    dt = np.append(np.diff(t), np.diff(t)[-1] if t.size > 1 else 0.0)
+    keep = (trace["torque_nm"].to_numpy(float) >= min_torque_nm) & (
+        trace["speed_rpm"].to_numpy(float) >= min_speed_rpm
+    )
+    return {"fired_s": float(dt[keep].sum()), "duration_s": float(dt.sum())}
+
+
+def start_figures(campaign: Any, cache: Path | None = None) -> dict[str, dict[str, Any]]:
+    """Per validate cycle: the start calibration's figures and its fired time.
+
+    Cached in ``cache`` (JSON, keyed by plant model and start calibration) because driving a
+    cycle takes seconds and a resumed run needs the same reference.
+    """
+    key = f"{campaign.plant.model}|{campaign.plant.cal}"
+    cached: dict[str, Any] = {}
+    if cache is not None and cache.is_file():
+        try:
+            doc = json.loads(cache.read_text(encoding="utf-8"))
+            cached = doc.get("cycles", {}) if doc.get("key") == key else {}
+        except (OSError, ValueError):
+            cached = {}
+    oc = campaign.operating_cycle
+    thresholds = {
+        "min_torque_nm": oc.min_torque_nm if oc else 0.0,
+        "min_speed_rpm": oc.min_speed_rpm if oc else 0.0,
+    }
+    out: dict[str, dict[str, Any]] = {}
+    for cyc in cycles_of(campaign):
+        if cyc in cached:
+            out[cyc] = cached[cyc]
+            continue
+        log.info("driving %s with the start calibration", cyc)
+        res = drive(cyc, campaign)
+        out[cyc] = {**_summary(res), **fired_share(res.trace, **thresholds)}
+        out[cyc]["_occupancy"] = occupancy_source(res.trace, **thresholds)
+    if cache is not None:
+        from plant.fileio import atomic_write_text
+
+        atomic_write_text(cache, json.dumps({"key": key, "cycles": out}, indent=1))
+    return out
+
+
+def occupancy_source(
+    trace: pd.DataFrame, *, min_torque_nm: float = 0.0, min_speed_rpm: float = 0.0
+) -> list[list[float]]:
+    """Fired ``[speed, torque, dt]`` samples of a trace, rounded (for the map visit mask)."""
+    t = trace["time_s"].to_numpy(float)
+    dt = np.append(np.diff(t), np.diff(t)[-1])
+    s = trace["speed_rpm"].to_numpy(float)
+    q = trace["torque_nm"].to_numpy(float)
+    keep = (q >= min_torque_nm) & (s >= min_speed_rpm)
+    return [
+        [round(a, 1), round(b, 2), round(c, 3)]
+        for a, b, c in zip(s[keep], q[keep], dt[keep], strict=True)
+    ]
+
+
+def cycles_of(campaign: Any) -> list[str]:
+    """The validate cycles, the tuning cycle (``[operating_cycle]``) first."""
+    cyc = campaign.validate_.cycle_list()
+    main = campaign.operating_cycle.cycle if campaign.operating_cycle else cyc[0]
+    return [main, *[c for c in cyc if c != main]]
+
+
+# ------------------------------------------------------------------------ targets, budgets
+def budget_from_target(target: float, start_figure: float, start_weighted: float) -> float:
+    """The weighted steady-state budget for a cycle figure target (see the module notes).
+
+    ``target`` and ``start_figure`` in the figure's unit (mg/km ...), ``start_weighted`` the
+    start calibration's weighted rate (g/h ...); returns the budget in the rate's unit.
+    """
+    if not (start_figure > 0 and math.isfinite(start_figure)):
+        raise ConfigError(f"cannot scale a target against a start figure of {start_figure!r}")
+    return float(target) / float(start_figure) * float(start_weighted)
+
+
+def figure_from_weighted(
+    weighted: float, *, fired_s: float, distance_km: float, ratio: float = 1.0, scale: float = 1e3
+) -> float:
+    """Cycle figure from a weighted rate: ``ratio * weighted * fired_h / distance * scale``.
+
+    For NOx: ``weighted`` g/h, ``scale`` 1000 mg/g gives mg/km.
+    """
+    if not distance_km > 0:
+        raise ConfigError(f"cycle distance must be positive, got {distance_km!r}")
+    return float(ratio * weighted * fired_s / 3600.0 / distance_km * scale)
+
+
+@dataclass
+class TargetCheck:
+    """One target on one cycle, measured."""
+
+    cycle: str
+    figure: str
+    start: float
+    measured: float
+    low: float | None
+    high: float | None
+
+    @property
+    def met(self) -> bool:
+        """The measured figure meets the target."""
+        ok = math.isfinite(self.measured)
+        if self.high is not None:
+            ok = ok and self.measured <= self.high
+        if self.low is not None:
+            ok = ok and self.measured >= self.low
+        return ok
+
+    @property
+    def ratio(self) -> float:
+        """limit / measured (> 1: slack, < 1: missed) for a ``max`` target."""
+        lim = self.high if self.high is not None else self.low
+        if lim is None or not self.measured > 0:
+            return 1.0
+        r = lim / self.measured
+        return r if self.high is not None else 1.0 / r
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "cycle": self.cycle,
+            "figure": self.figure,
+            "start": self.start,
+            "measured": self.measured,
+            "min": self.low,
+            "max": self.high,
+            "met": self.met,
+            "vs_start": self.measured / self.start if self.start else None,
+        }
+
+
+def check_targets(
+    campaign: Any, measured: Mapping[str, Mapping[str, float]], start: Mapping[str, Any]
+) -> list[TargetCheck]:
+    """Every target of every validate cycle against the measured cycle figures."""
+    out = []
+    for cyc in cycles_of(campaign):
+        for fig, bound in campaign.targets.for_cycle(cyc).items():
+            lo, hi = bound.resolve(float(start[cyc][fig]))
+            out.append(
+                TargetCheck(cyc, fig, float(start[cyc][fig]), float(measured[cyc][fig]), lo, hi)
+            )
+    return out
+
+
+def initial_budgets(
+    campaign: Any, start: Mapping[str, Any], start_weighted: Mapping[str, float]
+) -> dict[str, float]:
+    """Weighted budgets for the tuning cycle's ``max`` targets (objective's left to the gate)."""
+    main = cycles_of(campaign)[0]
+    budgets: dict[str, float] = {}
+    for fig, bound in campaign.targets.for_cycle(main).items():
+        resp = TARGET_RESPONSES[fig]
+        if resp == campaign.optimisation.objective or bound.max is None:
+            continue
+        _, hi = bound.resolve(float(start[main][fig]))
+        b = budget_from_target(hi, float(start[main][fig]), start_weighted[resp])
+        budgets[resp] = min(b, budgets.get(resp, math.inf))
+    return budgets
+
+
+# ---------------------------------------------------------------------- start centre points
+def start_rates(
+    data: pd.DataFrame, campaign: Any, ops: pd.DataFrame, responses: Sequence[str], fitted: Any
+) -> pd.DataFrame:
+    """Per operating point: the start calibration's responses (measured centre, else model)."""
+    start = startcal.start_settings(campaign, ops).set_index("op_id")
+    factors = list(campaign.factors)
+    rows = []
+    done = data[data["status"] == "done"] if "status" in data.columns else data
+    for op in ops.itertuples(index=False):
+        x = start.loc[op.op_id, factors].to_numpy(float)
+        mine = done[done["op_id"] == op.op_id]
+        span = np.array([campaign.factors[f].high - campaign.factors[f].low for f in factors])
+        near = np.all(np.abs(mine[factors].to_numpy(float) - x) <= 1e-6 * span, axis=1)
+        row: dict[str, Any] = {"op_id": op.op_id, "source": "measured"}
+        if near.any():
+            for r in responses:
+                row[r] = float(mine.loc[near, r].mean())
+        else:
+            row["source"] = "model"
+            frame = pd.DataFrame(
+                [
+                    {
+                        "op_id": op.op_id,
+                        "speed_rpm": op.speed_rpm,
+                        "torque_nm": op.torque_nm,
+                        **dict(zip(factors, x, strict=True)),
+                    }
+                ]
+            )
+            pred = fitted.predict(frame, list(responses))
+            for r in responses:
+                row[r] = float(pred[r].iloc[0])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------------- the maps
+def _occupancy(samples: Sequence[Sequence[float]], x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Dwell seconds on each map node (bilinear share of every fired sample)."""
+    from calibrate.maps import interpolation_matrix
+
+    if not samples:
+        return np.zeros((y.size, x.size))
+    a = np.asarray(samples, dtype=float)
+    s = np.clip(a[:, 0], x[0], x[-1])
+    q = np.clip(a[:, 1], y[0], y[-1])
+    B = interpolation_matrix(x, y, s, q)
+    return (B.T @ a[:, 2]).reshape(y.size, x.size)
+
+
+def fill_cycle_maps(
+    campaign: Any,
+    settings: pd.DataFrame,
+    occupancy: Sequence[Sequence[float]] = (),
+    *,
+    min_dwell_s: float = 1.0,
+) -> list[Any]:
+    """The start maps plus a smooth correction towards ``settings`` (see the module notes).
+
+    ``settings``: one row per operating point (``speed_rpm, torque_nm, weight`` and the
+    factors). Breakpoints: ``[maps]`` ones when given, else the start map's own.
+    """
+    from calibrate.maps import MapFill, fill_map
+
+    m = campaign.maps
+    labels = {**startcal.FACTOR_LABELS, **m.labels}
+    smaps = startcal.start_maps(campaign, [f for f in campaign.factors if f in labels])
+    w = settings["weight"].to_numpy(float)
+    w = w / w.mean() if w.sum() > 0 else np.ones(len(settings))
+    fills = []
+    for f, sm in smaps.items():
+        x0, y0, _ = startcal.map_grid(sm)
+        x = np.asarray(m.speed_rpm, float) if m.speed_rpm else x0
+        y = np.asarray(m.torque_nm, float) if m.torque_nm else y0
+        prior = np.array([[sm(xv, yv) for xv in x] for yv in y], dtype=float)
+        spec = campaign.factors[f]
+        fm = fill_map(
+            settings["speed_rpm"],
+            settings["torque_nm"],
+            settings[f],
+            x,
+            y,
+            bounds=(spec.low, spec.high),
+            smoothing=m.smoothing,
+            weights=w,
+            factor=f,
+            label=labels[f],
+            prior=prior,
+            prior_weight=m.prior_weight,
+        )
+        values = fm.values.copy()
+        half = campaign.design.trust_region.get(f)
+        if half is not None:
+            values = np.clip(values, prior - half, prior + half)
+        if occupancy:
+            unvisited = _occupancy(occupancy, x, y) < min_dwell_s
+            values[unvisited] = prior[unvisited]
+        fills.append(MapFill(f, labels[f], x, y, values, fm.unclamped, fm.clamped, fm.residuals))
+    return fills
+
+
+# ---------------------------------------------------------------------------- the loop
+@dataclass
+class GateRound:
+    """One acceptance round: budgets used, model prediction, cycle figures, verdict."""
+
+    round: int
+    budgets: dict[str, float]
+    predicted: dict[str, float]
+    figures: dict[str, dict[str, float]]
+    checks: list[TargetCheck]
+    validation: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def accepted(self) -> bool:
+        """Every target met."""
+        return all(c.met for c in self.checks)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "round": self.round,
+            "budgets": self.budgets,
+            "predicted": self.predicted,
+            "figures": self.figures,
+            "checks": [c.as_dict() for c in self.checks],
+            "accepted": self.accepted,
+            "validation": self.validation,
+        }
+
+
+@dataclass
+class CycleCalibration:
+    """Result of :func:`calibrate_cycle`."""
+
+    accepted: bool
+    optimum: Any
+    maps: list[Any]
+    calibration: Any
+    data: pd.DataFrame
+    start: dict[str, dict[str, Any]]
+    start_rates: pd.DataFrame
+    rounds: list[GateRound]
+
+    @property
+    def best(self) -> GateRound:
+        """The round whose maps were kept."""
+        return self.rounds[self._best]
+
+    _best: int = -1
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (per cycle: start and new figures)."""
+        best = self.best
+        per_cycle = {}
+        for cyc, figs in best.figures.items():
+            per_cycle[cyc] = {
+                k: {"start": self.start[cyc].get(k), "new": figs.get(k)} for k in FIGURES
+            }
+        return {
+            "accepted": self.accepted,
+            "gate_rounds": len(self.rounds),
+            "kept_round": best.round,
+            "cycles": per_cycle,
+            "checks": [c.as_dict() for c in best.checks],
+            "rounds": [r.as_dict() for r in self.rounds],
+            "start_rates": self.start_rates.to_dict("records"),
+        }
+
+
+def _with_budgets(campaign: Any, budgets: Mapping[str, float]) -> Any:
+    opt = campaign.optimisation.model_copy(update={"budget": dict(budgets)})
+    return campaign.model_copy(update={"optimisation": opt})
+
+
+def _rescale(budgets: Mapping[str, float], checks: Sequence[TargetCheck]) -> dict[str, float]:
+    """Every budget times the worst ``limit / measured`` of its figure (with 0.5 % margin)."""
+    out = dict(budgets)
+    for resp in budgets:
+        figs = [c for c in checks if TARGET_RESPONSES[c.figure] == resp and c.high is not None]
+        if not figs:
+            continue
+        q = min(c.ratio for c in figs)
+        q = q * 0.995 if q < 1 else min(q, 1.25) * 0.995
+        out[resp] = budgets[resp] * q
+    return out
+
+
+def _calibration(fills: Sequence[Any], campaign: Any) -> Any:
+    from calibrate.maps import to_calibration
+
+    return to_calibration(
+        fills,
+        provenance={
+            "tool": "hil-calibrate run (cycle calibration)",
+            "campaign": campaign.campaign.name,
+            "campaign_hash": campaign.source_hash,
+        },
+    )
+
+
+def calibrate_cycle(
+    campaign: Any,
+    data: pd.DataFrame,
+    ops: pd.DataFrame,
+    *,
+    measure: Callable[[pd.DataFrame], pd.DataFrame] | None,
+    cache_dir: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+    fit: Callable[[pd.DataFrame], Any] | None = None,
+) -> CycleCalibration:
+    """Optimise for the campaign's ``[targets]`` and prove it on the validate cycles.
+
+    Parameters
+    ----------
+    campaign : Campaign
+        With ``[targets]``.
+    data : DataFrame
+        Bench measurements (the store's).
+    ops : DataFrame
+        The store's operating points (``op_id, speed_rpm, torque_nm, weight``).
+    measure : callable or None
+        Bench measurement of settings for the validation rounds (None: no rounds).
+    cache_dir : Path, optional
+        Where the start figures are cached.
+    progress : callable, optional
+        Called with one line per step.
+    fit : callable, optional
+        ``fit(frame) -> FittedSet`` (default: the campaign's model settings).
+    """
+    from calibrate.optimise.campaign import (
+        default_fit,
+        optimise_campaign,
+        optimise_with_validation,
+    )
+
+    say = progress or (lambda _m: None)
+    if not campaign.targets:
+        raise ConfigError("calibrate_cycle needs [targets] in the campaign", key="targets")
+    opt_s = campaign.optimisation
+    cache = cache_dir / "start_cycles.json" if cache_dir is not None else None
+    say("driving the validate cycles with the start calibration")
+    start = start_figures(campaign, cache)
+    for cyc in start:
+        say(
+            f"  start {cyc}: "
+            + ", ".join(f"{k} {start[cyc][k]:.4g}" for k in FIGURES if k in start[cyc])
+        )
+    rounds_v = opt_s.validate_rounds if measure is not None else 0
+    fit_fn = fit or default_fit(campaign, ops)
+    say(f"fitting, optimising and validating on the bench ({rounds_v} round(s))")
+    resp = sorted(
+        {TARGET_RESPONSES[k] for c in cycles_of(campaign) for k in campaign.targets.for_cycle(c)}
+        | {opt_s.objective}
+    )
+    budgets: dict[str, float] = {}
+    rates: pd.DataFrame | None = None
+    main = cycles_of(campaign)[0]
+    occupancy = start[main].get("_occupancy", [])
+    w = ops.set_index("op_id")["weight"]
+    rounds: list[GateRound] = []
+    best_i, best_score = -1, -math.inf
+    best: tuple[Any, list[Any], Any] | None = None
+    fitted = None
+    for g in range(opt_s.gate_rounds):
+        if g == 0:
+            fitted = fit_fn(data)
+            rates = start_rates(data, campaign, ops, resp, fitted)
+            sw = {r: float((rates.set_index("op_id")[r] * w).sum() / w.sum()) for r in resp}
+            budgets = initial_budgets(campaign, start, sw)
+            say("  budgets: " + ", ".join(f"{k} <= {v:.4g}" for k, v in budgets.items()))
+            camp_g = _with_budgets(campaign, budgets)
+            opt, data, history = optimise_with_validation(
+                data,
+                camp_g,
+                measure,
+                rounds=rounds_v,
+                maps=False,
+                operating_points=ops,
+                fit=fit_fn,
+                fitted=fitted,
+            )
+            fitted = opt.fitted
+            val = [
+                {
+                    "round": h.round,
+                    "points_used": h.points_used,
+                    "predicted": h.predicted,
+                    "measured": h.measured,
+                    "violations": h.violations,
+                }
+                for h in history
+            ]
+            for h in val:
+                say(
+                    f"  validation round {h['round']}: predicted "
+                    + ", ".join(f"{k} {v:.4g}" for k, v in h["predicted"].items())
+                    + (
+                        "; measured " + ", ".join(f"{k} {v:.4g}" for k, v in h["measured"].items())
+                        if h["measured"]
+                        else ""
+                    )
+                )
+        else:
+            val = []
+            camp_g = _with_budgets(campaign, budgets)
+            try:
+                opt = optimise_campaign(fitted, camp_g, pareto=False, maps=False)
+            except OptimisationError as exc:
+                say(f"  gate round {g}: no optimum for the re-scaled budgets ({exc})")
+                break
+        fills = fill_cycle_maps(campaign, opt.settings, occupancy)
+        cal = _calibration(fills, campaign)
+        figures: dict[str, dict[str, float]] = {}
+        for cyc in cycles_of(campaign):
+            figures[cyc] = _summary(drive(cyc, campaign, cal))
+        checks = check_targets(campaign, figures, start)
+        rec = GateRound(g, dict(budgets), dict(opt.cycle.totals), figures, checks, val)
+        rounds.append(rec)
+        say(
+            f"gate round {g}: "
+            + "; ".join(
+                f"{c.cycle} {c.figure} {c.measured:.4g} ({c.measured / c.start:.3f} x start, "
+                f"{'ok' if c.met else 'MISSED'})"
+                for c in checks
+            )
+        )
+        score = -sum(max(0.0, 1.0 - c.ratio) for c in checks)
+        if rec.accepted or score > best_score:
+            best_i, best_score, best = g, score, (opt, fills, cal)
+        if rec.accepted:
+            break
+        budgets = _rescale(budgets, checks)
+    if best is None:
+        raise OptimisationError("no candidate calibration: the optimisation failed", binding=[])
+    opt, fills, cal = best
+    res = CycleCalibration(
+        accepted=rounds[best_i].accepted,
+        optimum=opt,
+        maps=fills,
+        calibration=cal,
+        data=data,
+        start={k: {kk: vv for kk, vv in v.items() if kk != "_occupancy"} for k, v in start.items()},
+        start_rates=rates if rates is not None else pd.DataFrame(),
+        rounds=rounds,
+    )
+    res._best = best_i
+    return res
+
+
+def plan_hash(settings: pd.DataFrame) -> str:
+    """Short hash of a settings table (names validation stores so a resume reuses them)."""
+    return hashlib.sha256(settings.round(9).to_csv(index=False).encode()).hexdigest()[:10]
