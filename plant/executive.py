@@ -956,6 +956,13 @@ class Plant:
             self._step_raw(int(n))
         return self.measured()
 
+    def advance(self, n: int) -> None:
+        """Advance ``n`` base steps without reading the outputs (see :meth:`step`)."""
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+            raise ConfigError(f"advance: n must be a non-negative integer, got {n!r}", key="n")
+        if n:
+            self._step_raw(int(n))
+
     def start_engine(self) -> None:
         """Engage the starter (the ECU cranks until ``Start_SpdOff`` or gives up after 5 s)."""
         if self.part == "vehicle":
@@ -1099,6 +1106,16 @@ class Plant:
     def dyno_mode(self) -> str:
         """Current bench control mode."""
         return self._dyno_mode
+
+    @property
+    def max_torque_nm(self) -> float:
+        """Largest torque demand the ECU accepts (top of ``PedalToTrq_KF``), Nm."""
+        return self._t_max
+
+    @property
+    def max_speed_rpm(self) -> float:
+        """The engine's speed limit (the preset's ``n_max``), rpm."""
+        return self._n_max
 
     @property
     def limits(self) -> dict[str, tuple[float, float]]:

@@ -1,0 +1,286 @@
+"""``python -m plant serve`` (and ``calibrate plant serve``): run the plant and serve it over UDP
+(and CAN) until a signal.
+
+Prints ``listening udp://HOST:PORT`` (and ``listening can://IFACE/CHANNEL``) on stdout when
+ready, runs until SIGINT or SIGTERM (or ``--duration-s``), then closes the transports and
+prints the statistics (one JSON object with ``--json``).
+
+:func:`add_arguments` and :func:`run` are shared by both command lines, so their arguments are
+identical.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import signal
+import sys
+import threading
+from typing import Any
+
+from plant.errors import ConfigError, TransportError
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = (
+    "Run the plant executive and serve it over UDP (and CAN) until SIGINT or "
+    "SIGTERM. Prints 'listening udp://HOST:PORT' when ready."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the serve options (everything but ``--json``) to ``p``."""
+    p.add_argument("--model", default="pc-2.0", help="plant model preset (default pc-2.0)")
+    p.add_argument(
+        "--udp",
+        default="127.0.0.1:47800",
+        metavar="HOST:PORT",
+        help="UDP address to listen on (port 0 = a free port; default "
+        "127.0.0.1:47800); 'none' disables UDP",
+    )
+    p.add_argument(
+        "--can",
+        default=None,
+        metavar="INTERFACE/CHANNEL",
+        help="also serve on a python-can bus, e.g. udp_multicast/ff11::1:2",
+    )
+    p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="base step rate (default 1000)")
+    p.add_argument(
+        "--stream-hz",
+        type=float,
+        default=100.0,
+        help="measurement stream rate in simulation time (default 100)",
+    )
+    p.add_argument(
+        "--max-speedup",
+        type=float,
+        default=10.0,
+        help="fast clock: at most this many times real time (0 = uncapped; default 10)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--cal", default=None, metavar="FILE", help="ECU calibration file to load")
+    p.add_argument("--part", choices=("both", "engine", "vehicle"), default="both")
+    p.add_argument("--method", choices=("euler", "rk4"), default="euler")
+    p.add_argument("--no-noise", action="store_true", help="measured = truth")
+    p.add_argument(
+        "--watchdog-ms",
+        type=float,
+        default=300.0,
+        help="watchdog timeout, 100..5000 ms (default 300)",
+    )
+    p.add_argument(
+        "--spin-us",
+        type=float,
+        default=200.0,
+        help="realtime clock: busy-wait before each deadline (default 200 us)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
+        "needs CAP_SYS_NICE); recommended for the realtime clock",
+    )
+    p.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a non-loopback --udp host (requires --key)",
+    )
+    p.add_argument(
+        "--key",
+        default=None,
+        metavar="FILE",
+        help="shared key file: commands must carry an HMAC-SHA256",
+    )
+    p.add_argument(
+        "--engine",
+        default=None,
+        metavar="ADDRESS",
+        help="--part vehicle: the engine server (udp://host:port)",
+    )
+    p.add_argument(
+        "--coupling",
+        choices=("m-alpha", "n-alpha"),
+        default="m-alpha",
+        help="--part vehicle: M-alpha (dyno load torque) or n-alpha (dyno speed)",
+    )
+    p.add_argument(
+        "--link-hz",
+        type=float,
+        default=100.0,
+        help="--part vehicle: coupling link rate in simulation time (default 100)",
+    )
+    p.add_argument(
+        "--duration-s", type=float, default=None, help="stop by itself after this many wall seconds"
+    )
+
+
+def _make_plant(args: argparse.Namespace) -> Any:
+    from plant.executive import Plant
+
+    calibration = None
+    if args.cal:
+        try:
+            from plant.ecu.formats import load_file
+        except ImportError as exc:
+            raise ConfigError(
+                f"--cal: calibration formats not available: {exc}", key="cal"
+            ) from exc
+        calibration = load_file(args.cal)
+    if not args.rate_hz > 0:
+        raise ConfigError(f"--rate-hz must be positive, got {args.rate_hz}", key="rate_hz")
+    return Plant(
+        args.model,
+        part=args.part,
+        calibration=calibration,
+        seed=args.seed,
+        method=args.method,
+        dt_s=1.0 / args.rate_hz,
+        noise=not args.no_noise,
+    )
+
+
+def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
+    out: list[Any] = []
+    if args.udp and args.udp.lower() != "none":
+        from plant.transport_udp import UdpServerTransport, parse_hostport
+
+        host, port = parse_hostport(args.udp)
+        out.append(UdpServerTransport(host, port, key=key, allow_remote=args.allow_remote))
+    elif args.allow_remote:
+        raise ConfigError("--allow-remote applies to --udp", key="allow_remote")
+    if args.can:
+        iface, sep, channel = args.can.partition("/")
+        if not iface or not sep or not channel:
+            raise ConfigError(f"--can {args.can!r} must be INTERFACE/CHANNEL", key="can")
+        try:
+            from plant.transport_can import CanServerTransport
+        except ImportError as exc:
+            raise ConfigError(f"--can: CAN support not available ({exc})", key="can") from exc
+        out.append(CanServerTransport(iface, channel))
+    if not out:
+        raise ConfigError("nothing to serve on: give --udp HOST:PORT and/or --can", key="udp")
+    return out
+
+
+def _set_rt_priority(priority: int) -> None:
+    """SCHED_FIFO for the calling (runner) thread."""
+    import os
+
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        raise ConfigError(f"--rt-priority {priority} is outside {lo}..{hi}", key="rt_priority")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        raise ConfigError(
+            f"--rt-priority {priority}: cannot set SCHED_FIFO ({exc}); run "
+            "with CAP_SYS_NICE or leave the option out",
+            key="rt_priority",
+        ) from exc
+    log.info("runner thread on SCHED_FIFO priority %d", priority)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``python -m plant serve`` and ``calibrate plant serve``."""
+    from plant.auth import load_key
+    from plant.server import PlantServer, ServerConfig
+
+    key = load_key(args.key) if args.key else None
+    config = ServerConfig(
+        clock=args.clock,
+        stream_hz=args.stream_hz,
+        watchdog_s=args.watchdog_ms / 1e3,
+        max_speedup=args.max_speedup,
+        spin_s=args.spin_us / 1e6,
+        part=args.part,
+        model=args.model,
+    )
+    if args.engine and args.part != "vehicle":
+        raise ConfigError("--engine is only for --part vehicle", key="engine")
+    if args.part == "vehicle" and not args.engine:
+        raise ConfigError("--part vehicle needs --engine ADDRESS (the engine server)", key="engine")
+    transports = _transports(args, key)
+    plant = _make_plant(args)
+    coupling = None
+    if args.part == "vehicle":
+        from plant.coupling import EngineCoupling
+
+        coupling = EngineCoupling.connect(
+            args.engine, mode=args.coupling, link_hz=args.link_hz, dt_s=1.0 / args.rate_hz
+        )
+    server = PlantServer(plant, transports, config, coupling=coupling)
+
+    stop = threading.Event()
+    old = {}
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, _on_signal)
+    timer = None
+    if args.duration_s is not None:
+        timer = threading.Timer(args.duration_s, stop.set)
+        timer.daemon = True
+    try:
+        for t in transports:
+            t.start()
+        for t in transports:
+            sys.stdout.write(f"listening {t.address}\n")
+        sys.stdout.flush()
+        gc.collect()
+        gc.freeze()  # keep the collector's pauses off the real-time loop
+        if args.rt_priority is not None:
+            _set_rt_priority(args.rt_priority)
+        if timer is not None:
+            timer.start()
+        server.serve_forever(stop)
+    except TransportError:
+        for t in transports:
+            t.close()
+        raise
+    finally:
+        if timer is not None:
+            timer.cancel()
+            if timer.is_alive():
+                timer.join()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    stats = server.statistics()
+    payload = {"state": server.state.name.lower(), "statistics": stats}
+    pace = stats["pacing"]
+    lat = pace["lateness"]
+    text = (
+        f"stopped after {stats['steps']} steps ({stats['time_s']:.3f} s simulated, "
+        f"{stats['wall_s']:.1f} s wall); clock {pace['mode']}: overruns "
+        f"{pace['overruns']}, lateness p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} "
+        f"us, max {lat['max_us']:.0f} us; watchdog trips {stats['watchdog_trips']}"
+    )
+    _emit(args, payload, text)
+    return 0
+
+
+def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+    if getattr(args, "json", False):
+        sys.stdout.write(json.dumps(payload, default=_json_default, allow_nan=False) + "\n")
+    else:
+        sys.stdout.write(text.rstrip("\n") + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if hasattr(obj, "__fspath__"):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
