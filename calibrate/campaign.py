@@ -393,6 +393,9 @@ class Campaign(_Section):
 
     #: SHA-256 of the file's text (set by :func:`loads`).
     source_hash: str = Field(default="", exclude=True)
+    #: The file's text and where it was read from (set by :func:`loads` / :func:`load_file`).
+    source_text: str = Field(default="", exclude=True, repr=False)
+    source_path: str = Field(default="", exclude=True)
 
     @model_validator(mode="after")
     def _cross(self) -> Campaign:
@@ -473,7 +476,7 @@ def loads(text: str, *, source: str = "<string>") -> Campaign:
         head = problems[0] if len(problems) == 1 else f"{len(problems)} problems"
         raise ConfigError(f"{source}: {head}", problems=problems, key=_first_key(exc)) from None
     digest = hashlib.sha256(text.encode()).hexdigest()
-    return camp.model_copy(update={"source_hash": digest})
+    return camp.model_copy(update={"source_hash": digest, "source_text": text})
 
 
 def _first_key(exc: ValidationError) -> str | None:
@@ -494,7 +497,8 @@ def load_file(path: str | Path) -> Campaign:
     if not p.is_file():
         raise ConfigError(f"campaign file {str(p)!r} does not exist")
     with p.open(encoding="utf-8") as fp:
-        return load(fp, source=str(p))
+        camp = load(fp, source=str(p))
+    return camp.model_copy(update={"source_path": str(p)})
 
 
 def is_finite(x: float) -> bool:

@@ -11,14 +11,17 @@ campaign, and completes the provenance; :func:`export` writes it atomically in a
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from plant.errors import ConfigError, FormatError
+from calibrate.rundir import CALIBRATION_FILE, MODELS_DIR, RESULT_FILE, read_result_doc
+from plant.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from calibrate.campaign import Campaign
 
 log = logging.getLogger(__name__)
 
@@ -32,43 +35,22 @@ __all__ = [
     "models_hash",
 ]
 
-#: Files of an optimisation result directory.
-CALIBRATION_FILE = "calibration.json"
-RESULT_FILE = "result.json"
-#: Saved models of a result directory (hashed into the provenance as ``model_hash``).
-MODELS_DIR = "models"
 #: result.json keys copied into the provenance when present.
 _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
 
 
-def _read_result_json(path: Path) -> dict[str, Any]:
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise FormatError(f"invalid JSON: {exc.msg}", path=str(path), line=exc.lineno) from None
-    if not isinstance(doc, dict):
-        raise FormatError("must be a JSON object", path=str(path))
-    missing = [
-        k
-        for k in ("campaign", "campaign_hash")
-        if not isinstance(doc.get(k), str) or not doc.get(k)
-    ]
-    if missing:
-        raise FormatError(
-            f"not an optimisation result: missing {', '.join(missing)}", path=str(path)
-        )
-    return doc
-
-
-def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tuple[Any, dict]:
+def load_result(
+    result: str | Path, *, campaign: Campaign | str | Path | None = None
+) -> tuple[Any, dict]:
     """Load the calibration of an optimisation result directory or a calibration file.
 
     Parameters
     ----------
     result : path
         Result directory (``calibration.json`` + ``result.json``) or calibration file.
-    campaign : path, optional
-        Campaign file the result must belong to (name and SHA-256 of the file are compared).
+    campaign : Campaign or path, optional
+        Campaign (or campaign file) the result must belong to (name and SHA-256 of the
+        campaign file are compared).
 
     Returns
     -------
@@ -101,7 +83,7 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
                 f"{' or '.join(absent)}; 'calibrate optimise' writes them)",
                 key="RESULT",
             )
-        meta = _read_result_json(res_path)
+        meta = read_result_doc(res_path)
         cal = load_file(cal_path, "json")
         prov = cal.provenance
         for key in ("campaign", "campaign_hash"):
@@ -112,15 +94,13 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
                     key=key,
                 )
         if campaign is not None:
-            from calibrate.campaign import load_file as load_campaign
-
-            camp = load_campaign(campaign)
+            camp = _campaign(campaign)
             want = {"campaign": camp.campaign.name, "campaign_hash": camp.source_hash}
             for key, val in want.items():
                 if meta[key] != val:
                     raise ConfigError(
                         f"{str(path)!r} belongs to another campaign: its {key} is "
-                        f"{meta[key]!r}, {str(campaign)!r} has {val!r}",
+                        f"{meta[key]!r}, {_where(camp, campaign)!r} has {val!r}",
                         key=key,
                     )
         for key in _PROVENANCE_KEYS:
@@ -135,6 +115,19 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
     return cal, meta
+
+
+def _campaign(campaign: Campaign | str | os.PathLike[str]) -> Campaign:
+    from calibrate.campaign import Campaign, load_file
+
+    return campaign if isinstance(campaign, Campaign) else load_file(campaign)
+
+
+def _where(camp: Campaign, given: object) -> str:
+    """How to name the campaign in a message: its file, else its name."""
+    if not hasattr(given, "campaign"):
+        return str(given)
+    return camp.source_path or camp.campaign.name
 
 
 def models_hash(directory: str | os.PathLike[str]) -> str:
@@ -162,13 +155,24 @@ class ExportResult:
     kinds: dict[str, int]
     provenance: dict[str, str] = field(default_factory=dict)
 
+    def as_dict(self) -> dict[str, Any]:
+        """The ``calibrate export --json`` object."""
+        return {
+            "path": str(self.path),
+            "format": self.format,
+            "labels": self.labels,
+            "kinds": self.kinds,
+            "campaign": self.provenance.get("campaign"),
+            "provenance": self.provenance,
+        }
+
 
 def export(
     result: str | os.PathLike[str],
     output: str | os.PathLike[str],
     fmt: str | None = None,
     *,
-    campaign: str | os.PathLike[str] | None = None,
+    campaign: Campaign | str | os.PathLike[str] | None = None,
 ) -> ExportResult:
     """Write the calibration of ``result`` to ``output`` (atomically).
 

@@ -10,10 +10,8 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Any
 
 from calibrate.cli import add_json, emit
-from plant.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -101,68 +99,35 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=_export)
 
 
-# ---------------------------------------------------------------------------------------------
-def _load_plan(args: argparse.Namespace, campaign: Any) -> Any:
-    from calibrate import planning
-
-    if args.plan:
-        from plans.io import read_plan
-
-        if not Path(args.plan).exists():
-            raise ConfigError(f"plan file {args.plan!r} does not exist", key="--plan")
-        plan = read_plan(args.plan)
-    else:
-        plan = planning.plan_from_campaign(campaign)
-    planning.check_plan(plan, campaign)
-    return plan
-
-
 def _run(args: argparse.Namespace) -> int:
-    from bench.runner import run_campaign
-    from calibrate.campaign import load_file
+    from calibrate import pipeline
+    from calibrate.cli.text import bench_text
+    from calibrate.rundir import RunDir
 
-    path = Path(args.campaign)
-    campaign = load_file(path)
-    text = path.read_text(encoding="utf-8")
-    plan = _load_plan(args, campaign)  # refused here, before the plant is touched
-    store_path = Path(args.store) if args.store else Path.cwd() / f"{path.stem}.db"
-    summary = run_campaign(
+    campaign = pipeline.load_campaign(args.campaign)
+    stem = Path(args.campaign).stem
+    store = Path(args.store) if args.store else Path.cwd() / f"{stem}.db"
+    res = pipeline.bench(
         campaign,
-        plan,
-        store_path,
-        campaign_text=text,
+        RunDir.of(plan=args.plan, store=store),
         address=args.plant,
         limit_points=args.limit_points,
         force_new=args.force_new,
         progress=args.progress,
     )
-    c = summary["counts"]
-    lines = [
-        f"store {summary['store']}: {c['done']} done, {c['infeasible']} infeasible, "
-        f"{c['unstable']} unstable, {c['failed']} failed, {c['pending']} pending "
-        f"(of {c['total']})"
-    ]
-    if summary.get("ran"):
-        lines.append(
-            f"ran {summary['ran']} points in {summary['wall_s']:.1f} s wall "
-            f"({summary['points_per_min']:.1f} points/min, "
-            f"{summary['sim_s']:.0f} s sim time, {summary['reconnects']} reconnects)"
-        )
-    emit(args, summary, "\n".join(lines))
+    emit(args, res.as_dict(), bench_text(res.summary))
     return 0
 
 
 def _status(args: argparse.Namespace) -> int:
     from bench.store import Store
+    from calibrate.cli.text import status_text
+    from calibrate.jsonio import to_jsonable
 
     with Store.open(args.store, readonly=True) as store:
         counts = store.counts()
         meta = store.meta()
         ev = store.last_events(args.events)
-    events = [
-        {k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()}
-        for r in ev.to_dict("records")
-    ]
     payload = {
         "store": args.store,
         "campaign": meta.get("name"),
@@ -170,23 +135,9 @@ def _status(args: argparse.Namespace) -> int:
         "created": meta.get("created"),
         "package_version": meta.get("package_version"),
         "counts": counts,
-        "last_events": events,
+        "last_events": to_jsonable(ev.to_dict("records")),
     }
-    lines = [
-        f"campaign {meta.get('name')} (sha256 {str(meta.get('hash'))[:12]}), store {args.store}"
-    ]
-    lines += [
-        f"  {k:<10} {counts[k]}"
-        for k in ("done", "infeasible", "unstable", "failed", "running", "pending", "total")
-    ]
-    if events:
-        lines.append("last limit events:")
-        lines += [
-            f"  point {e['point_id']} t={e['time_s']:.2f} s {e['signal']} {e['level']} "
-            f"{e['side']} {e['kind']} value {e['value']:.4g} (level {e['threshold']:.4g})"
-            for e in events
-        ]
-    emit(args, payload, "\n".join(lines))
+    emit(args, payload, status_text(payload))
     return 0
 
 

@@ -11,11 +11,8 @@ work is done by :mod:`calibrate.exporting`.
 from __future__ import annotations
 
 import argparse
-import logging
 
 from calibrate.cli import add_json, emit
-
-log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -57,17 +54,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def run(args: argparse.Namespace) -> int:
     """Handle ``calibrate export``."""
+    from calibrate.cli.text import export_text
     from calibrate.exporting import export
 
     res = export(args.result, args.output, args.fmt, campaign=args.campaign)
-    payload = {
-        "path": str(res.path),
-        "format": res.format,
-        "labels": res.labels,
-        "kinds": res.kinds,
-        "campaign": res.provenance.get("campaign"),
-        "provenance": res.provenance,
-    }
-    desc = ", ".join(f"{n} {k}{'s' if n != 1 else ''}" for k, n in res.kinds.items())
-    emit(args, payload, f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})")
+    emit(args, res.as_dict(), export_text(res))
     return 0

@@ -35,9 +35,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def run(args: argparse.Namespace) -> int:
     """Handle ``calibrate report``."""
-    from calibrate.report import build_report
+    from calibrate import pipeline
+    from calibrate.rundir import RunDir
 
-    info = build_report(args.store, args.output, result=args.result, validation=args.validation)
+    rundir = RunDir.of(
+        store=args.store, result=args.result, validation=args.validation, report=args.output
+    )
+    info = pipeline.report(rundir)
     emit(
         args,
         info,

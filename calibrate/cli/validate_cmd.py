@@ -9,12 +9,8 @@ temperature and the limit exceedances of both side by side.
 from __future__ import annotations
 
 import argparse
-import logging
-from pathlib import Path
 
 from calibrate.cli import add_json, emit
-
-log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -77,56 +73,26 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=run)
 
 
-def _calibration_arg(value: str) -> object:
-    """A calibration file, or the calibration.json of a result directory."""
-    path = Path(value)
-    if path.is_dir():
-        from calibrate.exporting import load_result
-
-        cal, _ = load_result(path)
-        return cal
-    if not path.exists():
-        raise FileNotFoundError(f"calibration {value!r} does not exist")
-    from plant.ecu.formats import load_file
-
-    return load_file(path)
-
-
 def run(args: argparse.Namespace) -> int:
     """Handle ``calibrate validate``."""
-    from calibrate.validation import plot_traces, validate
+    from calibrate import pipeline
+    from calibrate.rundir import RunDir
 
-    limits: list = []
-    cycle, model, baseline = args.cycle, args.model, args.baseline
-    if args.campaign is not None:
-        from calibrate.campaign import load_file as load_campaign
-
-        camp = load_campaign(args.campaign)
-        limits = list(camp.limits)
-        cycle = cycle or camp.validate_.cycle
-        model = model or camp.plant.model
-        if baseline is None and camp.validate_.baseline:
-            # relative to the campaign file, like every path in it
-            baseline = str(Path(args.campaign).parent / camp.validate_.baseline)
-    new = _calibration_arg(args.cal)
-    base = _calibration_arg(baseline) if baseline is not None else None
-    if model is None:
-        model = getattr(new, "provenance", {}).get("model", "pc-2.0")
-    report = validate(
-        new, baseline=base, cycle=cycle or "wltc3b", model=model, limits=limits, seed=args.seed
+    camp = pipeline.load_campaign(args.campaign) if args.campaign is not None else None
+    res = pipeline.validate(
+        camp,
+        RunDir.of(validation=args.output),
+        calibration=args.cal,
+        baseline=args.baseline,
+        cycle=args.cycle,
+        model=args.model,
+        seed=args.seed,
+        plot=args.plot,
     )
-    report.runs[0].source = args.cal
-    if baseline is not None:
-        report.runs[1].source = baseline
-    payload = report.as_dict()
-    text = report.table()
-    if args.plot is not None:
-        files = plot_traces(report, args.plot)
-        payload["plots"] = [str(f) for f in files]
-        text += "\nplots: " + ", ".join(str(f) for f in files)
-    if args.output is not None:
-        files = report.save(args.output)
-        payload["saved"] = [str(f) for f in files]
-        text += "\nsaved: " + ", ".join(str(f) for f in files)
-    emit(args, payload, text)
+    text = res.report.table()
+    if res.plots is not None:
+        text += "\nplots: " + ", ".join(str(f) for f in res.plots)
+    if res.saved is not None:
+        text += "\nsaved: " + ", ".join(str(f) for f in res.saved)
+    emit(args, res.as_dict(), text)
     return 0

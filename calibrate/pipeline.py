@@ -1,0 +1,576 @@
+"""The calibration pipeline: one function per stage over one loaded campaign and one run directory.
+
+``plan -> bench -> fit -> optimise -> export -> validate -> report``; :func:`run` chains them
+(``calibrate run``), and each ``calibrate <stage>`` command is a thin argument parser around
+one of them. Stages exchange Python objects, not argv strings or stdout: the campaign is
+loaded once (:func:`load_campaign`) and handed to every stage, and the artefacts are read and
+written by :class:`calibrate.rundir.RunDir`. Each stage returns a dataclass whose
+``as_dict()`` is the stage command's ``--json`` object.
+
+Stages that are re-run resume: :func:`run` keeps an existing plan, the bench store resumes
+where it stopped, and the later stages are redone from the store.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from calibrate import campaign as cmp
+from calibrate.rundir import RunDir
+from plant.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from calibrate.exporting import ExportResult
+    from calibrate.fitting import FittedSet, StoreData
+    from calibrate.optimise.campaign import CampaignOptimum
+    from calibrate.validation import ValidationReport
+    from plans.plan import Plan
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "BenchOutcome",
+    "FitOutcome",
+    "OptimiseOutcome",
+    "PlanCheck",
+    "PlanOutcome",
+    "RunOutcome",
+    "ValidateOutcome",
+    "augment_plan",
+    "bench",
+    "campaign_from_store",
+    "check_plan_file",
+    "export",
+    "fit",
+    "load_campaign",
+    "optimise",
+    "plan",
+    "report",
+    "run",
+    "validate",
+    "with_seed",
+]
+
+#: Called with a one-line message when a stage of :func:`run` starts.
+StageLog = Callable[[str], None]
+
+
+# --- campaign --------------------------------------------------------------------------------
+def load_campaign(path: str | Path) -> cmp.Campaign:
+    """Read and validate a campaign file (its text and path are kept on the campaign)."""
+    return cmp.load_file(path)
+
+
+def with_seed(campaign: cmp.Campaign, seed: int | None) -> cmp.Campaign:
+    """The campaign with ``[campaign] seed`` replaced (unchanged when ``seed`` is None)."""
+    if seed is None:
+        return campaign
+    info = campaign.campaign.model_copy(update={"seed": int(seed)})
+    return campaign.model_copy(update={"campaign": info})
+
+
+def campaign_from_store(text: str) -> cmp.Campaign:
+    """The campaign kept in a store: its TOML source (older stores kept a JSON dump)."""
+    import json
+
+    try:
+        return cmp.loads(text, source="<campaign in store>")
+    except ConfigError as toml_error:
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError:
+            raise toml_error from None
+    try:
+        return cmp.Campaign.model_validate(doc)
+    except ValueError as exc:
+        raise ConfigError(f"the campaign kept in the store is unusable: {exc}") from None
+
+
+# --- plan ------------------------------------------------------------------------------------
+@dataclass
+class PlanOutcome:
+    """A plan made (or augmented) by :func:`plan` / :func:`augment_plan`."""
+
+    campaign: cmp.Campaign
+    plan: Plan
+    files: list[Path] | None = None
+    plot: Path | None = None
+
+    @property
+    def stages(self) -> list[int]:
+        return sorted(int(x) for x in self.plan.points["stage"].unique())
+
+    def as_dict(self) -> dict[str, Any]:
+        p, q = self.plan, self.plan.meta["quality"]
+        return {
+            "campaign": self.campaign.campaign.name,
+            "design": p.meta["design"],
+            "scope": p.scope,
+            "seed": p.meta["seed"],
+            "n_points": len(p),
+            "n_operating_points": int(p.points["op_id"].nunique()),
+            "model_order": p.meta["parameters"]["model_order"],
+            "quality": q["summary"],
+            "per_op": q["per_op"],
+            "files": None if self.files is None else [str(f) for f in self.files],
+            "plot": None if self.plot is None else str(self.plot),
+            "stages": self.stages,
+            "notes": p.meta.get("notes", {}),
+        }
+
+
+@dataclass
+class PlanCheck:
+    """An existing plan file found to match the campaign (:func:`check_plan_file`)."""
+
+    campaign: cmp.Campaign
+    path: Path
+    plan: Plan
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "campaign": self.campaign.campaign.name,
+            "plan": str(self.path),
+            "ok": True,
+            "n_points": len(self.plan),
+            "stages": sorted(self.plan.points["stage"].unique()),
+            "quality": self.plan.meta.get("quality", {}).get("summary", {}),
+        }
+
+
+def _finish_plan(
+    campaign: cmp.Campaign, rundir: RunDir, p: Plan, plot: str | Path | None
+) -> PlanOutcome:
+    from calibrate import planning
+
+    files = rundir.write_plan(p) if rundir.plan is not None else None
+    drawn = planning.plot_plan(p, plot, seed=campaign.campaign.seed) if plot else None
+    return PlanOutcome(campaign, p, files, None if drawn is None else Path(drawn))
+
+
+def plan(campaign: cmp.Campaign, rundir: RunDir, *, plot: str | Path | None = None) -> PlanOutcome:
+    """Make the campaign's DoE plan; write it to ``rundir.plan`` when set, and a pair plot."""
+    from calibrate import planning
+
+    return _finish_plan(campaign, rundir, planning.plan_from_campaign(campaign), plot)
+
+
+def check_plan_file(campaign: cmp.Campaign, path: str | Path) -> PlanCheck:
+    """Read a plan file and check it against the campaign (``PlanError`` naming every problem)."""
+    from calibrate import planning
+
+    p = RunDir.of(plan=path).read_plan()
+    planning.check_plan(p, campaign)
+    return PlanCheck(campaign, Path(path), p)
+
+
+def augment_plan(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    existing: str | Path,
+    *,
+    new: int = 10,
+    method: str = "maximin",
+    infeasible: Sequence[int] = (),
+    plot: str | Path | None = None,
+) -> PlanOutcome:
+    """Staged DoE: add a stage of ``new`` points to the plan file ``existing``."""
+    from calibrate import planning
+    from plans.augment import augment
+
+    old = check_plan_file(campaign, existing).plan
+    with planning.single_threaded_blas():
+        p = augment(
+            old,
+            new,
+            method=method,
+            infeasible=list(infeasible) or None,
+            constraints=planning.constraints(campaign),
+            model_order=campaign.design.model_order,
+            seed=campaign.campaign.seed,
+        )
+    return _finish_plan(campaign, rundir, p, plot)
+
+
+# --- bench -----------------------------------------------------------------------------------
+@dataclass
+class BenchOutcome:
+    """What the bench run did: the runner's summary (counts, rates, store, plant)."""
+
+    summary: dict[str, Any]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return self.summary["counts"]
+
+    @property
+    def complete(self) -> bool:
+        """Every point of the plan has a final status (none pending or running)."""
+        return self.counts.get("pending", 0) + self.counts.get("running", 0) == 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return self.summary
+
+
+def bench(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    *,
+    address: str | None = None,
+    limit_points: int | None = None,
+    force_new: bool = False,
+    progress: bool | None = None,
+) -> BenchOutcome:
+    """Run (or resume) the plan on the plant into ``rundir.store``.
+
+    The plan is ``rundir.plan`` when set (checked against the campaign before the plant is
+    touched), else made from the campaign.
+    """
+    from bench.runner import run_campaign
+    from calibrate import planning
+
+    p = rundir.read_plan() if rundir.plan is not None else planning.plan_from_campaign(campaign)
+    planning.check_plan(p, campaign)
+    summary = run_campaign(
+        campaign,
+        p,
+        rundir.need("store"),
+        campaign_text=campaign.source_text or None,
+        address=address,
+        limit_points=limit_points,
+        force_new=force_new,
+        progress=progress,
+    )
+    return BenchOutcome(summary)
+
+
+# --- fit -------------------------------------------------------------------------------------
+@dataclass
+class FitOutcome:
+    """The fitted models, the campaign they were fitted for and the store they came from."""
+
+    fitted: FittedSet
+    campaign: cmp.Campaign
+    store: StoreData
+    models_dir: Path | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "campaign": self.campaign.campaign.name,
+            "campaign_hash": self.campaign.source_hash,
+            "models_dir": None if self.models_dir is None else str(self.models_dir),
+            "responses": self.fitted.quality_table(),
+            "feasibility_classifier": self.fitted.feasibility is not None,
+        }
+
+
+def fit(campaign: cmp.Campaign | None, rundir: RunDir, *, kfold: bool = True) -> FitOutcome:
+    """Fit one model per response to the measurements of ``rundir.store``.
+
+    ``campaign`` None: the campaign kept in the store. The models are saved to
+    ``rundir.models`` when set.
+    """
+    from calibrate.fitting import fit_responses
+
+    data = rundir.read_store()
+    camp = campaign if campaign is not None else campaign_from_store(data.campaign_text)
+    factors = list(data.meta.get("factors") or camp.factors)
+    unknown = [f for f in factors if f not in camp.factors]
+    if unknown:
+        raise ConfigError(f"store factors {unknown} are not factors of the campaign")
+    if campaign is not None and data.meta.get("hash") and camp.source_hash != data.meta["hash"]:
+        log.warning("campaign file differs from the one the store was measured with")
+    fitted = fit_responses(
+        data.measurements,
+        factors,
+        camp.responses.signals,
+        camp.model,
+        transforms=camp.responses.transform,
+        operating_points=data.operating_points,
+        factor_bounds={f: (camp.factors[f].low, camp.factors[f].high) for f in factors},
+        seed=camp.campaign.seed,
+        kfold=kfold,
+        meta={
+            "campaign": camp.campaign.name,
+            "campaign_hash": camp.source_hash,
+            "store": str(rundir.store),
+        },
+    )
+    if rundir.models is not None:
+        rundir.write_models(fitted)
+    return FitOutcome(fitted, camp, data, rundir.models)
+
+
+# --- optimise --------------------------------------------------------------------------------
+@dataclass
+class OptimiseOutcome:
+    """The optimum, the models it was found on, and the ``result.json`` document written."""
+
+    doc: dict[str, Any]
+    optimum: CampaignOptimum
+    fitted: FittedSet
+    output: Path
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.doc, "output": str(self.output)}
+
+
+def optimise(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    *,
+    fitted: FittedSet | None = None,
+    pareto: bool = True,
+) -> OptimiseOutcome:
+    """Optimise the weighted cycle, fill the maps and write ``rundir.result``.
+
+    The models: ``fitted`` when given, else those saved in ``rundir.models`` when set, else
+    fitted from ``rundir.store`` now.
+    """
+    from calibrate.optimise.campaign import optimise_campaign
+
+    if fitted is None:
+        if rundir.models is not None:
+            fitted = rundir.read_models()
+        else:
+            fitted = fit(campaign, rundir, kfold=False).fitted
+    opt = optimise_campaign(fitted, campaign, pareto=pareto)
+    doc = rundir.write_result(campaign, fitted, opt)
+    return OptimiseOutcome(doc, opt, fitted, rundir.need("result"))
+
+
+# --- export ----------------------------------------------------------------------------------
+def export(
+    campaign: cmp.Campaign, rundir: RunDir, *, formats: Sequence[str] | None = None
+) -> list[ExportResult]:
+    """Write the result's calibration in every ``[export] formats`` (or ``formats``) into
+    ``rundir.root`` as ``calibration.<ext>``, refusing a result of another campaign."""
+    from calibrate.exporting import export as export_one
+
+    return [
+        export_one(rundir.need("result"), rundir.calibration_file(fmt), fmt, campaign=campaign)
+        for fmt in (formats if formats is not None else campaign.export.formats)
+    ]
+
+
+# --- validate --------------------------------------------------------------------------------
+@dataclass
+class ValidateOutcome:
+    """The drive-cycle comparison and the files written for it."""
+
+    report: ValidationReport
+    plots: list[Path] | None = None
+    saved: list[Path] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        d = self.report.as_dict()
+        if self.plots is not None:
+            d["plots"] = [str(f) for f in self.plots]
+        if self.saved is not None:
+            d["saved"] = [str(f) for f in self.saved]
+        return d
+
+    def summary(self) -> dict[str, dict[str, Any]]:
+        """Cycle figures per run (``new``, ``baseline``)."""
+        keys = ("fuel_l_100km", "co2_g_km", "nox_mg_km", "soot_mg_km", "t_exh_max_c")
+        return {r.name: {k: r.summary.get(k) for k in keys} for r in self.report.runs}
+
+
+def _load_calibration(value: str | Path) -> Any:
+    """A calibration file, or the calibration of a result directory."""
+    path = Path(value)
+    if path.is_dir():
+        from calibrate.exporting import load_result
+
+        return load_result(path)[0]
+    if not path.exists():
+        raise FileNotFoundError(f"calibration {str(value)!r} does not exist")
+    from plant.ecu.formats import load_file
+
+    return load_file(path)
+
+
+def validate(
+    campaign: cmp.Campaign | None,
+    rundir: RunDir,
+    *,
+    calibration: str | Path | None = None,
+    baseline: str | Path | None = None,
+    cycle: str | None = None,
+    model: str | None = None,
+    seed: int = 0,
+    plot: str | Path | None = None,
+) -> ValidateOutcome:
+    """Drive the cycle with the new calibration and the baseline; compare them.
+
+    ``calibration`` defaults to ``rundir.result``. The campaign (when given) supplies the
+    ``[[limits]]``, the ``[validate]`` cycle and baseline (relative to the campaign file) and
+    the plant model. The report is saved into ``rundir.validation`` when set.
+    """
+    from calibrate.validation import plot_traces
+    from calibrate.validation import validate as run_cycles
+
+    limits: list[Any] = []
+    if campaign is not None:
+        limits = list(campaign.limits)
+        cycle = cycle or campaign.validate_.cycle
+        model = model or campaign.plant.model
+        if baseline is None and campaign.validate_.baseline:
+            baseline = Path(campaign.source_path).parent / campaign.validate_.baseline
+    cal_path = calibration if calibration is not None else rundir.need("result")
+    new = _load_calibration(cal_path)
+    base = _load_calibration(baseline) if baseline is not None else None
+    if model is None:
+        model = getattr(new, "provenance", {}).get("model", "pc-2.0")
+    rep = run_cycles(
+        new, baseline=base, cycle=cycle or "wltc3b", model=model, limits=limits, seed=seed
+    )
+    rep.runs[0].source = str(cal_path)
+    if baseline is not None:
+        rep.runs[1].source = str(baseline)
+    plots = plot_traces(rep, plot) if plot is not None else None
+    saved = rep.save(rundir.validation) if rundir.validation is not None else None
+    return ValidateOutcome(rep, plots, saved)
+
+
+# --- report ----------------------------------------------------------------------------------
+def report(rundir: RunDir) -> dict[str, Any]:
+    """Write the HTML report of the store, result and validation of ``rundir`` into
+    ``rundir.report``; returns ``{"path", "figures", "sections", ...}``."""
+    from calibrate.report import build_report
+
+    return build_report(
+        rundir.need("store"),
+        rundir.need("report"),
+        result=rundir.result,
+        validation=rundir.validation,
+    )
+
+
+# --- the whole loop --------------------------------------------------------------------------
+@dataclass
+class RunOutcome:
+    """Everything :func:`run` did; :meth:`as_dict` is ``calibrate run --json``."""
+
+    campaign: cmp.Campaign
+    rundir: RunDir
+    stages: dict[str, float] = field(default_factory=dict)
+    plan: PlanOutcome | None = None
+    bench: BenchOutcome | None = None
+    fit: FitOutcome | None = None
+    optimise: OptimiseOutcome | None = None
+    exports: list[ExportResult] = field(default_factory=list)
+    validation: ValidateOutcome | None = None
+    report: dict[str, Any] | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.report is not None
+
+    def files(self) -> list[str]:
+        r = self.rundir
+        if not self.complete:
+            return [str(r.plan), str(r.store)]
+        return [
+            str(r.plan),
+            str(r.store),
+            str(r.models),
+            str(r.result),
+            *(str(e.path) for e in self.exports),
+            str(r.validation),
+            str((self.report or {}).get("path", Path(str(r.report)) / "report.html")),
+        ]
+
+    def as_dict(self) -> dict[str, Any]:
+        s: dict[str, Any] = {
+            "campaign": self.campaign.campaign.name,
+            "output": str(self.rundir.root),
+            "stages": self.stages,
+        }
+        if self.plan is not None:
+            s["plan"] = self.plan.as_dict()
+        if self.bench is not None:
+            b = self.bench.summary
+            s["bench"] = {
+                "counts": b["counts"],
+                "ran": b.get("ran", 0),
+                "points_per_min": b.get("points_per_min"),
+                "wall_s": b.get("wall_s"),
+            }
+        if not self.complete:
+            s["complete"] = False
+            s["files"] = self.files()
+            return s
+        assert self.fit is not None and self.optimise is not None and self.validation is not None
+        s["models"] = [
+            {k: r.get(k) for k in ("response", "model", "scope", "n", "rmse", "r2", "loo_rmse")}
+            for r in self.fit.fitted.quality_table()
+        ]
+        d = self.optimise.doc
+        s["optimise"] = {
+            "totals": d.get("totals"),
+            "budget": d.get("budget"),
+            "binding": d.get("binding"),
+        }
+        s["validate"] = self.validation.summary()
+        s["files"] = self.files()
+        s["complete"] = True
+        s["wall_s"] = round(sum(self.stages.values()), 2)
+        return s
+
+
+def run(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    *,
+    address: str | None = None,
+    limit_points: int | None = None,
+    progress: bool | None = None,
+    on_stage: StageLog | None = None,
+) -> RunOutcome:
+    """The whole loop into ``rundir`` (standard layout): plan (kept when it exists), bench
+    (resumed), and once every point is measured fit, optimise, export, validate, report."""
+    out = RunOutcome(campaign, rundir)
+    say = on_stage or (lambda msg: None)
+
+    def timed(name: str, what: str, fn: Callable[[], Any]) -> Any:
+        say(f"[{name}] {what}")
+        log.info("stage %s: %s", name, what)
+        t0 = time.perf_counter()
+        res = fn()
+        out.stages[name] = round(time.perf_counter() - t0, 2)
+        return res
+
+    rundir.need("root").mkdir(parents=True, exist_ok=True)
+    if rundir.need("plan").exists():
+        out.stages["plan"] = 0.0
+    else:
+        out.plan = timed("plan", f"plan -> {rundir.plan}", lambda: plan(campaign, rundir))
+    out.bench = timed(
+        "bench",
+        f"bench {rundir.plan} -> {rundir.store}",
+        lambda: bench(
+            campaign, rundir, address=address, limit_points=limit_points, progress=progress
+        ),
+    )
+    if not out.bench.complete:
+        return out
+    out.fit = timed("fit", f"fit -> {rundir.models}", lambda: fit(campaign, rundir))
+    out.optimise = timed(
+        "optimise",
+        f"optimise -> {rundir.result}",
+        lambda: optimise(campaign, rundir, fitted=out.fit.fitted if out.fit else None),
+    )
+    out.exports = timed(
+        "export", "export " + ", ".join(campaign.export.formats), lambda: export(campaign, rundir)
+    )
+    out.validation = timed(
+        "validate", f"validate -> {rundir.validation}", lambda: validate(campaign, rundir)
+    )
+    out.report = timed("report", f"report -> {rundir.report}", lambda: report(rundir))
+    return out
