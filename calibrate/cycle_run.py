@@ -105,28 +105,24 @@ def _finite(obj: Any) -> Any:
 
 def run_cycle_stages(
     campaign: Any,
-    campaign_text: str,
-    store: Path,
-    out: Path,
+    rundir: Any,
     *,
     address: str | None = None,
     progress: bool | None = None,
     say: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Optimise for ``[targets]``, gate on the cycles, write the run directory (see module)."""
-    from calibrate.cli.optimise_cmd import write_result
-    from calibrate.fitting import load_store
+    """Optimise for ``[targets]``, gate on the cycles, write ``rundir`` (see the module)."""
     from calibrate.validation import validate
     from plant.ecu.formats import dump_file
 
     say = say or (lambda m: log.info("%s", m))
-    sd = load_store(store)
+    out = rundir.need("root")
+    sd = rundir.read_store()
     ops = sd.operating_points
     measure = None
     if campaign.optimisation.validate_rounds:
-        measure = bench_measure(
-            campaign, campaign_text, ops, out, address=address, progress=progress
-        )
+        text = campaign.source_text or sd.campaign_text
+        measure = bench_measure(campaign, text, ops, out, address=address, progress=progress)
     res = cyclecal.calibrate_cycle(
         campaign, sd.measurements, ops, measure=measure, cache_dir=out, progress=say
     )
@@ -139,14 +135,14 @@ def run_cycle_stages(
         _save_json(rej / "figures.json", summary)
         files.append(str(rej))
     else:
-        budgets = res.best.budgets
-        opt_s = campaign.optimisation.model_copy(update={"budget": budgets})
+        opt_s = campaign.optimisation.model_copy(update={"budget": res.best.budgets})
         camp_final = campaign.model_copy(update={"optimisation": opt_s})
         res.optimum.maps = res.maps
-        write_result(out / "result", camp_final, res.optimum.fitted, res.optimum)
-        files.append(str(out / "result"))
+        rundir.write_result(camp_final, res.optimum.fitted, res.optimum)
+        res.optimum.fitted.save(rundir.need("models"))
+        files += [str(rundir.models), str(rundir.result)]
         for fmt in campaign.export.formats:
-            target = out / f"calibration.{_EXT[fmt]}"
+            target = rundir.calibration_file(fmt)
             dump_file(res.calibration, target, fmt)
             files.append(str(target))
         start_cal = cyclecal.startcal.start_calibration(campaign)
@@ -159,12 +155,17 @@ def run_cycle_stages(
                 limits=list(campaign.limits),
                 simulate=cyclecal.driven_or_drive,
             )
-            rep.runs[0].source = str(out / "calibration.dcm")
+            rep.runs[0].source = str(rundir.calibration_file("dcm"))
             rep.runs[1].source = "start calibration"
-            d = out / "validation" / Path(cyc).stem
+            d = validation_dir(rundir, cyc)
             rep.save(d)
             files.append(str(d))
     _save_json(out / "cycle.json", summary)
     files.append(str(out / "cycle.json"))
     summary["files"] = files
     return summary
+
+
+def validation_dir(rundir: Any, cycle: str) -> Path:
+    """Where the validation report of ``cycle`` goes (the tuning cycle's is ``validation``)."""
+    return rundir.need("validation") / Path(cycle).stem
