@@ -184,3 +184,82 @@ def run_cosim(args: argparse.Namespace) -> int:
     lines += [f"  {k:36s} {v:14.6g}" for k, v in final.items()]
     emit(args, payload, "\n".join(lines))
     return 0
+
+
+SCENARIOS = ("fmi-speed-loop",)
+EXIT_CHECKS_FAILED = 3
+_LABELS = {
+    "e2_max_err_pct": ("E2 measured vs actual speed, max over edges 600-4000 rpm", "%"),
+    "e3_max_dev_mm": ("E3 LVDT |x - x_dmd|, max in closed loop", "mm"),
+    "e3_end_dev_mm": ("E3 LVDT |x - x_dmd|, max in the last 2 s of each stage", "mm"),
+    "e4_overshoot_pct": ("E4 speed overshoot, max over the PLA steps", "%"),
+    "e4_settle_margin_s": ("E4 time inside +/-1 % after the ramp ends, max", "s"),
+    "e4_mean_err_pct": ("E4 |mean(n_meas, last 2 s) - n_ref|, max", "%"),
+    "e5_max_diff_pct": ("E5 HIL vs all-digital speed, max over 15-60 s", "%"),
+    "e5_end_diff_pct": ("E5 HIL vs all-digital, max in the last 3 s of each stage", "%"),
+}
+
+
+def _figure_lines(title: str, fig: dict[str, Any]) -> list[str]:
+    from plant.fmu.speedloop import TOL
+
+    lines = [title]
+    for key, (label, unit) in _LABELS.items():
+        if key in fig:
+            ok = "PASS" if fig["pass"][key] else "FAIL"
+            lines.append(f"  {label:58s} {fig[key]:8.3f} {unit:3s} (<= {TOL[key]:g})  {ok}")
+    return lines
+
+
+def run_speed_loop_cmd(args: argparse.Namespace, check_out: Any, write_trace: Any) -> int:
+    """``calibrate plant simulate --scenario fmi-speed-loop [--hil] [--plot FILE.png]``."""
+    from pathlib import Path
+
+    from plant.errors import UnknownNameError
+    from plant.fmu import speedloop
+
+    if args.scenario not in SCENARIOS:
+        raise UnknownNameError("scenario", args.scenario, SCENARIOS)
+    plot = None
+    if args.plot is not None:
+        plot = Path(args.plot)
+        if plot.suffix.lower() != ".png":
+            raise ConfigError(f"--plot {args.plot}: must be a .png file", key="--plot")
+        if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
+            raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
+    out = check_out(args.out)
+    result = speedloop.run(hil=args.hil)
+    if out is not None:
+        import pandas as pd
+
+        write_trace(pd.DataFrame(result["traces"]["all_digital"]), out)
+    if plot is not None:
+        speedloop.plot(result, plot)
+    figs = {k: v for k, v in result.items() if k in ("all_digital", "hil")}
+    ok = all(all(f["pass"].values()) for f in figs.values())
+    payload = {
+        "scenario": args.scenario,
+        "figures": figs,
+        "wall_s": result["wall_s"],
+        "pass": ok,
+        "plot": str(plot) if plot else None,
+        "out": str(out) if out else None,
+    }
+    lines = [
+        "fmi-speed-loop: JT9D stand-in, 60-tooth phonic wheel, conditioning circuit, "
+        "rising-edge timer, PI speed law, actuator with LVDT loop; 1 ms Gauss-Seidel master, "
+        "engine, actuator and sensor chain as FMUs (pythonfmu), 70 s reference profile",
+        *_figure_lines(
+            f"all-digital ({result['wall_s']['all_digital_s']:.1f} s wall)", figs["all_digital"]
+        ),
+    ]
+    if "hil" in figs:
+        lines += _figure_lines(
+            f"HIL: EEC in a separate process, 5 ms DAQ with a one-frame delay, 12-bit LVDT "
+            f"({result['wall_s']['hil_s']:.1f} s wall)",
+            figs["hil"],
+        )
+    if plot is not None:
+        lines.append(f"  plot: {plot}")
+    emit(args, payload, "\n".join(lines))
+    return 0 if ok else EXIT_CHECKS_FAILED

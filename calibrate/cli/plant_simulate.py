@@ -41,6 +41,17 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
     )
     p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
     p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME",
+        help="run a scenario instead of a cycle: fmi-speed-loop (the seed's FMI co-simulation "
+        "of an aero-engine speed loop; prints the reference figures, exit 3 if one fails)",
+    )
+    p.add_argument("--hil", action="store_true", help="--scenario fmi-speed-loop: also the HIL run")
+    p.add_argument(
+        "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
+    )
+    p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
     )
     p.add_argument(
@@ -136,6 +147,12 @@ def run_simulate(args: argparse.Namespace) -> int:
     from plant.models.engine import PRESET_NAMES
     from plant.simulation import simulate_cycle
 
+    if args.scenario is not None:
+        from calibrate.cli.plant_fmu import run_speed_loop_cmd
+
+        return run_speed_loop_cmd(args, _check_out, _write_trace)
+    if args.hil or args.plot is not None:
+        raise ConfigError("--hil and --plot need --scenario", key="--scenario")
     # resolve and check everything before the (long) run
     check_cycle_name(args.cycle)
     if args.model not in PRESET_NAMES:
