@@ -117,10 +117,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--duration-s", type=float, default=None, help="stop by itself after this many wall seconds"
     )
+    p.add_argument(
+        "--fmu",
+        default=None,
+        metavar="MODEL.fmu",
+        help="serve an FMI 2.0 FMU instead of --model (see --map, --fmu-start, --fmu-step-s)",
+    )
+    p.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="SIGNAL=VARIABLE",
+        help="--fmu: project signal -> FMU variable (the variable's causality picks the side; "
+        "give a signal twice for its demand and its measurement); repeatable",
+    )
+    p.add_argument(
+        "--fmu-start",
+        action="append",
+        default=[],
+        metavar="VARIABLE=VALUE",
+        help="--fmu: start value of an FMU parameter or input; repeatable",
+    )
+    p.add_argument(
+        "--fmu-step-s",
+        type=float,
+        default=None,
+        help="--fmu: communication step (default: the FMU's default experiment step)",
+    )
 
 
 def _make_plant(args: argparse.Namespace) -> Any:
     from plant.executive import Plant
+
+    if getattr(args, "fmu", None):
+        from plant.fmu.plant import served_from_args
+
+        return served_from_args(args.fmu, args.map, args.fmu_start, args.fmu_step_s)
 
     calibration = None
     if args.cal:

@@ -39,6 +39,14 @@ STATUS = {0: "ok", 1: "warning", 2: "discard", 3: "error", 4: "fatal", 5: "pendi
 SETTABLE_START = ("parameter", "input")
 
 
+#: Freed pythonfmu instances whose library stays loaded (see FmuInstance.close).
+_LOADED: list[Any] = []
+
+
+def _keeps_library(model: FmuModel) -> bool:
+    return str(model.description.generationTool or "").startswith("PythonFMU")
+
+
 class _NoInput:
     """FMPy's solvers call ``input.apply(t)``; inputs are set by :meth:`FmuInstance.set`."""
 
@@ -407,7 +415,13 @@ class FmuInstance:
             except FmuStepError as exc:  # an FMU in error state may refuse to terminate
                 log.info("%s", exc)
             try:
-                self._call("fmi2FreeInstance", self.fmu.freeInstance)
+                if _keeps_library(self.model):
+                    # a pythonfmu wrapper embeds the interpreter it runs in; unloading it
+                    # would finalise that state (PythonFMU PR #213), so it stays loaded
+                    self._call("fmi2FreeInstance", self.fmu.fmi2FreeInstance, self.fmu.component)
+                    _LOADED.append(self.fmu)
+                else:
+                    self._call("fmi2FreeInstance", self.fmu.freeInstance)
             except FmuStepError as exc:
                 log.warning("%s", exc)
         self._solver = None

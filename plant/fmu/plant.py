@@ -441,3 +441,43 @@ class ServedFmu:
 
     def close(self) -> None:
         self.fmu.close()
+
+
+def _pairs(items: Iterable[str], what: str) -> list[tuple[str, str]]:
+    out = []
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not key.strip() or not sep or not value.strip():
+            raise ConfigError(f"{what} {item!r} must be NAME=VALUE", key=what)
+        out.append((key.strip(), value.strip()))
+    return out
+
+
+def signal_map_from_pairs(model: FmuModel, items: Iterable[str]) -> dict[str, Any]:
+    """``--map SIGNAL=VARIABLE`` items as a signal map (a signal given twice: both sides)."""
+    mapping: dict[str, Any] = {}
+    for sig, var in _pairs(items, "--map"):
+        side = "input" if model.variable(var).causality == "input" else "output"
+        entry = mapping.setdefault(sig, {})
+        if side in entry:
+            raise ConfigError(f"--map {sig}: two {side} variables ({entry[side]}, {var})", key=sig)
+        entry[side] = var
+    return mapping
+
+
+def served_from_args(
+    path: str, maps: Iterable[str], starts: Iterable[str], step_s: float | None
+) -> ServedFmu:
+    """The plant of ``calibrate plant serve --fmu`` (``--map``, ``--fmu-start`` items)."""
+    start: dict[str, float] = {}
+    for k, v in _pairs(starts, "--fmu-start"):
+        try:
+            start[k] = float(v)
+        except ValueError:
+            raise ConfigError(f"--fmu-start {k}={v}: not a number", key=k) from None
+    probe = open_fmu(path)
+    try:
+        mapping = signal_map_from_pairs(probe, maps)
+    finally:
+        probe.close()
+    return ServedFmu(FmuPlant(path, signals=mapping or None, start=start, step_s=step_s))

@@ -19,11 +19,29 @@ from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.variables import Boolean, Integer, Real
 
 
+def _keep_module_dict(cls: type) -> None:
+    """Work around pythonfmu 0.7's ``findClass``: each instantiation by the C++ wrapper calls
+    ``Py_DECREF`` on the *borrowed* ``__dict__`` of the slave's module, so after a few
+    instances the dict is freed while still in use and a later garbage collection crashes
+    the process. One extra reference per instantiation balances it."""
+    import ctypes
+    import sys
+
+    module = sys.modules.get(cls.__module__)
+    if module is not None:
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(module.__dict__))
+
+
 class _UnitsXml(Fmi2Slave):
     """Adds units and output dependencies to pythonfmu's model description."""
 
     units: dict[str, str]
     depends: dict[str, tuple[str, ...]]
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        if kwargs.get("instance_name") != "dummyInstance":  # not the builder's probe
+            _keep_module_dict(type(self))
 
     def to_xml(self, model_options: dict[str, str] | None = None) -> Element:
         root = super().to_xml(model_options or {})

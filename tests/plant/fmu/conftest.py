@@ -32,3 +32,27 @@ def ref_result() -> Callable[[str], np.ndarray]:
         return np.genfromtxt(REF_DIR / f"{name}_out.csv", delimiter=",", names=True)
 
     return get
+
+
+@pytest.fixture(scope="session")
+def pc20_fmu(tmp_path_factory) -> Path:
+    """The diesel plant pc-2.0 exported with pythonfmu (built once per test session)."""
+    from plant.fmu.export import export_plant
+
+    return export_plant("pc-2.0", tmp_path_factory.mktemp("pc20") / "pc20.fmu")
+
+
+#: The pc-2.0 FMU's variables behind the bench's signals.
+PC20_SIGNALS = {
+    "speed_rpm": {"input": "speed_demand_rpm", "output": "speed_rpm"},
+    "torque_nm": {"input": "torque_demand_nm", "output": "torque_nm"},
+    "soi_deg": {"input": "soi_deg_cmd", "output": "soi_deg"},
+    "nox_g_h": "nox_g_h",
+    "bsfc_g_kwh": "bsfc_g_kwh",
+    "t_exh_c": "t_exh_c",
+}
+
+
+@pytest.fixture
+def pc20_signals() -> dict:
+    return {k: (dict(v) if isinstance(v, dict) else v) for k, v in PC20_SIGNALS.items()}
