@@ -242,7 +242,7 @@ def simulate(
     hil = bool(kw.get("hil"))
     demand = "daq_x.y" if hil else "controller.lvdt_dmd_mm"
     with build(**kw) as master:
-        out = master.run(stop_s, record=[*record, *([demand] if hil else [])])
+        out = master.run(stop_s, record=list(dict.fromkeys([*record, demand])))
     out["lvdt.x_dmd_mm"] = out[demand]
     return out
 
