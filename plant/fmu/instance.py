@@ -39,11 +39,11 @@ STATUS = {0: "ok", 1: "warning", 2: "discard", 3: "error", 4: "fatal", 5: "pendi
 SETTABLE_START = ("parameter", "input")
 
 
-#: Freed pythonfmu instances whose library stays loaded (see FmuInstance.close).
-_LOADED: list[Any] = []
+#: Failed pythonfmu instances that are never freed (see :meth:`FmuInstance.close`).
+_LEAKED: list[Any] = []
 
 
-def _keeps_library(model: FmuModel) -> bool:
+def _pythonfmu(model: FmuModel) -> bool:
     return str(model.description.generationTool or "").startswith("PythonFMU")
 
 
@@ -152,6 +152,7 @@ class FmuInstance:
         self._solver: Any = None
         self._worker: _Worker | None = None
         self._abandoned = False
+        self._broken = False
         self._live = False
         self._inputs_changed = False
         self._next_event: float | None = None
@@ -190,6 +191,8 @@ class FmuInstance:
                 raise value
             return value
         except FMICallException as exc:
+            if exc.status >= 3 and _pythonfmu(self.model):
+                self._broken = True
             raise FmuStepError(
                 self.name, function, STATUS.get(exc.status, str(exc.status)), self.time_s
             ) from None
@@ -408,6 +411,11 @@ class FmuInstance:
     # -- end ---------------------------------------------------------------------------------
     def close(self) -> None:
         """``fmi2Terminate``, ``fmi2FreeInstance``, unload (idempotent; safe after errors)."""
+        if self._broken:
+            # pythonfmu 0.7 already released its Python objects when the call failed and would
+            # release them again in fmi2FreeInstance (a crash): the instance is left as it is
+            _LEAKED.append(self.fmu)
+            self._live = False
         if self._live and not self._abandoned:
             self._live = False
             try:
@@ -415,13 +423,7 @@ class FmuInstance:
             except FmuStepError as exc:  # an FMU in error state may refuse to terminate
                 log.info("%s", exc)
             try:
-                if _keeps_library(self.model):
-                    # a pythonfmu wrapper embeds the interpreter it runs in; unloading it
-                    # would finalise that state (PythonFMU PR #213), so it stays loaded
-                    self._call("fmi2FreeInstance", self.fmu.fmi2FreeInstance, self.fmu.component)
-                    _LOADED.append(self.fmu)
-                else:
-                    self._call("fmi2FreeInstance", self.fmu.freeInstance)
+                self._call("fmi2FreeInstance", self.fmu.freeInstance)
             except FmuStepError as exc:
                 log.warning("%s", exc)
         self._solver = None

@@ -408,11 +408,12 @@ class ServedFmu:
 
     def step(self, n: int = 1) -> dict[str, float]:
         if self.fmu.failure is None:
+            t_before = self.fmu.time_s
             try:
                 self.fmu.step(n * self.dt_s)
             except FmuStepError as exc:
                 log.error("%s: plant in the safe state", exc)
-                self._fail_time = self.fmu.time_s
+                self._fail_time = t_before  # the server's time goes on from here
                 self.fmu.failure = exc
                 self.fmu.safe_state()
         if self._fail_time is not None:

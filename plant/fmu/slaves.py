@@ -19,17 +19,16 @@ from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.variables import Boolean, Integer, Real
 
 
-def _keep_module_dict(cls: type) -> None:
-    """Work around pythonfmu 0.7's ``findClass``: each instantiation by the C++ wrapper calls
-    ``Py_DECREF`` on the *borrowed* ``__dict__`` of the slave's module, so after a few
-    instances the dict is freed while still in use and a later garbage collection crashes
-    the process. One extra reference per instantiation balances it."""
+def hold_module_dict(namespace: dict[str, Any]) -> None:
+    """Work around pythonfmu 0.7's ``findClass``: for every instantiation the C++ wrapper runs
+    the slave script again in its module's ``__dict__`` and then calls ``Py_DECREF`` on that
+    *borrowed* dict, so the dict is freed while the module still uses it and a later
+    instantiation or garbage collection fails or crashes (PythonFMU issues #228, #229). The
+    generated script calls this first: one extra reference per run balances the ``Py_DECREF``.
+    """
     import ctypes
-    import sys
 
-    module = sys.modules.get(cls.__module__)
-    if module is not None:
-        ctypes.pythonapi.Py_IncRef(ctypes.py_object(module.__dict__))
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(namespace))
 
 
 class _UnitsXml(Fmi2Slave):
@@ -37,11 +36,6 @@ class _UnitsXml(Fmi2Slave):
 
     units: dict[str, str]
     depends: dict[str, tuple[str, ...]]
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        if kwargs.get("instance_name") != "dummyInstance":  # not the builder's probe
-            _keep_module_dict(type(self))
 
     def to_xml(self, model_options: dict[str, str] | None = None) -> Element:
         root = super().to_xml(model_options or {})
@@ -105,7 +99,7 @@ class BlockSlave(_UnitsXml):
                 p.name,
                 causality=causality,
                 description=p.description or None,
-                start=p.start,
+                start=p.start if causality == Fmi2Causality.input else None,
                 getter=lambda n=p.name: store[n],
                 setter=setter,
             ),
