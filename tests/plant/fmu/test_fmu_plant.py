@@ -57,7 +57,7 @@ def test_signal_map_names_units_and_steady_state(pc20_fmu, pc20_signals):
         assert ss["nox_g_h"] == pytest.approx(ref["nox_g_h"], rel=0.02)
         assert ss["bsfc_g_kwh"] == pytest.approx(ref["bsfc_g_kwh"], rel=0.01)
         assert 1.0 <= ss["settle_s"] < 60.0
-        with pytest.raises(OperatingPointError, match="not steady after 0.5 s"):
+        with pytest.raises(OperatingPointError, match=r"not steady after 0\.5 s"):
             p.set({"torque_demand_nm": 50.0})
             p.steady_state({}, window_s=0.2, rel_tol=1e-9, max_s=0.5)
         # clamped to the signal's range, reported
