@@ -42,9 +42,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument(
         "--cycle",
-        choices=CYCLES,
         default=None,
-        help="drive cycle (default: the campaign's [validate] cycle, else wltc3b)",
+        help=f"drive cycle: {', '.join(CYCLES)} or a CSV file (time_s,speed_kmh) "
+        "(default: the campaign's first [validate] cycle, else wltc3b)",
     )
     p.add_argument(
         "--model",

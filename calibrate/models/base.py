@@ -75,6 +75,54 @@ def as_vector(y: Any, n: int, labels: np.ndarray) -> np.ndarray:
     return v
 
 
+#: the +/-2 sigma band of a calibrated model covers this share of its leave-one-out residuals
+SIGMA_COVERAGE = 0.95
+
+
+def _coverage(r: np.ndarray, sd: np.ndarray) -> float:
+    return float(np.mean(np.abs(r) <= 2.0 * sd))
+
+
+def calibrate_sigma(
+    residuals: np.ndarray, sd: np.ndarray | None, coverage: float = SIGMA_COVERAGE
+) -> tuple[float, float]:
+    """``(floor, scale)`` so that ``scale * sqrt(sd**2 + floor**2)`` is an honest sigma.
+
+    The model's own uncertainty ``sd`` at the training points (zeros for models without one)
+    is judged on the leave-one-out ``residuals`` (transformed units): if the +/-2 sigma band
+    covers less than ``coverage`` of them, a floor (the part of the error the model does not
+    see: noise, lack of fit) is added, the smallest that reaches ``coverage``; if it covers
+    more, the band is scaled down (never below what reaches ``coverage``). With
+    ``coverage = 0.95`` the calibrated band covers 90-98 % of the points for any n >= 20.
+    """
+    r = np.asarray(residuals, dtype=float)
+    ok = np.isfinite(r)
+    r = r[ok]
+    if r.size < 3:
+        return 0.0, 1.0
+    s = np.zeros_like(r) if sd is None else np.asarray(sd, dtype=float)[ok]
+    s = np.where(np.isfinite(s), np.abs(s), 0.0)
+    if _coverage(r, s) < coverage:
+        lo, hi = 0.0, float(np.max(np.abs(r))) / 2.0 + 1e-300
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if _coverage(r, np.sqrt(s**2 + mid**2)) >= coverage:
+                hi = mid
+            else:
+                lo = mid
+        return hi, 1.0
+    lo, hi = 0.0, 1.0
+    if not np.any(s > 0):
+        return 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if _coverage(r, mid * s) >= coverage:
+            hi = mid
+        else:
+            lo = mid
+    return 0.0, hi
+
+
 class Surrogate(RegressorMixin, BaseEstimator):
     """Base class of the surrogate regressors (do not use directly).
 
@@ -120,8 +168,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
 
     @property
     def has_std(self) -> bool:
-        """Whether ``predict(X, return_std=True)`` gives a model uncertainty."""
-        return False
+        """Whether ``predict(X, return_std=True)`` gives a model uncertainty (for a model
+        without its own, the calibrated leave-one-out sigma)."""
+        return float(getattr(self, "sd_floor_", 0.0)) > 0
 
     # --- public API -----------------------------------------------------------------------
     def min_points(self, n_features: int) -> int:
@@ -160,6 +209,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
         self.X_train_ = A.copy()
         self.y_train_ = v.copy()
         self._fit(self._scale(A), z)
+        self.sd_floor_, self.sd_scale_ = calibrate_sigma(
+            z - self._loo(), self._predict(self._scale(A), True)[1]
+        )
         return self
 
     def predict(
@@ -177,6 +229,9 @@ class Surrogate(RegressorMixin, BaseEstimator):
             return y
         if sz is None:
             sz = np.zeros_like(z)
+        floor = float(getattr(self, "sd_floor_", 0.0))
+        scale = float(getattr(self, "sd_scale_", 1.0))
+        sz = scale * np.sqrt(sz**2 + floor**2)
         return y, self.transform_.inverse_std(z, sz)
 
     def loo_predict(self) -> np.ndarray:

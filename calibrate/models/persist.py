@@ -69,6 +69,10 @@ def model_to_state(model: Surrogate) -> tuple[dict[str, Any], dict[str, np.ndarr
             list(model.feature_names_in_) if hasattr(model, "feature_names_in_") else None
         ),
         "n_features": int(model.n_features_in_),
+        "sigma": {
+            "floor": float(getattr(model, "sd_floor_", 0.0)),
+            "scale": float(getattr(model, "sd_scale_", 1.0)),
+        },
         "state": _jsonable(meta),
     }
     out = {
@@ -107,6 +111,9 @@ def model_from_state(
         if doc.get("features") is not None:
             model.feature_names_in_ = np.asarray(doc["features"], dtype=object)
         model._set_state(doc["state"], {k[2:]: v for k, v in arrays.items() if k.startswith("m_")})
+        sig = doc.get("sigma") or {}
+        model.sd_floor_ = float(sig.get("floor", 0.0))
+        model.sd_scale_ = float(sig.get("scale", 1.0))
     except (KeyError, TypeError, ValueError) as exc:
         raise FormatError(f"model file is incomplete or damaged: {exc}", path=source) from None
     return model
