@@ -28,6 +28,35 @@ log = logging.getLogger(__name__)
 _EXT = {"dcm": "dcm", "cdfx": "cdfx", "csv": "csv", "json": "json"}
 
 
+def _run_side_plan(
+    campaign: Any,
+    campaign_text: str,
+    ops: pd.DataFrame,
+    pts: pd.DataFrame,
+    store: Path,
+    *,
+    address: str | None,
+    progress: bool | None,
+    purpose: str,
+) -> pd.DataFrame:
+    """Measure ``pts`` (plan rows) on the bench into their own ``store``; its measurements."""
+    from bench.runner import run_campaign
+    from calibrate import planning
+    from calibrate.fitting import load_store
+    from plans.plan import Plan
+
+    plan = Plan(
+        points=pts,
+        factors=planning.factors(campaign),
+        meta={"campaign": campaign.campaign.name, "scope": "local", "purpose": purpose},
+        operating_points=ops,
+    )
+    run_campaign(
+        campaign, plan, store, campaign_text=campaign_text, address=address, progress=progress
+    )
+    return load_store(store).measurements
+
+
 def bench_measure(
     campaign: Any,
     campaign_text: str,
@@ -42,10 +71,7 @@ def bench_measure(
     Each call is its own store ``validation-<n>-<hash>.db`` in ``out_dir`` (named by the
     settings, so a resumed run reuses a finished measurement instead of repeating it).
     """
-    from bench.runner import run_campaign
     from calibrate import planning
-    from calibrate.fitting import load_store
-    from plans.plan import Plan
 
     counter = itertools.count()
     factors = planning.factors(campaign)
@@ -62,19 +88,78 @@ def bench_measure(
         pts.insert(0, "point_id", range(len(pts)))
         pts["stage"] = 1
         pts["order"] = range(len(pts))
-        plan = Plan(
-            points=pts,
-            factors=factors,
-            meta={"campaign": campaign.campaign.name, "scope": "local", "purpose": "validation"},
-            operating_points=ops,
-        )
         store = out_dir / f"validation-{n}-{cyclecal.plan_hash(pts)}.db"
-        run_campaign(
-            campaign, plan, store, campaign_text=campaign_text, address=address, progress=progress
+        return _run_side_plan(
+            campaign,
+            campaign_text,
+            ops,
+            pts,
+            store,
+            address=address,
+            progress=progress,
+            purpose="validation",
         )
-        return load_store(store).measurements
 
     return measure
+
+
+def augment_short_points(
+    campaign: Any,
+    rundir: Any,
+    data: pd.DataFrame,
+    ops: pd.DataFrame,
+    campaign_text: str,
+    *,
+    address: str | None = None,
+    progress: bool | None = None,
+    say: Callable[[str], None] = log.info,
+) -> pd.DataFrame:
+    """Measure more points where limits left fewer than two per model parameter.
+
+    Operating points short of ``2 * parameters`` valid measurements get a maximin
+    augmentation inside their trust region, away from the infeasible points, measured into
+    ``augment-<hash>.db``. Returns the new measurements (empty when none were needed).
+    """
+    from calibrate import planning
+    from plans.augment import augment
+    from plans.designs import n_parameters
+
+    plan = rundir.read_plan()
+    need = 2 * n_parameters(plan.space, campaign.design.model_order)
+    done = data[data["status"] == "done"].groupby("op_id").size()
+    counts = done.reindex(ops["op_id"], fill_value=0)
+    short = counts[counts < need]
+    if short.empty:
+        return data.iloc[0:0]
+    n = int((need - short).max())
+    say(
+        f"augmenting {len(short)} operating point(s) short of {need} valid points "
+        f"({', '.join(f'op {o}: {c}' for o, c in short.items())}) by {n} each"
+    )
+    bad = data.loc[data["status"] != "done", "point_id"].astype(int).tolist()
+    with planning.single_threaded_blas():
+        aug = augment(
+            plan,
+            n,
+            infeasible=bad or None,
+            constraints=planning.constraints(campaign),
+            model_order=campaign.design.model_order,
+            seed=campaign.campaign.seed,
+            ops=[int(o) for o in short.index],
+            local_bounds=planning.local_design(campaign).get("local_bounds"),
+        )
+    new = aug.points[aug.points["stage"] == aug.points["stage"].max()].reset_index(drop=True)
+    store = rundir.need("root") / f"augment-{cyclecal.plan_hash(new)}.db"
+    return _run_side_plan(
+        campaign,
+        campaign_text,
+        ops,
+        new,
+        store,
+        address=address,
+        progress=progress,
+        purpose="augmentation",
+    )
 
 
 def _save_json(path: Path, doc: Any) -> None:
@@ -119,12 +204,18 @@ def run_cycle_stages(
     out = rundir.need("root")
     sd = rundir.read_store()
     ops = sd.operating_points
+    text = campaign.source_text or sd.campaign_text
+    data = sd.measurements
+    extra = augment_short_points(
+        campaign, rundir, data, ops, text, address=address, progress=progress, say=say
+    )
+    if len(extra):
+        data = pd.concat([data, extra], ignore_index=True)
     measure = None
     if campaign.optimisation.validate_rounds:
-        text = campaign.source_text or sd.campaign_text
         measure = bench_measure(campaign, text, ops, out, address=address, progress=progress)
     res = cyclecal.calibrate_cycle(
-        campaign, sd.measurements, ops, measure=measure, cache_dir=out, progress=say
+        campaign, data, ops, measure=measure, cache_dir=out, progress=say
     )
     summary = _finite(res.summary())
     files: list[str] = []
@@ -145,6 +236,8 @@ def run_cycle_stages(
             target = rundir.calibration_file(fmt)
             dump_file(res.calibration, target, fmt)
             files.append(str(target))
+        say("trade-off sweep of the NOx target on the models")
+        summary["tradeoff"] = _finite(cyclecal.tradeoff(campaign, res, progress=say))
         start_cal = cyclecal.startcal.start_calibration(campaign)
         for cyc in cyclecal.cycles_of(campaign):
             rep = validate(

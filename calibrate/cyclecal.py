@@ -390,6 +390,8 @@ class CycleCalibration:
     start: dict[str, dict[str, Any]]
     start_rates: pd.DataFrame
     rounds: list[GateRound]
+    #: the start calibration's weighted steady-state rates (the budgets' reference)
+    start_weighted: dict[str, float] = field(default_factory=dict)
 
     @property
     def best(self) -> GateRound:
@@ -414,6 +416,7 @@ class CycleCalibration:
             "checks": [c.as_dict() for c in best.checks],
             "rounds": [r.as_dict() for r in self.rounds],
             "start_rates": self.start_rates.to_dict("records"),
+            "start_weighted": self.start_weighted,
         }
 
 
@@ -511,6 +514,7 @@ def calibrate_cycle(
     best_i, best_score = -1, -math.inf
     best: tuple[Any, list[Any], Any] | None = None
     fitted = None
+    sw: dict[str, float] = {}
     for g in range(opt_s.gate_rounds):
         if g == 0:
             fitted = fit_fn(data)
@@ -592,6 +596,7 @@ def calibrate_cycle(
         start={k: {kk: vv for kk, vv in v.items() if kk != "_occupancy"} for k, v in start.items()},
         start_rates=rates if rates is not None else pd.DataFrame(),
         rounds=rounds,
+        start_weighted=sw,
     )
     res._best = best_i
     return res
@@ -600,3 +605,48 @@ def calibrate_cycle(
 def plan_hash(settings: pd.DataFrame) -> str:
     """Short hash of a settings table (names validation stores so a resume reuses them)."""
     return hashlib.sha256(settings.round(9).to_csv(index=False).encode()).hexdigest()[:10]
+
+
+def tradeoff(
+    campaign: Any,
+    res: CycleCalibration,
+    *,
+    trade: str = "nox_mg_km",
+    factors: Sequence[float] = (0.55, 0.65, 0.75, 0.85, 1.0),
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Cycle fuel against a cycle figure over a sweep of its target, from the models.
+
+    Every sweep point re-optimises with the ``trade`` budget at ``k`` x the start's weighted
+    rate (the other budgets as accepted) and converts the weighted totals to the tuning cycle's
+    figures by the start calibration's measured ratio (see the module notes).
+    """
+    from calibrate.optimise.campaign import optimise_campaign
+
+    main = cycles_of(campaign)[0]
+    resp = TARGET_RESPONSES[trade]
+    obj = campaign.optimisation.objective
+    fuel_fig = "fuel_l_100km"
+    sw, st = res.start_weighted, res.start[main]
+    if resp not in sw or obj not in sw or res.optimum.fitted is None:
+        return {}
+    pts = []
+    for k in factors:
+        budgets = {**res.best.budgets, resp: k * sw[resp]}
+        try:
+            opt = optimise_campaign(
+                res.optimum.fitted, _with_budgets(campaign, budgets), pareto=False, maps=False
+            )
+        except OptimisationError as exc:
+            if progress:
+                progress(f"  trade-off at {k:g} x start {resp}: infeasible ({exc})")
+            continue
+        tot = opt.cycle.totals
+        pts.append(
+            {
+                "factor": k,
+                trade: st[trade] * tot[resp] / sw[resp],
+                fuel_fig: st[fuel_fig] * tot[obj] / sw[obj],
+            }
+        )
+    return {"cycle": main, "figure": trade, "points": pts}

@@ -444,11 +444,13 @@ def report(rundir: RunDir) -> dict[str, Any]:
     ``rundir.report``; returns ``{"path", "figures", "sections", ...}``."""
     from calibrate.report import build_report
 
+    cycle = rundir.root / "cycle.json" if rundir.root is not None else None
     return build_report(
         rundir.need("store"),
         rundir.need("report"),
         result=rundir.result,
         validation=rundir.validation,
+        cycle=cycle if cycle is not None and cycle.is_file() else None,
     )
 
 

@@ -197,7 +197,7 @@ def plan_from_campaign(
     cons: list = list(constraints(campaign))
     if feasibility is not None:
         cons.append(pc.FeasibilityConstraint(feasibility, name="feasibility model"))
-    local = _start_design(campaign)
+    local = local_design(campaign)
     with single_threaded_blas():
         plan = make_plan(
             factors(campaign),
@@ -214,7 +214,7 @@ def plan_from_campaign(
     return plan
 
 
-def _start_design(campaign: cmp.Campaign) -> dict[str, Any]:
+def local_design(campaign: cmp.Campaign) -> dict[str, Any]:
     """``local_bounds`` / ``start_point`` of :func:`plans.generate.make_plan` (trust region)."""
     from calibrate import startcal
 

@@ -324,6 +324,7 @@ def build_report(
     result: str | os.PathLike[str] | None = None,
     validation: str | os.PathLike[str] | None = None,
     campaign: str | os.PathLike[str] | None = None,
+    cycle: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Build the campaign report from a store, an optional result and validation directory.
 
@@ -339,6 +340,9 @@ def build_report(
         Directory written by ``calibrate validate -o`` (cycle traces of both calibrations).
     campaign : path, optional
         Campaign file the result must belong to.
+    cycle : path, optional
+        ``cycle.json`` of a cycle calibration (targets, gate and validation rounds, the
+        fuel-NOx trade-off).
 
     Returns
     -------
@@ -412,6 +416,9 @@ def build_report(
             "Cycle traces of both calibrations.",
         )
         sections.append("validation")
+
+    if cycle is not None and Path(cycle).is_file():
+        _cycle_sections(rep, _json.loads(Path(cycle).read_text(encoding="utf-8")), sections)
 
     path = rep.write(out_dir)
     return {
@@ -604,3 +611,103 @@ def _map_sections(
             f"{lab.name}: heatmap with the operating points, and surface.",
         )
     sections.append("maps")
+
+
+def fig_tradeoff(doc: Mapping[str, Any]) -> Figure:
+    """Cycle fuel against cycle NOx: the models' sweep, the start and the accepted calibration."""
+    fig = Figure(figsize=(6.4, 4.4))
+    ax = fig.add_subplot(1, 1, 1)
+    tr = doc.get("tradeoff") or {}
+    pts = [p for p in tr.get("points", []) if p.get("nox_mg_km") is not None]
+    if pts:
+        ax.plot(
+            [p["nox_mg_km"] for p in pts],
+            [p["fuel_l_100km"] for p in pts],
+            "o-",
+            color="tab:blue",
+            label="models: least fuel at each NOx target",
+        )
+    cyc = tr.get("cycle")
+    figs = (doc.get("cycles") or {}).get(cyc, {})
+    if figs:
+        ax.plot(
+            figs["nox_mg_km"]["start"],
+            figs["fuel_l_100km"]["start"],
+            "s",
+            color="k",
+            ms=9,
+            label="start calibration (driven)",
+        )
+        ax.plot(
+            figs["nox_mg_km"]["new"],
+            figs["fuel_l_100km"]["new"],
+            "*",
+            color="tab:red",
+            ms=14,
+            label="accepted calibration (driven)" if doc.get("accepted") else "rejected (driven)",
+        )
+    for ch in doc.get("checks", []):
+        if ch["cycle"] == cyc and ch["figure"] == "nox_mg_km" and ch.get("max") is not None:
+            ax.axvline(ch["max"], color="tab:red", ls="--", lw=1, label="NOx target")
+    ax.set_xlabel(f"NOx on {cyc} [mg/km]")
+    ax.set_ylabel(f"fuel on {cyc} [L/100 km]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _cycle_sections(rep: Report, doc: Mapping[str, Any], sections: list[str]) -> None:
+    verdict = "accepted" if doc.get("accepted") else "REJECTED: no calibration exported"
+    rep.heading("Cycle calibration")
+    rep.paragraph(
+        f"The calibration was {verdict} after {doc.get('gate_rounds')} gate round(s): every "
+        "target below is measured by driving the cycle on the plant with the exported maps."
+    )
+    rows = [
+        {
+            "cycle": Path(str(c["cycle"])).stem,
+            "figure": c["figure"],
+            "start": c["start"],
+            "new": c["measured"],
+            "new / start": c.get("vs_start"),
+            "target": c["max"] if c["max"] is not None else c["min"],
+            "met": "yes" if c["met"] else "NO",
+        }
+        for c in doc.get("checks", [])
+    ]
+    if rows:
+        rep.table(pd.DataFrame(rows))
+    rounds = []
+    for r in doc.get("rounds", []):
+        row: dict[str, Any] = {"gate round": r["round"], "accepted": r["accepted"]}
+        row.update({f"budget {k}": v for k, v in r.get("budgets", {}).items()})
+        for c in r.get("checks", []):
+            row[f"{Path(str(c['cycle'])).stem} {c['figure']} / start"] = c.get("vs_start")
+        rounds.append(row)
+    if rounds:
+        rep.heading("Acceptance rounds", 3)
+        rep.table(pd.DataFrame(rounds))
+    val = []
+    for r in doc.get("rounds", []):
+        for v in r.get("validation", []):
+            row = {"validation round": v["round"], "points used": v["points_used"]}
+            row.update({f"predicted {k}": x for k, x in v.get("predicted", {}).items()})
+            row.update({f"measured {k}": x for k, x in v.get("measured", {}).items()})
+            row["violations"] = "; ".join(v.get("violations", [])) or "-"
+            val.append(row)
+    if val:
+        rep.heading("Validation rounds on the bench", 3)
+        rep.paragraph(
+            "Each round measured the optimum settings at every operating point (weighted "
+            "totals), added them to the data and refitted the models."
+        )
+        rep.table(pd.DataFrame(val))
+    if doc.get("tradeoff"):
+        rep.figure(
+            "tradeoff",
+            fig_tradeoff(doc),
+            "Cycle-level trade-off: least fuel at each NOx target from the models (blue), the "
+            "start and the accepted calibration as driven on the cycle.",
+        )
+    sections.append("cycle")

@@ -10,7 +10,7 @@ point ids, and run orders after the existing ones.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -18,7 +18,7 @@ import pandas as pd
 from plans.constraints import Constraint, FeasibilityConstraint, as_constraint
 from plans.designs import Region, _max_degree
 from plans.factors import FactorSpace
-from plans.generate import OPERATING_VARIABLES, _nearest_op, global_space
+from plans.generate import OPERATING_VARIABLES, _local_space, _nearest_op, global_space
 from plans.metrics import quality, summarise
 from plans.optimal import exchange, maximin_select, min_dist_to, model_matrix, model_terms
 from plans.ordering import order_points
@@ -77,6 +77,7 @@ def augment(
     model_order: int | None = None,
     ops: Sequence[int] | None = None,
     seed: int = 0,
+    local_bounds: Callable[[Mapping[str, float]], Mapping[str, tuple[float, float]]] | None = None,
 ) -> Plan:
     """Add ``n`` new points to ``plan`` (per operating point for a local plan, in total for
     a global one).
@@ -107,6 +108,10 @@ def augment(
         Augment only these operating points (local plans).
     seed : int
         Randomness.
+    local_bounds : callable, optional
+        Local plans: ``local_bounds(context) -> {factor: (lo, hi)}`` narrows the factors at an
+        operating point (the trust region the plan was made in, see
+        :func:`plans.generate.make_plan`).
 
     Returns
     -------
@@ -151,7 +156,8 @@ def augment(
         for o in wanted:
             row = opsdf[opsdf["op_id"] == o].iloc[0]
             ctx = {"speed_rpm": float(row["speed_rpm"]), "torque_nm": float(row["torque_nm"])}
-            groups.append((o, Region(space, cons, ctx), pts[pts["op_id"] == o], space))
+            lspace = _local_space(space, local_bounds(ctx)) if local_bounds else space
+            groups.append((o, Region(lspace, cons, ctx), pts[pts["op_id"] == o], lspace))
     seeds = rng_root.spawn(len(groups))
     for (o, region, existing, vspace), ss in zip(groups, seeds, strict=True):
         rng = np.random.default_rng(ss)
