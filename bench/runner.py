@@ -826,9 +826,9 @@ def open_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], 
     ``embedded`` starts a ``calibrate plant serve`` subprocess (stopped on exit);
     ``inproc[://clock]`` serves an in-process :class:`plant.executive.Plant`; ``udp://`` and
     ``can://`` addresses reach a running server. ``connect()`` makes a new
-    :class:`plant.client.PlantClient` (called again on reconnects).
+    :class:`plant.link.client.PlantClient` (called again on reconnects).
     """
-    from plant.client import PlantClient
+    from plant.link.client import PlantClient
 
     pl = campaign.plant
     if address == "embedded":

@@ -1,4 +1,4 @@
-"""A bench session on a :class:`plant.client.PlantClient`.
+"""A bench session on a :class:`plant.link.client.PlantClient`.
 
 The session connects (through a factory, so it can reconnect after a lost link), arms the
 plant, feeds the plant's watchdog from a heartbeat thread it owns, delivers measurement
@@ -29,7 +29,7 @@ from plant.errors import (
     ToolkitError,
     TransportError,
 )
-from plant.protocol import Code, Heartbeat
+from plant.link.protocol import Code, Heartbeat
 
 log = logging.getLogger(__name__)
 

@@ -147,7 +147,7 @@ def _make_plant(args: argparse.Namespace) -> Any:
 def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
     out: list[Any] = []
     if args.udp and args.udp.lower() != "none":
-        from plant.transport_udp import UdpServerTransport, parse_hostport
+        from plant.link.transport_udp import UdpServerTransport, parse_hostport
 
         host, port = parse_hostport(args.udp)
         out.append(UdpServerTransport(host, port, key=key, allow_remote=args.allow_remote))
@@ -158,7 +158,7 @@ def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
         if not iface or not sep or not channel:
             raise ConfigError(f"--can {args.can!r} must be INTERFACE/CHANNEL", key="can")
         try:
-            from plant.transport_can import CanServerTransport
+            from plant.link.transport_can import CanServerTransport
         except ImportError as exc:
             raise ConfigError(f"--can: CAN support not available ({exc})", key="can") from exc
         out.append(CanServerTransport(iface, channel))
@@ -187,8 +187,8 @@ def _set_rt_priority(priority: int) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``python -m plant serve`` and ``calibrate plant serve``."""
-    from plant.auth import load_key
-    from plant.server import PlantServer, ServerConfig
+    from plant.link.auth import load_key
+    from plant.link.server import PlantServer, ServerConfig
 
     key = load_key(args.key) if args.key else None
     config = ServerConfig(
@@ -208,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
     plant = _make_plant(args)
     coupling = None
     if args.part == "vehicle":
-        from plant.coupling import EngineCoupling
+        from plant.link.coupling import EngineCoupling
 
         coupling = EngineCoupling.connect(
             args.engine, mode=args.coupling, link_hz=args.link_hz, dt_s=1.0 / args.rate_hz

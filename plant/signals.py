@@ -2,7 +2,7 @@
 
 Names carry their unit (``speed_rpm``, ``t_exh_c``). Every other layer (DBC file, UDP layout,
 store, maps, reports) uses these names; the DBC and the UDP layout are derived from this table
-(see :mod:`plant.can` and :mod:`plant.protocol`) and a test checks them against it.
+(see :mod:`plant.link.can` and :mod:`plant.link.protocol`) and a test checks them against it.
 
 Each signal has a physical range (``low``..``high``) and a resolution; on CAN it is packed as an
 unsigned integer ``raw = round((value - low) / resolution)`` in the message named by

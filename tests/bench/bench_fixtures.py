@@ -193,7 +193,7 @@ class SyntheticPlant:
 
 class SyntheticPlantModel(SyntheticPlant):
     """The same synthetic engine behind the ``plant.executive.Plant`` API, so that a real
-    :class:`plant.server.PlantServer` (in-process, UDP) can serve it."""
+    :class:`plant.link.server.PlantServer` (in-process, UDP) can serve it."""
 
     dt_s = 0.01
 

@@ -14,9 +14,9 @@ from bench.runner import BenchSettings, CampaignRunner
 from bench.session import BenchSession
 from bench.store import Store
 from calibrate.campaign import loads
-from plant.client import PlantClient
-from plant.server import PlantServer, ServerConfig
-from plant.transport_udp import UdpServerTransport
+from plant.link.client import PlantClient
+from plant.link.server import PlantServer, ServerConfig
+from plant.link.transport_udp import UdpServerTransport
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(120)]
 

@@ -21,8 +21,8 @@ from bench.session import BenchSession
 from bench.store import Store
 from calibrate.campaign import loads
 from calibrate.cli import main
-from plant.client import PlantClient
 from plant.executive import Plant
+from plant.link.client import PlantClient
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -292,7 +292,7 @@ def test_sigkill_of_the_cli_leaves_no_server_and_resumes(tmp_path):
 
 @pytest.mark.network
 def test_campaign_over_can_udp_multicast(tmp_path, capsys):
-    pytest.importorskip("plant.transport_can")
+    pytest.importorskip("plant.link.transport_can")
     import random
 
     from bench.embedded import EmbeddedPlant

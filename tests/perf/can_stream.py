@@ -3,8 +3,8 @@
 Run ``python tests/perf/can_stream.py [--seconds 60] [--rate-hz 100]``. A sender subprocess
 publishes the 10 measurement messages of the plant database (plus ``PLANT_CYCLE`` and
 ``PLANT_TIME``, which close each cycle) at ``--rate-hz`` through
-:class:`plant.transport_can.CanServerTransport`, paced against absolute deadlines; this process
-receives them with :class:`plant.transport_can.CanClientTransport` (E2E checks, cycle
+:class:`plant.link.transport_can.CanServerTransport`, paced against absolute deadlines; this process
+receives them with :class:`plant.link.transport_can.CanClientTransport` (E2E checks, cycle
 assembly). Targets (issue 3): <= 0.1 % frames lost, 0 decode errors.
 
 Reported (last line, JSON): frames sent and received, frames lost (%) from the sender's count
@@ -34,10 +34,10 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from plant import can as codec  # noqa: E402
-from plant import protocol as P  # noqa: E402
 from plant import signals as sigdict  # noqa: E402
-from plant.transport_can import CanClientTransport, CanServerTransport  # noqa: E402
+from plant.link import can as codec  # noqa: E402
+from plant.link import protocol as P  # noqa: E402
+from plant.link.transport_can import CanClientTransport, CanServerTransport  # noqa: E402
 
 FRAMES_PER_CYCLE = len(codec.measurement_messages()) + 2  # + PLANT_CYCLE + PLANT_TIME
 

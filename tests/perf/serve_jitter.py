@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from plant.client import PlantClient
+from plant.link.client import PlantClient
 from tests.plant.serve import procs
 
 
@@ -29,7 +29,7 @@ def baseline(seconds: float, rt_priority: int | None) -> dict:
     """The bare clock on this machine (no plant, no I/O): the platform's own stalls."""
     import os
 
-    from plant.pacing import RealtimeClock
+    from plant.link.pacing import RealtimeClock
 
     if rt_priority is not None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))

@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from plant import protocol as P
-from plant.client import PlantClient
+from plant.link import protocol as P
+from plant.link.client import PlantClient
 from tests.plant.serve import procs
 
 RT: list[str] = []  # extra server arguments (--rt-priority N)

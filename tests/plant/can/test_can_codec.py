@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from plant import can
 from plant import signals as sigdict
 from plant.errors import FrameError, SignalError
+from plant.link import can
 
 
 def crc8_j1850_bitwise(data: bytes) -> int:

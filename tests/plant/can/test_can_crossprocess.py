@@ -18,9 +18,9 @@ import time
 
 import pytest
 
-from plant import protocol as P
-from plant.client import PlantClient
 from plant.errors import RemoteError
+from plant.link import protocol as P
+from plant.link.client import PlantClient
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(120)]
 

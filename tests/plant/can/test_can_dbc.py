@@ -1,4 +1,4 @@
-"""The shipped DBC equals what plant.can derives, and matches the signal dictionary."""
+"""The shipped DBC equals what plant.link.can derives, and matches the signal dictionary."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import sys
 import cantools
 import pytest
 
-from plant import can
 from plant import signals as sigdict
+from plant.link import can
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +101,7 @@ def test_foreign_tool_decodes_our_frames(shipped):
 def test_write_dbc_script(tmp_path):
     out = tmp_path / "plant.dbc"
     res = subprocess.run(
-        [sys.executable, "-m", "plant.can", "--write-dbc", str(out)],
+        [sys.executable, "-m", "plant.link.can", "--write-dbc", str(out)],
         capture_output=True,
         text=True,
         timeout=60,

@@ -7,11 +7,11 @@ import can as pycan
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from plant import can as codec
-from plant import protocol as P
 from plant.errors import FrameError
-from plant.transport import Inbound
-from plant.transport_can import CanClientTransport, CanServerTransport
+from plant.link import can as codec
+from plant.link import protocol as P
+from plant.link.transport import Inbound
+from plant.link.transport_can import CanClientTransport, CanServerTransport
 
 IDS = [m.frame_id for m in codec.layout()]
 

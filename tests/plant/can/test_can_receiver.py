@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from plant import can
 from plant.errors import ConfigError
+from plant.link import can
 
 
 def speed(counter: int, rpm: float = 1000.0) -> bytes:

@@ -11,12 +11,12 @@ from collections.abc import Iterator
 import can as pycan
 import pytest
 
-from plant import can as codec
-from plant import protocol as P
-from plant.client import PlantClient
 from plant.errors import ConfigError, RemoteError, StreamStale, TransportError
-from plant.server import PlantServer, ServerConfig
-from plant.transport_can import (
+from plant.link import can as codec
+from plant.link import protocol as P
+from plant.link.client import PlantClient
+from plant.link.server import PlantServer, ServerConfig
+from plant.link.transport_can import (
     CanClientTransport,
     CanServerTransport,
     check_local_group,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import time
 
-from plant.client import PlantClient
+from plant.link.client import PlantClient
 
 
 def main(address: str) -> None:

@@ -7,8 +7,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from plant.server import PlantServer, ServerConfig
-from plant.transport_udp import UdpServerTransport
+from plant.link.server import PlantServer, ServerConfig
+from plant.link.transport_udp import UdpServerTransport
 from tests.plant.serve.fakeplant import FakePlant
 
 

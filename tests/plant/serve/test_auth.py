@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from plant import protocol as P
-from plant.auth import Signer, Verifier, load_key
 from plant.errors import ConfigError, FrameError
+from plant.link import protocol as P
+from plant.link.auth import Signer, Verifier, load_key
 
 pytestmark = pytest.mark.timeout(120)
 

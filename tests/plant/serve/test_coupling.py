@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from plant.client import PlantClient
 from plant.cycles import load_cycle
+from plant.link.client import PlantClient
 from tests.plant.serve import procs
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(240)]

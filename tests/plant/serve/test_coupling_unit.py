@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from plant.client import PlantClient
-from plant.coupling import EngineCoupling
 from plant.errors import ConfigError
+from plant.link.client import PlantClient
+from plant.link.coupling import EngineCoupling
 from tests.plant.serve.fakeplant import FakePlant
 
 pytestmark = pytest.mark.timeout(60)

@@ -8,9 +8,9 @@ import time
 
 import pytest
 
-from plant import protocol as P
-from plant.client import PlantClient
 from plant.errors import RemoteError, SignalError
+from plant.link import protocol as P
+from plant.link.client import PlantClient
 from tests.plant.serve import procs
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(120)]

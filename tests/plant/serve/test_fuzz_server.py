@@ -6,10 +6,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from plant import protocol as P
 from plant.errors import FrameError
-from plant.server import PlantServer, ServerConfig
-from plant.transport import InprocServerTransport
+from plant.link import protocol as P
+from plant.link.server import PlantServer, ServerConfig
+from plant.link.transport import InprocServerTransport
 from tests.plant.serve.fakeplant import FakePlant
 
 pytestmark = pytest.mark.timeout(120)

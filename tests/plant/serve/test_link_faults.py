@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from plant.client import PlantClient
+from plant.link.client import PlantClient
 from tests.plant.serve.conftest import served
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(60)]

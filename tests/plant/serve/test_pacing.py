@@ -7,7 +7,7 @@ import time
 import pytest
 
 from plant.errors import UnknownNameError
-from plant.pacing import FastClock, LatencyStats, RealtimeClock, make_clock
+from plant.link.pacing import FastClock, LatencyStats, RealtimeClock, make_clock
 
 pytestmark = pytest.mark.timeout(120)
 

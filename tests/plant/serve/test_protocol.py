@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from plant import protocol as P
 from plant.errors import FrameError
+from plant.link import protocol as P
 from plant.signals import FACTORS
 
 pytestmark = pytest.mark.timeout(120)
@@ -230,7 +230,7 @@ def test_protocol_md_signal_table_matches_dictionary():
 
     import plant
 
-    text = (Path(plant.__file__).parent / "PROTOCOL.md").read_text()
+    text = (Path(plant.__file__).parent / "link" / "PROTOCOL.md").read_text()
     rows = re.findall(r"^\| (\d+) \| `([a-z_0-9]+)` \| ([^|]+) \|$", text, re.M)
     assert [(int(i), n) for i, n, _ in rows] == list(enumerate(P.STREAM_SIGNALS))
     from plant.signals import BY_NAME

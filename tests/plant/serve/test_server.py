@@ -10,10 +10,10 @@ import zlib
 
 import pytest
 
-from plant import protocol as P
-from plant.auth import Signer
-from plant.client import PlantClient
 from plant.errors import RemoteError, SignalError, StreamStale, TransportError
+from plant.link import protocol as P
+from plant.link.auth import Signer
+from plant.link.client import PlantClient
 from tests.plant.serve.conftest import served
 
 pytestmark = [pytest.mark.network, pytest.mark.timeout(60)]
@@ -293,7 +293,7 @@ def test_hmac_required_bad_mac_and_replay_refused(no_thread_leak):
 
 def test_remote_bind_needs_flag_and_key():
     from plant.errors import ConfigError
-    from plant.transport_udp import UdpServerTransport
+    from plant.link.transport_udp import UdpServerTransport
 
     with pytest.raises(ConfigError, match="allow-remote"):
         UdpServerTransport("0.0.0.0", 0)

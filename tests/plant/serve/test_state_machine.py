@@ -7,9 +7,9 @@ from hypothesis import settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
-from plant import protocol as P
-from plant.client import PlantClient
 from plant.errors import RemoteError
+from plant.link import protocol as P
+from plant.link.client import PlantClient
 from tests.plant.serve.fakeplant import FakePlant
 
 pytestmark = pytest.mark.timeout(120)

@@ -20,7 +20,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 from plant.errors import ConfigError, FrameError
-from plant.protocol import MAC_SIZE, SESSION_SIZE, Frame, mac_input
+from plant.link.protocol import MAC_SIZE, SESSION_SIZE, Frame, mac_input
 
 log = logging.getLogger(__name__)
 MIN_KEY_BYTES = 16
@@ -60,7 +60,7 @@ def load_key(path: str | Path) -> bytes:
 
 
 def compute_mac(key: bytes, session: bytes, counter: int, data_id: int, payload: bytes) -> bytes:
-    """HMAC-SHA256 of :func:`plant.protocol.mac_input`."""
+    """HMAC-SHA256 of :func:`plant.link.protocol.mac_input`."""
     return hmac.new(key, mac_input(session, counter, data_id, payload), hashlib.sha256).digest()
 
 

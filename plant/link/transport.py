@@ -1,12 +1,12 @@
-"""Transport base classes for the plant server and :class:`plant.client.PlantClient`.
+"""Transport base classes for the plant server and :class:`plant.link.client.PlantClient`.
 
 The python-can ``_recv_internal`` pattern: the public methods of the base classes do the
 closed-state checks, counters (received, sent, rejected by reason), timeouts and the client's
 receiver thread once; a concrete transport implements a few narrow private hooks.
 
-Messages are the dataclasses of :mod:`plant.protocol` (``SetPoint``, ``Heartbeat``, ``Arm``,
+Messages are the dataclasses of :mod:`plant.link.protocol` (``SetPoint``, ``Heartbeat``, ``Arm``,
 ``Step``, ``Reply``, ``Measurement`` ...), whatever the wire format: the UDP transport frames
-them with :mod:`plant.protocol`, a CAN transport maps them to DBC messages.
+them with :mod:`plant.link.protocol`, a CAN transport maps them to DBC messages.
 
 Server side - :class:`ServerTransport`
 --------------------------------------
@@ -42,7 +42,7 @@ reach the owner). Hooks::
     _encode_request(message) -> tuple[payload, key]   # key matches the reply (its counter)
     _decode_internal(payload) -> Reply | Measurement | None   # raise FrameError to reject
 
-What :class:`plant.client.PlantClient` sends: ``Hello`` first (the reply ``body`` is the
+What :class:`plant.link.client.PlantClient` sends: ``Hello`` first (the reply ``body`` is the
 server's info dict: ``clock``, ``dt_s``, ``stream_hz``, ``watchdog_s``, ``max_speedup`` ...;
 a transport without request/response may synthesise it), then ``Subscribe(True)``, then
 commands; ``Heartbeat(no_reply=True)`` via ``send`` from its heartbeat thread. A ``Reply`` with
@@ -50,13 +50,13 @@ a non-zero ``code`` becomes :class:`~plant.errors.RemoteError`.
 
 Other transports (imported lazily by the CLI and the client)
 ------------------------------------------------------------
-``plant.transport_can`` provides ``CanServerTransport(interface, channel)`` (a
+``plant.link.transport_can`` provides ``CanServerTransport(interface, channel)`` (a
 :class:`ServerTransport`) for ``calibrate plant serve --can INTERFACE/CHANNEL`` and
 ``CanClientTransport(interface, channel, key=None)`` (a :class:`ClientTransport`) for
 ``can://interface/channel`` addresses.
 
 The datagram transports (:class:`DatagramServerTransport`, :class:`DatagramClientTransport`)
-implement the codec hooks with :mod:`plant.protocol` (counters, E2E sequence checks, HMAC
+implement the codec hooks with :mod:`plant.link.protocol` (counters, E2E sequence checks, HMAC
 sessions, subscriptions) and leave only the socket hooks; the in-process pair
 (:class:`InprocServerTransport` / :class:`InprocClientTransport`) carries the same datagrams
 through queues.
@@ -76,9 +76,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from plant import protocol as P
-from plant.auth import Signer, Verifier
 from plant.errors import FrameError, TransportError, TransportTimeout
+from plant.link import protocol as P
+from plant.link.auth import Signer, Verifier
 
 log = logging.getLogger(__name__)
 
@@ -448,7 +448,7 @@ class _Peer:
 
 
 class DatagramServerTransport(ServerTransport):
-    """Server transport speaking :mod:`plant.protocol` datagrams (UDP, in-process).
+    """Server transport speaking :mod:`plant.link.protocol` datagrams (UDP, in-process).
 
     Per peer it keeps the E2E sequence check of incoming commands, its own outgoing counter
     and the stream subscription; with a ``key`` every command except HELLO must be
@@ -572,7 +572,7 @@ class DatagramServerTransport(ServerTransport):
 
 
 class DatagramClientTransport(ClientTransport):
-    """Client transport speaking :mod:`plant.protocol` datagrams (UDP, in-process).
+    """Client transport speaking :mod:`plant.link.protocol` datagrams (UDP, in-process).
 
     Parameters
     ----------

@@ -3,7 +3,7 @@
 The seed paper's HiL set-up: the clutch / gearbox / vehicle / driver model runs in one
 process (``calibrate plant serve --part vehicle``), the engine (simulated by
 ``calibrate plant serve --part engine``, or a real engine bench controller speaking
-``plant/PROTOCOL.md``) in another, and the two exchange speed and torque every link period
+``plant/link/PROTOCOL.md``) in another, and the two exchange speed and torque every link period
 (``link_hz`` in simulation time: 10, 100 or 1000 Hz).
 
 In both modes the vehicle part integrates its own copy of the crankshaft (engine inertia)
@@ -22,7 +22,7 @@ vehicle-part n-alpha mode); the driver's pedal goes to the engine's ECU.
 * **n-alpha**: the engine's dyno holds the vehicle model's crankshaft speed (speed mode);
   the vehicle receives the measured torque.
 
-:class:`EngineCoupling` is the vehicle side. It is a :class:`plant.client.PlantClient` of the
+:class:`EngineCoupling` is the vehicle side. It is a :class:`plant.link.client.PlantClient` of the
 engine server: against a ``lockstep`` engine every exchange is SETPOINT + STEP(link period)
 (deterministic co-simulation; the two plants advance in turns); against a ``realtime`` or
 ``fast`` engine it sends the SETPOINT (without waiting for the reply, so the vehicle's
@@ -36,9 +36,9 @@ import math
 import time
 from typing import Any
 
-from plant.client import PlantClient
 from plant.errors import ConfigError, RemoteError, TransportError
-from plant.pacing import LatencyStats
+from plant.link.client import PlantClient
+from plant.link.pacing import LatencyStats
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def _engine_inertia(model: str) -> float:
 
 
 class EngineCoupling:
-    """Vehicle side of the split operation (plugs into :class:`plant.server.PlantServer`).
+    """Vehicle side of the split operation (plugs into :class:`plant.link.server.PlantServer`).
 
     Parameters
     ----------

@@ -1,9 +1,9 @@
-"""CAN transports for the plant server and :class:`plant.client.PlantClient`.
+"""CAN transports for the plant server and :class:`plant.link.client.PlantClient`.
 
 Both sides sit on a python-can bus made from an ``(interface, channel)`` pair through
 python-can's configuration (:func:`make_bus`: further bus parameters come from the address's
 query string or python-can's config file / environment), and speak the DBC messages of
-:mod:`plant.can` with E2E protection (CRC-8 + alive counter, checked before any field is read).
+:mod:`plant.link.can` with E2E protection (CRC-8 + alive counter, checked before any field is read).
 
 Addresses: ``can://INTERFACE/CHANNEL[?key=value&...]``, e.g.
 ``can://udp_multicast/ff11::1:2`` (the default cross-process channel: an interface-local IPv6
@@ -11,7 +11,7 @@ group, sent with hop limit 0, so frames never leave the host) or ``can://virtual
 (python-can's in-process bus, for tests). Query parameters go to ``can.Bus`` (``port=43114``,
 ``bitrate=500000``); numbers and ``true``/``false`` are converted.
 
-Mapping onto :mod:`plant.protocol` messages
+Mapping onto :mod:`plant.link.protocol` messages
 -------------------------------------------
 * ``Heartbeat`` -> ``BENCH_HEARTBEAT`` (``request`` 0 = no reply).
 * ``Hello``, ``Arm``, ``Disarm``, ``Reset``, ``StatusRequest``, ``Subscribe``, ``Step`` ->
@@ -19,7 +19,7 @@ Mapping onto :mod:`plant.protocol` messages
   resynchronises the plant's counter checks (a new bench starts its counters at 0).
 * ``Step(n, setpoint)`` -> ``BENCH_COMMAND step`` with ``arg`` = n (bits 0..23) and, when a
   set-point rides along, its staging frames before it and their mask in bits 24..28.
-* ``SetPoint`` -> the staging frames of :func:`plant.can.setpoint_frames` (transaction number
+* ``SetPoint`` -> the staging frames of :func:`plant.link.can.setpoint_frames` (transaction number
   = request number mod 16), then ``BENCH_COMMAND set`` with the mask of staged frames; the
   plant applies the set-point only when every frame of the mask arrived with that transaction
   number (else it answers ``bad_request`` with the missing mask in ``detail`` and changes
@@ -27,7 +27,7 @@ Mapping onto :mod:`plant.protocol` messages
 * ``Measurement`` -> the measurement messages (slow ones every 100 ms of sim time; all of them
   in a lockstep ``step`` reply), the periodic ``PLANT_STATUS_1/_2``, ``PLANT_CYCLE`` and
   finally ``PLANT_TIME``, which closes the cycle. The client assembles one
-  :class:`plant.protocol.Measurement` per ``PLANT_TIME``; a message that did not arrive in that
+  :class:`plant.link.protocol.Measurement` per ``PLANT_TIME``; a message that did not arrive in that
   cycle (slow messages: within :attr:`CanClientTransport.slow_age_s` of sim time) gives NaN,
   never its last value. The stream is broadcast on the bus (``Subscribe`` is acknowledged but
   changes nothing).
@@ -57,11 +57,11 @@ from typing import Any
 
 import can as pycan
 
-from plant import can as codec
-from plant import protocol as P
 from plant import signals as sigdict
 from plant.errors import ConfigError, FrameError, TransportError
-from plant.transport import ClientTransport, Inbound, ServerTransport
+from plant.link import can as codec
+from plant.link import protocol as P
+from plant.link.transport import ClientTransport, Inbound, ServerTransport
 
 log = logging.getLogger(__name__)
 
@@ -306,7 +306,7 @@ class _BusMixin:
             elif msg.is_remote_frame:
                 self.counters["remote_frames"] += 1
             else:
-                m = None if msg.is_extended_id else codec._by_id().get(msg.arbitration_id)
+                m = None if msg.is_extended_id else codec.message_by_id(msg.arbitration_id)
                 if m is None or m.sender != self._own:
                     return msg
                 self.counters["own_echo"] += 1  # our own frame looped back by the medium
@@ -448,7 +448,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
     allow_remote : bool
         Allow a udp_multicast group that is not interface-local.
     max_delta : int
-        Counter tolerance of the command receiver (:class:`plant.can.E2EReceiver`).
+        Counter tolerance of the command receiver (:class:`plant.link.can.E2EReceiver`).
     max_stream_hz : float
         Largest stream rate on the bus in wall time (default: the 10 ms cycle time). CAN cycle
         times are real time: in the fast clock the plant publishes more often than this and
@@ -744,7 +744,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
 
 
 class CanClientTransport(_BusMixin, ClientTransport):
-    """Client-side CAN transport for :class:`plant.client.PlantClient`.
+    """Client-side CAN transport for :class:`plant.link.client.PlantClient`.
 
     Parameters
     ----------
@@ -753,7 +753,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
     slow_age_s : float
         Largest sim-time age of a slow message's values in an assembled measurement.
     key : None
-        Accepted for the :class:`plant.client.PlantClient` signature; CAN has no
+        Accepted for the :class:`plant.link.client.PlantClient` signature; CAN has no
         authentication, so a key is refused.
     """
 

@@ -1,4 +1,4 @@
-"""UDP transports: one datagram per message (:mod:`plant.protocol` framing).
+"""UDP transports: one datagram per message (:mod:`plant.link.protocol` framing).
 
 The server binds to loopback unless explicitly allowed otherwise (see
 :func:`check_bind_host`); the client uses a connected socket, so datagrams from anyone but
@@ -13,9 +13,9 @@ import select
 import socket
 from typing import Any
 
-from plant import protocol as P
 from plant.errors import ConfigError, TransportError
-from plant.transport import DatagramClientTransport, DatagramServerTransport
+from plant.link import protocol as P
+from plant.link.transport import DatagramClientTransport, DatagramServerTransport
 
 log = logging.getLogger(__name__)
 _RCVBUF = 4 << 20

@@ -15,7 +15,7 @@ Every datagram is one frame::
 version and the data id; :func:`decode_message` parses the payload of a checked frame. Every
 problem raises :class:`plant.errors.FrameError` whose ``reason`` is the counter key
 (``truncated``, ``oversize``, ``length``, ``crc``, ``version``, ``data_id``, ``payload``,
-``signal``, ``layout``). The full byte layout of every payload is in ``plant/PROTOCOL.md``.
+``signal``, ``layout``). The full byte layout of every payload is in ``plant/link/PROTOCOL.md``.
 
 :class:`SequenceChecker` classifies received counters the AUTOSAR E2E way (OK / lost some /
 repeated / wrong sequence) and counts them.
@@ -742,7 +742,7 @@ def encode(message: Message, counter: int, *, signer: Any = None) -> bytes:
         The sender's counter for this destination (taken modulo 2**32).
     signer : callable, optional
         ``signer(counter, data_id, payload) -> (session, mac)`` to authenticate the frame
-        (see :class:`plant.auth.Signer`).
+        (see :class:`plant.link.auth.Signer`).
     """
     mid = msg_id(message)
     payload = encode_payload(message)

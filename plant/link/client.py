@@ -8,7 +8,7 @@
 ...     m.values["torque_nm"]
 
 Addresses: ``udp://host:port``, ``can://interface/channel`` (the CAN transport of
-:mod:`plant.transport_can`, imported lazily) and ``inproc`` / ``inproc://<clock>`` (an
+:mod:`plant.link.transport_can`, imported lazily) and ``inproc`` / ``inproc://<clock>`` (an
 in-process server around the ``plant`` given, default clock ``fast``; the client owns that
 server and stops it on close).
 
@@ -32,7 +32,6 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
-from plant import protocol as P
 from plant.errors import (
     ConfigError,
     RemoteError,
@@ -40,9 +39,10 @@ from plant.errors import (
     TransportError,
     TransportTimeout,
 )
-from plant.protocol import Measurement
+from plant.link import protocol as P
+from plant.link.protocol import Measurement
+from plant.link.transport import ClientTransport
 from plant.signals import FACTORS, check_values
-from plant.transport import ClientTransport
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,7 @@ def _open_transport(
     server_options: Mapping[str, Any],
 ) -> tuple[ClientTransport, Any]:
     if address.startswith("udp://"):
-        from plant.transport_udp import UdpClientTransport, parse_hostport
+        from plant.link.transport_udp import UdpClientTransport, parse_hostport
 
         host, port = parse_hostport(address)
         if port == 0:
@@ -91,15 +91,15 @@ def _open_transport(
                 f"CAN address {address!r} must be can://interface/channel", key="address"
             )
         try:
-            from plant.transport_can import CanClientTransport
+            from plant.link.transport_can import CanClientTransport
         except ImportError as exc:
             raise TransportError(f"CAN support not available: {exc}") from exc
         return CanClientTransport(iface, channel, key=key), None
     if address == "inproc" or address.startswith("inproc://"):
         if plant is None:
             raise ConfigError("address 'inproc' needs plant=<plant.executive.Plant>", key="address")
-        from plant.server import PlantServer, ServerConfig
-        from plant.transport import InprocServerTransport
+        from plant.link.server import PlantServer, ServerConfig
+        from plant.link.transport import InprocServerTransport
 
         mode = address.removeprefix("inproc").removeprefix("://") or clock or "fast"
         st = InprocServerTransport(key=key)
@@ -192,7 +192,7 @@ class PlantClient:
         auto_heartbeat, stale_after_s
             See the class.
         **server_options
-            Further :class:`plant.server.ServerConfig` fields for ``inproc``.
+            Further :class:`plant.link.server.ServerConfig` fields for ``inproc``.
 
         Raises
         ------
@@ -425,7 +425,7 @@ class PlantClient:
         engine_speed_rpm: float | None = None,
         engine_torque_nm: float | None = None,
     ) -> P.SetPoint:
-        """Validate set-point keywords into a :class:`plant.protocol.SetPoint`."""
+        """Validate set-point keywords into a :class:`plant.link.protocol.SetPoint`."""
         ov = dict(overrides or {})
         check_values(ov, FACTORS)
         clear: bool | tuple[str, ...]

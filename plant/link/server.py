@@ -3,10 +3,10 @@
 One runner thread owns the plant. Per base step (realtime) or per chunk of steps (fast) it
 waits for the clock while receiving commands from every transport, advances the plant,
 checks the watchdog, publishes the stream at ``stream_hz`` (in simulation time) and, for the
-vehicle part, exchanges speed and torque with the engine (:mod:`plant.coupling`). In the
+vehicle part, exchanges speed and torque with the engine (:mod:`plant.link.coupling`). In the
 lockstep clock the plant advances only on step commands.
 
-State machine (see ``plant/PROTOCOL.md``)::
+State machine (see ``plant/link/PROTOCOL.md``)::
 
     DISARMED --arm--> ARMED --disarm--> DISARMED        (disarm: safe state, not latched)
                       ARMED --watchdog--> TRIPPED        (safe state, latched)
@@ -29,11 +29,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from plant import protocol as P
 from plant.errors import ConfigError, PlantError, SignalError, ToolkitError, TransportError
-from plant.pacing import FastClock, LatencyStats, LockstepClock, RealtimeClock, make_clock
+from plant.link import protocol as P
+from plant.link.pacing import FastClock, LatencyStats, LockstepClock, RealtimeClock, make_clock
+from plant.link.transport import Inbound, ServerTransport
 from plant.signals import BY_NAME, FACTORS, check_values
-from plant.transport import Inbound, ServerTransport
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +184,7 @@ class Watchdog:
 
 
 class Coupling(Protocol):
-    """Exchange with another process every ``period_steps`` base steps (see plant.coupling)."""
+    """Exchange with another process every ``period_steps`` base steps (see plant.link.coupling)."""
 
     period_steps: int
 

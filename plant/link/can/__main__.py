@@ -1,0 +1,7 @@
+"""``python -m plant.link.can --write-dbc plant/link/plant.dbc`` (or ``--check-dbc PATH``)."""
+
+import sys
+
+from plant.link.can.dbc import main
+
+sys.exit(main())
