@@ -76,6 +76,7 @@ from plant.models import driveline as dl
 from plant.models import driver as drv
 from plant.models import engine as eng
 from plant.models import vehicle as veh
+from plant.models.airpath import init_state
 from plant.models.driveline import (
     K_COUPLED,
     K_DYNO_SPEED,
@@ -346,7 +347,7 @@ _KERNEL_DEPS: dict[str, tuple[str, ...]] = {
     "plant.models.presets": (),
     "plant.models.combustion": ("plant.models.presets",),
     "plant.models.engine": ("plant.models.combustion", "plant.models.presets"),
-    "plant.models.steady": (
+    "plant.models.airpath": (
         "plant.models.engine",
         "plant.models.combustion",
         "plant.models.presets",
@@ -648,7 +649,7 @@ class Plant:
         self._restore(state)
 
     def _set_off(self) -> None:
-        self._x = eng.init_state(self._p, 0.0)
+        self._x = init_state(self._p, 0.0)
         self._u = np.array(
             [0.0, *(ecu_mod.lookup2(self._flat, self._index, k, 0.0, 0.0) for k in range(4))]
         )
@@ -688,7 +689,7 @@ class Plant:
             fuel0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_FUEL, self._idle, t_fric)
             egr0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_EGR, self._idle, 0.0)
             vgt0 = ecu_mod.lookup2(self._flat, self._index, ecu_mod.L_VGT, self._idle, 0.0)
-            self._x = eng.init_state(self._p, self._idle, fuel_mg=fuel0, egr_pct=egr0, vgt_pct=vgt0)
+            self._x = init_state(self._p, self._idle, fuel_mg=fuel0, egr_pct=egr0, vgt_pct=vgt0)
             self._u[0] = fuel0
             eng.engine_outputs(self._x, self._u, self._idle, self._p, self._y)
             # integrator preset to the torque the engine needs to idle

@@ -162,7 +162,6 @@ __all__ = [
     "Y_NAMES",
     "engine_outputs",
     "engine_step",
-    "init_state",
     "preset",
 ]
 
@@ -896,49 +895,3 @@ def make_state(
     x[X_BUF_VGT : X_BUF_VGT + N_BUF] = vgt_pct
     set_sensors_to_truth(x, np.asarray(u, dtype=np.float64), float(speed_rpm), p)
     return x
-
-
-def init_state(
-    p: np.ndarray,
-    speed_rpm: float,
-    fuel_mg: float = 0.0,
-    egr_pct: float = 0.0,
-    vgt_pct: float = 100.0,
-) -> np.ndarray:
-    """A start state at the air-path equilibrium of the given operating point.
-
-    Timing and rail pressure are the preset's nominal values. If the equilibrium solve fails
-    (e.g. at 0 rpm) the state falls back to ambient manifolds and a slow turbo.
-
-    Parameters
-    ----------
-    p : numpy.ndarray
-        Parameter vector.
-    speed_rpm : float
-        Engine speed.
-    fuel_mg : float
-        Injected fuel (mg/cycle/cylinder).
-    egr_pct, vgt_pct : float
-        Actuator positions (clamped to 0..100 and 20..100).
-
-    Returns
-    -------
-    numpy.ndarray
-        State vector of length :data:`N_X` with settled actuators, buffers and sensors.
-    """
-    from plant.models.steady import solve_air_path  # lazy: steady imports this module
-
-    u = np.array(
-        [
-            max(fuel_mg, 0.0),
-            p[P_SOI_NOM],
-            p[P_RAIL_NOM],
-            min(max(egr_pct, 0.0), 100.0),
-            min(max(vgt_pct, p[P_VGT_MIN]), p[P_VGT_MAX]),
-        ]
-    )
-    sol = solve_air_path(p, float(speed_rpm), u)
-    if sol is None:
-        pamb = p[P_P_AMB]
-        sol = (pamb, 1.01 * pamb, p[P_X_OC], p[P_X_OC], 10.0 * p[P_W_T_MIN])
-    return make_state(p, *sol, egr_pct=u[U_EGR], vgt_pct=u[U_VGT], u=u, speed_rpm=float(speed_rpm))

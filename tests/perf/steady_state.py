@@ -13,6 +13,7 @@ from numba import njit
 
 from plant.ecu.baseline import baseline_tables
 from plant.models import engine as E
+from plant.models.airpath import init_state
 from plant.models.steady import steady_state
 
 
@@ -48,7 +49,7 @@ def bench_steady(model: str, n_calls: int, seed: int = 0) -> dict[str, float]:
 
 def bench_step(model: str, method: int, steps: int = 200_000) -> float:
     p = E.preset(model)
-    x = E.init_state(p, 2000.0, 30.0, 20.0, 50.0)
+    x = init_state(p, 2000.0, 30.0, 20.0, 50.0)
     u = np.array([30.0, 4.0, 1200.0, 20.0, 50.0])
     y = np.empty(E.N_Y)
     _run(x, u, 2000.0, p, 1e-3, method, y, 10)

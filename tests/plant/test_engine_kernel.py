@@ -11,6 +11,7 @@ from plant import signals
 from plant.errors import UnknownNameError
 from plant.models import engine as E
 from plant.models import presets
+from plant.models.airpath import init_state
 
 
 def test_api_constants():
@@ -113,7 +114,7 @@ def test_random_abuse_never_nan_or_runaway(name):
     ix = E.PARAM_INDEX
     n_max = p[ix["n_max"]]
     q_max = p[ix["fmax_q"] : ix["fmax_q"] + presets.N_FMAX].max()
-    x = E.init_state(p, 800.0)
+    x = init_state(p, 800.0)
     y = np.empty(E.N_Y)
     for seg in range(120):
         n = 0.0 if seg % 9 == 0 else float(rng.uniform(0.3, 1.1) * n_max)
@@ -140,7 +141,7 @@ def test_motoring_torque_is_negative_and_grows_with_speed(name):
     p = E.preset(name)
     tq = []
     for n in (800.0, 1500.0):
-        x = E.init_state(p, n, 0.0)
+        x = init_state(p, n, 0.0)
         u = np.array([0.0, 4.0, p[E.PARAM_INDEX["rail_nom"]], 0.0, 100.0])
         y = np.empty(E.N_Y)
         for _ in range(2000):
@@ -153,7 +154,7 @@ def test_motoring_torque_is_negative_and_grows_with_speed(name):
 
 def test_fuel_steps_settle_and_follow_speed_ramp():
     p = E.preset("pc-2.0")
-    x = E.init_state(p, 800.0, 3.0)
+    x = init_state(p, 800.0, 3.0)
     y = np.empty(E.N_Y)
     u = np.array([3.0, 4.0, 500.0, 30.0, 40.0])
     n = 800.0
@@ -166,7 +167,7 @@ def test_fuel_steps_settle_and_follow_speed_ramp():
 
 
 def _steady_x(p, n, fuel, egr, vgt):
-    x = E.init_state(p, n, fuel, egr, vgt)
+    x = init_state(p, n, fuel, egr, vgt)
     u = np.array([fuel, p[E.PARAM_INDEX["soi_nom"]], p[E.PARAM_INDEX["rail_nom"]], egr, vgt])
     return x, u
 
@@ -252,7 +253,7 @@ def test_deterministic():
     p = E.preset("pc-2.0")
     runs = []
     for _ in range(2):
-        x = E.init_state(p, 1500.0, 20.0, 20.0, 50.0)
+        x = init_state(p, 1500.0, 20.0, 20.0, 50.0)
         u = np.array([20.0, 3.0, 900.0, 20.0, 50.0])
         y = np.empty(E.N_Y)
         out = []

@@ -15,6 +15,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from plant.models import engine as E
+from plant.models.airpath import init_state
 from plant.models.steady import steady_state
 
 HD = dict(
@@ -177,7 +178,7 @@ def ref_rhs(t, s, n, ud, egr_cmd, vgt_cmd, P=HD):
 
 def _kernel_start(n, fuel, egr, vgt):
     p = E.preset("hd-12.7")
-    x = E.init_state(p, n, fuel, egr, vgt)
+    x = init_state(p, n, fuel, egr, vgt)
     u = np.array([fuel, p[E.PARAM_INDEX["soi_nom"]], p[E.PARAM_INDEX["rail_nom"]], egr, vgt])
     return p, x, u
 

@@ -18,7 +18,9 @@ from plant.errors import (
     UnknownNameError,
 )
 from plant.models import engine as E
-from plant.models.steady import RESULT_SIGNALS, solve_air_path, steady_state
+from plant.models.airpath import init_state, solve_air_path
+from plant.models.steady import RESULT_SIGNALS, steady_state
+from plant.tools import baseline_gen
 
 
 def test_exposed_as_plant_steady_state():
@@ -81,7 +83,7 @@ def test_equilibrium_is_where_the_dynamic_model_settles():
     r = steady_state("pc-2.0", speed_rpm=2000.0, torque_nm=150.0)
     p = E.preset("pc-2.0")
     u = np.array([r["fuel_mg"], r["soi_deg"], r["rail_bar"], r["egr_pct"], r["vgt_pct"]])
-    x = E.init_state(p, 1000.0, 5.0, 0.0, 100.0)  # far away
+    x = init_state(p, 1000.0, 5.0, 0.0, 100.0)  # far away
     y = np.empty(E.N_Y)
     for _ in range(25000):
         E.engine_step(x, u, 2000.0, p, 1e-3, 0, y)
@@ -189,7 +191,7 @@ def test_noise_is_seeded_and_small():
 def test_solve_air_path_none_when_stopped():
     p = E.preset("pc-2.0")
     assert solve_air_path(p, 0.0, np.array([0.0, 4.0, 1400.0, 0.0, 100.0])) is None
-    x = E.init_state(p, 0.0)  # falls back to ambient manifolds
+    x = init_state(p, 0.0)  # falls back to ambient manifolds
     assert x[E.X_PIM] == pytest.approx(p[E.PARAM_INDEX["p_amb"]])
 
 
@@ -265,7 +267,7 @@ def test_shipped_tables_match_the_model():
 def test_shipped_baseline_is_what_the_generator_makes(model, tmp_path):
     """The committed JSON is not stale: regenerating it from the model gives the same tables,
     and the writer produces a loadable file."""
-    data = baseline.generate(model)
+    data = baseline_gen.generate(model)
     t = baseline.baseline_tables(model)
     for k in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg"):
         # (VGT from a bisection of resolution 80/2^14 %: a last-bit change may flip a step)
@@ -273,6 +275,6 @@ def test_shipped_baseline_is_what_the_generator_makes(model, tmp_path):
         np.testing.assert_allclose(np.array(data[k]), getattr(t, k), atol=atol, err_msg=k)
     np.testing.assert_allclose(data["full_load_torque_nm"], t.full_load_torque_nm, atol=2e-2)
     path = tmp_path / "b.json"
-    baseline.write_json(data, path)
+    baseline_gen.write_json(data, path)
     assert baseline.tables_from_dict(__import__("json").loads(path.read_text())).model == model
     assert list(tmp_path.iterdir()) == [path]  # no temp file left behind
