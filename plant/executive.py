@@ -4,9 +4,9 @@
 ``reset(state)`` / ``set_inputs(...)`` / ``step(n)`` with no I/O (FMPy-style lifecycle; a
 separate runner paces it and a separate server publishes it).
 
-Inside, one numba function (:func:`run`) advances everything: per base step (default 1 ms) the
-engine kernel (:func:`plant.models.engine.engine_step`, explicit Euler or RK4), the
-crankshaft, clutch, gearbox and vehicle (:func:`plant.models.driveline.driveline_step`);
+Inside, one numba function (:func:`plant.kernel.run`) advances everything: per base step
+(default 1 ms) the engine kernel (:func:`plant.models.engine.engine_step`, explicit Euler or
+RK4), the crankshaft, clutch, gearbox and vehicle (:func:`plant.models.driveline.driveline_step`);
 every ``ecu_period_s / dt_s`` steps the driver (:func:`plant.models.driver.driver_tick`) and
 the ECU (:func:`plant.ecu.ecu.ecu_tick`). Measurement noise is added outside the loop from a
 counter-based generator keyed by ``(seed, step count, channel)``, so the noise depends only on
@@ -51,7 +51,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from numba import njit
 
 from plant import signals
 from plant.ecu import ecu as ecu_mod
@@ -64,14 +63,35 @@ from plant.ecu.ecu import (
     I_SRC,
     I_START_REQ,
     I_TDEM,
-    N_I_ECU,
     SRC_DRIVER,
     SRC_PEDAL,
     SRC_TORQUE,
-    ecu_tick,
 )
 from plant.ecu.labels import EcuCalibration
 from plant.errors import ConfigError, PlantError, SignalError, UnknownNameError
+from plant.kernel import (
+    I_DYNO_T,
+    I_EXT_N,
+    I_EXT_T,
+    I_IDLE,
+    I_MODE,
+    I_PART,
+    I_SAFE_HOLD,
+    I_SAFE_RATE,
+    I_VDEM,
+    N_IN,
+    RPM,
+    SRC_DS,
+    SRC_PEDAL_CH,
+    SRC_U,
+    SRC_Y,
+    add_noise_row,
+    collect,
+    gauss,
+    refresh_kernel_caches,
+    run,
+    run_record,
+)
 from plant.models import driveline as dl
 from plant.models import driver as drv
 from plant.models import engine as eng
@@ -92,25 +112,11 @@ from plant.models.driveline import (
     S_STARTER,
     S_V,
     S_WE,
-    driveline_step,
 )
-from plant.models.driver import Q_BRAKE, Q_CLUTCH, Q_GEAR, Q_PEDAL, driver_tick
+from plant.models.driver import Q_PEDAL
 
 log = logging.getLogger(__name__)
 
-RPM = math.pi / 30.0
-
-# --- executive part of the input vector (after the ECU inputs) ------------------------------
-I_MODE = N_I_ECU  # kernel mode K_*
-I_DYNO_T = N_I_ECU + 1  # dyno load torque, Nm (torque modes)
-I_VDEM = N_I_ECU + 2  # vehicle speed demand, km/h
-I_EXT_N = N_I_ECU + 3  # part vehicle: engine speed from outside, rpm
-I_EXT_T = N_I_ECU + 4  # part vehicle: engine torque from outside, Nm
-I_SAFE_HOLD = N_I_ECU + 5  # s left holding the speed in the safe state
-I_IDLE = N_I_ECU + 6  # idle speed (safe-state ramp target), rpm
-I_SAFE_RATE = N_I_ECU + 7  # rpm/s
-I_PART = N_I_ECU + 8  # 0 both, 1 engine, 2 vehicle
-N_IN = N_I_ECU + 9
 
 PART_CODES = {"both": 0, "engine": 1, "vehicle": 2}
 DYNO_MODES = ("off", "speed", "torque", "vehicle")
@@ -118,302 +124,6 @@ METHODS = {"euler": 0, "rk4": 1}
 
 #: Noise of the channels the executive itself produces: name -> (abs std, rel std).
 OWN_NOISE: dict[str, tuple[float, float]] = {"speed_rpm": (0.5, 0.0), "vehicle_kmh": (0.03, 0.0)}
-
-
-# ==================================================================================================
-# The numba loop
-# ==================================================================================================
-@njit(cache=True)
-def run(
-    n_steps: int,
-    spt: int,
-    method: int,
-    dt: float,
-    x: np.ndarray,
-    u: np.ndarray,
-    y: np.ndarray,
-    p: np.ndarray,
-    ds: np.ndarray,
-    vp: np.ndarray,
-    es: np.ndarray,
-    flat: np.ndarray,
-    index: np.ndarray,
-    sc: np.ndarray,
-    q: np.ndarray,
-    drp: np.ndarray,
-    inp: np.ndarray,
-    vdem: np.ndarray,
-    ctr: np.ndarray,
-) -> None:
-    """Advance the plant by ``n_steps`` base steps (all arrays updated in place).
-
-    ``ctr[0]`` counts base steps since the reset; the ECU / driver task runs before the base
-    step whenever ``ctr[0] % spt == 0``. ``vdem[k]`` is the vehicle speed demand of the k-th
-    task of this call (the last value is held), so a caller can feed a cycle at 100 Hz.
-    """
-    part = int(inp[I_PART] + 0.5)
-    dte = dt * spt
-    tick = 0
-    nv = vdem.shape[0]
-    for _ in range(n_steps):
-        if ctr[0] % spt == 0:
-            mode = int(inp[I_MODE] + 0.5)
-            vd = vdem[min(tick, nv - 1)] if nv > 0 else inp[I_VDEM]
-            inp[I_VDEM] = vd
-            tick += 1
-            safe = inp[I_SAFE]
-            # safe state: hold the speed, then ramp to idle
-            if safe > 0.5 and inp[I_SAFE_HOLD] > 0.0:
-                inp[I_SAFE_HOLD] -= dte
-                if inp[I_SAFE_HOLD] <= 0.0:
-                    ds[S_DYNO_TARGET] = inp[I_IDLE]
-                    ds[S_DYNO_RATE] = inp[I_SAFE_RATE]
-            n_e = ds[S_WE] / RPM
-            if (
-                part != 1
-                and int(inp[I_SRC] + 0.5) == SRC_DRIVER
-                and mode in (K_COUPLED, K_VEH_MALPHA, K_VEH_NALPHA, K_DYNO_SPEED)
-            ):
-                driver_tick(
-                    q, drp, vp, flat, index, ds[S_V], vd, n_e, int(ds[S_CLST] + 0.5), dte, safe
-                )
-                ds[S_GEAR] = q[Q_GEAR]
-                ds[S_CLPOS] = q[Q_CLUTCH]
-                ds[dl.S_BRAKE] = q[Q_BRAKE]
-            if part != 2:
-                pedal = q[Q_PEDAL] if int(inp[I_SRC] + 0.5) == SRC_DRIVER else inp[I_PEDAL]
-                ds[S_STARTER] = ecu_tick(es, inp, pedal, n_e, y, flat, index, sc, dte, u)
-        mode = int(inp[I_MODE] + 0.5)
-        if part == 2:
-            t_e = inp[I_EXT_T]
-        elif ds[S_WE] <= 0.0 and ds[S_STARTER] < 0.5:
-            # engine at standstill: no gas exchange, the air path keeps its state (the
-            # mean-value model is not meant for 0 rpm); outputs refreshed
-            eng.engine_outputs(x, u, 0.0, p, y)
-            t_e = y[eng.Y_TORQUE_NM]
-        else:
-            eng.engine_step(x, u, ds[S_WE] / RPM, p, dt, method, y)
-            t_e = y[eng.Y_TORQUE_NM]
-        driveline_step(ds, vp, t_e, dt, method, mode, inp[I_DYNO_T], inp[I_EXT_N] * RPM)
-        ctr[0] += 1
-
-
-@njit(cache=True)
-def run_record(
-    n_rec: int,
-    steps_per_rec: int,
-    spt: int,
-    method: int,
-    dt: float,
-    x: np.ndarray,
-    u: np.ndarray,
-    y: np.ndarray,
-    p: np.ndarray,
-    ds: np.ndarray,
-    vp: np.ndarray,
-    es: np.ndarray,
-    flat: np.ndarray,
-    index: np.ndarray,
-    sc: np.ndarray,
-    q: np.ndarray,
-    drp: np.ndarray,
-    inp: np.ndarray,
-    vdem: np.ndarray,
-    ctr: np.ndarray,
-    rec_y: np.ndarray,
-    rec_u: np.ndarray,
-    rec_d: np.ndarray,
-    rec_q: np.ndarray,
-    rec_e: np.ndarray,
-    rec_ctr: np.ndarray,
-) -> None:
-    """Run ``n_rec`` records of ``steps_per_rec`` steps, storing the state after each.
-
-    ``vdem`` holds one demand per ECU task for the whole call.
-    """
-    ticks_per_rec = steps_per_rec // spt
-    for k in range(n_rec):
-        a = k * ticks_per_rec
-        b = min(a + ticks_per_rec, vdem.shape[0])
-        run(
-            steps_per_rec,
-            spt,
-            method,
-            dt,
-            x,
-            u,
-            y,
-            p,
-            ds,
-            vp,
-            es,
-            flat,
-            index,
-            sc,
-            q,
-            drp,
-            inp,
-            vdem[a:b],
-            ctr,
-        )
-        rec_y[k, :] = y
-        rec_u[k, :] = u
-        rec_d[k, :] = ds
-        rec_q[k, :] = q
-        rec_e[k, :] = es
-        rec_ctr[k] = ctr[0]
-
-
-SRC_DS, SRC_Y, SRC_U, SRC_PEDAL_CH = 0, 1, 2, 3
-
-
-@njit(cache=True)
-def collect(
-    ds: np.ndarray,
-    y: np.ndarray,
-    u: np.ndarray,
-    pedal: float,
-    src: np.ndarray,
-    idx: np.ndarray,
-    scale: np.ndarray,
-    rnd: np.ndarray,
-    out: np.ndarray,
-) -> None:
-    """Gather the measured channels (unit-converted) from the state arrays into ``out``."""
-    for k in range(src.shape[0]):
-        s = src[k]
-        if s == SRC_DS:
-            v = ds[idx[k]]
-        elif s == SRC_Y:
-            v = y[idx[k]]
-        elif s == SRC_U:
-            v = u[idx[k]]
-        else:
-            v = pedal
-        v *= scale[k]
-        if rnd[k]:
-            v = np.floor(v + 0.5)
-        out[k] = v
-
-
-@njit(cache=True)
-def _splitmix(z: np.uint64) -> np.uint64:
-    z = z + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-@njit(cache=True)
-def gauss(seed: int, counter: np.ndarray, n_ch: int, out: np.ndarray) -> None:
-    """Standard normal numbers ``out[k, c]`` keyed by ``(seed, counter[k], channel c)``."""
-    s = _splitmix(np.uint64(seed) + np.uint64(0x632BE59BD9B4E019))
-    for k in range(counter.shape[0]):
-        base = _splitmix(s ^ _splitmix(np.uint64(counter[k])))
-        for c in range(n_ch):
-            h1 = _splitmix(base + np.uint64(2 * c + 1))
-            h2 = _splitmix(h1 ^ np.uint64(0xD1B54A32D192ED03))
-            u1 = ((h1 >> np.uint64(11)) + np.uint64(1)) * (1.0 / 9007199254740993.0)
-            u2 = (h2 >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-            out[k, c] = math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
-
-
-@njit(cache=True)
-def add_noise_row(
-    seed: int,
-    counter: int,
-    vec: np.ndarray,
-    a: np.ndarray,
-    r: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    out: np.ndarray,
-) -> None:
-    """``out = clip(vec + N(0, 1) * (a + r |vec|), lo, hi)`` with the keyed generator."""
-    z = np.empty((1, vec.shape[0]))
-    c = np.empty(1, dtype=np.int64)
-    c[0] = counter
-    gauss(seed, c, vec.shape[0], z)
-    for k in range(vec.shape[0]):
-        v = vec[k] + z[0, k] * (a[k] + r[k] * abs(vec[k]))
-        out[k] = min(max(v, lo[k]), hi[k])
-
-
-# ==================================================================================================
-# numba cache coherence
-# ==================================================================================================
-#: module of numba kernel functions -> the kernel modules its functions inline
-_KERNEL_DEPS: dict[str, tuple[str, ...]] = {
-    "plant.models.presets": (),
-    "plant.models.combustion": ("plant.models.presets",),
-    "plant.models.engine": ("plant.models.combustion", "plant.models.presets"),
-    "plant.models.airpath": (
-        "plant.models.engine",
-        "plant.models.combustion",
-        "plant.models.presets",
-    ),
-    "plant.models.vehicle": (),
-    "plant.models.driveline": ("plant.models.vehicle",),
-    "plant.ecu.ecu": (),
-    "plant.models.driver": ("plant.ecu.ecu", "plant.models.driveline", "plant.models.vehicle"),
-    "plant.executive": (
-        "plant.models.engine",
-        "plant.models.combustion",
-        "plant.models.presets",
-        "plant.models.vehicle",
-        "plant.models.driveline",
-        "plant.ecu.ecu",
-        "plant.models.driver",
-    ),
-}
-_caches_checked = False
-
-
-def refresh_kernel_caches() -> int:
-    """Drop numba disk caches that are older than any kernel source file.
-
-    numba invalidates a cached function only when *its own* file changes, but the executive's
-    loop inlines functions from several modules (engine, driveline, driver, ECU). This drops
-    every cached kernel function whose cache index is older than the newest of those source
-    files, so an edited dependency is never run from a stale cache. Called once per process
-    by :class:`Plant`; returns the number of caches dropped.
-    """
-    global _caches_checked
-    if _caches_checked:
-        return 0
-    _caches_checked = True
-    import importlib
-    import importlib.util
-    import os
-
-    def mtime(name: str) -> float:
-        f = getattr(importlib.import_module(name), "__file__", None)
-        return os.path.getmtime(f) if f else 0.0
-
-    dropped = 0
-    for name, deps in _KERNEL_DEPS.items():
-        if importlib.util.find_spec(name) is None:
-            continue
-        m = importlib.import_module(name)
-        newest = max(mtime(d) for d in (name, *deps))
-        for obj in list(vars(m).values()):
-            cache = getattr(obj, "_cache", None)
-            if (
-                cache is None
-                or not hasattr(cache, "flush")
-                or getattr(obj, "__module__", None) != m.__name__
-            ):
-                continue
-            try:
-                index = cache._cache_file._index_path
-            except AttributeError:  # pragma: no cover - numba internals changed
-                continue
-            if os.path.exists(index) and os.path.getmtime(index) < newest:
-                cache.flush()
-                dropped += 1
-    if dropped:
-        log.info("dropped %d stale numba kernel caches", dropped)
-    return dropped
 
 
 # ==================================================================================================
@@ -434,6 +144,16 @@ class PlantState:
 
 
 _ARRAYS = ("x", "u", "y", "ds", "es", "q", "inp", "ctr")
+
+
+@dataclass
+class _InputRequest:
+    """A checked :meth:`Plant.set_inputs` call: values by name, dyno mode, overrides, clears."""
+
+    values: dict[str, float]
+    dyno_mode: str | None
+    overrides: dict[str, float]
+    clear: list[str]
 
 
 def _finite(name: str, value: object) -> float:
@@ -779,20 +499,35 @@ class Plant:
         UnknownNameError
             Unknown dyno mode.
         """
-        clamped: list[str] = []
-        ignored: list[str] = []
-        # validate everything first: nothing is applied if anything is bad
-        vals: dict[str, float] = {}
-        for name, v in (
-            ("dyno_value", dyno_value),
-            ("torque_demand_nm", torque_demand_nm),
-            ("pedal_pct", pedal_pct),
-            ("vehicle_speed_demand_kmh", vehicle_speed_demand_kmh),
-            ("engine_speed_rpm", engine_speed_rpm),
-            ("engine_torque_nm", engine_torque_nm),
-        ):
-            if v is not None:
-                vals[name] = _finite(name, v)
+        req = self._validate_inputs(
+            dyno_mode,
+            {
+                "dyno_value": dyno_value,
+                "torque_demand_nm": torque_demand_nm,
+                "pedal_pct": pedal_pct,
+                "vehicle_speed_demand_kmh": vehicle_speed_demand_kmh,
+                "engine_speed_rpm": engine_speed_rpm,
+                "engine_torque_nm": engine_torque_nm,
+            },
+            overrides,
+            clear_overrides,
+        )
+        ignored = self._filter_inputs(req)
+        clamped = self._apply_inputs(req)
+        out: dict[str, list[str]] = {"clamped": sorted(set(clamped))}
+        if ignored:
+            out["ignored"] = ignored
+        return out
+
+    def _validate_inputs(
+        self,
+        dyno_mode: str | None,
+        values: Mapping[str, float | None],
+        overrides: Mapping[str, float] | None,
+        clear_overrides: Iterable[str] | bool,
+    ) -> _InputRequest:
+        """Check every argument of :meth:`set_inputs` (nothing is applied if anything is bad)."""
+        vals = {name: _finite(name, v) for name, v in values.items() if v is not None}
         if dyno_mode is not None and dyno_mode not in DYNO_MODES:
             raise UnknownNameError("dyno mode", str(dyno_mode), DYNO_MODES)
         ovr: dict[str, float] = {}
@@ -815,16 +550,13 @@ class Plant:
                         signal=name,
                         valid=signals.FACTORS,
                     )
+        return _InputRequest(vals, dyno_mode, ovr, to_clear)
 
-        def clamp(sig: str, v: float, lo: float, hi: float) -> float:
-            if v < lo or v > hi:
-                clamped.append(sig)
-                log.debug("%s=%g clamped to [%g, %g]", sig, v, lo, hi)
-                return min(max(v, lo), hi)
-            return v
-
-        inp = self._inp
-        # inputs that the simulated part has no use for are reported, not applied
+    def _filter_inputs(self, req: _InputRequest) -> list[str]:
+        """Drop (and name) the inputs not applied: those the simulated part has no use for, and
+        demands, dyno commands and overrides while the safe state is latched."""
+        ignored: list[str] = []
+        vals = req.values
         not_here = (
             (("vehicle_speed_demand_kmh",) if self.part == "engine" else ())
             + (("engine_speed_rpm", "engine_torque_nm") if self.part != "vehicle" else ())
@@ -834,23 +566,37 @@ class Plant:
             if name in vals:
                 ignored.append(name)
                 del vals[name]
-        if self.part == "vehicle" and ovr:
+        if self.part == "vehicle" and req.overrides:
             ignored.append("overrides")
-            ovr = {}
+            req.overrides = {}
         if self.safe:
             for name in ("dyno_value", "torque_demand_nm", "pedal_pct", "vehicle_speed_demand_kmh"):
                 if name in vals:
                     ignored.append(name)
                     del vals[name]
-            if dyno_mode is not None:
+            if req.dyno_mode is not None:
                 ignored.append("dyno_mode")
-                dyno_mode = None
-            if ovr:
+                req.dyno_mode = None
+            if req.overrides:
                 ignored.append("overrides")
-                ovr = {}
-        for name in to_clear:
+                req.overrides = {}
+        return ignored
+
+    def _apply_inputs(self, req: _InputRequest) -> list[str]:
+        """Write a validated, filtered request into the input vector; return what was clamped."""
+        clamped: list[str] = []
+
+        def clamp(sig: str, v: float, lo: float, hi: float) -> float:
+            if v < lo or v > hi:
+                clamped.append(sig)
+                log.debug("%s=%g clamped to [%g, %g]", sig, v, lo, hi)
+                return min(max(v, lo), hi)
+            return v
+
+        inp, vals, dyno_mode = self._inp, req.values, req.dyno_mode
+        for name in req.clear:
             inp[I_OVR_ON + ecu_mod.FACTOR_ORDER.index(name)] = 0.0
-        for name, v in ovr.items():
+        for name, v in req.overrides.items():
             lo, hi = self._limits[name]
             k = ecu_mod.FACTOR_ORDER.index(name)
             inp[I_OVR_VAL + k] = clamp(name, v, lo, hi)
@@ -885,10 +631,7 @@ class Plant:
             self._dyno_mode = dyno_mode
         if dyno_mode is not None or "dyno_value" in vals:
             self._apply_mode()
-        out: dict[str, list[str]] = {"clamped": sorted(set(clamped))}
-        if ignored:
-            out["ignored"] = ignored
-        return out
+        return clamped
 
     def _apply_mode(self) -> None:
         mode, val = self._dyno_mode, self._dyno_value
@@ -963,6 +706,98 @@ class Plant:
             raise ConfigError(f"advance: n must be a non-negative integer, got {n!r}", key="n")
         if n:
             self._step_raw(int(n))
+
+    def run_recorded(
+        self, n_rec: int, ticks_per_rec: int, vdem_kmh: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
+        """Run ``n_rec`` records of ``ticks_per_rec`` ECU tasks each and return the state after
+        every record (for :meth:`recorded_channels`; the offline simulation's fast path).
+
+        Parameters
+        ----------
+        n_rec, ticks_per_rec : int
+            Number of records and ECU tasks per record (positive).
+        vdem_kmh : numpy.ndarray, optional
+            One vehicle speed demand per ECU task of the call (the driver follows it; the last
+            value is held); None keeps the current demand.
+
+        Returns
+        -------
+        dict
+            ``"y"``, ``"u"``, ``"ds"``, ``"q"``, ``"es"`` (records x state size) and ``"ctr"``
+            (the step counter of each record).
+
+        Raises
+        ------
+        ConfigError
+            Bad counts. PlantError: the simulation diverged.
+        """
+        for name, v in (("n_rec", n_rec), ("ticks_per_rec", ticks_per_rec)):
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                raise ConfigError(f"run_recorded: {name} must be a positive integer", key=name)
+        n_rec, ticks = int(n_rec), int(ticks_per_rec)
+        rec = {n: np.empty((n_rec, getattr(self, f"_{n}").size)) for n in ("y", "u", "ds", "q")}
+        rec["es"] = np.empty((n_rec, self._es.size))
+        rec["ctr"] = np.empty(n_rec, dtype=np.int64)
+        vdem = self._empty if vdem_kmh is None else np.ascontiguousarray(vdem_kmh, dtype=float)
+        run_record(
+            n_rec,
+            ticks * self._spt,
+            self._spt,
+            self._method,
+            self.dt_s,
+            self._x,
+            self._u,
+            self._y,
+            self._p,
+            self._ds,
+            self._vp,
+            self._es,
+            self._flat,
+            self._index,
+            self._sc,
+            self._q,
+            self._drp,
+            self._inp,
+            vdem,
+            self._ctr,
+            rec["y"],
+            rec["u"],
+            rec["ds"],
+            rec["q"],
+            rec["es"],
+            rec["ctr"],
+        )
+        if not np.all(np.isfinite(rec["ds"][:, S_WE])):
+            raise PlantError(f"simulation diverged near t={self.time_s:.1f} s")
+        return rec
+
+    def recorded_channels(
+        self, rec: Mapping[str, np.ndarray], *, noise: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Channels of :attr:`channels` (records x channels) from :meth:`run_recorded` output.
+
+        Returns ``(truth, values)``: unit-converted noise-free values, and the same with the
+        seeded measurement noise when ``noise`` (else the truth again).
+        """
+        n = rec["q"].shape[0]
+        src = int(self._inp[I_SRC])
+        if src == SRC_DRIVER:
+            pedal = rec["q"][:, Q_PEDAL]
+        elif src == SRC_PEDAL:
+            pedal = np.full(n, self._inp[I_PEDAL])
+        else:
+            pedal = np.zeros(n)
+        raw = np.column_stack(
+            [pedal if s == "pedal" else rec[s][:, i] for _, s, i in self._channels]
+        )
+        truth = self._convert(raw)
+        return truth, (self._add_noise(truth, rec["ctr"]) if noise else truth)
+
+    @property
+    def ecu_ticks(self) -> int:
+        """ECU tasks since the reset."""
+        return int(self._ctr[0]) // self._spt
 
     def start_engine(self) -> None:
         """Engage the starter (the ECU cranks until ``Start_SpdOff`` or gives up after 5 s)."""

@@ -131,7 +131,7 @@ def simulate_cycle(
     ConfigError
         Bad ``record_hz`` / ``preview_s``.
     """
-    from plant.executive import Plant, run_record
+    from plant.executive import Plant
 
     wall0 = time.perf_counter()
     cyc = load_cycle(cycle)
@@ -149,8 +149,6 @@ def simulate_cycle(
             f"record_hz={record_hz} must divide the ECU rate {ecu_hz:g} Hz", key="record_hz"
         )
     ticks_per_rec = round(ticks_per_rec)
-    spt = plant._spt
-    steps_per_rec = ticks_per_rec * spt
     duration = float(cyc["time_s"].iloc[-1])
     n_ticks = round(duration / plant.ecu_period_s)
     n_rec = n_ticks // ticks_per_rec
@@ -159,59 +157,19 @@ def simulate_cycle(
     plant.set_inputs(vehicle_speed_demand_kmh=float(vdem_all[0]))
 
     chunk_rec = max(1, round(10.0 * record_hz))  # ~10 s of simulated time per call
-    ny, nu = plant._y.size, plant._u.size
-    rec = {
-        "y": np.empty((n_rec, ny)),
-        "u": np.empty((n_rec, nu)),
-        "ds": np.empty((n_rec, plant._ds.size)),
-        "q": np.empty((n_rec, plant._q.size)),
-        "es": np.empty((n_rec, plant._es.size)),
-        "ctr": np.empty(n_rec, dtype=np.int64),
-    }
+    chunks: list[dict[str, np.ndarray]] = []
     done = 0
     while done < n_rec:
         k = min(chunk_rec, n_rec - done)
         a = done * ticks_per_rec
-        sl = slice(done, done + k)
-        run_record(
-            k,
-            steps_per_rec,
-            spt,
-            plant._method,
-            plant.dt_s,
-            plant._x,
-            plant._u,
-            plant._y,
-            plant._p,
-            plant._ds,
-            plant._vp,
-            plant._es,
-            plant._flat,
-            plant._index,
-            plant._sc,
-            plant._q,
-            plant._drp,
-            plant._inp,
-            np.ascontiguousarray(vdem_all[a : a + k * ticks_per_rec]),
-            plant._ctr,
-            rec["y"][sl],
-            rec["u"][sl],
-            rec["ds"][sl],
-            rec["q"][sl],
-            rec["es"][sl],
-            rec["ctr"][sl],
-        )
-        if not np.all(np.isfinite(rec["ds"][sl, 0])):
-            from plant.errors import PlantError
-
-            raise PlantError(f"simulation diverged near t={plant.time_s:.1f} s")
+        chunks.append(plant.run_recorded(k, ticks_per_rec, vdem_all[a : a + k * ticks_per_rec]))
         done += k
         if progress is not None:
             progress(plant.time_s, duration)
-
-    raw = plant_channels_raw(plant, rec)
-    truth = plant._convert(raw)
-    values = plant._add_noise(truth, rec["ctr"]) if noise else truth
+    rec = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]} if chunks else {}
+    if not rec:
+        raise ConfigError(f"cycle {cycle!r} is shorter than one record", key="cycle")
+    truth, values = plant.recorded_channels(rec, noise=noise)
     t = rec["ctr"] * plant.dt_s
     trace = pd.DataFrame(values, columns=list(plant.channels))
     trace.insert(0, "time_s", t)
@@ -243,24 +201,6 @@ def simulate_cycle(
             "vehicle": plant.vehicle.name,
         },
     )
-
-
-def plant_channels_raw(plant: Any, rec: dict[str, np.ndarray]) -> np.ndarray:
-    """Raw channel matrix (records x channels) from recorded state arrays."""
-    from plant.ecu.ecu import I_PEDAL, I_SRC, SRC_DRIVER, SRC_PEDAL
-    from plant.models.driver import Q_PEDAL
-
-    src = int(plant._inp[I_SRC])
-    if src == SRC_DRIVER:
-        pedal = rec["q"][:, Q_PEDAL]
-    elif src == SRC_PEDAL:
-        pedal = np.full(rec["q"].shape[0], plant._inp[I_PEDAL])
-    else:
-        pedal = np.zeros(rec["q"].shape[0])
-    cols = []
-    for _, s, i in plant._channels:
-        cols.append(pedal if s == "pedal" else rec[s][:, i])
-    return np.column_stack(cols)
 
 
 def summarize(t: np.ndarray, ch: dict[str, np.ndarray], cyc: pd.DataFrame) -> dict[str, float]:
