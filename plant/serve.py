@@ -32,7 +32,11 @@ DESCRIPTION = (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Add the serve options (everything but ``--json``) to ``p``."""
-    p.add_argument("--model", default="pc-2.0", help="plant model preset (default pc-2.0)")
+    p.add_argument(
+        "--model",
+        default="pc-2.0",
+        help="plant model, one of 'calibrate plant list' (default pc-2.0)",
+    )
     p.add_argument(
         "--udp",
         default="127.0.0.1:47800",
@@ -120,6 +124,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _make_plant(args: argparse.Namespace) -> Any:
+    from plant.family import plant_entry
+
+    entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
+    if entry.family != "car-diesel":
+        return _make_family_plant(args)
     from plant.executive import Plant
 
     calibration = None
@@ -142,6 +151,30 @@ def _make_plant(args: argparse.Namespace) -> Any:
         dt_s=1.0 / args.rate_hz,
         noise=not args.no_noise,
     )
+
+
+def _make_family_plant(args: argparse.Namespace) -> Any:
+    """A plant of the family other than the car diesel, served by input and output name."""
+    from plant.family import get_plant
+    from plant.link.served import ServedPlant
+
+    for flag, given in (
+        ("--cal", args.cal is not None),
+        ("--part", args.part != "both"),
+        ("--method", args.method != "euler"),
+        ("--engine", args.engine is not None),
+    ):
+        if given:
+            raise ConfigError(f"{flag} applies to the car diesel, not to {args.model}", key=flag)
+    model = get_plant(args.model)
+    if abs(args.rate_hz - model.model_rate_hz) > 1e-9 and args.rate_hz != 1000.0:
+        raise ConfigError(
+            f"--rate-hz {args.rate_hz:g}: {args.model} runs at its own {model.model_rate_hz:g} Hz",
+            key="rate_hz",
+        )
+    if "seed" in {s.name for s in model.parameters()}:
+        model.reset(seed=args.seed)
+    return ServedPlant(model)
 
 
 def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:

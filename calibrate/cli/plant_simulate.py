@@ -39,7 +39,9 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         default="wltc3b",
         help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
     )
-    p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
+    p.add_argument(
+        "--model", default="pc-2.0", help="plant, one of 'calibrate plant list' (default pc-2.0)"
+    )
     p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
     )
@@ -78,15 +80,24 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         "solved for) or a fuel quantity; factors not given come from the "
         "baseline calibration.",
     )
-    s.add_argument("--speed-rpm", type=float, required=True, help="engine speed, rpm")
-    g = s.add_mutually_exclusive_group(required=True)
+    s.add_argument("--speed-rpm", type=float, default=None, help="engine speed, rpm (car diesel)")
+    g = s.add_mutually_exclusive_group()
     g.add_argument("--torque-nm", type=float, help="brake torque to hold, Nm")
     g.add_argument("--fuel-mg", type=float, help="injected fuel, mg/cycle/cylinder")
     s.add_argument("--soi-deg", type=float, default=None, help="main injection timing, degCA")
     s.add_argument("--rail-bar", type=float, default=None, help="rail pressure, bar")
     s.add_argument("--egr-pct", type=float, default=None, help="EGR valve, %% (0 closed)")
     s.add_argument("--vgt-pct", type=float, default=None, help="VGT position, %% (20 closed)")
-    s.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
+    s.add_argument(
+        "--model", default="pc-2.0", help="plant, one of 'calibrate plant list' (default pc-2.0)"
+    )
+    s.add_argument(
+        "--input",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an input of a plant other than the car diesel (repeatable)",
+    )
     add_json(s)
     s.set_defaults(func=run_steady)
 
@@ -132,14 +143,18 @@ def _write_trace(trace: Any, out: Path) -> None:
 def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
     from plant.cycles import check_cycle_name, load_cycle
-    from plant.errors import UnknownNameError
-    from plant.models.engine import PRESET_NAMES
+    from plant.family import plant_entry
     from plant.simulation import simulate_cycle
 
     # resolve and check everything before the (long) run
+    entry = plant_entry(args.model)  # unknown: exit 2 naming the family
+    if entry.family != "car-diesel":
+        raise ConfigError(
+            f"--model {args.model}: a drive cycle needs the car diesel's driver and vehicle; "
+            f"{args.model} is a {entry.family or 'family'} plant",
+            key="--model",
+        )
     check_cycle_name(args.cycle)
-    if args.model not in PRESET_NAMES:
-        raise UnknownNameError("engine model preset", args.model, PRESET_NAMES)
     if args.seed < 0:
         raise ConfigError(f"--seed {args.seed}: must not be negative", key="--seed")
     if not (math.isfinite(args.record_hz) and args.record_hz > 0):
@@ -215,7 +230,20 @@ def run_simulate(args: argparse.Namespace) -> int:
 def run_steady(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant steady``."""
     from plant import signals, steady_state
+    from plant.family import plant_entry
 
+    if plant_entry(args.model).family != "car-diesel":
+        return _run_family_steady(args)
+    if args.input:
+        raise ConfigError(
+            "--input is for plants other than the car diesel; use --speed-rpm, --torque-nm ...",
+            key="--input",
+        )
+    if args.speed_rpm is None or (args.torque_nm is None and args.fuel_mg is None):
+        raise ConfigError(
+            f"{args.model}: give --speed-rpm and one of --torque-nm / --fuel-mg",
+            key="--speed-rpm",
+        )
     kw: dict[str, Any] = {"speed_rpm": args.speed_rpm}
     if args.torque_nm is not None:
         kw["torque_nm"] = args.torque_nm
@@ -241,4 +269,49 @@ def run_steady(args: argparse.Namespace) -> int:
     if clamped:
         lines.append(f"  clamped to limits: {', '.join(clamped)}")
     emit(args, payload, "\n".join(lines))
+    return 0
+
+
+def _parse_inputs(items: list[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not sep or not name or not math.isfinite(value):
+            raise ConfigError(
+                f"--input {item!r}: expected NAME=VALUE with a finite number", key="--input"
+            )
+        out[name.strip()] = value
+    return out
+
+
+def _run_family_steady(args: argparse.Namespace) -> int:
+    """``calibrate plant steady --model NAME --input NAME=VALUE ...`` for a family plant."""
+    from plant.family import get_plant
+
+    for flag in ("speed_rpm", "torque_nm", "fuel_mg", "soi_deg", "rail_bar", "egr_pct", "vgt_pct"):
+        if getattr(args, flag) is not None:
+            opt = "--" + flag.replace("_", "-")
+            raise ConfigError(f"{opt} is the car diesel's; use --input NAME=VALUE", key=opt)
+    inputs = _parse_inputs(args.input)
+    plant = get_plant(args.model)
+    try:
+        for name in inputs:
+            plant.signal(name)  # unknown names: exit 2 listing the plant's signals
+        try:
+            res = plant.steady_state(inputs)
+        except NotImplementedError as exc:
+            raise ConfigError(f"--model {args.model}: {exc}", key="--model") from None
+        units = {s.name: (s.unit, s.description) for s in plant.signals()}
+    finally:
+        plant.close()
+    values = {k: float(v) for k, v in res.items() if isinstance(v, int | float)}
+    lines = [f"steady state of {args.model} at {', '.join(args.input) or 'its defaults'}"]
+    for k, v in values.items():
+        unit, desc = units.get(k, ("", ""))
+        lines.append(f"  {k:20s} {v:12.4g} {unit:6s} {desc}")
+    emit(args, {"model": args.model, "inputs": inputs, **values}, "\n".join(lines))
     return 0

@@ -231,6 +231,13 @@ class PlantClient:
         self.transport.start()
         reply = self._call(P.Hello(os.urandom(8)))
         self.info = dict(reply.body or {})
+        if self.info.get("signals"):
+            layout = P.register_layout(self.info["signals"])  # the plant's own stream layout
+            if layout.layout_id != self.info.get("layout"):
+                raise TransportError(
+                    f"server layout 0x{int(self.info.get('layout') or 0):08x} does not match "
+                    f"its signal list (0x{layout.layout_id:08x})"
+                )
         if self.info.get("auth"):
             set_session = getattr(self.transport, "set_session", None)
             if set_session is not None:
@@ -412,6 +419,27 @@ class PlantClient:
             return {}
         return dict(self._call(sp).body or {})
 
+    def set_values(self, values: Mapping[str, float], *, wait: bool = True) -> dict[str, Any]:
+        """Set inputs by name on a plant of the family (``calibrate plant list`` shows them):
+        the names the server's HELLO reply lists under ``setpoints`` (the car diesel: the
+        calibration factors, i.e. :meth:`set` ``overrides``).
+
+        Raises
+        ------
+        SignalError
+            A name the plant does not take or a non-finite value, before sending.
+        RemoteError
+            Refused by the plant.
+        """
+        allowed = self.info.get("setpoints") or FACTORS
+        check_values(values, allowed)
+        sp = P.SetPoint(overrides=tuple((k, float(v)) for k, v in values.items()))
+        if not wait:
+            self._raise_background()
+            self.transport.send(sp)
+            return {}
+        return dict(self._call(sp).body or {})
+
     @staticmethod
     def _setpoint(
         *,
@@ -489,7 +517,15 @@ class PlantClient:
         if m is None:  # pragma: no cover - the server always answers with a measurement
             raise TransportError("step reply without a measurement")
         rm = Measurement(
-            m.time_s, m.step, m.revision, m.state, m.safe, m.values, m.counter, time.monotonic()
+            m.time_s,
+            m.step,
+            m.revision,
+            m.state,
+            m.safe,
+            m.values,
+            m.counter,
+            time.monotonic(),
+            m.layout,
         )
         with self._cond:
             if self._latest is None or rm.step >= self._latest.step:

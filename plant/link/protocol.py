@@ -59,6 +59,43 @@ STREAM_SIGNALS: tuple[str, ...] = tuple(s.name for s in _signals.SIGNALS)
 #: CRC-32 of the comma-joined stream signal names; a receiver with a different dictionary
 #: refuses the frame (reason ``layout``) instead of mislabelling values.
 LAYOUT_ID: int = zlib.crc32(",".join(STREAM_SIGNALS).encode())
+
+
+@dataclass(frozen=True, slots=True)
+class StreamLayout:
+    """The signals of a measurement frame, in wire order, and their layout id (CRC-32 of the
+    comma-joined names). The car diesel's layout is :data:`STREAM_SIGNALS`; another plant of
+    the family streams its own outputs (:func:`register_layout`)."""
+
+    signals: tuple[str, ...]
+    layout_id: int
+    packer: struct.Struct
+
+
+_LAYOUTS: dict[int, StreamLayout] = {}
+
+
+def register_layout(signals: Sequence[str]) -> StreamLayout:
+    """The :class:`StreamLayout` of ``signals`` (wire order), known from now on to
+    :func:`decode_measurement_payload`. The server registers its plant's layout; the client
+    registers the one the server's HELLO reply names (``signals``)."""
+    names = tuple(str(n) for n in signals)
+    if not names or len(set(names)) != len(names):
+        raise FrameError("layout", "a stream layout needs distinct signal names")
+    lid = zlib.crc32(",".join(names).encode())
+    known = _LAYOUTS.get(lid)
+    if known is not None and known.signals != names:  # pragma: no cover - CRC collision
+        raise FrameError("layout", f"layout id 0x{lid:08x} is taken by other signals")
+    if known is None:
+        known = _LAYOUTS.setdefault(lid, StreamLayout(names, lid, struct.Struct(f"!{len(names)}d")))
+    return known
+
+
+def stream_layout(layout_id: int) -> StreamLayout | None:
+    """The registered layout with id ``layout_id`` (None when unknown)."""
+    return _LAYOUTS.get(layout_id)
+
+
 #: Wire id of each signal (its index in :data:`plant.signals.SIGNALS`).
 SIGNAL_ID: Mapping[str, int] = {name: i for i, name in enumerate(STREAM_SIGNALS)}
 NAME_ID = 0xFFFF  # signal id meaning "the name follows as text"
@@ -233,7 +270,8 @@ class Measurement:
     safe : bool
         Plant in its safe state.
     values : dict
-        Every signal of :data:`STREAM_SIGNALS` (NaN where the plant part does not model it).
+        Every signal of the layout (:data:`STREAM_SIGNALS` for the car diesel; NaN where the
+        plant part does not model it).
     counter : int
         Frame counter it arrived with (0 when not from a frame).
     received_monotonic : float
@@ -248,6 +286,8 @@ class Measurement:
     values: dict[str, float]
     counter: int = 0
     received_monotonic: float = 0.0
+    #: Stream layout id (:class:`StreamLayout`); the car diesel's :data:`LAYOUT_ID` by default.
+    layout: int = LAYOUT_ID
 
 
 @dataclass(frozen=True, slots=True)
@@ -535,25 +575,28 @@ def _decode_setpoint(p: bytes) -> SetPoint:
     return SetPoint(overrides=tuple(ov), **kw)
 
 
-_VALS = struct.Struct(f"!{len(STREAM_SIGNALS)}d")
+DEFAULT_LAYOUT = register_layout(STREAM_SIGNALS)
 _NAN = math.nan
 
 
 def encode_measurement_payload(m: Measurement) -> bytes:
     """Payload bytes of a measurement (also embedded in step/set-point replies)."""
+    lay = DEFAULT_LAYOUT if m.layout == LAYOUT_ID else _LAYOUTS.get(m.layout)
+    if lay is None:
+        raise FrameError("layout", f"measurement layout 0x{m.layout:08x} is not registered")
     get = m.values.get
-    vals = [get(name, _NAN) for name in STREAM_SIGNALS]
+    vals = [get(name, _NAN) for name in lay.signals]
     try:
-        body = _VALS.pack(*vals)
+        body = lay.packer.pack(*vals)
     except (struct.error, TypeError):
-        body = _VALS.pack(*(_as_float(v) for v in vals))
+        body = lay.packer.pack(*(_as_float(v) for v in vals))
     head = _MEAS_HEAD.pack(
         float(m.time_s),
         int(m.step),
         int(m.revision) & 0xFFFFFFFF,
         int(m.state),
         1 if m.safe else 0,
-        LAYOUT_ID,
+        lay.layout_id,
         len(vals),
     )
     return head + body
@@ -573,11 +616,13 @@ def decode_measurement_payload(
     if len(p) < _MEAS_HEAD.size:
         raise FrameError("payload", "measurement payload shorter than its header")
     t, step, rev, state, flags, layout, n = _MEAS_HEAD.unpack_from(p, 0)
-    if layout != LAYOUT_ID or n != len(STREAM_SIGNALS):
+    lay = _LAYOUTS.get(layout)
+    if lay is None or n != len(lay.signals):
         raise FrameError(
             "layout",
             f"measurement layout 0x{layout:08x} with {n} signals does not "
-            f"match this dictionary (0x{LAYOUT_ID:08x}, {len(STREAM_SIGNALS)})",
+            f"match this dictionary (0x{LAYOUT_ID:08x}, {len(STREAM_SIGNALS)}) nor a layout "
+            "announced by the server",
         )
     if len(p) != _MEAS_HEAD.size + 8 * n:
         raise FrameError(
@@ -589,16 +634,17 @@ def decode_measurement_payload(
         raise FrameError("payload", f"unknown state code {state}") from None
     if flags & ~1:
         raise FrameError("payload", f"unknown measurement flags 0x{flags:02x}")
-    vals = _VALS.unpack_from(p, _MEAS_HEAD.size)
+    vals = lay.packer.unpack_from(p, _MEAS_HEAD.size)
     return Measurement(
         t,
         step,
         rev,
         st,
         bool(flags & 1),
-        dict(zip(STREAM_SIGNALS, vals, strict=True)),
+        dict(zip(lay.signals, vals, strict=True)),
         counter,
         received_monotonic,
+        lay.layout_id,
     )
 
 

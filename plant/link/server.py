@@ -223,6 +223,15 @@ class PlantServer:
         self.coupling = coupling
         self.dt_s = float(getattr(plant, "dt_s", 1e-3))
         self.rate_hz = 1.0 / self.dt_s
+        # a plant of the family streams its own signals and takes set-points by input name
+        # (plant.link.served.ServedPlant); the car diesel's Plant has neither attribute
+        own = getattr(plant, "stream_signals", None)
+        self.layout = P.register_layout(own) if own else P.DEFAULT_LAYOUT
+        self.setpoint_names: tuple[str, ...] = tuple(getattr(plant, "setpoint_names", FACTORS))
+        self._ranges: dict[str, tuple[float, float]] = dict(
+            getattr(plant, "signal_ranges", None)
+            or {n: (s.low, s.high) for n, s in BY_NAME.items()}
+        )
         self.clock = make_clock(
             self.config.clock,
             self.dt_s,
@@ -416,7 +425,8 @@ class PlantServer:
             self.revision,
             self.state,
             bool(self.plant.safe),
-            P.values_from(meas),
+            P.values_from(meas, self.layout.signals),
+            layout=self.layout.layout_id,
         )
 
     def _publish(self, meas: dict[str, float]) -> None:
@@ -537,14 +547,15 @@ class PlantServer:
         names = [n for n, _ in sp.overrides]
         if isinstance(sp.clear_overrides, tuple):
             names += list(sp.clear_overrides)
+        allowed = self.setpoint_names
         for n in names:
-            if n not in FACTORS:
-                valid = ", ".join(FACTORS)
+            if n not in allowed:
+                valid = ", ".join(allowed)
                 what = "unknown signal" if n not in BY_NAME else "signal"
                 return P.Reply(
                     c, P.Code.UNKNOWN_SIGNAL, f"{what} {n!r} cannot be overridden; valid: {valid}"
                 )
-        check_values(dict(sp.overrides), FACTORS)
+        check_values(dict(sp.overrides), allowed)
         for f in P._SP_FIELDS:
             v = getattr(sp, f)
             if v is not None and not math.isfinite(v):
@@ -574,7 +585,7 @@ class PlantServer:
     # -- reporting ----------------------------------------------------------------------------
     def info(self) -> dict[str, Any]:
         """Static description (HELLO reply body)."""
-        return {
+        body: dict[str, Any] = {
             "server": "hil-calibrate plant",
             "protocol": P.VERSION,
             "clock": self.config.clock,
@@ -585,20 +596,24 @@ class PlantServer:
             "max_speedup": self.config.max_speedup,
             "part": self.config.part,
             "model": self.config.model,
-            "layout": P.LAYOUT_ID,
+            "layout": self.layout.layout_id,
             "state": self.state.name.lower(),
         }
+        if self.layout is not P.DEFAULT_LAYOUT:
+            body["signals"] = list(self.layout.signals)
+            body["setpoints"] = list(self.setpoint_names)
+        return body
 
     def limit_flags(self) -> list[str]:
-        """Signals of the last sample outside their dictionary range."""
+        """Signals of the last sample outside their range (the dictionary's, or the plant's own)."""
         out = []
         for name, v in self._last.items():
-            sig = BY_NAME.get(name)
+            rng = self._ranges.get(name)
             if (
-                sig is not None
+                rng is not None
                 and isinstance(v, float)
                 and math.isfinite(v)
-                and not (sig.low <= v <= sig.high)
+                and not (rng[0] <= v <= rng[1])
             ):
                 out.append(name)
         return sorted(out)

@@ -615,6 +615,7 @@ class DatagramClientTransport(ClientTransport):
                 m.values,
                 frame.counter,
                 time.monotonic(),
+                m.layout,
             )
         if frame.data_id == P.MsgId.REPLY:
             res = self.reply_seq.classify(frame.counter)

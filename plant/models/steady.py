@@ -189,6 +189,37 @@ def steady_state(
     )
 
 
+def _factor_settings(
+    model: str,
+    p: np.ndarray,
+    n: float,
+    torque_demand: float,
+    given: tuple[float | None, ...],
+    defaults: SettingsFn | None,
+    clamped: list[str],
+) -> tuple[float, float, float, float]:
+    """(soi, rail, egr, vgt): the given factors, the others from ``defaults``, clamped to the
+    actuator limits (the clamped names appended to ``clamped``)."""
+    if all(g is not None for g in given):
+        s = given
+    elif defaults is None:
+        raise SignalError(
+            "steady_state: without default settings give soi_deg, rail_bar, egr_pct and vgt_pct",
+            signal="soi_deg",
+        )
+    else:
+        b = defaults(model, n, torque_demand)
+        s = tuple(
+            b[k] if g is None else g
+            for k, g in zip(("soi_deg", "rail_bar", "egr_pct", "vgt_pct"), given, strict=True)
+        )
+    soi = _clamp("soi_deg", s[0], p[P_SOI_MIN], p[P_SOI_MAX], clamped)
+    rail = _clamp("rail_bar", s[1], p[P_RAIL_MIN], p[P_RAIL_MAX], clamped)
+    egr = _clamp("egr_pct", s[2], 0.0, 100.0, clamped)
+    vgt = _clamp("vgt_pct", s[3], p[P_VGT_MIN], p[P_VGT_MAX], clamped)
+    return soi, rail, egr, vgt
+
+
 def _steady(
     model: str,
     speed_rpm: float | None,
@@ -234,25 +265,7 @@ def _steady(
 
     def _settings(torque_demand: float) -> tuple[float, float, float, float]:
         given = (v["soi_deg"], v["rail_bar"], v["egr_pct"], v["vgt_pct"])
-        if all(g is not None for g in given):
-            s = given
-        elif defaults is None:
-            raise SignalError(
-                "steady_state: without default settings give soi_deg, rail_bar, egr_pct and "
-                "vgt_pct",
-                signal="soi_deg",
-            )
-        else:
-            b = defaults(model, n, torque_demand)
-            s = tuple(
-                b[k] if g is None else g
-                for k, g in zip(("soi_deg", "rail_bar", "egr_pct", "vgt_pct"), given, strict=True)
-            )
-        soi = _clamp("soi_deg", s[0], p[P_SOI_MIN], p[P_SOI_MAX], clamped)
-        rail = _clamp("rail_bar", s[1], p[P_RAIL_MIN], p[P_RAIL_MAX], clamped)
-        egr = _clamp("egr_pct", s[2], 0.0, 100.0, clamped)
-        vgt = _clamp("vgt_pct", s[3], p[P_VGT_MIN], p[P_VGT_MAX], clamped)
-        return soi, rail, egr, vgt
+        return _factor_settings(model, p, n, torque_demand, given, defaults, clamped)
 
     y = _guess(p, n)
     if v["torque_nm"] is not None:
@@ -291,6 +304,24 @@ def _steady(
             f"steady_state: no air-path equilibrium found at {n:.0f} rpm, fuel {fuel:.2f} mg "
             f"(residual {res:.3g})"
         )
+    result = _result(p, y, n, fuel, soi, rail, egr, vgt, noise, seed)
+    result["clamped"] = clamped
+    return result
+
+
+def _result(
+    p: np.ndarray,
+    y: np.ndarray,
+    n: float,
+    fuel: float,
+    soi: float,
+    rail: float,
+    egr: float,
+    vgt: float,
+    noise: bool,
+    seed: int | None,
+) -> dict[str, Any]:
+    """The engine outputs at a solved air-path equilibrium ``y`` (plus the settings)."""
     xoim, xoem = _oxygen(p, y, n, fuel, soi, rail, egr, vgt)
     pamb = p[P_P_AMB]
     u = np.array([fuel, soi, rail, egr, vgt])
@@ -316,7 +347,6 @@ def _steady(
         for name, (a, r) in eng.NOISE_STD.items():
             val = result[name] + rng.normal(0.0, a + r * abs(result[name]))
             result[name] = signals.get(name).clamp(float(val))
-    result["clamped"] = clamped
     return result
 
 

@@ -38,6 +38,7 @@ import json
 import logging
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -187,69 +188,145 @@ def _vgt_for_boost(
     return float(v), r_v
 
 
+@dataclass(frozen=True)
+class _Limits:
+    """The margins the generator keeps to the preset's limits."""
+
+    lam_min: float
+    pcp_lim: float
+    turbo_lim: float
+    texh_lim: float
+
+
+def _rail_at(rules: dict[str, Any], p: np.ndarray, n: float, load: float) -> float:
+    r = rules["rail_lo"] + rules["rail_n"] * n / 1000.0 + rules["rail_load"] * load
+    return float(min(max(r, p[P_RAIL_MIN]), p[P_RAIL_MAX]))
+
+
+def _full_load_point(
+    model: str, n: float, rules: dict[str, Any], p: np.ndarray, lim: _Limits
+) -> tuple[float, float, tuple[float, float, float, float]]:
+    """(fuel, torque, (soi, rail, egr, vgt)) at full load and speed ``n``."""
+    bfl_n, bfl_p = rules["boost_fl"]
+    fuel = fuel_max_mg(p, n)
+    rail = _rail_at(rules, p, n, 1.0)
+    soi = 4.0
+    target = float(np.interp(n, bfl_n, bfl_p))
+    r: dict[str, Any] | None = None
+    vgt = 100.0
+    for _ in range(40):
+        vgt, r = _vgt_for_boost(
+            model, n, target, 20.0, torque=None, fuel=fuel, soi=soi, rail=rail, egr=0.0
+        )
+        if r is None:
+            raise OperatingPointError(f"baseline: no full-load solution at {n} rpm")
+        soi_new = _mbt(model, n, r) - 1.5
+        changed = abs(soi_new - soi) > 2e-3
+        soi = soi_new
+        r = _eval(model, n, fuel=fuel, soi=soi, rail=rail, egr=0.0, vgt=vgt)
+        if r["pcp_bar"] > lim.pcp_lim:
+            soi -= (r["pcp_bar"] - lim.pcp_lim) / 2.0 + 0.2
+            changed = True
+            r = _eval(model, n, fuel=fuel, soi=soi, rail=rail, egr=0.0, vgt=vgt)
+        if r["turbo_krpm"] > lim.turbo_lim:
+            target -= 0.05
+            changed = True
+        if r["lambda"] < lim.lam_min + 0.05 or r["t_exh_c"] > lim.texh_lim:
+            fuel *= 0.98
+            changed = True
+        if not changed:
+            break
+    assert r is not None  # the loop ran at least once
+    logger.info(
+        "full load %s rpm: fuel %.1f mg torque %.1f Nm vgt %.1f soi %.1f",
+        n,
+        fuel,
+        r["torque_nm"],
+        vgt,
+        soi,
+    )
+    return fuel, r["torque_nm"], (soi, rail, 0.0, vgt)
+
+
+def _part_load_point(
+    model: str,
+    n: float,
+    tq: float,
+    load: float,
+    egr_below: float | None,
+    soi_fl: float,
+    target_fl: float,
+    rules: dict[str, Any],
+    p: np.ndarray,
+    lim: _Limits,
+) -> tuple[float, float, float, float, float] | None:
+    """(soi, rail, egr, vgt, fuel) at part load ``tq`` (``load`` = tq / full-load torque);
+    None when no settings reach the torque. ``egr_below``: the EGR at the next lower torque
+    (never exceeded, for a smooth monotone map)."""
+    rail = _rail_at(rules, p, n, load)
+    egr = rules["egr_max"] * (1.0 - load / 0.7) * (1.0 - max(n - rules["n_egr"], 0.0) / 1000.0)
+    egr = float(min(max(egr, 0.0), rules["egr_max"]))
+    if egr_below is not None:
+        egr = min(egr, egr_below)
+    target = 1.03 + (target_fl - 1.03) * load**1.3
+    soi = soi_fl + 2.0
+    vgt_lo = 20.0 if load > 0.75 else rules["vgt_min_pl"]
+    r = None
+    for _ in range(30):
+        vgt, r = _vgt_for_boost(
+            model, n, target, vgt_lo, torque=tq, fuel=None, soi=soi, rail=rail, egr=egr
+        )
+        if r is None:
+            break
+        changed = False
+        soi_new = _mbt(model, n, r) - 1.5
+        if abs(soi_new - soi) > 2e-3:
+            soi = soi_new
+            changed = True
+        if r["lambda"] < 1.45 and egr > 0.0:
+            egr = max(egr - 10.0, 0.0)
+            changed = True
+        elif (
+            r["lambda"] < lim.lam_min + 0.1 or r["t_exh_c"] > lim.texh_lim
+        ) and vgt > vgt_lo + 0.5:
+            target += 0.1  # more boost for smoke / exhaust temperature margin
+            changed = True
+        elif egr > 0.0 and r["egr_rate_pct"] < 0.4 * egr and r["lambda"] > 1.6 and vgt > 20.5:
+            target += 0.05  # close the VGT a little: back-pressure drives EGR
+            changed = True
+        if r["pcp_bar"] > lim.pcp_lim:
+            soi -= (r["pcp_bar"] - lim.pcp_lim) / 2.0 + 0.2
+            changed = True
+        if not changed:
+            break
+    if r is None:
+        return None
+    r = _eval(model, n, torque=tq, soi=soi, rail=rail, egr=egr, vgt=vgt)
+    return soi, rail, egr, vgt, r["fuel_mg"]
+
+
 def generate(model: str) -> dict[str, Any]:
     """Generate the baseline tables of ``model`` from the engine model (a few seconds).
 
-    Returns the JSON-ready dictionary (see :func:`tables_from_dict`).
+    Returns the JSON-ready dictionary (see :func:`plant.ecu.baseline.tables_from_dict`).
     """
     if model not in _RULES:
         raise UnknownNameError("engine model preset", model, _RULES)
     rules = _RULES[model]
     p = params(model)
-    lam_min = float(p[P_LAMBDA_MIN])
-    pcp_lim = float(p[P_PCP_MAX]) - 8.0
-    turbo_lim = float(p[P_TURBO_KRPM_MAX]) - 10.0
-    texh_lim = float(p[P_T_EXH_MAX_C]) - 20.0
+    lim = _Limits(
+        lam_min=float(p[P_LAMBDA_MIN]),
+        pcp_lim=float(p[P_PCP_MAX]) - 8.0,
+        turbo_lim=float(p[P_TURBO_KRPM_MAX]) - 10.0,
+        texh_lim=float(p[P_T_EXH_MAX_C]) - 20.0,
+    )
     speeds = np.array(rules["speeds"], dtype=float)
     torques = np.array(rules["torques"], dtype=float)
     bfl_n, bfl_p = rules["boost_fl"]
-
-    def rail_at(n: float, load: float) -> float:
-        r = rules["rail_lo"] + rules["rail_n"] * n / 1000.0 + rules["rail_load"] * load
-        return float(min(max(r, p[P_RAIL_MIN]), p[P_RAIL_MAX]))
-
-    # --- full load per speed
-    fl_fuel, fl_torque, fl_set = [], [], []
-    for n in speeds:
-        fuel = fuel_max_mg(p, n)
-        rail = rail_at(n, 1.0)
-        soi = 4.0
-        target = float(np.interp(n, bfl_n, bfl_p))
-        r: dict[str, Any] | None = None
-        vgt = 100.0
-        for _ in range(40):
-            vgt, r = _vgt_for_boost(
-                model, n, target, 20.0, torque=None, fuel=fuel, soi=soi, rail=rail, egr=0.0
-            )
-            if r is None:
-                raise OperatingPointError(f"baseline: no full-load solution at {n} rpm")
-            soi_new = _mbt(model, n, r) - 1.5
-            changed = abs(soi_new - soi) > 2e-3
-            soi = soi_new
-            r = _eval(model, n, fuel=fuel, soi=soi, rail=rail, egr=0.0, vgt=vgt)
-            if r["pcp_bar"] > pcp_lim:
-                soi -= (r["pcp_bar"] - pcp_lim) / 2.0 + 0.2
-                changed = True
-                r = _eval(model, n, fuel=fuel, soi=soi, rail=rail, egr=0.0, vgt=vgt)
-            if r["turbo_krpm"] > turbo_lim:
-                target -= 0.05
-                changed = True
-            if r["lambda"] < lam_min + 0.05 or r["t_exh_c"] > texh_lim:
-                fuel *= 0.98
-                changed = True
-            if not changed:
-                break
-        fl_fuel.append(fuel)
-        fl_torque.append(r["torque_nm"])
-        fl_set.append((soi, rail, 0.0, vgt))
-        logger.info(
-            "full load %s rpm: fuel %.1f mg torque %.1f Nm vgt %.1f soi %.1f",
-            n,
-            fuel,
-            r["torque_nm"],
-            vgt,
-            soi,
-        )
+    full = [_full_load_point(model, n, rules, p, lim) for n in speeds]
+    fl_fuel = [f[0] for f in full]
+    fl_torque = [f[1] for f in full]
+    fl_set = [f[2] for f in full]
 
     ns, nt = speeds.size, torques.size
     maps = {k: np.zeros((ns, nt)) for k in ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg")}
@@ -257,67 +334,19 @@ def generate(model: str) -> dict[str, Any]:
         tfl = fl_torque[i]
         target_fl = float(np.interp(n, bfl_n, bfl_p))
         for j, tq in enumerate(torques):
-            if tq >= tfl:
-                soi, rail, egr, vgt = fl_set[i]
-                fuel = fl_fuel[i]
-            else:
+            point = None
+            if tq < tfl:
+                egr_below = float(maps["egr_pct"][i, j - 1]) if j > 0 else None
                 load = max(tq, 0.0) / tfl
-                rail = rail_at(n, load)
-                egr = (
-                    rules["egr_max"]
-                    * (1.0 - load / 0.7)
-                    * (1.0 - max(n - rules["n_egr"], 0.0) / 1000.0)
+                point = _part_load_point(
+                    model, n, tq, load, egr_below, fl_set[i][0], target_fl, rules, p, lim
                 )
-                egr = float(min(max(egr, 0.0), rules["egr_max"]))
-                if j > 0:  # never more EGR than at the lower torque (smooth, monotone map)
-                    egr = min(egr, float(maps["egr_pct"][i, j - 1]))
-                target = 1.03 + (target_fl - 1.03) * load**1.3
-                soi = fl_set[i][0] + 2.0
-                vgt_lo = 20.0 if load > 0.75 else rules["vgt_min_pl"]
-                r = None
-                for _ in range(30):
-                    vgt, r = _vgt_for_boost(
-                        model, n, target, vgt_lo, torque=tq, fuel=None, soi=soi, rail=rail, egr=egr
-                    )
-                    if r is None:
-                        break
-                    changed = False
-                    soi_new = _mbt(model, n, r) - 1.5
-                    if abs(soi_new - soi) > 2e-3:
-                        soi = soi_new
-                        changed = True
-                    if r["lambda"] < 1.45 and egr > 0.0:
-                        egr = max(egr - 10.0, 0.0)
-                        changed = True
-                    elif (
-                        r["lambda"] < lam_min + 0.1 or r["t_exh_c"] > texh_lim
-                    ) and vgt > vgt_lo + 0.5:
-                        target += 0.1  # more boost for smoke / exhaust temperature margin
-                        changed = True
-                    elif (
-                        egr > 0.0
-                        and r["egr_rate_pct"] < 0.4 * egr
-                        and r["lambda"] > 1.6
-                        and vgt > 20.5
-                    ):
-                        target += 0.05  # close the VGT a little: back-pressure drives EGR
-                        changed = True
-                    if r["pcp_bar"] > pcp_lim:
-                        soi -= (r["pcp_bar"] - pcp_lim) / 2.0 + 0.2
-                        changed = True
-                    if not changed:
-                        break
-                if r is None:
-                    soi, rail, egr, vgt = fl_set[i]
-                    fuel = fl_fuel[i]
-                else:
-                    r = _eval(model, n, torque=tq, soi=soi, rail=rail, egr=egr, vgt=vgt)
-                    fuel = r["fuel_mg"]
-            maps["soi_deg"][i, j] = soi
-            maps["rail_bar"][i, j] = rail
-            maps["egr_pct"][i, j] = egr
-            maps["vgt_pct"][i, j] = vgt
-            maps["fuel_mg"][i, j] = fuel
+            if point is None:
+                point = (*fl_set[i], fl_fuel[i])
+            for k, v in zip(
+                ("soi_deg", "rail_bar", "egr_pct", "vgt_pct", "fuel_mg"), point, strict=True
+            ):
+                maps[k][i, j] = v
     out: dict[str, Any] = {
         "model": model,
         "generator": "plant.tools.baseline_gen.generate",
@@ -325,7 +354,7 @@ def generate(model: str) -> dict[str, Any]:
         "torque_nm": torques.tolist(),
         "full_load_fuel_mg": [round(v, 4) for v in fl_fuel],
         "full_load_torque_nm": [round(v, 3) for v in fl_torque],
-        "lambda_min": lam_min,
+        "lambda_min": lim.lam_min,
         "idle_rpm": float(rules["idle_rpm"]),
     }
     for k, m in maps.items():

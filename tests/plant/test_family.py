@@ -56,8 +56,12 @@ def test_listing_does_not_import_plant_modules():
 
 
 # --------------------------------------------------------------------------- the contract
-@pytest.fixture(scope="module", params=list_plants())
+@pytest.fixture(scope="module", params=[*list_plants(), "flywheel (tests)"])
 def any_plant(request) -> PlantModel:
+    if request.param == "flywheel (tests)":  # a second family member, not registered
+        from tests.plant.flywheel import Flywheel
+
+        return Flywheel()
     return get_plant(request.param)
 
 
