@@ -1,9 +1,10 @@
-"""``python -m plant``: the plant's own entry point (``python -m plant serve ...``).
+"""``python -m plant``: the plant's own entry point (``python -m plant serve ...``,
+``python -m plant list``).
 
-The same server as ``calibrate plant serve`` (identical arguments, :mod:`plant.serve`), so a
-bench or rig can start a plant without the calibration toolkit. Exit codes as the
-``calibrate`` command: 0 success, 2 bad input (one line naming what is wrong), 1 failure of
-the run; ``--debug`` shows tracebacks.
+The server of :mod:`plant.serve` (the calibration CLI's plant server wraps the same code with
+identical arguments), so a rig can start a plant without the rest of the toolkit. Exit codes:
+0 success, 2 bad input (one line naming what is wrong), 1 failure of the run; ``--debug``
+shows tracebacks.
 """
 
 from __future__ import annotations
@@ -45,7 +46,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print one JSON object on stdout instead of a table"
     )
     p.set_defaults(func=serve.run)
+    lp = sub.add_parser(
+        "list",
+        parents=[common],
+        help="the plant family: every registered plant with its signals",
+        description="List the registered plants (the --model names) with their signals.",
+    )
+    from plant import listing
+
+    listing.add_arguments(lp)
+    lp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    lp.set_defaults(func=_run_list)
     return parser
+
+
+def _run_list(args: argparse.Namespace) -> int:
+    from plant import listing
+    from plant.serve import emit
+
+    payload, text = listing.listing(args.names, brief=args.brief)
+    emit(args, payload, text)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

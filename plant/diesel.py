@@ -82,7 +82,7 @@ class DieselPlant(PlantModel):
             ),
         ]
         for f, (lo, hi) in p.limits.items():
-            desc = f"ECU override of {signals.BY_NAME[f].description.lower()}"
+            desc = f"ECU override: {signals.BY_NAME[f].description}"
             ins.append(PlantSignal(f"override_{f}", signals.unit(f), lo, hi, "input", desc))
         ins.append(
             PlantSignal(

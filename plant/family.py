@@ -176,7 +176,7 @@ class PlantModel(abc.ABC):
 
     #: Registry name (``"pc-2.0"``); set by the factory.
     name: str = ""
-    #: One line for ``calibrate plant list``.
+    #: One line for ``python -m plant list``.
     description: str = ""
 
     # -- model description --------------------------------------------------------------

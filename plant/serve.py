@@ -1,12 +1,11 @@
-"""``python -m plant serve`` (and ``calibrate plant serve``): run the plant and serve it over UDP
-(and CAN) until a signal.
+"""``python -m plant serve``: run the plant and serve it over UDP (and CAN) until a signal.
 
 Prints ``listening udp://HOST:PORT`` (and ``listening can://IFACE/CHANNEL``) on stdout when
 ready, runs until SIGINT or SIGTERM (or ``--duration-s``), then closes the transports and
 prints the statistics (one JSON object with ``--json``).
 
-:func:`add_arguments` and :func:`run` are shared by both command lines, so their arguments are
-identical.
+:func:`add_arguments` and :func:`run` are shared with the calibration CLI's ``plant serve``, so
+their arguments are identical.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
         default="pc-2.0",
-        help="plant model, one of 'calibrate plant list' (default pc-2.0)",
+        help="plant model, one of 'python -m plant list' (default pc-2.0)",
     )
     p.add_argument(
         "--udp",
@@ -219,7 +218,7 @@ def _set_rt_priority(priority: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Handler of ``python -m plant serve`` and ``calibrate plant serve``."""
+    """Handler of ``python -m plant serve`` (also wrapped by the calibration CLI)."""
     from plant.link.auth import load_key
     from plant.link.server import PlantServer, ServerConfig
 
@@ -295,11 +294,12 @@ def run(args: argparse.Namespace) -> int:
         f"{pace['overruns']}, lateness p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} "
         f"us, max {lat['max_us']:.0f} us; watchdog trips {stats['watchdog_trips']}"
     )
-    _emit(args, payload, text)
+    emit(args, payload, text)
     return 0
 
 
-def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+    """Print ``payload`` as one JSON line with ``--json``, else ``text``."""
     if getattr(args, "json", False):
         sys.stdout.write(json.dumps(payload, default=_json_default, allow_nan=False) + "\n")
     else:

@@ -420,7 +420,7 @@ class PlantClient:
         return dict(self._call(sp).body or {})
 
     def set_values(self, values: Mapping[str, float], *, wait: bool = True) -> dict[str, Any]:
-        """Set inputs by name on a plant of the family (``calibrate plant list`` shows them):
+        """Set inputs by name on a plant of the family (``python -m plant list`` shows them):
         the names the server's HELLO reply lists under ``setpoints`` (the car diesel: the
         calibration factors, i.e. :meth:`set` ``overrides``).
 

@@ -1,8 +1,8 @@
 """Split operation: a vehicle-only plant coupled to an engine over the plant protocol.
 
 The seed paper's HiL set-up: the clutch / gearbox / vehicle / driver model runs in one
-process (``calibrate plant serve --part vehicle``), the engine (simulated by
-``calibrate plant serve --part engine``, or a real engine bench controller speaking
+process (``python -m plant serve --part vehicle``), the engine (simulated by
+``python -m plant serve --part engine``, or a real engine bench controller speaking
 ``plant/link/PROTOCOL.md``) in another, and the two exchange speed and torque every link period
 (``link_hz`` in simulation time: 10, 100 or 1000 Hz).
 

@@ -51,7 +51,7 @@ a non-zero ``code`` becomes :class:`~plant.errors.RemoteError`.
 Other transports (imported lazily by the CLI and the client)
 ------------------------------------------------------------
 ``plant.link.transport_can`` provides ``CanServerTransport(interface, channel)`` (a
-:class:`ServerTransport`) for ``calibrate plant serve --can INTERFACE/CHANNEL`` and
+:class:`ServerTransport`) for ``python -m plant serve --can INTERFACE/CHANNEL`` and
 ``CanClientTransport(interface, channel, key=None)`` (a :class:`ClientTransport`) for
 ``can://interface/channel`` addresses.
 

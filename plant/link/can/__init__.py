@@ -50,6 +50,7 @@ state; after a wrong sequence the receiver resynchronises on the next consecutiv
 
 from __future__ import annotations
 
+from plant.link.can.cli import main
 from plant.link.can.codec import (
     SETPOINT_KEYWORDS,
     Frame,
@@ -64,7 +65,6 @@ from plant.link.can.dbc import (
     dbc_string,
     default_dbc_path,
     load_dbc,
-    main,
     write_dbc,
 )
 from plant.link.can.e2e import (

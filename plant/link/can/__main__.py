@@ -2,6 +2,6 @@
 
 import sys
 
-from plant.link.can.dbc import main
+from plant.link.can.cli import main
 
 sys.exit(main())

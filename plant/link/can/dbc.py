@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import argparse
 import functools
 import logging
 import os
-import sys
-from collections.abc import Sequence
 from pathlib import Path
 
 import cantools
@@ -124,34 +121,3 @@ def load_dbc(path: str | os.PathLike[str]) -> Database:
 def default_dbc_path() -> Path:
     """Path of the shipped ``plant.dbc``."""
     return Path(__file__).resolve().parent.parent / "plant.dbc"
-
-
-# ---------------------------------------------------------------------------------------
-# Script entry: python -m plant.link.can --write-dbc plant/link/plant.dbc
-# ---------------------------------------------------------------------------------------
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Write or check the DBC file; returns the exit code."""
-    parser = argparse.ArgumentParser(
-        prog="python -m plant.link.can", description="Generate or check the plant's DBC file."
-    )
-    group = parser.add_mutually_exclusive_group(required=True)
-    group.add_argument("--write-dbc", metavar="PATH", help="write the DBC file")
-    group.add_argument(
-        "--check-dbc", metavar="PATH", help="exit 1 when PATH differs from the generated DBC"
-    )
-    args = parser.parse_args(argv)
-    if args.write_dbc:
-        path = write_dbc(args.write_dbc)
-        sys.stdout.write(f"wrote {path} ({len(layout())} messages)\n")
-        return 0
-    current = Path(args.check_dbc).read_bytes().decode("utf-8")
-    if current != dbc_string():
-        sys.stderr.write(
-            f"{args.check_dbc} is out of date; regenerate with "
-            f"python -m plant.link.can --write-dbc {args.check_dbc}\n"
-        )
-        return 1
-    sys.stdout.write(f"{args.check_dbc} is current\n")
-    return 0

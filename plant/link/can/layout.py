@@ -285,9 +285,9 @@ SETPOINT_MESSAGES: tuple[str, ...] = (
 )
 
 
-def _command_messages() -> list[MessageDef]:
+def _link_commands() -> list[MessageDef]:
+    """Heartbeat and command (bench -> plant): the same for every plant."""
     msgs: list[MessageDef] = []
-    p = _Packer()
     p = _Packer(16)
     p.add(_uint, "request", 8, "Request number; 0 = no reply wanted")
     msgs.append(
@@ -322,7 +322,12 @@ def _command_messages() -> list[MessageDef]:
             "Command to the plant: arm, disarm, reset, step, status, set",
         )
     )
+    return msgs
 
+
+def _setpoint_messages() -> list[MessageDef]:
+    """The car diesel's set-point staging frames (bench -> plant)."""
+    msgs: list[MessageDef] = []
     first = HEADER_BITS + TXN_BITS
     p = _Packer(first)
     p.add(_uint, "dyno_mode", 3, "Dyno mode (0 keeps the current one)", choices=DYNO_MODE_NAMES)
@@ -414,7 +419,12 @@ def _command_messages() -> list[MessageDef]:
     return msgs
 
 
-def _plant_messages() -> list[MessageDef]:
+def _command_messages() -> list[MessageDef]:
+    return _link_commands() + _setpoint_messages()
+
+
+def _link_replies() -> list[MessageDef]:
+    """Reply, status and server info (plant -> bench)."""
     msgs: list[MessageDef] = []
     p = _Packer()
     p.add(_uint, "request", 8, "Request number of the command answered")
@@ -499,6 +509,12 @@ def _plant_messages() -> list[MessageDef]:
             "Server description, sent before the reply to 'hello'",
         )
     )
+    return msgs
+
+
+def _measurements() -> list[MessageDef]:
+    """Measurement messages from the signal dictionary (plant -> bench)."""
+    msgs: list[MessageDef] = []
     fid = 0x200
     for group, sigs in _measurement_groups():
         cycle = SLOW_MS if group in SLOW_MEASUREMENTS else FAST_MS
@@ -516,6 +532,12 @@ def _plant_messages() -> list[MessageDef]:
                 )
             )
             fid += 1
+    return msgs
+
+
+def _link_cycle() -> list[MessageDef]:
+    """Cycle and time frames closing each stream cycle (plant -> bench)."""
+    msgs: list[MessageDef] = []
     p = _Packer()
     p.add(_uint, "step", 32, "Base steps since the start or the last simulation reset (wraps)")
     p.add(_uint, "revision", 16, "Input revision: +1 per applied set-point (wraps)")
@@ -546,6 +568,10 @@ def _plant_messages() -> list[MessageDef]:
         )
     )
     return msgs
+
+
+def _plant_messages() -> list[MessageDef]:
+    return _link_replies() + _measurements() + _link_cycle()
 
 
 @functools.cache
