@@ -12,8 +12,12 @@ Modules (no import-time side effects; import what you need):
   hysteresis, latching) and :class:`~bench.limits.ApproachSearch` (step back, smaller steps,
   boundary).
 - :mod:`bench.runner` - :class:`~bench.runner.PointExecutor`,
-  :class:`~bench.runner.CampaignRunner` and :func:`~bench.runner.run_campaign` (what
-  ``calibrate bench run`` calls).
+  :class:`~bench.runner.CampaignRunner` and :func:`~bench.runner.run_campaign` (what the
+  ``bench run`` command calls).
+- :mod:`bench.settings` - the bench's own settings: :class:`~bench.settings.BenchSettings`,
+  :class:`~bench.settings.LimitSpec`, :class:`~bench.settings.PlantSpec`,
+  :class:`~bench.settings.CampaignRecord` (a campaign file is adapted into them outside
+  bench).
 - :mod:`bench.store` - :class:`~bench.store.Store` (SQLite WAL, one transaction per point).
 - :mod:`bench.mdf` - MDF4 export of the traces.
 - :mod:`bench.embedded` - the ``embedded`` plant server subprocess.

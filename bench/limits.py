@@ -21,57 +21,23 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Literal
 
+from bench.settings import Level, LimitSpec, Side
 from plant.errors import ConfigError
+
+__all__ = [
+    "LEVELS",
+    "ApproachSearch",
+    "Level",
+    "LimitEvent",
+    "LimitMonitor",
+    "LimitSpec",
+    "Side",
+]
 
 log = logging.getLogger(__name__)
 
-Level = Literal["warn", "soft", "hard"]
-Side = Literal["high", "low"]
 LEVELS: tuple[Level, ...] = ("warn", "soft", "hard")
 _RANK = {"warn": 1, "soft": 2, "hard": 3}
-
-
-@dataclass(frozen=True, slots=True)
-class LimitSpec:
-    """One level of one channel.
-
-    Attributes
-    ----------
-    signal : str
-        Measured signal name.
-    level : {"warn", "soft", "hard"}
-        Severity.
-    side : {"high", "low"}
-        ``high``: trips above ``threshold``; ``low``: below.
-    threshold : float
-        The level.
-    persistence_s : float
-        How long the channel must stay beyond the level before it trips.
-    hysteresis : float
-        A latched level may only be reset once the channel is this far back inside.
-    """
-
-    signal: str
-    level: Level
-    side: Side
-    threshold: float
-    persistence_s: float = 0.2
-    hysteresis: float = 0.0
-
-    def beyond(self, value: float) -> bool:
-        """True when ``value`` is beyond the level."""
-        return value > self.threshold if self.side == "high" else value < self.threshold
-
-    def recovered(self, value: float) -> bool:
-        """True when ``value`` is back inside by the hysteresis band."""
-        if self.side == "high":
-            return value <= self.threshold - self.hysteresis
-        return value >= self.threshold + self.hysteresis
-
-    @property
-    def key(self) -> str:
-        """``signal:level_side``, e.g. ``t_exh_c:soft_high``."""
-        return f"{self.signal}:{self.level}_{self.side}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,34 +55,6 @@ class LimitEvent:
     def as_dict(self) -> dict[str, object]:
         """Plain dict (for JSON and the store)."""
         return asdict(self)
-
-
-def specs_from_campaign(limits: Iterable[object]) -> list[LimitSpec]:
-    """Expand campaign ``[[limits]]`` sections into one :class:`LimitSpec` per level.
-
-    Parameters
-    ----------
-    limits : iterable of calibrate.campaign.Limit
-        Objects with ``signal``, ``warn_high`` ... ``hard_low``, ``persistence_s``,
-        ``hysteresis``.
-    """
-    out: list[LimitSpec] = []
-    for lim in limits:
-        for level in LEVELS:
-            for side in ("high", "low"):
-                value = getattr(lim, f"{level}_{side}", None)
-                if value is not None:
-                    out.append(
-                        LimitSpec(
-                            lim.signal,
-                            level,
-                            side,
-                            float(value),  # type: ignore[arg-type]
-                            float(lim.persistence_s),
-                            float(lim.hysteresis),
-                        )
-                    )
-    return out
 
 
 class LimitMonitor:

@@ -38,22 +38,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from bench.control import HoldSettings, OperatingPointController
-from bench.limits import (
-    ApproachSearch,
-    LimitEvent,
-    LimitMonitor,
-    LimitSpec,
-    specs_from_campaign,
-)
+from bench.control import OperatingPointController
+from bench.limits import ApproachSearch, LimitEvent, LimitMonitor
 from bench.session import BenchSession, PlantTripped, Sample
-from bench.steady import (
-    DEFAULT_TOLERANCES,
-    SteadyResult,
-    SteadyStateDetector,
-    Tolerance,
-    window_stats,
-)
+from bench.settings import BenchSettings, BenchSpec, LimitSpec, PlantSpec
+from bench.steady import SteadyResult, SteadyStateDetector, window_stats
 from bench.store import PointRecord, Store
 from plant.errors import BenchError, ConfigError, StoreError, TransportError
 
@@ -70,79 +59,6 @@ class _HardLimit(Exception):
     def __init__(self, specs: list[LimitSpec]) -> None:
         super().__init__(", ".join(s.key for s in specs))
         self.specs = specs
-
-
-@dataclass
-class BenchSettings:
-    """Everything the executor needs from the campaign's ``[bench]`` and ``[[limits]]``."""
-
-    factors: list[str]
-    bounds: dict[str, tuple[float, float]]
-    limits: list[LimitSpec]
-    tolerances: dict[str, Tolerance]
-    hold: HoldSettings
-    settle_s: float = 3.0
-    window_s: float = 3.0
-    measure_s: float = 2.0
-    timeout_s: float = 60.0
-    max_attempts: int = 3
-    max_retries: int = 2
-    approach_steps: int = 2
-    dwell_s: float = 0.5
-    recover_s: float = 10.0
-    speed_tol_rpm: float = 20.0
-    safe_speed_rpm: float = 1000.0
-    safe_torque_nm: float = 0.0
-    control_period_s: float = 0.05
-    trace_hz: float = 10.0
-
-    @classmethod
-    def from_campaign(cls, campaign: Any) -> BenchSettings:
-        """Build the settings from a loaded campaign."""
-        b = campaign.bench
-        factors = list(campaign.factors)
-        tolerances = (
-            {k: Tolerance(v.range, v.slope_per_s) for k, v in b.steady.items()}
-            if b.steady
-            else dict(DEFAULT_TOLERANCES)
-        )
-        if b.hold == "torque" and "torque_nm" in tolerances and not b.steady:
-            # the default torque tolerance follows the torque hold's tolerance
-            tolerances["torque_nm"] = Tolerance(
-                max(4.0 * b.torque_tol_nm, tolerances["torque_nm"].range),
-                tolerances["torque_nm"].slope_per_s,
-            )
-        return cls(
-            factors=factors,
-            bounds={f: (float(v.low), float(v.high)) for f, v in campaign.factors.items()},
-            limits=specs_from_campaign(campaign.limits),
-            tolerances=tolerances,
-            hold=HoldSettings(
-                hold=b.hold,
-                torque_tol_nm=b.torque_tol_nm,
-                trim_gain_per_s=b.trim_gain_per_s,
-                ramps=dict(b.ramp_per_s),
-            ),
-            settle_s=b.settle_s,
-            window_s=b.window_s,
-            measure_s=b.measure_s,
-            timeout_s=b.timeout_s,
-            max_attempts=b.max_attempts,
-            max_retries=b.max_retries,
-            approach_steps=b.approach_steps,
-            dwell_s=b.dwell_s,
-            recover_s=b.recover_s,
-            speed_tol_rpm=b.speed_tol_rpm,
-            safe_speed_rpm=b.safe_speed_rpm,
-            safe_torque_nm=b.safe_torque_nm,
-            control_period_s=b.control_period_s,
-            trace_hz=b.trace_hz,
-        )
-
-    @property
-    def nominal(self) -> dict[str, float]:
-        """Centre of the factor ranges (the setting an operating point is entered with)."""
-        return {f: 0.5 * (lo + hi) for f, (lo, hi) in self.bounds.items()}
 
 
 @dataclass
@@ -673,7 +589,8 @@ class CampaignRunner:
     Parameters
     ----------
     settings : BenchSettings
-        From :meth:`BenchSettings.from_campaign`.
+        The executor settings (the campaign tool's ``benchspec.bench_settings`` makes them
+        from a campaign).
     store : Store
         Open (writable) store of the campaign.
     session : BenchSession
@@ -820,24 +737,24 @@ class CampaignRunner:
 
 
 @contextlib.contextmanager
-def open_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], bool, str]]:
+def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any], bool, str]]:
     """Resolve a plant address into ``(connect, lockstep, address)``.
 
-    ``embedded`` starts a ``calibrate plant serve`` subprocess (stopped on exit);
+    ``embedded`` starts a plant server subprocess (stopped on exit);
     ``inproc[://clock]`` serves an in-process :class:`plant.executive.Plant`; ``udp://`` and
     ``can://`` addresses reach a running server. ``connect()`` makes a new
     :class:`plant.client.PlantClient` (called again on reconnects).
     """
     from plant.client import PlantClient
 
-    pl = campaign.plant
+    pl = plant
     if address == "embedded":
         from bench.embedded import EmbeddedPlant
 
         with EmbeddedPlant(
             model=pl.model,
             clock=pl.clock,
-            seed=campaign.campaign.seed,
+            seed=pl.seed,
             max_speedup=pl.max_speedup,
             stream_hz=pl.stream_hz,
             watchdog_ms=pl.watchdog_ms,
@@ -853,12 +770,12 @@ def open_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], 
     if address.startswith("inproc"):
         from plant.executive import Plant
 
-        plant = Plant(pl.model, seed=campaign.campaign.seed)
+        model = Plant(pl.model, seed=pl.seed)
         clock = address.split("://", 1)[1] if "://" in address else pl.clock
         yield (
             lambda: PlantClient.connect(
                 f"inproc://{clock}",
-                plant=plant,
+                plant=model,
                 timeout_s=2.0,
                 auto_heartbeat=False,
                 max_speedup=pl.max_speedup,
@@ -877,30 +794,28 @@ def open_link(address: str, campaign: Any) -> Iterator[tuple[Callable[[], Any], 
 
 
 def run_campaign(
-    campaign: Any,
+    spec: BenchSpec,
     plan: Any,
     store_path: str | Path,
     *,
-    campaign_text: str | None = None,
     address: str | None = None,
     limit_points: int | None = None,
     force_new: bool = False,
     progress: bool | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) ``plan`` of ``campaign`` into the store at ``store_path``.
+    """Run (or resume) ``plan`` into the store at ``store_path``.
 
     Parameters
     ----------
-    campaign : calibrate.campaign.Campaign
-        The loaded campaign.
+    spec : BenchSpec
+        Campaign record, executor settings and plant (the campaign tool's
+        ``benchspec.bench_spec`` makes it from a campaign).
     plan : plans.plan.Plan or DataFrame
         The plan, already checked against the campaign.
     store_path : path-like
         Store file; an existing one is resumed (it must belong to this campaign and plan).
-    campaign_text : str, optional
-        The campaign file's text (kept in a new store).
     address : str, optional
-        Plant address (default: the campaign's ``[plant] address``).
+        Plant address (default: ``spec.plant.address``).
     limit_points : int, optional
         Run at most this many of the points still to run.
     force_new : bool
@@ -923,10 +838,9 @@ def run_campaign(
     p = Path(store_path)
     with _exclusive(p):
         return _run_locked(
-            campaign,
+            spec,
             plan,
             p,
-            campaign_text=campaign_text,
             address=address,
             limit_points=limit_points,
             force_new=force_new,
@@ -956,30 +870,31 @@ def _exclusive(store_path: Path) -> Iterator[None]:
             fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
 
+def _open_store(spec: BenchSpec, plan: Any, p: Path, force_new: bool) -> tuple[Store, bool]:
+    """Open (and check) the store for resuming, or create it; returns (store, resumed)."""
+    if p.exists() and not force_new:
+        store = Store.open(p)
+        try:
+            store.check_campaign(spec.campaign, plan)
+        except BaseException:
+            store.close()
+            raise
+        return store, True
+    return Store.create(p, spec.campaign, plan, force_new=force_new), False
+
+
 def _run_locked(
-    campaign: Any,
+    spec: BenchSpec,
     plan: Any,
     p: Path,
     *,
-    campaign_text: str | None,
     address: str | None,
     limit_points: int | None,
     force_new: bool,
     progress: bool | None,
 ) -> dict[str, Any]:
-    if p.exists() and not force_new:
-        store = Store.open(p)
-        try:
-            store.check_campaign(campaign, plan)
-        except BaseException:
-            store.close()
-            raise
-        resumed = True
-    else:
-        store = Store.create(p, campaign, plan, campaign_text=campaign_text, force_new=force_new)
-        resumed = False
-    settings = BenchSettings.from_campaign(campaign)
-    addr = address or campaign.plant.address
+    store, resumed = _open_store(spec, plan, p, force_new)
+    addr = address or spec.plant.address
     with store:
         counts = store.counts()
         if counts["pending"] + counts["running"] == 0:
@@ -993,11 +908,11 @@ def _run_locked(
                 "plant": None,
             }
         with (
-            open_link(addr, campaign) as (connect, lockstep, used),
+            open_link(addr, spec.plant) as (connect, lockstep, used),
             BenchSession(connect, lockstep=lockstep) as session,
         ):
             summary = CampaignRunner(
-                settings, store, session, limit_points=limit_points, progress=progress
+                spec.settings, store, session, limit_points=limit_points, progress=progress
             ).run()
     summary["plant"] = used
     summary["resumed"] = resumed

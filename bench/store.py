@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from bench.settings import CampaignRecord, FactorRange
 from plant import __version__ as _VERSION
 from plant.errors import StoreError
 from plant.signals import MEASURED as _MEASURED
@@ -171,14 +172,12 @@ def _plan_frames(plan: Any) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     return points, ops if isinstance(ops, pd.DataFrame) else None
 
 
-def _campaign_info(campaign: Any) -> tuple[str, str, dict[str, Any]]:
-    try:
-        name = str(campaign.campaign.name)
-        sha = str(campaign.source_hash)
-        factors = dict(campaign.factors)
-    except AttributeError as exc:
-        raise StoreError(f"not a campaign object: {exc}") from None
-    return name, sha, factors
+def _campaign_info(campaign: CampaignRecord) -> tuple[str, str, list[FactorRange]]:
+    if not isinstance(campaign, CampaignRecord):
+        raise StoreError(
+            f"campaign must be a bench.settings.CampaignRecord, got {type(campaign).__name__}"
+        )
+    return campaign.name, campaign.sha256, list(campaign.factors)
 
 
 class Store:
@@ -246,10 +245,9 @@ class Store:
     def create(
         cls,
         path: str | os.PathLike[str],
-        campaign: Any,
+        campaign: CampaignRecord,
         plan: Any,
         *,
-        campaign_text: str | None = None,
         force_new: bool = False,
     ) -> Store:
         """Create a new store for ``campaign`` and ``plan`` (atomically).
@@ -258,14 +256,11 @@ class Store:
         ----------
         path : path-like
             Store file.
-        campaign : calibrate.campaign.Campaign
-            The loaded campaign (name, ``source_hash``, factors).
+        campaign : CampaignRecord
+            Name, hash, factors and source text of the campaign.
         plan : plans.plan.Plan or DataFrame
             Plan points (point_id, op_id, speed_rpm, torque_nm, one column per factor, stage,
             order) and optionally ``operating_points``.
-        campaign_text : str, optional
-            The campaign file's text (kept in the store; without it the campaign is stored
-            as JSON).
         force_new : bool
             Replace an existing store (it is renamed to ``<path>.bak``).
 
@@ -286,7 +281,7 @@ class Store:
             log.warning("replaced existing store; the old one is %s", backup)
         name, sha, factors = _campaign_info(campaign)
         points, ops = _plan_frames(plan)
-        factor_names = list(factors)
+        factor_names = [f.name for f in factors]
         missing = [
             c
             for c in ("point_id", "op_id", "speed_rpm", "torque_nm", *factor_names)
@@ -297,8 +292,6 @@ class Store:
         if points["point_id"].duplicated().any():
             dup = points.loc[points["point_id"].duplicated(), "point_id"].tolist()
             raise StoreError(f"plan has duplicate point ids {dup[:10]}")
-        if campaign_text is None:
-            campaign_text = json.dumps(campaign.model_dump(mode="json", by_alias=True))
         if ops is None:
             ops = (
                 points.groupby("op_id", sort=True)[["speed_rpm", "torque_nm"]]
@@ -326,18 +319,12 @@ class Store:
             conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
             conn.execute(
                 "INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
-                (name, campaign_text, sha, _VERSION, created),
+                (name, campaign.text, sha, _VERSION, created),
             )
-            for i, (fname, f) in enumerate(factors.items()):
+            for i, f in enumerate(factors):
                 conn.execute(
                     "INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
-                    (
-                        fname,
-                        i,
-                        _finite_or_none(getattr(f, "low", None)),
-                        _finite_or_none(getattr(f, "high", None)),
-                        getattr(f, "unit", None),
-                    ),
+                    (f.name, i, _finite_or_none(f.low), _finite_or_none(f.high), f.unit),
                 )
             conn.executemany(
                 "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
@@ -613,7 +600,7 @@ class Store:
             raise StoreError(f"store {self.path} is closed")
         return self._conn
 
-    def check_campaign(self, campaign: Any, plan: Any | None = None) -> None:
+    def check_campaign(self, campaign: CampaignRecord, plan: Any | None = None) -> None:
         """Refuse a campaign (and plan) other than the one this store was made for.
 
         Raises
@@ -639,7 +626,7 @@ class Store:
                 f"store {self.path} holds another plan ({len(stored)} points, "
                 f"this plan {len(points)}); use --force-new to start anew"
             )
-        fac = list(factors)
+        fac = [f.name for f in factors]
         mine = points.set_index("point_id").loc[stored.index, fac].to_numpy(dtype=float)
         theirs = stored[fac].to_numpy(dtype=float)
         if not np.allclose(mine, theirs, rtol=1e-9, atol=1e-9, equal_nan=True):

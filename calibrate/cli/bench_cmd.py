@@ -119,6 +119,7 @@ def _load_plan(args: argparse.Namespace, campaign: Any) -> Any:
 
 def _run(args: argparse.Namespace) -> int:
     from bench.runner import run_campaign
+    from calibrate.benchspec import bench_spec
     from calibrate.campaign import load_file
 
     path = Path(args.campaign)
@@ -127,10 +128,9 @@ def _run(args: argparse.Namespace) -> int:
     plan = _load_plan(args, campaign)  # refused here, before the plant is touched
     store_path = Path(args.store) if args.store else Path.cwd() / f"{path.stem}.db"
     summary = run_campaign(
-        campaign,
+        bench_spec(campaign, text),
         plan,
         store_path,
-        campaign_text=text,
         address=args.plant,
         limit_points=args.limit_points,
         force_new=args.force_new,

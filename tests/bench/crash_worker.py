@@ -14,9 +14,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_fixtures import SMALL_TOML, SyntheticPlant
 
-from bench.runner import BenchSettings, CampaignRunner
+from bench.runner import CampaignRunner
 from bench.session import BenchSession
 from bench.store import Store
+from calibrate.benchspec import bench_settings, campaign_record
 from calibrate.campaign import loads
 
 TOML = (
@@ -64,15 +65,13 @@ def plan():
 def main(path: str) -> None:
     camp = loads(TOML)
     p = Path(path)
-    store = Store.open(p) if p.exists() else Store.create(p, camp, plan(), campaign_text=TOML)
+    store = Store.open(p) if p.exists() else Store.create(p, campaign_record(camp, TOML), plan())
     with store:
-        store.check_campaign(camp, plan())
+        store.check_campaign(campaign_record(camp), plan())
         with BenchSession(
             SlowPlant(seed=int(time.time() * 1e3) % 1000).connect, lockstep=True
         ) as session:
-            summary = CampaignRunner(
-                BenchSettings.from_campaign(camp), store, session, progress=False
-            ).run()
+            summary = CampaignRunner(bench_settings(camp), store, session, progress=False).run()
     print("complete" if summary["complete"] else "incomplete", flush=True)
 
 

@@ -9,9 +9,10 @@ import pandas as pd
 import pytest
 from bench_fixtures import SMALL_TOML, SyntheticPlant
 
-from bench.runner import BenchSettings, CampaignRunner
+from bench.runner import CampaignRunner
 from bench.session import BenchSession
 from bench.store import Store
+from calibrate.benchspec import bench_settings, bench_spec, campaign_record
 from calibrate.campaign import loads
 from calibrate.cli import main
 from plant.errors import StoreError
@@ -63,10 +64,10 @@ def store_path(tmp_path_factory):
     )
     path = tmp_path_factory.mktemp("cli") / "c.db"
     with (
-        Store.create(path, camp, plan, campaign_text=text) as st,
+        Store.create(path, campaign_record(camp, text), plan) as st,
         BenchSession(SyntheticPlant(seed=9).connect, lockstep=True) as session,
     ):
-        CampaignRunner(BenchSettings.from_campaign(camp), st, session, progress=False).run()
+        CampaignRunner(bench_settings(camp), st, session, progress=False).run()
     return path
 
 
@@ -142,5 +143,5 @@ def test_second_run_on_a_store_in_use_is_refused(tmp_path):
     with open(tmp_path / "busy.db.lock", "a+") as fh:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(StoreError, match="in use"):
-            run_campaign(camp, pd.DataFrame(), store)
+            run_campaign(bench_spec(camp), pd.DataFrame(), store)
     assert not store.exists()

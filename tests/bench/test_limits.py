@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from bench.limits import ApproachSearch, LimitMonitor, LimitSpec, specs_from_campaign
+from bench.limits import ApproachSearch, LimitMonitor, LimitSpec
+from calibrate.benchspec import limit_specs
 from calibrate.campaign import Limit
 from plant.errors import ConfigError
 
@@ -71,7 +72,7 @@ def test_low_side_and_ordering_of_worst():
     assert {s.level for s in mon.latched()} == {"warn", "hard"}
 
 
-def test_specs_from_campaign_expands_levels():
+def test_limit_specs_expand_levels():
     lim = Limit(
         signal="t_exh_c",
         warn_high=650,
@@ -80,7 +81,7 @@ def test_specs_from_campaign_expands_levels():
         persistence_s=0.3,
         hysteresis=5,
     )
-    specs = specs_from_campaign([lim])
+    specs = limit_specs([lim])
     assert [(s.level, s.threshold) for s in specs] == [("warn", 650), ("soft", 700), ("hard", 750)]
     assert all(s.persistence_s == 0.3 and s.hysteresis == 5 for s in specs)
 

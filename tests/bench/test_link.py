@@ -10,9 +10,10 @@ import pandas as pd
 import pytest
 from bench_fixtures import SMALL_TOML, SyntheticPlantModel
 
-from bench.runner import BenchSettings, CampaignRunner
+from bench.runner import CampaignRunner
 from bench.session import BenchSession
 from bench.store import Store
+from calibrate.benchspec import bench_settings, campaign_record
 from calibrate.campaign import loads
 from plant.client import PlantClient
 from plant.server import PlantServer, ServerConfig
@@ -68,13 +69,11 @@ def test_campaign_over_udp_stream(tmp_path, no_thread_leak):
     try:
         camp = loads(TOML)
         addr = st.address
-        with Store.create(tmp_path / "u.db", camp, _plan(3), campaign_text=TOML) as store:
+        with Store.create(tmp_path / "u.db", campaign_record(camp, TOML), _plan(3)) as store:
             with BenchSession(
                 lambda: PlantClient.connect(addr, auto_heartbeat=False), stale_s=1.0
             ) as session:
-                summary = CampaignRunner(
-                    BenchSettings.from_campaign(camp), store, session, progress=False
-                ).run()
+                summary = CampaignRunner(bench_settings(camp), store, session, progress=False).run()
             m = store.measurements()
             assert list(m["status"]) == ["done"] * 3
             assert (abs(m["torque_nm_meas"] - 80.0) < 1.5).all()
@@ -107,7 +106,7 @@ def test_link_loss_mid_point_retried_after_reconnect(tmp_path, no_thread_leak):
 
     store_state: dict[str, bool] = {}
     try:
-        with Store.create(tmp_path / "l.db", camp, _plan(3), campaign_text=TOML) as store:
+        with Store.create(tmp_path / "l.db", campaign_record(camp, TOML), _plan(3)) as store:
             orig = store.mark_running
 
             def mark(pid, sim=None):
@@ -125,7 +124,7 @@ def test_link_loss_mid_point_retried_after_reconnect(tmp_path, no_thread_leak):
                     stale_s=0.5,
                 ) as session:
                     summary = CampaignRunner(
-                        BenchSettings.from_campaign(camp), store, session, progress=False
+                        bench_settings(camp), store, session, progress=False
                     ).run()
             finally:
                 t.join()

@@ -16,9 +16,10 @@ import pandas as pd
 import pytest
 
 import plant
-from bench.runner import BenchSettings, CampaignRunner
+from bench.runner import CampaignRunner
 from bench.session import BenchSession
 from bench.store import Store
+from calibrate.benchspec import bench_settings, campaign_record
 from calibrate.campaign import loads
 from calibrate.cli import main
 from plant.client import PlantClient
@@ -101,13 +102,13 @@ def limit_run(tmp_path_factory):
     camp = loads(LIMITS_TOML)
     path = tmp_path_factory.mktemp("limits") / "l.db"
     p = Plant("pc-2.0", seed=5)
-    store = Store.create(path, camp, _plan(), campaign_text=LIMITS_TOML)
+    store = Store.create(path, campaign_record(camp, LIMITS_TOML), _plan())
     with BenchSession(
         lambda: PlantClient.connect("inproc://lockstep", plant=p, auto_heartbeat=False),
         lockstep=True,
         steps_per_sample=50,
     ) as session:
-        CampaignRunner(BenchSettings.from_campaign(camp), store, session, progress=False).run()
+        CampaignRunner(bench_settings(camp), store, session, progress=False).run()
     yield store
     store.close()
 
@@ -355,7 +356,7 @@ def test_lost_link_mid_point_on_the_real_plant(tmp_path, no_thread_leak):
     with EmbeddedPlant(max_speedup=20, stream_hz=20, watchdog_ms=2000) as emb:
         proxy = UdpProxy(int(emb.address.rsplit(":", 1)[1])).start()
         try:
-            store = Store.create(tmp_path / "loss.db", camp, plan, campaign_text=SMALL)
+            store = Store.create(tmp_path / "loss.db", campaign_record(camp, SMALL), plan)
             orig = store.mark_running
             cut = threading.Event()
 
@@ -375,9 +376,7 @@ def test_lost_link_mid_point_on_the_real_plant(tmp_path, no_thread_leak):
                     stale_s=0.5,
                 ) as session,
             ):
-                summary = CampaignRunner(
-                    BenchSettings.from_campaign(camp), store, session, progress=False
-                ).run()
+                summary = CampaignRunner(bench_settings(camp), store, session, progress=False).run()
                 status = session.status()
                 m = store.measurements().set_index("point_id")
                 assert list(m["status"]) == ["done"] * 3

@@ -8,9 +8,10 @@ import pandas as pd
 import pytest
 from bench_fixtures import SMALL_TOML, SyntheticPlant
 
-from bench.runner import BenchSettings, CampaignRunner
+from bench.runner import CampaignRunner
 from bench.session import BenchSession
 from bench.store import Store
+from calibrate.benchspec import bench_settings, campaign_record
 from calibrate.campaign import loads
 
 BENCH = """
@@ -53,8 +54,8 @@ def _plan(rows):
 
 
 def _run(tmp_path, campaign, text, plan, plant, **kw):
-    store = Store.create(tmp_path / "run.db", campaign, plan, campaign_text=text)
-    settings = BenchSettings.from_campaign(campaign)
+    store = Store.create(tmp_path / "run.db", campaign_record(campaign, text), plan)
+    settings = bench_settings(campaign)
     with BenchSession(plant.connect, lockstep=True, heartbeat_s=0.5) as session:
         summary = CampaignRunner(settings, store, session, progress=False, **kw).run()
     return store, summary
@@ -197,8 +198,8 @@ def test_resume_runs_only_what_is_left(tmp_path):
     store.close()
     assert s1["ran"] == 2 and not s1["complete"]
     with Store.open(tmp_path / "run.db") as st:
-        st.check_campaign(camp, plan)
-        settings = BenchSettings.from_campaign(camp)
+        st.check_campaign(campaign_record(camp), plan)
+        settings = bench_settings(camp)
         with BenchSession(plant.connect, lockstep=True) as session:
             s2 = CampaignRunner(settings, st, session, progress=False).run()
         assert s2["ran"] == 1 and s2["complete"]

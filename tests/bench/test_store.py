@@ -11,12 +11,13 @@ import pytest
 from bench_fixtures import SMALL_TOML, small_plan
 
 from bench.store import PointRecord, Store, decode_channel, encode_channel
+from calibrate.benchspec import campaign_record
 from calibrate.campaign import loads
 from plant.errors import StoreError
 
 
 def _make(tmp_path, campaign):
-    return Store.create(tmp_path / "s.db", campaign, small_plan(), campaign_text=SMALL_TOML)
+    return Store.create(tmp_path / "s.db", campaign_record(campaign, SMALL_TOML), small_plan())
 
 
 def _done(pid, soi=1.0):
@@ -137,16 +138,16 @@ def test_other_campaign_refused_and_force_new(tmp_path, small_campaign):
     _make(tmp_path, small_campaign).close()
     other = loads(SMALL_TOML.replace("seed = 3", "seed = 4"))
     with Store.open(path) as st:
-        st.check_campaign(small_campaign, small_plan())
+        st.check_campaign(campaign_record(small_campaign), small_plan())
         with pytest.raises(StoreError, match="another campaign"):
-            st.check_campaign(other)
+            st.check_campaign(campaign_record(other))
         plan = small_plan()
         plan.loc[0, "soi_deg"] = 0.5
         with pytest.raises(StoreError, match="another plan"):
-            st.check_campaign(small_campaign, plan)
+            st.check_campaign(campaign_record(small_campaign), plan)
     with pytest.raises(StoreError, match="already exists"):
-        Store.create(path, other, small_plan())
-    with Store.create(path, other, small_plan(), force_new=True) as st:
+        Store.create(path, campaign_record(other), small_plan())
+    with Store.create(path, campaign_record(other), small_plan(), force_new=True) as st:
         assert st.meta()["hash"] == other.source_hash
     assert (tmp_path / "s.db.bak").exists()
 
@@ -166,7 +167,7 @@ def test_readonly_and_bad_files(tmp_path, small_campaign):
         Store.open(junk)
     bad_plan = small_plan().drop(columns=["egr_pct"])
     with pytest.raises(StoreError, match="egr_pct"):
-        Store.create(tmp_path / "x.db", small_campaign, bad_plan)
+        Store.create(tmp_path / "x.db", campaign_record(small_campaign), bad_plan)
     assert not (tmp_path / "x.db").exists()
 
 

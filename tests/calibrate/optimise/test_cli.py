@@ -15,6 +15,7 @@ import pytest
 
 from bench.store import PointRecord, Store
 from calibrate import campaign as cmp
+from calibrate.benchspec import campaign_record
 from calibrate.cli import main
 from calibrate.planning import plan_from_campaign
 
@@ -81,7 +82,7 @@ def engine(speed, torque, soi, egr):
 def make_store(path, text, *, drop_signal=None, nan_point=None, infeasible=()):
     camp = cmp.loads(text)
     plan = plan_from_campaign(camp)
-    store = Store.create(path, camp, plan, campaign_text=text)
+    store = Store.create(path, campaign_record(camp, text), plan)
     try:
         for r in plan.points.to_dict("records"):
             pid = int(r["point_id"])
