@@ -20,9 +20,10 @@ Every commanded value (speed, torque demand, factor overrides) goes through a ra
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -216,6 +217,38 @@ class OperatingPointController:
         if self.torque_target is not None:
             self.torque.set_target(self.torque_target + self.trim)
         self.saturated_since = None
+
+    def clear_saturation(self) -> None:
+        """Forget that the torque trim was at its limit (a new setting or a recovered one)."""
+        self.saturated_since = None
+
+    def saturated_for(self, t: float) -> float:
+        """How long (sim seconds, up to ``t``) the torque trim has been at its limit with the
+        torque off target (0 when it is not)."""
+        return 0.0 if self.saturated_since is None else t - self.saturated_since
+
+    def hold_violation(self, t: float, values: Mapping[str, float]) -> tuple[str, float, float]:
+        """The torque hold as a limit reading: ``(side, value, threshold)`` - the side of
+        the target the torque is on, the measured torque and the edge of the tolerance band
+        it is beyond."""
+        target = float(self.torque_target or 0.0)
+        err = self.torque_error(values)
+        return (
+            "low" if err < 0 else "high",
+            float(values.get("torque_nm", math.nan)),
+            target - math.copysign(self.settings.torque_tol_nm, -err),
+        )
+
+    @contextlib.contextmanager
+    def quick_torque(self, factor: float) -> Iterator[None]:
+        """Within the block the torque demand ramps ``factor`` times faster (the way to a
+        safe operating point)."""
+        rate = self.torque.rate
+        self.torque.rate = rate * float(factor)
+        try:
+            yield
+        finally:
+            self.torque.rate = rate
 
     def hold_fuel(self, fuel_mg: float) -> None:
         """Fuel hold: stop the torque trim and hold ``fuel_mg`` as an override."""

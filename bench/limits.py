@@ -170,6 +170,19 @@ class LimitMonitor:
                 ok = False
         return ok
 
+    def note(self, event: LimitEvent) -> None:
+        """Log an event the monitor did not detect itself (e.g. a torque hold that cannot be
+        kept, which the bench treats like a soft limit)."""
+        log.info("limit %s:%s_%s at t=%.3f s", event.signal, event.level, event.side, event.time_s)
+        self.events.append(event)
+
+    def take_max_beyond(self) -> dict[str, float]:
+        """The longest time each level was exceeded (only those > 0) since the last call;
+        starts the next period (per point)."""
+        out = {k: v for k, v in self.max_beyond_s.items() if v > 0}
+        self.max_beyond_s = dict.fromkeys(self.max_beyond_s, 0.0)
+        return out
+
     def clear_events(self) -> list[LimitEvent]:
         """Return and forget the logged events."""
         out, self.events = self.events, []

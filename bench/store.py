@@ -180,6 +180,68 @@ def _campaign_info(campaign: CampaignRecord) -> tuple[str, str, list[FactorRange
     return campaign.name, campaign.sha256, list(campaign.factors)
 
 
+def _fill_new(
+    conn: sqlite3.Connection, campaign: CampaignRecord, points: pd.DataFrame, ops: pd.DataFrame
+) -> None:
+    """Write the schema and a new store's campaign, factors, operating points and plan
+    points (one transaction, committed by the caller)."""
+    name, sha, factors = _campaign_info(campaign)
+    factor_names = [f.name for f in factors]
+    conn.executescript(_SCHEMA)
+    created = _now()
+    conn.execute("BEGIN")
+    meta = {
+        "schema_version": str(SCHEMA_VERSION),
+        "name": name,
+        "campaign_sha256": sha,
+        "package_version": _VERSION,
+        "created": created,
+        "factors": json.dumps(factor_names),
+    }
+    conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
+    conn.execute(
+        "INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
+        (name, campaign.text, sha, _VERSION, created),
+    )
+    for i, f in enumerate(factors):
+        conn.execute(
+            "INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
+            (f.name, i, _finite_or_none(f.low), _finite_or_none(f.high), f.unit),
+        )
+    conn.executemany(
+        "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
+        [
+            (
+                int(r.op_id),
+                float(r.speed_rpm),
+                float(r.torque_nm),
+                float(getattr(r, "weight", 1.0)),
+            )
+            for r in ops.itertuples(index=False)
+        ],
+    )
+    order_col = "order" if "order" in points.columns else None
+    rows = []
+    for i, r in enumerate(points.to_dict("records")):
+        target = {f: float(r[f]) for f in factor_names}
+        rows.append(
+            (
+                int(r["point_id"]),
+                int(r["op_id"]),
+                int(r[order_col]) if order_col else i,
+                int(r.get("stage", 0) or 0),
+                float(r["speed_rpm"]),
+                float(r["torque_nm"]),
+                json.dumps(target),
+            )
+        )
+    conn.executemany(
+        "INSERT INTO points(point_id, op_id, run_order, stage, speed_rpm, torque_nm, "
+        "target) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        rows,
+    )
+
+
 class Store:
     """A campaign's measurement store.
 
@@ -270,6 +332,7 @@ class Store:
             If the store exists and ``force_new`` is not set, or the plan is unusable.
         """
         p = Path(path)
+        factor_names = [f.name for f in _campaign_info(campaign)[2]]
         if p.exists():
             if not force_new:
                 raise StoreError(f"store {str(p)!r} already exists (use --force-new to replace it)")
@@ -279,9 +342,7 @@ class Store:
                 if old.exists():
                     os.replace(old, str(backup) + suffix)
             log.warning("replaced existing store; the old one is %s", backup)
-        name, sha, factors = _campaign_info(campaign)
         points, ops = _plan_frames(plan)
-        factor_names = [f.name for f in factors]
         missing = [
             c
             for c in ("point_id", "op_id", "speed_rpm", "torque_nm", *factor_names)
@@ -305,59 +366,7 @@ class Store:
             tmp.unlink()
         conn = sqlite3.connect(str(tmp), isolation_level=None)
         try:
-            conn.executescript(_SCHEMA)
-            created = _now()
-            conn.execute("BEGIN")
-            meta = {
-                "schema_version": str(SCHEMA_VERSION),
-                "name": name,
-                "campaign_sha256": sha,
-                "package_version": _VERSION,
-                "created": created,
-                "factors": json.dumps(factor_names),
-            }
-            conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
-            conn.execute(
-                "INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
-                (name, campaign.text, sha, _VERSION, created),
-            )
-            for i, f in enumerate(factors):
-                conn.execute(
-                    "INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
-                    (f.name, i, _finite_or_none(f.low), _finite_or_none(f.high), f.unit),
-                )
-            conn.executemany(
-                "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
-                [
-                    (
-                        int(r.op_id),
-                        float(r.speed_rpm),
-                        float(r.torque_nm),
-                        float(getattr(r, "weight", 1.0)),
-                    )
-                    for r in ops.itertuples(index=False)
-                ],
-            )
-            order_col = "order" if "order" in points.columns else None
-            rows = []
-            for i, r in enumerate(points.to_dict("records")):
-                target = {f: float(r[f]) for f in factor_names}
-                rows.append(
-                    (
-                        int(r["point_id"]),
-                        int(r["op_id"]),
-                        int(r[order_col]) if order_col else i,
-                        int(r.get("stage", 0) or 0),
-                        float(r["speed_rpm"]),
-                        float(r["torque_nm"]),
-                        json.dumps(target),
-                    )
-                )
-            conn.executemany(
-                "INSERT INTO points(point_id, op_id, run_order, stage, speed_rpm, torque_nm, "
-                "target) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                rows,
-            )
+            _fill_new(conn, campaign, points, ops)
             conn.execute("COMMIT")
             conn.close()
             os.replace(tmp, p)

@@ -225,3 +225,88 @@ def test_fuel_hold_keeps_fuel_fixed_and_torque_becomes_a_response(tmp_path):
         assert m.loc[1, "torque_nm_meas"] == pytest.approx(
             0.856 * m.loc[0, "torque_nm_meas"], rel=0.03
         )
+
+
+_SOFT_TEXH = """
+[[limits]]
+signal = "t_exh_c"
+soft_high = 560.0
+hard_high = 640.0
+persistence_s = 0.1
+hysteresis = 5.0
+"""
+
+
+class _Recording:
+    """Wraps the default limit reaction, records what it was asked, and can give up at the
+    first soft trip (a stricter lab rule injected into the executor)."""
+
+    def __init__(self, give_up: bool = False) -> None:
+        from bench.executor import StepBackReaction
+
+        self.inner = StepBackReaction()
+        self.give_up = give_up
+        self.calls: list[str] = []
+
+    def on_soft(self, ex, run, trip):
+        self.calls.append(f"soft {trip}")
+        if self.give_up:
+            return run.abort(f"first soft limit {trip}")
+        return self.inner.on_soft(ex, run, trip)
+
+    def after_recover(self, ex, run, recovered):
+        self.calls.append(f"recovered {recovered}")
+        return self.inner.after_recover(ex, run, recovered)
+
+    def on_hard(self, ex, run, trip):
+        self.calls.append(f"hard {trip}")
+        return self.inner.on_hard(ex, run, trip)
+
+
+def test_executor_states_and_injected_limit_reaction(tmp_path):
+    from bench.executor import PointExecutor
+
+    camp, _ = _campaign(_SOFT_TEXH)
+    settings = bench_settings(camp)
+    feasible = {"point_id": 0, "speed_rpm": 2000, "torque_nm": 120}
+    feasible["target"] = {"soi_deg": 6.0, "egr_pct": 10.0}
+    too_hot = dict(feasible, point_id=1, target={"soi_deg": 0.0, "egr_pct": 40.0})
+    with BenchSession(SyntheticPlant(seed=2).connect, lockstep=True) as session:
+        default = _Recording()
+        ex = PointExecutor(session, settings, reaction=default)
+        ex.run(feasible)
+        rec = ex.run(too_hot)
+        assert rec.status == "infeasible" and "approach attempt" in rec.reason
+        assert default.calls[0] == "soft t_exh_c:soft_high"
+        assert "recovered True" in default.calls
+        strict = _Recording(give_up=True)
+        ex.reaction = strict
+        ex.run(feasible)
+        rec = ex.run(too_hot)
+    # the stricter reaction ends the point at the first trip, without stepping back
+    assert rec.status == "infeasible" and rec.reason == "first soft limit t_exh_c:soft_high"
+    assert strict.calls == ["soft t_exh_c:soft_high"]
+    assert "violations" not in rec.evidence
+
+
+def test_executor_walks_the_states_of_a_measured_point():
+    from bench.executor import PointExecutor, PointRun, State
+
+    camp, _ = _campaign()
+    seen: list[list[State]] = []
+
+    class _Spy(PointExecutor):
+        def _measured(self, run: PointRun, result):
+            seen.append(list(run.states))
+            return super()._measured(run, result)
+
+    point = {"point_id": 0, "speed_rpm": 1500, "torque_nm": 80}
+    point["target"] = {"soi_deg": 8.0, "egr_pct": 30.0}
+    with BenchSession(SyntheticPlant(seed=1).connect, lockstep=True) as session:
+        rec = _Spy(session, bench_settings(camp)).run(point)
+    assert rec.status == "done"
+    states = seen[0]
+    assert states[0] is State.ENTER and states[-1] is State.MEASURE
+    # approach_steps = 2: one held intermediate step, then the target
+    assert states[1:3] == [State.APPROACH, State.APPROACH]
+    assert State.SETTLE in states and State.STEP_BACK not in states
