@@ -141,57 +141,96 @@ class CampaignRunner:
 
     def _run_one(self, pt: dict[str, Any]) -> str:
         pid = int(pt["point_id"])
-        while True:
-            if self.check_status:
-                st = self.session.status()
-                if _tripped(st):
-                    log.warning("plant is in its safe state (%s); resetting and re-arming", st)
-                    self.session.recover()
-                    self.executor.reset_link()
-            attempt = self.store.mark_running(pid, self.executor.sim_time_s)
-            try:
-                rec = self.executor.run(pt)
-                if self.check_status and rec.status == "done" and _tripped(self.session.status()):
-                    raise PlantTripped("plant went to its safe state during the point")
-            except (TransportError, PlantTripped) as exc:
-                log.warning("point %d attempt %d: link fault (%s)", pid, attempt, exc)
-                if attempt >= self.max_attempts:
-                    self.store.commit_point(
-                        PointRecord(
-                            point_id=pid,
-                            status="failed",
-                            reason=f"link fault: {exc}",
-                            applied=dict(self.executor.ctrl.applied),
-                        ),
-                        attempt=attempt,
-                    )
-                    self._relink()
-                    return "failed"
-                self._relink()
-                continue
-            except BenchError as exc:
-                log.warning("point %d: %s", pid, exc)
-                self.store.commit_point(
-                    PointRecord(
-                        point_id=pid,
-                        status="failed",
-                        reason=str(exc),
-                        applied=dict(self.executor.ctrl.applied),
-                        events=[e.as_dict() for e in self.executor.monitor.clear_events()],
-                        trace=self.executor.trace_arrays(),
-                    ),
-                    attempt=attempt,
-                )
-                self.executor.go_safe()
-                return "failed"
-            self.store.commit_point(rec, attempt=attempt)
-            log.info("point %d: %s%s", pid, rec.status, f" ({rec.reason})" if rec.reason else "")
-            return rec.status
+        return run_point(
+            self.executor,
+            self.session,
+            pt,
+            begin=lambda: self.store.mark_running(pid, self.executor.sim_time_s),
+            commit=lambda rec, attempt: self.store.commit_point(rec, attempt=attempt),
+            max_attempts=self.max_attempts,
+            check_status=self.check_status,
+        )
 
-    def _relink(self) -> None:
-        """Reconnect after a link fault (re-arming resets a latched watchdog trip)."""
-        self.session.reconnect()
-        self.executor.reset_link()
+
+def run_point(
+    executor: PointExecutor,
+    session: BenchSession,
+    pt: Mapping[str, Any],
+    *,
+    begin: Callable[[], int],
+    commit: Callable[[PointRecord, int], None],
+    max_attempts: int,
+    check_status: bool = True,
+) -> str:
+    """Run one point with its retries: a link fault (or a watchdog trip) reconnects and
+    retries, up to ``max_attempts`` attempts; a bench error records the point failed and
+    goes safe. Returns the status committed.
+
+    Parameters
+    ----------
+    executor, session : PointExecutor, BenchSession
+        The plant the point runs on.
+    pt : mapping
+        The point (``point_id``, ``speed_rpm``, ``torque_nm``, ``target``).
+    begin : callable
+        Called before each attempt; returns the attempt number (the store marks the point
+        running).
+    commit : callable
+        ``commit(record, attempt)`` keeps the final record.
+    max_attempts : int
+        Attempts allowed.
+    check_status : bool
+        Ask the plant for its status before and after the point.
+    """
+    pid = int(pt["point_id"])
+    while True:
+        if check_status:
+            st = session.status()
+            if _tripped(st):
+                log.warning("plant is in its safe state (%s); resetting and re-arming", st)
+                session.recover()
+                executor.reset_link()
+        attempt = begin()
+        try:
+            rec = executor.run(pt)
+            if check_status and rec.status == "done" and _tripped(session.status()):
+                raise PlantTripped("plant went to its safe state during the point")
+        except (TransportError, PlantTripped) as exc:
+            log.warning("point %d attempt %d: link fault (%s)", pid, attempt, exc)
+            if attempt >= max_attempts:
+                failed = PointRecord(
+                    point_id=pid,
+                    status="failed",
+                    reason=f"link fault: {exc}",
+                    applied=dict(executor.ctrl.applied),
+                )
+                commit(failed, attempt)
+                _relink(session, executor)
+                return "failed"
+            _relink(session, executor)
+            continue
+        except BenchError as exc:
+            log.warning("point %d: %s", pid, exc)
+            failed = PointRecord(
+                point_id=pid,
+                status="failed",
+                reason=str(exc),
+                applied=dict(executor.ctrl.applied),
+                events=[e.as_dict() for e in executor.monitor.clear_events()],
+                trace=executor.trace_arrays(),
+            )
+            commit(failed, attempt)
+            executor.go_safe()
+            return "failed"
+        commit(rec, attempt)
+        log.info("point %d: %s%s", pid, rec.status, f" ({rec.reason})" if rec.reason else "")
+        return rec.status
+
+
+def _relink(session: BenchSession, executor: PointExecutor) -> None:
+    """Reconnect after a link fault (re-arming resets a latched watchdog trip)."""
+    session.reconnect()
+    executor.reset_link()
 
 
 @contextlib.contextmanager
@@ -260,6 +299,8 @@ def run_campaign(
     limit_points: int | None = None,
     force_new: bool = False,
     progress: bool | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) ``plan`` into the store at ``store_path``.
 
@@ -280,6 +321,12 @@ def run_campaign(
         Replace an existing store (kept as ``.bak``).
     progress : bool, optional
         Progress bar on stderr (default: when stderr is a terminal).
+    workers : int, optional
+        Distribute the points over a new Dask ``LocalCluster`` of this many workers, each
+        with its own plant (:mod:`bench.distributed`; default ``spec.workers``; neither:
+        serial, one plant, no cluster).
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running Dask scheduler to distribute over instead.
 
     Returns
     -------
@@ -303,6 +350,8 @@ def run_campaign(
             limit_points=limit_points,
             force_new=force_new,
             progress=progress,
+            workers=workers if workers is not None else spec.workers,
+            scheduler=scheduler,
         )
 
 
@@ -350,10 +399,20 @@ def _run_locked(
     limit_points: int | None,
     force_new: bool,
     progress: bool | None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> dict[str, Any]:
-    store, resumed = _open_store(spec, plan, p, force_new)
+    if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
+        raise ConfigError(f"workers must be >= 1, got {workers}", key="--workers")
     addr = address or spec.plant.address
-    with store:
+    with contextlib.ExitStack() as stack:
+        client = None
+        if scheduler:  # a bad scheduler address is refused before the store is touched
+            from bench.distributed import connect_cluster
+
+            client = stack.enter_context(connect_cluster(None, scheduler))
+        store, resumed = _open_store(spec, plan, p, force_new)
+        stack.enter_context(store)
         counts = store.counts()
         if counts["pending"] + counts["running"] == 0:
             return {
@@ -365,13 +424,23 @@ def _run_locked(
                 "resumed": resumed,
                 "plant": None,
             }
-        with (
-            open_link(addr, spec.plant) as (connect, lockstep, used),
-            BenchSession(connect, lockstep=lockstep) as session,
-        ):
-            summary = CampaignRunner(
-                spec.settings, store, session, limit_points=limit_points, progress=progress
+        if client is not None or workers is not None:
+            from bench.distributed import DistributedRunner, connect_cluster
+
+            if client is None:
+                client = stack.enter_context(connect_cluster(workers))
+            summary = DistributedRunner(
+                spec, store, client, addr, limit_points=limit_points, progress=progress
             ).run()
+            used = addr
+        else:
+            with (
+                open_link(addr, spec.plant) as (connect, lockstep, used),
+                BenchSession(connect, lockstep=lockstep) as session,
+            ):
+                summary = CampaignRunner(
+                    spec.settings, store, session, limit_points=limit_points, progress=progress
+                ).run()
     summary["plant"] = used
     summary["resumed"] = resumed
     return summary

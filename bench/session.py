@@ -436,6 +436,27 @@ class BenchSession:
         """The plant's status dict ({} if the client has none)."""
         return self._status()
 
+    def restart_plant(self) -> None:
+        """Put the plant back to its initial state (engine at idle, sim time 0): disarm,
+        reset the simulation, arm. Samples and set-points from before are dropped. A
+        lockstep plant then repeats exactly what it did after the first start (the seeded
+        noise follows the sim time), which makes a run independent of what ran before."""
+        with self._tx_cond:
+            self._tx_pending = None
+            self._tx_error = None
+        st = self._status()
+        if str(st.get("state", "")).lower() == "armed":
+            self.client.disarm()
+        self.client.reset(simulation=True)
+        self.client.arm()
+        self._seen_unsafe_free = False
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self.last = None
+
     def recover(self) -> None:
         """Bring a plant that went to its safe state back: disarm, reset, arm (set-points not
         yet sent are dropped)."""

@@ -712,14 +712,28 @@ class Store:
             raise
         return int(attempts)
 
-    def commit_point(self, rec: PointRecord, *, attempt: int | None = None) -> None:
+    def commit_point(
+        self, rec: PointRecord, *, attempt: int | None = None, claim: bool = False
+    ) -> None:
         """Write a completed point in ONE transaction (status, results, evidence, events,
         trace).
+
+        Parameters
+        ----------
+        rec : PointRecord
+            The final record.
+        attempt : int, optional
+            The attempt that made it (logged with the events; the point's attempt count is
+            raised to it).
+        claim : bool
+            Also accept a point that is still ``pending`` (a point run elsewhere, e.g. on a
+            worker, is committed without having been marked running here).
 
         Raises
         ------
         StoreError
-            For a status that is not final, or a point that is not running.
+            For a status that is not final, or a point that is not running (nor pending,
+            with ``claim``), e.g. one already committed.
         """
         if rec.status not in FINAL:
             raise StoreError(f"point {rec.point_id}: cannot commit status {rec.status!r}")
@@ -729,8 +743,8 @@ class Store:
         try:
             cur = conn.execute(
                 "UPDATE points SET status = ?, applied = ?, boundary = ?, reason = ?, "
-                "finished = ?, sim_start_s = COALESCE(?, sim_start_s), sim_end_s = ? "
-                "WHERE point_id = ? AND status = 'running'",
+                "finished = ?, sim_start_s = COALESCE(?, sim_start_s), sim_end_s = ?, "
+                "attempts = MAX(attempts, ?) WHERE point_id = ? AND status IN (?, ?)",
                 (
                     rec.status,
                     json.dumps({k: float(v) for k, v in rec.applied.items()}),
@@ -741,7 +755,10 @@ class Store:
                     _now(),
                     _finite_or_none(rec.sim_start_s),
                     _finite_or_none(rec.sim_end_s),
+                    int(attempt) if attempt is not None else 0,
                     pid,
+                    "running",
+                    "pending" if claim else "running",
                 ),
             )
             if cur.rowcount != 1:

@@ -151,7 +151,7 @@ def bench_spec(
         ``[bench] workers``; neither: one plant in this process).
     """
     if workers is None:
-        workers = getattr(campaign.bench, "workers", None)
+        workers = campaign.bench.workers
     if workers is not None and int(workers) < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}", key="workers")
     return BenchSpec(

@@ -266,6 +266,8 @@ class BenchSection(_Section):
     safe_speed_rpm: Finite = Field(default=1000.0, gt=0)
     safe_torque_nm: Finite = 0.0
     control_period_s: Finite = Field(default=0.05, gt=0)
+    # distribute the points over this many Dask workers (bench.distributed); None: serial
+    workers: int | None = Field(default=None, ge=1, le=256)
 
     @field_validator("ramp_per_s", "steady")
     @classmethod

@@ -69,6 +69,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         action="store_true",
         help="replace an existing store of another campaign (kept as .bak)",
     )
+    add_cluster_args(p)
     p.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
@@ -99,6 +100,24 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("-o", "--output", required=True, metavar="traces.mf4")
     add_json(p)
     p.set_defaults(func=_export)
+
+
+def add_cluster_args(p: argparse.ArgumentParser) -> None:
+    """``--workers N`` and ``--scheduler tcp://HOST:PORT`` (Dask distributed benches)."""
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the points on N workers of a local Dask cluster, each with its own plant "
+        "(default: the campaign's [bench] workers; neither: one plant, no cluster)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run the points on the workers of this running Dask scheduler",
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,6 +154,8 @@ def _run(args: argparse.Namespace) -> int:
         limit_points=args.limit_points,
         force_new=args.force_new,
         progress=args.progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     c = summary["counts"]
     lines = [

@@ -92,6 +92,9 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="bench progress bar on stderr (default: only on a terminal)",
     )
+    from calibrate.cli.bench_cmd import add_cluster_args
+
+    add_cluster_args(p)
     add_json(p)
 
 
@@ -116,6 +119,8 @@ def run_campaign(
     plant: str | None = None,
     limit_points: int | None = None,
     progress: bool | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> dict[str, Any]:
     """Run the whole loop for ``campaign_path`` into ``out_dir``; return the summary."""
     from calibrate.campaign import load_file
@@ -149,6 +154,10 @@ def run_campaign(
         bench_argv += ["--limit-points", str(limit_points)]
     if progress is not None:
         bench_argv += ["--progress" if progress else "--no-progress"]
+    if workers is not None:
+        bench_argv += ["--workers", str(workers)]
+    if scheduler:
+        bench_argv += ["--scheduler", scheduler]
     bench = timed("bench", bench_argv)
     counts = bench["counts"]
     summary["bench"] = {
@@ -259,7 +268,13 @@ def _run(args: argparse.Namespace) -> int:
     if out is None:
         out = f"{load_file(args.campaign).campaign.name}-run"
     summary = run_campaign(
-        args.campaign, out, plant=args.plant, limit_points=args.limit_points, progress=args.progress
+        args.campaign,
+        out,
+        plant=args.plant,
+        limit_points=args.limit_points,
+        progress=args.progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     emit(args, summary, _text(summary))
     return 0
@@ -282,7 +297,13 @@ def _demo(args: argparse.Namespace) -> int:
     elif target.read_bytes() != src.read_bytes():
         log.warning("%s exists and differs from the shipped example; running it as it is", target)
     summary = run_campaign(
-        target, d / "run", plant=args.plant, limit_points=args.limit_points, progress=args.progress
+        target,
+        d / "run",
+        plant=args.plant,
+        limit_points=args.limit_points,
+        progress=args.progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     summary["campaign_file"] = str(target)
     emit(args, summary, _text(summary))
