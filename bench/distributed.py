@@ -242,7 +242,7 @@ def connect_cluster(workers: int | None = None, scheduler: str | None = None) ->
             n_workers=n,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            dashboard_address=":0",
             silence_logs=logging.WARNING,
         ) as cluster,
         Client(cluster, set_as_default=False) as client,
@@ -319,7 +319,7 @@ class DistributedRunner:
         if self.limit_points is not None:
             todo = todo[: self.limit_points]
         groups = group_points(self.store, todo)
-        bar = _progress_bar(self.store, self.progress)
+        bar, initial = _progress_bar(self.store, self.progress)
         futures = {
             self.client.submit(run_group_task, self.spec, self.address, op_id, pts, pure=False): (
                 op_id,
@@ -341,8 +341,9 @@ class DistributedRunner:
                 if not batch:
                     time.sleep(self.POLL_S)
                 # points finished on the workers but not yet sent back count too
-                bar.n = bar.initial + committed + self._in_flight()
-                bar.refresh()
+                if not bar.disable:
+                    bar.n = initial + committed + self._in_flight()
+                    bar.refresh()
         except BaseException:
             for fut in futures:
                 fut.cancel()
@@ -413,7 +414,8 @@ class DistributedRunner:
         }
 
 
-def _progress_bar(store: Store, progress: bool | None) -> Any:
+def _progress_bar(store: Store, progress: bool | None) -> tuple[Any, int]:
+    """A tqdm bar over all points (and the number already final when it starts)."""
     from tqdm import tqdm
 
     class _Bar(tqdm):  # type: ignore[type-arg]
@@ -421,14 +423,16 @@ def _progress_bar(store: Store, progress: bool | None) -> Any:
 
     counts = store.counts()
     show = sys.stderr.isatty() if progress is None else progress
-    return _Bar(
+    initial = counts["total"] - counts["pending"] - counts["running"]
+    bar = _Bar(
         total=counts["total"],
-        initial=counts["total"] - counts["pending"] - counts["running"],
+        initial=initial,
         disable=not show,
         unit="pt",
         dynamic_ncols=True,
         file=sys.stderr,
     )
+    return bar, initial
 
 
 def check_workers(workers: Any) -> int | None:
