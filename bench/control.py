@@ -227,7 +227,7 @@ class OperatingPointController:
         torque off target (0 when it is not)."""
         return 0.0 if self.saturated_since is None else t - self.saturated_since
 
-    def hold_violation(self, t: float, values: Mapping[str, float]) -> tuple[str, float, float]:
+    def hold_violation(self, values: Mapping[str, float]) -> tuple[str, float, float]:
         """The torque hold as a limit reading: ``(side, value, threshold)`` - the side of
         the target the torque is on, the measured torque and the edge of the tolerance band
         it is beyond."""

@@ -328,7 +328,7 @@ class DistributedRunner:
             for op_id, pts in groups
         }
         stats: dict[str, Any] = {"ran": {}, "sim_s": 0.0, "samples": 0, "dropped": 0}
-        stats.update({"reconnects": 0, "by_worker": {}})
+        stats.update({"reconnects": 0, "by_worker": {}, "worker_wall_s": 0.0, "commit_s": 0.0})
         committed = 0
         try:
             ready = as_completed(list(futures), loop=self.client.loop)
@@ -383,12 +383,15 @@ class DistributedRunner:
                     reason=f"worker lost while running it, retries exhausted: {exc}",
                 )
                 res.records.append((rec, int(pt.get("attempts", 0)) + 1))
+        t0 = time.perf_counter()
         for rec, attempt in res.records:
             if self.store.point(rec.point_id)["status"] not in ("pending", "running"):
                 log.warning("point %d is already stored; result not committed", rec.point_id)
                 continue
             self.store.commit_point(rec, attempt=attempt, claim=True)
             stats["ran"][rec.status] = stats["ran"].get(rec.status, 0) + 1
+        stats["commit_s"] += time.perf_counter() - t0
+        stats["worker_wall_s"] += res.wall_s
         for k in ("sim_s", "samples", "dropped", "reconnects"):
             stats[k] += getattr(res, k)
         if res.worker:
@@ -411,6 +414,10 @@ class DistributedRunner:
             "samples": stats["samples"],
             "dropped_samples": stats["dropped"],
             "points_by_worker": stats["by_worker"],
+            # the cost figures of the single writer: wall time of the groups on the workers
+            # and of the client's commits
+            "worker_wall_s": round(stats["worker_wall_s"], 3),
+            "commit_s": round(stats["commit_s"], 4),
         }
 
 

@@ -310,3 +310,23 @@ def test_executor_walks_the_states_of_a_measured_point():
     # approach_steps = 2: one held intermediate step, then the target
     assert states[1:3] == [State.APPROACH, State.APPROACH]
     assert State.SETTLE in states and State.STEP_BACK not in states
+
+
+def test_torque_that_cannot_be_held_is_a_soft_limit_of_the_approach(tmp_path):
+    # soi 14: efficiency 1 - 0.004 * 10^2 = 0.6, so 80 Nm needs a demand of 133 Nm - beyond
+    # the trim limit (80 + 10 + 0.35 * 80 = 118 Nm): the torque hold saturates
+    camp, text = _campaign()
+    plan = _plan([(0, 1500, 80, 14.0, 10.0), (0, 1500, 80, 4.0, 10.0)])
+    store, _ = _run(tmp_path, camp, text, plan, SyntheticPlant(seed=4))
+    with store:
+        m = store.measurements().set_index("point_id")
+        assert m.loc[0, "status"] == "infeasible" and "torque_nm:hold" in m.loc[0, "reason"]
+        assert m.loc[1, "status"] == "done"
+        ev = store.limit_events(0)
+        hold = ev[(ev["signal"] == "torque_nm") & (ev["kind"] == "trip")]
+        assert len(hold) >= 1 and set(hold["side"]) == {"low"}
+        assert (hold["threshold"] == 80.0 - 1.5).all()
+        # the boundary is on the way from the ECU's soi (4) towards 14, short of it
+        assert 4.0 <= m.loc[0, "boundary_soi_deg"] < 14.0
+        violations = store.evidence(0)["violations"]
+        assert violations and all(v["limits"] == "torque_nm:hold" for v in violations)
