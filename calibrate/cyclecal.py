@@ -359,6 +359,8 @@ class GateRound:
     figures: dict[str, dict[str, float]]
     checks: list[TargetCheck]
     validation: list[dict[str, Any]] = field(default_factory=list)
+    #: the optimum settings per operating point this round's maps were filled from
+    settings: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def accepted(self) -> bool:
@@ -375,6 +377,7 @@ class GateRound:
             "checks": [c.as_dict() for c in self.checks],
             "accepted": self.accepted,
             "validation": self.validation,
+            "settings": self.settings,
         }
 
 
@@ -568,7 +571,15 @@ def calibrate_cycle(
         for cyc in cycles_of(campaign):
             figures[cyc] = _summary(drive(cyc, campaign, cal))
         checks = check_targets(campaign, figures, start)
-        rec = GateRound(g, dict(budgets), dict(opt.cycle.totals), figures, checks, val)
+        rec = GateRound(
+            g,
+            dict(budgets),
+            dict(opt.cycle.totals),
+            figures,
+            checks,
+            val,
+            opt.settings.to_dict("records"),
+        )
         rounds.append(rec)
         say(
             f"gate round {g}: "

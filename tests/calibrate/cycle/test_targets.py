@@ -51,7 +51,7 @@ def test_bad_targets_are_refused_with_the_key_and_the_reason(text, needle):
 def test_a_target_needs_its_response_modelled():
     text = BASE.replace('"fuel_kg_h", "nox_g_h", "soot_g_h", "t_exh_c"', '"fuel_kg_h", "t_exh_c"')
     text = text.replace("soot_g_h = { max = 50.0 }, ", "")
-    with pytest.raises(ConfigError, match="needs 'nox_g_h' among responses.signals"):
+    with pytest.raises(ConfigError, match=r"needs 'nox_g_h' among responses\.signals"):
         loads(text + '\n[targets]\nnox_mg_km = { max = "0.8 * start" }\n')
 
 
