@@ -67,6 +67,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         action="store_true",
         help="replace an existing store of another campaign (kept as .bak)",
     )
+    add_cluster_args(p)
     p.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
@@ -99,6 +100,24 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.set_defaults(func=_export)
 
 
+def add_cluster_args(p: argparse.ArgumentParser) -> None:
+    """``--workers N`` and ``--scheduler tcp://HOST:PORT`` (Dask distributed benches)."""
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the points on N workers of a local Dask cluster, each with its own plant "
+        "(default: the campaign's [bench] workers; neither: one plant, no cluster)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run the points on the workers of this running Dask scheduler",
+    )
+
+
 def _run(args: argparse.Namespace) -> int:
     from calibrate import pipeline
     from calibrate.cli.text import bench_text
@@ -114,6 +133,8 @@ def _run(args: argparse.Namespace) -> int:
         limit_points=args.limit_points,
         force_new=args.force_new,
         progress=args.progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     emit(args, res.as_dict(), bench_text(res.summary))
     return 0

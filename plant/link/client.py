@@ -8,7 +8,7 @@
 ...     m.values["torque_nm"]
 
 Addresses: ``udp://host:port``, ``can://interface/channel`` (the CAN transport of
-:mod:`plant.transport_can`, imported lazily) and ``inproc`` / ``inproc://<clock>`` (an
+:mod:`plant.link.transport_can`, imported lazily) and ``inproc`` / ``inproc://<clock>`` (an
 in-process server around the ``plant`` given, default clock ``fast``; the client owns that
 server and stops it on close).
 
@@ -32,7 +32,6 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
-from plant import protocol as P
 from plant.errors import (
     ConfigError,
     RemoteError,
@@ -40,9 +39,10 @@ from plant.errors import (
     TransportError,
     TransportTimeout,
 )
-from plant.protocol import Measurement
+from plant.link import protocol as P
+from plant.link.protocol import Measurement
+from plant.link.transport import ClientTransport
 from plant.signals import FACTORS, check_values
-from plant.transport import ClientTransport
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,7 @@ def _open_transport(
     server_options: Mapping[str, Any],
 ) -> tuple[ClientTransport, Any]:
     if address.startswith("udp://"):
-        from plant.transport_udp import UdpClientTransport, parse_hostport
+        from plant.link.transport_udp import UdpClientTransport, parse_hostport
 
         host, port = parse_hostport(address)
         if port == 0:
@@ -91,15 +91,15 @@ def _open_transport(
                 f"CAN address {address!r} must be can://interface/channel", key="address"
             )
         try:
-            from plant.transport_can import CanClientTransport
+            from plant.link.transport_can import CanClientTransport
         except ImportError as exc:
             raise TransportError(f"CAN support not available: {exc}") from exc
         return CanClientTransport(iface, channel, key=key), None
     if address == "inproc" or address.startswith("inproc://"):
         if plant is None:
             raise ConfigError("address 'inproc' needs plant=<plant.executive.Plant>", key="address")
-        from plant.server import PlantServer, ServerConfig
-        from plant.transport import InprocServerTransport
+        from plant.link.server import PlantServer, ServerConfig
+        from plant.link.transport import InprocServerTransport
 
         mode = address.removeprefix("inproc").removeprefix("://") or clock or "fast"
         st = InprocServerTransport(key=key)
@@ -192,7 +192,7 @@ class PlantClient:
         auto_heartbeat, stale_after_s
             See the class.
         **server_options
-            Further :class:`plant.server.ServerConfig` fields for ``inproc``.
+            Further :class:`plant.link.server.ServerConfig` fields for ``inproc``.
 
         Raises
         ------
@@ -231,6 +231,13 @@ class PlantClient:
         self.transport.start()
         reply = self._call(P.Hello(os.urandom(8)))
         self.info = dict(reply.body or {})
+        if self.info.get("signals"):
+            layout = P.register_layout(self.info["signals"])  # the plant's own stream layout
+            if layout.layout_id != self.info.get("layout"):
+                raise TransportError(
+                    f"server layout 0x{int(self.info.get('layout') or 0):08x} does not match "
+                    f"its signal list (0x{layout.layout_id:08x})"
+                )
         if self.info.get("auth"):
             set_session = getattr(self.transport, "set_session", None)
             if set_session is not None:
@@ -412,6 +419,27 @@ class PlantClient:
             return {}
         return dict(self._call(sp).body or {})
 
+    def set_values(self, values: Mapping[str, float], *, wait: bool = True) -> dict[str, Any]:
+        """Set inputs by name on a plant of the family (``python -m plant list`` shows them):
+        the names the server's HELLO reply lists under ``setpoints`` (the car diesel: the
+        calibration factors, i.e. :meth:`set` ``overrides``).
+
+        Raises
+        ------
+        SignalError
+            A name the plant does not take or a non-finite value, before sending.
+        RemoteError
+            Refused by the plant.
+        """
+        allowed = self.info.get("setpoints") or FACTORS
+        check_values(values, allowed)
+        sp = P.SetPoint(overrides=tuple((k, float(v)) for k, v in values.items()))
+        if not wait:
+            self._raise_background()
+            self.transport.send(sp)
+            return {}
+        return dict(self._call(sp).body or {})
+
     @staticmethod
     def _setpoint(
         *,
@@ -425,7 +453,7 @@ class PlantClient:
         engine_speed_rpm: float | None = None,
         engine_torque_nm: float | None = None,
     ) -> P.SetPoint:
-        """Validate set-point keywords into a :class:`plant.protocol.SetPoint`."""
+        """Validate set-point keywords into a :class:`plant.link.protocol.SetPoint`."""
         ov = dict(overrides or {})
         check_values(ov, FACTORS)
         clear: bool | tuple[str, ...]
@@ -489,7 +517,15 @@ class PlantClient:
         if m is None:  # pragma: no cover - the server always answers with a measurement
             raise TransportError("step reply without a measurement")
         rm = Measurement(
-            m.time_s, m.step, m.revision, m.state, m.safe, m.values, m.counter, time.monotonic()
+            m.time_s,
+            m.step,
+            m.revision,
+            m.state,
+            m.safe,
+            m.values,
+            m.counter,
+            time.monotonic(),
+            m.layout,
         )
         with self._cond:
             if self._latest is None or rm.step >= self._latest.step:
