@@ -152,15 +152,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _make_plant(args: argparse.Namespace) -> Any:
     from plant.family import plant_entry
 
-    entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
-    if entry.family != "car-diesel":
-        return _make_family_plant(args)
-    from plant.executive import Plant
-
     if getattr(args, "fmu", None):
         from plant.fmu.plant import served_from_args
 
         return served_from_args(args.fmu, args.map, args.fmu_start, args.fmu_step_s)
+    entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
+    if entry.family != "car-diesel":
+        return _make_family_plant(args)
+    from plant.executive import Plant
 
     calibration = None
     if args.cal:

@@ -481,4 +481,24 @@ def served_from_args(
         mapping = signal_map_from_pairs(probe, maps)
     finally:
         probe.close()
-    return ServedFmu(FmuPlant(path, signals=mapping or None, start=start, step_s=step_s))
+    plant = FmuPlant(path, signals=mapping or None, start=start, step_s=step_s)
+    return ServedFmu(plant) if mapping else ServedOwnLayout(plant)
+
+
+class ServedOwnLayout(ServedFmu):
+    """An FMU served without a signal map: its own stream layout (its outputs) and set-points
+    by input name, as :class:`plant.link.served.ServedPlant` serves a family plant; a failing
+    step latches the safe state as in :class:`ServedFmu`."""
+
+    def __init__(self, plant: FmuPlant) -> None:
+        super().__init__(plant)
+        self.stream_signals: tuple[str, ...] = tuple(plant.outs)
+        self.setpoint_names: tuple[str, ...] = tuple(plant.ins)
+        self.signal_ranges = {s.name: (s.min, s.max) for s in plant.signals()}
+
+    def set_inputs(self, **kw: Any) -> dict[str, list[str]]:
+        overrides = dict(kw.pop("overrides", None) or {})
+        kw.pop("clear_overrides", None)
+        ignored = sorted(k for k, v in kw.items() if v is not None)
+        report = self.fmu.set(overrides)
+        return {"clamped": report.clamped, "ignored": ignored + report.ignored}

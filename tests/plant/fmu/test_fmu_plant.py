@@ -8,12 +8,12 @@ from typing import ClassVar
 
 import pytest
 
-from plant.client import PlantClient
 from plant.errors import ConfigError, OperatingPointError, PlantError, SignalError
 from plant.fmu.blocks import BLOCKS, Block, Port, register
 from plant.fmu.errors import FmuStepError, FmuTimeout
 from plant.fmu.export import export_block
 from plant.fmu.plant import FmuPlant, ServedFmu
+from plant.link.client import PlantClient
 from plant.models.steady import steady_state
 
 
