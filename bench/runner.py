@@ -256,6 +256,7 @@ def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any
             stream_hz=pl.stream_hz,
             watchdog_ms=pl.watchdog_ms,
             cal=pl.cal,
+            extra_args=pl.serve_args,
         ) as emb:
             addr = emb.address or ""
             yield (
@@ -267,7 +268,12 @@ def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any
     if address.startswith("inproc"):
         from plant.executive import Plant
 
-        model = Plant(pl.model, seed=pl.seed)
+        if pl.serve_args:  # an FMU ([plant] fmu): the serve arguments build it
+            from plant.serve import served_plant_from_serve_args
+
+            model = served_plant_from_serve_args(pl.serve_args)
+        else:
+            model = Plant(pl.model, seed=pl.seed)
         clock = address.split("://", 1)[1] if "://" in address else pl.clock
         yield (
             lambda: PlantClient.connect(

@@ -143,6 +143,9 @@ class PlantSpec:
         ECU calibration file.
     max_speedup, stream_hz, watchdog_ms : float
         Embedded / in-process server settings.
+    serve_args : tuple of str
+        More ``calibrate plant serve`` arguments of an embedded plant (an FMU: ``--fmu``,
+        ``--map``, ``--fmu-start``).
     """
 
     model: str = "pc-2.0"
@@ -153,6 +156,7 @@ class PlantSpec:
     max_speedup: float = 100.0
     stream_hz: float = 20.0
     watchdog_ms: float = 5000.0
+    serve_args: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

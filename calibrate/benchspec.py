@@ -109,7 +109,30 @@ def plant_spec(campaign: Campaign) -> PlantSpec:
         max_speedup=float(pl.max_speedup),
         stream_hz=float(pl.stream_hz),
         watchdog_ms=float(pl.watchdog_ms),
+        serve_args=_fmu_serve_args(campaign),
     )
+
+
+def _fmu_serve_args(campaign: Campaign) -> tuple[str, ...]:
+    """``[plant] fmu`` as ``calibrate plant serve`` arguments (the FMU path relative to the
+    campaign file)."""
+    from pathlib import Path
+
+    pl = campaign.plant
+    if pl.fmu is None:
+        return ()
+    path = Path(pl.fmu)
+    if not path.is_absolute() and campaign.source_path:
+        path = Path(campaign.source_path).parent / path
+    args = ["--fmu", str(path)]
+    for sig, target in pl.signals.items():
+        for var in [target] if isinstance(target, str) else list(target.values()):
+            args += ["--map", f"{sig}={var}"]
+    for var, value in pl.fmu_start.items():
+        args += ["--fmu-start", f"{var}={value!r}"]
+    if pl.fmu_step_s is not None:
+        args += ["--fmu-step-s", repr(pl.fmu_step_s)]
+    return tuple(args)
 
 
 def campaign_record(campaign: Campaign, text: str | None = None) -> CampaignRecord:

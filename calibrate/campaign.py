@@ -59,6 +59,22 @@ class PlantSection(_Section):
     max_speedup: Finite = Field(default=100.0, ge=0)
     stream_hz: Finite = Field(default=20.0, gt=0, le=1000)
     watchdog_ms: Finite = Field(default=5000.0, ge=100, le=5000)
+    # an FMU as the plant (plant.fmu): the file (relative to the campaign file), the signal
+    # map (project signal -> FMU variable, or {input = ..., output = ...}), start values
+    fmu: str | None = None
+    signals: dict[str, str | dict[Literal["input", "output"], str]] = {}
+    fmu_start: dict[str, Finite] = {}
+    fmu_step_s: Finite | None = Field(default=None, gt=0)
+
+    @model_validator(mode="after")
+    def _fmu_keys(self) -> PlantSection:
+        if self.fmu is None and (self.signals or self.fmu_start or self.fmu_step_s):
+            raise ValueError('signals, fmu_start and fmu_step_s need fmu = "MODEL.fmu"')
+        if self.fmu is not None and not self.signals:
+            raise ValueError(
+                "fmu needs [plant.signals]: the factors and responses as FMU variables"
+            )
+        return self
 
     @field_validator("address")
     @classmethod

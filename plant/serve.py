@@ -183,6 +183,13 @@ def _make_plant(args: argparse.Namespace) -> Any:
     )
 
 
+def served_plant_from_serve_args(serve_args: Any) -> Any:
+    """The plant that ``serve`` with these (FMU) arguments would serve, for in-process use."""
+    p = argparse.ArgumentParser(add_help=False)
+    add_arguments(p)
+    return _make_plant(p.parse_args(list(serve_args)))
+
+
 def _make_family_plant(args: argparse.Namespace) -> Any:
     """A plant of the family other than the car diesel, served by input and output name."""
     from plant.family import get_plant
