@@ -157,6 +157,8 @@ class FmuInstance:
         self._inputs_changed = False
         self._next_event: float | None = None
         self._vr_cache: dict[tuple[str, ...], list[tuple[str, list[int], list[int]]]] = {}
+        self._arrays: dict[tuple[str, ...], Any] = {}
+        self._raw: Any = None
 
     # -- time --------------------------------------------------------------------------------
     @property
@@ -227,6 +229,11 @@ class FmuInstance:
         self.fmu = self._call("load", lambda: cls(**kw))
         self._call("fmi2Instantiate", self.fmu.instantiate)
         self._live = True
+        self._raw = None
+        if self.call_logger is None and self._worker is None:
+            # direct ctypes calls on the hot path (FMPy's wrappers allocate per call)
+            fns = self.fmu._functions
+            self._raw = (fns["fmi2DoStep"], fns["fmi2GetReal"], fns["fmi2SetReal"])
         self._call(
             "fmi2SetupExperiment",
             self.fmu.setupExperiment,
@@ -308,6 +315,27 @@ class FmuInstance:
             self._vr_cache[key] = groups
         return groups
 
+    def _real_arrays(self, names: Sequence[str]) -> Any:
+        """(vr array, value array, n) when every name is a Real and the fast path is on."""
+        key = tuple(names)
+        arr = self._arrays.get(key, False)
+        if arr is False:
+            from fmpy.fmi2 import fmi2Real, fmi2ValueReference
+
+            groups = self._groups(names)
+            arr = None
+            if self._raw is not None and len(groups) == 1 and groups[0][0] == "Real":
+                vrs = [self.model.variable(n).value_reference for n in names]
+                arr = ((fmi2ValueReference * len(vrs))(*vrs), (fmi2Real * len(vrs))(), len(vrs))
+            self._arrays[key] = arr
+        return arr
+
+    def _raw_status(self, function: str, status: int) -> None:
+        if status > 1:
+            if status >= 3 and _pythonfmu(self.model):
+                self._broken = True
+            raise FmuStepError(self.name, function, STATUS.get(status, str(status)), self.time_s)
+
     def set(self, values: Mapping[str, float]) -> None:
         """``fmi2SetReal`` / ``Integer`` / ``Boolean`` by variable name."""
         if not values:
@@ -317,6 +345,13 @@ class FmuInstance:
         for n, v in zip(names, vals, strict=True):
             if not math.isfinite(v):
                 raise SignalError(f"FMU variable {n!r}: value {v} is not finite", signal=n)
+        fast = self._real_arrays(names)
+        if fast is not None:
+            vr, val, n = fast
+            val[:] = vals
+            self._raw_status("fmi2SetReal", self._raw[2](self.fmu.component, vr, n, val))
+            self._inputs_changed = True
+            return
         for t, vrs, idx in self._groups(names):
             if t == "Real":
                 self._call("fmi2SetReal", self.fmu.setReal, vrs, [vals[i] for i in idx])
@@ -332,6 +367,11 @@ class FmuInstance:
 
     def get(self, names: Sequence[str]) -> list[float]:
         """Values of ``names`` as floats (Booleans as 0/1)."""
+        fast = self._real_arrays(names)
+        if fast is not None:
+            vr, val, n = fast
+            self._raw_status("fmi2GetReal", self._raw[1](self.fmu.component, vr, n, val))
+            return val[:]
         out = [0.0] * len(names)
         for t, vrs, idx in self._groups(names):
             fn = {
@@ -353,7 +393,10 @@ class FmuInstance:
         t = self.time_s
         if self.kind == "cs":
             try:
-                self._call("fmi2DoStep", self.fmu.doStep, t, self.h, 1)
+                if self._raw is not None:
+                    self._raw_status("fmi2DoStep", self._raw[0](self.fmu.component, t, self.h, 1))
+                else:
+                    self._call("fmi2DoStep", self.fmu.doStep, t, self.h, 1)
             except FmuStepError as exc:
                 if exc.status == "discard":
                     self._discarded(t)

@@ -93,6 +93,10 @@ class FmuComponent:
             time_limit_s=self.time_limit_s,
         )
         self.inst.start(self.start_values, inputs)
+        # the hot path calls the instance's bound methods directly
+        self.set = self.inst.set  # type: ignore[method-assign]
+        self.do_step = self.inst.do_step  # type: ignore[method-assign]
+        self.get = self.inst.get  # type: ignore[method-assign]
 
     def set(self, values: Mapping[str, float]) -> None:
         self.inst.set(values)  # type: ignore[union-attr]
@@ -370,12 +374,11 @@ class Master:
     def step(self) -> float:
         """One communication step of every component (Gauss-Seidel)."""
         vals = self.values
+        external = self.external
         for comp, ins, outs, idx in self._steps:
-            u = {p: vals[i] for p, i in ins}
-            ext = self.external[comp.name]
-            if ext:
-                u.update(ext)
-            if u:
+            if ins or external[comp.name]:
+                u = {p: vals[i] for p, i in ins}
+                u.update(external[comp.name])
                 comp.set(u)
             comp.do_step()
             for i, v in zip(idx, comp.get(outs), strict=True):
