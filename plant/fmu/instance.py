@@ -233,7 +233,7 @@ class FmuInstance:
         if self.call_logger is None and self._worker is None:
             # direct ctypes calls on the hot path (FMPy's wrappers allocate per call)
             fns = self.fmu._functions
-            self._raw = (fns["fmi2DoStep"], fns["fmi2GetReal"], fns["fmi2SetReal"])
+            self._raw = (fns.get("fmi2DoStep"), fns["fmi2GetReal"], fns["fmi2SetReal"])
         self._call(
             "fmi2SetupExperiment",
             self.fmu.setupExperiment,
