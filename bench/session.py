@@ -28,6 +28,7 @@ from plant.errors import (
     StreamStale,
     ToolkitError,
     TransportError,
+    TransportTimeout,
 )
 from plant.link.protocol import Code, Heartbeat
 
@@ -139,8 +140,12 @@ class BenchSession:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> BenchSession:
-        """Connect, arm and start the heartbeat thread and the stream subscription."""
-        self.client = self._connect()
+        """Connect, arm and start the heartbeat thread and the stream subscription.
+
+        A first Hello that times out is retried (3 attempts, growing back-off): a plant server
+        that has just started on a loaded machine may take seconds to answer.
+        """
+        self.client = self._connect_patiently()
         info = getattr(self.client, "info", None)
         if isinstance(info, Mapping) and info:
             self.heartbeat_s = min(self.heartbeat_s, heartbeat_period(info))
@@ -236,6 +241,17 @@ class BenchSession:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def _connect_patiently(self, attempts: int = 3, backoff_s: float = 0.5) -> Any:
+        for i in range(attempts):
+            try:
+                return self._connect()
+            except TransportTimeout as exc:
+                if i == attempts - 1:
+                    raise
+                log.info("plant did not answer (attempt %d): %s; retrying", i + 1, exc)
+                time.sleep(backoff_s * (i + 1))
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def reconnect(self, *, attempts: int = 5, backoff_s: float = 0.2) -> None:
         """Drop the link and connect again (bounded attempts, growing back-off).

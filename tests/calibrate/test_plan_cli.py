@@ -41,15 +41,16 @@ def test_reference_campaign_plan(capsys, tmp_path, small):
     rc = main(["plan", str(small), "-o", str(out), "--plot", str(png), "--json"])
     assert rc == 0
     payload = json.loads(capsys.readouterr().out)
-    assert payload["n_points"] == 240 and payload["n_operating_points"] == 8
+    # 8 operating points clustered from the WLTC x (30 LHS + the start calibration's point)
+    assert payload["n_points"] == 248 and payload["n_operating_points"] == 8
     assert payload["design"] == "lhs_maximin" and payload["scope"] == "local"
     q = payload["quality"]
-    assert q["n_parameters"] == 15 and q["points_per_parameter"] == pytest.approx(2.0)
+    assert q["n_parameters"] == 15 and q["points_per_parameter"] == pytest.approx(31 / 15)
     assert 0 < q["d_efficiency"] < 1 and q["min_distance"] > 0.5
     assert len(payload["per_op"]) == 8
     plan = read_plan(out)
     assert (tmp_path / "out" / "plan.toml").is_file()
-    assert len(plan) == 240 and plan.meta["campaign"] == "reference"
+    assert len(plan) == 248 and plan.meta["campaign"] == "reference"
     camp = cmp.load_file(small)
     planning.check_plan(plan, camp)
     assert feasible(plan.points, planning.constraints(camp)).all()
