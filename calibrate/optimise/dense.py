@@ -218,19 +218,28 @@ class SteadyStateTruth:
         Supplies the factors, the explicit operating points and the plant model.
     responses : sequence of str
         Responses to return, plant signal names.
+    ops : DataFrame, optional
+        ``op_id, speed_rpm, torque_nm, weight`` instead of the campaign's explicit points.
     """
 
-    def __init__(self, campaign: Any, responses: Sequence[str]) -> None:
+    def __init__(self, campaign: Any, responses: Sequence[str], ops: Any = None) -> None:
         import pandas as pd
 
         self.factors = list(campaign.factors)
         self.responses = list(responses)
-        self.ops = pd.DataFrame(
-            [
-                {"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm, "weight": o.weight}
-                for i, o in enumerate(campaign.operating_points)
-            ]
-        )
+        if ops is None:
+            ops = pd.DataFrame(
+                [
+                    {
+                        "op_id": i,
+                        "speed_rpm": o.speed_rpm,
+                        "torque_nm": o.torque_nm,
+                        "weight": o.weight,
+                    }
+                    for i, o in enumerate(campaign.operating_points)
+                ]
+            )
+        self.ops = ops.reset_index(drop=True)
         self.cache: dict[tuple[float, ...], list[float]] = {}
         self.model = campaign.plant.model
 

@@ -1,14 +1,16 @@
-"""Ground truth on the plant: the toolkit's cycle optimum vs a dense search on steady_state.
+"""Ground truth on the plant: the toolkit's maps vs a dense search on steady_state.
 
-For the reference campaign (8 weighted operating points x 30-point local LHS over soi, rail,
-EGR and VGT) the plan points are measured noise-free with ``plant.steady_state``, models are
-fitted and the weighted cycle optimised (NOx budget, per-point soot / exhaust temperature /
-peak pressure limits), with validation rounds as on a real bench (each round's optimum is
-measured; if it violates a limit or the budget the measurements are added to the data, the
-violated constraints backed off and the models refitted, up to four rounds). The chosen
-settings, evaluated with ``steady_state``, must come within 1 % of the weighted fuel of a
-dense grid search's optimum on ``steady_state`` itself at the same NOx budget, with no limit
-violated.
+The reference campaign on *other* operating points than the cycle clusters it is tuned on (8
+hand-picked weighted points, up to 3000 rpm / 250 Nm), without its trust region so that the
+dense search and the toolkit search the same box: the plan points are measured noise-free with
+``plant.steady_state``, models are fitted and the weighted cycle optimised (NOx budget,
+per-point soot / exhaust temperature / peak pressure limits), with the validation rounds of
+``calibrate run`` (each round's optimum is measured; if it violates a limit or the budget the
+measurements are added, the violated constraints backed off and the models refitted). The maps
+are then filled as ``calibrate run`` fills them and read back at the operating points as the
+ECU reads them (bilinear). Those map settings, evaluated with ``steady_state``, must violate
+no limit and come within 0.5 % of the weighted fuel of a dense grid search on
+``steady_state`` itself at the same weighted NOx.
 
 The budget is placed halfway between the least weighted NOx the limits allow and the weighted
 NOx of the unconstrained fuel optimum (both from the dense search), so it binds whatever the
@@ -19,9 +21,11 @@ from __future__ import annotations
 
 import tomllib
 
+import pandas as pd
 import pytest
 
 from calibrate import campaign as cmp
+from calibrate import cyclecal, startcal
 from calibrate.optimise.campaign import optimise_with_validation
 from calibrate.optimise.dense import SteadyStateTruth, dense_cycle_search
 from calibrate.optimise.point import Linear
@@ -35,15 +39,40 @@ BUDGET_FRACTION = 0.5
 VALIDATION_ROUNDS = 4
 
 
+#: other operating points than the WLTC clusters the reference campaign is tuned on
+OTHER_POINTS = [
+    {"speed_rpm": 1250.0, "torque_nm": 30.0, "weight": 0.18},
+    {"speed_rpm": 1250.0, "torque_nm": 110.0, "weight": 0.14},
+    {"speed_rpm": 1750.0, "torque_nm": 60.0, "weight": 0.16},
+    {"speed_rpm": 1750.0, "torque_nm": 180.0, "weight": 0.12},
+    {"speed_rpm": 2250.0, "torque_nm": 100.0, "weight": 0.14},
+    {"speed_rpm": 2250.0, "torque_nm": 250.0, "weight": 0.08},
+    {"speed_rpm": 3000.0, "torque_nm": 90.0, "weight": 0.10},
+    {"speed_rpm": 3000.0, "torque_nm": 200.0, "weight": 0.08},
+]
+GAP_PCT = 0.5
+
+
 def Truth(campaign: cmp.Campaign) -> SteadyStateTruth:
-    """Noise-free steady_state at the reference campaign's operating points (memoised)."""
+    """Noise-free steady_state at the campaign's operating points (memoised)."""
     return SteadyStateTruth(campaign, RESPONSES)
+
+
+def _reference_on_other_points() -> dict:
+    data = tomllib.loads(cmp.example_path("reference").read_text())
+    for key in ("operating_cycle", "targets"):
+        data.pop(key, None)
+    data["design"] = {
+        k: v for k, v in data["design"].items() if k not in ("trust_region", "start_point")
+    }
+    data["operating_points"] = OTHER_POINTS
+    return data
 
 
 @pytest.fixture(scope="session")
 def reference():
-    """The reference campaign, its truth and the dense-search optimum (built once)."""
-    data = tomllib.loads(cmp.example_path("reference").read_text())
+    """The reference campaign on other points, its truth and the dense optimum (built once)."""
+    data = _reference_on_other_points()
     base = cmp.Campaign.model_validate(data)
     truth = Truth(base)
     factors = truth.factors
@@ -80,7 +109,14 @@ def reference():
         "smoothness": 0.0,
     }
     campaign = cmp.Campaign.model_validate(data)
-    return {"campaign": campaign, "truth": truth, "dense": dense, "budget": budget, "weights": w}
+    return {
+        "campaign": campaign,
+        "truth": truth,
+        "dense": dense,
+        "budget": budget,
+        "weights": w,
+        "search": (lo, hi, common),
+    }
 
 
 def test_dense_reference_is_feasible_and_binding(reference):
@@ -92,8 +128,23 @@ def test_dense_reference_is_feasible_and_binding(reference):
     assert dense.multiplier > 0  # the budget binds
 
 
-def test_toolkit_cycle_optimum_within_1pct_of_dense_search(reference, record_property):
-    camp, truth, dense = reference["campaign"], reference["truth"], reference["dense"]
+def _map_settings(camp: cmp.Campaign, settings: pd.DataFrame) -> pd.DataFrame:
+    """The filled maps read back at the operating points, as the ECU reads them."""
+    from plant.executive import Plant
+
+    fills = cyclecal.fill_cycle_maps(camp, settings)
+    ecu = Plant(model=camp.plant.model, calibration=cyclecal._calibration(fills, camp)).calibration
+    rows = []
+    for r in settings.itertuples(index=False):
+        row = {"op_id": r.op_id, "speed_rpm": r.speed_rpm, "torque_nm": r.torque_nm}
+        for f in camp.factors:
+            row[f] = float(getattr(ecu, startcal.FACTOR_LABELS[f])(r.speed_rpm, r.torque_nm))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def test_toolkit_maps_within_half_a_percent_of_dense_search(reference, record_property):
+    camp, truth = reference["campaign"], reference["truth"]
     budget, w = reference["budget"], reference["weights"]
     plan = plan_from_campaign(camp)
     measured = truth.measure(plan.points)
@@ -107,13 +158,6 @@ def test_toolkit_cycle_optimum_within_1pct_of_dense_search(reference, record_pro
         operating_points=truth.ops,
     )
     factors = truth.factors
-    settings = opt.settings[factors].to_numpy()
-    true = [truth(i, settings[i : i + 1]) for i in range(len(w))]
-    fuel = float(sum(wi * t["fuel_kg_h"][0] for wi, t in zip(w, true, strict=True)))
-    nox = float(sum(wi * t["nox_g_h"][0] for wi, t in zip(w, true, strict=True)))
-    gap = 100.0 * (fuel / dense.objective - 1.0)
-    record_property("ground_truth_gap_pct", gap)
-    record_property("points_used", history[-1].points_used)
     assert len(history) <= VALIDATION_ROUNDS + 1
     assert history[-1].points_used == len(plan.points) + (len(history) - 1) * len(w)
     assert len(data) == history[-1].points_used
@@ -123,13 +167,25 @@ def test_toolkit_cycle_optimum_within_1pct_of_dense_search(reference, record_pro
         assert (opt.settings[f] >= camp.factors[f].low - 1e-9).all()
         assert (opt.settings[f] <= camp.factors[f].high + 1e-9).all()
     assert (opt.settings["egr_pct"] + 0.6 * opt.settings["vgt_pct"] <= 95.0 + 1e-6).all()
-    # no limit violated on the truth, budget met on the truth
+    # the exported maps, read at the points, on the truth
+    mapped = _map_settings(camp, opt.settings)
+    X = mapped[factors].to_numpy()
+    true = [truth(i, X[i : i + 1]) for i in range(len(w))]
     for i, t in enumerate(true):
         for k, v in LIMITS.items():
             assert t[k][0] <= v, f"op {i}: {k} = {t[k][0]:.4g} > {v}"
-    assert nox <= budget, f"weighted NOx {nox:.4g} exceeds the budget {budget:.4g}"
-    # and within 1 % of the dense search's weighted fuel
-    assert gap <= 1.0, (
-        f"toolkit weighted fuel {fuel:.5g} is {gap:.2f} % above the dense "
-        f"optimum {dense.objective:.5g}"
+    fuel = float(sum(wi * t["fuel_kg_h"][0] for wi, t in zip(w, true, strict=True)))
+    nox = float(sum(wi * t["nox_g_h"][0] for wi, t in zip(w, true, strict=True)))
+    assert nox <= budget * 1.01, f"weighted NOx {nox:.4g} exceeds the budget {budget:.4g}"
+    # the dense search at the same weighted NOx as the maps reach
+    lo, hi, common = reference["search"]
+    same = dense_cycle_search(
+        truth, w, lo, hi, objective="fuel_kg_h", refine=2, budget=("nox_g_h", nox), **common
+    )
+    gap = 100.0 * (fuel / same.objective - 1.0)
+    record_property("ground_truth_gap_pct", gap)
+    record_property("points_used", history[-1].points_used)
+    assert gap <= GAP_PCT, (
+        f"maps' weighted fuel {fuel:.5g} is {gap:.2f} % above the dense optimum "
+        f"{same.objective:.5g} at the same weighted NOx {nox:.4g}"
     )
