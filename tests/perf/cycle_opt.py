@@ -20,7 +20,6 @@ import argparse
 import json
 import sys
 import time
-import tomllib
 
 import pandas as pd
 
@@ -50,6 +49,10 @@ def main() -> int:
     ap.add_argument("--levels", type=int, default=6, help="dense grid levels per factor")
     args = ap.parse_args()
 
+    # the reference campaign on explicit points, without its trust region (the dense search
+    # covers the whole factor box), as in tests/calibrate/test_ground_truth.py
+    from pathlib import Path
+
     from calibrate import campaign as cmp
     from calibrate.fitting import fit_responses
     from calibrate.optimise.campaign import build_problems, optimise_with_validation
@@ -58,7 +61,10 @@ def main() -> int:
     from calibrate.optimise.point import Linear
     from calibrate.planning import plan_from_campaign
 
-    data = tomllib.loads(cmp.example_path("reference").read_text())
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "calibrate"))
+    from test_ground_truth import _reference_on_other_points
+
+    data = _reference_on_other_points()
     base = cmp.Campaign.model_validate(data)
     truth = Truth(base)
     factors = truth.factors
