@@ -5,7 +5,8 @@ co-simulation step of an FMU: :meth:`Block.set` inputs, :meth:`Block.do_step` fr
 ``t + h``, :meth:`Block.get` outputs. ``feedthrough`` lists, per output, the inputs it depends
 on *directly* (within the same communication point); the master uses it to find algebraic
 loops. Blocks are registered by name (:data:`BLOCKS`) so a connection list (TOML) can name
-them, and :mod:`plant.fmu.export` can wrap any block as an FMU.
+them (:func:`plant.fmu.catalog.make_block`), and :mod:`plant.fmu.export` can wrap any
+block as an FMU.
 
 The generic blocks here (``constant``, ``gain``, ``lag``, ``step``) are for building and
 testing systems; the seed speed loop's blocks are in :mod:`plant.fmu.seed`.
@@ -16,9 +17,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
-from plant.errors import ConfigError, SignalError, UnknownNameError
+from plant.errors import ConfigError, SignalError
 
 
 @dataclass(frozen=True)
@@ -143,17 +144,6 @@ def register(cls: type[Block]) -> type[Block]:
         raise ValueError(f"block kind {cls.kind!r} empty or registered twice")
     BLOCKS[cls.kind] = cls
     return cls
-
-
-def make_block(kind: str, name: str | None = None, **params: Any) -> Block:
-    """A block by its registered kind."""
-    import plant.fmu.seed  # noqa: F401  (registers the seed loop's blocks)
-
-    try:
-        cls = BLOCKS[kind]
-    except KeyError:
-        raise UnknownNameError("block", kind, BLOCKS) from None
-    return cls(name, **params)
 
 
 # ------------------------------------------------------------------------------ generic

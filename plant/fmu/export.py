@@ -95,7 +95,7 @@ def export_block(
     kind: str, dest: str | Path, *, parameters: dict[str, float] | None = None, step_s: float = 1e-3
 ) -> Path:
     """The built-in block ``kind`` (with fixed ``parameters``) as an FMU at ``dest``."""
-    from plant.fmu.blocks import make_block
+    from plant.fmu.catalog import make_block
 
     make_block(kind, **(parameters or {}))  # unknown kind / parameter refused here
     cfg = {"block": kind, "parameters": dict(parameters or {}), "step_s": step_s}

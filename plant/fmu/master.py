@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError
-from plant.fmu.blocks import Block, make_block
+from plant.fmu.blocks import Block
+from plant.fmu.catalog import make_block
 from plant.fmu.description import FmuModel, open_fmu
 from plant.fmu.errors import FmuConnectionError
 from plant.fmu.instance import FmuInstance

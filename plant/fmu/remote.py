@@ -31,7 +31,7 @@ def messages(fd: int) -> Iterator[Any]:
 def serve(kind: str, name: str, params: dict[str, float], rx: int, tx: Any) -> None:
     """Answer requests from the descriptor ``rx`` on ``tx`` until ``close`` or end of input."""
     from plant.errors import ToolkitError
-    from plant.fmu.blocks import make_block
+    from plant.fmu.catalog import make_block
 
     block = make_block(kind, name, **params)
     packer = msgpack.Packer()

@@ -68,7 +68,7 @@ class BlockSlave(_UnitsXml):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        from plant.fmu.blocks import make_block
+        from plant.fmu.catalog import make_block
 
         cfg = self.CONFIG
         self.block = make_block(cfg["block"], cfg["block"], **cfg.get("parameters", {}))

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import PlantError
-from plant.fmu.blocks import make_block
+from plant.fmu.catalog import make_block
 from plant.fmu.master import BlockComponent, Connection, FmuComponent, Master
 
 log = logging.getLogger(__name__)

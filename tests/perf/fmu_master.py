@@ -43,7 +43,7 @@ def _bare(models: list, steps: int, h: float) -> float:
 
 
 def _master(models: list, steps: int, h: float) -> float:
-    from plant.fmu.blocks import make_block
+    from plant.fmu.catalog import make_block
     from plant.fmu.master import Connection, FmuComponent, Master
 
     comps = {n: FmuComponent(m, n) for n, m in zip(NAMES, models, strict=False)}

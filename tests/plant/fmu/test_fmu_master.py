@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from plant.errors import ConfigError
-from plant.fmu.blocks import make_block
+from plant.fmu.catalog import make_block
 from plant.fmu.description import open_fmu
 from plant.fmu.errors import FmuConnectionError
 from plant.fmu.master import Connection, FmuComponent, Master, load_system

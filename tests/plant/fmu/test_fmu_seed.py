@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from plant.fmu import speedloop
-from plant.fmu.blocks import make_block
+from plant.fmu.catalog import make_block
 
 
 def _hold(n_rpm: float, faithful: bool, duration_s: float = 0.2) -> list[tuple[int, float]]:
