@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import contextlib
-import functools
 import io
 import logging
 from collections.abc import Callable, Mapping
@@ -92,31 +91,24 @@ def design_spec(campaign: cmp.Campaign) -> DesignSpec:
 def cycle_trace(campaign: cmp.Campaign) -> pd.DataFrame:
     """Speed / torque trace of the ``[operating_cycle]`` cycle on the campaign's plant model,
     driven with the start calibration (``[plant] cal`` or the shipped baseline).
-
-    Memoised per process (a cycle takes seconds to drive); a CSV cycle is re-read when its
-    file changes.
     """
+    from calibrate.startcal import start_calibration
+    from plant.cycles import check_cycle_name
+    from plant.simulation import simulate_cycle
+
     oc = campaign.operating_cycle
     if oc is None:
         raise ConfigError("no [operating_cycle] section", key="operating_cycle")
-    from plant.cycles import is_cycle_file
-
+    check_cycle_name(oc.cycle)
     log.info(
         "simulating the %s cycle on %s to derive %d operating points",
         oc.cycle,
         campaign.plant.model,
         oc.points,
     )
-    stamp = Path(oc.cycle).stat().st_mtime if is_cycle_file(oc.cycle) else 0.0
-    return _cached_trace(oc.cycle, campaign.plant.model, campaign.plant.cal, stamp).copy()
-
-
-@functools.lru_cache(maxsize=4)
-def _cached_trace(cycle: str, model: str, cal: str | None, stamp: float) -> pd.DataFrame:
-    from calibrate.startcal import _calibration
-    from plant.simulation import simulate_cycle
-
-    result = simulate_cycle(cycle, model=model, calibration=_calibration(model, cal))
+    result = simulate_cycle(
+        oc.cycle, model=campaign.plant.model, calibration=start_calibration(campaign)
+    )
     trace = getattr(result, "trace", result)
     if not isinstance(trace, pd.DataFrame):
         raise PlantError("simulate_cycle did not return a trace DataFrame")

@@ -391,7 +391,7 @@ def validate(
 
     from plant.cycles import check_cycle_name
 
-    check_cycle_name(cycle)
+    check_cycle_name(cycle, "drive cycle")
     levels = plant_limits(model) + campaign_limits(limits)
     if simulate is None:
         from plant.simulation import simulate_cycle as simulate

@@ -38,7 +38,7 @@ def is_cycle_file(name: object) -> bool:
     return isinstance(name, str | os.PathLike) and str(name).lower().endswith(".csv")
 
 
-def check_cycle_name(name: object) -> str:
+def check_cycle_name(name: object, what: str = "cycle") -> str:
     """``name`` if it is a shipped cycle or an existing CSV file; else a clear error.
 
     Raises
@@ -53,7 +53,7 @@ def check_cycle_name(name: object) -> str:
             raise FormatError("cycle file does not exist", path=str(name))
         return str(name)
     if name not in CYCLES:
-        raise UnknownNameError("cycle", str(name), [*CYCLES, "<file>.csv"])
+        raise UnknownNameError(what, str(name), [*CYCLES, "<file>.csv"])
     return str(name)
 
 

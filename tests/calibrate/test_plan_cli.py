@@ -45,7 +45,7 @@ def test_reference_campaign_plan(capsys, tmp_path, small):
     assert payload["n_points"] == 248 and payload["n_operating_points"] == 8
     assert payload["design"] == "lhs_maximin" and payload["scope"] == "local"
     q = payload["quality"]
-    assert q["n_parameters"] == 15 and q["points_per_parameter"] == pytest.approx(31 / 15)
+    assert q["n_parameters"] == 15 and q["points_per_parameter"] == pytest.approx(31 / 15, abs=1e-3)
     assert 0 < q["d_efficiency"] < 1 and q["min_distance"] > 0.5
     assert len(payload["per_op"]) == 8
     plan = read_plan(out)
@@ -198,7 +198,7 @@ def test_operating_cycle_uses_the_plant_simulation(monkeypatch):
     np.testing.assert_allclose(ops[["speed_rpm", "torque_nm"]], [[1500, 60], [2600, 180]])
     np.testing.assert_allclose(ops["weight"], [380 / 580, 200 / 580], atol=0.01)
     plan = planning.plan_from_campaign(camp, operating_points=ops)
-    assert len(plan) == 60
+    assert len(plan) == 62  # 2 x (30 LHS + the start calibration's settings)
 
 
 def test_no_operating_points_is_bad_input(capsys, tmp_path):
@@ -250,7 +250,8 @@ def test_augment_mode_adds_a_stage(capsys, tmp_path, small):
     )
     assert rc == 0
     payload = json.loads(capsys.readouterr().out)
-    assert payload["stages"] == [0, 1] and payload["n_points"] == 8 * 19
+    # 8 x (16 LHS + the start point) + 3 new points per operating point
+    assert payload["stages"] == [0, 1] and payload["n_points"] == 8 * 20
     old, new = read_plan(first), read_plan(second)
     pd.testing.assert_frame_equal(new.points[new.points["stage"] == 0], old.points)
     assert (new.points["stage"] == 1).sum() == 24

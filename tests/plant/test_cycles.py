@@ -30,7 +30,8 @@ def test_unknown_cycle_lists_valid_names():
     with pytest.raises(UnknownNameError) as exc:
         load_cycle("ftp75")
     assert "nedc" in str(exc.value) and "wltc3b" in str(exc.value)
-    assert set(exc.value.valid) == set(cycle_names())
+    # a user's CSV file is valid too
+    assert set(exc.value.valid) == set(cycle_names()) | {"<file>.csv"}
 
 
 def test_tolerance_band_and_tracking():
