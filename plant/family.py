@@ -442,6 +442,12 @@ _BUILTIN: tuple[tuple[str, str, str, str], ...] = (
         "car-diesel",
         "12.7 l heavy-duty diesel (Wahlstrom & Eriksson)",
     ),
+    (
+        "aero-diesel",
+        "plant.models.aero.plant:make",
+        "aero-diesel",
+        "aviation diesel, 6-cyl boxer 172 kW, governed propeller, test ECU",
+    ),
 )
 
 
