@@ -36,6 +36,9 @@ TOML format
     when = ["prop_speed_rpm", "<", 2150]   # optional: only samples where this holds
     ref = "reference figure 5"     # optional: where the figure comes from
 
+    [plot]                         # optional: panels of --plot, signals per panel
+    panels = [["speed_rpm", "prop_speed_rpm"], ["rack_pct"]]
+
 Set-point times must not decrease from one entry to the next, and a ramp of a signal must
 end before that signal's next set-point. Set-points take effect at the first control task
 (``plant.control_rate_hz``) at or after their time; ramps are sampled at that rate.
@@ -169,6 +172,7 @@ class Scenario:
     description: str = ""
     record_hz: float | None = None
     source: str = "<string>"
+    plot_panels: tuple[tuple[str, ...], ...] = ()
 
     def signals_set(self) -> list[str]:
         """Input names the scenario sets, in first-use order."""
@@ -311,11 +315,11 @@ def loads(text: str, *, name: str = "scenario", source: str = "<string>") -> Sce
         raise FormatError(
             f"not valid TOML: {exc}", path=source, line=int(m.group(1)) if m else None
         ) from None
-    unknown = sorted(set(doc) - {"scenario", "parameters", "initial", "setpoint", "check"})
+    unknown = sorted(set(doc) - {"scenario", "parameters", "initial", "setpoint", "check", "plot"})
     if unknown:
         raise FormatError(
             f"unknown section(s) {', '.join(unknown)}; valid: scenario, parameters, initial, "
-            "setpoint, check",
+            "setpoint, check, plot",
             path=source,
         )
     head = doc.get("scenario", {})
@@ -358,6 +362,7 @@ def loads(text: str, *, name: str = "scenario", source: str = "<string>") -> Sce
             if not isinstance(v, str):
                 _num(v, f"[{sec}] {key}", source, _key_line(text, sec, key))
     sc = Scenario(
+        plot_panels=_parse_panels(doc.get("plot", {}), text, source),
         name=str(head.get("name", name)),
         duration_s=dur,
         setpoints=tuple(setpoints),
@@ -371,6 +376,22 @@ def loads(text: str, *, name: str = "scenario", source: str = "<string>") -> Sce
     )
     _check_order(sc)
     return sc
+
+
+def _parse_panels(plot: dict, text: str, source: str) -> tuple[tuple[str, ...], ...]:
+    line = _key_line(text, "plot", "panels")
+    bad = sorted(set(plot) - {"panels"})
+    if bad:
+        raise FormatError(f"[plot]: unknown key(s) {', '.join(bad)}; valid: panels", path=source)
+    panels = plot.get("panels", [])
+    ok = isinstance(panels, list) and all(
+        isinstance(p, list) and p and all(isinstance(n, str) for n in p) for p in panels
+    )
+    if not ok:
+        raise FormatError(
+            "[plot] panels must be a list of lists of signal names", path=source, line=line
+        )
+    return tuple(tuple(p) for p in panels)
 
 
 def _parse_setpoint(entry: dict, line: int | None, source: str, k: int) -> list[SetPoint]:
@@ -481,6 +502,7 @@ def _parse_check(entry: dict, line: int | None, source: str, k: int) -> Check:
         when,
         str(entry.get("ref", "")),
         line,
+        centred="target" in entry,
     )
 
 
@@ -603,6 +625,9 @@ def validate(sc: Scenario, plant: Any) -> None:
     for s in sc.setpoints:
         where = f"set-point at t={s.t_s:g} s"
         in_range(need(s.signal, "input", s.line, where), s.value, s.line, where)
+    for panel in sc.plot_panels:
+        for name in panel:
+            need(name, None, None, "[plot] panels")
     for c in sc.checks:
         need(c.signal, None, c.line, f"check {c.name!r}")
         if c.when:

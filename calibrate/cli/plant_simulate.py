@@ -39,7 +39,21 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         default="wltc3b",
         help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
     )
-    p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
+    p.add_argument(
+        "--model",
+        default=None,
+        help="plant model (default pc-2.0; with --scenario, the scenario's model)",
+    )
+    p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
+        help="run a scenario (shipped name or .toml/.csv file) instead of a cycle and print "
+        "its checkpoint figures; exit 3 if a check fails",
+    )
+    p.add_argument(
+        "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
+    )
     p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
     )
@@ -136,6 +150,13 @@ def run_simulate(args: argparse.Namespace) -> int:
     from plant.models.engine import PRESET_NAMES
     from plant.simulation import simulate_cycle
 
+    if args.scenario is not None:
+        from calibrate.cli.scenario import run_scenario_cmd
+
+        return run_scenario_cmd(args, _check_out, _write_trace)
+    if args.plot is not None:
+        raise ConfigError("--plot needs --scenario", key="--plot")
+    args.model = args.model or "pc-2.0"
     # resolve and check everything before the (long) run
     check_cycle_name(args.cycle)
     if args.model not in PRESET_NAMES:
