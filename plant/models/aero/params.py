@@ -176,9 +176,7 @@ class AeroParams:
 STARTER_MODES = {"A": 0.0, "B": 1.0}
 
 #: Names of the packed scalar parameters, in vector order.
-PARAM_NAMES: tuple[str, ...] = tuple(
-    f.name for f in fields(AeroParams) if f.name not in ("tables",)
-) + ("h_u",)
+PARAM_NAMES: tuple[str, ...] = (*(f.name for f in fields(AeroParams) if f.name != "tables"), "h_u")
 PARAM_INDEX = {n: k for k, n in enumerate(PARAM_NAMES)}
 N_P = len(PARAM_NAMES)
 # kernel indices, in PARAM_NAMES order (tests/plant/aero checks the correspondence)

@@ -49,7 +49,7 @@ class Table:
         y = np.asarray([0.0] if self.y is None else self.y, dtype=float)
         z = np.asarray(self.z, dtype=float).reshape(len(y), len(x)) if np.size(self.z) else None
         for axis, a in (("x", x), ("y", y)):
-            if a.ndim != 1 or (axis == "x" or self.y is not None) and a.size < 2:
+            if a.ndim != 1 or ((axis == "x" or self.y is not None) and a.size < 2):
                 raise ConfigError(
                     f"table {self.name}: axis {axis} needs >= 2 points", key=self.name
                 )
