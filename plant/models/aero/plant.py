@@ -195,9 +195,16 @@ class AeroDieselPlant(PlantModel):
         self.params = params if params is not None else AeroParams()
         self.ecu_params = ecu_params if ecu_params is not None else ecu.AeroEcuParams()
         if not isinstance(self.params, AeroParams):
-            raise ConfigError("params must be an AeroParams", key="params")
+            raise ConfigError(
+                f"{NAME}: params must be an AeroParams, got {type(self.params).__name__}",
+                key="params",
+            )
         if not isinstance(self.ecu_params, ecu.AeroEcuParams):
-            raise ConfigError("ecu_params must be an AeroEcuParams", key="ecu_params")
+            raise ConfigError(
+                f"{NAME}: ecu_params must be an AeroEcuParams, got "
+                f"{type(self.ecu_params).__name__}",
+                key="ecu_params",
+            )
         try:
             dt = float(dt_s)
         except (TypeError, ValueError):
@@ -343,6 +350,7 @@ class AeroDieselPlant(PlantModel):
             for name in ("engine_on", "fuel_cmd_pct"):
                 self._inputs[name] = 0.0
                 self._u[_U_OF[name]] = 0.0
+            self._x[K.X_ON_PREV] = 0.0  # the switch is off now: the next engine_on is an edge
             self._u[K.U_SAFE] = 0.0
 
     @property

@@ -47,7 +47,9 @@ class Table:
         """Validated ``(x, y, z)`` arrays (``y = [0]`` and ``z`` 2-D for a curve)."""
         x = np.asarray(self.x, dtype=float)
         y = np.asarray([0.0] if self.y is None else self.y, dtype=float)
-        z = np.asarray(self.z, dtype=float).reshape(len(y), len(x)) if np.size(self.z) else None
+        z = np.asarray(self.z, dtype=float)
+        if z.size == y.size * x.size:
+            z = z.reshape(y.size, x.size)
         for axis, a in (("x", x), ("y", y)):
             if a.ndim != 1 or ((axis == "x" or self.y is not None) and a.size < 2):
                 raise ConfigError(
@@ -58,7 +60,7 @@ class Table:
                     f"table {self.name}: axis {axis} must be finite and strictly increasing",
                     key=self.name,
                 )
-        if z is None or z.shape != (y.size, x.size) or not np.all(np.isfinite(z)):
+        if z.shape != (y.size, x.size) or not np.all(np.isfinite(z)):
             raise ConfigError(
                 f"table {self.name}: values must be finite, shape ({y.size}, {x.size})",
                 key=self.name,
@@ -108,15 +110,17 @@ def lookup(flat: np.ndarray, index: np.ndarray, k: int, x: float, y: float) -> f
     ny = index[k, 2]
     i, tx = _seg(flat, off, nx, x)
     z = off + nx + ny
+    # a + t (b - a): exact where neighbouring values are equal (a flat limit stays flat)
     if ny < 2:
-        v = (1.0 - tx) * flat[z + i] + tx * flat[z + i + 1]
+        a = flat[z + i]
+        v = a + tx * (flat[z + i + 1] - a)
     else:
         j, ty = _seg(flat, off + nx, ny, y)
         r0 = z + j * nx + i
         r1 = r0 + nx
-        v = (1.0 - ty) * ((1.0 - tx) * flat[r0] + tx * flat[r0 + 1]) + ty * (
-            (1.0 - tx) * flat[r1] + tx * flat[r1 + 1]
-        )
+        v0 = flat[r0] + tx * (flat[r0 + 1] - flat[r0])
+        v1 = flat[r1] + tx * (flat[r1 + 1] - flat[r1])
+        v = v0 + ty * (v1 - v0)
     lim = z + nx * ny
     lo = flat[lim]
     hi = flat[lim + 1]
