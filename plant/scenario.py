@@ -676,8 +676,8 @@ def run_scenario(
     sc : Scenario
         The scenario (:func:`load_file`, :func:`loads`).
     plant : PlantModel, optional
-        The plant to drive; default ``get_plant(model or sc.model)``. It is reset with the
-        scenario's parameters first.
+        The plant to drive; default ``get_plant(model or sc.model)``. It is reset first, with
+        the scenario's parameters and every other parameter at its ``start`` value.
     model : str, optional
         Registry name, overriding the scenario's ``model``.
     progress : callable, optional
@@ -698,7 +698,10 @@ def run_scenario(
         plant = get_plant(name)
     validate(sc, plant)
     t_wall = time.perf_counter()
-    plant.reset(**dict(sc.parameters))
+    # every parameter to its start value unless the scenario sets it: a run does not depend
+    # on how the plant was last reset
+    defaults = {s.name: s.start for s in plant.parameters() if s.start is not None}
+    plant.reset(**{**defaults, **dict(sc.parameters)})
     ctl_dt = 1.0 / plant.control_rate_hz
     rec_hz = sc.record_hz or plant.control_rate_hz
     every = max(1, round(plant.control_rate_hz / rec_hz))

@@ -243,3 +243,9 @@ def test_cli_scenario_failed_check_exits_3_and_bad_input_exits_2(tmp_path, capsy
     assert main(["plant", "simulate", "--model", "no-such", "--scenario", "crank"]) == 2
     assert "aero-diesel" in capsys.readouterr().err
     assert main(["plant", "simulate", "--plot", str(tmp_path / "x.png")]) == 2
+
+
+def test_a_run_does_not_depend_on_the_last_reset(aero):
+    aero.reset(engine_running=1)
+    res = run_scenario(loads(BASE), aero)
+    assert res.trace["speed_rpm"].iloc[0] == 0.0  # engine_running back to its start value
