@@ -9,7 +9,8 @@ One call of :func:`engine_step` advances the state ``x`` by ``h`` (1 ms) after
 2. fuel pump lag ``dq_p/dt = (q_ss(rack, n) - q_p)/tau`` (30 ms rising, 15 ms falling); each
    cylinder latches ``q_j := q_p`` when the crank angle crossed its injection slot
    (``120 j`` degCA in a 720 degCA cycle) during the last step (batch injection);
-3. torques: ``k_amb * sum_j T_cyl(n, q_j)`` (table), friction, starter (mode B), shaft
+3. torques: ``k_amb * sum_j T_cyl(n, q_j)`` (table), friction and an accessory load
+   (alternator, pumps: input ``U_LOAD``), starter (mode B), shaft
    ``k_s dphi + c_s (w_e - w_p)``, propeller ``C_P(beta) rho n_p^2 D^5 / (2 pi)``;
 4. semi-implicit Euler: ``w_e``, ``w_p`` first (both clamped at 0: friction cannot reverse the
    engine), the starter's overrunning clutch ``w_e := max(w_e, w_st)`` (mode A), then the
@@ -120,8 +121,9 @@ SLOT_DEG = 720.0 / N_CYL
     U_ECU_EXT,
     U_FUEL_CUTOFF,
     U_SAFE,
-) = range(10)
-N_U = 10
+    U_LOAD,  # accessory load torque on the crankshaft, N m
+) = range(11)
+N_U = 11
 
 # --- state x --------------------------------------------------------------------------------
 (
@@ -268,11 +270,17 @@ def _starter_switch(x: np.ndarray, u: np.ndarray, p: np.ndarray, n: float) -> No
 
 
 @njit(cache=True)
-def _mechanics(x: np.ndarray, p: np.ndarray, t_ind: float, n: float, h: float) -> None:
-    """Semi-implicit Euler of crankshaft, shaft and propeller; starter; crank angle."""
+def _mechanics(
+    x: np.ndarray, p: np.ndarray, t_ind: float, t_load: float, n: float, h: float
+) -> None:
+    """Semi-implicit Euler of crankshaft, shaft and propeller; starter; crank angle.
+
+    ``t_load`` (an accessory load, N m) brakes the crankshaft like friction: it cannot turn
+    it backwards."""
     we = x[X_WE]
     wp = x[X_WP]
     t_fr = friction_nm(p, n)
+    t_brk = t_fr + t_load
     t_st = 0.0
     starter = x[X_ST_ON] > 0.5
     mode_a = p[P_ST_MODE] < 0.5
@@ -282,7 +290,7 @@ def _mechanics(x: np.ndarray, p: np.ndarray, t_ind: float, n: float, h: float) -
     je = p[P_J_E]
     if p[P_RIGID] > 0.5:
         jt = je + p[P_J_P]
-        we1 = max(0.0, we + h * (t_ind + t_st - t_fr - q_p) / jt)
+        we1 = max(0.0, we + h * (t_ind + t_st - t_brk - q_p) / jt)
         if starter and mode_a:
             x[X_WST] += h * (p[P_ST_RPM] * RPM - x[X_WST]) / p[P_TAU_ST]
             if we1 < x[X_WST]:
@@ -293,7 +301,7 @@ def _mechanics(x: np.ndarray, p: np.ndarray, t_ind: float, n: float, h: float) -
         x[X_DPHI] = 0.0
     else:
         t_sh = p[P_K_S] * x[X_DPHI] + p[P_C_S] * (we - wp)
-        we1 = max(0.0, we + h * (t_ind + t_st - t_fr - t_sh) / je)
+        we1 = max(0.0, we + h * (t_ind + t_st - t_brk - t_sh) / je)
         wp1 = max(0.0, wp + h * (t_sh - q_p) / p[P_J_P])
         if starter and mode_a:
             x[X_WST] += h * (p[P_ST_RPM] * RPM - x[X_WST]) / p[P_TAU_ST]
@@ -366,7 +374,7 @@ def engine_step(x: np.ndarray, u: np.ndarray, p: np.ndarray, flat, index, h: flo
         t_sum += lookup(flat, index, T_TORQUE, n, x[X_Q + j])
     t_ind = x[X_KAMB] * t_sum
     x[X_TIND] = t_ind
-    _mechanics(x, p, t_ind, n, h)
+    _mechanics(x, p, t_ind, max(u[U_LOAD], 0.0), n, h)
     _governor(x, u, p, h)
     _thermal(x, u, p, x[X_WE] / RPM, h)
 

@@ -10,8 +10,9 @@ Inputs (``set``)
     (pilot's lever), ``prop_speed_set_rpm`` (governor), ``altitude_m``, ``t_base_c``,
     ``airspeed_mps`` (ambient), ``rack_ext_pct`` with ``ecu_external`` = 1 (the rack from a
     prototype ECU on the HIL rig instead of the built-in one), ``fuel_cutoff`` (shut-off
-    valve) and the idle controller's calibration ``idle_speed_rpm``, ``idle_kp``, ``idle_ki``,
-    ``idle_kd`` (as a calibration tool writes them into a running ECU).
+    valve), ``load_torque_nm`` (accessory load: alternator, pumps) and the idle
+    controller's calibration ``idle_speed_rpm``, ``idle_kp``, ``idle_ki``, ``idle_kd`` (as a
+    calibration tool writes them into a running ECU).
 Outputs (``get``)
     :data:`plant.models.aero.kernel.Y_NAMES` plus ``ecu_mode`` (off / crank / idle_pid /
     pilot) and ``pid_out_pct``.
@@ -61,6 +62,7 @@ def _inputs() -> tuple[PlantSignal, ...]:
         _S("rack_ext_pct", "%", 0, 100, "input", "Rack from an external ECU", 0.0),
         _S("ecu_external", "-", 0, 1, "input", "1: rack_ext_pct drives the pump", 0.0, (), 1.0),
         _S("fuel_cutoff", "-", 0, 1, "input", "Fuel shut-off valve closed (1)", 0.0, (), 1.0),
+        _S("load_torque_nm", "Nm", 0, 200, "input", "Accessory load on the crankshaft", 0.0),
         _S("idle_speed_rpm", "rpm", 500, 1200, "input", "ECU: idle speed set-point", 800.0),
         _S("idle_kp", "%/rpm", 0, 2, "input", "ECU: idle PID gain Kp", 0.30, (), 1e-4),
         _S("idle_ki", "%/(rpm s)", 0, 5, "input", "ECU: idle PID gain Ki", 0.50, (), 1e-4),
@@ -143,6 +145,7 @@ _U_OF = {
     "rack_ext_pct": K.U_RACK_EXT,
     "ecu_external": K.U_ECU_EXT,
     "fuel_cutoff": K.U_FUEL_CUTOFF,
+    "load_torque_nm": K.U_LOAD,
 }
 _C_OF = {
     "idle_speed_rpm": ecu.C_IDLE,

@@ -283,3 +283,18 @@ def test_reset_parameters_and_errors():
         AeroDieselPlant(dt_s=0.0003)
     with pytest.raises(ConfigError, match="aero-diesel"):
         get_plant("aero-diesel", params="nonsense")
+
+
+def test_idle_load_step_is_rejected_by_the_idle_pid(plant):
+    res = run_scenario(load_file(find_scenario("idle-load-step", "aero-diesel")), plant)
+    assert res.passed, [c.check.name for c in res.checks if not c.passed]
+    values = {c.check.name: c.value for c in res.checks}
+    assert 740.0 < values["speed dip"] < 795.0  # the load pulls the speed down ...
+    assert values["settling time"] < 3.0  # ... the integral action brings it back
+    tr = res.trace
+    loaded = _window(tr, 3.5, 4.0)
+    assert loaded["load_torque_nm"].eq(60.0).all()
+    # the rack carries the load: 60 N m more at 800 rpm is about 60 / (6 * 1.533 * 0.9) % more
+    assert loaded["rack_pct"].mean() - _window(tr, 0.5, 1.0)["rack_pct"].mean() == pytest.approx(
+        60.0 / (6 * 1.5326 * 0.9), rel=0.05
+    )
