@@ -21,6 +21,7 @@ from plant.errors import ConfigError
 log = logging.getLogger(__name__)
 
 OUT_SUFFIXES = (".csv", ".parquet")
+DEFAULT_MODEL = "pc-2.0"  # --model's default; with --scenario the scenario's model wins
 CYCLE_TITLES = {"wltc3b": "WLTC class 3b", "nedc": "NEDC"}
 
 
@@ -39,21 +40,7 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         default="wltc3b",
         help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
     )
-    p.add_argument(
-        "--model",
-        default=None,
-        help="plant model (default pc-2.0; with --scenario, the scenario's model)",
-    )
-    p.add_argument(
-        "--scenario",
-        default=None,
-        metavar="NAME|FILE",
-        help="run a scenario (shipped name or .toml/.csv file) instead of a cycle and print "
-        "its checkpoint figures; exit 3 if a check fails",
-    )
-    p.add_argument(
-        "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
-    )
+    p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
     p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
     )
@@ -80,6 +67,17 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         type=float,
         default=10.0,
         help="trace sample rate, a divisor of 100 Hz (default 10)",
+    )
+    p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
+        help="run a scenario (shipped name or .toml/.csv file) instead of a cycle and print "
+        "its checkpoint figures (on the scenario's model unless --model names another); "
+        "exit 3 if a check fails",
+    )
+    p.add_argument(
+        "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
     )
     add_json(p)
     p.set_defaults(func=run_simulate)
@@ -145,18 +143,17 @@ def _write_trace(trace: Any, out: Path) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
+    if args.scenario is not None:
+        from calibrate.cli.scenario import run_scenario_cmd
+
+        return run_scenario_cmd(args, _check_out, _write_trace, default_model=DEFAULT_MODEL)
+    if args.plot is not None:
+        raise ConfigError("--plot needs --scenario", key="--plot")
     from plant.cycles import check_cycle_name, load_cycle
     from plant.errors import UnknownNameError
     from plant.models.engine import PRESET_NAMES
     from plant.simulation import simulate_cycle
 
-    if args.scenario is not None:
-        from calibrate.cli.scenario import run_scenario_cmd
-
-        return run_scenario_cmd(args, _check_out, _write_trace)
-    if args.plot is not None:
-        raise ConfigError("--plot needs --scenario", key="--plot")
-    args.model = args.model or "pc-2.0"
     # resolve and check everything before the (long) run
     check_cycle_name(args.cycle)
     if args.model not in PRESET_NAMES:

@@ -30,17 +30,21 @@ def _check_plot(path: str | None) -> Path | None:
     return out
 
 
-def run_scenario_cmd(args: argparse.Namespace, check_out: Any, write_trace: Any) -> int:
-    """Handler of ``calibrate plant simulate --scenario`` (the trace helpers are passed in)."""
+def run_scenario_cmd(
+    args: argparse.Namespace, check_out: Any, write_trace: Any, default_model: str
+) -> int:
+    """Handler of ``calibrate plant simulate --scenario`` (the trace helpers are passed in).
+
+    The plant is ``--model`` when it names another plant than the default, else the
+    scenario's ``model`` (else the default)."""
     from plant.family import get_plant, plant_entry
     from plant.scenario import find_scenario, format_checks, load_file, run_scenario
 
-    if args.model is not None:
-        plant_entry(args.model)  # unknown model: exit 2 naming the family
-    sc = load_file(find_scenario(args.scenario, args.model))
-    model = args.model or sc.model
-    if model is None:
-        raise ConfigError(f"scenario {sc.name!r} names no model; give --model", key="--model")
+    given = args.model if args.model != default_model else None
+    if given is not None:
+        plant_entry(given)  # unknown model: exit 2 naming the family
+    sc = load_file(find_scenario(args.scenario, given))
+    model = given or sc.model or default_model
     plant_entry(model)
     out = check_out(args.out)
     plot = _check_plot(args.plot)
