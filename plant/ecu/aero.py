@@ -26,7 +26,9 @@ The state lives in a ``float64`` array (indices ``E_*``), the calibration in ano
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -123,6 +125,25 @@ class AeroEcuParams:
     def labels(self) -> dict[str, float]:
         """The scalars as calibration labels (:data:`LABELS`)."""
         return dict(zip(LABELS, pack(self)[0].tolist(), strict=True))
+
+    def with_labels(self, values: Mapping[str, float]) -> AeroEcuParams:
+        """A copy with the scalars named by calibration labels (:data:`LABELS`) replaced.
+
+        Raises
+        ------
+        ConfigError
+            A label that is not one of :data:`LABELS`, or a bad value.
+        """
+        unknown = sorted(set(values) - set(LABELS))
+        if unknown:
+            raise ConfigError(
+                f"aero-diesel ECU: unknown label(s) {', '.join(unknown)}; valid: "
+                f"{', '.join(LABELS)}",
+                key=unknown[0],
+            )
+        fields_ = ("idle_rpm", "enable_rpm", "kp", "ki", "kd", "tf_s", "tt_s", "period_s")
+        by_label = dict(zip(LABELS, fields_, strict=True))
+        return dataclasses.replace(self, **{by_label[k]: float(v) for k, v in values.items()})
 
 
 def pack(cal: AeroEcuParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

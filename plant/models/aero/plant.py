@@ -51,7 +51,8 @@ DESCRIPTION = "aviation diesel, 6-cyl boxer 172 kW, constant-speed propeller, te
 _S = PlantSignal
 
 
-def _inputs() -> tuple[PlantSignal, ...]:
+def _inputs(cal: ecu.AeroEcuParams | None = None) -> tuple[PlantSignal, ...]:
+    cal = cal or ecu.AeroEcuParams()
     return (
         _S("engine_on", "-", 0, 1, "input", "Master switch (edge at rest cranks)", 0.0, (), 1.0),
         _S("fuel_cmd_pct", "%", 0, 100, "input", "Pilot's fuel lever (rack demand)", 0.0),
@@ -63,10 +64,10 @@ def _inputs() -> tuple[PlantSignal, ...]:
         _S("ecu_external", "-", 0, 1, "input", "1: rack_ext_pct drives the pump", 0.0, (), 1.0),
         _S("fuel_cutoff", "-", 0, 1, "input", "Fuel shut-off valve closed (1)", 0.0, (), 1.0),
         _S("load_torque_nm", "Nm", 0, 200, "input", "Accessory load on the crankshaft", 0.0),
-        _S("idle_speed_rpm", "rpm", 500, 1200, "input", "ECU: idle speed set-point", 800.0),
-        _S("idle_kp", "%/rpm", 0, 2, "input", "ECU: idle PID gain Kp", 0.30, (), 1e-4),
-        _S("idle_ki", "%/(rpm s)", 0, 5, "input", "ECU: idle PID gain Ki", 0.50, (), 1e-4),
-        _S("idle_kd", "% s/rpm", 0, 0.2, "input", "ECU: idle PID gain Kd", 0.015, (), 1e-5),
+        _S("idle_speed_rpm", "rpm", 500, 1200, "input", "ECU: idle set-point", cal.idle_rpm),
+        _S("idle_kp", "%/rpm", 0, 2, "input", "ECU: idle PID gain Kp", cal.kp, (), 1e-4),
+        _S("idle_ki", "%/(rpm s)", 0, 5, "input", "ECU: idle PID gain Ki", cal.ki, (), 1e-4),
+        _S("idle_kd", "% s/rpm", 0, 0.2, "input", "ECU: idle PID gain Kd", cal.kd, (), 1e-5),
     )
 
 
@@ -183,6 +184,9 @@ class AeroDieselPlant(PlantModel):
         ECU calibration (default: the reference's gains).
     dt_s : float
         Base step, default 1 ms (the semi-implicit shaft integration needs ``dt_s <= 3 ms``).
+    calibration : CalibrationData, str or Path, optional
+        ECU labels (``AeroIdle_Kp`` ..., :data:`plant.ecu.aero.LABELS`) overriding
+        ``ecu_params``, e.g. the DCM a transient DoE exported; other labels are refused.
     """
 
     name = NAME
@@ -194,9 +198,12 @@ class AeroDieselPlant(PlantModel):
         ecu_params: ecu.AeroEcuParams | None = None,
         *,
         dt_s: float = 1e-3,
+        calibration: Any = None,
     ) -> None:
         self.params = params if params is not None else AeroParams()
         self.ecu_params = ecu_params if ecu_params is not None else ecu.AeroEcuParams()
+        if calibration is not None:
+            self.ecu_params = self.ecu_params.with_labels(_label_values(calibration))
         if not isinstance(self.params, AeroParams):
             raise ConfigError(
                 f"{NAME}: params must be an AeroParams, got {type(self.params).__name__}",
@@ -222,7 +229,7 @@ class AeroDieselPlant(PlantModel):
             )
         refresh_caches()
         self.dt_s = dt
-        self._signals = (*_inputs(), *_outputs(), *_parameters())
+        self._signals = (*_inputs(self.ecu_params), *_outputs(), *_parameters())
         self._par = {s.name: float(s.start) for s in _parameters()}
         self._y = np.zeros(K.N_Y)
         self._idle_state: AeroState | None = None
@@ -262,13 +269,14 @@ class AeroDieselPlant(PlantModel):
 
     def _set_rest(self) -> None:
         self._u = np.zeros(K.N_U)
-        for s in _inputs():
+        ins = self.inputs()
+        for s in ins:
             if s.name in _U_OF:
                 self._u[_U_OF[s.name]] = float(s.start)
         self._x = K.new_state(self._p, self._u, self._par["t_start_c"])
         self._es = ecu.new_state()
         self._ctr = np.zeros(1, dtype=np.int64)
-        self._inputs = {s.name: float(s.start) for s in _inputs()}
+        self._inputs = {s.name: float(s.start) for s in ins}
 
     def _settle_idle(self) -> AeroState:
         """Start from rest (engine_on at t = 0) and run 4 s: the settled idle, clock at 0."""
@@ -394,6 +402,25 @@ class AeroDieselPlant(PlantModel):
             "enabled": float(es[ecu.E_ENABLED]),
             "fuel_limited": float(es[ecu.E_LIMIT]),
         }
+
+
+def _label_values(calibration: Any) -> dict[str, float]:
+    """Scalar label values of a CalibrationData or a calibration file."""
+    from pathlib import Path
+
+    from plant.ecu.caldata import CalibrationData
+
+    if isinstance(calibration, str | Path):
+        from plant.ecu.formats import load_file
+
+        calibration = load_file(calibration)
+    if not isinstance(calibration, CalibrationData):
+        raise ConfigError(
+            f"{NAME}: calibration must be a CalibrationData or a file, got "
+            f"{type(calibration).__name__}",
+            key="calibration",
+        )
+    return {n: calibration.value(n) for n in calibration.names()}
 
 
 def make(name: str = NAME, **options: Any) -> AeroDieselPlant:

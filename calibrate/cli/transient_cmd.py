@@ -1,0 +1,61 @@
+"""``calibrate transient STUDY.toml [--out DIR] [--json]``: a transient DoE study.
+
+Runs the study's scenario once per design point on the plant, fits the responses, picks the
+best setting, verifies it on the plant and (with ``--out``) writes ``points.csv`` and the
+calibration labels. Exit 0 when the verification run meets the bounds, 3 when it does not,
+2 on bad input, 1 when no candidate meets the bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from calibrate.cli import add_json, emit
+
+EXIT_NOT_VERIFIED = 3
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add ``calibrate transient``."""
+    p = sub.add_parser(
+        "transient",
+        parents=[common],
+        help="transient DoE: controller gains against a scripted manoeuvre (scenario)",
+        description="Vary plant inputs (e.g. controller gains) over a space-filling design, "
+        "run a scenario per point, model the responses from its checks, choose the best "
+        "setting, verify it and export it as calibration labels.",
+    )
+    p.add_argument("study", metavar="STUDY.toml", help="study file (see calibrate/transient.py)")
+    p.add_argument("--out", default=None, metavar="DIR", help="write points.csv and the labels")
+    add_json(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``calibrate transient``."""
+    from calibrate.transient import load_file, run_study
+
+    study = load_file(args.study)
+    res = run_study(study, out_dir=args.out)
+    s = study.study
+    lines = [f"study {s.name} on {s.model}: {len(res.points)} runs of scenario {s.scenario}"]
+    lines.append(f"  unstable points: {int((~res.points['stable']).sum())}")
+    for r, q in res.quality.items():
+        lines.append(
+            f"  model {r:<16} n={q['n']:<3} R2(cv)={q['r2_cv']:6.3f} RMSE(cv)={q['rmse_cv']:.4g}"
+        )
+    lines.append("  best setting: " + ", ".join(f"{k}={v:.4g}" for k, v in res.best.items()))
+    for r in study.responses:
+        lines.append(
+            f"    {r:<16} predicted {res.predicted[r]:10.4g}   measured {res.measured[r]:10.4g}"
+        )
+    lines.append(f"  verified on the plant: {'yes' if res.verified else 'NO'}")
+    if res.label_file:
+        lines.append(f"  labels {res.label_file}")
+    lines.append(f"  wall time {res.wall_s:.1f} s")
+    emit(args, res.as_dict(), "\n".join(lines))
+    if not res.verified:
+        sys.stderr.write(f"study {s.name}: the best setting misses a bound on the plant\n")
+        return EXIT_NOT_VERIFIED
+    return 0
