@@ -1,4 +1,4 @@
-"""A bench session on a :class:`plant.client.PlantClient`.
+"""A bench session on a :class:`plant.link.client.PlantClient`.
 
 The session connects (through a factory, so it can reconnect after a lost link), arms the
 plant, feeds the plant's watchdog from a heartbeat thread it owns, delivers measurement
@@ -29,7 +29,7 @@ from plant.errors import (
     ToolkitError,
     TransportError,
 )
-from plant.protocol import Code, Heartbeat
+from plant.link.protocol import Code, Heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -435,6 +435,27 @@ class BenchSession:
     def status(self) -> dict[str, Any]:
         """The plant's status dict ({} if the client has none)."""
         return self._status()
+
+    def restart_plant(self) -> None:
+        """Put the plant back to its initial state (engine at idle, sim time 0): disarm,
+        reset the simulation, arm. Samples and set-points from before are dropped. A
+        lockstep plant then repeats exactly what it did after the first start (the seeded
+        noise follows the sim time), which makes a run independent of what ran before."""
+        with self._tx_cond:
+            self._tx_pending = None
+            self._tx_error = None
+        st = self._status()
+        if str(st.get("state", "")).lower() == "armed":
+            self.client.disarm()
+        self.client.reset(simulation=True)
+        self.client.arm()
+        self._seen_unsafe_free = False
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self.last = None
 
     def recover(self) -> None:
         """Bring a plant that went to its safe state back: disarm, reset, arm (set-points not

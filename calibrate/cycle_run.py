@@ -42,6 +42,7 @@ def _run_side_plan(
     """Measure ``pts`` (plan rows) on the bench into their own ``store``; its measurements."""
     from bench.runner import run_campaign
     from calibrate import planning
+    from calibrate.benchspec import bench_spec
     from calibrate.fitting import load_store
     from plans.plan import Plan
 
@@ -52,7 +53,7 @@ def _run_side_plan(
         operating_points=ops,
     )
     run_campaign(
-        campaign, plan, store, campaign_text=campaign_text, address=address, progress=progress
+        bench_spec(campaign, campaign_text), plan, store, address=address, progress=progress
     )
     return load_store(store).measurements
 
