@@ -18,8 +18,10 @@ pytestmark = [pytest.mark.network, pytest.mark.timeout(120)]
 
 def test_served_aero_diesel_starts_governs_and_goes_safe(no_thread_leak):
     plant = ServedPlant(get_plant("aero-diesel"))
+    # the fast clock's watchdog counts simulated time: 1 s at 5x real time leaves the client's
+    # heartbeats 200 ms of wall time on a loaded machine
     with (
-        served("fast", plant=plant, max_speedup=20.0) as (_srv, _p, addr),
+        served("fast", plant=plant, max_speedup=5.0, watchdog_s=1.0) as (_srv, _p, addr),
         PlantClient.connect(addr) as c,
     ):
         assert {"speed_rpm", "prop_pitch_deg", "oil_p_bar", "ecu_mode"} <= set(c.info["signals"])
