@@ -164,13 +164,16 @@ class AeroState:
 
     arrays: dict[str, np.ndarray]
     inputs: dict[str, float]
+    params: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def copy(self) -> AeroState:
         """Deep copy."""
-        return AeroState({k: v.copy() for k, v in self.arrays.items()}, dict(self.inputs))
+        return AeroState(
+            {k: v.copy() for k, v in self.arrays.items()}, dict(self.inputs), dict(self.params)
+        )
 
 
-_ARRAYS = ("x", "u", "es", "c", "ctr")
+_ARRAYS = ("x", "u", "es", "c", "ctr", "p")  # p: the starter mode / rigid shaft reset
 
 
 class AeroDieselPlant(PlantModel):
@@ -371,7 +374,7 @@ class AeroDieselPlant(PlantModel):
     # -- optional ---------------------------------------------------------------------------
     def snapshot(self) -> AeroState:
         arrays = {n: getattr(self, f"_{n}").copy() for n in _ARRAYS}
-        return AeroState(arrays, dict(self._inputs))
+        return AeroState(arrays, dict(self._inputs), dict(self._par))
 
     def restore(self, state: Any) -> None:
         if not isinstance(state, AeroState):
@@ -384,6 +387,8 @@ class AeroDieselPlant(PlantModel):
         for n in _ARRAYS:
             setattr(self, f"_{n}", state.arrays[n].copy())
         self._inputs = dict(state.inputs)
+        if state.params:
+            self._par.update(state.params)
 
     def steady_state(self, inputs: Mapping[str, float]) -> dict[str, float]:
         """Equilibrium at the given inputs (see :func:`plant.models.aero.steady.steady_state`)."""

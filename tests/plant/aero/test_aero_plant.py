@@ -298,3 +298,16 @@ def test_idle_load_step_is_rejected_by_the_idle_pid(plant):
     assert loaded["rack_pct"].mean() - _window(tr, 0.5, 1.0)["rack_pct"].mean() == pytest.approx(
         60.0 / (6 * 1.5326 * 0.9), rel=0.05
     )
+
+
+def test_snapshot_carries_the_reset_parameters():
+    p = AeroDieselPlant()
+    p.reset(starter_mode="B")
+    snap = p.snapshot()
+    p.reset(starter_mode="A")
+    p.restore(snap)
+    assert p.get(["starter_mode"]) == {"starter_mode": 1.0}
+    p.set({"engine_on": 1})
+    p.step(0.25)
+    # mode B (torque line) is slower than mode A: ~120 rpm against ~180 rpm after 0.25 s
+    assert p.get(["speed_rpm"])["speed_rpm"] < 140.0
