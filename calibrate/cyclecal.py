@@ -423,6 +423,26 @@ class CycleCalibration:
         }
 
 
+def _history(history: Sequence[Any], gate: int, say: Callable[[str], None]) -> list[dict]:
+    """The validation rounds of one gate round, JSON-ready, each also said."""
+    val = []
+    for h in history:
+        v = {
+            "gate_round": gate,
+            "round": h.round,
+            "points_used": h.points_used,
+            "predicted": h.predicted,
+            "measured": h.measured,
+            "violations": h.violations,
+        }
+        val.append(v)
+        said = ", ".join(f"{k} {x:.4g}" for k, x in h.predicted.items())
+        if h.measured:
+            said += "; measured " + ", ".join(f"{k} {x:.4g}" for k, x in h.measured.items())
+        say(f"  validation round {h.round}: predicted {said}")
+    return val
+
+
 def _with_budgets(campaign: Any, budgets: Mapping[str, float]) -> Any:
     opt = campaign.optimisation.model_copy(update={"budget": dict(budgets)})
     return campaign.model_copy(update={"optimisation": opt})
@@ -485,7 +505,6 @@ def calibrate_cycle(
     """
     from calibrate.optimise.campaign import (
         default_fit,
-        optimise_campaign,
         optimise_with_validation,
     )
 
@@ -525,46 +544,26 @@ def calibrate_cycle(
             sw = {r: float((rates.set_index("op_id")[r] * w).sum() / w.sum()) for r in resp}
             budgets = initial_budgets(campaign, start, sw)
             say("  budgets: " + ", ".join(f"{k} <= {v:.4g}" for k, v in budgets.items()))
-            camp_g = _with_budgets(campaign, budgets)
+        try:
+            # every round's optimum is measured before its maps are driven: after the budgets
+            # are re-scaled the optimum moves, and the models alone were 20 % optimistic there
             opt, data, history = optimise_with_validation(
                 data,
-                camp_g,
+                _with_budgets(campaign, budgets),
                 measure,
-                rounds=rounds_v,
+                rounds=rounds_v if g == 0 else min(rounds_v, 1),
                 maps=False,
                 operating_points=ops,
                 fit=fit_fn,
                 fitted=fitted,
             )
-            fitted = opt.fitted
-            val = [
-                {
-                    "round": h.round,
-                    "points_used": h.points_used,
-                    "predicted": h.predicted,
-                    "measured": h.measured,
-                    "violations": h.violations,
-                }
-                for h in history
-            ]
-            for h in val:
-                say(
-                    f"  validation round {h['round']}: predicted "
-                    + ", ".join(f"{k} {v:.4g}" for k, v in h["predicted"].items())
-                    + (
-                        "; measured " + ", ".join(f"{k} {v:.4g}" for k, v in h["measured"].items())
-                        if h["measured"]
-                        else ""
-                    )
-                )
-        else:
-            val = []
-            camp_g = _with_budgets(campaign, budgets)
-            try:
-                opt = optimise_campaign(fitted, camp_g, pareto=False, maps=False)
-            except OptimisationError as exc:
-                say(f"  gate round {g}: no optimum for the re-scaled budgets ({exc})")
-                break
+        except OptimisationError as exc:
+            if g == 0:
+                raise
+            say(f"  gate round {g}: no optimum for the re-scaled budgets ({exc})")
+            break
+        fitted = opt.fitted
+        val = _history(history, g, say)
         fills = fill_cycle_maps(campaign, opt.settings, occupancy)
         cal = _calibration(fills, campaign)
         figures: dict[str, dict[str, float]] = {}
