@@ -176,7 +176,7 @@ def _make_family_plant(args: argparse.Namespace) -> Any:
     return ServedPlant(model)
 
 
-def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
+def _transports(args: argparse.Namespace, key: bytes | None, plant: Any = None) -> list[Any]:
     out: list[Any] = []
     if args.udp and args.udp.lower() != "none":
         from plant.link.transport_udp import UdpServerTransport, parse_hostport
@@ -193,7 +193,13 @@ def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
             from plant.link.transport_can import CanServerTransport
         except ImportError as exc:
             raise ConfigError(f"--can: CAN support not available ({exc})", key="can") from exc
-        out.append(CanServerTransport(iface, channel))
+        can_codec = None
+        model = getattr(plant, "model", None)  # a family plant behind plant.link.served
+        if model is not None and hasattr(plant, "stream_signals"):
+            from plant.link.can.family import FamilyCodec
+
+            can_codec = FamilyCodec(model)
+        out.append(CanServerTransport(iface, channel, can_codec=can_codec))
     if not out:
         raise ConfigError("nothing to serve on: give --udp HOST:PORT and/or --can", key="udp")
     return out
@@ -236,8 +242,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--engine is only for --part vehicle", key="engine")
     if args.part == "vehicle" and not args.engine:
         raise ConfigError("--part vehicle needs --engine ADDRESS (the engine server)", key="engine")
-    transports = _transports(args, key)
     plant = _make_plant(args)
+    transports = _transports(args, key, plant)
     coupling = None
     if args.part == "vehicle":
         from plant.link.coupling import EngineCoupling

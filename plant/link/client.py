@@ -76,6 +76,7 @@ def _open_transport(
     plant: Any,
     clock: str | None,
     server_options: Mapping[str, Any],
+    can_codec: Any = None,
 ) -> tuple[ClientTransport, Any]:
     if address.startswith("udp://"):
         from plant.link.transport_udp import UdpClientTransport, parse_hostport
@@ -94,7 +95,7 @@ def _open_transport(
             from plant.link.transport_can import CanClientTransport
         except ImportError as exc:
             raise TransportError(f"CAN support not available: {exc}") from exc
-        return CanClientTransport(iface, channel, key=key), None
+        return CanClientTransport(iface, channel, key=key, can_codec=can_codec), None
     if address == "inproc" or address.startswith("inproc://"):
         if plant is None:
             raise ConfigError("address 'inproc' needs plant=<plant.executive.Plant>", key="address")
@@ -172,6 +173,7 @@ class PlantClient:
         clock: str | None = None,
         auto_heartbeat: bool = True,
         stale_after_s: float | None = None,
+        can_codec: Any = None,
         **server_options: Any,
     ) -> PlantClient:
         """Connect to the plant at ``address`` and start the client's threads.
@@ -191,6 +193,10 @@ class PlantClient:
             Clock of an ``inproc`` server (default ``fast``).
         auto_heartbeat, stale_after_s
             See the class.
+        can_codec : FamilyCodec, optional
+            ``can://`` to a family plant other than the car diesel: its database
+            (``plant.link.can.family.FamilyCodec(plant)``); its inputs become the names
+            :meth:`set_values` accepts.
         **server_options
             Further :class:`plant.link.server.ServerConfig` fields for ``inproc``.
 
@@ -202,7 +208,12 @@ class PlantClient:
             The server did not answer the HELLO.
         """
         transport, server = _open_transport(
-            address, key=key, plant=plant, clock=clock, server_options=server_options
+            address,
+            key=key,
+            plant=plant,
+            clock=clock,
+            server_options=server_options,
+            can_codec=can_codec,
         )
         try:
             client = cls(
@@ -221,6 +232,9 @@ class PlantClient:
         except BaseException:
             client.close()
             raise
+        if getattr(can_codec, "input_names", None):  # PLANT_INFO carries no names
+            client.info.setdefault("setpoints", list(can_codec.input_names))
+            client.info.setdefault("signals", list(can_codec.stream_signals))
         return client
 
     def _open(self) -> None:

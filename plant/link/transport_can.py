@@ -237,18 +237,31 @@ def _enlarge_receive_buffer(bus: pycan.BusABC) -> None:
             log.debug("cannot enlarge the CAN socket buffer: %s", exc)
 
 
-def _frame(name: str, data: bytes) -> pycan.Message:
-    return pycan.Message(
-        arbitration_id=codec.message(name).frame_id, data=data, is_extended_id=False, is_fd=False
-    )
-
-
 class _BusMixin:
     """Shared bus handling: open, receive with own-frame filtering, send, close."""
 
     _bus: pycan.BusABC | None
     counters: Any
     _own: str
+    #: The database codec: the car diesel's (:mod:`plant.link.can`) or a family plant's
+    #: (:class:`plant.link.can.family.FamilyCodec`).
+    _codec: Any = codec
+
+    def _status_frames(self, body: Mapping[str, Any]) -> list[tuple[str, dict[str, float]]]:
+        """:func:`status_frames` that this database has (a family plant: no limit flags)."""
+        return [
+            (n, f)
+            for n, f in status_frames(body)
+            if self._codec.message_by_id(codec.message(n).frame_id) is not None
+        ]
+
+    def _frame(self, name: str, data: bytes) -> pycan.Message:
+        return pycan.Message(
+            arbitration_id=self._codec.message(name).frame_id,
+            data=data,
+            is_extended_id=False,
+            is_fd=False,
+        )
 
     @classmethod
     def from_address(cls, address: str, **kw: Any) -> Any:
@@ -306,7 +319,7 @@ class _BusMixin:
             elif msg.is_remote_frame:
                 self.counters["remote_frames"] += 1
             else:
-                m = None if msg.is_extended_id else codec.message_by_id(msg.arbitration_id)
+                m = None if msg.is_extended_id else self._codec.message_by_id(msg.arbitration_id)
                 if m is None or m.sender != self._own:
                     return msg
                 self.counters["own_echo"] += 1  # our own frame looped back by the medium
@@ -467,6 +480,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
         allow_remote: bool = False,
         max_delta: int = 2,
         max_stream_hz: float = 1000.0 / codec.FAST_MS,
+        can_codec: Any = None,
     ) -> None:
         if not (math.isfinite(max_stream_hz) and max_stream_hz > 0):
             raise ConfigError(
@@ -482,8 +496,9 @@ class CanServerTransport(_BusMixin, ServerTransport):
         _check_early(interface, self.channel, allow_remote)
         self._own = "PLANT"
         self._bus = None
-        self._rx = codec.E2EReceiver("BENCH", max_delta=max_delta)
-        self._tx = codec.AliveCounters()
+        self._codec = can_codec or codec
+        self._rx = self._codec.E2EReceiver("BENCH", max_delta=max_delta)
+        self._tx = self._codec.AliveCounters()
         self._staged: dict[str, tuple[codec.Frame, float]] = {}
         self._last_rx: dict[int, float] = {}
         self._slow_time: float | None = None
@@ -514,10 +529,10 @@ class CanServerTransport(_BusMixin, ServerTransport):
         if last is not None and now - last > IDLE_RESET_S:
             self._rx.forget(fid)
         hello = False
-        if fid == codec.message("BENCH_COMMAND").frame_id:
+        if fid == self._codec.message("BENCH_COMMAND").frame_id:
             try:
-                codec.check_frame(fid, data)  # DLC and CRC before reading the command byte
-                hello = data[2] == codec.COMMANDS["hello"]
+                self._codec.check_frame(fid, data)  # DLC and CRC before reading the command byte
+                hello = data[2] == self._codec.COMMANDS["hello"]
             except FrameError:
                 hello = False  # counted by the receiver below
         if hello:
@@ -532,7 +547,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
         if frame is None:
             return None
         now = time.monotonic()
-        kind = codec.message(frame.name).kind
+        kind = self._codec.message(frame.name).kind
         if kind == "heartbeat":
             req = int(frame.values.get("request", 0))
             return Inbound(P.Heartbeat(no_reply=req == 0), None, req, self, now)
@@ -545,7 +560,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
         code = int(frame.values["command"])
         req = int(frame.values["request"])
         arg = int(frame.values["arg"])
-        name = codec.COMMAND_NAMES.get(code)
+        name = self._codec.COMMAND_NAMES.get(code)
         try:
             message = self._command(name, req, arg)
         except FrameError as exc:
@@ -579,7 +594,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
         now = time.monotonic()
         frames: list[codec.Frame] = []
         missing = 0
-        for i, name in enumerate(codec.SETPOINT_MESSAGES):
+        for i, name in enumerate(self._codec.SETPOINT_MESSAGES):
             if not mask >> i & 1:
                 continue
             got = self._staged.get(name)
@@ -587,7 +602,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
                 missing |= 1 << i
             else:
                 frames.append(got[0])
-        if mask >> len(codec.SETPOINT_MESSAGES):
+        if mask >> len(self._codec.SETPOINT_MESSAGES):
             raise FrameError("payload", f"set-point mask 0x{mask:X} names unknown frames")
         if missing:
             # the frames of a failed transaction are dropped: never applied later
@@ -600,7 +615,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
             )
         for fr in frames:
             self._staged.pop(fr.name, None)
-        kw = codec.setpoint_from_frames(frames)
+        kw = self._codec.setpoint_from_frames(frames)
         clear = kw.get("clear_overrides", False)
         return P.SetPoint(
             dyno_mode=kw.get("dyno_mode"),
@@ -625,23 +640,23 @@ class CanServerTransport(_BusMixin, ServerTransport):
             "state": _STATE_NOT_GIVEN,
             "detail": detail,
         }
-        self._send([_frame("PLANT_REPLY", self._encode("PLANT_REPLY", values))], None)
+        self._send([self._frame("PLANT_REPLY", self._encode("PLANT_REPLY", values))], None)
 
     # -- encoding ------------------------------------------------------------------------
     def _encode(self, name: str, values: Mapping[str, float]) -> bytes:
-        return codec.encode(name, values, counter=self._tx.next(name))
+        return self._codec.encode(name, values, counter=self._tx.next(name))
 
     def _measurement_frames(self, m: P.Measurement, *, everything: bool) -> list[pycan.Message]:
         slow_due = (
             everything
             or self._slow_time is None
-            or not (0.0 <= m.time_s - self._slow_time < codec.SLOW_MS / 1000.0 - 1e-9)
+            or not (0.0 <= m.time_s - self._slow_time < self._codec.SLOW_MS / 1000.0 - 1e-9)
         )
         if slow_due:
             self._slow_time = m.time_s
         out = [
-            _frame(name, self._encode(name, fields))
-            for name, fields in codec.measurement_frames(m.values, include_slow=slow_due)
+            self._frame(name, self._encode(name, fields))
+            for name, fields in self._codec.measurement_frames(m.values, include_slow=slow_due)
         ]
         if slow_due and not everything:
             body = {
@@ -653,10 +668,10 @@ class CanServerTransport(_BusMixin, ServerTransport):
                     "tripped": m.state == P.State.TRIPPED,
                 },
             }
-            for name, fields in status_frames(body):
-                out.append(_frame(name, self._encode(name, fields)))
+            for name, fields in self._status_frames(body):
+                out.append(self._frame(name, self._encode(name, fields)))
         out.append(
-            _frame(
+            self._frame(
                 "PLANT_CYCLE",
                 self._encode(
                     "PLANT_CYCLE", {"step": m.step & 0xFFFFFFFF, "revision": m.revision & 0xFFFF}
@@ -664,7 +679,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
             )
         )
         out.append(
-            _frame(
+            self._frame(
                 "PLANT_TIME",
                 self._encode(
                     "PLANT_TIME", {"time_s": m.time_s, "state": int(m.state), "safe": float(m.safe)}
@@ -707,13 +722,13 @@ class CanServerTransport(_BusMixin, ServerTransport):
             out += self._measurement_frames(reply.measurement, everything=True)
         body = reply.body or {}
         if isinstance(msg, P.StatusRequest) and reply.body:
-            out += [_frame(n, self._encode(n, f)) for n, f in status_frames(body)]
+            out += [self._frame(n, self._encode(n, f)) for n, f in self._status_frames(body)]
         if isinstance(msg, P.Hello) and reply.ok:
-            out.append(_frame("PLANT_INFO", self._encode("PLANT_INFO", info_frame(body))))
+            out.append(self._frame("PLANT_INFO", self._encode("PLANT_INFO", info_frame(body))))
         if isinstance(msg, P.Heartbeat):
             command = 0
         else:
-            command = codec.COMMANDS[_CMD_OF.get(type(msg), "status")]
+            command = self._codec.COMMANDS[_CMD_OF.get(type(msg), "status")]
         state = str(body.get("state", "")).upper()
         detail = 0
         if isinstance(msg, P.SetPoint):
@@ -727,7 +742,7 @@ class CanServerTransport(_BusMixin, ServerTransport):
             "state": int(P.State[state]) if state in P.State.__members__ else _STATE_NOT_GIVEN,
             "detail": detail & ((1 << 26) - 1),
         }
-        out.append(_frame("PLANT_REPLY", self._encode("PLANT_REPLY", values)))
+        out.append(self._frame("PLANT_REPLY", self._encode("PLANT_REPLY", values)))
         return [(out, None)]
 
     def stats(self) -> dict[str, Any]:
@@ -769,6 +784,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
         max_delta: int = 2,
         slow_age_s: float = 0.25,
         key: bytes | None = None,
+        can_codec: Any = None,
     ) -> None:
         if key is not None:
             raise ConfigError(
@@ -784,8 +800,11 @@ class CanClientTransport(_BusMixin, ClientTransport):
         self.slow_age_s = float(slow_age_s)
         self._own = "BENCH"
         self._bus = None
-        self._rx = codec.E2EReceiver("PLANT", max_delta=max_delta)
-        self._tx = codec.AliveCounters()
+        self._codec = can_codec or codec
+        own = getattr(self._codec, "stream_signals", None)
+        self._layout_id = P.register_layout(own).layout_id if own else P.LAYOUT_ID
+        self._rx = self._codec.E2EReceiver("PLANT", max_delta=max_delta)
+        self._tx = self._codec.AliveCounters()
         self._req = 0
         self._req_lock = threading.Lock()
         # receiver-thread state (only touched by _decode_internal)
@@ -816,7 +835,9 @@ class CanClientTransport(_BusMixin, ClientTransport):
             return self._req
 
     def _encode(self, name: str, values: Mapping[str, float], txn: int = 0) -> pycan.Message:
-        return _frame(name, codec.encode(name, values, counter=self._tx.next(name), txn=txn))
+        return self._frame(
+            name, self._codec.encode(name, values, counter=self._tx.next(name), txn=txn)
+        )
 
     def _encode_request(self, message: Any) -> tuple[list[pycan.Message], int | None]:
         if isinstance(message, P.Heartbeat):
@@ -829,14 +850,14 @@ class CanClientTransport(_BusMixin, ClientTransport):
         frames: list[pycan.Message] = []
         arg = 0
         if isinstance(message, P.SetPoint):
-            pairs, arg = codec.setpoint_frames(message.to_inputs())
+            pairs, arg = self._codec.setpoint_frames(message.to_inputs())
             frames = [self._encode(n, f, txn=req & 0xF) for n, f in pairs]
         elif isinstance(message, P.Step):
             arg = int(message.n)
             if not 1 <= arg <= STEP_MASK:
                 raise ConfigError(f"CAN step: n must be 1..{STEP_MASK}, got {arg}", key="n")
             if message.setpoint is not None:  # staged frames applied before the steps
-                pairs, mask = codec.setpoint_frames(message.setpoint.to_inputs())
+                pairs, mask = self._codec.setpoint_frames(message.setpoint.to_inputs())
                 frames = [self._encode(n, f, txn=req & 0xF) for n, f in pairs]
                 arg |= mask << STEP_BITS
         elif isinstance(message, P.Reset):
@@ -845,7 +866,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
             arg = int(message.on)
         frames.append(
             self._encode(
-                "BENCH_COMMAND", {"command": codec.COMMANDS[name], "request": req, "arg": arg}
+                "BENCH_COMMAND", {"command": self._codec.COMMANDS[name], "request": req, "arg": arg}
             )
         )
         return frames, req
@@ -864,7 +885,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
         self._last_rx[fid] = now
         if frame is None:
             return None
-        kind = codec.message(frame.name).kind
+        kind = self._codec.message(frame.name).kind
         if kind == "measurement":
             if frame.name in self._open:
                 # a new cycle began without the last one being closed (its PLANT_TIME was
@@ -892,14 +913,15 @@ class CanClientTransport(_BusMixin, ClientTransport):
         for name, values in self._open.items():
             self._latest[name] = (values, self._cycles, t)
         self._open = {}
-        values = dict.fromkeys(P.STREAM_SIGNALS, math.nan)
-        for m in codec.measurement_messages():
+        names = getattr(self._codec, "stream_signals", P.STREAM_SIGNALS)
+        values = dict.fromkeys(names, math.nan)
+        for m in self._codec.measurement_messages():
             got = self._latest.get(m.name)
             if got is None:
                 continue
             vals, cycle, t_rx = got
             fresh = cycle == self._cycles or (
-                (m.cycle_ms or 0) > codec.FAST_MS and 0.0 <= t - t_rx <= self.slow_age_s
+                (m.cycle_ms or 0) > self._codec.FAST_MS and 0.0 <= t - t_rx <= self.slow_age_s
             )
             if fresh:
                 values.update(vals)
@@ -913,7 +935,15 @@ class CanClientTransport(_BusMixin, ClientTransport):
         except ValueError:
             state = P.State.DISARMED
         meas = P.Measurement(
-            t, step, revision, state, bool(tv.get("safe", 0)), values, self._cycles, now
+            t,
+            step,
+            revision,
+            state,
+            bool(tv.get("safe", 0)),
+            values,
+            self._cycles,
+            now,
+            self._layout_id,
         )
         self._last_meas = meas
         return meas
@@ -921,7 +951,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
     def _status_body(self) -> dict[str, Any]:
         s1 = self._status.get("PLANT_STATUS_1", {})
         s2 = self._status.get("PLANT_STATUS_2", {})
-        state = codec.STATE_NAMES.get(int(s1.get("state", 0)), "disarmed")
+        state = self._codec.STATE_NAMES.get(int(s1.get("state", 0)), "disarmed")
         body: dict[str, Any] = {
             "state": state,
             "safe": bool(s1.get("safe", 0)),
@@ -944,13 +974,13 @@ class CanClientTransport(_BusMixin, ClientTransport):
 
     def _reply(self, v: dict[str, float]) -> P.Reply:
         code = int(v.get("code", 0))
-        command = codec.COMMAND_NAMES.get(int(v.get("command", 0)), "heartbeat")
+        command = self._codec.COMMAND_NAMES.get(int(v.get("command", 0)), "heartbeat")
         state = int(v.get("state", _STATE_NOT_GIVEN))
         detail = int(v.get("detail", 0))
-        text = codec.REPLY_NAMES.get(code, f"code {code}")
+        text = self._codec.REPLY_NAMES.get(code, f"code {code}")
         body: dict[str, Any] = {}
         if state != _STATE_NOT_GIVEN:
-            body["state"] = codec.STATE_NAMES.get(state, "disarmed")
+            body["state"] = self._codec.STATE_NAMES.get(state, "disarmed")
         measurement = None
         if code == P.Code.OK:
             if command == "status":
@@ -977,7 +1007,7 @@ class CanClientTransport(_BusMixin, ClientTransport):
                         "the measurement of the step reply was lost on the bus",
                     )
         elif command == "set" and detail:
-            missing = [n for i, n in enumerate(codec.SETPOINT_MESSAGES) if detail >> i & 1]
+            missing = [n for i, n in enumerate(self._codec.SETPOINT_MESSAGES) if detail >> i & 1]
             text = f"{text}: set-point frames lost ({', '.join(missing)})"
         return P.Reply(
             int(v.get("request", 0)),

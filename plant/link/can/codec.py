@@ -95,6 +95,14 @@ def encode(name: str, values: Mapping[str, float], *, counter: int, txn: int = 0
         For a field the message does not have (naming it) or a value that is not a number.
     """
     m, cmsg = _plan(name)
+    return encode_message(m, cmsg, values, counter=counter, txn=txn)
+
+
+def encode_message(
+    m: MessageDef, cmsg: Message, values: Mapping[str, float], *, counter: int, txn: int = 0
+) -> bytes:
+    """:func:`encode` for an explicit message (``MessageDef`` and its cantools message)."""
+    name = m.name
     index = m.field_index
     for key in values:
         if key not in index:
@@ -143,7 +151,11 @@ def decode(frame_id: int, data: bytes) -> Frame:
         If a check fails (no field is read then).
     """
     m = check_frame(frame_id, data)
-    cmsg = database().get_message_by_frame_id(frame_id)
+    return decode_message(m, database().get_message_by_frame_id(frame_id), frame_id, data)
+
+
+def decode_message(m: MessageDef, cmsg: Message, frame_id: int, data: bytes) -> Frame:
+    """Read the fields of a checked frame of message ``m`` (its cantools message ``cmsg``)."""
     raw = cmsg.decode(bytes(data), decode_choices=False, scaling=False)
     values: dict[str, float] = {}
     for f in m.fields:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Mapping
 
 import crc
 
@@ -57,15 +58,19 @@ def e2e_crc(data_id: int, body: bytes) -> int:
     return reg ^ xor_out
 
 
-def check_frame(frame_id: int, data: bytes) -> MessageDef:
+def check_frame(
+    frame_id: int, data: bytes, by_id: Mapping[int, MessageDef] | None = None
+) -> MessageDef:
     """Check id, DLC, CRC and counter value of a frame without reading any field.
+
+    ``by_id``: the database's messages by frame id (default the car diesel's layout).
 
     Raises
     ------
     FrameError
         Reason ``unknown_id``, ``dlc``, ``crc`` or ``counter``.
     """
-    m = _by_id().get(frame_id)
+    m = (_by_id() if by_id is None else by_id).get(frame_id)
     if m is None:
         raise FrameError(
             "unknown_id",

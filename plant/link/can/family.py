@@ -16,16 +16,29 @@ from __future__ import annotations
 
 import re
 import zlib
+from collections.abc import Iterable, Mapping
+from functools import cached_property
+from typing import Any
 
 from cantools.database.can import Database, Node
 
-from plant.errors import ConfigError
+from plant.errors import ConfigError, SignalError
 from plant.family import PlantModel, PlantSignal
+from plant.link.can.codec import Frame, decode_message, encode_message
 from plant.link.can.dbc import _can_message
+from plant.link.can.e2e import AliveCounters, check_frame
 from plant.link.can.layout import (
+    CLOCKS,
+    COMMAND_NAMES,
+    COMMANDS,
+    COUNTER_MODULO,
     DLC,
     FAST_MS,
     HEADER_BITS,
+    PARTS,
+    REPLY_NAMES,
+    SLOW_MS,
+    STATE_NAMES,
     TXN_BITS,
     FieldDef,
     MessageDef,
@@ -34,6 +47,7 @@ from plant.link.can.layout import (
     _link_cycle,
     _link_replies,
 )
+from plant.link.can.receiver import E2EReceiver
 
 #: First frame id of the measurement messages / the set-point frames of a family plant.
 MEAS_BASE_ID = 0x200
@@ -152,3 +166,127 @@ def plant_dbc(plant: PlantModel) -> str:
 def layout_hash(plant: PlantModel) -> int:
     """CRC-32 of :func:`plant_dbc`: equal on both sides exactly when the layouts are."""
     return zlib.crc32(plant_dbc(plant).encode("utf-8"))
+
+
+class FamilyCodec:
+    """The codec of one family plant's CAN database, with the names the CAN transports use
+    from the car diesel's :mod:`plant.link.can` (``message``, ``encode``, ``decode``,
+    ``measurement_frames``, ``setpoint_frames`` ...). Set-points are the plant's inputs by
+    name (``overrides`` of a SetPoint); measurements its outputs."""
+
+    CLOCKS = CLOCKS
+    PARTS = PARTS
+    COMMANDS = COMMANDS
+    COMMAND_NAMES = COMMAND_NAMES
+    STATE_NAMES = STATE_NAMES
+    REPLY_NAMES = REPLY_NAMES
+    COUNTER_MODULO = COUNTER_MODULO
+    FAST_MS = FAST_MS
+    SLOW_MS = SLOW_MS
+    Frame = Frame
+    AliveCounters = AliveCounters
+
+    def __init__(self, plant: PlantModel) -> None:
+        self.plant_name = plant.name
+        self._layout = plant_layout(plant)
+        self._db = plant_database(plant)
+        self._by_id = {m.frame_id: m for m in self._layout}
+        self._by_name = {m.name: m for m in self._layout}
+        #: Set-point frames in mask-bit order; the stream's signals in wire order.
+        self.SETPOINT_MESSAGES = tuple(m.name for m in self._layout if m.kind == "setpoint")
+        self.stream_signals = tuple(s.name for s in plant.outputs())
+        self.input_names = tuple(s.name for s in plant.inputs())
+
+    @cached_property
+    def _where(self) -> dict[str, str]:
+        """Input name -> its set-point message."""
+        return {
+            f.name: m.name
+            for m in self._layout
+            if m.kind == "setpoint"
+            for f in m.fields
+            if not f.name.endswith("_valid")
+        }
+
+    def E2EReceiver(self, sender: str, *, max_delta: int = 2) -> E2EReceiver:
+        """A receiver checking frames against this database."""
+        return E2EReceiver(sender, max_delta=max_delta, codec=self)  # type: ignore[arg-type]
+
+    def layout(self) -> tuple[MessageDef, ...]:
+        return self._layout
+
+    def message(self, name_or_id: str | int) -> MessageDef:
+        table: Mapping[Any, MessageDef] = (
+            self._by_id if isinstance(name_or_id, int) else self._by_name
+        )
+        try:
+            return table[name_or_id]
+        except KeyError:
+            raise ConfigError(
+                f"unknown CAN message {name_or_id!r} of {self.plant_name}; valid: "
+                f"{', '.join(self._by_name)}",
+                key=str(name_or_id),
+            ) from None
+
+    def message_by_id(self, frame_id: int) -> MessageDef | None:
+        return self._by_id.get(frame_id)
+
+    def measurement_messages(self) -> tuple[MessageDef, ...]:
+        return tuple(m for m in self._layout if m.kind == "measurement")
+
+    def check_frame(self, frame_id: int, data: bytes) -> MessageDef:
+        return check_frame(frame_id, data, self._by_id)
+
+    def encode(
+        self, name: str, values: Mapping[str, float], *, counter: int, txn: int = 0
+    ) -> bytes:
+        m = self.message(name)
+        cmsg = self._db.get_message_by_frame_id(m.frame_id)
+        return encode_message(m, cmsg, values, counter=counter, txn=txn)
+
+    def decode(self, frame_id: int, data: bytes) -> Frame:
+        m = self.check_frame(frame_id, data)
+        return decode_message(m, self._db.get_message_by_frame_id(frame_id), frame_id, data)
+
+    def measurement_frames(
+        self, values: Mapping[str, float], *, include_slow: bool = True
+    ) -> list[tuple[str, dict[str, float]]]:
+        return [
+            (m.name, {f.name: values[f.name] for f in m.fields if f.name in values})
+            for m in self.measurement_messages()
+        ]
+
+    def setpoint_frames(
+        self, setpoints: Mapping[str, Any]
+    ) -> tuple[list[tuple[str, dict[str, float]]], int]:
+        """Set-point frames of ``{"overrides": {input: value}}`` (SetPoint.to_inputs())."""
+        staged: dict[str, dict[str, float]] = {}
+        for key, value in setpoints.items():
+            if key != "overrides":
+                if value is None or value is False:
+                    continue
+                raise SignalError(
+                    f"{self.plant_name} takes its inputs by name, not {key!r}", signal=key
+                )
+            for name, v in dict(value).items():
+                where = self._where.get(name)
+                if where is None:
+                    raise SignalError(
+                        f"{name!r} is not an input of {self.plant_name}; valid: "
+                        f"{', '.join(self.input_names)}",
+                        signal=name,
+                        valid=self.input_names,
+                    )
+                staged.setdefault(where, {}).update({name: float(v), f"{name}_valid": 1})
+        frames = [(n, staged[n]) for n in self.SETPOINT_MESSAGES if n in staged]
+        mask = sum(1 << i for i, n in enumerate(self.SETPOINT_MESSAGES) if n in staged)
+        return frames, mask
+
+    def setpoint_from_frames(self, frames: Iterable[Frame]) -> dict[str, Any]:
+        """Inverse of :meth:`setpoint_frames`."""
+        values: dict[str, float] = {}
+        for fr in frames:
+            for name, v in fr.values.items():
+                if not name.endswith("_valid") and fr.values.get(f"{name}_valid"):
+                    values[name] = v
+        return {"overrides": values} if values else {}

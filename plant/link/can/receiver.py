@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from typing import Any
 
 from plant.errors import ConfigError, FrameError
 from plant.link.can.codec import Frame, decode
@@ -39,13 +40,16 @@ class E2EReceiver:
 
     REJECTIONS = ("unknown_id", "dlc", "crc", "counter", "repeated", "wrong_sequence")
 
-    def __init__(self, sender: Sender, *, max_delta: int = 2) -> None:
+    def __init__(self, sender: Sender, *, max_delta: int = 2, codec: Any = None) -> None:
         if not 1 <= max_delta <= COUNTER_MODULO - 1:
             raise ConfigError(
                 f"max_delta must be 1..{COUNTER_MODULO - 1}, got {max_delta}", key="max_delta"
             )
         self.sender = sender
         self.max_delta = max_delta
+        #: The database: ``message_by_id``, ``check_frame``, ``decode`` (default the car
+        #: diesel's; a family plant's :class:`plant.link.can.family.FamilyCodec`).
+        self._codec = codec
         self.counts: Counter[str] = Counter()
         self._last: dict[int, int] = {}
         self._candidate: dict[int, int] = {}
@@ -81,12 +85,13 @@ class E2EReceiver:
         FrameError
             When rejected; ``reason`` is the count key.
         """
-        m = _by_id().get(frame_id)
+        lookup = _by_id().get if self._codec is None else self._codec.message_by_id
+        m = lookup(frame_id)
         if m is not None and m.sender != self.sender:
             self.counts["other_direction"] += 1
             return None
         try:
-            m = check_frame(frame_id, data)
+            m = (check_frame if self._codec is None else self._codec.check_frame)(frame_id, data)
         except FrameError as exc:
             self.counts[exc.reason] += 1
             raise
@@ -115,7 +120,7 @@ class E2EReceiver:
                 lost = delta - 1
                 self.counts["ok"] += 1
                 self.counts["lost"] += lost
-        frame = decode(frame_id, data)
+        frame = (decode if self._codec is None else self._codec.decode)(frame_id, data)
         self._last[frame_id] = counter
         self._candidate.pop(frame_id, None)
         if lost:

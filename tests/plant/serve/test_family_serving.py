@@ -101,3 +101,35 @@ def test_steady_of_a_family_plant(flywheel_registered, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["speed_rpm"] == pytest.approx(2203.68, rel=1e-3)
     assert calibrate_main(["plant", "steady", "--model", "flywheel", "--input", "x"]) == 2
+
+
+def test_flywheel_served_over_can_with_its_own_database(no_thread_leak):
+    import itertools
+
+    from plant.link.can.family import FamilyCodec
+    from plant.link.server import PlantServer, ServerConfig
+    from plant.link.transport_can import CanServerTransport
+
+    plant = ServedPlant(Flywheel())
+    cc = FamilyCodec(plant.model)
+    channel = f"family-{next(itertools.count())}-{id(plant)}"
+    srv = PlantServer(
+        plant,
+        [CanServerTransport("virtual", channel, can_codec=cc)],
+        ServerConfig(clock="fast", max_speedup=4.0, watchdog_s=2.0),
+    )
+    srv.start()
+    try:
+        with PlantClient.connect(f"can://virtual/{channel}", can_codec=cc) as c:
+            assert c.info["setpoints"] == ["speed_demand_rpm", "voltage_demand_v", "load_torque_nm"]
+            c.arm()
+            r = c.set_values({"speed_demand_rpm": 1500.0})
+            assert r["clamped"] == []
+            m = c.wait_for(lambda m: abs(m.values["speed_rpm"] - 1500.0) < 20.0, 20.0)
+            assert set(m.values) == {"speed_rpm", "current_a", "voltage_v"}
+            with pytest.raises(SignalError):
+                c.set_values({"torque_demand_nm": 1.0})  # not an input of this plant
+            c.disarm()
+            c.wait_for(lambda m: m.safe and m.values["voltage_v"] == 0.0, 10.0)
+    finally:
+        srv.stop()
