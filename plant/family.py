@@ -429,9 +429,7 @@ class PlantEntry:
     description: str = ""
 
 
-_REGISTRY: dict[str, PlantEntry] = {}
 _LOCK = threading.Lock()
-_BUILTIN_DONE = False
 
 #: The shipped plants: (name, "module:factory", family, description). One line per plant.
 _BUILTIN: tuple[tuple[str, str, str, str], ...] = (
@@ -443,6 +441,9 @@ _BUILTIN: tuple[tuple[str, str, str, str], ...] = (
         "12.7 l heavy-duty diesel (Wahlstrom & Eriksson)",
     ),
 )
+
+#: Name -> entry; the shipped plants first (strings only: nothing is imported).
+_REGISTRY: dict[str, PlantEntry] = {n: PlantEntry(n, t, f, d) for n, t, f, d in _BUILTIN}
 
 
 def register_plant(
@@ -473,26 +474,13 @@ def register_plant(
     return entry
 
 
-def _ensure_builtin() -> None:
-    global _BUILTIN_DONE
-    with _LOCK:
-        if _BUILTIN_DONE:
-            return
-        _BUILTIN_DONE = True
-    for name, target, family, description in _BUILTIN:
-        if name not in _REGISTRY:
-            register_plant(name, target, family=family, description=description)
-
-
 def list_plants() -> tuple[str, ...]:
     """Names of every registered plant, in registration order."""
-    _ensure_builtin()
     return tuple(_REGISTRY)
 
 
 def plant_entry(name: str) -> PlantEntry:
     """The registry entry of ``name`` (UnknownNameError naming the family)."""
-    _ensure_builtin()
     entry = _REGISTRY.get(name)
     if entry is None:
         raise UnknownNameError("plant model", str(name), list_plants())

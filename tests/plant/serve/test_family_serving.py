@@ -133,3 +133,12 @@ def test_flywheel_served_over_can_with_its_own_database(no_thread_leak):
             c.wait_for(lambda m: m.safe and m.values["voltage_v"] == 0.0, 10.0)
     finally:
         srv.stop()
+
+
+def test_drive_cycle_of_a_family_plant_is_refused(flywheel_registered, capsys):
+    assert calibrate_main(["plant", "simulate", "--model", "flywheel"]) == 2
+    assert "car diesel" in capsys.readouterr().err
+    assert calibrate_main(["plant", "simulate", "--model", "nope"]) == 2
+    assert "pc-2.0" in capsys.readouterr().err
+    assert calibrate_main(["plant", "steady", "--model", "pc-2.0", "--speed-rpm", "2000"]) == 2
+    assert "--torque-nm" in capsys.readouterr().err
