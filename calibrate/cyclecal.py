@@ -558,10 +558,28 @@ def calibrate_cycle(
                 fitted=fitted,
             )
         except OptimisationError as exc:
-            if g == 0:
+            if not exc.least:
                 raise
-            say(f"  gate round {g}: no optimum for the re-scaled budgets ({exc})")
-            break
+            # a budget beyond reach: take the best the models say is reachable (the gate will
+            # then reject it, with its figures, unless the cycle turns out better)
+            say(f"  {exc}; trying the least reachable instead")
+            budgets = {**budgets, **{k: v * 1.02 for k, v in exc.least.items()}}
+            try:
+                opt, data, history = optimise_with_validation(
+                    data,
+                    _with_budgets(campaign, budgets),
+                    measure,
+                    rounds=min(rounds_v, 1),
+                    maps=False,
+                    operating_points=ops,
+                    fit=fit_fn,
+                    fitted=fitted,
+                )
+            except OptimisationError as exc2:
+                if g == 0:
+                    raise
+                say(f"  gate round {g}: no optimum ({exc2})")
+                break
         fitted = opt.fitted
         val = _history(history, g, say)
         fills = fill_cycle_maps(campaign, opt.settings, occupancy)

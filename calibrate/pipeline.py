@@ -332,14 +332,26 @@ def optimise(
     *,
     fitted: FittedSet | None = None,
     pareto: bool = True,
+    validate: int = 0,
+    address: str | None = None,
+    progress: bool | None = None,
 ) -> OptimiseOutcome:
     """Optimise the weighted cycle, fill the maps and write ``rundir.result``.
 
     The models: ``fitted`` when given, else those saved in ``rundir.models`` when set, else
-    fitted from ``rundir.store`` now.
+    fitted from ``rundir.store`` now. ``validate = N``: up to N validation rounds on the bench
+    (``address``, default the campaign's plant): the optimum is measured (a side store next to
+    the store), added to the data, the models refitted and a measured miss backed off; the
+    rounds are recorded in ``result.json`` under ``validation``.
     """
     from calibrate.optimise.campaign import optimise_campaign
 
+    if validate < 0:
+        raise ConfigError(f"validate must be >= 0 rounds, got {validate}", key="validate")
+    if validate:
+        return _optimise_validated(
+            campaign, rundir, validate, pareto=pareto, address=address, progress=progress
+        )
     if fitted is None:
         if rundir.models is not None:
             fitted = rundir.read_models()
@@ -348,6 +360,54 @@ def optimise(
     opt = optimise_campaign(fitted, campaign, pareto=pareto)
     doc = rundir.write_result(campaign, fitted, opt)
     return OptimiseOutcome(doc, opt, fitted, rundir.need("result"))
+
+
+def _optimise_validated(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    rounds: int,
+    *,
+    pareto: bool,
+    address: str | None,
+    progress: bool | None,
+) -> OptimiseOutcome:
+    from calibrate.cycle_run import bench_measure
+    from calibrate.jsonio import dumps
+    from calibrate.optimise.campaign import optimise_with_validation
+    from plant.fileio import atomic_write_text
+
+    sd = rundir.read_store()
+    store = rundir.need("store")
+    measure = bench_measure(
+        campaign,
+        campaign.source_text or sd.campaign_text,
+        sd.operating_points,
+        store.parent,
+        address=address,
+        progress=progress,
+    )
+    opt, _data, history = optimise_with_validation(
+        sd.measurements,
+        campaign,
+        measure,
+        rounds=rounds,
+        pareto=pareto,
+        operating_points=sd.operating_points,
+    )
+    doc = rundir.write_result(campaign, opt.fitted, opt)
+    doc["validation"] = [
+        {
+            "round": h.round,
+            "points_used": h.points_used,
+            "predicted": h.predicted,
+            "measured": h.measured,
+            "violations": h.violations,
+            "validated": h.validated,
+        }
+        for h in history
+    ]
+    atomic_write_text(rundir.need("result") / "result.json", dumps(doc, indent=1))
+    return OptimiseOutcome(doc, opt, opt.fitted, rundir.need("result"))
 
 
 # --- export ----------------------------------------------------------------------------------

@@ -165,8 +165,12 @@ class ModelError(ToolkitError, ValueError):
 
 
 class OptimisationError(ToolkitError, RuntimeError):
-    """An optimisation found no feasible solution; ``binding`` names the constraints."""
+    """An optimisation found no feasible solution; ``binding`` names the constraints and
+    ``least`` gives, for an unreachable budget, the least value that could be reached."""
 
-    def __init__(self, message: str, *, binding: Sequence[str] = ()) -> None:
+    def __init__(
+        self, message: str, *, binding: Sequence[str] = (), least: dict | None = None
+    ) -> None:
         super().__init__(message)
         self.binding = list(binding)
+        self.least = dict(least or {})

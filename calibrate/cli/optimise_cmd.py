@@ -39,6 +39,20 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="use models saved by 'calibrate fit' instead of fitting again",
     )
     p.add_argument("--no-pareto", action="store_true", help="skip the Pareto fronts")
+    p.add_argument(
+        "--validate",
+        type=int,
+        default=0,
+        metavar="N",
+        help="up to N validation rounds on the bench: measure the optimum, add it, refit, "
+        "back off a measured miss (default 0)",
+    )
+    p.add_argument(
+        "--plant",
+        default=None,
+        metavar="ADDRESS",
+        help="plant for --validate (default: the campaign's [plant] address)",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -51,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
 
     camp = pipeline.load_campaign(args.campaign)
     rundir = RunDir.of(store=args.store, models=args.models_dir, result=args.output)
-    res = pipeline.optimise(camp, rundir, pareto=not args.no_pareto)
+    res = pipeline.optimise(
+        camp, rundir, pareto=not args.no_pareto, validate=args.validate, address=args.plant
+    )
     payload = res.as_dict()
     emit(args, payload, optimise_text(payload))
     return 0

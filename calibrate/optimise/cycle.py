@@ -324,6 +324,7 @@ def optimise_cycle(
                 f"budget {resp} <= {problem.budget[resp]:g} cannot be met: the least "
                 f"achievable weighted {resp} is {least:.4g}",
                 binding=[f"budget {resp}"],
+                least={resp: float(least)},
             )
         for _ in range(bisection_steps):
             mid = 0.5 * (mu_lo + mu_hi)
