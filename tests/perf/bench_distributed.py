@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -29,8 +30,11 @@ TARGET_SPEEDUP_2 = 1.7
 
 
 def bench_run(campaign: str, store: Path, workers: int, limit: int | None) -> dict:
+    """One ``calibrate bench run`` (``workers`` 0: serial, no cluster); its summary."""
     cmd = [sys.executable, "-m", "calibrate", "bench", "run", campaign, "--store", str(store)]
-    cmd += ["--workers", str(workers), "--json", "--no-progress"]
+    cmd += ["--json", "--no-progress"]
+    if workers:
+        cmd += ["--workers", str(workers)]
     if limit:
         cmd += ["--limit-points", str(limit)]
     t0 = time.perf_counter()
@@ -79,7 +83,7 @@ def commit_cost(store_path: Path, campaign: str, n: int = 60) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--limit-points", type=int, default=120)
-    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--workers", default="1,2", help="worker counts (0: serial, no cluster)")
     ap.add_argument("--campaign", default=str(ROOT / "calibrate" / "examples" / "reference.toml"))
     args = ap.parse_args()
     counts = [int(w) for w in args.workers.split(",")]
@@ -88,18 +92,22 @@ def main() -> int:
         for w in counts:
             runs[w] = bench_run(args.campaign, Path(tmp) / f"w{w}.db", w, args.limit_points)
         t_commit = commit_cost(Path(tmp) / f"w{counts[0]}.db", args.campaign)
+        load = _load()
     base = runs[counts[0]]
     n = int(base["ran"])
-    t_point = float(base["worker_wall_s"]) / n  # one worker, warm plant
+    one = runs.get(1, base)
+    t_point = float(one.get("worker_wall_s") or one["wall_s"]) / n  # one worker, warm plant
     result: dict = {"benchmark": "bench_distributed", "points": n, "runs": {}}
     for w, s in runs.items():
         result["runs"][str(w)] = {
-            "workers": s["workers"],
+            "workers": s.get("workers", 0),
+            "sim_s": s["sim_s"],
+            "worker_wall_s": s.get("worker_wall_s"),
             "total_wall_s": round(s["total_wall_s"], 2),
             "runner_wall_s": s["wall_s"],
             "cluster_start_s": round(s["total_wall_s"] - s["wall_s"], 2),
             "points_per_min": s["points_per_min"],
-            "points_by_worker": s["points_by_worker"],
+            "points_by_worker": s.get("points_by_worker"),
             "by_status": s["ran_by_status"],
             "speedup": round(base["wall_s"] / s["wall_s"], 2) if s["wall_s"] else None,
             "speedup_total": round(base["total_wall_s"] / s["total_wall_s"], 2),
@@ -113,13 +121,24 @@ def main() -> int:
             "groups": n_groups,
             "projected_speedup_16": round(min(16.0, n_groups, t_point / t_commit), 1),
             "target_speedup_2": TARGET_SPEEDUP_2,
+            "load_average_1min": load,
         }
     )
     if 2 in runs:
-        result["speedup_2"] = result["runs"]["2"]["speedup"]
+        result["speedup_2"] = round(
+            runs[1 if 1 in runs else counts[0]]["wall_s"] / runs[2]["wall_s"], 2
+        )
         result["within_target"] = result["speedup_2"] >= TARGET_SPEEDUP_2
     print(json.dumps(result))
     return 0
+
+
+def _load() -> float | None:
+    """The machine's 1-minute load average (the figures mean little on a busy machine)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def _groups(campaign: str, n: int) -> int:
