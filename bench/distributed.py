@@ -217,6 +217,9 @@ def connect_cluster(workers: int | None = None, scheduler: str | None = None) ->
     """
     from distributed import Client, LocalCluster
 
+    if not log.isEnabledFor(logging.DEBUG):
+        # the cluster's own INFO chatter (workers coming and going, closed comms) is not news
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     if scheduler:
         if "://" not in scheduler:
             raise ConfigError(
