@@ -240,9 +240,9 @@ def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any
     ``embedded`` starts a plant server subprocess (stopped on exit);
     ``inproc[://clock]`` serves an in-process :class:`plant.executive.Plant`; ``udp://`` and
     ``can://`` addresses reach a running server. ``connect()`` makes a new
-    :class:`plant.client.PlantClient` (called again on reconnects).
+    :class:`plant.link.client.PlantClient` (called again on reconnects).
     """
-    from plant.client import PlantClient
+    from plant.link.client import PlantClient
 
     pl = plant
     if address == "embedded":

@@ -1,12 +1,11 @@
-"""``python -m plant serve`` (and ``calibrate plant serve``): run the plant and serve it over UDP
-(and CAN) until a signal.
+"""``python -m plant serve``: run the plant and serve it over UDP (and CAN) until a signal.
 
 Prints ``listening udp://HOST:PORT`` (and ``listening can://IFACE/CHANNEL``) on stdout when
 ready, runs until SIGINT or SIGTERM (or ``--duration-s``), then closes the transports and
 prints the statistics (one JSON object with ``--json``).
 
-:func:`add_arguments` and :func:`run` are shared by both command lines, so their arguments are
-identical.
+:func:`add_arguments` and :func:`run` are shared with the calibration CLI's ``plant serve``, so
+their arguments are identical.
 """
 
 from __future__ import annotations
@@ -32,7 +31,11 @@ DESCRIPTION = (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Add the serve options (everything but ``--json``) to ``p``."""
-    p.add_argument("--model", default="pc-2.0", help="plant model preset (default pc-2.0)")
+    p.add_argument(
+        "--model",
+        default="pc-2.0",
+        help="plant model, one of 'python -m plant list' (default pc-2.0)",
+    )
     p.add_argument(
         "--udp",
         default="127.0.0.1:47800",
@@ -120,6 +123,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _make_plant(args: argparse.Namespace) -> Any:
+    from plant.family import plant_entry
+
+    entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
+    if entry.family != "car-diesel":
+        return _make_family_plant(args)
     from plant.executive import Plant
 
     calibration = None
@@ -144,10 +152,34 @@ def _make_plant(args: argparse.Namespace) -> Any:
     )
 
 
+def _make_family_plant(args: argparse.Namespace) -> Any:
+    """A plant of the family other than the car diesel, served by input and output name."""
+    from plant.family import get_plant
+    from plant.link.served import ServedPlant
+
+    for flag, given in (
+        ("--cal", args.cal is not None),
+        ("--part", args.part != "both"),
+        ("--method", args.method != "euler"),
+        ("--engine", args.engine is not None),
+    ):
+        if given:
+            raise ConfigError(f"{flag} applies to the car diesel, not to {args.model}", key=flag)
+    model = get_plant(args.model)
+    if abs(args.rate_hz - model.model_rate_hz) > 1e-9 and args.rate_hz != 1000.0:
+        raise ConfigError(
+            f"--rate-hz {args.rate_hz:g}: {args.model} runs at its own {model.model_rate_hz:g} Hz",
+            key="rate_hz",
+        )
+    if "seed" in {s.name for s in model.parameters()}:
+        model.reset(seed=args.seed)
+    return ServedPlant(model)
+
+
 def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
     out: list[Any] = []
     if args.udp and args.udp.lower() != "none":
-        from plant.transport_udp import UdpServerTransport, parse_hostport
+        from plant.link.transport_udp import UdpServerTransport, parse_hostport
 
         host, port = parse_hostport(args.udp)
         out.append(UdpServerTransport(host, port, key=key, allow_remote=args.allow_remote))
@@ -158,7 +190,7 @@ def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
         if not iface or not sep or not channel:
             raise ConfigError(f"--can {args.can!r} must be INTERFACE/CHANNEL", key="can")
         try:
-            from plant.transport_can import CanServerTransport
+            from plant.link.transport_can import CanServerTransport
         except ImportError as exc:
             raise ConfigError(f"--can: CAN support not available ({exc})", key="can") from exc
         out.append(CanServerTransport(iface, channel))
@@ -186,9 +218,9 @@ def _set_rt_priority(priority: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Handler of ``python -m plant serve`` and ``calibrate plant serve``."""
-    from plant.auth import load_key
-    from plant.server import PlantServer, ServerConfig
+    """Handler of ``python -m plant serve`` (also wrapped by the calibration CLI)."""
+    from plant.link.auth import load_key
+    from plant.link.server import PlantServer, ServerConfig
 
     key = load_key(args.key) if args.key else None
     config = ServerConfig(
@@ -208,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     plant = _make_plant(args)
     coupling = None
     if args.part == "vehicle":
-        from plant.coupling import EngineCoupling
+        from plant.link.coupling import EngineCoupling
 
         coupling = EngineCoupling.connect(
             args.engine, mode=args.coupling, link_hz=args.link_hz, dt_s=1.0 / args.rate_hz
@@ -262,11 +294,12 @@ def run(args: argparse.Namespace) -> int:
         f"{pace['overruns']}, lateness p50 {lat['p50_us']:.0f} us, p99 {lat['p99_us']:.0f} "
         f"us, max {lat['max_us']:.0f} us; watchdog trips {stats['watchdog_trips']}"
     )
-    _emit(args, payload, text)
+    emit(args, payload, text)
     return 0
 
 
-def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+    """Print ``payload`` as one JSON line with ``--json``, else ``text``."""
     if getattr(args, "json", False):
         sys.stdout.write(json.dumps(payload, default=_json_default, allow_nan=False) + "\n")
     else:
