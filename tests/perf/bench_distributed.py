@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -38,14 +39,24 @@ def bench_run(campaign: str, store: Path, workers: int, limit: int | None) -> di
     if limit:
         cmd += ["--limit-points", str(limit)]
     t0 = time.perf_counter()
+    cpu0 = _children_cpu()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=store.parent)
     wall = time.perf_counter() - t0
+    cpu = _children_cpu() - cpu0
     if proc.returncode != 0:
         sys.stderr.write(proc.stderr[-3000:])
         raise SystemExit(f"bench run with {workers} workers exited {proc.returncode}")
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     summary["total_wall_s"] = wall
+    summary["cpu_s"] = cpu
     return summary
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of every finished descendant process so far (the CLI, the
+    cluster's nannies and workers, the plant servers)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def commit_cost(store_path: Path, campaign: str, n: int = 60) -> float:
@@ -106,6 +117,8 @@ def main() -> int:
             "total_wall_s": round(s["total_wall_s"], 2),
             "runner_wall_s": s["wall_s"],
             "cluster_start_s": round(s["total_wall_s"] - s["wall_s"], 2),
+            "cpu_s": round(s["cpu_s"], 1),
+            "cpu_s_per_point": round(s["cpu_s"] / max(1, int(s["ran"])), 3),
             "points_per_min": s["points_per_min"],
             "points_by_worker": s.get("points_by_worker"),
             "by_status": s["ran_by_status"],
@@ -122,6 +135,12 @@ def main() -> int:
             "projected_speedup_16": round(min(16.0, n_groups, t_point / t_commit), 1),
             "target_speedup_2": TARGET_SPEEDUP_2,
             "load_average_1min": load,
+            "cores": os.cpu_count(),
+            # cores / (cores one worker's run keeps busy): the most an otherwise idle machine
+            # could gain by running such runs side by side
+            "cpu_limit_speedup": round(os.cpu_count() * one["total_wall_s"] / one["cpu_s"], 2)
+            if one["cpu_s"] > 0
+            else None,
         }
     )
     if 2 in runs:
