@@ -179,7 +179,17 @@ def run_group_task(spec: BenchSpec, address: str, op_id: int, points: list[dict[
             bench = _BENCHES[key] = _WorkerBench(spec, addr)
     with bench.lock:
         bench.spec = spec
-        res = bench.run_group(op_id, points)
+        try:
+            res = bench.run_group(op_id, points)
+        except BaseException:
+            # a plant or link that failed outside a point's own retries: start afresh next
+            # time (Dask retries the task once, then the run reports the error)
+            _PROGRESS.update(op_id=None, point_id=None)
+            with _BENCHES_LOCK:
+                _BENCHES.pop(key, None)
+            with contextlib.suppress(Exception):
+                bench.close()
+            raise
     res.worker = str(_worker_name())
     res.pid = os.getpid()
     return res
@@ -324,10 +334,9 @@ class DistributedRunner:
         groups = group_points(self.store, todo)
         bar, initial = _progress_bar(self.store, self.progress)
         futures = {
-            self.client.submit(run_group_task, self.spec, self.address, op_id, pts, pure=False): (
-                op_id,
-                pts,
-            )
+            self.client.submit(
+                run_group_task, self.spec, self.address, op_id, pts, pure=False, retries=1
+            ): (op_id, pts)
             for op_id, pts in groups
         }
         stats: dict[str, Any] = {"ran": {}, "sim_s": 0.0, "samples": 0, "dropped": 0}
