@@ -166,8 +166,8 @@ def _worker_address(address: str) -> str:
     return addresses[index]
 
 
-def run_group_task(spec: BenchSpec, address: str, op_id: int, points: list[dict[str, Any]]) -> Any:
-    """The Dask task: run one operating-point group on this worker's plant."""
+def _bench_for(spec: BenchSpec, address: str) -> tuple[tuple[Any, ...], _WorkerBench]:
+    """This worker's bench for ``spec.plant`` (started on first use)."""
     addr = _worker_address(address)
     key = (spec.plant, addr)
     with _BENCHES_LOCK:
@@ -177,6 +177,18 @@ def run_group_task(spec: BenchSpec, address: str, op_id: int, points: list[dict[
                 old.close()
             _BENCHES.clear()
             bench = _BENCHES[key] = _WorkerBench(spec, addr)
+    return key, bench
+
+
+def warm_up_task(spec: BenchSpec, address: str) -> str:
+    """Start this worker's plant and session before the first group (returns its name)."""
+    _bench_for(spec, address)
+    return str(_worker_name())
+
+
+def run_group_task(spec: BenchSpec, address: str, op_id: int, points: list[dict[str, Any]]) -> Any:
+    """The Dask task: run one operating-point group on this worker's plant."""
+    key, bench = _bench_for(spec, address)
     with bench.lock:
         bench.spec = spec
         try:
@@ -316,10 +328,8 @@ class DistributedRunner:
 
     def run(self) -> dict[str, Any]:
         """Run; returns the summary (as :meth:`bench.runner.CampaignRunner.run`, plus
-        ``workers`` and per-worker point counts)."""
-        from distributed import as_completed
-
-        t_wall = time.monotonic()
+        ``workers``, per-worker point counts and ``startup_s``, the time the workers took to
+        start their plants; ``wall_s`` is the time from then on)."""
         n_workers = len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
         one_bench = "," not in self.address and not self.address.startswith(_OWN_PLANT)
         if one_bench and n_workers > 1:
@@ -333,29 +343,22 @@ class DistributedRunner:
             todo = todo[: self.limit_points]
         groups = group_points(self.store, todo)
         bar, initial = _progress_bar(self.store, self.progress)
-        futures = {
-            self.client.submit(
-                run_group_task, self.spec, self.address, op_id, pts, pure=False, retries=1
-            ): (op_id, pts)
-            for op_id, pts in groups
-        }
         stats: dict[str, Any] = {"ran": {}, "sim_s": 0.0, "samples": 0, "dropped": 0}
         stats.update({"reconnects": 0, "by_worker": {}, "worker_wall_s": 0.0, "commit_s": 0.0})
-        committed = 0
+        futures: dict[Any, tuple[int, list[dict[str, Any]]]] = {}
+        t_start = t_wall = time.monotonic()
         try:
-            ready = as_completed(list(futures), loop=self.client.loop)
-            while not ready.is_empty():
-                batch = ready.next_batch(block=False) if ready.has_ready() else []
-                for fut in batch:
-                    op_id, pts = futures[fut]
-                    self._collect(fut, op_id, pts, stats)
-                    committed += len(pts)
-                if not batch:
-                    time.sleep(self.POLL_S)
-                # points finished on the workers but not yet sent back count too
-                if not bar.disable:
-                    bar.n = initial + committed + self._in_flight()
-                    bar.refresh()
+            if groups:
+                self._warm_up()
+            t_wall = time.monotonic()
+            futures = {
+                self.client.submit(
+                    run_group_task, self.spec, self.address, op_id, pts, pure=False, retries=1
+                ): (op_id, pts)
+                for op_id, pts in groups
+            }
+            self._drain(futures, bar, initial, stats)
+            wall = time.monotonic() - t_wall
         except BaseException:
             for fut in futures:
                 fut.cancel()
@@ -364,9 +367,52 @@ class DistributedRunner:
             bar.close()
             with contextlib.suppress(Exception):
                 self.client.run(close_worker_benches)
-        summary = self._summary(stats, time.monotonic() - t_wall)
+        summary = self._summary(stats, wall)
         summary["workers"] = n_workers
+        summary["startup_s"] = round(t_wall - t_start, 3)
         return summary
+
+    def _drain(
+        self,
+        futures: dict[Any, tuple[int, list[dict[str, Any]]]],
+        bar: Any,
+        initial: int,
+        stats: dict[str, Any],
+    ) -> None:
+        """Commit the groups as they finish; keep the bar on the points done everywhere."""
+        from distributed import as_completed
+
+        committed = 0
+        ready = as_completed(list(futures), loop=self.client.loop)
+        while not ready.is_empty():
+            batch = ready.next_batch(block=False) if ready.has_ready() else []
+            for fut in batch:
+                op_id, pts = futures[fut]
+                self._collect(fut, op_id, pts, stats)
+                committed += len(pts)
+            if not batch:
+                time.sleep(self.POLL_S)
+            if not bar.disable:
+                # points finished on the workers but not yet sent back count too
+                bar.n = initial + committed + self._in_flight()
+                bar.refresh()
+
+    def _warm_up(self) -> None:
+        """Start every worker's plant at once, before the timed part (a worker that is lost
+        meanwhile lets another one take its warm-up task)."""
+        workers = list(self.client.scheduler_info(n_workers=-1).get("workers", {}))
+        futs = [
+            self.client.submit(
+                warm_up_task,
+                self.spec,
+                self.address,
+                workers=[w],
+                allow_other_workers=True,
+                pure=False,
+            )
+            for w in workers
+        ]
+        self.client.gather(futs)
 
     def _in_flight(self) -> int:
         """Points finished in the groups the workers are running now."""
@@ -471,5 +517,6 @@ __all__ = [
     "connect_cluster",
     "group_points",
     "run_group_task",
+    "warm_up_task",
     "worker_progress",
 ]

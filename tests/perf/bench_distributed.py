@@ -1,8 +1,9 @@
 """Benchmark: the reference campaign's bench stage on 1 and 2 Dask workers (``calibrate bench
 run --workers N``, embedded plant per worker, fast clock), with a projection to 16 workers.
 
-Reports per worker count the wall time (with and without the cluster start), points per
-minute and the speed-up over one worker (target >= 1.7x for 2 workers on the 2-core machine);
+Reports per worker count the wall time (the whole command, and the measuring part after the
+workers started their plants), points per minute and the speed-up over one worker (target
+>= 1.7x for 2 workers on the 2-core machine);
 then the measured per-point cost on a worker and the client's commit cost per point, and the
 speed-up they project at 16 workers: ``min(16, groups, t_point / t_commit)`` - a run cannot
 use more workers than it has operating-point groups, and the single writer (the client)
@@ -116,7 +117,9 @@ def main() -> int:
             "worker_wall_s": s.get("worker_wall_s"),
             "total_wall_s": round(s["total_wall_s"], 2),
             "runner_wall_s": s["wall_s"],
-            "cluster_start_s": round(s["total_wall_s"] - s["wall_s"], 2),
+            # CLI start, plan, cluster start and stop, the workers' plant start
+            "outside_runner_s": round(s["total_wall_s"] - s["wall_s"], 2),
+            "plant_startup_s": s.get("startup_s"),
             "cpu_s": round(s["cpu_s"], 1),
             "cpu_s_per_point": round(s["cpu_s"] / max(1, int(s["ran"])), 3),
             "points_per_min": s["points_per_min"],
