@@ -12,6 +12,7 @@ acceptance gate on every validate cycle) and writes the run directory:
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import logging
@@ -52,9 +53,9 @@ def _run_side_plan(
         meta={"campaign": campaign.campaign.name, "scope": "local", "purpose": purpose},
         operating_points=ops,
     )
-    run_campaign(
-        bench_spec(campaign, campaign_text), plan, store, address=address, progress=progress
-    )
+    # a few validation points: on one plant, without a cluster of their own
+    spec = dataclasses.replace(bench_spec(campaign, campaign_text), workers=None)
+    run_campaign(spec, plan, store, address=address, progress=progress)
     return load_store(store).measurements
 
 
