@@ -442,6 +442,18 @@ _BUILTIN: tuple[tuple[str, str, str, str], ...] = (
         "car-diesel",
         "12.7 l heavy-duty diesel (Wahlstrom & Eriksson)",
     ),
+    (
+        "turbojet",
+        "plant.turbojet.family_plant:make",
+        "gas-turbine",
+        "single-spool turbojet + FCU + min-max ECU (Montazeri-Gh 2012)",
+    ),
+    (
+        "gt-2shaft",
+        "plant.gasturbine.family_plant:make",
+        "gas-turbine",
+        "two-shaft industrial gas turbine, VIGV, min-max control (Montazeri-Gh 2018)",
+    ),
 )
 
 

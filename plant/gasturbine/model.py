@@ -143,7 +143,7 @@ OUTPUTS = (
     "far",
     "surge_flag",
     "eta_th_pct",
-    "load_mw",
+    "load_abs_mw",
 )
 OUT_INDEX = {n: i for i, n in enumerate(OUTPUTS)}
 N_Y = len(OUTPUTS)

@@ -48,7 +48,7 @@ OUTPUT_UNITS: dict[str, str] = {
     "far": "-",
     "surge_flag": "-",
     "eta_th_pct": "%",
-    "load_mw": "MW",
+    "load_abs_mw": "MW",
 }
 
 
