@@ -24,11 +24,15 @@ class Checkpoint:
 
     def as_dict(self) -> dict[str, object]:
         """Plain dict for ``--json``."""
+
+        def num(v: float) -> float | None:
+            return v if math.isfinite(v) else None
+
         return {
             "name": self.name,
-            "value": self.value,
-            "low": self.low,
-            "high": self.high,
+            "value": num(self.value),
+            "low": num(self.low),
+            "high": num(self.high),
             "unit": self.unit,
             "ok": self.ok,
             "ref": self.ref,

@@ -39,7 +39,11 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         default="wltc3b",
         help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
     )
-    p.add_argument("--model", default="pc-2.0", help="engine preset (default pc-2.0)")
+    p.add_argument(
+        "--model",
+        default="pc-2.0",
+        help="engine preset (default pc-2.0), or turbojet / gt-2shaft with --scenario",
+    )
     p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
     )
@@ -67,6 +71,9 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         default=10.0,
         help="trace sample rate, a divisor of 100 Hz (default 10)",
     )
+    from calibrate.cli import turbine_scenarios
+
+    turbine_scenarios.add_arguments(p)
     add_json(p)
     p.set_defaults(func=run_simulate)
 
@@ -131,6 +138,10 @@ def _write_trace(trace: Any, out: Path) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
+    from calibrate.cli import turbine_scenarios
+
+    if args.model in turbine_scenarios.MODELS:
+        return turbine_scenarios.run(args)
     from plant.cycles import check_cycle_name, load_cycle
     from plant.errors import UnknownNameError
     from plant.models.engine import PRESET_NAMES

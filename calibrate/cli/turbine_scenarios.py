@@ -1,0 +1,157 @@
+"""``calibrate plant simulate --model turbojet | gt-2shaft --scenario NAME [--hil]``.
+
+The turbine scenarios of issue 16: the turbojet's flight manoeuvre (or SLS power-lever
+step) and the two-shaft gas turbine's load steps at one or more sampling times, MIL or HIL
+(controller in this process, engine served in another over the rig link), printing the
+checkpoint figures and optionally plotting the traces.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from calibrate.cli import emit
+from plant.errors import ConfigError
+
+MODELS = ("turbojet", "gt-2shaft")
+DEFAULT_SCENARIO = {"turbojet": "flight-manoeuvre", "gt-2shaft": "load-steps"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the turbine options to ``calibrate plant simulate`` (each only once)."""
+    have = set(p._option_string_actions)  # another plant may have added --scenario/--plot
+
+    def add(flag: str, **kw: Any) -> None:
+        if flag not in have:
+            p.add_argument(flag, **kw)
+
+    add(
+        "--scenario",
+        default=None,
+        help="named scenario (turbojet: flight-manoeuvre, pla-step; gt-2shaft: load-steps)",
+    )
+    add("--plot", default=None, metavar="FILE.png", help="plot the traces to FILE.png")
+    add(
+        "--sampling-ms",
+        default="53",
+        help="gt-2shaft controller sampling time(s), ms: "
+        "53, 75, 102 or a comma list for the sweep (default 53)",
+    )
+    add(
+        "--hil",
+        action="store_true",
+        help="controller in this process, engine served in "
+        "another over the rig link (UDP, loopback)",
+    )
+    add(
+        "--speedup",
+        type=float,
+        default=1.0,
+        help="HIL: simulated seconds per wall second (default 1: real time as on the rig)",
+    )
+    add(
+        "--emulate-hil",
+        action="store_true",
+        help="turbojet MIL with the rig's emulated I/O "
+        "(one-tick delay, 12-bit quantisation, slower servo)",
+    )
+
+
+def _check(args: argparse.Namespace) -> tuple[str, Path | None, list[int]]:
+    from plant.gasturbine.scenarios import parse_sampling
+
+    scenario = args.scenario or DEFAULT_SCENARIO[args.model]
+    plot = None
+    if args.plot is not None:
+        plot = Path(args.plot)
+        if plot.suffix.lower() != ".png":
+            raise ConfigError(f"--plot {args.plot}: must end in .png", key="--plot")
+        if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
+            raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
+    if not 0.1 <= args.speedup <= 20.0:
+        raise ConfigError(f"--speedup {args.speedup}: must be 0.1 .. 20", key="--speedup")
+    periods = parse_sampling(args.sampling_ms)
+    return scenario, plot, periods
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler for the turbine models."""
+    scenario, plot, periods = _check(args)
+    if args.model == "turbojet":
+        from plant.turbojet.scenarios import SCENARIOS, run_scenario
+
+        if scenario not in SCENARIOS:
+            raise ConfigError(
+                f"--scenario {scenario}: turbojet scenarios are {', '.join(SCENARIOS)}",
+                key="--scenario",
+            )
+        results = [
+            run_scenario(scenario, hil=args.hil, speedup=args.speedup, emulate=args.emulate_hil)
+        ]
+        labels = [results[0].mode]
+        sweep: list = []
+    else:
+        from plant.gasturbine.scenarios import SCENARIOS, run_scenario, sweep_checks
+
+        if scenario not in SCENARIOS:
+            raise ConfigError(
+                f"--scenario {scenario}: gt-2shaft scenarios are {', '.join(SCENARIOS)}",
+                key="--scenario",
+            )
+        results = [
+            run_scenario(scenario, sampling_ms=ms, hil=args.hil, speedup=args.speedup)
+            for ms in periods
+        ]
+        labels = [f"{r.mode} {ms} ms" for r, ms in zip(results, periods, strict=True)]
+        sweep = sweep_checks(results, periods)
+    if plot is not None:
+        from calibrate.turbine_plots import plot_traces
+
+        plot_traces(
+            args.model,
+            [(lab, r.trace) for lab, r in zip(labels, results, strict=True)],
+            plot,
+            f"{args.model}: {scenario}",
+        )
+    ok = all(r.ok for r in results) and all(c.ok for c in sweep)
+    payload = {
+        "model": args.model,
+        "scenario": scenario,
+        "runs": [
+            {
+                "label": lab,
+                "figures": r.figures,
+                "checks": [c.as_dict() for c in r.checks],
+                "stats": r.stats,
+            }
+            for lab, r in zip(labels, results, strict=True)
+        ],
+        "sweep_checks": [c.as_dict() for c in sweep],
+        "ok": ok,
+        "plot": str(plot) if plot else None,
+    }
+    lines = []
+    for lab, r in zip(labels, results, strict=True):
+        lines.append(f"{args.model} {scenario} ({lab})")
+        lines += [c.line() for c in r.checks]
+        if r.stats:
+            e = r.stats.get("engine", {})
+            lines.append(
+                f"  link: {e.get('frames_rx')} set-points, {e.get('frames_tx')} frames out, "
+                f"engine max lag {e.get('max_lag_ms')} ms, engine overruns "
+                f"{e.get('overruns')}, controller overruns {r.stats.get('overrun_count')}, "
+                f"wall {r.stats.get('wall_s', 0):.1f} s"
+            )
+    if sweep:
+        lines.append(f"sampling sweep {', '.join(map(str, periods))} ms")
+        for key in ("af_step1_pct", "af_drop_pct", "fuel_reversals_20_40", "npt_residual_pp_pct"):
+            vals = "  ".join(f"{r.figures[key]:7.3f}" for r in results)
+            lines.append(f"  {key:24s} {vals}")
+        lines += [c.line() for c in sweep]
+    lines.append("all checkpoints met" if ok else "CHECKPOINTS MISSED")
+    if plot is not None:
+        lines.append(f"plot: {plot}")
+    emit(args, payload, "\n".join(lines))
+    return 0 if ok else 1
