@@ -43,7 +43,8 @@ class GtControllerSettings:
     fuel_min: float = 0.25
     fuel_max: float = 1.75
     tit_max_c: float = math.inf
-    k_tit: float = 0.002
+    k_tit: float = 0.01
+    #: speed droop on grid: governor error rrv - n_pt - droop (F - F_reset) / F_design
     droop: float = 0.0
     fuel_design: float = 1.4484
 
@@ -68,6 +69,7 @@ class GtController:
     def __init__(self, settings: GtControllerSettings | None = None) -> None:
         self.settings = settings or GtControllerSettings()
         self.fuel_cmd = 0.0
+        self.fuel_ref = 0.0
         self.vigv_cmd = 0.0
         self.active_loop = LOOP_REQ
         self.ndot = 0.0
@@ -78,6 +80,7 @@ class GtController:
         """Start bumplessly from a steady state."""
         s = self.settings
         self.fuel_cmd = float(fuel)
+        self.fuel_ref = float(fuel)
         ngg, npt = n_gg_rpm / s.n_gg_d_rpm, n_pt_rpm / s.n_pt_d_rpm
         self._ngg_prev = ngg
         self._e = {"req": self._gov_error(rrv, npt), "npt": s.n_pt_max - npt}
@@ -88,7 +91,7 @@ class GtController:
 
     def _gov_error(self, rrv: float, npt: float) -> float:
         s = self.settings
-        return rrv - npt - s.droop * (self.fuel_cmd / s.fuel_design - 1.0)
+        return rrv - npt - s.droop * (self.fuel_cmd - self.fuel_ref) / s.fuel_design
 
     def tick(
         self,
@@ -113,7 +116,7 @@ class GtController:
         d_dec = s.k_dec * ts * (s.ndot_dec - self.ndot)
         cands = [d_req, d_npt, d_ngg, d_acc]
         if math.isfinite(s.tit_max_c) and math.isfinite(tit_c):
-            cands.append(s.k_tit * (s.tit_max_c - tit_c))
+            cands.append(s.k_tit * ts * (s.tit_max_c - tit_c))
         low = min(cands)
         trans = max(d_dec, low)
         if d_dec > low:

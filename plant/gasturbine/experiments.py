@@ -86,7 +86,7 @@ def run_loop(
     rows = np.zeros((n_ticks + 1, len(TRACE)))
     for k in range(n_ticks + 1):
         t = k * ts
-        cmd = ctl.tick(y["n_gg_rpm"], y["n_pt_rpm"])
+        cmd = ctl.tick(y["n_gg_rpm"], y["n_pt_rpm"], tit_c=y["tit_c"])
         pending.append(cmd)
         cmd = pending.pop(0)
         rows[k] = (

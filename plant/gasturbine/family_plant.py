@@ -46,7 +46,6 @@ _OUT_RANGE: dict[str, tuple[float, float]] = {
 }
 _INPUT_KEYS = {
     "load_mw": "load_mw",
-    "n_pt_ref_rpm": "n_pt_ref_rpm",
     "t_amb_c": "t_amb_c",
     "p_amb_bar": "p_amb_bar",
     "grid": "grid",

@@ -30,7 +30,7 @@ def run_hil_loop(
         if state["first"]:
             ctl.reset(y["fuel_kg_s"], y["n_gg_rpm"], y["n_pt_rpm"])
             state["first"] = False
-        fuel, vigv = ctl.tick(y["n_gg_rpm"], y["n_pt_rpm"])
+        fuel, vigv = ctl.tick(y["n_gg_rpm"], y["n_pt_rpm"], tit_c=y["tit_c"])
         return {
             "ext_fuel_cmd_kg_s": fuel,
             "ext_vigv_cmd_deg": vigv,

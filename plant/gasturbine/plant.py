@@ -23,7 +23,7 @@ INPUTS: dict[str, tuple[str, float, float, float]] = {
     "fuel_cmd_kg_s": ("kg/s", 0.0, 2.0, 0.893),
     "vigv_cmd_deg": ("deg", -35.0, 0.0, 0.0),
     "load_mw": ("MW", 0.0, 30.0, 12.385),
-    "n_pt_ref_rpm": ("rpm", 6000.0, 8500.0, 7700.0),
+    "n_grid_rpm": ("rpm", 6000.0, 8500.0, 7700.0),
     "t_amb_c": ("degC", -40.0, 50.0, 15.0),
     "p_amb_bar": ("bar", 0.7, 1.1, 1.01325),
     "grid": ("-", 0.0, 1.0, 0.0),
@@ -96,7 +96,7 @@ class GasTurbinePlant:
             fuel_cmd_kg_s=float(st.x[6]),
             vigv_cmd_deg=float(st.x[7]),
             load_mw=st.load_mw,
-            n_pt_ref_rpm=st.n_pt_rpm,
+            n_grid_rpm=st.n_pt_rpm,
             t_amb_c=float(st.u[m.U_TAMB]) - 273.15,
             p_amb_bar=float(st.u[m.U_PAMB]) * 1e-5,
         )
@@ -110,11 +110,11 @@ class GasTurbinePlant:
         for k, v in values.items():
             if k not in INPUTS:
                 raise SignalError(
-                    f"gas turbine has no input {k!r}; inputs: {', '.join(INPUTS)}", key=k
+                    f"gas turbine has no input {k!r}; inputs: {', '.join(INPUTS)}", signal=k
                 )
             v = float(v)
             if not math.isfinite(v):
-                raise SignalError(f"gas-turbine input {k} must be finite, got {v}", key=k)
+                raise SignalError(f"gas-turbine input {k} must be finite, got {v}", signal=k)
             self.inputs[k] = min(max(v, INPUTS[k][1]), INPUTS[k][2])
         self._apply()
 
@@ -124,7 +124,7 @@ class GasTurbinePlant:
         u[m.U_FUEL], u[m.U_VIGV], u[m.U_LOAD] = i["fuel_cmd_kg_s"], i["vigv_cmd_deg"], i["load_mw"]
         u[m.U_TAMB], u[m.U_PAMB] = i["t_amb_c"] + 273.15, i["p_amb_bar"] * 1e5
         u[m.U_GRID] = 1.0 if i["grid"] > 0.5 else 0.0
-        u[m.U_NGRID] = i["n_pt_ref_rpm"]
+        u[m.U_NGRID] = i["n_grid_rpm"]
 
     def step(self, dt: float, inputs: Mapping[str, float] | None = None) -> dict[str, float]:
         """Advance ``dt`` seconds (whole RK4 steps; a remainder carries over)."""

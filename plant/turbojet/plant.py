@@ -125,14 +125,14 @@ class TurbojetPlant:
         for k, v in values.items():
             if k not in INPUTS:
                 raise SignalError(
-                    f"turbojet has no input {k!r}; inputs: {', '.join(INPUTS)}", key=k
+                    f"turbojet has no input {k!r}; inputs: {', '.join(INPUTS)}", signal=k
                 )
             v = float(v)
             if k == "t_amb_c" and math.isnan(v):
                 self.inputs[k] = v
                 continue
             if not math.isfinite(v):
-                raise SignalError(f"turbojet input {k} must be finite, got {v}", key=k)
+                raise SignalError(f"turbojet input {k} must be finite, got {v}", signal=k)
             lo, hi = INPUTS[k][1], INPUTS[k][2]
             self.inputs[k] = min(max(v, lo), hi)
         self._apply()
