@@ -404,7 +404,8 @@ def start_engine(
     env["PYTHONPATH"] = os.pathsep.join(p for p in (os.getcwd(), env.get("PYTHONPATH")) if p)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     end = time.monotonic() + timeout_s
-    assert proc.stdout is not None
+    if proc.stdout is None:  # pragma: no cover - Popen with stdout=PIPE always has one
+        raise PlantError("rig engine: no stdout pipe")
     while time.monotonic() < end:
         r, _, _ = select.select([proc.stdout], [], [], 0.2)
         if r:
@@ -457,7 +458,8 @@ def run_hil(
                 client.wait_measurement(5.0)
                 t0 = time.monotonic()
                 first = False
-            assert client.latest is not None
+            if client.latest is None:  # pragma: no cover - wait_measurement guarantees one
+                raise TransportError("rig: no measurement")
             t_meas, _, safe, y = client.latest
             cmd = controller(k * period_s, y)
             client.send(cmd)
