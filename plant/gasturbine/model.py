@@ -32,6 +32,10 @@ from scipy.optimize import brentq
 
 from plant.errors import ConfigError, PlantError
 
+#: Fast-math flags of the kernels: everything but "no NaN / no inf", so the instability check
+#: (non-finite states) still works.
+FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
 R_GAS = 287.0
 CP_A = 1004.5
 KAPPA_A = 0.4 / 1.4
@@ -256,7 +260,7 @@ def make_params(**overrides: float) -> np.ndarray:
     return np.array([d[n] for n in _NAMES], dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _compressor(p, n_gg, pi_c, vigv, t_in, p_in):
     """Air flow (kg/s), exit temperature (K), surge flag."""
     th = t_in / T_STD
@@ -270,20 +274,21 @@ def _compressor(p, n_gg, pi_c, vigv, t_in, p_in):
     else:
         phi = p[P_PHIC]
         surge = 1.0
-    gam = p[P_GAMD] * n ** p[P_PEXP] * phi * (1.0 + p[P_CVM] * vigv)
+    e = p[P_PEXP]
+    gam = p[P_GAMD] * (n * n if e == 2.0 else n**e) * phi * (1.0 + p[P_CVM] * vigv)
     mdot = gam * (p_in / P_STD) / math.sqrt(th)
     eta = p[P_ETACD] - p[P_C1] * (phi - 1.0) ** 2 - p[P_C2] * (n - 1.0) ** 2
     eta = min(max(eta - p[P_CVE] * vigv * vigv, 0.4), p[P_ETACD])
     return mdot, t_in * (1.0 + pr / eta), surge
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _turbine(k_t, eta_d, cis_d, n_rel, p_u, t_u, p_d):
     """Mass flow (kg/s), exit temperature (K), shaft power (W) of a turbine."""
     pi_t = p_u / p_d
     if pi_t <= 1.0:
         return 0.0, t_u, 0.0
-    mdot = k_t * math.sqrt(1.0 - pi_t**-2.0) * (p_u / P_STD) / math.sqrt(t_u / T_STD)
+    mdot = k_t * math.sqrt(1.0 - 1.0 / (pi_t * pi_t)) * (p_u / P_STD) / math.sqrt(t_u / T_STD)
     dh = 1.0 - pi_t**-KAPPA_G
     cis = math.sqrt(2.0 * CP_G * t_u * dh)
     x = n_rel * cis_d / max(cis, 1e-6)
@@ -292,7 +297,7 @@ def _turbine(k_t, eta_d, cis_d, n_rel, p_u, t_u, p_d):
     return mdot, t_out, mdot * CP_G * (t_u - t_out)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _core(x, u, p):
     """Algebraic part: flows, temperatures, powers at state ``x``."""
     tcc, pcc, tp, pp, ngg, npt, mf, vigv = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]
@@ -308,13 +313,13 @@ def _core(x, u, p):
     return mc, t2, surge, mg, t4, pw_g, mp, t5, pw_p, max(mf, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _load_torque(p, u, npt):
     w_d = p[P_NPTD] * math.pi / 30.0
     return u[U_LOAD] * 1e6 / w_d * (npt / p[P_NPTD])
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _rhs(x, u, p, dx):
     tcc, pcc, tp, pp, ngg, npt = x[0], x[1], x[2], x[3], x[4], x[5]
     mc, t2, _, mg, t4, pw_g, mp, _, pw_p, mf = _core(x, u, p)
@@ -347,7 +352,7 @@ def _rhs(x, u, p, dx):
     dx[7] = min(max(rate, -p[P_RATEV]), p[P_RATEV])
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _bad(x):
     for i in range(6):  # noqa: SIM110 (numba: no any() over a generator)
         if not math.isfinite(x[i]) or x[i] <= 0.0:
@@ -355,7 +360,7 @@ def _bad(x):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def advance(x, u, p, h, nsub):
     """``nsub`` RK4 steps of ``h`` seconds; returns 0, or the 1-based substep that went bad."""
     k1 = np.empty(N_X)
@@ -383,7 +388,7 @@ def advance(x, u, p, h, nsub):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def outputs(x, u, p, y):
     """Fill ``y`` (layout :data:`OUTPUTS`; ``ndot_gg_pct_s`` left to the caller)."""
     mc, t2, surge, _mg, _t4, _pw_g, mp, t5, pw_p, mf = _core(x, u, p)
@@ -409,7 +414,7 @@ def outputs(x, u, p, y):
     y[19] = _load_torque(p, u, x[5]) * x[5] * math.pi / 30.0 * 1e-6
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def residual(x, u, p):
     """Time derivatives at ``x`` (for the trim)."""
     dx = np.empty(N_X)

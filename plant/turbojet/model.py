@@ -33,6 +33,10 @@ from numba import njit
 
 from plant.errors import ConfigError, PlantError
 
+#: Fast-math flags of the kernels: everything but "no NaN / no inf", so the instability check
+#: (non-finite states) still works.
+FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
 # --- constants (reference §1.1) -------------------------------------------------------------
 R_GAS = 287.0
 GAMMA_C = 1.4
@@ -290,7 +294,17 @@ def make_params(**overrides: float) -> np.ndarray:
 
 
 # --- kernel ----------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
+def _pow(x, e):
+    """``x ** e`` with the common exponents 1 and 2 as products."""
+    if e == 2.0:
+        return x * x
+    if e == 1.0:
+        return x
+    return x**e
+
+
+@njit(cache=True, fastmath=FAST)
 def isa(alt_m, dt_isa):
     """ISA troposphere (h <= 11 km): ambient temperature (K) and pressure (Pa)."""
     h = min(max(alt_m, -500.0), 11000.0)
@@ -299,7 +313,7 @@ def isa(alt_m, dt_isa):
     return t_isa + dt_isa, p0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _intake(p, alt, mach, dt_isa):
     t0, p0 = isa(alt, dt_isa)
     m2 = 0.2 * mach * mach
@@ -309,12 +323,13 @@ def _intake(p, alt, mach, dt_isa):
     return t0, p0, t2, p2, v0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _compressor(p, n_rpm, pi_c, t2, p2):
     """Mass flow (kg/s), exit temperature (K), surge flag."""
     th = t2 / T_STD
     n = max(n_rpm / (p[P_ND] * math.sqrt(th)), 1e-3)
-    psi = (max(pi_c, 1e-6) ** KAPPA_C - 1.0) / ((p[P_PID] ** KAPPA_C - 1.0) * n * n)
+    pr = max(pi_c, 1e-6) ** KAPPA_C - 1.0
+    psi = pr / ((p[P_PID] ** KAPPA_C - 1.0) * n * n)
     a = p[P_A]
     surge = 0.0
     if psi < a:
@@ -322,20 +337,20 @@ def _compressor(p, n_rpm, pi_c, t2, p2):
     else:
         phi = p[P_PHIC]
         surge = 1.0
-    mdot = p[P_MD] * n ** p[P_PEXP] * phi * (p2 / P_STD) / math.sqrt(th)
+    mdot = p[P_MD] * _pow(n, p[P_PEXP]) * phi * (p2 / P_STD) / math.sqrt(th)
     eta = p[P_ETACD] - p[P_C1] * (phi - 1.0) ** 2 - p[P_C2] * (n - 1.0) ** 2
     eta = min(max(eta, 0.3), p[P_ETACD])
-    t3 = t2 * (1.0 + (max(pi_c, 1e-6) ** KAPPA_C - 1.0) / eta)
+    t3 = t2 * (1.0 + pr / eta)
     return mdot, t3, surge
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _turbine(p, n_rpm, p4, t4, p_n):
     """Mass flow (kg/s) and exit temperature (K) of the turbine."""
     pi_t = p4 / p_n
     if pi_t <= 1.0:
         return 0.0, t4
-    mdot = p[P_KT] * p4 / math.sqrt(t4) * math.sqrt(1.0 - pi_t**-2.0)
+    mdot = p[P_KT] * p4 / math.sqrt(t4) * math.sqrt(1.0 - 1.0 / (pi_t * pi_t))
     dh = 1.0 - pi_t**-KAPPA_H
     cis = math.sqrt(2.0 * CP_H * t4 * dh)
     x = (n_rpm / p[P_ND]) * p[P_CISD] / max(cis, 1e-6)
@@ -343,7 +358,7 @@ def _turbine(p, n_rpm, p4, t4, p_n):
     return mdot, t4 * (1.0 - eta * dh)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _nozzle(p, p_n, t_n, p0):
     """Mass flow, exit velocity, exit pressure of the convergent nozzle."""
     a_e = p[P_AE]
@@ -361,7 +376,7 @@ def _nozzle(p, p_n, t_n, p0):
     return mdot, v_e, p0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _metered_fuel(p, theta, pump):
     """FCU metered flow (kg/s) from the servo angle and the normalised pump speed."""
     th0 = p[P_TH0]
@@ -371,11 +386,15 @@ def _metered_fuel(p, theta, pump):
     return min(mf, p[P_PUMPM] * p[P_MFMAX] * max(pump, 0.0))
 
 
-@njit(cache=True)
-def _rhs(x, u, p, dx):
-    """Time derivatives of the full state; returns the fuel flow entering the combustor."""
+@njit(cache=True, fastmath=FAST)
+def _rhs(x, u, p, dx, amb):
+    """Time derivatives of the full state; returns the fuel flow entering the combustor.
+
+    ``amb`` = (p0, t2, p2): ambient pressure and compressor-face conditions (constant over a
+    call of :func:`advance`, computed once there).
+    """
     tb, pb, tn, pn, n_rpm = x[0], x[1], x[2], x[3], x[4]
-    _t0, p0, t2, p2, _v0 = _intake(p, u[U_ALT], u[U_MACH], u[U_DTISA])
+    p0, t2, p2 = amb[0], amb[1], amb[2]
     # FCU: servo lag, pump-motor emulator (PI on a 2nd x 1st order drive), metering
     th_cmd = p[P_TH0] + (1.0 - p[P_TH0]) * min(max(u[U_FUEL_CMD], 0.0), p[P_MFMAX]) / p[P_MFMAX]
     dx[5] = (th_cmd - x[5]) / p[P_TAUS]
@@ -411,7 +430,7 @@ def _rhs(x, u, p, dx):
     return mf
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _bad(x):
     for i in range(5):  # noqa: SIM110 (numba: no any() over a generator)
         if not math.isfinite(x[i]) or x[i] <= 0.0:
@@ -419,7 +438,7 @@ def _bad(x):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def advance(x, u, p, h, nsub):
     """``nsub`` RK4 steps of ``h`` seconds; returns 0, or the 1-based substep that went bad."""
     k1 = np.empty(N_X)
@@ -427,23 +446,25 @@ def advance(x, u, p, h, nsub):
     k3 = np.empty(N_X)
     k4 = np.empty(N_X)
     xt = np.empty(N_X)
+    _, p0, t2, p2, _ = _intake(p, u[U_ALT], u[U_MACH], u[U_DTISA])
+    amb = np.array([p0, t2, p2])
     for s in range(nsub):
-        _rhs(x, u, p, k1)
+        _rhs(x, u, p, k1, amb)
         for i in range(N_X):
             xt[i] = x[i] + 0.5 * h * k1[i]
         if _bad(xt):
             return s + 1
-        _rhs(xt, u, p, k2)
+        _rhs(xt, u, p, k2, amb)
         for i in range(N_X):
             xt[i] = x[i] + 0.5 * h * k2[i]
         if _bad(xt):
             return s + 1
-        _rhs(xt, u, p, k3)
+        _rhs(xt, u, p, k3, amb)
         for i in range(N_X):
             xt[i] = x[i] + h * k3[i]
         if _bad(xt):
             return s + 1
-        _rhs(xt, u, p, k4)
+        _rhs(xt, u, p, k4, amb)
         for i in range(N_X):
             x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         if _bad(x):
@@ -451,7 +472,7 @@ def advance(x, u, p, h, nsub):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def outputs(x, u, p, y):
     """Fill ``y`` (layout :data:`OUTPUTS`) from state and inputs (``ndot_pct_s`` untouched)."""
     tb, pb, tn, pn, n_rpm = x[0], x[1], x[2], x[3], x[4]
@@ -486,7 +507,7 @@ def outputs(x, u, p, y):
     y[21] = t0 - 273.15
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def gas_residual(z, n_rpm, mf, alt, mach, dt_isa, p):
     """Scaled steady residual of the gas states and the shaft for a given fuel flow."""
     x = np.empty(N_X)
@@ -495,7 +516,8 @@ def gas_residual(z, n_rpm, mf, alt, mach, dt_isa, p):
     u = np.zeros(N_U)
     u[U_ALT], u[U_MACH], u[U_DTISA], u[U_FUEL_EXT] = alt, mach, dt_isa, mf
     dx = np.empty(N_X)
-    _rhs(x, u, p, dx)
+    _, p0, t2, p2, _ = _intake(p, alt, mach, dt_isa)
+    _rhs(x, u, p, dx, np.array([p0, t2, p2]))
     return dx
 
 
