@@ -100,8 +100,18 @@ def run(args: argparse.Namespace) -> int:
                 f"--scenario {scenario}: gt-2shaft scenarios are {', '.join(SCENARIOS)}",
                 key="--scenario",
             )
+        settings = None
+        if getattr(args, "cal", None):
+            from plant.ecu.formats import load_file
+            from plant.gasturbine.controller import settings_from_labels
+
+            cal = load_file(args.cal)
+            values = {n: cal.value(n) for n in cal.names() if cal[n].kind == "value"}
+            settings = settings_from_labels(values)
         results = [
-            run_scenario(scenario, sampling_ms=ms, hil=args.hil, speedup=args.speedup)
+            run_scenario(
+                scenario, sampling_ms=ms, hil=args.hil, speedup=args.speedup, settings=settings
+            )
             for ms in periods
         ]
         labels = [f"{r.mode} {ms} ms" for r, ms in zip(results, periods, strict=True)]

@@ -63,6 +63,32 @@ class GtControllerSettings:
         return replace(self, **kw)
 
 
+#: Calibration labels of the controller -> (setting, factor from the label's unit).
+LABELS: dict[str, tuple[str, float]] = {
+    "GT_Gov_Kp": ("kp", 1.0),
+    "GT_Gov_Ki": ("ki", 1.0),
+    "GT_Ctl_Ts": ("period_s", 1e-3),
+}
+
+
+def settings_from_labels(
+    values: dict[str, float], base: GtControllerSettings | None = None
+) -> GtControllerSettings:
+    """Settings with the values of calibration labels (:data:`LABELS`) applied.
+
+    Raises
+    ------
+    ConfigError
+        None of the labels is known (the file is not for this controller).
+    """
+    kw = {LABELS[k][0]: float(v) * LABELS[k][1] for k, v in values.items() if k in LABELS}
+    if not kw:
+        raise ConfigError(
+            f"calibration has none of the gas-turbine controller labels {', '.join(LABELS)}"
+        )
+    return (base or GtControllerSettings()).with_(**kw)
+
+
 class GtController:
     """Min-max fuel controller and VIGV schedule, ticked every ``period_s``."""
 
