@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from bench.settings import CampaignRecord, FactorRange
 from plant import __version__ as _VERSION
 from plant.errors import StoreError
 from plant.signals import MEASURED as _MEASURED
@@ -171,14 +172,74 @@ def _plan_frames(plan: Any) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     return points, ops if isinstance(ops, pd.DataFrame) else None
 
 
-def _campaign_info(campaign: Any) -> tuple[str, str, dict[str, Any]]:
-    try:
-        name = str(campaign.campaign.name)
-        sha = str(campaign.source_hash)
-        factors = dict(campaign.factors)
-    except AttributeError as exc:
-        raise StoreError(f"not a campaign object: {exc}") from None
-    return name, sha, factors
+def _campaign_info(campaign: CampaignRecord) -> tuple[str, str, list[FactorRange]]:
+    if not isinstance(campaign, CampaignRecord):
+        raise StoreError(
+            f"campaign must be a bench.settings.CampaignRecord, got {type(campaign).__name__}"
+        )
+    return campaign.name, campaign.sha256, list(campaign.factors)
+
+
+def _fill_new(
+    conn: sqlite3.Connection, campaign: CampaignRecord, points: pd.DataFrame, ops: pd.DataFrame
+) -> None:
+    """Write the schema and a new store's campaign, factors, operating points and plan
+    points (one transaction, committed by the caller)."""
+    name, sha, factors = _campaign_info(campaign)
+    factor_names = [f.name for f in factors]
+    conn.executescript(_SCHEMA)
+    created = _now()
+    conn.execute("BEGIN")
+    meta = {
+        "schema_version": str(SCHEMA_VERSION),
+        "name": name,
+        "campaign_sha256": sha,
+        "package_version": _VERSION,
+        "created": created,
+        "factors": json.dumps(factor_names),
+    }
+    conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
+    conn.execute(
+        "INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
+        (name, campaign.text, sha, _VERSION, created),
+    )
+    for i, f in enumerate(factors):
+        conn.execute(
+            "INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
+            (f.name, i, _finite_or_none(f.low), _finite_or_none(f.high), f.unit),
+        )
+    conn.executemany(
+        "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
+        [
+            (
+                int(r.op_id),
+                float(r.speed_rpm),
+                float(r.torque_nm),
+                float(getattr(r, "weight", 1.0)),
+            )
+            for r in ops.itertuples(index=False)
+        ],
+    )
+    order_col = "order" if "order" in points.columns else None
+    rows = []
+    for i, r in enumerate(points.to_dict("records")):
+        target = {f: float(r[f]) for f in factor_names}
+        rows.append(
+            (
+                int(r["point_id"]),
+                int(r["op_id"]),
+                int(r[order_col]) if order_col else i,
+                int(r.get("stage", 0) or 0),
+                float(r["speed_rpm"]),
+                float(r["torque_nm"]),
+                json.dumps(target),
+            )
+        )
+    conn.executemany(
+        "INSERT INTO points(point_id, op_id, run_order, stage, speed_rpm, torque_nm, "
+        "target) VALUES (?, ?, ?, ?, ?, ?, ?)",
+        rows,
+    )
 
 
 class Store:
@@ -246,10 +307,9 @@ class Store:
     def create(
         cls,
         path: str | os.PathLike[str],
-        campaign: Any,
+        campaign: CampaignRecord,
         plan: Any,
         *,
-        campaign_text: str | None = None,
         force_new: bool = False,
     ) -> Store:
         """Create a new store for ``campaign`` and ``plan`` (atomically).
@@ -258,14 +318,11 @@ class Store:
         ----------
         path : path-like
             Store file.
-        campaign : calibrate.campaign.Campaign
-            The loaded campaign (name, ``source_hash``, factors).
+        campaign : CampaignRecord
+            Name, hash, factors and source text of the campaign.
         plan : plans.plan.Plan or DataFrame
             Plan points (point_id, op_id, speed_rpm, torque_nm, one column per factor, stage,
             order) and optionally ``operating_points``.
-        campaign_text : str, optional
-            The campaign file's text (kept in the store; without it the campaign is stored
-            as JSON).
         force_new : bool
             Replace an existing store (it is renamed to ``<path>.bak``).
 
@@ -275,6 +332,7 @@ class Store:
             If the store exists and ``force_new`` is not set, or the plan is unusable.
         """
         p = Path(path)
+        factor_names = [f.name for f in _campaign_info(campaign)[2]]
         if p.exists():
             if not force_new:
                 raise StoreError(f"store {str(p)!r} already exists (use --force-new to replace it)")
@@ -284,9 +342,7 @@ class Store:
                 if old.exists():
                     os.replace(old, str(backup) + suffix)
             log.warning("replaced existing store; the old one is %s", backup)
-        name, sha, factors = _campaign_info(campaign)
         points, ops = _plan_frames(plan)
-        factor_names = list(factors)
         missing = [
             c
             for c in ("point_id", "op_id", "speed_rpm", "torque_nm", *factor_names)
@@ -297,8 +353,6 @@ class Store:
         if points["point_id"].duplicated().any():
             dup = points.loc[points["point_id"].duplicated(), "point_id"].tolist()
             raise StoreError(f"plan has duplicate point ids {dup[:10]}")
-        if campaign_text is None:
-            campaign_text = json.dumps(campaign.model_dump(mode="json", by_alias=True))
         if ops is None:
             ops = (
                 points.groupby("op_id", sort=True)[["speed_rpm", "torque_nm"]]
@@ -312,65 +366,7 @@ class Store:
             tmp.unlink()
         conn = sqlite3.connect(str(tmp), isolation_level=None)
         try:
-            conn.executescript(_SCHEMA)
-            created = _now()
-            conn.execute("BEGIN")
-            meta = {
-                "schema_version": str(SCHEMA_VERSION),
-                "name": name,
-                "campaign_sha256": sha,
-                "package_version": _VERSION,
-                "created": created,
-                "factors": json.dumps(factor_names),
-            }
-            conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
-            conn.execute(
-                "INSERT INTO campaign VALUES (1, ?, ?, ?, ?, ?)",
-                (name, campaign_text, sha, _VERSION, created),
-            )
-            for i, (fname, f) in enumerate(factors.items()):
-                conn.execute(
-                    "INSERT INTO factors VALUES (?, ?, ?, ?, ?)",
-                    (
-                        fname,
-                        i,
-                        _finite_or_none(getattr(f, "low", None)),
-                        _finite_or_none(getattr(f, "high", None)),
-                        getattr(f, "unit", None),
-                    ),
-                )
-            conn.executemany(
-                "INSERT INTO operating_points VALUES (?, ?, ?, ?)",
-                [
-                    (
-                        int(r.op_id),
-                        float(r.speed_rpm),
-                        float(r.torque_nm),
-                        float(getattr(r, "weight", 1.0)),
-                    )
-                    for r in ops.itertuples(index=False)
-                ],
-            )
-            order_col = "order" if "order" in points.columns else None
-            rows = []
-            for i, r in enumerate(points.to_dict("records")):
-                target = {f: float(r[f]) for f in factor_names}
-                rows.append(
-                    (
-                        int(r["point_id"]),
-                        int(r["op_id"]),
-                        int(r[order_col]) if order_col else i,
-                        int(r.get("stage", 0) or 0),
-                        float(r["speed_rpm"]),
-                        float(r["torque_nm"]),
-                        json.dumps(target),
-                    )
-                )
-            conn.executemany(
-                "INSERT INTO points(point_id, op_id, run_order, stage, speed_rpm, torque_nm, "
-                "target) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                rows,
-            )
+            _fill_new(conn, campaign, points, ops)
             conn.execute("COMMIT")
             conn.close()
             os.replace(tmp, p)
@@ -613,7 +609,7 @@ class Store:
             raise StoreError(f"store {self.path} is closed")
         return self._conn
 
-    def check_campaign(self, campaign: Any, plan: Any | None = None) -> None:
+    def check_campaign(self, campaign: CampaignRecord, plan: Any | None = None) -> None:
         """Refuse a campaign (and plan) other than the one this store was made for.
 
         Raises
@@ -639,7 +635,7 @@ class Store:
                 f"store {self.path} holds another plan ({len(stored)} points, "
                 f"this plan {len(points)}); use --force-new to start anew"
             )
-        fac = list(factors)
+        fac = [f.name for f in factors]
         mine = points.set_index("point_id").loc[stored.index, fac].to_numpy(dtype=float)
         theirs = stored[fac].to_numpy(dtype=float)
         if not np.allclose(mine, theirs, rtol=1e-9, atol=1e-9, equal_nan=True):
@@ -716,14 +712,28 @@ class Store:
             raise
         return int(attempts)
 
-    def commit_point(self, rec: PointRecord, *, attempt: int | None = None) -> None:
+    def commit_point(
+        self, rec: PointRecord, *, attempt: int | None = None, claim: bool = False
+    ) -> None:
         """Write a completed point in ONE transaction (status, results, evidence, events,
         trace).
+
+        Parameters
+        ----------
+        rec : PointRecord
+            The final record.
+        attempt : int, optional
+            The attempt that made it (logged with the events; the point's attempt count is
+            raised to it).
+        claim : bool
+            Also accept a point that is still ``pending`` (a point run elsewhere, e.g. on a
+            worker, is committed without having been marked running here).
 
         Raises
         ------
         StoreError
-            For a status that is not final, or a point that is not running.
+            For a status that is not final, or a point that is not running (nor pending,
+            with ``claim``), e.g. one already committed.
         """
         if rec.status not in FINAL:
             raise StoreError(f"point {rec.point_id}: cannot commit status {rec.status!r}")
@@ -733,8 +743,8 @@ class Store:
         try:
             cur = conn.execute(
                 "UPDATE points SET status = ?, applied = ?, boundary = ?, reason = ?, "
-                "finished = ?, sim_start_s = COALESCE(?, sim_start_s), sim_end_s = ? "
-                "WHERE point_id = ? AND status = 'running'",
+                "finished = ?, sim_start_s = COALESCE(?, sim_start_s), sim_end_s = ?, "
+                "attempts = MAX(attempts, ?) WHERE point_id = ? AND status IN (?, ?)",
                 (
                     rec.status,
                     json.dumps({k: float(v) for k, v in rec.applied.items()}),
@@ -745,7 +755,10 @@ class Store:
                     _now(),
                     _finite_or_none(rec.sim_start_s),
                     _finite_or_none(rec.sim_end_s),
+                    int(attempt) if attempt is not None else 0,
                     pid,
+                    "running",
+                    "pending" if claim else "running",
                 ),
             )
             if cur.rowcount != 1:

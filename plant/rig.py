@@ -8,9 +8,9 @@ measurement, sends its commands. Nothing synchronises the two but the start: as 
 paper's rigs (PC/104 ECU <-> engine PC), the I/O adds whatever delay the link and the
 schedulers give.
 
-Wire: every datagram is a frame of :mod:`plant.protocol` (data id, counter, length,
-CRC-32; checked by :func:`plant.protocol.decode_frame`), counters classified by
-:class:`plant.protocol.SequenceChecker`. Payloads (big endian), per plant layout::
+Wire: every datagram is a frame of :mod:`plant.link.protocol` (data id, counter, length,
+CRC-32; checked by :func:`plant.link.protocol.decode_frame`), counters classified by
+:class:`plant.link.protocol.SequenceChecker`. Payloads (big endian), per plant layout::
 
     HELLO        (controller -> engine) layout id of the inputs (u32), of the outputs (u32)
     REPLY        (engine -> controller) 0 = layouts match | JSON {"error": ...}
@@ -24,7 +24,7 @@ watchdog puts the plant into its safe state when no set-point arrives for ``watc
 
 This is the plant link for plants outside the car diesel's fixed signal dictionary until the
 generic server of the plant-interface issue serves any family plant; it reuses the frame
-codec and the sequence checker of :mod:`plant.protocol` and adds only the per-plant payloads.
+codec and the sequence checker of :mod:`plant.link.protocol` and adds only the per-plant payloads.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from plant import protocol as P
 from plant.errors import ConfigError, FrameError, PlantError, TransportError, TransportTimeout
+from plant.link import protocol as P
 
 log = logging.getLogger(__name__)
 

@@ -86,6 +86,9 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="bench progress bar on stderr (default: only on a terminal)",
     )
+    from calibrate.cli.bench_cmd import add_cluster_args
+
+    add_cluster_args(p)
     add_json(p)
 
 
@@ -104,6 +107,8 @@ def _run_into(args: argparse.Namespace, campaign: Any, out: Path) -> dict[str, A
         address=args.plant,
         limit_points=args.limit_points,
         progress=args.progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
         on_stage=_stage_line,
     )
     return res.as_dict()

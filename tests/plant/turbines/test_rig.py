@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from plant import protocol as P
 from plant import rig
 from plant.errors import FrameError, TransportError
+from plant.link import protocol as P
 
 
 def test_payload_codec_round_trip_and_layout_check():
