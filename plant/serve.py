@@ -120,6 +120,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--duration-s", type=float, default=None, help="stop by itself after this many wall seconds"
     )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a family plant's reset parameter (repeatable), e.g. --param ecu_internal=0",
+    )
 
 
 def _make_plant(args: argparse.Namespace) -> Any:
@@ -128,6 +135,8 @@ def _make_plant(args: argparse.Namespace) -> Any:
     entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
     if entry.family != "car-diesel":
         return _make_family_plant(args)
+    if getattr(args, "param", None):
+        raise ConfigError(f"--param applies to family plants, not to {args.model}", key="param")
     from plant.executive import Plant
 
     calibration = None
@@ -171,9 +180,26 @@ def _make_family_plant(args: argparse.Namespace) -> Any:
             f"--rate-hz {args.rate_hz:g}: {args.model} runs at its own {model.model_rate_hz:g} Hz",
             key="rate_hz",
         )
+    params = _params(getattr(args, "param", []))
     if "seed" in {s.name for s in model.parameters()}:
-        model.reset(seed=args.seed)
+        params.setdefault("seed", args.seed)
+    if params:
+        model.reset(**params)
     return ServedPlant(model)
+
+
+def _params(items: list[str]) -> dict[str, float]:
+    """``NAME=VALUE`` strings -> reset parameters (ConfigError naming a malformed one)."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise ConfigError(f"--param {item!r}: expected NAME=NUMBER", key="param")
+    return out
 
 
 def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:

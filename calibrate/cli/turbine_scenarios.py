@@ -42,14 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add(
         "--hil",
         action="store_true",
-        help="controller in this process, engine served in "
-        "another over the rig link (UDP, loopback)",
-    )
-    add(
-        "--speedup",
-        type=float,
-        default=1.0,
-        help="HIL: simulated seconds per wall second (default 1: real time as on the rig)",
+        help="controller in this process at its own period, engine served in real time by "
+        "'python -m plant serve' over the plant link (UDP, loopback)",
     )
     add(
         "--emulate-hil",
@@ -70,8 +64,6 @@ def _check(args: argparse.Namespace) -> tuple[str, Path | None, list[int]]:
             raise ConfigError(f"--plot {args.plot}: must end in .png", key="--plot")
         if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
             raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
-    if not 0.1 <= args.speedup <= 20.0:
-        raise ConfigError(f"--speedup {args.speedup}: must be 0.1 .. 20", key="--speedup")
     periods = parse_sampling(args.sampling_ms)
     return scenario, plot, periods
 
@@ -87,9 +79,7 @@ def run(args: argparse.Namespace) -> int:
                 f"--scenario {scenario}: turbojet scenarios are {', '.join(SCENARIOS)}",
                 key="--scenario",
             )
-        results = [
-            run_scenario(scenario, hil=args.hil, speedup=args.speedup, emulate=args.emulate_hil)
-        ]
+        results = [run_scenario(scenario, hil=args.hil, emulate=args.emulate_hil)]
         labels = [results[0].mode]
         sweep: list = []
     else:
@@ -109,9 +99,7 @@ def run(args: argparse.Namespace) -> int:
             values = {n: cal.value(n) for n in cal.names() if cal[n].kind == "value"}
             settings = settings_from_labels(values)
         results = [
-            run_scenario(
-                scenario, sampling_ms=ms, hil=args.hil, speedup=args.speedup, settings=settings
-            )
+            run_scenario(scenario, sampling_ms=ms, hil=args.hil, settings=settings)
             for ms in periods
         ]
         labels = [f"{r.mode} {ms} ms" for r, ms in zip(results, periods, strict=True)]
@@ -148,10 +136,13 @@ def run(args: argparse.Namespace) -> int:
         lines += [c.line() for c in r.checks]
         if r.stats:
             e = r.stats.get("engine", {})
+            pace = e.get("pacing", {})
+            late = pace.get("lateness", {})
             lines.append(
-                f"  link: {e.get('frames_rx')} set-points, {e.get('frames_tx')} frames out, "
-                f"engine max lag {e.get('max_lag_ms')} ms, engine overruns "
-                f"{e.get('overruns')}, controller overruns {r.stats.get('overrun_count')}, "
+                f"  link: {e.get('commands', {}).get('cmd.SetPoint')} set-points, engine "
+                f"{pace.get('overruns')} late steps of {pace.get('ticks')} (p99 "
+                f"{late.get('p99_us', 0) / 1e3:.1f} ms, caught up), watchdog trips "
+                f"{e.get('watchdog_trips')}, controller overruns {r.stats.get('overrun_count')}, "
                 f"wall {r.stats.get('wall_s', 0):.1f} s"
             )
     if sweep:

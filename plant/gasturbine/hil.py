@@ -1,4 +1,4 @@
-"""Gas-turbine HIL: the controller in this process, the engine served by :mod:`plant.rig`.
+"""Gas-turbine HIL: the controller here, the engine in ``python -m plant serve`` (plant.rig).
 
 The served plant is the family's ``gt-2shaft`` with ``ecu_internal=0`` (fuel valve and VIGV
 follow ``ext_fuel_cmd_kg_s`` / ``ext_vigv_cmd_deg``), trimmed at the profile's first load.
@@ -19,7 +19,6 @@ def run_hil_loop(
     profile: LoadProfile,
     *,
     settings: GtControllerSettings | None = None,
-    speedup: float = 1.0,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Closed loop over the rig link; (trace per controller tick, statistics)."""
     cs = settings or GtControllerSettings()
@@ -39,15 +38,12 @@ def run_hil_loop(
             "load_dem_mw": profile.load_mw(t),
         }
 
-    sampling_ms = round(cs.period_s * 1000)
     res = run_hil(
         "gt-2shaft",
         controller,
         period_s=cs.period_s,
         duration_s=profile.t_end_s,
         params={"ecu_internal": 0, "load0_mw": profile.load_mw(0.0)},
-        options={"sampling_ms": sampling_ms},
-        speedup=speedup,
     )
     rows = res.rows
     trace = {

@@ -63,7 +63,6 @@ def run_scenario(
     *,
     sampling_ms: int = 53,
     hil: bool = False,
-    speedup: float = 1.0,
     settings: GtControllerSettings | None = None,
 ) -> ScenarioResult:
     """Run the named scenario at one sampling time, MIL (reference set) or HIL."""
@@ -75,7 +74,7 @@ def run_scenario(
     if hil:
         from plant.gasturbine.hil import run_hil_loop
 
-        trace, stats = run_hil_loop(prof, settings=cs, speedup=speedup)
+        trace, stats = run_hil_loop(prof, settings=cs)
     else:
         trace = run_loop(prof, settings=cs, delay_ticks=1)
     figures = load_step_figures(trace, prof)

@@ -1,4 +1,4 @@
-"""Turbojet HIL: the ECU in this process, the engine + FCU served by :mod:`plant.rig`.
+"""Turbojet HIL: the ECU here, the engine + FCU in ``python -m plant serve`` (plant.rig).
 
 The served plant is the family's ``turbojet`` with ``ecu_internal=0`` (the FCU servo follows
 ``ext_fuel_cmd_kg_s``), trimmed at the profile's start. Every ECU period this process reads
@@ -19,7 +19,6 @@ def run_hil_loop(
     profile: FlightProfile,
     *,
     ecu_settings: TurbojetEcuSettings | None = None,
-    speedup: float = 1.0,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Closed loop over the rig link; (trace per ECU tick, statistics)."""
     es = ecu_settings or TurbojetEcuSettings()
@@ -55,7 +54,6 @@ def run_hil_loop(
         period_s=es.period_s,
         duration_s=profile.t_end_s,
         params=params,
-        speedup=speedup,
     )
     cols = {
         "time_s": "time_s",

@@ -103,7 +103,6 @@ def run_scenario(
     name: str,
     *,
     hil: bool = False,
-    speedup: float = 1.0,
     emulate: bool = False,
     ecu_settings: TurbojetEcuSettings | None = None,
 ) -> ScenarioResult:
@@ -118,7 +117,7 @@ def run_scenario(
     if hil:
         from plant.turbojet.hil import run_hil_loop
 
-        trace, stats = run_hil_loop(prof, ecu_settings=es, speedup=speedup)
+        trace, stats = run_hil_loop(prof, ecu_settings=es)
         mode = "hil"
     elif emulate:
         trace, mode = run_loop(prof, ecu_settings=es, hil=HilEmulation()), "mil-emulated-hil"

@@ -49,7 +49,6 @@ def test_gas_turbine_sweep_json(capsys):
         (["--model", "gt-2shaft", "--sampling-ms", "53,abc"], "--sampling-ms"),
         (["--model", "gt-2shaft", "--sampling-ms", "2"], "5 .. 500"),
         (["--model", "turbojet", "--plot", "x.pdf"], "--plot"),
-        (["--model", "turbojet", "--hil", "--speedup", "500"], "--speedup"),
     ],
 )
 def test_bad_input_exits_2(capsys, argv, needle):

@@ -1,70 +1,43 @@
-"""The HIL rig: per-plant payload codec, engine served in another process, watchdog, MIL vs HIL.
+"""The HIL rig: the engine served by ``python -m plant serve`` in another process, the
+controller here; watchdog, bad parameters, MIL vs HIL over loopback UDP.
 
-Loopback only; every run is bounded (a speed-up of 2 over a slice of the scenario, and the
-rig's own timeouts) and stops by itself.
+Every run is bounded (a real-time slice of the scenario, the link's own timeouts) and stops by
+itself.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import numpy as np
 import pytest
 
 from plant import rig
-from plant.errors import FrameError, TransportError
-from plant.link import protocol as P
-
-
-def test_payload_codec_round_trip_and_layout_check():
-    lid = rig.layout_id(["a_kg_s", "b_deg"])
-    assert lid == rig.layout_id(["a_kg_s", "b_deg"]) != rig.layout_id(["b_deg", "a_kg_s"])
-    sp = rig.encode_setpoint(lid, [1.5, math.nan])
-    v = rig.decode_setpoint(sp, lid, 2)
-    assert v[0] == 1.5 and math.isnan(v[1])
-    with pytest.raises(FrameError) as exc:
-        rig.decode_setpoint(sp, lid + 1, 2)
-    assert exc.value.reason == "layout"
-    with pytest.raises(FrameError) as exc:
-        rig.decode_setpoint(sp[:-1], lid, 2)
-    assert exc.value.reason == "payload"
-    ms = rig.encode_measurement(lid, 1.25, 1250, True, [3.0, 4.0])
-    assert rig.decode_measurement(ms, lid, 2) == (1.25, 1250, True, (3.0, 4.0))
-    frame = bytearray(P.encode_frame(P.MsgId.SETPOINT, sp, 7))
-    assert P.decode_frame(bytes(frame)).payload == sp
-    frame[12] ^= 0xFF
-    with pytest.raises(FrameError) as exc:
-        P.decode_frame(bytes(frame))
-    assert exc.value.reason == "crc"
+from plant.errors import PlantError
+from plant.link.client import PlantClient
 
 
 @pytest.mark.timeout(120)
-def test_watchdog_and_wrong_plant_are_caught():
-    proc, host, port = rig.start_engine("turbojet", params={"ecu_internal": 0})
+def test_bad_parameter_is_reported():
+    with pytest.raises(PlantError, match="no_such_param"):
+        rig.start_engine("turbojet", params={"no_such_param": 1.0})
+
+
+@pytest.mark.timeout(120)
+def test_watchdog_trips_the_served_engine_to_its_safe_state():
+    proc, address = rig.start_engine("turbojet", params={"ecu_internal": 0}, watchdog_ms=300)
     try:
-        wrong = rig.RigClient(host, port, "gt-2shaft")
-        with pytest.raises(TransportError, match="not 'gt-2shaft'"):
-            wrong.hello()
-        wrong.close()
-        c = rig.RigClient(host, port, "turbojet")
-        body = c.hello()
-        assert "ext_fuel_cmd_kg_s" in body["inputs"] and "n_rpm" in body["outputs"]
-        c.send({"ext_fuel_cmd_kg_s": 0.05})
-        c.wait_measurement(5.0)
-        assert c.latest is not None and not c.latest[2]
-        time.sleep(1.2)  # no set-point for longer than the 0.5 s watchdog
-        c.poll()  # drain what queued up while we slept (a full buffer drops the newest)
-        time.sleep(0.05)
-        c.poll()
-        assert c.latest[2], "the engine must be in its safe state"
-        stats = c.stop()
-        assert stats["watchdog_trips"] == 1
-        assert stats["sequence"].get("ok", 0) >= 1
-        c.close()
-        proc.wait(10)
-        assert proc.returncode == 0
+        with PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False) as c:
+            assert "ext_fuel_cmd_kg_s" in c.info["setpoints"]
+            c.arm()
+            c.set_values({"ext_fuel_cmd_kg_s": 0.05})
+            assert not c.latest().safe
+            time.sleep(0.8)  # no heartbeat, no set-point: the watchdog trips
+            m = c.wait_for(lambda m: m.safe, 3.0)
+            assert m.safe
+        stats = rig.stop_engine(proc)
+        assert stats["statistics"]["watchdog_trips"] == 1
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -77,15 +50,15 @@ def test_turbojet_hil_agrees_with_mil():
     from plant.turbojet.hil import run_hil_loop
     from plant.turbojet.scenarios import _on_grid
 
-    prof = dataclasses.replace(FLIGHT_MANOEUVRE, t_end_s=16.0)  # trim, PLA step, N_max
-    hil, stats = run_hil_loop(prof, speedup=2.0)
+    prof = dataclasses.replace(FLIGHT_MANOEUVRE, t_end_s=14.0)  # trim, PLA step, N_max
+    hil, stats = run_hil_loop(prof)
     mil = run_loop(prof)
     d = compare(mil, _on_grid(hil, mil["time_s"]))
     assert d["n_pct_rms"] <= 0.5 and d["n_pct_max"] <= 2.0
     assert 100 * d["cpr_rms"] / 4.0 <= 1.0
     assert d["fuel_pct_rms"] <= 2.0 and d["thrust_pct_rms"] <= 2.0
     assert d["n_lag_s"] <= 0.3
-    assert stats["engine"]["frames_rx"] >= len(hil["time_s"])  # every tick reached the engine
+    assert stats["engine"]["commands"]["cmd.SetPoint"] >= len(hil["time_s"])
     assert np.max(hil["n_pct"]) > 99.0  # the step really happened over the link
 
 
@@ -95,8 +68,8 @@ def test_gas_turbine_hil_agrees_with_sil():
     from plant.gasturbine.hil import run_hil_loop
     from plant.turbojet.scenarios import _on_grid
 
-    prof = LoadProfile(((0.0, 0.5), (3.0, 0.5), (4.0, 0.75), (12.0, 0.75)), 12.0, (3.0,))
-    hil, stats = run_hil_loop(prof, speedup=2.0)
+    prof = LoadProfile(((0.0, 0.5), (2.0, 0.5), (3.0, 0.75), (10.0, 0.75)), 10.0, (2.0,))
+    hil, stats = run_hil_loop(prof)
     sil = run_loop(prof, delay_ticks=0)
     d = compare(sil, _on_grid(hil, sil["time_s"]))
     assert d["ngg_pct_rms"] <= 0.3 and d["npt_pct_rms"] <= 0.3
