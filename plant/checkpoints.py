@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -53,3 +55,20 @@ def near(name: str, value: float, target: float, tol: float, unit: str = "", ref
 def within(name: str, value: float, low: float, high: float, unit: str = "", ref: str = ""):
     """A checkpoint ``[low, high]`` (use +/-inf for a one-sided bound)."""
     return Checkpoint(name, float(value), low, high, unit, ref)
+
+
+@dataclass
+class ScenarioResult:
+    """Trace, figures, checkpoints and (HIL) link statistics of one scenario run."""
+
+    scenario: str
+    mode: str
+    trace: dict[str, np.ndarray]
+    figures: dict[str, float]
+    checks: list[Checkpoint]
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """Every checkpoint met."""
+        return all(c.ok for c in self.checks)

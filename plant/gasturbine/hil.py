@@ -57,5 +57,11 @@ def run_hil_loop(
     }
     for k in ("fuel_kg_s", "vigv_deg", "tit_c", "egt_c", "power_mw", "ndot_gg_pct_s"):
         trace[k] = np.array([r[k] for r in rows])
-    stats = {"engine": res.engine, "overrun_count": res.overrun_count, "wall_s": res.wall_s}
+    lag = trace["time_s"] - trace["meas_time_s"]
+    stats = {
+        "engine": res.engine,
+        "overrun_count": res.overrun_count,
+        "wall_s": res.wall_s,
+        "sample_age_max_s": float(lag.max()),
+    }
     return trace, stats

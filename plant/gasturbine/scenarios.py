@@ -14,11 +14,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from plant.checkpoints import Checkpoint, within
+from plant.checkpoints import Checkpoint, ScenarioResult, within
 from plant.errors import ConfigError, UnknownNameError
 from plant.gasturbine.controller import GtControllerSettings
 from plant.gasturbine.experiments import LOAD_STEPS, compare, load_step_figures, run_loop
-from plant.turbojet.scenarios import ScenarioResult, _on_grid
 
 SCENARIOS = {"load-steps": LOAD_STEPS}
 REF = "gas_turbine_003 §4"
@@ -81,7 +80,7 @@ def run_scenario(
     checks = load_step_checks(figures, cs)
     if hil:
         sil = run_loop(prof, settings=cs, delay_ticks=0)
-        diff = compare(sil, _on_grid(trace, sil["time_s"]))
+        diff = compare(sil, trace)
         figures.update({f"sil_vs_hil_{k}": v for k, v in diff.items()})
         checks += sil_hil_checks(diff)
     return ScenarioResult(name, "hil" if hil else "mil", trace, figures, checks, stats)

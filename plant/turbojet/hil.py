@@ -78,7 +78,13 @@ def run_hil_loop(
     for k in TRACE:
         if k not in trace:
             trace[k] = np.array([at(_PROFILE_KEYS.get(k, "pla"), t) for t in trace["time_s"]])
-    stats = {"engine": res.engine, "overrun_count": res.overrun_count, "wall_s": res.wall_s}
+    lag = trace["time_s"] - trace["meas_time_s"]
+    stats = {
+        "engine": res.engine,
+        "overrun_count": res.overrun_count,
+        "wall_s": res.wall_s,
+        "sample_age_max_s": float(lag.max()),
+    }
     return trace, stats
 
 

@@ -9,11 +9,8 @@ and back. MIL runs ECU and engine in one process; HIL serves the engine in anoth
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
-import numpy as np
-
-from plant.checkpoints import Checkpoint, near, within
+from plant.checkpoints import Checkpoint, ScenarioResult, near, within
 from plant.errors import UnknownNameError
 from plant.turbojet.ecu import TurbojetEcuSettings
 from plant.turbojet.experiments import (
@@ -28,23 +25,6 @@ from plant.turbojet.experiments import (
 
 SCENARIOS = {"flight-manoeuvre": FLIGHT_MANOEUVRE, "pla-step": SLS_PLA_STEP}
 REF = "turbojet_001 §4"
-
-
-@dataclass
-class ScenarioResult:
-    """Trace, figures, checkpoints and (HIL) link statistics of one run."""
-
-    scenario: str
-    mode: str
-    trace: dict[str, np.ndarray]
-    figures: dict[str, float]
-    checks: list[Checkpoint]
-    stats: dict = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        """Every checkpoint met."""
-        return all(c.ok for c in self.checks)
 
 
 def manoeuvre_checks(f: dict[str, float]) -> list[Checkpoint]:
@@ -128,13 +108,7 @@ def run_scenario(
         figures = pla_step_figures(trace, es)
         checks = pla_step_checks(figures, es)
     if mode != "mil":
-        diff = compare(mil, _on_grid(trace, mil["time_s"]))
+        diff = compare(mil, trace)
         figures.update({f"mil_vs_{mode}_{k}": v for k, v in diff.items()})
         checks += hil_checks(diff)
     return ScenarioResult(name, mode, trace, figures, checks, stats)
-
-
-def _on_grid(trace: dict[str, np.ndarray], t: np.ndarray) -> dict[str, np.ndarray]:
-    """A trace resampled onto the times ``t`` (by its measurement time where it has one)."""
-    src = trace.get("meas_time_s", trace["time_s"])
-    return {k: np.interp(t, src, v) if k != "time_s" else t for k, v in trace.items()}

@@ -48,12 +48,11 @@ def test_watchdog_trips_the_served_engine_to_its_safe_state():
 def test_turbojet_hil_agrees_with_mil():
     from plant.turbojet.experiments import FLIGHT_MANOEUVRE, compare, run_loop
     from plant.turbojet.hil import run_hil_loop
-    from plant.turbojet.scenarios import _on_grid
 
     prof = dataclasses.replace(FLIGHT_MANOEUVRE, t_end_s=14.0)  # trim, PLA step, N_max
     hil, stats = run_hil_loop(prof)
     mil = run_loop(prof)
-    d = compare(mil, _on_grid(hil, mil["time_s"]))
+    d = compare(mil, hil)
     assert d["n_pct_rms"] <= 0.5 and d["n_pct_max"] <= 2.0
     assert 100 * d["cpr_rms"] / 4.0 <= 1.0
     assert d["fuel_pct_rms"] <= 2.0 and d["thrust_pct_rms"] <= 2.0
@@ -66,12 +65,11 @@ def test_turbojet_hil_agrees_with_mil():
 def test_gas_turbine_hil_agrees_with_sil():
     from plant.gasturbine.experiments import LoadProfile, compare, run_loop
     from plant.gasturbine.hil import run_hil_loop
-    from plant.turbojet.scenarios import _on_grid
 
     prof = LoadProfile(((0.0, 0.5), (2.0, 0.5), (3.0, 0.75), (10.0, 0.75)), 10.0, (2.0,))
     hil, stats = run_hil_loop(prof)
     sil = run_loop(prof, delay_ticks=0)
-    d = compare(sil, _on_grid(hil, sil["time_s"]))
+    d = compare(sil, hil)
     assert d["ngg_pct_rms"] <= 0.3 and d["npt_pct_rms"] <= 0.3
     assert d["ngg_pct_max"] <= 1.0 and d["npt_pct_max"] <= 1.0
     assert d["fuel_pct_rms"] <= 1.0 and d["fuel_pct_max"] <= 5.0
