@@ -123,7 +123,9 @@ def run_hil(
 
     proc, address = start_engine(model, params=params)
     try:
-        with PlantClient.connect(address, timeout_s=2.0) as client:
+        # a loaded machine can stall the engine for a few hundred ms: allow 2 s before the
+        # stream counts as lost (the sample ages are reported)
+        with PlantClient.connect(address, timeout_s=2.0, stale_after_s=2.0) as client:
             inputs = set(client.info.get("setpoints") or ())
             client.arm()
             rows, overruns, wall = _tick_loop(client, controller, inputs, period_s, duration_s)

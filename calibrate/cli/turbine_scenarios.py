@@ -138,11 +138,12 @@ def run(args: argparse.Namespace) -> int:
             e = r.stats.get("engine", {})
             pace = e.get("pacing", {})
             late = pace.get("lateness", {})
+            behind = r.stats.get("engine_behind_max_s", 0) * 1e3
             lines.append(
                 f"  link: {e.get('commands', {}).get('cmd.SetPoint')} set-points, engine "
                 f"{pace.get('overruns')} late steps of {pace.get('ticks')} (p99 "
-                f"{late.get('p99_us', 0) / 1e3:.1f} ms), {pace.get('resyncs')} resyncs, oldest "
-                f"sample {r.stats.get('sample_age_max_s', 0) * 1e3:.0f} ms, watchdog trips "
+                f"{late.get('p99_us', 0) / 1e3:.1f} ms), {pace.get('resyncs')} resyncs, "
+                f"engine time behind by up to {behind:.0f} ms, watchdog trips "
                 f"{e.get('watchdog_trips')}, controller overruns {r.stats.get('overrun_count')}, "
                 f"wall {r.stats.get('wall_s', 0):.1f} s"
             )

@@ -83,7 +83,7 @@ def run_hil_loop(
         "engine": res.engine,
         "overrun_count": res.overrun_count,
         "wall_s": res.wall_s,
-        "sample_age_max_s": float(lag.max()),
+        "engine_behind_max_s": float(lag.max()),
     }
     return trace, stats
 
