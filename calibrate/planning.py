@@ -89,28 +89,26 @@ def design_spec(campaign: cmp.Campaign) -> DesignSpec:
 
 
 def cycle_trace(campaign: cmp.Campaign) -> pd.DataFrame:
-    """Speed / torque trace of the ``[operating_cycle]`` cycle on the campaign's plant model.
-
-    Uses ``plant.simulation.simulate_cycle(cycle, model=...)`` whose result has a ``.trace``
-    DataFrame with ``time_s, speed_rpm, torque_nm``.
+    """Speed / torque trace of the ``[operating_cycle]`` cycle on the campaign's plant model,
+    driven with the start calibration (``[plant] cal`` or the shipped baseline).
     """
+    from calibrate.startcal import start_calibration
+    from plant.cycles import check_cycle_name
+    from plant.simulation import simulate_cycle
+
     oc = campaign.operating_cycle
     if oc is None:
         raise ConfigError("no [operating_cycle] section", key="operating_cycle")
-    try:
-        from plant.simulation import simulate_cycle
-    except ImportError as exc:
-        raise PlantError(
-            f"cannot simulate the drive cycle for [operating_cycle]: "
-            f"plant.simulation is unavailable ({exc})"
-        ) from None
+    check_cycle_name(oc.cycle)
     log.info(
         "simulating the %s cycle on %s to derive %d operating points",
         oc.cycle,
         campaign.plant.model,
         oc.points,
     )
-    result = simulate_cycle(oc.cycle, model=campaign.plant.model)
+    result = simulate_cycle(
+        oc.cycle, model=campaign.plant.model, calibration=start_calibration(campaign)
+    )
     trace = getattr(result, "trace", result)
     if not isinstance(trace, pd.DataFrame):
         raise PlantError("simulate_cycle did not return a trace DataFrame")

@@ -443,6 +443,12 @@ _BUILTIN: tuple[tuple[str, str, str, str], ...] = (
         "12.7 l heavy-duty diesel (Wahlstrom & Eriksson)",
     ),
     (
+        "aero-diesel",
+        "plant.models.aero.plant:make",
+        "aero-diesel",
+        "aviation diesel, 6-cyl boxer 172 kW, governed propeller, test ECU",
+    ),
+    (
         "turbojet",
         "plant.turbojet.family_plant:make",
         "gas-turbine",

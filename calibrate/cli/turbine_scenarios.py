@@ -16,6 +16,8 @@ from calibrate.cli import emit
 from plant.errors import ConfigError
 
 MODELS = ("turbojet", "gt-2shaft")
+#: Exit code when a checkpoint is missed (as ``calibrate run`` / ``plant simulate --scenario``).
+EXIT_MISSED = 3
 DEFAULT_SCENARIO = {"turbojet": "flight-manoeuvre", "gt-2shaft": "load-steps"}
 
 
@@ -157,4 +159,4 @@ def run(args: argparse.Namespace) -> int:
     if plot is not None:
         lines.append(f"plot: {plot}")
     emit(args, payload, "\n".join(lines))
-    return 0 if ok else 1
+    return 0 if ok else EXIT_MISSED
