@@ -162,7 +162,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
     from calibrate.cli import turbine_scenarios
 
-    if args.model in turbine_scenarios.MODELS:
+    if turbine_scenarios.handles(args):
         return turbine_scenarios.run(args)
     if args.scenario is not None:
         from calibrate.cli.scenario import run_scenario_cmd

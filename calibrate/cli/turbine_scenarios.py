@@ -55,10 +55,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def handles(args: argparse.Namespace) -> bool:
+    """A turbine model with one of its named scenarios (or none): this module runs it; a
+    scenario file goes to the generic scenario runner."""
+    if args.model not in MODELS:
+        return False
+    from plant.gasturbine.scenarios import SCENARIOS as GT
+    from plant.turbojet.scenarios import SCENARIOS as TJ
+
+    sc = args.scenario
+    return sc is None or sc in (TJ if args.model == "turbojet" else GT) or not Path(sc).suffix
+
+
 def _check(args: argparse.Namespace) -> tuple[str, Path | None, list[int]]:
     from plant.gasturbine.scenarios import parse_sampling
 
     scenario = args.scenario or DEFAULT_SCENARIO[args.model]
+    from plant.gasturbine.scenarios import SCENARIOS as GT
+    from plant.turbojet.scenarios import SCENARIOS as TJ
+
+    names = TJ if args.model == "turbojet" else GT
+    if scenario not in names:
+        raise ConfigError(
+            f"--scenario {scenario}: {args.model} scenarios are {', '.join(names)} (or a "
+            ".toml/.csv scenario file)",
+            key="--scenario",
+        )
     plot = None
     if args.plot is not None:
         plot = Path(args.plot)
@@ -74,24 +96,14 @@ def run(args: argparse.Namespace) -> int:
     """Handler for the turbine models."""
     scenario, plot, periods = _check(args)
     if args.model == "turbojet":
-        from plant.turbojet.scenarios import SCENARIOS, run_scenario
+        from plant.turbojet.scenarios import run_scenario
 
-        if scenario not in SCENARIOS:
-            raise ConfigError(
-                f"--scenario {scenario}: turbojet scenarios are {', '.join(SCENARIOS)}",
-                key="--scenario",
-            )
         results = [run_scenario(scenario, hil=args.hil, emulate=args.emulate_hil)]
         labels = [results[0].mode]
         sweep: list = []
     else:
-        from plant.gasturbine.scenarios import SCENARIOS, run_scenario, sweep_checks
+        from plant.gasturbine.scenarios import run_scenario, sweep_checks
 
-        if scenario not in SCENARIOS:
-            raise ConfigError(
-                f"--scenario {scenario}: gt-2shaft scenarios are {', '.join(SCENARIOS)}",
-                key="--scenario",
-            )
         settings = None
         if getattr(args, "cal", None):
             from plant.ecu.formats import load_file

@@ -101,6 +101,8 @@ class GasTurbineModel(PlantModel):
             PlantSignal("grid", "-", 0.0, 1.0, "input", "Generator", 0.0, ("island", "grid")),
             PlantSignal("ext_fuel_cmd_kg_s", "kg/s", 0.0, 2.0, "input", "External fuel command"),
             PlantSignal("ext_vigv_cmd_deg", "deg", -35.0, 0.0, "input", "External VIGV command"),
+            PlantSignal("gov_kp", "kg/s", 1.0, 150.0, "input", "PT governor gain", 40.0),
+            PlantSignal("gov_ki", "kg/s2", 0.5, 120.0, "input", "PT governor integral gain", 30.0),
         ]
         o = [
             PlantSignal(n, OUTPUT_UNITS[n], *_OUT_RANGE[n], "output", n.replace("_", " "))
@@ -149,7 +151,11 @@ class GasTurbineModel(PlantModel):
         self.ctl.reset(y["fuel_kg_s"], y["n_gg_rpm"], y["n_pt_rpm"])
         self._inputs = {s.name: float(s.start or 0.0) for s in self.inputs()}
         self._inputs.update(
-            load_mw=st.load_mw, ext_fuel_cmd_kg_s=y["fuel_kg_s"], ext_vigv_cmd_deg=y["vigv_deg"]
+            load_mw=st.load_mw,
+            ext_fuel_cmd_kg_s=y["fuel_kg_s"],
+            ext_vigv_cmd_deg=y["vigv_deg"],
+            gov_kp=self.settings.kp,
+            gov_ki=self.settings.ki,
         )
         self._cmd = (y["fuel_kg_s"], y["vigv_deg"])
         self._pending = [self._cmd] * round(self._params["io_delay_ticks"])
@@ -212,6 +218,10 @@ class GasTurbineModel(PlantModel):
                     vals.pop(k)
                     rep.ignored.append(k)
         self._inputs.update(vals)
+        if "gov_kp" in vals or "gov_ki" in vals:  # governor gains: a calibration input
+            self.ctl.settings = self.ctl.settings.with_(
+                kp=self._inputs["gov_kp"], ki=self._inputs["gov_ki"]
+            )
         if self._params["ecu_internal"] <= 0.5 and not self._safe:
             self._cmd = (self._inputs["ext_fuel_cmd_kg_s"], self._inputs["ext_vigv_cmd_deg"])
         self._push()
