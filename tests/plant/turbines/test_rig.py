@@ -75,3 +75,16 @@ def test_gas_turbine_hil_agrees_with_sil():
     assert d["fuel_pct_rms"] <= 1.0 and d["fuel_pct_max"] <= 5.0
     assert hil["n_pt_pct"].min() < 99.0  # the load step really happened over the link
     assert stats["engine"]["watchdog_trips"] == 0
+
+
+def test_serve_param_parsing():
+    from plant.errors import ConfigError
+    from plant.serve import _params
+
+    assert _params(["ecu_internal=0", " load0_mw = 18.5"]) == {
+        "ecu_internal": 0.0,
+        "load0_mw": 18.5,
+    }
+    for bad in ("ecu_internal", "=1", "x=abc"):
+        with pytest.raises(ConfigError, match="NAME=NUMBER"):
+            _params([bad])
