@@ -41,7 +41,10 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
     )
     p.add_argument(
-        "--model", default="pc-2.0", help="plant, one of 'calibrate plant list' (default pc-2.0)"
+        "--model",
+        default="pc-2.0",
+        help="plant, one of 'calibrate plant list' (default pc-2.0); turbojet / gt-2shaft "
+        "run --scenario",
     )
     p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
@@ -81,6 +84,9 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
     p.add_argument(
         "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
     )
+    from calibrate.cli import turbine_scenarios
+
+    turbine_scenarios.add_arguments(p)
     add_json(p)
     p.set_defaults(func=run_simulate)
 
@@ -154,6 +160,10 @@ def _write_trace(trace: Any, out: Path) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
+    from calibrate.cli import turbine_scenarios
+
+    if turbine_scenarios.handles(args):
+        return turbine_scenarios.run(args)
     if args.scenario is not None:
         from calibrate.cli.scenario import run_scenario_cmd
 
