@@ -448,17 +448,47 @@ def _with_budgets(campaign: Any, budgets: Mapping[str, float]) -> Any:
     return campaign.model_copy(update={"optimisation": opt})
 
 
-def _rescale(budgets: Mapping[str, float], checks: Sequence[TargetCheck]) -> dict[str, float]:
-    """Every budget times the worst ``limit / measured`` of its figure (with 0.5 % margin)."""
+def _rescale(
+    budgets: Mapping[str, float],
+    checks: Sequence[TargetCheck],
+    history: Sequence[GateRound] = (),
+) -> dict[str, float]:
+    """The next round's budgets from the cycle figures measured with this round's.
+
+    Per budget, on its most constraining target: a secant step when two rounds with different
+    budgets are known (a cycle figure responds to the weighted budget only partly: transients
+    and cells between the operating points do not follow), else the budget times
+    ``limit / measured``. Steps are bounded (x0.7 .. x1.25) and aim 0.5 % inside the target.
+    """
     out = dict(budgets)
     for resp in budgets:
         figs = [c for c in checks if TARGET_RESPONSES[c.figure] == resp and c.high is not None]
         if not figs:
             continue
-        q = min(c.ratio for c in figs)
-        q = q * 0.995 if q < 1 else min(q, 1.25) * 0.995
-        out[resp] = budgets[resp] * q
+        worst = min(figs, key=lambda c: c.ratio)
+        b = budgets[resp]
+        new = b * worst.ratio
+        prev = _previous(history, resp, worst)
+        if prev is not None:
+            b0, f0 = prev
+            slope = (worst.measured - f0) / (b - b0) if b != b0 else 0.0
+            if slope > 0:
+                new = b + (0.995 * worst.high - worst.measured) / slope
+        new = min(max(new, 0.7 * b), 1.25 * b)
+        out[resp] = new * 0.995 if new < b else new
     return out
+
+
+def _previous(
+    history: Sequence[GateRound], resp: str, now: TargetCheck
+) -> tuple[float, float] | None:
+    """``(budget, figure)`` of the latest earlier round with another budget for ``resp``."""
+    for rec in reversed(history[:-1]):
+        b = rec.budgets.get(resp)
+        for c in rec.checks:
+            if c.cycle == now.cycle and c.figure == now.figure and b is not None:
+                return b, c.measured
+    return None
 
 
 def _calibration(fills: Sequence[Any], campaign: Any) -> Any:
@@ -611,7 +641,7 @@ def calibrate_cycle(
             best_i, best_score, best = g, score, (opt, fills, cal)
         if rec.accepted:
             break
-        budgets = _rescale(budgets, checks)
+        budgets = _rescale(budgets, checks, rounds)
     if best is None:
         raise OptimisationError("no candidate calibration: the optimisation failed", binding=[])
     opt, fills, cal = best
