@@ -116,10 +116,10 @@ def test_rescaling_takes_a_secant_step_once_two_rounds_are_known():
         checks = cyclecal.check_targets(c, {"nedc": {"nox_mg_km": measured}}, start)
         return cyclecal.GateRound(i, {"nox_g_h": budget}, {}, {}, checks)
 
-    # the cycle follows the budget only partly: 4 mg/km per g/h, and 0.75 * 400 = 300 wanted
-    r0, r1 = rnd(0, 20.0, 330.0), rnd(1, 19.0, 326.0)
+    # the cycle follows the budget only partly: 8 mg/km per g/h, and 0.75 * 400 = 300 wanted
+    r0, r1 = rnd(0, 20.0, 334.0), rnd(1, 19.0, 326.0)
     step = cyclecal._rescale({"nox_g_h": 19.0}, r1.checks, [r0, r1])
-    assert step["nox_g_h"] == pytest.approx((19.0 + (0.995 * 300 - 326) / 4.0) * 0.995)
+    assert step["nox_g_h"] == pytest.approx((19.0 + (0.995 * 300 - 326) / 8.0) * 0.995)
     # a first round (or a slope of the wrong sign): proportional, bounded to x0.7
     assert cyclecal._rescale({"nox_g_h": 19.0}, r1.checks, [r1])["nox_g_h"] == pytest.approx(
         19.0 * 300 / 326 * 0.995
