@@ -230,18 +230,51 @@ def check_targets(
     return out
 
 
+def represented_share(start_cycle: Mapping[str, Any], figure: str, weighted: float) -> float:
+    """Share of a cycle figure that the operating points' quasi-static estimate accounts for.
+
+    ``weighted`` is the start calibration's weighted rate at the points; the estimate is
+    :func:`figure_from_weighted` over the fired time and distance of the start's drive. Capped
+    at 1 (a quasi-static estimate above the driven figure: all of it is represented).
+    """
+    unit = 1e6 if figure == "fuel_l_100km" else 1e3
+    try:
+        quasi = figure_from_weighted(
+            weighted,
+            fired_s=float(start_cycle["fired_s"]),
+            distance_km=float(start_cycle["distance_km"]),
+            scale=unit,
+        )
+    except (KeyError, ConfigError):
+        return 1.0
+    fig = float(start_cycle[figure])
+    if figure == "fuel_l_100km" or not fig > 0:
+        return 1.0
+    return float(min(1.0, max(quasi / fig, 0.2)))
+
+
 def initial_budgets(
     campaign: Any, start: Mapping[str, Any], start_weighted: Mapping[str, float]
 ) -> dict[str, float]:
-    """Weighted budgets for the tuning cycle's ``max`` targets (objective's left to the gate)."""
+    """Weighted budgets for the tuning cycle's ``max`` targets (objective's left to the gate).
+
+    The part of the cycle figure the points do not represent (transients, cells between the
+    points: ``1 - represented_share``) is assumed not to move, so a cut ``1 - k`` of the figure
+    asks the points for ``(1 - k) / share`` (at most 70 %).
+    """
     main = cycles_of(campaign)[0]
     budgets: dict[str, float] = {}
     for fig, bound in campaign.targets.for_cycle(main).items():
         resp = TARGET_RESPONSES[fig]
         if resp == campaign.optimisation.objective or bound.max is None:
             continue
-        _, hi = bound.resolve(float(start[main][fig]))
-        b = budget_from_target(hi, float(start[main][fig]), start_weighted[resp])
+        f0 = float(start[main][fig])
+        _, hi = bound.resolve(f0)
+        k = hi / f0
+        if k < 1:
+            share = represented_share(start[main], fig, start_weighted[resp])
+            k = max(0.3, 1.0 - (1.0 - k) / share)
+        b = budget_from_target(k * f0, f0, start_weighted[resp])
         budgets[resp] = min(b, budgets.get(resp, math.inf))
     return budgets
 

@@ -128,3 +128,14 @@ def test_rescaling_takes_a_secant_step_once_two_rounds_are_known():
     assert cyclecal._rescale({"nox_g_h": 19.0}, far.checks, [far])["nox_g_h"] == pytest.approx(
         0.7 * 19.0 * 0.995
     )
+
+
+def test_the_points_are_asked_for_more_where_they_represent_only_part_of_the_cycle():
+    c = _camp('[targets]\nnox_mg_km = { max = "0.75 * start" }\n')
+    # quasi-static estimate: 30 g/h over 1000 fired s and 20 km = 416.7 mg/km of 600 driven
+    start = {"nedc": {"nox_mg_km": 600.0, "fired_s": 1000.0, "distance_km": 20.0}}
+    share = cyclecal.represented_share(start["nedc"], "nox_mg_km", 30.0)
+    assert share == pytest.approx(416.667 / 600, rel=1e-4)
+    b = cyclecal.initial_budgets(c, start, {"nox_g_h": 30.0, "fuel_kg_h": 3.0})
+    # the unrepresented 30.6 % stays: the points must cut 25 % / 0.694 = 36 %
+    assert b["nox_g_h"] == pytest.approx(30.0 * (1 - 0.25 / share))
