@@ -60,7 +60,12 @@ def _read_result_json(path: Path) -> dict[str, Any]:
     return doc
 
 
-def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tuple[Any, dict]:
+def load_result(
+    result: str | Path,
+    *,
+    campaign: str | Path | None = None,
+    read_options: dict[str, Any] | None = None,
+) -> tuple[Any, dict]:
     """Load the calibration of an optimisation result directory or a calibration file.
 
     Parameters
@@ -69,6 +74,9 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
         Result directory (``calibration.json`` + ``result.json``) or calibration file.
     campaign : path, optional
         Campaign file the result must belong to (name and SHA-256 of the file are compared).
+    read_options : dict, optional
+        For a calibration file: ``skip_unsupported`` / ``encoding`` of
+        :func:`plant.ecu.formats.load_file`.
 
     Returns
     -------
@@ -131,7 +139,7 @@ def load_result(result: str | Path, *, campaign: str | Path | None = None) -> tu
     else:
         if campaign is not None:
             log.warning("--campaign is checked only for result directories")
-        cal = load_file(path)
+        cal = load_file(path, **(read_options or {}))
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
     return cal, meta
@@ -161,6 +169,8 @@ class ExportResult:
     labels: int
     kinds: dict[str, int]
     provenance: dict[str, str] = field(default_factory=dict)
+    #: Labels of the input skipped on request (``skip_unsupported``): name, line, reason.
+    skipped: list[Any] = field(default_factory=list)
 
 
 def export(
@@ -169,6 +179,7 @@ def export(
     fmt: str | None = None,
     *,
     campaign: str | os.PathLike[str] | None = None,
+    read_options: dict[str, Any] | None = None,
 ) -> ExportResult:
     """Write the calibration of ``result`` to ``output`` (atomically).
 
@@ -183,6 +194,8 @@ def export(
         agree.
     campaign : path, optional
         Campaign file the result must belong to.
+    read_options : dict, optional
+        How to read a calibration file (``skip_unsupported``, ``encoding``).
 
     Raises
     ------
@@ -208,6 +221,6 @@ def export(
             )
     if out.is_dir():
         raise ConfigError(f"-o {str(out)!r} is a directory; give a file name", key="-o")
-    cal, _meta = load_result(result, campaign=campaign)
+    cal, _meta = load_result(result, campaign=campaign, read_options=read_options)
     dump_file(cal, out, fmt)
-    return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance))
+    return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance), cal.skipped)

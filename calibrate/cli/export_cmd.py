@@ -51,6 +51,18 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="CAMPAIGN.toml",
         help="refuse a result directory that belongs to another campaign",
     )
+    p.add_argument(
+        "--skip-unsupported",
+        action="store_true",
+        help="DCM/CDFX input: read every label that can be read and list the skipped ones "
+        "(line and reason); without it such labels refuse the file",
+    )
+    p.add_argument(
+        "--encoding",
+        default=None,
+        metavar="NAME",
+        help="text encoding of a DCM/CSV/JSON input (utf-8, latin-1, gbk ...; default: detected)",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -59,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     """Handle ``calibrate export``."""
     from calibrate.exporting import export
 
-    res = export(args.result, args.output, args.fmt, campaign=args.campaign)
+    opts = {"skip_unsupported": args.skip_unsupported, "encoding": args.encoding}
+    res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)
     payload = {
         "path": str(res.path),
         "format": res.format,
@@ -67,7 +80,17 @@ def run(args: argparse.Namespace) -> int:
         "kinds": res.kinds,
         "campaign": res.provenance.get("campaign"),
         "provenance": res.provenance,
+        "skipped": [
+            {"label": s.name, "line": s.line, "element": s.element, "reason": s.reason}
+            for s in res.skipped
+        ],
     }
     desc = ", ".join(f"{n} {k}{'s' if n != 1 else ''}" for k, n in res.kinds.items())
-    emit(args, payload, f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})")
+    skipped = "".join(f"\nskipped {s}" for s in res.skipped)
+    emit(
+        args,
+        payload,
+        f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})"
+        + (f"; skipped {len(res.skipped)} unsupported label(s):{skipped}" if skipped else ""),
+    )
     return 0

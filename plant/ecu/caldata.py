@@ -16,8 +16,17 @@ Conventions
   name, breakpoints and unit must agree (checked on :meth:`CalibrationData.add`).
 * ``fixed`` marks a curve or map with fixed axes (DCM ``FESTKENNLINIE`` / ``FESTKENNFELD``,
   CDFX ``FIX_AXIS``); a label's axes are either fixed or shared, not both.
-* Numbers must be finite; axes strictly increasing. Violations raise
-  :class:`~plant.errors.ConfigError` naming the label.
+* Numbers must be finite; numeric axes strictly monotonic: increasing, or decreasing (ASAP2
+  ``MONOTONY STRICT_DECREASE``; :attr:`Axis.monotony` says which, and the plant's ECU refuses
+  a decreasing axis where it needs an increasing one). An axis may also be a *text* axis
+  (DCM ``ST_TX/X``, CDFX ``VT`` breakpoints of a verbal conversion table): distinct strings.
+* Values of a value block, curve or map are either all numbers or all texts (DCM ``TEXT``
+  rows, CDFX ``VT``: the verbal values of an enumeration); a ``value`` label may hold one
+  text (DCM ``FESTWERT`` with ``TEXT``). A ``text`` label is an ASCII string characteristic
+  (DCM ``TEXTSTRING``, CDFX ``ASCII``).
+* ``function`` may name several functions separated by single blanks (a label referenced by
+  more than one ``FUNKTION``); :attr:`Label.functions` gives them as a tuple.
+* Violations raise :class:`~plant.errors.ConfigError` naming the label.
 """
 
 from __future__ import annotations
@@ -36,7 +45,16 @@ from plant.errors import ConfigError, UnknownNameError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["KINDS", "Axis", "CalibrationData", "Label", "LabelNotFoundError", "check_name"]
+__all__ = [
+    "KINDS",
+    "Axis",
+    "CalibrationData",
+    "Label",
+    "LabelNotFoundError",
+    "check_name",
+    "variant_pairs",
+    "variant_text",
+]
 
 Kind = Literal["value", "text", "boolean", "value_block", "curve", "map", "axis"]
 
@@ -44,8 +62,9 @@ Kind = Literal["value", "text", "boolean", "value_block", "curve", "map", "axis"
 KINDS: tuple[str, ...] = get_args(Kind)
 
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\[\]]*$")
-_CRIT = r"[A-Za-z_][A-Za-z0-9_.\[\]]*=[!#-~]+"
+_CRIT = r'[A-Za-z_][A-Za-z0-9_.\[\]]*=(?:[!#-~]+|"[^"\\\n\r]*")'
 _VARIANT_RE = re.compile(rf"^{_CRIT}(?: {_CRIT})*$")
+_PAIR_RE = re.compile(r'([A-Za-z_][A-Za-z0-9_.\[\]]*)=(?:"([^"]*)"|([!#-~]+))')
 
 
 def check_name(name: object, what: str = "label name") -> str:
@@ -82,8 +101,30 @@ def _check_text(value: object, what: str, label: str, *, single_line: bool = Fal
     return value
 
 
-def _float_array(values: Any, what: str, label: str | None) -> np.ndarray:
+def _is_text_array(values: Any) -> bool:
+    """True for a non-empty (nested) sequence or array whose every leaf is a str."""
+    if isinstance(values, np.ndarray):
+        return values.dtype.kind == "U" and values.size > 0
+    if isinstance(values, str | bytes) or not isinstance(values, Sequence) or not values:
+        return False
+    return all(_is_text_array(v) if not isinstance(v, str) else True for v in values)
+
+
+def _text_array(values: Any, what: str, label: str | None) -> np.ndarray:
     where = f"label {label!r}: " if label else ""
+    arr = np.array(values, dtype=str)
+    if arr.dtype.kind != "U" or arr.dtype == object:
+        raise ConfigError(f"{where}{what} must be all texts or all numbers", key=label)
+    for t in arr.ravel().tolist():
+        if "\n" in t or "\r" in t:
+            raise ConfigError(f"{where}{what}: a text value must be one line ({t!r})", key=label)
+    return arr
+
+
+def _float_array(values: Any, what: str, label: str | None, *, texts: bool = False) -> np.ndarray:
+    where = f"label {label!r}: " if label else ""
+    if texts and _is_text_array(values):
+        return _text_array(values, what, label)
     if isinstance(values, str | bytes):
         raise ConfigError(f"{where}{what} must be numbers, got a string", key=label)
     try:
@@ -97,26 +138,46 @@ def _float_array(values: Any, what: str, label: str | None) -> np.ndarray:
 
 
 def _readonly(arr: np.ndarray) -> np.ndarray:
-    arr = np.ascontiguousarray(arr, dtype=float)
+    arr = np.ascontiguousarray(arr, dtype=None if arr.dtype.kind == "U" else float)
     if arr.flags.writeable:
         arr = arr.copy()
         arr.flags.writeable = False
     return arr
 
 
-def _check_increasing(arr: np.ndarray, what: str, label: str | None) -> None:
+def monotony(arr: np.ndarray) -> str:
+    """``"increasing"``, ``"decreasing"`` (strictly), ``"text"`` or ``"none"`` for a 1-D axis."""
+    if arr.dtype.kind == "U":
+        return "text"
+    d = np.diff(arr)
+    if np.all(d > 0):
+        return "increasing"
+    if arr.size > 1 and np.all(d < 0):
+        return "decreasing"
+    return "none"
+
+
+def _check_increasing(
+    arr: np.ndarray, what: str, label: str | None, *, monotonic: bool = False
+) -> None:
     where = f"label {label!r}: " if label else ""
     if arr.ndim != 1:
         raise ConfigError(f"{where}{what} must be 1-D, got shape {arr.shape}", key=label)
     if arr.size == 0:
         raise ConfigError(f"{where}{what} is empty", key=label)
+    if arr.dtype.kind == "U":
+        if len(set(arr.tolist())) != arr.size:
+            raise ConfigError(f"{where}{what}: text breakpoints must be distinct", key=label)
+        return
+    if monotonic and monotony(arr) == "decreasing":
+        return
     d = np.diff(arr)
     if np.any(d <= 0):
         i = int(np.argmax(d <= 0))
         raise ConfigError(
             f"{where}{what} is not strictly increasing: {float(arr[i])!r} then "
             f"{float(arr[i + 1])!r} at "
-            f"index {i + 1}",
+            f"index {i + 1}" + (" (nor strictly decreasing)" if monotonic else ""),
             key=label,
         )
 
@@ -128,7 +189,9 @@ class Axis:
     Parameters
     ----------
     values : array_like
-        1-D, finite, strictly increasing breakpoints (stored as a read-only float array).
+        1-D, finite, strictly increasing or strictly decreasing breakpoints (stored as a
+        read-only float array); or distinct one-line strings (a text axis, read-only str
+        array).
     unit : str
         Unit of the breakpoints.
     name : str or None
@@ -138,7 +201,7 @@ class Axis:
     Raises
     ------
     ConfigError
-        Empty, non-finite, not 1-D or not strictly increasing breakpoints, or a bad name.
+        Empty, non-finite, not 1-D or not strictly monotonic breakpoints, or a bad name.
     """
 
     values: np.ndarray
@@ -147,8 +210,8 @@ class Axis:
 
     def __post_init__(self) -> None:
         label = self.name
-        arr = _float_array(self.values, "axis breakpoints", label)
-        _check_increasing(arr, "axis breakpoints", label)
+        arr = _float_array(self.values, "axis breakpoints", label, texts=True)
+        _check_increasing(arr, "axis breakpoints", label, monotonic=True)
         object.__setattr__(self, "values", _readonly(arr))
         _check_text(self.unit, "axis unit", label or "?", single_line=True)
         if self.name is not None:
@@ -157,6 +220,16 @@ class Axis:
     def __len__(self) -> int:
         return int(self.values.size)
 
+    @property
+    def monotony(self) -> str:
+        """``"increasing"``, ``"decreasing"`` (ASAP2 ``STRICT_DECREASE``) or ``"text"``."""
+        return monotony(self.values)
+
+    @property
+    def is_text(self) -> bool:
+        """True for a text axis (``ST_TX``)."""
+        return self.values.dtype.kind == "U"
+
     def equals(self, other: object) -> bool:
         """Exact comparison: breakpoints (bit for bit), unit and name."""
         return (
@@ -164,6 +237,7 @@ class Axis:
             and self.unit == other.unit
             and self.name == other.name
             and self.values.shape == other.values.shape
+            and self.values.dtype.kind == other.values.dtype.kind
             and bool(np.array_equal(self.values, other.values))
         )
 
@@ -237,8 +311,14 @@ class Label:
                 "pairs separated by single blanks",
                 key=n,
             )
+        if self.variant:
+            self.variant = variant_text(variant_pairs(self.variant))  # one spelling
         if self.function:
-            check_name(self.function, f"function name of label {n!r}")
+            _check_text(self.function, "function", n, single_line=True)
+            for f in self.function.split(" "):
+                check_name(f, f"function name of label {n!r}")
+            if len(set(self.functions)) != len(self.functions):
+                raise ConfigError(f"label {n!r}: function {self.function!r} repeats a name", key=n)
         if not isinstance(self.fixed, bool | np.bool_):
             raise ConfigError(f"label {n!r}: fixed must be a bool", key=n)
         self.fixed = bool(self.fixed)
@@ -267,8 +347,21 @@ class Label:
             raise ConfigError(f"label {n!r}: axes are either fixed or shared, not both", key=n)
         self.value = self._checked_value()
 
+    @property
+    def functions(self) -> tuple[str, ...]:
+        """The functions this label belongs to (``function`` split at blanks)."""
+        return tuple(self.function.split(" ")) if self.function else ()
+
+    @property
+    def is_text(self) -> bool:
+        """True if the value is text: a ``text`` label, a verbal ``value``, text rows."""
+        v = self.value
+        return isinstance(v, str) or (isinstance(v, np.ndarray) and v.dtype.kind == "U")
+
     def _checked_value(self) -> float | str | bool | np.ndarray:
         n, k, v = self.name, self.kind, self.value
+        if k == "value" and isinstance(v, str):
+            return _check_text(v, "verbal value", n, single_line=True)
         if k == "value":
             if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.number):
                 raise ConfigError(
@@ -284,7 +377,7 @@ class Label:
             if not isinstance(v, bool | np.bool_):
                 raise ConfigError(f"label {n!r}: a boolean must be True or False, got {v!r}", key=n)
             return bool(v)
-        arr = _float_array(v, "values", n)
+        arr = _float_array(v, "values", n, texts=k != "axis")
         if k == "value_block":
             if arr.ndim not in (1, 2) or arr.size == 0:
                 raise ConfigError(
@@ -293,7 +386,7 @@ class Label:
                     key=n,
                 )
         elif k == "axis":
-            _check_increasing(arr, "axis breakpoints", n)
+            _check_increasing(arr, "axis breakpoints", n, monotonic=True)
         elif k == "curve":
             nx = len(self.x) if self.x is not None else 0
             if arr.shape != (nx,):
@@ -368,6 +461,23 @@ def _value_equal(a: Any, b: Any) -> bool:
     return type(a) is type(b) and a == b
 
 
+def variant_pairs(variant: str) -> list[tuple[str, str]]:
+    """Split a label's variant ``'A=x B="y z"'`` into ``[("A", "x"), ("B", "y z")]``."""
+    return [
+        (m.group(1), m.group(3) if m.group(3) is not None else m.group(2))
+        for m in _PAIR_RE.finditer(variant)
+    ]
+
+
+def variant_text(pairs: Iterable[tuple[str, str]]) -> str:
+    """Join criteria pairs into a label's variant string (quoting a value that needs it)."""
+    out = []
+    for crit, val in pairs:
+        bare = val and not val.endswith(",") and all("!" <= c <= "~" and c != '"' for c in val)
+        out.append(f"{crit}={val}" if bare else f'{crit}="{val}"')
+    return " ".join(out)
+
+
 class LabelNotFoundError(UnknownNameError):
     """A label name that is not in the calibration data; names the close matches."""
 
@@ -410,6 +520,13 @@ class CalibrationData:
         self._axis_users: dict[str, list[str]] = {}
         self.functions: dict[str, tuple[str, str]] = {}
         self.provenance: dict[str, str] = {}
+        #: DCM ``MODULKOPF`` lines, in order: ``(key, text)`` (the key may be empty).
+        self.module_header: list[tuple[str, str]] = []
+        #: DCM ``VARIANTENKODIERUNG``: criterion name -> the values it can take.
+        self.variant_criteria: dict[str, tuple[str, ...]] = {}
+        #: Labels a reader skipped on request (``skip_unsupported``): name, line, reason.
+        #: Not part of the data (not compared, not written).
+        self.skipped: list[Any] = []
         for name, spec in (functions or {}).items():
             self.add_function(name, *spec)
         for key, val in (provenance or {}).items():
@@ -494,6 +611,29 @@ class CalibrationData:
                 raise ConfigError(f"function {name!r}: {what} must be a one-line string", key=name)
         self.functions[name] = (version, description)
 
+    def add_module_header(self, key: str, text: str) -> None:
+        """Append a module header line (DCM ``MODULKOPF key "text"``); ``key`` may be empty."""
+        if key:
+            check_name(key, "module header key")
+        if not isinstance(text, str) or "\n" in text or "\r" in text:
+            raise ConfigError(f"module header {key!r}: text must be a one-line string", key=key)
+        self.module_header.append((key, text))
+
+    def add_variant_criterion(self, name: str, values: Sequence[str]) -> None:
+        """Declare a variant-coding criterion and its values (DCM ``KRITERIUM``)."""
+        check_name(name, "variant criterion name")
+        vals = tuple(values)
+        for v in vals:
+            if not isinstance(v, str) or not v or any(c.isspace() or c == '"' for c in v):
+                raise ConfigError(
+                    f"variant criterion {name!r}: value {v!r} must be text without blanks "
+                    "or quotes",
+                    key=name,
+                )
+        if name in self.variant_criteria:
+            raise ConfigError(f"variant criterion {name!r} declared twice", key=name)
+        self.variant_criteria[name] = vals
+
     def set_provenance(self, key: str, value: str) -> None:
         """Record one provenance entry (both strings; the key an identifier)."""
         check_name(key, "provenance key")
@@ -561,6 +701,8 @@ class CalibrationData:
         if (
             self.functions != other.functions
             or self.provenance != other.provenance
+            or self.module_header != other.module_header
+            or self.variant_criteria != other.variant_criteria
             or list(self._labels) != list(other._labels)
         ):
             return False
@@ -578,6 +720,10 @@ class CalibrationData:
             out.append(f"functions: {self.functions!r} != {other.functions!r}")
         if self.provenance != other.provenance:
             out.append(f"provenance: {self.provenance!r} != {other.provenance!r}")
+        if self.module_header != other.module_header:
+            out.append(f"module header: {self.module_header!r} != {other.module_header!r}")
+        if self.variant_criteria != other.variant_criteria:
+            out.append(f"variant criteria: {self.variant_criteria!r} != {other.variant_criteria!r}")
         mine, theirs = list(self._labels), list(other._labels)
         if set(mine) != set(theirs):
             out.append(

@@ -47,7 +47,7 @@ import numpy as np
 from plant.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from plant.ecu.caldata import CalibrationData
+    from plant.ecu.caldata import CalibrationData, Label
 
 log = logging.getLogger(__name__)
 
@@ -429,6 +429,23 @@ def to_caldata(cal: EcuCalibration) -> CalibrationData:
     return out
 
 
+def _check_usable(lab: Label) -> None:
+    """The ECU interpolates numbers over increasing axes: say so for anything else."""
+    if lab.is_text:
+        raise ConfigError(
+            f"label {lab.name!r} has text values; the ECU needs numbers", key=lab.name
+        )
+    for attr in ("x", "y"):
+        ax = getattr(lab, attr)
+        if ax is not None and ax.monotony != "increasing":
+            kind = "a text axis" if ax.is_text else "a decreasing axis (MONOTONY STRICT_DECREASE)"
+            raise ConfigError(
+                f"label {lab.name!r}: its {attr} axis is {kind}; the ECU needs strictly "
+                "increasing breakpoints (reverse the axis and its values to use it here)",
+                key=lab.name,
+            )
+
+
 def from_caldata(
     data: CalibrationData, *, base: EcuCalibration | None = None, model: str | None = None
 ) -> EcuCalibration:
@@ -472,6 +489,7 @@ def from_caldata(
         lab = data[s.name]
         if lab.kind != s.kind:
             raise ConfigError(f"label {s.name!r} must be a {s.kind}, got a {lab.kind}", key=s.name)
+        _check_usable(lab)
         if s.kind == "map":
             kw[s.name] = Map(
                 np.asarray(lab.x.values),

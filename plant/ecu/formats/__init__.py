@@ -26,6 +26,7 @@ from types import ModuleType
 from typing import IO, Protocol, cast
 
 from plant.ecu.caldata import CalibrationData
+from plant.ecu.formats._common import Skipped, UnsupportedContentError
 from plant.errors import ConfigError, FormatError, UnknownNameError
 from plant.fileio import atomic_write_bytes
 
@@ -35,6 +36,8 @@ __all__ = [
     "FORMATS",
     "Codec",
     "FormatError",
+    "Skipped",
+    "UnsupportedContentError",
     "codec",
     "dump",
     "dump_file",
@@ -123,17 +126,45 @@ def dumps(cal: CalibrationData, fmt: str) -> str:
     return codec(fmt).dumps(cal)
 
 
-def loads(text: str | bytes, fmt: str, source: str | None = None) -> CalibrationData:
-    """Parse calibration data in format ``fmt`` (``source`` names the file in errors)."""
+#: Codecs that can read a file partially (``skip_unsupported``).
+PARTIAL = ("dcm",)
+
+
+def loads(
+    text: str | bytes,
+    fmt: str,
+    source: str | None = None,
+    *,
+    skip_unsupported: bool = False,
+    encoding: str | None = None,
+) -> CalibrationData:
+    """Parse calibration data in format ``fmt`` (``source`` names the file in errors).
+
+    Parameters
+    ----------
+    skip_unsupported : bool
+        DCM and CDFX: read every label that can be read; the others are listed (name, line
+        or element, reason) in the result's ``skipped`` and logged. Without it such labels
+        refuse the file with :class:`~plant.ecu.formats._common.UnsupportedContentError`
+        listing them all. The other formats refuse any fault either way.
+    encoding : str, optional
+        Text encoding of ``bytes`` input (``utf-8``, ``latin-1``, ``gbk`` ...), overriding
+        the detection (a BOM, else UTF-8, else GBK if it decodes as such and has CJK text,
+        else Latin-1; a warning names a guessed encoding). XML declares its own encoding.
+    """
     c = codec(fmt)
     if isinstance(text, bytes) and c.NAME != "cdfx":
-        text = _decode(text, source)
+        text = _decode(text, source, encoding)
+    if c.NAME in PARTIAL:
+        return c.loads(text, source=source, skip_unsupported=skip_unsupported)  # type: ignore[arg-type, call-arg]
     return c.loads(text, source=source)  # type: ignore[arg-type]
 
 
-def load(fp: IO[str] | IO[bytes], fmt: str, source: str | None = None) -> CalibrationData:
-    """Read calibration data from an open file."""
-    return loads(fp.read(), fmt, source=source or getattr(fp, "name", None))
+def load(
+    fp: IO[str] | IO[bytes], fmt: str, source: str | None = None, **options: object
+) -> CalibrationData:
+    """Read calibration data from an open file (``options`` as for :func:`loads`)."""
+    return loads(fp.read(), fmt, source=source or getattr(fp, "name", None), **options)  # type: ignore[arg-type]
 
 
 def dump(cal: CalibrationData, fp: IO[str], fmt: str) -> None:
@@ -141,18 +172,49 @@ def dump(cal: CalibrationData, fp: IO[str], fmt: str) -> None:
     fp.write(dumps(cal, fmt))
 
 
-def _decode(data: bytes, source: str | None) -> str:
-    if data.startswith(b"\xef\xbb\xbf"):
-        data = data[3:]
+_BOMS = ((b"\xef\xbb\xbf", "utf-8"), (b"\xff\xfe", "utf-16-le"), (b"\xfe\xff", "utf-16-be"))
+
+
+def _decode(data: bytes, source: str | None, encoding: str | None = None) -> str:
+    what = source or "calibration data"
+    if encoding:
+        try:
+            return data.decode(encoding).lstrip("\ufeff")
+        except LookupError:
+            raise ConfigError(f"unknown text encoding {encoding!r}", key="encoding") from None
+        except UnicodeDecodeError as exc:
+            line = data[: exc.start].count(b"\n") + 1
+            raise FormatError(
+                f"not valid {encoding} at byte {exc.start} ({exc.reason})", path=source, line=line
+            ) from None
+    for bom, enc in _BOMS:
+        if data.startswith(bom):
+            return data[len(bom) :].decode(enc)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError:
-        log.warning("%s is not UTF-8; reading it as Latin-1", source or "calibration data")
-        return data.decode("latin-1")
+        pass
+    try:
+        text = data.decode("gbk")
+    except UnicodeDecodeError:
+        text = ""
+    if any("\u4e00" <= ch <= "\u9fff" for ch in text):
+        log.warning("%s is not UTF-8; reading it as GBK (force another with --encoding)", what)
+        return text
+    log.warning("%s is not UTF-8; reading it as Latin-1 (force another with --encoding)", what)
+    return data.decode("latin-1")
 
 
-def load_file(path: str | os.PathLike[str], fmt: str | None = None) -> CalibrationData:
+def load_file(
+    path: str | os.PathLike[str],
+    fmt: str | None = None,
+    *,
+    skip_unsupported: bool = False,
+    encoding: str | None = None,
+) -> CalibrationData:
     """Read a calibration file; the format is taken from the suffix unless ``fmt`` is given.
+
+    ``skip_unsupported`` and ``encoding`` as for :func:`loads`.
 
     Raises
     ------
@@ -167,7 +229,7 @@ def load_file(path: str | os.PathLike[str], fmt: str | None = None) -> Calibrati
     name = fmt or format_for_path(p)
     codec(name)  # validate the name before touching the file
     data = p.read_bytes()
-    return loads(data, name, source=str(p))
+    return loads(data, name, source=str(p), skip_unsupported=skip_unsupported, encoding=encoding)
 
 
 def dump_file(cal: CalibrationData, path: str | os.PathLike[str], fmt: str | None = None) -> Path:

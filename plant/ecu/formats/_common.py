@@ -6,7 +6,8 @@ import contextlib
 import gc
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 from plant.errors import FormatError
 
@@ -130,3 +131,38 @@ class Quoted(str):
     """A token that was written in double quotes (so it is text, never a keyword)."""
 
     __slots__ = ()
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A label a reader could not represent: its name, where it is and why."""
+
+    name: str
+    line: int | None
+    reason: str
+    element: str | None = None
+
+    def __str__(self) -> str:
+        where = f"line {self.line}" if self.line is not None else (self.element or "?")
+        return f"{where}: {self.name}: {self.reason}"
+
+
+class UnsupportedContentError(FormatError):
+    """Labels a reader cannot represent; ``skipped`` lists every one (line and reason).
+
+    Reading with ``skip_unsupported=True`` (CLI ``--skip-unsupported``) reads the rest.
+    """
+
+    def __init__(self, skipped: Sequence[Skipped], *, path: str | None = None) -> None:
+        first = skipped[0]
+        hint = "; --skip-unsupported (skip_unsupported=True) reads the other labels"
+        if len(skipped) == 1:
+            msg = first.reason + hint
+        else:
+            listed = "; ".join(
+                f"{f'line {s.line}' if s.line is not None else s.element}: {s.reason}"
+                for s in skipped
+            )
+            msg = f"{len(skipped)} labels cannot be read: {listed}{hint}"
+        super().__init__(msg, path=path, line=first.line, element=first.element)
+        self.skipped: list[Skipped] = list(skipped)

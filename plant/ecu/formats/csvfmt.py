@@ -98,8 +98,20 @@ def dumps(cal: CalibrationData) -> str:
     for key, val in cal.provenance.items():
         w.writerow([key, "provenance", "value", "", "", val, "", ""])
     rows = w.writerows
+    if cal.module_header or cal.variant_criteria:
+        raise FormatError(
+            "CSV cannot carry the DCM module header (MODULKOPF) or the variant coding "
+            "(VARIANTENKODIERUNG); write dcm, cdfx or json"
+        )
     for lab in cal:
         n, k = lab.name, lab.kind
+        if (lab.is_text and k != "text") or any(
+            a is not None and a.is_text for a in (lab.x, lab.y)
+        ):
+            raise FormatError(
+                f"CSV cannot carry the text values or text axis of label {n!r} ({k}); "
+                "write dcm, cdfx or json"
+            )
         for role in _ATTR_ROLES:
             v = getattr(lab, role)
             if v:

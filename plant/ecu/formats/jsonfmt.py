@@ -16,8 +16,11 @@ Schema (``"format": "hil-calibrate/caldata"``, ``"version": 1``)::
      ]
     }
 
-``value`` is a number (value), a string (text), ``true``/``false`` (boolean), a list (value
-block, curve, axis) or a list of rows (2-D value block, map: one row per y breakpoint). ``x`` and
+``value`` is a number (value), a string (text, or the verbal value of a value),
+``true``/``false`` (boolean), a list (value block, curve, axis) or a list of rows (2-D value
+block, map: one row per y breakpoint); lists hold numbers, or all strings (text rows, text
+axes). Optional top-level ``module_header`` (list of ``[key, text]``) and
+``variant_criteria`` (criterion -> list of values) carry the DCM file header blocks. ``x`` and
 ``y`` appear only for curves (x) and maps (x and y). Keys other than ``name``, ``kind`` and
 ``value`` are optional on reading (defaults: empty string, ``false``, ``null``). Floats are
 written with ``repr`` (what :mod:`json` does), so a round trip is bit-exact; NaN and infinity
@@ -88,13 +91,18 @@ def label_to_obj(label: Label) -> dict[str, Any]:
 
 def to_obj(cal: CalibrationData) -> dict[str, Any]:
     """``cal`` as a JSON-ready dict."""
-    return {
+    doc: dict[str, Any] = {
         "format": FORMAT_ID,
         "version": VERSION,
         "provenance": dict(cal.provenance),
         "functions": {n: {"version": v, "description": d} for n, (v, d) in cal.functions.items()},
-        "labels": [label_to_obj(lab) for lab in cal],
     }
+    if cal.module_header:
+        doc["module_header"] = [list(kv) for kv in cal.module_header]
+    if cal.variant_criteria:
+        doc["variant_criteria"] = {k: list(v) for k, v in cal.variant_criteria.items()}
+    doc["labels"] = [label_to_obj(lab) for lab in cal]
+    return doc
 
 
 def dumps(cal: CalibrationData) -> str:
@@ -157,6 +165,8 @@ def _numbers(v: Any, where: str, source: str | None) -> Any:
         for i, item in enumerate(v):
             if isinstance(item, list):
                 _numbers(item, f"{where}[{i}]", source)
+            elif isinstance(item, str):
+                continue  # text rows / text axes: Label refuses a mix of texts and numbers
             elif isinstance(item, bool) or not isinstance(item, int | float):
                 raise FormatError(
                     f"expected a number, got {item!r}", path=source, element=f"{where}[{i}]"
@@ -183,11 +193,7 @@ def label_from_obj(obj: Any, where: str = "label", source: str | None = None) ->
         where = f"{where}({name})"
     value = obj["value"]
     if kind in ("value_block", "curve", "map", "axis"):
-        value = (
-            np.array(_numbers(value, f"{where}.value", source), dtype=float)
-            if _ragged_ok(value)
-            else value
-        )
+        value = _numbers(value, f"{where}.value", source) if _ragged_ok(value) else value
     fixed = obj.get("fixed", False)
     if not isinstance(fixed, bool):
         raise FormatError("fixed must be true or false", path=source, element=f"{where}.fixed")
@@ -235,7 +241,15 @@ def from_obj(doc: Any, source: str | None = None) -> CalibrationData:
             path=source,
             element="$.version",
         )
-    extra = set(doc) - {"format", "version", "provenance", "functions", "labels"}
+    extra = set(doc) - {
+        "format",
+        "version",
+        "provenance",
+        "functions",
+        "labels",
+        "module_header",
+        "variant_criteria",
+    }
     if extra:
         raise FormatError(f"unknown key(s) {sorted(extra)}", path=source, element="$")
     cal = CalibrationData()
@@ -262,6 +276,7 @@ def from_obj(doc: Any, source: str | None = None) -> CalibrationData:
             )
         except ConfigError as exc:
             raise FormatError(str(exc), path=source, element=where) from None
+    _header_blocks(cal, doc, source)
     labels = doc.get("labels", [])
     if not isinstance(labels, list):
         raise FormatError("must be a list", path=source, element="$.labels")
@@ -273,6 +288,29 @@ def from_obj(doc: Any, source: str | None = None) -> CalibrationData:
         except ConfigError as exc:
             raise FormatError(str(exc), path=source, element=where) from None
     return cal
+
+
+def _header_blocks(cal: CalibrationData, doc: dict[str, Any], source: str | None) -> None:
+    head = doc.get("module_header", [])
+    crits = doc.get("variant_criteria", {})
+    try:
+        if not isinstance(head, list):
+            raise ConfigError("must be a list of [key, text]")
+        for i, kv in enumerate(head):
+            if not (isinstance(kv, list) and len(kv) == 2 and all(isinstance(t, str) for t in kv)):
+                raise ConfigError(f"entry {i} must be [key, text]")
+            cal.add_module_header(kv[0], kv[1])
+    except ConfigError as exc:
+        raise FormatError(str(exc), path=source, element="$.module_header") from None
+    try:
+        if not isinstance(crits, dict):
+            raise ConfigError("must be an object: criterion -> list of values")
+        for k, vals in crits.items():
+            if not isinstance(vals, list):
+                raise ConfigError(f"criterion {k!r}: values must be a list")
+            cal.add_variant_criterion(k, vals)
+    except ConfigError as exc:
+        raise FormatError(str(exc), path=source, element="$.variant_criteria") from None
 
 
 def loads(text: str, source: str | None = None) -> CalibrationData:

@@ -87,7 +87,7 @@ def test_csv_documented_example_reads() -> None:
         (HEADER + "A,curve,value,0,,1,,\nA,curve,y,0,,1,,\n", 3, r"a curve has no y axis"),
         (HEADER + "A,map,value,0,0,1,,\nA,map,x,0,,1,,\n", 2, r"a map needs a y axis"),
         (
-            CSV_MAP.replace("SOI_Main_KF,map,x,1,,2000.0", "SOI_Main_KF,map,x,1,,900.0"),
+            CSV_MAP.replace("SOI_Main_KF,map,x,1,,2000.0", "SOI_Main_KF,map,x,1,,1000.0"),
             2,
             r"not strictly increasing",
         ),
@@ -152,14 +152,14 @@ def _doc(**label: object) -> str:
             "$",
             r"unknown key\(s\) \['extra'\]",
         ),
-        (_doc(value="x"), "$.labels[0](A)", r"must be a number"),
+        (_doc(value=True), "$.labels[0](A)", r"must be a number"),
         (
             _doc(kind="map", value=[[1, 2]], x={"values": [1, 2]}),
             "$.labels[0](A)",
             r"needs a y axis",
         ),
         (
-            _doc(kind="curve", value=[1, 2], x={"values": [2, 1]}),
+            _doc(kind="curve", value=[1, 2], x={"values": [2, 2]}),
             "$.labels[0](A).x",
             r"not strictly increasing",
         ),

@@ -208,7 +208,7 @@ END
         (MAP_OK.replace("KENNFELD M 3 2", "KENNFELD M 3 3"), 8, r"ny = 3, found 2 ST/Y"),
         (MAP_OK.replace("ST/X 1 2 3", "ST/X 1 2"), 3, r"nx = 3, found 2 ST/X"),
         (MAP_OK.replace("ST/X 1 2 3", "ST/X 1 3 2"), 3, r"not strictly increasing"),
-        (MAP_OK.replace("ST/Y 20", "ST/Y 5"), 4, r"not strictly increasing"),
+        (MAP_OK.replace("ST/Y 20", "ST/Y 10"), 4, r"not strictly increasing"),
         (MAP_OK.replace("WERT 1 2 3", "WERT 1 2,5 3"), 5, r"bad number '2,5'"),
         (MAP_OK.replace("WERT 1 2 3", "WERT 1 nan 3"), 5, r"bad number 'nan'"),
         (MAP_OK.replace("END\n", ""), 1, r"no END"),

@@ -31,10 +31,30 @@ def _cal() -> CalibrationData:
     return cal
 
 
-@pytest.mark.parametrize("values", [[1, 1, 2], [3, 2], [], [[1, 2]], [1, np.nan], [1, np.inf]])
+@pytest.mark.parametrize(
+    "values", [[1, 1, 2], [3, 2, 4], [], [[1, 2]], [1, np.nan], [1, np.inf], ["a", "a"], [1, "a"]]
+)
 def test_axis_rejects_bad_breakpoints(values: list) -> None:
     with pytest.raises(ConfigError):
         Axis(values)
+
+
+def test_axis_monotony_decreasing_and_text() -> None:
+    assert Axis([1, 2, 3]).monotony == "increasing"
+    dec = Axis([90.0, 40.0, -20.0], "degC")  # ASAP2 MONOTONY STRICT_DECREASE
+    assert dec.monotony == "decreasing" and dec.values.tolist() == [90.0, 40.0, -20.0]
+    txt = Axis(["Low", "Mid", "High"])
+    assert txt.monotony == "text" and txt.is_text and txt.values.tolist() == ["Low", "Mid", "High"]
+    assert not Axis([1, 2]).equals(Axis(["1", "2"]))
+
+
+def test_text_values_and_several_functions() -> None:
+    lab = Label("Mode_CL", "curve", ["off", "on"], x=Axis([0, 1]), function="A B")
+    assert lab.is_text and lab.value.tolist() == ["off", "on"] and lab.functions == ("A", "B")
+    verbal = Label("Gear", "value", "Neutral")
+    assert verbal.is_text and verbal.value == "Neutral"
+    with pytest.raises(ConfigError, match="all texts or all numbers|must be numbers"):
+        Label("Mixed", "value_block", ["a", 1.0])
 
 
 def test_axis_is_read_only_float_copy() -> None:
@@ -59,7 +79,7 @@ def test_axis_is_read_only_float_copy() -> None:
         ({"kind": "value", "value": True}, r"must be a number"),
         ({"kind": "value", "value": float("nan")}, r"not finite"),
         ({"kind": "value_block", "value": np.zeros((2, 2, 2))}, r"1-D or 2-D"),
-        ({"kind": "axis", "value": [3, 1]}, r"not strictly increasing"),
+        ({"kind": "axis", "value": [3, 1, 2]}, r"not strictly increasing"),
         ({"kind": "boolean", "value": 1}, r"True or False"),
         ({"kind": "text", "value": 5}, r"must be a string"),
         ({"kind": "value", "value": 1.0, "x": Axis([1])}, r"has no x axis"),
@@ -69,7 +89,8 @@ def test_axis_is_read_only_float_copy() -> None:
             r"either fixed or shared",
         ),
         ({"kind": "tensor", "value": 1.0}, r"unknown kind 'tensor'"),
-        ({"kind": "value", "value": 1.0, "function": "two words"}, r"invalid function name"),
+        ({"kind": "value", "value": 1.0, "function": "two  blanks"}, r"invalid function name"),
+        ({"kind": "value", "value": 1.0, "function": "A A"}, r"repeats a name"),
         ({"kind": "value", "value": 1.0, "unit": "a\nb"}, r"unit must be one line"),
     ],
 )
