@@ -11,14 +11,17 @@ campaign, and completes the provenance; :func:`export` writes it atomically in a
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from plant.errors import ConfigError, FormatError
+from calibrate.rundir import CALIBRATION_FILE, MODELS_DIR, RESULT_FILE, read_result_doc
+from plant.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from calibrate.campaign import Campaign
 
 log = logging.getLogger(__name__)
 
@@ -32,15 +35,11 @@ __all__ = [
     "models_hash",
 ]
 
-#: Files of an optimisation result directory.
-CALIBRATION_FILE = "calibration.json"
-RESULT_FILE = "result.json"
-#: Saved models of a result directory (hashed into the provenance as ``model_hash``).
-MODELS_DIR = "models"
 #: result.json keys copied into the provenance when present.
 _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
 
 
+<<<<<<< HEAD
 def _read_result_json(path: Path) -> dict[str, Any]:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -65,6 +64,10 @@ def load_result(
     *,
     campaign: str | Path | None = None,
     read_options: dict[str, Any] | None = None,
+=======
+def load_result(
+    result: str | Path, *, campaign: Campaign | str | Path | None = None
+>>>>>>> main
 ) -> tuple[Any, dict]:
     """Load the calibration of an optimisation result directory or a calibration file.
 
@@ -72,11 +75,17 @@ def load_result(
     ----------
     result : path
         Result directory (``calibration.json`` + ``result.json``) or calibration file.
+<<<<<<< HEAD
     campaign : path, optional
         Campaign file the result must belong to (name and SHA-256 of the file are compared).
     read_options : dict, optional
         For a calibration file: ``skip_unsupported`` / ``encoding`` of
         :func:`plant.ecu.formats.load_file`.
+=======
+    campaign : Campaign or path, optional
+        Campaign (or campaign file) the result must belong to (name and SHA-256 of the
+        campaign file are compared).
+>>>>>>> main
 
     Returns
     -------
@@ -109,7 +118,7 @@ def load_result(
                 f"{' or '.join(absent)}; 'calibrate optimise' writes them)",
                 key="RESULT",
             )
-        meta = _read_result_json(res_path)
+        meta = read_result_doc(res_path)
         cal = load_file(cal_path, "json")
         prov = cal.provenance
         for key in ("campaign", "campaign_hash"):
@@ -120,15 +129,13 @@ def load_result(
                     key=key,
                 )
         if campaign is not None:
-            from calibrate.campaign import load_file as load_campaign
-
-            camp = load_campaign(campaign)
+            camp = _campaign(campaign)
             want = {"campaign": camp.campaign.name, "campaign_hash": camp.source_hash}
             for key, val in want.items():
                 if meta[key] != val:
                     raise ConfigError(
                         f"{str(path)!r} belongs to another campaign: its {key} is "
-                        f"{meta[key]!r}, {str(campaign)!r} has {val!r}",
+                        f"{meta[key]!r}, {_where(camp, campaign)!r} has {val!r}",
                         key=key,
                     )
         for key in _PROVENANCE_KEYS:
@@ -143,6 +150,19 @@ def load_result(
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
     return cal, meta
+
+
+def _campaign(campaign: Campaign | str | os.PathLike[str]) -> Campaign:
+    from calibrate.campaign import Campaign, load_file
+
+    return campaign if isinstance(campaign, Campaign) else load_file(campaign)
+
+
+def _where(camp: Campaign, given: object) -> str:
+    """How to name the campaign in a message: its file, else its name."""
+    if not hasattr(given, "campaign"):
+        return str(given)
+    return camp.source_path or camp.campaign.name
 
 
 def models_hash(directory: str | os.PathLike[str]) -> str:
@@ -172,14 +192,29 @@ class ExportResult:
     #: Labels of the input skipped on request (``skip_unsupported``): name, line, reason.
     skipped: list[Any] = field(default_factory=list)
 
+    def as_dict(self) -> dict[str, Any]:
+        """The ``calibrate export --json`` object."""
+        return {
+            "path": str(self.path),
+            "format": self.format,
+            "labels": self.labels,
+            "kinds": self.kinds,
+            "campaign": self.provenance.get("campaign"),
+            "provenance": self.provenance,
+        }
+
 
 def export(
     result: str | os.PathLike[str],
     output: str | os.PathLike[str],
     fmt: str | None = None,
     *,
+<<<<<<< HEAD
     campaign: str | os.PathLike[str] | None = None,
     read_options: dict[str, Any] | None = None,
+=======
+    campaign: Campaign | str | os.PathLike[str] | None = None,
+>>>>>>> main
 ) -> ExportResult:
     """Write the calibration of ``result`` to ``output`` (atomically).
 

@@ -11,11 +11,8 @@ work is done by :mod:`calibrate.exporting`.
 from __future__ import annotations
 
 import argparse
-import logging
 
 from calibrate.cli import add_json, emit
-
-log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -69,8 +66,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def run(args: argparse.Namespace) -> int:
     """Handle ``calibrate export``."""
+    from calibrate.cli.text import export_text
     from calibrate.exporting import export
 
+<<<<<<< HEAD
     opts = {"skip_unsupported": args.skip_unsupported, "encoding": args.encoding}
     res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)
     payload = {
@@ -93,4 +92,8 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})"
         + (f"; skipped {len(res.skipped)} unsupported label(s):{skipped}" if skipped else ""),
     )
+=======
+    res = export(args.result, args.output, args.fmt, campaign=args.campaign)
+    emit(args, res.as_dict(), export_text(res))
+>>>>>>> main
     return 0

@@ -53,7 +53,7 @@ def test_text_values_and_several_functions() -> None:
     assert lab.is_text and lab.value.tolist() == ["off", "on"] and lab.functions == ("A", "B")
     verbal = Label("Gear", "value", "Neutral")
     assert verbal.is_text and verbal.value == "Neutral"
-    with pytest.raises(ConfigError, match="all texts or all numbers|must be numbers"):
+    with pytest.raises(ConfigError, match=r"all texts or all numbers|must be numbers"):
         Label("Mixed", "value_block", ["a", 1.0])
 
 
