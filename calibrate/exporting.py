@@ -39,35 +39,11 @@ __all__ = [
 _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
 
 
-<<<<<<< HEAD
-def _read_result_json(path: Path) -> dict[str, Any]:
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise FormatError(f"invalid JSON: {exc.msg}", path=str(path), line=exc.lineno) from None
-    if not isinstance(doc, dict):
-        raise FormatError("must be a JSON object", path=str(path))
-    missing = [
-        k
-        for k in ("campaign", "campaign_hash")
-        if not isinstance(doc.get(k), str) or not doc.get(k)
-    ]
-    if missing:
-        raise FormatError(
-            f"not an optimisation result: missing {', '.join(missing)}", path=str(path)
-        )
-    return doc
-
-
 def load_result(
     result: str | Path,
     *,
-    campaign: str | Path | None = None,
+    campaign: Campaign | str | Path | None = None,
     read_options: dict[str, Any] | None = None,
-=======
-def load_result(
-    result: str | Path, *, campaign: Campaign | str | Path | None = None
->>>>>>> main
 ) -> tuple[Any, dict]:
     """Load the calibration of an optimisation result directory or a calibration file.
 
@@ -75,17 +51,12 @@ def load_result(
     ----------
     result : path
         Result directory (``calibration.json`` + ``result.json``) or calibration file.
-<<<<<<< HEAD
-    campaign : path, optional
-        Campaign file the result must belong to (name and SHA-256 of the file are compared).
-    read_options : dict, optional
-        For a calibration file: ``skip_unsupported`` / ``encoding`` of
-        :func:`plant.ecu.formats.load_file`.
-=======
     campaign : Campaign or path, optional
         Campaign (or campaign file) the result must belong to (name and SHA-256 of the
         campaign file are compared).
->>>>>>> main
+    read_options : dict, optional
+        For a calibration file: ``skip_unsupported`` / ``encoding`` of
+        :func:`plant.ecu.formats.load_file`.
 
     Returns
     -------
@@ -201,6 +172,10 @@ class ExportResult:
             "kinds": self.kinds,
             "campaign": self.provenance.get("campaign"),
             "provenance": self.provenance,
+            "skipped": [
+                {"label": s.name, "line": s.line, "element": s.element, "reason": s.reason}
+                for s in self.skipped
+            ],
         }
 
 
@@ -209,12 +184,8 @@ def export(
     output: str | os.PathLike[str],
     fmt: str | None = None,
     *,
-<<<<<<< HEAD
-    campaign: str | os.PathLike[str] | None = None,
-    read_options: dict[str, Any] | None = None,
-=======
     campaign: Campaign | str | os.PathLike[str] | None = None,
->>>>>>> main
+    read_options: dict[str, Any] | None = None,
 ) -> ExportResult:
     """Write the calibration of ``result`` to ``output`` (atomically).
 

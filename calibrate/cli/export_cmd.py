@@ -69,31 +69,8 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.cli.text import export_text
     from calibrate.exporting import export
 
-<<<<<<< HEAD
     opts = {"skip_unsupported": args.skip_unsupported, "encoding": args.encoding}
     res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)
-    payload = {
-        "path": str(res.path),
-        "format": res.format,
-        "labels": res.labels,
-        "kinds": res.kinds,
-        "campaign": res.provenance.get("campaign"),
-        "provenance": res.provenance,
-        "skipped": [
-            {"label": s.name, "line": s.line, "element": s.element, "reason": s.reason}
-            for s in res.skipped
-        ],
-    }
-    desc = ", ".join(f"{n} {k}{'s' if n != 1 else ''}" for k, n in res.kinds.items())
     skipped = "".join(f"\nskipped {s}" for s in res.skipped)
-    emit(
-        args,
-        payload,
-        f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})"
-        + (f"; skipped {len(res.skipped)} unsupported label(s):{skipped}" if skipped else ""),
-    )
-=======
-    res = export(args.result, args.output, args.fmt, campaign=args.campaign)
-    emit(args, res.as_dict(), export_text(res))
->>>>>>> main
+    emit(args, res.as_dict(), export_text(res) + skipped)
     return 0
