@@ -127,7 +127,7 @@ def dumps(cal: CalibrationData, fmt: str) -> str:
 
 
 #: Codecs that can read a file partially (``skip_unsupported``).
-PARTIAL = ("dcm",)
+PARTIAL = ("dcm", "cdfx")
 
 
 def loads(

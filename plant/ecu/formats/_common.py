@@ -133,6 +133,14 @@ class Quoted(str):
     __slots__ = ()
 
 
+def bare_message(exc: FormatError) -> str:
+    """The message of ``exc`` without the ``path, line N, element: `` prefix."""
+    where = [str(w) for w in (exc.path, f"line {exc.line}" if exc.line else None, exc.element) if w]
+    prefix = f"{', '.join(where)}: " if where else ""
+    text = str(exc)
+    return text[len(prefix) :] if prefix and text.startswith(prefix) else text
+
+
 @dataclass(frozen=True)
 class Skipped:
     """A label a reader could not represent: its name, where it is and why."""

@@ -59,6 +59,7 @@ from plant.ecu.formats._common import (
     Quoted,
     Skipped,
     UnsupportedContentError,
+    bare_message,
     fmt_float,
     gc_paused,
     parse_floats,
@@ -590,14 +591,12 @@ class _Reader:
             except FormatError as exc:
                 if self.block is None or exc.line is None:
                     raise
-                self.fault(self.block.name, exc.line, str(exc))
+                self.fault(self.block.name, exc.line, bare_message(exc))
         return self.finish()
 
     def fault(self, name: str, ln: int, message: str) -> None:
         """A label that cannot be read: remember it and skip the rest of its block."""
-        prefix = f"{self.path}, line {ln}: " if self.path else f"line {ln}: "
-        reason = message[len(prefix) :] if message.startswith(prefix) else message
-        self.skipped.append(Skipped(name, ln, reason))
+        self.skipped.append(Skipped(name, ln, message))
         if self.block is not None:
             self.broken = (self.block.name, self.block.line)
             self.block = None
@@ -662,7 +661,7 @@ class _Reader:
             except ConfigError as exc:
                 raise self.err(str(exc), b.line) from None
         except FormatError as exc:
-            self.fault(b.name, exc.line or b.line, str(exc))
+            self.fault(b.name, exc.line or b.line, bare_message(exc))
             return
         if b.keyword.startswith("GRUPPEN"):
             self.groups.append((label, b.line, bool(b.sstx or b.ssty)))
@@ -682,7 +681,7 @@ class _Reader:
             try:
                 self.block = _open(kw, args, self.path, ln)
             except FormatError as exc:
-                self.fault(str(args[0]) if args else kw, ln, str(exc))
+                self.fault(str(args[0]) if args else kw, ln, bare_message(exc))
                 self.broken = (kw, ln)
         elif kw == "END":
             raise self.err("END without an open block", ln)

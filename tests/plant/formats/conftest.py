@@ -17,6 +17,7 @@ def make_every_kind() -> CalibrationData:
             "campaign": "golden",
             "campaign_hash": "0123456789abcdef" * 4,
             "model_hash": "fedcba9876543210" * 4,
+            "date": "2026-01-02T03:04:05Z",
         },
     )
     common = {

@@ -84,14 +84,23 @@ def test_writer_structure_com_axis_and_history() -> None:
     root = ET.fromstring(cdfx.dumps(cal))
     assert root.findtext("CATEGORY") == "CDF20"
     tree = root.find("SW-SYSTEMS/SW-SYSTEM/SW-INSTANCE-SPEC/SW-INSTANCE-TREE")
-    sds = {sd.get("GID"): sd.text for sd in tree.iterfind("SW-CS-HISTORY/CS-ENTRY/SD")}
+    assert tree.find("SW-CS-HISTORY") is None  # not allowed there by the CDF 2.0 schema
+    sdg = root.find("SDGS/SDG[@GID='hil-calibrate:provenance']")
+    sds = {sd.get("GID"): sd.text for sd in sdg.iterfind("SD")}
     assert sds == {"campaign": "demo", "model_hash": "ab" * 32}
+    desc = root.find("SDGS/SDG[@GID='hil-calibrate:function-descriptions']/SD")
+    assert (desc.get("GID"), desc.text) == ("AirPath", "Air path")
     coll = tree.find("SW-CS-COLLECTIONS/SW-CS-COLLECTION")
     assert (
         coll.findtext("CATEGORY"),
         coll.findtext("SW-FEATURE-REF"),
-        coll.findtext("REVISION-LABEL"),
+        coll.findtext("REVISION"),
     ) == ("FEATURE", "AirPath", "1.0")
+    entry = tree.find(
+        "SW-INSTANCE/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/SW-CS-HISTORY/CS-ENTRY"
+    )
+    assert [c.tag for c in entry] == ["STATE", "DATE", "CSUS", "CSTO"]
+    assert entry.findtext("CSUS") == "hil-calibrate" and entry.findtext("DATE")
     insts = tree.findall("SW-INSTANCE")
     assert [i.findtext("CATEGORY") for i in insts] == ["COM_AXIS", "MAP"]
     conts = insts[1].findall(
@@ -228,8 +237,9 @@ def test_variant_criteria_round_trip_and_vcd_tree() -> None:
         "</SW-VCD-CRITERION-REF><VT>two words</VT></SW-VCD-CRITERION-VALUE>"
         "</SW-VCD-CRITERION-VALUES><SW-VALUE-CONT>",
     )
-    with pytest.raises(FormatError, match=r"variant 'E=two words' must be 'Crit=Value'"):
-        cdfx.loads(bad)
+    got = cdfx.loads(bad)["Idle_Speed"]  # a value with a blank: quoted, as DCM writes it
+    assert got.variant == 'E="two words"'
+    assert cdfx.loads(cdfx.dumps(CalibrationData([got])))["Idle_Speed"].variant == got.variant
 
 
 def test_values_bit_exact() -> None:
