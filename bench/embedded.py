@@ -1,7 +1,7 @@
-"""The ``embedded`` plant: a ``calibrate plant serve`` subprocess on a free loopback port.
+"""The ``embedded`` plant: a ``python -m plant serve`` subprocess on a free loopback port.
 
 The default plant address of a campaign is ``embedded``: the bench starts the plant server as
-a child process (``python -m calibrate plant serve --udp 127.0.0.1:0 --clock fast ...``),
+a child process (``python -m plant serve --udp 127.0.0.1:0 --clock fast ...``),
 reads the ``listening udp://127.0.0.1:PORT`` line it prints when ready, talks to it over the
 real UDP link, and stops it at the end (SIGINT, then SIGTERM, then SIGKILL, each bounded).
 If the bench itself is killed, the server's watchdog puts the plant in its safe state and
@@ -77,7 +77,7 @@ class EmbeddedPlant:
     can : str, optional
         Also serve on this CAN ``INTERFACE/CHANNEL`` (e.g. ``udp_multicast/ff11::1:2``).
     extra_args : sequence of str
-        More ``calibrate plant serve`` arguments.
+        More ``python -m plant serve`` arguments.
     start_timeout_s : float
         How long to wait for the ``listening`` line.
 
@@ -108,7 +108,6 @@ class EmbeddedPlant:
         self.args = [
             sys.executable,
             "-m",
-            "calibrate",
             "plant",
             "serve",
             "--udp",
