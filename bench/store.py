@@ -592,6 +592,16 @@ class Store:
             )
         ]
 
+    def point_times(self) -> pd.DataFrame:
+        """Wall-clock and simulation times of every point: point_id, started, finished (UTC
+        ISO text or None), sim_start_s, sim_end_s."""
+        rows = self._q(
+            "SELECT point_id, started, finished, sim_start_s, sim_end_s FROM points "
+            "ORDER BY run_order, point_id"
+        )
+        cols = ["point_id", "started", "finished", "sim_start_s", "sim_end_s"]
+        return pd.DataFrame(rows, columns=cols)
+
     def last_events(self, n: int = 10) -> pd.DataFrame:
         """The ``n`` most recent limit events."""
         frame = self.limit_events()

@@ -96,6 +96,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument("--store", required=True, metavar="FILE")
     p.add_argument("-o", "--output", required=True, metavar="traces.mf4")
+    p.add_argument(
+        "--single-group",
+        action="store_true",
+        help="all points in one channel group with point_id / op_id channels (one tidy "
+        "to_dataframe()); default: one group per point, named after it",
+    )
+    p.add_argument(
+        "--points", default=None, metavar="IDS", help="only these point ids, e.g. 0,3,5-9"
+    )
     add_json(p)
     p.set_defaults(func=_export)
 
@@ -163,15 +172,16 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from bench.mdf import export_mdf
+    from bench.mdf import export_mdf, parse_points
     from bench.store import Store
 
+    points = parse_points(args.points) if args.points is not None else None
     with Store.open(args.store, readonly=True) as store:
-        info = export_mdf(store, args.output)
+        info = export_mdf(store, args.output, points=points, single_group=args.single_group)
     emit(
         args,
         info,
-        f"wrote {info['path']}: {info['points']} points, {info['channels']} "
-        f"channels, {info['samples']} samples",
+        f"wrote {info['path']}: {info['points']} points in {info['groups']} group(s), "
+        f"{info['channels']} channels, {info['samples']} samples",
     )
     return 0

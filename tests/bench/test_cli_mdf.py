@@ -145,3 +145,66 @@ def test_second_run_on_a_store_in_use_is_refused(tmp_path):
         with pytest.raises(StoreError, match="in use"):
             run_campaign(bench_spec(camp), pd.DataFrame(), store)
     assert not store.exists()
+
+
+def test_export_mdf_groups_named_after_points_start_time_and_lookup(store_path, tmp_path):
+    import datetime as dt
+
+    from asammdf import MDF
+
+    from bench.mdf import export_mdf, group_of
+
+    out = tmp_path / "per_point.mf4"
+    with Store.open(store_path, readonly=True) as st:
+        info = export_mdf(st, out)
+        times = st.point_times()
+        tr1 = st.trace(1)
+    first = min(dt.datetime.fromisoformat(s) for s in times["started"].dropna())
+    with MDF(out) as mdf:
+        names = [g.channel_group.acq_name for g in mdf.groups]
+        assert names[0].startswith("point 0 op 0 (1500 rpm, 80 Nm) ")
+        assert names[1].startswith("point 1 op 1 (2000 rpm, 120 Nm) ")
+        assert mdf.header.start_time == first  # the measurement's start, not the export's
+        g = group_of(mdf, 1)
+        np.testing.assert_allclose(mdf.get("torque_nm", group=g).samples, tr1["torque_nm"], 1e-6)
+        assert "torque_nm" in mdf.search("torque")
+        for grp in mdf.groups:  # unit and comment on every channel
+            for ch in grp.channels[1:]:
+                assert ch.comment, ch.name
+    assert info["start_time"] == first.isoformat() and info["groups"] == 2
+
+
+def test_export_mdf_single_group_is_one_tidy_frame(store_path, tmp_path, capsys):
+    from asammdf import MDF
+
+    out = tmp_path / "one.mf4"
+    argv = ["bench", "export-mdf", "--store", str(store_path), "-o", str(out)]
+    assert main([*argv, "--single-group", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["groups"] == 1 and info["points"] == 2
+    with Store.open(store_path, readonly=True) as st:
+        tr0, tr1 = st.trace(0), st.trace(1)
+    with MDF(out) as mdf:
+        assert len(mdf.groups) == 1
+        df = mdf.to_dataframe(time_from_zero=False)
+        assert len(df) == len(tr0) + len(tr1)
+        assert set(df["point_id"].unique()) == {0, 1}
+        assert df.groupby("point_id")["op_id"].first().to_dict() == {0: 0, 1: 1}
+        np.testing.assert_allclose(df[df.point_id == 1]["t_exh_c"], tr1["t_exh_c"], rtol=1e-6)
+        assert np.all(np.diff(df.index.to_numpy()) > 0)  # one increasing time base
+        assert mdf.get("point_id").unit == "-" and mdf.get("speed_rpm").unit == "rpm"
+
+
+def test_export_mdf_points_filter(store_path, tmp_path, capsys):
+    from asammdf import MDF
+
+    out = tmp_path / "p1.mf4"
+    argv = ["bench", "export-mdf", "--store", str(store_path), "-o", str(out)]
+    assert main([*argv, "--points", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["points"] == 1
+    with MDF(out) as mdf:
+        assert len(mdf.groups) == 1 and mdf.groups[0].channel_group.acq_name.startswith("point 1 ")
+    assert main([*argv, "--points", "1,7-8"]) == 2
+    assert "no point 7 in the store (nor 8)" in capsys.readouterr().err
+    assert main([*argv, "--points", "1-x"]) == 2
+    assert "bad item '1-x'" in capsys.readouterr().err
