@@ -17,6 +17,8 @@ State vector ``x`` (length :data:`N_X`)
     8-13  sensor lag states: t_exh (degC), NOx (ppm), soot (mg/m3), lambda, p_im, p_em (bar)
     14    ring-buffer head index, 15 time accumulator of the buffers (s)
     16..  EGR dead-time ring buffer (:data:`N_BUF` slots), then the VGT one
+    last  coolant, then oil temperature (degC; :data:`X_T_COOL`, :data:`X_T_OIL`), the
+          warm-up model of :mod:`plant.models.thermal` (cold friction lowers the torque)
     ====  =============================================================
 
 The actuator dead times are ring buffers sampled every :data:`DT_BUF` = 1 ms (a step of other
@@ -39,6 +41,7 @@ import numpy as np
 from numba import njit
 
 from plant.models import combustion as cb
+from plant.models import thermal as th
 from plant.models.presets import (
     DEFAULT_PRESET,
     N_P,
@@ -179,7 +182,9 @@ N_BUF = 256
 DT_BUF = 1e-3
 X_BUF_EGR = 16
 X_BUF_VGT = X_BUF_EGR + N_BUF
-N_X = X_BUF_VGT + N_BUF
+X_T_COOL = X_BUF_VGT + N_BUF
+X_T_OIL = X_T_COOL + 1
+N_X = X_T_OIL + 1
 #: number of physical (integrated) states
 N_PHYS = 8
 
@@ -222,6 +227,8 @@ Y_NAMES: tuple[str, ...] = (
     "eta_tm",
     "torque_ind_nm",
     "soi_mbt_deg",
+    "t_coolant_c",
+    "t_oil_c",
 )
 N_Y = len(Y_NAMES)
 Y_INDEX: dict[str, int] = {name: i for i, name in enumerate(Y_NAMES)}
@@ -262,6 +269,8 @@ Y_INDEX: dict[str, int] = {name: i for i, name in enumerate(Y_NAMES)}
     Y_ETA_TM,
     Y_TORQUE_IND_NM,
     Y_SOI_MBT_DEG,
+    Y_T_COOLANT_C,
+    Y_T_OIL_C,
 ) = range(N_Y)
 
 #: lambda reported when not fuelled (plant.signals: "20 when not fuelled")
@@ -287,6 +296,7 @@ NOISE_STD: dict[str, tuple[float, float]] = {
     "egr_rate_pct": (0.1, 0.01),
     "p_boost_bar": (0.002, 0.001),
     "p_exh_bar": (0.003, 0.001),
+    "t_coolant_c": (0.1, 0.0),
 }
 
 
@@ -673,6 +683,37 @@ def _write_outputs(x, tr, y):
     y[Y_ETA_TM] = eta_tm
     y[Y_TORQUE_IND_NM] = m_ind
     y[Y_SOI_MBT_DEG] = mbt
+    y[Y_T_COOLANT_C] = x[X_T_COOL]
+    y[Y_T_OIL_C] = x[X_T_OIL]
+
+
+@njit(cache=True)
+def _cold_friction(x, p, n, y):
+    """Take the extra friction of a cold engine off the brake torque (power, BSFC follow)."""
+    f = th.friction_factor(x[X_T_OIL])
+    if f <= 1.0:
+        return
+    nk = max(n, 0.0) * 1e-3
+    w_fric = p[P_V_D] * 1e5 * (p[P_C_FR1] * nk * nk + p[P_C_FR2] * nk + p[P_C_FR3])
+    m_e = y[Y_TORQUE_NM] - (f - 1.0) * w_fric / (4.0 * math.pi)
+    power_kw = m_e * max(n, 0.0) * math.pi / 30.0 * 1e-3
+    fuel_kg_h = y[Y_FUEL_KG_H]
+    y[Y_TORQUE_NM] = m_e
+    y[Y_POWER_KW] = power_kw
+    if fuel_kg_h <= 0.0:
+        y[Y_BSFC_G_KWH] = 0.0
+    elif power_kw <= 1e-6:
+        y[Y_BSFC_G_KWH] = BSFC_MAX
+    else:
+        y[Y_BSFC_G_KWH] = min(fuel_kg_h * 1000.0 / power_kw, BSFC_MAX)
+
+
+@njit(cache=True)
+def _thermal(x, p, fuel_kg_h, dt):
+    t_amb = p[P_T_AMB] - 273.15 if p[P_T_AMB] > 200.0 else p[P_T_AMB]
+    x[X_T_COOL], x[X_T_OIL] = th.thermal_step(
+        x[X_T_COOL], x[X_T_OIL], fuel_kg_h, p[P_Q_HV], t_amb, p[P_V_D] * 1e3, dt
+    )
 
 
 @njit(cache=True)
@@ -695,6 +736,7 @@ def engine_outputs(x, u, speed_rpm, p, y):
     fuel, soi, rail, _egr, _vgt = _inputs(p, u)
     tr = _truth(x, fuel, soi, rail, speed_rpm, p)
     _write_outputs(x, tr, y)
+    _cold_friction(x, p, speed_rpm, y)
 
 
 @njit(cache=True)
@@ -827,7 +869,9 @@ def engine_step(x, u, speed_rpm, p, dt, method, y):
     _lag(x, X_S_LAMBDA, tr[11], dt, p[P_TAU_S_LAMBDA])
     _lag(x, X_S_PIM, tr[13], dt, p[P_TAU_S_P])
     _lag(x, X_S_PEM, tr[14], dt, p[P_TAU_S_P])
+    _thermal(x, p, tr[1], dt)
     _write_outputs(x, tr, y)
+    _cold_friction(x, p, n, y)
 
 
 @njit(cache=True)
@@ -893,5 +937,6 @@ def make_state(
     x[X_UVGT] = vgt_pct
     x[X_BUF_EGR : X_BUF_EGR + N_BUF] = egr_pct
     x[X_BUF_VGT : X_BUF_VGT + N_BUF] = vgt_pct
+    x[X_T_COOL] = x[X_T_OIL] = th.T_WARM  # a conditioned (warm) engine; see thermal.py
     set_sensors_to_truth(x, np.asarray(u, dtype=np.float64), float(speed_rpm), p)
     return x
