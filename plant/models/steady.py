@@ -345,6 +345,8 @@ def _result(
     if noise:
         rng = np.random.default_rng(seed)
         for name, (a, r) in eng.NOISE_STD.items():
+            if name not in result:  # t_coolant_c: a dynamic (warm-up) channel
+                continue
             val = result[name] + rng.normal(0.0, a + r * abs(result[name]))
             result[name] = signals.get(name).clamp(float(val))
     return result

@@ -39,7 +39,8 @@ def test_api_constants():
     )
     assert E.Y_NAMES[: len(measured)] == measured
     assert all(name in signals.BY_NAME for name in measured)
-    assert set(E.NOISE_STD) <= set(measured)
+    assert set(E.NOISE_STD) <= {*measured, "t_coolant_c"}  # coolant: last outputs (thermal)
+    assert E.Y_NAMES[-2:] == ("t_coolant_c", "t_oil_c")
     assert all(a >= 0 and r >= 0 for a, r in E.NOISE_STD.values())
 
 
