@@ -182,9 +182,11 @@ def test_noise_is_seeded_and_small():
     assert a == b
     assert a != c
     for name, (ab, rel) in E.NOISE_STD.items():
+        if name not in t:  # t_coolant_c: dynamic only (warm-up model)
+            continue
         sd = ab + rel * abs(t[name])
         assert abs(a[name] - t[name]) < 6 * sd + 1e-12, name
-    assert any(a[n] != t[n] for n in E.NOISE_STD)
+    assert any(a[n] != t[n] for n in E.NOISE_STD if n in t)
     assert a["fuel_mg"] == t["fuel_mg"]  # the set-points are not noisy
 
 
