@@ -59,5 +59,5 @@ def test_cold_start_costs_fuel_and_the_engine_warms(plant: Plant) -> None:
     assert abs(rows[-1]["speed_rpm"] - 800.0) < 20.0  # the idle governor holds speed ...
     assert np.mean(cold) > 1.3 * np.mean(warm)  # ... with more fuel against cold friction
     assert 20.0 < temps[0] < temps[-1] < 30.0  # warming, slowly at idle
-    with pytest.raises(ConfigError, match="outside -50..150"):
+    with pytest.raises(ConfigError, match=r"outside -50\.\.150"):
         th.set_temperatures(st.arrays["x"], float("nan"))
