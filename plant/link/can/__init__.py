@@ -22,9 +22,11 @@ Measurement messages are derived from :mod:`plant.signals`: the signals of one `
 are packed in table order, each with the dictionary's range as offset and its resolution as
 factor (``raw = round((value - low) / resolution)``, :attr:`plant.signals.Signal.can_bits`
 bits). When they do not fit into the 52 bits behind the E2E header the message is split into
-``<NAME>_1``, ``<NAME>_2`` ... The raw value with all bits set means "not available" (the value
-is omitted when decoding). Classic CAN (not CAN FD) was chosen so that the database works on any
-python-can interface and with classic-only ECUs and loggers.
+``<NAME>_1``, ``<NAME>_2`` ... The raw value with all bits set means "not available" (the DBC
+declares it in a value table, ``VAL_ ... "not_available"``, so a DBC reader shows it as such;
+:func:`physical` turns cantools' decoded values into floats with NaN for it; :func:`decode`
+omits the field and ``PlantClient`` reports NaN). Classic CAN (not CAN FD) was chosen so that
+the database works on any python-can interface and with classic-only ECUs and loggers.
 
 Command messages (sender ``BENCH``) carry heartbeats, commands (arm, disarm, reset, lockstep
 step, status request, apply set-point) and set-point frames; set-point frames are staged by the
@@ -61,10 +63,12 @@ from plant.link.can.codec import (
     setpoint_from_frames,
 )
 from plant.link.can.dbc import (
+    NOT_AVAILABLE,
     database,
     dbc_string,
     default_dbc_path,
     load_dbc,
+    physical,
     write_dbc,
 )
 from plant.link.can.e2e import (
@@ -115,6 +119,7 @@ __all__ = [
     "FAST_MS",
     "HEADER_BITS",
     "MEASURED_ON_CAN",
+    "NOT_AVAILABLE",
     "PARTS",
     "REPLY_NAMES",
     "SETPOINT_KEYWORDS",
@@ -144,6 +149,7 @@ __all__ = [
     "measurement_messages",
     "message",
     "message_by_id",
+    "physical",
     "setpoint_frames",
     "setpoint_from_frames",
     "signal_location",

@@ -22,13 +22,18 @@ log = logging.getLogger(__name__)
 # ---------------------------------------------------------------------------------------
 
 
+#: Value-table name of the all-ones raw value of a nullable field (DBC ``VAL_``).
+NOT_AVAILABLE = "not_available"
+
+
 def _can_signal(f: FieldDef) -> CanSignal:
     is_int = float(f.scale).is_integer() and float(f.offset).is_integer()
     scale: float = int(f.scale) if is_int else f.scale
     offset: float = int(f.offset) if is_int else f.offset
-    conv = BaseConversion.factory(
-        scale=scale, offset=offset, choices=dict(f.choices) if f.choices else None
-    )
+    choices = dict(f.choices) if f.choices else {}
+    if f.nullable:  # a DBC reader shows "not_available", not raw * scale + offset
+        choices[f.raw_max] = NOT_AVAILABLE
+    conv = BaseConversion.factory(scale=scale, offset=offset, choices=choices or None)
     comment = f.comment
     if f.nullable:
         comment += f" (raw {f.raw_max} = not available)"
@@ -111,6 +116,19 @@ def write_dbc(path: str | os.PathLike[str]) -> Path:
     target = Path(path)
     text = dbc_string()
     return atomic_write_text(target, text)
+
+
+def physical(decoded: dict[str, object]) -> dict[str, float]:
+    """Values of ``cantools`` ``Message.decode`` (choices decoded) as floats, NaN for
+    "not available" and the raw code for other named values."""
+    out: dict[str, float] = {}
+    for k, v in decoded.items():
+        name = getattr(v, "name", None)
+        if name is not None:
+            out[k] = float("nan") if name == NOT_AVAILABLE else float(v.value)  # type: ignore[attr-defined]
+        else:
+            out[k] = float(v)  # type: ignore[arg-type]
+    return out
 
 
 def load_dbc(path: str | os.PathLike[str]) -> Database:
