@@ -41,7 +41,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from defusedxml import DefusedXmlException
 from defusedxml.ElementTree import DefusedXMLParser
-from defusedxml.ElementTree import fromstring as safe_fromstring
 
 from plant.ecu.caldata import Axis, CalibrationData, Label, variant_pairs, variant_text
 from plant.ecu.formats._common import (
@@ -116,11 +115,12 @@ def _esc_attr(text: str) -> str:
 class _Out:
     """Indented XML text, one element per line (1 blank per level)."""
 
-    __slots__ = ("depth", "lines")
+    __slots__ = ("cache", "depth", "lines")
 
     def __init__(self) -> None:
         self.lines: list[str] = []
         self.depth = 0
+        self.cache: dict[object, list[str]] = {}
 
     def open(self, tag: str) -> None:
         self.lines.append(f"{' ' * self.depth}<{tag}>")
@@ -215,18 +215,26 @@ def _value_cont(o: _Out, label: Label) -> None:
 
 
 def _history(o: _Out, entry: tuple[str, str, str] | None) -> None:
-    """The change history of an instance: one CS-ENTRY (STATE, DATE, CSUS, CSTO)."""
+    """The change history of an instance: one CS-ENTRY (STATE, DATE, CSUS, CSTO); the same
+    lines for every instance of a file, so they are built once."""
     if entry is None:
         return
-    state, date, user = entry
-    o.open("SW-CS-HISTORY")
-    o.open("CS-ENTRY")
-    o.leaf("STATE", state)
-    o.leaf("DATE", date)
-    o.leaf("CSUS", user)
-    o.leaf("CSTO", "hil-calibrate")
-    o.close("CS-ENTRY")
-    o.close("SW-CS-HISTORY")
+    key = (entry, o.depth)
+    block = o.cache.get(key)
+    if block is None:
+        sub = _Out()
+        sub.depth = o.depth
+        state, date, user = entry
+        sub.open("SW-CS-HISTORY")
+        sub.open("CS-ENTRY")
+        sub.leaf("STATE", state)
+        sub.leaf("DATE", date)
+        sub.leaf("CSUS", user)
+        sub.leaf("CSTO", "hil-calibrate")
+        sub.close("CS-ENTRY")
+        sub.close("SW-CS-HISTORY")
+        block = o.cache[key] = sub.lines
+    o.lines.extend(block)
 
 
 def _instance(o: _Out, label: Label, entry: tuple[str, str, str] | None) -> None:
@@ -386,7 +394,7 @@ def _children(el: ET.Element, tag: str, path: str) -> list[tuple[ET.Element, str
 def _one(
     ctx: _Ctx, el: ET.Element, tag: str, path: str, *, required: bool = True
 ) -> tuple[ET.Element | None, str]:
-    kids = el.findall(tag)
+    kids = list(el.iterchildren(tag)) if hasattr(el, "iterchildren") else el.findall(tag)
     if len(kids) > 1:
         raise ctx.err(f"more than one {tag}", f"{path}/{tag}[2]")
     if not kids:
@@ -641,9 +649,10 @@ def loads(
 ) -> CalibrationData:
     """Read CDFX (CDF 2.0) XML (text, or bytes with the encoding declared in the file).
 
-    Parsing is hardened (:mod:`defusedxml`): entity declarations (entity expansion, "billion
-    laughs") and external entities are refused before anything is expanded or fetched, and
-    nothing is ever loaded over the network.
+    Parsing is hardened (lxml with entity resolution, DTD loading and network access off; the
+    element path of a syntax error is found with :mod:`defusedxml`'s parser): a document that
+    declares entities (entity expansion, "billion laughs", external entities) is refused
+    without expanding or fetching anything.
 
     Parameters
     ----------
@@ -665,29 +674,53 @@ def loads(
         return _loads(text, source, skip_unsupported)
 
 
+def _refuse_entities(source: str | None, raw: str, detail: str) -> FormatError:
+    pos = raw.find("<!ENTITY")
+    line = raw.count("\n", 0, pos) + 1 if pos >= 0 else None
+    return FormatError(
+        f"refused: the document declares entities ({detail}); entity expansion and external "
+        "entities are not allowed in calibration data",
+        path=source,
+        line=line,
+        element="/!DOCTYPE",
+    )
+
+
 def _parse(text: str | bytes, source: str | None) -> ET.Element:
+    """Parse with lxml, hardened: no entity is resolved or loaded, no DTD, no network; a
+    document that declares entities is refused (checked before anything is read from it)."""
+    from lxml import etree
+
+    opts = {
+        "resolve_entities": False,
+        "no_network": True,
+        "load_dtd": False,
+        "huge_tree": False,
+        "remove_comments": True,
+        "remove_pis": True,
+    }
+    data = text.encode("utf-8") if isinstance(text, str) else text
+    parser = etree.XMLParser(encoding="utf-8" if isinstance(text, str) else None, **opts)
+    raw = text if isinstance(text, str) else text[:65536].decode("utf-8", "replace")
     try:
-        return safe_fromstring(text, forbid_dtd=False, forbid_entities=True)
-    except ET.ParseError as exc:
-        line = exc.position[0] if exc.position else None
+        root = etree.fromstring(data, parser)
+    except etree.XMLSyntaxError as exc:
+        if "<!ENTITY" in raw:  # never let the element-path pass below see entities
+            raise _refuse_entities(source, raw, "<!ENTITY ...>") from None
         where = _parse_error_path(text)
+        line = exc.lineno if exc.lineno else None
+        col = exc.position[1] if exc.position else None
         raise FormatError(
-            f"not well-formed XML ({exc}); open element {where}",
+            f"not well-formed XML ({exc.msg}; line {line}, column {col}); open element {where}",
             path=source,
             line=line,
             element=where,
         ) from None
-    except DefusedXmlException as exc:
-        raw = text if isinstance(text, str) else text.decode("utf-8", "replace")
-        pos = raw.find("<!ENTITY")
-        line = raw.count("\n", 0, pos) + 1 if pos >= 0 else None
-        raise FormatError(
-            f"refused: the document declares entities ({type(exc).__name__}: {exc}); "
-            "entity expansion and external entities are not allowed in calibration data",
-            path=source,
-            line=line,
-            element="/!DOCTYPE",
-        ) from None
+    dtd = root.getroottree().docinfo.internalDTD
+    if dtd is not None and any(True for _ in dtd.iterentities()):
+        names = ", ".join(e.name for e in dtd.iterentities())
+        raise _refuse_entities(source, raw, f"<!ENTITY {names}>")
+    return root
 
 
 def _loads(text: str | bytes, source: str | None, skip: bool) -> CalibrationData:

@@ -181,7 +181,7 @@ def test_malformed_xml_names_line_column_and_open_element() -> None:
     line = bad[: bad.index("</SHORT-NAM>")].count("\n") + 1
     assert info.value.line == line
     msg = str(info.value)
-    assert "mismatched tag" in msg and "column" in msg
+    assert "SHORT-NAM" in msg and "column" in msg
     assert "SW-INSTANCE[" in info.value.element and info.value.element.endswith("SHORT-NAME[1]")
 
 
