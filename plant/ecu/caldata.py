@@ -262,9 +262,10 @@ class Label:
     kind : {"value", "text", "boolean", "value_block", "curve", "map", "axis"}
         What the label is.
     value : float, str, bool or ndarray
-        ``float`` for a value, ``str`` for a text, ``bool`` for a boolean, 1-D or 2-D array for
-        a value block (2-D: shape ``(ny, nx)``), 1-D array of ``len(x)`` for a curve, 2-D array
-        of shape ``(len(y), len(x))`` for a map, 1-D strictly increasing array for an axis.
+        ``float`` for a value, ``str`` for a text, ``bool`` for a boolean, an array of any
+        dimension for a value block (2-D: shape ``(ny, nx)``; DCM and CSV carry 1-D and 2-D),
+        1-D array of ``len(x)`` for a curve, 2-D array of shape ``(len(y), len(x))`` for a
+        map, 1-D strictly monotonic array for an axis.
     x, y : Axis or None
         Axes of a curve (x) or a map (x and y); None for other kinds.
     unit : str
@@ -379,10 +380,10 @@ class Label:
             return bool(v)
         arr = _float_array(v, "values", n, texts=k != "axis")
         if k == "value_block":
-            if arr.ndim not in (1, 2) or arr.size == 0:
+            if arr.ndim < 1 or arr.size == 0:
                 raise ConfigError(
-                    f"label {n!r}: a value block must be a non-empty 1-D or 2-D "
-                    f"array, got shape {arr.shape}",
+                    f"label {n!r}: a value block must be a non-empty array of 1 or more "
+                    f"dimensions, got shape {arr.shape}",
                     key=n,
                 )
         elif k == "axis":

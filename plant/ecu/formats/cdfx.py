@@ -208,10 +208,20 @@ def _value_cont(o: _Out, label: Label) -> None:
                     lab = _esc(yv) if isinstance(yv, str) else repr(yv)
                     o.values("VG", row, f"<LABEL>{lab}</LABEL>")
             else:
-                for row in arr.tolist():
-                    o.values("VG", row)
+                _groups(o, arr.tolist())
             o.close("SW-VALUES-PHYS")
     o.close("SW-VALUE-CONT")
+
+
+def _groups(o: _Out, rows: list) -> None:
+    """Nested VG for a value block of 2 or more dimensions (outermost index first)."""
+    for row in rows:
+        if row and isinstance(row[0], list):
+            o.open("VG")
+            _groups(o, row)
+            o.close("VG")
+        else:
+            o.values("VG", row)
 
 
 def _history(o: _Out, entry: tuple[str, str, str] | None) -> None:
@@ -812,7 +822,7 @@ def _read_tree_meta(
             if _text(ctx, coll, "CATEGORY", p, strip=True) != "FEATURE":
                 continue
             name = _text(ctx, coll, "SW-FEATURE-REF", p, required=True, strip=True)
-            version = _text(ctx, coll, "REVISION", p, strip=True) or _text(
+            version = _text(ctx, coll, "REVISION", p) or _text(
                 ctx, coll, "REVISION-LABEL", p
             )  # REVISION-LABEL / DESC: files of this tool before it followed the schema
             desc = descriptions.get(name) or _text(ctx, coll, "DESC", p)

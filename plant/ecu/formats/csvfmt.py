@@ -105,6 +105,11 @@ def dumps(cal: CalibrationData) -> str:
         )
     for lab in cal:
         n, k = lab.name, lab.kind
+        if k == "value_block" and np.ndim(lab.value) > 2:
+            raise FormatError(
+                f"CSV cannot carry the {np.ndim(lab.value)}-D value block {n!r} (i, j "
+                "indices only); write cdfx or json"
+            )
         if (lab.is_text and k != "text") or any(
             a is not None and a.is_text for a in (lab.x, lab.y)
         ):

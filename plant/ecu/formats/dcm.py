@@ -139,6 +139,11 @@ def _check_writable(label: Label) -> None:
             f"DCM cannot carry label {n!r} of kind 'boolean' (DCM has no "
             "boolean type); write it as cdfx, csv or json, or make it a value"
         )
+    if label.kind == "value_block" and np.ndim(label.value) > 2:
+        raise FormatError(
+            f"DCM cannot carry the {np.ndim(label.value)}-D value block {n!r} "
+            "(FESTWERTEBLOCK has at most 2 dimensions); write it as cdfx or json"
+        )
 
 
 def _curve_or_map(label: Label) -> list[str]:

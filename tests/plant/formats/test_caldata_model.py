@@ -78,7 +78,7 @@ def test_axis_is_read_only_float_copy() -> None:
         ({"kind": "value", "value": [1, 2]}, r"must be a number"),
         ({"kind": "value", "value": True}, r"must be a number"),
         ({"kind": "value", "value": float("nan")}, r"not finite"),
-        ({"kind": "value_block", "value": np.zeros((2, 2, 2))}, r"1-D or 2-D"),
+        ({"kind": "value_block", "value": np.zeros((2, 0))}, r"non-empty array"),
         ({"kind": "axis", "value": [3, 1, 2]}, r"not strictly increasing"),
         ({"kind": "boolean", "value": 1}, r"True or False"),
         ({"kind": "text", "value": 5}, r"must be a string"),

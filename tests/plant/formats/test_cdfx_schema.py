@@ -52,7 +52,11 @@ def _cases() -> dict[str, CalibrationData]:
     no_prov.functions.clear()
     several = CalibrationData(functions={"A": ("1", "first"), "B": ("", "")})
     several.add(CalibrationData.value_label("V", 1.0, function="A B", variant='E="x y" M=EU'))
+    cube = CalibrationData(
+        [CalibrationData.block_label("Cube_3D", np.arange(24.0).reshape(2, 3, 4) / 7, "mg")]
+    )
     return {
+        "val_blk_3d": cube,
         "every_kind": every,
         "no_provenance_no_functions": no_prov,
         "grammar_2_0_dcm": load_file(DATA / "grammar_2_0.dcm"),
@@ -224,3 +228,16 @@ def test_text_values_and_axes_as_vt() -> None:
         "Warmup",
         "Run",
     ]
+
+
+def test_val_blk_of_any_dimension_reads_and_others_refuse_what_they_cannot() -> None:
+    from plant.ecu.formats import dumps
+
+    arr = np.arange(120.0).reshape(2, 3, 4, 5) - 0.5
+    cal = CalibrationData([CalibrationData.block_label("B4", arr, "-")])
+    back = cdfx.loads(cdfx.dumps(cal))["B4"]
+    assert back.value.shape == (2, 3, 4, 5) and np.array_equal(back.value, arr)
+    with pytest.raises(FormatError, match="DCM cannot carry the 4-D value block 'B4'"):
+        dumps(cal, "dcm")
+    with pytest.raises(FormatError, match="CSV cannot carry the 4-D value block 'B4'"):
+        dumps(cal, "csv")
