@@ -40,7 +40,10 @@ _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "se
 
 
 def load_result(
-    result: str | Path, *, campaign: Campaign | str | Path | None = None
+    result: str | Path,
+    *,
+    campaign: Campaign | str | Path | None = None,
+    read_options: dict[str, Any] | None = None,
 ) -> tuple[Any, dict]:
     """Load the calibration of an optimisation result directory or a calibration file.
 
@@ -51,6 +54,9 @@ def load_result(
     campaign : Campaign or path, optional
         Campaign (or campaign file) the result must belong to (name and SHA-256 of the
         campaign file are compared).
+    read_options : dict, optional
+        For a calibration file: ``skip_unsupported`` / ``encoding`` of
+        :func:`plant.ecu.formats.load_file`.
 
     Returns
     -------
@@ -111,7 +117,7 @@ def load_result(
     else:
         if campaign is not None:
             log.warning("--campaign is checked only for result directories")
-        cal = load_file(path)
+        cal = load_file(path, **(read_options or {}))
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
     return cal, meta
@@ -154,6 +160,8 @@ class ExportResult:
     labels: int
     kinds: dict[str, int]
     provenance: dict[str, str] = field(default_factory=dict)
+    #: Labels of the input skipped on request (``skip_unsupported``): name, line, reason.
+    skipped: list[Any] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         """The ``calibrate export --json`` object."""
@@ -164,6 +172,10 @@ class ExportResult:
             "kinds": self.kinds,
             "campaign": self.provenance.get("campaign"),
             "provenance": self.provenance,
+            "skipped": [
+                {"label": s.name, "line": s.line, "element": s.element, "reason": s.reason}
+                for s in self.skipped
+            ],
         }
 
 
@@ -173,6 +185,7 @@ def export(
     fmt: str | None = None,
     *,
     campaign: Campaign | str | os.PathLike[str] | None = None,
+    read_options: dict[str, Any] | None = None,
 ) -> ExportResult:
     """Write the calibration of ``result`` to ``output`` (atomically).
 
@@ -187,6 +200,8 @@ def export(
         agree.
     campaign : path, optional
         Campaign file the result must belong to.
+    read_options : dict, optional
+        How to read a calibration file (``skip_unsupported``, ``encoding``).
 
     Raises
     ------
@@ -212,6 +227,6 @@ def export(
             )
     if out.is_dir():
         raise ConfigError(f"-o {str(out)!r} is a directory; give a file name", key="-o")
-    cal, _meta = load_result(result, campaign=campaign)
+    cal, _meta = load_result(result, campaign=campaign, read_options=read_options)
     dump_file(cal, out, fmt)
-    return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance))
+    return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance), cal.skipped)

@@ -48,6 +48,18 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="CAMPAIGN.toml",
         help="refuse a result directory that belongs to another campaign",
     )
+    p.add_argument(
+        "--skip-unsupported",
+        action="store_true",
+        help="DCM/CDFX input: read every label that can be read and list the skipped ones "
+        "(line and reason); without it such labels refuse the file",
+    )
+    p.add_argument(
+        "--encoding",
+        default=None,
+        metavar="NAME",
+        help="text encoding of a DCM/CSV/JSON input (utf-8, latin-1, gbk ...; default: detected)",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -57,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.cli.text import export_text
     from calibrate.exporting import export
 
-    res = export(args.result, args.output, args.fmt, campaign=args.campaign)
-    emit(args, res.as_dict(), export_text(res))
+    opts = {"skip_unsupported": args.skip_unsupported, "encoding": args.encoding}
+    res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)
+    skipped = "".join(f"\nskipped {s}" for s in res.skipped)
+    emit(args, res.as_dict(), export_text(res) + skipped)
     return 0
