@@ -71,6 +71,7 @@ from plant.ecu.ecu import (
     ecu_tick,
 )
 from plant.ecu.labels import EcuCalibration
+from plant.ecu.memory import EcuMemory
 from plant.errors import ConfigError, PlantError, SignalError, UnknownNameError
 from plant.models import driveline as dl
 from plant.models import driver as drv
@@ -532,6 +533,10 @@ class Plant:
         self._vp = veh.pack(self.vehicle, float(self._p[pi["j_e"]]))
         self.calibration = self._resolve_calibration(calibration)
         self._flat, self._index, self._sc = ecu_mod.pack(self.calibration, self._p)
+        #: The ECU's memory image (plant.ecu.memory): the calibration a tool writes by address
+        #: is applied at the next ECU task (see _step_memory).
+        self.ecu_memory = EcuMemory(self.calibration)
+        self._cal_version = self.ecu_memory.version
         self._limits = ecu_mod.actuator_limits(self._p)
         self._idle = float(self.calibration.IdleSpd_Set)
         self._n_max = float(self._p[pi["n_max"]])
@@ -539,6 +544,7 @@ class Plant:
         self._drp = drv.default_params(self._idle, self._n_max, self.vehicle.mass_kg)
         self._channels = self._channel_table()
         self._channel_arrays()
+        self._meas_slots = self.ecu_memory.measurement_slots(self._ch_names)
         self._idle_state: PlantState | None = None
         self._dyno_mode = "off"
         self._dyno_value: float | None = None
@@ -953,8 +959,47 @@ class Plant:
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
             raise ConfigError(f"step: n must be a non-negative integer, got {n!r}", key="n")
         if n:
-            self._step_raw(int(n))
+            mem = self.ecu_memory
+            if mem.version != self._cal_version or mem.sampler is not None:
+                self._step_memory(int(n))
+            else:
+                self._step_raw(int(n))
         return self.measured()
+
+    def _step_memory(self, n: int) -> None:
+        """Step ``n`` base steps, applying a new calibration of the ECU memory at the next
+        ECU task and calling the memory's sampler (XCP DAQ) on its period."""
+        mem = self.ecu_memory
+        sampler = mem.sampler
+        every = max(1, round(sampler.period_s / self.dt_s)) if sampler is not None else 0
+        while n > 0:
+            k = n
+            if mem.version != self._cal_version:
+                to_task = (-int(self._ctr[0])) % self._spt
+                if to_task == 0:
+                    self._apply_memory()
+                else:
+                    k = min(k, to_task)
+            if every:
+                k = min(k, every - int(self._ctr[0]) % every)
+            self._step_raw(k)
+            n -= k
+            if every and int(self._ctr[0]) % every == 0:
+                self.measured()  # refresh the measurement RAM
+                sampler.sample(int(self._ctr[0]), self.time_s)
+
+    def _apply_memory(self) -> None:
+        """Run the ECU on the calibration last published in its memory image."""
+        mem = self.ecu_memory
+        self._cal_version = mem.version
+        cal = mem.calibration
+        self.calibration = cal
+        self._flat, self._index, self._sc = ecu_mod.pack(cal, self._p)
+        self._idle = float(cal.IdleSpd_Set)
+        self._t_max = float(np.max(cal.PedalToTrq_KF.z))
+        self._inp[I_IDLE] = self._idle
+        self._idle_state = None  # reset() settles idle again with the new calibration
+        log.info("ECU calibration from the memory image applied at t=%.3f s", self.time_s)
 
     def start_engine(self) -> None:
         """Engage the starter (the ECU cranks until ``Start_SpdOff`` or gives up after 5 s)."""
@@ -1049,6 +1094,7 @@ class Plant:
             a, r, lo, hi = self._nstd
             add_noise_row(self.seed, int(self._ctr[0]), vec, a, r, lo, hi, self._noisy_buf)
             vec = self._noisy_buf
+        self.ecu_memory.store_measurements(self._meas_slots, vec)
         out = dict(zip(self._ch_names, vec.tolist(), strict=True))
         out["time_s"] = self.time_s
         return out
