@@ -27,7 +27,8 @@ restored to its last published bytes and counted in :attr:`EcuMemory.rejected`.
 
 Encoding: calibration values and axis points are IEEE-754 float64, little endian (A2L
 ``FLOAT64_IEEE``, ``BYTE_ORDER MSB_LAST``); maps are stored row by row (all x for the first
-y breakpoint, then the next: A2L ``ROW_DIR``). Measurements are float32 (``FLOAT32_IEEE``);
+y breakpoint, then the next: A2L ``COLUMN_DIR``, the x index varying fastest, as pya2l
+reads it). Measurements are float32 (``FLOAT32_IEEE``);
 a signal the plant does not produce reads NaN.
 """
 

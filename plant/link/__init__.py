@@ -1,0 +1,1 @@
+"""Links of the plant to the outside world (UDP, CAN, XCP)."""
