@@ -537,6 +537,7 @@ class Plant:
         #: is applied at the next ECU task (see _step_memory).
         self.ecu_memory = EcuMemory(self.calibration)
         self._cal_version = self.ecu_memory.version
+        self._ovr_applied = self.ecu_memory.overrides()
         self._limits = ecu_mod.actuator_limits(self._p)
         self._idle = float(self.calibration.IdleSpd_Set)
         self._n_max = float(self._p[pi["n_max"]])
@@ -999,6 +1000,21 @@ class Plant:
         self._t_max = float(np.max(cal.PedalToTrq_KF.z))
         self._inp[I_IDLE] = self._idle
         self._idle_state = None  # reset() settles idle again with the new calibration
+        self._apply_memory_overrides()
+
+    def _apply_memory_overrides(self) -> None:
+        """Factor overrides written into the memory image's online labels (changed ones)."""
+        ena, val = self.ecu_memory.overrides()
+        old_ena, old_val = self._ovr_applied
+        self._ovr_applied = (ena, val)
+        if self.safe or self.part == "vehicle":
+            return
+        for k, f in enumerate(ecu_mod.FACTOR_ORDER):
+            if ena[k] == old_ena[k] and val[k] == old_val[k]:
+                continue
+            lo, hi = self._limits[f]
+            self._inp[I_OVR_VAL + k] = min(max(float(val[k]), lo), hi)
+            self._inp[I_OVR_ON + k] = float(ena[k] > 0.5)
         log.info("ECU calibration from the memory image applied at t=%.3f s", self.time_s)
 
     def start_engine(self) -> None:

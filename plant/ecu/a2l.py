@@ -27,6 +27,9 @@ from plant.ecu.memory import (
     CAL_BASE,
     MEAS_BASE,
     MEAS_DTYPE,
+    ONLINE_LABELS,
+    OVERRIDE_ENABLE,
+    OVERRIDE_VALUES,
     EcuMemory,
     Item,
     MemoryLayout,
@@ -200,7 +203,31 @@ _RECORD_LAYOUTS = [
 ]
 
 
+def _online(item: Item) -> list[str]:
+    if item.kind == "val_blk":
+        names = ", ".join(f for _, _, f in OVERRIDE_VALUES)
+        text = _q(f"factor override enable (1 = on): {names}")
+        return [
+            f"  /begin CHARACTERISTIC {item.name} {text}",
+            f"    VAL_BLK 0x{item.address:08X} RL_Value_F64 0 {_cm('-')} 0.0 1.0",
+            f"    MATRIX_DIM {item.count}",
+            f"    FORMAT {_q('%3.0')}",
+            "  /end CHARACTERISTIC",
+        ]
+    unit, sig = next((u, f) for n, u, f in OVERRIDE_VALUES if n == item.name)
+    s = signals.BY_NAME[sig]
+    text = _q(f"override value of {sig} (with {OVERRIDE_ENABLE})")
+    return [
+        f"  /begin CHARACTERISTIC {item.name} {text}",
+        f"    VALUE 0x{item.address:08X} RL_Value_F64 0 {_cm(unit)} {_fmt(s.low)} {_fmt(s.high)}",
+        f"    FORMAT {_q('%12.4')}",
+        "  /end CHARACTERISTIC",
+    ]
+
+
 def _characteristic(layout: MemoryLayout, item: Item) -> list[str]:
+    if item.name in ONLINE_LABELS:
+        return _online(item)
     spec = SPEC[item.name]
     lo, hi = _limits(item.name, spec.unit)
     kind = {"value": "VALUE", "curve": "CURVE", "map": "MAP"}[item.kind]
@@ -275,6 +302,11 @@ def _body(layout: MemoryLayout) -> list[str]:
 
 def _functions(layout: MemoryLayout) -> list[str]:
     out: list[str] = []
+    out += [
+        f"  /begin FUNCTION FacOvr {_q('online factor overrides of the calibration tool')}",
+        f"    /begin DEF_CHARACTERISTIC {' '.join(ONLINE_LABELS)} /end DEF_CHARACTERISTIC",
+        "  /end FUNCTION",
+    ]
     for fn in dict.fromkeys(s.function for s in LABELS):
         names = " ".join(s.name for s in LABELS if s.function == fn)
         out += [

@@ -64,6 +64,19 @@ _ALIGN = 8
 AXIS_NAMES: dict[str, str] = {"rpm": "EngSpd_Ax", "Nm": "TrqDem_Ax", "%": "AccPed_Ax"}
 
 
+#: Online override labels (not part of a calibration file): a tool sets a factor directly by
+#: writing its value and its flag in the enable block, as the project's override command does.
+OVERRIDE_ENABLE = "FacOvr_Ena"
+OVERRIDE_VALUES: tuple[tuple[str, str, str], ...] = (
+    ("FacOvr_Fuel", "mg", "fuel_mg"),
+    ("FacOvr_SOI", "degCA", "soi_deg"),
+    ("FacOvr_Rail", "bar", "rail_bar"),
+    ("FacOvr_EGR", "%", "egr_pct"),
+    ("FacOvr_VGT", "%", "vgt_pct"),
+)
+ONLINE_LABELS: tuple[str, ...] = (OVERRIDE_ENABLE, *(n for n, _, _ in OVERRIDE_VALUES))
+
+
 class MemoryAccessError(ToolkitError, ValueError):
     """An access outside the image, or into a read-only page / measurement area."""
 
@@ -76,7 +89,7 @@ class Item:
     ----------
     name : str
         Label, axis or signal name.
-    kind : {"value", "curve", "map", "axis", "measurement"}
+    kind : {"value", "curve", "map", "axis", "val_blk", "measurement"}
         What it is.
     address : int
         First byte.
@@ -177,6 +190,11 @@ class MemoryLayout:
             xa, ya = refs.get(spec.name, ("", ""))
             items.append(Item(spec.name, spec.kind, addr, shape, xa, ya))
             addr = _align(items[-1].end)
+        items.append(Item(OVERRIDE_ENABLE, "val_blk", addr, (len(OVERRIDE_VALUES),)))
+        addr = _align(items[-1].end)
+        for name, _, _ in OVERRIDE_VALUES:
+            items.append(Item(name, "value", addr, ()))
+            addr = _align(items[-1].end)
         maddr = MEAS_BASE
         for sig in signals.SIGNALS:
             items.append(Item(sig.name, "measurement", maddr, ()))
@@ -219,6 +237,8 @@ class MemoryLayout:
         return page
 
     def _item_bytes(self, cal: EcuCalibration, item: Item) -> bytes:
+        if item.name in ONLINE_LABELS:
+            return bytes(item.size)  # overrides off
         if item.kind == "axis":
             v = self.axes_of(cal)[item.name]
         elif item.kind == "value":
@@ -247,6 +267,13 @@ class MemoryLayout:
     def decode_label(self, page: bytes | bytearray, name: str) -> Map | Curve | float:
         """One label from ``page`` (ConfigError if its axes or values are invalid)."""
         item = self.by_name[name]
+        if name in ONLINE_LABELS:
+            v = self.values(page, item)
+            if not np.all(np.isfinite(v)) or (
+                name == OVERRIDE_ENABLE and not np.all((v == 0.0) | (v == 1.0))
+            ):
+                raise ConfigError(f"label {name!r}: invalid value {v.tolist()}", key=name)
+            return float(v[0]) if item.kind == "value" else float(v.sum())
         if item.kind == "value":
             return float(self.values(page, item)[0])
         x = self.values(page, self.by_name[item.x_axis])
@@ -452,6 +479,16 @@ class EcuMemory:
             raise
         return None
 
+    def overrides(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(enable, value)`` of the factor overrides in the published ECU page (factor
+        order of :data:`OVERRIDE_VALUES`)."""
+        with self.lock:
+            page = self._published[self.ecu_page]
+        lay = self.layout
+        ena = lay.values(page, lay.by_name[OVERRIDE_ENABLE]).copy()
+        val = np.array([lay.values(page, lay.by_name[n])[0] for n, _, _ in OVERRIDE_VALUES])
+        return ena, val
+
     def _publish_page(self) -> None:
         cal = self.layout.decode(self._published[self.ecu_page], self.model)
         self.calibration = cal
@@ -461,5 +498,9 @@ class EcuMemory:
         """Write a whole calibration into the working page and publish it."""
         page = self.layout.encode(cal)
         with self.lock:
+            for name in ONLINE_LABELS:  # the online overrides stay as they are
+                item = self.layout.by_name[name]
+                a, b = item.address - CAL_BASE, item.end - CAL_BASE
+                page[a:b] = self.pages[WORKING_PAGE][a:b]
             self.pages[WORKING_PAGE][:] = page
         self.commit()

@@ -13,7 +13,7 @@ from plant import signals
 from plant.ecu.a2l import a2l_name, dumps
 from plant.ecu.ecu import baseline_calibration
 from plant.ecu.labels import LABELS
-from plant.ecu.memory import EcuMemory
+from plant.ecu.memory import ONLINE_LABELS, EcuMemory
 
 MODELS = ("pc-2.0", "hd-12.7")
 
@@ -64,7 +64,8 @@ def test_pya2ldb_reads_every_label_and_signal_at_the_image_addresses(tmp_path):
     session = pya2l.import_a2l(str(path), in_memory=True)
     layout = EcuMemory(baseline_calibration("pc-2.0")).layout
     chars = {c.name: c for c in session.query(model.Characteristic).all()}
-    assert set(chars) == {s.name for s in LABELS}
+    assert set(chars) == {s.name for s in LABELS} | set(ONLINE_LABELS)
+    assert chars["FacOvr_Ena"].type == "VAL_BLK"
     for spec in LABELS:
         c = chars[spec.name]
         assert c.address == layout.by_name[spec.name].address

@@ -151,3 +151,25 @@ def test_measurement_ram_holds_the_last_measured_values(cal):
     assert v == pytest.approx(meas["speed_rpm"], rel=1e-6)
     t = plant.ecu_memory.layout.by_name["t_coolant_c"]
     assert np.isnan(np.frombuffer(plant.ecu_memory.read(t.address, 4), "<f4")[0])
+
+
+def test_online_override_labels_set_a_factor_like_the_override_command(cal):
+    plant = Plant("pc-2.0", noise=False)
+    mem = plant.ecu_memory
+    lay = mem.layout
+    rail = lay.by_name["FacOvr_Rail"]
+    ena = lay.by_name["FacOvr_Ena"]
+    mem.write(rail.address, np.float64(1234.0).tobytes())
+    mem.write(ena.address, np.array([0, 0, 1, 0, 0], dtype="<f8").tobytes())
+    mem.commit()
+    assert plant.step(20)["rail_bar"] == 1234.0
+    assert plant.ecu_status["overrides"] == {"rail_bar": 1234.0}
+    # an enable flag other than 0/1 is rejected and changes nothing
+    mem.write(ena.address, np.array([0.5, 0, 1, 0, 0], dtype="<f8").tobytes())
+    mem.commit()
+    assert mem.rejected == 1
+    assert plant.step(20)["rail_bar"] == 1234.0
+    mem.write(ena.address, bytes(40))
+    mem.commit()
+    assert plant.step(20)["rail_bar"] != 1234.0
+    assert plant.ecu_status["overrides"] == {}
