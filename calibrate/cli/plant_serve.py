@@ -44,6 +44,13 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         metavar="INTERFACE/CHANNEL",
         help="also serve on a python-can bus, e.g. udp_multicast/ff11::1:2",
     )
+    p.add_argument(
+        "--xcp",
+        default=None,
+        metavar="HOST:PORT",
+        help="also serve the ECU over XCP on Ethernet (UDP, e.g. 127.0.0.1:5555; the A2L "
+        "file: 'calibrate plant a2l')",
+    )
     p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="base step rate (default 1000)")
     p.add_argument(
@@ -214,6 +221,11 @@ def run(args: argparse.Namespace) -> int:
             args.engine, mode=args.coupling, link_hz=args.link_hz, dt_s=1.0 / args.rate_hz
         )
     server = PlantServer(plant, transports, config, coupling=coupling)
+    xcp = None
+    if args.xcp:
+        from plant.link.xcp.server import for_plant
+
+        xcp = for_plant(plant, args.xcp, allow_remote=args.allow_remote)
 
     stop = threading.Event()
     old = {}
@@ -233,6 +245,9 @@ def run(args: argparse.Namespace) -> int:
             t.start()
         for t in transports:
             sys.stdout.write(f"listening {t.address}\n")
+        if xcp is not None:
+            xcp.start()
+            sys.stdout.write(f"listening {xcp.address}\n")
         sys.stdout.flush()
         gc.collect()
         gc.freeze()  # keep the collector's pauses off the real-time loop
@@ -246,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
             t.close()
         raise
     finally:
+        if xcp is not None:
+            xcp.close()
         if timer is not None:
             timer.cancel()
             if timer.is_alive():
@@ -254,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
     stats = server.statistics()
     payload = {"state": server.state.name.lower(), "statistics": stats}
+    if xcp is not None:
+        payload["xcp"] = xcp.counters
     pace = stats["pacing"]
     lat = pace["lateness"]
     text = (

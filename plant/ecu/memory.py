@@ -78,7 +78,12 @@ ONLINE_LABELS: tuple[str, ...] = (OVERRIDE_ENABLE, *(n for n, _, _ in OVERRIDE_V
 
 
 class MemoryAccessError(ToolkitError, ValueError):
-    """An access outside the image, or into a read-only page / measurement area."""
+    """An access outside the image (``protected`` False), or a write into a read-only page or
+    the measurement RAM (``protected`` True)."""
+
+    def __init__(self, message: str, *, protected: bool = False) -> None:
+        super().__init__(message)
+        self.protected = protected
 
 
 @dataclass(frozen=True, slots=True)
@@ -375,9 +380,11 @@ class EcuMemory:
     def writable(self, address: int, size: int) -> None:
         """Raise MemoryAccessError unless ``size`` bytes at ``address`` may be written."""
         if self._check(address, size) == "meas":
-            raise MemoryAccessError(f"0x{address:08X} is in the measurement RAM (read-only)")
+            raise MemoryAccessError(
+                f"0x{address:08X} is in the measurement RAM (read-only)", protected=True
+            )
         if self.tool_page != WORKING_PAGE:
-            raise MemoryAccessError("the reference page is write-protected")
+            raise MemoryAccessError("the reference page is write-protected", protected=True)
 
     def write(self, address: int, data: bytes) -> None:
         """Write ``data`` into the working page (published by the next :meth:`commit`)."""
