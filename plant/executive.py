@@ -960,12 +960,22 @@ class Plant:
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
             raise ConfigError(f"step: n must be a non-negative integer, got {n!r}", key="n")
         if n:
-            mem = self.ecu_memory
-            if mem.version != self._cal_version or mem.sampler is not None:
-                self._step_memory(int(n))
-            else:
-                self._step_raw(int(n))
+            self._run_steps(int(n))
         return self.measured()
+
+    def advance(self, n: int) -> None:
+        """Advance ``n`` base steps without reading the outputs (see :meth:`step`)."""
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+            raise ConfigError(f"advance: n must be a non-negative integer, got {n!r}", key="n")
+        if n:
+            self._run_steps(int(n))
+
+    def _run_steps(self, n: int) -> None:
+        mem = self.ecu_memory
+        if mem.version != self._cal_version or mem.sampler is not None:
+            self._step_memory(n)
+        else:
+            self._step_raw(n)
 
     def _step_memory(self, n: int) -> None:
         """Step ``n`` base steps, applying a new calibration of the ECU memory at the next
@@ -1001,6 +1011,7 @@ class Plant:
         self._inp[I_IDLE] = self._idle
         self._idle_state = None  # reset() settles idle again with the new calibration
         self._apply_memory_overrides()
+        log.info("ECU calibration from the memory image applied at t=%.3f s", self.time_s)
 
     def _apply_memory_overrides(self) -> None:
         """Factor overrides written into the memory image's online labels (changed ones)."""
@@ -1015,7 +1026,6 @@ class Plant:
             lo, hi = self._limits[f]
             self._inp[I_OVR_VAL + k] = min(max(float(val[k]), lo), hi)
             self._inp[I_OVR_ON + k] = float(ena[k] > 0.5)
-        log.info("ECU calibration from the memory image applied at t=%.3f s", self.time_s)
 
     def start_engine(self) -> None:
         """Engage the starter (the ECU cranks until ``Start_SpdOff`` or gives up after 5 s)."""
@@ -1161,6 +1171,16 @@ class Plant:
     def dyno_mode(self) -> str:
         """Current bench control mode."""
         return self._dyno_mode
+
+    @property
+    def max_torque_nm(self) -> float:
+        """Largest torque demand the ECU accepts (top of ``PedalToTrq_KF``), Nm."""
+        return self._t_max
+
+    @property
+    def max_speed_rpm(self) -> float:
+        """The engine's speed limit (the preset's ``n_max``), rpm."""
+        return self._n_max
 
     @property
     def limits(self) -> dict[str, tuple[float, float]]:
