@@ -171,7 +171,7 @@ def test_random_datagrams_leave_the_image_unchanged_and_the_server_answering():
     rng = np.random.default_rng(13)
     for _ in range(100_000):
         n = int(rng.integers(1, 40))
-        srv._datagram(rng.bytes(n), ("127.0.0.1", 9))
+        srv._datagram(rng.bytes(n), ("udp", ("127.0.0.1", 9)))
     assert mem.image_checksum() == before
     assert srv.counters["malformed"] > 90_000
     assert srv.slave.handle(cmd("FF00"))[0] == 0xFF
@@ -180,7 +180,7 @@ def test_random_datagrams_leave_the_image_unchanged_and_the_server_answering():
 def test_random_commands_of_a_connected_master_leave_the_image_unchanged():
     mem = EcuMemory(baseline_calibration("pc-2.0"))
     srv = XcpServer(mem, lambda: 0.0, "127.0.0.1", 0)
-    peer = ("127.0.0.1", 9)
+    peer = ("udp", ("127.0.0.1", 9))
     srv._datagram(C.frame(0, cmd("FF00")), peer)
     before = mem.image_checksum()
     codes = np.array([*sorted(C.COMMAND_NAMES), 0xC5, 0x10], dtype=np.uint8)
@@ -194,3 +194,16 @@ def test_random_commands_of_a_connected_master_leave_the_image_unchanged():
     assert mem.image_checksum() == before
     c = srv.counters
     assert c["commands"] > 100_000 and c["err_unknown"] > 1000 and c["err_syntax"] > 1000
+
+
+def test_a_new_master_takes_the_session_over_others_are_dropped():
+    mem = EcuMemory(baseline_calibration("pc-2.0"))
+    srv = XcpServer(mem, lambda: 0.0, "127.0.0.1", 0)
+    a, b = ("udp", ("127.0.0.1", 9)), ("udp", ("127.0.0.1", 10))
+    srv._datagram(C.frame(0, cmd("FF00")), a)
+    srv._datagram(C.frame(1, cmd("D6")), a)
+    srv._datagram(C.frame(2, cmd("D5000100")), a)
+    srv._datagram(C.frame(0, cmd("FD")), b)
+    assert srv.counters["foreign"] == 1 and srv._peer == a
+    srv._datagram(C.frame(0, cmd("FF00")), b)
+    assert srv.counters["takeover"] == 1 and srv._peer == b

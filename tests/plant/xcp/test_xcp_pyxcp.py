@@ -42,9 +42,9 @@ DAQ_SIGNALS = (
 )
 
 
-def master_for(port: int, policy=None) -> Master:
+def master_for(port: int, policy=None, protocol: str = "UDP") -> Master:
     app = create_application_from_config(
-        {"Transport": {"Eth": {"host": "127.0.0.1", "port": port, "protocol": "UDP"}}},
+        {"Transport": {"Eth": {"host": "127.0.0.1", "port": port, "protocol": protocol}}},
         log_level=logging.WARNING,
     )
     set_application(app)
@@ -299,3 +299,37 @@ def test_serve_cli_with_xcp_calibrates_the_running_plant(tmp_path):
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert '"xcp"' in out
+
+
+def test_xcp_on_tcp_on_the_same_port(ecu):
+    plant, _srv, port = ecu
+    lay = plant.ecu_memory.layout
+    policy = Collect(
+        [
+            DaqList(
+                "t",
+                0,
+                False,
+                True,
+                [("speed_rpm", lay.by_name["speed_rpm"].address, 0, "F32")],
+                0,
+                1,
+            )
+        ]
+    )
+    item = lay.by_name["Start_Fuel"]
+    with master_for(port, policy, protocol="TCP") as x:
+        session(x)
+        assert x.identifier(1) == a2l_name("pc-2.0")
+        x.push(item.address, 0, np.float64(12.5).tobytes())
+        assert np.frombuffer(x.shortUpload(8, item.address), "<f8")[0] == 12.5
+        policy.setup()
+        policy.start()
+        for _ in range(50):
+            plant.step(1)
+        time.sleep(0.3)
+        policy.stop()
+        x.disconnect()
+    assert plant.calibration.Start_Fuel == 12.5
+    ts = np.array([r[1] for r in policy.rows]) // 1000
+    assert len(ts) == 50 and np.all(np.diff(ts) == 1000)
