@@ -77,6 +77,23 @@ def raw_round_trips(port: int, n: int) -> list[float]:
     return out
 
 
+def handle_times(n: int) -> list[float]:
+    """The command processor alone (no socket, no plant thread): SHORT_UPLOAD of 4 bytes."""
+    from plant.ecu.ecu import baseline_calibration
+    from plant.ecu.memory import MEAS_BASE, EcuMemory
+    from plant.link.xcp.slave import XcpSlave
+
+    slave = XcpSlave(EcuMemory(baseline_calibration("pc-2.0")), lambda: 0.0, ident="x")
+    slave.handle(b"\xff\x00")
+    req = b"\xf4\x04\x00\x00" + struct.pack("<I", MEAS_BASE)
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        slave.handle(req)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration-s", type=float, default=60.0)
@@ -92,6 +109,7 @@ def main() -> int:
     from plant.ecu.memory import MemoryLayout
 
     lay = MemoryLayout.for_calibration(baseline_calibration("pc-2.0"))
+    alone = handle_times(args.n)
     proc, port = start_server(args.duration_s + 60.0)
     try:
         raw = raw_round_trips(port, args.n)
@@ -138,6 +156,8 @@ def main() -> int:
     arrival = np.diff(np.asarray(policy.ts0, dtype=np.int64)) / 1e3  # us
     out = {
         "bench": "xcp_link",
+        "short_upload_slave_only_us": {"p50": pct(alone, 50) * 1e6, "p99": pct(alone, 99) * 1e6},
+        "load_average_1min": os.getloadavg()[0],
         "short_upload_raw_us": {"p50": pct(raw, 50) * 1e6, "p99": pct(raw, 99) * 1e6},
         "short_upload_pyxcp_us": {"p50": pct(rt, 50) * 1e6, "p99": pct(rt, 99) * 1e6},
         "target_p99_us": 1000.0,

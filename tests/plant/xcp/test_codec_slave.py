@@ -207,3 +207,17 @@ def test_a_new_master_takes_the_session_over_others_are_dropped():
     assert srv.counters["foreign"] == 1 and srv._peer == a
     srv._datagram(C.frame(0, cmd("FF00")), b)
     assert srv.counters["takeover"] == 1 and srv._peer == b
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--xcp", "192.0.2.7:5555"], "non-loopback"),
+        (["--xcp", "127.0.0.1:nope"], "--xcp"),
+    ],
+)
+def test_serve_refuses_a_bad_xcp_address(args, message, capsys):
+    from calibrate.cli import main
+
+    assert main(["plant", "serve", "--udp", "127.0.0.1:0", "--duration-s", "1", *args]) == 2
+    assert message in capsys.readouterr().err
