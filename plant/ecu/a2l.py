@@ -25,6 +25,7 @@ from plant import signals
 from plant.ecu.labels import LABELS, SPEC, EcuCalibration
 from plant.ecu.memory import (
     CAL_BASE,
+    EPK_ADDRESS,
     MEAS_BASE,
     MEAS_DTYPE,
     ONLINE_LABELS,
@@ -36,7 +37,6 @@ from plant.ecu.memory import (
 )
 from plant.link.xcp.codec import TIME_UNIT_1MS, SlaveParams
 
-EPK = "hil-calibrate plant ECU"
 #: Limits of labels whose physical range is wider than the signal they set.
 _LIMITS: dict[str, tuple[float, float]] = {
     "SmokeLim_Lambda": (0.5, 5.0),
@@ -161,7 +161,8 @@ def _mod_par(layout: MemoryLayout, model: str) -> list[str]:
     return [
         f"  /begin MOD_PAR {_q(f'plant ECU, engine model {model}')}",
         f"    VERSION {_q('1.0')}",
-        f"    EPK {_q(EPK)}",
+        f"    ADDR_EPK 0x{EPK_ADDRESS:08X}",
+        f"    EPK {_q(layout.epk)}",
         f"    SUPPLIER {_q('hil-calibrate')}",
         f"    CUSTOMER_NO {_q(model)}",
         f"    ECU {_q('plant ECU (100 Hz task)')}",

@@ -55,6 +55,8 @@ CAL_BASE = 0x0001_0000
 MEAS_BASE = 0x0002_0000
 #: Size reserved for the measurement RAM.
 MEAS_SIZE = 0x1000
+#: Address of the EPK (ECU software identifier) string, read-only.
+EPK_ADDRESS = 0x0003_1000
 WORKING_PAGE, REFERENCE_PAGE = 0, 1
 CAL_DTYPE = np.dtype("<f8")
 MEAS_DTYPE = np.dtype("<f4")
@@ -209,6 +211,13 @@ class MemoryLayout:
         return cls(items, axes)
 
     @property
+    def epk(self) -> str:
+        """The EPK string: names the layout (a CRC of every item's name, address and shape),
+        so a tool can tell whether its A2L matches the ECU."""
+        text = ";".join(f"{i.name}@{i.address:x}{i.shape}" for i in self.items)
+        return f"hil-calibrate plant ECU layout {checksum_crc32(text.encode()):08X}"
+
+    @property
     def cal_items(self) -> tuple[Item, ...]:
         """Axes and labels (the calibration segment)."""
         return tuple(i for i in self.items if i.kind != "measurement")
@@ -327,6 +336,7 @@ class EcuMemory:
 
     def __init__(self, calibration: EcuCalibration) -> None:
         self.layout = MemoryLayout.for_calibration(calibration)
+        self._epk = self.layout.epk.encode("ascii")
         self.model = calibration.model
         page = self.layout.encode(calibration)
         self.pages: list[bytearray] = [bytearray(page), bytearray(page)]
@@ -362,6 +372,8 @@ class EcuMemory:
         mend = MEAS_BASE + len(self.meas) * MEAS_DTYPE.itemsize
         if address >= MEAS_BASE and address + size <= mend:
             return "meas"
+        if address >= EPK_ADDRESS and address + size <= EPK_ADDRESS + len(self._epk):
+            return "epk"
         raise MemoryAccessError(
             f"access 0x{address:08X}+{size} is outside the ECU memory image (calibration "
             f"0x{CAL_BASE:08X}..0x{CAL_BASE + self.layout.cal_size:08X}, measurement "
@@ -370,16 +382,23 @@ class EcuMemory:
 
     def read(self, address: int, size: int) -> bytes:
         """Bytes at ``address`` of the tool's page (or of the measurement RAM)."""
-        if self._check(address, size) == "meas":
+        region = self._check(address, size)
+        if region == "meas":
             off = address - MEAS_BASE
             return self.meas.tobytes()[off : off + size]
+        if region == "epk":
+            off = address - EPK_ADDRESS
+            return self._epk[off : off + size]
         off = address - CAL_BASE
         with self.lock:
             return bytes(self.pages[self.tool_page][off : off + size])
 
     def writable(self, address: int, size: int) -> None:
         """Raise MemoryAccessError unless ``size`` bytes at ``address`` may be written."""
-        if self._check(address, size) == "meas":
+        region = self._check(address, size)
+        if region == "epk":
+            raise MemoryAccessError(f"0x{address:08X} is the EPK (read-only)", protected=True)
+        if region == "meas":
             raise MemoryAccessError(
                 f"0x{address:08X} is in the measurement RAM (read-only)", protected=True
             )

@@ -221,3 +221,16 @@ def test_serve_refuses_a_bad_xcp_address(args, message, capsys):
 
     assert main(["plant", "serve", "--udp", "127.0.0.1:0", "--duration-s", "1", *args]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_epk_at_addr_epk_is_the_one_in_the_a2l(slave):
+    from plant.ecu.a2l import dumps
+    from plant.ecu.memory import EPK_ADDRESS
+
+    text = dumps(baseline_calibration("pc-2.0"))
+    epk = text.split("    EPK ", 1)[1].split("\n", 1)[0].strip('"').encode()
+    assert f"ADDR_EPK 0x{EPK_ADDRESS:08X}" in text
+    res = slave.handle(bytes((0xF4, len(epk), 0, 0)) + struct.pack("<I", EPK_ADDRESS))
+    assert res == b"\xff" + epk
+    slave.handle(cmd("F6000000" + struct.pack("<I", EPK_ADDRESS).hex()))
+    assert slave.handle(cmd("F00100")) == cmd("FE23")
