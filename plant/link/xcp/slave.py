@@ -30,6 +30,7 @@ from plant.ecu.memory import (
     MemoryAccessError,
     checksum_crc32,
 )
+from plant.errors import ToolkitError
 from plant.link.xcp import codec as C
 
 log = logging.getLogger(__name__)
@@ -174,6 +175,11 @@ class XcpSlave:
             if exc.code == C.ERR_SEQUENCE and code == C.DOWNLOAD_NEXT:
                 return C.error(exc.code, self._block & 0xFF)
             return C.error(exc.code)
+        except (ToolkitError, ValueError, IndexError, struct.error) as exc:
+            # a defect must not take the ECU's communication down: answered, logged, counted
+            self.counters["err_generic"] += 1
+            log.warning("XCP %s failed: %s", C.COMMAND_NAMES.get(code, hex(code)), exc)
+            return C.error(C.ERR_GENERIC)
 
     def idle(self) -> None:
         """The link was quiet: publish pending writes (end of a download sequence)."""
