@@ -7,6 +7,7 @@
    arrival times at the master.
 
 Prints a final JSON line. Usage: python tests/perf/xcp_link.py [--duration-s 60] [--n 2000]
+[--event 0|1|2] (DAQ event: 1 ms, 10 ms, 100 ms)
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def raw_round_trips(port: int, n: int) -> list[float]:
     from plant.link.xcp import codec as C
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.settimeout(1.0)
+    s.settimeout(10.0)  # the first answer may wait for the server's warm-up (JIT)
     peer = ("127.0.0.1", port)
     s.sendto(C.frame(0, b"\xff\x00"), peer)
     s.recv(100)
@@ -98,6 +99,9 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument(
+        "--event", type=int, choices=(0, 1, 2), default=0, help="0=1 ms, 1=10 ms, 2=100 ms"
+    )
     args = ap.parse_args()
     sys.argv = sys.argv[:1]  # pyxcp's application parses the command line too
     sys.path.insert(0, str(ROOT))
@@ -126,7 +130,7 @@ def main() -> int:
                 pass
 
         meas = [(n, lay.by_name[n].address, 0, "F32") for n in SIGNALS]
-        policy = Collect([DaqList("fast", 0, False, True, meas, 0, 1)])
+        policy = Collect([DaqList("fast", args.event, False, True, meas, 0, 1)])
         app = create_application_from_config(
             {"Transport": {"Eth": {"host": "127.0.0.1", "port": port, "protocol": "UDP"}}},
             log_level=logging.WARNING,
@@ -151,7 +155,8 @@ def main() -> int:
         proc.wait(30)
     ts = np.asarray(policy.ts1, dtype=np.int64) // 1000  # us
     d = np.diff(ts)
-    lost = int(np.sum(np.maximum(d // 1000 - 1, 0)))
+    step_us = (1000, 10_000, 100_000)[args.event]
+    lost = int(np.sum(np.maximum(d // step_us - 1, 0)))
     dup = int(np.sum(d == 0))
     arrival = np.diff(np.asarray(policy.ts0, dtype=np.int64)) / 1e3  # us
     out = {
@@ -164,14 +169,14 @@ def main() -> int:
         "daq": {
             "duration_s": args.duration_s,
             "signals": len(SIGNALS),
-            "event_ms": 1,
+            "event_ms": step_us // 1000,
             "samples": len(ts),
             "lost": lost,
             "duplicated": dup,
             "timestamp_step_us": sorted({int(v) for v in np.unique(d)})[:5] if d.size else [],
             "arrival_jitter_us": {
-                "p50": pct(np.abs(arrival - 1000.0), 50) if arrival.size else None,
-                "p99": pct(np.abs(arrival - 1000.0), 99) if arrival.size else None,
+                "p50": pct(np.abs(arrival - step_us), 50) if arrival.size else None,
+                "p99": pct(np.abs(arrival - step_us), 99) if arrival.size else None,
             },
         },
     }
