@@ -1,4 +1,4 @@
-"""A bench session on a :class:`plant.client.PlantClient`.
+"""A bench session on a :class:`plant.link.client.PlantClient`.
 
 The session connects (through a factory, so it can reconnect after a lost link), arms the
 plant, feeds the plant's watchdog from a heartbeat thread it owns, delivers measurement
@@ -28,8 +28,9 @@ from plant.errors import (
     StreamStale,
     ToolkitError,
     TransportError,
+    TransportTimeout,
 )
-from plant.protocol import Code, Heartbeat
+from plant.link.protocol import Code, Heartbeat
 
 log = logging.getLogger(__name__)
 
@@ -139,8 +140,12 @@ class BenchSession:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> BenchSession:
-        """Connect, arm and start the heartbeat thread and the stream subscription."""
-        self.client = self._connect()
+        """Connect, arm and start the heartbeat thread and the stream subscription.
+
+        A first Hello that times out is retried (3 attempts, growing back-off): a plant server
+        that has just started on a loaded machine may take seconds to answer.
+        """
+        self.client = self._connect_patiently()
         info = getattr(self.client, "info", None)
         if isinstance(info, Mapping) and info:
             self.heartbeat_s = min(self.heartbeat_s, heartbeat_period(info))
@@ -236,6 +241,17 @@ class BenchSession:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def _connect_patiently(self, attempts: int = 3, backoff_s: float = 0.5) -> Any:
+        for i in range(attempts):
+            try:
+                return self._connect()
+            except TransportTimeout as exc:
+                if i == attempts - 1:
+                    raise
+                log.info("plant did not answer (attempt %d): %s; retrying", i + 1, exc)
+                time.sleep(backoff_s * (i + 1))
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def reconnect(self, *, attempts: int = 5, backoff_s: float = 0.2) -> None:
         """Drop the link and connect again (bounded attempts, growing back-off).
@@ -435,6 +451,27 @@ class BenchSession:
     def status(self) -> dict[str, Any]:
         """The plant's status dict ({} if the client has none)."""
         return self._status()
+
+    def restart_plant(self) -> None:
+        """Put the plant back to its initial state (engine at idle, sim time 0): disarm,
+        reset the simulation, arm. Samples and set-points from before are dropped. A
+        lockstep plant then repeats exactly what it did after the first start (the seeded
+        noise follows the sim time), which makes a run independent of what ran before."""
+        with self._tx_cond:
+            self._tx_pending = None
+            self._tx_error = None
+        st = self._status()
+        if str(st.get("state", "")).lower() == "armed":
+            self.client.disarm()
+        self.client.reset(simulation=True)
+        self.client.arm()
+        self._seen_unsafe_free = False
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self.last = None
 
     def recover(self) -> None:
         """Bring a plant that went to its safe state back: disarm, reset, arm (set-points not

@@ -225,26 +225,32 @@ def bench(
     limit_points: int | None = None,
     force_new: bool = False,
     progress: bool | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> BenchOutcome:
     """Run (or resume) the plan on the plant into ``rundir.store``.
 
     The plan is ``rundir.plan`` when set (checked against the campaign before the plant is
-    touched), else made from the campaign.
+    touched), else made from the campaign. ``workers`` / ``scheduler``: distribute the points
+    over a Dask cluster (:mod:`bench.distributed`; default the campaign's ``[bench]
+    workers``, else serial).
     """
     from bench.runner import run_campaign
     from calibrate import planning
+    from calibrate.benchspec import bench_spec
 
     p = rundir.read_plan() if rundir.plan is not None else planning.plan_from_campaign(campaign)
     planning.check_plan(p, campaign)
     summary = run_campaign(
-        campaign,
+        bench_spec(campaign, campaign.source_text or None),
         p,
         rundir.need("store"),
-        campaign_text=campaign.source_text or None,
         address=address,
         limit_points=limit_points,
         force_new=force_new,
         progress=progress,
+        workers=workers,
+        scheduler=scheduler,
     )
     return BenchOutcome(summary)
 
@@ -556,6 +562,8 @@ def run(
     address: str | None = None,
     limit_points: int | None = None,
     progress: bool | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
     on_stage: StageLog | None = None,
 ) -> RunOutcome:
     """The whole loop into ``rundir`` (standard layout): plan (kept when it exists), bench
@@ -580,7 +588,13 @@ def run(
         "bench",
         f"bench {rundir.plan} -> {rundir.store}",
         lambda: bench(
-            campaign, rundir, address=address, limit_points=limit_points, progress=progress
+            campaign,
+            rundir,
+            address=address,
+            limit_points=limit_points,
+            progress=progress,
+            workers=workers,
+            scheduler=scheduler,
         ),
     )
     if not out.bench.complete:

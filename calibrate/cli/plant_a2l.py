@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant a2l``."""
     from plant.ecu.a2l import a2l_name, dump_file
     from plant.ecu.ecu import baseline_calibration
-    from plant.transport_udp import parse_hostport
+    from plant.link.transport_udp import parse_hostport
 
     host, port = parse_hostport(args.xcp)
     cal = baseline_calibration(args.model)

@@ -69,7 +69,7 @@ class XcpServer:
         params: C.SlaveParams | None = None,
         tcp: bool = True,
     ) -> None:
-        from plant.transport_udp import is_loopback
+        from plant.link.transport_udp import is_loopback
 
         if not is_loopback(host) and not allow_remote:
             raise ConfigError(
@@ -296,7 +296,7 @@ def for_plant(plant: Any, spec: str, *, allow_remote: bool = False) -> XcpServer
         A bad address, a non-loopback host without ``allow_remote``, or a plant without ECU.
     """
     from plant.ecu import a2l
-    from plant.transport_udp import parse_hostport
+    from plant.link.transport_udp import parse_hostport
 
     if getattr(plant, "part", "both") == "vehicle":
         raise ConfigError("--xcp: a --part vehicle plant has no ECU to serve", key="xcp")
