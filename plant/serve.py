@@ -134,11 +134,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME=VALUE",
         help="a family plant's reset parameter (repeatable), e.g. --param ecu_internal=0",
     )
+    p.add_argument(
+        "--fmu",
+        default=None,
+        metavar="MODEL.fmu",
+        help="serve an FMI 2.0 FMU instead of --model (see --map, --fmu-start, --fmu-step-s)",
+    )
+    p.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="SIGNAL=VARIABLE",
+        help="--fmu: project signal -> FMU variable (the variable's causality picks the side; "
+        "give a signal twice for its demand and its measurement); repeatable",
+    )
+    p.add_argument(
+        "--fmu-start",
+        action="append",
+        default=[],
+        metavar="VARIABLE=VALUE",
+        help="--fmu: start value of an FMU parameter or input; repeatable",
+    )
+    p.add_argument(
+        "--fmu-step-s",
+        type=float,
+        default=None,
+        help="--fmu: communication step (default: the FMU's default experiment step)",
+    )
 
 
 def _make_plant(args: argparse.Namespace) -> Any:
     from plant.family import plant_entry
 
+    if getattr(args, "fmu", None):
+        from plant.fmu.plant import served_from_args
+
+        return served_from_args(args.fmu, args.map, args.fmu_start, args.fmu_step_s)
     entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
     if entry.family != "car-diesel":
         return _make_family_plant(args)
@@ -166,6 +197,13 @@ def _make_plant(args: argparse.Namespace) -> Any:
         dt_s=1.0 / args.rate_hz,
         noise=not args.no_noise,
     )
+
+
+def served_plant_from_serve_args(serve_args: Any) -> Any:
+    """The plant that ``serve`` with these (FMU) arguments would serve, for in-process use."""
+    p = argparse.ArgumentParser(add_help=False)
+    add_arguments(p)
+    return _make_plant(p.parse_args(list(serve_args)))
 
 
 def _make_family_plant(args: argparse.Namespace) -> Any:
