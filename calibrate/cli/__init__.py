@@ -34,8 +34,58 @@ def _command_modules() -> list[str]:
     return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
 
 
+#: Subcommands a module adds besides the one named after it (for the stand-in of a module
+#: that cannot be imported).
+EXTRA_COMMANDS = {"run_cmd": ("demo",)}
+
+
+def _import_command(module: str) -> Any:
+    return importlib.import_module(f"calibrate.cli.{module}")
+
+
+class CommandUnavailable(ToolkitError):
+    """A subcommand whose module failed to import or register (the other commands work)."""
+
+
+def _unavailable(module: str, exc: BaseException) -> Any:
+    reason = f"{type(exc).__name__}: {exc}"
+
+    def handler(args: argparse.Namespace) -> int:
+        if getattr(args, "debug", False):
+            raise exc
+        raise CommandUnavailable(
+            f"this command is unavailable: calibrate.cli.{module} failed to load ({reason}); "
+            "the other commands work (rerun with --debug for the traceback)"
+        )
+
+    return handler, reason
+
+
+def _register_module(
+    module: str, sub: argparse._SubParsersAction, common: argparse.ArgumentParser
+) -> None:
+    """Import and register one command module; on any failure register stand-ins that report
+    the failure when (and only when) that command is used."""
+    try:
+        _import_command(module).register(sub, common)
+        return
+    except Exception as exc:  # any failure of one module stays in that module
+        handler, reason = _unavailable(module, exc)
+        log.debug("command module %s failed to load", module, exc_info=True)
+    for name in (module.removesuffix("_cmd"), *EXTRA_COMMANDS.get(module, ())):
+        if name in sub.choices:  # partly registered before it failed
+            sub.choices[name].set_defaults(func=handler, unavailable_command=True)
+            continue
+        p = sub.add_parser(name, parents=[common], help=f"(unavailable: {reason})", add_help=False)
+        p.set_defaults(func=handler, unavailable_command=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """Build the full argument parser (every discovered subcommand)."""
+    """Build the full argument parser (every discovered subcommand).
+
+    A command module that fails to import or register does not take the CLI down: its
+    commands are listed as unavailable and report the failure when used (exit 1).
+    """
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
         "--debug",
@@ -59,8 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in _command_modules():
-        module = importlib.import_module(f"calibrate.cli.{name}")
-        module.register(sub, common)
+        _register_module(name, sub, common)
     return parser
 
 
@@ -98,7 +147,10 @@ def _json_default(obj: Any) -> Any:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``calibrate`` console script; returns the exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # an unavailable command takes any arguments (it reports its failure, not a usage error)
+    args, extra = parser.parse_known_args(argv)
+    if extra and not getattr(args, "unavailable_command", False):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     debug = getattr(args, "debug", False)
     level = (
         logging.DEBUG
