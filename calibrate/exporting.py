@@ -15,13 +15,14 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from calibrate.rundir import CALIBRATION_FILE, MODELS_DIR, RESULT_FILE, read_result_doc
 from plant.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover
     from calibrate.campaign import Campaign
+    from plant.ecu.caldata import CalibrationData
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +31,7 @@ __all__ = [
     "MODELS_DIR",
     "RESULT_FILE",
     "ExportResult",
+    "LoadedResult",
     "export",
     "load_result",
     "models_hash",
@@ -39,9 +41,18 @@ __all__ = [
 _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
 
 
+class LoadedResult(NamedTuple):
+    """What :func:`load_result` read (unpacks as ``calibration, meta``)."""
+
+    calibration: CalibrationData
+    """The calibration, its provenance completed from ``result.json``."""
+    meta: dict[str, Any]
+    """``result.json``'s content (empty for a plain calibration file)."""
+
+
 def load_result(
     result: str | Path, *, campaign: Campaign | str | Path | None = None
-) -> tuple[Any, dict]:
+) -> LoadedResult:
     """Load the calibration of an optimisation result directory or a calibration file.
 
     Parameters
@@ -54,7 +65,7 @@ def load_result(
 
     Returns
     -------
-    (CalibrationData, dict)
+    LoadedResult
         The calibration (provenance completed from ``result.json``) and ``result.json``'s
         content (empty for a plain calibration file).
 
@@ -110,11 +121,15 @@ def load_result(
             cal.set_provenance("model_hash", models_hash(path / MODELS_DIR))
     else:
         if campaign is not None:
-            log.warning("--campaign is checked only for result directories")
+            log.warning(
+                "the campaign is checked only for result directories, not for the "
+                "calibration file %s",
+                path,
+            )
         cal = load_file(path)
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
-    return cal, meta
+    return LoadedResult(cal, meta)
 
 
 def _campaign(campaign: Campaign | str | os.PathLike[str]) -> Campaign:
@@ -207,11 +222,12 @@ def export(
             implied = fmt
         if implied != fmt:
             raise ConfigError(
-                f"--format {fmt} but the output file {str(out)!r} has the suffix of {implied}",
-                key="--format",
+                f"format {fmt!r} does not match the output file {str(out)!r} (its suffix is "
+                f"that of {implied})",
+                key="fmt",
             )
     if out.is_dir():
-        raise ConfigError(f"-o {str(out)!r} is a directory; give a file name", key="-o")
-    cal, _meta = load_result(result, campaign=campaign)
+        raise ConfigError(f"output {str(out)!r} is a directory; give a file name", key="output")
+    cal = load_result(result, campaign=campaign).calibration
     dump_file(cal, out, fmt)
     return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance))

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from calibrate.jsonio import dumps, to_jsonable
 from calibrate.models.base import Surrogate
 from calibrate.models.boundary import FeasibilityClassifier, OperatingPointHulls
 from calibrate.models.persist import (
@@ -38,12 +39,11 @@ from calibrate.models.quality import (
     Quality,
     assess,
     find_outliers,
-    kfold_predict,
     r2,
     refit_without_outliers,
     rmse,
 )
-from calibrate.models.selection import AUTO_ORDER, make_model
+from calibrate.models.selection import AUTO_ORDER, select_models
 from plant import fileio
 from plant.errors import ConfigError, FormatError, ModelError
 
@@ -299,16 +299,14 @@ class FittedSet:
                 "factors": self.hulls.factors,
                 "bounds": self.hulls.bounds,
                 "tolerance": self.hulls.tolerance,
-                "op_ids": [_plain(k) for k in self.hulls.hulls_],
+                "op_ids": to_jsonable(list(self.hulls.hulls_)),
                 "op_xy": self.hulls.op_xy_.tolist(),
             }
         if self.feasibility is not None:
             meta, arrays = self.feasibility.get_state()
             atomic_write_npz(d / "feasibility.npz", arrays)
             manifest["feasibility"] = meta
-        atomic_write_text(
-            d / "manifest.json", json.dumps(manifest, indent=1, allow_nan=False, default=_plain)
-        )
+        atomic_write_text(d / "manifest.json", dumps(manifest, indent=1))
 
     @classmethod
     def load(cls, directory: str | Path) -> FittedSet:
@@ -385,14 +383,6 @@ class FittedSet:
         )
 
 
-def _plain(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    if v is None or isinstance(v, (bool, int, float, str)):
-        return v
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
 def check_frame(
     frame: pd.DataFrame, factors: Sequence[str], responses: Sequence[str]
 ) -> pd.DataFrame:
@@ -439,23 +429,106 @@ def check_frame(
     return out
 
 
-def _fit_one(
-    kind: str,
-    X: pd.DataFrame,
-    y: np.ndarray,
-    transform: str,
-    settings: FitSettings,
-    seed: int,
-    bounds: list[list[float]],
-) -> Surrogate:
-    return make_model(
-        kind, transform=transform, options=settings.options.get(kind), seed=seed, bounds=bounds
-    ).fit(X, y)
+@dataclass
+class _Groups:
+    """The data of a fit split into the groups of one model each (one, or one per op)."""
+
+    inputs: list[str]
+    bounds: list[list[float]]
+    frames: dict[Any, pd.DataFrame]
+
+    def of(self, response: str) -> dict[Any, tuple[pd.DataFrame, np.ndarray]]:
+        return {k: (g[self.inputs], g[response].to_numpy(float)) for k, g in self.frames.items()}
+
+    def describe(self, key: Any) -> str:
+        g = self.frames[key]
+        return (
+            f"operating point {key} ({g['speed_rpm'].mean():.0f} rpm, "
+            f"{g['torque_nm'].mean():.0f} Nm, {len(g)} measured points)"
+        )
 
 
-def _pooled_loo(models: Mapping[Any, Surrogate]) -> float:
-    res = np.concatenate([m.loo_residuals() for m in models.values()])
-    return float(np.sqrt(np.mean(res**2)))
+def _groups(data: pd.DataFrame, factors: list[str], fbounds: list[list[float]], scope: str):
+    if scope == "global":
+        gb = [[float(data[v].min()), float(data[v].max())] for v in OPVARS] + fbounds
+        return _Groups([*OPVARS, *factors], gb, {"global": data})
+    return _Groups(list(factors), fbounds, {op: g for op, g in data.groupby("op_id", sort=True)})
+
+
+def _fit_response(
+    name: str, groups: _Groups, st: FitSettings, tr: str, seed: int, do_kfold: bool
+) -> ResponseFit:
+    """Choose and fit the model(s) of one response (one engine: :func:`select_models`)."""
+    criterion = st.options.get("criterion", "loo")
+    kinds = list(st.options.get("candidates", AUTO_ORDER)) if st.type == "auto" else [st.type]
+    local = st.scope == "local"
+    try:
+        sel = select_models(
+            groups.of(name),
+            kinds=kinds,
+            transform=tr,
+            options=st.options,
+            criterion=criterion,
+            folds=st.cv_folds,
+            seed=seed,
+            bounds=groups.bounds,
+            describe=groups.describe if local else None,
+        )
+    except ModelError as exc:
+        hint = (
+            " (measure more points there, narrow its factor ranges, or use [model] "
+            'scope = "global")'
+            if local
+            else ""
+        )
+        raise ModelError(f"{name}: {exc}{hint}") from None
+    models, excluded = sel.models, []
+    if st.exclude_outliers:
+        for key, (X, y) in groups.of(name).items():
+            models[key], ex = refit_without_outliers(
+                models[key], X, y, labels=groups.frames[key].index.to_numpy()
+            )
+            excluded += ex
+    quality = _pooled_quality(
+        models, groups.frames, groups.inputs, name, st, seed, do_kfold, excluded
+    )
+    quality.excluded = excluded
+    log.info("%s: %s model, LOO RMSE %.4g", name, sel.kind, quality.loo_rmse)
+    return ResponseFit(
+        name=name,
+        kind=sel.kind,
+        scope=st.scope,
+        inputs=groups.inputs,
+        transform=tr,
+        models=models,
+        quality=quality,
+        scores=sel.scores,
+    )
+
+
+def _feasibility(
+    frame: pd.DataFrame, factors: list[str], method: str, seed: int
+) -> FeasibilityClassifier | None:
+    """The feasibility classifier: measured points and the last safe settings on the way to
+    an infeasible point are feasible, the infeasible / unstable targets are not."""
+    if method == "none" or "status" not in frame.columns:
+        return None
+    cols = [*OPVARS, *factors]
+    sub = frame[frame["status"].isin(("done", *INFEASIBLE))]
+    sub = sub[np.isfinite(sub[cols].to_numpy(dtype=float)).all(axis=1)]
+    X = sub[cols]
+    lab = (sub["status"] == "done").to_numpy()
+    bcols = [f"boundary_{f}" for f in factors]
+    if all(c in frame.columns for c in bcols):
+        bad = frame[frame["status"].isin(INFEASIBLE)]
+        safe = bad[[*OPVARS, *bcols]].rename(columns=dict(zip(bcols, factors, strict=True)))
+        safe = safe[np.isfinite(safe.to_numpy(dtype=float)).all(axis=1)]
+        if not safe.empty:
+            X = pd.concat([X, safe[cols]], ignore_index=True)
+            lab = np.r_[lab, np.ones(len(safe), dtype=bool)]
+    if lab.any() and (~lab).sum() >= 2:
+        return FeasibilityClassifier(method=method, random_state=seed).fit(X, lab)
+    return None
 
 
 def fit_responses(
@@ -499,6 +572,9 @@ def fit_responses(
     st = FitSettings.from_section(settings)
     if st.scope not in ("local", "global"):
         raise ConfigError(f"model.scope must be 'local' or 'global', got {st.scope!r}")
+    criterion = st.options.get("criterion", "loo")
+    if criterion not in ("loo", "kfold"):
+        raise ConfigError(f"model.options.criterion must be 'loo' or 'kfold', got {criterion!r}")
     transforms = dict(transforms or {})
     factors = list(factors)
     responses = list(responses)
@@ -515,125 +591,19 @@ def fit_responses(
     ops = operating_points.copy()
     if "weight" not in ops.columns:
         ops["weight"] = 1.0
-    criterion = st.options.get("criterion", "loo")
-    if criterion not in ("loo", "kfold"):
-        raise ConfigError(f"model.options.criterion must be 'loo' or 'kfold', got {criterion!r}")
-    kinds = list(st.options.get("candidates", AUTO_ORDER)) if st.type == "auto" else [st.type]
     do_kfold = bool(st.options.get("kfold", True)) if kfold is None else bool(kfold)
     fbounds = [list(fb[f]) for f in factors]
-    if st.scope == "global":
-        inputs = [*OPVARS, *factors]
-        gb = [[float(data[v].min()), float(data[v].max())] for v in OPVARS] + fbounds
-        groups: dict[Any, pd.DataFrame] = {"global": data}
-        bounds = gb
-    else:
-        inputs = list(factors)
-        groups = {op: g for op, g in data.groupby("op_id", sort=True)}
-        bounds = fbounds
-    fitted: dict[str, ResponseFit] = {}
-    for name in responses:
-        tr = transforms.get(name, "none")
-        best: tuple[float, str, dict[Any, Surrogate]] | None = None
-        scores: dict[str, Any] = {}
-        errors: list[str] = []
-        for kind in kinds:
-            models: dict[Any, Surrogate] = {}
-            try:
-                for key, g in groups.items():
-                    try:
-                        models[key] = _fit_one(
-                            kind, g[inputs], g[name].to_numpy(float), tr, st, seed, bounds
-                        )
-                    except ModelError as exc:
-                        if st.scope != "local":
-                            raise
-                        raise ModelError(
-                            f"operating point {key} ({g['speed_rpm'].mean():.0f} rpm, "
-                            f"{g['torque_nm'].mean():.0f} Nm, {len(g)} measured points): "
-                            f"{exc}"
-                        ) from None
-                if criterion == "loo":
-                    score = _pooled_loo(models)
-                else:
-                    res = np.concatenate(
-                        [
-                            groups[k][name].to_numpy(float)
-                            - kfold_predict(
-                                m,
-                                groups[k][inputs],
-                                groups[k][name].to_numpy(float),
-                                st.cv_folds,
-                                seed,
-                            )
-                            for k, m in models.items()
-                        ]
-                    )
-                    score = float(np.sqrt(np.mean(res**2)))
-            except ModelError as exc:
-                scores[kind] = f"not usable: {exc}"
-                errors.append(str(exc))
-                continue
-            if not np.isfinite(score):
-                scores[kind] = "not usable: non-finite CV error"
-                continue
-            scores[kind] = score
-            if best is None or score < best[0]:
-                best = (score, kind, models)
-        if best is None:
-            hint = (
-                (
-                    " (measure more points there, narrow its factor ranges, or use [model] "
-                    'scope = "global")'
-                )
-                if st.scope == "local"
-                else ""
-            )
-            raise ModelError(f"{name}: no model could be fitted: {'; '.join(errors)}{hint}")
-        _, kind, models = best
-        excluded: list[Any] = []
-        if st.exclude_outliers:
-            for key, g in groups.items():
-                models[key], ex = refit_without_outliers(
-                    models[key], g[inputs], g[name].to_numpy(float), labels=g.index.to_numpy()
-                )
-                excluded += ex
-        quality = _pooled_quality(models, groups, inputs, name, st, seed, do_kfold, excluded)
-        quality.excluded = excluded
-        fitted[name] = ResponseFit(
-            name=name,
-            kind=kind,
-            scope=st.scope,
-            inputs=inputs,
-            transform=tr,
-            models=models,
-            quality=quality,
-            scores=scores,
-        )
-        log.info("%s: %s model, LOO RMSE %.4g", name, kind, quality.loo_rmse)
+    groups = _groups(data, factors, fbounds, st.scope)
+    fitted = {
+        name: _fit_response(name, groups, st, transforms.get(name, "none"), seed, do_kfold)
+        for name in responses
+    }
     hulls = None
     try:
         hulls = OperatingPointHulls(factors, fbounds).fit(data)
     except ModelError as exc:
         log.warning("no convex-hull boundary: %s", exc)
-    feas = None
-    method = st.options.get("feasibility", "gpc")
-    if method != "none" and "status" in frame.columns:
-        cols = [*OPVARS, *factors]
-        sub = frame[frame["status"].isin(("done", *INFEASIBLE))]
-        sub = sub[np.isfinite(sub[cols].to_numpy(dtype=float)).all(axis=1)]
-        X = sub[cols]
-        lab = (sub["status"] == "done").to_numpy()
-        # the last safe setting reached on the way to an infeasible point is a feasible one
-        bcols = [f"boundary_{f}" for f in factors]
-        if all(c in frame.columns for c in bcols):
-            bad = frame[frame["status"].isin(INFEASIBLE)]
-            safe = bad[[*OPVARS, *bcols]].rename(columns=dict(zip(bcols, factors, strict=True)))
-            safe = safe[np.isfinite(safe.to_numpy(dtype=float)).all(axis=1)]
-            if not safe.empty:
-                X = pd.concat([X, safe[cols]], ignore_index=True)
-                lab = np.r_[lab, np.ones(len(safe), dtype=bool)]
-        if lab.any() and (~lab).sum() >= 2:
-            feas = FeasibilityClassifier(method=method, random_state=seed).fit(X, lab)
+    feas = _feasibility(frame, factors, st.options.get("feasibility", "gpc"), seed)
     return FittedSet(
         factors, fitted, ops[["op_id", "speed_rpm", "torque_nm", "weight"]], fb, hulls, feas, meta
     )

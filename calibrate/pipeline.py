@@ -387,7 +387,7 @@ def _load_calibration(value: str | Path) -> Any:
     if path.is_dir():
         from calibrate.exporting import load_result
 
-        return load_result(path)[0]
+        return load_result(path).calibration
     if not path.exists():
         raise FileNotFoundError(f"calibration {str(value)!r} does not exist")
     from plant.ecu.formats import load_file

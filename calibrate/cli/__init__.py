@@ -9,16 +9,17 @@ shows tracebacks. Handlers only parse, resolve configuration once and call the l
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
-import json
 import logging
 import pkgutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
+from calibrate.jsonio import dumps
 from plant import __version__
-from plant.errors import ToolkitError
+from plant.errors import ConfigError, ToolkitError
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +114,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def flag_names(**flags: str) -> Iterator[None]:
+    """Name the command-line flag in a library error about an argument.
+
+    Library functions speak of their arguments (``ConfigError(..., key="fmt")``); inside
+    ``with flag_names(fmt="--format"):`` such an error reaches the user as ``--format: ...``.
+    """
+    try:
+        yield
+    except ConfigError as exc:
+        flag = flags.get(exc.key or "")
+        if flag is None:
+            raise
+        raise ConfigError(f"{flag}: {exc}", key=flag) from None
+
+
 def add_json(parser: argparse.ArgumentParser) -> None:
     """Add the standard ``--json`` flag (one JSON object on stdout)."""
     parser.add_argument(
@@ -123,25 +140,10 @@ def add_json(parser: argparse.ArgumentParser) -> None:
 def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
     """Print ``payload`` as JSON when ``--json`` was given, else ``text``."""
     if getattr(args, "json", False):
-        sys.stdout.write(json.dumps(payload, default=_json_default, allow_nan=False) + "\n")
+        sys.stdout.write(dumps(payload) + "\n")
     else:
         sys.stdout.write(text.rstrip("\n") + "\n")
     sys.stdout.flush()
-
-
-def _json_default(obj: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(obj, np.generic):
-            return obj.item()
-        if isinstance(obj, np.ndarray):
-            return obj.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    if hasattr(obj, "__fspath__"):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, flag_names
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.cli.text import export_text
     from calibrate.exporting import export
 
-    res = export(args.result, args.output, args.fmt, campaign=args.campaign)
+    with flag_names(fmt="--format", output="-o"):
+        res = export(args.result, args.output, args.fmt, campaign=args.campaign)
     emit(args, res.as_dict(), export_text(res))
     return 0

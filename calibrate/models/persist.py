@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from calibrate.jsonio import to_jsonable
 from calibrate.models.base import Surrogate
 from calibrate.models.selection import MODEL_CLASSES
 from calibrate.models.transforms import OutputTransform
@@ -27,20 +28,6 @@ log = logging.getLogger(__name__)
 
 FORMAT = "hil-calibrate.model"
 VERSION = 1
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    return v
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -63,13 +50,13 @@ def model_to_state(model: Surrogate) -> tuple[dict[str, Any], dict[str, np.ndarr
         "format": FORMAT,
         "version": VERSION,
         "class": model.kind,
-        "params": _jsonable(model.get_params()),
+        "params": to_jsonable(model.get_params()),
         "transform": model.transform_.get_state(),
         "features": (
             list(model.feature_names_in_) if hasattr(model, "feature_names_in_") else None
         ),
         "n_features": int(model.n_features_in_),
-        "state": _jsonable(meta),
+        "state": to_jsonable(meta),
     }
     out = {
         "X_train": model.X_train_,

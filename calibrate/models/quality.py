@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from sklearn.base import clone
 
+from calibrate.jsonio import to_jsonable
 from calibrate.models.base import Surrogate, as_matrix, as_vector
 from plant.errors import ModelError
 
@@ -112,17 +113,7 @@ class Quality:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able dict (NaN becomes None)."""
-        d = asdict(self)
-        for k, v in d.items():
-            if isinstance(v, float) and not np.isfinite(v):
-                d[k] = None
-        d["outliers"] = [_plain(v) for v in self.outliers]
-        d["excluded"] = [_plain(v) for v in self.excluded]
-        return d
-
-
-def _plain(v: Any) -> Any:
-    return v.item() if isinstance(v, np.generic) else v
+        return to_jsonable(asdict(self))
 
 
 def assess(
@@ -166,7 +157,7 @@ def assess(
     )
     lab = np.asarray(labels) if labels is not None else np.arange(yt.size)
     idx = find_outliers(res, q.loo_rmse, outlier_factor)
-    q.outliers = [_plain(v) for v in lab[idx]]
+    q.outliers = to_jsonable(list(lab[idx]))
     q.outlier_residuals = [float(v) for v in res[idx]]
     if folds:
         Xa = model.X_train_ if X is None else X
@@ -199,4 +190,4 @@ def refit_without_outliers(
     )
     new = clone(model).set_params(bounds=bounds).fit(A[keep], v[keep])
     log.info("excluded %d outlier(s) and refitted: %s", idx.size, list(lab[idx]))
-    return new, [_plain(x) for x in lab[idx]]
+    return new, to_jsonable(list(lab[idx]))

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -11,7 +12,7 @@ import numpy as np
 from calibrate.models.base import Surrogate, as_matrix, as_vector
 from calibrate.models.gp import GaussianProcessSurrogate
 from calibrate.models.poly import PolynomialSurrogate
-from calibrate.models.quality import kfold_predict, rmse
+from calibrate.models.quality import kfold_predict
 from calibrate.models.rbf import RBFSurrogate
 from plant.errors import ModelError
 
@@ -61,6 +62,118 @@ def make_model(
     )
 
 
+@dataclass
+class Selection:
+    """What :func:`select_models` chose.
+
+    Attributes
+    ----------
+    kind : str
+        The model type with the lowest cross-validated RMSE.
+    models : dict
+        The chosen type fitted to each group (``{key: model}``).
+    score : float
+        Its CV RMSE, pooled over the groups (response units).
+    scores : dict
+        CV RMSE per candidate type, or why it could not be used.
+    """
+
+    kind: str
+    models: dict[Any, Surrogate]
+    score: float
+    scores: dict[str, float | str] = field(default_factory=dict)
+
+
+def _cv_residuals(model: Surrogate, X: Any, y: np.ndarray, criterion: str, folds: int, seed: int):
+    if criterion == "loo":
+        return model.loo_residuals()
+    return y - kfold_predict(model, X, y, folds, seed)
+
+
+def select_models(
+    groups: Mapping[Any, tuple[Any, Any]],
+    *,
+    kinds: Sequence[str] = AUTO_ORDER,
+    transform: str = "none",
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    criterion: str = "loo",
+    folds: int = 5,
+    seed: int = 0,
+    bounds: Sequence[Sequence[float]] | None = None,
+    describe: Callable[[Any], str] | None = None,
+) -> Selection:
+    """Fit each candidate type to every group; keep the type with the lowest pooled CV RMSE.
+
+    The one model-selection engine of calibrate: one group for a global model (or a single
+    data set), one group per operating point for local models, where a type is usable only if
+    it fits every group and its score pools the cross-validation residuals of all groups.
+
+    Parameters
+    ----------
+    groups : mapping
+        ``{key: (X, y)}``: the data of each model of a candidate.
+    kinds : sequence of str
+        Candidate model types, in order of preference at equal scores.
+    options : mapping, optional
+        Constructor settings per type (``{"poly": {"order": 3}}``).
+    criterion : {"loo", "kfold"}
+        ``loo``: leave-one-out RMSE (closed form for every model, hyperparameters fixed);
+        ``kfold``: ``folds``-fold CV RMSE (refits each model ``folds`` times).
+    bounds : sequence, optional
+        Input scaling ranges, one ``[low, high]`` per input.
+    describe : callable, optional
+        ``describe(key)``: how a failing group is named in the reason (e.g. the operating
+        point); default: not named (single group).
+
+    Raises
+    ------
+    ModelError
+        No candidate can be fitted: every reason, e.g. too few points saying how many the
+        candidate needs.
+    """
+    if criterion not in ("loo", "kfold"):
+        raise ModelError(f"selection criterion must be 'loo' or 'kfold', got {criterion!r}")
+    options = options or {}
+    scores: dict[str, float | str] = {}
+    reasons: list[str] = []
+    best: Selection | None = None
+    for kind in kinds:
+        models: dict[Any, Surrogate] = {}
+        residuals = []
+        try:
+            for key, (X, y) in groups.items():
+                model = make_model(
+                    kind, transform=transform, options=options.get(kind), seed=seed, bounds=bounds
+                )
+                try:
+                    models[key] = model.fit(X, y)
+                    residuals.append(
+                        _cv_residuals(models[key], X, np.asarray(y, float), criterion, folds, seed)
+                    )
+                except ModelError as exc:
+                    if describe is None:
+                        raise
+                    raise ModelError(f"{describe(key)}: {exc}") from None
+        except ModelError as exc:
+            scores[kind] = f"not usable: {exc}"
+            reasons.append(str(exc))
+            continue
+        res = np.concatenate(residuals)
+        score = float(np.sqrt(np.mean(res**2)))
+        if not np.isfinite(score):
+            scores[kind] = "not usable: non-finite CV error"
+            reasons.append(f"{kind}: non-finite CV error")
+            continue
+        scores[kind] = score
+        if best is None or score < best.score:
+            best = Selection(kind, models, score)
+    if best is None:
+        raise ModelError(f"no model could be fitted: {'; '.join(reasons)}")
+    best.scores = scores
+    log.debug("model choice %s", scores)
+    return best
+
+
 def select_model(
     X: Any,
     y: Any,
@@ -73,65 +186,18 @@ def select_model(
     seed: int = 0,
     bounds: Sequence[Sequence[float]] | None = None,
 ) -> tuple[Surrogate, dict[str, float | str]]:
-    """Fit each candidate model and keep the one with the lowest cross-validated RMSE.
-
-    Parameters
-    ----------
-    kinds : sequence of str
-        Candidate model types.
-    criterion : {"loo", "kfold"}
-        ``loo``: leave-one-out RMSE (closed form for every model, hyperparameters fixed);
-        ``kfold``: ``folds``-fold CV RMSE (refits each model ``folds`` times).
-
-    Returns
-    -------
-    model : Surrogate
-        The chosen model, fitted on all the data.
-    scores : dict
-        CV RMSE per candidate (response units), or the reason it was skipped.
-
-    Raises
-    ------
-    ModelError
-        When no candidate can be fitted (e.g. too few points: the message says how many the
-        least demanding candidate needs).
-    """
+    """One data set: the model type with the lowest CV RMSE, fitted on all the data, and the
+    score of every candidate (:func:`select_models` with one group)."""
     A, _, labels = as_matrix(X)
     v = as_vector(y, A.shape[0], labels)
-    if criterion not in ("loo", "kfold"):
-        raise ModelError(f"selection criterion must be 'loo' or 'kfold', got {criterion!r}")
-    options = options or {}
-    scores: dict[str, float | str] = {}
-    best: tuple[float, Surrogate] | None = None
-    needs: list[str] = []
-    for kind in kinds:
-        model = make_model(
-            kind, transform=transform, options=options.get(kind), seed=seed, bounds=bounds
-        )
-        need = model.min_points(A.shape[1])
-        if A.shape[0] < need:
-            scores[kind] = f"skipped: needs at least {need} points"
-            needs.append(f"{kind} needs at least {need} points")
-            continue
-        try:
-            model.fit(X, v)
-            if criterion == "loo":
-                score = rmse(v, model.loo_predict())
-            else:
-                score = rmse(v, kfold_predict(model, A, v, folds, seed))
-        except ModelError as exc:
-            scores[kind] = f"failed: {exc}"
-            continue
-        if not np.isfinite(score):
-            scores[kind] = "failed: non-finite CV error"
-            continue
-        scores[kind] = score
-        if best is None or score < best[0]:
-            best = (score, model)
-    if best is None:
-        detail = "; ".join(needs) if needs else "; ".join(f"{k}: {v}" for k, v in scores.items())
-        raise ModelError(
-            f"no model could be fitted to {A.shape[0]} points with {A.shape[1]} input(s): {detail}"
-        )
-    log.debug("model choice %s", scores)
-    return best[1], scores
+    sel = select_models(
+        {"all": (X, v)},
+        kinds=kinds,
+        transform=transform,
+        options=options,
+        criterion=criterion,
+        folds=folds,
+        seed=seed,
+        bounds=bounds,
+    )
+    return sel.models["all"], sel.scores

@@ -171,7 +171,7 @@ def test_malformed_calibration_json(tmp_path: Path, capsys: pytest.CaptureFixtur
 def test_format_suffix_mismatch(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     res = _result(tmp_path)
     err = _fails(["export", str(res), "--format", "dcm", "-o", str(tmp_path / "a.cdfx")], capsys)
-    assert "--format dcm" in err
+    assert "--format: format 'dcm' does not match" in err and "a.cdfx" in err
 
 
 def test_exit_code_through_console_entry(tmp_path: Path) -> None:
