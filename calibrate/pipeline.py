@@ -418,7 +418,7 @@ def validate(
     limits: list[Any] = []
     if campaign is not None:
         limits = list(campaign.limits)
-        cycle = cycle or campaign.validate_.cycle
+        cycle = cycle or campaign.validate_.cycle_list()[0]
         model = model or campaign.plant.model
         if baseline is None and campaign.validate_.baseline:
             baseline = Path(campaign.source_path).parent / campaign.validate_.baseline
@@ -444,11 +444,13 @@ def report(rundir: RunDir) -> dict[str, Any]:
     ``rundir.report``; returns ``{"path", "figures", "sections", ...}``."""
     from calibrate.report import build_report
 
+    cycle = rundir.root / "cycle.json" if rundir.root is not None else None
     return build_report(
         rundir.need("store"),
         rundir.need("report"),
         result=rundir.result,
         validation=rundir.validation,
+        cycle=cycle if cycle is not None and cycle.is_file() else None,
     )
 
 
@@ -467,15 +469,25 @@ class RunOutcome:
     exports: list[ExportResult] = field(default_factory=list)
     validation: ValidateOutcome | None = None
     report: dict[str, Any] | None = None
+    #: with ``[targets]``: the cycle calibration's summary (:mod:`calibrate.cycle_run`)
+    cycle: dict[str, Any] | None = None
 
     @property
     def complete(self) -> bool:
-        return self.report is not None
+        return self.report is not None or self.cycle is not None
+
+    @property
+    def accepted(self) -> bool | None:
+        """With ``[targets]``: whether the calibration met them (None without targets)."""
+        return None if self.cycle is None else bool(self.cycle["accepted"])
 
     def files(self) -> list[str]:
         r = self.rundir
         if not self.complete:
             return [str(r.plan), str(r.store)]
+        if self.cycle is not None:
+            rep = [str(self.report.get("path"))] if self.report else []
+            return [str(r.plan), str(r.store), *self.cycle.get("files", []), *rep]
         return [
             str(r.plan),
             str(r.store),
@@ -505,6 +517,19 @@ class RunOutcome:
         if not self.complete:
             s["complete"] = False
             s["files"] = self.files()
+            return s
+        if self.cycle is not None:
+            c = {k: v for k, v in self.cycle.items() if k != "files"}
+            s["cycle"] = c
+            s["accepted"] = self.accepted
+            s["validate"] = {
+                f"{Path(name).stem} {which}": {k: v[which] for k, v in figs.items()}
+                for name, figs in c["cycles"].items()
+                for which in ("start", "new")
+            }
+            s["files"] = self.files()
+            s["complete"] = True
+            s["wall_s"] = round(sum(self.stages.values()), 2)
             return s
         assert self.fit is not None and self.optimise is not None and self.validation is not None
         s["models"] = [
@@ -560,6 +585,8 @@ def run(
     )
     if not out.bench.complete:
         return out
+    if campaign.targets:
+        return _run_cycle(campaign, rundir, out, timed, say, address=address, progress=progress)
     out.fit = timed("fit", f"fit -> {rundir.models}", lambda: fit(campaign, rundir))
     out.optimise = timed(
         "optimise",
@@ -573,4 +600,37 @@ def run(
         "validate", f"validate -> {rundir.validation}", lambda: validate(campaign, rundir)
     )
     out.report = timed("report", f"report -> {rundir.report}", lambda: report(rundir))
+    return out
+
+
+def _run_cycle(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    out: RunOutcome,
+    timed: Callable[[str, str, Callable[[], Any]], Any],
+    say: StageLog,
+    *,
+    address: str | None,
+    progress: bool | None,
+) -> RunOutcome:
+    """With ``[targets]``: cycle calibration (validation rounds, acceptance gate), report."""
+    from calibrate.cycle_run import run_cycle_stages, validation_dir
+
+    out.cycle = timed(
+        "cycle",
+        "optimise for the targets, validate on the bench, gate on the validate cycles",
+        lambda: run_cycle_stages(
+            campaign,
+            rundir,
+            address=address,
+            progress=progress,
+            say=lambda m: say(f"[cycle] {m}"),
+        ),
+    )
+    if out.accepted:
+        from calibrate.cycle_run import cyclecal
+
+        main = cyclecal.cycles_of(campaign)[0]
+        rd = rundir.with_(validation=validation_dir(rundir, main))
+        out.report = timed("report", f"report -> {rundir.report}", lambda: report(rd))
     return out

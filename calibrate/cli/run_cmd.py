@@ -117,7 +117,7 @@ def _run(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output is not None else Path(f"{camp.campaign.name}-run")
     summary = _run_into(args, camp, out)
     emit(args, summary, run_text(summary))
-    return 0
+    return 3 if summary.get("accepted") is False else 0
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -141,4 +141,4 @@ def _demo(args: argparse.Namespace) -> int:
     summary = _run_into(args, pipeline.load_campaign(target), d / "run")
     summary["campaign_file"] = str(target)
     emit(args, summary, run_text(summary))
-    return 0
+    return 3 if summary.get("accepted") is False else 0

@@ -183,6 +183,22 @@ def export_text(res: Any) -> str:
     return f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})"
 
 
+def _cycle_lines(c: dict[str, Any]) -> list[str]:
+    verdict = "ACCEPTED" if c["accepted"] else "REJECTED (exit 3): no calibration exported"
+    lines = [f"cycle calibration {verdict} after {c['gate_rounds']} gate round(s)"]
+    lines.append(f"  {'cycle':<10} {'figure':<14} {'start':>10} {'new':>10} {'ratio':>7}  target")
+    for ch in c["checks"]:
+        lim = ch["max"] if ch["max"] is not None else ch["min"]
+        op = "<=" if ch["max"] is not None else ">="
+        ratio = ch["vs_start"] if ch["vs_start"] is not None else float("nan")
+        name = ch["cycle"].rsplit("/", 1)[-1].removesuffix(".csv")
+        lines.append(
+            f"  {name:<10} {ch['figure']:<14} {ch['start']:>10.4g} {ch['measured']:>10.4g} "
+            f"{ratio:>7.3f}  {op} {lim:.4g} {'ok' if ch['met'] else 'MISSED'}"
+        )
+    return lines
+
+
 def run_text(s: dict[str, Any]) -> str:
     """``calibrate run`` / ``demo``: points, models, drive cycle, wall times, files."""
     lines = [f"campaign {s['campaign']} -> {s['output']}"]
@@ -195,9 +211,12 @@ def run_text(s: dict[str, Any]) -> str:
     if not s.get("complete"):
         lines.append("not complete: re-run the same command to measure the remaining points")
         return "\n".join(lines)
-    lines.append("models:")
-    lines.append(f"  {'response':<12} {'model':<6} {'n':>4} {'R2':>8} {'LOO RMSE':>10}")
-    for m in s["models"]:
+    if "cycle" in s:
+        lines += _cycle_lines(s["cycle"])
+    if s.get("models"):
+        lines.append("models:")
+        lines.append(f"  {'response':<12} {'model':<6} {'n':>4} {'R2':>8} {'LOO RMSE':>10}")
+    for m in s.get("models", []):
         r2 = "-" if m["r2"] is None else f"{m['r2']:.4f}"
         loo = "-" if m["loo_rmse"] is None else f"{m['loo_rmse']:.4g}"
         lines.append(f"  {m['response']:<12} {m['model']:<6} {m['n']:>4} {r2:>8} {loo:>10}")
