@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from calibrate.rundir import CALIBRATION_FILE, MODELS_DIR, RESULT_FILE, read_result_doc
-from plant.errors import ConfigError
+from plant.errors import ConfigError, FormatError
 
 if TYPE_CHECKING:  # pragma: no cover
     from calibrate.campaign import Campaign
@@ -208,7 +208,8 @@ def export(
     ConfigError
         Format and suffix disagree, ``output`` is a directory, the result is foreign.
     FormatError
-        Malformed input, or a label the format cannot carry (named with its kind).
+        Malformed input, a calibration without labels, or a label the format cannot carry
+        (named with its kind).
     """
     from plant.ecu.formats import dump_file, format_for_path
 
@@ -228,6 +229,13 @@ def export(
             )
     if out.is_dir():
         raise ConfigError(f"output {str(out)!r} is a directory; give a file name", key="output")
+    from calibrate.outputs import sweep_stale
+
     cal = load_result(result, campaign=campaign).calibration
+    if len(cal) == 0:
+        raise FormatError(
+            "the calibration holds no labels; nothing to export", path=str(Path(result))
+        )
+    sweep_stale(out)
     dump_file(cal, out, fmt)
     return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance))

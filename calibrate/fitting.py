@@ -657,6 +657,21 @@ def _pooled_quality(
     return q
 
 
+def open_store(path: str | Path) -> Any:
+    """Open a bench store read-only; a missing file or one that is not a store is bad input
+    (``ConfigError`` naming it), not a failure of the run."""
+    from bench.store import Store
+    from plant.errors import StoreError
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"store {str(p)!r} does not exist", key="store")
+    try:
+        return Store.open(p, readonly=True)
+    except StoreError as exc:
+        raise ConfigError(str(exc), key="store") from None
+
+
 @dataclass
 class StoreData:
     """What :func:`load_store` reads: measurements, operating points, campaign text, meta."""
@@ -673,14 +688,9 @@ def load_store(path: str | Path) -> StoreData:
     Raises
     ------
     ConfigError
-        When the file does not exist.
+        When the file does not exist or is not a bench store.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"store {str(p)!r} does not exist")
-    from bench.store import Store
-
-    store = Store.open(p, readonly=True)
+    store = open_store(path)
     try:
         return StoreData(
             store.measurements(), store.operating_points(), store.campaign_text(), store.meta()

@@ -14,6 +14,7 @@ where it stopped, and the later stages are redone from the store.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -61,9 +62,33 @@ StageLog = Callable[[str], None]
 
 
 # --- campaign --------------------------------------------------------------------------------
+#: Largest campaign file read (a campaign is a page of settings; beyond this it is a mistake).
+MAX_CAMPAIGN_BYTES = 2_000_000
+
+
 def load_campaign(path: str | Path) -> cmp.Campaign:
-    """Read and validate a campaign file (its text and path are kept on the campaign)."""
-    return cmp.load_file(path)
+    """Read and validate a campaign file (its text and path are kept on the campaign).
+
+    Raises
+    ------
+    ConfigError
+        No such file, a file larger than :data:`MAX_CAMPAIGN_BYTES`, or an invalid campaign
+        (every problem listed).
+    """
+    p = Path(path)
+    if p.is_file() and p.stat().st_size > MAX_CAMPAIGN_BYTES:
+        raise ConfigError(
+            f"campaign file {str(p)!r} is {p.stat().st_size / 1e6:.1f} MB; at most "
+            f"{MAX_CAMPAIGN_BYTES / 1e6:.0f} MB are read (is it a campaign file?)",
+            key="campaign",
+        )
+    try:
+        return cmp.load_file(p)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"campaign file {str(p)!r} is not UTF-8 text (byte {exc.start}: {exc.reason})",
+            key="campaign",
+        ) from None
 
 
 def with_seed(campaign: cmp.Campaign, seed: int | None) -> cmp.Campaign:
@@ -250,6 +275,89 @@ def bench(
 
 
 # --- fit -------------------------------------------------------------------------------------
+def _short(h: object) -> str:
+    return str(h)[:12] if h else "unknown"
+
+
+#: Campaign sections the measurements of a store depend on: a store measured under other
+#: settings of these is another campaign's data.
+MEASURED_SECTIONS = ("plant", "factors", "operating_points", "operating_grid", "operating_cycle")
+
+
+def check_store_identity(campaign: cmp.Campaign, data: StoreData, store: Path) -> None:
+    """Refuse a store measured for another campaign: another name, or other settings the
+    measurements depend on (:data:`MEASURED_SECTIONS`: plant, factors and their bounds,
+    operating points). A campaign file that differs elsewhere (optimisation, maps, targets)
+    fits the same data: a warning."""
+    name, digest = data.meta.get("name"), data.meta.get("hash")
+    if not digest or digest == campaign.source_hash:
+        return
+    problems = []
+    if name and name != campaign.campaign.name:
+        problems.append(f"it was measured for campaign {name!r}")
+    try:
+        stored = campaign_from_store(data.campaign_text)
+    except ConfigError:
+        stored = None
+    if stored is not None:
+        for sec in MEASURED_SECTIONS:
+            if _dump(getattr(stored, sec)) != _dump(getattr(campaign, sec)):
+                problems.append(f"its [{sec}] differs from the campaign file's")
+    if not problems:
+        log.warning(
+            "the campaign file differs from the one store %s was measured with (sha256 %s, "
+            "the file %s) outside the measured settings",
+            store,
+            _short(digest),
+            _short(campaign.source_hash),
+        )
+        return
+    where = campaign.source_path or campaign.campaign.name
+    raise ConfigError(
+        f"store {str(store)!r} does not belong to {where!r}: "
+        + "; ".join(problems)
+        + " (use the store's own campaign file, or none: the one kept in the store)",
+        problems=problems,
+        key="campaign",
+    )
+
+
+def _dump(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _dump(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_dump(x) for x in v]
+    return v.model_dump() if hasattr(v, "model_dump") else v
+
+
+def check_models_identity(campaign: cmp.Campaign, fitted: FittedSet, where: Path | None) -> None:
+    """Refuse models fitted for another campaign, other factors or other factor bounds."""
+    problems = []
+    name = fitted.meta.get("campaign")
+    if name and name != campaign.campaign.name:
+        problems.append(f"they were fitted for campaign {name!r}, not {campaign.campaign.name!r}")
+    if set(fitted.factors) != set(campaign.factors):
+        problems.append(
+            f"their factors {', '.join(fitted.factors)} are not the campaign's "
+            f"({', '.join(campaign.factors)})"
+        )
+    for f, (lo, hi) in fitted.factor_bounds.items():
+        c = campaign.factors.get(f)
+        if c is not None and (abs(c.low - lo) > 1e-9 or abs(c.high - hi) > 1e-9):
+            problems.append(
+                f"factor {f}: fitted for {lo:g}..{hi:g}, the campaign has {c.low:g}..{c.high:g}"
+            )
+    if problems:
+        raise ConfigError(
+            f"models {str(where)!r} do not belong to this campaign: " + "; ".join(problems),
+            problems=problems,
+            key="models",
+        )
+    h = fitted.meta.get("campaign_hash")
+    if h and campaign.source_hash and h != campaign.source_hash:
+        log.warning("models %s were fitted with another version of the campaign file", where)
+
+
 @dataclass
 class FitOutcome:
     """The fitted models, the campaign they were fitted for and the store they came from."""
@@ -277,14 +385,15 @@ def fit(campaign: cmp.Campaign | None, rundir: RunDir, *, kfold: bool = True) ->
     """
     from calibrate.fitting import fit_responses
 
+    rundir.check_outputs("models")
     data = rundir.read_store()
     camp = campaign if campaign is not None else campaign_from_store(data.campaign_text)
+    if campaign is not None:
+        check_store_identity(campaign, data, rundir.need("store"))
     factors = list(data.meta.get("factors") or camp.factors)
     unknown = [f for f in factors if f not in camp.factors]
     if unknown:
         raise ConfigError(f"store factors {unknown} are not factors of the campaign")
-    if campaign is not None and data.meta.get("hash") and camp.source_hash != data.meta["hash"]:
-        log.warning("campaign file differs from the one the store was measured with")
     fitted = fit_responses(
         data.measurements,
         factors,
@@ -334,11 +443,13 @@ def optimise(
     """
     from calibrate.optimise.campaign import optimise_campaign
 
+    rundir.check_outputs("result")
     if fitted is None:
         if rundir.models is not None:
             fitted = rundir.read_models()
         else:
-            fitted = fit(campaign, rundir, kfold=False).fitted
+            fitted = fit(campaign, rundir.with_(models=None), kfold=False).fitted
+    check_models_identity(campaign, fitted, rundir.models)
     opt = optimise_campaign(fitted, campaign, pareto=pareto)
     doc = rundir.write_result(campaign, fitted, opt)
     return OptimiseOutcome(doc, opt, fitted, rundir.need("result"))
@@ -444,6 +555,12 @@ def report(rundir: RunDir) -> dict[str, Any]:
     ``rundir.report``; returns ``{"path", "figures", "sections", ...}``."""
     from calibrate.report import build_report
 
+    target = rundir.need("report")
+    if os.path.lexists(target) and not target.is_dir():
+        raise ConfigError(
+            f"report output {str(target)!r} exists and is not a directory; give a directory",
+            key="report",
+        )
     cycle = rundir.root / "cycle.json" if rundir.root is not None else None
     return build_report(
         rundir.need("store"),
@@ -571,7 +688,31 @@ def run(
         out.stages[name] = round(time.perf_counter() - t0, 2)
         return res
 
-    rundir.need("root").mkdir(parents=True, exist_ok=True)
+    from calibrate.outputs import guard_run_directory
+
+    root = rundir.need("root")
+    guard_run_directory(root, force=rundir.force)
+    rundir.check_outputs("models", "result")  # refused here, before anything is written
+    created = not root.exists()
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        return _run_stages(campaign, rundir, out, timed, say, address, limit_points, progress)
+    except BaseException:
+        if created and not any(root.iterdir()):
+            root.rmdir()  # the run failed before it wrote anything: leave no empty directory
+        raise
+
+
+def _run_stages(
+    campaign: cmp.Campaign,
+    rundir: RunDir,
+    out: RunOutcome,
+    timed: Callable[[str, str, Callable[[], Any]], Any],
+    say: StageLog,
+    address: str | None,
+    limit_points: int | None,
+    progress: bool | None,
+) -> RunOutcome:
     if rundir.need("plan").exists():
         out.stages["plan"] = 0.0
     else:

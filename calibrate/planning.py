@@ -194,6 +194,11 @@ def plan_from_campaign(
         Stage 0, with ``meta["campaign"]`` and ``meta["campaign_hash"]`` set.
     """
     ops = operating_points if operating_points is not None else _operating_points(campaign)
+    _check_size(campaign, len(ops))
+    beyond = full_load_problems(campaign, ops)
+    if beyond:
+        head = beyond[0] if len(beyond) == 1 else f"{len(beyond)} operating points"
+        raise PlanError(f"beyond what the plant can run: {head}", problems=beyond)
     cons: list = list(constraints(campaign))
     if feasibility is not None:
         cons.append(pc.FeasibilityConstraint(feasibility, name="feasibility model"))
@@ -238,14 +243,130 @@ def local_design(campaign: cmp.Campaign) -> dict[str, Any]:
 
 
 def check_plan(plan: Plan, campaign: cmp.Campaign) -> None:
-    """Validate a plan against the campaign's factors and constraints.
+    """Validate a plan against the campaign: its identity (the sidecar's campaign name and
+    hash), its rows against its operating points and those against the campaign's, then the
+    factors, bounds and constraints.
 
     Raises
     ------
     PlanError
-        Every offending point and column (see :func:`plans.io.check_plan`).
+        Every problem found (see :func:`plan_identity_problems` and
+        :func:`plans.io.check_plan`).
     """
+    problems = plan_identity_problems(plan, campaign)
+    if problems:
+        head = problems[0] if len(problems) == 1 else f"{len(problems)} problems"
+        raise PlanError(
+            f"the plan does not belong to campaign {campaign.campaign.name!r}: {head}",
+            problems=problems,
+        )
     pio.check_plan(plan, factors(campaign), constraints(campaign))
+
+
+def plan_identity_problems(plan: Plan, campaign: cmp.Campaign) -> list[str]:
+    """Why ``plan`` is not a plan of ``campaign`` (empty: it is).
+
+    The sidecar's campaign name and file hash must be the campaign's; every row must sit at
+    its operating point's speed and torque; the operating points must be the campaign's
+    (compared directly for explicit and grid points; cycle-derived ones are covered by the
+    hash, they follow from the file).
+    """
+    out: list[str] = []
+    name, digest = plan.meta.get("campaign"), plan.meta.get("campaign_hash")
+    if name and name != campaign.campaign.name:
+        out.append(f"the plan was made for campaign {name!r}")
+    if digest and campaign.source_hash and digest != campaign.source_hash:
+        out.append(
+            f"the plan was made from another version of the campaign file (sha256 "
+            f"{str(digest)[:12]}, the file is {campaign.source_hash[:12]}); make a new plan"
+        )
+    ops = plan.operating_points.set_index("op_id")
+    pts = plan.points
+    for col in ("speed_rpm", "torque_nm"):
+        if col not in pts.columns:
+            continue
+        want = pts["op_id"].map(ops[col]) if col in ops.columns else None
+        if want is None:
+            continue
+        bad = pts[~np.isclose(pts[col].to_numpy(float), want.to_numpy(float), atol=1e-6)]
+        for pid, op, v in zip(bad["point_id"], bad["op_id"], bad[col], strict=True):
+            out.append(
+                f"point {pid}: {col} {v:g} is not that of its operating point {op} "
+                f"({ops.loc[op, col]:g})"
+                if op in ops.index
+                else f"point {pid}: unknown operating point {op}"
+            )
+            if len(out) >= 20:
+                break
+        if len(bad) > 20:
+            out.append(f"... and {len(bad) - 20} more points off their operating point ({col})")
+    if campaign.operating_points or campaign.operating_grid is not None:
+        mine = operating_points(campaign)
+        a = np.sort(mine[["speed_rpm", "torque_nm"]].to_numpy(float), axis=0)
+        b = np.sort(ops[["speed_rpm", "torque_nm"]].to_numpy(float), axis=0)
+        if a.shape != b.shape or not np.allclose(a, b, atol=1e-6):
+            out.append(
+                "its operating points ("
+                + ", ".join(f"{s:g}/{t:g}" for s, t in b[:10])
+                + ") are not the campaign's ("
+                + ", ".join(f"{s:g}/{t:g}" for s, t in a[:10])
+                + ") [rpm/Nm]"
+            )
+    return out
+
+
+def full_load_problems(campaign: cmp.Campaign, ops: pd.DataFrame) -> list[str]:
+    """Operating points the campaign's plant cannot reach: torque above its full-load curve
+    (the baseline calibration's, noise-free) or speed beyond its speed range."""
+    try:
+        from plant.ecu.baseline import baseline_tables
+        from plant.models.steady import full_load
+    except ImportError as exc:  # pragma: no cover - the plant package is part of the project
+        log.warning("no full-load check of the operating points: %s", exc)
+        return []
+    model = campaign.plant.model
+    try:
+        speeds = np.asarray(baseline_tables(model).speed_rpm, float)
+    except (KeyError, ValueError, ConfigError) as exc:
+        log.warning("no full-load check of the operating points (%s): %s", model, exc)
+        return []
+    curve = np.array([full_load(model, float(n))["torque_nm"] for n in speeds])
+    out = []
+    for op, n, t in zip(ops["op_id"], ops["speed_rpm"], ops["torque_nm"], strict=True):
+        n, t = float(n), float(t)
+        where = f"operating point {op} ({n:g} rpm, {t:g} Nm)"
+        if n < speeds[0] or n > speeds[-1]:
+            out.append(
+                f"{where}: speed outside the {model} engine's {speeds[0]:g}-{speeds[-1]:g} rpm"
+            )
+            continue
+        limit = float(np.interp(n, speeds, curve))
+        if t > limit * 1.02 + 1.0:
+            out.append(f"{where}: beyond the {model} full-load curve ({limit:.0f} Nm at {n:g} rpm)")
+    return out
+
+
+#: Largest plan :func:`plan_from_campaign` makes (points in total, and candidate points per
+#: design); beyond, a clear error instead of minutes of work or a MemoryError.
+MAX_PLAN_POINTS = 100_000
+MAX_CANDIDATE_VALUES = 50_000_000
+
+
+def _check_size(campaign: cmp.Campaign, n_ops: int) -> None:
+    d = campaign.design
+    total = d.points * (n_ops if d.scope == "local" else 1)
+    if total > MAX_PLAN_POINTS:
+        raise PlanError(
+            f"design.points: {d.points} points"
+            + (f" x {n_ops} operating points" if d.scope == "local" else "")
+            + f" = {total} plan points; at most {MAX_PLAN_POINTS} are supported"
+        )
+    values = d.candidates * (len(campaign.factors) + 2)
+    if values > MAX_CANDIDATE_VALUES:
+        raise PlanError(
+            f"design.candidates: {d.candidates} candidates x {len(campaign.factors) + 2} "
+            f"inputs is too large (at most {MAX_CANDIDATE_VALUES} values)"
+        )
 
 
 # -- plot ---------------------------------------------------------------------------------

@@ -82,6 +82,9 @@ class RunDir:
         The run directory (exported calibrations go here).
     plan, store, models, result, validation, report : Path or None
         The artefacts; see the module docstring for their content.
+    force : bool
+        Replace a ``models`` / ``result`` directory the project did not write (it is moved
+        aside, see :func:`calibrate.outputs.guard_directory`); default: refuse.
     """
 
     root: Path | None = None
@@ -91,12 +94,14 @@ class RunDir:
     result: Path | None = None
     validation: Path | None = None
     report: Path | None = None
+    force: bool = False
 
     @classmethod
-    def at(cls, root: str | os.PathLike[str]) -> RunDir:
+    def at(cls, root: str | os.PathLike[str], *, force: bool = False) -> RunDir:
         """The standard layout under ``root``."""
         r = Path(root)
         return cls(
+            force=force,
             root=r,
             plan=r / PLAN_FILE,
             store=r / STORE_FILE,
@@ -107,9 +112,9 @@ class RunDir:
         )
 
     @classmethod
-    def of(cls, **paths: str | os.PathLike[str] | None) -> RunDir:
+    def of(cls, *, force: bool = False, **paths: str | os.PathLike[str] | None) -> RunDir:
         """A run directory of the given artefact paths (strings accepted, ``None`` kept)."""
-        return cls(**{k: _opt(v) for k, v in paths.items()})
+        return cls(force=force, **{k: _opt(v) for k, v in paths.items()})
 
     def with_(self, **paths: str | os.PathLike[str] | None) -> RunDir:
         """A copy with some paths replaced."""
@@ -122,6 +127,17 @@ class RunDir:
             raise ConfigError(f"no {what} path given for this stage", key=what)
         return p
 
+    def check_outputs(self, *kinds: str) -> None:
+        """Refuse, before any work, to replace a ``models`` / ``result`` directory the project
+        did not write (``ConfigError`` naming it); see :func:`calibrate.outputs.guard_directory`.
+        Artefacts this run does not have are skipped."""
+        from calibrate.outputs import guard_directory
+
+        for kind in kinds:
+            path = getattr(self, kind)
+            if path is not None:
+                guard_directory(path, kind, force=self.force)
+
     def calibration_file(self, fmt: str) -> Path:
         """Where the exported calibration in ``fmt`` goes."""
         return self.need("root") / calibration_name(fmt)
@@ -129,9 +145,13 @@ class RunDir:
     # --- plan --------------------------------------------------------------------------
     def write_plan(self, plan: Plan) -> list[Path]:
         """Write the plan CSV and its sidecar; returns both paths."""
+        from calibrate.outputs import sweep_stale
         from plans import io as pio
 
-        return list(pio.write_plan(plan, self.need("plan")))
+        target = self.need("plan")
+        sweep_stale(target)
+        sweep_stale(target.with_suffix(".toml"))
+        return list(pio.write_plan(plan, target))
 
     def read_plan(self) -> Plan:
         """Read the plan file (``ConfigError`` naming the path when it does not exist)."""
@@ -150,7 +170,12 @@ class RunDir:
         return load_store(self.need("store"))
 
     def write_models(self, fitted: FittedSet) -> Path:
-        """Save the fitted models (atomically)."""
+        """Save the fitted models (atomically; refused over a directory the project did not
+        write, see :meth:`check_outputs`)."""
+        from calibrate.outputs import sweep_stale
+
+        self.check_outputs("models")
+        sweep_stale(self.need("models"))
         return fitted.save(self.need("models"))
 
     def read_models(self) -> FittedSet:
@@ -165,9 +190,12 @@ class RunDir:
     ) -> dict[str, Any]:
         """Write the result directory atomically; returns the ``result.json`` document."""
         from calibrate.maps import to_calibration
+        from calibrate.outputs import sweep_stale
         from plant.ecu.formats import dump_file
         from plant.fileio import atomic_directory
 
+        self.check_outputs("result")
+        sweep_stale(self.need("result"))
         doc = result_doc(campaign, fitted, opt)
         with atomic_directory(self.need("result")) as tmp:
             (tmp / RESULT_FILE).write_text(dumps(doc, indent=1), encoding="utf-8")

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import logging
 import pkgutil
+import signal
 import sys
-from collections.abc import Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from calibrate.jsonio import dumps
@@ -146,6 +149,80 @@ def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
     sys.stdout.flush()
 
 
+#: Problems listed under an error (the rest are counted), and the longest line printed.
+MAX_PROBLEMS = 20
+MAX_LINE = 2000
+#: errno values that mean the user named an unusable path (exit 2, not 1).
+_INPUT_ERRNOS = {
+    errno.ENOENT,
+    errno.EISDIR,
+    errno.ENOTDIR,
+    errno.EEXIST,
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.ENAMETOOLONG,
+    errno.ELOOP,
+}
+
+
+def int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer ``>= low`` (a clear usage error otherwise)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+class Terminated(BaseException):
+    """SIGTERM as an exception, so every writer's clean-up (temp files, child processes) runs."""
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        raise Terminated()
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _clip(text: str) -> str:
+    text = str(text)
+    return text if len(text) <= MAX_LINE else text[:MAX_LINE] + f"... ({len(text)} characters)"
+
+
+def _report(command: str, exc: BaseException, label: str = "error") -> None:
+    sys.stderr.write(f"calibrate {command}: {label}: {_clip(str(exc))}\n")
+    problems = getattr(exc, "problems", None)
+    if problems and len(problems) > 1:
+        for p in problems[:MAX_PROBLEMS]:
+            sys.stderr.write(f"  - {_clip(p)}\n")
+        if len(problems) > MAX_PROBLEMS:
+            sys.stderr.write(f"  ... and {len(problems) - MAX_PROBLEMS} more problems\n")
+
+
+def _os_error(exc: OSError) -> str:
+    if exc.filename is not None and exc.strerror:
+        return f"{exc.strerror}: {str(exc.filename)!r}"
+    return str(exc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``calibrate`` console script; returns the exit code."""
     parser = build_parser()
@@ -163,31 +240,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )
     try:
-        rc = args.func(args)
+        with _sigterm_raises():
+            rc = args.func(args)
         return int(rc or 0)
     except KeyboardInterrupt:
         sys.stderr.write("calibrate: interrupted\n")
         return 130
+    except Terminated:
+        sys.stderr.write(f"calibrate {args.command}: terminated (SIGTERM)\n")
+        return 143
     except ToolkitError as exc:
         if debug:
             raise
-        code = 2 if isinstance(exc, ValueError) else 1
-        sys.stderr.write(f"calibrate {args.command}: error: {exc}\n")
-        problems = getattr(exc, "problems", None)
-        if problems and len(problems) > 1:
-            for p in problems:
-                sys.stderr.write(f"  - {p}\n")
-        return code
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        _report(args.command, exc)
+        return 2 if isinstance(exc, ValueError) else 1
+    except OSError as exc:
         if debug:
             raise
-        sys.stderr.write(f"calibrate {args.command}: error: {exc}\n")
+        sys.stderr.write(f"calibrate {args.command}: error: {_clip(_os_error(exc))}\n")
+        return 2 if exc.errno in _INPUT_ERRNOS or exc.errno is None else 1
+    except MemoryError:
+        if debug:
+            raise
+        sys.stderr.write(
+            f"calibrate {args.command}: error: out of memory: the input asks for more than "
+            "this machine holds (e.g. [design] points or candidates)\n"
+        )
         return 2
     except Exception as exc:
         if debug:
             raise
         sys.stderr.write(
-            f"calibrate {args.command}: internal error: {type(exc).__name__}: {exc} "
+            f"calibrate {args.command}: internal error: {type(exc).__name__}: {_clip(str(exc))} "
             "(rerun with --debug for the traceback)\n"
         )
         return 1

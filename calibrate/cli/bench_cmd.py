@@ -11,7 +11,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, int_at_least
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument(
         "--limit-points",
-        type=int,
+        type=int_at_least(1),
         default=None,
         metavar="N",
         help="run at most N of the points still to run",
@@ -83,7 +83,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         description="Show a store's progress: counts by status and the last limit events.",
     )
     p.add_argument("--store", required=True, metavar="FILE")
-    p.add_argument("--events", type=int, default=10, metavar="N", help="last N limit events")
+    p.add_argument(
+        "--events", type=int_at_least(0), default=10, metavar="N", help="last N limit events"
+    )
     add_json(p)
     p.set_defaults(func=_status)
 
@@ -120,11 +122,11 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from bench.store import Store
     from calibrate.cli.text import status_text
+    from calibrate.fitting import open_store
     from calibrate.jsonio import to_jsonable
 
-    with Store.open(args.store, readonly=True) as store:
+    with open_store(args.store) as store:
         counts = store.counts()
         meta = store.meta()
         ev = store.last_events(args.events)
@@ -143,9 +145,9 @@ def _status(args: argparse.Namespace) -> int:
 
 def _export(args: argparse.Namespace) -> int:
     from bench.mdf import export_mdf
-    from bench.store import Store
+    from calibrate.fitting import open_store
 
-    with Store.open(args.store, readonly=True) as store:
+    with open_store(args.store) as store:
         info = export_mdf(store, args.output)
     emit(
         args,

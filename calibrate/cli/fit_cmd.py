@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, flag_names
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -37,6 +37,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="where to save the models (default: <store>_models next to the store)",
     )
     p.add_argument("--no-kfold", action="store_true", help="skip the k-fold CV figure (faster)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a --models-dir that hil-calibrate did not write (the old one is moved "
+        "aside to NAME.old-DATE); default: refuse",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -49,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
 
     camp = pipeline.load_campaign(args.campaign) if args.campaign else None
     models = args.models_dir or default_models_dir(args.store)
-    res = pipeline.fit(camp, RunDir.of(store=args.store, models=models), kfold=not args.no_kfold)
+    rundir = RunDir.of(store=args.store, models=models, force=args.force)
+    with flag_names(models="--models-dir", campaign="CAMPAIGN.toml"):
+        res = pipeline.fit(camp, rundir, kfold=not args.no_kfold)
     payload = res.as_dict()
     emit(args, payload, quality_text(payload["responses"]) + f"\nmodels saved to {models}")
     return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, flag_names
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -39,6 +39,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="use models saved by 'calibrate fit' instead of fitting again",
     )
     p.add_argument("--no-pareto", action="store_true", help="skip the Pareto fronts")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a -o directory that hil-calibrate did not write (the old one is moved "
+        "aside to NAME.old-DATE); default: refuse",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -50,8 +56,11 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.rundir import RunDir
 
     camp = pipeline.load_campaign(args.campaign)
-    rundir = RunDir.of(store=args.store, models=args.models_dir, result=args.output)
-    res = pipeline.optimise(camp, rundir, pareto=not args.no_pareto)
+    rundir = RunDir.of(
+        store=args.store, models=args.models_dir, result=args.output, force=args.force
+    )
+    with flag_names(result="-o", models="--models-dir", campaign="CAMPAIGN.toml"):
+        res = pipeline.optimise(camp, rundir, pareto=not args.no_pareto)
     payload = res.as_dict()
     emit(args, payload, optimise_text(payload))
     return 0

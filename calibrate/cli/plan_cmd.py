@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, int_at_least
 
 
 def _ids(text: str) -> list[int]:
@@ -44,7 +44,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="write the plan to PLAN.csv and its sidecar PLAN.toml",
     )
     p.add_argument("--plot", metavar="PNG", help="pair plot of the design (PNG)")
-    p.add_argument("--seed", type=int, default=None, help="override [campaign].seed for this plan")
+    p.add_argument(
+        "--seed", type=int_at_least(0), default=None, help="override [campaign].seed for this plan"
+    )
     p.add_argument(
         "--check",
         metavar="PLAN.csv",
@@ -57,7 +59,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument(
         "--new",
-        type=int,
+        type=int_at_least(1),
         default=10,
         metavar="N",
         help="with --augment: new points per operating point (local plan) or in "

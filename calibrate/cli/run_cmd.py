@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, int_at_least
 from plant.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,7 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--limit-points",
-        type=int,
+        type=int_at_least(1),
         default=None,
         metavar="N",
         help="measure at most N points in this run (the rest stay pending)",
@@ -85,6 +85,12 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="bench progress bar on stderr (default: only on a terminal)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="run into a non-empty directory that holds no previous run, and move aside "
+        "(to NAME.old-DATE) models / result directories hil-calibrate did not write",
     )
     add_json(p)
 
@@ -100,7 +106,7 @@ def _run_into(args: argparse.Namespace, campaign: Any, out: Path) -> dict[str, A
 
     res = pipeline.run(
         campaign,
-        RunDir.at(out),
+        RunDir.at(out, force=args.force),
         address=args.plant,
         limit_points=args.limit_points,
         progress=args.progress,
@@ -112,9 +118,13 @@ def _run_into(args: argparse.Namespace, campaign: Any, out: Path) -> dict[str, A
 def _run(args: argparse.Namespace) -> int:
     from calibrate import pipeline
     from calibrate.cli.text import run_text
+    from calibrate.outputs import safe_name
 
     camp = pipeline.load_campaign(args.campaign)  # bad input stops here, before any write
-    out = Path(args.output) if args.output is not None else Path(f"{camp.campaign.name}-run")
+    if args.output is not None:
+        out = Path(args.output)
+    else:  # under the working directory, whatever the campaign's name
+        out = Path(f"{safe_name(camp.campaign.name)}-run")
     summary = _run_into(args, camp, out)
     emit(args, summary, run_text(summary))
     return 3 if summary.get("accepted") is False else 0
@@ -126,7 +136,7 @@ def _demo(args: argparse.Namespace) -> int:
     from calibrate.cli.text import run_text
 
     src = example_path(args.example)
-    if not src.is_file():
+    if not args.example.replace("-", "").replace("_", "").isalnum() or not src.is_file():
         raise ConfigError(
             f"no shipped example campaign {args.example!r}; valid: "
             + ", ".join(sorted(p.stem for p in src.parent.glob("*.toml")))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, int_at_least
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="CAMPAIGN.toml",
         help="also check the campaign's [[limits]]",
     )
-    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="simulation seed (default 0)")
     p.add_argument(
         "--plot", default=None, metavar="DIR", help="write traces.png and summary.png into DIR"
     )

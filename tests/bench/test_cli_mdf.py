@@ -100,8 +100,8 @@ def test_export_mdf_channels_units_and_values(store_path, tmp_path, capsys):
         assert "point 0" in mdf.groups[0].channel_group.comment
 
 
-def test_status_of_missing_store_exits_1(tmp_path, capsys):
-    assert main(["bench", "status", "--store", str(tmp_path / "none.db")]) == 1
+def test_status_of_missing_store_exits_2(tmp_path, capsys):
+    assert main(["bench", "status", "--store", str(tmp_path / "none.db")]) == 2
     assert "does not exist" in capsys.readouterr().err
 
 

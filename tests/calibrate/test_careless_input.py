@@ -1,0 +1,398 @@
+"""Issue 18 for calibrate: a careless command loses nothing, writes nothing outside its place,
+and answers bad input with one clear line and exit 2 before anything is written.
+
+Every case checks the message, the exit code, that pre-existing files are byte-identical and
+that no new file is left behind. The cases that need measured data use the session's small run
+(``small_run``, marked slow); the others are fast.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibrate.campaign import example_path
+from calibrate.cli import main
+from calibrate.outputs import safe_name, sweep_stale
+from plant.ecu.caldata import Axis, CalibrationData
+from plant.ecu.formats import dump_file
+
+SMALL = example_path("small")
+
+
+def _snapshot(root: Path) -> dict[str, bytes | None]:
+    """Every path under ``root`` with its bytes (None for directories)."""
+    return {
+        str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes())
+        for p in sorted(root.rglob("*"))
+    }
+
+
+def _fails(argv: list[str], capsys, code: int = 2) -> str:
+    assert main(argv) == code
+    err = capsys.readouterr().err.strip()
+    assert err and "internal error" not in err and "Traceback" not in err, err
+    return err
+
+
+def _campaign(tmp_path: Path, replace: dict[str, str] | None = None, name: str = "c.toml") -> Path:
+    text = SMALL.read_text(encoding="utf-8")
+    for a, b in (replace or {}).items():
+        assert a in text, a
+        text = text.replace(a, b)
+    p = tmp_path / name
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+def _user_dir(tmp_path: Path, name: str) -> Path:
+    d = tmp_path / name
+    (d / "sub").mkdir(parents=True)
+    (d / "thesis.tex").write_text("my own work\n")
+    (d / "sub" / "data.bin").write_bytes(os.urandom(256))
+    return d
+
+
+# --- 1. outputs never destroy what the project did not write --------------------------------
+def test_fit_refuses_to_replace_a_users_models_dir(tmp_path, capsys):
+    user = _user_dir(tmp_path, "mine")
+    before = _snapshot(tmp_path)
+    err = _fails(["fit", "--store", str(tmp_path / "s.db"), "--models-dir", str(user)], capsys)
+    assert "--models-dir" in err and str(user) in err and "refusing to replace" in err
+    assert _snapshot(tmp_path) == before
+
+
+def test_optimise_refuses_a_users_directory_and_a_file(tmp_path, capsys):
+    user = _user_dir(tmp_path, "result")
+    afile = tmp_path / "notes.txt"
+    afile.write_text("keep me\n")
+    before = _snapshot(tmp_path)
+    for target in (user, afile):
+        argv = ["optimise", "--store", str(tmp_path / "s.db"), str(SMALL), "-o", str(target)]
+        err = _fails(argv, capsys)
+        assert str(target) in err and "refusing to replace" in err
+    assert _snapshot(tmp_path) == before
+    assert not list(tmp_path.glob(".*"))  # no hidden .NAME.old.PID either
+
+
+def test_run_refuses_a_non_empty_directory_that_is_no_run(tmp_path, capsys):
+    user = _user_dir(tmp_path, "work")
+    before = _snapshot(tmp_path)
+    err = _fails(["run", str(SMALL), "-o", str(user), "--plant", "inproc"], capsys)
+    assert str(user) in err and "holds no previous run" in err
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_fit_force_moves_the_old_directory_aside(small_run, tmp_path, capsys):
+    user = _user_dir(tmp_path, "models")
+    old = _snapshot(user)
+    store = small_run.directory / "store.db"
+    argv = ["fit", "--store", str(store), "--models-dir", str(user), "--no-kfold", "--force"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("models.old-")]
+    assert len(aside) == 1 and _snapshot(aside[0]) == old  # visible, intact
+    assert (user / "manifest.json").is_file()
+    # our own directory is replaced without --force
+    assert main(["fit", "--store", str(store), "--models-dir", str(user), "--no-kfold"]) == 0
+
+
+# --- run directories from sanitised names, nothing created before a refusal ------------------
+def test_safe_name_stays_one_component():
+    for bad in ("../x/../../y", "/etc/passwd", "..", "a/b\\c", "x" * 5000, "", ".hidden"):
+        s = safe_name(bad)
+        assert s and "/" not in s and "\\" not in s and ".." not in s and not s.startswith(".")
+        assert len(s) <= 80
+    assert safe_name("small") == "small" and safe_name("pc-2.0_v3") == "pc-2.0_v3"
+
+
+@pytest.mark.parametrize("name", ["../x/../../y", "/tmp/abs", "n" * 5000])
+def test_run_without_o_stays_in_the_working_dir_and_leaves_nothing(
+    tmp_path, monkeypatch, capsys, name
+):
+    """A hostile name, and a plan the plant cannot run: refused, nothing created anywhere."""
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    camp = _campaign(
+        work,
+        {'name = "small"': f"name = {json.dumps(name)}", "torque_nm = 150.0": "torque_nm = 900.0"},
+    )
+    monkeypatch.chdir(work)
+    before = _snapshot(tmp_path)
+    err = _fails(["run", str(camp), "--plant", "inproc"], capsys)
+    assert "full-load" in err and "900" in err
+    assert _snapshot(tmp_path) == before
+    assert not Path("/tmp/abs-run").exists()
+
+
+# --- temp files: SIGTERM cleans up, the next run removes what SIGKILL left ------------------
+def _result_dir(tmp_path: Path, cal: CalibrationData | None = None) -> Path:
+    d = tmp_path / "result"
+    d.mkdir()
+    if cal is None:
+        cal = CalibrationData()
+        cal.add(
+            CalibrationData.map_label(
+                "SOI_Main_KF",
+                Axis(np.array([1000.0, 2000.0]), "rpm", "speed_rpm"),
+                Axis(np.array([50.0, 150.0]), "Nm", "torque_nm"),
+                [[2.0, 3.5], [1.0, 2.5]],
+                unit="degCA",
+            )
+        )
+    dump_file(cal, d / "calibration.json")
+    (d / "result.json").write_text(json.dumps({"campaign": "x", "campaign_hash": "ab" * 32}))
+    return d
+
+
+def test_sigterm_during_an_export_leaves_no_temp_file(tmp_path):
+    res = _result_dir(tmp_path)
+    out = tmp_path / "out" / "cal.dcm"
+    out.parent.mkdir()
+    # hold the writer inside its temp file (fsync) until the signal comes
+    code = (
+        "import os, sys, time\n"
+        "os.fsync = lambda fd: time.sleep(60)\n"
+        "from calibrate.cli import main\n"
+        "sys.exit(main(['export', sys.argv[1], '-o', sys.argv[2]]))\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(res), str(out)],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not list(out.parent.glob(".cal.dcm.*.tmp")):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "the export never started writing"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 143, proc.stderr.read()
+    assert "terminated" in proc.stderr.read()
+    assert list(out.parent.iterdir()) == []  # neither the temp file nor a half target
+
+
+def test_the_next_export_removes_what_a_killed_one_left(tmp_path, capsys):
+    res = _result_dir(tmp_path)
+    out = tmp_path / "cal.dcm"
+    stale_file = tmp_path / ".cal.dcm.k3j5x9qa.tmp"
+    stale_file.write_bytes(b"\0" * 1000)
+    fresh = tmp_path / ".cal.dcm.aaaabbbb.tmp"  # a writer that is still at work
+    fresh.write_bytes(b"\0")
+    swap = tmp_path / ".cal.dcm.swp"  # not ours
+    swap.write_bytes(b"editor")
+    old = time.time() - 3600
+    for p in (stale_file, swap):
+        os.utime(p, (old, old))
+    assert main(["export", str(res), "-o", str(out)]) == 0
+    capsys.readouterr()
+    assert out.is_file() and not stale_file.exists()
+    assert fresh.exists() and swap.read_bytes() == b"editor"
+
+
+def test_sweep_removes_stale_temp_directories_only(tmp_path):
+    target = tmp_path / "models"
+    stale = [tmp_path / ".models.ab12cd34", tmp_path / ".models.old.4242"]
+    keep = tmp_path / ".models.mine"
+    for d in (*stale, keep):
+        d.mkdir()
+        (d / "f").write_text("x")
+        os.utime(d, (0, 0))
+    assert sorted(sweep_stale(target)) == sorted(stale)
+    assert keep.is_dir()
+
+
+# --- 2. identity checked where data meets a campaign ----------------------------------------
+def _plan(tmp_path: Path, capsys, campaign: Path = SMALL) -> Path:
+    out = tmp_path / "plan.csv"
+    assert main(["plan", str(campaign), "-o", str(out)]) == 0
+    capsys.readouterr()
+    return out
+
+
+def test_plan_check_refuses_rows_moved_to_another_operating_point(tmp_path, capsys):
+    plan = _plan(tmp_path, capsys)
+    text = plan.read_text().replace(",0,1500,80,", ",0,3000,900,", 2)
+    plan.write_text(text)
+    before = _snapshot(tmp_path)
+    err = _fails(["plan", str(SMALL), "--check", str(plan)], capsys)
+    assert "3000" in err and "not that of its operating point" in err
+    # bench run --plan refuses it before the plant is touched: no store is made
+    store = tmp_path / "s.db"
+    argv = ["bench", "run", str(SMALL), "--plan", str(plan), "--store", str(store)]
+    argv += ["--plant", "udp://127.0.0.1:9"]
+    err = _fails(argv, capsys)
+    assert "not that of its operating point" in err
+    assert _snapshot(tmp_path) == before
+
+
+def test_plan_check_refuses_another_campaigns_plan(tmp_path, capsys):
+    plan = _plan(tmp_path, capsys)
+    other = _campaign(tmp_path, {'name = "small"': 'name = "other"'}, "other.toml")
+    err = _fails(["plan", str(other), "--check", str(plan)], capsys)
+    assert "made for campaign 'small'" in err
+    edited = _campaign(tmp_path, {"seed = 7": "seed = 7  # edited"}, "edited.toml")
+    err = _fails(["plan", str(edited), "--check", str(plan)], capsys)
+    assert "another version of the campaign file" in err
+    # operating points changed in the campaign (sidecar hash removed to isolate the check)
+    side = plan.with_suffix(".toml")
+    side.write_text(
+        "\n".join(ln for ln in side.read_text().splitlines() if "campaign_hash" not in ln)
+    )
+    moved = _campaign(tmp_path, {"speed_rpm = 2250.0": "speed_rpm = 2500.0"}, "moved.toml")
+    err = _fails(["plan", str(moved), "--check", str(plan)], capsys)
+    assert "operating points" in err and "2500" in err
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_fit_refuses_another_campaigns_store(small_run, tmp_path, capsys):
+    store = small_run.directory / "store.db"
+    models = tmp_path / "models"
+    other = _campaign(tmp_path, {'name = "small"': 'name = "other"'}, "other.toml")
+    err = _fails(["fit", "--store", str(store), str(other), "--models-dir", str(models)], capsys)
+    assert "was measured for campaign 'small'" in err and "other.toml" in err
+    wider = _campaign(tmp_path, {"high = 50.0": "high = 60.0"}, "wider.toml")
+    err = _fails(["fit", "--store", str(store), str(wider), "--models-dir", str(models)], capsys)
+    assert "[factors] differs" in err and "wider.toml" in err
+    assert not models.exists()
+    # another optimisation setting fits the same measurements (a warning, not a refusal)
+    tweaked = _campaign(tmp_path, {"seed = 7": "seed = 7  # tweaked"}, "tweaked.toml")
+    argv = ["fit", "--store", str(store), str(tweaked), "--models-dir", str(models), "--no-kfold"]
+    assert main(argv) == 0
+    assert (models / "manifest.json").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_optimise_refuses_models_of_other_factor_bounds(small_run, tmp_path, capsys):
+    other = _campaign(tmp_path, {"high = 50.0": "high = 40.0"}, "narrow.toml")
+    out = tmp_path / "result"
+    argv = ["optimise", "--store", str(small_run.directory / "store.db"), str(other)]
+    argv += ["--models-dir", str(small_run.directory / "models"), "-o", str(out)]
+    err = _fails(argv, capsys)
+    assert "do not belong to this campaign" in err and "egr_pct" in err and "0..50" in err
+    assert not out.exists()
+
+
+# --- 3. calibrations checked on load ---------------------------------------------------------
+def test_an_empty_calibration_is_not_exported(tmp_path, capsys):
+    empty = tmp_path / "empty.dcm"
+    empty.write_text("KONSERVIERUNG_FORMAT 2.0\n")
+    res = _result_dir(tmp_path, CalibrationData())
+    for src in (empty, res):
+        out = tmp_path / "out.cdfx"
+        err = _fails(["export", str(src), "-o", str(out)], capsys)
+        assert "no labels" in err
+        assert not out.exists()
+
+
+# --- 4. plans checked against the plant ------------------------------------------------------
+def test_plan_names_an_operating_point_beyond_full_load(tmp_path, capsys):
+    camp = _campaign(
+        tmp_path,
+        {"speed_rpm = 2250.0": "speed_rpm = 2000.0", "torque_nm = 150.0": "torque_nm = 900.0"},
+    )
+    out = tmp_path / "plan.csv"
+    err = _fails(["plan", str(camp), "-o", str(out)], capsys)
+    assert "operating point 1 (2000 rpm, 900 Nm)" in err and "full-load curve" in err
+    assert not out.exists()
+
+
+# --- 5. numeric options, campaign size, bounded error output --------------------------------
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["bench", "status", "--store", "s.db", "--events", "-5"],
+        ["run", str(SMALL), "--limit-points", "0"],
+        ["bench", "run", str(SMALL), "--limit-points", "-1"],
+        ["plan", str(SMALL), "--augment", "p.csv", "--new", "0"],
+        ["plan", str(SMALL), "--seed", "-3"],
+        ["validate", "--cal", "x.dcm", "--seed", "nan"],
+    ],
+)
+def test_numeric_options_are_range_checked(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "must be at least" in err or "expected an integer" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_huge_campaign_is_refused_at_once(tmp_path, capsys):
+    big = tmp_path / "big.toml"
+    text = SMALL.read_text()
+    point = "\n[[operating_points]]\nspeed_rpm = 1500.0\ntorque_nm = 80.0\nweight = 1.0\n"
+    big.write_text(text + point * 50_000)
+    t0 = time.perf_counter()
+    err = _fails(["plan", str(big)], capsys)
+    assert time.perf_counter() - t0 < 5.0
+    assert "big.toml" in err and "MB" in err
+
+
+def test_error_output_is_bounded(tmp_path, capsys):
+    limits = "".join(f'\n[[limits]]\nsignal = "nope_{i}"\nmax = 1.0\n' for i in range(60))
+    camp = tmp_path / "many.toml"
+    camp.write_text(SMALL.read_text() + limits)
+    assert main(["plan", str(camp)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert "60 problems" in lines[0]
+    assert len(lines) == 1 + 20 + 1 and lines[-1].strip() == "... and 40 more problems"
+
+
+def test_a_huge_design_is_a_clear_error_not_a_memory_error(tmp_path, capsys):
+    camp = _campaign(tmp_path, {"points = 12": "points = 10000000"})
+    err = _fails(["plan", str(camp)], capsys)
+    assert "design.points" in err and "at most" in err
+
+
+# --- 6. no internal error for what a user can type -------------------------------------------
+def test_report_to_an_existing_file_and_a_missing_or_foreign_store(tmp_path, capsys):
+    f = tmp_path / "report.html"
+    f.write_text("<p>mine</p>")
+    err = _fails(["report", "--store", str(tmp_path / "s.db"), "-o", str(f)], capsys)
+    assert "not a directory" in err and f.read_text() == "<p>mine</p>"
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"this is not sqlite" * 10)
+    for argv in (
+        ["fit", "--store", str(junk), "--models-dir", str(tmp_path / "m")],
+        ["fit", "--store", str(tmp_path / "missing.db"), "--models-dir", str(tmp_path / "m")],
+        ["bench", "status", "--store", str(junk)],
+    ):
+        err = _fails(argv, capsys)
+        assert "store" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.db", "report.html"]
+
+
+def test_a_file_name_too_long_is_bad_input(tmp_path, capsys):
+    err = _fails(["plan", str(SMALL), "-o", str(tmp_path / ("p" * 300 + ".csv"))], capsys)
+    assert "too long" in err.lower()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_campaign_not_utf8_and_example_names_are_checked(tmp_path, capsys):
+    bad = tmp_path / "utf16.toml"
+    bad.write_bytes(SMALL.read_text().encode("utf-16"))
+    err = _fails(["plan", str(bad)], capsys)
+    assert "not UTF-8" in err and "utf16.toml" in err
+    err = _fails(["demo", str(tmp_path / "d"), "--example", "../../../etc/passwd"], capsys)
+    assert "no shipped example campaign" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["utf16.toml"]
