@@ -15,6 +15,7 @@ import importlib
 import logging
 import pkgutil
 import signal
+import sqlite3
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
@@ -259,6 +260,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         sys.stderr.write(f"calibrate {args.command}: error: {_clip(_os_error(exc))}\n")
         return 2 if exc.errno in _INPUT_ERRNOS or exc.errno is None else 1
+    except sqlite3.Error as exc:
+        if debug:
+            raise
+        msg = str(exc)
+        hint = (
+            " (another process is writing the store; wait for it to finish)"
+            if "locked" in msg
+            else ""
+        )
+        sys.stderr.write(f"calibrate {args.command}: error: store: {_clip(msg)}{hint}\n")
+        return 2 if "not a database" in msg else 1
     except MemoryError:
         if debug:
             raise

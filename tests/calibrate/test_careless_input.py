@@ -396,3 +396,17 @@ def test_campaign_not_utf8_and_example_names_are_checked(tmp_path, capsys):
     err = _fails(["demo", str(tmp_path / "d"), "--example", "../../../etc/passwd"], capsys)
     assert "no shipped example campaign" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["utf16.toml"]
+
+
+def test_a_locked_store_is_a_message_not_an_internal_error(monkeypatch, capsys):
+    """The store's own busy timeout ends in sqlite's OperationalError; the CLI says what it is."""
+    import sqlite3
+
+    import calibrate.pipeline as pipeline
+
+    def locked(*a, **kw):
+        raise sqlite3.OperationalError("database is locked")
+
+    monkeypatch.setattr(pipeline, "fit", locked)
+    err = _fails(["fit", "--store", "s.db"], capsys, code=1)
+    assert "store: database is locked" in err and "another process" in err
