@@ -664,8 +664,10 @@ def open_store(path: str | Path) -> Any:
     from plant.errors import StoreError
 
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise ConfigError(f"store {str(p)!r} does not exist", key="store")
+    if not p.is_file():
+        raise ConfigError(f"store {str(p)!r} is not a file", key="store")
     try:
         return Store.open(p, readonly=True)
     except StoreError as exc:

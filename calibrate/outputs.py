@@ -88,7 +88,7 @@ def guard_directory(path: str | os.PathLike[str], kind: str, *, force: bool = Fa
     if p.is_dir() and not p.is_symlink():
         if not any(p.iterdir()) or is_own(p):
             return
-        why = f"is a directory that is not a {what} written by hil-calibrate (no {manifest})"
+        why = f"is a directory without hil-calibrate's {manifest} (not our {what})"
     else:
         why = "exists and is not a directory"
     if force:

@@ -76,6 +76,8 @@ def load_campaign(path: str | Path) -> cmp.Campaign:
         (every problem listed).
     """
     p = Path(path)
+    if p.exists() and not p.is_file():
+        raise ConfigError(f"campaign file {str(p)!r} is not a regular file", key="campaign")
     if p.is_file() and p.stat().st_size > MAX_CAMPAIGN_BYTES:
         raise ConfigError(
             f"campaign file {str(p)!r} is {p.stat().st_size / 1e6:.1f} MB; at most "
@@ -182,6 +184,8 @@ def plan(campaign: cmp.Campaign, rundir: RunDir, *, plot: str | Path | None = No
     """Make the campaign's DoE plan; write it to ``rundir.plan`` when set, and a pair plot."""
     from calibrate import planning
 
+    if rundir.plan is not None:
+        rundir.check_plan_output()  # before the work
     return _finish_plan(campaign, rundir, planning.plan_from_campaign(campaign), plot)
 
 
@@ -208,6 +212,8 @@ def augment_plan(
     from calibrate import planning
     from plans.augment import augment
 
+    if rundir.plan is not None:
+        rundir.check_plan_output()
     old = check_plan_file(campaign, existing).plan
     with planning.single_threaded_blas():
         p = augment(

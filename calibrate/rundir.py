@@ -148,10 +148,20 @@ class RunDir:
         from calibrate.outputs import sweep_stale
         from plans import io as pio
 
-        target = self.need("plan")
+        target = self.check_plan_output()
         sweep_stale(target)
         sweep_stale(target.with_suffix(".toml"))
         return list(pio.write_plan(plan, target))
+
+    def check_plan_output(self) -> Path:
+        """The plan path, refused (``ConfigError``) when it names a directory."""
+        target = self.need("plan")
+        if target.is_dir() or not target.name or target.name in (".", ".."):
+            raise ConfigError(
+                f"plan output {str(target)!r} is a directory; give a file name (PLAN.csv)",
+                key="plan",
+            )
+        return target
 
     def read_plan(self) -> Plan:
         """Read the plan file (``ConfigError`` naming the path when it does not exist)."""
@@ -160,6 +170,12 @@ class RunDir:
         p = self.need("plan")
         if not p.exists():
             raise ConfigError(f"plan file {str(p)!r} does not exist", key="plan")
+        if not p.is_file() or p.suffix.lower() != ".csv":
+            raise ConfigError(
+                f"plan file {str(p)!r} is not a plan (a plan is PLAN.csv with its PLAN.toml "
+                "sidecar)",
+                key="plan",
+            )
         return pio.read_plan(p)
 
     # --- store and models --------------------------------------------------------------

@@ -410,3 +410,20 @@ def test_a_locked_store_is_a_message_not_an_internal_error(monkeypatch, capsys):
     monkeypatch.setattr(pipeline, "fit", locked)
     err = _fails(["fit", "--store", "s.db"], capsys, code=1)
     assert "store: database is locked" in err and "another process" in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "want"),
+    [
+        (["plan", str(SMALL), "-o", "{tmp}"], "is a directory; give a file name"),
+        (["plan", str(SMALL), "--check", "{tmp}/x.txt"], "is not a plan"),
+        (["plan", "{tmp}"], "is not a regular file"),
+        (["fit", "--store", "{tmp}", "--models-dir", "{tmp}/m"], "is not a file"),
+    ],
+)
+def test_paths_of_the_wrong_kind(tmp_path, capsys, argv, want):
+    (tmp_path / "x.txt").write_text("not a plan\n")
+    before = _snapshot(tmp_path)
+    err = _fails([a.replace("{tmp}", str(tmp_path)) for a in argv], capsys)
+    assert want in err
+    assert _snapshot(tmp_path) == before
