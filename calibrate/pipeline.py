@@ -256,26 +256,32 @@ def bench(
     limit_points: int | None = None,
     force_new: bool = False,
     progress: bool | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> BenchOutcome:
     """Run (or resume) the plan on the plant into ``rundir.store``.
 
     The plan is ``rundir.plan`` when set (checked against the campaign before the plant is
-    touched), else made from the campaign.
+    touched), else made from the campaign. ``workers`` / ``scheduler``: distribute the points
+    over a Dask cluster (:mod:`bench.distributed`; default the campaign's ``[bench]
+    workers``, else serial).
     """
     from bench.runner import run_campaign
     from calibrate import planning
+    from calibrate.benchspec import bench_spec
 
     p = rundir.read_plan() if rundir.plan is not None else planning.plan_from_campaign(campaign)
     planning.check_plan(p, campaign)
     summary = run_campaign(
-        campaign,
+        bench_spec(campaign, campaign.source_text or None),
         p,
         rundir.need("store"),
-        campaign_text=campaign.source_text or None,
         address=address,
         limit_points=limit_points,
         force_new=force_new,
         progress=progress,
+        workers=workers,
+        scheduler=scheduler,
     )
     return BenchOutcome(summary)
 
@@ -679,6 +685,8 @@ def run(
     address: str | None = None,
     limit_points: int | None = None,
     progress: bool | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
     on_stage: StageLog | None = None,
 ) -> RunOutcome:
     """The whole loop into ``rundir`` (standard layout): plan (kept when it exists), bench
@@ -702,7 +710,14 @@ def run(
     created = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     try:
-        return _run_stages(campaign, rundir, out, timed, say, address, limit_points, progress)
+        bench_opts = {
+            "address": address,
+            "limit_points": limit_points,
+            "progress": progress,
+            "workers": workers,
+            "scheduler": scheduler,
+        }
+        return _run_stages(campaign, rundir, out, timed, say, bench_opts)
     except BaseException:
         if created and not any(root.iterdir()):
             root.rmdir()  # the run failed before it wrote anything: leave no empty directory
@@ -715,10 +730,9 @@ def _run_stages(
     out: RunOutcome,
     timed: Callable[[str, str, Callable[[], Any]], Any],
     say: StageLog,
-    address: str | None,
-    limit_points: int | None,
-    progress: bool | None,
+    bench_opts: dict[str, Any],
 ) -> RunOutcome:
+    """The stages of :func:`run`; ``bench_opts`` are :func:`bench`'s keyword arguments."""
     if rundir.need("plan").exists():
         out.stages["plan"] = 0.0
     else:
@@ -726,14 +740,20 @@ def _run_stages(
     out.bench = timed(
         "bench",
         f"bench {rundir.plan} -> {rundir.store}",
-        lambda: bench(
-            campaign, rundir, address=address, limit_points=limit_points, progress=progress
-        ),
+        lambda: bench(campaign, rundir, **bench_opts),
     )
     if not out.bench.complete:
         return out
     if campaign.targets:
-        return _run_cycle(campaign, rundir, out, timed, say, address=address, progress=progress)
+        return _run_cycle(
+            campaign,
+            rundir,
+            out,
+            timed,
+            say,
+            address=bench_opts["address"],
+            progress=bench_opts["progress"],
+        )
     out.fit = timed("fit", f"fit -> {rundir.models}", lambda: fit(campaign, rundir))
     out.optimise = timed(
         "optimise",

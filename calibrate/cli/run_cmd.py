@@ -92,6 +92,9 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
         help="run into a non-empty directory that holds no previous run, and move aside "
         "(to NAME.old-DATE) models / result directories hil-calibrate did not write",
     )
+    from calibrate.cli.bench_cmd import add_cluster_args
+
+    add_cluster_args(p)
     add_json(p)
 
 
@@ -110,6 +113,8 @@ def _run_into(args: argparse.Namespace, campaign: Any, out: Path) -> dict[str, A
         address=args.plant,
         limit_points=args.limit_points,
         progress=args.progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
         on_stage=_stage_line,
     )
     return res.as_dict()
