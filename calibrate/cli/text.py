@@ -6,7 +6,12 @@ lines the command prints; the commands only choose between this and the JSON obj
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pragma: no cover
+    from calibrate.exporting import ExportResult
+    from calibrate.pipeline import PlanOutcome
+    from plans.plan import Plan
 
 _PLAN_COLS = [
     ("n_points", "n", "{:d}"),
@@ -35,7 +40,7 @@ def _columns(head: list[str], rows: list[list[str]]) -> list[str]:
     return out
 
 
-def plan_table(plan: Any) -> str:
+def plan_table(plan: Plan) -> str:
     """Quality metrics per operating point of a plan, and the worst case."""
     q = plan.meta.get("quality", {})
     ops = plan.operating_points.set_index("op_id")
@@ -64,7 +69,7 @@ def plan_table(plan: Any) -> str:
     return "\n".join(lines)
 
 
-def plan_text(outcome: Any) -> str:
+def plan_text(outcome: PlanOutcome) -> str:
     """``calibrate plan``: headline, quality table, notes, files written."""
     d, plan = outcome.as_dict(), outcome.plan
     stages = d["stages"]
@@ -177,7 +182,7 @@ def optimise_text(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def export_text(res: Any) -> str:
+def export_text(res: ExportResult) -> str:
     """``calibrate export``: what was written."""
     desc = ", ".join(f"{n} {k}{'s' if n != 1 else ''}" for k, n in res.kinds.items())
     return f"wrote {res.path} ({res.format}, {res.labels} labels: {desc or 'none'})"
