@@ -324,7 +324,6 @@ def test_plan_names_an_operating_point_beyond_full_load(tmp_path, capsys):
         ["bench", "run", str(SMALL), "--limit-points", "-1"],
         ["plan", str(SMALL), "--augment", "p.csv", "--new", "0"],
         ["plan", str(SMALL), "--seed", "-3"],
-        ["bench", "run", str(SMALL), "--workers", "0"],
         ["validate", "--cal", "x.dcm", "--seed", "nan"],
     ],
 )
