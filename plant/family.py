@@ -446,6 +446,18 @@ _BUILTIN: tuple[tuple[str, str, str, str], ...] = (
         "aero-diesel",
         "aviation diesel, 6-cyl boxer 172 kW, governed propeller, test ECU",
     ),
+    (
+        "turbojet",
+        "plant.turbojet.family_plant:make",
+        "gas-turbine",
+        "single-spool turbojet + FCU + min-max ECU (Montazeri-Gh 2012)",
+    ),
+    (
+        "gt-2shaft",
+        "plant.gasturbine.family_plant:make",
+        "gas-turbine",
+        "two-shaft industrial gas turbine, VIGV, min-max control (Montazeri-Gh 2018)",
+    ),
 )
 
 #: Name -> entry; the shipped plants first (strings only: nothing is imported).
