@@ -15,13 +15,14 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from calibrate.rundir import CALIBRATION_FILE, MODELS_DIR, RESULT_FILE, read_result_doc
-from plant.errors import ConfigError
+from plant.errors import ConfigError, FormatError
 
 if TYPE_CHECKING:  # pragma: no cover
     from calibrate.campaign import Campaign
+    from plant.ecu.caldata import CalibrationData
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +31,7 @@ __all__ = [
     "MODELS_DIR",
     "RESULT_FILE",
     "ExportResult",
+    "LoadedResult",
     "export",
     "load_result",
     "models_hash",
@@ -39,12 +41,21 @@ __all__ = [
 _PROVENANCE_KEYS = ("campaign", "campaign_hash", "model_hash", "store_hash", "seed")
 
 
+class LoadedResult(NamedTuple):
+    """What :func:`load_result` read (unpacks as ``calibration, meta``)."""
+
+    calibration: CalibrationData
+    """The calibration, its provenance completed from ``result.json``."""
+    meta: dict[str, Any]
+    """``result.json``'s content (empty for a plain calibration file)."""
+
+
 def load_result(
     result: str | Path,
     *,
     campaign: Campaign | str | Path | None = None,
     read_options: dict[str, Any] | None = None,
-) -> tuple[Any, dict]:
+) -> LoadedResult:
     """Load the calibration of an optimisation result directory or a calibration file.
 
     Parameters
@@ -60,7 +71,7 @@ def load_result(
 
     Returns
     -------
-    (CalibrationData, dict)
+    LoadedResult
         The calibration (provenance completed from ``result.json``) and ``result.json``'s
         content (empty for a plain calibration file).
 
@@ -116,11 +127,15 @@ def load_result(
             cal.set_provenance("model_hash", models_hash(path / MODELS_DIR))
     else:
         if campaign is not None:
-            log.warning("--campaign is checked only for result directories")
+            log.warning(
+                "the campaign is checked only for result directories, not for the "
+                "calibration file %s",
+                path,
+            )
         cal = load_file(path, **(read_options or {}))
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
-    return cal, meta
+    return LoadedResult(cal, meta)
 
 
 def _campaign(campaign: Campaign | str | os.PathLike[str]) -> Campaign:
@@ -208,7 +223,8 @@ def export(
     ConfigError
         Format and suffix disagree, ``output`` is a directory, the result is foreign.
     FormatError
-        Malformed input, or a label the format cannot carry (named with its kind).
+        Malformed input, a calibration without labels, or a label the format cannot carry
+        (named with its kind).
     """
     from plant.ecu.formats import dump_file, format_for_path
 
@@ -222,11 +238,19 @@ def export(
             implied = fmt
         if implied != fmt:
             raise ConfigError(
-                f"--format {fmt} but the output file {str(out)!r} has the suffix of {implied}",
-                key="--format",
+                f"format {fmt!r} does not match the output file {str(out)!r} (its suffix is "
+                f"that of {implied})",
+                key="fmt",
             )
     if out.is_dir():
-        raise ConfigError(f"-o {str(out)!r} is a directory; give a file name", key="-o")
-    cal, _meta = load_result(result, campaign=campaign, read_options=read_options)
+        raise ConfigError(f"output {str(out)!r} is a directory; give a file name", key="output")
+    from calibrate.outputs import sweep_stale
+
+    cal = load_result(result, campaign=campaign, read_options=read_options).calibration
+    if len(cal) == 0:
+        raise FormatError(
+            "the calibration holds no labels; nothing to export", path=str(Path(result))
+        )
+    sweep_stale(out)
     dump_file(cal, out, fmt)
     return ExportResult(out, fmt, len(cal), cal.kinds(), dict(cal.provenance), cal.skipped)

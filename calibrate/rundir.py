@@ -82,6 +82,9 @@ class RunDir:
         The run directory (exported calibrations go here).
     plan, store, models, result, validation, report : Path or None
         The artefacts; see the module docstring for their content.
+    force : bool
+        Replace a ``models`` / ``result`` directory the project did not write (it is moved
+        aside, see :func:`calibrate.outputs.guard_directory`); default: refuse.
     """
 
     root: Path | None = None
@@ -91,12 +94,14 @@ class RunDir:
     result: Path | None = None
     validation: Path | None = None
     report: Path | None = None
+    force: bool = False
 
     @classmethod
-    def at(cls, root: str | os.PathLike[str]) -> RunDir:
+    def at(cls, root: str | os.PathLike[str], *, force: bool = False) -> RunDir:
         """The standard layout under ``root``."""
         r = Path(root)
         return cls(
+            force=force,
             root=r,
             plan=r / PLAN_FILE,
             store=r / STORE_FILE,
@@ -107,9 +112,9 @@ class RunDir:
         )
 
     @classmethod
-    def of(cls, **paths: str | os.PathLike[str] | None) -> RunDir:
+    def of(cls, *, force: bool = False, **paths: str | os.PathLike[str] | None) -> RunDir:
         """A run directory of the given artefact paths (strings accepted, ``None`` kept)."""
-        return cls(**{k: _opt(v) for k, v in paths.items()})
+        return cls(force=force, **{k: _opt(v) for k, v in paths.items()})
 
     def with_(self, **paths: str | os.PathLike[str] | None) -> RunDir:
         """A copy with some paths replaced."""
@@ -122,6 +127,17 @@ class RunDir:
             raise ConfigError(f"no {what} path given for this stage", key=what)
         return p
 
+    def check_outputs(self, *kinds: str) -> None:
+        """Refuse, before any work, to replace a ``models`` / ``result`` directory the project
+        did not write (``ConfigError`` naming it); see :func:`calibrate.outputs.guard_directory`.
+        Artefacts this run does not have are skipped."""
+        from calibrate.outputs import guard_directory
+
+        for kind in kinds:
+            path = getattr(self, kind)
+            if path is not None:
+                guard_directory(path, kind, force=self.force)
+
     def calibration_file(self, fmt: str) -> Path:
         """Where the exported calibration in ``fmt`` goes."""
         return self.need("root") / calibration_name(fmt)
@@ -129,9 +145,23 @@ class RunDir:
     # --- plan --------------------------------------------------------------------------
     def write_plan(self, plan: Plan) -> list[Path]:
         """Write the plan CSV and its sidecar; returns both paths."""
+        from calibrate.outputs import sweep_stale
         from plans import io as pio
 
-        return list(pio.write_plan(plan, self.need("plan")))
+        target = self.check_plan_output()
+        sweep_stale(target)
+        sweep_stale(target.with_suffix(".toml"))
+        return list(pio.write_plan(plan, target))
+
+    def check_plan_output(self) -> Path:
+        """The plan path, refused (``ConfigError``) when it names a directory."""
+        target = self.need("plan")
+        if target.is_dir() or not target.name or target.name in (".", ".."):
+            raise ConfigError(
+                f"plan output {str(target)!r} is a directory; give a file name (PLAN.csv)",
+                key="plan",
+            )
+        return target
 
     def read_plan(self) -> Plan:
         """Read the plan file (``ConfigError`` naming the path when it does not exist)."""
@@ -140,6 +170,12 @@ class RunDir:
         p = self.need("plan")
         if not p.exists():
             raise ConfigError(f"plan file {str(p)!r} does not exist", key="plan")
+        if not p.is_file() or p.suffix.lower() != ".csv":
+            raise ConfigError(
+                f"plan file {str(p)!r} is not a plan (a plan is PLAN.csv with its PLAN.toml "
+                "sidecar)",
+                key="plan",
+            )
         return pio.read_plan(p)
 
     # --- store and models --------------------------------------------------------------
@@ -150,7 +186,12 @@ class RunDir:
         return load_store(self.need("store"))
 
     def write_models(self, fitted: FittedSet) -> Path:
-        """Save the fitted models (atomically)."""
+        """Save the fitted models (atomically; refused over a directory the project did not
+        write, see :meth:`check_outputs`)."""
+        from calibrate.outputs import sweep_stale
+
+        self.check_outputs("models")
+        sweep_stale(self.need("models"))
         return fitted.save(self.need("models"))
 
     def read_models(self) -> FittedSet:
@@ -165,9 +206,12 @@ class RunDir:
     ) -> dict[str, Any]:
         """Write the result directory atomically; returns the ``result.json`` document."""
         from calibrate.maps import to_calibration
+        from calibrate.outputs import sweep_stale
         from plant.ecu.formats import dump_file
         from plant.fileio import atomic_directory
 
+        self.check_outputs("result")
+        sweep_stale(self.need("result"))
         doc = result_doc(campaign, fitted, opt)
         with atomic_directory(self.need("result")) as tmp:
             (tmp / RESULT_FILE).write_text(dumps(doc, indent=1), encoding="utf-8")

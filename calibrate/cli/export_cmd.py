@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, flag_names
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -70,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.exporting import export
 
     opts = {"skip_unsupported": args.skip_unsupported, "encoding": args.encoding}
-    res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)
+    with flag_names(fmt="--format", output="-o"):
+        res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)
     skipped = "".join(f"\nskipped {s}" for s in res.skipped)
     emit(args, res.as_dict(), export_text(res) + skipped)
     return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit
+from calibrate.cli import add_json, emit, flag_names
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -40,6 +40,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument("--no-pareto", action="store_true", help="skip the Pareto fronts")
     p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a -o directory that hil-calibrate did not write (the old one is moved "
+        "aside to NAME.old-DATE); default: refuse",
+    )
+    p.add_argument(
         "--validate",
         type=int,
         default=0,
@@ -64,10 +70,13 @@ def run(args: argparse.Namespace) -> int:
     from calibrate.rundir import RunDir
 
     camp = pipeline.load_campaign(args.campaign)
-    rundir = RunDir.of(store=args.store, models=args.models_dir, result=args.output)
-    res = pipeline.optimise(
-        camp, rundir, pareto=not args.no_pareto, validate=args.validate, address=args.plant
+    rundir = RunDir.of(
+        store=args.store, models=args.models_dir, result=args.output, force=args.force
     )
+    with flag_names(result="-o", models="--models-dir", campaign="CAMPAIGN.toml"):
+        res = pipeline.optimise(
+            camp, rundir, pareto=not args.no_pareto, validate=args.validate, address=args.plant
+        )
     payload = res.as_dict()
     emit(args, payload, optimise_text(payload))
     return 0
