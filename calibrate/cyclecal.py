@@ -230,18 +230,51 @@ def check_targets(
     return out
 
 
+def represented_share(start_cycle: Mapping[str, Any], figure: str, weighted: float) -> float:
+    """Share of a cycle figure that the operating points' quasi-static estimate accounts for.
+
+    ``weighted`` is the start calibration's weighted rate at the points; the estimate is
+    :func:`figure_from_weighted` over the fired time and distance of the start's drive. Capped
+    at 1 (a quasi-static estimate above the driven figure: all of it is represented).
+    """
+    unit = 1e6 if figure == "fuel_l_100km" else 1e3
+    try:
+        quasi = figure_from_weighted(
+            weighted,
+            fired_s=float(start_cycle["fired_s"]),
+            distance_km=float(start_cycle["distance_km"]),
+            scale=unit,
+        )
+    except (KeyError, ConfigError):
+        return 1.0
+    fig = float(start_cycle[figure])
+    if figure == "fuel_l_100km" or not fig > 0:
+        return 1.0
+    return float(min(1.0, max(quasi / fig, 0.2)))
+
+
 def initial_budgets(
     campaign: Any, start: Mapping[str, Any], start_weighted: Mapping[str, float]
 ) -> dict[str, float]:
-    """Weighted budgets for the tuning cycle's ``max`` targets (objective's left to the gate)."""
+    """Weighted budgets for the tuning cycle's ``max`` targets (objective's left to the gate).
+
+    The part of the cycle figure the points do not represent (transients, cells between the
+    points: ``1 - represented_share``) is assumed not to move, so a cut ``1 - k`` of the figure
+    asks the points for ``(1 - k) / share`` (at most 70 %).
+    """
     main = cycles_of(campaign)[0]
     budgets: dict[str, float] = {}
     for fig, bound in campaign.targets.for_cycle(main).items():
         resp = TARGET_RESPONSES[fig]
         if resp == campaign.optimisation.objective or bound.max is None:
             continue
-        _, hi = bound.resolve(float(start[main][fig]))
-        b = budget_from_target(hi, float(start[main][fig]), start_weighted[resp])
+        f0 = float(start[main][fig])
+        _, hi = bound.resolve(f0)
+        k = hi / f0
+        if k < 1:
+            share = represented_share(start[main], fig, start_weighted[resp])
+            k = max(0.3, 1.0 - (1.0 - k) / share)
+        b = budget_from_target(k * f0, f0, start_weighted[resp])
         budgets[resp] = min(b, budgets.get(resp, math.inf))
     return budgets
 
@@ -423,22 +456,72 @@ class CycleCalibration:
         }
 
 
+def _history(history: Sequence[Any], gate: int, say: Callable[[str], None]) -> list[dict]:
+    """The validation rounds of one gate round, JSON-ready, each also said."""
+    val = []
+    for h in history:
+        v = {
+            "gate_round": gate,
+            "round": h.round,
+            "points_used": h.points_used,
+            "predicted": h.predicted,
+            "measured": h.measured,
+            "violations": h.violations,
+        }
+        val.append(v)
+        said = ", ".join(f"{k} {x:.4g}" for k, x in h.predicted.items())
+        if h.measured:
+            said += "; measured " + ", ".join(f"{k} {x:.4g}" for k, x in h.measured.items())
+        say(f"  validation round {h.round}: predicted {said}")
+    return val
+
+
 def _with_budgets(campaign: Any, budgets: Mapping[str, float]) -> Any:
     opt = campaign.optimisation.model_copy(update={"budget": dict(budgets)})
     return campaign.model_copy(update={"optimisation": opt})
 
 
-def _rescale(budgets: Mapping[str, float], checks: Sequence[TargetCheck]) -> dict[str, float]:
-    """Every budget times the worst ``limit / measured`` of its figure (with 0.5 % margin)."""
+def _rescale(
+    budgets: Mapping[str, float],
+    checks: Sequence[TargetCheck],
+    history: Sequence[GateRound] = (),
+) -> dict[str, float]:
+    """The next round's budgets from the cycle figures measured with this round's.
+
+    Per budget, on its most constraining target: a secant step when two rounds with different
+    budgets are known (a cycle figure responds to the weighted budget only partly: transients
+    and cells between the operating points do not follow), else the budget times
+    ``limit / measured``. Steps are bounded (x0.7 .. x1.25) and aim 0.5 % inside the target.
+    """
     out = dict(budgets)
     for resp in budgets:
         figs = [c for c in checks if TARGET_RESPONSES[c.figure] == resp and c.high is not None]
         if not figs:
             continue
-        q = min(c.ratio for c in figs)
-        q = q * 0.995 if q < 1 else min(q, 1.25) * 0.995
-        out[resp] = budgets[resp] * q
+        worst = min(figs, key=lambda c: c.ratio)
+        b = budgets[resp]
+        new = b * worst.ratio
+        prev = _previous(history, resp, worst)
+        if prev is not None:
+            b0, f0 = prev
+            slope = (worst.measured - f0) / (b - b0) if b != b0 else 0.0
+            if slope > 0:
+                new = b + (0.995 * worst.high - worst.measured) / slope
+        new = min(max(new, 0.7 * b), 1.25 * b)
+        out[resp] = new * 0.995 if new < b else new
     return out
+
+
+def _previous(
+    history: Sequence[GateRound], resp: str, now: TargetCheck
+) -> tuple[float, float] | None:
+    """``(budget, figure)`` of the latest earlier round with another budget for ``resp``."""
+    for rec in reversed(history[:-1]):
+        b = rec.budgets.get(resp)
+        for c in rec.checks:
+            if c.cycle == now.cycle and c.figure == now.figure and b is not None:
+                return b, c.measured
+    return None
 
 
 def _calibration(fills: Sequence[Any], campaign: Any) -> Any:
@@ -485,7 +568,6 @@ def calibrate_cycle(
     """
     from calibrate.optimise.campaign import (
         default_fit,
-        optimise_campaign,
         optimise_with_validation,
     )
 
@@ -525,46 +607,44 @@ def calibrate_cycle(
             sw = {r: float((rates.set_index("op_id")[r] * w).sum() / w.sum()) for r in resp}
             budgets = initial_budgets(campaign, start, sw)
             say("  budgets: " + ", ".join(f"{k} <= {v:.4g}" for k, v in budgets.items()))
-            camp_g = _with_budgets(campaign, budgets)
+        try:
+            # every round's optimum is measured before its maps are driven: after the budgets
+            # are re-scaled the optimum moves, and the models alone were 20 % optimistic there
             opt, data, history = optimise_with_validation(
                 data,
-                camp_g,
+                _with_budgets(campaign, budgets),
                 measure,
-                rounds=rounds_v,
+                rounds=rounds_v if g == 0 else min(rounds_v, 1),
                 maps=False,
                 operating_points=ops,
                 fit=fit_fn,
                 fitted=fitted,
             )
-            fitted = opt.fitted
-            val = [
-                {
-                    "round": h.round,
-                    "points_used": h.points_used,
-                    "predicted": h.predicted,
-                    "measured": h.measured,
-                    "violations": h.violations,
-                }
-                for h in history
-            ]
-            for h in val:
-                say(
-                    f"  validation round {h['round']}: predicted "
-                    + ", ".join(f"{k} {v:.4g}" for k, v in h["predicted"].items())
-                    + (
-                        "; measured " + ", ".join(f"{k} {v:.4g}" for k, v in h["measured"].items())
-                        if h["measured"]
-                        else ""
-                    )
-                )
-        else:
-            val = []
-            camp_g = _with_budgets(campaign, budgets)
+        except OptimisationError as exc:
+            if not exc.least:
+                raise
+            # a budget beyond reach: take the best the models say is reachable (the gate will
+            # then reject it, with its figures, unless the cycle turns out better)
+            say(f"  {exc}; trying the least reachable instead")
+            budgets = {**budgets, **{k: v * 1.02 for k, v in exc.least.items()}}
             try:
-                opt = optimise_campaign(fitted, camp_g, pareto=False, maps=False)
-            except OptimisationError as exc:
-                say(f"  gate round {g}: no optimum for the re-scaled budgets ({exc})")
+                opt, data, history = optimise_with_validation(
+                    data,
+                    _with_budgets(campaign, budgets),
+                    measure,
+                    rounds=min(rounds_v, 1),
+                    maps=False,
+                    operating_points=ops,
+                    fit=fit_fn,
+                    fitted=fitted,
+                )
+            except OptimisationError as exc2:
+                if g == 0:
+                    raise
+                say(f"  gate round {g}: no optimum ({exc2})")
                 break
+        fitted = opt.fitted
+        val = _history(history, g, say)
         fills = fill_cycle_maps(campaign, opt.settings, occupancy)
         cal = _calibration(fills, campaign)
         figures: dict[str, dict[str, float]] = {}
@@ -594,7 +674,7 @@ def calibrate_cycle(
             best_i, best_score, best = g, score, (opt, fills, cal)
         if rec.accepted:
             break
-        budgets = _rescale(budgets, checks)
+        budgets = _rescale(budgets, checks, rounds)
     if best is None:
         raise OptimisationError("no candidate calibration: the optimisation failed", binding=[])
     opt, fills, cal = best

@@ -49,6 +49,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="INTERFACE/CHANNEL",
         help="also serve on a python-can bus, e.g. udp_multicast/ff11::1:2",
     )
+    p.add_argument(
+        "--xcp",
+        default=None,
+        metavar="HOST:PORT",
+        help="also serve the ECU over XCP on Ethernet (UDP, e.g. 127.0.0.1:5555; the A2L "
+        "file: 'calibrate plant a2l')",
+    )
     p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="base step rate (default 1000)")
     p.add_argument(
@@ -121,6 +128,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--duration-s", type=float, default=None, help="stop by itself after this many wall seconds"
     )
     p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a family plant's reset parameter (repeatable), e.g. --param ecu_internal=0",
+    )
+    p.add_argument(
         "--fmu",
         default=None,
         metavar="MODEL.fmu",
@@ -159,6 +173,8 @@ def _make_plant(args: argparse.Namespace) -> Any:
     entry = plant_entry(args.model)  # unknown model: exit 2 naming the family
     if entry.family != "car-diesel":
         return _make_family_plant(args)
+    if getattr(args, "param", None):
+        raise ConfigError(f"--param applies to family plants, not to {args.model}", key="param")
     from plant.executive import Plant
 
     calibration = None
@@ -209,12 +225,29 @@ def _make_family_plant(args: argparse.Namespace) -> Any:
             f"--rate-hz {args.rate_hz:g}: {args.model} runs at its own {model.model_rate_hz:g} Hz",
             key="rate_hz",
         )
+    params = _params(getattr(args, "param", []))
     if "seed" in {s.name for s in model.parameters()}:
-        model.reset(seed=args.seed)
+        params.setdefault("seed", args.seed)
+    if params:
+        model.reset(**params)
     return ServedPlant(model)
 
 
-def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
+def _params(items: list[str]) -> dict[str, float]:
+    """``NAME=VALUE`` strings -> reset parameters (ConfigError naming a malformed one)."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise ConfigError(f"--param {item!r}: expected NAME=NUMBER", key="param")
+    return out
+
+
+def _transports(args: argparse.Namespace, key: bytes | None, plant: Any = None) -> list[Any]:
     out: list[Any] = []
     if args.udp and args.udp.lower() != "none":
         from plant.link.transport_udp import UdpServerTransport, parse_hostport
@@ -231,7 +264,13 @@ def _transports(args: argparse.Namespace, key: bytes | None) -> list[Any]:
             from plant.link.transport_can import CanServerTransport
         except ImportError as exc:
             raise ConfigError(f"--can: CAN support not available ({exc})", key="can") from exc
-        out.append(CanServerTransport(iface, channel))
+        can_codec = None
+        model = getattr(plant, "model", None)  # a family plant behind plant.link.served
+        if model is not None and hasattr(plant, "stream_signals"):
+            from plant.link.can.family import FamilyCodec
+
+            can_codec = FamilyCodec(model)
+        out.append(CanServerTransport(iface, channel, can_codec=can_codec))
     if not out:
         raise ConfigError("nothing to serve on: give --udp HOST:PORT and/or --can", key="udp")
     return out
@@ -274,8 +313,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--engine is only for --part vehicle", key="engine")
     if args.part == "vehicle" and not args.engine:
         raise ConfigError("--part vehicle needs --engine ADDRESS (the engine server)", key="engine")
-    transports = _transports(args, key)
     plant = _make_plant(args)
+    transports = _transports(args, key, plant)
     coupling = None
     if args.part == "vehicle":
         from plant.link.coupling import EngineCoupling
@@ -284,6 +323,11 @@ def run(args: argparse.Namespace) -> int:
             args.engine, mode=args.coupling, link_hz=args.link_hz, dt_s=1.0 / args.rate_hz
         )
     server = PlantServer(plant, transports, config, coupling=coupling)
+    xcp = None
+    if args.xcp:
+        from plant.link.xcp.server import for_plant
+
+        xcp = for_plant(plant, args.xcp, allow_remote=args.allow_remote)
 
     stop = threading.Event()
     old = {}
@@ -303,6 +347,9 @@ def run(args: argparse.Namespace) -> int:
             t.start()
         for t in transports:
             sys.stdout.write(f"listening {t.address}\n")
+        if xcp is not None:
+            xcp.start()
+            sys.stdout.write(f"listening {xcp.address}\n")
         sys.stdout.flush()
         gc.collect()
         gc.freeze()  # keep the collector's pauses off the real-time loop
@@ -316,6 +363,8 @@ def run(args: argparse.Namespace) -> int:
             t.close()
         raise
     finally:
+        if xcp is not None:
+            xcp.close()
         if timer is not None:
             timer.cancel()
             if timer.is_alive():
@@ -324,6 +373,8 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
     stats = server.statistics()
     payload = {"state": server.state.name.lower(), "statistics": stats}
+    if xcp is not None:
+        payload["xcp"] = xcp.counters
     pace = stats["pacing"]
     lat = pace["lateness"]
     text = (

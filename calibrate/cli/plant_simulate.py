@@ -21,6 +21,7 @@ from plant.errors import ConfigError
 log = logging.getLogger(__name__)
 
 OUT_SUFFIXES = (".csv", ".parquet")
+DEFAULT_MODEL = "pc-2.0"  # --model's default; with --scenario the scenario's model wins
 CYCLE_TITLES = {"wltc3b": "WLTC class 3b", "nedc": "NEDC"}
 
 
@@ -40,7 +41,10 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         help="wltc3b (default), nedc, or a CSV file with the header time_s,speed_kmh",
     )
     p.add_argument(
-        "--model", default="pc-2.0", help="plant, one of 'calibrate plant list' (default pc-2.0)"
+        "--model",
+        default="pc-2.0",
+        help="plant, one of 'calibrate plant list' (default pc-2.0); turbojet / gt-2shaft "
+        "run --scenario",
     )
     p.add_argument(
         "--scenario",
@@ -80,6 +84,20 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         default=10.0,
         help="trace sample rate, a divisor of 100 Hz (default 10)",
     )
+    p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
+        help="run a scenario (shipped name or .toml/.csv file) instead of a cycle and print "
+        "its checkpoint figures (on the scenario's model unless --model names another); "
+        "exit 3 if a check fails",
+    )
+    p.add_argument(
+        "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
+    )
+    from calibrate.cli import turbine_scenarios
+
+    turbine_scenarios.add_arguments(p)
     add_json(p)
     p.set_defaults(func=run_simulate)
 
@@ -153,6 +171,16 @@ def _write_trace(trace: Any, out: Path) -> None:
 
 def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
+    from calibrate.cli import turbine_scenarios
+
+    if turbine_scenarios.handles(args):
+        return turbine_scenarios.run(args)
+    if args.scenario is not None:
+        from calibrate.cli.scenario import run_scenario_cmd
+
+        return run_scenario_cmd(args, _check_out, _write_trace, default_model=DEFAULT_MODEL)
+    if args.plot is not None:
+        raise ConfigError("--plot needs --scenario", key="--plot")
     from plant.cycles import check_cycle_name, load_cycle
     from plant.family import plant_entry
     from plant.simulation import simulate_cycle

@@ -106,3 +106,36 @@ def test_cycle_weights_are_time_shares_of_the_fired_cycle():
         pd.DataFrame({"time_s": t, "speed_rpm": s, "torque_nm": q}), min_torque_nm=5.0
     )
     assert share == {"fired_s": 400.0, "duration_s": 600.0}
+
+
+def test_rescaling_takes_a_secant_step_once_two_rounds_are_known():
+    c = _camp('[targets]\nnox_mg_km = { max = "0.75 * start" }\n')
+    start = {"nedc": {"nox_mg_km": 400.0}}
+
+    def rnd(i, budget, measured):
+        checks = cyclecal.check_targets(c, {"nedc": {"nox_mg_km": measured}}, start)
+        return cyclecal.GateRound(i, {"nox_g_h": budget}, {}, {}, checks)
+
+    # the cycle follows the budget only partly: 8 mg/km per g/h, and 0.75 * 400 = 300 wanted
+    r0, r1 = rnd(0, 20.0, 334.0), rnd(1, 19.0, 326.0)
+    step = cyclecal._rescale({"nox_g_h": 19.0}, r1.checks, [r0, r1])
+    assert step["nox_g_h"] == pytest.approx((19.0 + (0.995 * 300 - 326) / 8.0) * 0.995)
+    # a first round (or a slope of the wrong sign): proportional, bounded to x0.7
+    assert cyclecal._rescale({"nox_g_h": 19.0}, r1.checks, [r1])["nox_g_h"] == pytest.approx(
+        19.0 * 300 / 326 * 0.995
+    )
+    far = rnd(1, 19.0, 900.0)
+    assert cyclecal._rescale({"nox_g_h": 19.0}, far.checks, [far])["nox_g_h"] == pytest.approx(
+        0.7 * 19.0 * 0.995
+    )
+
+
+def test_the_points_are_asked_for_more_where_they_represent_only_part_of_the_cycle():
+    c = _camp('[targets]\nnox_mg_km = { max = "0.75 * start" }\n')
+    # quasi-static estimate: 30 g/h over 1000 fired s and 20 km = 416.7 mg/km of 600 driven
+    start = {"nedc": {"nox_mg_km": 600.0, "fired_s": 1000.0, "distance_km": 20.0}}
+    share = cyclecal.represented_share(start["nedc"], "nox_mg_km", 30.0)
+    assert share == pytest.approx(416.667 / 600, rel=1e-4)
+    b = cyclecal.initial_budgets(c, start, {"nox_g_h": 30.0, "fuel_kg_h": 3.0})
+    # the unrepresented 30.6 % stays: the points must cut 25 % / 0.694 = 36 %
+    assert b["nox_g_h"] == pytest.approx(30.0 * (1 - 0.25 / share))
