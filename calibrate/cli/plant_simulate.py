@@ -47,17 +47,6 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         "run --scenario",
     )
     p.add_argument(
-        "--scenario",
-        default=None,
-        metavar="NAME",
-        help="run a scenario instead of a cycle: fmi-speed-loop (the seed's FMI co-simulation "
-        "of an aero-engine speed loop; prints the reference figures, exit 3 if one fails)",
-    )
-    p.add_argument("--hil", action="store_true", help="--scenario fmi-speed-loop: also the HIL run")
-    p.add_argument(
-        "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
-    )
-    p.add_argument(
         "--out", default=None, metavar="FILE", help="write the trace to FILE (.csv or .parquet)"
     )
     p.add_argument(
@@ -90,7 +79,8 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         metavar="NAME|FILE",
         help="run a scenario (shipped name or .toml/.csv file) instead of a cycle and print "
         "its checkpoint figures (on the scenario's model unless --model names another); "
-        "exit 3 if a check fails",
+        "exit 3 if a check fails; fmi-speed-loop: the seed's FMI co-simulation of an "
+        "aero-engine speed loop (--hil: also the HIL run)",
     )
     p.add_argument(
         "--plot", default=None, metavar="FILE.png", help="--scenario: plot the trace to FILE.png"
@@ -173,6 +163,10 @@ def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
     from calibrate.cli import turbine_scenarios
 
+    if args.scenario == "fmi-speed-loop":
+        from calibrate.cli.plant_fmu import run_speed_loop_cmd
+
+        return run_speed_loop_cmd(args, _check_out, _write_trace)
     if turbine_scenarios.handles(args):
         return turbine_scenarios.run(args)
     if args.scenario is not None:
@@ -185,12 +179,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     from plant.family import plant_entry
     from plant.simulation import simulate_cycle
 
-    if args.scenario is not None:
-        from calibrate.cli.plant_fmu import run_speed_loop_cmd
-
-        return run_speed_loop_cmd(args, _check_out, _write_trace)
-    if args.hil or args.plot is not None:
-        raise ConfigError("--hil and --plot need --scenario", key="--scenario")
     # resolve and check everything before the (long) run
     entry = plant_entry(args.model)  # unknown: exit 2 naming the family
     if entry.family != "car-diesel":

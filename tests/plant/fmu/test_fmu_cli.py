@@ -108,10 +108,12 @@ def test_serve_fmu_cli_refuses_a_bad_map(ref_fmu, capsys):
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["statistics"]["steps"] > 0
 
 
-def test_simulate_scenario_rejects_unknown_names(capsys):
-    assert main(["plant", "simulate", "--scenario", "nope"]) == 2
-    assert "fmi-speed-loop" in capsys.readouterr().err
-    assert main(["plant", "simulate", "--hil"]) == 2
+def test_simulate_scenario_fmi_speed_loop_checks_its_options(tmp_path, capsys):
+    args = ["plant", "simulate", "--scenario", "fmi-speed-loop"]
+    assert main([*args, "--plot", str(tmp_path / "x.jpg")]) == 2
+    assert "must be a .png file" in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "x.txt")]) == 2
+    assert "unknown trace format" in capsys.readouterr().err
 
 
 def test_export_fmu_plant_cli(pc20_fmu, tmp_path, capsys):
