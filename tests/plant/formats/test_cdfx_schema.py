@@ -5,6 +5,7 @@ The schema is ASAM's and is fetched at test time (see ``cdf_schema.py``); lxml v
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,13 @@ from plant.errors import FormatError
 
 sys.path.insert(0, str(Path(__file__).parent))
 import cdf_schema
-from conftest import make_every_kind
+
+_spec = importlib.util.spec_from_file_location(
+    "formats_test_conftest", Path(__file__).parent / "conftest.py"
+)
+_mod = importlib.util.module_from_spec(_spec)  # by path: "conftest" is ambiguous in a full run
+_spec.loader.exec_module(_mod)
+make_every_kind = _mod.make_every_kind
 
 DATA = Path(__file__).parent / "data"
 
