@@ -150,7 +150,8 @@ def test_measurement_ram_holds_the_last_measured_values(cal):
     v = np.frombuffer(plant.ecu_memory.read(item.address, 4), "<f4")[0]
     assert v == pytest.approx(meas["speed_rpm"], rel=1e-6)
     t = plant.ecu_memory.layout.by_name["t_coolant_c"]
-    assert np.isnan(np.frombuffer(plant.ecu_memory.read(t.address, 4), "<f4")[0])
+    coolant = np.frombuffer(plant.ecu_memory.read(t.address, 4), "<f4")[0]
+    assert coolant == pytest.approx(meas["t_coolant_c"], rel=1e-6)  # modelled (warm-up model)
 
 
 def test_online_override_labels_set_a_factor_like_the_override_command(cal):
