@@ -144,13 +144,18 @@ def test_running_ecu_applies_a_map_write_at_its_next_task_like_a_cal_file(cal):
 
 
 def test_measurement_ram_holds_the_last_measured_values(cal):
+    from plant import signals
+
     plant = Plant("pc-2.0", noise=False)
     meas = plant.step(5)
-    item = plant.ecu_memory.layout.by_name["speed_rpm"]
-    v = np.frombuffer(plant.ecu_memory.read(item.address, 4), "<f4")[0]
-    assert v == pytest.approx(meas["speed_rpm"], rel=1e-6)
-    t = plant.ecu_memory.layout.by_name["t_coolant_c"]
-    assert np.isnan(np.frombuffer(plant.ecu_memory.read(t.address, 4), "<f4")[0])
+    mem = plant.ecu_memory
+    for sig in signals.SIGNALS:
+        item = mem.layout.by_name[sig.name]
+        v = np.frombuffer(mem.read(item.address, 4), "<f4")[0]
+        if sig.name in plant.channels:
+            assert v == np.float32(meas[sig.name]), sig.name
+        else:  # a signal this plant does not produce
+            assert np.isnan(v), sig.name
 
 
 def test_online_override_labels_set_a_factor_like_the_override_command(cal):
