@@ -46,7 +46,8 @@ def test_reference_campaign_plan(capsys, tmp_path, small):
     assert payload["design"] == "lhs_maximin" and payload["scope"] == "local"
     q = payload["quality"]
     assert q["n_parameters"] == 15 and q["points_per_parameter"] == pytest.approx(31 / 15, abs=1e-3)
-    assert 0 < q["d_efficiency"] < 1 and q["min_distance"] > 0.5
+    # the start calibration's point sits among the LHS points of its trust region
+    assert 0 < q["d_efficiency"] < 1 and q["min_distance"] > 0.3
     assert len(payload["per_op"]) == 8
     plan = read_plan(out)
     assert (tmp_path / "out" / "plan.toml").is_file()
