@@ -233,22 +233,25 @@ def check_targets(
 def represented_share(start_cycle: Mapping[str, Any], figure: str, weighted: float) -> float:
     """Share of a cycle figure that the operating points' quasi-static estimate accounts for.
 
-    ``weighted`` is the start calibration's weighted rate at the points; the estimate is
-    :func:`figure_from_weighted` over the fired time and distance of the start's drive. Capped
-    at 1 (a quasi-static estimate above the driven figure: all of it is represented).
+    ``weighted`` is the start calibration's weighted rate at the points (g/h, or kg/h of fuel
+    for ``fuel_l_100km``); the estimate is :func:`figure_from_weighted` over the fired time and
+    distance of the start's drive. Capped to 0.2 .. 1 (an estimate above the driven figure:
+    all of it is represented).
     """
-    unit = 1e6 if figure == "fuel_l_100km" else 1e3
+    from plant.simulation import FUEL_DENSITY_KG_L
+
+    scale = 100.0 / FUEL_DENSITY_KG_L if figure == "fuel_l_100km" else 1e3
     try:
         quasi = figure_from_weighted(
             weighted,
             fired_s=float(start_cycle["fired_s"]),
             distance_km=float(start_cycle["distance_km"]),
-            scale=unit,
+            scale=scale,
         )
+        fig = float(start_cycle[figure])
     except (KeyError, ConfigError):
         return 1.0
-    fig = float(start_cycle[figure])
-    if figure == "fuel_l_100km" or not fig > 0:
+    if not fig > 0:
         return 1.0
     return float(min(1.0, max(quasi / fig, 0.2)))
 
@@ -698,6 +701,13 @@ def plan_hash(settings: pd.DataFrame) -> str:
     return hashlib.sha256(settings.round(9).to_csv(index=False).encode()).hexdigest()[:10]
 
 
+def _carried(start_cycle: Mapping[str, Any], figure: str, weighted: float, ref: float) -> float:
+    """The cycle figure when the points' weighted rate goes from ``ref`` to ``weighted``: the
+    represented share follows, the rest stays (the budgets' model, see the module notes)."""
+    share = represented_share(start_cycle, figure, ref)
+    return float(start_cycle[figure]) * (1.0 - share + share * weighted / ref)
+
+
 def tradeoff(
     campaign: Any,
     res: CycleCalibration,
@@ -736,8 +746,8 @@ def tradeoff(
         pts.append(
             {
                 "factor": k,
-                trade: st[trade] * tot[resp] / sw[resp],
-                fuel_fig: st[fuel_fig] * tot[obj] / sw[obj],
+                trade: _carried(st, trade, tot[resp], sw[resp]),
+                fuel_fig: _carried(st, fuel_fig, tot[obj], sw[obj]),
             }
         )
     return {"cycle": main, "figure": trade, "points": pts}

@@ -539,7 +539,7 @@ def _model_sections(
             )
         sections.append("optimum")
     pfile = rdir / "pareto.csv"
-    if pfile.is_file():
+    if pfile.is_file() and pfile.stat().st_size > 1:  # no fronts traced: an empty file
         pareto = pd.read_csv(pfile)
         if len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns):
             chosen = pd.DataFrame(
