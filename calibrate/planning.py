@@ -155,6 +155,56 @@ def operating_points(campaign: cmp.Campaign) -> pd.DataFrame:
 _operating_points = operating_points
 
 
+def weight_mismatch(campaign: cmp.Campaign, ops: pd.DataFrame, trace: pd.DataFrame) -> list[str]:
+    """Explicit operating-point weights far from the cycle's time share, one line per point.
+
+    Every fired sample of the cycle ``trace`` (torque above 1 % of the points' largest) is
+    given to its nearest operating point (speed and torque scaled to the points' span); a
+    point whose weight is off by more than 0.05 and by more than a factor of 2 is named.
+    """
+    w = ops["weight"].to_numpy(float)
+    P = ops[["speed_rpm", "torque_nm"]].to_numpy(float)
+    span = np.maximum(np.ptp(P, axis=0), 1.0)
+    q = trace["torque_nm"].to_numpy(float)
+    fired = q >= 0.01 * max(float(P[:, 1].max()), 1.0)
+    X = trace[["speed_rpm", "torque_nm"]].to_numpy(float)[fired]
+    if not len(X):
+        return []
+    near = np.argmin((((X[:, None, :] - P[None]) / span) ** 2).sum(axis=2), axis=1)
+    share = np.bincount(near, minlength=len(P)) / len(X)
+    out = []
+    for i, (wi, si) in enumerate(zip(w, share, strict=True)):
+        if abs(wi - si) > 0.05 and not 0.5 <= (wi + 1e-9) / (si + 1e-9) <= 2.0:
+            out.append(
+                f"operating point {i} ({P[i, 0]:.0f} rpm, {P[i, 1]:.0f} Nm): weight {wi:.3f} "
+                f"but {si:.3f} of the fired {cycle_of(campaign)} time is nearest to it"
+            )
+    return out
+
+
+def cycle_of(campaign: cmp.Campaign) -> str:
+    """The cycle a campaign is tuned on: ``[operating_cycle]``'s, else the first validate one."""
+    oc = campaign.operating_cycle
+    return oc.cycle if oc is not None else campaign.validate_.cycle_list()[0]
+
+
+def warn_weights(campaign: cmp.Campaign, ops: pd.DataFrame) -> list[str]:
+    """With ``[targets]`` and explicit points: :func:`weight_mismatch` on the tuning cycle
+    driven with the start calibration, each line logged as a warning."""
+    if not (campaign.targets and campaign.operating_points):
+        return []
+    from calibrate.startcal import start_calibration
+    from plant.simulation import simulate_cycle
+
+    res = simulate_cycle(
+        cycle_of(campaign), campaign.plant.model, calibration=start_calibration(campaign)
+    )
+    lines = weight_mismatch(campaign, ops, res.trace)
+    for line in lines:
+        log.warning("%s", line)
+    return lines
+
+
 def single_threaded_blas() -> contextlib.AbstractContextManager:
     """Context limiting BLAS to one thread (threadpoolctl, when installed).
 

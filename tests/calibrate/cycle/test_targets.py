@@ -139,3 +139,21 @@ def test_the_points_are_asked_for_more_where_they_represent_only_part_of_the_cyc
     b = cyclecal.initial_budgets(c, start, {"nox_g_h": 30.0, "fuel_kg_h": 3.0})
     # the unrepresented 30.6 % stays: the points must cut 25 % / 0.694 = 36 %
     assert b["nox_g_h"] == pytest.approx(30.0 * (1 - 0.25 / share))
+
+
+def test_plan_names_explicit_weights_far_from_the_cycle_time_share():
+    from calibrate.planning import weight_mismatch
+
+    c = _camp('[targets]\nnox_mg_km = { max = "0.75 * start" }\n')
+    ops = pd.DataFrame(
+        {"speed_rpm": [1500.0, 2250.0], "torque_nm": [80.0, 150.0], "weight": [0.2, 0.8]}
+    )
+    # the cycle spends 90 % of its fired time near the first point
+    t = np.arange(1000.0)
+    s = np.r_[np.full(900, 1450.0), np.full(100, 2300.0)]
+    q = np.r_[np.full(900, 70.0), np.full(100, 140.0)]
+    lines = weight_mismatch(c, ops, pd.DataFrame({"time_s": t, "speed_rpm": s, "torque_nm": q}))
+    assert len(lines) == 2 and "weight 0.200 but 0.900" in lines[0]
+    fair = ops.assign(weight=[0.88, 0.12])
+    trace = pd.DataFrame({"time_s": t, "speed_rpm": s, "torque_nm": q})
+    assert weight_mismatch(c, fair, trace) == []
