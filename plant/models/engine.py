@@ -940,3 +940,15 @@ def make_state(
     x[X_T_COOL] = x[X_T_OIL] = th.T_WARM  # a conditioned (warm) engine; see thermal.py
     set_sensors_to_truth(x, np.asarray(u, dtype=np.float64), float(speed_rpm), p)
     return x
+
+
+def set_temperatures(x: np.ndarray, coolant_c: float, oil_c: float | None = None) -> None:
+    """Set the coolant (and oil, default: the same) temperature of an engine state vector
+    (e.g. ``PlantState.arrays["x"]`` before ``Plant.reset``) for a cold or hot start."""
+    for v in (coolant_c, oil_c if oil_c is not None else coolant_c):
+        if not (isinstance(v, int | float) and math.isfinite(v) and -50.0 <= v <= 150.0):
+            from plant.errors import ConfigError
+
+            raise ConfigError(f"engine temperature {v!r} degC outside -50..150", key="t_coolant_c")
+    x[X_T_COOL] = float(coolant_c)
+    x[X_T_OIL] = float(coolant_c if oil_c is None else oil_c)

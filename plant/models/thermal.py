@@ -22,7 +22,7 @@ A two-node lumped model driven by the engine's heat rejection (no I/O, numba):
 
 Sizes scale with the displacement (per litre values below); the preset engines start warm
 (``T_WARM`` 90 degC coolant and oil), as a bench engine conditioned before a test does. A cold
-start is a state with lower temperatures (:func:`set_temperatures`).
+start is a state with lower temperatures (:func:`plant.models.engine.set_temperatures`).
 
 Magnitudes (pc-2.0, 2 L): coolant node 56 kJ/K, warm-up from 20 to 82 degC at a 15 kW
 part-load heat rejection in about 4 minutes, at idle (about 1.5 kW) in about 40 minutes;
@@ -31,9 +31,6 @@ radiator 320 W/K per litre when open.
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 from numba import njit
 
 #: share of the fuel power rejected to coolant and oil
@@ -96,17 +93,3 @@ def thermal_step(t_cool, t_oil, fuel_kg_h, q_hv, t_amb, v_d_l, dt):
         t_cool += h * d_c
         t_oil += h * d_o
     return t_cool, t_oil
-
-
-def set_temperatures(x: np.ndarray, coolant_c: float, oil_c: float | None = None) -> None:
-    """Set the coolant (and oil, default: the same) temperature of an engine state vector
-    (e.g. ``PlantState.arrays["x"]`` before ``Plant.reset``) for a cold or hot start."""
-    from plant.models import engine as eng
-
-    for v in (coolant_c, oil_c if oil_c is not None else coolant_c):
-        if not (isinstance(v, int | float) and math.isfinite(v) and -50.0 <= v <= 150.0):
-            from plant.errors import ConfigError
-
-            raise ConfigError(f"engine temperature {v!r} degC outside -50..150", key="t_coolant_c")
-    x[eng.X_T_COOL] = float(coolant_c)
-    x[eng.X_T_OIL] = float(coolant_c if oil_c is None else oil_c)

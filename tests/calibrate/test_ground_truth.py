@@ -159,8 +159,9 @@ def test_toolkit_maps_within_half_a_percent_of_dense_search(reference, record_pr
     )
     factors = truth.factors
     assert len(history) <= VALIDATION_ROUNDS + 1
-    assert history[-1].points_used == len(plan.points) + (len(history) - 1) * len(w)
-    assert len(data) == history[-1].points_used
+    done = int((measured["status"] == "done").sum())  # the wide factor box has a few infeasible
+    assert history[-1].points_used == done + (len(history) - 1) * len(w)
+    assert len(data) == len(plan.points) + (len(history) - 1) * len(w)
     assert history[-1].validated, history[-1].violations
     # the settings respect the factor bounds and the campaign's linear constraint
     for f in factors:

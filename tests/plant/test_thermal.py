@@ -7,6 +7,7 @@ import pytest
 
 from plant.errors import ConfigError
 from plant.executive import Plant
+from plant.models import engine as eng
 from plant.models import thermal as th
 
 
@@ -51,7 +52,7 @@ def test_cold_start_costs_fuel_and_the_engine_warms(plant: Plant) -> None:
     plant.reset()
     warm = [plant.step(1000)["fuel_kg_h"] for _ in range(20)]
     st = plant.snapshot()
-    th.set_temperatures(st.arrays["x"], 20.0)
+    eng.set_temperatures(st.arrays["x"], 20.0)
     plant.reset(st)
     rows = [plant.step(1000) for _ in range(20)]
     cold = [r["fuel_kg_h"] for r in rows]
@@ -60,4 +61,4 @@ def test_cold_start_costs_fuel_and_the_engine_warms(plant: Plant) -> None:
     assert np.mean(cold) > 1.3 * np.mean(warm)  # ... with more fuel against cold friction
     assert 20.0 < temps[0] < temps[-1] < 30.0  # warming, slowly at idle
     with pytest.raises(ConfigError, match=r"outside -50\.\.150"):
-        th.set_temperatures(st.arrays["x"], float("nan"))
+        eng.set_temperatures(st.arrays["x"], float("nan"))
