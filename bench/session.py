@@ -142,10 +142,13 @@ class BenchSession:
     def start(self) -> BenchSession:
         """Connect, arm and start the heartbeat thread and the stream subscription.
 
-        A first Hello that times out is retried (3 attempts, growing back-off): a plant server
-        that has just started on a loaded machine may take seconds to answer.
+        The very first Hello that times out is retried (3 attempts, growing back-off): a plant
+        server that has just started on a loaded machine may take seconds to answer. Later
+        connects (:meth:`reconnect`) have their own bounded attempts.
         """
-        self.client = self._connect_patiently()
+        first = not getattr(self, "_connected_once", False)
+        self.client = self._connect_patiently() if first else self._connect()
+        self._connected_once = True
         info = getattr(self.client, "info", None)
         if isinstance(info, Mapping) and info:
             self.heartbeat_s = min(self.heartbeat_s, heartbeat_period(info))
