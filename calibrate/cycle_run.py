@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 import pandas as pd
 
 from calibrate import cyclecal
+from calibrate.jsonio import to_jsonable
 
 log = logging.getLogger(__name__)
 
@@ -165,29 +165,10 @@ def augment_short_points(
 
 
 def _save_json(path: Path, doc: Any) -> None:
+    from calibrate.jsonio import dumps
     from plant.fileio import atomic_write_text
 
-    atomic_write_text(path, json.dumps(doc, indent=1, allow_nan=False, default=_plain))
-
-
-def _plain(v: Any) -> Any:
-    if hasattr(v, "item"):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
-def _finite(obj: Any) -> Any:
-    import math
-
-    if isinstance(obj, dict):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    if hasattr(obj, "item"):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+    atomic_write_text(path, dumps(doc, indent=1))
 
 
 def run_cycle_stages(
@@ -219,7 +200,7 @@ def run_cycle_stages(
     res = cyclecal.calibrate_cycle(
         campaign, data, ops, measure=measure, cache_dir=out, progress=say
     )
-    summary = _finite(res.summary())
+    summary = to_jsonable(res.summary())
     files: list[str] = []
     if not res.accepted:
         rej = out / "rejected"
@@ -239,7 +220,7 @@ def run_cycle_stages(
             dump_file(res.calibration, target, fmt)
             files.append(str(target))
         say("trade-off sweep of the NOx target on the models")
-        summary["tradeoff"] = _finite(cyclecal.tradeoff(campaign, res, progress=say))
+        summary["tradeoff"] = to_jsonable(cyclecal.tradeoff(campaign, res, progress=say))
         start_cal = cyclecal.startcal.start_calibration(campaign)
         for cyc in cyclecal.cycles_of(campaign):
             rep = validate(

@@ -51,8 +51,10 @@ FIGURES = ("fuel_l_100km", "co2_g_km", "nox_mg_km", "soot_mg_km", "t_exh_max_c")
 
 
 # ------------------------------------------------------------------------- cycle figures
-#: results of :func:`drive` in this process: ``(cycle, id(calibration)) -> CycleResult``
-DRIVEN: dict[tuple[str, int], Any] = {}
+#: the latest results of :func:`drive` in this process:
+#: ``(cycle, id(calibration)) -> (calibration, CycleResult)`` (the object is kept so that a
+#: reused id can never return another calibration's drive)
+DRIVEN: dict[tuple[str, int], tuple[Any, Any]] = {}
 
 
 def drive(cycle: str, campaign: Any, calibration: Any = None) -> Any:
@@ -61,7 +63,9 @@ def drive(cycle: str, campaign: Any, calibration: Any = None) -> Any:
 
     cal = calibration if calibration is not None else startcal.start_calibration(campaign)
     res = simulate_cycle(cycle, campaign.plant.model, calibration=cal, seed=0)
-    DRIVEN[(cycle, id(cal))] = res
+    if len(DRIVEN) > 16:  # a run keeps the start and its latest rounds, not every trace
+        DRIVEN.pop(next(iter(DRIVEN)))
+    DRIVEN[(cycle, id(cal))] = (cal, res)
     return res
 
 
@@ -70,8 +74,8 @@ def driven_or_drive(cycle: str, model: str, *, calibration: Any = None, seed: in
     from plant.simulation import simulate_cycle
 
     hit = DRIVEN.get((cycle, id(calibration)))
-    if hit is not None and seed == 0:
-        return hit
+    if hit is not None and hit[0] is calibration and seed == 0:
+        return hit[1]
     return simulate_cycle(cycle, model, calibration=calibration, seed=seed)
 
 
