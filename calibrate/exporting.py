@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -134,6 +135,8 @@ def load_result(
             )
         cal = load_file(path, **(read_options or {}))
     cal.provenance.setdefault("tool", f"hil-calibrate {__version__}")
+    if not cal.provenance.get("date"):  # the CDFX change history's DATE: the export time
+        cal.set_provenance("date", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     cal.set_provenance("exported_by", f"hil-calibrate {__version__}")
     return LoadedResult(cal, meta)
 

@@ -32,7 +32,6 @@ dropping it. Errors are :class:`~plant.errors.FormatError` with the element path
 
 from __future__ import annotations
 
-import datetime as _dt
 import logging
 import re
 import xml.etree.ElementTree as ET
@@ -319,11 +318,13 @@ def _sdgs(o: _Out, cal: CalibrationData) -> None:
 
 
 def _entry(cal: CalibrationData) -> tuple[str, str, str] | None:
-    if not cal.provenance:
-        return None
+    """The change-history entry, or None when the provenance carries no ``date`` (the writer
+    never reads the clock, so the same data always gives the same text; the exporter stamps
+    the export time into the provenance)."""
     p = cal.provenance
-    date = p.get("date") or _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    return (p.get("state", "prelimcalibrated"), date, p.get("user", "hil-calibrate"))
+    if not p.get("date"):
+        return None
+    return (p.get("state", "prelimcalibrated"), p["date"], p.get("user", "hil-calibrate"))
 
 
 def dumps(cal: CalibrationData) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant.ecu.caldata import Axis, CalibrationData
+from plant.ecu.caldata import Axis, CalibrationData, Label
 from plant.ecu.formats import cdfx, load_file
 from plant.errors import FormatError
 
@@ -65,9 +65,19 @@ def test_round_trip_of_handwritten(hand: CalibrationData) -> None:
     assert cdfx.dumps(cdfx.loads(text)) == text
 
 
+def test_writer_never_reads_the_clock() -> None:
+    """Without a provenance date there is no change history, so the text is the same whenever
+    it is written (the exporter stamps the export time into the provenance)."""
+    cal = CalibrationData(provenance={"campaign": "demo"})
+    cal.add(Label("K", "value", 1.0))
+    text = cdfx.dumps(cal)
+    assert "SW-CS-HISTORY" not in text
+    assert cdfx.dumps(cdfx.loads(text)) == text
+
+
 def test_writer_structure_com_axis_and_history() -> None:
     cal = CalibrationData(
-        provenance={"campaign": "demo", "model_hash": "ab" * 32},
+        provenance={"campaign": "demo", "model_hash": "ab" * 32, "date": "2026-12-19T10:00:00Z"},
         functions={"AirPath": ("1.0", "Air path")},
     )
     cal.add(CalibrationData.axis_label("N_Ax", [1000.0, 2000.0], "rpm"))
@@ -87,7 +97,7 @@ def test_writer_structure_com_axis_and_history() -> None:
     assert tree.find("SW-CS-HISTORY") is None  # not allowed there by the CDF 2.0 schema
     sdg = root.find("SDGS/SDG[@GID='hil-calibrate:provenance']")
     sds = {sd.get("GID"): sd.text for sd in sdg.iterfind("SD")}
-    assert sds == {"campaign": "demo", "model_hash": "ab" * 32}
+    assert sds == {"campaign": "demo", "model_hash": "ab" * 32, "date": "2026-12-19T10:00:00Z"}
     desc = root.find("SDGS/SDG[@GID='hil-calibrate:function-descriptions']/SD")
     assert (desc.get("GID"), desc.text) == ("AirPath", "Air path")
     coll = tree.find("SW-CS-COLLECTIONS/SW-CS-COLLECTION")
@@ -100,7 +110,8 @@ def test_writer_structure_com_axis_and_history() -> None:
         "SW-INSTANCE/SW-INSTANCE-PROPS-VARIANTS/SW-INSTANCE-PROPS-VARIANT/SW-CS-HISTORY/CS-ENTRY"
     )
     assert [c.tag for c in entry] == ["STATE", "DATE", "CSUS", "CSTO"]
-    assert entry.findtext("CSUS") == "hil-calibrate" and entry.findtext("DATE")
+    assert entry.findtext("CSUS") == "hil-calibrate"
+    assert entry.findtext("DATE") == "2026-12-19T10:00:00Z"
     insts = tree.findall("SW-INSTANCE")
     assert [i.findtext("CATEGORY") for i in insts] == ["COM_AXIS", "MAP"]
     conts = insts[1].findall(
