@@ -35,16 +35,17 @@ created atomically (written to a temporary file, then renamed).
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 import logging
 import math
 import os
 import sqlite3
 import zlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pandas as pd
@@ -57,6 +58,8 @@ from plant.signals import MEASURED as _MEASURED
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
+#: How long a command waits for a store another process holds locked before giving up.
+BUSY_TIMEOUT_S = 5.0
 STATUSES: tuple[str, ...] = ("pending", "running", "done", "infeasible", "unstable", "failed")
 #: Statuses that are final (not run again on resume).
 FINAL: tuple[str, ...] = ("done", "infeasible", "unstable", "failed")
@@ -94,6 +97,51 @@ CREATE TABLE traces(
     dtype TEXT NOT NULL, n INTEGER NOT NULL, data BLOB NOT NULL,
     PRIMARY KEY(point_id, channel));
 """
+
+
+class BadStore(StoreError, ValueError):
+    """The store file is missing, is not a store, is damaged, or belongs to another campaign
+    (bad input: the CLI exits 2)."""
+
+
+class StoreBusy(BadStore):
+    """Another process holds the store locked for longer than :data:`BUSY_TIMEOUT_S`."""
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _sqlite_error(path: Path, exc: sqlite3.Error) -> StoreError:
+    """The project's error for an sqlite error on the store at ``path``."""
+    msg = str(exc)
+    if "locked" in msg or "busy" in msg:
+        return StoreBusy(
+            f"store {str(path)!r} is locked by another process (a bench run or a tool writing "
+            f"it); gave up after {BUSY_TIMEOUT_S:g} s: try again when it has finished"
+        )
+    if isinstance(exc, sqlite3.DatabaseError) and (
+        "malformed" in msg or "not a database" in msg or "no such" in msg
+    ):
+        return BadStore(f"store {str(path)!r} is damaged or not a bench store ({msg})")
+    return StoreError(f"store {str(path)!r}: {msg}")
+
+
+def _translated(method: _F) -> _F:
+    """Let sqlite errors of a :class:`Store` method reach the caller as the project's."""
+
+    @functools.wraps(method)
+    def wrapper(self: Store, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.Error as exc:
+            raise _sqlite_error(self.path, exc) from exc
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _writer_files(path: Path) -> bool:
+    """Whether a writer's ``-wal`` or ``-journal`` file lies beside the store."""
+    return any(os.path.exists(f"{path}{suffix}") for suffix in ("-wal", "-journal"))
 
 
 def _now() -> str:
@@ -262,46 +310,84 @@ class Store:
         self._conn = conn
         self.path = path
         self.readonly = readonly
+        self._immutable = False
 
     # ------------------------------------------------------------------ opening
     @staticmethod
-    def _connect(path: Path, *, readonly: bool) -> sqlite3.Connection:
+    def _connect(path: Path, *, readonly: bool) -> tuple[sqlite3.Connection, bool]:
+        """Open ``path``; returns the connection and whether it is an immutable read.
+
+        A read-only look at a store no process is writing (no ``-wal`` / ``-journal`` file
+        beside it) opens it ``immutable``: sqlite then creates no ``-wal`` / ``-shm`` files
+        (nor needs a writable directory). A store being written is read through sqlite's
+        normal read-only WAL protocol (the files beside it are the writer's).
+        """
         if readonly:
+            uri = f"{path.resolve().as_uri()}?mode=ro"
+            immutable = not _writer_files(path)
+            if immutable:
+                uri += "&immutable=1"
             conn = sqlite3.connect(
-                f"file:{path}?mode=ro", uri=True, isolation_level=None, check_same_thread=False
+                uri,
+                uri=True,
+                isolation_level=None,
+                check_same_thread=False,
+                timeout=BUSY_TIMEOUT_S,
             )
         else:
-            conn = sqlite3.connect(str(path), isolation_level=None, check_same_thread=False)
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=FULL")
-        conn.execute("PRAGMA foreign_keys=ON")
-        conn.execute("PRAGMA busy_timeout=5000")
-        return conn
+            immutable = False
+            conn = sqlite3.connect(
+                str(path), isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_S
+            )
+        try:
+            conn.execute(f"PRAGMA busy_timeout={int(BUSY_TIMEOUT_S * 1000)}")
+            if not readonly:
+                conn.execute("PRAGMA journal_mode=WAL")
+                conn.execute("PRAGMA synchronous=FULL")
+                # a store another process holds locked is reported now, before any work
+                conn.execute("BEGIN IMMEDIATE")
+                conn.execute("ROLLBACK")
+            conn.execute("PRAGMA foreign_keys=ON")
+        except BaseException:
+            conn.close()
+            raise
+        return conn, immutable
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], readonly: bool = False) -> Store:
-        """Open an existing store.
+        """Open an existing store (``readonly``: without writing anything, see
+        :meth:`_connect`).
 
         Raises
         ------
-        StoreError
+        BadStore
             If the file does not exist, is not a store, or has another schema version.
+        StoreBusy
+            If another process holds it locked for longer than :data:`BUSY_TIMEOUT_S`.
         """
         p = Path(path)
         if not p.is_file():
-            raise StoreError(f"store {str(p)!r} does not exist")
+            raise BadStore(f"store {str(p)!r} does not exist")
+        conn = None
         try:
-            conn = cls._connect(p, readonly=readonly)
+            conn, immutable = cls._connect(p, readonly=readonly)
             rows = dict(conn.execute("SELECT key, value FROM meta").fetchall())
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{p}: not a bench store ({exc})") from None
+        except sqlite3.Error as exc:
+            if conn is not None:
+                conn.close()
+            err = _sqlite_error(p, exc)
+            if isinstance(err, StoreBusy):
+                raise err from None
+            raise BadStore(f"{p}: not a bench store ({exc})") from None
         version = rows.get("schema_version")
         if version != str(SCHEMA_VERSION):
             conn.close()
-            raise StoreError(
+            raise BadStore(
                 f"{p}: store schema version {version}, this toolkit reads {SCHEMA_VERSION}"
             )
-        return cls(conn, p, readonly=readonly)
+        store = cls(conn, p, readonly=readonly)
+        store._immutable = immutable
+        return store
 
     @classmethod
     def create(
@@ -335,7 +421,7 @@ class Store:
         factor_names = [f.name for f in _campaign_info(campaign)[2]]
         if p.exists():
             if not force_new:
-                raise StoreError(f"store {str(p)!r} already exists (use --force-new to replace it)")
+                raise BadStore(f"store {str(p)!r} already exists (use --force-new to replace it)")
             backup = p.with_name(p.name + ".bak")
             for suffix in ("", "-wal", "-shm"):
                 old = Path(str(p) + suffix)
@@ -394,14 +480,58 @@ class Store:
     def _q(self, sql: str, args: Sequence[Any] = ()) -> list[tuple[Any, ...]]:
         if self._conn is None:
             raise StoreError(f"store {self.path} is closed")
-        return self._conn.execute(sql, args).fetchall()
+        if self._immutable and _writer_files(self.path):
+            # a writer started since the store was opened: an immutable read could see a
+            # page of its checkpoint half written; read through sqlite's WAL protocol now
+            self._conn.close()
+            self._conn, self._immutable = self._connect(self.path, readonly=True)
+        try:
+            return self._conn.execute(sql, args).fetchall()
+        except sqlite3.Error as exc:
+            raise _sqlite_error(self.path, exc) from exc
+
+    def _json(self, text: str | None, what: str, *, numbers: bool = True) -> Any:
+        """A JSON column's value ({} for NULL), checked: a dict (of numbers or null when
+        ``numbers``); :class:`BadStore` naming the store, the row and the column if not."""
+        if text is None or text == "":
+            return {}
+        try:
+            value = json.loads(text)
+        except (TypeError, ValueError) as exc:
+            raise BadStore(
+                f"store {str(self.path)!r} is damaged: {what} is not valid JSON ({exc}; "
+                f"starts {str(text)[:40]!r})"
+            ) from None
+        ok = isinstance(value, dict) and (
+            not numbers
+            or all(
+                v is None or (isinstance(v, int | float) and not isinstance(v, bool))
+                for v in value.values()
+            )
+        )
+        if not ok:
+            want = "an object of numbers" if numbers else "an object"
+            raise BadStore(
+                f"store {str(self.path)!r} is damaged: {what} is not {want} "
+                f"(starts {str(text)[:40]!r})"
+            )
+        return {k: (math.nan if v is None else v) for k, v in value.items()} if numbers else value
 
     def meta(self) -> dict[str, Any]:
         """Campaign metadata: name, campaign_sha256 (also ``hash``), package_version,
         created, schema_version, factors (list)."""
         rows = dict(self._q("SELECT key, value FROM meta"))
         out: dict[str, Any] = dict(rows)
-        out["factors"] = json.loads(rows.get("factors", "[]"))
+        try:
+            factors = json.loads(rows.get("factors", "[]"))
+        except (TypeError, ValueError):
+            factors = None
+        if not isinstance(factors, list) or not all(isinstance(f, str) for f in factors):
+            raise BadStore(
+                f"store {str(self.path)!r} is damaged: meta 'factors' is not a JSON list of "
+                f"names ({str(rows.get('factors'))[:40]!r})"
+            )
+        out["factors"] = factors
         out["hash"] = rows.get("campaign_sha256", "")
         out["schema_version"] = int(rows.get("schema_version", 0))
         return out
@@ -431,7 +561,7 @@ class Store:
         )
         recs = []
         for r in rows:
-            target = json.loads(r[6])
+            target = self._json(r[6], f"point {r[0]}, column points.target")
             rec = {
                 "point_id": r[0],
                 "op_id": r[1],
@@ -489,9 +619,9 @@ class Store:
         ]
         recs = []
         for r in rows:
-            target = json.loads(r[6])
-            applied = json.loads(r[7]) if r[7] else {}
-            boundary = json.loads(r[8]) if r[8] else {}
+            target = self._json(r[6], f"point {r[0]}, column points.target")
+            applied = self._json(r[7], f"point {r[0]}, column points.applied")
+            boundary = self._json(r[8], f"point {r[0]}, column points.boundary")
             rec: dict[str, Any] = {
                 "point_id": r[0],
                 "op_id": r[1],
@@ -569,14 +699,24 @@ class Store:
     def evidence(self, point_id: int) -> dict[str, Any]:
         """Steady-state evidence and approach history of a point ({} if none)."""
         rows = self._q("SELECT data FROM evidence WHERE point_id = ?", (int(point_id),))
-        return json.loads(rows[0][0]) if rows else {}
+        if not rows:
+            return {}
+        return self._json(rows[0][0], f"point {point_id}, column evidence.data", numbers=False)
 
     def trace(self, point_id: int) -> pd.DataFrame:
         """The recorded trace of a point: ``time_s`` and one column per channel."""
         rows = self._q(
             "SELECT channel, dtype, n, data FROM traces WHERE point_id = ?", (int(point_id),)
         )
-        cols = {ch: decode_channel(dt, n, data) for ch, dt, n, data in rows}
+        cols = {}
+        for ch, dt, n, data in rows:
+            try:
+                cols[ch] = decode_channel(dt, n, data)
+            except (StoreError, zlib.error, TypeError, ValueError) as exc:
+                raise BadStore(
+                    f"store {str(self.path)!r} is damaged: point {point_id}, trace channel "
+                    f"{ch!r}: {exc}"
+                ) from None
         if not cols:
             return pd.DataFrame({"time_s": np.array([], dtype=float)})
         order = ["time_s", *sorted(c for c in cols if c != "time_s")]
@@ -630,7 +770,7 @@ class Store:
         _name, sha, factors = _campaign_info(campaign)
         meta = self.meta()
         if meta.get("campaign_sha256") != sha:
-            raise StoreError(
+            raise BadStore(
                 f"store {self.path} belongs to another campaign file (campaign "
                 f"{meta.get('name')!r}, sha256 {str(meta.get('campaign_sha256'))[:12]}...; this "
                 f"file {sha[:12]}...); use --force-new to start a new store"
@@ -641,7 +781,7 @@ class Store:
         stored = self.points().set_index("point_id")
         ids = set(points["point_id"].astype(int))
         if ids != set(stored.index):
-            raise StoreError(
+            raise BadStore(
                 f"store {self.path} holds another plan ({len(stored)} points, "
                 f"this plan {len(points)}); use --force-new to start anew"
             )
@@ -649,11 +789,12 @@ class Store:
         mine = points.set_index("point_id").loc[stored.index, fac].to_numpy(dtype=float)
         theirs = stored[fac].to_numpy(dtype=float)
         if not np.allclose(mine, theirs, rtol=1e-9, atol=1e-9, equal_nan=True):
-            raise StoreError(
+            raise BadStore(
                 f"store {self.path} holds another plan (same point ids, other "
                 "settings); use --force-new to start anew"
             )
 
+    @_translated
     def todo(self, max_attempts: int) -> list[int]:
         """Prepare a (re)run and return the point ids still to run, in plan order.
 
@@ -695,12 +836,13 @@ class Store:
             "op_id": r[0],
             "speed_rpm": r[1],
             "torque_nm": r[2],
-            "target": json.loads(r[3]),
+            "target": self._json(r[3], f"point {point_id}, column points.target"),
             "status": r[4],
             "attempts": r[5],
             "order": r[6],
         }
 
+    @_translated
     def mark_running(self, point_id: int, sim_time_s: float | None = None) -> int:
         """Mark a point running and count the attempt; returns the attempt number."""
         conn = self._write()
@@ -722,6 +864,7 @@ class Store:
             raise
         return int(attempts)
 
+    @_translated
     def commit_point(
         self, rec: PointRecord, *, attempt: int | None = None, claim: bool = False
     ) -> None:
@@ -815,6 +958,7 @@ class Store:
             conn.execute("ROLLBACK")
             raise
 
+    @_translated
     def release_running(self, point_ids: Iterable[int] | None = None) -> None:
         """Put ``running`` points back to ``pending`` without counting the attempt (used when
         a run stops cleanly mid-point, e.g. a lost link; the attempt count is kept)."""

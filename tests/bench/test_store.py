@@ -210,3 +210,110 @@ def test_schema_version_and_empty_export_refused(tmp_path, small_campaign):
     con.close()
     with pytest.raises(StoreError, match="schema version 99"):
         Store.open(path)
+
+
+# --- issue 18: read-only looks write nothing, a locked or damaged store is named ------------
+def test_a_readonly_look_leaves_no_wal_or_shm_file(tmp_path, small_campaign):
+    _make(tmp_path, small_campaign).close()
+    look = tmp_path / "copy"
+    look.mkdir()
+    (look / "s.db").write_bytes((tmp_path / "s.db").read_bytes())
+    before = (look / "s.db").read_bytes()
+    with Store.open(look / "s.db", readonly=True) as st:
+        assert st.counts()["total"] == 6 and len(st.measurements()) == 6
+    assert sorted(p.name for p in look.iterdir()) == ["s.db"]
+    assert (look / "s.db").read_bytes() == before
+
+
+def test_a_readonly_look_follows_a_writer_that_starts_meanwhile(tmp_path, small_campaign):
+    _make(tmp_path, small_campaign).close()
+    path = tmp_path / "s.db"
+    reader = Store.open(path, readonly=True)  # nobody writes: an immutable look
+    assert reader.counts()["done"] == 0
+    with Store.open(path) as writer:  # a bench run starts and commits a point
+        writer.mark_running(1)
+        writer.commit_point(_done(1), attempt=1)
+        assert reader.counts()["done"] == 1  # seen through the WAL, not a stale snapshot
+        assert reader.measurements().set_index("point_id").loc[1, "nox_g_h"] == 11.0
+        late = Store.open(path, readonly=True)  # opened while the writer is at work
+        assert late.counts()["done"] == 1
+        late.close()
+    reader.close()
+
+
+def _hold(path, exclusive=False):
+    con = sqlite3.connect(path, isolation_level=None)
+    if exclusive:
+        con.execute("PRAGMA locking_mode=EXCLUSIVE")
+    con.execute("BEGIN EXCLUSIVE" if exclusive else "BEGIN IMMEDIATE")
+    con.execute("UPDATE meta SET value = value WHERE key = 'name'")
+    return con
+
+
+def test_a_locked_store_is_named_within_the_busy_timeout(tmp_path, small_campaign, monkeypatch):
+    import time
+
+    from bench import store as store_mod
+
+    monkeypatch.setattr(store_mod, "BUSY_TIMEOUT_S", 0.2)
+    _make(tmp_path, small_campaign).close()
+    path = tmp_path / "s.db"
+    holder = _hold(path)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(store_mod.StoreBusy, match=r"s\.db.*locked by another process"):
+            Store.open(path)  # a writer: refused before any work starts
+        assert time.monotonic() - t0 < 2.0
+        with Store.open(path, readonly=True) as st:  # WAL: a reader still reads
+            assert st.counts()["total"] == 6
+    finally:
+        holder.close()
+    holder = _hold(path, exclusive=True)  # a tool holding it exclusively: readers wait too
+    try:
+        with pytest.raises(store_mod.StoreBusy, match=r"gave up after 0\.2 s"):
+            Store.open(path, readonly=True)
+    finally:
+        holder.close()
+    assert isinstance(store_mod.StoreBusy("x"), ValueError)  # the CLI's exit 2
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "want"),
+    [
+        ("target", "{not json", "point 2, column points.target is not valid JSON"),
+        ("target", '["a"]', "point 2, column points.target is not an object of numbers"),
+        ("applied", '{"soi_deg": "early"}', "point 2, column points.applied is not an object"),
+    ],
+)
+def test_a_damaged_json_column_names_store_point_and_column(
+    tmp_path, small_campaign, column, value, want
+):
+    from bench.store import BadStore
+
+    _make(tmp_path, small_campaign).close()
+    con = sqlite3.connect(tmp_path / "s.db")
+    con.execute(f"UPDATE points SET {column} = ? WHERE point_id = 2", (value,))
+    con.commit()
+    con.close()
+    with Store.open(tmp_path / "s.db", readonly=True) as st:
+        with pytest.raises(BadStore, match=want) as exc:
+            st.measurements()
+        assert "s.db" in str(exc.value)
+
+
+def test_damaged_meta_and_trace_are_named(tmp_path, small_campaign):
+    from bench.store import BadStore
+
+    with _make(tmp_path, small_campaign) as st:
+        st.mark_running(1)
+        st.commit_point(_done(1), attempt=1)
+    con = sqlite3.connect(tmp_path / "s.db")
+    con.execute("UPDATE traces SET data = ? WHERE point_id = 1 AND channel = 'nox_g_h'", (b"xx",))
+    con.execute("UPDATE meta SET value = '{oops' WHERE key = 'factors'")
+    con.commit()
+    con.close()
+    with Store.open(tmp_path / "s.db", readonly=True) as st:
+        with pytest.raises(BadStore, match="point 1, trace channel 'nox_g_h'"):
+            st.trace(1)
+        with pytest.raises(BadStore, match="meta 'factors'"):
+            st.meta()
