@@ -11,17 +11,24 @@ their arguments are identical.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import gc
 import json
 import logging
+import math
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from plant.errors import ConfigError, TransportError
 
 log = logging.getLogger(__name__)
+
+#: Highest step, stream and link rate accepted (Hz).
+MAX_RATE_HZ = 100_000.0
 
 DESCRIPTION = (
     "Run the plant executive and serve it over UDP (and CAN) until SIGINT or "
@@ -29,13 +36,118 @@ DESCRIPTION = (
 )
 
 
+def number(
+    low: float, high: float, *, integer: bool = False, low_open: bool = False
+) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number in ``low..high`` (``(low..high]`` with
+    ``low_open``); a usage error (exit 2) naming the range otherwise."""
+    lo = "(" if low_open else "["
+    span = f"{lo}{low:g}, {high:g}]"
+
+    def parse(text: str) -> float:
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            kind = "an integer" if integer else "a number"
+            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        if not math.isfinite(value) or value > high or value < low or (low_open and value == low):
+            raise argparse.ArgumentTypeError(f"must be in {span}, got {text}")
+        return value
+
+    parse.__name__ = f"number in {span}"
+    return parse
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Add the serve options (everything but ``--json``) to ``p``."""
+    """Add the serve options (everything but ``--json``) to ``p``; every number is
+    range-checked by argparse (exit 2 naming the option and its range)."""
+    _add_plant_options(p)
+    _add_clock_options(p)
+    _add_network_options(p)
+    _add_vehicle_options(p)
+    _add_fmu_options(p)
+
+
+def _add_plant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
         default="pc-2.0",
         help="plant model, one of 'python -m plant list' (default pc-2.0)",
     )
+    p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=0, help="noise seed")
+    p.add_argument(
+        "--cal",
+        default=None,
+        metavar="FILE",
+        help="ECU calibration file to load (values outside a label's limits are refused)",
+    )
+    p.add_argument(
+        "--clamp-cal",
+        action="store_true",
+        help="--cal: clamp values outside a label's limits to them (each one reported) "
+        "instead of refusing the file",
+    )
+    p.add_argument("--part", choices=("both", "engine", "vehicle"), default="both")
+    p.add_argument("--method", choices=("euler", "rk4"), default="euler")
+    p.add_argument("--no-noise", action="store_true", help="measured = truth")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a family plant's reset parameter (repeatable), e.g. --param ecu_internal=0",
+    )
+
+
+def _add_clock_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
+    p.add_argument(
+        "--rate-hz",
+        type=number(0, MAX_RATE_HZ, low_open=True),
+        default=1000.0,
+        help="base step rate (default 1000)",
+    )
+    p.add_argument(
+        "--stream-hz",
+        type=number(0, MAX_RATE_HZ, low_open=True),
+        default=100.0,
+        help="measurement stream rate in simulation time, at most --rate-hz (default 100)",
+    )
+    p.add_argument(
+        "--max-speedup",
+        type=number(0, 1e6),
+        default=10.0,
+        help="fast clock: at most this many times real time (0 = uncapped; default 10)",
+    )
+    p.add_argument(
+        "--watchdog-ms",
+        type=number(100, 5000),
+        default=300.0,
+        help="watchdog timeout, 100..5000 ms (default 300)",
+    )
+    p.add_argument(
+        "--spin-us",
+        type=number(0, 100_000),
+        default=200.0,
+        help="realtime clock: busy-wait before each deadline (default 200 us)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=number(1, 99, integer=True),
+        default=None,
+        metavar="N",
+        help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
+        "needs CAP_SYS_NICE); recommended for the realtime clock",
+    )
+    p.add_argument(
+        "--duration-s",
+        type=number(0, 1e8, low_open=True),
+        default=None,
+        help="stop by itself after this many wall seconds",
+    )
+
+
+def _add_network_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--udp",
         default="127.0.0.1:47800",
@@ -56,45 +168,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also serve the ECU over XCP on Ethernet (UDP, e.g. 127.0.0.1:5555; the A2L "
         "file: 'calibrate plant a2l')",
     )
-    p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
-    p.add_argument("--rate-hz", type=float, default=1000.0, help="base step rate (default 1000)")
-    p.add_argument(
-        "--stream-hz",
-        type=float,
-        default=100.0,
-        help="measurement stream rate in simulation time (default 100)",
-    )
-    p.add_argument(
-        "--max-speedup",
-        type=float,
-        default=10.0,
-        help="fast clock: at most this many times real time (0 = uncapped; default 10)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="noise seed")
-    p.add_argument("--cal", default=None, metavar="FILE", help="ECU calibration file to load")
-    p.add_argument("--part", choices=("both", "engine", "vehicle"), default="both")
-    p.add_argument("--method", choices=("euler", "rk4"), default="euler")
-    p.add_argument("--no-noise", action="store_true", help="measured = truth")
-    p.add_argument(
-        "--watchdog-ms",
-        type=float,
-        default=300.0,
-        help="watchdog timeout, 100..5000 ms (default 300)",
-    )
-    p.add_argument(
-        "--spin-us",
-        type=float,
-        default=200.0,
-        help="realtime clock: busy-wait before each deadline (default 200 us)",
-    )
-    p.add_argument(
-        "--rt-priority",
-        type=int,
-        default=None,
-        metavar="N",
-        help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
-        "needs CAP_SYS_NICE); recommended for the realtime clock",
-    )
     p.add_argument(
         "--allow-remote",
         action="store_true",
@@ -106,6 +179,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="shared key file: commands must carry an HMAC-SHA256",
     )
+
+
+def _add_vehicle_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
         default=None,
@@ -120,20 +196,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--link-hz",
-        type=float,
+        type=number(0, MAX_RATE_HZ, low_open=True),
         default=100.0,
         help="--part vehicle: coupling link rate in simulation time (default 100)",
     )
-    p.add_argument(
-        "--duration-s", type=float, default=None, help="stop by itself after this many wall seconds"
-    )
-    p.add_argument(
-        "--param",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="a family plant's reset parameter (repeatable), e.g. --param ecu_internal=0",
-    )
+
+
+def _add_fmu_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--fmu",
         default=None,
@@ -157,7 +226,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--fmu-step-s",
-        type=float,
+        type=number(0, 3600, low_open=True),
         default=None,
         help="--fmu: communication step (default: the FMU's default experiment step)",
     )
@@ -177,15 +246,7 @@ def _make_plant(args: argparse.Namespace) -> Any:
         raise ConfigError(f"--param applies to family plants, not to {args.model}", key="param")
     from plant.executive import Plant
 
-    calibration = None
-    if args.cal:
-        try:
-            from plant.ecu.formats import load_file
-        except ImportError as exc:
-            raise ConfigError(
-                f"--cal: calibration formats not available: {exc}", key="cal"
-            ) from exc
-        calibration = load_file(args.cal)
+    calibration = load_calibration(args.cal, clamp=args.clamp_cal) if args.cal else None
     if not args.rate_hz > 0:
         raise ConfigError(f"--rate-hz must be positive, got {args.rate_hz}", key="rate_hz")
     return Plant(
@@ -197,6 +258,25 @@ def _make_plant(args: argparse.Namespace) -> Any:
         dt_s=1.0 / args.rate_hz,
         noise=not args.no_noise,
     )
+
+
+def load_calibration(path: str, *, clamp: bool = False) -> Any:
+    """The calibration file at ``path`` for the ECU, its values checked against each label's
+    physical limits (:func:`plant.ecu.labels.check_limits`): refused (``ConfigError`` naming
+    label, cell and limit), or with ``clamp`` clamped to them with every clamped cell
+    reported on stderr."""
+    try:
+        from plant.ecu.formats import load_file
+        from plant.ecu.labels import clamp_to_limits
+    except ImportError as exc:
+        raise ConfigError(f"--cal: calibration formats not available: {exc}", key="cal") from exc
+    data = load_file(path)
+    if not clamp:
+        return data  # the ECU refuses values beyond the limits when it takes the file
+    data, report = clamp_to_limits(data)
+    for line in report:
+        sys.stderr.write(f"--clamp-cal: {path}: {line}\n")
+    return data
 
 
 def served_plant_from_serve_args(serve_args: Any) -> Any:
@@ -213,6 +293,7 @@ def _make_family_plant(args: argparse.Namespace) -> Any:
 
     for flag, given in (
         ("--cal", args.cal is not None),
+        ("--clamp-cal", bool(getattr(args, "clamp_cal", False))),
         ("--part", args.part != "both"),
         ("--method", args.method != "euler"),
         ("--engine", args.engine is not None),
@@ -276,6 +357,45 @@ def _transports(args: argparse.Namespace, key: bytes | None, plant: Any = None) 
     return out
 
 
+def _start(transports: list[Any], xcp: Any, args: argparse.Namespace) -> None:
+    """Open every transport (and the XCP server); an address that cannot be bound (in use,
+    not this machine's, no permission) is bad input naming the option and the address."""
+    for t in transports:
+        flag = "--can" if type(t).__name__.startswith("Can") else "--udp"
+        try:
+            t.start()
+        except TransportError as exc:
+            _close_all(transports, xcp)
+            given = args.can if flag == "--can" else args.udp
+            raise ConfigError(f"{flag} {given}: {_bind_reason(exc)}", key=flag) from exc
+    if xcp is not None:
+        try:
+            xcp.start()
+        except TransportError as exc:
+            _close_all(transports, xcp)
+            raise ConfigError(f"--xcp {args.xcp}: {_bind_reason(exc)}", key="--xcp") from exc
+
+
+def _bind_reason(exc: TransportError) -> str:
+    cause = exc.__cause__
+    if isinstance(cause, OSError) and cause.errno == errno.EADDRINUSE:
+        return "address already in use (another server is listening there; choose another port)"
+    if isinstance(cause, OSError) and cause.errno == errno.EADDRNOTAVAIL:
+        return "not an address of this machine"
+    if isinstance(cause, OSError) and cause.errno == errno.EACCES:
+        return "permission denied (ports below 1024 need privileges)"
+    return str(exc)
+
+
+def _close_all(transports: list[Any], xcp: Any) -> None:
+    for t in transports:
+        with contextlib.suppress(Exception):
+            t.close()
+    if xcp is not None:
+        with contextlib.suppress(Exception):
+            xcp.close()
+
+
 def _set_rt_priority(priority: int) -> None:
     """SCHED_FIFO for the calling (runner) thread."""
     import os
@@ -309,6 +429,12 @@ def run(args: argparse.Namespace) -> int:
         part=args.part,
         model=args.model,
     )
+    if args.stream_hz > args.rate_hz:
+        raise ConfigError(
+            f"--stream-hz {args.stream_hz:g} is faster than the step rate --rate-hz "
+            f"{args.rate_hz:g}",
+            key="stream_hz",
+        )
     if args.engine and args.part != "vehicle":
         raise ConfigError("--engine is only for --part vehicle", key="engine")
     if args.part == "vehicle" and not args.engine:
@@ -343,12 +469,10 @@ def run(args: argparse.Namespace) -> int:
         timer = threading.Timer(args.duration_s, stop.set)
         timer.daemon = True
     try:
-        for t in transports:
-            t.start()
+        _start(transports, xcp, args)
         for t in transports:
             sys.stdout.write(f"listening {t.address}\n")
         if xcp is not None:
-            xcp.start()
             sys.stdout.write(f"listening {xcp.address}\n")
         sys.stdout.flush()
         gc.collect()

@@ -53,7 +53,14 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         "--cal",
         default=None,
         metavar="FILE",
-        help="ECU calibration file (DCM, CDFX, CSV, JSON); labels it lacks come from the baseline",
+        help="ECU calibration file (DCM, CDFX, CSV, JSON); labels it lacks come from the "
+        "baseline; values outside a label's limits are refused",
+    )
+    p.add_argument(
+        "--clamp-cal",
+        action="store_true",
+        help="--cal: clamp values outside a label's limits to them (each one reported) "
+        "instead of refusing the file",
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument(
@@ -197,9 +204,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     out = _check_out(args.out)
     calibration = None
     if args.cal is not None:
-        from plant.ecu.formats import load_file
+        from plant.serve import load_calibration
 
-        calibration = load_file(args.cal)
+        calibration = load_calibration(args.cal, clamp=args.clamp_cal)
     duration = float(load_cycle(args.cycle)["time_s"].iloc[-1])
 
     bar = None

@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 
 from plant import signals
-from plant.ecu.labels import LABELS, SPEC, EcuCalibration
+from plant.ecu.labels import LABELS, SPEC, EcuCalibration, label_limits
 from plant.ecu.memory import (
     CAL_BASE,
     EPK_ADDRESS,
@@ -36,27 +36,6 @@ from plant.ecu.memory import (
     MemoryLayout,
 )
 from plant.link.xcp.codec import TIME_UNIT_1MS, SlaveParams
-
-#: Limits of labels whose physical range is wider than the signal they set.
-_LIMITS: dict[str, tuple[float, float]] = {
-    "SmokeLim_Lambda": (0.5, 5.0),
-    "IdleSpd_Kp": (0.0, 100.0),
-    "IdleSpd_Ki": (0.0, 100.0),
-    "IdleSpd_Kd": (0.0, 10.0),
-    "IdleTrq_Max": (0.0, 2000.0),
-    "IdleSpd_Band": (0.0, 2000.0),
-    "SpdLim_Droop": (1.0, 2000.0),
-}
-#: Signal whose range bounds a label or axis of this unit.
-_UNIT_SIGNAL = {
-    "rpm": "speed_rpm",
-    "Nm": "torque_nm",
-    "%": "pedal_pct",
-    "mg": "fuel_mg",
-    "degCA": "soi_deg",
-    "bar": "rail_bar",
-}
-_FACTOR_SIGNAL = {"EGR_Pos_KF": "egr_pct", "VGT_Pos_KF": "vgt_pct", "SOI_Main_KF": "soi_deg"}
 
 
 def _q(text: str) -> str:
@@ -73,14 +52,8 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def _limits(name: str, unit: str) -> tuple[float, float]:
-    if name in _LIMITS:
-        return _LIMITS[name]
-    sig = _FACTOR_SIGNAL.get(name) or _UNIT_SIGNAL.get(unit)
-    if sig is not None:
-        s = signals.BY_NAME[sig]
-        return s.low, s.high
-    return -1e6, 1e6
+#: Physical limits of a label or axis (one table for the A2L and the ECU's load check).
+_limits = label_limits
 
 
 def _axis_unit(layout: MemoryLayout, axis: str) -> str:

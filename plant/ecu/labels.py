@@ -38,6 +38,7 @@ Start_SpdOff              value  rpm                        starter disengaged a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Literal
@@ -223,6 +224,127 @@ FACTOR_MAPS: dict[str, str] = {
     "vgt_pct": "VGT_Pos_KF",
     "fuel_mg": "TrqToFuel_KF",
 }
+
+
+#: Physical limits of labels whose range is not that of the signal they set (as an A2L
+#: gives them: ``LOWER_LIMIT`` / ``UPPER_LIMIT``).
+LIMITS: dict[str, tuple[float, float]] = {
+    "SmokeLim_Lambda": (0.5, 5.0),
+    "IdleSpd_Kp": (0.0, 100.0),
+    "IdleSpd_Ki": (0.0, 100.0),
+    "IdleSpd_Kd": (0.0, 10.0),
+    "IdleTrq_Max": (0.0, 2000.0),
+    "IdleSpd_Band": (0.0, 2000.0),
+    "SpdLim_Droop": (1.0, 2000.0),
+}
+#: Signal whose range bounds a label or axis of this unit.
+UNIT_SIGNAL: dict[str, str] = {
+    "rpm": "speed_rpm",
+    "Nm": "torque_nm",
+    "%": "pedal_pct",
+    "mg": "fuel_mg",
+    "degCA": "soi_deg",
+    "bar": "rail_bar",
+}
+#: Signal whose range bounds a map's values (where its unit alone would not say).
+FACTOR_SIGNAL: dict[str, str] = {
+    "EGR_Pos_KF": "egr_pct",
+    "VGT_Pos_KF": "vgt_pct",
+    "SOI_Main_KF": "soi_deg",
+}
+
+
+def label_limits(name: str, unit: str) -> tuple[float, float]:
+    """The physical limits of label or axis ``name`` with values in ``unit`` (those the A2L
+    file gives and the ECU accepts): :data:`LIMITS`, else the range of the signal it sets
+    (:data:`FACTOR_SIGNAL`, :data:`UNIT_SIGNAL`), else +/-1e6."""
+    from plant import signals
+
+    if name in LIMITS:
+        return LIMITS[name]
+    sig = FACTOR_SIGNAL.get(name) or UNIT_SIGNAL.get(unit)
+    if sig is not None:
+        s = signals.BY_NAME[sig]
+        return s.low, s.high
+    return -1e6, 1e6
+
+
+def _cell(spec: LabelSpec, lab: Label, index: tuple[int, ...]) -> str:
+    """Where a value sits: ``[row, col]`` with the breakpoints it belongs to."""
+    if spec.kind == "value" or not index:
+        return ""
+    if spec.kind == "curve":
+        (i,) = index
+        return f"[{i}] (at {float(lab.x.values[i]):g} {spec.x_unit})"
+    j, i = index
+    return (
+        f"[{j}, {i}] (at {float(lab.x.values[i]):g} {spec.x_unit}, "
+        f"{float(lab.y.values[j]):g} {spec.y_unit})"
+    )
+
+
+def _outside(data: CalibrationData) -> list[tuple[str, str, tuple[int, ...], float, float, float]]:
+    """Every ECU value or breakpoint of ``data`` outside its label's limits: (label, what,
+    index, value, low, high); ``what`` is "value", "x axis" or "y axis"."""
+    out = []
+    for spec in LABELS:
+        lab = data.get(spec.name)
+        if lab is None or lab.is_text or lab.kind != spec.kind:
+            continue  # named by from_caldata's own checks
+        parts = [("value", np.asarray(lab.value, dtype=float), spec.unit, spec.name)]
+        for attr, unit in (("x", spec.x_unit), ("y", spec.y_unit)):
+            ax = getattr(lab, attr)
+            if ax is not None and not ax.is_text:
+                parts.append((f"{attr} axis", np.asarray(ax.values, dtype=float), unit, ""))
+        for what, arr, unit, name in parts:
+            lo, hi = label_limits(name or f"axis:{unit}", unit)
+            bad = ~((arr >= lo) & (arr <= hi))  # NaN counts as outside
+            for index in zip(*np.nonzero(np.atleast_1d(bad)), strict=True):
+                idx = tuple(int(k) for k in index) if arr.ndim else ()
+                out.append((spec.name, what, idx, float(np.atleast_1d(arr)[idx or 0]), lo, hi))
+    return out
+
+
+def _describe(data: CalibrationData, item: tuple) -> str:
+    name, what, idx, value, lo, hi = item
+    spec = SPEC[name]
+    unit = spec.unit if what == "value" else (spec.x_unit if what == "x axis" else spec.y_unit)
+    where = _cell(spec, data[name], idx) if what == "value" else f"{what} breakpoint {idx[0]}"
+    where = f" {where}" if where else ""
+    return f"label {name!r}{where}: {value:g} is outside its limits {lo:g}..{hi:g} {unit}"
+
+
+def check_limits(data: CalibrationData) -> list[str]:
+    """One line per ECU value or breakpoint of ``data`` outside its label's physical limits
+    (:func:`label_limits`), naming label, cell and limit; empty when all are inside."""
+    return [_describe(data, item) for item in _outside(data)]
+
+
+def clamp_to_limits(data: CalibrationData) -> tuple[CalibrationData, list[str]]:
+    """A copy of ``data`` with every ECU value outside its label's limits clamped to them,
+    and the report (one line per clamped cell). Breakpoints outside the limits are not
+    clamped (that could make an axis non-increasing): they stay refused."""
+    import copy
+
+    items = _outside(data)
+    axes = [i for i in items if i[1] != "value"]
+    if axes:
+        lines = [_describe(data, i) for i in axes]
+        raise ConfigError(
+            f"{lines[0]} (breakpoints are not clamped)", problems=lines, key=axes[0][0]
+        )
+    if not items:
+        return data, []
+    report = [f"{_describe(data, i)}; clamped to {min(max(i[3], i[4]), i[5]):g}" for i in items]
+    out = copy.copy(data)
+    out._labels = dict(data._labels)  # type: ignore[attr-defined]
+    for name in dict.fromkeys(i[0] for i in items):
+        lab = data[name]
+        lo, hi = label_limits(name, SPEC[name].unit)
+        arr = np.clip(np.nan_to_num(np.asarray(lab.value, dtype=float), nan=lo), lo, hi)
+        value = float(arr) if arr.ndim == 0 else arr
+        out._labels[name] = dataclasses.replace(lab, value=value)  # type: ignore[attr-defined]
+    return out, report
 
 
 def _axis(name: str, what: str, values: object) -> np.ndarray:
@@ -466,9 +588,20 @@ def from_caldata(
     Raises
     ------
     ConfigError
-        A needed label is missing (and no ``base``), has the wrong kind, or has axes that
-        are not strictly increasing; the message and ``key`` name the label.
+        A needed label is missing (and no ``base``), has the wrong kind, has axes that are
+        not strictly increasing, or has a value or breakpoint outside its physical limits
+        (:func:`check_limits`: label, cell and limit named, every one in ``problems``); the
+        message and ``key`` name the label.
     """
+    outside = check_limits(data)
+    if outside:
+        more = f" (and {len(outside) - 1} more)" if len(outside) > 1 else ""
+        raise ConfigError(
+            f"{outside[0]}{more}; the ECU refuses the calibration (fix the file; "
+            "'plant serve' and 'plant simulate' clamp to the limits with --clamp-cal)",
+            problems=outside,
+            key=outside[0].split("'")[1],
+        )
     missing = [s.name for s in LABELS if s.name not in data]
     if missing and base is None:
         raise ConfigError(

@@ -189,7 +189,15 @@ def _decode(data: bytes, source: str | None, encoding: str | None = None) -> str
             ) from None
     for bom, enc in _BOMS:
         if data.startswith(bom):
-            return data[len(bom) :].decode(enc)
+            return _decode_as(data[len(bom) :], enc, source)
+    if b"\x00" in data[:4096]:
+        enc = _utf16_without_bom(data[:4096])
+        if enc is None:
+            raise FormatError(
+                "holds NUL bytes: a binary file, not calibration text", path=source, line=1
+            )
+        log.warning("%s has no byte-order mark; reading it as %s", what, enc.upper())
+        return _decode_as(data, enc, source)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError:
@@ -205,16 +213,42 @@ def _decode(data: bytes, source: str | None, encoding: str | None = None) -> str
     return data.decode("latin-1")
 
 
+def _utf16_without_bom(head: bytes) -> str | None:
+    """``utf-16-le`` / ``utf-16-be`` when ``head`` looks like ASCII-range text in UTF-16
+    (every second byte NUL), else None."""
+    even, odd = head[0::2], head[1::2]
+    if not even or not odd:
+        return None
+    zero_even, zero_odd = even.count(0) / len(even), odd.count(0) / len(odd)
+    if zero_odd > 0.9 and zero_even < 0.1:
+        return "utf-16-le"
+    if zero_even > 0.9 and zero_odd < 0.1:
+        return "utf-16-be"
+    return None
+
+
+def _decode_as(data: bytes, enc: str, source: str | None) -> str:
+    try:
+        return data.decode(enc)
+    except UnicodeDecodeError as exc:
+        raise FormatError(
+            f"not valid {enc.upper()} at byte {exc.start} ({exc.reason})", path=source
+        ) from None
+
+
 def load_file(
     path: str | os.PathLike[str],
     fmt: str | None = None,
     *,
     skip_unsupported: bool = False,
     encoding: str | None = None,
+    allow_empty: bool = False,
 ) -> CalibrationData:
     """Read a calibration file; the format is taken from the suffix unless ``fmt`` is given.
 
-    ``skip_unsupported`` and ``encoding`` as for :func:`loads`.
+    ``skip_unsupported`` and ``encoding`` as for :func:`loads`. A file without a single
+    label is refused unless ``allow_empty`` (a careless export or a truncated copy would
+    otherwise pass as a calibration).
 
     Raises
     ------
@@ -223,13 +257,17 @@ def load_file(
     UnknownNameError
         Unknown format or suffix.
     FormatError
-        Malformed content (with the line or element path).
+        Malformed content (with the line or element path), or no label at all.
     """
     p = Path(path)
     name = fmt or format_for_path(p)
     codec(name)  # validate the name before touching the file
     data = p.read_bytes()
-    return loads(data, name, source=str(p), skip_unsupported=skip_unsupported, encoding=encoding)
+    cal = loads(data, name, source=str(p), skip_unsupported=skip_unsupported, encoding=encoding)
+    if not len(cal) and not allow_empty:
+        why = f" (all {len(cal.skipped)} were skipped)" if cal.skipped else ""
+        raise FormatError(f"the calibration holds no labels{why}", path=str(p))
+    return cal
 
 
 def dump_file(cal: CalibrationData, path: str | os.PathLike[str], fmt: str | None = None) -> Path:
