@@ -39,10 +39,14 @@ DESCRIPTION = (
 def number(
     low: float, high: float, *, integer: bool = False, low_open: bool = False
 ) -> Callable[[str], float]:
-    """An argparse ``type``: a finite number in ``low..high`` (``(low..high]`` with
-    ``low_open``); a usage error (exit 2) naming the range otherwise."""
-    lo = "(" if low_open else "["
-    span = f"{lo}{low:g}, {high:g}]"
+    """An argparse ``type``: a finite number in ``low..high`` (``> low`` with ``low_open``);
+    a usage error (exit 2) naming the range otherwise."""
+    fmt = "d" if integer else "g"
+    lo_text, hi_text = (
+        format(int(low) if integer else low, fmt),
+        format(int(high) if integer else high, fmt),
+    )
+    span = f"> {lo_text} and <= {hi_text}" if low_open else f"in {lo_text}..{hi_text}"
 
     def parse(text: str) -> float:
         try:
@@ -51,10 +55,10 @@ def number(
             kind = "an integer" if integer else "a number"
             raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
         if not math.isfinite(value) or value > high or value < low or (low_open and value == low):
-            raise argparse.ArgumentTypeError(f"must be in {span}, got {text}")
+            raise argparse.ArgumentTypeError(f"must be {span}, got {text}")
         return value
 
-    parse.__name__ = f"number in {span}"
+    parse.__name__ = f"number {span}"
     return parse
 
 

@@ -427,3 +427,228 @@ def test_paths_of_the_wrong_kind(tmp_path, capsys, argv, want):
     err = _fails([a.replace("{tmp}", str(tmp_path)) for a in argv], capsys)
     assert want in err
     assert _snapshot(tmp_path) == before
+
+
+# --- stores: locked, damaged, looked at read-only ---------------------------------------------
+@pytest.fixture(scope="module")
+def store_file(tmp_path_factory) -> Path:
+    """A store of the small campaign with its plan and no measurement (made once)."""
+    import pandas as pd
+
+    from bench.store import Store
+    from calibrate.benchspec import campaign_record
+    from calibrate.campaign import load_file
+
+    base = tmp_path_factory.mktemp("store")
+    plan = base / "plan.csv"
+    assert main(["plan", str(SMALL), "-o", str(plan)]) == 0
+    camp = load_file(SMALL)
+    path = base / "s.db"
+    Store.create(path, campaign_record(camp, SMALL.read_text()), pd.read_csv(plan)).close()
+    return path
+
+
+def _copy(store_file: Path, tmp_path: Path) -> Path:
+    p = tmp_path / "s.db"
+    p.write_bytes(store_file.read_bytes())
+    return p
+
+
+def test_bench_status_on_a_copied_store_leaves_no_wal_or_shm(store_file, tmp_path, capsys):
+    store = _copy(store_file, tmp_path)
+    before = _snapshot(tmp_path)
+    assert main(["bench", "status", "--store", str(store)]) == 0
+    assert "pending    24" in capsys.readouterr().out
+    assert _snapshot(tmp_path) == before  # no -wal, no -shm
+    assert main(["report", "--store", str(store), "-o", str(tmp_path / "r")]) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r", "s.db"]
+    assert store.read_bytes() == before["s.db"]
+
+
+def test_a_store_locked_by_another_writer_is_named_in_bounded_time(
+    store_file, tmp_path, monkeypatch, capsys
+):
+    import sqlite3
+
+    from bench import store as store_mod
+
+    monkeypatch.setattr(store_mod, "BUSY_TIMEOUT_S", 0.3)
+    store = _copy(store_file, tmp_path)
+    holder = sqlite3.connect(store, isolation_level=None)
+    holder.execute("PRAGMA locking_mode=EXCLUSIVE")
+    holder.execute("BEGIN EXCLUSIVE")
+    holder.execute("UPDATE meta SET value = value WHERE key = 'name'")
+    try:
+        for argv in (
+            ["bench", "status", "--store", str(store)],
+            ["fit", "--store", str(store), "--models-dir", str(tmp_path / "m")],
+        ):
+            t0 = time.monotonic()
+            err = _fails(argv, capsys)
+            assert time.monotonic() - t0 < 3.0
+            assert str(store) in err and "locked by another process" in err
+            assert "OperationalError" not in err
+    finally:
+        holder.close()
+    assert not (tmp_path / "m").exists()
+
+
+def test_a_store_with_a_corrupt_target_names_store_point_and_column(store_file, tmp_path, capsys):
+    import sqlite3
+
+    store = _copy(store_file, tmp_path)
+    con = sqlite3.connect(store)
+    con.execute("UPDATE points SET target = '{\"soi_deg\": 1.0,' WHERE point_id = 5")
+    con.commit()
+    con.close()
+    before = _snapshot(tmp_path)
+    for argv in (
+        ["fit", "--store", str(store), "--models-dir", str(tmp_path / "m")],
+        ["report", "--store", str(store), "-o", str(tmp_path / "r")],
+    ):
+        err = _fails(argv, capsys)
+        assert str(store) in err and "point 5, column points.target is not valid JSON" in err
+        assert "JSONDecodeError" not in err
+    assert _snapshot(tmp_path) == before
+
+
+# --- plant serve: numbers range-checked, an address in use is bad input ----------------------
+@pytest.mark.parametrize(
+    ("option", "value", "want"),
+    [
+        ("--stream-hz", "1e9", "must be > 0 and <= 100000"),
+        ("--stream-hz", "nan", "must be > 0"),
+        ("--duration-s", "-1", "must be > 0"),
+        ("--rate-hz", "0", "must be > 0"),
+        ("--max-speedup", "-1", "must be in 0..1e+06"),
+        ("--watchdog-ms", "1e9", "must be in 100..5000"),
+        ("--spin-us", "-5", "must be in 0..100000"),
+        ("--link-hz", "0", "must be > 0"),
+        ("--rt-priority", "0", "must be in 1..99"),
+        ("--seed", "-1", "must be in 0..4294967295"),
+        ("--fmu-step-s", "-1", "must be > 0"),
+    ],
+)
+def test_plant_serve_numbers_are_range_checked(option, value, want, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["plant", "serve", "--udp", "127.0.0.1:0", option, value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {option}: {want}" in err
+
+
+def test_plant_serve_stream_faster_than_its_steps_is_refused(capsys):
+    argv = ["plant", "serve", "--udp", "127.0.0.1:0", "--rate-hz", "500", "--stream-hz", "1000"]
+    err = _fails(argv, capsys)
+    assert "--stream-hz 1000 is faster than the step rate --rate-hz 500" in err
+
+
+@pytest.mark.parametrize("flag", ["--udp", "--xcp"])
+def test_plant_serve_on_a_port_in_use_exits_2_naming_the_address(flag, capsys):
+    import socket
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    addr = f"127.0.0.1:{taken.getsockname()[1]}"
+    try:
+        argv = ["plant", "serve", "--clock", "fast", "--duration-s", "5", "--udp", "127.0.0.1:0"]
+        err = _fails([*argv, flag, addr], capsys)
+    finally:
+        taken.close()
+    assert f"{flag} {addr}: address already in use" in err
+    assert "listening" not in capsys.readouterr().out
+
+
+def test_bench_status_events_must_not_be_negative(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "status", "--store", str(tmp_path / "s.db"), "--events", "-5"])
+    assert exc.value.code == 2
+    assert "--events: must be at least 0" in capsys.readouterr().err
+
+
+# --- calibrations checked on load: limits, empty files, encodings ----------------------------
+def _baseline_dcm(tmp_path: Path, first_soi: str | None = None, name: str = "cal.dcm") -> Path:
+    from plant.ecu.ecu import baseline_calibration
+    from plant.ecu.labels import to_caldata
+
+    p = tmp_path / name
+    dump_file(to_caldata(baseline_calibration("pc-2.0")), p)
+    if first_soi is not None:
+        text = p.read_text()
+        head = text.index("KENNFELD SOI_Main_KF")
+        at = text.index("WERT ", head) + len("WERT ")
+        end = text.index(" ", at)
+        p.write_text(text[:at] + first_soi + text[end:])
+    return p
+
+
+@pytest.mark.parametrize(("soi", "limit"), [("1e308", "1e+308"), ("-400", "-400")])
+def test_a_soi_map_beyond_its_limits_is_refused_on_load(tmp_path, capsys, soi, limit):
+    cal = _baseline_dcm(tmp_path, soi)
+    before = _snapshot(tmp_path)
+    for argv in (
+        ["plant", "simulate", "--cycle", "nedc", "--cal", str(cal)],
+        ["validate", "--cal", str(cal), "--cycle", "nedc"],
+        ["plant", "serve", "--udp", "127.0.0.1:0", "--duration-s", "5", "--cal", str(cal)],
+    ):
+        err = _fails(argv, capsys)
+        assert (
+            f"label 'SOI_Main_KF' [0, 0] (at 600 rpm, 0 Nm): {limit} is outside its limits "
+            "-20..30 degCA" in err
+        ), err
+    assert _snapshot(tmp_path) == before
+
+
+def test_clamp_cal_clamps_and_reports_every_cell(tmp_path, capsys):
+    from plant.ecu.labels import check_limits, clamp_to_limits
+    from plant.serve import load_calibration
+
+    cal = _baseline_dcm(tmp_path, "-400")
+    data = load_calibration(str(cal), clamp=True)
+    err = capsys.readouterr().err
+    assert "--clamp-cal" in err and "-400 is outside" in err and "clamped to -20" in err
+    assert data["SOI_Main_KF"].value[0, 0] == -20.0 and check_limits(data) == []
+    # a breakpoint outside its limits is not clamped (the axis could stop increasing)
+    from plant.ecu.formats import load_file
+
+    text = cal.read_text().replace("ST/X 600.0 800.0", "ST/X -600.0 800.0", 1)
+    cal.write_text(text)
+    with pytest.raises(ValueError, match=r"x axis breakpoint 0: -600 .*not clamped"):
+        clamp_to_limits(load_file(cal))
+
+
+@pytest.mark.parametrize(
+    ("name", "content"),
+    [
+        ("e.dcm", "KONSERVIERUNG_FORMAT 2.0\n"),
+        ("e.csv", "label,kind,role,i,j,value,unit,axis\n"),
+        ("e.json", None),
+        ("e.cdfx", None),
+    ],
+)
+def test_an_empty_calibration_is_refused_on_load(tmp_path, capsys, name, content):
+    from plant.ecu.formats import dumps, format_for_path
+
+    p = tmp_path / name
+    p.write_text(content if content is not None else dumps(CalibrationData(), format_for_path(p)))
+    before = _snapshot(tmp_path)
+    err = _fails(["plant", "simulate", "--cycle", "nedc", "--cal", str(p)], capsys)
+    assert f"{p}: the calibration holds no labels" in err
+    err = _fails(["export", str(p), "-o", str(tmp_path / "out.dcm")], capsys)
+    assert "holds no labels" in err
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le", "utf-16-be"])
+def test_a_utf16_dcm_is_read_with_or_without_bom(tmp_path, capsys, encoding):
+    from plant.ecu.formats import load_file
+
+    src = _baseline_dcm(tmp_path)
+    p = tmp_path / "u16.dcm"
+    p.write_bytes(src.read_text().encode(encoding))
+    assert load_file(p).equals(load_file(src))
+    binary = tmp_path / "bin.dcm"
+    binary.write_bytes(bytes(range(256)) * 4)
+    err = _fails(["export", str(binary), "-o", str(tmp_path / "o.json")], capsys)
+    assert "bin.dcm, line 1: holds NUL bytes" in err
