@@ -250,7 +250,15 @@ def _make_plant(args: argparse.Namespace) -> Any:
         raise ConfigError(f"--param applies to family plants, not to {args.model}", key="param")
     from plant.executive import Plant
 
-    calibration = load_calibration(args.cal, clamp=args.clamp_cal) if args.cal else None
+    if args.stream_hz > args.rate_hz:
+        raise ConfigError(
+            f"--stream-hz {args.stream_hz:g} is faster than the step rate --rate-hz "
+            f"{args.rate_hz:g}",
+            key="stream_hz",
+        )
+    calibration = (
+        load_calibration(args.cal, clamp=getattr(args, "clamp_cal", False)) if args.cal else None
+    )
     if not args.rate_hz > 0:
         raise ConfigError(f"--rate-hz must be positive, got {args.rate_hz}", key="rate_hz")
     return Plant(
@@ -433,12 +441,6 @@ def run(args: argparse.Namespace) -> int:
         part=args.part,
         model=args.model,
     )
-    if args.stream_hz > args.rate_hz:
-        raise ConfigError(
-            f"--stream-hz {args.stream_hz:g} is faster than the step rate --rate-hz "
-            f"{args.rate_hz:g}",
-            key="stream_hz",
-        )
     if args.engine and args.part != "vehicle":
         raise ConfigError("--engine is only for --part vehicle", key="engine")
     if args.part == "vehicle" and not args.engine:
