@@ -30,7 +30,14 @@ from plant.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["KINDS", "guard_directory", "guard_run_directory", "safe_name", "sweep_stale"]
+__all__ = [
+    "KINDS",
+    "guard_directory",
+    "guard_file",
+    "guard_run_directory",
+    "safe_name",
+    "sweep_stale",
+]
 
 #: A temporary file or directory older than this is not being written any more.
 STALE_S = 60.0
@@ -97,6 +104,45 @@ def guard_directory(path: str | os.PathLike[str], kind: str, *, force: bool = Fa
     raise ConfigError(
         f"{str(p)!r} {why}; refusing to replace it: choose another path, or force to move it aside",
         key=kind,
+    )
+
+
+#: Bytes every file the project writes carries near its start (a DCM comment, the CDFX
+#: company name, the JSON format and CSV provenance rows).
+MARKER = b"hil-calibrate"
+#: How much of an existing file is searched for :data:`MARKER`.
+MARKER_SPAN = 1 << 16
+
+
+def guard_file(path: str | os.PathLike[str], *, force: bool = False, flag: str = "-o") -> None:
+    """Check that file ``path`` may be replaced: absent, empty, or written by hil-calibrate
+    (:data:`MARKER` in its first :data:`MARKER_SPAN` bytes); with ``force`` another file is
+    moved aside to a visible ``NAME.old-YYYYmmdd-HHMMSS``.
+
+    Raises
+    ------
+    ConfigError
+        ``path`` is a directory or not a regular file, or a file the project did not write
+        and ``force`` is not set.
+    """
+    p = Path(path)
+    if not os.path.lexists(p):
+        return
+    if p.is_dir():
+        raise ConfigError(f"{flag}: {str(p)!r} is a directory; give a file name", key=flag)
+    if not p.is_file():
+        raise ConfigError(f"{flag}: {str(p)!r} is not a regular file", key=flag)
+    with open(p, "rb") as fh:
+        head = fh.read(MARKER_SPAN)
+    if not head or MARKER in head:
+        return
+    if force:
+        _aside(p)
+        return
+    raise ConfigError(
+        f"{flag}: {str(p)!r} exists and was not written by hil-calibrate; refusing to replace "
+        "it: choose another path, or --force to move it aside",
+        key=flag,
     )
 
 

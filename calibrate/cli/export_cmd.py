@@ -60,6 +60,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="NAME",
         help="text encoding of a DCM/CSV/JSON input (utf-8, latin-1, gbk ...; default: detected)",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing -o file that hil-calibrate did not write (it is moved aside "
+        "to FILE.old-DATE)",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
@@ -68,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     """Handle ``calibrate export``."""
     from calibrate.cli.text import export_text
     from calibrate.exporting import export
+    from calibrate.outputs import guard_file
 
+    guard_file(args.output, force=args.force, flag="-o")
     opts = {"skip_unsupported": args.skip_unsupported, "encoding": args.encoding}
     with flag_names(fmt="--format", output="-o"):
         res = export(args.result, args.output, args.fmt, campaign=args.campaign, read_options=opts)

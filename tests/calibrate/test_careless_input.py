@@ -652,3 +652,21 @@ def test_a_utf16_dcm_is_read_with_or_without_bom(tmp_path, capsys, encoding):
     binary.write_bytes(bytes(range(256)) * 4)
     err = _fails(["export", str(binary), "-o", str(tmp_path / "o.json")], capsys)
     assert "bin.dcm, line 1: holds NUL bytes" in err
+
+
+def test_export_never_replaces_a_file_hil_calibrate_did_not_write(tmp_path, capsys):
+    res = _result_dir(tmp_path)
+    mine = tmp_path / "mine.dcm"
+    mine.write_text("* my own hand-tuned calibration\n")
+    before = _snapshot(tmp_path)
+    err = _fails(["export", str(res), "-o", str(mine)], capsys)
+    assert str(mine) in err and "not written by hil-calibrate" in err
+    assert _snapshot(tmp_path) == before
+    ours = tmp_path / "ours.dcm"
+    for _ in range(2):  # our own file is replaced without --force
+        assert main(["export", str(res), "-o", str(ours)]) == 0
+    assert main(["export", str(res), "-o", str(mine), "--force"]) == 0
+    capsys.readouterr()
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("mine.dcm.old-")]
+    assert len(aside) == 1 and aside[0].read_text() == "* my own hand-tuned calibration\n"
+    assert "hil-calibrate" in mine.read_text()
