@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import functools
+import glob
 import json
 import logging
 import math
@@ -137,6 +138,30 @@ def _translated(method: _F) -> _F:
             raise _sqlite_error(self.path, exc) from exc
 
     return wrapper  # type: ignore[return-value]
+
+
+def _sweep_dead_temps(path: Path) -> list[Path]:
+    """Remove the ``.NAME.<pid>.tmp`` files a killed :meth:`Store.create` left beside
+    ``path`` (those of a process that is no longer alive)."""
+    removed = []
+    for q in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = q.name[len(path.name) + 2 : -len(".tmp")]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # its writer is still at work
+        except ProcessLookupError:
+            pass
+        except OSError:  # alive, another user's
+            continue
+        try:
+            q.unlink()
+        except OSError:
+            continue
+        log.info("removed %s (left by a killed store creation)", q)
+        removed.append(q)
+    return removed
 
 
 def _writer_files(path: Path) -> bool:
@@ -447,6 +472,7 @@ class Store:
                 .assign(weight=1.0)
             )
         p.parent.mkdir(parents=True, exist_ok=True)
+        _sweep_dead_temps(p)
         tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
         if tmp.exists():
             tmp.unlink()

@@ -4,6 +4,7 @@ campaigns, readonly access, compact traces."""
 from __future__ import annotations
 
 import math
+import os
 import sqlite3
 
 import numpy as np
@@ -317,3 +318,21 @@ def test_damaged_meta_and_trace_are_named(tmp_path, small_campaign):
             st.trace(1)
         with pytest.raises(BadStore, match="meta 'factors'"):
             st.meta()
+
+
+def test_create_removes_what_a_killed_creation_left(tmp_path, small_campaign):
+    import subprocess
+    import sys
+
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        text=True,
+        capture_output=True,
+        check=True,
+    ).stdout.strip()
+    left = tmp_path / f".s.db.{dead}.tmp"
+    left.write_bytes(b"half a store")
+    alive = tmp_path / f".s.db.{os.getppid()}.tmp"  # a live process's: left alone
+    alive.write_bytes(b"being written")
+    _make(tmp_path, small_campaign).close()
+    assert not left.exists() and alive.exists()
