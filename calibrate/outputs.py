@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "KINDS",
+    "aside",
     "guard_directory",
     "guard_file",
     "guard_run_directory",
@@ -67,7 +68,8 @@ KINDS: dict[str, tuple[str, str, Callable[[Path], bool]]] = {
 }
 
 
-def _aside(p: Path) -> Path:
+def aside(p: Path) -> Path:
+    """Move ``p`` to a visible ``NAME.old-YYYYmmdd-HHMMSS`` beside it; returns the new path."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     target = p.with_name(f"{p.name}.old-{stamp}")
     i = 1
@@ -99,7 +101,7 @@ def guard_directory(path: str | os.PathLike[str], kind: str, *, force: bool = Fa
     else:
         why = "exists and is not a directory"
     if force:
-        _aside(p)
+        aside(p)
         return
     raise ConfigError(
         f"{str(p)!r} {why}; refusing to replace it: choose another path, or force to move it aside",
@@ -137,7 +139,7 @@ def guard_file(path: str | os.PathLike[str], *, force: bool = False, flag: str =
     if not head or MARKER in head:
         return
     if force:
-        _aside(p)
+        aside(p)
         return
     raise ConfigError(
         f"{flag}: {str(p)!r} exists and was not written by hil-calibrate; refusing to replace "

@@ -10,6 +10,7 @@ adds a stage of new points to an existing plan (staged DoE). The work is done by
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from calibrate.cli import add_json, emit, int_at_least
 
@@ -77,8 +78,52 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         default="",
         help="with --augment: comma-separated point ids found infeasible",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing -o file (or its .toml sidecar) that is not a plan (it is "
+        "moved aside to NAME.old-DATE)",
+    )
     add_json(p)
     p.set_defaults(func=run)
+
+
+def _own_file(path: Path, first: bytes) -> bool:
+    """Whether ``path`` is empty or starts (after blank lines and comments) like ``first``."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    lines = [ln.strip() for ln in head.splitlines()]
+    lines = [ln for ln in lines if ln and not ln.startswith(b"#")]
+    return not lines or lines[0].startswith(first)
+
+
+def check_outputs(campaign: str, output: str, *, force: bool = False) -> None:
+    """Refuse (exit 2) a plan output that would overwrite the campaign file itself, or a
+    CSV / sidecar that is not a plan (unless ``force``: moved aside)."""
+    from calibrate.outputs import aside
+    from plant.errors import ConfigError
+
+    out = Path(output)
+    side = out.with_suffix(".toml")
+    camp = Path(campaign).resolve()
+    for p, what in ((out, "the plan"), (side, "the plan's sidecar")):
+        if p.resolve() == camp:
+            raise ConfigError(
+                f"-o {output}: {what} {str(p)!r} would overwrite the campaign file itself; "
+                "give the plan another name",
+                key="-o",
+            )
+    for p, first in ((out, b"point_id,"), (side, b"[plan]")):
+        if not p.is_file() or _own_file(p, first):
+            continue  # absent, a directory (named by the pipeline), or a plan of ours
+        if force:
+            aside(p)
+            continue
+        raise ConfigError(
+            f"-o {output}: {str(p)!r} exists and is not a plan file; refusing to replace it: "
+            "choose another name, or --force to move it aside",
+            key="-o",
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,6 +141,8 @@ def run(args: argparse.Namespace) -> int:
         )
         emit(args, chk.as_dict(), text)
         return 0
+    if args.output:
+        check_outputs(args.campaign, args.output, force=args.force)
     rundir = RunDir.of(plan=args.output)
     if args.augment:
         res = pipeline.augment_plan(

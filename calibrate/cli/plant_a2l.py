@@ -31,17 +31,25 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         metavar="HOST:PORT",
         help="XCP address written into the file (default 127.0.0.1:5555)",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing -o file hil-calibrate did not write (moved aside to "
+        "FILE.old-DATE)",
+    )
     add_json(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant a2l``."""
+    from calibrate.outputs import guard_file
     from plant.ecu.a2l import a2l_name, dump_file
     from plant.ecu.ecu import baseline_calibration
     from plant.link.transport_udp import parse_hostport
 
     host, port = parse_hostport(args.xcp)
+    guard_file(args.output, force=args.force, flag="-o")
     cal = baseline_calibration(args.model)
     if args.cal:
         from plant.ecu.formats import load_file

@@ -670,3 +670,35 @@ def test_export_never_replaces_a_file_hil_calibrate_did_not_write(tmp_path, caps
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("mine.dcm.old-")]
     assert len(aside) == 1 and aside[0].read_text() == "* my own hand-tuned calibration\n"
     assert "hil-calibrate" in mine.read_text()
+
+
+def test_plan_never_overwrites_the_campaign_or_a_foreign_file(tmp_path, capsys):
+    camp = _campaign(tmp_path, name="small.toml")
+    notes = tmp_path / "notes.csv"
+    notes.write_text("my,own\n1,2\n")
+    side = tmp_path / "other.toml"
+    side.write_text('[campaign]\nname = "mine"\n')
+    before = _snapshot(tmp_path)
+    err = _fails(["plan", str(camp), "-o", str(tmp_path / "small.csv")], capsys)
+    assert "would overwrite the campaign file itself" in err
+    for out in (notes, tmp_path / "other.csv"):
+        err = _fails(["plan", str(camp), "-o", str(out)], capsys)
+        assert "is not a plan file" in err and "--force" in err
+    assert _snapshot(tmp_path) == before
+    ours = tmp_path / "p.csv"
+    for _ in range(2):  # a plan of ours is replaced
+        assert main(["plan", str(camp), "-o", str(ours)]) == 0
+    assert main(["plan", str(camp), "-o", str(notes), "--force"]) == 0
+    capsys.readouterr()
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("notes.csv.old-")]
+    assert len(aside) == 1 and aside[0].read_text() == "my,own\n1,2\n"
+
+
+def test_a2l_never_replaces_a_foreign_file(tmp_path, capsys):
+    mine = tmp_path / "ecu.a2l"
+    mine.write_text("/* my own A2L */\n")
+    err = _fails(["plant", "a2l", "-o", str(mine)], capsys)
+    assert "not written by hil-calibrate" in err and mine.read_text() == "/* my own A2L */\n"
+    ours = tmp_path / "ours.a2l"
+    for _ in range(2):
+        assert main(["plant", "a2l", "-o", str(ours)]) == 0
