@@ -270,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             else ""
         )
         sys.stderr.write(f"calibrate {args.command}: error: store: {_clip(msg)}{hint}\n")
-        return 2 if "not a database" in msg else 1
+        return 2 if "not a database" in msg or "locked" in msg else 1
     except MemoryError:
         if debug:
             raise

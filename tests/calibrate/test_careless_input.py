@@ -408,7 +408,7 @@ def test_a_locked_store_is_a_message_not_an_internal_error(monkeypatch, capsys):
         raise sqlite3.OperationalError("database is locked")
 
     monkeypatch.setattr(pipeline, "fit", locked)
-    err = _fails(["fit", "--store", "s.db"], capsys, code=1)
+    err = _fails(["fit", "--store", "s.db"], capsys, code=2)
     assert "store: database is locked" in err and "another process" in err
 
 
