@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from calibrate.cli import add_json, emit, flag_names
+from calibrate.cli import add_json, emit, flag_names, int_at_least
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     p.add_argument(
         "--validate",
-        type=int,
+        type=int_at_least(0),
         default=0,
         metavar="N",
         help="up to N validation rounds on the bench: measure the optimum, add it, refit, "

@@ -325,6 +325,9 @@ def test_plan_names_an_operating_point_beyond_full_load(tmp_path, capsys):
         ["plan", str(SMALL), "--augment", "p.csv", "--new", "0"],
         ["plan", str(SMALL), "--seed", "-3"],
         ["validate", "--cal", "x.dcm", "--seed", "nan"],
+        ["bench", "run", str(SMALL), "--workers", "0"],
+        ["run", str(SMALL), "--workers", "-2"],
+        ["optimise", "--store", "s.db", str(SMALL), "--validate", "-1"],
     ],
 )
 def test_numeric_options_are_range_checked(argv, tmp_path, monkeypatch, capsys):
