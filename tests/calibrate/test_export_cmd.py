@@ -150,10 +150,10 @@ def test_mixed_result_directory(tmp_path: Path, capsys: pytest.CaptureFixture) -
 def test_format_that_cannot_carry_a_kind(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     res = _result(tmp_path, cal=_cal(with_boolean=True))
     out = tmp_path / "a.dcm"
-    out.write_text("previous")
+    out.write_text("* written by hil-calibrate: previous")  # ours, so it may be replaced
     err = _fails(["export", str(res), "-o", str(out)], capsys)
     assert "'DPF_Active' of kind 'boolean'" in err
-    assert out.read_text() == "previous"  # untouched
+    assert out.read_text() == "* written by hil-calibrate: previous"  # untouched
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.dcm", "result"]
 
 
