@@ -93,6 +93,7 @@ def simulate_cycle(
     progress: Callable[[float, float], None] | None = None,
     dt_s: float = 1e-3,
     preview_s: float = 0.3,
+    start_temp_c: float | None = None,
 ) -> CycleResult:
     """Drive a shipped cycle with the plant's driver and record the trace.
 
@@ -119,6 +120,11 @@ def simulate_cycle(
     preview_s : float
         How far ahead on the trace the driver looks (a test driver watches the trace on the
         driver's aid; 0 disables).
+    start_temp_c : float, optional
+        Coolant and oil temperature at the start (degC, -50..150). Default: the conditioned
+        warm engine of the preset (90 degC). A cold start (e.g. 23 degC, as the WLTP test
+        soaks the car) pays the cold friction until the engine warms, so the cold-start share
+        of the cycle shows in the fuel figure.
 
     Returns
     -------
@@ -142,6 +148,12 @@ def simulate_cycle(
     if not (math.isfinite(preview_s) and 0.0 <= preview_s <= 3.0):
         raise ConfigError("preview_s must be between 0 and 3 s", key="preview_s")
     plant = Plant(model, calibration=calibration, seed=seed, method=method, dt_s=dt_s, noise=noise)
+    if start_temp_c is not None:
+        from plant.models.engine import set_temperatures
+
+        state = plant.snapshot()
+        set_temperatures(state.arrays["x"], start_temp_c)
+        plant.reset(state)
     ecu_hz = 1.0 / plant.ecu_period_s
     ticks_per_rec = ecu_hz / record_hz
     if abs(ticks_per_rec - round(ticks_per_rec)) > 1e-9 or round(ticks_per_rec) < 1:
@@ -199,6 +211,7 @@ def simulate_cycle(
             "noise": noise,
             "preview_s": preview_s,
             "vehicle": plant.vehicle.name,
+            "start_temp_c": start_temp_c,
         },
     )
 
@@ -223,4 +236,9 @@ def summarize(t: np.ndarray, ch: dict[str, np.ndarray], cyc: pd.DataFrame) -> di
         "max_speed_error_kmh": float(np.max(np.abs(ch["vehicle_kmh"] - cycle_speed(cyc, t))))
         if t.size
         else 0.0,
+        **(
+            {"t_coolant_end_c": float(ch["t_coolant_c"][-1])}
+            if t.size and "t_coolant_c" in ch
+            else {}
+        ),
     }

@@ -74,6 +74,14 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         help="trace sample rate, a divisor of 100 Hz (default 10)",
     )
     p.add_argument(
+        "--start-temp-c",
+        type=float,
+        default=None,
+        metavar="DEGC",
+        help="coolant and oil at the start, -50..150 degC (default: a conditioned warm engine, "
+        "90 degC); e.g. 23 for a cold start as the WLTP soaks the car",
+    )
+    p.add_argument(
         "--scenario",
         default=None,
         metavar="NAME|FILE",
@@ -194,6 +202,13 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--record-hz {args.record_hz}: must be a positive number", key="--record-hz"
         )
+    if args.start_temp_c is not None and not (
+        math.isfinite(args.start_temp_c) and -50.0 <= args.start_temp_c <= 150.0
+    ):
+        raise ConfigError(
+            f"--start-temp-c {args.start_temp_c}: must be between -50 and 150 degC",
+            key="--start-temp-c",
+        )
     out = _check_out(args.out)
     calibration = None
     if args.cal is not None:
@@ -224,6 +239,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             noise=args.noise,
             record_hz=args.record_hz,
             progress=progress,
+            start_temp_c=args.start_temp_c,
         )
     finally:
         if bar is not None:
@@ -237,19 +253,27 @@ def run_simulate(args: argparse.Namespace) -> int:
         "method": args.method,
         "seed": args.seed,
         "vehicle": result.info.get("vehicle"),
+        "start_temp_c": args.start_temp_c,
         **{k: float(v) for k, v in sm.items()},
         "out": str(out) if out else None,
         "cal": args.cal,
     }
     title = CYCLE_TITLES.get(args.cycle, args.cycle)
+    start = "warm start" if args.start_temp_c is None else f"start at {args.start_temp_c:g} degC"
     lines = [
-        f"{title} on {args.model} ({result.info.get('vehicle')}, {args.method}, 1 ms steps)",
+        f"{title} on {args.model} ({result.info.get('vehicle')}, {args.method}, 1 ms steps, "
+        f"{start})",
         f"  distance            {sm['distance_km']:9.2f} km",
         f"  fuel                {sm['fuel_l_100km']:9.2f} L/100 km",
         f"  CO2                 {sm['co2_g_km']:9.1f} g/km",
         f"  NOx (engine-out)    {sm['nox_mg_km']:9.1f} mg/km",
         f"  soot (engine-out)   {sm['soot_mg_km']:9.2f} mg/km",
         f"  max exhaust temp    {sm['t_exh_max_c']:9.1f} degC",
+        *(
+            [f"  coolant at the end  {sm['t_coolant_end_c']:9.1f} degC"]
+            if "t_coolant_end_c" in sm
+            else []
+        ),
         f"  tracking            {100 * sm['tracking']:9.1f} % of time within +/-2 km/h, +/-1 s",
         f"  wall time           {sm['wall_s']:9.1f} s",
     ]

@@ -62,3 +62,24 @@ def test_cold_start_costs_fuel_and_the_engine_warms(plant: Plant) -> None:
     assert 20.0 < temps[0] < temps[-1] < 30.0  # warming, slowly at idle
     with pytest.raises(ConfigError, match=r"outside -50\.\.150"):
         eng.set_temperatures(st.arrays["x"], float("nan"))
+
+
+def test_cold_start_share_shows_on_a_cycle(tmp_path) -> None:
+    """A cycle started cold costs fuel (cold friction until warm); the warm start is the
+    default and is what the engine's own start temperature gives."""
+    from plant.simulation import simulate_cycle
+
+    # an urban stretch: idle, pull away to 35 km/h, cruise, stop, twice (120 s)
+    t = [0, 10, 20, 40, 50, 60, 70, 80, 100, 110, 120]
+    v = [0, 0, 35, 35, 0, 0, 0, 35, 35, 0, 0]
+    csv = tmp_path / "urban.csv"
+    csv.write_text("time_s,speed_kmh\n" + "".join(f"{a},{b}\n" for a, b in zip(t, v)))
+    warm = simulate_cycle(str(csv), record_hz=5.0)
+    cold = simulate_cycle(str(csv), record_hz=5.0, start_temp_c=23.0)
+    assert warm.info["start_temp_c"] is None and cold.info["start_temp_c"] == 23.0
+    ratio = cold.summary["fuel_kg"] / warm.summary["fuel_kg"]
+    assert 1.08 < ratio < 1.6, ratio  # cold friction, +60 % fmep at 20 degC oil
+    assert 23.0 < cold.summary["t_coolant_end_c"] < 60.0  # warming, far from warm
+    assert warm.summary["t_coolant_end_c"] > th.T_OPEN - 1.0
+    with pytest.raises(ConfigError, match=r"outside -50\.\.150"):
+        simulate_cycle(str(csv), start_temp_c=400.0)
