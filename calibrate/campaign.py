@@ -678,7 +678,28 @@ def load_file(path: str | Path) -> Campaign:
         raise ConfigError(f"campaign file {str(p)!r} does not exist")
     with p.open(encoding="utf-8") as fp:
         camp = load(fp, source=str(p))
-    return camp.model_copy(update={"source_path": str(p)})
+    return _cycle_files_beside(camp, p.parent).model_copy(update={"source_path": str(p)})
+
+
+def _cycle_files_beside(camp: Campaign, base: Path) -> Campaign:
+    """The campaign with its relative CSV cycle paths (``[validate] cycle(s)``,
+    ``[operating_cycle] cycle``) taken relative to the campaign file's folder, as its FMU is,
+    so a campaign runs the same from any working directory."""
+
+    def beside(name: str) -> str:
+        if name.lower().endswith(".csv") and not Path(name).is_absolute():
+            return str(base / name)
+        return name
+
+    val = camp.validate_
+    val = val.model_copy(
+        update={"cycle": beside(val.cycle), "cycles": [beside(c) for c in val.cycles]}
+    )
+    update: dict[str, Any] = {"validate_": val}
+    if camp.operating_cycle is not None:
+        oc = camp.operating_cycle
+        update["operating_cycle"] = oc.model_copy(update={"cycle": beside(oc.cycle)})
+    return camp.model_copy(update=update)
 
 
 def is_finite(x: float) -> bool:

@@ -157,3 +157,27 @@ def test_plan_names_explicit_weights_far_from_the_cycle_time_share():
     fair = ops.assign(weight=[0.88, 0.12])
     trace = pd.DataFrame({"time_s": t, "speed_rpm": s, "torque_nm": q})
     assert weight_mismatch(c, fair, trace) == []
+
+
+def test_csv_cycles_are_found_beside_the_campaign_file(tmp_path, monkeypatch):
+    """Relative CSV cycle paths in a campaign are taken from the campaign file's folder (as
+    its FMU is), so the campaign runs the same from any working directory."""
+    from calibrate.campaign import load_file
+    from plant.cycles import load_cycle
+
+    (tmp_path / "cycles").mkdir()
+    (tmp_path / "cycles" / "urban.csv").write_text("time_s,speed_kmh\n0,0\n10,30\n20,0\n")
+    assert '[validate]\ncycle = "nedc"' in BASE
+    text = BASE.replace(
+        '[validate]\ncycle = "nedc"', '[validate]\ncycles = ["cycles/urban.csv", "nedc"]'
+    )
+    camp_file = tmp_path / "camp.toml"
+    camp_file.write_text(text + '\n[targets.urban]\nnox_mg_km = { max = "0.9 * start" }\n')
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    camp = load_file(camp_file)
+    cycles = camp.validate_.cycle_list()
+    assert cycles[0] == str(tmp_path / "cycles" / "urban.csv") and cycles[1] == "nedc"
+    assert len(load_cycle(cycles[0])) == 3
+    assert "nox_mg_km" in camp.targets.for_cycle(cycles[0])  # overrides keyed by the stem
