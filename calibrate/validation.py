@@ -183,7 +183,9 @@ class ValidationReport:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain dict (for ``--json``); NaN becomes None."""
-        return _no_nan(
+        from calibrate.jsonio import to_jsonable
+
+        return to_jsonable(
             {
                 "cycle": self.cycle,
                 "model": self.model,
@@ -238,18 +240,6 @@ class ValidationReport:
             )
             lines.append(f"{desc:32s}" + "".join(f"{c:>{w}s}" for c in cells))
         return "\n".join(lines)
-
-
-def _no_nan(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _no_nan(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_no_nan(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _no_nan(obj.item())
-    return obj
 
 
 def plant_limits(model: str) -> list[LimitLevel]:
