@@ -73,7 +73,7 @@ def test_cold_start_share_shows_on_a_cycle(tmp_path) -> None:
     t = [0, 10, 20, 40, 50, 60, 70, 80, 100, 110, 120]
     v = [0, 0, 35, 35, 0, 0, 0, 35, 35, 0, 0]
     csv = tmp_path / "urban.csv"
-    csv.write_text("time_s,speed_kmh\n" + "".join(f"{a},{b}\n" for a, b in zip(t, v)))
+    csv.write_text("time_s,speed_kmh\n" + "".join(f"{a},{b}\n" for a, b in zip(t, v, strict=True)))
     warm = simulate_cycle(str(csv), record_hz=5.0)
     cold = simulate_cycle(str(csv), record_hz=5.0, start_temp_c=23.0)
     assert warm.info["start_temp_c"] is None and cold.info["start_temp_c"] == 23.0
