@@ -242,6 +242,7 @@ def run_speed_loop_cmd(args: argparse.Namespace, check_out: Any, write_trace: An
         "figures": figs,
         "wall_s": result["wall_s"],
         "pass": ok,
+        "link": result.get("link"),
         "plot": str(plot) if plot else None,
         "out": str(out) if out else None,
     }
@@ -255,9 +256,17 @@ def run_speed_loop_cmd(args: argparse.Namespace, check_out: Any, write_trace: An
     ]
     if "hil" in figs:
         lines += _figure_lines(
-            f"HIL: EEC in a separate process, 5 ms DAQ with a one-frame delay, 12-bit LVDT "
-            f"({result['wall_s']['hil_s']:.1f} s wall)",
+            f"HIL: EEC in a separate process, a client of the plant side over the UDP plant "
+            f"link (lockstep, one STEP per 5 ms frame), 5 ms DAQ with a one-frame delay, 12-bit "
+            f"LVDT ({result['wall_s']['hil_s']:.1f} s wall)",
             figs["hil"],
+        )
+        link = result["link"]
+        rt = link["round_trip"]
+        lines.append(
+            f"  link {link['address']}: {link['frames']} frames, round trip p50 "
+            f"{rt['p50_us']:.0f} us, p99 {rt['p99_us']:.0f} us, watchdog trips "
+            f"{link['watchdog_trips']}"
         )
     if plot is not None:
         lines.append(f"  plot: {plot}")

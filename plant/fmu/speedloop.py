@@ -7,10 +7,13 @@ Gauss-Seidel order controller -> actuator -> engine -> sensor chain at a 1 ms ma
   (exported from the blocks with pythonfmu, cached per process) or, with ``fmus=False``,
   native blocks; the profile, the PI speed law and the LVDT loop are blocks (as the paper's
   Simulink master keeps them native);
-* ``hil``: the EEC (PI speed law) runs in a separate process (:class:`RemoteBlock`, a pipe
-  per frame) and sees the plant only through the 5 ms DAQ: the measured speed and the LVDT
-  demand pass a sample-and-hold with a one-frame delay, the LVDT reading is 12-bit, the timer
-  is event driven.
+* ``hil``: the EEC (PI speed law, with the test profile on its lever input) runs in a
+  separate process, a client of the plant side served by the plant server over the UDP plant
+  link in the lockstep clock (:mod:`plant.fmu.hil`, one STEP round trip per 5 ms frame), and
+  sees the plant only through the 5 ms DAQ: the measured speed and the LVDT demand pass a
+  sample-and-hold with a one-frame delay, the LVDT reading is 12-bit, the timer is event
+  driven. ``remote=False`` runs the same HIL loop in one process (the reference the link run
+  is tested against).
 
 :func:`figures` computes the reference's experiments E2-E5 from a run; :func:`run` does
 both runs and returns the figures with their pass/fail against the reference's tolerances.
@@ -19,8 +22,6 @@ both runs and returns the figures with their pass/fail against the reference's t
 from __future__ import annotations
 
 import logging
-import subprocess
-import sys
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -28,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from plant.errors import PlantError
+from plant.errors import ConfigError
 from plant.fmu.catalog import make_block
-from plant.fmu.master import BlockComponent, Connection, FmuComponent, Master
+from plant.fmu.master import Connection, FmuComponent, Master
 
 log = logging.getLogger(__name__)
 
@@ -73,90 +74,6 @@ _FMU_CACHE: dict[tuple[str, tuple[tuple[str, float], ...]], Path] = {}
 _FMU_DIR: tempfile.TemporaryDirectory[str] | None = None
 
 
-# ------------------------------------------------------------------------------ remote EEC
-class RemoteBlock(BlockComponent):
-    """A block that runs in a child process (:mod:`plant.fmu.remote`), exchanged over a pipe
-    once per ``period_s``.
-
-    Between exchanges the outputs hold (the block itself only acts on its sample instants),
-    so the link carries one round trip per frame, like a DAQ frame of the HIL bench.
-    """
-
-    def __init__(self, kind: str, name: str, params: Mapping[str, float], period_s: float) -> None:
-        super().__init__(make_block(kind, name, **params))  # ports, units, parameter check
-        self.kind_name = kind
-        self.params = dict(params)
-        self.period_s = period_s
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.exchanges = 0
-        self.u: dict[str, float] = {}
-
-    def _ask(self, *msg: Any) -> dict[str, float]:
-        proc = self.proc
-        if proc is None or proc.stdin is None:
-            raise PlantError(f"remote block {self.name!r} is not running")
-        try:
-            proc.stdin.write(self._packer.pack(list(msg)))
-            status, y = next(self._unpacker)
-        except (OSError, StopIteration, ValueError) as exc:
-            raise PlantError(
-                f"remote block {self.name!r}: controller process lost ({exc})"
-            ) from exc
-        self.exchanges += 1
-        if status != "ok":
-            raise PlantError(f"remote block {self.name!r}: {y}")
-        return y
-
-    def start(self, t0: float, h: float, inputs: Mapping[str, float] | None = None) -> None:
-        import json
-
-        import msgpack
-
-        cmd = [
-            sys.executable,
-            "-m",
-            "plant.fmu.remote",
-            self.kind_name,
-            self.name,
-            json.dumps(self.params),
-        ]
-        from plant.fmu.remote import messages
-
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
-        self._packer = msgpack.Packer()
-        self._unpacker = messages(self.proc.stdout.fileno())  # type: ignore[union-attr]
-        self.h = h
-        self.k = 0
-        self.every = max(1, round(self.period_s / h))
-        self.u = dict(inputs or {})
-        # the remote block steps once per frame: its communication step is the frame
-        self.block.y.update(self._ask("start", t0, self.every * h, self.u))
-
-    def set(self, values: Mapping[str, float]) -> None:
-        self.u.update(values)
-
-    def do_step(self) -> float:
-        if self.k % self.every == 0:
-            self.block.y.update(self._ask("step", self.u))
-        self.k += 1
-        return self.k * self.h
-
-    def close(self) -> None:
-        proc, self.proc = self.proc, None
-        if proc is None:
-            return
-        try:
-            if proc.stdin is not None:
-                proc.stdin.write(self._packer.pack(["close"]))
-                proc.stdin.close()
-            proc.wait(5.0)
-        except (OSError, subprocess.TimeoutExpired):
-            proc.kill()
-            proc.wait(5.0)
-        if proc.stdout is not None:
-            proc.stdout.close()
-
-
 # ------------------------------------------------------------------------------ building
 def block_fmu(kind: str, params: Mapping[str, float] | None = None) -> Path:
     """The block ``kind`` exported as an FMU, built once per process (temporary directory)."""
@@ -179,23 +96,28 @@ def build(
     hil: bool = False,
     fmus: bool = True,
     faithful: bool = False,
-    remote: bool | None = None,
+    plant_side: bool = False,
     call_logger: Callable[[str, str], None] | None = None,
     profile: Mapping[str, float] | None = None,
 ) -> Master:
-    """The speed loop under a :class:`Master` (see the module docstring)."""
+    """The speed loop under a :class:`Master` (see the module docstring).
+
+    ``plant_side`` (with ``hil``): without the profile and the EEC, which run in the
+    controller process (:mod:`plant.fmu.hil`); the LVDT demand ``daq_x.u`` is then an input
+    set from outside (:meth:`Master.set`).
+    """
     from plant.fmu.description import open_fmu
 
-    remote = hil if remote is None else remote
+    if plant_side and not hil:
+        raise ConfigError("plant_side needs hil: the all-digital loop has no link", key="hil")
     params: dict[str, dict[str, float]] = {
         "engine": {},
         "actuator": {"lvdt_bits": 12.0} if hil else {},
         "sensor": {"faithful": 1.0} if faithful and not hil else {},
     }
-    comps: dict[str, Any] = {"profile": make_block("speed-profile", "profile", **(profile or {}))}
-    if remote:
-        comps["controller"] = RemoteBlock("speed-controller", "controller", {}, FRAME_S)
-    else:
+    comps: dict[str, Any] = {}
+    if not plant_side:
+        comps["profile"] = make_block("speed-profile", "profile", **(profile or {}))
         comps["controller"] = make_block("speed-controller", "controller")
     if hil:
         comps["daq_x"] = make_block("sample-hold", "daq_x", period_s=FRAME_S)
@@ -212,10 +134,6 @@ def build(
     speed_to_ctrl = "daq_n.y" if hil else "sensor.n1_meas_rpm"
     dmd_to_lvdt = "daq_x.y" if hil else "controller.lvdt_dmd_mm"
     conns = [
-        Connection("profile.pla_deg", "controller.pla_deg"),
-        Connection("profile.closed_loop", "controller.closed_loop"),
-        Connection("profile.x_open_mm", "controller.x_open_mm"),
-        Connection(speed_to_ctrl, "controller.n1_meas_rpm"),
         Connection(dmd_to_lvdt, "lvdt.x_dmd_mm"),
         Connection("actuator.lvdt_meas_mm", "lvdt.x_meas_mm"),
         Connection("lvdt.i_cmd_ma", "actuator.i_cmd_ma"),
@@ -223,10 +141,16 @@ def build(
         Connection("engine.n1_rpm", "sensor.n1_actual_rpm"),
     ]
     if hil:
+        conns.append(Connection("sensor.n1_meas_rpm", "daq_n.u"))
+    if not plant_side:
         conns += [
-            Connection("controller.lvdt_dmd_mm", "daq_x.u"),
-            Connection("sensor.n1_meas_rpm", "daq_n.u"),
+            Connection("profile.pla_deg", "controller.pla_deg"),
+            Connection("profile.closed_loop", "controller.closed_loop"),
+            Connection("profile.x_open_mm", "controller.x_open_mm"),
+            Connection(speed_to_ctrl, "controller.n1_meas_rpm"),
         ]
+        if hil:
+            conns.append(Connection("controller.lvdt_dmd_mm", "daq_x.u"))
     try:
         return Master(comps, conns, STEP_S)
     except BaseException:
@@ -238,8 +162,20 @@ def build(
 def simulate(
     stop_s: float = STOP_S, record: Sequence[str] = RECORD, **kw: Any
 ) -> dict[str, np.ndarray]:
-    """Build, run to ``stop_s`` and close; the recorded trace."""
+    """Build, run to ``stop_s`` and close; the recorded trace.
+
+    ``remote`` (default: ``hil``): the HIL run with the EEC in its own process over the
+    plant link (:func:`plant.fmu.hil.simulate_link`); ``remote=False`` runs the same HIL
+    loop in this process.
+    """
     hil = bool(kw.get("hil"))
+    remote = kw.pop("remote", None)
+    if hil and (remote is None or remote):
+        from plant.fmu.hil import simulate_link
+
+        return simulate_link(stop_s, record, fmus=kw.get("fmus", True), profile=kw.get("profile"))[
+            0
+        ]
     demand = "daq_x.y" if hil else "controller.lvdt_dmd_mm"
     with build(**kw) as master:
         out = master.run(stop_s, record=list(dict.fromkeys([*record, demand])))
@@ -313,11 +249,14 @@ def run(
     wall = {"all_digital_s": time.perf_counter() - t0}
     result: dict[str, Any] = {"all_digital": figures(digital), "traces": {"all_digital": digital}}
     if hil:
+        from plant.fmu.hil import simulate_link
+
         t0 = time.perf_counter()
-        h = simulate(stop_s, fmus=fmus, hil=True)
+        h, link = simulate_link(stop_s, fmus=fmus)
         wall["hil_s"] = time.perf_counter() - t0
         result["hil"] = figures(h, digital)
         result["traces"]["hil"] = h
+        result["link"] = link
     result["wall_s"] = wall
     return result
 

@@ -445,14 +445,17 @@ class PlantClient:
         RemoteError
             Refused by the plant.
         """
-        allowed = self.info.get("setpoints") or FACTORS
-        check_values(values, allowed)
-        sp = P.SetPoint(overrides=tuple((k, float(v)) for k, v in values.items()))
+        sp = self._values_setpoint(values)
         if not wait:
             self._raise_background()
             self.transport.send(sp)
             return {}
         return dict(self._call(sp).body or {})
+
+    def _values_setpoint(self, values: Mapping[str, float]) -> P.SetPoint:
+        """A set-point of inputs by name (checked against the plant's ``setpoints``)."""
+        check_values(values, self.info.get("setpoints") or FACTORS)
+        return P.SetPoint(overrides=tuple((k, float(v)) for k, v in values.items()))
 
     @staticmethod
     def _setpoint(
@@ -500,7 +503,9 @@ class PlantClient:
         """State machine, watchdog, limit flags and statistics of the plant."""
         return dict(self._call(P.StatusRequest()).body or {})
 
-    def step(self, n: int = 1, **setpoints: Any) -> Measurement:
+    def step(
+        self, n: int = 1, *, values: Mapping[str, float] | None = None, **setpoints: Any
+    ) -> Measurement:
         """Lockstep: advance ``n`` base steps; returns the measurement after them.
 
         Long steps are split into chunks of at most half the watchdog timeout (each chunk is
@@ -510,11 +515,18 @@ class PlantClient:
         ----------
         n : int
             Base steps.
+        values : mapping, optional
+            Inputs by name, as :meth:`set_values` (a plant of the family), applied the same
+            way; not together with ``setpoints``.
         **setpoints
             Keywords of :meth:`set`, applied just before the first step in the same round
             trip (a co-simulation exchange).
         """
+        if values is not None and setpoints:
+            raise ConfigError("step: give values or set-point keywords, not both", key="values")
         sp = self._setpoint(**setpoints) if setpoints else None
+        if values:
+            sp = self._values_setpoint(values)
         n = int(n)
         if n < 1:
             raise ConfigError(f"step n must be >= 1, got {n}", key="n")

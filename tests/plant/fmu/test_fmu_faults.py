@@ -1,0 +1,148 @@
+"""A failing FMU behind the real serve + bench path: ``calibrate bench run`` on an embedded
+``plant serve --fmu`` of a diesel FMU (pythonfmu) that fails on one operating point."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from bench.store import Store
+from calibrate.cli import main
+
+pytestmark = [pytest.mark.network, pytest.mark.timeout(120)]
+
+#: The exported diesel, except that a step with a torque demand above 80 Nm fails: returns
+#: fmi2Error (``error``), raises (pythonfmu answers fmi2Fatal? see the test), or hangs.
+_SCRIPT = '''"""Test FMU: the pc-2.0 diesel with an injected fault above 80 Nm."""
+
+import time
+
+from plant.fmu.slaves import DieselSlave, hold_module_dict
+
+hold_module_dict(globals())
+
+MODE = "{mode}"
+
+
+class {ident}(DieselSlave):
+    CONFIG = {{"model": "pc-2.0", "dt_s": 0.001, "step_s": 0.01}}
+
+    def do_step(self, current_time, step_size):
+        if self.u["torque_demand_nm"] > 80.0:
+            if MODE == "hang":
+                time.sleep(30.0)
+            elif MODE == "raise":
+                raise RuntimeError("injected fault: the combustion model diverged")
+            else:
+                return False
+        return super().do_step(current_time, step_size)
+'''
+
+CAMPAIGN = """
+[campaign]
+name = "fmu-fault"
+seed = 3
+
+[plant]
+address = "embedded"
+clock = "fast"
+fmu = "{fmu}"
+fmu_start = {{ soi_deg_override = 1, soi_deg_cmd = 4.0 }}
+
+[plant.signals]
+speed_rpm = {{ input = "speed_demand_rpm", output = "speed_rpm" }}
+torque_nm = {{ input = "torque_demand_nm", output = "torque_nm" }}
+soi_deg = {{ input = "soi_deg_cmd", output = "soi_deg" }}
+nox_g_h = "nox_g_h"
+
+[factors.soi_deg]
+low = 2.0
+high = 6.0
+
+[[operating_points]]
+speed_rpm = 1500.0
+torque_nm = 60.0
+
+[[operating_points]]
+speed_rpm = 1500.0
+torque_nm = 100.0
+
+[design]
+type = "lhs_maximin"
+points = 2
+model_order = 1
+
+[bench]
+settle_s = 0.5
+window_s = 1.0
+measure_s = 0.5
+timeout_s = 10.0
+dwell_s = 0.2
+steady.speed_rpm = {{ range = 20.0, slope_per_s = 5.0 }}
+steady.torque_nm = {{ range = 8.0, slope_per_s = 3.0 }}
+
+[responses]
+signals = ["nox_g_h"]
+"""
+
+
+def _faulty_fmu(dest: Path, mode: str) -> Path:
+    from pythonfmu.builder import FmuBuilder
+
+    from plant.fmu.export import PLANT_DIR
+
+    ident = dest.stem
+    with tempfile.TemporaryDirectory(prefix="hilcal_faulty_") as tmp:
+        script = Path(tmp) / f"{ident}.py"
+        script.write_text(_SCRIPT.format(mode=mode, ident=ident), encoding="utf-8")
+        try:
+            built = FmuBuilder.build_FMU(script, dest=dest.parent, project_files=[PLANT_DIR])
+        finally:
+            sys.modules.pop(ident, None)
+            if str(script.parent) in sys.path:
+                sys.path.remove(str(script.parent))
+    return Path(built)
+
+
+def _run(tmp_path, capsys, mode):
+    fmu = _faulty_fmu(tmp_path / f"faulty_{mode}.fmu", mode)
+    camp = tmp_path / "fault.toml"
+    camp.write_text(CAMPAIGN.format(fmu=fmu.as_posix()), encoding="utf-8")
+    store = tmp_path / "fault.db"
+    t0 = time.monotonic()
+    rc = main(["bench", "run", str(camp), "--store", str(store), "--json"])
+    wall = time.monotonic() - t0
+    out = json.loads(capsys.readouterr().out)
+    return rc, out, store, wall
+
+
+def _check_store(store: Path) -> None:
+    with Store.open(store, readonly=True) as st:
+        m = st.measurements()
+    # only the points of the healthy operating point are measured, with finite values
+    assert len(m) == 2 and (m["torque_nm"] == 60.0).all()
+    assert m["nox_g_h"].notna().all() and (m["nox_g_h"] > 0).all()
+    con = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
+    try:
+        rows = con.execute("SELECT point_id, status, reason FROM points").fetchall()
+    finally:
+        con.close()
+    failed = [r for r in rows if r[1] == "failed"]
+    assert len(failed) == 2, rows
+    assert not [r for r in rows if r[1] not in ("done", "failed")], rows  # nothing half-stored
+    return failed
+
+
+@pytest.mark.parametrize("mode", ["error", "raise"])
+def test_fmu_failing_during_a_step_fails_the_point_safely(tmp_path, capsys, mode):
+    rc, out, store, wall = _run(tmp_path, capsys, mode)
+    assert out["counts"]["done"] == 2 and out["counts"]["failed"] == 2, out
+    failed = _check_store(store)
+    for _, _, reason in failed:
+        assert "safe state" in reason
