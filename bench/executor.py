@@ -317,8 +317,23 @@ class PointExecutor:
         self._last_send = -math.inf
         self._last_cmd = None
 
+    #: Samples without a finite speed and torque skipped before initialising (a plant that
+    #: comes back from its safe state may still have NaN samples on the way).
+    NAN_SAMPLES_MAX = 50
+
     def _tick(self) -> Sample:
         s = self.session.next_sample()
+        skipped = 0
+        while not self._initialised and not all(
+            math.isfinite(float(s.values.get(k, math.nan))) for k in ("speed_rpm", "torque_nm")
+        ):
+            skipped += 1
+            if skipped > self.NAN_SAMPLES_MAX:
+                raise BenchError(
+                    f"the plant streams no speed and torque ({skipped} samples of NaN, "
+                    f"safe state: {s.safe}); it cannot be driven to the point"
+                )
+            s = self.session.next_sample()
         self._sample = s
         v = s.values
         if not self._initialised:

@@ -114,7 +114,11 @@ class FmuInstance:
     call_logger : callable, optional
         Gets one string per FMI call (FMPy's ``fmiCallLogger`` format).
     time_limit_s : float, optional
-        Wall-time limit of every FMU call.
+        Wall-time limit of every FMU call after the initialisation.
+    start_limit_s : float, optional
+        With ``time_limit_s``: the limit of loading, instantiation and initialisation
+        (default: the larger of 60 s and ten times ``time_limit_s``; a pythonfmu FMU imports
+        its Python code there).
     """
 
     def __init__(
@@ -129,6 +133,7 @@ class FmuInstance:
         solver: str = "CVode",
         call_logger: Callable[[str], None] | None = None,
         time_limit_s: float | None = None,
+        start_limit_s: float | None = None,
     ) -> None:
         if not (math.isfinite(step_size_s) and step_size_s > 0):
             raise ConfigError(f"FMU step size {step_size_s} must be positive", key="step_size_s")
@@ -147,6 +152,10 @@ class FmuInstance:
         self.solver_name = solver
         self.call_logger = call_logger
         self.time_limit_s = time_limit_s
+        if start_limit_s is None and time_limit_s is not None:
+            start_limit_s = max(60.0, 10.0 * time_limit_s)
+        self.start_limit_s = start_limit_s
+        self._limit = time_limit_s  # the limit of the current call
         self.k = 0
         self.fmu: Any = None
         self._solver: Any = None
@@ -177,7 +186,8 @@ class FmuInstance:
         try:
             if self._worker is None:
                 return fn(*args)
-            finished, result = self._worker.call(fn, args, self.time_limit_s or math.inf)
+            limit = self._limit
+            finished, result = self._worker.call(fn, args, limit or math.inf)
             if not finished:
                 self._abandoned = True
                 self._live = False
@@ -186,7 +196,7 @@ class FmuInstance:
                     function,
                     "no return",
                     self.time_s,
-                    f"no answer within {self.time_limit_s:g} s; instance abandoned",
+                    f"no answer within {limit:g} s; instance abandoned",
                 )
             ok, value = result
             if not ok:
@@ -210,6 +220,18 @@ class FmuInstance:
         stop_time_s: float | None = None,
     ) -> FmuInstance:
         """Instantiate, set up, set start values, initialise (steps 1-5 of the sequence)."""
+        self._limit = self.start_limit_s
+        try:
+            return self._start(start_values, inputs, stop_time_s)
+        finally:
+            self._limit = self.time_limit_s
+
+    def _start(
+        self,
+        start_values: Mapping[str, float] | None,
+        inputs: Mapping[str, float] | None,
+        stop_time_s: float | None,
+    ) -> FmuInstance:
         from fmpy.fmi2 import FMU2Model, FMU2Slave
 
         start_values = dict(start_values or {})

@@ -370,10 +370,14 @@ class ServedFmu:
         self.dt_s = plant.h
         self.model = plant.name
         self._fail_time: float | None = None
+        self._offset = 0.0  # served time at the start of the current FMU instance
+        self.failures: list[str] = []
 
     @property
     def time_s(self) -> float:
-        return self._fail_time if self._fail_time is not None else self.fmu.time_s
+        if self._fail_time is not None:
+            return self._fail_time
+        return self._offset + self.fmu.time_s
 
     @property
     def safe(self) -> bool:
@@ -382,6 +386,7 @@ class ServedFmu:
     def reset(self, state: object = None) -> None:
         self.fmu.reset()
         self._fail_time = None
+        self._offset = 0.0
 
     def set_inputs(self, **kw: Any) -> dict[str, list[str]]:
         vals: dict[str, float] = {}
@@ -408,13 +413,14 @@ class ServedFmu:
 
     def step(self, n: int = 1) -> dict[str, float]:
         if self.fmu.failure is None:
-            t_before = self.fmu.time_s
+            t_before = self.time_s
             try:
                 self.fmu.step(n * self.dt_s)
             except FmuStepError as exc:
                 log.error("%s: plant in the safe state", exc)
                 self._fail_time = t_before  # the server's time goes on from here
                 self.fmu.failure = exc
+                self.failures.append(str(exc))
                 self.fmu.safe_state()
         if self._fail_time is not None:
             self._fail_time += n * self.dt_s
@@ -432,12 +438,21 @@ class ServedFmu:
         self.fmu.safe_state()
 
     def clear_safe_state(self) -> None:
+        """Leave the safe state (the server's ARM). After a failed step the FMU instance is
+        gone: a fresh one starts from the FMU's initial state, the served time going on."""
+        if self.fmu.failure is not None:
+            t = self.time_s
+            log.warning("%s: arming starts a fresh FMU instance", self.fmu.failure)
+            self.fmu.reset()
+            self._offset, self._fail_time = t, None
         self.fmu.clear_safe_state()
 
     def stats(self) -> dict[str, Any]:
         return {
             "fmu": str(self.fmu.model.path),
             "failure": str(self.fmu.failure) if self.fmu.failure else None,
+            "failures": len(self.failures),
+            "last_failure": self.failures[-1] if self.failures else None,
         }
 
     def close(self) -> None:
@@ -466,10 +481,22 @@ def signal_map_from_pairs(model: FmuModel, items: Iterable[str]) -> dict[str, An
     return mapping
 
 
+#: A served FMU's calls run with a time limit (a step that never returns would stop the whole
+#: server, its watchdog included): this many seconds of wall time, or 200 communication steps
+#: if more (a model at 200 times slower than real time is not a bench plant).
+SERVE_CALL_LIMIT_S = 2.0
+
+
+def serve_call_limit(step_s: float) -> float:
+    """Wall-time limit of one FMU call of a served FMU with communication step ``step_s``."""
+    return max(SERVE_CALL_LIMIT_S, 200.0 * step_s)
+
+
 def served_from_args(
     path: str, maps: Iterable[str], starts: Iterable[str], step_s: float | None
 ) -> ServedFmu:
-    """The plant of ``calibrate plant serve --fmu`` (``--map``, ``--fmu-start`` items)."""
+    """The plant of ``calibrate plant serve --fmu`` (``--map``, ``--fmu-start`` items); its
+    FMU calls are time-limited (:func:`serve_call_limit`)."""
     start: dict[str, float] = {}
     for k, v in _pairs(starts, "--fmu-start"):
         try:
@@ -479,9 +506,14 @@ def served_from_args(
     probe = open_fmu(path)
     try:
         mapping = signal_map_from_pairs(probe, maps)
+        h = step_s if step_s is not None else probe.default_experiment["step_size"]
     finally:
         probe.close()
-    plant = FmuPlant(path, signals=mapping or None, start=start, step_s=step_s)
+    try:
+        limit = serve_call_limit(float(h or 1e-3))
+    except (TypeError, ValueError):
+        limit = SERVE_CALL_LIMIT_S  # FmuPlant names the bad step below
+    plant = FmuPlant(path, signals=mapping or None, start=start, step_s=step_s, time_limit_s=limit)
     return ServedFmu(plant) if mapping else ServedOwnLayout(plant)
 
 

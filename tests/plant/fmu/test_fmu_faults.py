@@ -36,7 +36,7 @@ class {ident}(DieselSlave):
     def do_step(self, current_time, step_size):
         if self.u["torque_demand_nm"] > 80.0:
             if MODE == "hang":
-                time.sleep(30.0)
+                time.sleep(6.0)
             elif MODE == "raise":
                 raise RuntimeError("injected fault: the combustion model diverged")
             else:
@@ -60,6 +60,7 @@ speed_rpm = {{ input = "speed_demand_rpm", output = "speed_rpm" }}
 torque_nm = {{ input = "torque_demand_nm", output = "torque_nm" }}
 soi_deg = {{ input = "soi_deg_cmd", output = "soi_deg" }}
 nox_g_h = "nox_g_h"
+fuel_kg_h = "fuel_kg_h"
 
 [factors.soi_deg]
 low = 2.0
@@ -83,12 +84,13 @@ settle_s = 0.5
 window_s = 1.0
 measure_s = 0.5
 timeout_s = 10.0
+max_attempts = 2
 dwell_s = 0.2
 steady.speed_rpm = {{ range = 20.0, slope_per_s = 5.0 }}
 steady.torque_nm = {{ range = 8.0, slope_per_s = 3.0 }}
 
 [responses]
-signals = ["nox_g_h"]
+signals = ["fuel_kg_h", "nox_g_h"]
 """
 
 
@@ -122,7 +124,7 @@ def _run(tmp_path, capsys, mode):
     return rc, out, store, wall
 
 
-def _check_store(store: Path) -> None:
+def _check_store(store: Path) -> list:
     with Store.open(store, readonly=True) as st:
         m = st.measurements()
     # only the points of the healthy operating point are measured, with finite values
@@ -139,10 +141,15 @@ def _check_store(store: Path) -> None:
     return failed
 
 
-@pytest.mark.parametrize("mode", ["error", "raise"])
-def test_fmu_failing_during_a_step_fails_the_point_safely(tmp_path, capsys, mode):
+@pytest.mark.parametrize("mode", ["error", "raise", "hang"])
+def test_fmu_failing_during_a_step_fails_the_point_safely(tmp_path, capsys, caplog, mode):
+    """fmi2Discard/Error/Fatal or no return (the served FMU's call time limit) on the 100 Nm
+    operating point: its points fail after their attempts, the plant went to its safe state
+    each time, the healthy points are measured, nothing of a failed point is stored."""
     rc, out, store, wall = _run(tmp_path, capsys, mode)
+    assert rc == 0 and out["complete"], out
     assert out["counts"]["done"] == 2 and out["counts"]["failed"] == 2, out
     failed = _check_store(store)
     for _, _, reason in failed:
         assert "safe state" in reason
+    assert wall < 60.0
