@@ -127,18 +127,23 @@ def _run(tmp_path, capsys, mode):
 def _check_store(store: Path) -> list:
     with Store.open(store, readonly=True) as st:
         m = st.measurements()
-    # only the points of the healthy operating point are measured, with finite values
-    assert len(m) == 2 and (m["torque_nm"] == 60.0).all()
-    assert m["nox_g_h"].notna().all() and (m["nox_g_h"] > 0).all()
+    done, failed = m[m["status"] == "done"], m[m["status"] == "failed"]
+    assert set(m["status"]) == {"done", "failed"}  # nothing left running or half-stored
+    # the healthy operating point is measured, with finite values
+    assert len(done) == 2 and (done["torque_nm"] == 60.0).all()
+    assert done["nox_g_h"].notna().all() and (done["nox_g_h"] > 0).all()
+    assert len(failed) == 2 and (failed["torque_nm"] == 100.0).all()
+    assert failed["nox_g_h"].isna().all() and failed["fuel_kg_h"].isna().all()
     con = sqlite3.connect(f"file:{store}?mode=ro", uri=True)
     try:
         rows = con.execute("SELECT point_id, status, reason FROM points").fetchall()
+        stored = {r[0] for r in con.execute("SELECT DISTINCT point_id FROM results")}
+        traced = {r[0] for r in con.execute("SELECT DISTINCT point_id FROM traces")}
     finally:
         con.close()
-    failed = [r for r in rows if r[1] == "failed"]
-    assert len(failed) == 2, rows
-    assert not [r for r in rows if r[1] not in ("done", "failed")], rows  # nothing half-stored
-    return failed
+    ok = {r[0] for r in rows if r[1] == "done"}
+    assert stored == ok and traced == ok  # no result or trace of a failed point
+    return [r for r in rows if r[1] == "failed"]
 
 
 @pytest.mark.parametrize("mode", ["error", "raise", "hang"])

@@ -94,16 +94,42 @@ def test_e5_hil_against_all_digital(runs):
     )
 
 
-def test_remote_controller_process_gives_the_in_process_result():
-    a = speedloop.simulate(
-        2.0, fmus=False, hil=True, remote=False, profile={"t_closed_s": 0.5, "t_45_s": 1.0}
-    )
-    b = speedloop.simulate(
-        2.0, fmus=False, hil=True, remote=True, profile={"t_closed_s": 0.5, "t_45_s": 1.0}
-    )
-    for k in ("engine.n1_rpm", "controller.lvdt_dmd_mm", "controller.n1_ref_rpm"):
+def test_hil_over_the_plant_link_gives_the_in_process_result():
+    """The EEC in its own process, a PlantClient of the served plant side over UDP."""
+    from plant.fmu.hil import simulate_link
+
+    prof = {"t_closed_s": 0.5, "t_45_s": 1.0}
+    a = speedloop.simulate(2.0, fmus=False, hil=True, remote=False, profile=prof)
+    b, link = simulate_link(2.0, fmus=False, profile=prof)
+    for k in ("engine.n1_rpm", "controller.lvdt_dmd_mm", "controller.n1_ref_rpm", "lvdt.x_dmd_mm"):
         np.testing.assert_array_equal(a[k], b[k])
     assert b["controller.n1_ref_rpm"][-1] > a["controller.n1_ref_rpm"][600]  # closed loop ran
+    assert link["frames"] == 400 and link["server_steps"] == 2000
+    assert link["watchdog_trips"] == 0 and link["address"].startswith("udp://127.0.0.1:")
+    assert 0 < link["round_trip"]["p50_us"] < 50_000
+
+
+def test_served_loop_safe_state_and_a_failing_controller():
+    from plant.errors import PlantError
+    from plant.fmu.hil import SAFE_DEMAND_MM, ServedLoop, simulate_link
+    from plant.link.client import PlantClient
+
+    served = ServedLoop(fmus=False)
+    client = PlantClient.connect("inproc://lockstep", plant=served, auto_heartbeat=False)
+    try:
+        assert client.info["setpoints"] == list(ServedLoop.SETPOINTS)
+        client.arm()
+        client.step(10, values={"controller.lvdt_dmd_mm": 2.0})  # one DAQ frame late
+        assert served.master.get("daq_x.y") == 2.0
+        client.disarm()  # the safe state: minimum fuel, set-points held off
+        assert served.safe
+        client.step(15)
+        assert served.master.get("daq_x.y") == SAFE_DEMAND_MM
+    finally:
+        client.close()
+        served.close()
+    with pytest.raises(PlantError, match=r"controller process failed \(exit 2\).*5 ms frames"):
+        simulate_link(0.0123, fmus=False)
 
 
 def test_e6_fmus_under_the_master_follow_the_call_sequence_and_the_blocks():
