@@ -439,8 +439,14 @@ class ServedFmu:
 
     def clear_safe_state(self) -> None:
         """Leave the safe state (the server's ARM). After a failed step the FMU instance is
-        gone: a fresh one starts from the FMU's initial state, the served time going on."""
-        if self.fmu.failure is not None:
+        gone: a fresh one starts from the FMU's initial state, the served time going on;
+        after fmi2Fatal (every instance of the FMU corrupted, FMI 2.0 section 2.1.3) none is:
+        the plant stays in its safe state until the server is restarted."""
+        failure = self.fmu.failure
+        if failure is not None and failure.status == "fatal":
+            log.error("%s: fmi2Fatal, the FMU is not used again; restart the server", failure)
+            return
+        if failure is not None:
             t = self.time_s
             log.warning("%s: arming starts a fresh FMU instance", self.fmu.failure)
             self.fmu.reset()

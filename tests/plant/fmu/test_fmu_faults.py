@@ -1,5 +1,7 @@
 """A failing FMU behind the real serve + bench path: ``calibrate bench run`` on an embedded
-``plant serve --fmu`` of a diesel FMU (pythonfmu) that fails on one operating point."""
+``plant serve --fmu`` of an FMU that fails on one operating point (above 80 Nm): a C FMU
+(``fault_fmu.c``, gcc) returning fmi2Error or fmi2Fatal or never returning from the step,
+and the exported diesel (pythonfmu) raising (fmi2Fatal) or refusing the step (fmi2Discard)."""
 
 from __future__ import annotations
 
@@ -53,7 +55,7 @@ seed = 3
 address = "embedded"
 clock = "fast"
 fmu = "{fmu}"
-fmu_start = {{ soi_deg_override = 1, soi_deg_cmd = 4.0 }}
+fmu_start = {{ {start} }}
 
 [plant.signals]
 speed_rpm = {{ input = "speed_demand_rpm", output = "speed_rpm" }}
@@ -84,7 +86,7 @@ settle_s = 0.5
 window_s = 1.0
 measure_s = 0.5
 timeout_s = 10.0
-max_attempts = 2
+max_retries = 0
 dwell_s = 0.2
 steady.speed_rpm = {{ range = 20.0, slope_per_s = 5.0 }}
 steady.torque_nm = {{ range = 8.0, slope_per_s = 3.0 }}
@@ -112,10 +114,17 @@ def _faulty_fmu(dest: Path, mode: str) -> Path:
     return Path(built)
 
 
-def _run(tmp_path, capsys, mode):
-    fmu = _faulty_fmu(tmp_path / f"faulty_{mode}.fmu", mode)
+def _run(tmp_path, capsys, kind, mode):
+    if kind == "c":
+        import fault_fmu
+
+        fmu = fault_fmu.build(tmp_path / f"fault_{mode}.fmu", mode, hang_s=6.0)
+        start = "soi_deg_cmd = 4.0"
+    else:
+        fmu = _faulty_fmu(tmp_path / f"faulty_{mode}.fmu", mode)
+        start = "soi_deg_override = 1, soi_deg_cmd = 4.0"
     camp = tmp_path / "fault.toml"
-    camp.write_text(CAMPAIGN.format(fmu=fmu.as_posix()), encoding="utf-8")
+    camp.write_text(CAMPAIGN.format(fmu=fmu.as_posix(), start=start), encoding="utf-8")
     store = tmp_path / "fault.db"
     t0 = time.monotonic()
     rc = main(["bench", "run", str(camp), "--store", str(store), "--json"])
@@ -147,18 +156,21 @@ def _check_store(store: Path) -> list:
 
 
 @pytest.mark.parametrize(
-    "mode",
+    ("kind", "mode"),
     [
-        "raise",
-        pytest.param("error", marks=pytest.mark.slow),  # ~20 s: six attempts of a discard
-        pytest.param("hang", marks=pytest.mark.slow),  # ~20 s: the 2 s call limit, six times
+        ("c", "error"),
+        ("c", "fatal"),
+        pytest.param("c", "hang", marks=pytest.mark.slow),  # the 2 s call limit, twice
+        pytest.param("pythonfmu", "raise", marks=pytest.mark.slow),  # fmi2Fatal
+        pytest.param("pythonfmu", "error", marks=pytest.mark.slow),  # fmi2Discard
     ],
 )
-def test_fmu_failing_during_a_step_fails_the_point_safely(tmp_path, capsys, caplog, mode):
+def test_fmu_failing_during_a_step_fails_the_point_safely(tmp_path, capsys, kind, mode):
     """fmi2Discard/Error/Fatal or no return (the served FMU's call time limit) on the 100 Nm
-    operating point: its points fail after their attempts, the plant went to its safe state
-    each time, the healthy points are measured, nothing of a failed point is stored."""
-    rc, out, store, wall = _run(tmp_path, capsys, mode)
+    operating point: its points fail, the plant went to its safe state each time (after
+    fmi2Fatal it stays there), the healthy points are measured, nothing of a failed point is
+    stored."""
+    rc, out, store, wall = _run(tmp_path, capsys, kind, mode)
     assert rc == 0 and out["complete"], out
     assert out["counts"]["done"] == 2 and out["counts"]["failed"] == 2, out
     failed = _check_store(store)
