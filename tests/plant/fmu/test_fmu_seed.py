@@ -86,12 +86,22 @@ def test_e5_hil_against_all_digital(runs):
     assert all(f["pass"].values()), f
     assert 0.0 < f["e5_max_diff_pct"] <= 1.0  # the DAQ delay and 12-bit LVDT change something
     # the HIL LVDT reading is quantised to 20 mm / 4095
-    assert (
-        speedloop.build(hil=True, fmus=False, remote=False)
-        .components["actuator"]
-        .block.p["lvdt_bits"]
-        == 12
-    )
+    assert speedloop.build(hil=True, fmus=False).components["actuator"].block.p["lvdt_bits"] == 12
+
+
+@pytest.mark.slow
+def test_e5_hil_over_the_plant_link_on_the_whole_profile(runs):
+    """The reference profile with the EEC in its own process over UDP: the in-process HIL
+    trace exactly, so the same E2-E5 figures (HIL vs all-digital <= 1 %)."""
+    from plant.fmu.hil import simulate_link
+
+    trace, link = simulate_link(fmus=False)
+    for k in ("engine.n1_rpm", "sensor.n1_meas_rpm", "actuator.lvdt_pos_mm", "lvdt.x_dmd_mm"):
+        np.testing.assert_array_equal(trace[k], runs[1][k])
+    f = speedloop.figures(trace, runs[0])
+    assert all(f["pass"].values()), f
+    assert f["e2_max_err_pct"] <= 0.4 and 0.0 < f["e5_max_diff_pct"] <= 1.0
+    assert link["frames"] == 14000 and link["watchdog_trips"] == 0
 
 
 def test_hil_over_the_plant_link_gives_the_in_process_result():
