@@ -178,3 +178,35 @@ def test_fmu_failing_during_a_step_fails_the_point_safely(tmp_path, capsys, kind
         # the plant latched its safe state, or (a hung call) its stream stopped meanwhile
         assert "safe state" in reason or "no measurement from the plant" in reason, reason
     assert wall < 60.0
+
+
+@pytest.mark.parametrize(("mode", "restarts"), [("error", True), ("fatal", False)])
+def test_served_fmu_after_a_failed_step(tmp_path, mode, restarts):
+    """fmi2Error: arming again starts a fresh instance, the served time going on; fmi2Fatal:
+    the FMU is not used again (FMI 2.0 section 2.1.3), the plant stays safe with NaN."""
+    import math
+
+    import fault_fmu
+
+    from plant.fmu.plant import FmuPlant, ServedFmu
+
+    fmu = fault_fmu.build(tmp_path / f"f_{mode}.fmu", mode)
+    sig = {"torque_nm": {"input": "torque_demand_nm", "output": "torque_nm"}}
+    served = ServedFmu(FmuPlant(fmu, signals=sig, step_s=0.01))
+    try:
+        served.set_inputs(torque_demand_nm=50.0)
+        assert served.step(10)["torque_nm"] == pytest.approx(50.0 * (1 - math.exp(-0.5)))
+        served.set_inputs(torque_demand_nm=100.0)
+        m = served.step(5)
+        assert served.safe and math.isnan(m["torque_nm"]) and m["time_s"] == pytest.approx(0.15)
+        assert f"returned {mode} at t = 0.1 s" in served.stats()["last_failure"]
+        served.clear_safe_state()
+        assert served.safe is not restarts
+        m = served.step(3)
+        assert m["time_s"] == pytest.approx(0.18)
+        if restarts:  # from the FMU's initial state (no torque demand)
+            assert m["torque_nm"] == pytest.approx(0.0) and served.fmu.failure is None
+        else:
+            assert math.isnan(m["torque_nm"])
+    finally:
+        served.close()

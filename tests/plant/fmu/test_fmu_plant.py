@@ -116,10 +116,10 @@ def test_failing_fmu_latches_the_safe_state_with_nan(tmp_path):
     assert served.safe and math.isnan(m["y"]) and m["time_s"] == pytest.approx(0.08)
     assert served.set_inputs(dyno_value=1.0)["ignored"]  # nothing applied
     assert served.stats()["failures"] == 1
-    served.clear_safe_state()  # arming again: a fresh instance, the served time goes on
-    assert not served.safe and served.time_s == pytest.approx(0.08)
-    assert served.step(1)["y"] == 0.0 and served.time_s == pytest.approx(0.09)
-    served.reset()  # a fresh instance
+    # pythonfmu answers an exception with fmi2Fatal: arming again does not reuse the FMU
+    served.clear_safe_state()
+    assert served.safe and math.isnan(served.step(1)["y"])
+    served.reset()  # the operator's RESET with the simulation flag: a fresh instance
     assert not served.safe and served.step(1)["y"] == 0.0
     served.close()
 

@@ -120,7 +120,7 @@ def test_hil_over_the_plant_link_gives_the_in_process_result():
 
 
 def test_served_loop_safe_state_and_a_failing_controller():
-    from plant.errors import PlantError
+    from plant.errors import ConfigError, PlantError, SignalError
     from plant.fmu.hil import SAFE_DEMAND_MM, ServedLoop, simulate_link
     from plant.link.client import PlantClient
 
@@ -131,6 +131,10 @@ def test_served_loop_safe_state_and_a_failing_controller():
         client.arm()
         client.step(10, values={"controller.lvdt_dmd_mm": 2.0})  # one DAQ frame late
         assert served.master.get("daq_x.y") == 2.0
+        with pytest.raises(ConfigError, match="values or set-point keywords, not both"):
+            client.step(5, values={"controller.lvdt_dmd_mm": 2.0}, pedal_pct=1.0)
+        with pytest.raises(SignalError, match="unknown signal 'lvdt'"):
+            client.step(5, values={"lvdt": 2.0})
         client.disarm()  # the safe state: minimum fuel, set-points held off
         assert served.safe
         client.step(15)
