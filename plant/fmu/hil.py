@@ -248,8 +248,10 @@ def simulate_link(
 def _percentiles(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs) * 1e6
     if not a.size:
-        return {"p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
+        nan = float("nan")
+        return {"mean_us": nan, "p50_us": nan, "p99_us": nan, "max_us": nan}
     return {
+        "mean_us": float(a.mean()),
         "p50_us": float(np.percentile(a, 50)),
         "p99_us": float(np.percentile(a, 99)),
         "max_us": float(a.max()),
@@ -276,6 +278,7 @@ def run_eec(address: str, stop_s: float, profile: Mapping[str, float] | None = N
     client = PlantClient.connect(address, timeout_s=5.0, auto_heartbeat=False)
     try:
         client.arm()
+        t_loop = time.perf_counter()
         for _ in range(frames):
             for i in range(every):  # the EEC's own 1 ms ticks; it samples on the first
                 prof.do_step()
@@ -292,10 +295,11 @@ def run_eec(address: str, stop_s: float, profile: Mapping[str, float] | None = N
             m = client.step(every, values=sent)
             rtt.append(time.perf_counter() - t0)
             n1_meas = m.values["daq_n.y"]
+        loop_s = time.perf_counter() - t_loop
         client.disarm()
     finally:
         client.close()
-    return {"frames": frames, "round_trip": _percentiles(rtt)}
+    return {"frames": frames, "loop_s": loop_s, "round_trip": _percentiles(rtt)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,9 +4,11 @@ Overhead = (master wall time per communication step - the same FMUs driven by a 
 of setReal / doStep / getReal) / number of FMUs, with one and with three Reference FMUs
 (Dahlquist, VanDerPol, BouncingBall from ../shared/data/fmus). Target <= 20 us per FMU step.
 Then the pc-2.0 diesel exported with pythonfmu, run by FMPy at a 10 ms communication step:
-real-time factor = simulated time / wall time. Prints a final JSON line.
+real-time factor = simulated time / wall time. Then the seed loop's HIL link: the EEC process
+stepping the served plant side over loopback UDP (native blocks), round trip per 5 ms frame
+and the EEC loop's wall time per frame. Prints a final JSON line.
 
-    python tests/perf/fmu_master.py [--steps N]
+    python tests/perf/fmu_master.py [--steps N] [--diesel-s S] [--hil-s S]
 """
 
 from __future__ import annotations
@@ -84,12 +86,29 @@ def _diesel(sim_s: float) -> dict[str, float]:
     return {"sim_s": sim_s, "wall_s": round(wall, 3), "realtime_factor": round(sim_s / wall, 1)}
 
 
+def _hil_link(sim_s: float) -> dict[str, float]:
+    from plant.fmu.hil import simulate_link
+
+    _, link = simulate_link(sim_s, fmus=False)
+    rt = link["round_trip"]
+    return {
+        "sim_s": sim_s,
+        "frames": link["frames"],
+        "round_trip_mean_us": round(rt["mean_us"], 1),
+        "round_trip_p50_us": round(rt["p50_us"], 1),
+        "round_trip_p99_us": round(rt["p99_us"], 1),
+        "loop_ms_per_frame": round(link["loop_s"] / link["frames"] * 1e3, 3),
+        "process_wall_s": round(link["wall_s"], 2),
+    }
+
+
 def main() -> int:
     from plant.fmu.description import open_fmu
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--diesel-s", type=float, default=20.0)
+    ap.add_argument("--hil-s", type=float, default=10.0)
     args = ap.parse_args()
     h = 1e-3
     result: dict[str, object] = {"machine": "this box", "steps": args.steps, "h_s": h}
@@ -105,6 +124,7 @@ def main() -> int:
         for m in models:
             m.close()
     result["diesel_fmu"] = _diesel(args.diesel_s)
+    result["hil_link"] = _hil_link(args.hil_s)
     result["target_overhead_us"] = 20.0
     print(json.dumps(result))
     return 0
