@@ -128,9 +128,11 @@ def test_run_refuses_a_plan_not_matching_the_campaign(tmp_path, capsys):
 def test_run_refuses_another_campaign_against_existing_store(store_path, tmp_path, capsys):
     camp = tmp_path / "other.toml"
     camp.write_text(SMALL_TOML.replace("seed = 3", "seed = 11"))
+    before = store_path.read_bytes()
     rc = main(["bench", "run", str(camp), "--store", str(store_path)])
-    assert rc == 1
+    assert rc == 2  # bad input: another campaign's store (issue 18)
     assert "another campaign" in capsys.readouterr().err
+    assert store_path.read_bytes() == before
 
 
 def test_second_run_on_a_store_in_use_is_refused(tmp_path):

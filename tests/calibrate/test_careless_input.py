@@ -705,3 +705,27 @@ def test_a2l_never_replaces_a_foreign_file(tmp_path, capsys):
     ours = tmp_path / "ours.a2l"
     for _ in range(2):
         assert main(["plant", "a2l", "-o", str(ours)]) == 0
+
+
+@pytest.mark.parametrize(
+    ("xml", "want"),
+    [
+        ("<MSRSW><A></B></MSRSW>", "line 2, /MSRSW[1]/A[1]: not well-formed XML"),
+        ("<MSRSW>&undefined;</MSRSW>", "Entity 'undefined' not defined"),
+        (
+            '<!DOCTYPE x [<!ENTITY a "aaaaaaaa"><!ENTITY b "&a;&a;&a;&a;&a;&a;">]>\n'
+            "<MSRSW>&b;&b;&b;</MSRSW>",
+            "refused: the document declares entities",
+        ),
+        (
+            '<!DOCTYPE x [<!ENTITY e SYSTEM "file:///etc/passwd">]>\n<MSRSW>&e;</MSRSW>',
+            "refused: the document declares entities",
+        ),
+    ],
+)
+def test_xml_errors_in_a_cdfx_are_bad_input_with_their_place(tmp_path, capsys, xml, want):
+    p = tmp_path / "bad.cdfx"
+    p.write_text('<?xml version="1.0"?>\n' + xml)
+    err = _fails(["export", str(p), "-o", str(tmp_path / "out.dcm")], capsys)
+    assert "bad.cdfx" in err and want in err and "ParseError" not in err
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["bad.cdfx"]
