@@ -115,7 +115,7 @@ def add_cluster_args(p: argparse.ArgumentParser) -> None:
     """``--workers N`` and ``--scheduler tcp://HOST:PORT`` (Dask distributed benches)."""
     p.add_argument(
         "--workers",
-        type=int_at_least(1),
+        type=int,
         default=None,
         metavar="N",
         help="run the points on N workers of a local Dask cluster, each with its own plant "

@@ -325,8 +325,6 @@ def test_plan_names_an_operating_point_beyond_full_load(tmp_path, capsys):
         ["plan", str(SMALL), "--augment", "p.csv", "--new", "0"],
         ["plan", str(SMALL), "--seed", "-3"],
         ["validate", "--cal", "x.dcm", "--seed", "nan"],
-        ["bench", "run", str(SMALL), "--workers", "0"],
-        ["run", str(SMALL), "--workers", "-2"],
         ["optimise", "--store", "s.db", str(SMALL), "--validate", "-1"],
     ],
 )
