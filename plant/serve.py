@@ -20,7 +20,6 @@ import math
 import signal
 import sys
 import threading
-from collections.abc import Callable
 from typing import Any
 
 from plant.errors import ConfigError, TransportError
@@ -36,35 +35,38 @@ DESCRIPTION = (
 )
 
 
-def number(
-    low: float, high: float, *, integer: bool = False, low_open: bool = False
-) -> Callable[[str], float]:
-    """An argparse ``type``: a finite number in ``low..high`` (``> low`` with ``low_open``);
-    a usage error (exit 2) naming the range otherwise."""
-    fmt = "d" if integer else "g"
-    lo_text, hi_text = (
-        format(int(low) if integer else low, fmt),
-        format(int(high) if integer else high, fmt),
-    )
-    span = f"> {lo_text} and <= {hi_text}" if low_open else f"in {lo_text}..{hi_text}"
+#: Range of every numeric serve option: flag -> (low, high, low excluded).
+RANGES: dict[str, tuple[float, float, bool]] = {
+    "--seed": (0, 2**32 - 1, False),
+    "--rate-hz": (0.0, 100_000.0, True),
+    "--stream-hz": (0.0, 100_000.0, True),
+    "--max-speedup": (0.0, 1e6, False),
+    "--watchdog-ms": (100.0, 5000.0, False),
+    "--spin-us": (0.0, 100_000.0, False),
+    "--rt-priority": (1, 99, False),
+    "--duration-s": (0.0, 1e8, True),
+    "--link-hz": (0.0, 100_000.0, True),
+    "--fmu-step-s": (0.0, 3600.0, True),
+}
 
-    def parse(text: str) -> float:
-        try:
-            value = int(text) if integer else float(text)
-        except ValueError:
-            kind = "an integer" if integer else "a number"
-            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
-        if not math.isfinite(value) or value > high or value < low or (low_open and value == low):
-            raise argparse.ArgumentTypeError(f"must be {span}, got {text}")
-        return value
 
-    parse.__name__ = f"number {span}"
-    return parse
+def check_numbers(args: argparse.Namespace) -> None:
+    """Every numeric option in its range (:data:`RANGES`): ``ConfigError`` (exit 2, one
+    line) naming the option, its value and the range otherwise."""
+    for flag, (low, high, low_open) in RANGES.items():
+        value = getattr(args, flag[2:].replace("-", "_"), None)
+        if value is None:
+            continue
+        span = f"> {low:g} and <= {high:g}" if low_open else f"in {low:g}..{high:g}"
+        if isinstance(low, int):
+            span = f"in {low}..{high}"
+        if not (math.isfinite(value) and low <= value <= high) or (low_open and value == low):
+            raise ConfigError(f"{flag} {value:g}: must be {span}", key=flag)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Add the serve options (everything but ``--json``) to ``p``; every number is
-    range-checked by argparse (exit 2 naming the option and its range)."""
+    """Add the serve options (everything but ``--json``) to ``p`` (every number is
+    range-checked by :func:`check_numbers` when the server starts)."""
     _add_plant_options(p)
     _add_clock_options(p)
     _add_network_options(p)
@@ -78,7 +80,7 @@ def _add_plant_options(p: argparse.ArgumentParser) -> None:
         default="pc-2.0",
         help="plant model, one of 'python -m plant list' (default pc-2.0)",
     )
-    p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=0, help="noise seed")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument(
         "--cal",
         default=None,
@@ -107,37 +109,37 @@ def _add_clock_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("realtime", "fast", "lockstep"), default="realtime")
     p.add_argument(
         "--rate-hz",
-        type=number(0, MAX_RATE_HZ, low_open=True),
+        type=float,
         default=1000.0,
         help="base step rate (default 1000)",
     )
     p.add_argument(
         "--stream-hz",
-        type=number(0, MAX_RATE_HZ, low_open=True),
+        type=float,
         default=100.0,
         help="measurement stream rate in simulation time, at most --rate-hz (default 100)",
     )
     p.add_argument(
         "--max-speedup",
-        type=number(0, 1e6),
+        type=float,
         default=10.0,
         help="fast clock: at most this many times real time (0 = uncapped; default 10)",
     )
     p.add_argument(
         "--watchdog-ms",
-        type=number(100, 5000),
+        type=float,
         default=300.0,
         help="watchdog timeout, 100..5000 ms (default 300)",
     )
     p.add_argument(
         "--spin-us",
-        type=number(0, 100_000),
+        type=float,
         default=200.0,
         help="realtime clock: busy-wait before each deadline (default 200 us)",
     )
     p.add_argument(
         "--rt-priority",
-        type=number(1, 99, integer=True),
+        type=int,
         default=None,
         metavar="N",
         help="run the executive with the SCHED_FIFO real-time priority N (1..99; "
@@ -145,7 +147,7 @@ def _add_clock_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--duration-s",
-        type=number(0, 1e8, low_open=True),
+        type=float,
         default=None,
         help="stop by itself after this many wall seconds",
     )
@@ -200,7 +202,7 @@ def _add_vehicle_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--link-hz",
-        type=number(0, MAX_RATE_HZ, low_open=True),
+        type=float,
         default=100.0,
         help="--part vehicle: coupling link rate in simulation time (default 100)",
     )
@@ -230,7 +232,7 @@ def _add_fmu_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--fmu-step-s",
-        type=number(0, 3600, low_open=True),
+        type=float,
         default=None,
         help="--fmu: communication step (default: the FMU's default experiment step)",
     )
@@ -295,7 +297,9 @@ def served_plant_from_serve_args(serve_args: Any) -> Any:
     """The plant that ``serve`` with these (FMU) arguments would serve, for in-process use."""
     p = argparse.ArgumentParser(add_help=False)
     add_arguments(p)
-    return _make_plant(p.parse_args(list(serve_args)))
+    args = p.parse_args(list(serve_args))
+    check_numbers(args)
+    return _make_plant(args)
 
 
 def _make_family_plant(args: argparse.Namespace) -> Any:
@@ -431,6 +435,7 @@ def run(args: argparse.Namespace) -> int:
     from plant.link.auth import load_key
     from plant.link.server import PlantServer, ServerConfig
 
+    check_numbers(args)
     key = load_key(args.key) if args.key else None
     config = ServerConfig(
         clock=args.clock,

@@ -518,25 +518,22 @@ def test_a_store_with_a_corrupt_target_names_store_point_and_column(store_file, 
 @pytest.mark.parametrize(
     ("option", "value", "want"),
     [
-        ("--stream-hz", "1e9", "must be > 0 and <= 100000"),
-        ("--stream-hz", "nan", "must be > 0"),
-        ("--duration-s", "-1", "must be > 0"),
-        ("--rate-hz", "0", "must be > 0"),
-        ("--max-speedup", "-1", "must be in 0..1e+06"),
-        ("--watchdog-ms", "1e9", "must be in 100..5000"),
-        ("--spin-us", "-5", "must be in 0..100000"),
-        ("--link-hz", "0", "must be > 0"),
-        ("--rt-priority", "0", "must be in 1..99"),
-        ("--seed", "-1", "must be in 0..4294967295"),
-        ("--fmu-step-s", "-1", "must be > 0"),
+        ("--stream-hz", "1e9", "--stream-hz 1e+09: must be > 0 and <= 100000"),
+        ("--stream-hz", "nan", "--stream-hz nan: must be > 0"),
+        ("--duration-s", "-1", "--duration-s -1: must be > 0"),
+        ("--rate-hz", "0", "--rate-hz 0: must be > 0"),
+        ("--max-speedup", "-1", "--max-speedup -1: must be in 0..1e+06"),
+        ("--watchdog-ms", "1e9", "--watchdog-ms 1e+09: must be in 100..5000"),
+        ("--spin-us", "-5", "--spin-us -5: must be in 0..100000"),
+        ("--link-hz", "0", "--link-hz 0: must be > 0"),
+        ("--rt-priority", "0", "--rt-priority 0: must be in 1..99"),
+        ("--seed", "-1", "--seed -1: must be in 0..4294967295"),
+        ("--fmu-step-s", "-1", "--fmu-step-s -1: must be > 0"),
     ],
 )
 def test_plant_serve_numbers_are_range_checked(option, value, want, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["plant", "serve", "--udp", "127.0.0.1:0", option, value])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert f"argument {option}: {want}" in err
+    err = _fails(["plant", "serve", "--udp", "127.0.0.1:0", option, value], capsys)
+    assert want in err and len(err.splitlines()) == 1
 
 
 def test_plant_serve_stream_faster_than_its_steps_is_refused(capsys):
