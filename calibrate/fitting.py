@@ -43,7 +43,8 @@ from calibrate.models.quality import (
     refit_without_outliers,
     rmse,
 )
-from calibrate.models.selection import AUTO_ORDER, select_models
+from calibrate.models.selection import AUTO_ORDER, choose_kind, fit_candidates
+from calibrate.parallel import run_tasks
 from plant import fileio
 from plant.errors import ConfigError, FormatError, ModelError
 
@@ -455,55 +456,117 @@ def _groups(data: pd.DataFrame, factors: list[str], fbounds: list[list[float]], 
     return _Groups(list(factors), fbounds, {op: g for op, g in data.groupby("op_id", sort=True)})
 
 
-def _fit_response(
-    name: str, groups: _Groups, st: FitSettings, tr: str, seed: int, do_kfold: bool
-) -> ResponseFit:
-    """Choose and fit the model(s) of one response (one engine: :func:`select_models`)."""
-    criterion = st.options.get("criterion", "loo")
-    kinds = list(st.options.get("candidates", AUTO_ORDER)) if st.type == "auto" else [st.type]
-    local = st.scope == "local"
-    try:
-        sel = select_models(
-            groups.of(name),
-            kinds=kinds,
-            transform=tr,
-            options=st.options,
-            criterion=criterion,
-            folds=st.cv_folds,
-            seed=seed,
-            bounds=groups.bounds,
-            describe=groups.describe if local else None,
-        )
-    except ModelError as exc:
-        hint = (
-            " (measure more points there, narrow its factor ranges, or use [model] "
-            'scope = "global")'
-            if local
-            else ""
-        )
-        raise ModelError(f"{name}: {exc}{hint}") from None
-    models, excluded = sel.models, []
-    if st.exclude_outliers:
-        for key, (X, y) in groups.of(name).items():
-            models[key], ex = refit_without_outliers(
-                models[key], X, y, labels=groups.frames[key].index.to_numpy()
-            )
-            excluded += ex
-    quality = _pooled_quality(
-        models, groups.frames, groups.inputs, name, st, seed, do_kfold, excluded
-    )
-    quality.excluded = excluded
-    log.info("%s: %s model, LOO RMSE %.4g", name, sel.kind, quality.loo_rmse)
-    return ResponseFit(
-        name=name,
-        kind=sel.kind,
-        scope=st.scope,
-        inputs=groups.inputs,
+def _candidates_task(
+    X: pd.DataFrame, y: np.ndarray, kinds: list[str], tr: str, st: FitSettings, seed: int, bounds
+) -> dict[str, Any]:
+    """Task: every candidate type fitted to one (response, group)'s data."""
+    return fit_candidates(
+        X,
+        y,
+        kinds=kinds,
         transform=tr,
-        models=models,
-        quality=quality,
-        scores=sel.scores,
+        options=st.options,
+        criterion=st.options.get("criterion", "loo"),
+        folds=st.cv_folds,
+        seed=seed,
+        bounds=bounds,
     )
+
+
+def _finish_task(
+    model: Surrogate,
+    g: pd.DataFrame,
+    inputs: list[str],
+    name: str,
+    st: FitSettings,
+    seed: int,
+    do_kfold: bool,
+) -> tuple[Surrogate, list[Any], np.ndarray, Quality]:
+    """Task: the chosen model of one (response, group): refitted without its outliers when
+    asked, and its quality figures. Returns (model, excluded, labels kept, quality)."""
+    excluded: list[Any] = []
+    if st.exclude_outliers:
+        model, excluded = refit_without_outliers(
+            model, g[inputs], g[name].to_numpy(float), labels=g.index.to_numpy()
+        )
+    ex = set(excluded)
+    labels = np.asarray([i for i in g.index if i not in ex])
+    sub = g.loc[labels]
+    X, y = sub[inputs], sub[name].to_numpy(float)
+    folds = st.cv_folds if do_kfold and model.y_train_.size >= st.cv_folds else None
+    try:
+        part = assess(model, X, y, labels=labels, folds=folds, seed=seed)
+    except ModelError as exc:
+        if folds is None:
+            raise
+        # the k-fold training subsets are smaller than the model needs (the LOO figures,
+        # which use every point but one, are still exact): no k-fold figure here
+        log.info("%s: no k-fold CV (%s)", name, exc)
+        part = assess(model, X, y, labels=labels, folds=None, seed=seed)
+    return model, excluded, labels, part
+
+
+def _fit_all(
+    groups: _Groups,
+    responses: list[str],
+    st: FitSettings,
+    transforms: Mapping[str, str],
+    seed: int,
+    do_kfold: bool,
+) -> dict[str, ResponseFit]:
+    """Choose and fit the model(s) of every response (one engine: :func:`choose_kind` over
+    :func:`fit_candidates`). The (response x group) fits, then the chosen models' quality
+    figures, are tasks (:func:`calibrate.parallel.run_tasks`: on the run's cluster if it has
+    one, else here in order); choosing a type and pooling the figures happen here."""
+    kinds = list(st.options.get("candidates", AUTO_ORDER)) if st.type == "auto" else [st.type]
+    keys, inputs, local = list(groups.frames), groups.inputs, st.scope == "local"
+    trs = {n: transforms.get(n, "none") for n in responses}
+    cands = run_tasks(
+        _candidates_task,
+        [
+            (g[inputs], g[n].to_numpy(float), kinds, trs[n], st, seed, groups.bounds)
+            for n in responses
+            for g in groups.frames.values()
+        ],
+    )
+    sels = {}
+    for i, name in enumerate(responses):
+        fits = dict(zip(keys, cands[i * len(keys) : (i + 1) * len(keys)], strict=True))
+        try:
+            sels[name] = choose_kind(fits, kinds, groups.describe if local else None)
+        except ModelError as exc:
+            hint = (
+                " (measure more points there, narrow its factor ranges, or use [model] "
+                'scope = "global")'
+                if local
+                else ""
+            )
+            raise ModelError(f"{name}: {exc}{hint}") from None
+    done = run_tasks(
+        _finish_task,
+        [
+            (sels[n].models[k], groups.frames[k][[*inputs, n]], inputs, n, st, seed, do_kfold)
+            for n in responses
+            for k in keys
+        ],
+    )
+    out = {}
+    for i, name in enumerate(responses):
+        parts = dict(zip(keys, done[i * len(keys) : (i + 1) * len(keys)], strict=True))
+        quality = _pool_quality(parts)
+        quality.excluded = [e for p in parts.values() for e in p[1]]
+        log.info("%s: %s model, LOO RMSE %.4g", name, sels[name].kind, quality.loo_rmse)
+        out[name] = ResponseFit(
+            name=name,
+            kind=sels[name].kind,
+            scope=st.scope,
+            inputs=inputs,
+            transform=trs[name],
+            models={k: p[0] for k, p in parts.items()},
+            quality=quality,
+            scores=sels[name].scores,
+        )
+    return out
 
 
 def _feasibility(
@@ -594,10 +657,7 @@ def fit_responses(
     do_kfold = bool(st.options.get("kfold", True)) if kfold is None else bool(kfold)
     fbounds = [list(fb[f]) for f in factors]
     groups = _groups(data, factors, fbounds, st.scope)
-    fitted = {
-        name: _fit_response(name, groups, st, transforms.get(name, "none"), seed, do_kfold)
-        for name in responses
-    }
+    fitted = _fit_all(groups, responses, st, transforms, seed, do_kfold)
     hulls = None
     try:
         hulls = OperatingPointHulls(factors, fbounds).fit(data)
@@ -609,49 +669,23 @@ def fit_responses(
     )
 
 
-def _pooled_quality(
-    models: Mapping[Any, Surrogate],
-    groups: Mapping[Any, pd.DataFrame],
-    inputs: list[str],
-    name: str,
-    st: FitSettings,
-    seed: int,
-    do_kfold: bool,
-    excluded: Sequence[Any] = (),
-) -> Quality:
-    """Quality figures pooled over the models of one response (one per op for local)."""
-    ex = set(excluded)
-    labels = {k: np.asarray([i for i in groups[k].index if i not in ex]) for k in models}
-    parts = {}
-    for key, m in models.items():
-        g = groups[key].loc[labels[key]]
-        folds = st.cv_folds if do_kfold and m.y_train_.size >= st.cv_folds else None
-        try:
-            parts[key] = assess(
-                m, g[inputs], g[name].to_numpy(float), labels=labels[key], folds=folds, seed=seed
-            )
-        except ModelError as exc:
-            if folds is None:
-                raise
-            # the k-fold training subsets are smaller than the model needs (the LOO figures,
-            # which use every point but one, are still exact): no k-fold figure here
-            log.info("%s, %s: no k-fold CV (%s)", name, key, exc)
-            parts[key] = assess(
-                m, g[inputs], g[name].to_numpy(float), labels=labels[key], folds=None, seed=seed
-            )
-    if len(models) == 1:
-        return next(iter(parts.values()))
-    y = np.concatenate([m.y_train_ for m in models.values()])
-    fit = np.concatenate([m.predict(m.X_train_) for m in models.values()])
-    loo = np.concatenate([m.loo_predict() for m in models.values()])
+def _pool_quality(parts: Mapping[Any, tuple[Surrogate, list[Any], np.ndarray, Quality]]) -> Quality:
+    """Quality figures of one response pooled over its models (one per op for local) from
+    each model's :func:`_finish_task`."""
+    if len(parts) == 1:
+        return next(iter(parts.values()))[3]
+    models = [p[0] for p in parts.values()]
+    y = np.concatenate([m.y_train_ for m in models])
+    fit = np.concatenate([m.predict(m.X_train_) for m in models])
+    loo = np.concatenate([m.loo_predict() for m in models])
     q = Quality(
         n=int(y.size), rmse=rmse(y, fit), r2=r2(y, fit), loo_rmse=rmse(y, loo), loo_r2=r2(y, loo)
     )
-    lab = np.concatenate([labels[k] for k in models])
+    lab = np.concatenate([p[2] for p in parts.values()])
     idx = find_outliers(y - loo, q.loo_rmse)
     q.outliers = [v.item() if isinstance(v, np.generic) else v for v in lab[idx]]
     q.outlier_residuals = [float(v) for v in (y - loo)[idx]]
-    cvs = [(p.cv_rmse, p.n) for p in parts.values() if p.cv_rmse is not None]
+    cvs = [(p[3].cv_rmse, p[3].n) for p in parts.values() if p[3].cv_rmse is not None]
     if cvs:
         q.cv_rmse = float(np.sqrt(sum(c**2 * n for c, n in cvs) / sum(n for _, n in cvs)))
     return q

@@ -84,6 +84,15 @@ class Selection:
     scores: dict[str, float | str] = field(default_factory=dict)
 
 
+@dataclass
+class Unusable:
+    """Why a candidate type could not be fitted to a group (``of_group`` False: the type or
+    its settings are wrong, whatever the data)."""
+
+    reason: str
+    of_group: bool = True
+
+
 def _cv_residuals(model: Surrogate, X: Any, y: np.ndarray, criterion: str, folds: int, seed: int):
     if criterion == "loo":
         return model.loo_residuals()
@@ -133,32 +142,83 @@ def select_models(
     """
     if criterion not in ("loo", "kfold"):
         raise ModelError(f"selection criterion must be 'loo' or 'kfold', got {criterion!r}")
+    fits = {
+        key: fit_candidates(
+            X,
+            y,
+            kinds=kinds,
+            transform=transform,
+            options=options,
+            criterion=criterion,
+            folds=folds,
+            seed=seed,
+            bounds=bounds,
+        )
+        for key, (X, y) in groups.items()
+    }
+    return choose_kind(fits, kinds, describe)
+
+
+def fit_candidates(
+    X: Any,
+    y: Any,
+    *,
+    kinds: Sequence[str] = AUTO_ORDER,
+    transform: str = "none",
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    criterion: str = "loo",
+    folds: int = 5,
+    seed: int = 0,
+    bounds: Sequence[Sequence[float]] | None = None,
+) -> dict[str, tuple[Surrogate, np.ndarray] | Unusable]:
+    """Fit every candidate type to one group's data: ``{kind: (model, CV residuals)}``, or
+    ``{kind: Unusable(reason)}`` when it cannot be fitted there: the part of
+    :func:`select_models` that depends on one group only, so the groups can be fitted
+    anywhere, in any order."""
     options = options or {}
+    out: dict[str, tuple[Surrogate, np.ndarray] | Unusable] = {}
+    for kind in kinds:
+        try:
+            model = make_model(
+                kind, transform=transform, options=options.get(kind), seed=seed, bounds=bounds
+            )
+        except ModelError as exc:  # the type or its settings, not this group's data
+            out[kind] = Unusable(str(exc), of_group=False)
+            continue
+        try:
+            model.fit(X, y)
+            res = _cv_residuals(model, X, np.asarray(y, float), criterion, folds, seed)
+        except ModelError as exc:
+            out[kind] = Unusable(str(exc))
+            continue
+        out[kind] = (model, res)
+    return out
+
+
+def choose_kind(
+    fits: Mapping[Any, Mapping[str, tuple[Surrogate, np.ndarray] | Unusable]],
+    kinds: Sequence[str] = AUTO_ORDER,
+    describe: Callable[[Any], str] | None = None,
+) -> Selection:
+    """The type with the lowest CV RMSE pooled over the groups' :func:`fit_candidates`; a type
+    is usable only if it fitted every group (the first failing group, in order, is named)."""
     scores: dict[str, float | str] = {}
     reasons: list[str] = []
     best: Selection | None = None
     for kind in kinds:
-        models: dict[Any, Surrogate] = {}
-        residuals = []
-        try:
-            for key, (X, y) in groups.items():
-                model = make_model(
-                    kind, transform=transform, options=options.get(kind), seed=seed, bounds=bounds
-                )
-                try:
-                    models[key] = model.fit(X, y)
-                    residuals.append(
-                        _cv_residuals(models[key], X, np.asarray(y, float), criterion, folds, seed)
-                    )
-                except ModelError as exc:
-                    if describe is None:
-                        raise
-                    raise ModelError(f"{describe(key)}: {exc}") from None
-        except ModelError as exc:
-            scores[kind] = f"not usable: {exc}"
-            reasons.append(str(exc))
+        failed = next(
+            ((k, f[kind]) for k, f in fits.items() if isinstance(f[kind], Unusable)), None
+        )
+        if failed is not None:
+            key, bad = failed
+            why = bad.reason
+            if describe is not None and bad.of_group:
+                why = f"{describe(key)}: {why}"
+            scores[kind] = f"not usable: {why}"
+            reasons.append(why)
             continue
-        res = np.concatenate(residuals)
+        models = {k: f[kind][0] for k, f in fits.items()}
+        res = np.concatenate([f[kind][1] for f in fits.values()])
         score = float(np.sqrt(np.mean(res**2)))
         if not np.isfinite(score):
             scores[kind] = "not usable: non-finite CV error"
