@@ -13,10 +13,11 @@ where it stopped, and the later stages are redone from the store.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -770,18 +771,41 @@ def run(
     created = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     try:
-        bench_opts = {
-            "address": address,
-            "limit_points": limit_points,
-            "progress": progress,
-            "workers": workers,
-            "scheduler": scheduler,
-        }
-        return _run_stages(campaign, rundir, out, timed, say, bench_opts)
+        with run_cluster(campaign, workers, scheduler) as client:
+            bench_opts = {
+                "address": address,
+                "limit_points": limit_points,
+                "progress": progress,
+                # the bench stage joins the run's cluster (its workers keep their plants)
+                "workers": None if client is not None else workers,
+                "scheduler": client.scheduler.address if client is not None else scheduler,
+            }
+            return _run_stages(campaign, rundir, out, timed, say, bench_opts)
     except BaseException:
         if created and not any(root.iterdir()):
             root.rmdir()  # the run failed before it wrote anything: leave no empty directory
         raise
+
+
+@contextlib.contextmanager
+def run_cluster(
+    campaign: cmp.Campaign, workers: int | None, scheduler: str | None
+) -> Iterator[Any]:
+    """The run's one Dask cluster, shared by the bench, fit and dense-search stages (made
+    theirs with :func:`calibrate.parallel.using`) and closed at the end: ``workers`` (default
+    ``[bench] workers``) local worker processes, or the scheduler at ``scheduler``. Neither:
+    None, every stage serial, Dask not imported."""
+    from calibrate import parallel
+
+    n = workers if workers is not None else campaign.bench.workers
+    if n is None and not scheduler:
+        with parallel.using(None):
+            yield None
+        return
+    from bench.distributed import connect_cluster
+
+    with connect_cluster(n, scheduler) as client, parallel.using(client):
+        yield client
 
 
 def _run_stages(

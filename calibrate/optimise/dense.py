@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from calibrate.optimise.point import Linear
+from calibrate.parallel import active_client, run_tasks, share, worker_count
 from plant.errors import ConfigError, OptimisationError
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,101 @@ def _inside(X: np.ndarray, linear: Sequence[Linear]) -> np.ndarray:
     return ok
 
 
+def _evaluate_task(truth: Truth, i: int, X: np.ndarray, names: list[str]) -> dict[str, np.ndarray]:
+    """Task: ``truth`` at settings ``X`` of point ``i`` (the responses in ``names``)."""
+    V = truth(i, X)
+    return {n: np.asarray(V[n], dtype=float) for n in names}
+
+
+class _Candidates:
+    """Every point's evaluated candidates, and the Lagrangian choice among them."""
+
+    def __init__(
+        self,
+        w: np.ndarray,
+        d: int,
+        objective: str,
+        limits: Mapping[str, tuple[float | None, float | None]],
+        budget: tuple[str, float] | None,
+        names: list[str],
+    ) -> None:
+        self.w, self.objective, self.limits, self.budget = w, objective, limits, budget
+        self.names = names
+        self.X = [np.empty((0, d)) for _ in range(w.size)]
+        self.V = [{n: np.empty(0) for n in names} for _ in range(w.size)]
+        self.evaluations = 0
+
+    def add(self, truth: Any, batches: list[tuple[int, np.ndarray]], client: Any) -> None:
+        """Evaluate each ``(point, X)`` on the truth (tasks on ``client`` when there is one:
+        split so every worker has some) and append them to the point's candidates."""
+        batches = [(i, X) for i, X in batches if len(X)]
+        per = -(-2 * worker_count(client) // max(1, len(batches))) if client is not None else 1
+        chunks = [(i, c) for i, X in batches for c in np.array_split(X, min(per, len(X)))]
+        results = run_tasks(_evaluate_task, [(truth, i, c, self.names) for i, c in chunks], client)
+        for (i, c), vals in zip(chunks, results, strict=True):
+            self.X[i] = np.vstack([self.X[i], c])
+            for n in self.names:
+                self.V[i][n] = np.r_[self.V[i][n], vals[n]]
+            self.evaluations += len(c)
+
+    def feasible_mask(self, i: int) -> np.ndarray:
+        V = self.V[i]
+        ok = np.isfinite(np.column_stack([V[n] for n in self.names])).all(axis=1)
+        for n, (a, b) in self.limits.items():
+            if a is not None:
+                ok &= V[n] >= a
+            if b is not None:
+                ok &= V[n] <= b
+        return ok
+
+    def choose(self, mu: float) -> list[int]:
+        """Each point's candidate minimising ``objective + mu * budget`` within its limits."""
+        picks = []
+        for i in range(self.w.size):
+            ok = self.feasible_mask(i)
+            if not ok.any():
+                raise OptimisationError(
+                    f"dense search: no candidate of point {i} meets the limits",
+                    binding=list(self.limits),
+                )
+            score = self.V[i][self.objective].copy()
+            if self.budget is not None and mu > 0:
+                score = score + mu * self.V[i][self.budget[0]]
+            score[~ok] = np.inf
+            picks.append(int(np.argmin(score)))
+        return picks
+
+    def used(self, picks: list[int]) -> float:
+        if self.budget is None:
+            return float("nan")
+        name = self.budget[0]
+        return float(sum(self.w[i] * self.V[i][name][k] for i, k in enumerate(picks)))
+
+    def solve(self) -> tuple[list[int], float]:
+        """The picks meeting the budget and the multiplier (bisection on ``mu``)."""
+        picks = self.choose(0.0)
+        budget = self.budget
+        if budget is None or self.used(picks) <= budget[1]:
+            return picks, 0.0
+        mu_lo, mu_hi = 0.0, 1e-3
+        for _ in range(60):
+            if self.used(self.choose(mu_hi)) <= budget[1]:
+                break
+            mu_lo, mu_hi = mu_hi, mu_hi * 4
+        else:
+            raise OptimisationError(
+                f"dense search: budget {budget[0]} <= {budget[1]:g} not met by any candidate",
+                binding=[f"budget {budget[0]}"],
+            )
+        for _ in range(60):
+            mid = 0.5 * (mu_lo + mu_hi)
+            if self.used(self.choose(mid)) <= budget[1]:
+                mu_hi = mid
+            else:
+                mu_lo = mid
+        return self.choose(mu_hi), mu_hi
+
+
 def dense_cycle_search(
     truth: Truth,
     weights: Sequence[float],
@@ -82,10 +178,13 @@ def dense_cycle_search(
     refine: int = 2,
     linear: Sequence[Linear] = (),
     report: Sequence[str] = (),
+    client: Any = None,
 ) -> DenseResult:
     """Brute-force the cycle problem on ``truth`` (see the module notes).
 
-    ``report`` names further responses to return at the chosen settings.
+    ``report`` names further responses to return at the chosen settings. ``client``: a Dask
+    client to evaluate the candidates on (default the run's, :mod:`calibrate.parallel`;
+    none: here); ``truth`` is then sent to every worker once, and the result is the same.
 
     Raises
     ------
@@ -99,107 +198,36 @@ def dense_cycle_search(
         raise ConfigError(f"levels must be >= 2, got {levels}")
     limits = dict(limits or {})
     names = sorted({objective, *limits, *report, *([budget[0]] if budget else [])})
+    client = client if client is not None else active_client()
+    truth_arg = share(truth, client)
     grid = np.array(
         list(itertools.product(*[np.linspace(a, b, levels) for a, b in zip(lo, hi, strict=True)]))
     )
     grid = grid[_inside(grid, linear)]
-    cand_X: list[np.ndarray] = []
-    cand_V: list[dict[str, np.ndarray]] = []
-    evals = 0
-
-    def add(i: int, X: np.ndarray) -> None:
-        nonlocal evals
-        if len(X) == 0:
-            return
-        V = truth(i, X)
-        evals += len(X)
-        vals = {n: np.asarray(V[n], dtype=float) for n in names}
-        if i < len(cand_X):
-            cand_X[i] = np.vstack([cand_X[i], X])
-            for n in names:
-                cand_V[i][n] = np.r_[cand_V[i][n], vals[n]]
-        else:
-            cand_X.append(X.copy())
-            cand_V.append(vals)
-
-    for i in range(w.size):
-        add(i, grid)
-
-    def feasible_mask(i: int) -> np.ndarray:
-        ok = np.isfinite(np.column_stack([cand_V[i][n] for n in names])).all(axis=1)
-        for n, (a, b) in limits.items():
-            v = cand_V[i][n]
-            if a is not None:
-                ok &= v >= a
-            if b is not None:
-                ok &= v <= b
-        return ok
-
-    def choose(mu: float) -> list[int]:
-        picks = []
-        for i in range(w.size):
-            ok = feasible_mask(i)
-            if not ok.any():
-                raise OptimisationError(
-                    f"dense search: no candidate of point {i} meets the limits",
-                    binding=list(limits),
-                )
-            score = cand_V[i][objective].copy()
-            if budget is not None and mu > 0:
-                score = score + mu * cand_V[i][budget[0]]
-            score[~ok] = np.inf
-            picks.append(int(np.argmin(score)))
-        return picks
-
-    def used(picks: list[int]) -> float:
-        if budget is None:
-            return float("nan")
-        return float(sum(w[i] * cand_V[i][budget[0]][k] for i, k in enumerate(picks)))
-
-    def solve() -> tuple[list[int], float]:
-        picks = choose(0.0)
-        if budget is None or used(picks) <= budget[1]:
-            return picks, 0.0
-        mu_lo, mu_hi = 0.0, 1e-3
-        for _ in range(60):
-            if used(choose(mu_hi)) <= budget[1]:
-                break
-            mu_lo, mu_hi = mu_hi, mu_hi * 4
-        else:
-            raise OptimisationError(
-                f"dense search: budget {budget[0]} <= {budget[1]:g} not met by any candidate",
-                binding=[f"budget {budget[0]}"],
-            )
-        for _ in range(60):
-            mid = 0.5 * (mu_lo + mu_hi)
-            if used(choose(mid)) <= budget[1]:
-                mu_hi = mid
-            else:
-                mu_lo = mid
-        return choose(mu_hi), mu_hi
-
-    picks, mu = solve()
+    cands = _Candidates(w, d, objective, limits, budget, names)
+    cands.add(truth_arg, [(i, grid) for i in range(w.size)], client)
+    picks, mu = cands.solve()
     step = (hi - lo) / (levels - 1)
     offsets = np.array(list(itertools.product((-1.0, 0.0, 1.0), repeat=d)))
     for _ in range(refine):
         step = step / 2
+        around = []
         for i, k in enumerate(picks):
-            X = np.clip(cand_X[i][k] + offsets * step, lo, hi)
-            X = np.unique(X, axis=0)
-            X = X[_inside(X, linear)]
-            add(i, X)
-        picks, mu = solve()
-    settings = np.array([cand_X[i][k] for i, k in enumerate(picks)])
-    responses = [{n: float(cand_V[i][n][k]) for n in names} for i, k in enumerate(picks)]
+            X = np.unique(np.clip(cands.X[i][k] + offsets * step, lo, hi), axis=0)
+            around.append((i, X[_inside(X, linear)]))
+        cands.add(truth_arg, around, client)
+        picks, mu = cands.solve()
+    settings = np.array([cands.X[i][k] for i, k in enumerate(picks)])
+    responses = [{n: float(cands.V[i][n][k]) for n in names} for i, k in enumerate(picks)]
     obj = float(sum(w[i] * r[objective] for i, r in enumerate(responses)))
-    log.info("dense search: %d evaluations, weighted %s %.6g", evals, objective, obj)
+    log.info("dense search: %d evaluations, weighted %s %.6g", cands.evaluations, objective, obj)
     return DenseResult(
         settings=settings,
         responses=responses,
         objective=obj,
-        budget_used=used(picks),
+        budget_used=cands.used(picks),
         multiplier=mu,
-        evaluations=evals,
+        evaluations=cands.evaluations,
     )
 
 
