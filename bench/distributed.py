@@ -230,7 +230,8 @@ def close_worker_benches() -> int:
 @contextlib.contextmanager
 def connect_cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
     """A Dask client: on the scheduler at ``scheduler``, or on a new ``LocalCluster`` of
-    ``workers`` single-threaded worker processes (closed on exit).
+    ``workers`` single-threaded worker processes (closed on exit) whose BLAS uses this
+    process's thread count (:func:`blas_environ`: the same numbers as a serial run).
 
     Raises
     ------
@@ -262,7 +263,11 @@ def connect_cluster(workers: int | None = None, scheduler: str | None = None) ->
     n = int(workers or 1)
     if n < 1:
         raise ConfigError(f"workers must be >= 1, got {n}", key="--workers")
+    import dask
+
+    environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **blas_environ()}
     with (
+        dask.config.set({"distributed.nanny.pre-spawn-environ": environ}),
         LocalCluster(
             n_workers=n,
             threads_per_worker=1,
@@ -273,6 +278,29 @@ def connect_cluster(workers: int | None = None, scheduler: str | None = None) ->
         Client(cluster, set_as_default=False) as client,
     ):
         yield client
+
+
+#: the thread-count variables Dask sets to 1 in its worker processes by default
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def blas_environ() -> dict[str, str]:
+    """Thread settings for local worker processes that give their BLAS the thread count of
+    this process (Dask's default is one thread). A BLAS sums in another order with another
+    thread count, so without this a model fitted on a worker differs from the serial fit in
+    the last bits; with it local workers compute exactly what this process computes.
+    Variables this process has set are passed on as they are."""
+    n = None
+    with contextlib.suppress(Exception):  # threadpoolctl comes with scikit-learn
+        from threadpoolctl import threadpool_info
+
+        counts = [int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == "blas"]
+        n = max(counts) if counts else None
+    out = {k: os.environ[k] for k in _THREAD_VARS if k in os.environ}
+    if n is not None:
+        for k in _THREAD_VARS:
+            out.setdefault(k, str(n))
+    return out
 
 
 def group_points(store: Store, todo: list[int]) -> list[tuple[int, list[dict[str, Any]]]]:
@@ -512,6 +540,7 @@ def check_workers(workers: Any) -> int | None:
 __all__ = [
     "DistributedRunner",
     "GroupResult",
+    "blas_environ",
     "check_workers",
     "close_worker_benches",
     "connect_cluster",

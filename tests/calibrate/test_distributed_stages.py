@@ -63,20 +63,18 @@ def campaign():
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A two-process cluster the tests start themselves (as tests/bench/test_distributed.py)."""
-    from distributed import Client, LocalCluster
+    """Two worker processes (``processes=True``), made as ``calibrate run --workers 2`` makes
+    them (:func:`bench.distributed.connect_cluster`)."""
+    from bench.distributed import connect_cluster
 
-    with (
-        LocalCluster(
-            n_workers=2,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=":0",
-            silence_logs=50,
-        ) as lc,
-        Client(lc, set_as_default=False) as client,
-    ):
-        yield lc.scheduler_address, client
+    with connect_cluster(2) as client:
+        yield client.scheduler.address, client
+
+
+def _blas_threads() -> int:
+    from threadpoolctl import threadpool_info
+
+    return max(p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas")
 
 
 def _ran(stream, prefix: str) -> int:
@@ -114,6 +112,8 @@ def test_fit_on_two_workers_equals_serial(campaign, cluster):
     # one task per (response x operating point), on the cluster
     assert _ran(stream, "_candidates_task") == _ran(stream, "_finish_task") == len(RESPONSES) * 3
     assert dist.quality_table() == serial.quality_table()
+    # the workers' BLAS has this process's thread count: the same sums in the same order
+    assert set(client.run(_blas_threads).values()) == {_blas_threads()}
     q = data[["op_id", "speed_rpm", "torque_nm", *factors]]
     np.testing.assert_array_equal(dist.predict(q).to_numpy(), serial.predict(q).to_numpy())
     for name in RESPONSES:
