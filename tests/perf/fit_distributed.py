@@ -10,10 +10,10 @@ operating point instead) and its five responses: (responses x operating points) 
 Reports the serial and 2-worker wall time of ``fit_responses`` (cluster start-up reported
 apart; the first call on fresh workers, which import the model code, reported apart as
 ``cold``), the speed-up, and that the models are identical; then the same for
-``dense_cycle_search`` on the truth (``--dense-levels`` per factor, 0: skip). Prints a final
-JSON line.
+``dense_cycle_search`` on the truth (``--dense-levels`` per factor, 0: skip; one refinement;
+each run on a fresh truth, so nothing is memoised). Prints a final JSON line.
 
-Usage: python tests/perf/fit_distributed.py [--type auto] [--dense-levels 3] [--repeat 2]
+Usage: python tests/perf/fit_distributed.py [--type auto] [--dense-levels 4] [--repeat 2]
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def main() -> int:
     ap.add_argument("--type", default=None, help="model type (default: the campaign's)")
     ap.add_argument("--noise", type=float, default=0.005)
     ap.add_argument("--repeat", type=int, default=2, help="best of N fits each way")
-    ap.add_argument("--dense-levels", type=int, default=3)
+    ap.add_argument("--dense-levels", type=int, default=4)
     args = ap.parse_args()
     logging.getLogger("distributed").setLevel(logging.ERROR)
     camp = load_file(args.campaign)
@@ -127,6 +127,7 @@ def main() -> int:
         t_cold, _ = timed_fit(camp, data, ops, settings, 1)
         t_dist, fs_dist = timed_fit(camp, data, ops, settings, args.repeat)
         if args.dense_levels:
+            t_dense_cold, _ = dense(truth_factory, camp, ops, args.dense_levels, client)
             t_dense_dist, d_dist = dense(truth_factory, camp, ops, args.dense_levels, client)
     factors = list(camp.factors)
     n_tasks = len(camp.responses.signals) * (len(ops) if settings.scope == "local" else 1)
@@ -153,6 +154,7 @@ def main() -> int:
                 "dense_levels": args.dense_levels,
                 "dense_evaluations": d_serial.evaluations,
                 "dense_serial_s": round(t_dense_serial, 2),
+                "dense_2w_cold_s": round(t_dense_cold, 2),
                 "dense_2w_s": round(t_dense_dist, 2),
                 "dense_speedup_2": round(t_dense_serial / t_dense_dist, 2),
                 "dense_identical": bool(
