@@ -51,9 +51,20 @@ def measurements(camp, noise: float, seed: int = 5):
     return m, ops, truth
 
 
+def _cpu(client) -> float:
+    """CPU seconds so far of this process and of the cluster's worker processes."""
+    own = time.process_time()
+    if client is None:
+        return own
+    return own + sum(client.run(time.process_time).values())
+
+
 def timed_fit(camp, data, ops, settings, repeat: int) -> tuple[float, object]:
-    best, fs = float("inf"), None
+    """Best wall time of ``repeat`` fits (and the CPU seconds of that fit, as ``.cpu_s``)."""
+    best, fs, cpu = float("inf"), None, 0.0
+    client = parallel.active_client()
     for _ in range(repeat):
+        c0 = _cpu(client)
         t0 = time.perf_counter()
         fs = fit_responses(
             data,
@@ -64,7 +75,10 @@ def timed_fit(camp, data, ops, settings, repeat: int) -> tuple[float, object]:
             operating_points=ops,
             seed=camp.campaign.seed,
         )
-        best = min(best, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, cpu = wall, _cpu(client) - c0
+    fs.cpu_s = cpu
     return best, fs
 
 
@@ -143,6 +157,10 @@ def main() -> int:
         "fit_2w_cold_s": round(t_cold, 3),
         "fit_2w_s": round(t_dist, 3),
         "fit_speedup_2": round(t_serial / t_dist, 2),
+        # CPU seconds of the fit (serial: this process; 2 workers: client + workers): on a
+        # busy machine the wall-time speed-up says more about the load than about the fit
+        "fit_serial_cpu_s": round(fs_serial.cpu_s, 2),
+        "fit_2w_cpu_s": round(fs_dist.cpu_s, 2),
         "fit_identical": same_models(fs_serial, fs_dist, data, factors),
         "models": [r["model"] for r in fs_serial.quality_table()],
         "load_average_1min": round(os.getloadavg()[0], 2),
