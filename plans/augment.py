@@ -123,108 +123,42 @@ def augment(
     ConfigError, PlanError
         Bad method or count, unknown point ids, no feasible candidate left.
     """
-    if method not in METHODS:
-        raise ConfigError(
-            f"augmentation method {method!r} unknown; valid: {', '.join(METHODS)}", key="method"
-        )
-    if not isinstance(n, (int, np.integer)) or n < 1:
-        raise ConfigError(f"number of new points must be a positive integer, got {n!r}")
+    _check_request(method, n)
     cons = [as_constraint(c) for c in (plan.constraints if constraints is None else constraints)]
     if feasibility is not None:
         cons.append(FeasibilityConstraint(feasibility, name="feasibility model"))
     order = int(model_order or plan.meta.get("parameters", {}).get("model_order", 2))
     rng_root = np.random.SeedSequence(seed)
-    space = plan.space
     pts = plan.points
     bad_tab = _infeasible_table(plan, infeasible)
     bad_ids = set()
     if infeasible is not None and not isinstance(infeasible, pd.DataFrame):
         bad_ids = {int(i) for i in infeasible}
     stage = int(pts["stage"].max()) + 1 if len(pts) else 0
-    new_rows: list[pd.DataFrame] = []
-    opsdf = plan.operating_points
-    if plan.scope == "global":
-        ranges = plan.meta.get("variables")
-        gspace = global_space(space.factors, opsdf, ranges)
-        groups = [(None, Region(gspace, cons, {}), pts, gspace)]
-    else:
-        wanted = list(opsdf["op_id"]) if ops is None else [int(o) for o in ops]
-        unknown = sorted(set(wanted) - set(opsdf["op_id"]))
-        if unknown:
-            raise ConfigError(f"operating point ids not in the plan: {unknown}")
-        groups = []
-        for o in wanted:
-            row = opsdf[opsdf["op_id"] == o].iloc[0]
-            ctx = {"speed_rpm": float(row["speed_rpm"]), "torque_nm": float(row["torque_nm"])}
-            lspace = _local_space(space, local_bounds(ctx)) if local_bounds else space
-            groups.append((o, Region(lspace, cons, ctx), pts[pts["op_id"] == o], lspace))
+    groups, tour_space = _groups(plan, cons, ops, local_bounds)
     seeds = rng_root.spawn(len(groups))
-    for (o, region, existing, vspace), ss in zip(groups, seeds, strict=True):
-        rng = np.random.default_rng(ss)
-        cand = region.candidates(candidates, rng)
-        ex_coded = vspace.to_coded(existing)
-        is_bad = existing["point_id"].isin(bad_ids).to_numpy()
-        extra_bad = bad_tab.iloc[0:0]
-        if len(bad_tab) and not bad_ids:
-            sel = (
-                bad_tab["op_id"].isna() | (bad_tab["op_id"] == o)
-                if o is not None
-                else np.ones(len(bad_tab), dtype=bool)
-            )
-            extra_bad = bad_tab[sel].copy()
-            if o is not None:
-                extra_bad["speed_rpm"] = region.context["speed_rpm"]
-                extra_bad["torque_nm"] = region.context["torque_nm"]
-            elif extra_bad[list(OPERATING_VARIABLES)].isna().any().any():
-                raise ConfigError("infeasible points of a global plan need speed_rpm and torque_nm")
-        bad_coded = (
-            np.vstack([ex_coded[is_bad], vspace.to_coded(extra_bad)])
-            if len(extra_bad)
-            else ex_coded[is_bad]
+    new_rows = [
+        _new_points(
+            group,
+            np.random.default_rng(ss),
+            n,
+            method=method,
+            order=order,
+            candidates=candidates,
+            bad_tab=bad_tab,
+            bad_ids=bad_ids,
+            opsdf=plan.operating_points,
         )
-        good_coded = ex_coded[~is_bad]
-        usable = _nn_exclusion(cand, good_coded, bad_coded)
-        cand = cand[usable]
-        where = region.where or " (global)"
-        if len(cand) < n:
-            raise PlanError(
-                f"only {len(cand)} feasible candidates left{where} after "
-                f"excluding the infeasible region; {n} new points requested"
-            )
-        if method == "maximin":
-            fixed = np.vstack([ex_coded, bad_coded]) if len(bad_coded) else ex_coded
-            idx = maximin_select(cand, n, fixed=fixed, seed=rng)
-        else:
-            terms = model_terms(len(vspace), order, _max_degree(vspace))
-            res = exchange(
-                model_matrix(cand, terms),
-                n,
-                criterion="D",
-                fixed=model_matrix(good_coded, terms),
-                seed=rng,
-            )
-            idx = res.indices
-        phys = vspace.to_physical(cand[idx])
-        if o is not None:
-            phys.insert(0, "torque_nm", region.context["torque_nm"])
-            phys.insert(0, "speed_rpm", region.context["speed_rpm"])
-            phys.insert(0, "op_id", int(o))
-        else:
-            phys.insert(
-                0,
-                "op_id",
-                _nearest_op(phys["speed_rpm"].to_numpy(), phys["torque_nm"].to_numpy(), opsdf),
-            )
-        new_rows.append(phys)
+        for group, ss in zip(groups, seeds, strict=True)
+    ]
     new = pd.concat(new_rows, ignore_index=True)
     start_id = int(pts["point_id"].max()) + 1 if len(pts) else 0
     new.insert(0, "point_id", np.arange(start_id, start_id + len(new), dtype=int))
     new["stage"] = stage
-    tour_space = gspace if plan.scope == "global" else space
     new["order"] = order_points(
         new,
         tour_space.to_coded(new),
-        opsdf,
+        plan.operating_points,
         start_order=int(pts["order"].max()) + 1 if len(pts) else 0,
     )
     table = pd.concat([pts, new[pts.columns]], ignore_index=True)
@@ -234,9 +168,133 @@ def augment(
         points=table,
         factors=list(plan.factors),
         meta=meta,
-        operating_points=opsdf,
+        operating_points=plan.operating_points,
         constraints=list(plan.constraints),
     )
+
+
+def _check_request(method: str, n: int) -> None:
+    """Raise :class:`ConfigError` for an unknown method or a count that is not positive."""
+    if method not in METHODS:
+        raise ConfigError(
+            f"augmentation method {method!r} unknown; valid: {', '.join(METHODS)}", key="method"
+        )
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigError(f"number of new points must be a positive integer, got {n!r}")
+
+
+#: One place new points go: operating point id (None = global), region, the plan's points
+#: there, the design variables.
+_Group = tuple[int | None, Region, pd.DataFrame, FactorSpace]
+
+
+def _groups(
+    plan: Plan,
+    cons: Sequence[Constraint],
+    ops: Sequence[int] | None,
+    local_bounds: Callable[[Mapping[str, float]], Mapping[str, tuple[float, float]]] | None,
+) -> tuple[list[_Group], FactorSpace]:
+    """Where the new points go (one group for a global plan, one per wanted operating point
+    for a local one) and the space the run order is planned in."""
+    space = plan.space
+    pts = plan.points
+    opsdf = plan.operating_points
+    if plan.scope == "global":
+        ranges = plan.meta.get("variables")
+        gspace = global_space(space.factors, opsdf, ranges)
+        return [(None, Region(gspace, cons, {}), pts, gspace)], gspace
+    wanted = list(opsdf["op_id"]) if ops is None else [int(o) for o in ops]
+    unknown = sorted(set(wanted) - set(opsdf["op_id"]))
+    if unknown:
+        raise ConfigError(f"operating point ids not in the plan: {unknown}")
+    groups: list[_Group] = []
+    for o in wanted:
+        row = opsdf[opsdf["op_id"] == o].iloc[0]
+        ctx = {"speed_rpm": float(row["speed_rpm"]), "torque_nm": float(row["torque_nm"])}
+        lspace = _local_space(space, local_bounds(ctx)) if local_bounds else space
+        groups.append((o, Region(lspace, cons, ctx), pts[pts["op_id"] == o], lspace))
+    return groups, space
+
+
+def _extra_infeasible(
+    bad_tab: pd.DataFrame, bad_ids: set[int], o: int | None, region: Region
+) -> pd.DataFrame:
+    """The infeasible points given as a table (not as point ids) that apply to group ``o``,
+    placed at its operating point."""
+    extra_bad = bad_tab.iloc[0:0]
+    if len(bad_tab) and not bad_ids:
+        sel = (
+            bad_tab["op_id"].isna() | (bad_tab["op_id"] == o)
+            if o is not None
+            else np.ones(len(bad_tab), dtype=bool)
+        )
+        extra_bad = bad_tab[sel].copy()
+        if o is not None:
+            extra_bad["speed_rpm"] = region.context["speed_rpm"]
+            extra_bad["torque_nm"] = region.context["torque_nm"]
+        elif extra_bad[list(OPERATING_VARIABLES)].isna().any().any():
+            raise ConfigError("infeasible points of a global plan need speed_rpm and torque_nm")
+    return extra_bad
+
+
+def _new_points(
+    group: _Group,
+    rng: np.random.Generator,
+    n: int,
+    *,
+    method: str,
+    order: int,
+    candidates: int,
+    bad_tab: pd.DataFrame,
+    bad_ids: set[int],
+    opsdf: pd.DataFrame,
+) -> pd.DataFrame:
+    """The ``n`` new points of one group (physical units, with op_id and, local, speed and
+    torque): feasible candidates outside the infeasible region, selected by ``method``."""
+    o, region, existing, vspace = group
+    cand = region.candidates(candidates, rng)
+    ex_coded = vspace.to_coded(existing)
+    is_bad = existing["point_id"].isin(bad_ids).to_numpy()
+    extra_bad = _extra_infeasible(bad_tab, bad_ids, o, region)
+    bad_coded = (
+        np.vstack([ex_coded[is_bad], vspace.to_coded(extra_bad)])
+        if len(extra_bad)
+        else ex_coded[is_bad]
+    )
+    good_coded = ex_coded[~is_bad]
+    usable = _nn_exclusion(cand, good_coded, bad_coded)
+    cand = cand[usable]
+    where = region.where or " (global)"
+    if len(cand) < n:
+        raise PlanError(
+            f"only {len(cand)} feasible candidates left{where} after "
+            f"excluding the infeasible region; {n} new points requested"
+        )
+    if method == "maximin":
+        fixed = np.vstack([ex_coded, bad_coded]) if len(bad_coded) else ex_coded
+        idx = maximin_select(cand, n, fixed=fixed, seed=rng)
+    else:
+        terms = model_terms(len(vspace), order, _max_degree(vspace))
+        res = exchange(
+            model_matrix(cand, terms),
+            n,
+            criterion="D",
+            fixed=model_matrix(good_coded, terms),
+            seed=rng,
+        )
+        idx = res.indices
+    phys = vspace.to_physical(cand[idx])
+    if o is not None:
+        phys.insert(0, "torque_nm", region.context["torque_nm"])
+        phys.insert(0, "speed_rpm", region.context["speed_rpm"])
+        phys.insert(0, "op_id", int(o))
+    else:
+        phys.insert(
+            0,
+            "op_id",
+            _nearest_op(phys["speed_rpm"].to_numpy(), phys["torque_nm"].to_numpy(), opsdf),
+        )
+    return phys
 
 
 def _updated_meta(

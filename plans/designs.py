@@ -498,21 +498,10 @@ def make_design(
     k = len(space)
     p = n_parameters(space, order)
     info: dict[str, Any] = {"type": design_type, "n_parameters": p}
-    cand: np.ndarray | None = None
     if design_type in CLASSICAL:
-        x = space.snap_coded(classical(design_type, space, order=order, options=options))
-        n_total = len(x) + center_points
-        if n_total < p:
-            raise PlanError(
-                f"{design_type} gives {n_total} points but the order-{order} model "
-                f"over {k} variables has {p} parameters: at least {p} points are "
-                "needed (lower design.model_order or choose a larger design)"
-            )
-        ok = region.feasible(x)
-        if not ok.all():
-            cand = region.candidates(candidates, rng)
-            x = _nearest_feasible(x, ok, cand)
-            info["replaced_infeasible"] = int((~ok).sum())
+        x, cand = _classical_design(
+            region, design_type, order, center_points, candidates, options, rng, info
+        )
     else:
         if n + center_points < p:
             raise PlanError(
@@ -521,59 +510,132 @@ def make_design(
                 "are needed"
             )
         if design_type in SPACE_FILLING:
-            x = space.snap_coded(space_filling(design_type, k, n, rng, options=options))
-            ok = region.feasible(x)
-            if not ok.all():
-                info["constrained"] = True
-                if design_type in ("sobol", "halton", "random"):
-                    x = _sequence_feasible(design_type, region, n, rng)
-                elif design_type == "lhs":
-                    x = _lhs_feasible(region, n, rng)
-                else:
-                    # keep the feasible points of the maximin LHS, replace the others by
-                    # feasible candidates that maximise the minimum distance to the rest
-                    cand = region.candidates(candidates, rng)
-                    keep = x[ok]
-                    extra = cand[maximin_select(cand, int((~ok).sum()), fixed=keep, seed=rng)]
-                    x = np.vstack([keep, extra])
-                    info["replaced_infeasible"] = int((~ok).sum())
+            x, cand = _space_filling_design(region, design_type, n, candidates, options, rng, info)
         else:
-            cand = region.candidates(candidates, rng)
-            terms = model_terms(k, order, _max_degree(space))
-            fc = model_matrix(cand, terms)
-            starts, max_iter = options.get("starts", 2), options.get("max_iter", 500)
-            for key, v in (("starts", starts), ("max_iter", max_iter)):
-                if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                    raise ConfigError(
-                        f"design.options.{key} must be an integer >= 1, got {v!r}",
-                        key=f"design.options.{key}",
-                    )
-            replicates = options.get("replicates", True)
-            if not isinstance(replicates, bool):
-                raise ConfigError(
-                    f"design.options.replicates must be true or false, got {replicates!r}",
-                    key="design.options.replicates",
-                )
-            res = exchange(
-                fc,
-                n,
-                criterion="D" if design_type == "d_optimal" else "I",
-                starts=starts,
-                max_iter=max_iter,
-                replicates=replicates,
-                seed=rng,
-            )
-            x = cand[res.indices]
-            info.update(
-                candidates=len(cand),
-                exchange_iterations=res.iterations,
-                criterion=round(res.criterion, 8),
-            )
+            x, cand = _optimal_design(region, design_type, n, order, candidates, options, rng, info)
     if center_points:
         c = region.center(rng, cand)
         x = np.vstack([x, np.repeat(c[None, :], center_points, axis=0)])
         info["center_points"] = int(center_points)
     return DesignResult(coded=x, info=info)
+
+
+def _classical_design(
+    region: Region,
+    design_type: str,
+    order: int,
+    center_points: int,
+    candidates: int,
+    options: Mapping[str, Any],
+    rng: np.random.Generator,
+    info: dict[str, Any],
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A classical design (its own size), infeasible points moved to the nearest feasible
+    candidate; returns the points and the candidate set if one was drawn. Notes go to
+    ``info``."""
+    space = region.space
+    k = len(space)
+    p = info["n_parameters"]
+    cand: np.ndarray | None = None
+    x = space.snap_coded(classical(design_type, space, order=order, options=options))
+    n_total = len(x) + center_points
+    if n_total < p:
+        raise PlanError(
+            f"{design_type} gives {n_total} points but the order-{order} model "
+            f"over {k} variables has {p} parameters: at least {p} points are "
+            "needed (lower design.model_order or choose a larger design)"
+        )
+    ok = region.feasible(x)
+    if not ok.all():
+        cand = region.candidates(candidates, rng)
+        x = _nearest_feasible(x, ok, cand)
+        info["replaced_infeasible"] = int((~ok).sum())
+    return x, cand
+
+
+def _space_filling_design(
+    region: Region,
+    design_type: str,
+    n: int,
+    candidates: int,
+    options: Mapping[str, Any],
+    rng: np.random.Generator,
+    info: dict[str, Any],
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``n`` space-filling points; under constraints the sequence or LHS is redrawn inside
+    the feasible region, or (maximin LHS) its infeasible points replaced. Returns the points
+    and the candidate set if one was drawn; notes go to ``info``."""
+    space = region.space
+    cand: np.ndarray | None = None
+    x = space.snap_coded(space_filling(design_type, len(space), n, rng, options=options))
+    ok = region.feasible(x)
+    if not ok.all():
+        info["constrained"] = True
+        if design_type in ("sobol", "halton", "random"):
+            x = _sequence_feasible(design_type, region, n, rng)
+        elif design_type == "lhs":
+            x = _lhs_feasible(region, n, rng)
+        else:
+            # keep the feasible points of the maximin LHS, replace the others by
+            # feasible candidates that maximise the minimum distance to the rest
+            cand = region.candidates(candidates, rng)
+            keep = x[ok]
+            extra = cand[maximin_select(cand, int((~ok).sum()), fixed=keep, seed=rng)]
+            x = np.vstack([keep, extra])
+            info["replaced_infeasible"] = int((~ok).sum())
+    return x, cand
+
+
+def _exchange_options(options: Mapping[str, Any]) -> tuple[int, int, bool]:
+    """``starts``, ``max_iter`` and ``replicates`` of an optimal design, checked."""
+    starts, max_iter = options.get("starts", 2), options.get("max_iter", 500)
+    for key, v in (("starts", starts), ("max_iter", max_iter)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(
+                f"design.options.{key} must be an integer >= 1, got {v!r}",
+                key=f"design.options.{key}",
+            )
+    replicates = options.get("replicates", True)
+    if not isinstance(replicates, bool):
+        raise ConfigError(
+            f"design.options.replicates must be true or false, got {replicates!r}",
+            key="design.options.replicates",
+        )
+    return starts, max_iter, replicates
+
+
+def _optimal_design(
+    region: Region,
+    design_type: str,
+    n: int,
+    order: int,
+    candidates: int,
+    options: Mapping[str, Any],
+    rng: np.random.Generator,
+    info: dict[str, Any],
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` D- or I-optimal points chosen from a feasible candidate set by exchange; returns
+    the points and the candidate set. Notes go to ``info``."""
+    space = region.space
+    cand = region.candidates(candidates, rng)
+    terms = model_terms(len(space), order, _max_degree(space))
+    fc = model_matrix(cand, terms)
+    starts, max_iter, replicates = _exchange_options(options)
+    res = exchange(
+        fc,
+        n,
+        criterion="D" if design_type == "d_optimal" else "I",
+        starts=starts,
+        max_iter=max_iter,
+        replicates=replicates,
+        seed=rng,
+    )
+    info.update(
+        candidates=len(cand),
+        exchange_iterations=res.iterations,
+        criterion=round(res.criterion, 8),
+    )
+    return cand[res.indices], cand
 
 
 def _lhs_feasible(region: Region, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -240,62 +240,17 @@ def make_plan(
         )
     ops = operating.normalise(operating_points)
     seeds = np.random.SeedSequence(seed).spawn(len(ops) if spec.scope == "local" else 1)
-    kw = dict(
-        order=spec.model_order,
-        center_points=spec.center_points,
-        candidates=spec.candidates,
-        options=spec.options,
-    )
-    rows: list[pd.DataFrame] = []
-    coded_all: list[np.ndarray] = []
-    per_op: list[dict] = []
-    info: dict[str, Any] = {}
-    infos: list[dict[str, Any]] = []
+    gspace: FactorSpace | None = None
     if spec.scope == "local":
-        for (_, op), ss in zip(ops.iterrows(), seeds, strict=True):
-            ctx = {"speed_rpm": float(op["speed_rpm"]), "torque_nm": float(op["torque_nm"])}
-            lspace = _local_space(space, local_bounds(ctx)) if local_bounds else space
-            region = Region(lspace, constraints, ctx)
-            res = make_design(region, spec.type, spec.points, seed=np.random.default_rng(ss), **kw)
-            phys = lspace.to_physical(res.coded)
-            if start_point is not None:
-                phys = _with_start(phys, start_point(ctx), region, lspace)
-            phys.insert(0, "torque_nm", ctx["torque_nm"])
-            phys.insert(0, "speed_rpm", ctx["speed_rpm"])
-            phys.insert(0, "op_id", int(op["op_id"]))
-            rows.append(phys)
-            coded_all.append(space.to_coded(phys))
-            q = quality(
-                lspace.to_coded(phys[list(lspace.names)]),
-                order=spec.model_order,
-                max_degree=[None if n is None else n - 1 for n in space.n_levels()],
-            )
-            q["op_id"] = int(op["op_id"])
-            per_op.append(q)
-            infos.append(res.info)
-        table = pd.concat(rows, ignore_index=True)
-        coded = np.vstack(coded_all)
-        info = _merge_notes(infos)
+        table, coded, per_op, info = _local_design(
+            space, spec, ops, constraints, seeds, local_bounds, start_point
+        )
     else:
         gspace = global_space(space.factors, ops, global_ranges)
-        region = Region(gspace, constraints, {})
-        res = make_design(
-            region, spec.type, spec.points, seed=np.random.default_rng(seeds[0]), **kw
-        )
-        phys = gspace.to_physical(res.coded)
-        phys.insert(
-            0, "op_id", _nearest_op(phys["speed_rpm"].to_numpy(), phys["torque_nm"].to_numpy(), ops)
-        )
-        table = phys
-        coded = gspace.to_coded(phys)
-        q = quality(
-            coded,
-            order=spec.model_order,
-            max_degree=[None if n is None else n - 1 for n in gspace.n_levels()],
+        table, coded, summary_global, info = _global_design(
+            gspace, spec, ops, constraints, seeds[0]
         )
         per_op = []
-        info = res.info
-        summary_global = q
     table.insert(0, "point_id", np.arange(len(table), dtype=int))
     table["stage"] = 0
     table["order"] = order_points(table, coded, ops)
@@ -305,6 +260,109 @@ def make_plan(
             "the design cannot estimate the order-%d model (singular); lower design.model_order",
             spec.model_order,
         )
+    meta = _plan_meta(spec, seed, len(table), info, summary, per_op, gspace)
+    log.info("plan: %d points, %s %s", len(table), spec.scope, spec.type)
+    return Plan(
+        points=table,
+        factors=list(space.factors),
+        meta=meta,
+        operating_points=ops,
+        constraints=[c for c in constraints if c.to_dict() is not None],
+    )
+
+
+def _design_options(spec: DesignSpec) -> dict[str, Any]:
+    """The keyword arguments of :func:`make_design` that come from the spec."""
+    return dict(
+        order=spec.model_order,
+        center_points=spec.center_points,
+        candidates=spec.candidates,
+        options=spec.options,
+    )
+
+
+def _local_design(
+    space: FactorSpace,
+    spec: DesignSpec,
+    ops: pd.DataFrame,
+    constraints: Sequence[Constraint],
+    seeds: Sequence[np.random.SeedSequence],
+    local_bounds: Callable[[Mapping[str, float]], Mapping[str, tuple[float, float]]] | None,
+    start_point: Callable[[Mapping[str, float]], Mapping[str, float]] | None,
+) -> tuple[pd.DataFrame, np.ndarray, list[dict], dict[str, Any]]:
+    """A design per operating point: the points table, its coded values (in ``space``), the
+    quality per operating point and the merged design notes."""
+    rows: list[pd.DataFrame] = []
+    coded_all: list[np.ndarray] = []
+    per_op: list[dict] = []
+    infos: list[dict[str, Any]] = []
+    for (_, op), ss in zip(ops.iterrows(), seeds, strict=True):
+        ctx = {"speed_rpm": float(op["speed_rpm"]), "torque_nm": float(op["torque_nm"])}
+        lspace = _local_space(space, local_bounds(ctx)) if local_bounds else space
+        region = Region(lspace, constraints, ctx)
+        res = make_design(
+            region,
+            spec.type,
+            spec.points,
+            seed=np.random.default_rng(ss),
+            **_design_options(spec),
+        )
+        phys = lspace.to_physical(res.coded)
+        if start_point is not None:
+            phys = _with_start(phys, start_point(ctx), region, lspace)
+        phys.insert(0, "torque_nm", ctx["torque_nm"])
+        phys.insert(0, "speed_rpm", ctx["speed_rpm"])
+        phys.insert(0, "op_id", int(op["op_id"]))
+        rows.append(phys)
+        coded_all.append(space.to_coded(phys))
+        q = quality(
+            lspace.to_coded(phys[list(lspace.names)]),
+            order=spec.model_order,
+            max_degree=[None if n is None else n - 1 for n in space.n_levels()],
+        )
+        q["op_id"] = int(op["op_id"])
+        per_op.append(q)
+        infos.append(res.info)
+    return pd.concat(rows, ignore_index=True), np.vstack(coded_all), per_op, _merge_notes(infos)
+
+
+def _global_design(
+    gspace: FactorSpace,
+    spec: DesignSpec,
+    ops: pd.DataFrame,
+    constraints: Sequence[Constraint],
+    seed: np.random.SeedSequence,
+) -> tuple[pd.DataFrame, np.ndarray, dict[str, Any], dict[str, Any]]:
+    """One design over speed, torque and the factors: the points table (each point assigned
+    to its nearest operating point), its coded values, its quality and the design notes."""
+    region = Region(gspace, constraints, {})
+    res = make_design(
+        region, spec.type, spec.points, seed=np.random.default_rng(seed), **_design_options(spec)
+    )
+    phys = gspace.to_physical(res.coded)
+    phys.insert(
+        0, "op_id", _nearest_op(phys["speed_rpm"].to_numpy(), phys["torque_nm"].to_numpy(), ops)
+    )
+    coded = gspace.to_coded(phys)
+    q = quality(
+        coded,
+        order=spec.model_order,
+        max_degree=[None if n is None else n - 1 for n in gspace.n_levels()],
+    )
+    return phys, coded, q, res.info
+
+
+def _plan_meta(
+    spec: DesignSpec,
+    seed: int,
+    n_points: int,
+    info: Mapping[str, Any],
+    summary: dict[str, Any],
+    per_op: list[dict],
+    gspace: FactorSpace | None,
+) -> dict[str, Any]:
+    """The plan's ``meta``: generator, parameters, design notes, quality, stage 0 and (for a
+    global design, ``gspace`` given) the operating variables' ranges."""
     meta: dict[str, Any] = {
         "generator": f"plans.designs.{spec.type}",
         "design": spec.type,
@@ -314,21 +372,14 @@ def make_plan(
         "parameters": {k: v for k, v in asdict(spec).items() if k != "type"},
         "notes": {k: v for k, v in info.items() if k not in ("type",)},
         "quality": {"summary": summary, "per_op": per_op},
-        "stages": [{"stage": 0, "method": spec.type, "points": len(table), "seed": int(seed)}],
+        "stages": [{"stage": 0, "method": spec.type, "points": n_points, "seed": int(seed)}],
     }
-    if spec.scope == "global":
+    if gspace is not None:
         meta["variables"] = {
             v: [float(gspace.factors[i].low), float(gspace.factors[i].high)]
             for i, v in enumerate(OPERATING_VARIABLES)
         }
-    log.info("plan: %d points, %s %s", len(table), spec.scope, spec.type)
-    return Plan(
-        points=table,
-        factors=list(space.factors),
-        meta=meta,
-        operating_points=ops,
-        constraints=[c for c in constraints if c.to_dict() is not None],
-    )
+    return meta
 
 
 __all__ = ["DESIGN_TYPES", "DesignSpec", "global_space", "make_plan", "validate_inputs"]
