@@ -494,14 +494,13 @@ def make_design(
     options = dict(options or {})
     check_options(design_type, options)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    req = _Request(region, design_type, n, order, center_points, candidates, options, rng)
     space = region.space
     k = len(space)
     p = n_parameters(space, order)
     info: dict[str, Any] = {"type": design_type, "n_parameters": p}
     if design_type in CLASSICAL:
-        x, cand = _classical_design(
-            region, design_type, order, center_points, candidates, options, rng, info
-        )
+        x, cand = _classical_design(req, info)
     else:
         if n + center_points < p:
             raise PlanError(
@@ -510,9 +509,9 @@ def make_design(
                 "are needed"
             )
         if design_type in SPACE_FILLING:
-            x, cand = _space_filling_design(region, design_type, n, candidates, options, rng, info)
+            x, cand = _space_filling_design(req, info)
         else:
-            x, cand = _optimal_design(region, design_type, n, order, candidates, options, rng, info)
+            x, cand = _optimal_design(req, info)
     if center_points:
         c = region.center(rng, cand)
         x = np.vstack([x, np.repeat(c[None, :], center_points, axis=0)])
@@ -520,25 +519,31 @@ def make_design(
     return DesignResult(coded=x, info=info)
 
 
-def _classical_design(
-    region: Region,
-    design_type: str,
-    order: int,
-    center_points: int,
-    candidates: int,
-    options: Mapping[str, Any],
-    rng: np.random.Generator,
-    info: dict[str, Any],
-) -> tuple[np.ndarray, np.ndarray | None]:
+@dataclass(frozen=True)
+class _Request:
+    """The arguments of one :func:`make_design` call, for the per-family helpers."""
+
+    region: Region
+    design_type: str
+    n: int
+    order: int
+    center_points: int
+    candidates: int
+    options: Mapping[str, Any]
+    rng: np.random.Generator
+
+
+def _classical_design(req: _Request, info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray | None]:
     """A classical design (its own size), infeasible points moved to the nearest feasible
     candidate; returns the points and the candidate set if one was drawn. Notes go to
     ``info``."""
+    region, design_type, order = req.region, req.design_type, req.order
     space = region.space
     k = len(space)
     p = info["n_parameters"]
     cand: np.ndarray | None = None
-    x = space.snap_coded(classical(design_type, space, order=order, options=options))
-    n_total = len(x) + center_points
+    x = space.snap_coded(classical(design_type, space, order=order, options=req.options))
+    n_total = len(x) + req.center_points
     if n_total < p:
         raise PlanError(
             f"{design_type} gives {n_total} points but the order-{order} model "
@@ -547,27 +552,22 @@ def _classical_design(
         )
     ok = region.feasible(x)
     if not ok.all():
-        cand = region.candidates(candidates, rng)
+        cand = region.candidates(req.candidates, req.rng)
         x = _nearest_feasible(x, ok, cand)
         info["replaced_infeasible"] = int((~ok).sum())
     return x, cand
 
 
 def _space_filling_design(
-    region: Region,
-    design_type: str,
-    n: int,
-    candidates: int,
-    options: Mapping[str, Any],
-    rng: np.random.Generator,
-    info: dict[str, Any],
+    req: _Request, info: dict[str, Any]
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """``n`` space-filling points; under constraints the sequence or LHS is redrawn inside
     the feasible region, or (maximin LHS) its infeasible points replaced. Returns the points
     and the candidate set if one was drawn; notes go to ``info``."""
+    region, design_type, n, rng = req.region, req.design_type, req.n, req.rng
     space = region.space
     cand: np.ndarray | None = None
-    x = space.snap_coded(space_filling(design_type, len(space), n, rng, options=options))
+    x = space.snap_coded(space_filling(design_type, len(space), n, rng, options=req.options))
     ok = region.feasible(x)
     if not ok.all():
         info["constrained"] = True
@@ -578,7 +578,7 @@ def _space_filling_design(
         else:
             # keep the feasible points of the maximin LHS, replace the others by
             # feasible candidates that maximise the minimum distance to the rest
-            cand = region.candidates(candidates, rng)
+            cand = region.candidates(req.candidates, rng)
             keep = x[ok]
             extra = cand[maximin_select(cand, int((~ok).sum()), fixed=keep, seed=rng)]
             x = np.vstack([keep, extra])
@@ -604,31 +604,22 @@ def _exchange_options(options: Mapping[str, Any]) -> tuple[int, int, bool]:
     return starts, max_iter, replicates
 
 
-def _optimal_design(
-    region: Region,
-    design_type: str,
-    n: int,
-    order: int,
-    candidates: int,
-    options: Mapping[str, Any],
-    rng: np.random.Generator,
-    info: dict[str, Any],
-) -> tuple[np.ndarray, np.ndarray]:
+def _optimal_design(req: _Request, info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """``n`` D- or I-optimal points chosen from a feasible candidate set by exchange; returns
     the points and the candidate set. Notes go to ``info``."""
-    space = region.space
-    cand = region.candidates(candidates, rng)
-    terms = model_terms(len(space), order, _max_degree(space))
+    space = req.region.space
+    cand = req.region.candidates(req.candidates, req.rng)
+    terms = model_terms(len(space), req.order, _max_degree(space))
     fc = model_matrix(cand, terms)
-    starts, max_iter, replicates = _exchange_options(options)
+    starts, max_iter, replicates = _exchange_options(req.options)
     res = exchange(
         fc,
-        n,
-        criterion="D" if design_type == "d_optimal" else "I",
+        req.n,
+        criterion="D" if req.design_type == "d_optimal" else "I",
         starts=starts,
         max_iter=max_iter,
         replicates=replicates,
-        seed=rng,
+        seed=req.rng,
     )
     info.update(
         candidates=len(cand),

@@ -13,14 +13,15 @@ Safe state (the server's watchdog): load shed to zero with the internal controll
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from plant.errors import ConfigError, SignalError
-from plant.family import PlantModel, PlantSignal, SetReport
+from plant.family import PlantSignal
 from plant.gasturbine import model as m
 from plant.gasturbine.controller import LOOP_NAMES, GtController, GtControllerSettings
 from plant.gasturbine.plant import OUTPUT_UNITS, GasTurbineConfig, GasTurbinePlant
+from plant.turbine_common import TurbineFamilyModel, output_signals
 
 _OUT_RANGE: dict[str, tuple[float, float]] = {
     "n_gg_rpm": (0.0, 12000.0),
@@ -52,7 +53,7 @@ _INPUT_KEYS = {
 }
 
 
-class GasTurbineModel(PlantModel):
+class GasTurbineModel(TurbineFamilyModel):
     """Two-shaft gas turbine + min-max controller as a family plant.
 
     Parameters
@@ -66,6 +67,7 @@ class GasTurbineModel(PlantModel):
     """
 
     description = "two-shaft industrial gas turbine, VIGV, min-max control (Montazeri-Gh 2018)"
+    SAFE_LOCKED = ("load_mw", "ext_fuel_cmd_kg_s", "ext_vigv_cmd_deg")
 
     def __init__(
         self,
@@ -84,13 +86,10 @@ class GasTurbineModel(PlantModel):
         self.settings = GtControllerSettings(
             period_s=sampling_ms / 1000.0, **dict(controller or {})
         )
-        self._rate = 1.0 / self.engine.config.step_s
+        self._rate = 1.0 / self.engine.config.h
         self._per = round(sampling_ms / 1000.0 * self._rate)
         self.ctl = GtController(self.settings)
-        self._signals = self._make_signals()
-        self._params = {s.name: float(s.start or 0.0) for s in self.parameters()}
-        self._safe = False
-        self.reset()
+        self._finish_init()
 
     def _make_signals(self) -> tuple[PlantSignal, ...]:
         i = [
@@ -104,10 +103,7 @@ class GasTurbineModel(PlantModel):
             PlantSignal("gov_kp", "kg/s", 1.0, 150.0, "input", "PT governor gain", 40.0),
             PlantSignal("gov_ki", "kg/s2", 0.5, 120.0, "input", "PT governor integral gain", 30.0),
         ]
-        o = [
-            PlantSignal(n, OUTPUT_UNITS[n], *_OUT_RANGE[n], "output", n.replace("_", " "))
-            for n in m.OUTPUTS
-        ]
+        o = output_signals(m.OUTPUTS, OUTPUT_UNITS, _OUT_RANGE)
         o += [
             PlantSignal("fuel_cmd_kg_s", "kg/s", 0.0, 2.0, "output", "Fuel command"),
             PlantSignal("vigv_cmd_deg", "deg", -35.0, 0.0, "output", "VIGV command"),
@@ -123,29 +119,9 @@ class GasTurbineModel(PlantModel):
         ]
         return tuple(i + o + p)
 
-    def signals(self) -> tuple[PlantSignal, ...]:
-        return self._signals
-
-    @property
-    def model_rate_hz(self) -> float:
-        return self._rate
-
-    @property
-    def control_rate_hz(self) -> float:
-        return self._rate / self._per
-
-    @property
-    def time_s(self) -> float:
-        return self._k / self._rate
-
-    @property
-    def safe(self) -> bool:
-        return self._safe
-
     def reset(self, **params: float) -> None:
-        vals, _ = self.validate_inputs(params, "parameter")
-        self._params.update(vals)
-        st = self.engine.trim(self._params["load0_mw"], n_pt_rpm=self.settings.n_pt_d_rpm)
+        pr = self._set_params(params)
+        st = self.engine.trim(pr["load0_mw"], n_pt_rpm=self.settings.n_pt_d_rpm)
         y = self.engine.reset(st)
         self.ctl = GtController(self.settings)
         self.ctl.reset(y["fuel_kg_s"], y["n_gg_rpm"], y["n_pt_rpm"])
@@ -158,10 +134,8 @@ class GasTurbineModel(PlantModel):
             gov_ki=self.settings.ki,
         )
         self._cmd = (y["fuel_kg_s"], y["vigv_deg"])
-        self._pending = [self._cmd] * round(self._params["io_delay_ticks"])
-        self._k = 0
-        self._safe = False
-        self._push()
+        self._pending = [self._cmd] * round(pr["io_delay_ticks"])
+        self._restarted()
 
     def _push(self) -> None:
         i = self._inputs
@@ -171,61 +145,27 @@ class GasTurbineModel(PlantModel):
         vals["fuel_cmd_kg_s"], vals["vigv_cmd_deg"] = self._cmd
         self.engine.set_inputs(vals)
 
-    def _tick(self) -> None:
-        y = self.engine.outputs()
+    def _control(self, y: dict[str, float]) -> tuple[float, float]:
         rrv = self._inputs["n_pt_ref_rpm"] / self.settings.n_pt_d_rpm
         cmd = self.ctl.tick(y["n_gg_rpm"], y["n_pt_rpm"], rrv, self._inputs["t_amb_c"], y["tit_c"])
         if self._pending:
             self._pending.append(cmd)
             cmd = self._pending.pop(0)
-        if self._params["ecu_internal"] > 0.5 or self._safe:
-            self._cmd = cmd
-        else:
-            self._cmd = (self._inputs["ext_fuel_cmd_kg_s"], self._inputs["ext_vigv_cmd_deg"])
-        self._push()
+        return cmd
 
-    def step(self, dt_s: float) -> None:
-        n = self.base_steps(dt_s)
-        h = self.engine.config.step_s
-        while n > 0:
-            if self._k % self._per == 0:
-                self._tick()
-            chunk = min(n, self._per - self._k % self._per)
-            self.engine.step(chunk * h)
-            self._k += chunk
-            n -= chunk
+    def _external_cmd(self) -> tuple[float, float]:
+        return (self._inputs["ext_fuel_cmd_kg_s"], self._inputs["ext_vigv_cmd_deg"])
 
-    def get(self, names: Iterable[str] | None = None) -> dict[str, float]:
-        y = self.engine.outputs()
+    def _extra_outputs(self, y: dict[str, float]) -> None:
         y["fuel_cmd_kg_s"], y["vigv_cmd_deg"] = self._cmd
         y["active_loop"] = float(self.ctl.active_loop)
         y["ecu_period_ms"] = self.settings.period_s * 1000.0
-        if names is None:
-            return y
-        out = {}
-        for n in names:
-            s = self.signal(n)
-            src = {"output": y, "input": self._inputs, "parameter": self._params}[s.causality]
-            out[n] = src[n]
-        return out
 
-    def set(self, values: Mapping[str, float | str]) -> SetReport:
-        vals, clamped = self.validate_inputs(values)
-        rep = SetReport(clamped=clamped)
-        if self._safe:
-            for k in ("load_mw", "ext_fuel_cmd_kg_s", "ext_vigv_cmd_deg"):
-                if k in vals:
-                    vals.pop(k)
-                    rep.ignored.append(k)
-        self._inputs.update(vals)
+    def _inputs_changed(self, vals: Mapping[str, float]) -> None:
         if "gov_kp" in vals or "gov_ki" in vals:  # governor gains: a calibration input
             self.ctl.settings = self.ctl.settings.with_(
                 kp=self._inputs["gov_kp"], ki=self._inputs["gov_ki"]
             )
-        if self._params["ecu_internal"] <= 0.5 and not self._safe:
-            self._cmd = (self._inputs["ext_fuel_cmd_kg_s"], self._inputs["ext_vigv_cmd_deg"])
-        self._push()
-        return rep
 
     def safe_state(self) -> None:
         self._safe = True

@@ -30,21 +30,16 @@ import numpy as np
 from numba import njit
 from scipy.optimize import brentq
 
-from plant.errors import ConfigError, PlantError
+from plant import turbine_common as tc
+from plant.turbine_common import FAST, P_STD, R_GAS, T_STD, map_flow, states_bad
 
-#: Fast-math flags of the kernels: everything but "no NaN / no inf", so the instability check
-#: (non-finite states) still works.
-FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
-
-R_GAS = 287.0
+# R_GAS, T_STD, P_STD from plant.turbine_common
 CP_A = 1004.5
 KAPPA_A = 0.4 / 1.4
 CP_G = 1060.8
 GAMMA_G = 1.371
 CV_G = CP_G / GAMMA_G
 KAPPA_G = (GAMMA_G - 1.0) / GAMMA_G
-T_STD = 288.15
-P_STD = 101325.0
 
 _NAMES = (
     "lhv",
@@ -124,6 +119,8 @@ N_P = len(_NAMES)
 ) = range(N_P)
 
 N_X = 8
+#: States that must stay finite and positive (gas states and both spool speeds).
+N_POSITIVE = 6
 N_U = 7
 U_FUEL, U_VIGV, U_LOAD, U_TAMB, U_PAMB, U_GRID, U_NGRID = range(N_U)
 
@@ -242,22 +239,13 @@ def design_closure(d: dict[str, float]) -> Design:
 
 def make_params(**overrides: float) -> np.ndarray:
     """Parameter vector: :data:`DEFAULTS` with ``overrides``, derived entries closed."""
-    bad = sorted(set(overrides) - set(PARAM_INDEX))
-    if bad:
-        raise ConfigError(
-            f"unknown gas-turbine parameter(s) {', '.join(bad)}; known: {', '.join(_NAMES)}",
-            key=bad[0],
-        )
-    d = dict(DEFAULTS)
-    d.update({k: float(v) for k, v in overrides.items()})
-    for k in ("v_cc", "v_p", "i_gg", "i_pt", "tau_fuel", "tau_vigv", "rate_vigv"):
-        if not d[k] > 0.0:
-            raise ConfigError(f"gas-turbine parameter {k} must be > 0, got {d[k]}", key=k)
+    positive = ("v_cc", "v_p", "i_gg", "i_pt", "tau_fuel", "tau_vigv", "rate_vigv")
+    d = tc.parameter_dict("gas-turbine", _NAMES, DEFAULTS, overrides, positive)
     des = design_closure(d)
-    d["a_map"] = 1.0 / math.sqrt(1.0 - ((1.0 - d["phi_c"]) / d["b_map"]) ** 2)
+    d["a_map"] = tc.map_ellipse_a(d["phi_c"], d["b_map"])
     d["gamma_d"], d["k_ggt"], d["k_pt"] = des.gamma_d, des.k_ggt, des.k_pt
     d["cis_ggt_d"], d["cis_pt_d"] = des.cis_ggt, des.cis_pt
-    return np.array([d[n] for n in _NAMES], dtype=np.float64)
+    return tc.parameter_vector(d, _NAMES)
 
 
 @njit(cache=True, fastmath=FAST)
@@ -267,13 +255,7 @@ def _compressor(p, n_gg, pi_c, vigv, t_in, p_in):
     n = max(n_gg / math.sqrt(th) / p[P_NGGD], 1e-3)
     pr = max(pi_c, 1e-6) ** KAPPA_A - 1.0
     psi = pr / ((p[P_PID] ** KAPPA_A - 1.0) * n * n * (1.0 + p[P_CVP] * vigv))
-    a = p[P_A]
-    surge = 0.0
-    if psi < a:
-        phi = p[P_PHIC] + p[P_B] * math.sqrt(max(1.0 - (psi / a) ** 2, 0.0))
-    else:
-        phi = p[P_PHIC]
-        surge = 1.0
+    phi, surge = map_flow(p[P_PHIC], p[P_B], p[P_A], psi)
     e = p[P_PEXP]
     gam = p[P_GAMD] * (n * n if e == 2.0 else n**e) * phi * (1.0 + p[P_CVM] * vigv)
     mdot = gam * (p_in / P_STD) / math.sqrt(th)
@@ -353,37 +335,21 @@ def _rhs(x, u, p, dx):
 
 
 @njit(cache=True, fastmath=FAST)
-def _bad(x):
-    for i in range(6):  # noqa: SIM110 (numba: no any() over a generator)
-        if not math.isfinite(x[i]) or x[i] <= 0.0:
-            return True
-    return False
-
-
-@njit(cache=True, fastmath=FAST)
 def advance(x, u, p, h, nsub):
     """``nsub`` RK4 steps of ``h`` seconds; returns 0, or the 1-based substep that went bad."""
-    k1 = np.empty(N_X)
-    k2 = np.empty(N_X)
-    k3 = np.empty(N_X)
-    k4 = np.empty(N_X)
-    xt = np.empty(N_X)
+    k1, k2, k3, k4, xt = tc.rk4_buffers(N_X)
     if u[U_GRID] > 0.5:
         x[5] = u[U_NGRID]
     for s in range(nsub):
         _rhs(x, u, p, k1)
-        for i in range(N_X):
-            xt[i] = x[i] + 0.5 * h * k1[i]
+        tc.rk4_stage(xt, x, 0.5 * h, k1)
         _rhs(xt, u, p, k2)
-        for i in range(N_X):
-            xt[i] = x[i] + 0.5 * h * k2[i]
+        tc.rk4_stage(xt, x, 0.5 * h, k2)
         _rhs(xt, u, p, k3)
-        for i in range(N_X):
-            xt[i] = x[i] + h * k3[i]
+        tc.rk4_stage(xt, x, h, k3)
         _rhs(xt, u, p, k4)
-        for i in range(N_X):
-            x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        if _bad(x):
+        tc.rk4_update(x, h, k1, k2, k3, k4)
+        if states_bad(x, N_POSITIVE):
             return s + 1
     return 0
 
@@ -424,8 +390,4 @@ def residual(x, u, p):
 
 def check_step_error(bad: int, time_s: float, h: float) -> None:
     """Raise :class:`PlantError` when :func:`advance` reported a non-finite or negative state."""
-    if bad:
-        raise PlantError(
-            f"gas-turbine integration unstable at t = {time_s + bad * h:.4f} s "
-            f"(RK4 step h = {h * 1e3:g} ms): a state became non-finite or negative"
-        )
+    tc.check_step_error("gas-turbine", bad, time_s, h, "a state became non-finite or negative")

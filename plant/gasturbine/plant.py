@@ -8,15 +8,13 @@ periods 53, 75 and 102 ms). The controller is a separate object
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from plant.errors import ConfigError, SignalError
 from plant.gasturbine import model as m
 from plant.gasturbine.steady import Trim, trim
+from plant.turbine_common import TurbinePlant
 
 #: Input signals: name -> (unit, low, high, default).
 INPUTS: dict[str, tuple[str, float, float, float]] = {
@@ -63,23 +61,26 @@ class GasTurbineConfig:
         """Parameter vector of this configuration."""
         return m.make_params(**dict(self.overrides))
 
+    @property
+    def h(self) -> float:
+        """Integration step (s)."""
+        return self.step_s
 
-class GasTurbinePlant:
+
+class GasTurbinePlant(TurbinePlant):
     """Two-shaft gas turbine with VIGV and load. Inputs and outputs by name."""
 
     name = "gt-2shaft"
+    label = "gas-turbine"
+    noun = "gas turbine"
+    INPUTS = INPUTS
+    kernel = m
+    NDOT_OUT = m.OUT_INDEX["ndot_gg_pct_s"]
+    SPEED_DESIGN = m.P_NGGD
+    MAX_STEP_S = 0.05
 
     def __init__(self, config: GasTurbineConfig | None = None) -> None:
-        self.config = config or GasTurbineConfig()
-        if not 1e-5 <= self.config.step_s <= 0.05:
-            raise ConfigError(f"gas-turbine step must be 0.01 .. 50 ms, got {self.config.step_s}")
-        self.p = self.config.params()
-        self.x = np.zeros(m.N_X)
-        self.u = np.zeros(m.N_U)
-        self.y = np.zeros(m.N_Y)
-        self.time_s = 0.0
-        self.inputs: dict[str, float] = {k: v[3] for k, v in INPUTS.items()}
-        self._carry = 0.0
+        super().__init__(config or GasTurbineConfig(), np.zeros(m.N_U))
 
     def trim(self, load_mw: float, **kw: float) -> Trim:
         """Steady state (see :func:`plant.gasturbine.steady.trim`)."""
@@ -88,10 +89,7 @@ class GasTurbinePlant:
     def reset(self, state: Trim | None = None) -> dict[str, float]:
         """Start from a trimmed steady state (default: 50 % load at 7700 rpm)."""
         st = state if state is not None else self.trim(0.5 * self.p[m.P_PLOADD] * 1e-6)
-        self.x[:] = st.x
-        self.time_s = 0.0
-        self._carry = 0.0
-        self.inputs = {k: v[3] for k, v in INPUTS.items()}
+        self._restart(st.x)
         self.inputs.update(
             fuel_cmd_kg_s=float(st.x[6]),
             vigv_cmd_deg=float(st.x[7]),
@@ -100,23 +98,7 @@ class GasTurbinePlant:
             t_amb_c=float(st.u[m.U_TAMB]) - 273.15,
             p_amb_bar=float(st.u[m.U_PAMB]) * 1e-5,
         )
-        self._apply()
-        m.outputs(self.x, self.u, self.p, self.y)
-        self.y[m.OUT_INDEX["ndot_gg_pct_s"]] = 0.0
-        return self.outputs()
-
-    def set_inputs(self, values: Mapping[str, float]) -> None:
-        """Set inputs by name (unknown names raise, values are clamped to their range)."""
-        for k, v in values.items():
-            if k not in INPUTS:
-                raise SignalError(
-                    f"gas turbine has no input {k!r}; inputs: {', '.join(INPUTS)}", signal=k
-                )
-            v = float(v)
-            if not math.isfinite(v):
-                raise SignalError(f"gas-turbine input {k} must be finite, got {v}", signal=k)
-            self.inputs[k] = min(max(v, INPUTS[k][1]), INPUTS[k][2])
-        self._apply()
+        return self._started()
 
     def _apply(self) -> None:
         i = self.inputs
@@ -125,26 +107,3 @@ class GasTurbinePlant:
         u[m.U_TAMB], u[m.U_PAMB] = i["t_amb_c"] + 273.15, i["p_amb_bar"] * 1e5
         u[m.U_GRID] = 1.0 if i["grid"] > 0.5 else 0.0
         u[m.U_NGRID] = i["n_grid_rpm"]
-
-    def step(self, dt: float, inputs: Mapping[str, float] | None = None) -> dict[str, float]:
-        """Advance ``dt`` seconds (whole RK4 steps; a remainder carries over)."""
-        if inputs:
-            self.set_inputs(inputs)
-        h = self.config.step_s
-        total = dt + self._carry
-        nsub = int(total / h + 1e-9)
-        self._carry = total - nsub * h
-        n0 = self.x[4]
-        bad = m.advance(self.x, self.u, self.p, h, nsub)
-        m.check_step_error(bad, self.time_s, h)
-        self.time_s += nsub * h
-        m.outputs(self.x, self.u, self.p, self.y)
-        if nsub:
-            self.y[m.OUT_INDEX["ndot_gg_pct_s"]] = (
-                100.0 * (self.x[4] - n0) / self.p[m.P_NGGD] / (nsub * h)
-            )
-        return self.outputs()
-
-    def outputs(self) -> dict[str, float]:
-        """Current outputs by name."""
-        return dict(zip(m.OUTPUTS, self.y.tolist(), strict=True))

@@ -12,11 +12,12 @@ so the limit loops still protect the engine while it decelerates.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 from plant.errors import ConfigError, SignalError
-from plant.family import PlantModel, PlantSignal, SetReport
+from plant.family import PlantSignal
+from plant.turbine_common import TurbineFamilyModel, output_signals
 from plant.turbojet import model as m
 from plant.turbojet.ecu import LOOP_NAMES, TurbojetEcu, TurbojetEcuSettings
 from plant.turbojet.plant import OUTPUT_UNITS, TurbojetConfig, TurbojetPlant
@@ -47,7 +48,7 @@ _OUT_RANGE: dict[str, tuple[float, float]] = {
 }
 
 
-class TurbojetModel(PlantModel):
+class TurbojetModel(TurbineFamilyModel):
     """Turbojet engine + FCU + ECU as a family plant.
 
     Parameters
@@ -65,6 +66,7 @@ class TurbojetModel(PlantModel):
     """
 
     description = "single-spool turbojet + FCU + min-max ECU (Montazeri-Gh 2012)"
+    SAFE_LOCKED = ("pla_deg", "ext_fuel_cmd_kg_s")
 
     def __init__(
         self,
@@ -86,12 +88,9 @@ class TurbojetModel(PlantModel):
         self.engine = TurbojetPlant(TurbojetConfig(paper_step=paper_step, tau_servo_s=tau_servo_s))
         self.ecu_settings = TurbojetEcuSettings(period_s=ecu_period_ms / 1000.0, **dict(ecu or {}))
         self._rate = 1.0 / self.engine.config.h
-        self._ticks_per_ecu = round(ecu_period_ms / 1000.0 * self._rate)
+        self._per = round(ecu_period_ms / 1000.0 * self._rate)
         self.ecu = TurbojetEcu(self.ecu_settings)
-        self._signals = self._make_signals()
-        self._params = {s.name: float(s.start or 0.0) for s in self.parameters()}
-        self._safe = False
-        self.reset()
+        self._finish_init()
 
     def _make_signals(self) -> tuple[PlantSignal, ...]:
         i = [
@@ -109,10 +108,7 @@ class TurbojetModel(PlantModel):
                 "pump_const", "-", 0.0, 1.0, "input", "Pump drive", 0.0, ("emulated", "constant")
             ),
         ]
-        o = [
-            PlantSignal(n, OUTPUT_UNITS[n], *_OUT_RANGE[n], "output", n.replace("_", " "))
-            for n in m.OUTPUTS
-        ]
+        o = output_signals(m.OUTPUTS, OUTPUT_UNITS, _OUT_RANGE)
         o += [
             PlantSignal("fuel_cmd_kg_s", "kg/s", 0.0, 0.16, "output", "Fuel command to the FCU"),
             PlantSignal("cpr_dem", "-", 0.0, 6.0, "output", "CPR demand of the power lever"),
@@ -129,30 +125,9 @@ class TurbojetModel(PlantModel):
         ]
         return tuple(i + o + p)
 
-    def signals(self) -> tuple[PlantSignal, ...]:
-        return self._signals
-
-    @property
-    def model_rate_hz(self) -> float:
-        return self._rate
-
-    @property
-    def control_rate_hz(self) -> float:
-        return self._rate / self._ticks_per_ecu
-
-    @property
-    def time_s(self) -> float:
-        return self._k / self._rate
-
-    @property
-    def safe(self) -> bool:
-        return self._safe
-
     # -- lifecycle ---------------------------------------------------------------------------
     def reset(self, **params: float) -> None:
-        vals, _ = self.validate_inputs(params, "parameter")
-        self._params.update(vals)
-        pr = self._params
+        pr = self._set_params(params)
         st = self.engine.trim(
             cpr=self.ecu.demand(pr["pla0_deg"]), altitude_m=pr["altitude0_m"], mach=pr["mach0"]
         )
@@ -167,9 +142,7 @@ class TurbojetModel(PlantModel):
             ext_fuel_cmd_kg_s=st.fuel_cmd_kg_s,
         )
         self._cmd = st.fuel_cmd_kg_s
-        self._k = 0
-        self._safe = False
-        self._push()
+        self._restarted()
 
     def _push(self) -> None:
         i = self._inputs
@@ -184,58 +157,18 @@ class TurbojetModel(PlantModel):
             }
         )
 
-    def _ecu_tick(self) -> None:
-        y = self.engine.outputs()
-        internal = self._params["ecu_internal"] > 0.5 or self._safe
+    def _control(self, y: dict[str, float]) -> float:
         pla = 0.0 if self._safe else self._inputs["pla_deg"]
-        cmd = self.ecu.tick(y["n_rpm"], y["cpr"], pla)
-        self._cmd = cmd if internal else self._inputs["ext_fuel_cmd_kg_s"]
-        self._push()
+        return self.ecu.tick(y["n_rpm"], y["cpr"], pla)
 
-    def step(self, dt_s: float) -> None:
-        n = self.base_steps(dt_s)
-        per = self._ticks_per_ecu
-        h = self.engine.config.h
-        while n > 0:
-            if self._k % per == 0:
-                self._ecu_tick()
-            chunk = min(n, per - self._k % per)
-            self.engine.step(chunk * h)
-            self._k += chunk
-            n -= chunk
+    def _external_cmd(self) -> float:
+        return self._inputs["ext_fuel_cmd_kg_s"]
 
-    def get(self, names: Iterable[str] | None = None) -> dict[str, float]:
-        y = self.engine.outputs()
+    def _extra_outputs(self, y: dict[str, float]) -> None:
         y["fuel_cmd_kg_s"] = self._cmd
         y["cpr_dem"] = self.ecu.cpr_dem
         y["active_loop"] = float(self.ecu.active_loop)
         y["ecu_period_ms"] = self.ecu_settings.period_s * 1000.0
-        if names is None:
-            return y
-        out = {}
-        for n in names:
-            s = self.signal(n)
-            if s.causality == "output":
-                out[n] = y[n]
-            elif s.causality == "input":
-                out[n] = self._inputs[n]
-            else:
-                out[n] = self._params[n]
-        return out
-
-    def set(self, values: Mapping[str, float | str]) -> SetReport:
-        vals, clamped = self.validate_inputs(values)
-        rep = SetReport(clamped=clamped)
-        if self._safe:
-            for k in ("pla_deg", "ext_fuel_cmd_kg_s"):
-                if k in vals:
-                    vals.pop(k)
-                    rep.ignored.append(k)
-        self._inputs.update(vals)
-        if self._params["ecu_internal"] <= 0.5 and not self._safe:
-            self._cmd = self._inputs["ext_fuel_cmd_kg_s"]
-        self._push()
-        return rep
 
     def safe_state(self) -> None:
         self._safe = True

@@ -31,14 +31,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from plant.errors import ConfigError, PlantError
+from plant import turbine_common as tc
+from plant.errors import ConfigError
+from plant.turbine_common import FAST, P_STD, R_GAS, T_STD, map_flow, states_bad
 
-#: Fast-math flags of the kernels: everything but "no NaN / no inf", so the instability check
-#: (non-finite states) still works.
-FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
-
-# --- constants (reference §1.1) -------------------------------------------------------------
-R_GAS = 287.0
+# --- constants (reference §1.1; R_GAS, T_STD, P_STD from plant.turbine_common) ---------------
 GAMMA_C = 1.4
 CP_C = 1004.5
 GAMMA_H = 1.33
@@ -48,8 +45,6 @@ KAPPA_C = (GAMMA_C - 1.0) / GAMMA_C
 KAPPA_H = (GAMMA_H - 1.0) / GAMMA_H
 PI_CRIT = ((GAMMA_H + 1.0) / 2.0) ** (GAMMA_H / (GAMMA_H - 1.0))
 CHOKE_K = (2.0 / (GAMMA_H + 1.0)) ** ((GAMMA_H + 1.0) / (2.0 * (GAMMA_H - 1.0)))
-T_STD = 288.15
-P_STD = 101325.0
 
 # --- parameter vector layout -----------------------------------------------------------------
 _NAMES = (
@@ -132,6 +127,8 @@ N_P = len(_NAMES)
 ) = range(N_P)
 
 N_X = 10
+#: States that must stay finite and positive (gas states and shaft speed).
+N_POSITIVE = 5
 N_U = 6
 U_FUEL_CMD, U_ALT, U_MACH, U_DTISA, U_FUEL_EXT, U_PUMP_CONST = range(N_U)
 
@@ -267,17 +264,8 @@ def make_params(**overrides: float) -> np.ndarray:
     ConfigError
         An unknown parameter name or a non-positive physical value.
     """
-    bad = sorted(set(overrides) - set(PARAM_INDEX))
-    if bad:
-        raise ConfigError(
-            f"unknown turbojet parameter(s) {', '.join(bad)}; known: {', '.join(_NAMES)}",
-            key=bad[0],
-        )
-    d = dict(DEFAULTS)
-    d.update({k: float(v) for k, v in overrides.items()})
-    for k in ("v_b", "v_n", "j", "n_d", "mdot_d", "tau_servo", "mf_max"):
-        if not d[k] > 0.0:
-            raise ConfigError(f"turbojet parameter {k} must be > 0, got {d[k]}", key=k)
+    positive = ("v_b", "v_n", "j", "n_d", "mdot_d", "tau_servo", "mf_max")
+    d = tc.parameter_dict("turbojet", _NAMES, DEFAULTS, overrides, positive)
     des = design_closure(
         mdot_d=d["mdot_d"],
         pi_d=d["pi_d"],
@@ -288,9 +276,9 @@ def make_params(**overrides: float) -> np.ndarray:
         sigma_b=d["sigma_b"],
         eta_m=d["eta_m"],
     )
-    d["a_map"] = 1.0 / math.sqrt(1.0 - ((1.0 - d["phi_c"]) / d["b_map"]) ** 2)
+    d["a_map"] = tc.map_ellipse_a(d["phi_c"], d["b_map"])
     d["k_t"], d["a_e"], d["cis_d"] = des.k_t, des.a_e, des.cis_d
-    return np.array([d[n] for n in _NAMES], dtype=np.float64)
+    return tc.parameter_vector(d, _NAMES)
 
 
 # --- kernel ----------------------------------------------------------------------------------
@@ -330,13 +318,7 @@ def _compressor(p, n_rpm, pi_c, t2, p2):
     n = max(n_rpm / (p[P_ND] * math.sqrt(th)), 1e-3)
     pr = max(pi_c, 1e-6) ** KAPPA_C - 1.0
     psi = pr / ((p[P_PID] ** KAPPA_C - 1.0) * n * n)
-    a = p[P_A]
-    surge = 0.0
-    if psi < a:
-        phi = p[P_PHIC] + p[P_B] * math.sqrt(max(1.0 - (psi / a) ** 2, 0.0))
-    else:
-        phi = p[P_PHIC]
-        surge = 1.0
+    phi, surge = map_flow(p[P_PHIC], p[P_B], p[P_A], psi)
     mdot = p[P_MD] * _pow(n, p[P_PEXP]) * phi * (p2 / P_STD) / math.sqrt(th)
     eta = p[P_ETACD] - p[P_C1] * (phi - 1.0) ** 2 - p[P_C2] * (n - 1.0) ** 2
     eta = min(max(eta, 0.3), p[P_ETACD])
@@ -431,43 +413,27 @@ def _rhs(x, u, p, dx, amb):
 
 
 @njit(cache=True, fastmath=FAST)
-def _bad(x):
-    for i in range(5):  # noqa: SIM110 (numba: no any() over a generator)
-        if not math.isfinite(x[i]) or x[i] <= 0.0:
-            return True
-    return False
-
-
-@njit(cache=True, fastmath=FAST)
 def advance(x, u, p, h, nsub):
     """``nsub`` RK4 steps of ``h`` seconds; returns 0, or the 1-based substep that went bad."""
-    k1 = np.empty(N_X)
-    k2 = np.empty(N_X)
-    k3 = np.empty(N_X)
-    k4 = np.empty(N_X)
-    xt = np.empty(N_X)
+    k1, k2, k3, k4, xt = tc.rk4_buffers(N_X)
     _, p0, t2, p2, _ = _intake(p, u[U_ALT], u[U_MACH], u[U_DTISA])
     amb = np.array([p0, t2, p2])
     for s in range(nsub):
         _rhs(x, u, p, k1, amb)
-        for i in range(N_X):
-            xt[i] = x[i] + 0.5 * h * k1[i]
-        if _bad(xt):
+        tc.rk4_stage(xt, x, 0.5 * h, k1)
+        if states_bad(xt, N_POSITIVE):
             return s + 1
         _rhs(xt, u, p, k2, amb)
-        for i in range(N_X):
-            xt[i] = x[i] + 0.5 * h * k2[i]
-        if _bad(xt):
+        tc.rk4_stage(xt, x, 0.5 * h, k2)
+        if states_bad(xt, N_POSITIVE):
             return s + 1
         _rhs(xt, u, p, k3, amb)
-        for i in range(N_X):
-            xt[i] = x[i] + h * k3[i]
-        if _bad(xt):
+        tc.rk4_stage(xt, x, h, k3)
+        if states_bad(xt, N_POSITIVE):
             return s + 1
         _rhs(xt, u, p, k4, amb)
-        for i in range(N_X):
-            x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        if _bad(x):
+        tc.rk4_update(x, h, k1, k2, k3, k4)
+        if states_bad(x, N_POSITIVE):
             return s + 1
     return 0
 
@@ -523,9 +489,11 @@ def gas_residual(z, n_rpm, mf, alt, mach, dt_isa, p):
 
 def check_step_error(bad: int, time_s: float, h: float) -> None:
     """Raise :class:`PlantError` when :func:`advance` reported a non-finite or negative state."""
-    if bad:
-        raise PlantError(
-            f"turbojet integration unstable at t = {time_s + bad * h:.4f} s (RK4 step "
-            f"h = {h * 1e3:g} ms): a gas state became non-finite or negative; use a smaller "
-            "step (the physical volumes need h <= 1-2 ms) or paper_step mode"
-        )
+    tc.check_step_error(
+        "turbojet",
+        bad,
+        time_s,
+        h,
+        "a gas state became non-finite or negative; use a smaller step (the physical volumes "
+        "need h <= 1-2 ms) or paper_step mode",
+    )

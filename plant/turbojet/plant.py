@@ -8,12 +8,11 @@ volumes x 60, reference §3). The ECU is a separate object (:mod:`plant.turbojet
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from plant.errors import ConfigError, SignalError
+from plant.turbine_common import TurbinePlant
 from plant.turbojet import model as m
 from plant.turbojet.steady import Trim, make_inputs, trim
 
@@ -80,22 +79,20 @@ class TurbojetConfig:
         return PAPER_STEP_S if self.paper_step else self.step_s
 
 
-class TurbojetPlant:
+class TurbojetPlant(TurbinePlant):
     """Turbojet engine + FCU. Inputs by name (:data:`INPUTS`), outputs by name."""
 
     name = "turbojet"
+    label = noun = "turbojet"
+    INPUTS = INPUTS
+    NAN_INPUTS = frozenset({"t_amb_c"})
+    kernel = m
+    NDOT_OUT = m.OUT_INDEX["ndot_pct_s"]
+    SPEED_DESIGN = m.P_ND
+    MAX_STEP_S = 0.1
 
     def __init__(self, config: TurbojetConfig | None = None) -> None:
-        self.config = config or TurbojetConfig()
-        if not 1e-5 <= self.config.h <= 0.1:
-            raise ConfigError(f"turbojet step must be 0.01 .. 100 ms, got {self.config.h}")
-        self.p = self.config.params()
-        self.x = np.zeros(m.N_X)
-        self.u = make_inputs(0.0, 0.0, 0.0, 0.0)
-        self.y = np.zeros(m.N_Y)
-        self.time_s = 0.0
-        self.inputs: dict[str, float] = {k: v[3] for k, v in INPUTS.items()}
-        self._carry = 0.0
+        super().__init__(config or TurbojetConfig(), make_inputs(0.0, 0.0, 0.0, 0.0))
 
     # --- lifecycle ----------------------------------------------------------------------------
     def trim(self, **kw: float) -> Trim:
@@ -105,37 +102,14 @@ class TurbojetPlant:
     def reset(self, state: Trim | None = None) -> dict[str, float]:
         """Start from a trimmed steady state (default: SLS idle, CPR 1.6)."""
         st = state if state is not None else self.trim(cpr=1.6)
-        self.x[:] = st.x
-        self.time_s = 0.0
-        self._carry = 0.0
-        self.inputs = {k: v[3] for k, v in INPUTS.items()}
+        self._restart(st.x)
         self.inputs["fuel_cmd_kg_s"] = st.fuel_cmd_kg_s
         self.inputs["altitude_m"] = st.altitude_m
         self.inputs["mach"] = st.mach
         self.inputs["pump_const"] = 1.0 if st.pump_const else 0.0
         if st.dt_isa_k:
             self.inputs["t_amb_c"] = m.isa(st.altitude_m, st.dt_isa_k)[0] - 273.15
-        self._apply()
-        m.outputs(self.x, self.u, self.p, self.y)
-        self.y[m.OUT_INDEX["ndot_pct_s"]] = 0.0
-        return self.outputs()
-
-    def set_inputs(self, values: Mapping[str, float]) -> None:
-        """Set inputs by name (unknown names raise, values are clamped to their range)."""
-        for k, v in values.items():
-            if k not in INPUTS:
-                raise SignalError(
-                    f"turbojet has no input {k!r}; inputs: {', '.join(INPUTS)}", signal=k
-                )
-            v = float(v)
-            if k == "t_amb_c" and math.isnan(v):
-                self.inputs[k] = v
-                continue
-            if not math.isfinite(v):
-                raise SignalError(f"turbojet input {k} must be finite, got {v}", signal=k)
-            lo, hi = INPUTS[k][1], INPUTS[k][2]
-            self.inputs[k] = min(max(v, lo), hi)
-        self._apply()
+        return self._started()
 
     def _apply(self) -> None:
         i = self.inputs
@@ -151,26 +125,3 @@ class TurbojetPlant:
             fuel_ext=i["fuel_kg_s"],
             pump_const=i["pump_const"] > 0.5,
         )
-
-    def step(self, dt: float, inputs: Mapping[str, float] | None = None) -> dict[str, float]:
-        """Advance ``dt`` seconds (whole RK4 steps; a remainder carries over)."""
-        if inputs:
-            self.set_inputs(inputs)
-        h = self.config.h
-        total = dt + self._carry
-        nsub = int(total / h + 1e-9)
-        self._carry = total - nsub * h
-        n0 = self.x[4]
-        bad = m.advance(self.x, self.u, self.p, h, nsub)
-        m.check_step_error(bad, self.time_s, h)
-        self.time_s += nsub * h
-        m.outputs(self.x, self.u, self.p, self.y)
-        if nsub:
-            self.y[m.OUT_INDEX["ndot_pct_s"]] = (
-                100.0 * (self.x[4] - n0) / self.p[m.P_ND] / (nsub * h)
-            )
-        return self.outputs()
-
-    def outputs(self) -> dict[str, float]:
-        """Current outputs by name."""
-        return dict(zip(m.OUTPUTS, self.y.tolist(), strict=True))
