@@ -662,12 +662,9 @@ class Plant:
             inp[I_MODE] = K_COUPLED
 
     # ------------------------------------------------------------------ stepping
-    def _step_raw(self, n: int, vdem: np.ndarray | None = None) -> None:
-        run(
-            int(n),
-            self._spt,
-            self._method,
-            self.dt_s,
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        """The state arrays the kernel takes, in the order of :data:`plant.kernel.ARRAYS`."""
+        return (
             self._x,
             self._u,
             self._y,
@@ -681,9 +678,11 @@ class Plant:
             self._q,
             self._drp,
             self._inp,
-            self._empty if vdem is None else vdem,
-            self._ctr,
         )
+
+    def _step_raw(self, n: int, vdem: np.ndarray | None = None) -> None:
+        vd = self._empty if vdem is None else vdem
+        run(int(n), self._spt, self._method, self.dt_s, self._arrays(), vd, self._ctr)
         if not (
             math.isfinite(self._ds[S_WE])
             and math.isfinite(self._y[eng.Y_TORQUE_NM])
@@ -810,19 +809,7 @@ class Plant:
             self._spt,
             self._method,
             self.dt_s,
-            self._x,
-            self._u,
-            self._y,
-            self._p,
-            self._ds,
-            self._vp,
-            self._es,
-            self._flat,
-            self._index,
-            self._sc,
-            self._q,
-            self._drp,
-            self._inp,
+            self._arrays(),
             vdem,
             self._ctr,
             rec["y"],

@@ -62,6 +62,12 @@ I_SAFE_RATE = N_I_ECU + 7  # rpm/s
 I_PART = N_I_ECU + 8  # 0 both, 1 engine, 2 vehicle
 N_IN = N_I_ECU + 9
 
+#: The plant's state arrays in the order of the ``arrays`` tuple :func:`run` takes: engine
+#: state, inputs, outputs and parameters; driveline state and vehicle parameters; ECU state;
+#: the packed calibration (flat values, index, scalars); driver state and parameters; the
+#: input vector (ECU inputs, then the executive part).
+ARRAYS = ("x", "u", "y", "p", "ds", "vp", "es", "flat", "index", "sc", "q", "drp", "inp")
+
 
 # ==================================================================================================
 # The numba loop
@@ -72,28 +78,18 @@ def run(
     spt: int,
     method: int,
     dt: float,
-    x: np.ndarray,
-    u: np.ndarray,
-    y: np.ndarray,
-    p: np.ndarray,
-    ds: np.ndarray,
-    vp: np.ndarray,
-    es: np.ndarray,
-    flat: np.ndarray,
-    index: np.ndarray,
-    sc: np.ndarray,
-    q: np.ndarray,
-    drp: np.ndarray,
-    inp: np.ndarray,
+    arrays: tuple[np.ndarray, ...],
     vdem: np.ndarray,
     ctr: np.ndarray,
 ) -> None:
     """Advance the plant by ``n_steps`` base steps (all arrays updated in place).
 
-    ``ctr[0]`` counts base steps since the reset; the ECU / driver task runs before the base
-    step whenever ``ctr[0] % spt == 0``. ``vdem[k]`` is the vehicle speed demand of the k-th
-    task of this call (the last value is held), so a caller can feed a cycle at 100 Hz.
+    ``arrays`` holds the state arrays named in :data:`ARRAYS`, in that order. ``ctr[0]``
+    counts base steps since the reset; the ECU / driver task runs before the base step
+    whenever ``ctr[0] % spt == 0``. ``vdem[k]`` is the vehicle speed demand of the k-th task
+    of this call (the last value is held), so a caller can feed a cycle at 100 Hz.
     """
+    x, u, y, p, ds, vp, es, flat, index, sc, q, drp, inp = arrays
     part = int(inp[I_PART] + 0.5)
     dte = dt * spt
     tick = 0
@@ -148,19 +144,7 @@ def run_record(
     spt: int,
     method: int,
     dt: float,
-    x: np.ndarray,
-    u: np.ndarray,
-    y: np.ndarray,
-    p: np.ndarray,
-    ds: np.ndarray,
-    vp: np.ndarray,
-    es: np.ndarray,
-    flat: np.ndarray,
-    index: np.ndarray,
-    sc: np.ndarray,
-    q: np.ndarray,
-    drp: np.ndarray,
-    inp: np.ndarray,
+    arrays: tuple[np.ndarray, ...],
     vdem: np.ndarray,
     ctr: np.ndarray,
     rec_y: np.ndarray,
@@ -170,35 +154,17 @@ def run_record(
     rec_e: np.ndarray,
     rec_ctr: np.ndarray,
 ) -> None:
-    """Run ``n_rec`` records of ``steps_per_rec`` steps, storing the state after each.
+    """Run ``n_rec`` records of ``steps_per_rec`` steps (:func:`run`), storing the state
+    after each.
 
     ``vdem`` holds one demand per ECU task for the whole call.
     """
+    _x, u, y, _p, ds, _vp, es, _flat, _index, _sc, q, _drp, _inp = arrays
     ticks_per_rec = steps_per_rec // spt
     for k in range(n_rec):
         a = k * ticks_per_rec
         b = min(a + ticks_per_rec, vdem.shape[0])
-        run(
-            steps_per_rec,
-            spt,
-            method,
-            dt,
-            x,
-            u,
-            y,
-            p,
-            ds,
-            vp,
-            es,
-            flat,
-            index,
-            sc,
-            q,
-            drp,
-            inp,
-            vdem[a:b],
-            ctr,
-        )
+        run(steps_per_rec, spt, method, dt, arrays, vdem[a:b], ctr)
         rec_y[k, :] = y
         rec_u[k, :] = u
         rec_d[k, :] = ds

@@ -508,6 +508,29 @@ def _rates(p, pim, pem, xoim, xoem, wt, ue1, ue2, uv, n, u_d, soi, rail, egr_in,
 
 
 @njit(cache=True)
+def _rates_at(p, s, c, k, n, u_d, soi, rail, egr_in, vgt_in):
+    """:func:`_rates` at the RK4 trial state ``s + c k`` (``s``, ``k``: the 8 physical states
+    and their rates as tuples of scalars, so no array is allocated per stage)."""
+    return _rates(
+        p,
+        s[0] + c * k[0],
+        s[1] + c * k[1],
+        s[2] + c * k[2],
+        s[3] + c * k[3],
+        s[4] + c * k[4],
+        s[5] + c * k[5],
+        s[6] + c * k[6],
+        s[7] + c * k[7],
+        n,
+        u_d,
+        soi,
+        rail,
+        egr_in,
+        vgt_in,
+    )
+
+
+@njit(cache=True)
 def _inputs(p, u):
     """Clamp the inputs to the actuator limits: ``(fuel, soi, rail, egr, vgt)``."""
     fuel = u[U_FUEL]
@@ -797,57 +820,10 @@ def engine_step(x, u, speed_rpm, p, dt, method, y):
     k1 = _rates(p, s0, s1, s2, s3, s4, s5, s6, s7, n, fuel, soi, rail, egr_in, vgt_in)
     if method == 1:
         h = 0.5 * dt
-        k2 = _rates(
-            p,
-            s0 + h * k1[0],
-            s1 + h * k1[1],
-            s2 + h * k1[2],
-            s3 + h * k1[3],
-            s4 + h * k1[4],
-            s5 + h * k1[5],
-            s6 + h * k1[6],
-            s7 + h * k1[7],
-            n,
-            fuel,
-            soi,
-            rail,
-            egr_in,
-            vgt_in,
-        )
-        k3 = _rates(
-            p,
-            s0 + h * k2[0],
-            s1 + h * k2[1],
-            s2 + h * k2[2],
-            s3 + h * k2[3],
-            s4 + h * k2[4],
-            s5 + h * k2[5],
-            s6 + h * k2[6],
-            s7 + h * k2[7],
-            n,
-            fuel,
-            soi,
-            rail,
-            egr_in,
-            vgt_in,
-        )
-        k4 = _rates(
-            p,
-            s0 + dt * k3[0],
-            s1 + dt * k3[1],
-            s2 + dt * k3[2],
-            s3 + dt * k3[3],
-            s4 + dt * k3[4],
-            s5 + dt * k3[5],
-            s6 + dt * k3[6],
-            s7 + dt * k3[7],
-            n,
-            fuel,
-            soi,
-            rail,
-            egr_in,
-            vgt_in,
-        )
+        s = (s0, s1, s2, s3, s4, s5, s6, s7)
+        k2 = _rates_at(p, s, h, k1, n, fuel, soi, rail, egr_in, vgt_in)
+        k3 = _rates_at(p, s, h, k2, n, fuel, soi, rail, egr_in, vgt_in)
+        k4 = _rates_at(p, s, dt, k3, n, fuel, soi, rail, egr_in, vgt_in)
         c = dt / 6.0
         for i in range(N_PHYS):
             x[i] += c * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
