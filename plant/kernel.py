@@ -45,6 +45,7 @@ from plant.models.driveline import (
     driveline_step,
 )
 from plant.models.driver import Q_BRAKE, Q_CLUTCH, Q_GEAR, Q_PEDAL, driver_tick
+from plant.numba_cache import drop_stale_caches
 
 log = logging.getLogger(__name__)
 
@@ -284,42 +285,15 @@ def refresh_kernel_caches() -> int:
     numba invalidates a cached function only when *its own* file changes, but the executive's
     loop inlines functions from several modules (engine, driveline, driver, ECU). This drops
     every cached kernel function whose cache index is older than the newest of those source
-    files, so an edited dependency is never run from a stale cache. Called once per process
-    by :class:`Plant`; returns the number of caches dropped.
+    files (:func:`plant.numba_cache.drop_stale_caches`), so an edited dependency is never run
+    from a stale cache. Called once per process by :class:`Plant`; returns the number of
+    caches dropped.
     """
     global _caches_checked
     if _caches_checked:
         return 0
     _caches_checked = True
-    import importlib
-    import importlib.util
-    import os
-
-    def mtime(name: str) -> float:
-        f = getattr(importlib.import_module(name), "__file__", None)
-        return os.path.getmtime(f) if f else 0.0
-
-    dropped = 0
-    for name, deps in _KERNEL_DEPS.items():
-        if importlib.util.find_spec(name) is None:
-            continue
-        m = importlib.import_module(name)
-        newest = max(mtime(d) for d in (name, *deps))
-        for obj in list(vars(m).values()):
-            cache = getattr(obj, "_cache", None)
-            if (
-                cache is None
-                or not hasattr(cache, "flush")
-                or getattr(obj, "__module__", None) != m.__name__
-            ):
-                continue
-            try:
-                index = cache._cache_file._index_path
-            except AttributeError:  # pragma: no cover - numba internals changed
-                continue
-            if os.path.exists(index) and os.path.getmtime(index) < newest:
-                cache.flush()
-                dropped += 1
+    dropped = drop_stale_caches(_KERNEL_DEPS)
     if dropped:
         log.info("dropped %d stale numba kernel caches", dropped)
     return dropped

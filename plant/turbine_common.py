@@ -10,6 +10,9 @@
 - :class:`TurbineFamilyModel`: engine + controller behind :class:`plant.family.PlantModel`,
   the controller ticking every whole number of base steps, internal or external commands,
   demands ignored while the safe state is latched.
+- :func:`hil_stats`: the figures of a HIL run over the rig link.
+- :func:`refresh_caches`: the models compile these helpers in, so their numba caches are
+  dropped when this file is newer (numba itself only watches a function's own file).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from numba import njit
 
 from plant.errors import ConfigError, PlantError, SignalError
 from plant.family import PlantModel, PlantSignal, SetReport
+from plant.numba_cache import drop_stale_caches
+from plant.rig import HilResult
 
 #: Fast-math flags of the kernels: everything but "no NaN / no inf", so the instability check
 #: (non-finite states) still works.
@@ -33,6 +38,18 @@ FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 R_GAS = 287.0
 T_STD = 288.15
 P_STD = 101325.0
+
+_caches_checked: set[str] = set()
+
+
+def refresh_caches(module: str) -> int:
+    """Once per process and model module: drop its numba caches that are older than this
+    file or its own (they compile in the helpers below); the number dropped. The models call
+    it from ``make_params``, which every use of a kernel needs first."""
+    if module in _caches_checked:
+        return 0
+    _caches_checked.add(module)
+    return drop_stale_caches({module: (__name__,)})
 
 
 # --- kernel helpers ----------------------------------------------------------------------------
@@ -367,3 +384,16 @@ class TurbineFamilyModel(PlantModel):
             self._cmd = self._external_cmd()
         self._push()
         return rep
+
+
+def hil_stats(res: HilResult, trace: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Figures of a HIL run (``res``: :func:`plant.rig.run_hil`'s result; ``trace`` with
+    ``time_s`` and ``meas_time_s``): the served engine, the overruns, the wall time and how
+    far the newest measurement lagged behind the controller's tick at most."""
+    lag = trace["time_s"] - trace["meas_time_s"]
+    return {
+        "engine": res.engine,
+        "overrun_count": res.overrun_count,
+        "wall_s": res.wall_s,
+        "engine_behind_max_s": float(lag.max()),
+    }

@@ -13,6 +13,7 @@ import numpy as np
 from plant.gasturbine.controller import GtController, GtControllerSettings
 from plant.gasturbine.experiments import LoadProfile
 from plant.rig import run_hil
+from plant.turbine_common import hil_stats
 
 
 def run_hil_loop(
@@ -57,11 +58,4 @@ def run_hil_loop(
     }
     for k in ("fuel_kg_s", "vigv_deg", "tit_c", "egt_c", "power_mw", "ndot_gg_pct_s"):
         trace[k] = np.array([r[k] for r in rows])
-    lag = trace["time_s"] - trace["meas_time_s"]
-    stats = {
-        "engine": res.engine,
-        "overrun_count": res.overrun_count,
-        "wall_s": res.wall_s,
-        "engine_behind_max_s": float(lag.max()),
-    }
-    return trace, stats
+    return trace, hil_stats(res, trace)

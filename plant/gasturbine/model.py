@@ -239,6 +239,7 @@ def design_closure(d: dict[str, float]) -> Design:
 
 def make_params(**overrides: float) -> np.ndarray:
     """Parameter vector: :data:`DEFAULTS` with ``overrides``, derived entries closed."""
+    tc.refresh_caches(__name__)
     positive = ("v_cc", "v_p", "i_gg", "i_pt", "tau_fuel", "tau_vigv", "rate_vigv")
     d = tc.parameter_dict("gas-turbine", _NAMES, DEFAULTS, overrides, positive)
     des = design_closure(d)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from plant.rig import run_hil
+from plant.turbine_common import hil_stats
 from plant.turbojet.ecu import TurbojetEcu, TurbojetEcuSettings
 from plant.turbojet.experiments import TRACE, FlightProfile
 
@@ -78,14 +79,7 @@ def run_hil_loop(
     for k in TRACE:
         if k not in trace:
             trace[k] = np.array([at(_PROFILE_KEYS.get(k, "pla"), t) for t in trace["time_s"]])
-    lag = trace["time_s"] - trace["meas_time_s"]
-    stats = {
-        "engine": res.engine,
-        "overrun_count": res.overrun_count,
-        "wall_s": res.wall_s,
-        "engine_behind_max_s": float(lag.max()),
-    }
-    return trace, stats
+    return trace, hil_stats(res, trace)
 
 
 _PROFILE_KEYS = {"mach": "mach", "tas_m_s": "tas", "gamma_deg": "gamma"}

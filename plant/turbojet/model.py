@@ -264,6 +264,7 @@ def make_params(**overrides: float) -> np.ndarray:
     ConfigError
         An unknown parameter name or a non-positive physical value.
     """
+    tc.refresh_caches(__name__)
     positive = ("v_b", "v_n", "j", "n_d", "mdot_d", "tau_servo", "mf_max")
     d = tc.parameter_dict("turbojet", _NAMES, DEFAULTS, overrides, positive)
     des = design_closure(
