@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 
 _LISTEN = re.compile(r"listening (udp://[0-9.]+:\d+)")
 _LISTEN_CAN = re.compile(r"listening (can://\S+)")
+_LISTEN_XCP = re.compile(r"listening xcp://(\S+)")
 
 
 def _die_with_parent(parent_pid: int) -> Callable[[], None] | None:
@@ -76,6 +77,8 @@ class EmbeddedPlant:
         ECU calibration file for the server.
     can : str, optional
         Also serve on this CAN ``INTERFACE/CHANNEL`` (e.g. ``udp_multicast/ff11::1:2``).
+    xcp : str, optional
+        Also serve the ECU's XCP on Ethernet at this ``HOST:PORT`` (port 0: a free one).
     extra_args : sequence of str
         More ``python -m plant serve`` arguments.
     start_timeout_s : float
@@ -85,6 +88,8 @@ class EmbeddedPlant:
     ----------
     address : str
         ``udp://127.0.0.1:PORT`` once started.
+    xcp_address : str
+        ``HOST:PORT`` of the XCP slave once started (with ``xcp``).
     """
 
     def __init__(
@@ -98,6 +103,7 @@ class EmbeddedPlant:
         watchdog_ms: float = 2000.0,
         cal: str | None = None,
         can: str | None = None,
+        xcp: str | None = None,
         extra_args: Sequence[str] = (),
         start_timeout_s: float = 60.0,
     ) -> None:
@@ -129,7 +135,11 @@ class EmbeddedPlant:
             self.args += ["--cal", str(cal)]
         if can:
             self.args += ["--can", can]
+        if xcp:
+            self.args += ["--xcp", xcp]
         self.can = can
+        self.xcp = xcp
+        self.xcp_address: str | None = None
         #: ``can://INTERFACE/CHANNEL`` when also served on CAN
         self.can_address: str | None = None
         self.args += list(extra_args)
@@ -194,13 +204,20 @@ class EmbeddedPlant:
                 for raw in complete:
                     line = raw.decode(errors="replace")
                     lines.append(line + "\n")
+                    mx = _LISTEN_XCP.search(line)
+                    if mx:
+                        self.xcp_address = mx.group(1)
                     mc = _LISTEN_CAN.search(line)
                     if mc:
                         self.can_address = mc.group(1)
                     m = _LISTEN.search(line)
                     if m:
                         self.address = m.group(1)
-                if self.address and (not self.can or self.can_address):
+                if (
+                    self.address
+                    and (not self.can or self.can_address)
+                    and (not self.xcp or self.xcp_address)
+                ):
                     log.info("embedded plant listening on %s (pid %d)", self.address, self.proc.pid)
                     return self.address
         finally:

@@ -430,7 +430,22 @@ def _run_locked(
                 "resumed": resumed,
                 "plant": None,
             }
-        if client is not None or workers is not None:
+        xcp = spec.plant.calibration == "xcp"
+        if xcp and (client is not None or workers is not None):
+            raise ConfigError(
+                "calibration = 'xcp' runs on one plant (one ECU); workers and a scheduler "
+                "are not supported with it",
+                key="workers",
+            )
+        if xcp:
+            from bench.xcpsession import open_xcp_session
+
+            with open_xcp_session(addr, spec.plant, spec.settings) as (session, used):
+                summary = CampaignRunner(
+                    spec.settings, store, session, limit_points=limit_points, progress=progress
+                ).run()
+            summary["xcp"] = session.xcp_summary()
+        elif client is not None or workers is not None:
             from bench.distributed import DistributedRunner, connect_cluster
 
             if client is None:

@@ -146,6 +146,14 @@ class PlantSpec:
     serve_args : tuple of str
         More ``calibrate plant serve`` arguments of an embedded plant (an FMU: ``--fmu``,
         ``--map``, ``--fmu-start``).
+    calibration : {"overrides", "xcp"}
+        How the factors reach the ECU: the plant link's override commands, or ``DOWNLOAD``
+        to the ECU's labels over XCP with the measurement by DAQ (:mod:`bench.xcpsession`).
+    xcp : str, optional
+        ``HOST:PORT`` of the ECU's XCP on Ethernet (an embedded / in-process plant serves it
+        on a free loopback port when not given).
+    measure : tuple of str
+        Signals measured through DAQ besides those the bench watches (the responses).
     """
 
     model: str = "pc-2.0"
@@ -157,6 +165,9 @@ class PlantSpec:
     stream_hz: float = 20.0
     watchdog_ms: float = 5000.0
     serve_args: tuple[str, ...] = ()
+    calibration: str = "overrides"
+    xcp: str | None = None
+    measure: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

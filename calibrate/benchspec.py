@@ -110,6 +110,9 @@ def plant_spec(campaign: Campaign) -> PlantSpec:
         stream_hz=float(pl.stream_hz),
         watchdog_ms=float(pl.watchdog_ms),
         serve_args=_fmu_serve_args(campaign),
+        calibration=pl.calibration,
+        xcp=pl.xcp,
+        measure=tuple(campaign.responses.signals),
     )
 
 

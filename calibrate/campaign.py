@@ -65,6 +65,32 @@ class PlantSection(_Section):
     signals: dict[str, str | dict[Literal["input", "output"], str]] = {}
     fmu_start: dict[str, Finite] = {}
     fmu_step_s: Finite | None = Field(default=None, gt=0)
+    # how the factors reach the ECU: the plant link's override commands, or XCP (DOWNLOAD to
+    # the ECU's labels, measurement by DAQ); xcp = "HOST:PORT" of a udp:// / can:// plant's ECU
+    calibration: Literal["overrides", "xcp"] = "overrides"
+    xcp: str | None = None
+
+    @model_validator(mode="after")
+    def _xcp_keys(self) -> PlantSection:
+        if self.xcp is not None:
+            from plant.link.transport_udp import parse_hostport
+
+            if self.calibration != "xcp":
+                raise ValueError("xcp = 'HOST:PORT' is only used with calibration = 'xcp'")
+            try:
+                parse_hostport(self.xcp)
+            except ValueError as exc:
+                raise ValueError(f"xcp: {exc}") from None
+        if self.calibration != "xcp":
+            return self
+        if self.fmu is not None:
+            raise ValueError("calibration = 'xcp' needs the plant's own ECU; an FMU has no XCP")
+        if self.address.startswith(("udp://", "can://")) and self.xcp is None:
+            raise ValueError(
+                f"calibration = 'xcp' with address {self.address!r} needs xcp = 'HOST:PORT' "
+                "(the plant's XCP on Ethernet: calibrate plant serve --xcp HOST:PORT)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _fmu_keys(self) -> PlantSection:
