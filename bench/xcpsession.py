@@ -238,6 +238,7 @@ class XcpBenchSession(BenchSession):
         self.checksum_after: int | None = None
         self.label_writes = 0
         self.daq_samples = 0
+        self.dto_dropped = 0
 
     @property
     def restored(self) -> bool | None:
@@ -254,7 +255,7 @@ class XcpBenchSession(BenchSession):
             "signals": list(self.signals),
             "label_writes": self.label_writes,
             "daq_samples": self.daq_samples,
-            "dto_dropped": m.counters["dto_dropped"] if m is not None else None,
+            "dto_dropped": self.dto_dropped + (m.counters["dto_dropped"] if m else 0),
             "checksum_before": self.checksum_before,
             "checksum_after": self.checksum_after,
             "restored": self.restored,
@@ -361,6 +362,7 @@ class XcpBenchSession(BenchSession):
             log.warning("XCP: could not restore the override labels: %s", exc)
         finally:
             master.close()
+            self.dto_dropped += master.counters["dto_dropped"]
             self.writer = None
         if disarm and self.restored is False:
             log.warning(

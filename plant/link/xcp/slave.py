@@ -15,6 +15,7 @@ sequence ends: at the first command that is not ``DOWNLOAD``, ``DOWNLOAD_NEXT`` 
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import threading
 from collections import Counter
@@ -81,7 +82,8 @@ class XcpSlave:
         Limits offered to the master.
     """
 
-    #: sampling period the plant calls :meth:`sample` at (the fastest event)
+    #: sampling period the plant calls :meth:`sample` at: the greatest common divisor of the
+    #: running DAQ lists' event cycles (1 ms, the fastest event, before any list runs)
     period_s = 1e-3
 
     def __init__(
@@ -483,7 +485,12 @@ class XcpSlave:
         self._update_sampler()
 
     def _update_sampler(self) -> None:
-        running = any(d.running for d in self.daq)
+        running = [d for d in self.daq if d.running]
+        if running:  # the plant calls sample() only as often as the running events need
+            g = 0
+            for d in running:
+                g = math.gcd(g, self.p.events[d.event].cycle_ms)
+            self.period_s = max(g, 1) * 1e-3
         self.memory.sampler = self if running else None
 
     # ------------------------------------------------------------------ DAQ sampling
