@@ -28,6 +28,7 @@ import re
 import socket
 import struct
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -261,19 +262,28 @@ class XcpMaster:
                 self._sock.send(frame)
             except OSError as exc:
                 raise TransportError(f"XCP {name} to {self.host}:{self.port}: {exc}") from exc
-            try:
-                res = self._responses.get(timeout=wait)
-            except queue.Empty:
-                if self._refused:
-                    raise TransportError(
-                        f"XCP {name}: {self.host}:{self.port} refused (no XCP slave listens there)"
-                    ) from None
-                raise TransportTimeout(
-                    f"XCP {name}: no response from {self.host}:{self.port} within {wait:g} s"
-                ) from None
+            res = self._response(name, wait)
         if res[0] == C.PID_ERR:
             raise XcpCommandError(name, res[1] if len(res) > 1 else C.ERR_GENERIC)
         return res[1:]
+
+    def _response(self, name: str, wait: float) -> bytes:
+        """The next response (polled in short slices: a refused port fails at once)."""
+        deadline = time.monotonic() + wait
+        while True:
+            left = max(deadline - time.monotonic(), 0.0)
+            try:
+                return self._responses.get(timeout=min(0.05, left))
+            except queue.Empty:
+                pass
+            if self._refused:
+                raise TransportError(
+                    f"XCP {name}: {self.host}:{self.port} refused (no XCP slave listens there)"
+                )
+            if time.monotonic() >= deadline:
+                raise TransportTimeout(
+                    f"XCP {name}: no response from {self.host}:{self.port} within {wait:g} s"
+                )
 
     # ------------------------------------------------------------------ session
     def connect(self) -> None:

@@ -239,6 +239,7 @@ class XcpBenchSession(BenchSession):
         self.label_writes = 0
         self.daq_samples = 0
         self.dto_dropped = 0
+        self._cycle_us = 10_000
 
     @property
     def restored(self) -> bool | None:
@@ -328,22 +329,25 @@ class XcpBenchSession(BenchSession):
         )
 
     def _daq_event(self, master: XcpMaster) -> tuple[int, int]:
-        """The event and prescaler that give one DAQ sample per bench sample."""
+        """The event and prescaler of the DAQ list: the slowest event whose cycle divides the
+        sample period, prescaled to it (lockstep: every cycle, the bench takes the sample of
+        each step's end)."""
         period = self.steps_per_sample * 1e-3 if self.lockstep else self.sample_period_s
-        best: tuple[int, int] | None = None
+        best: tuple[int, int, float] | None = None
         for k, cycle in enumerate(master.event_periods()):
             if cycle <= 0:
                 continue
             n = period / cycle
             if abs(n - round(n)) < 1e-6 and round(n) >= 1 and (best is None or round(n) < best[1]):
-                best = (k, round(n))
-        if best is None or best[1] > 255:
+                best = (k, round(n), cycle)
+        if best is None or (best[1] > 255 and not self.lockstep):
             raise ConfigError(
                 f"calibration = 'xcp': no DAQ event of the ECU divides the sample period "
                 f"{period:g} s",
                 key="xcp",
             )
-        return best
+        self._cycle_us = round(best[2] * 1e6)
+        return best[0], 1 if self.lockstep else best[1]
 
     def _teardown(self, *, disarm: bool) -> None:
         super()._teardown(disarm=disarm)  # sender and heartbeat stopped, plant link closed
@@ -379,7 +383,10 @@ class XcpBenchSession(BenchSession):
         self._daq.put(s)
 
     def _daq_at(self, t: float) -> DaqSample:
-        """The DAQ sample of sim time ``t`` (older ones dropped)."""
+        """The DAQ sample of the last event at or before sim time ``t`` (older ones
+        dropped)."""
+        t_us = round(t * 1e6)
+        want = t_us - t_us % max(self._cycle_us, 1)
         deadline = time.monotonic() + self.stale_s
         while True:
             left = deadline - time.monotonic()
@@ -389,7 +396,7 @@ class XcpBenchSession(BenchSession):
                 raise StreamStale(
                     f"no XCP DAQ sample of t={t:.3f} s for {self.stale_s} s"
                 ) from None
-            if d.time_s >= t - 0.5e-6:
+            if round(d.time_s * 1e6) >= want:
                 return d
 
     def next_sample(self) -> Sample:
