@@ -269,3 +269,44 @@ def test_calibration_xcp_refuses_workers(tmp_path):
     text = TOML.replace("{plant}", 'calibration = "xcp"')
     with pytest.raises(ConfigError, match="one plant"):
         run_campaign(bench_spec(loads(text), text), _plan(), tmp_path / "w.db", workers=2)
+
+
+def test_a_trip_during_a_point_recovers_and_restores_the_labels(tmp_path):
+    """The plant goes to its safe state in the middle of a point (as on a watchdog trip):
+    the point is retried after the bench reconnected both links, and the ECU's labels end
+    as they were."""
+    from bench.runner import CampaignRunner
+    from bench.xcpsession import open_xcp_session
+    from calibrate.benchspec import campaign_record
+
+    text = TOML.replace("{plant}", 'calibration = "xcp"')
+    camp = loads(text)
+    spec = bench_spec(camp, text)
+    plan = _plan().iloc[[0]]
+    store = Store.create(tmp_path / "trip.db", campaign_record(camp, text), plan)
+    _Recorded.made = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plant.executive, "Plant", _Recorded)
+        with (
+            store,
+            open_xcp_session(spec.plant.address, spec.plant, spec.settings) as (session, _),
+        ):
+            p = _Recorded.made[-1]
+            orig = store.mark_running
+            tripped = []
+
+            def mark(pid, sim=None):
+                n = orig(pid, sim)
+                if not tripped:
+                    tripped.append(n)
+                    session.client.step(200)  # into the point's approach ...
+                    p.enter_safe_state()  # ... where the plant goes safe
+                return n
+
+            store.mark_running = mark
+            CampaignRunner(spec.settings, store, session, progress=False).run()
+            m = store.measurements().set_index("point_id")
+            assert list(m["status"]) == ["done"] and list(m["attempts"]) == [2]
+            assert session.reconnects >= 1
+    assert session.restored is True
+    assert p.ecu_memory.pages[0] == EcuMemory(p.calibration).pages[0]
