@@ -282,7 +282,7 @@ def test_a_trip_during_a_point_recovers_and_restores_the_labels(tmp_path):
     text = TOML.replace("{plant}", 'calibration = "xcp"')
     camp = loads(text)
     spec = bench_spec(camp, text)
-    plan = _plan().iloc[[0]]
+    plan = _plan().iloc[[0, 0]].assign(point_id=[0, 1], order=[0, 1], soi_deg=[4.0, 6.0])
     store = Store.create(tmp_path / "trip.db", campaign_record(camp, text), plan)
     _Recorded.made = []
     with pytest.MonkeyPatch.context() as mp:
@@ -297,7 +297,7 @@ def test_a_trip_during_a_point_recovers_and_restores_the_labels(tmp_path):
 
             def mark(pid, sim=None):
                 n = orig(pid, sim)
-                if not tripped:
+                if pid == 1 and not tripped:  # the bench has measured the plant by then
                     tripped.append(n)
                     session.client.step(200)  # into the point's approach ...
                     p.enter_safe_state()  # ... where the plant goes safe
@@ -306,7 +306,7 @@ def test_a_trip_during_a_point_recovers_and_restores_the_labels(tmp_path):
             store.mark_running = mark
             CampaignRunner(spec.settings, store, session, progress=False).run()
             m = store.measurements().set_index("point_id")
-            assert list(m["status"]) == ["done"] and list(m["attempts"]) == [2]
+            assert list(m["status"]) == ["done", "done"] and list(m["attempts"]) == [1, 2]
             assert session.reconnects >= 1
     assert session.restored is True
     assert p.ecu_memory.pages[0] == EcuMemory(p.calibration).pages[0]
