@@ -154,6 +154,11 @@ class PlantSpec:
         on a free loopback port when not given).
     measure : tuple of str
         Signals measured through DAQ besides those the bench watches (the responses).
+    xcp_factors : {"override", "map"}
+        Through XCP, write the ECU's dedicated override labels or the set-point map cells
+        around the operating point.
+    map_labels : tuple of (factor, label)
+        The map of a factor for ``xcp_factors = "map"`` (the campaign's ``[maps] labels``).
     """
 
     model: str = "pc-2.0"
@@ -168,6 +173,8 @@ class PlantSpec:
     calibration: str = "overrides"
     xcp: str | None = None
     measure: tuple[str, ...] = ()
+    xcp_factors: str = "override"
+    map_labels: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)

@@ -106,6 +106,46 @@ def a2l_objects(text: str) -> dict[str, EcuObject]:
     return out
 
 
+_MAP = re.compile(
+    r"/begin CHARACTERISTIC (\S+) \"(?:[^\"\\]|\\.)*\"\s+MAP\s+(0x[0-9A-Fa-f]+)"
+    r"(.*?)/end CHARACTERISTIC",
+    re.S,
+)
+_AXIS_PTS = re.compile(
+    r"/begin AXIS_PTS (\S+) \"(?:[^\"\\]|\\.)*\"\s+(0x[0-9A-Fa-f]+)\s+(\S+)\s+\S+\s+\S+\s+"
+    r"\S+\s+(\d+)"
+)
+
+
+@dataclass(frozen=True, slots=True)
+class A2lMap:
+    """A ``MAP`` characteristic on two shared axes (``COM_AXIS`` -> ``AXIS_PTS``).
+
+    Attributes
+    ----------
+    name : str
+    address : int
+    x_axis, y_axis : tuple of (name, address, points, input quantity)
+        The X and Y axes (the first ``AXIS_DESCR`` is X).
+    """
+
+    name: str
+    address: int
+    x_axis: tuple[str, int, int, str]
+    y_axis: tuple[str, int, int, str]
+
+
+def a2l_maps(text: str) -> dict[str, A2lMap]:
+    """The ``MAP`` characteristics of an A2L text whose axes are ``AXIS_PTS`` by name."""
+    axes = {m[1]: (m[1], int(m[2], 16), int(m[4]), m[3]) for m in _AXIS_PTS.finditer(text)}
+    out: dict[str, A2lMap] = {}
+    for m in _MAP.finditer(text):
+        refs = re.findall(r"AXIS_PTS_REF\s+(\S+)", m[3])
+        if len(refs) == 2 and all(r in axes for r in refs):
+            out[m[1]] = A2lMap(m[1], int(m[2], 16), axes[refs[0]], axes[refs[1]])
+    return out
+
+
 def a2l_cal_segment(text: str) -> tuple[int, int]:
     """``(address, size)`` of the A2L's calibration (``DATA``) memory segment."""
     m = _SEGMENT.search(text)

@@ -206,6 +206,11 @@ class XcpBenchSession(BenchSession):
         base steps of 1 ms).
     xcp_timeout_s : float
         XCP command timeout.
+    factor_mode : {"override", "map"}
+        Write the dedicated override labels, or the set-point map cells around the operating
+        point (:class:`bench.xcpmaps.MapCellWriter`).
+    map_labels : mapping, optional
+        Factor -> map label for ``"map"`` (default :data:`bench.xcpmaps.SETPOINT_MAPS`).
     **kw
         :class:`BenchSession` arguments (``lockstep``, ``steps_per_sample``, ...).
     """
@@ -219,19 +224,27 @@ class XcpBenchSession(BenchSession):
         *,
         sample_period_s: float = 0.05,
         xcp_timeout_s: float = 1.0,
+        factor_mode: str = "override",
+        map_labels: Mapping[str, str] | None = None,
         **kw: Any,
     ) -> None:
+        if factor_mode not in ("override", "map"):
+            raise ConfigError(
+                f"xcp_factors {factor_mode!r} is not 'override' or 'map'", key="xcp_factors"
+            )
         super().__init__(connect, **kw)
+        self.factor_mode = factor_mode
+        self.map_labels = dict(map_labels or {})
         self.xcp_address = xcp_address
         self.signals = list(signals)
         self.factors = list(factors)
         self.sample_period_s = float(sample_period_s)
         self.xcp_timeout_s = float(xcp_timeout_s)
         self.master: XcpMaster | None = None
-        self.writer: OverrideWriter | None = None
+        self.writer: Any = None  # OverrideWriter or MapCellWriter
         self._daq: queue.Queue[DaqSample] = queue.Queue()
         self._stream_safe = False
-        self._original: bytes | None = None
+        self._original: Any = None  # what the writer found at the first connect
         self._segment: tuple[int, int] | None = None
         #: CRC-32 of the calibration segment at the first connect / after the last restore
         self.checksum_before: int | None = None
@@ -313,9 +326,15 @@ class XcpBenchSession(BenchSession):
             entries.append((name, obj.address, 4))
         if first:
             self.checksum_before = master.checksum(*self._segment)
-        self.writer = OverrideWriter(master, objects, self.factors, self._original)
-        self._original = self.writer.original
-        self.writer.image = bytearray(master.upload(self.writer.base, self.writer.size))
+        if self.factor_mode == "map":
+            from bench.xcpmaps import MapCellWriter
+
+            self.writer = MapCellWriter(master, text, self.factors, self.map_labels, self._original)
+            self._original = self.writer.originals
+        else:
+            self.writer = OverrideWriter(master, objects, self.factors, self._original)
+            self._original = self.writer.original
+            self.writer.image = bytearray(master.upload(self.writer.base, self.writer.size))
         self.writer.restore()  # labels left by an earlier session or before a lost link
         event, prescaler = self._daq_event(master)
         self._daq = queue.Queue()
@@ -443,8 +462,18 @@ class XcpBenchSession(BenchSession):
         clear = sp.pop("clear_overrides", False)
         if sp:
             super()._set(sp)
-        if (overrides or clear) and self.writer is not None:
-            self.writer.apply(overrides, clear)
+        w = self.writer
+        if w is None:
+            return
+        if self.factor_mode == "map":  # the cells follow the operating point
+            w.note_op(sp.get("dyno_value"), sp.get("torque_demand_nm"))
+            if w.op is None and self.last is not None:
+                v = self.last.values
+                w.note_op(v.get("speed_rpm"), v.get("torque_nm"))
+            if overrides or clear or w.values:
+                w.apply(overrides, clear)
+        elif overrides or clear:
+            w.apply(overrides, clear)
 
     def restart_plant(self) -> None:
         """As :meth:`BenchSession.restart_plant`; DAQ samples from before are dropped."""
@@ -483,6 +512,8 @@ def open_xcp_session(
             signals,
             settings.factors,
             sample_period_s=1.0 / plant.stream_hz,
+            factor_mode=plant.xcp_factors,
+            map_labels=dict(plant.map_labels),
             lockstep=lockstep,
         )
         stack.enter_context(session)

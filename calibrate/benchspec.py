@@ -113,6 +113,8 @@ def plant_spec(campaign: Campaign) -> PlantSpec:
         calibration=pl.calibration,
         xcp=pl.xcp,
         measure=tuple(campaign.responses.signals),
+        xcp_factors=pl.xcp_factors,
+        map_labels=tuple(sorted(campaign.maps.labels.items())),
     )
 
 

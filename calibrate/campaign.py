@@ -69,6 +69,9 @@ class PlantSection(_Section):
     # the ECU's labels, measurement by DAQ); xcp = "HOST:PORT" of a udp:// / can:// plant's ECU
     calibration: Literal["overrides", "xcp"] = "overrides"
     xcp: str | None = None
+    # through XCP: the ECU's dedicated override labels, or the set-point map cells around
+    # the operating point (an ECU without override labels)
+    xcp_factors: Literal["override", "map"] = "override"
 
     @model_validator(mode="after")
     def _xcp_keys(self) -> PlantSection:
@@ -628,6 +631,14 @@ class Campaign(_Section):
         for s in self.maps.labels:
             if s not in self.factors:
                 problems.append(f"maps.labels.{s}: not a factor")
+        pl = self.plant
+        if (pl.calibration, pl.xcp_factors) == ("xcp", "map") and (
+            "fuel_mg" in self.factors or self.bench.hold == "fuel"
+        ):
+            problems.append(
+                "plant.xcp_factors = 'map': fuel_mg has no set-point map (factor fuel_mg "
+                "or hold = 'fuel' need xcp_factors = 'override')"
+            )
         for s in self.design.trust_region:
             if s not in self.factors:
                 problems.append(f"design.trust_region.{s}: not a factor")

@@ -16,6 +16,7 @@ from bench.runner import run_campaign
 from bench.store import Store
 from calibrate.benchspec import bench_spec
 from calibrate.campaign import loads
+from plant.ecu.ecu import baseline_calibration
 from plant.ecu.memory import OVERRIDE_ENABLE, EcuMemory
 
 pytestmark = pytest.mark.network
@@ -64,6 +65,7 @@ window_s = 1.0
 measure_s = 0.6
 timeout_s = 20.0
 dwell_s = 0.6
+recover_s = 5.0
 max_attempts = 2
 steady.speed_rpm = { range = 20.0, slope_per_s = 5.0 }
 steady.torque_nm = { range = 8.0, slope_per_s = 3.0 }
@@ -102,12 +104,19 @@ class _Recorded(plant.executive.Plant):
 
     def __init__(self, *a, **kw) -> None:
         super().__init__(*a, **kw)
-        self.versions: list[int] = []
+        #: at every publish the ECU applied: (an override label enabled, SOI map)
+        self.applied: list[tuple[bool, np.ndarray]] = []
         _Recorded.made.append(self)
+
+    def _apply_memory(self) -> None:
+        super()._apply_memory()
+        ena, _val = self.ecu_memory.overrides()
+        self.applied.append((bool(ena.any()), np.array(self.calibration.SOI_Main_KF.z)))
 
 
 def _run(tmp, calibration: str) -> tuple[dict, Store, plant.executive.Plant]:
-    text = TOML.replace("{plant}", f'calibration = "{calibration}"')
+    extra = {"map": 'calibration = "xcp"\nxcp_factors = "map"'}
+    text = TOML.replace("{plant}", extra.get(calibration, f'calibration = "{calibration}"'))
     camp = loads(text, source=f"{calibration}.toml")
     _Recorded.made = []
     with pytest.MonkeyPatch.context() as mp:
@@ -121,7 +130,7 @@ def _run(tmp, calibration: str) -> tuple[dict, Store, plant.executive.Plant]:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("xcp")
-    out = {c: _run(tmp, c) for c in ("overrides", "xcp")}
+    out = {c: _run(tmp, c) for c in ("overrides", "xcp", "map")}
     yield out
     for _summary, store, _plant in out.values():
         store.close()
@@ -145,6 +154,29 @@ def test_xcp_run_gives_the_override_run_results(runs):
     x = sx["xcp"]
     assert x["label_writes"] > 20 and x["daq_samples"] > 1000 and x["dto_dropped"] == 0
     assert set(RESPONSES) <= set(x["signals"])
+
+
+def test_map_cells_of_the_operating_point_give_the_same_results(runs):
+    """xcp_factors = "map": the SOI and VGT values go into the set-point map cells around the
+    operating point, never into an override label; the ECU runs the same values."""
+    (_, a, _), (sm, b, p) = runs["overrides"], runs["map"]
+    ma, mb = a.measurements().set_index("point_id"), b.measurements().set_index("point_id")
+    assert list(mb["status"]) == list(ma["status"]) and list(mb["reason"]) == list(ma["reason"])
+    for col in [*RESPONSES, "soi_deg_meas", "vgt_pct_meas", "boundary_soi_deg"]:
+        np.testing.assert_allclose(mb[col], ma[col], rtol=2e-6, atol=1e-6, err_msg=col)
+    assert p.applied and not any(on for on, _z in p.applied)  # no override label used
+    base = baseline_calibration("pc-2.0").SOI_Main_KF
+    written = [z for _on, z in p.applied if not np.array_equal(z, base.z)]
+    assert written, "the SOI map was never written"
+    # at the measured point (4 deg) the cells around 2000 rpm / 180 Nm held 4.0 and only those
+    at4 = [z for z in written if np.isclose(z, 4.0).any()]
+    diff = np.argwhere(at4[-1] != base.z)
+    ix, iy = np.unique(diff[:, 1]), np.unique(diff[:, 0])
+    assert base.x[ix.min()] <= 2000.0 <= base.x[ix.max()] and len(ix) <= 3
+    assert base.y[iy.min()] <= 180.0 <= base.y[iy.max()] and len(iy) <= 3
+    np.testing.assert_array_equal(at4[-1][diff[:, 0], diff[:, 1]], 4.0)
+    assert sm["xcp"]["restored"] is True
+    np.testing.assert_array_equal(p.calibration.SOI_Main_KF.z, base.z)  # maps as found
 
 
 def test_limits_behave_as_with_the_override_commands(runs):
@@ -172,7 +204,7 @@ def test_the_ecu_memory_image_is_restored_after_the_run(runs):
     x = summary["xcp"]
     assert x["restored"] is True and x["checksum_before"] == x["checksum_after"]
     # the override run never touched the labels
-    assert runs["overrides"][2].ecu_memory.version == 0
+    assert runs["overrides"][2].ecu_memory.version == 0 and not runs["overrides"][2].applied
 
 
 def test_daq_signals_cover_the_bench_and_the_responses():
@@ -310,3 +342,11 @@ def test_a_trip_during_a_point_recovers_and_restores_the_labels(tmp_path):
             assert session.reconnects >= 1
     assert session.restored is True
     assert p.ecu_memory.pages[0] == EcuMemory(p.calibration).pages[0]
+
+
+def test_map_cells_refuse_the_fuel_hold():
+    from plant.errors import ConfigError
+
+    text = TOML.replace("{plant}", 'calibration = "xcp"\nxcp_factors = "map"')
+    with pytest.raises(ConfigError, match="fuel_mg has no set-point map"):
+        loads(text.replace("[bench]\n", '[bench]\nhold = "fuel"\n'))
