@@ -411,6 +411,18 @@ def _run_locked(
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
         raise ConfigError(f"workers must be >= 1, got {workers}", key="--workers")
     addr = address or spec.plant.address
+    if spec.plant.calibration not in ("overrides", "xcp"):
+        raise ConfigError(
+            f"calibration {spec.plant.calibration!r} is not 'overrides' or 'xcp'",
+            key="calibration",
+        )
+    xcp = spec.plant.calibration == "xcp"
+    if xcp and (scheduler or workers is not None):
+        raise ConfigError(
+            "calibration = 'xcp' runs on one plant (one ECU); workers and a scheduler "
+            "are not supported with it",
+            key="workers",
+        )
     with contextlib.ExitStack() as stack:
         client = None
         if scheduler:  # a bad scheduler address is refused before the store is touched
@@ -430,13 +442,6 @@ def _run_locked(
                 "resumed": resumed,
                 "plant": None,
             }
-        xcp = spec.plant.calibration == "xcp"
-        if xcp and (client is not None or workers is not None):
-            raise ConfigError(
-                "calibration = 'xcp' runs on one plant (one ECU); workers and a scheduler "
-                "are not supported with it",
-                key="workers",
-            )
         if xcp:
             from bench.xcpsession import open_xcp_session
 

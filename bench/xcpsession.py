@@ -235,7 +235,7 @@ class XcpBenchSession(BenchSession):
         super().__init__(connect, **kw)
         self.factor_mode = factor_mode
         self.map_labels = dict(map_labels or {})
-        self.xcp_address = xcp_address
+        self.xcp_address = xcp_address.removeprefix("xcp://")
         self.signals = list(signals)
         self.factors = list(factors)
         self.sample_period_s = float(sample_period_s)
@@ -292,7 +292,7 @@ class XcpBenchSession(BenchSession):
         try:
             self._start_xcp(first)
         except BaseException:
-            self._teardown(disarm=True)
+            self._teardown(disarm=first)  # a refused first connect leaves the plant disarmed
             raise
         return self
 

@@ -301,6 +301,7 @@ def test_calibration_xcp_refuses_workers(tmp_path):
     text = TOML.replace("{plant}", 'calibration = "xcp"')
     with pytest.raises(ConfigError, match="one plant"):
         run_campaign(bench_spec(loads(text), text), _plan(), tmp_path / "w.db", workers=2)
+    assert not (tmp_path / "w.db").exists()  # refused before the store was made
 
 
 def test_a_trip_during_a_point_recovers_and_restores_the_labels(tmp_path):
