@@ -22,7 +22,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from bench.xcpmaster import A2lMap, XcpMaster, a2l_maps
+from bench.xcpmaster import A2lMap, XcpMaster, a2l_maps, changed_spans
 from plant.errors import BenchError, ConfigError
 
 #: The ECU's set-point map of each factor (a campaign's ``[maps] labels`` name others).
@@ -168,11 +168,9 @@ class MapCellWriter:
         self._write([(m, bytearray(m.original)) for m in self.maps.values()])
 
     def _write(self, writes: list[tuple[_Map, bytearray]]) -> None:
-        from bench.xcpsession import _changed_spans
-
         done = False
         for m, new in writes:
-            for a, b in _changed_spans(m.image, new):
+            for a, b in changed_spans(m.image, new):
                 self.master.download(m.info.address + a, bytes(new[a:b]))
                 done = True
             m.image = new

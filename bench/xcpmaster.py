@@ -477,3 +477,15 @@ class XcpMaster:
                 self._ts_base = 0
         self._ts_last = ts
         return self._ts_base + ts
+
+
+def changed_spans(old: bytes | bytearray, new: bytes | bytearray) -> list[tuple[int, int]]:
+    """Byte ranges (8-byte words) where ``new`` differs from ``old``, adjacent ones merged."""
+    spans: list[tuple[int, int]] = []
+    for k in range(0, len(new), 8):
+        if old[k : k + 8] != new[k : k + 8]:
+            if spans and spans[-1][1] == k:
+                spans[-1] = (spans[-1][0], k + 8)
+            else:
+                spans.append((k, k + 8))
+    return spans

@@ -49,6 +49,7 @@ from bench.xcpmaster import (
     XcpMaster,
     a2l_cal_segment,
     a2l_objects,
+    changed_spans,
 )
 from plant.errors import BenchError, ConfigError, StreamStale, TransportError
 from plant.signals import FACTORS
@@ -165,7 +166,7 @@ class OverrideWriter:
         self._write(bytearray(self.original))
 
     def _write(self, new: bytearray) -> None:
-        spans = _changed_spans(self.image, new)
+        spans = changed_spans(self.image, new)
         if not spans:
             return
         for a, b in spans:
@@ -173,18 +174,6 @@ class OverrideWriter:
         self.master.status()  # ends the download sequence: the ECU publishes it
         self.image = new
         self.writes += 1
-
-
-def _changed_spans(old: bytes | bytearray, new: bytes | bytearray) -> list[tuple[int, int]]:
-    """Byte ranges (8-byte words) where ``new`` differs from ``old``, adjacent ones merged."""
-    spans: list[tuple[int, int]] = []
-    for k in range(0, len(new), 8):
-        if old[k : k + 8] != new[k : k + 8]:
-            if spans and spans[-1][1] == k:
-                spans[-1] = (spans[-1][0], k + 8)
-            else:
-                spans.append((k, k + 8))
-    return spans
 
 
 class XcpBenchSession(BenchSession):
