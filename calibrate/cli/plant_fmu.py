@@ -228,7 +228,9 @@ def run_speed_loop_cmd(args: argparse.Namespace, check_out: Any, write_trace: An
         if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
             raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
     out = check_out(args.out)
-    result = speedloop.run(hil=args.hil)
+    from plant.fmu.hil import run as run_loop
+
+    result = run_loop(hil=args.hil)
     if out is not None:
         import pandas as pd
 

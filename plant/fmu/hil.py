@@ -244,6 +244,35 @@ def simulate_link(
             served.close()
 
 
+# ------------------------------------------------------------------------------ both runs
+def run(
+    *,
+    hil: bool = False,
+    fmus: bool = True,
+    faithful: bool = False,
+    stop_s: float = speedloop.STOP_S,
+) -> dict[str, Any]:
+    """The all-digital run (and with ``hil`` the HIL run and their difference)."""
+    import time
+
+    t0 = time.perf_counter()
+    digital = speedloop.simulate(stop_s, fmus=fmus, faithful=faithful)
+    wall = {"all_digital_s": time.perf_counter() - t0}
+    result: dict[str, Any] = {
+        "all_digital": speedloop.figures(digital),
+        "traces": {"all_digital": digital},
+    }
+    if hil:
+        t0 = time.perf_counter()
+        h, link = simulate_link(stop_s, fmus=fmus)
+        wall["hil_s"] = time.perf_counter() - t0
+        result["hil"] = speedloop.figures(h, digital)
+        result["traces"]["hil"] = h
+        result["link"] = link
+    result["wall_s"] = wall
+    return result
+
+
 # ------------------------------------------------------------------------------ EEC process
 def _percentiles(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs) * 1e6

@@ -12,11 +12,12 @@ Gauss-Seidel order controller -> actuator -> engine -> sensor chain at a 1 ms ma
   link in the lockstep clock (:mod:`plant.fmu.hil`, one STEP round trip per 5 ms frame), and
   sees the plant only through the 5 ms DAQ: the measured speed and the LVDT demand pass a
   sample-and-hold with a one-frame delay, the LVDT reading is 12-bit, the timer is event
-  driven. ``remote=False`` runs the same HIL loop in one process (the reference the link run
-  is tested against).
+  driven. :func:`simulate` with ``hil=True`` runs the same HIL loop in one process (the
+  reference the link run is tested against).
 
-:func:`figures` computes the reference's experiments E2-E5 from a run; :func:`run` does
-both runs and returns the figures with their pass/fail against the reference's tolerances.
+:func:`figures` computes the reference's experiments E2-E5 from a run; :func:`plant.fmu.hil.run`
+does both runs and returns the figures with their pass/fail against the reference's
+tolerances.
 """
 
 from __future__ import annotations
@@ -162,20 +163,13 @@ def build(
 def simulate(
     stop_s: float = STOP_S, record: Sequence[str] = RECORD, **kw: Any
 ) -> dict[str, np.ndarray]:
-    """Build, run to ``stop_s`` and close; the recorded trace.
+    """Build, run to ``stop_s`` in this process and close; the recorded trace.
 
-    ``remote`` (default: ``hil``): the HIL run with the EEC in its own process over the
-    plant link (:func:`plant.fmu.hil.simulate_link`); ``remote=False`` runs the same HIL
-    loop in this process.
+    With ``hil=True`` this is the HIL loop (DAQ sample-and-holds) run in one process; the HIL
+    run with the EEC in its own process over the plant link is
+    :func:`plant.fmu.hil.simulate_link`, and :func:`plant.fmu.hil.run` runs both.
     """
     hil = bool(kw.get("hil"))
-    remote = kw.pop("remote", None)
-    if hil and (remote is None or remote):
-        from plant.fmu.hil import simulate_link
-
-        return simulate_link(stop_s, record, fmus=kw.get("fmus", True), profile=kw.get("profile"))[
-            0
-        ]
     demand = "daq_x.y" if hil else "controller.lvdt_dmd_mm"
     with build(**kw) as master:
         out = master.run(stop_s, record=list(dict.fromkeys([*record, demand])))
@@ -236,29 +230,6 @@ def figures(
         out["e5_end_diff_pct"] = float(max(rel[_window(t, b - 3.0, b)].max() for _, b, _ in STAGES))
     out["pass"] = {k: out[k] <= v for k, v in TOL.items() if k in out}
     return out
-
-
-def run(
-    *, hil: bool = False, fmus: bool = True, faithful: bool = False, stop_s: float = STOP_S
-) -> dict[str, Any]:
-    """The all-digital run (and with ``hil`` the HIL run and their difference)."""
-    import time
-
-    t0 = time.perf_counter()
-    digital = simulate(stop_s, fmus=fmus, faithful=faithful)
-    wall = {"all_digital_s": time.perf_counter() - t0}
-    result: dict[str, Any] = {"all_digital": figures(digital), "traces": {"all_digital": digital}}
-    if hil:
-        from plant.fmu.hil import simulate_link
-
-        t0 = time.perf_counter()
-        h, link = simulate_link(stop_s, fmus=fmus)
-        wall["hil_s"] = time.perf_counter() - t0
-        result["hil"] = figures(h, digital)
-        result["traces"]["hil"] = h
-        result["link"] = link
-    result["wall_s"] = wall
-    return result
 
 
 def plot(result: Mapping[str, Any], path: str | Path) -> Path:

@@ -64,7 +64,7 @@ def test_the_chain_detects_edges_through_the_analogue_stages():
 @pytest.fixture(scope="module")
 def runs():
     digital = speedloop.simulate(fmus=False)
-    hil = speedloop.simulate(fmus=False, hil=True, remote=False)
+    hil = speedloop.simulate(fmus=False, hil=True)
     return digital, hil
 
 
@@ -109,7 +109,7 @@ def test_hil_over_the_plant_link_gives_the_in_process_result():
     from plant.fmu.hil import simulate_link
 
     prof = {"t_closed_s": 0.5, "t_45_s": 1.0}
-    a = speedloop.simulate(2.0, fmus=False, hil=True, remote=False, profile=prof)
+    a = speedloop.simulate(2.0, fmus=False, hil=True, profile=prof)
     b, link = simulate_link(2.0, fmus=False, profile=prof)
     for k in ("engine.n1_rpm", "controller.lvdt_dmd_mm", "controller.n1_ref_rpm", "lvdt.x_dmd_mm"):
         np.testing.assert_array_equal(a[k], b[k])
