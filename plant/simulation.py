@@ -149,11 +149,7 @@ def simulate_cycle(
         raise ConfigError("preview_s must be between 0 and 3 s", key="preview_s")
     plant = Plant(model, calibration=calibration, seed=seed, method=method, dt_s=dt_s, noise=noise)
     if start_temp_c is not None:
-        from plant.models.engine import set_temperatures
-
-        state = plant.snapshot()
-        set_temperatures(state.arrays["x"], start_temp_c)
-        plant.reset(state)
+        _start_at(plant, start_temp_c)
     ecu_hz = 1.0 / plant.ecu_period_s
     ticks_per_rec = ecu_hz / record_hz
     if abs(ticks_per_rec - round(ticks_per_rec)) > 1e-9 or round(ticks_per_rec) < 1:
@@ -168,17 +164,7 @@ def simulate_cycle(
     vdem_all = cycle_speed(cyc, t_tick + preview_s)
     plant.set_inputs(vehicle_speed_demand_kmh=float(vdem_all[0]))
 
-    chunk_rec = max(1, round(10.0 * record_hz))  # ~10 s of simulated time per call
-    chunks: list[dict[str, np.ndarray]] = []
-    done = 0
-    while done < n_rec:
-        k = min(chunk_rec, n_rec - done)
-        a = done * ticks_per_rec
-        chunks.append(plant.run_recorded(k, ticks_per_rec, vdem_all[a : a + k * ticks_per_rec]))
-        done += k
-        if progress is not None:
-            progress(plant.time_s, duration)
-    rec = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]} if chunks else {}
+    rec = _drive(plant, vdem_all, n_rec, ticks_per_rec, round(10.0 * record_hz), progress)
     if not rec:
         raise ConfigError(f"cycle {cycle!r} is shorter than one record", key="cycle")
     truth, values = plant.recorded_channels(rec, noise=noise)
@@ -214,6 +200,39 @@ def simulate_cycle(
             "start_temp_c": start_temp_c,
         },
     )
+
+
+def _start_at(plant: Any, temp_c: float) -> None:
+    """Reset ``plant`` to its own state with coolant and oil at ``temp_c`` (a cold start)."""
+    from plant.models.engine import set_temperatures
+
+    state = plant.snapshot()
+    set_temperatures(state.arrays["x"], temp_c)
+    plant.reset(state)
+
+
+def _drive(
+    plant: Any,
+    vdem_all: np.ndarray,
+    n_rec: int,
+    ticks_per_rec: int,
+    chunk_rec: int,
+    progress: Callable[[float, float], None] | None,
+) -> dict[str, np.ndarray]:
+    """Run ``n_rec`` records of the speed demand ``vdem_all`` (per ECU tick) in chunks of
+    ``chunk_rec`` records (about 10 s of simulated time per call); the joined records."""
+    duration = len(vdem_all) * plant.ecu_period_s
+    chunks: list[dict[str, np.ndarray]] = []
+    done = 0
+    chunk_rec = max(1, chunk_rec)
+    while done < n_rec:
+        k = min(chunk_rec, n_rec - done)
+        a = done * ticks_per_rec
+        chunks.append(plant.run_recorded(k, ticks_per_rec, vdem_all[a : a + k * ticks_per_rec]))
+        done += k
+        if progress is not None:
+            progress(plant.time_s, duration)
+    return {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]} if chunks else {}
 
 
 def summarize(t: np.ndarray, ch: dict[str, np.ndarray], cyc: pd.DataFrame) -> dict[str, float]:
