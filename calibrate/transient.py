@@ -53,6 +53,7 @@ unstable are not chosen.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import math
 import time
@@ -65,6 +66,7 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from calibrate.campaign import Limit
 from plant.errors import ConfigError, FormatError, OptimisationError
 
 log = logging.getLogger(__name__)
@@ -101,10 +103,66 @@ class StudyDesign(_Section):
 
 
 class StudyResponse(_Section):
-    check: str
+    """A response: a figure of the manoeuvre's trace, ``value * scale + offset``.
+
+    Either ``check`` names a ``[[check]]`` of the scenario, or the figure is defined here:
+    ``signal`` and ``kind`` (the scenario check kinds: mean, min, max, at, first_above,
+    first_below, settle, step_max, rise_max), optional ``window_s``, ``level`` / ``band``
+    (first_above / first_below / settle) and ``when = [signal, op, value]``.
+    """
+
+    check: str | None = None
+    signal: str | None = None
+    kind: str | None = None
+    window_s: tuple[float, float] | None = None
+    level: float | None = Field(default=None, allow_inf_nan=False)
+    band: float | None = Field(default=None, gt=0, allow_inf_nan=False)
+    when: tuple[str, Literal["<", "<=", ">", ">="], float] | None = None
     scale: float = Field(default=1.0, allow_inf_nan=False)
     offset: float = Field(default=0.0, allow_inf_nan=False)
     unit: str = ""
+
+    @model_validator(mode="after")
+    def _definition(self) -> StudyResponse:
+        from plant.scenario import CHECK_KINDS
+
+        inline = self.signal is not None or self.kind is not None
+        if (self.check is None) == (not inline):
+            raise ValueError(
+                "give either check (a check of the scenario) or signal and kind (a figure of "
+                "the trace)"
+            )
+        if inline:
+            if self.signal is None or self.kind is None:
+                raise ValueError("an inline response needs both signal and kind")
+            if self.kind not in CHECK_KINDS or self.kind == "all":
+                raise ValueError(
+                    f"kind {self.kind!r} is not one of "
+                    + ", ".join(k for k in CHECK_KINDS if k != "all")
+                )
+            if self.kind in ("first_above", "first_below", "settle") and self.level is None:
+                raise ValueError(f"kind {self.kind} needs level")
+            if self.kind == "settle" and self.band is None:
+                raise ValueError("kind settle needs band")
+            if self.window_s is not None and self.window_s[1] < self.window_s[0]:
+                raise ValueError("window_s end before start")
+        return self
+
+    def as_check(self, name: str) -> Any:
+        """The inline definition as a :class:`plant.scenario.Check` (None for ``check``)."""
+        if self.check is not None:
+            return None
+        from plant.scenario import Check
+
+        return Check(
+            name,
+            str(self.signal),
+            str(self.kind),
+            self.window_s,
+            level=self.level,
+            band=self.band,
+            when=self.when,
+        )
 
 
 class StudyModel(_Section):
@@ -134,6 +192,32 @@ class StudyExport(_Section):
     file: str = "gains"
 
 
+class StudyBench(_Section):
+    """``[bench]``: how ``calibrate run`` reaches the plant (the in-process ``calibrate
+    transient`` ignores it)."""
+
+    #: embedded (a ``python -m plant serve`` subprocess), inproc (the server in this
+    #: process), udp://host:port or can://interface/channel (a running lockstep server)
+    address: str = "embedded"
+    #: the manoeuvre is timed on the plant's steps: the plant runs in lockstep
+    clock: Literal["lockstep"] = "lockstep"
+    watchdog_ms: float = Field(default=2000.0, ge=100, le=5000)
+    max_retries: int = Field(default=2, ge=0, le=10)
+    #: channels kept in the stored trace (default every output); the responses' and
+    #: limits' signals are always kept
+    channels: list[str] = []
+
+    @model_validator(mode="after")
+    def _address(self) -> StudyBench:
+        a = self.address
+        if not (a == "embedded" or a.startswith(("inproc", "udp://", "can://"))):
+            raise ValueError(
+                "address must be 'embedded', 'inproc', 'udp://host:port' or "
+                "'can://interface/channel'"
+            )
+        return self
+
+
 class Study(_Section):
     """A transient DoE study (see the module docstring)."""
 
@@ -144,7 +228,12 @@ class Study(_Section):
     model: StudyModel = StudyModel()
     optimisation: StudyOptimisation
     export: StudyExport = StudyExport()
+    bench: StudyBench = StudyBench()
+    limits: list[Limit] = []
     source: str = "<string>"
+    #: SHA-256 and text of the file (set by :func:`loads`; the bench store keeps them)
+    source_hash: str = ""
+    source_text: str = Field(default="", repr=False)
 
     @model_validator(mode="after")
     def _names(self) -> Study:
@@ -168,7 +257,10 @@ def loads(text: str, source: str = "<string>") -> Study:
     except tomllib.TOMLDecodeError as exc:
         raise FormatError(f"not valid TOML: {exc}", path=source) from None
     try:
-        return Study.model_validate({**doc, "source": source})
+        digest = hashlib.sha256(text.encode()).hexdigest()
+        return Study.model_validate(
+            {**doc, "source": source, "source_hash": digest, "source_text": text}
+        )
     except ValidationError as exc:
         problems = [
             f"{'.'.join(str(p) for p in e['loc']) or '(top)'}: {e['msg']}" for e in exc.errors()
@@ -233,11 +325,28 @@ def _scenario(study: Study, plant: Any) -> Any:
     )
     checks = {c.name for c in sc.checks}
     for rname, r in study.responses.items():
-        if r.check not in checks:
+        if r.check is not None and r.check not in checks:
             raise ConfigError(
                 f"responses.{rname}: scenario {sc.name!r} has no check {r.check!r}; its checks: "
                 f"{', '.join(sorted(checks))}",
                 key=f"responses.{rname}",
+            )
+        for sig in (r.signal, r.when[0] if r.when else None):
+            if sig is not None and not _known_signal(plant, sig):
+                raise ConfigError(
+                    f"responses.{rname}: {sig!r} is not a signal of {plant.name}",
+                    key=f"responses.{rname}",
+                )
+    for i, lim in enumerate(study.limits):
+        if not _known_signal(plant, lim.signal, "output"):
+            raise ConfigError(
+                f"limits[{i}].signal: {lim.signal!r} is not an output of {plant.name}",
+                key=f"limits[{i}]",
+            )
+    for ch in study.bench.channels:
+        if not _known_signal(plant, ch, "output"):
+            raise ConfigError(
+                f"bench.channels: {ch!r} is not an output of {plant.name}", key="bench.channels"
             )
     for fname in study.factors:
         sig = plant.signal(fname)
@@ -253,12 +362,50 @@ def _scenario(study: Study, plant: Any) -> Any:
     return sc
 
 
+def _known_signal(plant: Any, name: str, causality: str | None = None) -> bool:
+    sig = {s.name: s for s in plant.signals()}.get(name)
+    return sig is not None and (causality is None or sig.causality == causality)
+
+
+def response_checks(study: Study, sc: Any) -> dict[str, Any]:
+    """Response name -> the :class:`plant.scenario.Check` that measures it on a trace (the
+    scenario's check, or the response's own definition)."""
+    by_name = {c.name: c for c in sc.checks}
+    return {
+        name: by_name[r.check] if r.check is not None else r.as_check(name)
+        for name, r in study.responses.items()
+    }
+
+
+def responses_from_trace(
+    study: Study, checks: dict[str, Any], trace: pd.DataFrame
+) -> dict[str, float]:
+    """The responses of one manoeuvre from its trace (``value * scale + offset``; NaN when
+    the trace has no such figure, e.g. a speed that never settles)."""
+    from plant.scenario import evaluate
+
+    names = list(checks)
+    results = evaluate(trace, [checks[n] for n in names])
+    out = {}
+    for name, res in zip(names, results, strict=True):
+        r = study.responses[name]
+        out[name] = float(res.value) * r.scale + r.offset
+    return out
+
+
+def trace_signals(study: Study, sc: Any) -> set[str]:
+    """Signals the responses and limits read (always kept in a stored trace)."""
+    need = {c.signal for c in response_checks(study, sc).values()}
+    need |= {c.when[0] for c in response_checks(study, sc).values() if c.when}
+    need |= {lim.signal for lim in study.limits}
+    return need
+
+
 def _measure(study: Study, sc: Any, plant: Any, setting: dict[str, float]) -> dict[str, float]:
     from plant.scenario import run_scenario
 
     res = run_scenario(dataclasses.replace(sc, initial={**sc.initial, **setting}), plant)
-    values = {r.check.name: r.value for r in res.checks}
-    return {name: values[r.check] * r.scale + r.offset for name, r in study.responses.items()}
+    return responses_from_trace(study, response_checks(study, sc), res.trace)
 
 
 def _surrogate(study: Study, response: str, bounds: list[tuple[float, float]]) -> Any:

@@ -124,7 +124,12 @@ def _run(args: argparse.Namespace) -> int:
     from calibrate import pipeline
     from calibrate.cli.text import run_text
     from calibrate.outputs import safe_name
+    from calibrate.transient_run import is_transient_file
 
+    if is_transient_file(args.campaign):  # a transient DoE campaign ([study]): its own stages
+        from calibrate.cli.transient_cmd import run_campaign
+
+        return run_campaign(args)
     camp = pipeline.load_campaign(args.campaign)  # bad input stops here, before any write
     if args.output is not None:
         out = Path(args.output)

@@ -59,3 +59,76 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"study {s.name}: the best setting misses a bound on the plant\n")
         return EXIT_NOT_VERIFIED
     return 0
+
+
+def run_campaign(args: argparse.Namespace) -> int:
+    """``calibrate run STUDY.toml``: the transient campaign through the bench
+    (:mod:`calibrate.transient_run`). Exit 0 when the chosen setting met the bounds on the
+    bench, 3 when it did not."""
+    from pathlib import Path
+
+    from calibrate.outputs import safe_name
+    from calibrate.transient import load_file
+    from calibrate.transient_run import run as run_transient
+    from plant.errors import ConfigError
+
+    for flag, value in (("--workers", args.workers), ("--scheduler", args.scheduler)):
+        if value is not None:
+            raise ConfigError(
+                f"{flag}: a transient campaign runs on one plant (no cluster)", key=flag
+            )
+    study = load_file(args.campaign)
+    out = Path(args.output) if args.output else Path(f"{safe_name(study.study.name)}-run")
+    res = run_transient(
+        study,
+        out,
+        force=args.force,
+        address=args.plant,
+        limit_points=args.limit_points,
+        progress=args.progress,
+        on_stage=lambda m: (sys.stderr.write(m + "\n"), sys.stderr.flush()),
+    )
+    summary = res.as_dict()
+    emit(args, summary, run_text(summary))
+    if res.complete and not res.verified:
+        sys.stderr.write(f"campaign {study.study.name}: the best setting misses a bound\n")
+        return EXIT_NOT_VERIFIED
+    return 0
+
+
+def run_text(s: dict) -> str:
+    """The text of ``calibrate run STUDY.toml``."""
+    lines = [f"transient campaign {s['campaign']} on {s['model']}: {s['output']}"]
+    b = s.get("bench")
+    if b:
+        c = b["counts"]
+        lines.append(
+            f"  bench: {b['ran']} manoeuvres run ({b['plant'] or 'nothing to run'}); "
+            + ", ".join(f"{k} {c[k]}" for k in ("done", "unstable", "infeasible", "failed"))
+            + f"; pending {c['pending'] + c['running']}"
+        )
+    if not s["complete"]:
+        lines.append("  incomplete: re-run the same command to resume")
+        return "\n".join(lines)
+    for r, q in s["models"].items():
+        lines.append(
+            f"  model {r:<16} n={q['n']:<3} R2(cv)={q['r2_cv']:6.3f} RMSE(cv)={q['rmse_cv']:.4g}"
+        )
+    o = s["optimise"]
+    lines.append("  best setting: " + ", ".join(f"{k}={v:.4g}" for k, v in o["best"].items()))
+    v = s["validate"]
+    lines.append(f"  {'response':<16} {'predicted':>10} {'bench':>10} {'new':>10} {'baseline':>10}")
+    for r in o["predicted"]:
+        lines.append(
+            f"  {r:<16} {o['predicted'][r]:10.4g} {o['measured'][r]:10.4g} "
+            f"{v['new']['responses'][r]:10.4g} {v['baseline']['responses'][r]:10.4g}"
+        )
+    lines.append(
+        f"  bounds met on the bench: {'yes' if o['verified'] else 'NO'}; with the exported "
+        f"labels: {'yes' if v['meets_bounds'] else 'NO'} (baseline: "
+        f"{'yes' if v['baseline_meets_bounds'] else 'no'}); {v['objective']} better than the "
+        f"baseline: {'yes' if v['better_than_baseline'] else 'NO'}"
+    )
+    lines.append(f"  labels {s['labels']}")
+    lines.append("  stages: " + ", ".join(f"{k} {t:.1f} s" for k, t in s["stages"].items()))
+    return "\n".join(lines)
