@@ -287,7 +287,12 @@ class TransientExecutor:
                 sim_start_s=0.0,
                 sim_end_s=t,
             )
-        resp = {k: float(v) for k, v in self.responses(pd.DataFrame(trace)).items()}
+        # the responses of the trace as the store keeps it (float32 channels): recomputing
+        # them from the store gives the same numbers
+        kept = {
+            k: v if k == "time_s" else v.astype(np.float32).astype(float) for k, v in trace.items()
+        }
+        resp = {k: float(v) for k, v in self.responses(pd.DataFrame(kept)).items()}
         missing = sorted(k for k, v in resp.items() if not math.isfinite(v))
         evidence["responses"] = resp
         return PointRecord(
@@ -335,6 +340,7 @@ def _link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any], b
     from plant.family import get_plant
     from plant.link.client import PlantClient
     from plant.link.served import ServedPlant
+
     model = get_plant(plant.model)
     params = _reset_params(plant.serve_args)
     if params:

@@ -6,14 +6,28 @@ governed full power, shutdown all included), and reports the median cost per 1 m
 real-time factor, the cost of ``step(1 ms)`` + ``get()`` (what a 1 kHz server pays per step),
 and the wall time of the whole ``start-run-stop`` scenario through the runner.
 
-Run ``python tests/perf/aero_step.py``; the last line is one JSON object.
+Then (``--realtime-s``, default 20 s; 0 skips it) it serves the aviation diesel in real time
+(``calibrate plant serve --model aero-diesel --clock realtime``, 1 kHz, stream 100 Hz) with
+a client attached that heartbeats, starts the engine, runs it at idle, at full lever
+(governed) and back, and sets the lever every 100 ms; at the end the server is stopped with
+SIGINT and its shutdown statistics are read: overruns (a step starting more than one period
+late: a missed deadline), lateness p50 / p99 / max, the step cost p50 / p99 / max. Targets:
+0 overruns, lateness p99 <= 100 us (as ``serve_jitter.py`` for the car diesel).
+
+Run ``python tests/perf/aero_step.py [--realtime-s 20]``; the last line is one JSON object.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import signal
 import statistics
+import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from plant.family import get_plant
 from plant.scenario import find_scenario, load_file, run_scenario
@@ -21,7 +35,56 @@ from plant.scenario import find_scenario, load_file, run_scenario
 TARGET_X_REALTIME = 500.0
 
 
-def main() -> None:
+def realtime(seconds: float) -> dict[str, object]:
+    """Serve the aviation diesel in real time for ``seconds`` with a client attached; the
+    server's pacing and step-cost statistics."""
+    from plant.link.client import PlantClient
+    from tests.plant.serve import procs
+
+    with procs.serve(
+        "--model", "aero-diesel", "--clock", "realtime", "--stream-hz", "100", "--json"
+    ) as (addr, proc):
+        with PlantClient.connect(addr, timeout_s=2.0) as c:
+            c.arm()
+            t0 = time.monotonic()
+            n_set = 0
+            while (t := time.monotonic() - t0) < seconds:
+                lever = 100.0 if 0.4 * seconds <= t < 0.7 * seconds else 0.0
+                c.set_values({"engine_on": 1.0 if t >= 0.5 else 0.0, "fuel_cmd_pct": lever})
+                n_set += 1
+                time.sleep(0.1)
+            last = c.latest(max_age_s=1.0).values
+            client = c.stats()
+        procs.stop(proc, signal.SIGINT)
+        out = json.loads(proc.stdout.read().strip().splitlines()[-1])
+    st = out["statistics"]
+    pace, cost = st["pacing"], st["step_cost_us"]
+    return {
+        "seconds": seconds,
+        "steps": st["steps"],
+        "sim_s": st["time_s"],
+        "overruns": pace["overruns"],
+        "resyncs": pace["resyncs"],
+        "lateness_p50_us": pace["lateness"]["p50_us"],
+        "lateness_p99_us": pace["lateness"]["p99_us"],
+        "lateness_max_us": pace["lateness"]["max_us"],
+        "step_cost_p50_us": cost["p50_us"],
+        "step_cost_p99_us": cost["p99_us"],
+        "step_cost_max_us": cost["max_us"],
+        "watchdog_trips": st["watchdog_trips"],
+        "setpoints_sent": n_set,
+        "stream_received": client.get("stream"),
+        "stream_lost": client.get("stream_lost"),
+        "speed_rpm_at_end": round(float(last.get("speed_rpm", float("nan"))), 1),
+        "target": {"overruns": 0, "lateness_p99_us": 100},
+        "met": pace["overruns"] == 0 and pace["lateness"]["p99_us"] <= 100,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--realtime-s", type=float, default=20.0, help="0: skip the served run")
+    args = ap.parse_args(argv)
     results: dict[str, object] = {"benchmark": "aero_step", "target_x_realtime": TARGET_X_REALTIME}
     p = get_plant("aero-diesel")
     p.step(0.1)  # warm-up (compiled / cached already)
@@ -50,6 +113,10 @@ def main() -> None:
     results["scenario_wall_s"] = round(res.wall_s, 3)
     results["scenario_passed"] = res.passed
     results["meets_target"] = bool(results["x_realtime"] >= TARGET_X_REALTIME)
+    if args.realtime_s > 0:
+        results["realtime"] = realtime(args.realtime_s)
+        for k in ("overruns", "lateness_p99_us", "step_cost_p99_us"):
+            results[f"realtime_{k}"] = results["realtime"][k]  # type: ignore[index]
     print(json.dumps(results))
 
 
