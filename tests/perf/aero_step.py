@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import statistics
 import sys
@@ -33,6 +34,18 @@ from plant.family import get_plant
 from plant.scenario import find_scenario, load_file, run_scenario
 
 TARGET_X_REALTIME = 500.0
+
+
+def bare_clock(seconds: float) -> dict[str, object]:
+    """The 1 kHz clock alone in this process (no plant, no I/O): the machine's own stalls."""
+    from plant.link.pacing import RealtimeClock
+
+    clk = RealtimeClock(1e-3)
+    clk.start()
+    for _ in range(int(seconds * 1000)):
+        clk.wait()
+    st = clk.stats()
+    return {"seconds": seconds, "overruns": st["overruns"], **st["lateness"]}
 
 
 def realtime(seconds: float) -> dict[str, object]:
@@ -78,6 +91,8 @@ def realtime(seconds: float) -> dict[str, object]:
         "speed_rpm_at_end": round(float(last.get("speed_rpm", float("nan"))), 1),
         "target": {"overruns": 0, "lateness_p99_us": 100},
         "met": pace["overruns"] == 0 and pace["lateness"]["p99_us"] <= 100,
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "bare_clock_baseline": bare_clock(min(10.0, seconds)),
     }
 
 

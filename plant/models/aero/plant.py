@@ -281,15 +281,23 @@ class AeroDieselPlant(PlantModel):
         self._ctr = np.zeros(1, dtype=np.int64)
         self._inputs = {s.name: float(s.start) for s in ins}
 
-    def _settle_idle(self) -> AeroState:
-        """Start from rest (engine_on at t = 0) and run 4 s: the settled idle, clock at 0."""
+    def _settle_idle(self, max_s: float = 30.0) -> AeroState:
+        """Start from rest (engine_on at t = 0) and run 4 s, longer (in steps of 0.5 s, up
+        to ``max_s``) while the speed is more than 1 rpm from idle or still moving by more
+        than 0.5 rpm per 0.5 s (soft idle gains approach it slowly; the reference's gains
+        are there within 4 s): the settled idle, clock at 0."""
         self._set_rest()
         self._u[K.U_ENGINE_ON] = 1.0
         self._inputs["engine_on"] = 1.0
         self._advance(round(4.0 / self.dt_s))
-        n = float(self._x[K.X_WE]) / K.RPM
+        t = 4.0
+        n, last = float(self._x[K.X_WE]) / K.RPM, math.inf
+        while (abs(n - self.ecu_params.idle_rpm) > 1.0 or abs(n - last) > 0.5) and t < max_s:
+            self._advance(round(0.5 / self.dt_s))
+            t += 0.5
+            n, last = float(self._x[K.X_WE]) / K.RPM, n
         if abs(n - self.ecu_params.idle_rpm) > 25.0:
-            raise PlantError(f"{self.name}: no settled idle after 4 s ({n:.0f} rpm)")
+            raise PlantError(f"{self.name}: no settled idle after {t:g} s ({n:.0f} rpm)")
         self._es[ecu.E_NEXT_T] -= float(self._ctr[0]) * self.dt_s
         self._ctr[0] = 0
         return self.snapshot()
