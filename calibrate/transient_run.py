@@ -29,6 +29,7 @@ The stages of the steady-state loop, for a campaign whose test is a scripted man
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -312,6 +313,22 @@ def _optimise(
 
 
 # --- validate: the exported labels on the plant ----------------------------------------------
+def _calibrated_plant(study: tr.Study, label_file: Path) -> tuple[Any, str, dict[str, float]]:
+    """The plant with its ECU loading ``label_file`` (``via = "ecu"``); a plant that takes no
+    calibration file gets the labels' values as its inputs (``via = "inputs"``)."""
+    from plant.ecu.formats import load_file
+    from plant.family import get_plant
+
+    try:
+        return get_plant(study.study.model, calibration=label_file), "ecu", {}
+    except TypeError as exc:
+        if "calibration" not in str(exc):
+            raise
+    cal = load_file(label_file)
+    setting = {n: float(cal.value(f.label)) for n, f in study.factors.items() if f.label}
+    return get_plant(study.study.model), "inputs", setting
+
+
 def validate_labels(study: tr.Study, sc: Any, label_file: Path) -> dict[str, Any]:
     """Run the manoeuvre on the plant with its ECU loading ``label_file`` and with the
     baseline calibration; figures of both, whether the bounds are met and whether the
@@ -321,11 +338,13 @@ def validate_labels(study: tr.Study, sc: Any, label_file: Path) -> dict[str, Any
 
     checks = tr.response_checks(study, sc)
     out: dict[str, Any] = {"scenario": sc.name, "labels": str(label_file)}
-    for which, plant in (
-        ("baseline", get_plant(study.study.model)),
-        ("new", get_plant(study.study.model, calibration=label_file)),
+    new, via, setting = _calibrated_plant(study, label_file)
+    out["via"] = via
+    for which, plant, initial in (
+        ("baseline", get_plant(study.study.model), {}),
+        ("new", new, setting),
     ):
-        res = run_scenario(sc, plant)
+        res = run_scenario(dataclasses.replace(sc, initial={**sc.initial, **initial}), plant)
         out[which] = {
             "responses": tr.responses_from_trace(study, checks, res.trace),
             "gains": plant.get(list(study.factors)),
