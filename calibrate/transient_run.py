@@ -16,9 +16,10 @@ The stages of the steady-state loop, for a campaign whose test is a scripted man
     definitions (so a changed definition needs no new measurements), one surrogate each ->
     ``DIR/points.csv``, ``DIR/models/quality.json``.
 ``optimise``
-    candidates that meet the bounds with the least predicted objective, confirmed on the
-    bench (side store ``DIR/confirm-<hash>.db``, the candidates in turn) ->
-    ``DIR/result/result.json``.
+    the models saved (``DIR/models/<response>.json`` + ``.npz``); up to ``verify_max``
+    candidates that meet the bounds with the least predicted objective are measured on the
+    bench (side store ``DIR/confirm-<hash>.db``) and the first of them (in predicted order)
+    that meets the bounds there is chosen -> ``DIR/result/result.json``.
 ``export``
     the chosen setting as calibration labels -> ``DIR/<file>.<ext>``.
 ``validate``
@@ -290,7 +291,11 @@ def _optimise(
 
     models, quality = tr._fit_all(study, pts)
     atomic_write_text(root / "points.csv", pts.to_csv(index=False, float_format="%.6g"))
+    from calibrate.models.persist import save_model
+
     (root / "models").mkdir(exist_ok=True)
+    for name, model in models.items():  # calibrate.models.persist.load_model reads them
+        save_model(model, root / "models" / name)
     atomic_write_text(root / "models" / "quality.json", json.dumps(quality, indent=1))
     candidates = tr._choose(study, pts, models)
     tried, summary = _confirm(study, sc, spec, root, candidates, address, progress)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -133,6 +134,12 @@ def test_calibrate_run_measures_the_transient_campaign_on_the_served_plant(tmp_p
         assert pts.loc[stable, r].to_numpy() == pytest.approx(
             meas.loc[stable, r].to_numpy(), rel=1e-5
         )
+    # the models are saved and predict the measured responses
+    from calibrate.models.persist import load_model
+
+    X = pts.loc[stable, ["idle_kp", "idle_ki", "idle_kd"]].to_numpy()
+    dip = load_model(out / "models" / "dip_rpm").predict(X)
+    assert np.corrcoef(dip, pts.loc[stable, "dip_rpm"])[0, 1] > 0.8
     # the exported labels are the chosen setting, and the plant's ECU runs them
     best = s["optimise"]["best"]
     cal = load_cal(s["labels"])
