@@ -35,6 +35,12 @@ Study format
     check = "settling time"
     offset = -1.0                    # response = value * scale + offset
 
+    [responses.overshoot_rpm]        # or defined here, on the trace (scenario check kinds)
+    signal = "speed_rpm"
+    kind = "max"
+    window_s = [4.0, 7.0]
+    offset = -800.0
+
     [model]
     kind = "gp"                      # gp or poly (order)
 
@@ -44,6 +50,16 @@ Study format
 
     [export]
     format = "dcm"
+
+    [bench]                          # calibrate run only (the bench, calibrate.transient_run)
+    address = "embedded"             # inproc, or udp:// / can:// of a running lockstep server
+                                     # started with the scenario's parameters (--param ...)
+    [[limits]]                       # calibrate run only: a hard level ends the manoeuvre
+    signal = "speed_rpm"
+    hard_high = 1100.0
+
+``calibrate transient`` runs the study in process; ``calibrate run STUDY.toml`` runs it on the
+bench over the plant link (:mod:`calibrate.transient_run`).
 
 A point whose check has no value (e.g. the speed never settles) is *unstable*: it is kept in
 the result, left out of the fits, and candidates whose nearest measured points are mostly
