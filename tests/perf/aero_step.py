@@ -14,7 +14,8 @@ SIGINT and its shutdown statistics are read: overruns (a step starting more than
 late: a missed deadline), lateness p50 / p99 / max, the step cost p50 / p99 / max. Targets:
 0 overruns, lateness p99 <= 100 us (as ``serve_jitter.py`` for the car diesel).
 
-Run ``python tests/perf/aero_step.py [--realtime-s 20]``; the last line is one JSON object.
+Run ``python tests/perf/aero_step.py [--realtime-s 20] [--rt-priority N]``; the last line is
+one JSON object.
 """
 
 from __future__ import annotations
@@ -48,14 +49,16 @@ def bare_clock(seconds: float) -> dict[str, object]:
     return {"seconds": seconds, "overruns": st["overruns"], **st["lateness"]}
 
 
-def realtime(seconds: float) -> dict[str, object]:
+def realtime(seconds: float, rt_priority: int | None = None) -> dict[str, object]:
     """Serve the aviation diesel in real time for ``seconds`` with a client attached; the
-    server's pacing and step-cost statistics."""
+    server's pacing and step-cost statistics (``rt_priority``: the server's executive with
+    SCHED_FIFO at that priority)."""
     from plant.link.client import PlantClient
     from tests.plant.serve import procs
 
+    extra = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]
     with procs.serve(
-        "--model", "aero-diesel", "--clock", "realtime", "--stream-hz", "100", "--json"
+        "--model", "aero-diesel", "--clock", "realtime", "--stream-hz", "100", "--json", *extra
     ) as (addr, proc):
         with PlantClient.connect(addr, timeout_s=2.0) as c:
             c.arm()
@@ -74,6 +77,7 @@ def realtime(seconds: float) -> dict[str, object]:
     pace, cost = st["pacing"], st["step_cost_us"]
     return {
         "seconds": seconds,
+        "rt_priority": rt_priority,
         "steps": st["steps"],
         "sim_s": st["time_s"],
         "overruns": pace["overruns"],
@@ -99,6 +103,9 @@ def realtime(seconds: float) -> dict[str, object]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--realtime-s", type=float, default=20.0, help="0: skip the served run")
+    ap.add_argument(
+        "--rt-priority", type=int, default=None, help="serve with --rt-priority N (SCHED_FIFO)"
+    )
     args = ap.parse_args(argv)
     results: dict[str, object] = {"benchmark": "aero_step", "target_x_realtime": TARGET_X_REALTIME}
     p = get_plant("aero-diesel")
@@ -129,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     results["scenario_passed"] = res.passed
     results["meets_target"] = bool(results["x_realtime"] >= TARGET_X_REALTIME)
     if args.realtime_s > 0:
-        results["realtime"] = realtime(args.realtime_s)
+        results["realtime"] = realtime(args.realtime_s, args.rt_priority)
         for k in ("overruns", "lateness_p99_us", "step_cost_p99_us"):
             results[f"realtime_{k}"] = results["realtime"][k]  # type: ignore[index]
     print(json.dumps(results))
