@@ -32,7 +32,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "by default), fit, optimise, export, validate, report. Resumable: re-run "
         "the same command after an interruption.",
     )
-    p.add_argument("campaign", metavar="CAMPAIGN.toml", help="campaign file")
+    p.add_argument(
+        "campaign",
+        metavar="CAMPAIGN.toml",
+        help="campaign file, or a transient DoE study ([study]: the manoeuvre per point on "
+        "the bench; calibrate/examples/transient/)",
+    )
     p.add_argument(
         "-o",
         "--output",
