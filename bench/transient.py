@@ -47,7 +47,13 @@ from bench.store import PointRecord, Store
 from plant.errors import BenchError, ConfigError, RemoteError
 from plant.link.protocol import Code
 
-__all__ = ["TransientExecutor", "TransientSettings", "TransientSpec", "run_transient"]
+__all__ = [
+    "TransientBench",
+    "TransientExecutor",
+    "TransientSettings",
+    "TransientSpec",
+    "run_transient",
+]
 
 log = logging.getLogger(__name__)
 
@@ -361,6 +367,61 @@ def _link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any], b
     )
 
 
+class TransientBench:
+    """The plant link of one or more transient runs: the link and the lockstep session are
+    opened on first use (:meth:`open`) and closed on exit, so a campaign's bench run and its
+    confirmation runs share one embedded plant (and a run with nothing to do starts none).
+
+    Parameters
+    ----------
+    spec : TransientSpec
+    address : str, optional
+        Plant address (default ``spec.plant.address``).
+    """
+
+    def __init__(self, spec: TransientSpec, address: str | None = None) -> None:
+        self.spec = spec
+        self.address = address or spec.plant.address
+        self.session: BenchSession | None = None
+        self.used: str | None = None
+        self._stack: contextlib.ExitStack | None = None
+
+    def __enter__(self) -> TransientBench:
+        self._stack = contextlib.ExitStack()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        stack, self._stack = self._stack, None
+        self.session = None
+        if stack is not None:
+            stack.close()
+
+    def open(self) -> tuple[BenchSession, str]:
+        """The started lockstep session and the address used (connecting the first time)."""
+        if self._stack is None:
+            raise BenchError("TransientBench is not entered (use it as a context manager)")
+        if self.session is None:
+            connect, lockstep, used = self._stack.enter_context(
+                _link(self.address, self.spec.plant)
+            )
+            session = self._stack.enter_context(
+                BenchSession(
+                    connect,
+                    lockstep=lockstep,
+                    steps_per_sample=self.spec.settings.steps_per_sample,
+                )
+            )
+            clock = (session.client.info or {}).get("clock")
+            if clock not in (None, "lockstep"):
+                raise ConfigError(
+                    f"plant {used} runs the {clock} clock; a transient campaign needs a "
+                    "lockstep plant",
+                    key="address",
+                )
+            self.session, self.used = session, used
+        return self.session, str(self.used)
+
+
 def run_transient(
     spec: TransientSpec,
     plan: pd.DataFrame,
@@ -371,6 +432,7 @@ def run_transient(
     limit_points: int | None = None,
     force_new: bool = False,
     progress: bool | None = None,
+    bench: TransientBench | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) a transient plan into the store at ``store_path``.
 
@@ -392,6 +454,9 @@ def run_transient(
         Replace an existing store (kept as ``.bak``).
     progress : bool, optional
         Progress bar on stderr (default: when stderr is a terminal).
+    bench : TransientBench, optional
+        An entered link to run on (kept open for later runs); default: one of its own for
+        this run (``address``).
 
     Returns
     -------
@@ -408,19 +473,10 @@ def run_transient(
             counts = store.counts()
             if counts["pending"] + counts["running"] == 0:
                 return _summary(store, {}, 0.0, 0.0, None, resumed=resumed, plant=None)
-            with (
-                _link(addr, spec.plant) as (connect, lockstep, used),
-                BenchSession(
-                    connect, lockstep=lockstep, steps_per_sample=spec.settings.steps_per_sample
-                ) as session,
-            ):
-                clock = (session.client.info or {}).get("clock")
-                if clock not in (None, "lockstep"):
-                    raise ConfigError(
-                        f"plant {used} runs the {clock} clock; a transient campaign needs "
-                        "a lockstep plant",
-                        key="address",
-                    )
+            with contextlib.ExitStack() as stack:
+                if bench is None:
+                    bench = stack.enter_context(TransientBench(spec, addr))
+                session, used = bench.open()
                 ex = TransientExecutor(session, spec.settings, responses)
                 ran, wall = _run_points(ex, session, store, spec, limit_points, progress)
                 return _summary(store, ran, wall, ex.sim_elapsed_s, session, resumed, used)

@@ -240,7 +240,7 @@ def _confirm(
     spec: Any,
     root: Path,
     candidates: list[tuple[dict, dict]],
-    address: str | None,
+    bench: Any,
     progress: bool | None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     from bench.transient import run_transient
@@ -256,8 +256,8 @@ def _confirm(
         pd.concat([head, frame], axis=1),
         side,
         _responses(study, sc),
-        address=address,
         progress=progress,
+        bench=bench,
     )
     measured = read_points(study, sc, side).set_index("point_id")
     tried = []
@@ -284,7 +284,7 @@ def _optimise(
     spec: Any,
     root: Path,
     pts: pd.DataFrame,
-    address: str | None,
+    bench: Any,
     progress: bool | None,
 ) -> tuple[dict[str, Any], dict[str, dict[str, float]], Any]:
     from plant.fileio import atomic_write_text
@@ -298,7 +298,7 @@ def _optimise(
         save_model(model, root / "models" / name)
     atomic_write_text(root / "models" / "quality.json", json.dumps(quality, indent=1))
     candidates = tr._choose(study, pts, models)
-    tried, summary = _confirm(study, sc, spec, root, candidates, address, progress)
+    tried, summary = _confirm(study, sc, spec, root, candidates, bench, progress)
     chosen = next((t for t in tried if t["meets"]), tried[-1])
     doc = {
         "campaign": study.study.name,
@@ -377,7 +377,7 @@ def run(
 ) -> TransientRunOutcome:
     """Plan, bench (resumed), and once every point is measured fit, optimise (confirmed on
     the bench), export and validate, into the run directory ``root``."""
-    from bench.transient import run_transient
+    from bench.transient import TransientBench
     from calibrate.outputs import guard_run_directory
     from plant.family import get_plant
     from plant.fileio import atomic_write_text
@@ -400,37 +400,11 @@ def run(
 
     plan = timed("plan", f"plan -> {root / 'plan.csv'}", lambda: _plan(study, root))
     out.n_points = len(plan)
-    store = root / "store.db"
-    try:
-        out.bench = timed(
-            "bench",
-            f"bench {study.study.scenario} on {address or spec.plant.address} -> {store}",
-            lambda: run_transient(
-                spec,
-                plan,
-                store,
-                _responses(study, sc),
-                address=address,
-                limit_points=limit_points,
-                progress=progress,
-            ),
-        )
-    except StoreError as exc:
-        raise ConfigError(f"{exc} (the run directory belongs to another campaign)") from exc
-    if not out.bench["complete"]:
+    # one plant link for the bench and the confirmation runs (opened only when needed)
+    with TransientBench(spec, address) as bench:
+        ok = _bench_stages(study, sc, spec, root, plan, out, timed, bench, limit_points, progress)
+    if not ok:
         return out
-    pts = timed("fit", f"fit -> {root / 'models'}", lambda: read_points(study, sc, store))
-    if int(pts["stable"].sum()) < 3:
-        raise ConfigError(
-            f"only {int(pts['stable'].sum())} of {len(plan)} points gave every response; "
-            "widen the factor ranges or check the response definitions",
-            key="responses",
-        )
-    out.result, out.quality, _ = timed(
-        "optimise",
-        f"optimise, confirm on the bench -> {root / 'result'}",
-        lambda: _optimise(study, sc, spec, root, pts, address, progress),
-    )
     out.label_file = timed(
         "export",
         f"export {study.export.format}",
@@ -445,3 +419,53 @@ def run(
     )
     atomic_write_text(root / "validation.json", json.dumps(out.validation, indent=1))
     return out
+
+
+def _bench_stages(
+    study: tr.Study,
+    sc: Any,
+    spec: Any,
+    root: Path,
+    plan: pd.DataFrame,
+    out: TransientRunOutcome,
+    timed: Callable[[str, str, Callable[[], Any]], Any],
+    bench: Any,
+    limit_points: int | None,
+    progress: bool | None,
+) -> bool:
+    """bench, fit and optimise (confirmation on the bench) of :func:`run`; False when the
+    bench stopped before the plan was done."""
+    from bench.transient import run_transient
+
+    store = root / "store.db"
+    try:
+        out.bench = timed(
+            "bench",
+            f"bench {study.study.scenario} on {bench.address} -> {store}",
+            lambda: run_transient(
+                spec,
+                plan,
+                store,
+                _responses(study, sc),
+                limit_points=limit_points,
+                progress=progress,
+                bench=bench,
+            ),
+        )
+    except StoreError as exc:
+        raise ConfigError(f"{exc} (the run directory belongs to another campaign)") from exc
+    if not out.bench["complete"]:
+        return False
+    pts = timed("fit", f"fit -> {root / 'models'}", lambda: read_points(study, sc, store))
+    if int(pts["stable"].sum()) < 3:
+        raise ConfigError(
+            f"only {int(pts['stable'].sum())} of {len(plan)} points gave every response; "
+            "widen the factor ranges or check the response definitions",
+            key="responses",
+        )
+    out.result, out.quality, _ = timed(
+        "optimise",
+        f"optimise, confirm on the bench -> {root / 'result'}",
+        lambda: _optimise(study, sc, spec, root, pts, bench, progress),
+    )
+    return True
