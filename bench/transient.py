@@ -255,20 +255,21 @@ class TransientExecutor:
                     f"plant time {t:.4f} s after {k} samples (expected {k * dt:.4f} s): "
                     "not restarted at 0, or not stepped in lockstep"
                 )
-            self._record(sample.values, current)
             for ev in self.monitor.update(t, sample.values):
                 if ev.level == "hard" and ev.kind == "trip":
                     tripped.append(f"{ev.signal} {ev.value:.4g} beyond {ev.threshold:.4g}")
             if tripped:
+                self._record(sample.values, current)
                 break
             change = {}
             for name in names:
                 v = sched.value(name, t)
                 if v is not None and current.get(name) != v:
                     change[name] = v
-            if change:
+            if change:  # in force from this sample on (the next step), as the scenario runner
                 self._set(change)
                 current.update(change)
+            self._record(sample.values, current)
         self.sim_elapsed_s += t
         self.sim_time_s = t
         trace = self.trace_arrays()

@@ -84,6 +84,10 @@ def test_the_bench_trace_is_the_manoeuvre_and_the_store_keeps_it(tmp_path):
             np.testing.assert_allclose(
                 mine.loc[common, "speed_rpm"], ref.loc[common, "speed_rpm"], rtol=1e-5
             )
+            # the set-points at the same samples as the scenario runner's
+            np.testing.assert_array_equal(
+                mine.loc[common, "load_torque_nm"], ref.loc[common, "load_torque_nm"]
+            )
             assert meas.at[pid, "dip_rpm"] == pytest.approx(_responses(tr)["dip_rpm"])
             assert st.evidence(pid)["samples"] == 700
     # the responses are a property of the gains: a stiffer controller dips less
