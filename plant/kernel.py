@@ -45,6 +45,7 @@ from plant.models.driveline import (
     driveline_step,
 )
 from plant.models.driver import Q_BRAKE, Q_CLUTCH, Q_GEAR, Q_PEDAL, driver_tick
+from plant.numba_cache import drop_stale_caches
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,12 @@ I_SAFE_RATE = N_I_ECU + 7  # rpm/s
 I_PART = N_I_ECU + 8  # 0 both, 1 engine, 2 vehicle
 N_IN = N_I_ECU + 9
 
+#: The plant's state arrays in the order of the ``arrays`` tuple :func:`run` takes: engine
+#: state, inputs, outputs and parameters; driveline state and vehicle parameters; ECU state;
+#: the packed calibration (flat values, index, scalars); driver state and parameters; the
+#: input vector (ECU inputs, then the executive part).
+ARRAYS = ("x", "u", "y", "p", "ds", "vp", "es", "flat", "index", "sc", "q", "drp", "inp")
+
 
 # ==================================================================================================
 # The numba loop
@@ -72,28 +79,18 @@ def run(
     spt: int,
     method: int,
     dt: float,
-    x: np.ndarray,
-    u: np.ndarray,
-    y: np.ndarray,
-    p: np.ndarray,
-    ds: np.ndarray,
-    vp: np.ndarray,
-    es: np.ndarray,
-    flat: np.ndarray,
-    index: np.ndarray,
-    sc: np.ndarray,
-    q: np.ndarray,
-    drp: np.ndarray,
-    inp: np.ndarray,
+    arrays: tuple[np.ndarray, ...],
     vdem: np.ndarray,
     ctr: np.ndarray,
 ) -> None:
     """Advance the plant by ``n_steps`` base steps (all arrays updated in place).
 
-    ``ctr[0]`` counts base steps since the reset; the ECU / driver task runs before the base
-    step whenever ``ctr[0] % spt == 0``. ``vdem[k]`` is the vehicle speed demand of the k-th
-    task of this call (the last value is held), so a caller can feed a cycle at 100 Hz.
+    ``arrays`` holds the state arrays named in :data:`ARRAYS`, in that order. ``ctr[0]``
+    counts base steps since the reset; the ECU / driver task runs before the base step
+    whenever ``ctr[0] % spt == 0``. ``vdem[k]`` is the vehicle speed demand of the k-th task
+    of this call (the last value is held), so a caller can feed a cycle at 100 Hz.
     """
+    x, u, y, p, ds, vp, es, flat, index, sc, q, drp, inp = arrays
     part = int(inp[I_PART] + 0.5)
     dte = dt * spt
     tick = 0
@@ -148,19 +145,7 @@ def run_record(
     spt: int,
     method: int,
     dt: float,
-    x: np.ndarray,
-    u: np.ndarray,
-    y: np.ndarray,
-    p: np.ndarray,
-    ds: np.ndarray,
-    vp: np.ndarray,
-    es: np.ndarray,
-    flat: np.ndarray,
-    index: np.ndarray,
-    sc: np.ndarray,
-    q: np.ndarray,
-    drp: np.ndarray,
-    inp: np.ndarray,
+    arrays: tuple[np.ndarray, ...],
     vdem: np.ndarray,
     ctr: np.ndarray,
     rec_y: np.ndarray,
@@ -170,35 +155,17 @@ def run_record(
     rec_e: np.ndarray,
     rec_ctr: np.ndarray,
 ) -> None:
-    """Run ``n_rec`` records of ``steps_per_rec`` steps, storing the state after each.
+    """Run ``n_rec`` records of ``steps_per_rec`` steps (:func:`run`), storing the state
+    after each.
 
     ``vdem`` holds one demand per ECU task for the whole call.
     """
+    _x, u, y, _p, ds, _vp, es, _flat, _index, _sc, q, _drp, _inp = arrays
     ticks_per_rec = steps_per_rec // spt
     for k in range(n_rec):
         a = k * ticks_per_rec
         b = min(a + ticks_per_rec, vdem.shape[0])
-        run(
-            steps_per_rec,
-            spt,
-            method,
-            dt,
-            x,
-            u,
-            y,
-            p,
-            ds,
-            vp,
-            es,
-            flat,
-            index,
-            sc,
-            q,
-            drp,
-            inp,
-            vdem[a:b],
-            ctr,
-        )
+        run(steps_per_rec, spt, method, dt, arrays, vdem[a:b], ctr)
         rec_y[k, :] = y
         rec_u[k, :] = u
         rec_d[k, :] = ds
@@ -318,42 +285,15 @@ def refresh_kernel_caches() -> int:
     numba invalidates a cached function only when *its own* file changes, but the executive's
     loop inlines functions from several modules (engine, driveline, driver, ECU). This drops
     every cached kernel function whose cache index is older than the newest of those source
-    files, so an edited dependency is never run from a stale cache. Called once per process
-    by :class:`Plant`; returns the number of caches dropped.
+    files (:func:`plant.numba_cache.drop_stale_caches`), so an edited dependency is never run
+    from a stale cache. Called once per process by :class:`Plant`; returns the number of
+    caches dropped.
     """
     global _caches_checked
     if _caches_checked:
         return 0
     _caches_checked = True
-    import importlib
-    import importlib.util
-    import os
-
-    def mtime(name: str) -> float:
-        f = getattr(importlib.import_module(name), "__file__", None)
-        return os.path.getmtime(f) if f else 0.0
-
-    dropped = 0
-    for name, deps in _KERNEL_DEPS.items():
-        if importlib.util.find_spec(name) is None:
-            continue
-        m = importlib.import_module(name)
-        newest = max(mtime(d) for d in (name, *deps))
-        for obj in list(vars(m).values()):
-            cache = getattr(obj, "_cache", None)
-            if (
-                cache is None
-                or not hasattr(cache, "flush")
-                or getattr(obj, "__module__", None) != m.__name__
-            ):
-                continue
-            try:
-                index = cache._cache_file._index_path
-            except AttributeError:  # pragma: no cover - numba internals changed
-                continue
-            if os.path.exists(index) and os.path.getmtime(index) < newest:
-                cache.flush()
-                dropped += 1
+    dropped = drop_stale_caches(_KERNEL_DEPS)
     if dropped:
         log.info("dropped %d stale numba kernel caches", dropped)
     return dropped
