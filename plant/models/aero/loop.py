@@ -10,10 +10,7 @@ rig) the rack input ``u[U_RACK_EXT]`` drives the pump directly, every base step.
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import logging
-import os
 
 import numpy as np
 from numba import njit
@@ -99,28 +96,9 @@ def refresh_caches() -> int:
     if _checked:
         return 0
     _checked = True
+    from plant.numba_cache import drop_stale_caches
 
-    def mtime(name: str) -> float:
-        f = getattr(importlib.import_module(name), "__file__", None)
-        return os.path.getmtime(f) if f else 0.0
-
-    dropped = 0
-    for name, deps in KERNEL_DEPS.items():
-        if importlib.util.find_spec(name) is None:  # pragma: no cover - module moved
-            continue
-        m = importlib.import_module(name)
-        newest = max(mtime(d) for d in (name, *deps))
-        for obj in list(vars(m).values()):
-            cache = getattr(obj, "_cache", None)
-            if cache is None or getattr(obj, "__module__", None) != m.__name__:
-                continue
-            try:
-                path = cache._cache_file._index_path
-            except AttributeError:  # pragma: no cover - numba internals changed
-                continue
-            if os.path.exists(path) and os.path.getmtime(path) < newest:
-                cache.flush()
-                dropped += 1
+    dropped = drop_stale_caches(KERNEL_DEPS)
     if dropped:
         log.info("dropped %d stale numba caches of the aviation diesel", dropped)
     return dropped
