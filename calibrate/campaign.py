@@ -65,6 +65,35 @@ class PlantSection(_Section):
     signals: dict[str, str | dict[Literal["input", "output"], str]] = {}
     fmu_start: dict[str, Finite] = {}
     fmu_step_s: Finite | None = Field(default=None, gt=0)
+    # how the factors reach the ECU: the plant link's override commands, or XCP (DOWNLOAD to
+    # the ECU's labels, measurement by DAQ); xcp = "HOST:PORT" of a udp:// / can:// plant's ECU
+    calibration: Literal["overrides", "xcp"] = "overrides"
+    xcp: str | None = None
+    # through XCP: the ECU's dedicated override labels, or the set-point map cells around
+    # the operating point (an ECU without override labels)
+    xcp_factors: Literal["override", "map"] = "override"
+
+    @model_validator(mode="after")
+    def _xcp_keys(self) -> PlantSection:
+        if self.xcp is not None:
+            from plant.link.transport_udp import parse_hostport
+
+            if self.calibration != "xcp":
+                raise ValueError("xcp = 'HOST:PORT' is only used with calibration = 'xcp'")
+            try:
+                parse_hostport(self.xcp)
+            except ValueError as exc:
+                raise ValueError(f"xcp: {exc}") from None
+        if self.calibration != "xcp":
+            return self
+        if self.fmu is not None:
+            raise ValueError("calibration = 'xcp' needs the plant's own ECU; an FMU has no XCP")
+        if self.address.startswith(("udp://", "can://")) and self.xcp is None:
+            raise ValueError(
+                f"calibration = 'xcp' with address {self.address!r} needs xcp = 'HOST:PORT' "
+                "(the plant's XCP on Ethernet: calibrate plant serve --xcp HOST:PORT)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _fmu_keys(self) -> PlantSection:
@@ -602,6 +631,14 @@ class Campaign(_Section):
         for s in self.maps.labels:
             if s not in self.factors:
                 problems.append(f"maps.labels.{s}: not a factor")
+        pl = self.plant
+        if (pl.calibration, pl.xcp_factors) == ("xcp", "map") and (
+            "fuel_mg" in self.factors or self.bench.hold == "fuel"
+        ):
+            problems.append(
+                "plant.xcp_factors = 'map': fuel_mg has no set-point map (factor fuel_mg "
+                "or hold = 'fuel' need xcp_factors = 'override')"
+            )
         for s in self.design.trust_region:
             if s not in self.factors:
                 problems.append(f"design.trust_region.{s}: not a factor")

@@ -64,7 +64,7 @@ def test_the_chain_detects_edges_through_the_analogue_stages():
 @pytest.fixture(scope="module")
 def runs():
     digital = speedloop.simulate(fmus=False)
-    hil = speedloop.simulate(fmus=False, hil=True, remote=False)
+    hil = speedloop.simulate(fmus=False, hil=True)
     return digital, hil
 
 
@@ -86,24 +86,64 @@ def test_e5_hil_against_all_digital(runs):
     assert all(f["pass"].values()), f
     assert 0.0 < f["e5_max_diff_pct"] <= 1.0  # the DAQ delay and 12-bit LVDT change something
     # the HIL LVDT reading is quantised to 20 mm / 4095
-    assert (
-        speedloop.build(hil=True, fmus=False, remote=False)
-        .components["actuator"]
-        .block.p["lvdt_bits"]
-        == 12
-    )
+    assert speedloop.build(hil=True, fmus=False).components["actuator"].block.p["lvdt_bits"] == 12
 
 
-def test_remote_controller_process_gives_the_in_process_result():
-    a = speedloop.simulate(
-        2.0, fmus=False, hil=True, remote=False, profile={"t_closed_s": 0.5, "t_45_s": 1.0}
-    )
-    b = speedloop.simulate(
-        2.0, fmus=False, hil=True, remote=True, profile={"t_closed_s": 0.5, "t_45_s": 1.0}
-    )
-    for k in ("engine.n1_rpm", "controller.lvdt_dmd_mm", "controller.n1_ref_rpm"):
+@pytest.mark.slow
+def test_e5_hil_over_the_plant_link_on_the_whole_profile(runs):
+    """The reference profile with the EEC in its own process over UDP: the in-process HIL
+    trace exactly, so the same E2-E5 figures (HIL vs all-digital <= 1 %)."""
+    from plant.fmu.hil import simulate_link
+
+    trace, link = simulate_link(fmus=False)
+    for k in ("engine.n1_rpm", "sensor.n1_meas_rpm", "actuator.lvdt_pos_mm", "lvdt.x_dmd_mm"):
+        np.testing.assert_array_equal(trace[k], runs[1][k])
+    f = speedloop.figures(trace, runs[0])
+    assert all(f["pass"].values()), f
+    assert f["e2_max_err_pct"] <= 0.4 and 0.0 < f["e5_max_diff_pct"] <= 1.0
+    assert link["frames"] == 14000 and link["watchdog_trips"] == 0
+
+
+def test_hil_over_the_plant_link_gives_the_in_process_result():
+    """The EEC in its own process, a PlantClient of the served plant side over UDP."""
+    from plant.fmu.hil import simulate_link
+
+    prof = {"t_closed_s": 0.5, "t_45_s": 1.0}
+    a = speedloop.simulate(2.0, fmus=False, hil=True, profile=prof)
+    b, link = simulate_link(2.0, fmus=False, profile=prof)
+    for k in ("engine.n1_rpm", "controller.lvdt_dmd_mm", "controller.n1_ref_rpm", "lvdt.x_dmd_mm"):
         np.testing.assert_array_equal(a[k], b[k])
     assert b["controller.n1_ref_rpm"][-1] > a["controller.n1_ref_rpm"][600]  # closed loop ran
+    assert link["frames"] == 400 and link["server_steps"] == 2000
+    assert link["watchdog_trips"] == 0 and link["address"].startswith("udp://127.0.0.1:")
+    assert 0 < link["round_trip"]["p50_us"] < 50_000
+
+
+def test_served_loop_safe_state_and_a_failing_controller():
+    from plant.errors import ConfigError, PlantError, SignalError
+    from plant.fmu.hil import SAFE_DEMAND_MM, ServedLoop, simulate_link
+    from plant.link.client import PlantClient
+
+    served = ServedLoop(fmus=False)
+    client = PlantClient.connect("inproc://lockstep", plant=served, auto_heartbeat=False)
+    try:
+        assert client.info["setpoints"] == list(ServedLoop.SETPOINTS)
+        client.arm()
+        client.step(10, values={"controller.lvdt_dmd_mm": 2.0})  # one DAQ frame late
+        assert served.master.get("daq_x.y") == 2.0
+        with pytest.raises(ConfigError, match="values or set-point keywords, not both"):
+            client.step(5, values={"controller.lvdt_dmd_mm": 2.0}, pedal_pct=1.0)
+        with pytest.raises(SignalError, match="unknown signal 'lvdt'"):
+            client.step(5, values={"lvdt": 2.0})
+        client.disarm()  # the safe state: minimum fuel, set-points held off
+        assert served.safe
+        client.step(15)
+        assert served.master.get("daq_x.y") == SAFE_DEMAND_MM
+    finally:
+        client.close()
+        served.close()
+    with pytest.raises(PlantError, match=r"controller process failed \(exit 2\).*5 ms frames"):
+        simulate_link(0.0123, fmus=False)
 
 
 def test_e6_fmus_under_the_master_follow_the_call_sequence_and_the_blocks():
