@@ -62,7 +62,9 @@ Kind = Literal["value", "text", "boolean", "value_block", "curve", "map", "axis"
 KINDS: tuple[str, ...] = get_args(Kind)
 
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\[\]]*$")
-_CRIT = r'[A-Za-z_][A-Za-z0-9_.\[\]]*=(?:[!#-~]+|"[^"\\\n\r]*")'
+#: a criterion pair: a bare value (printable, no quote, not ending in a comma, which is the
+#: DCM list separator) or a quoted one (no quote, backslash or line break inside)
+_CRIT = r'[A-Za-z_][A-Za-z0-9_.\[\]]*=(?:[!#-~]*[!#-+\--~]|"[^"\\\n\r]*")'
 _VARIANT_RE = re.compile(rf"^{_CRIT}(?: {_CRIT})*$")
 _PAIR_RE = re.compile(r'([A-Za-z_][A-Za-z0-9_.\[\]]*)=(?:"([^"]*)"|([!#-~]+))')
 
@@ -309,7 +311,8 @@ class Label:
         if self.variant and not _VARIANT_RE.match(self.variant):
             raise ConfigError(
                 f"label {n!r}: variant {self.variant!r} must be 'Crit=Value' "
-                "pairs separated by single blanks",
+                "pairs separated by single blanks (a value that ends in a comma or holds a "
+                'blank is quoted, Crit="a b,"; a quoted value holds no quote or backslash)',
                 key=n,
             )
         if self.variant:

@@ -39,7 +39,7 @@ texts = st.text(
 )
 line_texts = texts.filter(lambda s: "\n" not in s and "\r" not in s)
 variants = st.lists(
-    st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,5}=[!#-~]{1,6}", fullmatch=True), max_size=2
+    st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,5}=[!#-~]{0,5}[!#-+\--~]", fullmatch=True), max_size=2
 ).map(" ".join)
 
 
