@@ -32,7 +32,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "by default), fit, optimise, export, validate, report. Resumable: re-run "
         "the same command after an interruption.",
     )
-    p.add_argument("campaign", metavar="CAMPAIGN.toml", help="campaign file")
+    p.add_argument(
+        "campaign",
+        metavar="CAMPAIGN.toml",
+        help="campaign file, or a transient DoE study ([study]: the manoeuvre per point on "
+        "the bench; calibrate/examples/transient/)",
+    )
     p.add_argument(
         "-o",
         "--output",
@@ -124,7 +129,12 @@ def _run(args: argparse.Namespace) -> int:
     from calibrate import pipeline
     from calibrate.cli.text import run_text
     from calibrate.outputs import safe_name
+    from calibrate.transient_run import is_transient_file
 
+    if is_transient_file(args.campaign):  # a transient DoE campaign ([study]): its own stages
+        from calibrate.cli.transient_cmd import run_campaign
+
+        return run_campaign(args)
     camp = pipeline.load_campaign(args.campaign)  # bad input stops here, before any write
     if args.output is not None:
         out = Path(args.output)
