@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -23,8 +24,8 @@ from tqdm import tqdm
 from bench.executor import LimitReaction, PointExecutor
 from bench.session import BenchSession, PlantTripped
 from bench.settings import BenchSettings, BenchSpec, PlantSpec
-from bench.store import PointRecord, Store
-from plant.errors import BenchError, ConfigError, StoreError, TransportError
+from bench.store import PointRecord, Store, StoreBusy
+from plant.errors import BenchError, ConfigError, TransportError
 
 __all__ = ["BenchSettings", "CampaignRunner", "PointExecutor", "open_link", "run_campaign"]
 
@@ -364,7 +365,13 @@ def run_campaign(
 @contextlib.contextmanager
 def _exclusive(store_path: Path) -> Iterator[None]:
     """One bench run per store: an advisory lock on ``<store>.lock`` (released by the kernel
-    even when the run is killed)."""
+    even when the run is killed; the file is removed when the run ends).
+
+    Raises
+    ------
+    StoreBusy
+        Another bench run holds the lock (bad input: exit 2).
+    """
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX
@@ -372,15 +379,29 @@ def _exclusive(store_path: Path) -> Iterator[None]:
         return
     store_path.parent.mkdir(parents=True, exist_ok=True)
     lock_path = store_path.with_name(store_path.name + ".lock")
-    with open(lock_path, "a+") as fh:
+    while True:
+        fh = open(lock_path, "a+")  # noqa: SIM115 - held open for the whole run
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            raise StoreError(f"store {store_path} is in use by another bench run") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+            fh.close()
+            raise StoreBusy(
+                f"store {store_path} is in use by another bench run (lock {lock_path.name})"
+            ) from None
+        try:  # the file may have been removed by the run that held it: lock the current one
+            same = os.fstat(fh.fileno()).st_ino == os.stat(lock_path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        fh.close()
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):  # still holding the lock: a waiter re-checks
+            os.unlink(lock_path)
+        fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        fh.close()
 
 
 def _open_store(spec: BenchSpec, plan: Any, p: Path, force_new: bool) -> tuple[Store, bool]:

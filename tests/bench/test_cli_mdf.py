@@ -11,11 +11,10 @@ from bench_fixtures import SMALL_TOML, SyntheticPlant
 
 from bench.runner import CampaignRunner
 from bench.session import BenchSession
-from bench.store import Store
+from bench.store import Store, StoreBusy
 from calibrate.benchspec import bench_settings, bench_spec, campaign_record
 from calibrate.campaign import loads
 from calibrate.cli import main
-from plant.errors import StoreError
 
 FAST = """
 [bench]
@@ -142,11 +141,28 @@ def test_second_run_on_a_store_in_use_is_refused(tmp_path):
 
     camp = loads(SMALL_TOML)
     store = tmp_path / "busy.db"
-    with open(tmp_path / "busy.db.lock", "a+") as fh:
+    lock = tmp_path / "busy.db.lock"
+    with open(lock, "a+") as fh:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        with pytest.raises(StoreError, match="in use"):
+        with pytest.raises(StoreBusy, match="in use by another bench run"):
             run_campaign(bench_spec(camp), pd.DataFrame(), store)
+        assert lock.exists()  # the holder's lock is not touched
     assert not store.exists()
+
+
+def test_the_run_lock_is_removed_when_the_run_ends_and_retaken_after(tmp_path):
+    from bench.runner import _exclusive
+
+    store = tmp_path / "s.db"
+    lock = tmp_path / "s.db.lock"
+    with _exclusive(store):
+        assert lock.exists()
+        with pytest.raises(StoreBusy), _exclusive(store):
+            pass
+    assert not lock.exists()
+    with _exclusive(store):  # free again
+        assert lock.exists()
+    assert not lock.exists()
 
 
 def test_export_mdf_groups_named_after_points_start_time_and_lookup(store_path, tmp_path):
