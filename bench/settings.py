@@ -144,7 +144,7 @@ class PlantSpec:
     max_speedup, stream_hz, watchdog_ms : float
         Embedded / in-process server settings.
     serve_args : tuple of str
-        More ``calibrate plant serve`` arguments of an embedded plant (an FMU: ``--fmu``,
+        More ``python -m plant serve`` arguments of an embedded plant (an FMU: ``--fmu``,
         ``--map``, ``--fmu-start``).
     calibration : {"overrides", "xcp"}
         How the factors reach the ECU: the plant link's override commands, or ``DOWNLOAD``

@@ -20,8 +20,8 @@ lost link or a watchdog trip retries the point (:func:`bench.runner.run_point`),
 ends the manoeuvre (the point is *infeasible*, the plant goes safe and is restarted for the
 next point).
 
-Nothing here knows a campaign file: :class:`TransientSpec` is built by the campaign tool
-(``calibrate.transient_run``).
+Nothing here knows a campaign file: :class:`TransientSpec` is built by the layer above
+(the campaign tool adapts its study into it).
 """
 
 from __future__ import annotations

@@ -562,7 +562,7 @@ def _resolve(
     if not pl.xcp:
         raise ConfigError(
             f"calibration = 'xcp' with plant address {address!r} needs [plant] xcp = "
-            "'HOST:PORT' (the ECU's XCP on Ethernet, e.g. calibrate plant serve --xcp)",
+            "'HOST:PORT' (the ECU's XCP on Ethernet, e.g. python -m plant serve --xcp)",
             key="xcp",
         )
     return (
