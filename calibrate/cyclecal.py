@@ -573,10 +573,7 @@ def calibrate_cycle(
     fit : callable, optional
         ``fit(frame) -> FittedSet`` (default: the campaign's model settings).
     """
-    from calibrate.optimise.campaign import (
-        default_fit,
-        optimise_with_validation,
-    )
+    from calibrate.optimise.campaign import default_fit
 
     say = progress or (lambda _m: None)
     if not campaign.targets:
@@ -593,82 +590,132 @@ def calibrate_cycle(
     rounds_v = opt_s.validate_rounds if measure is not None else 0
     fit_fn = fit or default_fit(campaign, ops)
     say(f"fitting, optimising and validating on the bench ({rounds_v} round(s))")
-    resp = sorted(
-        {TARGET_RESPONSES[k] for c in cycles_of(campaign) for k in campaign.targets.for_cycle(c)}
-        | {opt_s.objective}
-    )
-    budgets: dict[str, float] = {}
-    rates: pd.DataFrame | None = None
-    main = cycles_of(campaign)[0]
-    occupancy = start[main].get("_occupancy", [])
-    w = ops.set_index("op_id")["weight"]
-    rounds: list[GateRound] = []
-    best_i, best_score = -1, -math.inf
-    best: tuple[Any, list[Any], Any] | None = None
-    fitted = None
-    sw: dict[str, float] = {}
+    gate = _Gate(campaign, ops, measure, fit_fn, say, start, data, rounds_v)
+    occupancy = start[cycles_of(campaign)[0]].get("_occupancy", [])
     for g in range(opt_s.gate_rounds):
         if g == 0:
-            fitted = fit_fn(data)
-            rates = start_rates(data, campaign, ops, resp, fitted)
-            sw = {r: float((rates.set_index("op_id")[r] * w).sum() / w.sum()) for r in resp}
-            budgets = initial_budgets(campaign, start, sw)
-            say("  budgets: " + ", ".join(f"{k} <= {v:.4g}" for k, v in budgets.items()))
+            gate.start_budgets(_target_responses(campaign))
+        found = gate.optimise(g)
+        if found is None:
+            break
+        rec = gate.judge(g, *found, occupancy)
+        if rec.accepted:
+            break
+        gate.budgets = _rescale(gate.budgets, rec.checks, gate.rounds)
+    return gate.result()
+
+
+def _target_responses(campaign: Any) -> list[str]:
+    """The responses of every cycle's targets and the objective, sorted."""
+    return sorted(
+        {TARGET_RESPONSES[k] for c in cycles_of(campaign) for k in campaign.targets.for_cycle(c)}
+        | {campaign.optimisation.objective}
+    )
+
+
+@dataclass
+class _Gate:
+    """The acceptance gate of :func:`calibrate_cycle`: what it carries from round to round."""
+
+    campaign: Any
+    ops: pd.DataFrame
+    measure: Callable[[pd.DataFrame], pd.DataFrame] | None
+    fit: Callable[[pd.DataFrame], Any]
+    say: Callable[[str], None]
+    #: the start calibration's figures per cycle (:func:`start_figures`)
+    start: dict[str, dict[str, Any]]
+    #: the measurements, grown by every validation round
+    data: pd.DataFrame
+    #: validation rounds of the first gate round (later ones measure at most one)
+    rounds_v: int
+    budgets: dict[str, float] = field(default_factory=dict)
+    fitted: Any = None
+    rates: pd.DataFrame | None = None
+    start_weighted: dict[str, float] = field(default_factory=dict)
+    rounds: list[GateRound] = field(default_factory=list)
+    #: the best candidate so far: its round, score and ``(optimum, fills, calibration)``
+    best_i: int = -1
+    best_score: float = -math.inf
+    best: tuple[Any, list[Any], Any] | None = None
+
+    def start_budgets(self, responses: Sequence[str]) -> None:
+        """Fit the models, rate the start calibration at the points, set the first budgets."""
+        self.fitted = self.fit(self.data)
+        rates = start_rates(self.data, self.campaign, self.ops, responses, self.fitted)
+        w = self.ops.set_index("op_id")["weight"]
+        self.rates = rates
+        self.start_weighted = {
+            r: float((rates.set_index("op_id")[r] * w).sum() / w.sum()) for r in responses
+        }
+        self.budgets = initial_budgets(self.campaign, self.start, self.start_weighted)
+        self.say("  budgets: " + ", ".join(f"{k} <= {v:.4g}" for k, v in self.budgets.items()))
+
+    def optimise(self, g: int) -> tuple[Any, list[Any]] | None:
+        """Gate round ``g``'s optimum, measured on the bench: ``(optimum, validation rounds)``.
+
+        A budget beyond reach is relaxed to the least reachable (+2 %) and tried once more;
+        when that fails too the first round raises, a later one returns ``None`` (the gate
+        stops with the candidates it has).
+        """
         try:
             # every round's optimum is measured before its maps are driven: after the budgets
             # are re-scaled the optimum moves, and the models alone were 20 % optimistic there
-            opt, data, history = optimise_with_validation(
-                data,
-                _with_budgets(campaign, budgets),
-                measure,
-                rounds=rounds_v if g == 0 else min(rounds_v, 1),
-                maps=False,
-                operating_points=ops,
-                fit=fit_fn,
-                fitted=fitted,
-            )
+            return self._optimise(self.rounds_v if g == 0 else min(self.rounds_v, 1))
         except OptimisationError as exc:
             if not exc.least:
                 raise
             # a budget beyond reach: take the best the models say is reachable (the gate will
             # then reject it, with its figures, unless the cycle turns out better)
-            say(f"  {exc}; trying the least reachable instead")
-            budgets = {**budgets, **{k: v * 1.02 for k, v in exc.least.items()}}
+            self.say(f"  {exc}; trying the least reachable instead")
+            self.budgets = {**self.budgets, **{k: v * 1.02 for k, v in exc.least.items()}}
             try:
-                opt, data, history = optimise_with_validation(
-                    data,
-                    _with_budgets(campaign, budgets),
-                    measure,
-                    rounds=min(rounds_v, 1),
-                    maps=False,
-                    operating_points=ops,
-                    fit=fit_fn,
-                    fitted=fitted,
-                )
+                return self._optimise(min(self.rounds_v, 1))
             except OptimisationError as exc2:
                 if g == 0:
                     raise
-                say(f"  gate round {g}: no optimum ({exc2})")
-                break
-        fitted = opt.fitted
-        val = _history(history, g, say)
+                self.say(f"  gate round {g}: no optimum ({exc2})")
+                return None
+
+    def _optimise(self, rounds: int) -> tuple[Any, list[Any]]:
+        """Optimise with the current budgets and ``rounds`` validation rounds (data grows)."""
+        from calibrate.optimise.campaign import optimise_with_validation
+
+        opt, self.data, history = optimise_with_validation(
+            self.data,
+            _with_budgets(self.campaign, self.budgets),
+            self.measure,
+            rounds=rounds,
+            maps=False,
+            operating_points=self.ops,
+            fit=self.fit,
+            fitted=self.fitted,
+        )
+        return opt, history
+
+    def judge(
+        self, g: int, opt: Any, history: Sequence[Any], occupancy: Sequence[Sequence[float]]
+    ) -> GateRound:
+        """Fill and drive round ``g``'s maps, check every target, keep the best candidate."""
+        campaign = self.campaign
+        self.fitted = opt.fitted
+        val = _history(history, g, self.say)
         fills = fill_cycle_maps(campaign, opt.settings, occupancy)
         cal = _calibration(fills, campaign)
         figures: dict[str, dict[str, float]] = {}
         for cyc in cycles_of(campaign):
             figures[cyc] = _summary(drive(cyc, campaign, cal))
-        checks = check_targets(campaign, figures, start)
+        checks = check_targets(campaign, figures, self.start)
         rec = GateRound(
             g,
-            dict(budgets),
+            dict(self.budgets),
             dict(opt.cycle.totals),
             figures,
             checks,
             val,
             opt.settings.to_dict("records"),
         )
-        rounds.append(rec)
-        say(
+        self.rounds.append(rec)
+        self.say(
             f"gate round {g}: "
             + "; ".join(
                 f"{c.cycle} {c.figure} {c.measured:.4g} ({c.measured / c.start:.3f} x start, "
@@ -677,27 +724,31 @@ def calibrate_cycle(
             )
         )
         score = -sum(max(0.0, 1.0 - c.ratio) for c in checks)
-        if rec.accepted or score > best_score:
-            best_i, best_score, best = g, score, (opt, fills, cal)
-        if rec.accepted:
-            break
-        budgets = _rescale(budgets, checks, rounds)
-    if best is None:
-        raise OptimisationError("no candidate calibration: the optimisation failed", binding=[])
-    opt, fills, cal = best
-    res = CycleCalibration(
-        accepted=rounds[best_i].accepted,
-        optimum=opt,
-        maps=fills,
-        calibration=cal,
-        data=data,
-        start={k: {kk: vv for kk, vv in v.items() if kk != "_occupancy"} for k, v in start.items()},
-        start_rates=rates if rates is not None else pd.DataFrame(),
-        rounds=rounds,
-        start_weighted=sw,
-    )
-    res._best = best_i
-    return res
+        if rec.accepted or score > self.best_score:
+            self.best_i, self.best_score, self.best = g, score, (opt, fills, cal)
+        return rec
+
+    def result(self) -> CycleCalibration:
+        """The kept candidate (the accepted one, else the least missing)."""
+        if self.best is None:
+            raise OptimisationError("no candidate calibration: the optimisation failed", binding=[])
+        opt, fills, cal = self.best
+        start = {
+            k: {kk: vv for kk, vv in v.items() if kk != "_occupancy"} for k, v in self.start.items()
+        }
+        res = CycleCalibration(
+            accepted=self.rounds[self.best_i].accepted,
+            optimum=opt,
+            maps=fills,
+            calibration=cal,
+            data=self.data,
+            start=start,
+            start_rates=self.rates if self.rates is not None else pd.DataFrame(),
+            rounds=self.rounds,
+            start_weighted=self.start_weighted,
+        )
+        res._best = self.best_i
+        return res
 
 
 def plan_hash(settings: pd.DataFrame) -> str:

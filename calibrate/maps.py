@@ -31,17 +31,13 @@ import numpy as np
 import pandas as pd
 from scipy import optimize
 
+from calibrate.startcal import FACTOR_LABELS
 from plant.errors import ConfigError, OptimisationError
 
 log = logging.getLogger(__name__)
 
 #: Default label name of each factor's map (the plant ECU's labels).
-DEFAULT_LABELS: dict[str, str] = {
-    "soi_deg": "SOI_Main_KF",
-    "rail_bar": "RailP_Set_KF",
-    "egr_pct": "EGR_Pos_KF",
-    "vgt_pct": "VGT_Pos_KF",
-}
+DEFAULT_LABELS: dict[str, str] = FACTOR_LABELS
 
 
 def _axis_weights(axis: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,6 +67,18 @@ def interpolation_matrix(
     return B
 
 
+def _second_difference_row(
+    size: int, cells: tuple[int, int, int], h1: float, h2: float
+) -> np.ndarray:
+    """Row of the second difference over three consecutive ``cells`` spaced ``h1``, ``h2``."""
+    r = np.zeros(size)
+    c = 2.0 / (h1 + h2)
+    r[cells[0]] = c / h1
+    r[cells[1]] = -c * (1 / h1 + 1 / h2)
+    r[cells[2]] = c / h2
+    return r
+
+
 def bending_matrix(x_bp: np.ndarray, y_bp: np.ndarray) -> np.ndarray:
     """Rows whose squared sum approximates the thin-plate bending energy of the map."""
     nx, ny = x_bp.size, y_bp.size
@@ -87,21 +95,13 @@ def bending_matrix(x_bp: np.ndarray, y_bp: np.ndarray) -> np.ndarray:
     av = np.r_[hv[0] / 2, (hv[:-1] + hv[1:]) / 2, hv[-1] / 2]
     for j in range(ny):
         for i in range(1, nx - 1):
-            h1, h2 = hu[i - 1], hu[i]
-            r = np.zeros(nx * ny)
-            c = 2.0 / (h1 + h2)
-            r[idx(j, i - 1)] = c / h1
-            r[idx(j, i)] = -c * (1 / h1 + 1 / h2)
-            r[idx(j, i + 1)] = c / h2
+            cells = (idx(j, i - 1), idx(j, i), idx(j, i + 1))
+            r = _second_difference_row(nx * ny, cells, hu[i - 1], hu[i])
             rows.append(r * np.sqrt(au[i] * av[j]))
     for i in range(nx):
         for j in range(1, ny - 1):
-            h1, h2 = hv[j - 1], hv[j]
-            r = np.zeros(nx * ny)
-            c = 2.0 / (h1 + h2)
-            r[idx(j - 1, i)] = c / h1
-            r[idx(j, i)] = -c * (1 / h1 + 1 / h2)
-            r[idx(j + 1, i)] = c / h2
+            cells = (idx(j - 1, i), idx(j, i), idx(j + 1, i))
+            r = _second_difference_row(nx * ny, cells, hv[j - 1], hv[j])
             rows.append(r * np.sqrt(au[i] * av[j]))
     for j in range(ny - 1):
         for i in range(nx - 1):
@@ -189,6 +189,69 @@ def fill_map(
     prior_weight : float
         Ridge weight on ``delta`` (dimensionless, per cell, in units of the factor range).
     """
+    d = _fill_inputs(speed, torque, target, x_bp, y_bp, bounds, weights, prior, label)
+    A, rhs = _normal_system(d, smoothing, prior_weight)
+    z_free = np.linalg.lstsq(A, rhs, rcond=None)[0]
+    res = optimize.lsq_linear(A, rhs, bounds=(0.0, 1.0), method="bvls")
+    z = res.x
+    G, h = _shape_constraints(d.x, d.y, gradient_limit, monotonic, d.scale)
+    if G.shape[0]:
+        z = _shaped_solution(A, rhs, z, G, h, label=label, scale=d.scale)
+    z = np.clip(z, 0.0, 1.0)
+    ny, nx = d.y.size, d.x.size
+    values = (d.lo + d.scale * z).reshape(ny, nx)
+    unclamped = (d.lo + d.scale * z_free).reshape(ny, nx)
+    clamped = _clamped_cells(d, values, unclamped, label=label, factor=factor)
+    resid = interpolation_matrix(d.x, d.y, d.speed, d.torque) @ values.ravel() - d.target
+    if clamped:
+        log.info("%s: %d cell(s) clamped to the factor bounds", label, len(clamped))
+    return MapFill(
+        factor=factor,
+        label=label,
+        x=d.x,
+        y=d.y,
+        values=values,
+        unclamped=unclamped,
+        clamped=clamped,
+        residuals=resid,
+    )
+
+
+@dataclass
+class _FillInputs:
+    """The checked inputs of one :func:`fill_map` (arrays of float, values in factor units)."""
+
+    #: speed and torque breakpoints
+    x: np.ndarray
+    y: np.ndarray
+    #: the operating points, the values wanted there and their weights
+    speed: np.ndarray
+    torque: np.ndarray
+    target: np.ndarray
+    weights: np.ndarray
+    #: the bounds the map is kept in (the factor bounds, widened to the prior's range)
+    lo: float
+    hi: float
+    prior: np.ndarray | None
+
+    @property
+    def scale(self) -> float:
+        """The value range the solution is normalised by (``hi - lo``)."""
+        return self.hi - self.lo
+
+
+def _fill_inputs(
+    speed: Sequence[float],
+    torque: Sequence[float],
+    target: Sequence[float],
+    x_bp: Sequence[float],
+    y_bp: Sequence[float],
+    bounds: tuple[float, float],
+    weights: Sequence[float] | None,
+    prior: np.ndarray | None,
+    label: str,
+) -> _FillInputs:
+    """:func:`fill_map`'s arguments checked and as arrays; :class:`ConfigError` if unusable."""
     x = np.asarray(x_bp, dtype=float)
     y = np.asarray(y_bp, dtype=float)
     for name, ax in (("speed_rpm", x), ("torque_nm", y)):
@@ -213,89 +276,105 @@ def fill_map(
             )
         lo, hi = min(lo, float(prior.min())), max(hi, float(prior.max()))
     w = np.ones(sp.size) if weights is None else np.asarray(weights, dtype=float)
-    scale = hi - lo
-    nx, ny = x.size, y.size
-    B = interpolation_matrix(x, y, sp, tq) * np.sqrt(w)[:, None]
-    b = (tv - lo) / scale * np.sqrt(w)
-    E = bending_matrix(x, y) * np.sqrt(max(smoothing, 0.0))
-    if prior is None:
+    return _FillInputs(x, y, sp, tq, tv, w, lo, hi, prior)
+
+
+def _normal_system(
+    d: _FillInputs, smoothing: float, prior_weight: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``A``, ``rhs`` of the least-squares problem ``min |A z - rhs|^2`` on ``z`` in [0, 1].
+
+    Rows: the weighted interpolation of the operating points, the bending energy (of the map,
+    or of ``map - prior`` when there is a prior) and a ridge (tiny, towards the mean target;
+    or ``prior_weight``, towards the prior).
+    """
+    scale = d.scale
+    nx, ny = d.x.size, d.y.size
+    w = d.weights
+    B = interpolation_matrix(d.x, d.y, d.speed, d.torque) * np.sqrt(w)[:, None]
+    b = (d.target - d.lo) / scale * np.sqrt(w)
+    E = bending_matrix(d.x, d.y) * np.sqrt(max(smoothing, 0.0))
+    if d.prior is None:
         # a tiny ridge towards the mean target keeps cells far from all data determined
         ridge = 1e-8
-        mean_t = float(np.average((tv - lo) / scale, weights=w if w.sum() > 0 else None))
+        mean_t = float(np.average((d.target - d.lo) / scale, weights=w if w.sum() > 0 else None))
         anchor = mean_t * np.ones(nx * ny)
         bend_rhs = np.zeros(E.shape[0])
     else:  # prior + delta: bend and shrink delta, not the map
         ridge = max(float(prior_weight), 1e-12)
-        anchor = (prior.ravel() - lo) / scale
+        anchor = (d.prior.ravel() - d.lo) / scale
         bend_rhs = E @ anchor
     A = np.vstack([B, E, np.sqrt(ridge) * np.eye(nx * ny)])
     rhs = np.r_[b, bend_rhs, np.sqrt(ridge) * anchor]
-    z_free = np.linalg.lstsq(A, rhs, rcond=None)[0]
-    res = optimize.lsq_linear(A, rhs, bounds=(0.0, 1.0), method="bvls")
-    z = res.x
-    G, h = _shape_constraints(x, y, gradient_limit, monotonic, scale)
-    if G.shape[0]:
-        H = A.T @ A
-        g0 = A.T @ rhs
+    return A, rhs
 
-        def fun(zz: np.ndarray) -> float:
-            return float(0.5 * zz @ H @ zz - g0 @ zz)
 
-        def jac(zz: np.ndarray) -> np.ndarray:
-            return H @ zz - g0
+def _shaped_solution(
+    A: np.ndarray,
+    rhs: np.ndarray,
+    z: np.ndarray,
+    G: np.ndarray,
+    h: np.ndarray,
+    *,
+    label: str,
+    scale: float,
+) -> np.ndarray:
+    """The least-squares solution on [0, 1] with ``G z <= h`` (SLSQP from ``z``).
 
-        out = optimize.minimize(
-            fun,
-            np.clip(z, 0, 1),
-            jac=jac,
-            method="SLSQP",
-            bounds=[(0.0, 1.0)] * z.size,
-            constraints=[{"type": "ineq", "fun": lambda zz: h - G @ zz, "jac": lambda zz: -G}],
-            options={"maxiter": 500, "ftol": 1e-12},
+    Raises :class:`OptimisationError` when the shape constraints cannot be met.
+    """
+    H = A.T @ A
+    g0 = A.T @ rhs
+
+    def fun(zz: np.ndarray) -> float:
+        return float(0.5 * zz @ H @ zz - g0 @ zz)
+
+    def jac(zz: np.ndarray) -> np.ndarray:
+        return H @ zz - g0
+
+    out = optimize.minimize(
+        fun,
+        np.clip(z, 0, 1),
+        jac=jac,
+        method="SLSQP",
+        bounds=[(0.0, 1.0)] * z.size,
+        constraints=[{"type": "ineq", "fun": lambda zz: h - G @ zz, "jac": lambda zz: -G}],
+        options={"maxiter": 500, "ftol": 1e-12},
+    )
+    viol = float(np.max(G @ out.x - h, initial=0.0))
+    if viol > 1e-6:
+        raise OptimisationError(
+            f"{label}: the gradient limits / monotonicity cannot be met within the "
+            f"bounds (violation {viol * scale:.3g})",
+            binding=[f"{label} shape"],
         )
-        viol = float(np.max(G @ out.x - h, initial=0.0))
-        if viol > 1e-6:
-            raise OptimisationError(
-                f"{label}: the gradient limits / monotonicity cannot be met within the "
-                f"bounds (violation {viol * scale:.3g})",
-                binding=[f"{label} shape"],
-            )
-        z = out.x
-    z = np.clip(z, 0.0, 1.0)
-    values = (lo + scale * z).reshape(ny, nx)
-    unclamped = (lo + scale * z_free).reshape(ny, nx)
+    return out.x
+
+
+def _clamped_cells(
+    d: _FillInputs, values: np.ndarray, unclamped: np.ndarray, *, label: str, factor: str
+) -> list[dict[str, Any]]:
+    """The cells whose unconstrained solution lies outside ``d.lo .. d.hi`` (row-major)."""
     clamped = []
-    tol = 1e-9 * scale
-    for j in range(ny):
-        for i in range(nx):
+    tol = 1e-9 * d.scale
+    for j in range(d.y.size):
+        for i in range(d.x.size):
             u = unclamped[j, i]
-            if u < lo - tol or u > hi + tol:
+            if u < d.lo - tol or u > d.hi + tol:
                 clamped.append(
                     {
                         "label": label,
                         "factor": factor,
                         "row": j,
                         "col": i,
-                        "speed_rpm": float(x[i]),
-                        "torque_nm": float(y[j]),
+                        "speed_rpm": float(d.x[i]),
+                        "torque_nm": float(d.y[j]),
                         "unclamped": float(u),
                         "value": float(values[j, i]),
-                        "bound": "low" if u < lo else "high",
+                        "bound": "low" if u < d.lo else "high",
                     }
                 )
-    resid = interpolation_matrix(x, y, sp, tq) @ values.ravel() - tv
-    if clamped:
-        log.info("%s: %d cell(s) clamped to the factor bounds", label, len(clamped))
-    return MapFill(
-        factor=factor,
-        label=label,
-        x=x,
-        y=y,
-        values=values,
-        unclamped=unclamped,
-        clamped=clamped,
-        residuals=resid,
-    )
+    return clamped
 
 
 def _shape_constraints(

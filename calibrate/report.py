@@ -436,37 +436,45 @@ def _model_sections(
     doc: Mapping[str, Any],
     sections: list[str],
 ) -> None:
+    """The models, optimum and Pareto sections of a result directory (when it has models)."""
     from calibrate.fitting import FittedSet
-    from plant.signals import BY_NAME
 
     mdir = rdir / "models"
     if not mdir.is_dir():
         return
     fitted = FittedSet.load(mdir)
     done = meas[meas["status"] == "done"].reset_index(drop=True) if "status" in meas else meas
+    _fit_section(rep, fitted, done, factors)
+    sections.append("models")
+    pts = doc.get("points") or []
+    if pts:
+        _optimum_section(rep, fitted, pts, doc.get("totals") or {})
+        sections.append("optimum")
+    if _pareto_section(rep, rdir / "pareto.csv", pts):
+        sections.append("pareto")
+
+
+#: the columns of the model quality table
+_QUALITY_COLUMNS = (
+    "response",
+    "model",
+    "scope",
+    "transform",
+    "n",
+    "rmse",
+    "r2",
+    "loo_rmse",
+    "cv_rmse",
+)
+
+
+def _fit_section(rep: Report, fitted: Any, done: pd.DataFrame, factors: list[str]) -> None:
+    """The models' quality table and measured against predicted per response."""
+    from plant.signals import BY_NAME
+
     rep.heading("Models")
     rows = fitted.quality_table()
-    rep.table(
-        pd.DataFrame(
-            [
-                {
-                    k: r.get(k)
-                    for k in (
-                        "response",
-                        "model",
-                        "scope",
-                        "transform",
-                        "n",
-                        "rmse",
-                        "r2",
-                        "loo_rmse",
-                        "cv_rmse",
-                    )
-                }
-                for r in rows
-            ]
-        )
-    )
+    rep.table(pd.DataFrame([{k: r.get(k) for k in _QUALITY_COLUMNS} for r in rows]))
     qual = {r["response"]: r for r in rows}
     for resp, fit in fitted.responses.items():
         if resp not in done:
@@ -485,81 +493,86 @@ def _model_sections(
             f"{resp}: measured against predicted ({fit.kind}, {fit.scope}); LOO RMSE "
             f"{q.get('loo_rmse', float('nan')):.4g}.",
         )
-    sections.append("models")
 
-    pts = doc.get("points") or []
-    if pts:
-        rep.heading("Optimum")
-        rep.table(
-            pd.DataFrame(
-                [
-                    {
-                        "op_id": p["op_id"],
-                        "speed_rpm": p["speed_rpm"],
-                        "torque_nm": p["torque_nm"],
-                        "weight": p["weight"],
-                        **p["settings"],
-                        **{k: v["mean"] for k, v in p["predicted"].items()},
-                    }
-                    for p in pts
-                ]
-            )
+
+def _optimum_section(
+    rep: Report, fitted: Any, pts: Sequence[Mapping[str, Any]], totals: Mapping[str, Any]
+) -> None:
+    """The optimum per operating point, the weighted totals and slices (first 8 points)."""
+    rep.heading("Optimum")
+    rep.table(
+        pd.DataFrame(
+            [
+                {
+                    "op_id": p["op_id"],
+                    "speed_rpm": p["speed_rpm"],
+                    "torque_nm": p["torque_nm"],
+                    "weight": p["weight"],
+                    **p["settings"],
+                    **{k: v["mean"] for k, v in p["predicted"].items()},
+                }
+                for p in pts
+            ]
         )
-        totals = doc.get("totals") or {}
-        if totals:
-            rep.paragraph(
-                "Weighted cycle totals: "
-                + ", ".join(f"{k} {v:.4g}" for k, v in totals.items() if v is not None)
-            )
-        responses = list(fitted.responses)
-        for p in pts[: min(len(pts), 8)]:
-            op_label = _op_label(p["op_id"])
-            opt = {
-                **p["settings"],
-                "speed_rpm": p["speed_rpm"],
-                "torque_nm": p["torque_nm"],
-                "op_id": p["op_id"],
+    )
+    if totals:
+        rep.paragraph(
+            "Weighted cycle totals: "
+            + ", ".join(f"{k} {v:.4g}" for k, v in totals.items() if v is not None)
+        )
+    responses = list(fitted.responses)
+
+    def predict(frame: pd.DataFrame) -> dict[str, np.ndarray]:
+        res = fitted.predict(frame, responses)
+        return {r: res[r].to_numpy() for r in responses}
+
+    for p in pts[: min(len(pts), 8)]:
+        op_label = _op_label(p["op_id"])
+        opt = {
+            **p["settings"],
+            "speed_rpm": p["speed_rpm"],
+            "torque_nm": p["torque_nm"],
+            "op_id": p["op_id"],
+        }
+        rep.figure(
+            f"slices_op{op_label}",
+            fig_slices(
+                predict,
+                opt,
+                {f: fitted.factor_bounds[f] for f in fitted.factors},
+                responses,
+                title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
+                f"{p['torque_nm']:.0f} Nm",
+            ),
+            "Response slices through the optimum (dashed).",
+        )
+
+
+def _pareto_section(rep: Report, pfile: Path, pts: Sequence[Mapping[str, Any]]) -> bool:
+    """The fuel-NOx Pareto fronts with the optimum's choice; ``False`` when there are none."""
+    if not (pfile.is_file() and pfile.stat().st_size > 1):  # no fronts traced: an empty file
+        return False
+    pareto = pd.read_csv(pfile)
+    if not (len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns)):
+        return False
+    chosen = pd.DataFrame(
+        [
+            {
+                "nox_g_h": p["predicted"]["nox_g_h"]["mean"],
+                "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"],
             }
-
-            def predict(frame: pd.DataFrame) -> dict[str, np.ndarray]:
-                res = fitted.predict(frame, responses)
-                return {r: res[r].to_numpy() for r in responses}
-
-            rep.figure(
-                f"slices_op{op_label}",
-                fig_slices(
-                    predict,
-                    opt,
-                    {f: fitted.factor_bounds[f] for f in fitted.factors},
-                    responses,
-                    title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
-                    f"{p['torque_nm']:.0f} Nm",
-                ),
-                "Response slices through the optimum (dashed).",
-            )
-        sections.append("optimum")
-    pfile = rdir / "pareto.csv"
-    if pfile.is_file() and pfile.stat().st_size > 1:  # no fronts traced: an empty file
-        pareto = pd.read_csv(pfile)
-        if len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns):
-            chosen = pd.DataFrame(
-                [
-                    {
-                        "nox_g_h": p["predicted"]["nox_g_h"]["mean"],
-                        "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"],
-                    }
-                    for p in pts
-                    if {"nox_g_h", "fuel_kg_h"} <= set(p["predicted"])
-                ]
-            )
-            rep.heading("Pareto fronts")
-            rep.figure(
-                "pareto",
-                fig_pareto(pareto, chosen=chosen),
-                "Fuel against NOx per operating point (epsilon-constraint sweep); "
-                "stars: the cycle optimum's choice.",
-            )
-            sections.append("pareto")
+            for p in pts
+            if {"nox_g_h", "fuel_kg_h"} <= set(p["predicted"])
+        ]
+    )
+    rep.heading("Pareto fronts")
+    rep.figure(
+        "pareto",
+        fig_pareto(pareto, chosen=chosen),
+        "Fuel against NOx per operating point (epsilon-constraint sweep); "
+        "stars: the cycle optimum's choice.",
+    )
+    return True
 
 
 def _op_label(op_id: Any) -> str:
@@ -630,22 +643,19 @@ def fig_tradeoff(doc: Mapping[str, Any]) -> Figure:
     cyc = tr.get("cycle")
     figs = (doc.get("cycles") or {}).get(cyc, {})
     if figs:
-        ax.plot(
-            figs["nox_mg_km"]["start"],
-            figs["fuel_l_100km"]["start"],
-            "s",
-            color="k",
-            ms=9,
-            label="start calibration (driven)",
-        )
-        ax.plot(
-            figs["nox_mg_km"]["new"],
-            figs["fuel_l_100km"]["new"],
-            "*",
-            color="tab:red",
-            ms=14,
-            label="accepted calibration (driven)" if doc.get("accepted") else "rejected (driven)",
-        )
+        new = "accepted calibration (driven)" if doc.get("accepted") else "rejected (driven)"
+        for key, style, color, ms, label in (
+            ("start", "s", "k", 9, "start calibration (driven)"),
+            ("new", "*", "tab:red", 14, new),
+        ):
+            ax.plot(
+                figs["nox_mg_km"][key],
+                figs["fuel_l_100km"][key],
+                style,
+                color=color,
+                ms=ms,
+                label=label,
+            )
     for ch in doc.get("checks", []):
         if ch["cycle"] == cyc and ch["figure"] == "nox_mg_km" and ch.get("max") is not None:
             ax.axvline(ch["max"], color="tab:red", ls="--", lw=1, label="NOx target")

@@ -12,7 +12,7 @@ fuel vs NOx Pareto front per point and fills the maps.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,6 +48,40 @@ def build_problems(
     """
     opt = campaign.optimisation
     factors = list(fitted.factors)
+    needed = _check_models(fitted, campaign, factors)
+    limits = {k: (b.min, b.max) for k, b in opt.constraints.items()}
+    problems = []
+    for row in fitted.operating_points.itertuples(index=False):
+        op, speed, torque = row.op_id, float(row.speed_rpm), float(row.torque_nm)
+        label = f"op {op} ({speed:.0f} rpm, {torque:.0f} Nm)"
+        pc = _point_constraints(campaign, factors, speed, torque, label)
+        if use_hull and fitted.hulls is not None and op in fitted.hulls.hulls_:
+            A, b = fitted.hulls.hulls_[op].linear_constraints()
+            pc.linear.append(Linear(A, b, "hull"))
+        if use_feasibility and fitted.feasibility is not None:
+            pc.boundaries["feasibility"] = _feasibility_boundary(fitted.feasibility, speed, torque)
+        problems.append(
+            PointProblem(
+                factors=factors,
+                lower=pc.lower,
+                upper=pc.upper,
+                predict=fitted.point_predictor(
+                    op, sorted(needed | ({"nox_g_h"} & set(fitted.responses)))
+                ),
+                objective=opt.objective,
+                limits=_backed_off(limits, (backoff or {}).get(op, {})),
+                margin_sigma=opt.margin_sigma,
+                linear=pc.linear,
+                boundaries=pc.boundaries,
+                label=label,
+            )
+        )
+    return problems
+
+
+def _check_models(fitted: Any, campaign: Any, factors: list[str]) -> set[str]:
+    """The responses the optimisation needs; :class:`ConfigError` when the models lack one."""
+    opt = campaign.optimisation
     missing = [f for f in factors if f not in campaign.factors]
     if missing:
         raise ConfigError(f"the models' factors {missing} are not in the campaign")
@@ -58,103 +92,122 @@ def build_problems(
             f"optimisation needs model(s) for {', '.join(absent)}; fitted: "
             f"{', '.join(fitted.responses)}"
         )
-    limits = {k: (b.min, b.max) for k, b in opt.constraints.items()}
-    problems = []
-    for row in fitted.operating_points.itertuples(index=False):
-        op, speed, torque = row.op_id, float(row.speed_rpm), float(row.torque_nm)
-        label = f"op {op} ({speed:.0f} rpm, {torque:.0f} Nm)"
-        lo = np.array([campaign.factors[f].low for f in factors], dtype=float)
-        hi = np.array([campaign.factors[f].high for f in factors], dtype=float)
-        linear: list[Linear] = []
-        boundaries: dict[str, Any] = {}
-        for ci, c in enumerate(campaign.constraints):
-            cname = c.name or f"constraints[{ci}]"
-            if c.kind == "linear":
-                a = np.array([c.coefficients.get(f, 0.0) for f in factors])
-                off = (
-                    c.coefficients.get("speed_rpm", 0.0) * speed
-                    + c.coefficients.get("torque_nm", 0.0) * torque
-                )
-                if not a.any():
-                    val = off
-                    if (c.upper is not None and val > c.upper) or (
-                        c.lower is not None and val < c.lower
-                    ):
-                        raise OptimisationError(
-                            f"{label}: {cname} excludes this operating point", binding=[cname]
-                        )
-                    continue
-                if c.upper is not None:
-                    linear.append(Linear(a, [c.upper - off], cname))
-                if c.lower is not None:
-                    linear.append(Linear(-a, [off - c.lower], cname))
-            elif c.over in ("speed_rpm", "torque_nm"):
-                v = speed if c.over == "speed_rpm" else torque
-                k = factors.index(c.factor)
-                if c.low is not None:
-                    lo[k] = max(lo[k], float(_table_curve(c, v, "low")))
-                if c.high is not None:
-                    hi[k] = min(hi[k], float(_table_curve(c, v, "high")))
-            else:
-                kf, ko = factors.index(c.factor), factors.index(c.over)
+    return needed
 
-                def table(X: np.ndarray, c: Any = c, kf: int = kf, ko: int = ko) -> np.ndarray:
-                    X = np.atleast_2d(X)
-                    g = np.full(len(X), np.inf)
-                    if c.low is not None:
-                        g = np.minimum(g, X[:, kf] - _table_curve(c, X[:, ko], "low"))
-                    if c.high is not None:
-                        g = np.minimum(g, _table_curve(c, X[:, ko], "high") - X[:, kf])
-                    return g
 
-                boundaries[cname] = table
-        if getattr(campaign.design, "trust_region", None):
-            from calibrate.startcal import trust_bounds
+@dataclass
+class _PointConstraints:
+    """What the campaign's constraints leave of one operating point's factor space."""
 
-            for f, (tlo, thi) in trust_bounds(campaign, speed, torque).items():
-                if f in factors:
-                    k = factors.index(f)
-                    lo[k], hi[k] = max(lo[k], tlo), min(hi[k], thi)
-        if np.any(lo >= hi):
-            bad = [f for f, a, b in zip(factors, lo, hi, strict=True) if a >= b]
-            raise OptimisationError(
-                f"{label}: table constraints leave no range for {', '.join(bad)}", binding=bad
-            )
-        if use_hull and fitted.hulls is not None and op in fitted.hulls.hulls_:
-            A, b = fitted.hulls.hulls_[op].linear_constraints()
-            linear.append(Linear(A, b, "hull"))
-        if use_feasibility and fitted.feasibility is not None:
-            clf = fitted.feasibility
+    #: factor bounds (table constraints over speed or torque and the trust region applied)
+    lower: np.ndarray
+    upper: np.ndarray
+    linear: list[Linear] = field(default_factory=list)
+    #: nonlinear constraints ``g(X) >= 0`` by name
+    boundaries: dict[str, Any] = field(default_factory=dict)
 
-            def feas(
-                X: np.ndarray, clf: Any = clf, speed: float = speed, torque: float = torque
-            ) -> np.ndarray:
-                X = np.atleast_2d(X)
-                full = np.column_stack([np.full(len(X), speed), np.full(len(X), torque), X])
-                return clf.constraint(full)
 
-            boundaries["feasibility"] = feas
-        lim_op = dict(limits)
-        for name, amount in (backoff or {}).get(op, {}).items():
-            a, b = lim_op.get(name, (None, None))
-            lim_op[name] = (None if a is None else a + amount, None if b is None else b - amount)
-        problems.append(
-            PointProblem(
-                factors=factors,
-                lower=lo,
-                upper=hi,
-                predict=fitted.point_predictor(
-                    op, sorted(needed | ({"nox_g_h"} & set(fitted.responses)))
-                ),
-                objective=opt.objective,
-                limits=lim_op,
-                margin_sigma=opt.margin_sigma,
-                linear=linear,
-                boundaries=boundaries,
-                label=label,
-            )
+def _point_constraints(
+    campaign: Any, factors: list[str], speed: float, torque: float, label: str
+) -> _PointConstraints:
+    """The campaign's ``[[constraints]]`` and trust region at one operating point.
+
+    Raises :class:`OptimisationError` when a constraint excludes the point or leaves a factor
+    no range.
+    """
+    lo = np.array([campaign.factors[f].low for f in factors], dtype=float)
+    hi = np.array([campaign.factors[f].high for f in factors], dtype=float)
+    pc = _PointConstraints(lo, hi)
+    for ci, c in enumerate(campaign.constraints):
+        cname = c.name or f"constraints[{ci}]"
+        if c.kind == "linear":
+            pc.linear += _linear_rows(c, cname, factors, speed, torque, label)
+        elif c.over in ("speed_rpm", "torque_nm"):
+            v = speed if c.over == "speed_rpm" else torque
+            k = factors.index(c.factor)
+            if c.low is not None:
+                lo[k] = max(lo[k], float(_table_curve(c, v, "low")))
+            if c.high is not None:
+                hi[k] = min(hi[k], float(_table_curve(c, v, "high")))
+        else:
+            kf, ko = factors.index(c.factor), factors.index(c.over)
+            pc.boundaries[cname] = _table_boundary(c, kf, ko)
+    if getattr(campaign.design, "trust_region", None):
+        from calibrate.startcal import trust_bounds
+
+        for f, (tlo, thi) in trust_bounds(campaign, speed, torque).items():
+            if f in factors:
+                k = factors.index(f)
+                lo[k], hi[k] = max(lo[k], tlo), min(hi[k], thi)
+    if np.any(lo >= hi):
+        bad = [f for f, a, b in zip(factors, lo, hi, strict=True) if a >= b]
+        raise OptimisationError(
+            f"{label}: table constraints leave no range for {', '.join(bad)}", binding=bad
         )
-    return problems
+    return pc
+
+
+def _linear_rows(
+    c: Any, cname: str, factors: list[str], speed: float, torque: float, label: str
+) -> list[Linear]:
+    """A linear constraint at one operating point as ``A x <= b`` rows (speed, torque fixed).
+
+    A constraint on speed and torque alone gives no rows: it admits the point or raises
+    :class:`OptimisationError`.
+    """
+    a = np.array([c.coefficients.get(f, 0.0) for f in factors])
+    coef = c.coefficients
+    off = coef.get("speed_rpm", 0.0) * speed + coef.get("torque_nm", 0.0) * torque
+    if not a.any():
+        val = off
+        if (c.upper is not None and val > c.upper) or (c.lower is not None and val < c.lower):
+            raise OptimisationError(
+                f"{label}: {cname} excludes this operating point", binding=[cname]
+            )
+        return []
+    rows = []
+    if c.upper is not None:
+        rows.append(Linear(a, [c.upper - off], cname))
+    if c.lower is not None:
+        rows.append(Linear(-a, [off - c.lower], cname))
+    return rows
+
+
+def _table_boundary(c: Any, kf: int, ko: int) -> Callable[[np.ndarray], np.ndarray]:
+    """A table constraint between two factors (columns ``kf``, ``ko``) as ``g(X) >= 0``."""
+
+    def table(X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(X)
+        g = np.full(len(X), np.inf)
+        if c.low is not None:
+            g = np.minimum(g, X[:, kf] - _table_curve(c, X[:, ko], "low"))
+        if c.high is not None:
+            g = np.minimum(g, _table_curve(c, X[:, ko], "high") - X[:, kf])
+        return g
+
+    return table
+
+
+def _feasibility_boundary(clf: Any, speed: float, torque: float) -> Callable[..., np.ndarray]:
+    """The feasibility classifier at one operating point as ``g(X) >= 0`` over the factors."""
+
+    def feas(X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(X)
+        full = np.column_stack([np.full(len(X), speed), np.full(len(X), torque), X])
+        return clf.constraint(full)
+
+    return feas
+
+
+def _backed_off(
+    limits: Mapping[str, tuple[float | None, float | None]], backoff: Mapping[str, float]
+) -> dict[str, tuple[float | None, float | None]]:
+    """``limits`` (``(min, max)`` per response) tightened by ``backoff`` per response."""
+    lim_op = dict(limits)
+    for name, amount in backoff.items():
+        a, b = lim_op.get(name, (None, None))
+        lim_op[name] = (None if a is None else a + amount, None if b is None else b - amount)
+    return lim_op
 
 
 @dataclass
@@ -452,71 +505,101 @@ def optimise_with_validation(
     """
     if rounds < 0:
         raise ConfigError(f"rounds must be >= 0, got {rounds}")
-    factors = list(campaign.factors)
     ops = operating_points
     if ops is None and campaign.operating_points:
-        ops = pd.DataFrame(
-            [
-                {"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm, "weight": o.weight}
-                for i, o in enumerate(campaign.operating_points)
-            ]
-        )
+        ops = _campaign_points(campaign)
     if fit is None:
         fit = default_fit(campaign, ops)
 
     data = frame.copy()
     history: list[ValidationRound] = []
-    backoff: dict[Any, dict[str, float]] = {}
-    budget_backoff: dict[str, float] = {}
+    back = _Backoff()
     k = 0
     while True:
         fitted = fit(data) if (fitted is None or k > 0) else fitted
-        opt = optimise_campaign(
-            fitted,
-            campaign,
-            pareto=False,
-            maps=False,
-            backoff=backoff,
-            budget_backoff=budget_backoff,
-        )
+        opt = back.optimise(fitted, campaign, pareto=False, maps=False)
         n_used = int((data["status"] == "done").sum()) if "status" in data.columns else len(data)
         rec = ValidationRound(k, n_used, dict(opt.cycle.totals), {})
         history.append(rec)
         if k < rounds:
-            meas = measure(opt.settings[["op_id", "speed_rpm", "torque_nm", *factors]])
-            w = opt.settings["weight"].to_numpy(float)
-            excess: dict[Any, dict[str, float]] = {}
-            bexcess: dict[str, float] = {}
-            rec.measured, rec.violations = _violations(campaign, meas, w, excess, bexcess)
-            cons = campaign.optimisation.constraints
-            for o, per in excess.items():
-                for name, over in per.items():
-                    ref = abs(cons[name].max if cons[name].max is not None else cons[name].min)
-                    backoff.setdefault(o, {})[name] = (
-                        backoff.get(o, {}).get(name, 0.0) + over + 0.002 * ref
-                    )
-            for name, over in bexcess.items():
-                budget_backoff[name] = (
-                    budget_backoff.get(name, 0.0)
-                    + over
-                    + 0.002 * abs(campaign.optimisation.budget[name])
-                )
-            log.info("validation round %d: %s", k, rec.violations or "validated")
+            meas = _measure_optimum(campaign, opt, measure, rec, back)
         if k >= rounds or rec.validated:
             break
-        next_id = int(data["point_id"].max()) + 1 if "point_id" in data.columns else len(data)
-        meas = meas.copy()
-        meas["point_id"] = np.arange(next_id, next_id + len(meas))
-        data = pd.concat([data, meas], ignore_index=True)
+        data = _with_measurements(data, meas)
         k += 1
     if pareto or maps:
-        opt = optimise_campaign(
+        opt = back.optimise(fitted, campaign, pareto=pareto, maps=maps)
+    opt.fitted = fitted
+    return opt, data, history
+
+
+def _campaign_points(campaign: Any) -> pd.DataFrame:
+    """The campaign's explicit ``[[operating_points]]`` as a frame (op_id 0, 1, ...)."""
+    return pd.DataFrame(
+        [
+            {"op_id": i, "speed_rpm": o.speed_rpm, "torque_nm": o.torque_nm, "weight": o.weight}
+            for i, o in enumerate(campaign.operating_points)
+        ]
+    )
+
+
+@dataclass
+class _Backoff:
+    """Limit back-offs accumulated over validation rounds (see :func:`optimise_campaign`)."""
+
+    #: per operating point and response
+    points: dict[Any, dict[str, float]] = field(default_factory=dict)
+    #: per budget
+    budgets: dict[str, float] = field(default_factory=dict)
+
+    def optimise(self, fitted: Any, campaign: Any, *, pareto: bool, maps: bool) -> CampaignOptimum:
+        """:func:`optimise_campaign` with these back-offs."""
+        return optimise_campaign(
             fitted,
             campaign,
             pareto=pareto,
             maps=maps,
-            backoff=backoff,
-            budget_backoff=budget_backoff,
+            backoff=self.points,
+            budget_backoff=self.budgets,
         )
-    opt.fitted = fitted
-    return opt, data, history
+
+    def add(
+        self,
+        campaign: Any,
+        excess: Mapping[Any, Mapping[str, float]],
+        budget_excess: Mapping[str, float],
+    ) -> None:
+        """Back off by the measured excess plus 0.2 % of the limit (or budget)."""
+        cons, budget = campaign.optimisation.constraints, campaign.optimisation.budget
+        backoff, budget_backoff = self.points, self.budgets
+        for o, per in excess.items():
+            for name, over in per.items():
+                ref = abs(cons[name].max if cons[name].max is not None else cons[name].min)
+                backoff.setdefault(o, {})[name] = (
+                    backoff.get(o, {}).get(name, 0.0) + over + 0.002 * ref
+                )
+        for name, over in budget_excess.items():
+            budget_backoff[name] = budget_backoff.get(name, 0.0) + over + 0.002 * abs(budget[name])
+
+
+def _measure_optimum(
+    campaign: Any, opt: CampaignOptimum, measure: Any, rec: ValidationRound, back: _Backoff
+) -> pd.DataFrame:
+    """Measure the optimum's settings, note totals and violations in ``rec``, back off."""
+    factors = list(campaign.factors)
+    meas = measure(opt.settings[["op_id", "speed_rpm", "torque_nm", *factors]])
+    w = opt.settings["weight"].to_numpy(float)
+    excess: dict[Any, dict[str, float]] = {}
+    bexcess: dict[str, float] = {}
+    rec.measured, rec.violations = _violations(campaign, meas, w, excess, bexcess)
+    back.add(campaign, excess, bexcess)
+    log.info("validation round %d: %s", rec.round, rec.violations or "validated")
+    return meas
+
+
+def _with_measurements(data: pd.DataFrame, meas: pd.DataFrame) -> pd.DataFrame:
+    """``data`` with the rows of ``meas`` appended (numbered on from the last ``point_id``)."""
+    next_id = int(data["point_id"].max()) + 1 if "point_id" in data.columns else len(data)
+    meas = meas.copy()
+    meas["point_id"] = np.arange(next_id, next_id + len(meas))
+    return pd.concat([data, meas], ignore_index=True)
