@@ -118,7 +118,7 @@ def test_backoff_tightens_that_points_limits_only():
 
 
 def test_a_response_without_a_model_is_a_config_error():
-    with pytest.raises(ConfigError, match="needs model.*nox_g_h"):
+    with pytest.raises(ConfigError, match=r"needs model.*nox_g_h"):
         build_problems(fitted_at((1000.0, 50.0), responses=("fuel_kg_h",)), cmp.loads(CAMP))
 
 
