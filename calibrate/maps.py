@@ -189,7 +189,7 @@ def fill_map(
     prior_weight : float
         Ridge weight on ``delta`` (dimensionless, per cell, in units of the factor range).
     """
-    d = _fill_inputs(speed, torque, target, x_bp, y_bp, bounds, weights, prior, label)
+    d = _fill_inputs((speed, torque, target), (x_bp, y_bp), bounds, weights, prior, label)
     A, rhs = _normal_system(d, smoothing, prior_weight)
     z_free = np.linalg.lstsq(A, rhs, rcond=None)[0]
     res = optimize.lsq_linear(A, rhs, bounds=(0.0, 1.0), method="bvls")
@@ -241,25 +241,25 @@ class _FillInputs:
 
 
 def _fill_inputs(
-    speed: Sequence[float],
-    torque: Sequence[float],
-    target: Sequence[float],
-    x_bp: Sequence[float],
-    y_bp: Sequence[float],
+    points: tuple[Sequence[float], Sequence[float], Sequence[float]],
+    axes: tuple[Sequence[float], Sequence[float]],
     bounds: tuple[float, float],
     weights: Sequence[float] | None,
     prior: np.ndarray | None,
     label: str,
 ) -> _FillInputs:
-    """:func:`fill_map`'s arguments checked and as arrays; :class:`ConfigError` if unusable."""
-    x = np.asarray(x_bp, dtype=float)
-    y = np.asarray(y_bp, dtype=float)
+    """:func:`fill_map`'s arguments checked and as arrays; :class:`ConfigError` if unusable.
+
+    ``points``: speed, torque and target values; ``axes``: speed and torque breakpoints.
+    """
+    x = np.asarray(axes[0], dtype=float)
+    y = np.asarray(axes[1], dtype=float)
     for name, ax in (("speed_rpm", x), ("torque_nm", y)):
         if ax.size < 2 or np.any(np.diff(ax) <= 0):
             raise ConfigError(
                 f"maps.{name}: breakpoints must be at least two strictly increasing values"
             )
-    sp, tq, tv = (np.asarray(a, dtype=float).reshape(-1) for a in (speed, torque, target))
+    sp, tq, tv = (np.asarray(a, dtype=float).reshape(-1) for a in points)
     if not sp.size == tq.size == tv.size or sp.size == 0:
         raise ConfigError("fill_map: speed, torque and target need the same non-zero length")
     if not np.isfinite(np.r_[sp, tq, tv]).all():

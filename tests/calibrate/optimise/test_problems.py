@@ -34,7 +34,15 @@ constraints = { nox_g_h = { max = 20.0 } }
 budget = { nox_g_h = 10.0 }
 """
 
-CONSTRAINTS = """
+
+def table(name: str, factor: str, over: str, breakpoints: str, **curve: str) -> str:
+    """A ``kind = "table"`` constraint; ``curve``: ``low`` and / or ``high`` as TOML arrays."""
+    lines = [f'name = "{name}"', f'factor = "{factor}"', f'over = "{over}"']
+    lines += [f"breakpoints = {breakpoints}", *(f"{k} = {v}" for k, v in curve.items())]
+    return '[[constraints]]\nkind = "table"\n' + "\n".join(lines) + "\n"
+
+
+LINEAR = """
 [[constraints]]
 name = "soi_torque"
 coefficients = { soi_deg = 1.0, torque_nm = 0.02 }
@@ -43,21 +51,12 @@ upper = 8.0
 name = "speed_window"
 coefficients = { speed_rpm = 1.0 }
 lower = 900.0
-[[constraints]]
-kind = "table"
-name = "egr_over_torque"
-factor = "egr_pct"
-over = "torque_nm"
-breakpoints = [0.0, 200.0]
-high = [40.0, 20.0]
-[[constraints]]
-kind = "table"
-name = "soi_over_egr"
-factor = "soi_deg"
-over = "egr_pct"
-breakpoints = [0.0, 50.0]
-low = [1.0, 6.0]
 """
+CONSTRAINTS = (
+    LINEAR
+    + table("egr_over_torque", "egr_pct", "torque_nm", "[0.0, 200.0]", high="[40.0, 20.0]")
+    + table("soi_over_egr", "soi_deg", "egr_pct", "[0.0, 50.0]", low="[1.0, 6.0]")
+)
 
 
 def fitted_at(*points: tuple[float, float], responses=("fuel_kg_h", "nox_g_h")):
