@@ -357,8 +357,6 @@ def build_report(
     import json as _json
 
     from calibrate.fitting import load_store
-    from plant.errors import ConfigError
-    from plant.signals import BY_NAME
 
     data = load_store(store)
     meta = data.meta
@@ -367,8 +365,37 @@ def build_report(
     sections: list[str] = []
     meas = data.measurements
     factors = [f for f in (meta.get("factors") or []) if f in meas.columns]
-    units = {f: BY_NAME[f].unit for f in factors if f in BY_NAME}
+    _campaign_section(rep, store, data, factors, sections)
+    if result is not None:
+        rdir = Path(result)
+        doc = _result_doc(rdir, meta, name)
+        _model_sections(rep, rdir, meas, factors, doc, sections)
+        _map_sections(rep, rdir, doc, data.operating_points, sections)
+    if validation is not None:
+        _validation_section(rep, validation, sections)
+    if cycle is not None and Path(cycle).is_file():
+        _cycle_sections(rep, _json.loads(Path(cycle).read_text(encoding="utf-8")), sections)
 
+    path = rep.write(out_dir)
+    return {
+        "path": str(path),
+        "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
+        "sections": sections,
+    }
+
+
+def _campaign_section(
+    rep: Report,
+    store: str | os.PathLike[str],
+    data: Any,
+    factors: list[str],
+    sections: list[str],
+) -> None:
+    """The store's point counts, operating points and the design's projections."""
+    from plant.signals import BY_NAME
+
+    meta, meas = data.meta, data.measurements
+    units = {f: BY_NAME[f].unit for f in factors if f in BY_NAME}
     counts = meas["status"].value_counts().to_dict() if "status" in meas else {}
     rep.heading("Campaign")
     rep.paragraph(
@@ -388,44 +415,42 @@ def build_report(
         )
         sections.append("design")
 
-    doc: dict[str, Any] = {}
-    if result is not None:
-        rdir = Path(result)
-        rfile = rdir / "result.json"
-        if not rfile.is_file():
-            raise ConfigError(f"{str(rdir)!r} is not a result directory (no result.json)")
-        doc = _json.loads(rfile.read_text(encoding="utf-8"))
-        if meta.get("hash") and doc.get("campaign_hash") and doc["campaign_hash"] != meta["hash"]:
-            raise ConfigError(
-                f"result {str(rdir)!r} belongs to another campaign "
-                f"({doc.get('campaign')!r}) than the store ({name!r})"
-            )
-        _model_sections(rep, rdir, meas, factors, doc, sections)
-        _map_sections(rep, rdir, doc, data.operating_points, sections)
 
-    if validation is not None:
-        from calibrate.validation import load_report, summary_frame
+def _result_doc(rdir: Path, meta: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """``result.json`` of a result directory; :class:`ConfigError` if it is none or another
+    campaign's than the store's (``meta``, campaign ``name``)."""
+    import json as _json
 
-        vrep = load_report(validation)
-        rep.heading("Drive-cycle validation")
-        rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the baseline.")
-        rep.table(summary_frame(vrep))
-        rep.figure(
-            "validation",
-            fig_validation({r.name: r.trace for r in vrep.runs}),
-            "Cycle traces of both calibrations.",
+    from plant.errors import ConfigError
+
+    rfile = rdir / "result.json"
+    if not rfile.is_file():
+        raise ConfigError(f"{str(rdir)!r} is not a result directory (no result.json)")
+    doc = _json.loads(rfile.read_text(encoding="utf-8"))
+    if meta.get("hash") and doc.get("campaign_hash") and doc["campaign_hash"] != meta["hash"]:
+        raise ConfigError(
+            f"result {str(rdir)!r} belongs to another campaign "
+            f"({doc.get('campaign')!r}) than the store ({name!r})"
         )
-        sections.append("validation")
+    return doc
 
-    if cycle is not None and Path(cycle).is_file():
-        _cycle_sections(rep, _json.loads(Path(cycle).read_text(encoding="utf-8")), sections)
 
-    path = rep.write(out_dir)
-    return {
-        "path": str(path),
-        "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
-        "sections": sections,
-    }
+def _validation_section(
+    rep: Report, validation: str | os.PathLike[str], sections: list[str]
+) -> None:
+    """The drive-cycle validation written by ``calibrate validate -o``."""
+    from calibrate.validation import load_report, summary_frame
+
+    vrep = load_report(validation)
+    rep.heading("Drive-cycle validation")
+    rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the baseline.")
+    rep.table(summary_frame(vrep))
+    rep.figure(
+        "validation",
+        fig_validation({r.name: r.trace for r in vrep.runs}),
+        "Cycle traces of both calibrations.",
+    )
+    sections.append("validation")
 
 
 def _model_sections(

@@ -276,6 +276,16 @@ def optimise_campaign(
         margin_sigma=opt.margin_sigma,
     )
     cyc = optimise_cycle(cp, starts=opt.starts, seed=seed)
+    settings = _settings_frame(ops, cyc)
+    front = pd.DataFrame()
+    if pareto and pareto_trade in fitted.responses and pareto_trade != opt.objective:
+        front = _pareto_fronts(problems, ops, campaign, pareto_trade, seed)
+    fills = _campaign_maps(settings, fitted, campaign) if maps else []
+    return CampaignOptimum(cycle=cyc, settings=settings, pareto=front, maps=fills)
+
+
+def _settings_frame(ops: pd.DataFrame, cyc: CycleResult) -> pd.DataFrame:
+    """The cycle optimum per operating point: point, weight, factors, responses and sd."""
     rows = []
     for op, x, r, s in zip(
         ops.itertuples(index=False), cyc.settings, cyc.responses, cyc.sd, strict=True
@@ -291,51 +301,54 @@ def optimise_campaign(
             row[k] = r[k]
             row[f"{k}_sd"] = s[k]
         rows.append(row)
-    settings = pd.DataFrame(rows)
+    return pd.DataFrame(rows)
+
+
+def _pareto_fronts(
+    problems: list[PointProblem], ops: pd.DataFrame, campaign: Any, trade: str, seed: int
+) -> pd.DataFrame:
+    """Every point's objective against ``trade`` front (``op_id`` column); a failed one warns."""
+    opt = campaign.optimisation
     fronts = []
-    if pareto and pareto_trade in fitted.responses and pareto_trade != opt.objective:
-        for op, p in zip(ops.itertuples(index=False), problems, strict=True):
-            try:
-                fr = pareto_front(
-                    p,
-                    pareto_trade,
-                    points=opt.pareto_points,
-                    starts=max(2, opt.starts // 2),
-                    seed=seed,
-                )
-            except OptimisationError as exc:
-                log.warning("no Pareto front for %s: %s", p.label, exc)
-                continue
-            fr.insert(0, "op_id", op.op_id)
-            fronts.append(fr)
-    front = pd.concat(fronts, ignore_index=True) if fronts else pd.DataFrame()
-    fills: list[MapFill] = []
-    if maps:
-        priors = None
-        if (
-            campaign.maps.prior == "baseline"
-            and campaign.maps.speed_rpm
-            and campaign.maps.torque_nm
-        ):
-            priors = baseline_priors(
-                campaign.plant.model,
-                fitted.factors,
-                campaign.maps.speed_rpm,
-                campaign.maps.torque_nm,
+    for op, p in zip(ops.itertuples(index=False), problems, strict=True):
+        try:
+            fr = pareto_front(
+                p,
+                trade,
+                points=opt.pareto_points,
+                starts=max(2, opt.starts // 2),
+                seed=seed,
             )
-        fills = fill_maps(
-            settings,
-            {f: (campaign.factors[f].low, campaign.factors[f].high) for f in fitted.factors},
-            speed_bp=campaign.maps.speed_rpm,
-            torque_bp=campaign.maps.torque_nm,
-            labels=campaign.maps.labels,
-            smoothing=campaign.maps.smoothing,
-            weights=None,
-            priors=priors,
-            prior_weight=campaign.maps.prior_weight,
-            **_map_shape(campaign),
+        except OptimisationError as exc:
+            log.warning("no Pareto front for %s: %s", p.label, exc)
+            continue
+        fr.insert(0, "op_id", op.op_id)
+        fronts.append(fr)
+    return pd.concat(fronts, ignore_index=True) if fronts else pd.DataFrame()
+
+
+def _campaign_maps(settings: pd.DataFrame, fitted: Any, campaign: Any) -> list[MapFill]:
+    """The ``[maps]`` filled from the optimum settings (on the baseline when asked)."""
+    priors = None
+    if campaign.maps.prior == "baseline" and campaign.maps.speed_rpm and campaign.maps.torque_nm:
+        priors = baseline_priors(
+            campaign.plant.model,
+            fitted.factors,
+            campaign.maps.speed_rpm,
+            campaign.maps.torque_nm,
         )
-    return CampaignOptimum(cycle=cyc, settings=settings, pareto=front, maps=fills)
+    return fill_maps(
+        settings,
+        {f: (campaign.factors[f].low, campaign.factors[f].high) for f in fitted.factors},
+        speed_bp=campaign.maps.speed_rpm,
+        torque_bp=campaign.maps.torque_nm,
+        labels=campaign.maps.labels,
+        smoothing=campaign.maps.smoothing,
+        weights=None,
+        priors=priors,
+        prior_weight=campaign.maps.prior_weight,
+        **_map_shape(campaign),
+    )
 
 
 def _map_shape(campaign: Any) -> dict[str, Mapping[str, Any]]:
