@@ -421,7 +421,7 @@ def _violations(
             for o, st in zip(meas["op_id"], meas["status"], strict=True)
             if st != "done"
         ]
-    for name in {opt.objective, *opt.constraints, *opt.budget}:
+    for name in sorted({opt.objective, *opt.constraints, *opt.budget}):  # fixed key order
         if name in meas.columns:
             totals[name] = float(np.nansum(w * meas[name].to_numpy(float)))
     for name, lim in opt.constraints.items():

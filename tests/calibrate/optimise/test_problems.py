@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from calibrate import campaign as cmp
-from calibrate.optimise.campaign import _Backoff, _with_measurements, build_problems
+from calibrate.optimise.campaign import _Backoff, _violations, _with_measurements, build_problems
 from plant.errors import ConfigError, OptimisationError
 
 CAMP = """
@@ -138,3 +138,22 @@ def test_measured_rows_are_numbered_on_from_the_last_point_id():
     assert out["x"].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
     assert "point_id" not in meas  # the caller's frame is left alone
     assert _with_measurements(data[["x"]], meas)["point_id"].tolist()[-2:] == [3, 4]
+
+
+def test_measured_totals_in_name_order_with_every_violation_and_its_excess():
+    camp = cmp.loads(CAMP)
+    meas = pd.DataFrame(
+        {
+            "op_id": [0, 1],
+            "status": ["done", "infeasible"],
+            "nox_g_h": [25.0, 5.0],
+            "fuel_kg_h": [2.0, 4.0],
+        }
+    )
+    excess: dict = {}
+    budget_excess: dict = {}
+    totals, bad = _violations(camp, meas, np.array([0.5, 0.5]), excess, budget_excess)
+    assert list(totals) == ["fuel_kg_h", "nox_g_h"]  # the same order in every process
+    assert totals == {"fuel_kg_h": 3.0, "nox_g_h": 15.0}
+    assert bad == ["op 1: not measurable", "op 0: nox_g_h = 25", "budget nox_g_h: 15 > 10"]
+    assert excess == {0: {"nox_g_h": 5.0}} and budget_excess == {"nox_g_h": 5.0}
