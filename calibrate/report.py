@@ -357,8 +357,6 @@ def build_report(
     import json as _json
 
     from calibrate.fitting import load_store
-    from plant.errors import ConfigError
-    from plant.signals import BY_NAME
 
     data = load_store(store)
     meta = data.meta
@@ -367,8 +365,37 @@ def build_report(
     sections: list[str] = []
     meas = data.measurements
     factors = [f for f in (meta.get("factors") or []) if f in meas.columns]
-    units = {f: BY_NAME[f].unit for f in factors if f in BY_NAME}
+    _campaign_section(rep, store, data, factors, sections)
+    if result is not None:
+        rdir = Path(result)
+        doc = _result_doc(rdir, meta, name)
+        _model_sections(rep, rdir, meas, factors, doc, sections)
+        _map_sections(rep, rdir, doc, data.operating_points, sections)
+    if validation is not None:
+        _validation_section(rep, validation, sections)
+    if cycle is not None and Path(cycle).is_file():
+        _cycle_sections(rep, _json.loads(Path(cycle).read_text(encoding="utf-8")), sections)
 
+    path = rep.write(out_dir)
+    return {
+        "path": str(path),
+        "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
+        "sections": sections,
+    }
+
+
+def _campaign_section(
+    rep: Report,
+    store: str | os.PathLike[str],
+    data: Any,
+    factors: list[str],
+    sections: list[str],
+) -> None:
+    """The store's point counts, operating points and the design's projections."""
+    from plant.signals import BY_NAME
+
+    meta, meas = data.meta, data.measurements
+    units = {f: BY_NAME[f].unit for f in factors if f in BY_NAME}
     counts = meas["status"].value_counts().to_dict() if "status" in meas else {}
     rep.heading("Campaign")
     rep.paragraph(
@@ -388,44 +415,42 @@ def build_report(
         )
         sections.append("design")
 
-    doc: dict[str, Any] = {}
-    if result is not None:
-        rdir = Path(result)
-        rfile = rdir / "result.json"
-        if not rfile.is_file():
-            raise ConfigError(f"{str(rdir)!r} is not a result directory (no result.json)")
-        doc = _json.loads(rfile.read_text(encoding="utf-8"))
-        if meta.get("hash") and doc.get("campaign_hash") and doc["campaign_hash"] != meta["hash"]:
-            raise ConfigError(
-                f"result {str(rdir)!r} belongs to another campaign "
-                f"({doc.get('campaign')!r}) than the store ({name!r})"
-            )
-        _model_sections(rep, rdir, meas, factors, doc, sections)
-        _map_sections(rep, rdir, doc, data.operating_points, sections)
 
-    if validation is not None:
-        from calibrate.validation import load_report, summary_frame
+def _result_doc(rdir: Path, meta: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """``result.json`` of a result directory; :class:`ConfigError` if it is none or another
+    campaign's than the store's (``meta``, campaign ``name``)."""
+    import json as _json
 
-        vrep = load_report(validation)
-        rep.heading("Drive-cycle validation")
-        rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the baseline.")
-        rep.table(summary_frame(vrep))
-        rep.figure(
-            "validation",
-            fig_validation({r.name: r.trace for r in vrep.runs}),
-            "Cycle traces of both calibrations.",
+    from plant.errors import ConfigError
+
+    rfile = rdir / "result.json"
+    if not rfile.is_file():
+        raise ConfigError(f"{str(rdir)!r} is not a result directory (no result.json)")
+    doc = _json.loads(rfile.read_text(encoding="utf-8"))
+    if meta.get("hash") and doc.get("campaign_hash") and doc["campaign_hash"] != meta["hash"]:
+        raise ConfigError(
+            f"result {str(rdir)!r} belongs to another campaign "
+            f"({doc.get('campaign')!r}) than the store ({name!r})"
         )
-        sections.append("validation")
+    return doc
 
-    if cycle is not None and Path(cycle).is_file():
-        _cycle_sections(rep, _json.loads(Path(cycle).read_text(encoding="utf-8")), sections)
 
-    path = rep.write(out_dir)
-    return {
-        "path": str(path),
-        "figures": [str(Path(out_dir) / f) for f, _ in rep.figures],
-        "sections": sections,
-    }
+def _validation_section(
+    rep: Report, validation: str | os.PathLike[str], sections: list[str]
+) -> None:
+    """The drive-cycle validation written by ``calibrate validate -o``."""
+    from calibrate.validation import load_report, summary_frame
+
+    vrep = load_report(validation)
+    rep.heading("Drive-cycle validation")
+    rep.paragraph(f"{vrep.cycle} on {vrep.model}: the new calibration against the baseline.")
+    rep.table(summary_frame(vrep))
+    rep.figure(
+        "validation",
+        fig_validation({r.name: r.trace for r in vrep.runs}),
+        "Cycle traces of both calibrations.",
+    )
+    sections.append("validation")
 
 
 def _model_sections(
@@ -436,37 +461,45 @@ def _model_sections(
     doc: Mapping[str, Any],
     sections: list[str],
 ) -> None:
+    """The models, optimum and Pareto sections of a result directory (when it has models)."""
     from calibrate.fitting import FittedSet
-    from plant.signals import BY_NAME
 
     mdir = rdir / "models"
     if not mdir.is_dir():
         return
     fitted = FittedSet.load(mdir)
     done = meas[meas["status"] == "done"].reset_index(drop=True) if "status" in meas else meas
+    _fit_section(rep, fitted, done, factors)
+    sections.append("models")
+    pts = doc.get("points") or []
+    if pts:
+        _optimum_section(rep, fitted, pts, doc.get("totals") or {})
+        sections.append("optimum")
+    if _pareto_section(rep, rdir / "pareto.csv", pts):
+        sections.append("pareto")
+
+
+#: the columns of the model quality table
+_QUALITY_COLUMNS = (
+    "response",
+    "model",
+    "scope",
+    "transform",
+    "n",
+    "rmse",
+    "r2",
+    "loo_rmse",
+    "cv_rmse",
+)
+
+
+def _fit_section(rep: Report, fitted: Any, done: pd.DataFrame, factors: list[str]) -> None:
+    """The models' quality table and measured against predicted per response."""
+    from plant.signals import BY_NAME
+
     rep.heading("Models")
     rows = fitted.quality_table()
-    rep.table(
-        pd.DataFrame(
-            [
-                {
-                    k: r.get(k)
-                    for k in (
-                        "response",
-                        "model",
-                        "scope",
-                        "transform",
-                        "n",
-                        "rmse",
-                        "r2",
-                        "loo_rmse",
-                        "cv_rmse",
-                    )
-                }
-                for r in rows
-            ]
-        )
-    )
+    rep.table(pd.DataFrame([{k: r.get(k) for k in _QUALITY_COLUMNS} for r in rows]))
     qual = {r["response"]: r for r in rows}
     for resp, fit in fitted.responses.items():
         if resp not in done:
@@ -485,81 +518,86 @@ def _model_sections(
             f"{resp}: measured against predicted ({fit.kind}, {fit.scope}); LOO RMSE "
             f"{q.get('loo_rmse', float('nan')):.4g}.",
         )
-    sections.append("models")
 
-    pts = doc.get("points") or []
-    if pts:
-        rep.heading("Optimum")
-        rep.table(
-            pd.DataFrame(
-                [
-                    {
-                        "op_id": p["op_id"],
-                        "speed_rpm": p["speed_rpm"],
-                        "torque_nm": p["torque_nm"],
-                        "weight": p["weight"],
-                        **p["settings"],
-                        **{k: v["mean"] for k, v in p["predicted"].items()},
-                    }
-                    for p in pts
-                ]
-            )
+
+def _optimum_section(
+    rep: Report, fitted: Any, pts: Sequence[Mapping[str, Any]], totals: Mapping[str, Any]
+) -> None:
+    """The optimum per operating point, the weighted totals and slices (first 8 points)."""
+    rep.heading("Optimum")
+    rep.table(
+        pd.DataFrame(
+            [
+                {
+                    "op_id": p["op_id"],
+                    "speed_rpm": p["speed_rpm"],
+                    "torque_nm": p["torque_nm"],
+                    "weight": p["weight"],
+                    **p["settings"],
+                    **{k: v["mean"] for k, v in p["predicted"].items()},
+                }
+                for p in pts
+            ]
         )
-        totals = doc.get("totals") or {}
-        if totals:
-            rep.paragraph(
-                "Weighted cycle totals: "
-                + ", ".join(f"{k} {v:.4g}" for k, v in totals.items() if v is not None)
-            )
-        responses = list(fitted.responses)
-        for p in pts[: min(len(pts), 8)]:
-            op_label = _op_label(p["op_id"])
-            opt = {
-                **p["settings"],
-                "speed_rpm": p["speed_rpm"],
-                "torque_nm": p["torque_nm"],
-                "op_id": p["op_id"],
+    )
+    if totals:
+        rep.paragraph(
+            "Weighted cycle totals: "
+            + ", ".join(f"{k} {v:.4g}" for k, v in totals.items() if v is not None)
+        )
+    responses = list(fitted.responses)
+
+    def predict(frame: pd.DataFrame) -> dict[str, np.ndarray]:
+        res = fitted.predict(frame, responses)
+        return {r: res[r].to_numpy() for r in responses}
+
+    for p in pts[: min(len(pts), 8)]:
+        op_label = _op_label(p["op_id"])
+        opt = {
+            **p["settings"],
+            "speed_rpm": p["speed_rpm"],
+            "torque_nm": p["torque_nm"],
+            "op_id": p["op_id"],
+        }
+        rep.figure(
+            f"slices_op{op_label}",
+            fig_slices(
+                predict,
+                opt,
+                {f: fitted.factor_bounds[f] for f in fitted.factors},
+                responses,
+                title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
+                f"{p['torque_nm']:.0f} Nm",
+            ),
+            "Response slices through the optimum (dashed).",
+        )
+
+
+def _pareto_section(rep: Report, pfile: Path, pts: Sequence[Mapping[str, Any]]) -> bool:
+    """The fuel-NOx Pareto fronts with the optimum's choice; ``False`` when there are none."""
+    if not (pfile.is_file() and pfile.stat().st_size > 1):  # no fronts traced: an empty file
+        return False
+    pareto = pd.read_csv(pfile)
+    if not (len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns)):
+        return False
+    chosen = pd.DataFrame(
+        [
+            {
+                "nox_g_h": p["predicted"]["nox_g_h"]["mean"],
+                "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"],
             }
-
-            def predict(frame: pd.DataFrame) -> dict[str, np.ndarray]:
-                res = fitted.predict(frame, responses)
-                return {r: res[r].to_numpy() for r in responses}
-
-            rep.figure(
-                f"slices_op{op_label}",
-                fig_slices(
-                    predict,
-                    opt,
-                    {f: fitted.factor_bounds[f] for f in fitted.factors},
-                    responses,
-                    title=f"Operating point {op_label}: {p['speed_rpm']:.0f} rpm, "
-                    f"{p['torque_nm']:.0f} Nm",
-                ),
-                "Response slices through the optimum (dashed).",
-            )
-        sections.append("optimum")
-    pfile = rdir / "pareto.csv"
-    if pfile.is_file() and pfile.stat().st_size > 1:  # no fronts traced: an empty file
-        pareto = pd.read_csv(pfile)
-        if len(pareto) and {"nox_g_h", "fuel_kg_h"} <= set(pareto.columns):
-            chosen = pd.DataFrame(
-                [
-                    {
-                        "nox_g_h": p["predicted"]["nox_g_h"]["mean"],
-                        "fuel_kg_h": p["predicted"]["fuel_kg_h"]["mean"],
-                    }
-                    for p in pts
-                    if {"nox_g_h", "fuel_kg_h"} <= set(p["predicted"])
-                ]
-            )
-            rep.heading("Pareto fronts")
-            rep.figure(
-                "pareto",
-                fig_pareto(pareto, chosen=chosen),
-                "Fuel against NOx per operating point (epsilon-constraint sweep); "
-                "stars: the cycle optimum's choice.",
-            )
-            sections.append("pareto")
+            for p in pts
+            if {"nox_g_h", "fuel_kg_h"} <= set(p["predicted"])
+        ]
+    )
+    rep.heading("Pareto fronts")
+    rep.figure(
+        "pareto",
+        fig_pareto(pareto, chosen=chosen),
+        "Fuel against NOx per operating point (epsilon-constraint sweep); "
+        "stars: the cycle optimum's choice.",
+    )
+    return True
 
 
 def _op_label(op_id: Any) -> str:
@@ -630,22 +668,19 @@ def fig_tradeoff(doc: Mapping[str, Any]) -> Figure:
     cyc = tr.get("cycle")
     figs = (doc.get("cycles") or {}).get(cyc, {})
     if figs:
-        ax.plot(
-            figs["nox_mg_km"]["start"],
-            figs["fuel_l_100km"]["start"],
-            "s",
-            color="k",
-            ms=9,
-            label="start calibration (driven)",
-        )
-        ax.plot(
-            figs["nox_mg_km"]["new"],
-            figs["fuel_l_100km"]["new"],
-            "*",
-            color="tab:red",
-            ms=14,
-            label="accepted calibration (driven)" if doc.get("accepted") else "rejected (driven)",
-        )
+        new = "accepted calibration (driven)" if doc.get("accepted") else "rejected (driven)"
+        for key, style, color, ms, label in (
+            ("start", "s", "k", 9, "start calibration (driven)"),
+            ("new", "*", "tab:red", 14, new),
+        ):
+            ax.plot(
+                figs["nox_mg_km"][key],
+                figs["fuel_l_100km"][key],
+                style,
+                color=color,
+                ms=ms,
+                label=label,
+            )
     for ch in doc.get("checks", []):
         if ch["cycle"] == cyc and ch["figure"] == "nox_mg_km" and ch.get("max") is not None:
             ax.axvline(ch["max"], color="tab:red", ls="--", lw=1, label="NOx target")
