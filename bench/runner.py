@@ -275,20 +275,7 @@ def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any
             model = served_plant_from_serve_args(pl.serve_args)
         else:
             model = Plant(pl.model, seed=pl.seed)
-        clock = address.split("://", 1)[1] if "://" in address else pl.clock
-        yield (
-            lambda: PlantClient.connect(
-                f"inproc://{clock}",
-                plant=model,
-                timeout_s=2.0,
-                auto_heartbeat=False,
-                max_speedup=pl.max_speedup,
-                watchdog_s=pl.watchdog_ms / 1000.0,
-                stream_hz=pl.stream_hz,
-            ),
-            clock == "lockstep",
-            address,
-        )
+        yield (*inproc_connector(pl, model, address), address)
         return
     yield (
         lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
@@ -360,6 +347,27 @@ def run_campaign(
             workers=workers if workers is not None else spec.workers,
             scheduler=scheduler,
         )
+
+
+def inproc_connector(pl: PlantSpec, model: Any, address: str) -> tuple[Callable[[], Any], bool]:
+    """The connect function of an in-process plant ``model`` (``inproc`` or
+    ``inproc://CLOCK``) and whether it runs in lockstep."""
+    clock = address.split("://", 1)[1] if "://" in address else pl.clock
+
+    def connect() -> Any:
+        from plant.link.client import PlantClient
+
+        return PlantClient.connect(
+            f"inproc://{clock}",
+            plant=model,
+            timeout_s=2.0,
+            auto_heartbeat=False,
+            max_speedup=pl.max_speedup,
+            watchdog_s=pl.watchdog_ms / 1000.0,
+            stream_hz=pl.stream_hz,
+        )
+
+    return connect, clock == "lockstep"
 
 
 @contextlib.contextmanager

@@ -356,6 +356,16 @@ class BenchSession:
                         self.dropped += 1
                     except queue.Empty:
                         break
+        return self._taken(sample)
+
+    def _taken(self, sample: Sample) -> Sample:
+        """Count ``sample`` as the latest and return it.
+
+        Raises
+        ------
+        PlantTripped
+            The plant went to its safe state (a safe sample after an unsafe-free one).
+        """
         self.samples += 1
         self.last = sample
         if not sample.safe:

@@ -42,7 +42,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
-from bench.session import BenchSession, PlantTripped, Sample
+from bench.session import BenchSession, Sample
 from bench.settings import BenchSettings, PlantSpec
 from bench.xcpmaster import (
     DaqSample,
@@ -432,16 +432,7 @@ class XcpBenchSession(BenchSession):
                     break
             sample = Sample(d.time_s, {**d.values, "time_s": d.time_s}, self._stream_safe)
         self.daq_samples += 1
-        self.samples += 1
-        self.last = sample
-        if not sample.safe:
-            self._seen_unsafe_free = True
-        elif self._seen_unsafe_free:
-            self._seen_unsafe_free = False
-            raise PlantTripped(
-                f"the plant went to its safe state at sim time {sample.time_s:.3f} s"
-            )
-        return sample
+        return self._taken(sample)
 
     def _set(self, setpoints: Mapping[str, Any]) -> None:
         """Dyno and torque demand over the plant link; factor overrides into the ECU's labels
@@ -544,21 +535,9 @@ def _resolve(
         model = Plant(pl.model, seed=pl.seed)
         srv = for_plant(model, pl.xcp or "127.0.0.1:0").start()
         stack.callback(srv.close)
-        clock = address.split("://", 1)[1] if "://" in address else pl.clock
-        return (
-            lambda: PlantClient.connect(
-                f"inproc://{clock}",
-                plant=model,
-                timeout_s=2.0,
-                auto_heartbeat=False,
-                max_speedup=pl.max_speedup,
-                watchdog_s=pl.watchdog_ms / 1000.0,
-                stream_hz=pl.stream_hz,
-            ),
-            clock == "lockstep",
-            address,
-            srv.address,
-        )
+        from bench.runner import inproc_connector
+
+        return (*inproc_connector(pl, model, address), address, srv.address)
     if not pl.xcp:
         raise ConfigError(
             f"calibration = 'xcp' with plant address {address!r} needs [plant] xcp = "
