@@ -118,7 +118,7 @@ MARKER_SPAN = 1 << 16
 
 def guard_file(path: str | os.PathLike[str], *, force: bool = False, flag: str = "-o") -> None:
     """Check that file ``path`` may be replaced: absent, empty, or written by hil-calibrate
-    (:data:`MARKER` in its first :data:`MARKER_SPAN` bytes); with ``force`` another file is
+    (:data:`MARKER` in its first or last :data:`MARKER_SPAN` bytes); with ``force`` another file is
     moved aside to a visible ``NAME.old-YYYYmmdd-HHMMSS``.
 
     Raises
@@ -136,6 +136,10 @@ def guard_file(path: str | os.PathLike[str], *, force: bool = False, flag: str =
         raise ConfigError(f"{flag}: {str(p)!r} is not a regular file", key=flag)
     with open(p, "rb") as fh:
         head = fh.read(MARKER_SPAN)
+        size = fh.seek(0, os.SEEK_END)
+        if size > MARKER_SPAN:  # formats that keep metadata in a footer (Parquet)
+            fh.seek(max(MARKER_SPAN, size - MARKER_SPAN))
+            head += fh.read(MARKER_SPAN)
     if not head or MARKER in head:
         return
     if force:

@@ -152,7 +152,7 @@ def run_cosim(args: argparse.Namespace) -> int:
     if args.out is not None:
         from calibrate.cli.plant_simulate import _check_out
 
-        out_path = _check_out(args.out)
+        out_path = _check_out(args.out, getattr(args, "force", False))
     t0 = time.perf_counter()
     with master:
         trace = master.run(stop, record=system.record or None)
@@ -227,7 +227,7 @@ def run_speed_loop_cmd(args: argparse.Namespace, check_out: Any, write_trace: An
             raise ConfigError(f"--plot {args.plot}: must be a .png file", key="--plot")
         if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
             raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
-    out = check_out(args.out)
+    out = check_out(args.out, getattr(args, "force", False))
     from plant.fmu.hil import run as run_loop
 
     result = run_loop(hil=args.hil)

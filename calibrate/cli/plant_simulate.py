@@ -81,6 +81,11 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
         help="trace sample rate, a divisor of 100 Hz (default 10)",
     )
     p.add_argument(
+        "--force",
+        action="store_true",
+        help="--out: replace a file hil-calibrate did not write (it is moved aside first)",
+    )
+    p.add_argument(
         "--start-temp-c",
         type=float,
         default=None,
@@ -137,7 +142,9 @@ def register(psub: argparse._SubParsersAction, common: argparse.ArgumentParser) 
 
 
 # ------------------------------------------------------------------------------ simulate
-def _check_out(path: str | None) -> Path | None:
+def _check_out(path: str | None, force: bool = False) -> Path | None:
+    """``--out`` checked before the run: a known trace format in an existing folder, and not
+    a file hil-calibrate did not write (refused unless ``force``, which moves it aside)."""
     if path is None:
         return None
     out = Path(path)
@@ -157,6 +164,17 @@ def _check_out(path: str | None) -> Path | None:
             raise ConfigError(
                 "--out .parquet needs pyarrow (pip install pyarrow)", key="--out"
             ) from None
+    from calibrate.outputs import aside, guard_file
+
+    if out.suffix.lower() == ".csv" and out.is_file() and out.stat().st_size:
+        if not force:  # a CSV carries no mark of its writer: never replaced unasked
+            raise ConfigError(
+                f"--out {path}: the file exists and a CSV trace carries no mark of who wrote "
+                "it, so it is not replaced: choose another path, or --force to move it aside",
+                key="--out",
+            )
+        aside(out)
+    guard_file(out, force=force, flag="--out")
     return out
 
 
@@ -167,9 +185,15 @@ def _write_trace(trace: Any, out: Path) -> None:
 
     if out.suffix.lower() == ".csv":
         data = trace.to_csv(index=False, float_format="%.6g").encode("utf-8")
-    else:
+    else:  # the writer in the file's key-value metadata (found again by calibrate.outputs)
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.Table.from_pandas(trace, preserve_index=False)
+        meta = dict(table.schema.metadata or {})
+        meta[b"written_by"] = b"hil-calibrate"
         buf = io.BytesIO()
-        trace.to_parquet(buf, index=False)
+        pq.write_table(table.replace_schema_metadata(meta), buf)
         data = buf.getvalue()
     atomic_write_bytes(out, data)
 
@@ -216,7 +240,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             f"--start-temp-c {args.start_temp_c}: must be between -50 and 150 degC",
             key="--start-temp-c",
         )
-    out = _check_out(args.out)
+    out = _check_out(args.out, args.force)
     calibration = None
     if args.cal is not None:
         from plant.serve import load_calibration

@@ -46,7 +46,7 @@ def run_scenario_cmd(
     sc = load_file(find_scenario(args.scenario, given))
     model = given or sc.model or default_model
     plant_entry(model)
-    out = check_out(args.out)
+    out = check_out(args.out, getattr(args, "force", False))
     plot = _check_plot(args.plot)
     plant = get_plant(model)
     try:

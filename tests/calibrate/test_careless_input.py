@@ -724,3 +724,31 @@ def test_xml_errors_in_a_cdfx_are_bad_input_with_their_place(tmp_path, capsys, x
     err = _fails(["export", str(p), "-o", str(tmp_path / "out.dcm")], capsys)
     assert "bad.cdfx" in err and want in err and "ParseError" not in err
     assert sorted(q.name for q in tmp_path.iterdir()) == ["bad.cdfx"]
+
+
+def test_simulate_out_never_replaces_a_users_file(tmp_path, capsys):
+    """``plant simulate --out`` onto the user's own cycle file (or any CSV, which carries no
+    mark of its writer) is refused before the run; --force moves it aside; a Parquet trace
+    of ours is replaced."""
+    cycle = tmp_path / "my_cycle.csv"
+    cycle.write_text("time_s,speed_kmh\n0,0\n5,20\n10,0\n")
+    before = cycle.read_bytes()
+    argv = ["plant", "simulate", "--cycle", str(cycle), "--record-hz", "5", "--json"]
+    assert main([*argv, "--out", str(cycle)]) == 2
+    assert "not replaced" in capsys.readouterr().err
+    assert cycle.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == [
+        "my_cycle.csv"
+    ]
+    foreign = tmp_path / "t.parquet"
+    foreign.write_bytes(b"PAR1 somebody else's data PAR1")
+    assert main([*argv, "--out", str(foreign)]) == 2
+    assert "not written by hil-calibrate" in capsys.readouterr().err
+    assert main([*argv, "--out", str(foreign), "--force"]) == 0  # moved aside, then written
+    capsys.readouterr()
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("t.parquet.old-")]
+    assert len(aside) == 1 and aside[0].read_bytes() == b"PAR1 somebody else's data PAR1"
+    assert main([*argv, "--out", str(foreign)]) == 0  # our own trace: replaced
+    capsys.readouterr()
+    import pandas as pd
+
+    assert len(pd.read_parquet(foreign)) > 0
