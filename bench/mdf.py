@@ -186,8 +186,8 @@ def export_mdf(
     start = _start_time(store.point_times(), pids)
     mdf = MDF(version="4.10")
     try:
-        mdf.header.comment = (
-            f"campaign {meta.get('name')} sha256 {meta.get('hash')} "
+        mdf.header.comment = (  # near the file's start: the writer's mark for a later -o
+            f"hil-calibrate bench: campaign {meta.get('name')} sha256 {meta.get('hash')} "
             f"toolkit {meta.get('package_version')}"
         )
         if start is not None:

@@ -32,7 +32,9 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "KINDS",
+    "PNG_METADATA",
     "aside",
+    "check_png",
     "guard_directory",
     "guard_file",
     "guard_run_directory",
@@ -225,3 +227,23 @@ def sweep_stale(target: str | os.PathLike[str], *, older_than_s: float = STALE_S
         log.info("removed %s (left by an interrupted write)", q)
         removed.append(q)
     return removed
+
+
+#: Matplotlib ``savefig(metadata=...)`` of every PNG the project writes: the writer's mark in
+#: the PNG's text chunk (near the start of the file), so :func:`guard_file` knows our plots.
+PNG_METADATA = {"Software": "hil-calibrate"}
+
+
+def check_png(path: str | None, *, flag: str = "--plot", force: bool = False) -> Path | None:
+    """A ``--plot FILE.png`` checked before the work: a ``.png`` name in an existing folder,
+    not a file hil-calibrate did not write (:func:`guard_file`); None when not given."""
+    if path is None:
+        return None
+    out = Path(path)
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"{flag} {path}: must be a .png file", key=flag)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"{flag} {path}: directory {str(parent)!r} does not exist", key=flag)
+    guard_file(out, force=force, flag=flag)
+    return out

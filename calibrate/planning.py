@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from calibrate import campaign as cmp
+from calibrate.outputs import PNG_METADATA
 from plans import constraints as pc
 from plans import io as pio
 from plans import operating as pop
@@ -530,6 +531,6 @@ def plot_plan(
     )
     fig.suptitle(title, fontsize=9)
     buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png")
+    fig.savefig(buf, dpi=110, format="png", metadata=PNG_METADATA)
     atomic_write_bytes(out, buf.getvalue())
     return out

@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure  # figures without pyplot: no backend, no global state
 
+from calibrate.outputs import PNG_METADATA
 from plant.fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
@@ -276,7 +277,7 @@ class Report:
     def figure(self, name: str, fig: Figure, caption: str = "") -> None:
         """Add a figure (rendered to PNG, embedded and also written as ``name``.png)."""
         buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
+        fig.savefig(buf, format="png", dpi=110, metadata=PNG_METADATA)
         if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
             import matplotlib.pyplot as plt
 

@@ -11,6 +11,7 @@ import io
 from collections.abc import Sequence
 from pathlib import Path
 
+from calibrate.outputs import PNG_METADATA
 from plant.fileio import atomic_write_bytes
 from plant.scenario import ScenarioResult
 
@@ -81,5 +82,5 @@ def plot_scenario(
     )
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=110, metadata=PNG_METADATA)
     return atomic_write_bytes(Path(path), buf.getvalue())

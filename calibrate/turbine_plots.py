@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibrate.outputs import PNG_METADATA
 from plant.fileio import atomic_write_bytes
 
 #: Panels per model: (y label, [(trace key, legend, scale)]).
@@ -58,6 +59,6 @@ def plot_traces(
     fig.suptitle(title)
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=110, metadata=PNG_METADATA)
     plt.close(fig)
     atomic_write_bytes(Path(path), buf.getvalue())

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from calibrate.outputs import PNG_METADATA
 from plant.errors import ConfigError
 from plant.fileio import atomic_write_bytes
 
@@ -550,7 +551,7 @@ def _write_bytes(path: Path, data: bytes) -> Path:
 
 def _save(fig: Any, path: Path) -> Path:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
+    fig.savefig(buf, format="png", dpi=100, metadata=PNG_METADATA)
     return atomic_write_bytes(path, buf.getvalue(), mode=0o644)
 
 

@@ -99,6 +99,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--store", required=True, metavar="FILE")
     p.add_argument("-o", "--output", required=True, metavar="traces.mf4")
     p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a file hil-calibrate did not write (it is moved aside first)",
+    )
+    p.add_argument(
         "--single-group",
         action="store_true",
         help="all points in one channel group with point_id / op_id channels (one tidy "
@@ -176,8 +181,10 @@ def _status(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from bench.mdf import export_mdf, parse_points
     from calibrate.fitting import open_store
+    from calibrate.outputs import guard_file
 
     points = parse_points(args.points) if args.points is not None else None
+    guard_file(args.output, force=args.force, flag="-o")
     with open_store(args.store) as store:
         info = export_mdf(store, args.output, points=points, single_group=args.single_group)
     emit(

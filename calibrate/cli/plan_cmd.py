@@ -143,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.output:
         check_outputs(args.campaign, args.output, force=args.force)
+    if args.plot:
+        from calibrate.outputs import check_png
+
+        check_png(args.plot, force=args.force)
     rundir = RunDir.of(plan=args.output)
     if args.augment:
         res = pipeline.augment_plan(

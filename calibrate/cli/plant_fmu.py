@@ -213,20 +213,15 @@ def _figure_lines(title: str, fig: dict[str, Any]) -> list[str]:
 
 def run_speed_loop_cmd(args: argparse.Namespace, check_out: Any, write_trace: Any) -> int:
     """``calibrate plant simulate --scenario fmi-speed-loop [--hil] [--plot FILE.png]``."""
-    from pathlib import Path
 
     from plant.errors import UnknownNameError
     from plant.fmu import speedloop
 
     if args.scenario not in SCENARIOS:
         raise UnknownNameError("scenario", args.scenario, SCENARIOS)
-    plot = None
-    if args.plot is not None:
-        plot = Path(args.plot)
-        if plot.suffix.lower() != ".png":
-            raise ConfigError(f"--plot {args.plot}: must be a .png file", key="--plot")
-        if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
-            raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
+    from calibrate.outputs import check_png
+
+    plot = check_png(args.plot, force=getattr(args, "force", False))
     out = check_out(args.out, getattr(args, "force", False))
     from plant.fmu.hil import run as run_loop
 

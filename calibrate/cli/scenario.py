@@ -13,21 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from calibrate.cli import emit
-from plant.errors import ConfigError
 
 EXIT_CHECKS_FAILED = 3
 
 
-def _check_plot(path: str | None) -> Path | None:
-    if path is None:
-        return None
-    out = Path(path)
-    if out.suffix.lower() != ".png":
-        raise ConfigError(f"--plot {path}: must be a .png file", key="--plot")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise ConfigError(f"--plot {path}: directory {str(parent)!r} does not exist", key="--plot")
-    return out
+def _check_plot(path: str | None, force: bool = False) -> Path | None:
+    from calibrate.outputs import check_png
+
+    return check_png(path, force=force)
 
 
 def run_scenario_cmd(
@@ -47,7 +40,7 @@ def run_scenario_cmd(
     model = given or sc.model or default_model
     plant_entry(model)
     out = check_out(args.out, getattr(args, "force", False))
-    plot = _check_plot(args.plot)
+    plot = _check_plot(args.plot, getattr(args, "force", False))
     plant = get_plant(model)
     try:
         result = run_scenario(sc, plant)

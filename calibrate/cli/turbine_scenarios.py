@@ -81,13 +81,9 @@ def _check(args: argparse.Namespace) -> tuple[str, Path | None, list[int]]:
             ".toml/.csv scenario file)",
             key="--scenario",
         )
-    plot = None
-    if args.plot is not None:
-        plot = Path(args.plot)
-        if plot.suffix.lower() != ".png":
-            raise ConfigError(f"--plot {args.plot}: must end in .png", key="--plot")
-        if not (plot.parent if str(plot.parent) else Path(".")).is_dir():
-            raise ConfigError(f"--plot {args.plot}: directory does not exist", key="--plot")
+    from calibrate.outputs import check_png
+
+    plot = check_png(args.plot, force=getattr(args, "force", False))
     periods = parse_sampling(args.sampling_ms)
     return scenario, plot, periods
 

@@ -271,7 +271,7 @@ def plot(result: Mapping[str, Any], path: str | Path) -> Path:
     ax[2].legend(loc="upper left")
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
+    fig.savefig(buf, format="png", dpi=90, metadata={"Software": "hil-calibrate"})
     plt.close(fig)
     atomic_write_bytes(Path(path), buf.getvalue())
     return Path(path)

@@ -226,3 +226,18 @@ def test_export_mdf_points_filter(store_path, tmp_path, capsys):
     assert "no point 7 in the store (nor 8)" in capsys.readouterr().err
     assert main([*argv, "--points", "1-x"]) == 2
     assert "bad item '1-x'" in capsys.readouterr().err
+
+
+def test_export_mdf_never_replaces_a_users_file(store_path, tmp_path, capsys):
+    out = tmp_path / "theirs.mf4"
+    out.write_bytes(b"MDF     4.10    somebody else's measurement")
+    before = out.read_bytes()
+    argv = ["bench", "export-mdf", "--store", str(store_path), "-o", str(out)]
+    assert main(argv) == 2
+    assert "not written by hil-calibrate" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert main([*argv, "--force"]) == 0  # moved aside, visible
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("theirs.mf4.old-")]
+    assert len(aside) == 1 and aside[0].read_bytes() == before
+    assert main(argv) == 0  # our own export is replaced
+    capsys.readouterr()

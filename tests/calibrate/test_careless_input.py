@@ -24,6 +24,7 @@ from calibrate.cli import main
 from calibrate.outputs import safe_name, sweep_stale
 from plant.ecu.caldata import Axis, CalibrationData
 from plant.ecu.formats import dump_file
+from plant.errors import ConfigError
 
 SMALL = example_path("small")
 
@@ -752,3 +753,29 @@ def test_simulate_out_never_replaces_a_users_file(tmp_path, capsys):
     import pandas as pd
 
     assert len(pd.read_parquet(foreign)) > 0
+
+
+def test_plot_outputs_never_replace_a_users_png(tmp_path, capsys):
+    """``plan --plot`` onto a PNG the project did not write is refused before the plan is
+    made; the project's own PNGs carry its mark and are replaced."""
+    from calibrate.outputs import PNG_METADATA, check_png
+
+    theirs = tmp_path / "holiday.png"
+    theirs.write_bytes(b"\x89PNG\r\n\x1a\n somebody's photo")
+    camp = str(example_path("small"))
+    assert main(["plan", camp, "--plot", str(theirs)]) == 2
+    assert "not written by hil-calibrate" in capsys.readouterr().err
+    assert theirs.read_bytes() == b"\x89PNG\r\n\x1a\n somebody's photo"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["holiday.png"]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ours = tmp_path / "ours.png"
+    fig = plt.figure()
+    fig.savefig(ours, metadata=PNG_METADATA)
+    plt.close(fig)
+    assert check_png(str(ours)) == ours  # recognised as ours
+    with pytest.raises(ConfigError, match=r"must be a \.png"):
+        check_png(str(tmp_path / "x.jpg"))
