@@ -62,6 +62,20 @@ LABELS = (
     "AeroEcu_Period",
 )
 
+#: Physical limits of each label (as an A2L's LOWER/UPPER LIMIT would give them; ASSUMED: wide
+#: enough for any sensible idle governor of this engine, narrow enough to catch a slip of a
+#: unit or an exponent). A calibration outside them is refused on load.
+LABEL_LIMITS: dict[str, tuple[float, float]] = {
+    "AeroIdle_Set": (400.0, 1500.0),
+    "AeroIdle_EnableSpd": (50.0, 600.0),
+    "AeroIdle_Kp": (0.0, 10.0),
+    "AeroIdle_Ki": (0.0, 50.0),
+    "AeroIdle_Kd": (0.0, 1.0),
+    "AeroIdle_Tf": (1e-4, 1.0),
+    "AeroIdle_Tt": (1e-3, 10.0),
+    "AeroEcu_Period": (1e-3, 0.1),
+}
+
 
 def default_rack_max() -> Table:
     """Fuel limiter curve ``rack_max_pct(n)``: full rack to 2350 rpm, 0 at 2600 rpm."""
@@ -141,6 +155,13 @@ class AeroEcuParams:
                 f"{', '.join(LABELS)}",
                 key=unknown[0],
             )
+        for k, v in values.items():
+            lo, hi = LABEL_LIMITS[k]
+            if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
+                raise ConfigError(
+                    f"aero-diesel ECU: label {k!r}: {v!r} is outside its limits {lo:g}..{hi:g}",
+                    key=k,
+                )
         fields_ = ("idle_rpm", "enable_rpm", "kp", "ki", "kd", "tf_s", "tt_s", "period_s")
         by_label = dict(zip(LABELS, fields_, strict=True))
         return dataclasses.replace(self, **{by_label[k]: float(v) for k, v in values.items()})

@@ -311,3 +311,19 @@ def test_snapshot_carries_the_reset_parameters():
     p.step(0.25)
     # mode B (torque line) is slower than mode A: ~120 rpm against ~180 rpm after 0.25 s
     assert p.get(["speed_rpm"])["speed_rpm"] < 140.0
+
+
+def test_a_calibration_beyond_a_labels_limits_is_refused_on_load(tmp_path):
+    """An exported gain set is checked against the labels' physical limits when the ECU
+    loads it (as the car diesel's labels are): a slipped exponent names label and limits."""
+    from plant.ecu.aero import LABEL_LIMITS, LABELS
+    from plant.ecu.caldata import CalibrationData, Label
+    from plant.errors import ConfigError
+    from plant.models.aero.plant import AeroDieselPlant
+
+    assert set(LABEL_LIMITS) == set(LABELS)
+    good = CalibrationData([Label("AeroIdle_Kp", "value", 0.6), Label("AeroIdle_Ki", "value", 0.8)])
+    assert AeroDieselPlant(calibration=good).ecu_params.kp == 0.6
+    bad = CalibrationData([Label("AeroIdle_Kp", "value", 6e3)])
+    with pytest.raises(ConfigError, match=r"'AeroIdle_Kp': 6000.0 is outside its limits 0\.\.10"):
+        AeroDieselPlant(calibration=bad)
