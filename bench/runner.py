@@ -243,28 +243,11 @@ def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any
     ``can://`` addresses reach a running server. ``connect()`` makes a new
     :class:`plant.link.client.PlantClient` (called again on reconnects).
     """
-    from plant.link.client import PlantClient
-
     pl = plant
     if address == "embedded":
-        from bench.embedded import EmbeddedPlant
-
-        with EmbeddedPlant(
-            model=pl.model,
-            clock=pl.clock,
-            seed=pl.seed,
-            max_speedup=pl.max_speedup,
-            stream_hz=pl.stream_hz,
-            watchdog_ms=pl.watchdog_ms,
-            cal=pl.cal,
-            extra_args=pl.serve_args,
-        ) as emb:
+        with embedded_plant(pl, extra_args=pl.serve_args) as emb:
             addr = emb.address or ""
-            yield (
-                lambda: PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False),
-                pl.clock == "lockstep",
-                addr,
-            )
+            yield remote_connector(addr), pl.clock == "lockstep", addr
         return
     if address.startswith("inproc"):
         from plant.executive import Plant
@@ -277,11 +260,7 @@ def open_link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any
             model = Plant(pl.model, seed=pl.seed)
         yield (*inproc_connector(pl, model, address), address)
         return
-    yield (
-        lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
-        pl.clock == "lockstep",
-        address,
-    )
+    yield remote_connector(address), pl.clock == "lockstep", address
 
 
 def run_campaign(
@@ -347,6 +326,34 @@ def run_campaign(
             workers=workers if workers is not None else spec.workers,
             scheduler=scheduler,
         )
+
+
+def embedded_plant(pl: PlantSpec, **options: Any) -> Any:
+    """The :class:`bench.embedded.EmbeddedPlant` of ``pl`` (a context manager; ``options``:
+    more of its arguments, e.g. ``extra_args`` or ``xcp``)."""
+    from bench.embedded import EmbeddedPlant
+
+    return EmbeddedPlant(
+        model=pl.model,
+        clock=pl.clock,
+        seed=pl.seed,
+        max_speedup=pl.max_speedup,
+        stream_hz=pl.stream_hz,
+        watchdog_ms=pl.watchdog_ms,
+        cal=pl.cal,
+        **options,
+    )
+
+
+def remote_connector(address: str) -> Callable[[], Any]:
+    """The connect function of a served plant at ``address`` (``udp://`` or ``can://``)."""
+
+    def connect() -> Any:
+        from plant.link.client import PlantClient
+
+        return PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False)
+
+    return connect
 
 
 def inproc_connector(pl: PlantSpec, model: Any, address: str) -> tuple[Callable[[], Any], bool]:

@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 
 from bench.limits import LimitMonitor
-from bench.runner import _exclusive, _open_store, open_link, run_point
+from bench.runner import _exclusive, _open_store, inproc_connector, open_link, run_point
 from bench.session import BenchSession, PlantTripped
 from bench.settings import CampaignRecord, LimitSpec, PlantSpec
 from bench.store import PointRecord, Store
@@ -345,27 +345,13 @@ def _link(address: str, plant: PlantSpec) -> Iterator[tuple[Callable[[], Any], b
             yield link
         return
     from plant.family import get_plant
-    from plant.link.client import PlantClient
     from plant.link.served import ServedPlant
 
     model = get_plant(plant.model)
     params = _reset_params(plant.serve_args)
     if params:
         model.reset(**params)
-    served = ServedPlant(model)
-    clock = address.split("://", 1)[1] if "://" in address else plant.clock
-    yield (
-        lambda: PlantClient.connect(
-            f"inproc://{clock}",
-            plant=served,
-            timeout_s=2.0,
-            auto_heartbeat=False,
-            watchdog_s=plant.watchdog_ms / 1000.0,
-            stream_hz=plant.stream_hz,
-        ),
-        clock == "lockstep",
-        address,
-    )
+    yield (*inproc_connector(plant, ServedPlant(model), address), address)
 
 
 class TransientBench:

@@ -504,30 +504,12 @@ def _resolve(
     address: str, pl: PlantSpec, stack: contextlib.ExitStack
 ) -> tuple[Callable[[], Any], bool, str, str]:
     """``(connect, lockstep, plant address, XCP address)`` of a plant address."""
-    from plant.link.client import PlantClient
+    from bench.runner import embedded_plant, inproc_connector, remote_connector
 
     if address == "embedded":
-        from bench.embedded import EmbeddedPlant
-
-        emb = stack.enter_context(
-            EmbeddedPlant(
-                model=pl.model,
-                clock=pl.clock,
-                seed=pl.seed,
-                max_speedup=pl.max_speedup,
-                stream_hz=pl.stream_hz,
-                watchdog_ms=pl.watchdog_ms,
-                cal=pl.cal,
-                xcp=pl.xcp or "127.0.0.1:0",
-            )
-        )
+        emb = stack.enter_context(embedded_plant(pl, xcp=pl.xcp or "127.0.0.1:0"))
         addr = emb.address or ""
-        return (
-            lambda: PlantClient.connect(addr, timeout_s=2.0, auto_heartbeat=False),
-            pl.clock == "lockstep",
-            addr,
-            emb.xcp_address or "",
-        )
+        return remote_connector(addr), pl.clock == "lockstep", addr, emb.xcp_address or ""
     if address.startswith("inproc"):
         from plant.executive import Plant
         from plant.link.xcp.server import for_plant
@@ -535,8 +517,6 @@ def _resolve(
         model = Plant(pl.model, seed=pl.seed)
         srv = for_plant(model, pl.xcp or "127.0.0.1:0").start()
         stack.callback(srv.close)
-        from bench.runner import inproc_connector
-
         return (*inproc_connector(pl, model, address), address, srv.address)
     if not pl.xcp:
         raise ConfigError(
@@ -544,9 +524,4 @@ def _resolve(
             "'HOST:PORT' (the ECU's XCP on Ethernet, e.g. python -m plant serve --xcp)",
             key="xcp",
         )
-    return (
-        lambda: PlantClient.connect(address, timeout_s=2.0, auto_heartbeat=False),
-        pl.clock == "lockstep",
-        address,
-        pl.xcp,
-    )
+    return remote_connector(address), pl.clock == "lockstep", address, pl.xcp
