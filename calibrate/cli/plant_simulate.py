@@ -202,6 +202,12 @@ def run_simulate(args: argparse.Namespace) -> int:
     """Handler of ``calibrate plant simulate``."""
     from calibrate.cli import turbine_scenarios
 
+    if args.start_temp_c is not None and args.scenario is not None:
+        raise ConfigError(
+            "--start-temp-c is for drive cycles (--cycle); a scenario sets its own initial "
+            "state",
+            key="--start-temp-c",
+        )
     if args.scenario == "fmi-speed-loop":
         from calibrate.cli.plant_fmu import run_speed_loop_cmd
 

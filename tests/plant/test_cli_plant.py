@@ -63,6 +63,18 @@ def test_steady_json(capsys):
         ["plant", "simulate", "--model", "v8"],
         ["plant", "simulate", "--out", "trace.xlsx"],
         ["plant", "simulate", "--record-hz", "3"],
+        ["plant", "simulate", "--start-temp-c", "nan"],
+        ["plant", "simulate", "--start-temp-c", "400"],
+        [
+            "plant",
+            "simulate",
+            "--model",
+            "turbojet",
+            "--scenario",
+            "pla-step",
+            "--start-temp-c",
+            "20",
+        ],
     ],
 )
 def test_bad_input_exits_2_with_one_line(argv, capsys):
