@@ -204,8 +204,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     if args.start_temp_c is not None and args.scenario is not None:
         raise ConfigError(
-            "--start-temp-c is for drive cycles (--cycle); a scenario sets its own initial "
-            "state",
+            "--start-temp-c is for drive cycles (--cycle); a scenario sets its own initial state",
             key="--start-temp-c",
         )
     if args.scenario == "fmi-speed-loop":
