@@ -28,6 +28,9 @@ class FaultProxy:
         self.stop = threading.Event()
         self.frozen = threading.Event()  # drop everything from now on, count nothing
         self.dropped = self.duplicated = self.swapped = self.stream = 0
+        #: drops after the last frame the client got: it cannot know of them (a loss is
+        #: seen when a later frame arrives), so they are not in its lost count
+        self.trailing_dropped = 0
         self._held = None
         self.thread = threading.Thread(target=self._run, name="fault-proxy")
 
@@ -35,8 +38,9 @@ class FaultProxy:
     def address(self) -> str:
         return f"udp://127.0.0.1:{self.front.getsockname()[1]}"
 
-    def _to_client(self, data: bytes) -> None:
+    def _to_client(self, data: bytes) -> None:  # a stream frame
         self.front.sendto(data, self.client)
+        self.trailing_dropped = 0
 
     def _stream(self, data: bytes) -> None:
         i = struct.unpack_from("!I", data, 4)[0]  # the frame counter
@@ -49,6 +53,7 @@ class FaultProxy:
             return
         if i % 10 == 3:
             self.dropped += 1
+            self.trailing_dropped += 1
         elif i % 10 == 6:
             self._to_client(data)
             self._to_client(data)
@@ -70,8 +75,8 @@ class FaultProxy:
                     self.back.send(data)
                 elif data[:2] == b"\x02\x02":
                     self._stream(data)
-                else:
-                    self._to_client(data)
+                else:  # a reply: carries no stream counter
+                    self.front.sendto(data, self.client)
 
     def __enter__(self) -> FaultProxy:
         self.thread.start()
@@ -99,7 +104,7 @@ def test_loss_duplication_reordering_classified(no_thread_leak):
     # (wrong sequence, rejected)
     assert seq["repeated"] == proxy.duplicated
     assert seq["wrong_sequence"] == proxy.swapped
-    assert stats["stream_lost"] == proxy.dropped + proxy.swapped
+    assert stats["stream_lost"] == proxy.dropped + proxy.swapped - proxy.trailing_dropped
     assert stats["rejected.repeated"] == proxy.duplicated
     assert stats["rejected.wrong_sequence"] == proxy.swapped
     accepted = seq["ok"] + seq["lost_some"] + seq["initial"]
